@@ -1,0 +1,2 @@
+//! sdpf: semi-supervised differentiable particle filters.
+pub mod rng;
