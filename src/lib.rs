@@ -1,2 +1,7 @@
 //! sdpf: semi-supervised differentiable particle filters.
+pub mod cpu;
+pub mod data;
+pub mod filter;
+pub mod model;
+pub mod real;
 pub mod rng;

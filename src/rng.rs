@@ -71,9 +71,21 @@ impl Rng {
 
     /// Four uniforms in (0, 1) for block `block` of an address.
     #[inline]
-    pub fn uniform4(&self, stream: u32, block: u32, step: u32, traj: u32, particle: u32) -> [f32; 4] {
+    pub fn uniform4(
+        &self,
+        stream: u32,
+        block: u32,
+        step: u32,
+        traj: u32,
+        particle: u32,
+    ) -> [f32; 4] {
         let r = self.raw(stream, block, step, traj, particle);
-        [u32_to_unit(r[0]), u32_to_unit(r[1]), u32_to_unit(r[2]), u32_to_unit(r[3])]
+        [
+            u32_to_unit(r[0]),
+            u32_to_unit(r[1]),
+            u32_to_unit(r[2]),
+            u32_to_unit(r[3]),
+        ]
     }
 
     /// One uniform in (0, 1) for an address (the first of block 0).

@@ -1,0 +1,354 @@
+//! The filter driver of DESIGN section 2, written once against the `Backend` stages.
+//!
+//! Forward: init_particles, then per step resample (ESS test + soft systematic), propose_weigh,
+//! normalise. Backward walks the steps in reverse through the stages' `_bwd` twins.
+use crate::model::Model;
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, thiserror::Error)]
+pub enum FilterError {
+    #[error("numerical failure at step {step}, trajectory {traj}: {what}")]
+    Numerical {
+        step: usize,
+        traj: usize,
+        what: String,
+    },
+    #[error("invalid filter input: {0}")]
+    Input(String),
+    #[error("backend: {0}")]
+    Backend(String),
+}
+
+pub type Result<T> = std::result::Result<T, FilterError>;
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct FilterConfig {
+    /// Particles per trajectory.
+    pub n: usize,
+    /// Resample when ESS < kappa N (kappa >= 1: every step; 0: never).
+    pub kappa: f64,
+    /// Soft-resampling mixture weight (1 = plain systematic resampling).
+    pub alpha: f64,
+    /// Seed of the filter noise.
+    pub seed: u64,
+    /// Block length of the pseudo-likelihood.
+    pub pl_block: usize,
+}
+
+impl Default for FilterConfig {
+    fn default() -> Self {
+        FilterConfig {
+            n: 100,
+            kappa: 0.5,
+            alpha: 0.5,
+            seed: 0,
+            pl_block: 10,
+        }
+    }
+}
+
+/// Distribution of the particles at t = 0.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub enum Prior {
+    Gaussian { mean: Vec<f64>, std: Vec<f64> },
+    Uniform { lo: Vec<f64>, hi: Vec<f64> },
+}
+
+impl Prior {
+    pub fn standard_normal(d: usize) -> Self {
+        Prior::Gaussian {
+            mean: vec![0.0; d],
+            std: vec![1.0; d],
+        }
+    }
+    /// The per-dimension min/max box of the given states ([..][d] flattened).
+    pub fn uniform_box(states: &[f32], d: usize) -> Self {
+        let mut lo = vec![f64::INFINITY; d];
+        let mut hi = vec![f64::NEG_INFINITY; d];
+        for s in states.chunks(d) {
+            for k in 0..d {
+                lo[k] = lo[k].min(s[k] as f64);
+                hi[k] = hi[k].max(s[k] as f64);
+            }
+        }
+        Prior::Uniform { lo, hi }
+    }
+    pub fn dim(&self) -> usize {
+        match self {
+            Prior::Gaussian { mean, .. } => mean.len(),
+            Prior::Uniform { lo, .. } => lo.len(),
+        }
+    }
+}
+
+/// One filtering problem: a model, its parameters, B trajectories of T observations.
+#[derive(Clone, Debug)]
+pub struct Problem<'a> {
+    pub model: &'a Model,
+    pub params: &'a [f64],
+    /// Observations [B][T][m], flattened.
+    pub obs: &'a [f32],
+    pub b: usize,
+    pub t: usize,
+    pub cfg: FilterConfig,
+    pub prior: Prior,
+}
+
+impl Problem<'_> {
+    pub fn validate(&self) -> Result<()> {
+        let (d, m) = (self.model.d(), self.model.m());
+        if self.cfg.n == 0 {
+            return Err(FilterError::Input(
+                "particle count must be at least 1, got 0".into(),
+            ));
+        }
+        if self.t == 0 {
+            return Err(FilterError::Input(
+                "trajectory length T must be at least 1, got 0".into(),
+            ));
+        }
+        if self.b == 0 {
+            return Err(FilterError::Input(
+                "at least one trajectory is needed, got 0".into(),
+            ));
+        }
+        if self.obs.len() != self.b * self.t * m {
+            return Err(FilterError::Input(format!(
+                "observations hold {} values, expected B x T x m = {} x {} x {} = {}",
+                self.obs.len(),
+                self.b,
+                self.t,
+                m,
+                self.b * self.t * m
+            )));
+        }
+        if self.params.len() != self.model.n_params() {
+            return Err(FilterError::Input(format!(
+                "parameter vector has {} values, the model's layout needs {}",
+                self.params.len(),
+                self.model.n_params()
+            )));
+        }
+        if let Some(i) = self.params.iter().position(|v| !v.is_finite()) {
+            return Err(FilterError::Input(format!(
+                "parameter {} is {} (not finite)",
+                self.model.layout().name_of(i),
+                self.params[i]
+            )));
+        }
+        if self.prior.dim() != d {
+            return Err(FilterError::Input(format!(
+                "prior has dimension {}, the model's state has {d}",
+                self.prior.dim()
+            )));
+        }
+        if !(0.0..=1.0).contains(&self.cfg.alpha) {
+            return Err(FilterError::Input(format!(
+                "alpha must lie in [0, 1], got {}",
+                self.cfg.alpha
+            )));
+        }
+        if self.cfg.kappa < 0.0 || self.cfg.kappa.is_nan() {
+            return Err(FilterError::Input(format!(
+                "kappa must be >= 0, got {}",
+                self.cfg.kappa
+            )));
+        }
+        if self.cfg.pl_block == 0 {
+            return Err(FilterError::Input(
+                "PL block length must be at least 1".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The stages of DESIGN section 4. A backend owns the tape (particles, ancestors, log-weights,
+/// resampling decisions per step); stages are addressed by step index. Host-side values
+/// (estimates, losses, gradients) cross the interface as f64.
+pub trait Backend {
+    fn name(&self) -> String;
+    /// Allocate the tape and upload the problem.
+    fn setup(&mut self, p: &Problem) -> Result<()>;
+    /// Step 0: particles from the prior, log W = -log N.
+    fn init_particles(&mut self) -> Result<()>;
+    /// Step t >= 1: ESS test on log W_{t-1}, soft systematic resampling where it fires.
+    fn resample(&mut self, t: usize) -> Result<()>;
+    /// Step t: propose x_t from the chosen ancestors and compute log r.
+    fn propose_weigh(&mut self, t: usize) -> Result<()>;
+    /// Step t: log W_t, log Zhat_t and the estimate.
+    fn normalise(&mut self, t: usize) -> Result<()>;
+    /// Estimates [B][T][d], log Zhat [B][T], and how many (b, t) resampled.
+    fn read_forward(&mut self) -> Result<ForwardOut>;
+
+    /// Start the backward pass with dL/dxhat [B][T][d] and dL/dlog Zhat [B][T]; zero the gradient.
+    fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()>;
+    fn normalise_bwd(&mut self, t: usize) -> Result<()>;
+    fn propose_weigh_bwd(&mut self, t: usize) -> Result<()>;
+    fn resample_bwd(&mut self, t: usize) -> Result<()>;
+    /// L_PL (value) with `coef` x its parameter gradient added to the gradient accumulator.
+    fn loss_pl(&mut self, coef: f64) -> Result<f64>;
+    /// The accumulated parameter gradient (sum of the per-particle parts, reduced
+    /// deterministically).
+    fn read_grads(&mut self) -> Result<Vec<f64>>;
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct ForwardOut {
+    pub xhat: Vec<f64>,
+    pub logz: Vec<f64>,
+    pub resampled: usize,
+}
+
+impl ForwardOut {
+    /// Sum over t of log Zhat_t per trajectory: log of the likelihood estimate.
+    pub fn log_lik(&self, b: usize, t: usize) -> Vec<f64> {
+        (0..b)
+            .map(|i| self.logz[i * t..(i + 1) * t].iter().sum())
+            .collect()
+    }
+}
+
+/// Labelled states for the MSE: `mask[b*T + t]` says whether state (b, t) is labelled.
+#[derive(Clone, Debug)]
+pub struct Labels<'a> {
+    pub states: &'a [f32],
+    pub mask: &'a [bool],
+}
+
+/// What to differentiate: L = w_mse L_MSE + w_elbo L_ELBO + w_pl L_PL.
+#[derive(Clone, Debug, Default)]
+pub struct LossSpec<'a> {
+    pub labels: Option<Labels<'a>>,
+    pub w_mse: f64,
+    pub w_elbo: f64,
+    pub w_pl: f64,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct LossValues {
+    pub mse: f64,
+    pub elbo: f64,
+    pub pl: f64,
+    pub total: f64,
+}
+
+/// Run the forward filter and check for numerical failure.
+pub fn forward<B: Backend + ?Sized>(bk: &mut B, p: &Problem) -> Result<ForwardOut> {
+    p.validate()?;
+    bk.setup(p)?;
+    bk.init_particles()?;
+    for t in 1..=p.t {
+        bk.resample(t)?;
+        bk.propose_weigh(t)?;
+        bk.normalise(t)?;
+    }
+    let out = bk.read_forward()?;
+    check_forward(&out, p)?;
+    Ok(out)
+}
+
+/// The first (step, trajectory) whose log Zhat or estimate is not finite, as an error.
+pub fn check_forward(out: &ForwardOut, p: &Problem) -> Result<()> {
+    let d = p.model.d();
+    for t in 0..p.t {
+        for b in 0..p.b {
+            let lz = out.logz[b * p.t + t];
+            if !lz.is_finite() {
+                let what = if lz == f64::NEG_INFINITY {
+                    "all particle weights are -inf (log Zhat = -inf)".to_string()
+                } else {
+                    format!("log Zhat = {lz}")
+                };
+                return Err(FilterError::Numerical {
+                    step: t + 1,
+                    traj: b,
+                    what,
+                });
+            }
+            let xh = &out.xhat[(b * p.t + t) * d..(b * p.t + t + 1) * d];
+            if let Some(k) = xh.iter().position(|v| !v.is_finite()) {
+                return Err(FilterError::Numerical {
+                    step: t + 1,
+                    traj: b,
+                    what: format!("estimate coordinate {k} is {}", xh[k]),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// MSE over the labelled (b, t), and its gradient with respect to the estimates.
+pub fn mse_loss(xhat: &[f64], labels: &Labels, d: usize, scale: f64, dxhat: &mut [f64]) -> f64 {
+    let n_lab = labels.mask.iter().filter(|&&m| m).count();
+    if n_lab == 0 {
+        return 0.0;
+    }
+    let mut l = 0.0;
+    for (k, _) in labels.mask.iter().enumerate().filter(|(_, &m)| m) {
+        for j in 0..d {
+            let e = xhat[k * d + j] - labels.states[k * d + j] as f64;
+            l += e * e;
+            dxhat[k * d + j] += scale * 2.0 * e / n_lab as f64;
+        }
+    }
+    l / n_lab as f64
+}
+
+/// Forward, losses and the gradient of the weighted loss with respect to the parameters.
+pub fn loss_and_grad<B: Backend + ?Sized>(
+    bk: &mut B,
+    p: &Problem,
+    loss: &LossSpec,
+) -> Result<(LossValues, Vec<f64>, ForwardOut)> {
+    let out = forward(bk, p)?;
+    let d = p.model.d();
+    let mut dxhat = vec![0.0; p.b * p.t * d];
+    let mut dlogz = vec![0.0; p.b * p.t];
+    let mut lv = LossValues::default();
+    if let Some(lab) = &loss.labels {
+        if lab.mask.len() != p.b * p.t || lab.states.len() != p.b * p.t * d {
+            return Err(FilterError::Input(format!(
+                "labels hold {} mask entries and {} state values, expected {} and {}",
+                lab.mask.len(),
+                lab.states.len(),
+                p.b * p.t,
+                p.b * p.t * d
+            )));
+        }
+        lv.mse = mse_loss(&out.xhat, lab, d, loss.w_mse, &mut dxhat);
+    }
+    let bt = (p.b * p.t) as f64;
+    lv.elbo = -out.logz.iter().sum::<f64>() / bt;
+    if loss.w_elbo != 0.0 {
+        dlogz.iter_mut().for_each(|v| *v = -loss.w_elbo / bt);
+    }
+    bk.begin_backward(&dxhat, &dlogz)?;
+    for t in (1..=p.t).rev() {
+        bk.normalise_bwd(t)?;
+        bk.propose_weigh_bwd(t)?;
+        bk.resample_bwd(t)?;
+    }
+    lv.pl = bk.loss_pl(loss.w_pl)?;
+    lv.total = loss.w_mse * lv.mse + loss.w_elbo * lv.elbo + loss.w_pl * lv.pl;
+    let g = bk.read_grads()?;
+    if let Some(i) = g.iter().position(|v| !v.is_finite()) {
+        return Err(FilterError::Numerical {
+            step: 0,
+            traj: 0,
+            what: format!("gradient of {} is {}", p.model.layout().name_of(i), g[i]),
+        });
+    }
+    Ok((lv, g, out))
+}
+
+/// RMSE = sqrt(mean over (b, t, coordinate) of (x* - xhat)^2).
+pub fn rmse(xhat: &[f64], states: &[f32]) -> f64 {
+    let s: f64 = xhat
+        .iter()
+        .zip(states)
+        .map(|(a, &b)| (a - b as f64).powi(2))
+        .sum();
+    (s / xhat.len() as f64).sqrt()
+}

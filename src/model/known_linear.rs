@@ -1,0 +1,215 @@
+//! The known linear-Gaussian model (true parameters, nothing learnt): the correctness oracle.
+//! x_t = A x_{t-1} + N(0, Q), y_t = B x_t + N(0, R); bootstrap or locally optimal proposal.
+use super::gaussian::{full_logpdf, full_logpdf_grad_x, matvec};
+use crate::real::Real;
+use nalgebra::DMatrix;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+pub enum Proposal {
+    Bootstrap,
+    Optimal,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct KnownLinear {
+    pub d: usize,
+    pub m: usize,
+    pub proposal: Proposal,
+    /// Row-major matrices (f64 so the f64 gradient checks lose nothing).
+    pub a: Vec<f64>,
+    pub b: Vec<f64>,
+    pub q: Vec<f64>,
+    pub r: Vec<f64>,
+    // derived
+    lq: Vec<f64>,
+    r_prec: Vec<f64>,
+    r_logdet: f64,
+    q_prec: Vec<f64>,
+    q_logdet: f64,
+    /// Optimal proposal: x = M parent + K y + L_sigma eps.
+    opt_m: Vec<f64>,
+    opt_k: Vec<f64>,
+    opt_l: Vec<f64>,
+    /// Predictive of y given the parent: N(H parent, S).
+    h: Vec<f64>,
+    s_prec: Vec<f64>,
+    s_logdet: f64,
+}
+
+fn to_vec(m: &DMatrix<f64>) -> Vec<f64> {
+    let mut v = Vec::with_capacity(m.len());
+    for r in 0..m.nrows() {
+        for c in 0..m.ncols() {
+            v.push(m[(r, c)]);
+        }
+    }
+    v
+}
+
+fn inv_logdet(m: &DMatrix<f64>) -> (DMatrix<f64>, f64, DMatrix<f64>) {
+    let ch = m
+        .clone()
+        .cholesky()
+        .expect("covariance must be positive definite");
+    let l = ch.l();
+    let logdet = 2.0 * l.diagonal().iter().map(|v| v.ln()).sum::<f64>();
+    (ch.inverse(), logdet, l)
+}
+
+impl KnownLinear {
+    pub fn new(
+        d: usize,
+        m: usize,
+        a: Vec<f64>,
+        b: Vec<f64>,
+        q: Vec<f64>,
+        r: Vec<f64>,
+        proposal: Proposal,
+    ) -> Self {
+        let am = DMatrix::from_row_slice(d, d, &a);
+        let bm = DMatrix::from_row_slice(m, d, &b);
+        let qm = DMatrix::from_row_slice(d, d, &q);
+        let rm = DMatrix::from_row_slice(m, m, &r);
+        let (qi, q_logdet, lq) = inv_logdet(&qm);
+        let (ri, r_logdet, _) = inv_logdet(&rm);
+        let sigma_inv = &qi + bm.transpose() * &ri * &bm;
+        let (sigma, _, _) = inv_logdet(&sigma_inv);
+        let (_, _, ls) = inv_logdet(&sigma);
+        let opt_m = &sigma * &qi * &am;
+        let opt_k = &sigma * bm.transpose() * &ri;
+        let h = &bm * &am;
+        let s = &rm + &bm * &qm * bm.transpose();
+        let (si, s_logdet, _) = inv_logdet(&s);
+        KnownLinear {
+            d,
+            m,
+            proposal,
+            a,
+            b,
+            q,
+            r,
+            lq: to_vec(&lq),
+            r_prec: to_vec(&ri),
+            r_logdet,
+            q_prec: to_vec(&qi),
+            q_logdet,
+            opt_m: to_vec(&opt_m),
+            opt_k: to_vec(&opt_k),
+            opt_l: to_vec(&ls),
+            h: to_vec(&h),
+            s_prec: to_vec(&si),
+            s_logdet,
+        }
+    }
+
+    /// The paper's model: A(i,j) = 0.42^(|i-j|+1), B = 0.5 I, Q = I, R = 0.1 I.
+    pub fn paper(d: usize, proposal: Proposal) -> Self {
+        let mut a = vec![0.0; d * d];
+        let mut b = vec![0.0; d * d];
+        let mut q = vec![0.0; d * d];
+        let mut r = vec![0.0; d * d];
+        for i in 0..d {
+            for j in 0..d {
+                a[i * d + j] = 0.42f64.powi((i as i32 - j as i32).abs() + 1);
+            }
+            b[i * d + i] = 0.5;
+            q[i * d + i] = 1.0;
+            r[i * d + i] = 0.1;
+        }
+        Self::new(d, d, a, b, q, r, proposal)
+    }
+
+    pub fn with_proposal(&self, proposal: Proposal) -> Self {
+        let mut k = self.clone();
+        k.proposal = proposal;
+        k
+    }
+
+    fn cv<F: Real>(v: &[f64]) -> Vec<F> {
+        v.iter().map(|&x| F::c(x)).collect()
+    }
+
+    pub fn log_obs<F: Real>(&self, x: &[F], y: &[F]) -> F {
+        let mut mu = vec![F::zero(); self.m];
+        matvec(&Self::cv::<F>(&self.b), x, None, &mut mu);
+        full_logpdf(y, &mu, &Self::cv::<F>(&self.r_prec), F::c(self.r_logdet))
+    }
+
+    pub fn log_dyn<F: Real>(&self, parent: &[F], x: &[F]) -> F {
+        let mut mu = vec![F::zero(); self.d];
+        matvec(&Self::cv::<F>(&self.a), parent, None, &mut mu);
+        full_logpdf(x, &mu, &Self::cv::<F>(&self.q_prec), F::c(self.q_logdet))
+    }
+
+    pub fn propose_weigh<F: Real>(&self, parent: &[F], y: &[F], eps: &[F], x: &mut [F]) -> F {
+        let d = self.d;
+        let mut noise = vec![F::zero(); d];
+        match self.proposal {
+            Proposal::Bootstrap => {
+                matvec(&Self::cv::<F>(&self.lq), eps, None, &mut noise);
+                matvec(&Self::cv::<F>(&self.a), parent, Some(&noise), x);
+                self.log_obs(x, y)
+            }
+            Proposal::Optimal => {
+                matvec(&Self::cv::<F>(&self.opt_l), eps, None, &mut noise);
+                let mut ky = vec![F::zero(); d];
+                matvec(&Self::cv::<F>(&self.opt_k), y, Some(&noise), &mut ky);
+                matvec(&Self::cv::<F>(&self.opt_m), parent, Some(&ky), x);
+                let mut mu = vec![F::zero(); self.m];
+                matvec(&Self::cv::<F>(&self.h), parent, None, &mut mu);
+                full_logpdf(y, &mu, &Self::cv::<F>(&self.s_prec), F::c(self.s_logdet))
+            }
+        }
+    }
+
+    /// Backward: adds dL/dparent given dL/dx and dL/dlog r (the model has no parameters).
+    pub fn propose_weigh_bwd<F: Real>(
+        &self,
+        parent: &[F],
+        y: &[F],
+        eps: &[F],
+        gx_in: &[F],
+        glogr: F,
+        gparent: &mut [F],
+    ) {
+        let d = self.d;
+        let mut x = vec![F::zero(); d];
+        self.propose_weigh(parent, y, eps, &mut x);
+        let mut gx = gx_in.to_vec();
+        let (mat, h) = match self.proposal {
+            Proposal::Bootstrap => {
+                // log r = log N(y; B x, R): d/dx = B^T R^-1 (y - B x)
+                let mut mu = vec![F::zero(); self.m];
+                matvec(&Self::cv::<F>(&self.b), &x, None, &mut mu);
+                let mut gmu = vec![F::zero(); self.m];
+                // d/dmu log N(y; mu, R) = -d/dy
+                full_logpdf_grad_x(&mu, y, &Self::cv::<F>(&self.r_prec), glogr, &mut gmu);
+                let bm = Self::cv::<F>(&self.b);
+                for r in 0..self.m {
+                    for c in 0..d {
+                        gx[c] += bm[r * d + c] * gmu[r];
+                    }
+                }
+                (Self::cv::<F>(&self.a), None)
+            }
+            Proposal::Optimal => (Self::cv::<F>(&self.opt_m), Some(Self::cv::<F>(&self.h))),
+        };
+        for r in 0..d {
+            for c in 0..d {
+                gparent[c] += mat[r * d + c] * gx[r];
+            }
+        }
+        if let Some(h) = h {
+            let mut mu = vec![F::zero(); self.m];
+            matvec(&h, parent, None, &mut mu);
+            let mut gmu = vec![F::zero(); self.m];
+            full_logpdf_grad_x(&mu, y, &Self::cv::<F>(&self.s_prec), glogr, &mut gmu);
+            for r in 0..self.m {
+                for c in 0..d {
+                    gparent[c] += h[r * d + c] * gmu[r];
+                }
+            }
+        }
+    }
+}

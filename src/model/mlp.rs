@@ -1,0 +1,126 @@
+//! A small tanh MLP reading its weights from the flat parameter vector.
+use super::params::Layout;
+use crate::real::Real;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Mlp {
+    /// Layer widths: input, hidden..., output.
+    pub dims: Vec<usize>,
+    pub w_off: Vec<usize>,
+    pub b_off: Vec<usize>,
+}
+
+/// Activations of one evaluation: the input then every hidden layer (after tanh).
+#[derive(Clone, Debug, Default)]
+pub struct MlpCache<F> {
+    pub act: Vec<F>,
+}
+
+impl Mlp {
+    pub fn new(layout: &mut Layout, name: &str, dims: &[usize]) -> Mlp {
+        let mut w_off = Vec::new();
+        let mut b_off = Vec::new();
+        for k in 0..dims.len() - 1 {
+            w_off.push(layout.push(format!("{name}.w{k}"), &[dims[k + 1], dims[k]]));
+            b_off.push(layout.push(format!("{name}.b{k}"), &[dims[k + 1]]));
+        }
+        Mlp {
+            dims: dims.to_vec(),
+            w_off,
+            b_off,
+        }
+    }
+
+    pub fn n_layers(&self) -> usize {
+        self.dims.len() - 1
+    }
+
+    /// Glorot-uniform hidden layers; the last layer starts at zero so the flow is the identity.
+    pub fn init(&self, p: &mut [f32], rng: &mut impl rand::Rng) {
+        let l = self.n_layers();
+        for k in 0..l {
+            let (fan_in, fan_out) = (self.dims[k], self.dims[k + 1]);
+            let n = fan_in * fan_out;
+            let w = &mut p[self.w_off[k]..self.w_off[k] + n];
+            if k + 1 == l {
+                w.iter_mut().for_each(|v| *v = 0.0);
+            } else {
+                let a = (6.0 / (fan_in + fan_out).max(1) as f32).sqrt();
+                w.iter_mut().for_each(|v| *v = rng.gen_range(-a..a));
+            }
+            p[self.b_off[k]..self.b_off[k] + fan_out]
+                .iter_mut()
+                .for_each(|v| *v = 0.0);
+        }
+    }
+
+    /// out = MLP(input); the cache keeps what the backward needs.
+    pub fn forward<F: Real>(&self, p: &[F], input: &[F], out: &mut [F], cache: &mut MlpCache<F>) {
+        let l = self.n_layers();
+        cache.act.clear();
+        cache.act.extend_from_slice(input);
+        let mut start = 0;
+        for k in 0..l {
+            let (ni, no) = (self.dims[k], self.dims[k + 1]);
+            let w = &p[self.w_off[k]..self.w_off[k] + ni * no];
+            let b = &p[self.b_off[k]..self.b_off[k] + no];
+            for o in 0..no {
+                let row = &w[o * ni..(o + 1) * ni];
+                let mut acc = b[o];
+                for i in 0..ni {
+                    acc += row[i] * cache.act[start + i];
+                }
+                if k + 1 == l {
+                    out[o] = acc;
+                } else {
+                    cache.act.push(acc.tanh());
+                }
+            }
+            start += ni;
+        }
+    }
+
+    /// Accumulates parameter gradients into `gp` and writes the input gradient to `g_in`.
+    pub fn backward<F: Real>(
+        &self,
+        p: &[F],
+        cache: &MlpCache<F>,
+        g_out: &[F],
+        gp: &mut [F],
+        g_in: &mut [F],
+    ) {
+        let l = self.n_layers();
+        let mut g: Vec<F> = g_out.to_vec();
+        let mut end = cache.act.len();
+        for k in (0..l).rev() {
+            let (ni, no) = (self.dims[k], self.dims[k + 1]);
+            let start = end - ni;
+            let a = &cache.act[start..end];
+            let w = &p[self.w_off[k]..self.w_off[k] + ni * no];
+            let mut gi = vec![F::zero(); ni];
+            for o in 0..no {
+                let go = g[o];
+                if go == F::zero() {
+                    continue;
+                }
+                gp[self.b_off[k] + o] += go;
+                let gw = &mut gp[self.w_off[k] + o * ni..self.w_off[k] + (o + 1) * ni];
+                let row = &w[o * ni..(o + 1) * ni];
+                for i in 0..ni {
+                    gw[i] += go * a[i];
+                    gi[i] += go * row[i];
+                }
+            }
+            if k > 0 {
+                // through tanh: a = tanh(pre)
+                for i in 0..ni {
+                    gi[i] *= F::one() - a[i] * a[i];
+                }
+            }
+            g = gi;
+            end = start;
+        }
+        g_in.copy_from_slice(&g);
+    }
+}

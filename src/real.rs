@@ -1,0 +1,46 @@
+//! The scalar type of the CPU path: f32 for runs, f64 for finite-difference gradient checks.
+use num_traits::{Float, FromPrimitive};
+use std::fmt::Debug;
+use std::iter::Sum;
+
+pub trait Real:
+    Float
+    + FromPrimitive
+    + Debug
+    + Default
+    + Send
+    + Sync
+    + Sum
+    + std::ops::AddAssign
+    + std::ops::SubAssign
+    + std::ops::MulAssign
+    + 'static
+{
+    #[inline]
+    fn c(x: f64) -> Self {
+        Self::from_f64(x).unwrap()
+    }
+    #[inline]
+    fn f(x: f32) -> Self {
+        Self::from_f32(x).unwrap()
+    }
+    #[inline]
+    fn to64(self) -> f64 {
+        self.to_f64().unwrap()
+    }
+}
+impl Real for f32 {}
+impl Real for f64 {}
+
+/// log(2 pi) / 2.
+pub const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
+
+/// Max-shifted log-sum-exp; -inf for an empty or all -inf input.
+pub fn logsumexp<F: Real>(v: &[F]) -> F {
+    let m = v.iter().cloned().fold(F::neg_infinity(), F::max);
+    if m == F::neg_infinity() {
+        return m;
+    }
+    let s: F = v.iter().map(|&x| (x - m).exp()).sum();
+    m + s.ln()
+}
