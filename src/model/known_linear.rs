@@ -35,6 +35,54 @@ pub struct KnownLinear {
     h: Vec<f64>,
     s_prec: Vec<f64>,
     s_logdet: f64,
+    #[serde(skip)]
+    cache: MatCache,
+}
+
+/// The model's matrices in one scalar type.
+#[derive(Clone, Debug, Default)]
+pub struct Mats<F> {
+    a: Vec<F>,
+    b: Vec<F>,
+    lq: Vec<F>,
+    r_prec: Vec<F>,
+    q_prec: Vec<F>,
+    opt_m: Vec<F>,
+    opt_k: Vec<F>,
+    opt_l: Vec<F>,
+    h: Vec<F>,
+    s_prec: Vec<F>,
+}
+
+impl<F: Real> Mats<F> {
+    fn from(k: &KnownLinear) -> Self {
+        let c = |v: &[f64]| v.iter().map(|&x| F::c(x)).collect::<Vec<F>>();
+        Mats {
+            a: c(&k.a),
+            b: c(&k.b),
+            lq: c(&k.lq),
+            r_prec: c(&k.r_prec),
+            q_prec: c(&k.q_prec),
+            opt_m: c(&k.opt_m),
+            opt_k: c(&k.opt_k),
+            opt_l: c(&k.opt_l),
+            h: c(&k.h),
+            s_prec: c(&k.s_prec),
+        }
+    }
+}
+
+/// Lazily converted matrices; not part of the model's identity.
+#[derive(Clone, Debug, Default)]
+pub struct MatCache {
+    m32: std::sync::OnceLock<Mats<f32>>,
+    m64: std::sync::OnceLock<Mats<f64>>,
+}
+
+impl PartialEq for MatCache {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
 }
 
 fn to_vec(m: &DMatrix<f64>) -> Vec<f64> {
@@ -100,6 +148,7 @@ impl KnownLinear {
             h: to_vec(&h),
             s_prec: to_vec(&si),
             s_logdet,
+            cache: MatCache::default(),
         }
     }
 
@@ -126,20 +175,28 @@ impl KnownLinear {
         k
     }
 
-    fn cv<F: Real>(v: &[f64]) -> Vec<F> {
-        v.iter().map(|&x| F::c(x)).collect()
+    /// The matrices in the run's scalar type, converted once.
+    fn mats<F: Real>(&self) -> &Mats<F> {
+        use std::any::Any;
+        let any: &dyn Any = if std::any::TypeId::of::<F>() == std::any::TypeId::of::<f32>() {
+            self.cache.m32.get_or_init(|| Mats::from(self))
+        } else {
+            self.cache.m64.get_or_init(|| Mats::from(self))
+        };
+        any.downcast_ref::<Mats<F>>()
+            .expect("scalar type is f32 or f64")
     }
 
     pub fn log_obs<F: Real>(&self, x: &[F], y: &[F]) -> F {
         let mut mu = vec![F::zero(); self.m];
-        matvec(&Self::cv::<F>(&self.b), x, None, &mut mu);
-        full_logpdf(y, &mu, &Self::cv::<F>(&self.r_prec), F::c(self.r_logdet))
+        matvec(&self.mats::<F>().b, x, None, &mut mu);
+        full_logpdf(y, &mu, &self.mats::<F>().r_prec, F::c(self.r_logdet))
     }
 
     pub fn log_dyn<F: Real>(&self, parent: &[F], x: &[F]) -> F {
         let mut mu = vec![F::zero(); self.d];
-        matvec(&Self::cv::<F>(&self.a), parent, None, &mut mu);
-        full_logpdf(x, &mu, &Self::cv::<F>(&self.q_prec), F::c(self.q_logdet))
+        matvec(&self.mats::<F>().a, parent, None, &mut mu);
+        full_logpdf(x, &mu, &self.mats::<F>().q_prec, F::c(self.q_logdet))
     }
 
     pub fn propose_weigh<F: Real>(&self, parent: &[F], y: &[F], eps: &[F], x: &mut [F]) -> F {
@@ -147,18 +204,18 @@ impl KnownLinear {
         let mut noise = vec![F::zero(); d];
         match self.proposal {
             Proposal::Bootstrap => {
-                matvec(&Self::cv::<F>(&self.lq), eps, None, &mut noise);
-                matvec(&Self::cv::<F>(&self.a), parent, Some(&noise), x);
+                matvec(&self.mats::<F>().lq, eps, None, &mut noise);
+                matvec(&self.mats::<F>().a, parent, Some(&noise), x);
                 self.log_obs(x, y)
             }
             Proposal::Optimal => {
-                matvec(&Self::cv::<F>(&self.opt_l), eps, None, &mut noise);
+                matvec(&self.mats::<F>().opt_l, eps, None, &mut noise);
                 let mut ky = vec![F::zero(); d];
-                matvec(&Self::cv::<F>(&self.opt_k), y, Some(&noise), &mut ky);
-                matvec(&Self::cv::<F>(&self.opt_m), parent, Some(&ky), x);
+                matvec(&self.mats::<F>().opt_k, y, Some(&noise), &mut ky);
+                matvec(&self.mats::<F>().opt_m, parent, Some(&ky), x);
                 let mut mu = vec![F::zero(); self.m];
-                matvec(&Self::cv::<F>(&self.h), parent, None, &mut mu);
-                full_logpdf(y, &mu, &Self::cv::<F>(&self.s_prec), F::c(self.s_logdet))
+                matvec(&self.mats::<F>().h, parent, None, &mut mu);
+                full_logpdf(y, &mu, &self.mats::<F>().s_prec, F::c(self.s_logdet))
             }
         }
     }
@@ -181,19 +238,19 @@ impl KnownLinear {
             Proposal::Bootstrap => {
                 // log r = log N(y; B x, R): d/dx = B^T R^-1 (y - B x)
                 let mut mu = vec![F::zero(); self.m];
-                matvec(&Self::cv::<F>(&self.b), &x, None, &mut mu);
+                matvec(&self.mats::<F>().b, &x, None, &mut mu);
                 let mut gmu = vec![F::zero(); self.m];
                 // d/dmu log N(y; mu, R) = -d/dy
-                full_logpdf_grad_x(&mu, y, &Self::cv::<F>(&self.r_prec), glogr, &mut gmu);
-                let bm = Self::cv::<F>(&self.b);
+                full_logpdf_grad_x(&mu, y, &self.mats::<F>().r_prec, glogr, &mut gmu);
+                let bm = &self.mats::<F>().b;
                 for r in 0..self.m {
                     for c in 0..d {
                         gx[c] += bm[r * d + c] * gmu[r];
                     }
                 }
-                (Self::cv::<F>(&self.a), None)
+                (&self.mats::<F>().a, None)
             }
-            Proposal::Optimal => (Self::cv::<F>(&self.opt_m), Some(Self::cv::<F>(&self.h))),
+            Proposal::Optimal => (&self.mats::<F>().opt_m, Some(&self.mats::<F>().h)),
         };
         for r in 0..d {
             for c in 0..d {
@@ -202,9 +259,9 @@ impl KnownLinear {
         }
         if let Some(h) = h {
             let mut mu = vec![F::zero(); self.m];
-            matvec(&h, parent, None, &mut mu);
+            matvec(h, parent, None, &mut mu);
             let mut gmu = vec![F::zero(); self.m];
-            full_logpdf_grad_x(&mu, y, &Self::cv::<F>(&self.s_prec), glogr, &mut gmu);
+            full_logpdf_grad_x(&mu, y, &self.mats::<F>().s_prec, glogr, &mut gmu);
             for r in 0..self.m {
                 for c in 0..d {
                     gparent[c] += h[r * d + c] * gmu[r];
