@@ -1,4 +1,5 @@
 //! sdpf: semi-supervised differentiable particle filters.
+pub mod backend;
 pub mod cpu;
 pub mod data;
 pub mod filter;

@@ -1,1 +1,355 @@
-fn main() {}
+//! The `sdpf` command line.
+use clap::{Args, Parser, Subcommand};
+use sdpf::backend::{self, BackendArgs};
+use sdpf::data::kalman;
+use sdpf::data::linear::{self, LinearSpec};
+use sdpf::data::Dataset;
+use sdpf::filter::{self, FilterConfig, Prior, Problem};
+use sdpf::model::{KnownLinear, Model, NfDpf, NfDpfSpec, Proposal};
+use sdpf::train::{self, Method, ModelFile, TrainConfig};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "sdpf", version, about = "Semi-supervised differentiable particle filters (GPU and CPU paths)")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Simulate a dataset.
+    #[command(subcommand)]
+    Simulate(SimCmd),
+    /// Exact Kalman filter of the paper's linear-Gaussian model on a dataset.
+    Kalman(KalmanArgs),
+    /// Run a particle filter on a dataset.
+    Filter(FilterArgs),
+    /// Train a DPF (DPF, SDPF-ELBO or SDPF-PL).
+    Train(TrainArgs),
+}
+
+#[derive(Subcommand)]
+enum SimCmd {
+    /// The paper's linear-Gaussian model.
+    Linear(SimLinearArgs),
+}
+
+#[derive(Args)]
+struct SimLinearArgs {
+    #[arg(long, default_value_t = 10)]
+    dim: usize,
+    #[arg(long, default_value_t = 100)]
+    steps: usize,
+    #[arg(long, default_value_t = 50)]
+    trajectories: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output JSON file.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct KalmanArgs {
+    #[arg(long)]
+    data: PathBuf,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ProposalArg {
+    Bootstrap,
+    Optimal,
+}
+
+#[derive(Args)]
+struct FilterArgs {
+    /// `known-linear` (the paper's model with its true parameters) or a model JSON file.
+    #[arg(long, default_value = "known-linear")]
+    model: String,
+    #[arg(long)]
+    data: PathBuf,
+    #[arg(long, default_value_t = 1000)]
+    particles: usize,
+    /// Proposal of the known model.
+    #[arg(long, value_enum, default_value = "bootstrap")]
+    proposal: ProposalArg,
+    #[arg(long, default_value_t = 0.5)]
+    kappa: f64,
+    #[arg(long, default_value_t = 1.0)]
+    alpha: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[command(flatten)]
+    backend: BackendArgs,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Dataset JSON (default: the paper's linear-Gaussian data simulated with --seed).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "sdpf-elbo")]
+    method: Method,
+    /// Fraction of training time steps with a label, in (0, 1].
+    #[arg(long, default_value_t = 1.0)]
+    ratio: f64,
+    #[arg(long, default_value_t = 1.0)]
+    lambda: f64,
+    #[arg(long, default_value_t = 200)]
+    iterations: usize,
+    #[arg(long, default_value_t = 100)]
+    particles: usize,
+    #[arg(long, default_value_t = 0.01)]
+    lr: f64,
+    /// Trajectories per mini-batch (0: all training trajectories).
+    #[arg(long, default_value_t = 0)]
+    batch: usize,
+    #[arg(long, default_value_t = 10)]
+    val_every: usize,
+    #[arg(long, default_value_t = 0)]
+    patience: usize,
+    #[arg(long, default_value_t = 0.5)]
+    kappa: f64,
+    #[arg(long, default_value_t = 0.5)]
+    alpha: f64,
+    /// State dimension of the simulated data (when --data is not given).
+    #[arg(long, default_value_t = 10)]
+    dim: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Learnable bootstrap DPF instead of the NF-DPF.
+    #[arg(long)]
+    bootstrap: bool,
+    /// Result JSON.
+    #[arg(long, default_value = "results/train/result.json")]
+    out: PathBuf,
+    /// Where to save the trained model.
+    #[arg(long)]
+    model_out: Option<PathBuf>,
+    #[command(flatten)]
+    backend: BackendArgs,
+}
+
+fn load_data(path: &PathBuf) -> Result<Dataset, String> {
+    Dataset::load(path).map_err(|e| e.to_string())
+}
+
+fn paper_model_for(data: &Dataset, proposal: Proposal) -> Result<KnownLinear, String> {
+    if data.d != data.m {
+        return Err(format!("{}: the paper's linear model needs state and observation dimensions equal, got d = {} and m = {}", data.name, data.d, data.m));
+    }
+    Ok(KnownLinear::paper(data.m, proposal))
+}
+
+fn cmd_simulate_linear(a: &SimLinearArgs) -> Result<(), String> {
+    if a.dim == 0 || a.steps == 0 || a.trajectories == 0 {
+        return Err(format!("--dim, --steps and --trajectories must be at least 1 (got {}, {}, {})", a.dim, a.steps, a.trajectories));
+    }
+    let ds = linear::simulate(&LinearSpec {
+        d: a.dim,
+        t: a.steps,
+        trajectories: a.trajectories,
+        seed: a.seed,
+    });
+    ensure_parent(&a.out)?;
+    ds.save(&a.out).map_err(|e| e.to_string())?;
+    println!("wrote {} trajectories x {} steps (d = {}) to {}", a.trajectories, a.steps, a.dim, a.out.display());
+    Ok(())
+}
+
+fn cmd_kalman(a: &KalmanArgs) -> Result<(), String> {
+    let data = load_data(&a.data)?;
+    let km = paper_model_for(&data, Proposal::Bootstrap)?;
+    let kf = kalman::filter_std_prior(&km, &data);
+    let ll: f64 = kf.log_lik.iter().sum::<f64>() / data.n_traj as f64;
+    println!("exact log p(y_1:T): mean {:.4} per trajectory over {} trajectories", ll, data.n_traj);
+    if let Ok(s) = data.full_states() {
+        println!("Kalman RMSE against the truth: {:.5}", filter::rmse(&kf.means, s));
+    }
+    Ok(())
+}
+
+fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
+    let data = load_data(&a.data)?;
+    let proposal = match a.proposal {
+        ProposalArg::Bootstrap => Proposal::Bootstrap,
+        ProposalArg::Optimal => Proposal::Optimal,
+    };
+    let (model, params, known) = if a.model == "known-linear" {
+        (Model::Known(paper_model_for(&data, proposal)?), vec![], true)
+    } else {
+        let mf = ModelFile::load(std::path::Path::new(&a.model))?;
+        (mf.model, mf.params, false)
+    };
+    if model.m() != data.m {
+        return Err(format!("{}: observations have dimension {}, the model expects {}", a.data.display(), data.m, model.m()));
+    }
+    let prior = Prior::standard_normal(model.d());
+    let pr = Problem {
+        model: &model,
+        params: &params,
+        obs: &data.observations,
+        b: data.n_traj,
+        t: data.t,
+        cfg: FilterConfig {
+            n: a.particles,
+            kappa: a.kappa,
+            alpha: a.alpha,
+            seed: a.seed,
+            pl_block: 10,
+        },
+        prior,
+    };
+    let mut bk = backend::make(&a.backend, false)?;
+    let t0 = std::time::Instant::now();
+    let out = filter::forward(bk.as_mut(), &pr).map_err(|e| e.to_string())?;
+    let secs = t0.elapsed().as_secs_f64();
+    let ll = out.log_lik(data.n_traj, data.t);
+    let mean_ll = ll.iter().sum::<f64>() / ll.len() as f64;
+    println!("model {} on {} ({} trajectories x {} steps), N = {}, backend {}", model.name(), data.name, data.n_traj, data.t, a.particles, bk.name());
+    println!("ELBO (log Zhat): mean {:.4} per trajectory; resampled at {} of {} steps", mean_ll, out.resampled, data.n_traj * data.t);
+    if known {
+        let Model::Known(km) = &model else { unreachable!() };
+        let kf = kalman::filter_std_prior(km, &data);
+        let ex = kf.log_lik.iter().sum::<f64>() / ll.len() as f64;
+        println!("exact log-likelihood: mean {:.4}; gap {:.4} nats per trajectory", ex, ex - mean_ll);
+        let km32: Vec<f32> = kf.means.iter().map(|&v| v as f32).collect();
+        println!("RMSE against the Kalman mean: {:.5}", filter::rmse(&out.xhat, &km32));
+        if let Ok(s) = data.full_states() {
+            println!("Kalman RMSE against the truth: {:.5}", filter::rmse(&kf.means, s));
+        }
+    }
+    if let Ok(s) = data.full_states() {
+        println!("RMSE against the truth: {:.5}", filter::rmse(&out.xhat, s));
+    }
+    println!("{:.3} s, {:.3e} particle-steps/s", secs, (a.particles * data.n_traj * data.t) as f64 / secs);
+    Ok(())
+}
+
+fn ensure_parent(p: &std::path::Path) -> Result<(), String> {
+    if let Some(dir) = p.parent() {
+        if !dir.as_os_str().is_empty() {
+            std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        }
+    }
+    Ok(())
+}
+
+fn cmd_train(a: &TrainArgs) -> Result<(), String> {
+    let data = match &a.data {
+        Some(p) => load_data(p)?,
+        None => linear::simulate(&LinearSpec {
+            d: a.dim,
+            seed: a.seed,
+            ..Default::default()
+        }),
+    };
+    data.full_states().map_err(|e| format!("training needs the states of every step (labels are drawn from them): {e}"))?;
+    train::label_mask(1, 1, a.ratio, 0)?;
+    if a.particles == 0 {
+        return Err("--particles must be at least 1, got 0".into());
+    }
+    let parts = data.split(&[3, 1, 1]);
+    let (tr, va, te) = (&parts[0], &parts[1], &parts[2]);
+    if tr.n_traj == 0 || va.n_traj == 0 || te.n_traj == 0 {
+        return Err(format!("{} has {} trajectories: too few for a 3:1:1 train/validation/test split", data.name, data.n_traj));
+    }
+    let mut spec = NfDpfSpec::new(data.d, data.m);
+    spec.bootstrap = a.bootstrap;
+    let model = Model::Nf(NfDpf::new(spec));
+    let Model::Nf(nf) = &model else { unreachable!() };
+    let p0: Vec<f64> = nf.init_params(a.seed).iter().map(|&v| v as f64).collect();
+    let prior = Prior::uniform_box(tr.full_states()?, data.d);
+    let cfg = TrainConfig {
+        method: a.method,
+        ratio: a.ratio,
+        lambda: a.lambda,
+        iterations: a.iterations,
+        lr: a.lr,
+        batch: a.batch,
+        filter: FilterConfig {
+            n: a.particles,
+            kappa: a.kappa,
+            alpha: a.alpha,
+            seed: a.seed,
+            pl_block: 10,
+        },
+        val_every: a.val_every,
+        patience: a.patience,
+        seed: a.seed,
+    };
+    let mut bk = backend::make(&a.backend, false)?;
+    let bar = indicatif::ProgressBar::new(a.iterations as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} iterations, {elapsed} (left {eta}) {msg}").unwrap());
+    let mut last_val = f64::NAN;
+    let t0 = std::time::Instant::now();
+    let res = train::train(bk.as_mut(), &model, p0, tr, va, &prior, &cfg, &mut |it, loss, val| {
+        if let Some(v) = val {
+            last_val = v;
+        }
+        bar.set_position(it as u64);
+        bar.set_message(format!("loss {loss:.4} val RMSE {last_val:.4}"));
+    })
+    .map_err(|e| e.to_string())?;
+    bar.finish();
+    let secs = t0.elapsed().as_secs_f64();
+    let test_cfg = FilterConfig {
+        seed: a.seed + 12345,
+        ..cfg.filter.clone()
+    };
+    let test_rmse = train::evaluate(bk.as_mut(), &model, &res.best_params, te, &prior, &test_cfg).map_err(|e| e.to_string())?;
+    println!(
+        "{} ratio {} lambda {}: validation RMSE {:.4} -> {:.4} (best at iteration {}), test RMSE {:.4}, {} labels, {:.1} s on {}",
+        a.method.name(),
+        a.ratio,
+        a.lambda,
+        res.initial_val_rmse,
+        res.best_val_rmse,
+        res.best_iter,
+        test_rmse,
+        res.labels,
+        secs,
+        bk.name()
+    );
+    ensure_parent(&a.out)?;
+    let out = serde_json::json!({
+        "method": a.method.name(), "ratio": a.ratio, "lambda": a.lambda, "config": cfg,
+        "dataset": data.name, "backend": bk.name(), "seconds": secs,
+        "initial_val_rmse": res.initial_val_rmse, "best_val_rmse": res.best_val_rmse, "best_iter": res.best_iter,
+        "test_rmse": test_rmse, "labels": res.labels, "curve": res.curve,
+        "version": env!("CARGO_PKG_VERSION"),
+    });
+    std::fs::write(&a.out, serde_json::to_string_pretty(&out).unwrap()).map_err(|e| format!("{}: {e}", a.out.display()))?;
+    println!("wrote {}", a.out.display());
+    if let Some(mp) = &a.model_out {
+        ensure_parent(mp)?;
+        let mf = ModelFile {
+            layout: model.layout(),
+            model: model.clone(),
+            params: res.best_params.clone(),
+        };
+        std::fs::write(mp, serde_json::to_string(&mf).unwrap()).map_err(|e| format!("{}: {e}", mp.display()))?;
+        println!("wrote {}", mp.display());
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let r = match &cli.cmd {
+        None => Err("no default job yet: run `sdpf --help`".to_string()),
+        Some(Cmd::Simulate(SimCmd::Linear(a))) => cmd_simulate_linear(a),
+        Some(Cmd::Kalman(a)) => cmd_kalman(a),
+        Some(Cmd::Filter(a)) => cmd_filter(a),
+        Some(Cmd::Train(a)) => cmd_train(a),
+    };
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
