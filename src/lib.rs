@@ -1,2 +1,3 @@
 //! sdpf: semi-supervised differentiable particle filters.
+pub mod maze;
 pub mod rng;

@@ -1,0 +1,144 @@
+//! CLI pieces: `sdpf simulate maze` and `sdpf render maze`.
+
+use super::render::{render_strip, render_topdown, render_view, write_png, CLEAN_SIZE};
+use super::sim::{simulate, MazeDataset, SimOptions};
+use super::Maze;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// `sdpf simulate maze`: generate a data set and write it to a file.
+#[derive(clap::Args, Debug, Clone)]
+pub struct SimulateMazeArgs {
+    /// Maze name (nav01, nav02, nav03).
+    #[arg(long, default_value = "nav01")]
+    pub maze: String,
+    /// Number of trajectories (the paper uses 2000 = 900 + 100 + 1000).
+    #[arg(long, default_value_t = 2000)]
+    pub trajectories: usize,
+    /// Steps per trajectory.
+    #[arg(long, default_value_t = 100)]
+    pub steps: usize,
+    /// Random seed; the same seed gives byte-identical data.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output file.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Std of the multiplicative odometry noise N(1, sigma^2).
+    #[arg(long, default_value_t = 0.1)]
+    pub odometry_noise: f32,
+    /// Std of the additive pixel noise (0..255 scale).
+    #[arg(long, default_value_t = 20.0)]
+    pub pixel_noise: f32,
+    /// Also store the clean 32x32 views.
+    #[arg(long)]
+    pub keep_clean: bool,
+}
+
+/// `sdpf render maze`: top-down map with a trajectory and a strip of views.
+#[derive(clap::Args, Debug, Clone)]
+pub struct RenderMazeArgs {
+    /// Maze name, used when simulating (ignored with --data).
+    #[arg(long, default_value = "nav01")]
+    pub maze: String,
+    /// Seed of the simulated trajectory (ignored with --data).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Steps of the simulated trajectory (ignored with --data).
+    #[arg(long, default_value_t = 100)]
+    pub steps: usize,
+    /// Render a trajectory from this data file instead of simulating one.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Trajectory index within --data.
+    #[arg(long, default_value_t = 0)]
+    pub trajectory: usize,
+    /// Output directory (created if missing).
+    #[arg(long)]
+    pub out_dir: PathBuf,
+    /// Show every n-th step in the view strip.
+    #[arg(long, default_value_t = 5)]
+    pub every: usize,
+    /// Upscaling factor of the views.
+    #[arg(long, default_value_t = 4)]
+    pub scale: usize,
+}
+
+/// Run `sdpf simulate maze`.
+pub fn run_simulate(args: &SimulateMazeArgs) -> Result<(), String> {
+    let maze = Maze::load(&args.maze).map_err(|e| e.to_string())?;
+    let opts = SimOptions {
+        odometry_noise: args.odometry_noise,
+        pixel_noise: args.pixel_noise,
+        keep_clean: args.keep_clean,
+        ..SimOptions::default()
+    };
+    let t0 = Instant::now();
+    let ds = simulate(&maze, args.trajectories, args.steps, args.seed, opts);
+    let gen_s = t0.elapsed().as_secs_f64();
+    ds.save(&args.out).map_err(|e| e.to_string())?;
+    let bytes = std::fs::metadata(&args.out).map(|m| m.len()).unwrap_or(0);
+    println!(
+        "maze {}: {} trajectories x {} steps generated in {:.2} s, wrote {} ({:.1} MB)",
+        args.maze,
+        args.trajectories,
+        args.steps,
+        gen_s,
+        args.out.display(),
+        bytes as f64 / 1e6
+    );
+    Ok(())
+}
+
+/// Run `sdpf render maze`: writes `<maze>_topdown.png` and `<maze>_views.png`
+/// into `out_dir`.
+pub fn run_render(args: &RenderMazeArgs) -> Result<(), String> {
+    let (ds, k) = match &args.data {
+        Some(path) => {
+            let ds = MazeDataset::load(path).map_err(|e| e.to_string())?;
+            if args.trajectory >= ds.n_traj {
+                return Err(format!(
+                    "{}: trajectory {} requested, file has {}",
+                    path.display(),
+                    args.trajectory,
+                    ds.n_traj
+                ));
+            }
+            (ds, args.trajectory)
+        }
+        None => {
+            let maze = Maze::load(&args.maze).map_err(|e| e.to_string())?;
+            let opts = SimOptions {
+                keep_clean: true,
+                ..SimOptions::default()
+            };
+            (simulate(&maze, 1, args.steps, args.seed, opts), 0)
+        }
+    };
+    std::fs::create_dir_all(&args.out_dir)
+        .map_err(|e| format!("{}: {e}", args.out_dir.display()))?;
+    let traj: Vec<[f32; 3]> = (0..ds.t_len).map(|t| ds.state(k, t)).collect();
+    let every = args.every.max(1);
+    let name = &ds.maze.name;
+
+    let (w, h, px) = render_topdown(&ds.maze, &traj, every);
+    let top = args.out_dir.join(format!("{name}_topdown.png"));
+    write_png(&top, w, h, &px).map_err(|e| e.to_string())?;
+
+    let shown: Vec<usize> = (0..ds.t_len).step_by(every).collect();
+    // Files may lack clean views; rendering is deterministic, so redo them.
+    let clean: Vec<Vec<u8>> = shown
+        .iter()
+        .map(|&t| match ds.image_clean(k, t) {
+            Some(c) => c.to_vec(),
+            None => render_view(&ds.maze, ds.state(k, t), CLEAN_SIZE, CLEAN_SIZE),
+        })
+        .collect();
+    let clean_refs: Vec<&[u8]> = clean.iter().map(|v| v.as_slice()).collect();
+    let noisy: Vec<&[u8]> = shown.iter().map(|&t| ds.image(k, t)).collect();
+    let (w, h, px) = render_strip(&clean_refs, &noisy, args.scale.max(1));
+    let strip = args.out_dir.join(format!("{name}_views.png"));
+    write_png(&strip, w, h, &px).map_err(|e| e.to_string())?;
+    println!("wrote {} and {}", top.display(), strip.display());
+    Ok(())
+}
