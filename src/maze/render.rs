@@ -17,7 +17,7 @@ pub const FOV_DEG: f32 = 75.0;
 const WALL_H: f32 = 80.0;
 const EYE_H: f32 = 40.0;
 /// Distance scale of the exponential shading.
-const FALLOFF: f32 = 450.0;
+const FALLOFF: f32 = 300.0;
 
 /// Wall palette, chosen by wall index. Small on purpose: walls repeat colours
 /// so that different places can look alike (multimodal posteriors).

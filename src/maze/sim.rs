@@ -201,18 +201,26 @@ fn control<R: Rng>(
     let front2 = maze.ray_distance(p2, w);
     let turn = if front2 < AVOID_DIST + clearance {
         if ctl.avoid == 0.0 {
-            let left = maze.ray_distance(p2, w + 1.0);
-            let right = maze.ray_distance(p2, w - 1.0);
-            ctl.avoid = if (left - right).abs() < 1.0 {
+            // Turn toward the most open direction (ties: the smaller turn),
+            // which steers the robot out of dead ends and into long corridors.
+            let mut best = (0.0f32, 0.0f32);
+            for k in 1..=6 {
+                let off = k as f32 * 0.5;
+                for sgn in [1.0f32, -1.0] {
+                    let d = maze.ray_distance(p2, w + sgn * off).min(400.0);
+                    if d > best.0 + 1.0 {
+                        best = (d, sgn);
+                    }
+                }
+            }
+            ctl.avoid = if best.1 == 0.0 {
                 if rng.gen::<bool>() {
                     1.0
                 } else {
                     -1.0
                 }
-            } else if left > right {
-                1.0
             } else {
-                -1.0
+                best.1
             };
         }
         ctl.rate = 0.0;
