@@ -106,18 +106,25 @@ impl MazeDataset {
     /// Serialise to the binary format (see module docs).
     pub fn to_bytes(&self) -> Vec<u8> {
         let mut b = Vec::new();
-        b.extend_from_slice(MAGIC);
+        self.write_to(&mut b).expect("writing to a Vec cannot fail");
+        b
+    }
+
+    /// Stream the binary format to `w` (no second in-memory copy).
+    pub fn write_to<W: Write>(&self, w: &mut W) -> std::io::Result<()> {
+        let mut h = Vec::new();
+        h.extend_from_slice(MAGIC);
         let u = |b: &mut Vec<u8>, x: u32| b.extend_from_slice(&x.to_le_bytes());
-        u(&mut b, VERSION);
-        u(&mut b, self.maze.name.len() as u32);
-        b.extend_from_slice(self.maze.name.as_bytes());
-        b.extend_from_slice(&self.seed.to_le_bytes());
+        u(&mut h, VERSION);
+        u(&mut h, self.maze.name.len() as u32);
+        h.extend_from_slice(self.maze.name.as_bytes());
+        h.extend_from_slice(&self.seed.to_le_bytes());
         for x in [
             self.options.odometry_noise,
             self.options.pixel_noise,
             self.options.clearance,
         ] {
-            b.extend_from_slice(&x.to_le_bytes());
+            h.extend_from_slice(&x.to_le_bytes());
         }
         let has_clean = self.images_clean.is_some() as u32;
         for x in [
@@ -133,24 +140,28 @@ impl MazeDataset {
             CLEAN_SIZE as u32,
             3,
         ] {
-            u(&mut b, x);
+            u(&mut h, x);
         }
-        push_f32s(&mut b, &self.states);
-        push_f32s(&mut b, &self.actions);
-        push_f32s(&mut b, &self.actions_true);
-        b.extend_from_slice(&self.images);
+        w.write_all(&h)?;
+        for v in [&self.states, &self.actions, &self.actions_true] {
+            let mut b = Vec::new();
+            push_f32s(&mut b, v);
+            w.write_all(&b)?;
+        }
+        w.write_all(&self.images)?;
         if let Some(c) = &self.images_clean {
-            b.extend_from_slice(c);
+            w.write_all(c)?;
         }
-        b
+        Ok(())
     }
 
     /// Write to `path` in the binary format.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), MazeError> {
         let path = path.as_ref();
-        let mut f = std::fs::File::create(path).map_err(io_err(path))?;
-        f.write_all(&self.to_bytes()).map_err(io_err(path))?;
-        f.flush().map_err(io_err(path))
+        let f = std::fs::File::create(path).map_err(io_err(path))?;
+        let mut w = std::io::BufWriter::new(f);
+        self.write_to(&mut w).map_err(io_err(path))?;
+        w.flush().map_err(io_err(path))
     }
 
     /// Read a file written by [`MazeDataset::save`].
