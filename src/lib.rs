@@ -3,6 +3,7 @@ pub mod backend;
 pub mod cpu;
 pub mod data;
 pub mod filter;
+pub mod maze;
 pub mod model;
 pub mod real;
 pub mod rng;
