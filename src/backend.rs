@@ -2,7 +2,9 @@
 use crate::cpu::CpuBackend;
 use crate::filter::Backend;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
 pub enum BackendChoice {
     /// The GPU path when an adapter exists, else the CPU path (with a message).
     Auto,

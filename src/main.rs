@@ -11,7 +11,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "sdpf", version, about = "Semi-supervised differentiable particle filters (GPU and CPU paths)")]
+#[command(
+    name = "sdpf",
+    version,
+    about = "Semi-supervised differentiable particle filters (GPU and CPU paths)"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Option<Cmd>,
@@ -101,7 +105,8 @@ struct TrainArgs {
     iterations: usize,
     #[arg(long, default_value_t = 100)]
     particles: usize,
-    #[arg(long, default_value_t = 0.01)]
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 0.001)]
     lr: f64,
     /// Trajectories per mini-batch (0: all training trajectories).
     #[arg(long, default_value_t = 0)]
@@ -145,7 +150,10 @@ fn paper_model_for(data: &Dataset, proposal: Proposal) -> Result<KnownLinear, St
 
 fn cmd_simulate_linear(a: &SimLinearArgs) -> Result<(), String> {
     if a.dim == 0 || a.steps == 0 || a.trajectories == 0 {
-        return Err(format!("--dim, --steps and --trajectories must be at least 1 (got {}, {}, {})", a.dim, a.steps, a.trajectories));
+        return Err(format!(
+            "--dim, --steps and --trajectories must be at least 1 (got {}, {}, {})",
+            a.dim, a.steps, a.trajectories
+        ));
     }
     let ds = linear::simulate(&LinearSpec {
         d: a.dim,
@@ -155,7 +163,13 @@ fn cmd_simulate_linear(a: &SimLinearArgs) -> Result<(), String> {
     });
     ensure_parent(&a.out)?;
     ds.save(&a.out).map_err(|e| e.to_string())?;
-    println!("wrote {} trajectories x {} steps (d = {}) to {}", a.trajectories, a.steps, a.dim, a.out.display());
+    println!(
+        "wrote {} trajectories x {} steps (d = {}) to {}",
+        a.trajectories,
+        a.steps,
+        a.dim,
+        a.out.display()
+    );
     Ok(())
 }
 
@@ -164,9 +178,15 @@ fn cmd_kalman(a: &KalmanArgs) -> Result<(), String> {
     let km = paper_model_for(&data, Proposal::Bootstrap)?;
     let kf = kalman::filter_std_prior(&km, &data);
     let ll: f64 = kf.log_lik.iter().sum::<f64>() / data.n_traj as f64;
-    println!("exact log p(y_1:T): mean {:.4} per trajectory over {} trajectories", ll, data.n_traj);
+    println!(
+        "exact log p(y_1:T): mean {:.4} per trajectory over {} trajectories",
+        ll, data.n_traj
+    );
     if let Ok(s) = data.full_states() {
-        println!("Kalman RMSE against the truth: {:.5}", filter::rmse(&kf.means, s));
+        println!(
+            "Kalman RMSE against the truth: {:.5}",
+            filter::rmse(&kf.means, s)
+        );
     }
     Ok(())
 }
@@ -178,13 +198,22 @@ fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
         ProposalArg::Optimal => Proposal::Optimal,
     };
     let (model, params, known) = if a.model == "known-linear" {
-        (Model::Known(paper_model_for(&data, proposal)?), vec![], true)
+        (
+            Model::Known(paper_model_for(&data, proposal)?),
+            vec![],
+            true,
+        )
     } else {
         let mf = ModelFile::load(std::path::Path::new(&a.model))?;
         (mf.model, mf.params, false)
     };
     if model.m() != data.m {
-        return Err(format!("{}: observations have dimension {}, the model expects {}", a.data.display(), data.m, model.m()));
+        return Err(format!(
+            "{}: observations have dimension {}, the model expects {}",
+            a.data.display(),
+            data.m,
+            model.m()
+        ));
     }
     let prior = Prior::standard_normal(model.d());
     let pr = Problem {
@@ -208,23 +237,52 @@ fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
     let secs = t0.elapsed().as_secs_f64();
     let ll = out.log_lik(data.n_traj, data.t);
     let mean_ll = ll.iter().sum::<f64>() / ll.len() as f64;
-    println!("model {} on {} ({} trajectories x {} steps), N = {}, backend {}", model.name(), data.name, data.n_traj, data.t, a.particles, bk.name());
-    println!("ELBO (log Zhat): mean {:.4} per trajectory; resampled at {} of {} steps", mean_ll, out.resampled, data.n_traj * data.t);
+    println!(
+        "model {} on {} ({} trajectories x {} steps), N = {}, backend {}",
+        model.name(),
+        data.name,
+        data.n_traj,
+        data.t,
+        a.particles,
+        bk.name()
+    );
+    println!(
+        "ELBO (log Zhat): mean {:.4} per trajectory; resampled at {} of {} steps",
+        mean_ll,
+        out.resampled,
+        data.n_traj * data.t
+    );
     if known {
-        let Model::Known(km) = &model else { unreachable!() };
+        let Model::Known(km) = &model else {
+            unreachable!()
+        };
         let kf = kalman::filter_std_prior(km, &data);
         let ex = kf.log_lik.iter().sum::<f64>() / ll.len() as f64;
-        println!("exact log-likelihood: mean {:.4}; gap {:.4} nats per trajectory", ex, ex - mean_ll);
+        println!(
+            "exact log-likelihood: mean {:.4}; gap {:.4} nats per trajectory",
+            ex,
+            ex - mean_ll
+        );
         let km32: Vec<f32> = kf.means.iter().map(|&v| v as f32).collect();
-        println!("RMSE against the Kalman mean: {:.5}", filter::rmse(&out.xhat, &km32));
+        println!(
+            "RMSE against the Kalman mean: {:.5}",
+            filter::rmse(&out.xhat, &km32)
+        );
         if let Ok(s) = data.full_states() {
-            println!("Kalman RMSE against the truth: {:.5}", filter::rmse(&kf.means, s));
+            println!(
+                "Kalman RMSE against the truth: {:.5}",
+                filter::rmse(&kf.means, s)
+            );
         }
     }
     if let Ok(s) = data.full_states() {
         println!("RMSE against the truth: {:.5}", filter::rmse(&out.xhat, s));
     }
-    println!("{:.3} s, {:.3e} particle-steps/s", secs, (a.particles * data.n_traj * data.t) as f64 / secs);
+    println!(
+        "{:.3} s, {:.3e} particle-steps/s",
+        secs,
+        (a.particles * data.n_traj * data.t) as f64 / secs
+    );
     Ok(())
 }
 
@@ -246,7 +304,9 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
             ..Default::default()
         }),
     };
-    data.full_states().map_err(|e| format!("training needs the states of every step (labels are drawn from them): {e}"))?;
+    data.full_states().map_err(|e| {
+        format!("training needs the states of every step (labels are drawn from them): {e}")
+    })?;
     train::label_mask(1, 1, a.ratio, 0)?;
     if a.particles == 0 {
         return Err("--particles must be at least 1, got 0".into());
@@ -254,12 +314,17 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
     let parts = data.split(&[3, 1, 1]);
     let (tr, va, te) = (&parts[0], &parts[1], &parts[2]);
     if tr.n_traj == 0 || va.n_traj == 0 || te.n_traj == 0 {
-        return Err(format!("{} has {} trajectories: too few for a 3:1:1 train/validation/test split", data.name, data.n_traj));
+        return Err(format!(
+            "{} has {} trajectories: too few for a 3:1:1 train/validation/test split",
+            data.name, data.n_traj
+        ));
     }
     let mut spec = NfDpfSpec::new(data.d, data.m);
     spec.bootstrap = a.bootstrap;
     let model = Model::Nf(NfDpf::new(spec));
-    let Model::Nf(nf) = &model else { unreachable!() };
+    let Model::Nf(nf) = &model else {
+        unreachable!()
+    };
     let p0: Vec<f64> = nf.init_params(a.seed).iter().map(|&v| v as f64).collect();
     let prior = Prior::uniform_box(tr.full_states()?, data.d);
     let cfg = TrainConfig {
@@ -282,16 +347,30 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
     };
     let mut bk = backend::make(&a.backend, false)?;
     let bar = indicatif::ProgressBar::new(a.iterations as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} iterations, {elapsed} (left {eta}) {msg}").unwrap());
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} iterations, {elapsed} (left {eta}) {msg}",
+        )
+        .unwrap(),
+    );
     let mut last_val = f64::NAN;
     let t0 = std::time::Instant::now();
-    let res = train::train(bk.as_mut(), &model, p0, tr, va, &prior, &cfg, &mut |it, loss, val| {
-        if let Some(v) = val {
-            last_val = v;
-        }
-        bar.set_position(it as u64);
-        bar.set_message(format!("loss {loss:.4} val RMSE {last_val:.4}"));
-    })
+    let res = train::train(
+        bk.as_mut(),
+        &model,
+        p0,
+        tr,
+        va,
+        &prior,
+        &cfg,
+        &mut |it, loss, val| {
+            if let Some(v) = val {
+                last_val = v;
+            }
+            bar.set_position(it as u64);
+            bar.set_message(format!("loss {loss:.4} val RMSE {last_val:.4}"));
+        },
+    )
     .map_err(|e| e.to_string())?;
     bar.finish();
     let secs = t0.elapsed().as_secs_f64();
@@ -299,7 +378,8 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
         seed: a.seed + 12345,
         ..cfg.filter.clone()
     };
-    let test_rmse = train::evaluate(bk.as_mut(), &model, &res.best_params, te, &prior, &test_cfg).map_err(|e| e.to_string())?;
+    let test_rmse = train::evaluate(bk.as_mut(), &model, &res.best_params, te, &prior, &test_cfg)
+        .map_err(|e| e.to_string())?;
     println!(
         "{} ratio {} lambda {}: validation RMSE {:.4} -> {:.4} (best at iteration {}), test RMSE {:.4}, {} labels, {:.1} s on {}",
         a.method.name(),
@@ -321,7 +401,8 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
         "test_rmse": test_rmse, "labels": res.labels, "curve": res.curve,
         "version": env!("CARGO_PKG_VERSION"),
     });
-    std::fs::write(&a.out, serde_json::to_string_pretty(&out).unwrap()).map_err(|e| format!("{}: {e}", a.out.display()))?;
+    std::fs::write(&a.out, serde_json::to_string_pretty(&out).unwrap())
+        .map_err(|e| format!("{}: {e}", a.out.display()))?;
     println!("wrote {}", a.out.display());
     if let Some(mp) = &a.model_out {
         ensure_parent(mp)?;
@@ -330,7 +411,8 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
             model: model.clone(),
             params: res.best_params.clone(),
         };
-        std::fs::write(mp, serde_json::to_string(&mf).unwrap()).map_err(|e| format!("{}: {e}", mp.display()))?;
+        std::fs::write(mp, serde_json::to_string(&mf).unwrap())
+            .map_err(|e| format!("{}: {e}", mp.display()))?;
         println!("wrote {}", mp.display());
     }
     Ok(())

@@ -6,7 +6,12 @@ use sdpf::model::{Model, NfDpf, NfDpfSpec};
 use sdpf::train::{train, Method, TrainConfig};
 
 fn run(method: Method, d: usize, iters: usize) -> (f64, f64) {
-    let data = simulate(&LinearSpec { d, t: 30, trajectories: 25, seed: 3 });
+    let data = simulate(&LinearSpec {
+        d,
+        t: 30,
+        trajectories: 25,
+        seed: 3,
+    });
     let parts = data.split(&[3, 1, 1]);
     let mut spec = NfDpfSpec::new(d, d);
     spec.hidden = vec![8];
@@ -19,16 +24,42 @@ fn run(method: Method, d: usize, iters: usize) -> (f64, f64) {
         ratio: 1.0,
         lambda: 1.0,
         iterations: iters,
-        lr: 0.01,
+        lr: 0.003,
         batch: 0,
-        filter: FilterConfig { n: 32, kappa: 0.5, alpha: 0.5, seed: 0, pl_block: 10 },
+        filter: FilterConfig {
+            n: 32,
+            kappa: 0.5,
+            alpha: 0.5,
+            seed: 0,
+            pl_block: 10,
+        },
         val_every: 20,
         patience: 0,
         seed: 5,
     };
     let mut bk = CpuBackend::<f32>::new();
-    let r = train(&mut bk, &model, p0, &parts[0], &parts[1], &prior, &cfg, &mut |_, _, _| {}).unwrap();
-    println!("{}: val RMSE {:.4} -> {:.4} at iteration {}", method.name(), r.initial_val_rmse, r.best_val_rmse, r.best_iter);
+    let r = train(
+        &mut bk,
+        &model,
+        p0,
+        &parts[0],
+        &parts[1],
+        &prior,
+        &cfg,
+        &mut |_, _, _| {},
+    )
+    .unwrap();
+    for c in &r.curve {
+        print!("{}:{:.3} ", c.iter, c.val_rmse);
+    }
+    println!();
+    println!(
+        "{}: val RMSE {:.4} -> {:.4} at iteration {}",
+        method.name(),
+        r.initial_val_rmse,
+        r.best_val_rmse,
+        r.best_iter
+    );
     (r.initial_val_rmse, r.best_val_rmse)
 }
 

@@ -59,6 +59,10 @@ pub fn run<F: Real>(inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> f64 {
             let mut lineage = vec![0usize; te - s0 + 1];
             for i in c * chunk..((c + 1) * chunk).min(n) {
                 let w = inp.lw[(te * b + bi) * n + i].exp();
+                if w == F::zero() {
+                    // no weight: its score may be -inf and 0 x -inf is NaN
+                    continue;
+                }
                 // trace back: lineage[s - s0] is the particle index at step s
                 let mut j = i;
                 for sidx in (s0..=te).rev() {

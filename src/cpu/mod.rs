@@ -301,6 +301,7 @@ impl<F: Real> Backend for CpuBackend<F> {
             &self.obs,
             &self.x[(t - 1) * s..t * s],
             &self.anc[(t - 1) * bn..t * bn],
+            &self.lw[t * bn..(t + 1) * bn],
             &self.dx,
             &self.du,
             &mut self.gpar,

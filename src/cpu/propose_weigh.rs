@@ -59,6 +59,8 @@ pub fn run<F: Real>(
 
 /// Backward: given dL/dx_t (`dx`) and dL/dlog r (`du`), writes dL/dparent per particle (`gpar`)
 /// and returns the parameter gradient (chunk partials summed in chunk order: deterministic).
+/// Particles whose log-weight `lw` is -inf carry no weight, nor do their descendants: they are
+/// skipped, since their log-densities may be infinite and 0 x inf would poison the gradient.
 #[allow(clippy::too_many_arguments)]
 pub fn bwd<F: Real>(
     model: &Model,
@@ -69,6 +71,7 @@ pub fn bwd<F: Real>(
     obs: &[F],
     x_prev: &[F],
     anc: &[u32],
+    lw: &[F],
     dx: &[F],
     du: &[F],
     gpar: &mut [F],
@@ -90,6 +93,9 @@ pub fn bwd<F: Real>(
                 let y = &obs[(b * t_len + t - 1) * m..(b * t_len + t) * m];
                 noise(rng, t, b, i, &mut raw, &mut eps);
                 gi.iter_mut().for_each(|v| *v = F::zero());
+                if lw[g] == F::neg_infinity() {
+                    continue;
+                }
                 model.propose_weigh_bwd(
                     p,
                     &x_prev[j * d..(j + 1) * d],

@@ -108,7 +108,7 @@ impl Default for TrainConfig {
             ratio: 1.0,
             lambda: 1.0,
             iterations: 200,
-            lr: 0.01,
+            lr: 0.001,
             batch: 0,
             filter: FilterConfig::default(),
             val_every: 10,
