@@ -1,4 +1,6 @@
 //! sdpf: semi-supervised differentiable particle filters.
+// Numeric kernels index several arrays in lock-step and take many slices; these lints fight that.
+#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 pub mod backend;
 pub mod cpu;
 pub mod data;

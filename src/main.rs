@@ -32,12 +32,23 @@ enum Cmd {
     Filter(FilterArgs),
     /// Train a DPF (DPF, SDPF-ELBO or SDPF-PL).
     Train(TrainArgs),
+    /// Render an environment to PNG.
+    #[command(subcommand)]
+    Render(RenderCmd),
+}
+
+#[derive(Subcommand)]
+enum RenderCmd {
+    /// The maze from above with a trajectory, and a strip of its clean and noisy views.
+    Maze(sdpf::maze::cli::RenderMazeArgs),
 }
 
 #[derive(Subcommand)]
 enum SimCmd {
     /// The paper's linear-Gaussian model.
     Linear(SimLinearArgs),
+    /// Robot trajectories in a maze with first-person images and odometry.
+    Maze(sdpf::maze::cli::SimulateMazeArgs),
 }
 
 #[derive(Args)]
@@ -137,7 +148,7 @@ struct TrainArgs {
     backend: BackendArgs,
 }
 
-fn load_data(path: &PathBuf) -> Result<Dataset, String> {
+fn load_data(path: &std::path::Path) -> Result<Dataset, String> {
     Dataset::load(path).map_err(|e| e.to_string())
 }
 
@@ -426,6 +437,8 @@ fn main() -> ExitCode {
         Some(Cmd::Kalman(a)) => cmd_kalman(a),
         Some(Cmd::Filter(a)) => cmd_filter(a),
         Some(Cmd::Train(a)) => cmd_train(a),
+        Some(Cmd::Simulate(SimCmd::Maze(a))) => sdpf::maze::cli::run_simulate(a),
+        Some(Cmd::Render(RenderCmd::Maze(a))) => sdpf::maze::cli::run_render(a),
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,

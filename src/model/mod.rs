@@ -14,6 +14,8 @@ pub use params::Layout;
 use serde::{Deserialize, Serialize};
 
 /// Every model the filter runs, behind one per-particle interface.
+// built once per run, so the variants' size difference does not matter
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub enum Model {
     /// NF-DPF, or the learnable bootstrap DPF when `spec.bootstrap`.

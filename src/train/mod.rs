@@ -75,7 +75,7 @@ pub fn label_mask(n_traj: usize, t: usize, ratio: f64, seed: u64) -> Result<Vec<
     let total = n_traj * t;
     let k = ((ratio * total as f64).round() as usize).clamp(1, total);
     let mut idx: Vec<usize> = (0..total).collect();
-    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x1abe_1ed);
+    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x01ab_e1ed);
     idx.shuffle(&mut r);
     let mut mask = vec![false; total];
     for &i in &idx[..k] {
