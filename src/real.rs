@@ -28,6 +28,17 @@ pub trait Real:
     fn to64(self) -> f64 {
         self.to_f64().unwrap()
     }
+    /// tanh through one exp: libm's tanhf (via expm1f) dominated the CPU profile. Accurate to
+    /// a few ulps of 1 in absolute terms, which is what an activation needs.
+    #[inline]
+    fn tanh_fast(self) -> Self {
+        let x = self.max(Self::c(-15.0)).min(Self::c(15.0));
+        if x.abs() < Self::c(0.0005) {
+            return x * (Self::one() - x * x / Self::c(3.0));
+        }
+        let e = (x + x).exp();
+        (e - Self::one()) / (e + Self::one())
+    }
 }
 impl Real for f32 {}
 impl Real for f64 {}

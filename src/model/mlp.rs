@@ -18,7 +18,11 @@ pub struct MlpCache<F> {
 }
 
 impl Mlp {
+    /// Widest layer the forward's stack buffer holds.
+    pub const MAX_WIDTH: usize = 256;
+
     pub fn new(layout: &mut Layout, name: &str, dims: &[usize]) -> Mlp {
+        assert!(dims.iter().all(|&w| w <= Self::MAX_WIDTH), "MLP layers are at most {} wide, got {dims:?}", Self::MAX_WIDTH);
         let mut w_off = Vec::new();
         let mut b_off = Vec::new();
         for k in 0..dims.len() - 1 {
@@ -61,21 +65,21 @@ impl Mlp {
         cache.act.clear();
         cache.act.extend_from_slice(input);
         let mut start = 0;
+        let mut hidden = [F::zero(); Self::MAX_WIDTH];
         for k in 0..l {
             let (ni, no) = (self.dims[k], self.dims[k + 1]);
             let w = &p[self.w_off[k]..self.w_off[k] + ni * no];
             let b = &p[self.b_off[k]..self.b_off[k] + no];
-            for o in 0..no {
-                let row = &w[o * ni..(o + 1) * ni];
-                let mut acc = b[o];
-                for i in 0..ni {
-                    acc += row[i] * cache.act[start + i];
-                }
-                if k + 1 == l {
-                    out[o] = acc;
-                } else {
-                    cache.act.push(acc.tanh());
-                }
+            let a = &cache.act[start..start + ni];
+            let dst: &mut [F] = if k + 1 == l { &mut out[..no] } else { &mut hidden[..no] };
+            for ((o, row), &bo) in dst.iter_mut().zip(w.chunks_exact(ni.max(1))).zip(b) {
+                *o = row.iter().zip(a).fold(bo, |acc, (&wi, &ai)| acc + wi * ai);
+            }
+            if ni == 0 {
+                dst.copy_from_slice(b);
+            }
+            if k + 1 < l {
+                cache.act.extend(hidden[..no].iter().map(|v| v.tanh_fast()));
             }
             start += ni;
         }

@@ -327,22 +327,26 @@ impl NfDpf {
             let ld_f = ff.forward(p, &z1, y, x, &mut s.cf);
             let lq0 = diag_logpdf(&xdot, &mu, logsig);
             let logq = lq0 - ld_t - ld_f;
-            let (lpd, _, _) = self.log_dyn_fwd(p, parent, x, s);
-            let (lpo, _, _) = self.log_obs_fwd(p, x, y, s);
+            let (lpd, w, mud) = self.log_dyn_fwd(p, parent, x, s);
+            let (lpo, v, muo) = self.log_obs_fwd(p, x, y, s);
             Fwd {
                 logr: lpd + lpo - logq,
                 mu,
                 xdot,
                 z1,
+                dyn_parts: (w, mud),
+                obs_parts: (v, muo),
             }
         } else {
             x.copy_from_slice(&z1);
-            let (obs, _, _) = self.log_obs_fwd(p, &z1, y, s);
+            let (obs, v, muo) = self.log_obs_fwd(p, &z1, y, s);
             Fwd {
                 logr: obs,
                 mu,
                 xdot,
                 z1,
+                dyn_parts: (vec![], vec![]),
+                obs_parts: (v, muo),
             }
         }
     }
@@ -370,11 +374,10 @@ impl NfDpf {
         let mut gmu = vec![F::zero(); d];
         let mut glogsig = vec![F::zero(); d];
         if let Some(ff) = &self.flow_f {
-            // recompute the caches for x (the last log_obs_fwd in fwd_full was at x already)
-            let (_, v, muo) = self.log_obs_fwd(p, &x, y, s);
-            self.log_obs_bwd_inner(p, &x, &v, &muo, glogr, s, gp, &mut gx);
-            let (_, w, mud) = self.log_dyn_fwd(p, parent, &x, s);
-            self.log_dyn_bwd_inner(p, parent, &w, &mud, glogr, s, gp, &mut gx, gparent);
+            let (v, muo) = &f.obs_parts;
+            self.log_obs_bwd_inner(p, &x, v, muo, glogr, s, gp, &mut gx);
+            let (w, mud) = &f.dyn_parts;
+            self.log_dyn_bwd_inner(p, parent, w, mud, glogr, s, gp, &mut gx, gparent);
             // log q = lq0 - ldT - ldF, with d logr / d logq = -1
             let glq = -glogr;
             let mut gy = vec![F::zero(); self.spec.m];
@@ -394,8 +397,8 @@ impl NfDpf {
                 &mut glogsig,
             );
         } else {
-            let (_, v, muo) = self.log_obs_fwd(p, &f.z1, y, s);
-            self.log_obs_bwd_inner(p, &f.z1, &v, &muo, glogr, s, gp, &mut gx);
+            let (v, muo) = &f.obs_parts;
+            self.log_obs_bwd_inner(p, &f.z1, v, muo, glogr, s, gp, &mut gx);
             self.flow_t
                 .forward_bwd(p, &s.ct, &mut gx, F::zero(), gp, &mut []);
             g_xdot.copy_from_slice(&gx);
@@ -415,4 +418,8 @@ struct Fwd<F> {
     mu: Vec<F>,
     xdot: Vec<F>,
     z1: Vec<F>,
+    /// T^-1(x) and the dynamic mean (the caches for them stay in the scratch).
+    dyn_parts: (Vec<F>, Vec<F>),
+    /// G^-1(y; x) and the measurement mean.
+    obs_parts: (Vec<F>, Vec<F>),
 }

@@ -66,7 +66,7 @@ impl Coupling {
         cache.th.clear();
         cache.s.clear();
         for j in 0..nb {
-            let th = (out[j] / sb).tanh();
+            let th = (out[j] / sb).tanh_fast();
             cache.th.push(th);
             cache.s.push(sb * th);
         }
