@@ -32,9 +32,122 @@ enum Cmd {
     Filter(FilterArgs),
     /// Train a DPF (DPF, SDPF-ELBO or SDPF-PL).
     Train(TrainArgs),
+    /// Particle-steps per second, GPU path vs CPU path, with peak memory.
+    Bench(BenchArgs),
+    /// The paper's experiments.
+    #[command(subcommand)]
+    Experiment(ExperimentCmd),
     /// Render an environment to PNG.
     #[command(subcommand)]
     Render(RenderCmd),
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    #[arg(long, value_delimiter = ',', value_enum, default_values = ["cpu", "gpu"])]
+    backends: Vec<backend::BackendChoice>,
+    #[arg(long, value_delimiter = ',', value_enum, default_values = ["known", "nf"])]
+    models: Vec<sdpf::bench::BenchModel>,
+    #[arg(long, value_delimiter = ',', default_values_t = [100usize, 1000, 10000, 100000, 1000000])]
+    particles: Vec<usize>,
+    #[arg(long, value_delimiter = ',', default_values_t = [1usize, 32])]
+    batches: Vec<usize>,
+    #[arg(long, default_value_t = 10)]
+    dim: usize,
+    #[arg(long, default_value_t = 100)]
+    steps: usize,
+    #[arg(long, default_value_t = 1)]
+    repeats: usize,
+    /// Skip configurations whose tape exceeds this many GB.
+    #[arg(long, default_value_t = 8.0)]
+    memory_gb: f64,
+    #[arg(long)]
+    adapter: Option<String>,
+    #[arg(long, default_value = "results/bench.json")]
+    out: PathBuf,
+}
+
+fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
+    if a.particles.contains(&0) || a.batches.contains(&0) || a.steps == 0 || a.dim == 0 {
+        return Err("--particles, --batches, --steps and --dim must all be at least 1".into());
+    }
+    let cfg = sdpf::bench::BenchConfig {
+        backends: a.backends.clone(),
+        models: a.models.clone(),
+        particles: a.particles.clone(),
+        batches: a.batches.clone(),
+        d: a.dim,
+        t: a.steps,
+        repeats: a.repeats,
+        memory_budget: (a.memory_gb * 1e9) as u64,
+    };
+    let rows = sdpf::bench::run(&cfg, a.adapter.clone(), &mut |r| {
+        eprintln!(
+            "{} {:?} N={} B={}: {}",
+            r.backend,
+            r.model,
+            r.n,
+            r.b,
+            match (&r.skipped, r.forward_steps_per_s, r.fwd_bwd_steps_per_s) {
+                (Some(w), _, _) => format!("skipped ({w})"),
+                (_, Some(f), Some(fb)) => format!("forward {f:.3e}/s, forward+backward {fb:.3e}/s"),
+                _ => String::new(),
+            }
+        )
+    })?;
+    println!("{}", sdpf::bench::table(&rows));
+    ensure_parent(&a.out)?;
+    let json =
+        serde_json::json!({"config": cfg, "rows": rows, "version": env!("CARGO_PKG_VERSION")});
+    std::fs::write(&a.out, serde_json::to_string_pretty(&json).unwrap())
+        .map_err(|e| format!("{}: {e}", a.out.display()))?;
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+#[derive(Subcommand)]
+enum ExperimentCmd {
+    /// Experiment 1: DPF vs SDPF-PL vs SDPF-ELBO on the linear-Gaussian model over labelled ratios.
+    Linear(ExpLinearArgs),
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Preset {
+    /// Reduced: d = 10, four ratios, two seeds, two lambdas; minutes on a 2-core CPU.
+    Default,
+    /// The paper's full setting: d = 10, 5, 2; seven ratios; lambda 1e3..1e-6; 20 seeds.
+    Paper,
+}
+
+#[derive(Args, Default)]
+struct ExpLinearArgs {
+    #[arg(long, value_enum)]
+    preset: Option<Preset>,
+    /// State dimensions, e.g. 10,5,2.
+    #[arg(long, value_delimiter = ',')]
+    dims: Option<Vec<usize>>,
+    /// Labelled ratios in (0, 1], e.g. 0.001,0.01,0.1,1.
+    #[arg(long, value_delimiter = ',')]
+    ratios: Option<Vec<f64>>,
+    /// Number of seeds (0, 1, ..., n-1): each a new data set, initialisation and filter noise.
+    #[arg(long)]
+    seeds: Option<u64>,
+    #[arg(long, value_delimiter = ',', value_enum)]
+    methods: Option<Vec<Method>>,
+    /// Candidate lambdas, chosen per method and ratio by validation RMSE.
+    #[arg(long, value_delimiter = ',')]
+    lambdas: Option<Vec<f64>>,
+    #[arg(long)]
+    particles: Option<usize>,
+    #[arg(long)]
+    iterations: Option<usize>,
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Output folder; a sweep started again with the same folder resumes.
+    #[arg(long, default_value = "results/linear")]
+    out: PathBuf,
+    #[command(flatten)]
+    backend: BackendArgs,
 }
 
 #[derive(Subcommand)]
@@ -429,10 +542,103 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
     Ok(())
 }
 
+fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
+    use sdpf::experiment::linear::{run_sweep, LinearConfig};
+    let mut cfg = match a.preset.unwrap_or(Preset::Default) {
+        Preset::Default => LinearConfig::reduced(),
+        Preset::Paper => LinearConfig::paper(),
+    };
+    if let Some(v) = &a.dims {
+        cfg.dims = v.clone();
+    }
+    if let Some(v) = &a.ratios {
+        cfg.ratios = v.clone();
+    }
+    if let Some(n) = a.seeds {
+        cfg.seeds = (0..n).collect();
+    }
+    if let Some(v) = &a.methods {
+        cfg.methods = v.clone();
+    }
+    if let Some(v) = &a.lambdas {
+        cfg.lambdas = v.clone();
+    }
+    if let Some(v) = a.particles {
+        cfg.particles = v;
+    }
+    if let Some(v) = a.iterations {
+        cfg.iterations = v;
+    }
+    if let Some(v) = a.lr {
+        cfg.lr = v;
+    }
+    cfg.validate()?;
+    let total = cfg.runs().len();
+    {
+        let bk = backend::make(&a.backend, false)?;
+        println!(
+            "experiment linear: {} runs (dims {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} iterations, backend {}; results in {}",
+            total,
+            cfg.dims,
+            cfg.ratios,
+            cfg.seeds.len(),
+            cfg.lambdas,
+            cfg.particles,
+            cfg.iterations,
+            bk.name(),
+            a.out.display()
+        );
+    }
+    let bar = indicatif::ProgressBar::new(total as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} runs, {elapsed} (left {eta}) {msg}",
+        )
+        .unwrap(),
+    );
+    let mut reused = 0;
+    let rep = run_sweep(&cfg, &a.out, &a.backend, &mut |done, _, r, was_reused| {
+        reused += was_reused as usize;
+        bar.set_position(done as u64);
+        bar.set_message(format!(
+            "{} ratio {} lambda {:e} seed {}: test RMSE {:.4}",
+            r.key.method.name(),
+            r.key.ratio,
+            r.key.lambda,
+            r.key.seed,
+            r.test_rmse
+        ));
+    })?;
+    bar.finish_and_clear();
+    if reused > 0 {
+        println!(
+            "resumed: {reused} of {total} runs were already done in {}",
+            a.out.display()
+        );
+    }
+    let files = sdpf::report::write_report(&rep, &a.out)?;
+    println!("{}", sdpf::report::terminal_table(&rep));
+    println!(
+        "wall time {:.1} s; wrote {}",
+        rep.wall_seconds,
+        files
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match &cli.cmd {
-        None => Err("no default job yet: run `sdpf --help`".to_string()),
+        None => cmd_experiment_linear(&ExpLinearArgs {
+            out: PathBuf::from("results/linear"),
+            ..Default::default()
+        }),
+        Some(Cmd::Experiment(ExperimentCmd::Linear(a))) => cmd_experiment_linear(a),
+        Some(Cmd::Bench(a)) => cmd_bench(a),
         Some(Cmd::Simulate(SimCmd::Linear(a))) => cmd_simulate_linear(a),
         Some(Cmd::Kalman(a)) => cmd_kalman(a),
         Some(Cmd::Filter(a)) => cmd_filter(a),

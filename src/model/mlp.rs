@@ -22,7 +22,11 @@ impl Mlp {
     pub const MAX_WIDTH: usize = 256;
 
     pub fn new(layout: &mut Layout, name: &str, dims: &[usize]) -> Mlp {
-        assert!(dims.iter().all(|&w| w <= Self::MAX_WIDTH), "MLP layers are at most {} wide, got {dims:?}", Self::MAX_WIDTH);
+        assert!(
+            dims.iter().all(|&w| w <= Self::MAX_WIDTH),
+            "MLP layers are at most {} wide, got {dims:?}",
+            Self::MAX_WIDTH
+        );
         let mut w_off = Vec::new();
         let mut b_off = Vec::new();
         for k in 0..dims.len() - 1 {
@@ -71,7 +75,11 @@ impl Mlp {
             let w = &p[self.w_off[k]..self.w_off[k] + ni * no];
             let b = &p[self.b_off[k]..self.b_off[k] + no];
             let a = &cache.act[start..start + ni];
-            let dst: &mut [F] = if k + 1 == l { &mut out[..no] } else { &mut hidden[..no] };
+            let dst: &mut [F] = if k + 1 == l {
+                &mut out[..no]
+            } else {
+                &mut hidden[..no]
+            };
             for ((o, row), &bo) in dst.iter_mut().zip(w.chunks_exact(ni.max(1))).zip(b) {
                 *o = row.iter().zip(a).fold(bo, |acc, (&wi, &ai)| acc + wi * ai);
             }

@@ -118,10 +118,28 @@ impl Default for TrainConfig {
     }
 }
 
+/// JSON has no NaN: write non-finite numbers as null and read null back as NaN.
+pub mod nan_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() {
+            s.serialize_f64(*v)
+        } else {
+            s.serialize_none()
+        }
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    }
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct CurvePoint {
     pub iter: usize,
+    /// Training loss of this iteration (NaN at iteration 0, before any step).
+    #[serde(with = "nan_as_null")]
     pub loss: f64,
+    #[serde(with = "nan_as_null")]
     pub val_rmse: f64,
 }
 

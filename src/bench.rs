@@ -1,0 +1,250 @@
+//! `sdpf bench`: particle-steps per second of the forward filter and of forward+backward of the
+//! ELBO, over backends, models, particle counts and batch sizes, with peak memory.
+use crate::backend::{self, BackendArgs, BackendChoice};
+use crate::data::linear::{simulate, LinearSpec};
+use crate::filter::{self, FilterConfig, LossSpec, Prior, Problem};
+use crate::model::{KnownLinear, Model, NfDpf, NfDpfSpec, Proposal};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+pub enum BenchModel {
+    /// The known linear-Gaussian model with the bootstrap proposal.
+    Known,
+    /// The normalising-flow DPF.
+    Nf,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct BenchConfig {
+    pub backends: Vec<BackendChoice>,
+    pub models: Vec<BenchModel>,
+    pub particles: Vec<usize>,
+    pub batches: Vec<usize>,
+    pub d: usize,
+    pub t: usize,
+    /// Repeats per configuration (the fastest is reported).
+    pub repeats: usize,
+    /// Skip configurations whose tape would exceed this many bytes.
+    pub memory_budget: u64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct BenchRow {
+    pub backend: String,
+    pub model: BenchModel,
+    pub n: usize,
+    pub b: usize,
+    pub forward_s: Option<f64>,
+    pub forward_steps_per_s: Option<f64>,
+    pub fwd_bwd_s: Option<f64>,
+    pub fwd_bwd_steps_per_s: Option<f64>,
+    /// Peak resident memory of the process during this configuration (bytes), where known.
+    pub peak_rss: Option<u64>,
+    pub skipped: Option<String>,
+}
+
+/// Estimated tape bytes of one forward+backward (particles, weights, ancestors, adjoints).
+pub fn tape_bytes(n: usize, b: usize, t: usize, d: usize) -> u64 {
+    let bn = (n * b) as u64;
+    let per_step = bn * (d as u64 + 3) * 4;
+    per_step * (t as u64 + 1) + bn * (4 * d as u64 + 4) * 4
+}
+
+fn read_status(key: &str) -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with(key))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// Reset the kernel's peak-RSS counter so each configuration reports its own peak.
+fn reset_peak() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+pub fn run(
+    cfg: &BenchConfig,
+    adapter: Option<String>,
+    progress: &mut dyn FnMut(&BenchRow),
+) -> Result<Vec<BenchRow>, String> {
+    let (d, t) = (cfg.d, cfg.t);
+    let mut rows = Vec::new();
+    for &choice in &cfg.backends {
+        let args = BackendArgs {
+            backend: choice,
+            adapter: adapter.clone(),
+        };
+        let mut bk = match backend::make(&args, true) {
+            Ok(b) => b,
+            Err(e) => {
+                for &model in &cfg.models {
+                    for &b in &cfg.batches {
+                        for &n in &cfg.particles {
+                            let row = BenchRow {
+                                backend: format!("{choice:?}").to_lowercase(),
+                                model,
+                                n,
+                                b,
+                                forward_s: None,
+                                forward_steps_per_s: None,
+                                fwd_bwd_s: None,
+                                fwd_bwd_steps_per_s: None,
+                                peak_rss: None,
+                                skipped: Some(e.clone()),
+                            };
+                            progress(&row);
+                            rows.push(row);
+                        }
+                    }
+                }
+                continue;
+            }
+        };
+        for &model_kind in &cfg.models {
+            let model = match model_kind {
+                BenchModel::Known => Model::Known(KnownLinear::paper(d, Proposal::Bootstrap)),
+                BenchModel::Nf => Model::Nf(NfDpf::new(NfDpfSpec::new(d, d))),
+            };
+            let params: Vec<f64> = match &model {
+                Model::Nf(nf) => nf.init_params(0).iter().map(|&v| v as f64).collect(),
+                _ => vec![],
+            };
+            for &b in &cfg.batches {
+                let data = simulate(&LinearSpec {
+                    d,
+                    t,
+                    trajectories: b,
+                    seed: 0,
+                });
+                for &n in &cfg.particles {
+                    let mut row = BenchRow {
+                        backend: bk.name(),
+                        model: model_kind,
+                        n,
+                        b,
+                        forward_s: None,
+                        forward_steps_per_s: None,
+                        fwd_bwd_s: None,
+                        fwd_bwd_steps_per_s: None,
+                        peak_rss: None,
+                        skipped: None,
+                    };
+                    let need = tape_bytes(n, b, t, d);
+                    if need > cfg.memory_budget {
+                        row.skipped = Some(format!(
+                            "needs about {:.1} GB of tape, over the {:.1} GB budget",
+                            need as f64 / 1e9,
+                            cfg.memory_budget as f64 / 1e9
+                        ));
+                        progress(&row);
+                        rows.push(row);
+                        continue;
+                    }
+                    let pr = Problem {
+                        model: &model,
+                        params: &params,
+                        obs: &data.observations,
+                        b,
+                        t,
+                        cfg: FilterConfig {
+                            n,
+                            kappa: 1.0,
+                            alpha: 0.5,
+                            seed: 1,
+                            pl_block: 10,
+                        },
+                        prior: Prior::standard_normal(d),
+                    };
+                    let spec = LossSpec {
+                        labels: None,
+                        w_mse: 0.0,
+                        w_elbo: 1.0,
+                        w_pl: 0.0,
+                    };
+                    reset_peak();
+                    let steps = (n * b * t) as f64;
+                    let mut best_f = f64::INFINITY;
+                    let mut best_fb = f64::INFINITY;
+                    for _ in 0..cfg.repeats.max(1) {
+                        let t0 = Instant::now();
+                        filter::forward(bk.as_mut(), &pr)
+                            .map_err(|e| format!("{} N={n} B={b}: {e}", bk.name()))?;
+                        best_f = best_f.min(t0.elapsed().as_secs_f64());
+                        let t0 = Instant::now();
+                        filter::loss_and_grad(bk.as_mut(), &pr, &spec)
+                            .map_err(|e| format!("{} N={n} B={b}: {e}", bk.name()))?;
+                        best_fb = best_fb.min(t0.elapsed().as_secs_f64());
+                    }
+                    row.forward_s = Some(best_f);
+                    row.forward_steps_per_s = Some(steps / best_f);
+                    row.fwd_bwd_s = Some(best_fb);
+                    row.fwd_bwd_steps_per_s = Some(steps / best_fb);
+                    row.peak_rss = read_status("VmHWM:");
+                    progress(&row);
+                    rows.push(row);
+                }
+            }
+        }
+    }
+    Ok(rows)
+}
+
+/// The table with the GPU/CPU ratio of configurations measured on both, in this run.
+pub fn table(rows: &[BenchRow]) -> String {
+    let mut s = format!(
+        "{:<28} {:>5} {:>8} {:>3} {:>13} {:>13} {:>9} {:>9} {:>10}\n",
+        "backend",
+        "model",
+        "N",
+        "B",
+        "fwd steps/s",
+        "f+b steps/s",
+        "gpu/cpu f",
+        "gpu/cpu fb",
+        "peak RSS"
+    );
+    for r in rows {
+        if let Some(why) = &r.skipped {
+            s += &format!(
+                "{:<28} {:>5} {:>8} {:>3} skipped: {why}\n",
+                r.backend,
+                format!("{:?}", r.model).to_lowercase(),
+                r.n,
+                r.b
+            );
+            continue;
+        }
+        let cpu = rows.iter().find(|c| {
+            c.backend.starts_with("cpu")
+                && c.model == r.model
+                && c.n == r.n
+                && c.b == r.b
+                && c.skipped.is_none()
+        });
+        let ratio = |g: Option<f64>, c: Option<f64>| match (g, c) {
+            (Some(g), Some(c)) if !r.backend.starts_with("cpu") => format!("{:.2}", g / c),
+            _ => "-".into(),
+        };
+        let (rf, rfb) = match cpu {
+            Some(c) => (
+                ratio(r.forward_steps_per_s, c.forward_steps_per_s),
+                ratio(r.fwd_bwd_steps_per_s, c.fwd_bwd_steps_per_s),
+            ),
+            None => ("-".into(), "-".into()),
+        };
+        s += &format!(
+            "{:<28} {:>5} {:>8} {:>3} {:>13.3e} {:>13.3e} {:>9} {:>9} {:>8.0}MB\n",
+            r.backend.chars().take(28).collect::<String>(),
+            format!("{:?}", r.model).to_lowercase(),
+            r.n,
+            r.b,
+            r.forward_steps_per_s.unwrap_or(f64::NAN),
+            r.fwd_bwd_steps_per_s.unwrap_or(f64::NAN),
+            rf,
+            rfb,
+            r.peak_rss.unwrap_or(0) as f64 / 1e6
+        );
+    }
+    s
+}

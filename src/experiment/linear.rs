@@ -1,0 +1,319 @@
+//! Experiment 1 of the paper: DPF, SDPF-ELBO and SDPF-PL on the linear-Gaussian model over
+//! labelled ratios, lambda chosen on validation, repeated over seeds. Each finished run is saved
+//! at once under `<out>/runs/`, so an interrupted sweep resumes without redoing any.
+use super::types::{select, RunKey, RunResult, SweepReport};
+use crate::backend::{self, BackendArgs};
+use crate::data::kalman;
+use crate::data::linear::{simulate, LinearSpec};
+use crate::filter::{rmse, FilterConfig, Prior};
+use crate::model::{KnownLinear, Model, NfDpf, NfDpfSpec, Proposal};
+use crate::train::{self, Method, TrainConfig};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct LinearConfig {
+    pub dims: Vec<usize>,
+    pub ratios: Vec<f64>,
+    pub seeds: Vec<u64>,
+    pub methods: Vec<Method>,
+    pub lambdas: Vec<f64>,
+    pub particles: usize,
+    pub iterations: usize,
+    pub lr: f64,
+    pub val_every: usize,
+    pub patience: usize,
+    pub trajectories: usize,
+    pub steps: usize,
+    pub kappa: f64,
+    pub alpha: f64,
+    pub hidden: Vec<usize>,
+    pub layers: usize,
+}
+
+impl LinearConfig {
+    /// The paper's setting (section 5.1): d = 10 (also 2 and 5), 50 trajectories of 100 steps,
+    /// seven ratios, lambda from 1e3 .. 1e-6, 20 seeds.
+    pub fn paper() -> Self {
+        LinearConfig {
+            dims: vec![10, 5, 2],
+            ratios: vec![0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0],
+            seeds: (0..20).collect(),
+            methods: vec![Method::Dpf, Method::SdpfPl, Method::SdpfElbo],
+            lambdas: (-6..=3).rev().map(|e| 10f64.powi(e)).collect(),
+            particles: 100,
+            iterations: 1000,
+            lr: 1e-3,
+            val_every: 20,
+            patience: 10,
+            trajectories: 50,
+            steps: 100,
+            kappa: 0.5,
+            alpha: 0.5,
+            hidden: vec![32],
+            layers: 2,
+        }
+    }
+
+    /// The reduced default: finishes in minutes on a 2-core CPU and still shows the three methods
+    /// over four ratios from 0.1% to 100% (d = 2, fewer seeds, lambdas, particles, iterations).
+    pub fn reduced() -> Self {
+        LinearConfig {
+            dims: vec![2],
+            ratios: vec![0.001, 0.01, 0.1, 1.0],
+            seeds: vec![0, 1],
+            lambdas: vec![1.0, 1e-2],
+            particles: 16,
+            iterations: 50,
+            lr: 5e-3,
+            val_every: 10,
+            patience: 0,
+            ..Self::paper()
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        for &r in &self.ratios {
+            train::label_mask(1, 1, r, 0)?;
+        }
+        if self.dims.contains(&0) {
+            return Err("--dims: every dimension must be at least 1".into());
+        }
+        if self.particles == 0 {
+            return Err("--particles must be at least 1, got 0".into());
+        }
+        if self.seeds.is_empty()
+            || self.methods.is_empty()
+            || self.ratios.is_empty()
+            || self.dims.is_empty()
+        {
+            return Err("the sweep is empty: give at least one dim, ratio, seed and method".into());
+        }
+        if self.methods.iter().any(|m| m.uses_lambda()) && self.lambdas.is_empty() {
+            return Err("--lambdas: the semi-supervised methods need at least one lambda".into());
+        }
+        if self.trajectories < 5 {
+            return Err(format!(
+                "--trajectories must be at least 5 for the 3:1:1 split, got {}",
+                self.trajectories
+            ));
+        }
+        Ok(())
+    }
+
+    /// Every run of the sweep, in a fixed order.
+    pub fn runs(&self) -> Vec<RunKey> {
+        let mut v = Vec::new();
+        for &dim in &self.dims {
+            for &seed in &self.seeds {
+                for &method in &self.methods {
+                    for &ratio in &self.ratios {
+                        let lams: Vec<f64> = if method.uses_lambda() {
+                            self.lambdas.clone()
+                        } else {
+                            vec![0.0]
+                        };
+                        for lambda in lams {
+                            v.push(RunKey {
+                                dim,
+                                method,
+                                ratio,
+                                lambda,
+                                seed,
+                            });
+                        }
+                    }
+                }
+            }
+        }
+        v
+    }
+
+    /// What makes a finished run reusable: everything but the sweep's axes.
+    fn run_fingerprint(&self) -> serde_json::Value {
+        serde_json::json!({
+            "particles": self.particles, "iterations": self.iterations, "lr": self.lr,
+            "val_every": self.val_every, "patience": self.patience, "trajectories": self.trajectories,
+            "steps": self.steps, "kappa": self.kappa, "alpha": self.alpha, "hidden": self.hidden,
+            "layers": self.layers,
+        })
+    }
+}
+
+/// One seed's data: train/validation/test splits, the prior box and the Kalman test RMSE.
+pub struct SeedData {
+    pub parts: Vec<crate::data::Dataset>,
+    pub prior: Prior,
+    pub kalman_test_rmse: f64,
+}
+
+pub fn seed_data(cfg: &LinearConfig, dim: usize, seed: u64) -> SeedData {
+    let data = simulate(&LinearSpec {
+        d: dim,
+        t: cfg.steps,
+        trajectories: cfg.trajectories,
+        seed,
+    });
+    let parts = data.split(&[3, 1, 1]);
+    let prior = Prior::uniform_box(parts[0].full_states().unwrap(), dim);
+    let km = KnownLinear::paper(dim, Proposal::Bootstrap);
+    let kf = kalman::filter_std_prior(&km, &parts[2]);
+    let kalman_test_rmse = rmse(&kf.means, parts[2].full_states().unwrap());
+    SeedData {
+        parts,
+        prior,
+        kalman_test_rmse,
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct RunFile {
+    fingerprint: serde_json::Value,
+    result: RunResult,
+}
+
+fn run_path(out: &Path, key: &RunKey) -> PathBuf {
+    out.join("runs").join(format!("{}.json", key.id()))
+}
+
+/// A finished run saved by an earlier (possibly interrupted) sweep with the same settings.
+fn load_done(out: &Path, key: &RunKey, fp: &serde_json::Value) -> Option<RunResult> {
+    let s = std::fs::read_to_string(run_path(out, key)).ok()?;
+    let f: RunFile = serde_json::from_str(&s).ok()?;
+    (f.fingerprint == *fp && f.result.key == *key).then_some(f.result)
+}
+
+fn save_done(out: &Path, fp: &serde_json::Value, r: &RunResult) -> Result<(), String> {
+    let p = run_path(out, &r.key);
+    let tmp = p.with_extension("json.tmp");
+    let s = serde_json::to_string(&RunFile {
+        fingerprint: fp.clone(),
+        result: r.clone(),
+    })
+    .unwrap();
+    std::fs::write(&tmp, s).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    // rename is atomic: a kill leaves either no file or a whole one
+    std::fs::rename(&tmp, &p).map_err(|e| format!("{}: {e}", p.display()))
+}
+
+/// Train one run and measure it on the test split.
+pub fn run_one(
+    cfg: &LinearConfig,
+    key: &RunKey,
+    sd: &SeedData,
+    bk: &mut dyn crate::filter::Backend,
+) -> Result<RunResult, String> {
+    let mut spec = NfDpfSpec::new(key.dim, key.dim);
+    spec.hidden = cfg.hidden.clone();
+    spec.layers = cfg.layers;
+    let nf = NfDpf::new(spec);
+    let p0: Vec<f64> = nf.init_params(key.seed).iter().map(|&v| v as f64).collect();
+    let model = Model::Nf(nf);
+    let tc = TrainConfig {
+        method: key.method,
+        ratio: key.ratio,
+        lambda: key.lambda,
+        iterations: cfg.iterations,
+        lr: cfg.lr,
+        batch: 0,
+        filter: FilterConfig {
+            n: cfg.particles,
+            kappa: cfg.kappa,
+            alpha: cfg.alpha,
+            seed: key.seed,
+            pl_block: 10,
+        },
+        val_every: cfg.val_every,
+        patience: cfg.patience,
+        seed: key.seed,
+    };
+    let t0 = std::time::Instant::now();
+    let res = train::train(
+        bk,
+        &model,
+        p0,
+        &sd.parts[0],
+        &sd.parts[1],
+        &sd.prior,
+        &tc,
+        &mut |_, _, _| {},
+    )
+    .map_err(|e| format!("run {}: {e}", key.id()))?;
+    let test_cfg = FilterConfig {
+        seed: key.seed.wrapping_add(0x7e57),
+        ..tc.filter.clone()
+    };
+    let test_rmse = train::evaluate(
+        bk,
+        &model,
+        &res.best_params,
+        &sd.parts[2],
+        &sd.prior,
+        &test_cfg,
+    )
+    .map_err(|e| format!("run {} (test): {e}", key.id()))?;
+    Ok(RunResult {
+        key: key.clone(),
+        initial_val_rmse: res.initial_val_rmse,
+        best_val_rmse: res.best_val_rmse,
+        best_iter: res.best_iter,
+        test_rmse,
+        labels: res.labels,
+        iterations_run: res.iterations_run,
+        seconds: t0.elapsed().as_secs_f64(),
+        curve: res.curve,
+    })
+}
+
+/// Progress of a sweep: (runs done, runs total, the run just finished or reused).
+pub type Progress<'a> = dyn FnMut(usize, usize, &RunResult, bool) + 'a;
+
+/// Run (or resume) the sweep, saving each run as it finishes; returns the report.
+pub fn run_sweep(
+    cfg: &LinearConfig,
+    out: &Path,
+    be: &BackendArgs,
+    progress: &mut Progress,
+) -> Result<SweepReport, String> {
+    cfg.validate()?;
+    std::fs::create_dir_all(out.join("runs")).map_err(|e| format!("{}: {e}", out.display()))?;
+    let fp = cfg.run_fingerprint();
+    let keys = cfg.runs();
+    let total = keys.len();
+    let t0 = std::time::Instant::now();
+    let mut bk = backend::make(be, true)?;
+    let backend_name = bk.name();
+    let mut results = Vec::with_capacity(total);
+    let mut kalman_rows = Vec::new();
+    let mut current: Option<((usize, u64), SeedData)> = None;
+    for key in &keys {
+        let sk = (key.dim, key.seed);
+        if current.as_ref().is_none_or(|c| c.0 != sk) {
+            let sd = seed_data(cfg, key.dim, key.seed);
+            kalman_rows.push((key.dim, key.seed, sd.kalman_test_rmse));
+            current = Some((sk, sd));
+        }
+        let sd = &current.as_ref().unwrap().1;
+        let (r, reused) = match load_done(out, key, &fp) {
+            Some(r) => (r, true),
+            None => {
+                let r = run_one(cfg, key, sd, bk.as_mut())?;
+                save_done(out, &fp, &r)?;
+                (r, false)
+            }
+        };
+        results.push(r);
+        progress(results.len(), total, results.last().unwrap(), reused);
+    }
+    let selected = select(&results);
+    Ok(SweepReport {
+        experiment: "linear".into(),
+        config: serde_json::to_value(cfg).unwrap(),
+        backend: backend_name,
+        version: env!("CARGO_PKG_VERSION").into(),
+        wall_seconds: t0.elapsed().as_secs_f64(),
+        runs: results,
+        selected,
+        kalman_test_rmse: kalman_rows,
+    })
+}

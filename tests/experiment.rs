@@ -1,0 +1,139 @@
+//! The linear sweep end to end: files, one entry per (method, ratio, seed), and resume after a kill.
+use sdpf::experiment::types::SweepReport;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("sdpf-exp-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+const TINY: &[&str] = &[
+    "experiment",
+    "linear",
+    "--dims",
+    "2",
+    "--ratios",
+    "0.01,1",
+    "--seeds",
+    "2",
+    "--lambdas",
+    "1,0.01",
+    "--particles",
+    "8",
+    "--iterations",
+    "4",
+];
+
+fn cmd(out: &Path, backend: &str) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_sdpf"));
+    c.args(TINY).args(["--backend", backend, "--out"]).arg(out);
+    c
+}
+
+fn load(out: &Path) -> SweepReport {
+    serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap()
+}
+
+fn check_files(out: &Path) -> SweepReport {
+    for f in [
+        "results.json",
+        "summary.md",
+        "curves.csv",
+        "fig1a_d2.svg",
+        "fig1a_d2.png",
+        "fig1b_d2.svg",
+        "fig1b_d2.png",
+    ] {
+        assert!(out.join(f).exists(), "missing {f}");
+    }
+    let rep = load(out);
+    // 3 methods x 2 ratios selected, each with both seeds; DPF has 1 lambda, the others 2
+    assert_eq!(rep.selected.len(), 6);
+    for s in &rep.selected {
+        assert_eq!(s.seeds, vec![0, 1], "{:?} {}", s.method, s.ratio);
+        assert!(s.test_rmse.iter().all(|v| v.is_finite()));
+    }
+    assert_eq!(rep.runs.len(), 2 * (2 + 2 * 2 + 2 * 2));
+    rep
+}
+
+#[test]
+fn tiny_sweep_on_cpu() {
+    let out = tmp("cpu");
+    let o = cmd(&out, "cpu").output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    check_files(&out);
+}
+
+#[test]
+fn killed_sweep_resumes_without_redoing_runs() {
+    let full = tmp("full");
+    assert!(cmd(&full, "cpu").output().unwrap().status.success());
+    let reference = load(&full);
+
+    let out = tmp("killed");
+    let mut child = cmd(&out, "cpu")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let runs = out.join("runs");
+    let t0 = Instant::now();
+    let count = |p: &Path| {
+        std::fs::read_dir(p)
+            .map(|d| {
+                d.filter(|e| {
+                    e.as_ref()
+                        .unwrap()
+                        .path()
+                        .extension()
+                        .is_some_and(|x| x == "json")
+                })
+                .count()
+            })
+            .unwrap_or(0)
+    };
+    while count(&runs) < 3 && t0.elapsed() < Duration::from_secs(300) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let done_before = count(&runs);
+    assert!(
+        done_before >= 3 && done_before < reference.runs.len(),
+        "killed after {done_before} runs"
+    );
+    let mtimes: Vec<_> = std::fs::read_dir(&runs)
+        .unwrap()
+        .map(|e| e.unwrap())
+        .map(|e| (e.path(), e.metadata().unwrap().modified().unwrap()))
+        .collect();
+
+    let o = cmd(&out, "cpu").output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains(&format!("resumed: {done_before} of")),
+        "{stdout}"
+    );
+    // finished runs were not redone: their files are untouched
+    for (p, t) in mtimes {
+        if p.extension().is_some_and(|x| x == "json") {
+            assert_eq!(
+                std::fs::metadata(&p).unwrap().modified().unwrap(),
+                t,
+                "{} rewritten",
+                p.display()
+            );
+        }
+    }
+    let resumed = check_files(&out);
+    for (a, b) in resumed.runs.iter().zip(&reference.runs) {
+        assert_eq!(a.key, b.key);
+        assert_eq!(a.test_rmse, b.test_rmse, "{:?}", a.key);
+        assert_eq!(a.best_val_rmse, b.best_val_rmse, "{:?}", a.key);
+    }
+}
