@@ -497,6 +497,9 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
     )
     .map_err(|e| e.to_string())?;
     bar.finish();
+    for r in &res.recoveries {
+        eprintln!("warning: numerical failure during training, recovered: {r}");
+    }
     let secs = t0.elapsed().as_secs_f64();
     let test_cfg = FilterConfig {
         seed: a.seed + 12345,
@@ -522,7 +525,7 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
         "method": a.method.name(), "ratio": a.ratio, "lambda": a.lambda, "config": cfg,
         "dataset": data.name, "backend": bk.name(), "seconds": secs,
         "initial_val_rmse": res.initial_val_rmse, "best_val_rmse": res.best_val_rmse, "best_iter": res.best_iter,
-        "test_rmse": test_rmse, "labels": res.labels, "curve": res.curve,
+        "test_rmse": test_rmse, "labels": res.labels, "curve": res.curve, "recoveries": res.recoveries,
         "version": env!("CARGO_PKG_VERSION"),
     });
     std::fs::write(&a.out, serde_json::to_string_pretty(&out).unwrap())

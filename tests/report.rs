@@ -71,6 +71,7 @@ fn run(
         labels: ((ratio * 2000.0).round() as usize).max(1),
         iterations_run: curve.last().unwrap().iter,
         seconds: 1.5,
+        recoveries: vec![],
         curve,
     }
 }

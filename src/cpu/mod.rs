@@ -126,6 +126,22 @@ impl<F: Real> CpuBackend<F> {
     }
 }
 
+/// The first non-finite entry of a [B][N][w] buffer as a numerical-failure error.
+fn check_finite<F: Real>(buf: &[F], n: usize, w: usize, step: usize, what: &str) -> Result<()> {
+    match buf.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(FilterError::Numerical {
+            step,
+            traj: i / (n * w),
+            what: format!(
+                "{what} of particle {} is {:?} in the backward pass",
+                (i / w) % n,
+                buf[i]
+            ),
+        }),
+    }
+}
+
 impl<F: Real> Backend for CpuBackend<F> {
     fn name(&self) -> String {
         format!(
@@ -286,7 +302,8 @@ impl<F: Real> Backend for CpuBackend<F> {
             &self.dlw,
             &mut self.du,
         );
-        Ok(())
+        check_finite(&self.du, self.n, 1, t, "dL/dlog-weight")?;
+        check_finite(&self.dx, self.n, self.d, t, "dL/dx")
     }
 
     fn propose_weigh_bwd(&mut self, t: usize) -> Result<()> {
@@ -306,6 +323,18 @@ impl<F: Real> Backend for CpuBackend<F> {
             &self.du,
             &mut self.gpar,
         );
+        check_finite(&self.gpar, self.n, self.d, t, "dL/dparent")?;
+        if let Some(i) = g.iter().position(|v| !v.is_finite()) {
+            return Err(FilterError::Numerical {
+                step: t,
+                traj: 0,
+                what: format!(
+                    "parameter gradient {} is {:?} in the backward pass",
+                    self.model().layout().name_of(i),
+                    g[i]
+                ),
+            });
+        }
         for (a, v) in self.grad.iter_mut().zip(g) {
             *a += v;
         }

@@ -59,8 +59,9 @@ pub fn run<F: Real>(
 
 /// Backward: given dL/dx_t (`dx`) and dL/dlog r (`du`), writes dL/dparent per particle (`gpar`)
 /// and returns the parameter gradient (chunk partials summed in chunk order: deterministic).
-/// Particles whose log-weight `lw` is -inf carry no weight, nor do their descendants: they are
-/// skipped, since their log-densities may be infinite and 0 x inf would poison the gradient.
+/// Particles with no incoming adjoint (zero dL/dx and dL/dlog r, e.g. weights that underflow)
+/// or a -inf log-weight contribute exactly zero: they are skipped, since their intermediate
+/// values may be infinite and 0 x inf would poison the gradient with NaN.
 #[allow(clippy::too_many_arguments)]
 pub fn bwd<F: Real>(
     model: &Model,
@@ -93,7 +94,10 @@ pub fn bwd<F: Real>(
                 let y = &obs[(b * t_len + t - 1) * m..(b * t_len + t) * m];
                 noise(rng, t, b, i, &mut raw, &mut eps);
                 gi.iter_mut().for_each(|v| *v = F::zero());
-                if lw[g] == F::neg_infinity() {
+                let gx = &dx[g * d..(g + 1) * d];
+                if lw[g] == F::neg_infinity()
+                    || (du[g] == F::zero() && gx.iter().all(|&v| v == F::zero()))
+                {
                     continue;
                 }
                 model.propose_weigh_bwd(

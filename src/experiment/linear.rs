@@ -64,8 +64,9 @@ impl LinearConfig {
             seeds: vec![0, 1],
             lambdas: vec![1.0, 1e-2],
             particles: 16,
-            iterations: 50,
+            iterations: 40,
             lr: 5e-3,
+            hidden: vec![16],
             val_every: 10,
             patience: 0,
             ..Self::paper()
@@ -261,6 +262,7 @@ pub fn run_one(
         labels: res.labels,
         iterations_run: res.iterations_run,
         seconds: t0.elapsed().as_secs_f64(),
+        recoveries: res.recoveries,
         curve: res.curve,
     })
 }

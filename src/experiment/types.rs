@@ -40,6 +40,9 @@ pub struct RunResult {
     pub labels: usize,
     pub iterations_run: usize,
     pub seconds: f64,
+    /// Numerical failures during training and the restarts they caused.
+    #[serde(default)]
+    pub recoveries: Vec<String>,
     /// Validation RMSE against iteration.
     pub curve: Vec<CurvePoint>,
 }

@@ -19,7 +19,7 @@ pub struct MlpCache<F> {
 
 impl Mlp {
     /// Widest layer the forward's stack buffer holds.
-    pub const MAX_WIDTH: usize = 256;
+    pub const MAX_WIDTH: usize = 64;
 
     pub fn new(layout: &mut Layout, name: &str, dims: &[usize]) -> Mlp {
         assert!(
@@ -103,36 +103,42 @@ impl Mlp {
         g_in: &mut [F],
     ) {
         let l = self.n_layers();
-        let mut g: Vec<F> = g_out.to_vec();
+        // two stack buffers, swapped layer by layer (no allocation on the hot path)
+        let mut ga = [F::zero(); Self::MAX_WIDTH];
+        let mut gb = [F::zero(); Self::MAX_WIDTH];
+        ga[..g_out.len()].copy_from_slice(g_out);
         let mut end = cache.act.len();
         for k in (0..l).rev() {
             let (ni, no) = (self.dims[k], self.dims[k + 1]);
             let start = end - ni;
             let a = &cache.act[start..end];
             let w = &p[self.w_off[k]..self.w_off[k] + ni * no];
-            let mut gi = vec![F::zero(); ni];
+            let gi = &mut gb[..ni];
+            gi.iter_mut().for_each(|v| *v = F::zero());
             for o in 0..no {
-                let go = g[o];
+                let go = ga[o];
                 if go == F::zero() {
                     continue;
                 }
                 gp[self.b_off[k] + o] += go;
                 let gw = &mut gp[self.w_off[k] + o * ni..self.w_off[k] + (o + 1) * ni];
                 let row = &w[o * ni..(o + 1) * ni];
-                for i in 0..ni {
-                    gw[i] += go * a[i];
-                    gi[i] += go * row[i];
+                for ((gwi, gii), (&ai, &wi)) in
+                    gw.iter_mut().zip(gi.iter_mut()).zip(a.iter().zip(row))
+                {
+                    *gwi += go * ai;
+                    *gii += go * wi;
                 }
             }
             if k > 0 {
                 // through tanh: a = tanh(pre)
-                for i in 0..ni {
-                    gi[i] *= F::one() - a[i] * a[i];
+                for (gii, &ai) in gi.iter_mut().zip(a) {
+                    *gii *= F::one() - ai * ai;
                 }
             }
-            g = gi;
+            std::mem::swap(&mut ga, &mut gb);
             end = start;
         }
-        g_in.copy_from_slice(&g);
+        g_in.copy_from_slice(&ga[..g_in.len()]);
     }
 }

@@ -40,6 +40,11 @@ impl Coupling {
         parity: usize,
         hidden: &[usize],
     ) -> Self {
+        assert!(
+            d + ctx <= Mlp::MAX_WIDTH,
+            "flow dimension + context must be at most {}",
+            Mlp::MAX_WIDTH
+        );
         let ia: Vec<usize> = (0..d).filter(|i| i % 2 == parity % 2).collect();
         let ib: Vec<usize> = (0..d).filter(|i| i % 2 != parity % 2).collect();
         let mut dims = vec![ia.len() + ctx];
@@ -55,22 +60,36 @@ impl Coupling {
         }
     }
 
-    fn st<F: Real>(&self, p: &[F], keep: &[F], c: &[F], cache: &mut CouplingCache<F>) -> Vec<F> {
-        let mut input = Vec::with_capacity(self.ia.len() + self.ctx);
-        input.extend(self.ia.iter().map(|&i| keep[i]));
-        input.extend_from_slice(c);
+    /// (s, t) of the layer into `cache.s` and `out[nb..]`; `keep` holds x_A (forward) or y_A.
+    fn st<F: Real>(
+        &self,
+        p: &[F],
+        keep: &[F],
+        c: &[F],
+        cache: &mut CouplingCache<F>,
+        out: &mut [F],
+    ) {
+        let mut input = [F::zero(); Mlp::MAX_WIDTH];
+        let na = self.ia.len();
+        for (k, &i) in self.ia.iter().enumerate() {
+            input[k] = keep[i];
+        }
+        input[na..na + self.ctx].copy_from_slice(c);
         let nb = self.ib.len();
-        let mut out = vec![F::zero(); 2 * nb];
-        self.mlp.forward(p, &input, &mut out, &mut cache.mlp);
+        self.mlp.forward(
+            p,
+            &input[..na + self.ctx],
+            &mut out[..2 * nb],
+            &mut cache.mlp,
+        );
         let sb = F::c(SCALE_BOUND);
         cache.th.clear();
         cache.s.clear();
-        for j in 0..nb {
-            let th = (out[j] / sb).tanh_fast();
+        for &raw in &out[..nb] {
+            let th = (raw / sb).tanh_fast();
             cache.th.push(th);
             cache.s.push(sb * th);
         }
-        out
     }
 
     /// y = f(x; c); returns log|det J|.
@@ -82,7 +101,8 @@ impl Coupling {
         y: &mut [F],
         cache: &mut CouplingCache<F>,
     ) -> F {
-        let out = self.st(p, x, c, cache);
+        let mut out = [F::zero(); Mlp::MAX_WIDTH];
+        self.st(p, x, c, cache, &mut out);
         let nb = self.ib.len();
         y.copy_from_slice(x);
         cache.out_b.clear();
@@ -107,7 +127,8 @@ impl Coupling {
         x: &mut [F],
         cache: &mut CouplingCache<F>,
     ) -> F {
-        let out = self.st(p, y, c, cache);
+        let mut out = [F::zero(); Mlp::MAX_WIDTH];
+        self.st(p, y, c, cache, &mut out);
         let nb = self.ib.len();
         x.copy_from_slice(y);
         cache.out_b.clear();
@@ -136,13 +157,15 @@ impl Coupling {
         gc: &mut [F],
     ) {
         let nb = self.ib.len();
-        let mut g_out = vec![F::zero(); 2 * nb];
+        let mut g_out = [F::zero(); Mlp::MAX_WIDTH];
         for j in 0..nb {
             g_out[j] = gs[j] * (F::one() - cache.th[j] * cache.th[j]);
             g_out[nb + j] = gt[j];
         }
-        let mut g_in = vec![F::zero(); self.ia.len() + self.ctx];
-        self.mlp.backward(p, &cache.mlp, &g_out, gp, &mut g_in);
+        let mut g_in = [F::zero(); Mlp::MAX_WIDTH];
+        let n_in = self.ia.len() + self.ctx;
+        self.mlp
+            .backward(p, &cache.mlp, &g_out[..2 * nb], gp, &mut g_in[..n_in]);
         for (k, &i) in self.ia.iter().enumerate() {
             g_keep[i] += g_in[k];
         }
@@ -162,8 +185,8 @@ impl Coupling {
         gc: &mut [F],
     ) {
         let nb = self.ib.len();
-        let mut gs = vec![F::zero(); nb];
-        let mut gt = vec![F::zero(); nb];
+        let mut gs = [F::zero(); Mlp::MAX_WIDTH];
+        let mut gt = [F::zero(); Mlp::MAX_WIDTH];
         for (j, &i) in self.ib.iter().enumerate() {
             let gy = g[i];
             let e = cache.s[j].exp();
@@ -171,7 +194,7 @@ impl Coupling {
             gt[j] = gy;
             g[i] = gy * e;
         }
-        self.st_backward(p, cache, &gs, &gt, gp, g, gc);
+        self.st_backward(p, cache, &gs[..nb], &gt[..nb], gp, g, gc);
     }
 
     /// Backward of `inverse`: given dL/dx (in `g`, overwritten with dL/dy) and dL/dlogdet.
@@ -185,8 +208,8 @@ impl Coupling {
         gc: &mut [F],
     ) {
         let nb = self.ib.len();
-        let mut gs = vec![F::zero(); nb];
-        let mut gt = vec![F::zero(); nb];
+        let mut gs = [F::zero(); Mlp::MAX_WIDTH];
+        let mut gt = [F::zero(); Mlp::MAX_WIDTH];
         for (j, &i) in self.ib.iter().enumerate() {
             let gx = g[i];
             let e = (-cache.s[j]).exp();
@@ -194,7 +217,7 @@ impl Coupling {
             gt[j] = -gx * e;
             g[i] = gx * e;
         }
-        self.st_backward(p, cache, &gs, &gt, gp, g, gc);
+        self.st_backward(p, cache, &gs[..nb], &gt[..nb], gp, g, gc);
     }
 }
 
@@ -249,13 +272,15 @@ impl Flow {
         cache: &mut FlowCache<F>,
     ) -> F {
         self.prepare(cache);
-        let mut cur = x.to_vec();
+        let mut buf = [F::zero(); Mlp::MAX_WIDTH];
+        let cur = &mut buf[..self.d];
+        cur.copy_from_slice(x);
         let mut ld = F::zero();
         for (l, lc) in self.layers.iter().zip(cache.layers.iter_mut()) {
-            ld += l.forward(p, &cur, c, y, lc);
+            ld += l.forward(p, cur, c, y, lc);
             cur.copy_from_slice(y);
         }
-        y.copy_from_slice(&cur);
+        y.copy_from_slice(cur);
         ld
     }
 
@@ -269,13 +294,15 @@ impl Flow {
         cache: &mut FlowCache<F>,
     ) -> F {
         self.prepare(cache);
-        let mut cur = y.to_vec();
+        let mut buf = [F::zero(); Mlp::MAX_WIDTH];
+        let cur = &mut buf[..self.d];
+        cur.copy_from_slice(y);
         let mut ld = F::zero();
         for (l, lc) in self.layers.iter().zip(cache.layers.iter_mut()).rev() {
-            ld += l.inverse(p, &cur, c, x, lc);
+            ld += l.inverse(p, cur, c, x, lc);
             cur.copy_from_slice(x);
         }
-        x.copy_from_slice(&cur);
+        x.copy_from_slice(cur);
         ld
     }
 

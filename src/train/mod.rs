@@ -152,7 +152,13 @@ pub struct TrainResult {
     pub curve: Vec<CurvePoint>,
     pub iterations_run: usize,
     pub labels: usize,
+    /// Numerical failures met during training, each followed by a restart from the best
+    /// parameters with half the learning rate.
+    pub recoveries: Vec<String>,
 }
+
+/// Numerical failures tolerated in one training run before it is reported as failed.
+pub const MAX_RECOVERIES: usize = 5;
 
 /// Filter a dataset with fixed noise and return the RMSE against its states.
 pub fn evaluate(
@@ -221,6 +227,7 @@ pub fn train(
     let (t, d, m) = (train.t, train.d, train.m);
     let mut since_best = 0;
     let mut iters = 0;
+    let mut recoveries: Vec<String> = Vec::new();
     for it in 1..=cfg.iterations {
         let mut order: Vec<usize> = (0..train.n_traj).collect();
         if batch < train.n_traj {
@@ -256,7 +263,21 @@ pub fn train(
             w_elbo,
             w_pl,
         };
-        let (lv, g, _) = filter::loss_and_grad(bk, &pr, &spec)?;
+        let (lv, g) = match filter::loss_and_grad(bk, &pr, &spec) {
+            Ok((lv, g, _)) => (lv, g),
+            Err(FilterError::Numerical { step, traj, what })
+                if recoveries.len() < MAX_RECOVERIES =>
+            {
+                // A learnt dynamic model can run away (flows amplify large states); go back to
+                // the best parameters with half the step size, and say so in the result.
+                recoveries.push(format!("iteration {it}: step {step}, trajectory {traj}: {what}; restarted from the parameters of iteration {} with lr {:.2e}", best.1, adam.lr * 0.5));
+                p = best.2.clone();
+                adam = Adam::new(p.len(), adam.lr * 0.5);
+                progress(it, f64::NAN, None);
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
         adam.step(&mut p, &g);
         if let Some(i) = p.iter().position(|v| !v.is_finite()) {
             return Err(FilterError::Numerical {
@@ -299,6 +320,7 @@ pub fn train(
         curve,
         iterations_run: iters,
         labels: n_labels,
+        recoveries,
     })
 }
 
