@@ -21,6 +21,13 @@ pub struct BackendArgs {
     /// Pick the adapter whose name contains this text (GPU path).
     #[arg(long)]
     pub adapter: Option<String>,
+    /// Gradient checkpointing: keep every K-th step of the tape and recompute the rest in the
+    /// backward pass (0: keep all).
+    #[arg(long, default_value_t = 0)]
+    pub checkpoint_every: usize,
+    /// Choose the checkpoint interval automatically to keep the tape under this many GB.
+    #[arg(long)]
+    pub tape_memory_gb: Option<f64>,
 }
 
 impl Default for BackendArgs {
@@ -28,14 +35,24 @@ impl Default for BackendArgs {
         BackendArgs {
             backend: BackendChoice::Auto,
             adapter: None,
+            checkpoint_every: 0,
+            tape_memory_gb: None,
         }
     }
 }
 
 /// Build the backend; `quiet` suppresses the one-line message naming it.
+fn make_cpu(args: &BackendArgs) -> Box<dyn Backend> {
+    let mut bk = CpuBackend::<f32>::new().with_checkpoint_every(args.checkpoint_every);
+    if let Some(gb) = args.tape_memory_gb {
+        bk = bk.with_memory_budget((gb * 1e9) as usize);
+    }
+    Box::new(bk)
+}
+
 pub fn make(args: &BackendArgs, quiet: bool) -> Result<Box<dyn Backend>, String> {
     match args.backend {
-        BackendChoice::Cpu => Ok(Box::new(CpuBackend::<f32>::new())),
+        BackendChoice::Cpu => Ok(make_cpu(args)),
         BackendChoice::Gpu => make_gpu(args, quiet),
         BackendChoice::Auto => match make_gpu(args, quiet) {
             Ok(b) => Ok(b),
@@ -43,7 +60,7 @@ pub fn make(args: &BackendArgs, quiet: bool) -> Result<Box<dyn Backend>, String>
                 if !quiet {
                     eprintln!("note: no GPU path ({e}); using the CPU path");
                 }
-                Ok(Box::new(CpuBackend::<f32>::new()))
+                Ok(make_cpu(args))
             }
         },
     }

@@ -27,6 +27,9 @@ pub struct BenchConfig {
     pub repeats: usize,
     /// Skip configurations whose tape would exceed this many bytes.
     pub memory_budget: u64,
+    /// Gradient checkpointing interval (0: keep every step).
+    #[serde(default)]
+    pub checkpoint_every: usize,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -74,6 +77,8 @@ pub fn run(
         let args = BackendArgs {
             backend: choice,
             adapter: adapter.clone(),
+            checkpoint_every: cfg.checkpoint_every,
+            tape_memory_gb: None,
         };
         let mut bk = match backend::make(&args, true) {
             Ok(b) => b,
@@ -130,7 +135,12 @@ pub fn run(
                         peak_rss: None,
                         skipped: None,
                     };
-                    let need = tape_bytes(n, b, t, d);
+                    let kept = if cfg.checkpoint_every > 1 {
+                        t / cfg.checkpoint_every + cfg.checkpoint_every + 1
+                    } else {
+                        t
+                    };
+                    let need = tape_bytes(n, b, kept, d);
                     if need > cfg.memory_budget {
                         row.skipped = Some(format!(
                             "needs about {:.1} GB of tape, over the {:.1} GB budget",

@@ -61,6 +61,9 @@ struct BenchArgs {
     /// Skip configurations whose tape exceeds this many GB.
     #[arg(long, default_value_t = 8.0)]
     memory_gb: f64,
+    /// Gradient checkpointing: keep every K-th step (0: all).
+    #[arg(long, default_value_t = 0)]
+    checkpoint_every: usize,
     #[arg(long)]
     adapter: Option<String>,
     #[arg(long, default_value = "results/bench.json")]
@@ -80,6 +83,7 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
         t: a.steps,
         repeats: a.repeats,
         memory_budget: (a.memory_gb * 1e9) as u64,
+        checkpoint_every: a.checkpoint_every,
     };
     let rows = sdpf::bench::run(&cfg, a.adapter.clone(), &mut |r| {
         eprintln!(
@@ -600,18 +604,36 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
         .unwrap(),
     );
     let mut reused = 0;
-    let rep = run_sweep(&cfg, &a.out, &a.backend, &mut |done, _, r, was_reused| {
-        reused += was_reused as usize;
-        bar.set_position(done as u64);
-        bar.set_message(format!(
-            "{} ratio {} lambda {:e} seed {}: test RMSE {:.4}",
-            r.key.method.name(),
-            r.key.ratio,
-            r.key.lambda,
-            r.key.seed,
-            r.test_rmse
-        ));
-    })?;
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let rep = run_sweep(
+        &cfg,
+        &a.out,
+        &a.backend,
+        &mut |done, total, r, was_reused| {
+            reused += was_reused as usize;
+            if !tty {
+                // no progress bar without a terminal: one line per run for logs
+                eprintln!(
+                    "[{done}/{total}] {} {} ratio {} lambda {:e} seed {}: test RMSE {:.4}",
+                    if was_reused { "reused" } else { "done" },
+                    r.key.method.name(),
+                    r.key.ratio,
+                    r.key.lambda,
+                    r.key.seed,
+                    r.test_rmse
+                );
+            }
+            bar.set_position(done as u64);
+            bar.set_message(format!(
+                "{} ratio {} lambda {:e} seed {}: test RMSE {:.4}",
+                r.key.method.name(),
+                r.key.ratio,
+                r.key.lambda,
+                r.key.seed,
+                r.test_rmse
+            ));
+        },
+    )?;
     bar.finish_and_clear();
     if reused > 0 {
         println!(

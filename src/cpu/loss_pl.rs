@@ -15,12 +15,19 @@ pub struct PlInputs<'a, F> {
     pub t_len: usize,
     pub block: usize,
     pub obs: &'a [F],
-    /// Particles [T+1][B][N][d].
-    pub x: &'a [F],
-    /// Normalised log-weights [T+1][B][N].
-    pub lw: &'a [F],
-    /// Ancestors [T][B][N]: anc[t-1] maps step-t particles to step-(t-1) parents.
-    pub anc: &'a [u32],
+    /// Particles per step ([B][N][d] each; only the steps of `blocks` need to be present).
+    pub x: &'a [&'a [F]],
+    /// Normalised log-weights per step ([B][N]).
+    pub lw: &'a [&'a [F]],
+    /// Ancestors per step ([B][N]): anc[t] maps step-t particles to their step-(t-1) parents.
+    pub anc: &'a [&'a [u32]],
+    /// Which blocks to score (block k covers steps kL+1 ..= (k+1)L).
+    pub blocks: std::ops::Range<usize>,
+}
+
+/// Number of PL blocks of a trajectory of length `t_len`.
+pub fn n_blocks(t_len: usize, block: usize) -> usize {
+    t_len.div_ceil(block)
 }
 
 /// Returns L_PL and adds `coef` x dL_PL/dtheta to `grad` (when coef != 0).
@@ -36,11 +43,15 @@ pub fn run<F: Real>(inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> f64 {
         block,
         ..
     } = *inp;
-    let nblocks = t_len.div_ceil(block);
     let chunk = 64;
     let nchunks = n.div_ceil(chunk);
+    let blocks = inp.blocks.clone();
     let tasks: Vec<(usize, usize, usize)> = (0..b)
-        .flat_map(|bi| (0..nblocks).flat_map(move |k| (0..nchunks).map(move |c| (bi, k, c))))
+        .flat_map(|bi| {
+            blocks
+                .clone()
+                .flat_map(move |k| (0..nchunks).map(move |c| (bi, k, c)))
+        })
         .collect();
     let scale = -1.0 / (b * t_len) as f64;
     let want_grad = coef != 0.0 && model.n_params() > 0;
@@ -53,12 +64,10 @@ pub fn run<F: Real>(inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> f64 {
             let mut s = Scratch::<F>::default();
             let mut gp = vec![F::zero(); if want_grad { np } else { 0 }];
             let mut q = 0.0;
-            let xs = |t: usize, j: usize| {
-                &inp.x[((t * b + bi) * n + j) * d..((t * b + bi) * n + j + 1) * d]
-            };
+            let xs = |t: usize, j: usize| &inp.x[t][(bi * n + j) * d..(bi * n + j + 1) * d];
             let mut lineage = vec![0usize; te - s0 + 1];
             for i in c * chunk..((c + 1) * chunk).min(n) {
-                let w = inp.lw[(te * b + bi) * n + i].exp();
+                let w = inp.lw[te][bi * n + i].exp();
                 if w == F::zero() {
                     // no weight: its score may be -inf and 0 x -inf is NaN
                     continue;
@@ -68,7 +77,7 @@ pub fn run<F: Real>(inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> f64 {
                 for sidx in (s0..=te).rev() {
                     lineage[sidx - s0] = j;
                     if sidx > s0 {
-                        j = inp.anc[((sidx - 1) * b + bi) * n + j] as usize;
+                        j = inp.anc[sidx][bi * n + j] as usize;
                     }
                 }
                 let mut score = F::zero();

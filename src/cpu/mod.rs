@@ -12,6 +12,23 @@ use crate::real::Real;
 use crate::rng::Rng;
 use propose_weigh::Dims;
 
+/// One step of the tape: particles [B][N][d], log W [B][N], and for t >= 1 log W~ [B][N] and
+/// ancestors [B][N].
+#[derive(Default)]
+struct Slot<F> {
+    x: Vec<F>,
+    lw: Vec<F>,
+    lwt: Vec<F>,
+    anc: Vec<u32>,
+}
+
+impl<F> Slot<F> {
+    fn bytes(&self) -> usize {
+        (self.x.len() + self.lw.len() + self.lwt.len()) * std::mem::size_of::<F>()
+            + self.anc.len() * 4
+    }
+}
+
 pub struct CpuBackend<F: Real> {
     model: Option<Model>,
     p: Vec<F>,
@@ -24,16 +41,22 @@ pub struct CpuBackend<F: Real> {
     cfg: FilterConfig,
     prior: Option<Prior>,
     rng: Rng,
-    /// Tape: particles [T+1][B][N][d], log W [T+1][B][N], log W~ [T][B][N], ancestors
-    /// [T][B][N], resampling flags [T][B], log Zhat [T][B], estimates [T][B][d].
-    x: Vec<F>,
-    lw: Vec<F>,
-    lwt: Vec<F>,
-    anc: Vec<u32>,
+    /// Keep every k-th step in the forward (0: every step); the backward recomputes the others
+    /// from the kept step and the RNG.
+    checkpoint_every: usize,
+    /// Choose `checkpoint_every` from this many bytes of tape when set.
+    memory_budget: Option<usize>,
+    /// The k in force for the current run.
+    k: usize,
+    /// Tape, one slot per step 0..=T; `None` where dropped by checkpointing.
+    slots: Vec<Option<Slot<F>>>,
+    /// Resampling flags [T][B], log Zhat [T][B] and estimates [T][B][d] are always kept.
     flag: Vec<u32>,
     logr: Vec<F>,
     logz: Vec<F>,
     xhat: Vec<F>,
+    tape_now: usize,
+    tape_peak: usize,
     // backward state
     dxhat: Vec<F>,
     dlogz: Vec<F>,
@@ -52,6 +75,22 @@ impl<F: Real> Default for CpuBackend<F> {
     }
 }
 
+/// The first non-finite entry of a [B][N][w] buffer as a numerical-failure error.
+fn check_finite<F: Real>(buf: &[F], n: usize, w: usize, step: usize, what: &str) -> Result<()> {
+    match buf.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(FilterError::Numerical {
+            step,
+            traj: i / (n * w),
+            what: format!(
+                "{what} of particle {} is {:?} in the backward pass",
+                (i / w) % n,
+                buf[i]
+            ),
+        }),
+    }
+}
+
 impl<F: Real> CpuBackend<F> {
     pub fn new() -> Self {
         CpuBackend {
@@ -66,14 +105,16 @@ impl<F: Real> CpuBackend<F> {
             cfg: FilterConfig::default(),
             prior: None,
             rng: Rng::new(0),
-            x: vec![],
-            lw: vec![],
-            lwt: vec![],
-            anc: vec![],
+            checkpoint_every: 0,
+            memory_budget: None,
+            k: 1,
+            slots: vec![],
             flag: vec![],
             logr: vec![],
             logz: vec![],
             xhat: vec![],
+            tape_now: 0,
+            tape_peak: 0,
             dxhat: vec![],
             dlogz: vec![],
             dx: vec![],
@@ -84,6 +125,23 @@ impl<F: Real> CpuBackend<F> {
             gpar: vec![],
             grad: vec![],
         }
+    }
+
+    /// Gradient checkpointing: keep every k-th step (0 or 1: keep all).
+    pub fn with_checkpoint_every(mut self, k: usize) -> Self {
+        self.checkpoint_every = k;
+        self
+    }
+
+    /// Choose the checkpoint interval so the tape stays within `bytes` where it can.
+    pub fn with_memory_budget(mut self, bytes: usize) -> Self {
+        self.memory_budget = Some(bytes);
+        self
+    }
+
+    /// The checkpoint interval of the last run (1: every step kept).
+    pub fn checkpoint_interval(&self) -> usize {
+        self.k
     }
 
     fn model(&self) -> &Model {
@@ -100,45 +158,135 @@ impl<F: Real> CpuBackend<F> {
             t_len: self.t_len,
         }
     }
-    /// Bytes held by the tape (for memory accounting).
+    fn slot_bytes(&self) -> usize {
+        self.bn() * (self.d + 2) * std::mem::size_of::<F>() + self.bn() * 4
+    }
+    /// Bytes the tape holds now, and the most it held since setup.
     pub fn tape_bytes(&self) -> usize {
-        let f = std::mem::size_of::<F>();
-        (self.x.len() + self.lw.len() + self.lwt.len() + self.logz.len() + self.xhat.len()) * f
-            + (self.anc.len() + self.flag.len()) * 4
+        self.tape_now
+    }
+    pub fn peak_tape_bytes(&self) -> usize {
+        self.tape_peak
+    }
+    fn slot(&self, t: usize) -> &Slot<F> {
+        self.slots[t]
+            .as_ref()
+            .unwrap_or_else(|| panic!("step {t} of the tape is not materialised"))
+    }
+    /// Particles of step t ([B][N][d]).
+    pub fn particles(&self, t: usize) -> &[F] {
+        &self.slot(t).x
+    }
+    /// Ancestors of step t >= 1 ([B][N]).
+    pub fn ancestors(&self, t: usize) -> &[u32] {
+        &self.slot(t).anc
+    }
+    /// Normalised log-weights of step t ([B][N]).
+    pub fn log_weights(&self, t: usize) -> &[F] {
+        &self.slot(t).lw
     }
     /// Replace the parameters while keeping the tape (the PL check holds particles fixed).
     pub fn set_params(&mut self, p: &[f64]) {
         self.p = p.iter().map(|&v| F::c(v)).collect();
     }
 
-    /// Particles of step t ([B][N][d]).
-    pub fn particles(&self, t: usize) -> &[F] {
-        let s = self.bn() * self.d;
-        &self.x[t * s..(t + 1) * s]
+    fn is_checkpoint(&self, t: usize) -> bool {
+        t % self.k == 0 || t == self.t_len
     }
-    /// Ancestors of step t >= 1 ([B][N]).
-    pub fn ancestors(&self, t: usize) -> &[u32] {
-        &self.anc[(t - 1) * self.bn()..t * self.bn()]
-    }
-    /// Normalised log-weights of step t ([B][N]).
-    pub fn log_weights(&self, t: usize) -> &[F] {
-        &self.lw[t * self.bn()..(t + 1) * self.bn()]
-    }
-}
 
-/// The first non-finite entry of a [B][N][w] buffer as a numerical-failure error.
-fn check_finite<F: Real>(buf: &[F], n: usize, w: usize, step: usize, what: &str) -> Result<()> {
-    match buf.iter().position(|v| !v.is_finite()) {
-        None => Ok(()),
-        Some(i) => Err(FilterError::Numerical {
-            step,
-            traj: i / (n * w),
-            what: format!(
-                "{what} of particle {} is {:?} in the backward pass",
-                (i / w) % n,
-                buf[i]
-            ),
-        }),
+    fn alloc_slot(&mut self, t: usize) {
+        if self.slots[t].is_none() {
+            let (bn, d) = (self.bn(), self.d);
+            let z = F::zero();
+            let slot = Slot {
+                x: vec![z; bn * d],
+                lw: vec![z; bn],
+                lwt: if t > 0 { vec![z; bn] } else { vec![] },
+                anc: if t > 0 { vec![0; bn] } else { vec![] },
+            };
+            self.tape_now += slot.bytes();
+            self.tape_peak = self.tape_peak.max(self.tape_now);
+            self.slots[t] = Some(slot);
+        }
+    }
+
+    fn drop_slot(&mut self, t: usize) {
+        if let Some(s) = self.slots[t].take() {
+            self.tape_now -= s.bytes();
+        }
+    }
+
+    fn stage_resample(&mut self, t: usize) {
+        self.alloc_slot(t);
+        let (prev, cur) = self.slots.split_at_mut(t);
+        let prev = prev[t - 1].as_ref().expect("previous step present");
+        let cur = cur[0].as_mut().unwrap();
+        resample::run(
+            &self.rng,
+            t,
+            self.n,
+            self.cfg.kappa,
+            self.cfg.alpha,
+            &prev.lw,
+            &mut cur.anc,
+            &mut cur.lwt,
+            &mut self.flag[(t - 1) * self.b..t * self.b],
+        );
+    }
+
+    fn stage_propose(&mut self, t: usize) {
+        let dims = self.dims();
+        let (prev, cur) = self.slots.split_at_mut(t);
+        let prev = prev[t - 1].as_ref().expect("previous step present");
+        let cur = cur[0].as_mut().expect("resample(t) first");
+        propose_weigh::run(
+            self.model.as_ref().unwrap(),
+            &self.p,
+            &self.rng,
+            t,
+            dims,
+            &self.obs,
+            &prev.x,
+            &cur.anc,
+            &mut cur.x,
+            &mut self.logr,
+        );
+    }
+
+    fn stage_normalise(&mut self, t: usize) {
+        let (b, d) = (self.b, self.d);
+        let cur = self.slots[t].as_mut().expect("resample(t) first");
+        normalise::run(
+            self.n,
+            d,
+            &cur.lwt,
+            &self.logr,
+            &cur.x,
+            &mut cur.lw,
+            &mut self.logz[(t - 1) * b..t * b],
+            &mut self.xhat[(t - 1) * b * d..t * b * d],
+        );
+    }
+
+    fn step_forward(&mut self, t: usize) {
+        self.stage_resample(t);
+        self.stage_propose(t);
+        self.stage_normalise(t);
+    }
+
+    /// Make step t present, recomputing from the checkpoint below it (the same stages and RNG
+    /// addresses give the same numbers) and keeping the recomputed steps up to t.
+    fn materialise(&mut self, t: usize) {
+        if self.slots[t].is_some() {
+            return;
+        }
+        let mut s = t;
+        while self.slots[s].is_none() {
+            s -= 1;
+        }
+        for u in s + 1..=t {
+            self.step_forward(u);
+        }
     }
 }
 
@@ -163,87 +311,64 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.cfg = pr.cfg.clone();
         self.prior = Some(pr.prior.clone());
         self.rng = Rng::new(pr.cfg.seed);
-        let (bn, t, d) = (self.b * self.n, self.t_len, self.d);
-        let z = F::zero();
-        let total = (t + 1)
-            .checked_mul(bn)
-            .and_then(|v| v.checked_mul(d))
+        let t = self.t_len;
+        self.bn()
+            .checked_mul(self.d + 2)
+            .and_then(|v| v.checked_mul(t + 1))
             .ok_or_else(|| FilterError::Input("problem too large".into()))?;
-        self.x = vec![z; total];
-        self.lw = vec![z; (t + 1) * bn];
-        self.lwt = vec![z; t * bn];
-        self.anc = vec![0; t * bn];
+        self.k = self.checkpoint_every.max(1);
+        if let Some(budget) = self.memory_budget {
+            let full = (t + 1) * self.slot_bytes();
+            if full > budget {
+                // checkpoints (T/k) plus one recomputed segment (k): about 2 sqrt(T) slots at best
+                let k = (1..=t).min_by_key(|&k| t / k + k).unwrap_or(1);
+                self.k = self.k.max(k);
+            }
+        }
+        if self.k > 1 && pr.cfg.pl_block > 0 && self.k % pr.cfg.pl_block != 0 {
+            // PL blocks must not straddle recomputed segments
+            self.k = self.k.div_ceil(pr.cfg.pl_block) * pr.cfg.pl_block;
+        }
+        self.slots = (0..=t).map(|_| None).collect();
+        self.tape_now = 0;
+        self.tape_peak = 0;
         self.flag = vec![0; t * self.b];
-        self.logr = vec![z; bn];
-        self.logz = vec![z; t * self.b];
-        self.xhat = vec![z; t * self.b * d];
+        self.logr = vec![F::zero(); self.bn()];
+        self.logz = vec![F::zero(); t * self.b];
+        self.xhat = vec![F::zero(); t * self.b * self.d];
         Ok(())
     }
 
     fn init_particles(&mut self) -> Result<()> {
-        let s = self.bn() * self.d;
-        let bn = self.bn();
+        self.alloc_slot(0);
+        let (n, d) = (self.n, self.d);
+        let slot = self.slots[0].as_mut().unwrap();
         init_particles::run(
             self.prior.as_ref().unwrap(),
             &self.rng,
-            self.n,
-            self.d,
-            &mut self.x[..s],
-            &mut self.lw[..bn],
+            n,
+            d,
+            &mut slot.x,
+            &mut slot.lw,
         );
         Ok(())
     }
 
     fn resample(&mut self, t: usize) -> Result<()> {
-        let bn = self.bn();
-        let (lw_prev, _) = self.lw.split_at(t * bn);
-        resample::run(
-            &self.rng,
-            t,
-            self.n,
-            self.cfg.kappa,
-            self.cfg.alpha,
-            &lw_prev[(t - 1) * bn..],
-            &mut self.anc[(t - 1) * bn..t * bn],
-            &mut self.lwt[(t - 1) * bn..t * bn],
-            &mut self.flag[(t - 1) * self.b..t * self.b],
-        );
+        self.stage_resample(t);
         Ok(())
     }
 
     fn propose_weigh(&mut self, t: usize) -> Result<()> {
-        let s = self.bn() * self.d;
-        let bn = self.bn();
-        let dims = self.dims();
-        let (prev, cur) = self.x.split_at_mut(t * s);
-        let model = self.model.as_ref().unwrap();
-        propose_weigh::run(
-            model,
-            &self.p,
-            &self.rng,
-            t,
-            dims,
-            &self.obs,
-            &prev[(t - 1) * s..],
-            &self.anc[(t - 1) * bn..t * bn],
-            &mut cur[..s],
-            &mut self.logr,
-        );
+        self.stage_propose(t);
         Ok(())
     }
 
     fn normalise(&mut self, t: usize) -> Result<()> {
-        let (s, bn, b, d) = (self.bn() * self.d, self.bn(), self.b, self.d);
-        normalise::run(
-            self.n,
-            d,
-            &self.lwt[(t - 1) * bn..t * bn],
-            &self.logr,
-            &self.x[t * s..(t + 1) * s],
-            &mut self.lw[t * bn..(t + 1) * bn],
-            &mut self.logz[(t - 1) * b..t * b],
-            &mut self.xhat[(t - 1) * b * d..t * b * d],
-        );
+        self.stage_normalise(t);
+        if t > 1 && !self.is_checkpoint(t - 1) {
+            self.drop_slot(t - 1);
+        }
         Ok(())
     }
 
@@ -290,12 +415,15 @@ impl<F: Real> Backend for CpuBackend<F> {
     }
 
     fn normalise_bwd(&mut self, t: usize) -> Result<()> {
-        let (s, bn, b, d) = (self.bn() * self.d, self.bn(), self.b, self.d);
+        self.materialise(t - 1);
+        self.materialise(t);
+        let (b, d) = (self.b, self.d);
+        let slot = self.slots[t].as_ref().unwrap();
         normalise::bwd(
             self.n,
             d,
-            &self.lw[t * bn..(t + 1) * bn],
-            &self.x[t * s..(t + 1) * s],
+            &slot.lw,
+            &slot.x,
             &self.dxhat[(t - 1) * b * d..t * b * d],
             &self.dlogz[(t - 1) * b..t * b],
             &mut self.dx,
@@ -307,18 +435,21 @@ impl<F: Real> Backend for CpuBackend<F> {
     }
 
     fn propose_weigh_bwd(&mut self, t: usize) -> Result<()> {
-        let (s, bn) = (self.bn() * self.d, self.bn());
+        self.materialise(t);
+        let dims = self.dims();
+        let prev = self.slots[t - 1].as_ref().unwrap();
+        let cur = self.slots[t].as_ref().unwrap();
         let model = self.model.as_ref().unwrap();
         let g = propose_weigh::bwd(
             model,
             &self.p,
             &self.rng,
             t,
-            self.dims(),
+            dims,
             &self.obs,
-            &self.x[(t - 1) * s..t * s],
-            &self.anc[(t - 1) * bn..t * bn],
-            &self.lw[t * bn..(t + 1) * bn],
+            &prev.x,
+            &cur.anc,
+            &cur.lw,
             &self.dx,
             &self.du,
             &mut self.gpar,
@@ -342,14 +473,15 @@ impl<F: Real> Backend for CpuBackend<F> {
     }
 
     fn resample_bwd(&mut self, t: usize) -> Result<()> {
-        let bn = self.bn();
+        let prev = self.slots[t - 1].as_ref().unwrap();
+        let cur = self.slots[t].as_ref().unwrap();
         resample::bwd(
             self.n,
             self.d,
             self.cfg.alpha,
-            &self.lw[(t - 1) * bn..t * bn],
-            &self.anc[(t - 1) * bn..t * bn],
-            &self.lwt[(t - 1) * bn..t * bn],
+            &prev.lw,
+            &cur.anc,
+            &cur.lwt,
             &self.flag[(t - 1) * self.b..t * self.b],
             &self.du,
             &self.gpar,
@@ -358,25 +490,73 @@ impl<F: Real> Backend for CpuBackend<F> {
         );
         std::mem::swap(&mut self.dx, &mut self.dx_prev);
         std::mem::swap(&mut self.dlw, &mut self.dlw_prev);
+        if !self.is_checkpoint(t) {
+            self.drop_slot(t);
+        }
         Ok(())
     }
 
     fn loss_pl(&mut self, coef: f64) -> Result<f64> {
-        let inp = loss_pl::PlInputs {
-            model: self.model.as_ref().unwrap(),
-            p: &self.p,
-            b: self.b,
-            n: self.n,
-            d: self.d,
-            m: self.m,
-            t_len: self.t_len,
-            block: self.cfg.pl_block,
-            obs: &self.obs,
-            x: &self.x,
-            lw: &self.lw,
-            anc: &self.anc,
-        };
-        Ok(loss_pl::run(&inp, coef, &mut self.grad))
+        let (t_len, block) = (self.t_len, self.cfg.pl_block);
+        let nb = loss_pl::n_blocks(t_len, block);
+        // one segment of blocks at a time, so checkpointed tapes recompute only what they drop
+        // one block at a time in every mode, so the summation order (and the result) does not
+        // depend on the checkpoint interval
+        let per_seg = 1;
+        let mut total = 0.0;
+        let mut k0 = 0;
+        while k0 < nb {
+            let k1 = (k0 + per_seg).min(nb);
+            let (lo, hi) = (k0 * block, (k1 * block).min(t_len));
+            for t in lo..=hi {
+                self.materialise(t);
+            }
+            let empty: &[F] = &[];
+            let xs: Vec<&[F]> = self
+                .slots
+                .iter()
+                .map(|s| s.as_ref().map_or(empty, |s| &s.x[..]))
+                .collect();
+            let lws: Vec<&[F]> = self
+                .slots
+                .iter()
+                .map(|s| s.as_ref().map_or(empty, |s| &s.lw[..]))
+                .collect();
+            let ancs: Vec<&[u32]> = self
+                .slots
+                .iter()
+                .map(|s| s.as_ref().map_or(&[][..], |s| &s.anc[..]))
+                .collect();
+            let inp = loss_pl::PlInputs {
+                model: self.model.as_ref().unwrap(),
+                p: &self.p,
+                b: self.b,
+                n: self.n,
+                d: self.d,
+                m: self.m,
+                t_len,
+                block,
+                obs: &self.obs,
+                x: &xs,
+                lw: &lws,
+                anc: &ancs,
+                blocks: k0..k1,
+            };
+            let mut grad = std::mem::take(&mut self.grad);
+            if grad.is_empty() {
+                grad = vec![F::zero(); self.model().n_params()];
+            }
+            total += loss_pl::run(&inp, coef, &mut grad);
+            self.grad = grad;
+            // recomputation may have filled steps below `lo` too
+            for t in 0..=hi {
+                if !self.is_checkpoint(t) {
+                    self.drop_slot(t);
+                }
+            }
+            k0 = k1;
+        }
+        Ok(total)
     }
 
     fn read_grads(&mut self) -> Result<Vec<f64>> {
