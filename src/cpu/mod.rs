@@ -191,7 +191,7 @@ impl<F: Real> CpuBackend<F> {
     }
 
     fn is_checkpoint(&self, t: usize) -> bool {
-        t % self.k == 0 || t == self.t_len
+        t.is_multiple_of(self.k) || t == self.t_len
     }
 
     fn alloc_slot(&mut self, t: usize) {
@@ -325,7 +325,7 @@ impl<F: Real> Backend for CpuBackend<F> {
                 self.k = self.k.max(k);
             }
         }
-        if self.k > 1 && pr.cfg.pl_block > 0 && self.k % pr.cfg.pl_block != 0 {
+        if self.k > 1 && pr.cfg.pl_block > 0 && !self.k.is_multiple_of(pr.cfg.pl_block) {
             // PL blocks must not straddle recomputed segments
             self.k = self.k.div_ceil(pr.cfg.pl_block) * pr.cfg.pl_block;
         }
