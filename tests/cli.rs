@@ -239,3 +239,46 @@ fn train_writes_a_result() {
     assert!(ok, "{err}");
     assert!(stdout.contains("nf-dpf"), "{stdout}");
 }
+
+#[test]
+fn bench_writes_every_configuration() {
+    let out = tmp("bench.json").display().to_string();
+    let (ok, stdout, err) = sdpf(&[
+        "bench",
+        "--backends",
+        "cpu,gpu",
+        "--models",
+        "known,nf",
+        "--particles",
+        "10,20",
+        "--batches",
+        "1,2",
+        "--steps",
+        "3",
+        "--dim",
+        "2",
+        "--out",
+        &out,
+    ]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("f+b steps/s"), "{stdout}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    assert_eq!(
+        rows.len(),
+        2 * 2 * 2 * 2,
+        "one row per (backend, model, N, B)"
+    );
+    for r in rows {
+        let measured = r["forward_steps_per_s"].as_f64().is_some_and(|x| x > 0.0)
+            && r["fwd_bwd_steps_per_s"].as_f64().is_some_and(|x| x > 0.0);
+        let skipped = r["skipped"].as_str().is_some_and(|s| !s.is_empty());
+        assert!(measured || skipped, "{r}");
+    }
+    // the CPU rows are always measured
+    assert!(rows
+        .iter()
+        .filter(|r| r["backend"].as_str().unwrap().starts_with("cpu"))
+        .all(|r| r["skipped"].is_null()));
+}
