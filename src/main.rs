@@ -386,11 +386,12 @@ fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
         };
         let kf = kalman::filter_std_prior(km, &data);
         let ex = kf.log_lik.iter().sum::<f64>() / ll.len() as f64;
-        println!(
-            "exact log-likelihood: mean {:.4}; gap {:.4} nats per trajectory",
-            ex,
-            ex - mean_ll
-        );
+        let gaps: Vec<f64> = kf.log_lik.iter().zip(&ll).map(|(e, a)| e - a).collect();
+        let gm = gaps.iter().sum::<f64>() / gaps.len() as f64;
+        let gs = (gaps.iter().map(|g| (g - gm).powi(2)).sum::<f64>()
+            / (gaps.len() as f64 - 1.0).max(1.0))
+        .sqrt();
+        println!("exact log-likelihood: mean {ex:.4}; gap (exact - ELBO) {gm:.4} +- {gs:.4} nats per trajectory (mean +- std over trajectories)");
         let km32: Vec<f32> = kf.means.iter().map(|&v| v as f32).collect();
         println!(
             "RMSE against the Kalman mean: {:.5}",
