@@ -2,6 +2,7 @@
 pub mod cpu;
 pub mod data;
 pub mod filter;
+pub mod gpu;
 pub mod model;
 pub mod real;
 pub mod rng;

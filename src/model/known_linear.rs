@@ -169,6 +169,25 @@ impl KnownLinear {
         Self::new(d, d, a, b, q, r, proposal)
     }
 
+    /// The derived matrices and log-determinants by name (f64, row-major), for the GPU path's
+    /// constant buffer: lq, r_prec, q_prec, opt_m, opt_k, opt_l, h, s_prec, r_logdet, q_logdet,
+    /// s_logdet.
+    pub fn derived(&self) -> Vec<(&'static str, Vec<f64>)> {
+        vec![
+            ("lq", self.lq.clone()),
+            ("r_prec", self.r_prec.clone()),
+            ("q_prec", self.q_prec.clone()),
+            ("opt_m", self.opt_m.clone()),
+            ("opt_k", self.opt_k.clone()),
+            ("opt_l", self.opt_l.clone()),
+            ("h", self.h.clone()),
+            ("s_prec", self.s_prec.clone()),
+            ("r_logdet", vec![self.r_logdet]),
+            ("q_logdet", vec![self.q_logdet]),
+            ("s_logdet", vec![self.s_logdet]),
+        ]
+    }
+
     pub fn with_proposal(&self, proposal: Proposal) -> Self {
         let mut k = self.clone();
         k.proposal = proposal;

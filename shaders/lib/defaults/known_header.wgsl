@@ -1,0 +1,22 @@
+// Stand-in for the generated model header (build-time validation only).
+const D: u32 = 4u;
+const M: u32 = 3u;
+const MAXV: u32 = 4u;
+const NP: u32 = 0u;
+const HAS_PARAMS: bool = false;
+const KNOWN_OPTIMAL: bool = true;
+const K_A: u32 = 0u;
+const K_B: u32 = 16u;
+const K_LQ: u32 = 28u;
+const K_RPREC: u32 = 44u;
+const K_QPREC: u32 = 53u;
+const K_OPTM: u32 = 69u;
+const K_OPTK: u32 = 85u;
+const K_OPTL: u32 = 97u;
+const K_H: u32 = 113u;
+const K_SPREC: u32 = 125u;
+const K_RLD: u32 = 134u;
+const K_QLD: u32 = 135u;
+const K_SLD: u32 = 136u;
+const K_DCONST: u32 = 137u;
+const K_MCONST: u32 = 138u;

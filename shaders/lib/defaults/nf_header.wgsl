@@ -1,0 +1,23 @@
+// Stand-in for the generated model header (build-time validation only).
+const D: u32 = 3u;
+const M: u32 = 2u;
+const MAXV: u32 = 3u;
+const NP: u32 = 500u;
+const HAS_PARAMS: bool = true;
+const NF_BOOTSTRAP: bool = false;
+const OFF_AMAT: u32 = 0u;
+const OFF_ABIAS: u32 = 9u;
+const OFF_LOGSIG: u32 = 12u;
+const OFF_CMAT: u32 = 400u;
+const OFF_CBIAS: u32 = 406u;
+const OFF_LOGS: u32 = 408u;
+const NL: u32 = 2u;
+const NH: u32 = 1u;
+const NHX: u32 = 1u;
+const NACT: u32 = 4u;
+const MAXW: u32 = 5u;
+const NW: u32 = 12u;
+var<private> HID: array<u32, NHX> = array<u32, NHX>(4u);
+var<private> HOFF: array<u32, NHX> = array<u32, NHX>(0u);
+var<private> W_OFF: array<u32, NW> = array<u32, NW>(15u, 30u, 50u, 70u, 90u, 110u, 130u, 150u, 170u, 190u, 210u, 230u);
+var<private> B_OFF: array<u32, NW> = array<u32, NW>(25u, 45u, 65u, 85u, 105u, 125u, 145u, 165u, 185u, 205u, 225u, 245u);

@@ -1,0 +1,64 @@
+// Philox4x32-10, bit-identical to src/rng.rs. WGSL has no u64, so the high half of the 32x32
+// product is built from 16-bit halves.
+#include "lib/common.wgsl"
+
+const PHILOX_M0: u32 = 0xD2511F53u;
+const PHILOX_M1: u32 = 0xCD9E8D57u;
+const PHILOX_W0: u32 = 0x9E3779B9u;
+const PHILOX_W1: u32 = 0xBB67AE85u;
+
+fn mulhi32(a: u32, b: u32) -> u32 {
+    let a0 = a & 0xffffu;
+    let a1 = a >> 16u;
+    let b0 = b & 0xffffu;
+    let b1 = b >> 16u;
+    let p00 = a0 * b0;
+    let p01 = a0 * b1;
+    let p10 = a1 * b0;
+    let p11 = a1 * b1;
+    let mid = (p00 >> 16u) + (p01 & 0xffffu) + (p10 & 0xffffu);
+    return p11 + (p01 >> 16u) + (p10 >> 16u) + (mid >> 16u);
+}
+
+fn philox4x32_10(ctr: vec4<u32>, key: vec2<u32>) -> vec4<u32> {
+    var c = ctr;
+    var k = key;
+    for (var r = 0u; r < 10u; r++) {
+        if r > 0u {
+            k = k + vec2<u32>(PHILOX_W0, PHILOX_W1);
+        }
+        let hi0 = mulhi32(PHILOX_M0, c.x);
+        let lo0 = PHILOX_M0 * c.x;
+        let hi1 = mulhi32(PHILOX_M1, c.z);
+        let lo1 = PHILOX_M1 * c.z;
+        c = vec4<u32>(hi1 ^ c.y ^ k.x, lo1, hi0 ^ c.w ^ k.y, lo0);
+    }
+    return c;
+}
+
+// Exactly representable in f32 (24 significant bits), so both paths get the same value.
+fn u32_to_unit(x: u32) -> f32 {
+    return (f32(x >> 9u) + 0.5) * (1.0 / 8388608.0);
+}
+
+fn rng_raw(stream: u32, block: u32, step: u32, traj: u32, particle: u32) -> vec4<u32> {
+    return philox4x32_10(vec4<u32>((block << 4u) | stream, step, traj, particle), vec2<u32>(P.key0, P.key1));
+}
+
+fn rng_uniform4(stream: u32, block: u32, step: u32, traj: u32, particle: u32) -> vec4<f32> {
+    let r = rng_raw(stream, block, step, traj, particle);
+    return vec4<f32>(u32_to_unit(r.x), u32_to_unit(r.y), u32_to_unit(r.z), u32_to_unit(r.w));
+}
+
+fn box_muller(u: vec4<f32>) -> vec4<f32> {
+    let two_pi = 6.2831855;
+    let r0 = sqrt(-2.0 * log(u.x));
+    let r1 = sqrt(-2.0 * log(u.z));
+    let a0 = two_pi * u.y;
+    let a1 = two_pi * u.w;
+    return vec4<f32>(r0 * cos(a0), r0 * sin(a0), r1 * cos(a1), r1 * sin(a1));
+}
+
+fn rng_normal4(stream: u32, block: u32, step: u32, traj: u32, particle: u32) -> vec4<f32> {
+    return box_muller(rng_uniform4(stream, block, step, traj, particle));
+}

@@ -1,0 +1,54 @@
+// Stage propose_weigh: one thread per particle draws x_t from the proposal given its ancestor,
+// y_t and the Philox noise, and writes log r (the model comes from the "model" include).
+#include "lib/philox.wgsl"
+
+@group(0) @binding(1) var<storage, read_write> pbuf: array<f32>;
+@group(0) @binding(2) var<storage, read_write> obs: array<f32>;
+@group(0) @binding(3) var<storage, read_write> x_prev: array<f32>;
+@group(0) @binding(4) var<storage, read_write> anc: array<u32>;
+@group(0) @binding(5) var<storage, read_write> x: array<f32>;
+@group(0) @binding(6) var<storage, read_write> logr: array<f32>;
+
+fn par(i: u32) -> f32 {
+    return pbuf[i];
+}
+
+// The forward pass accumulates no gradient.
+fn gadd(i: u32, v: f32) {}
+
+#include "model"
+
+@compute @workgroup_size(64)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
+    let g = flat_wg(wid, nwg) * 64u + li;
+    if g >= P.b * P.n {
+        return;
+    }
+    let b = g / P.n;
+    let i = g % P.n;
+    let j = b * P.n + anc[g];
+    var parent: V;
+    var eps: V;
+    var y: V;
+    for (var k = 0u; k < D; k++) {
+        parent[k] = x_prev[j * D + k];
+    }
+    let yo = (b * P.t_len + P.t - 1u) * M;
+    for (var k = 0u; k < M; k++) {
+        y[k] = obs[yo + k];
+    }
+    for (var blk = 0u; blk * 4u < D; blk++) {
+        let z = rng_normal4(STREAM_PROPOSAL, blk, P.t, b, i);
+        for (var c = 0u; c < 4u; c++) {
+            if blk * 4u + c < D {
+                eps[blk * 4u + c] = z[c];
+            }
+        }
+    }
+    var xo: V;
+    let lr = model_propose_weigh(parent, y, eps, &xo);
+    for (var k = 0u; k < D; k++) {
+        x[g * D + k] = xo[k];
+    }
+    logr[g] = lr;
+}

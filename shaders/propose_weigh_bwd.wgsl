@@ -1,0 +1,67 @@
+// Backward of propose_weigh. One thread per chunk of consecutive particles (the chunk
+// partition is fixed by the host): it recomputes each particle's forward from the stored parent
+// and the RNG, writes dL/dparent per particle, and adds the parameter gradient into its own
+// slice gacc[chunk * NP ..] in particle order. No two threads share a slot and no float atomics
+// are used, so the later reduction is independent of scheduling.
+#include "lib/philox.wgsl"
+
+@group(0) @binding(1) var<storage, read_write> pbuf: array<f32>;
+@group(0) @binding(2) var<storage, read_write> obs: array<f32>;
+@group(0) @binding(3) var<storage, read_write> x_prev: array<f32>;
+@group(0) @binding(4) var<storage, read_write> anc: array<u32>;
+@group(0) @binding(5) var<storage, read_write> dx: array<f32>;
+@group(0) @binding(6) var<storage, read_write> du: array<f32>;
+@group(0) @binding(7) var<storage, read_write> gpar: array<f32>;
+@group(0) @binding(8) var<storage, read_write> gacc: array<f32>;
+
+var<private> GBASE: u32;
+
+fn par(i: u32) -> f32 {
+    return pbuf[i];
+}
+
+fn gadd(i: u32, v: f32) {
+    gacc[GBASE + i] += v;
+}
+
+#include "model"
+
+@compute @workgroup_size(64)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
+    let c = flat_wg(wid, nwg) * 64u + li;
+    if c >= P.nchunks {
+        return;
+    }
+    GBASE = c * P.np;
+    let total = P.b * P.n;
+    let g_end = min((c + 1u) * P.chunk, total);
+    for (var g = c * P.chunk; g < g_end; g++) {
+        let b = g / P.n;
+        let i = g % P.n;
+        let j = b * P.n + anc[g];
+        var parent: V;
+        var eps: V;
+        var y: V;
+        var gx: V;
+        for (var k = 0u; k < D; k++) {
+            parent[k] = x_prev[j * D + k];
+            gx[k] = dx[g * D + k];
+        }
+        let yo = (b * P.t_len + P.t - 1u) * M;
+        for (var k = 0u; k < M; k++) {
+            y[k] = obs[yo + k];
+        }
+        for (var blk = 0u; blk * 4u < D; blk++) {
+            let z = rng_normal4(STREAM_PROPOSAL, blk, P.t, b, i);
+            for (var q = 0u; q < 4u; q++) {
+                if blk * 4u + q < D {
+                    eps[blk * 4u + q] = z[q];
+                }
+            }
+        }
+        let gp = model_propose_weigh_bwd(parent, y, eps, gx, du[g], GBASE);
+        for (var k = 0u; k < D; k++) {
+            gpar[g * D + k] = gp[k];
+        }
+    }
+}

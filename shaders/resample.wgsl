@@ -1,0 +1,98 @@
+// Stage resample: per trajectory (one workgroup each) the ESS test and soft systematic
+// resampling: q = alpha W + (1 - alpha) / N, the CDF of q / sum q built hierarchically (thread
+// sums, workgroup scan, thread prefixes) and pinned to exactly 1 at the end, ancestors by binary
+// search of the positions (i + u0) / N (so they come out sorted), log W~ = log W_a - log q_a
+// renormalised. Without resampling a_i = i and W~ = W.
+#include "lib/philox.wgsl"
+#include "lib/reduce.wgsl"
+
+@group(0) @binding(1) var<storage, read_write> lw_prev: array<f32>;
+@group(0) @binding(2) var<storage, read_write> anc: array<u32>;
+@group(0) @binding(3) var<storage, read_write> lwt: array<f32>;
+@group(0) @binding(4) var<storage, read_write> flags: array<u32>;
+@group(0) @binding(5) var<storage, read_write> cdf: array<f32>;
+
+fn mixq(l: f32) -> f32 {
+    return P.alpha * exp(l) + (1.0 - P.alpha) / f32(P.n);
+}
+
+@compute @workgroup_size(256)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
+    let b = flat_wg(wid, nwg);
+    if b >= P.b {
+        return;
+    }
+    let n = P.n;
+    let base = b * n;
+    let per = (n + RWG - 1u) / RWG;
+    let lo = min(li * per, n);
+    let hi = min(lo + per, n);
+    var s2 = 0.0;
+    var sq = 0.0;
+    for (var i = lo; i < hi; i++) {
+        let l = lw_prev[base + i];
+        s2 += exp(l + l);
+        sq += mixq(l);
+    }
+    let sums = wg_sum2(li, s2, sq);
+    var do_rs = P.always != 0u;
+    if !do_rs {
+        do_rs = 1.0 / sums.x < P.kappa_n;
+    }
+    if li == 0u {
+        flags[(P.t - 1u) * P.b + b] = select(0u, 1u, do_rs);
+    }
+    if !do_rs {
+        for (var i = lo; i < hi; i++) {
+            anc[base + i] = i;
+            lwt[base + i] = lw_prev[base + i];
+        }
+        return;
+    }
+    let total = sums.y;
+    var own = 0.0;
+    for (var i = lo; i < hi; i++) {
+        own += mixq(lw_prev[base + i]) / total;
+    }
+    var c = wg_scan_excl(li, own);
+    for (var i = lo; i < hi; i++) {
+        c += mixq(lw_prev[base + i]) / total;
+        // clamped so the CDF stays monotone up to the pinned 1
+        cdf[base + i] = min(c, 1.0);
+    }
+    if hi == n && hi > lo {
+        cdf[base + n - 1u] = 1.0;
+    }
+    storageBarrier();
+    let u0 = rng_uniform4(STREAM_RESAMPLE, 0u, P.t, b, 0u).x;
+    let nf = f32(n);
+    var mx = -FLT_MAX;
+    for (var i = lo; i < hi; i++) {
+        let pos = (f32(i) + u0) / nf;
+        // first j with cdf[j] > pos
+        var a = 0u;
+        var z = n - 1u;
+        while a < z {
+            let mid = (a + z) / 2u;
+            if cdf[base + mid] > pos {
+                z = mid;
+            } else {
+                a = mid + 1u;
+            }
+        }
+        anc[base + i] = a;
+        let lj = lw_prev[base + a];
+        let r = lj - log(mixq(lj));
+        lwt[base + i] = r;
+        mx = max(mx, r);
+    }
+    let m = wg_max(li, mx);
+    var se = 0.0;
+    for (var i = lo; i < hi; i++) {
+        se += exp(lwt[base + i] - m);
+    }
+    let z = m + log(wg_sum(li, se));
+    for (var i = lo; i < hi; i++) {
+        lwt[base + i] = lwt[base + i] - z;
+    }
+}

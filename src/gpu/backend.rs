@@ -1,0 +1,1077 @@
+//! `GpuBackend`: the filter stages as WGSL kernels, batched over trajectories x particles, f32 on
+//! the device and f64 only at the `Backend` interface. The tape matches the CPU backend's
+//! (particles [T+1][B][N][d], log W, log W~, ancestors, flags, log Zhat, estimates), held as one
+//! buffer per step so no binding grows with T. Stage calls only record dispatches; the forward
+//! is submitted when its results are read (`read_forward`), the backward when the gradient is.
+use super::context::{GpuContext, Kernel};
+use super::{GpuError, GpuOptions};
+use crate::filter::{Backend, FilterConfig, FilterError, ForwardOut, Prior, Problem, Result};
+use crate::model::{Model, Proposal};
+use crate::real::HALF_LOG_2PI;
+use std::collections::HashMap;
+use std::sync::Arc;
+
+/// Per-dispatch parameters; mirrors `struct Params` in shaders/lib/common.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    b: u32,
+    n: u32,
+    d: u32,
+    m: u32,
+    t: u32,
+    t_len: u32,
+    key0: u32,
+    key1: u32,
+    nchunks: u32,
+    chunk: u32,
+    np: u32,
+    always: u32,
+    s0: u32,
+    te: u32,
+    lin: u32,
+    want: u32,
+    kappa_n: f32,
+    alpha: f32,
+    log_inv_n: f32,
+    coef: f32,
+    prior_kind: u32,
+    count: u32,
+    pad0: u32,
+    pad1: u32,
+}
+
+/// Uniform slots are 256 bytes apart (the largest offset alignment wgpu allows an adapter).
+const SLOT: usize = 256;
+const SLOTS: usize = 2048;
+/// Upper bound on the threads of the chunked backward kernels: each owns a gradient slice of
+/// n_params floats, so this bounds that scratch memory.
+const MAX_CHUNKS: usize = 1024;
+const WG: usize = 64;
+
+/// A tape or scratch buffer, for tests and tools that inspect or inject stage inputs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Field {
+    /// Particles of step t, [B][N][d].
+    X(usize),
+    /// Normalised log-weights of step t, [B][N].
+    Lw(usize),
+    /// Resampled log-weights of step t >= 1, [B][N].
+    Lwt(usize),
+    /// Ancestors of step t >= 1, [B][N].
+    Anc(usize),
+    /// log r of the latest propose_weigh, [B][N].
+    Logr,
+    /// Resampling flags [T][B].
+    Flags,
+    /// log Zhat [T][B].
+    Logz,
+    /// Estimates [T][B][d].
+    Xhat,
+    /// Backward: dL/dx_t, dL/dlog W_t, dL/du, dL/dparent per particle.
+    Dx,
+    Dlw,
+    Du,
+    Gpar,
+    /// Backward inputs [T][B][d] and [T][B].
+    Dxhat,
+    Dlogz,
+}
+
+struct Tape {
+    x: Vec<wgpu::Buffer>,
+    lw: Vec<wgpu::Buffer>,
+    lwt: Vec<wgpu::Buffer>,
+    anc: Vec<wgpu::Buffer>,
+    logr: wgpu::Buffer,
+    flags: wgpu::Buffer,
+    logz: wgpu::Buffer,
+    xhat: wgpu::Buffer,
+    cdf: wgpu::Buffer,
+    dxhat: wgpu::Buffer,
+    dlogz: wgpu::Buffer,
+    dx: wgpu::Buffer,
+    dx_prev: wgpu::Buffer,
+    dlw: wgpu::Buffer,
+    dlw_prev: wgpu::Buffer,
+    du: wgpu::Buffer,
+    gpar: wgpu::Buffer,
+    gacc: wgpu::Buffer,
+    grads: wgpu::Buffer,
+    lin: wgpu::Buffer,
+    pbuf: wgpu::Buffer,
+    obs: wgpu::Buffer,
+    prior: wgpu::Buffer,
+}
+
+struct Kernels {
+    init: Arc<Kernel>,
+    resample: Arc<Kernel>,
+    propose: Arc<Kernel>,
+    normalise: Arc<Kernel>,
+    normalise_bwd: Arc<Kernel>,
+    propose_bwd: Arc<Kernel>,
+    resample_bwd: Arc<Kernel>,
+    loss_pl: Arc<Kernel>,
+    reduce: Arc<Kernel>,
+}
+
+#[derive(Clone, PartialEq)]
+struct ShapeKey {
+    b: usize,
+    n: usize,
+    t: usize,
+    header: String,
+    model_impl: &'static str,
+}
+
+struct State {
+    shape: ShapeKey,
+    d: usize,
+    np: usize,
+    nchunks: usize,
+    chunk: usize,
+    cfg: FilterConfig,
+    base: Params,
+    tape: Tape,
+    k: Kernels,
+}
+
+struct Profiler {
+    qs: wgpu::QuerySet,
+    resolve: wgpu::Buffer,
+    cap: u32,
+    pending: Vec<&'static str>,
+    totals: HashMap<&'static str, (f64, usize)>,
+    period_ns: f64,
+}
+
+pub struct GpuBackend {
+    ctx: Arc<GpuContext>,
+    opts: GpuOptions,
+    st: Option<State>,
+    enc: Option<wgpu::CommandEncoder>,
+    ring: Vec<u8>,
+    slots_used: usize,
+    ubuf: wgpu::Buffer,
+    prof: Option<Profiler>,
+}
+
+/// The generated model header (WGSL constants), the model implementation file, and the f32
+/// contents of the parameter/constant buffer.
+fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32>) {
+    let (d, m) = (model.d(), model.m());
+    let mut h = format!(
+        "const D: u32 = {d}u;\nconst M: u32 = {m}u;\nconst MAXV: u32 = {}u;\n",
+        d.max(m)
+    );
+    match model {
+        Model::Known(k) => {
+            let mut buf: Vec<f32> = Vec::new();
+            let mut push = |name: &str, v: &[f64], h: &mut String| {
+                h.push_str(&format!("const K_{name}: u32 = {}u;\n", buf.len()));
+                buf.extend(v.iter().map(|&x| x as f32));
+            };
+            h.push_str("const NP: u32 = 0u;\nconst HAS_PARAMS: bool = false;\n");
+            h.push_str(&format!(
+                "const KNOWN_OPTIMAL: bool = {};\n",
+                k.proposal == Proposal::Optimal
+            ));
+            push("A", &k.a, &mut h);
+            push("B", &k.b, &mut h);
+            let der: HashMap<&str, Vec<f64>> = k.derived().into_iter().collect();
+            for (name, key) in [
+                ("LQ", "lq"),
+                ("RPREC", "r_prec"),
+                ("QPREC", "q_prec"),
+                ("OPTM", "opt_m"),
+                ("OPTK", "opt_k"),
+                ("OPTL", "opt_l"),
+                ("H", "h"),
+                ("SPREC", "s_prec"),
+                ("RLD", "r_logdet"),
+                ("QLD", "q_logdet"),
+                ("SLD", "s_logdet"),
+            ] {
+                push(name, &der[key], &mut h);
+            }
+            push("DCONST", &[d as f64 * HALF_LOG_2PI], &mut h);
+            push("MCONST", &[m as f64 * HALF_LOG_2PI], &mut h);
+            (h, "lib/known.wgsl", buf)
+        }
+        Model::Nf(nf) => {
+            let s = &nf.spec;
+            let nl = s.layers;
+            let nh = s.hidden.len();
+            let nhx = nh.max(1);
+            let mut hid = s.hidden.clone();
+            hid.resize(nhx, 0);
+            let mut hoff = vec![0usize; nhx];
+            for k in 1..nh {
+                hoff[k] = hoff[k - 1] + s.hidden[k - 1];
+            }
+            let nact = s.hidden.iter().sum::<usize>().max(1);
+            let maxv = d.max(m);
+            let half = maxv.div_ceil(2);
+            let maxw = s
+                .hidden
+                .iter()
+                .cloned()
+                .chain([half + d.max(m), 2 * half])
+                .max()
+                .unwrap();
+            let mut w_off = Vec::new();
+            let mut b_off = Vec::new();
+            for f in [Some(&nf.flow_t), nf.flow_f.as_ref(), Some(&nf.flow_g)] {
+                for l in 0..nl {
+                    for k in 0..=nh {
+                        let (w, b) = f
+                            .map(|f| (f.layers[l].mlp.w_off[k], f.layers[l].mlp.b_off[k]))
+                            .unwrap_or((0, 0));
+                        w_off.push(format!("{w}u"));
+                        b_off.push(format!("{b}u"));
+                    }
+                }
+            }
+            let list = |v: &[usize]| {
+                v.iter()
+                    .map(|x| format!("{x}u"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            h.push_str(&format!(
+                "const NP: u32 = {}u;\nconst HAS_PARAMS: bool = true;\nconst NF_BOOTSTRAP: bool = {};\n\
+                 const OFF_AMAT: u32 = {}u;\nconst OFF_ABIAS: u32 = {}u;\nconst OFF_LOGSIG: u32 = {}u;\n\
+                 const OFF_CMAT: u32 = {}u;\nconst OFF_CBIAS: u32 = {}u;\nconst OFF_LOGS: u32 = {}u;\n\
+                 const NL: u32 = {nl}u;\nconst NH: u32 = {nh}u;\nconst NHX: u32 = {nhx}u;\n\
+                 const NACT: u32 = {nact}u;\nconst MAXW: u32 = {maxw}u;\nconst NW: u32 = {}u;\n\
+                 var<private> HID: array<u32, NHX> = array<u32, NHX>({});\n\
+                 var<private> HOFF: array<u32, NHX> = array<u32, NHX>({});\n\
+                 var<private> W_OFF: array<u32, NW> = array<u32, NW>({});\n\
+                 var<private> B_OFF: array<u32, NW> = array<u32, NW>({});\n",
+                nf.layout.len,
+                s.bootstrap,
+                nf.off_a_mat,
+                nf.off_a_bias,
+                nf.off_logsig,
+                nf.off_c_mat,
+                nf.off_c_bias,
+                nf.off_logs,
+                w_off.len(),
+                list(&hid),
+                list(&hoff),
+                w_off.join(", "),
+                b_off.join(", "),
+            ));
+            (h, "lib/nf.wgsl", params.iter().map(|&v| v as f32).collect())
+        }
+    }
+}
+
+fn groups(n: usize) -> u32 {
+    n.div_ceil(WG) as u32
+}
+
+impl GpuBackend {
+    /// A backend on the adapter the options choose (Vulkan first, then GL).
+    pub fn new(opts: &GpuOptions) -> std::result::Result<GpuBackend, GpuError> {
+        let ctx = GpuContext::get(opts)?;
+        let ubuf = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("params"),
+            size: (SLOT * SLOTS) as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let prof = (opts.profile && ctx.has_timestamps()).then(|| {
+            let cap = 2048u32;
+            Profiler {
+                qs: ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
+                    label: Some("stage timestamps"),
+                    ty: wgpu::QueryType::Timestamp,
+                    count: 2 * cap,
+                }),
+                resolve: ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("timestamps"),
+                    size: 16 * cap as u64,
+                    usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+                    mapped_at_creation: false,
+                }),
+                cap,
+                pending: vec![],
+                totals: HashMap::new(),
+                period_ns: ctx.queue.get_timestamp_period() as f64,
+            }
+        });
+        Ok(GpuBackend {
+            ctx,
+            opts: opts.clone(),
+            st: None,
+            enc: None,
+            ring: vec![0u8; SLOT * SLOTS],
+            slots_used: 0,
+            ubuf,
+            prof,
+        })
+    }
+
+    pub fn context(&self) -> &GpuContext {
+        &self.ctx
+    }
+
+    /// Whether per-stage timing is active (asked for and supported by the adapter).
+    pub fn profiling(&self) -> bool {
+        self.prof.is_some()
+    }
+
+    /// Accumulated device seconds per stage (from timestamp queries), sorted by stage name.
+    pub fn profile(&self) -> Vec<(String, f64, usize)> {
+        let mut v: Vec<(String, f64, usize)> = self
+            .prof
+            .iter()
+            .flat_map(|p| p.totals.iter().map(|(k, (s, c))| (k.to_string(), *s, *c)))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    pub fn reset_profile(&mut self) {
+        if let Some(p) = &mut self.prof {
+            p.totals.clear();
+        }
+    }
+
+    fn st(&self) -> Result<&State> {
+        self.st
+            .as_ref()
+            .ok_or_else(|| FilterError::Backend("GPU backend: setup() first".into()))
+    }
+
+    /// Submit everything recorded so far.
+    fn flush(&mut self) -> std::result::Result<(), GpuError> {
+        if self.enc.is_none() && self.slots_used == 0 {
+            return Ok(());
+        }
+        let mut enc = self.enc.take().unwrap_or_else(|| {
+            self.ctx
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
+        });
+        if self.slots_used > 0 {
+            self.ctx
+                .queue
+                .write_buffer(&self.ubuf, 0, &self.ring[..self.slots_used * SLOT]);
+        }
+        let n_ts = self.prof.as_ref().map_or(0, |p| p.pending.len() as u32);
+        if let Some(p) = &self.prof {
+            if n_ts > 0 {
+                enc.resolve_query_set(&p.qs, 0..2 * n_ts, &p.resolve, 0);
+            }
+        }
+        self.ctx.queue.submit([enc.finish()]);
+        self.slots_used = 0;
+        if n_ts > 0 {
+            let raw = {
+                let p = self.prof.as_ref().unwrap();
+                self.ctx
+                    .read("timestamps", &p.resolve, 0, 16 * n_ts as u64)?
+            };
+            let ts: &[u64] = bytemuck::cast_slice(&raw);
+            let p = self.prof.as_mut().unwrap();
+            for (i, stage) in p.pending.drain(..).enumerate() {
+                let dt = ts[2 * i + 1].saturating_sub(ts[2 * i]) as f64 * p.period_ns * 1e-9;
+                let e = p.totals.entry(stage).or_insert((0.0, 0));
+                e.0 += dt;
+                e.1 += 1;
+            }
+        }
+        Ok(())
+    }
+
+    /// Record one dispatch of `k` over `n_groups` workgroups (tiled into 2D past the adapter's
+    /// per-dimension limit) with `p` at binding 0 and `bufs` at bindings 1...
+    fn dispatch(
+        &mut self,
+        k: &Kernel,
+        stage: &'static str,
+        p: Params,
+        bufs: &[&wgpu::Buffer],
+        n_groups: u32,
+    ) -> std::result::Result<(), GpuError> {
+        if n_groups == 0 {
+            return Ok(());
+        }
+        debug_assert_eq!(bufs.len() as u32, k.n_storage, "{}", k.name);
+        let full = self
+            .prof
+            .as_ref()
+            .is_some_and(|pr| pr.pending.len() as u32 >= pr.cap);
+        if self.slots_used == SLOTS || full {
+            self.flush()?;
+        }
+        let slot = self.slots_used;
+        self.slots_used += 1;
+        let bytes = bytemuck::bytes_of(&p);
+        self.ring[slot * SLOT..slot * SLOT + bytes.len()].copy_from_slice(bytes);
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: &self.ubuf,
+                offset: (slot * SLOT) as u64,
+                size: wgpu::BufferSize::new(bytes.len() as u64),
+            }),
+        }];
+        for (i, b) in bufs.iter().enumerate() {
+            entries.push(wgpu::BindGroupEntry {
+                binding: i as u32 + 1,
+                resource: b.as_entire_binding(),
+            });
+        }
+        let bg = self
+            .ctx
+            .device
+            .create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(stage),
+                layout: &k.layout,
+                entries: &entries,
+            });
+        let maxd = self.ctx.limits.max_compute_workgroups_per_dimension.max(1);
+        let gx = n_groups.min(maxd);
+        let gy = n_groups.div_ceil(gx);
+        if gy > maxd {
+            return Err(GpuError::Usage(format!(
+                "stage {stage}: {n_groups} workgroups exceed {maxd} x {maxd}"
+            )));
+        }
+        let mut enc = self.enc.take().unwrap_or_else(|| {
+            self.ctx
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
+        });
+        {
+            let tw = self.prof.as_mut().map(|pr| {
+                let i = pr.pending.len() as u32;
+                pr.pending.push(stage);
+                wgpu::ComputePassTimestampWrites {
+                    query_set: &pr.qs,
+                    beginning_of_pass_write_index: Some(2 * i),
+                    end_of_pass_write_index: Some(2 * i + 1),
+                }
+            });
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(stage),
+                timestamp_writes: tw,
+            });
+            pass.set_pipeline(&k.pipeline);
+            pass.set_bind_group(0, &bg, &[]);
+            pass.dispatch_workgroups(gx, gy, 1);
+        }
+        self.enc = Some(enc);
+        Ok(())
+    }
+
+    fn clear(&mut self, buf: &wgpu::Buffer, offset: u64, size: Option<u64>) {
+        let mut enc = self.enc.take().unwrap_or_else(|| {
+            self.ctx
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
+        });
+        enc.clear_buffer(buf, offset, size);
+        self.enc = Some(enc);
+    }
+
+    fn write_raw(&mut self, buf: &wgpu::Buffer, data: &[u8]) -> std::result::Result<(), GpuError> {
+        // queue writes land before the next submission: submit what came before them first
+        self.flush()?;
+        if !data.is_empty() {
+            self.ctx.queue.write_buffer(buf, 0, data);
+        }
+        Ok(())
+    }
+
+    fn read_raw(
+        &mut self,
+        what: &str,
+        buf: &wgpu::Buffer,
+        offset: u64,
+        bytes: u64,
+    ) -> std::result::Result<Vec<u8>, GpuError> {
+        self.flush()?;
+        self.ctx.read(what, buf, offset, bytes)
+    }
+
+    fn field(&self, f: Field) -> std::result::Result<(&wgpu::Buffer, usize), GpuError> {
+        let st = self
+            .st
+            .as_ref()
+            .ok_or_else(|| GpuError::Usage("setup() first".into()))?;
+        let (b, n, t, d) = (st.shape.b, st.shape.n, st.shape.t, st.d);
+        let bn = b * n;
+        let tp = &st.tape;
+        let bad = |what: &str, s: usize| GpuError::Usage(format!("no {what} for step {s}"));
+        Ok(match f {
+            Field::X(s) => (tp.x.get(s).ok_or_else(|| bad("particles", s))?, bn * d),
+            Field::Lw(s) => (tp.lw.get(s).ok_or_else(|| bad("log W", s))?, bn),
+            Field::Lwt(s) => (
+                tp.lwt
+                    .get(s.wrapping_sub(1))
+                    .ok_or_else(|| bad("log W~", s))?,
+                bn,
+            ),
+            Field::Anc(s) => (
+                tp.anc
+                    .get(s.wrapping_sub(1))
+                    .ok_or_else(|| bad("ancestors", s))?,
+                bn,
+            ),
+            Field::Logr => (&tp.logr, bn),
+            Field::Flags => (&tp.flags, t * b),
+            Field::Logz => (&tp.logz, t * b),
+            Field::Xhat => (&tp.xhat, t * b * d),
+            Field::Dx => (&tp.dx, bn * d),
+            Field::Dlw => (&tp.dlw, bn),
+            Field::Du => (&tp.du, bn),
+            Field::Gpar => (&tp.gpar, bn * d),
+            Field::Dxhat => (&tp.dxhat, t * b * d),
+            Field::Dlogz => (&tp.dlogz, t * b),
+        })
+    }
+
+    /// Overwrite a tape buffer (tests inject random stage inputs this way).
+    pub fn write_f32(&mut self, f: Field, data: &[f32]) -> std::result::Result<(), GpuError> {
+        let (buf, len) = self.field(f)?;
+        if data.len() != len {
+            return Err(GpuError::Usage(format!(
+                "{f:?} holds {len} values, got {}",
+                data.len()
+            )));
+        }
+        let buf = buf.clone();
+        self.write_raw(&buf, bytemuck::cast_slice(data))
+    }
+
+    pub fn write_u32(&mut self, f: Field, data: &[u32]) -> std::result::Result<(), GpuError> {
+        let (buf, len) = self.field(f)?;
+        if data.len() != len {
+            return Err(GpuError::Usage(format!(
+                "{f:?} holds {len} values, got {}",
+                data.len()
+            )));
+        }
+        let buf = buf.clone();
+        self.write_raw(&buf, bytemuck::cast_slice(data))
+    }
+
+    pub fn read_f32(&mut self, f: Field) -> std::result::Result<Vec<f32>, GpuError> {
+        let (buf, len) = self.field(f)?;
+        let buf = buf.clone();
+        let raw = self.read_raw(&format!("{f:?}"), &buf, 0, 4 * len as u64)?;
+        Ok(bytemuck::cast_slice(&raw).to_vec())
+    }
+
+    pub fn read_u32(&mut self, f: Field) -> std::result::Result<Vec<u32>, GpuError> {
+        let (buf, len) = self.field(f)?;
+        let buf = buf.clone();
+        let raw = self.read_raw(&format!("{f:?}"), &buf, 0, 4 * len as u64)?;
+        Ok(bytemuck::cast_slice(&raw).to_vec())
+    }
+
+    /// The chunked-backward partition: (chunks, particles per chunk).
+    pub fn chunks(&self) -> Option<(usize, usize)> {
+        self.st.as_ref().map(|s| (s.nchunks, s.chunk))
+    }
+
+    /// Philox raw words and Box-Muller normals on the device for addresses
+    /// (stream, block, step, traj, particle), to compare with `crate::rng`.
+    pub fn philox_probe(
+        &mut self,
+        seed: u64,
+        addrs: &[[u32; 5]],
+    ) -> std::result::Result<Vec<([u32; 4], [f32; 4])>, GpuError> {
+        let k = self.ctx.kernel("philox_test", "", "", 2)?;
+        let flat: Vec<u32> = addrs.iter().flatten().cloned().collect();
+        let a = self.ctx.storage("addr", 4 * flat.len() as u64)?;
+        let out = self.ctx.storage("out", 32 * addrs.len() as u64)?;
+        self.write_raw(&a, bytemuck::cast_slice(&flat))?;
+        let p = Params {
+            key0: seed as u32,
+            key1: (seed >> 32) as u32,
+            count: addrs.len() as u32,
+            ..Default::default()
+        };
+        self.dispatch(&k, "philox_test", p, &[&a, &out], groups(addrs.len()))?;
+        let raw = self.read_raw("philox", &out, 0, 32 * addrs.len() as u64)?;
+        let w: &[u32] = bytemuck::cast_slice(&raw);
+        Ok(w.chunks(8)
+            .map(|c| {
+                (
+                    [c[0], c[1], c[2], c[3]],
+                    [
+                        f32::from_bits(c[4]),
+                        f32::from_bits(c[5]),
+                        f32::from_bits(c[6]),
+                        f32::from_bits(c[7]),
+                    ],
+                )
+            })
+            .collect())
+    }
+
+    fn alloc(
+        &self,
+        shape: &ShapeKey,
+        d: usize,
+        m: usize,
+        np: usize,
+        nchunks: usize,
+        pbuf_len: usize,
+        prior_len: usize,
+    ) -> std::result::Result<Tape, GpuError> {
+        let c = &self.ctx;
+        let (b, n, t) = (shape.b, shape.n, shape.t);
+        let bn = (b * n) as u64;
+        let f = 4u64;
+        let x = (0..=t)
+            .map(|s| c.storage(&format!("x[{s}]"), bn * d as u64 * f))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let lw = (0..=t)
+            .map(|s| c.storage(&format!("lw[{s}]"), bn * f))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let lwt = (1..=t)
+            .map(|s| c.storage(&format!("lwt[{s}]"), bn * f))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let anc = (1..=t)
+            .map(|s| c.storage(&format!("anc[{s}]"), bn * f))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let tb = (t * b) as u64;
+        Ok(Tape {
+            x,
+            lw,
+            lwt,
+            anc,
+            logr: c.storage("logr", bn * f)?,
+            flags: c.storage("flags", tb * f)?,
+            logz: c.storage("logz", tb * f)?,
+            xhat: c.storage("xhat", tb * d as u64 * f)?,
+            cdf: c.storage("cdf", bn * f)?,
+            dxhat: c.storage("dxhat", tb * d as u64 * f)?,
+            dlogz: c.storage("dlogz", tb * f)?,
+            dx: c.storage("dx", bn * d as u64 * f)?,
+            dx_prev: c.storage("dx_prev", bn * d as u64 * f)?,
+            dlw: c.storage("dlw", bn * f)?,
+            dlw_prev: c.storage("dlw_prev", bn * f)?,
+            du: c.storage("du", bn * f)?,
+            gpar: c.storage("gpar", bn * d as u64 * f)?,
+            gacc: c.storage("gacc", ((nchunks * np) as u64 + bn) * f)?,
+            grads: c.storage("grads", np as u64 * f)?,
+            lin: c.storage("lin", 2 * bn * f)?,
+            pbuf: c.storage("pbuf", pbuf_len as u64 * f)?,
+            obs: c.storage("obs", (b * t * m) as u64 * f)?,
+            prior: c.storage("prior", prior_len as u64 * f)?,
+        })
+    }
+
+    fn fill_garbage(&mut self) -> std::result::Result<(), GpuError> {
+        let st = self.st.as_ref().unwrap();
+        let tp = &st.tape;
+        let nan = 0x7FC0_DEADu32;
+        let beef = 0xDEAD_BEEFu32;
+        let mut list: Vec<(wgpu::Buffer, u32)> = Vec::new();
+        for bufs in [&tp.x, &tp.lw, &tp.lwt] {
+            list.extend(bufs.iter().map(|b| (b.clone(), nan)));
+        }
+        list.extend(tp.anc.iter().map(|b| (b.clone(), beef)));
+        for b in [
+            &tp.logr,
+            &tp.logz,
+            &tp.xhat,
+            &tp.cdf,
+            &tp.dxhat,
+            &tp.dlogz,
+            &tp.dx,
+            &tp.dx_prev,
+            &tp.dlw,
+            &tp.dlw_prev,
+            &tp.du,
+            &tp.gpar,
+            &tp.gacc,
+            &tp.grads,
+        ] {
+            list.push((b.clone(), nan));
+        }
+        list.push((tp.flags.clone(), beef));
+        list.push((tp.lin.clone(), beef));
+        self.flush()?;
+        for (b, pat) in list {
+            let words = (b.size() / 4) as usize;
+            let chunk = words.min(1 << 22);
+            let data = vec![pat; chunk];
+            let mut off = 0usize;
+            while off < words {
+                let len = chunk.min(words - off);
+                self.ctx.queue.write_buffer(
+                    &b,
+                    (off * 4) as u64,
+                    bytemuck::cast_slice(&data[..len]),
+                );
+                off += len;
+            }
+        }
+        Ok(())
+    }
+
+    fn params(&self, t: usize) -> Params {
+        let st = self.st.as_ref().unwrap();
+        Params {
+            t: t as u32,
+            ..st.base
+        }
+    }
+}
+
+macro_rules! tape {
+    ($s:expr) => {
+        $s.st.as_ref().unwrap()
+    };
+}
+
+impl Backend for GpuBackend {
+    fn name(&self) -> String {
+        format!("gpu ({})", self.ctx.summary())
+    }
+
+    fn setup(&mut self, p: &Problem) -> Result<()> {
+        let (d, m) = (p.model.d(), p.model.m());
+        let (header, model_impl, pvals) = model_header(p.model, p.params);
+        let shape = ShapeKey {
+            b: p.b,
+            n: p.cfg.n,
+            t: p.t,
+            header: header.clone(),
+            model_impl,
+        };
+        let np = p.model.n_params();
+        let bn = p.b * p.cfg.n;
+        let (nchunks, chunk) = if np == 0 {
+            (bn, 1)
+        } else {
+            let c = bn.div_ceil(bn.min(MAX_CHUNKS));
+            (bn.div_ceil(c), c)
+        };
+        let (prior_kind, prior_vals): (u32, Vec<f32>) = match &p.prior {
+            Prior::Gaussian { mean, std } => (
+                0,
+                mean.iter().chain(std.iter()).map(|&v| v as f32).collect(),
+            ),
+            Prior::Uniform { lo, hi } => (
+                1,
+                lo.iter()
+                    .map(|&v| v as f32)
+                    .chain(lo.iter().zip(hi).map(|(l, h)| (h - l) as f32))
+                    .collect(),
+            ),
+        };
+        let reuse = self.st.as_ref().is_some_and(|s| s.shape == shape);
+        if !reuse {
+            self.st = None;
+            let k = |name: &str, ns: u32| self.ctx.kernel(name, &header, model_impl, ns);
+            let kernels = Kernels {
+                init: k("init_particles", 3)?,
+                resample: k("resample", 5)?,
+                propose: k("propose_weigh", 6)?,
+                normalise: k("normalise", 6)?,
+                normalise_bwd: k("normalise_bwd", 7)?,
+                propose_bwd: k("propose_weigh_bwd", 8)?,
+                resample_bwd: k("resample_bwd", 8)?,
+                loss_pl: k("loss_pl", 8)?,
+                reduce: k("reduce_grads", 2)?,
+            };
+            let tape = self.alloc(&shape, d, m, np, nchunks, pvals.len(), prior_vals.len())?;
+            self.st = Some(State {
+                shape: shape.clone(),
+                d,
+                np,
+                nchunks,
+                chunk,
+                cfg: p.cfg.clone(),
+                base: Params::default(),
+                tape,
+                k: kernels,
+            });
+        }
+        let st = self.st.as_mut().unwrap();
+        st.cfg = p.cfg.clone();
+        st.base = Params {
+            b: p.b as u32,
+            n: p.cfg.n as u32,
+            d: d as u32,
+            m: m as u32,
+            t: 0,
+            t_len: p.t as u32,
+            key0: p.cfg.seed as u32,
+            key1: (p.cfg.seed >> 32) as u32,
+            nchunks: nchunks as u32,
+            chunk: chunk as u32,
+            np: np as u32,
+            always: (p.cfg.kappa >= 1.0) as u32,
+            kappa_n: (p.cfg.kappa * p.cfg.n as f64) as f32,
+            alpha: p.cfg.alpha as f32,
+            log_inv_n: -(p.cfg.n as f32).ln(),
+            prior_kind,
+            ..Default::default()
+        };
+        let (pb, ob, prb) = (
+            st.tape.pbuf.clone(),
+            st.tape.obs.clone(),
+            st.tape.prior.clone(),
+        );
+        if self.opts.fill_garbage {
+            self.fill_garbage()?;
+        }
+        self.write_raw(&pb, bytemuck::cast_slice(&pvals))?;
+        self.write_raw(&ob, bytemuck::cast_slice(p.obs))?;
+        self.write_raw(&prb, bytemuck::cast_slice(&prior_vals))?;
+        Ok(())
+    }
+
+    fn init_particles(&mut self) -> Result<()> {
+        let st = self.st()?;
+        let k = st.k.init.clone();
+        let bufs = [
+            st.tape.prior.clone(),
+            st.tape.x[0].clone(),
+            st.tape.lw[0].clone(),
+        ];
+        let n = st.shape.b * st.shape.n;
+        let p = self.params(0);
+        self.dispatch(&k, "init_particles", p, &bufs.each_ref(), groups(n))?;
+        Ok(())
+    }
+
+    fn resample(&mut self, t: usize) -> Result<()> {
+        let st = self.st()?;
+        let k = st.k.resample.clone();
+        let tp = &st.tape;
+        let bufs = [
+            tp.lw[t - 1].clone(),
+            tp.anc[t - 1].clone(),
+            tp.lwt[t - 1].clone(),
+            tp.flags.clone(),
+            tp.cdf.clone(),
+        ];
+        let b = st.shape.b as u32;
+        let p = self.params(t);
+        self.dispatch(&k, "resample", p, &bufs.each_ref(), b)?;
+        Ok(())
+    }
+
+    fn propose_weigh(&mut self, t: usize) -> Result<()> {
+        let st = self.st()?;
+        let k = st.k.propose.clone();
+        let tp = &st.tape;
+        let bufs = [
+            tp.pbuf.clone(),
+            tp.obs.clone(),
+            tp.x[t - 1].clone(),
+            tp.anc[t - 1].clone(),
+            tp.x[t].clone(),
+            tp.logr.clone(),
+        ];
+        let n = st.shape.b * st.shape.n;
+        let p = self.params(t);
+        self.dispatch(&k, "propose_weigh", p, &bufs.each_ref(), groups(n))?;
+        Ok(())
+    }
+
+    fn normalise(&mut self, t: usize) -> Result<()> {
+        let st = self.st()?;
+        let k = st.k.normalise.clone();
+        let tp = &st.tape;
+        let bufs = [
+            tp.lwt[t - 1].clone(),
+            tp.logr.clone(),
+            tp.x[t].clone(),
+            tp.lw[t].clone(),
+            tp.logz.clone(),
+            tp.xhat.clone(),
+        ];
+        let b = st.shape.b as u32;
+        let p = self.params(t);
+        self.dispatch(&k, "normalise", p, &bufs.each_ref(), b)?;
+        Ok(())
+    }
+
+    fn read_forward(&mut self) -> Result<ForwardOut> {
+        let (b, t, d) = {
+            let st = self.st()?;
+            (st.shape.b, st.shape.t, st.d)
+        };
+        let logz_s = self.read_f32(Field::Logz)?;
+        let xhat_s = self.read_f32(Field::Xhat)?;
+        let flags = self.read_u32(Field::Flags)?;
+        // the tape is step-major; the interface is trajectory-major
+        let mut xhat = vec![0.0; b * t * d];
+        let mut logz = vec![0.0; b * t];
+        for s in 0..t {
+            for bi in 0..b {
+                logz[bi * t + s] = logz_s[s * b + bi] as f64;
+                for k in 0..d {
+                    xhat[(bi * t + s) * d + k] = xhat_s[(s * b + bi) * d + k] as f64;
+                }
+            }
+        }
+        Ok(ForwardOut {
+            xhat,
+            logz,
+            resampled: flags.iter().filter(|&&f| f != 0).count(),
+        })
+    }
+
+    fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()> {
+        let (b, t, d) = {
+            let st = self.st()?;
+            (st.shape.b, st.shape.t, st.d)
+        };
+        let mut gx = vec![0f32; t * b * d];
+        let mut gz = vec![0f32; t * b];
+        for s in 0..t {
+            for bi in 0..b {
+                gz[s * b + bi] = dlogz[bi * t + s] as f32;
+                for k in 0..d {
+                    gx[(s * b + bi) * d + k] = dxhat[(bi * t + s) * d + k] as f32;
+                }
+            }
+        }
+        self.write_f32(Field::Dxhat, &gx)?;
+        self.write_f32(Field::Dlogz, &gz)?;
+        let tp = &tape!(self).tape;
+        let (dx, dlw, gacc) = (tp.dx.clone(), tp.dlw.clone(), tp.gacc.clone());
+        self.clear(&dx, 0, None);
+        self.clear(&dlw, 0, None);
+        self.clear(&gacc, 0, None);
+        Ok(())
+    }
+
+    fn normalise_bwd(&mut self, t: usize) -> Result<()> {
+        let st = self.st()?;
+        let k = st.k.normalise_bwd.clone();
+        let tp = &st.tape;
+        let bufs = [
+            tp.lw[t].clone(),
+            tp.x[t].clone(),
+            tp.dxhat.clone(),
+            tp.dlogz.clone(),
+            tp.dx.clone(),
+            tp.dlw.clone(),
+            tp.du.clone(),
+        ];
+        let b = st.shape.b as u32;
+        let p = self.params(t);
+        self.dispatch(&k, "normalise_bwd", p, &bufs.each_ref(), b)?;
+        Ok(())
+    }
+
+    fn propose_weigh_bwd(&mut self, t: usize) -> Result<()> {
+        let st = self.st()?;
+        let k = st.k.propose_bwd.clone();
+        let tp = &st.tape;
+        let bufs = [
+            tp.pbuf.clone(),
+            tp.obs.clone(),
+            tp.x[t - 1].clone(),
+            tp.anc[t - 1].clone(),
+            tp.dx.clone(),
+            tp.du.clone(),
+            tp.gpar.clone(),
+            tp.gacc.clone(),
+        ];
+        let nc = st.nchunks;
+        let p = self.params(t);
+        self.dispatch(&k, "propose_weigh_bwd", p, &bufs.each_ref(), groups(nc))?;
+        Ok(())
+    }
+
+    fn resample_bwd(&mut self, t: usize) -> Result<()> {
+        let st = self.st()?;
+        let k = st.k.resample_bwd.clone();
+        let tp = &st.tape;
+        let bufs = [
+            tp.lw[t - 1].clone(),
+            tp.anc[t - 1].clone(),
+            tp.lwt[t - 1].clone(),
+            tp.flags.clone(),
+            tp.du.clone(),
+            tp.gpar.clone(),
+            tp.dx_prev.clone(),
+            tp.dlw_prev.clone(),
+        ];
+        let b = st.shape.b as u32;
+        let p = self.params(t);
+        self.dispatch(&k, "resample_bwd", p, &bufs.each_ref(), b)?;
+        let tp = &mut self.st.as_mut().unwrap().tape;
+        std::mem::swap(&mut tp.dx, &mut tp.dx_prev);
+        std::mem::swap(&mut tp.dlw, &mut tp.dlw_prev);
+        Ok(())
+    }
+
+    fn loss_pl(&mut self, coef: f64) -> Result<f64> {
+        let st = self.st()?;
+        let (b, n, t_len) = (st.shape.b, st.shape.n, st.shape.t);
+        let block = st.cfg.pl_block;
+        let k = st.k.loss_pl.clone();
+        let score_off = (st.nchunks * st.np * 4) as u64;
+        let bn = b * n;
+        let want = coef != 0.0 && st.np > 0;
+        let scale = -1.0 / (b * t_len) as f64;
+        let nc = st.nchunks;
+        let gacc = st.tape.gacc.clone();
+        self.clear(&gacc, score_off, Some(4 * bn as u64));
+        let nblocks = t_len.div_ceil(block);
+        for kb in 0..nblocks {
+            let s0 = kb * block + 1;
+            let te = ((kb + 1) * block).min(t_len);
+            let mut lin = 0u32;
+            for s in (s0..=te).rev() {
+                let tp = &tape!(self).tape;
+                let bufs = [
+                    tp.pbuf.clone(),
+                    tp.obs.clone(),
+                    tp.x[s].clone(),
+                    tp.x[s - 1].clone(),
+                    tp.anc[s - 1].clone(),
+                    tp.lw[te].clone(),
+                    tp.lin.clone(),
+                    tp.gacc.clone(),
+                ];
+                let p = Params {
+                    s0: s0 as u32,
+                    te: te as u32,
+                    lin,
+                    want: want as u32,
+                    coef: (coef * scale) as f32,
+                    ..self.params(s)
+                };
+                self.dispatch(&k, "loss_pl", p, &bufs.each_ref(), groups(nc))?;
+                lin = 1 - lin;
+            }
+        }
+        let raw = self.read_raw("PL scores", &gacc, score_off, 4 * bn as u64)?;
+        let sc: &[f32] = bytemuck::cast_slice(&raw);
+        // log mu(x_start) is a constant of the state box and is left out (as on the CPU)
+        Ok(scale * sc.iter().map(|&v| v as f64).sum::<f64>())
+    }
+
+    fn read_grads(&mut self) -> Result<Vec<f64>> {
+        let st = self.st()?;
+        let np = st.np;
+        if np == 0 {
+            return Ok(vec![]);
+        }
+        let k = st.k.reduce.clone();
+        let bufs = [st.tape.gacc.clone(), st.tape.grads.clone()];
+        let p = self.params(0);
+        self.dispatch(&k, "reduce_grads", p, &bufs.each_ref(), groups(np))?;
+        let raw = self.read_raw("gradient", &bufs[1], 0, 4 * np as u64)?;
+        let g: &[f32] = bytemuck::cast_slice(&raw);
+        Ok(g.iter().map(|&v| v as f64).collect())
+    }
+}

@@ -1,0 +1,401 @@
+//! Adapter choice, device, pipeline cache and buffer helpers.
+use super::{GpuError, GpuOptions};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+
+/// A compute pipeline with its explicit bind-group layout (binding 0 uniform, then storage).
+pub struct Kernel {
+    pub name: String,
+    pub pipeline: wgpu::ComputePipeline,
+    pub layout: wgpu::BindGroupLayout,
+    pub n_storage: u32,
+}
+
+pub struct GpuContext {
+    pub adapter: wgpu::Adapter,
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pub features: wgpu::Features,
+    kernels: Mutex<HashMap<String, Arc<Kernel>>>,
+}
+
+fn parse_backends(s: &str) -> wgpu::Backends {
+    wgpu::Backends::from_comma_list(s)
+}
+
+fn backend_order(opts: &GpuOptions) -> Vec<wgpu::Backends> {
+    let explicit = opts
+        .backend
+        .clone()
+        .or_else(|| std::env::var("WGPU_BACKEND").ok())
+        .filter(|s| !s.trim().is_empty());
+    match explicit {
+        Some(s) => vec![parse_backends(&s)],
+        None => vec![wgpu::Backends::VULKAN, wgpu::Backends::GL],
+    }
+}
+
+fn no_adapter_forced() -> bool {
+    std::env::var("SDPF_NO_ADAPTER").is_ok_and(|v| v == "1")
+}
+
+fn instance(backends: wgpu::Backends) -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = backends;
+    wgpu::Instance::new(desc)
+}
+
+fn all_adapters(opts: &GpuOptions) -> Vec<(wgpu::Backends, Vec<wgpu::Adapter>)> {
+    if no_adapter_forced() {
+        return vec![];
+    }
+    backend_order(opts)
+        .into_iter()
+        .map(|b| (b, pollster::block_on(instance(b).enumerate_adapters(b))))
+        .collect()
+}
+
+fn device_rank(t: wgpu::DeviceType) -> u32 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Cpu => 3,
+        wgpu::DeviceType::Other => 4,
+    }
+}
+
+fn choose(opts: &GpuOptions) -> Result<wgpu::Adapter, GpuError> {
+    if no_adapter_forced() {
+        return Err(GpuError::NoAdapter(
+            "SDPF_NO_ADAPTER=1 is set (simulating a machine without any adapter); use the CPU \
+             backend (--backend cpu)"
+                .into(),
+        ));
+    }
+    let mut seen = Vec::new();
+    for (b, adapters) in all_adapters(opts) {
+        let mut cands: Vec<wgpu::Adapter> = adapters
+            .into_iter()
+            .filter(|a| {
+                let name = a.get_info().name;
+                seen.push(format!("{name} ({:?})", a.get_info().backend));
+                opts.adapter
+                    .as_ref()
+                    .is_none_or(|want| name.to_lowercase().contains(&want.to_lowercase()))
+            })
+            .collect();
+        // within a backend prefer real GPUs over software rasterisers
+        cands.sort_by_key(|a| device_rank(a.get_info().device_type));
+        if let Some(a) = cands.into_iter().next() {
+            return Ok(a);
+        }
+        let _ = b;
+    }
+    let tried: Vec<String> = backend_order(opts)
+        .iter()
+        .map(|b| format!("{b:?}"))
+        .collect();
+    Err(GpuError::NoAdapter(format!(
+        "none found for backends [{}]{}{}; install a Vulkan driver (e.g. mesa-vulkan-drivers for \
+         lavapipe) or use the CPU backend (--backend cpu)",
+        tried.join(", "),
+        opts.adapter
+            .as_ref()
+            .map(|a| format!(" matching adapter name \"{a}\""))
+            .unwrap_or_default(),
+        if seen.is_empty() {
+            String::new()
+        } else {
+            format!(" (adapters present: {})", seen.join(", "))
+        }
+    )))
+}
+
+fn describe(info: &wgpu::AdapterInfo) -> String {
+    format!(
+        "{} ({:?}, {:?}, driver {} {})",
+        info.name, info.backend, info.device_type, info.driver, info.driver_info
+    )
+}
+
+/// One line naming the adapter the GPU path would use, or why there is none.
+pub fn adapter_summary() -> Result<String, GpuError> {
+    adapter_summary_for(&GpuOptions::default())
+}
+
+pub fn adapter_summary_for(opts: &GpuOptions) -> Result<String, GpuError> {
+    choose(opts).map(|a| describe(&a.get_info()))
+}
+
+/// Adapters found, the one chosen, its limits and features (for `sdpf info`).
+pub fn info() -> String {
+    info_for(&GpuOptions::default())
+}
+
+pub fn info_for(opts: &GpuOptions) -> String {
+    let mut s = String::new();
+    if no_adapter_forced() {
+        s.push_str("SDPF_NO_ADAPTER=1: adapters are hidden\n");
+    }
+    for (b, adapters) in all_adapters(opts) {
+        s.push_str(&format!("backend {b:?}: {} adapter(s)\n", adapters.len()));
+        for a in &adapters {
+            s.push_str(&format!("  {}\n", describe(&a.get_info())));
+        }
+    }
+    match choose(opts) {
+        Ok(a) => {
+            let l = a.limits();
+            s.push_str(&format!("chosen: {}\n", describe(&a.get_info())));
+            s.push_str(&format!(
+                "limits: storage buffers/stage {}, max storage binding {} B, max buffer {} B, \
+                 workgroup {}x{}x{} (<= {} invocations), workgroups/dim {}, workgroup memory {} B, \
+                 uniform offset alignment {}\n",
+                l.max_storage_buffers_per_shader_stage,
+                l.max_storage_buffer_binding_size,
+                l.max_buffer_size,
+                l.max_compute_workgroup_size_x,
+                l.max_compute_workgroup_size_y,
+                l.max_compute_workgroup_size_z,
+                l.max_compute_invocations_per_workgroup,
+                l.max_compute_workgroups_per_dimension,
+                l.max_compute_workgroup_storage_size,
+                l.min_uniform_buffer_offset_alignment
+            ));
+            s.push_str(&format!("features: {:?}\n", a.features()));
+        }
+        Err(e) => s.push_str(&format!("chosen: none ({e})\n")),
+    }
+    s
+}
+
+static CONTEXTS: OnceLock<Mutex<HashMap<(Option<String>, Option<String>), Arc<GpuContext>>>> =
+    OnceLock::new();
+
+impl GpuContext {
+    /// The process-wide context for these adapter options (created once: device creation and
+    /// pipeline compilation are slow on software drivers).
+    pub fn get(opts: &GpuOptions) -> Result<Arc<GpuContext>, GpuError> {
+        if no_adapter_forced() {
+            return Err(choose(opts).err().unwrap());
+        }
+        let key = (
+            opts.backend
+                .clone()
+                .or_else(|| std::env::var("WGPU_BACKEND").ok()),
+            opts.adapter.clone(),
+        );
+        let map = CONTEXTS.get_or_init(Default::default);
+        let mut map = map.lock().unwrap();
+        if let Some(c) = map.get(&key) {
+            return Ok(c.clone());
+        }
+        let c = Arc::new(Self::create(opts)?);
+        map.insert(key, c.clone());
+        Ok(c)
+    }
+
+    fn create(opts: &GpuOptions) -> Result<GpuContext, GpuError> {
+        let adapter = choose(opts)?;
+        let info = adapter.get_info();
+        // the adapter's own limits: the defaults allow only 8 storage buffers per stage
+        let limits = adapter.limits();
+        let want = wgpu::Features::TIMESTAMP_QUERY;
+        let features = adapter.features() & want;
+        let desc = wgpu::DeviceDescriptor {
+            label: Some("sdpf"),
+            required_features: features,
+            required_limits: limits.clone(),
+            ..Default::default()
+        };
+        let (device, queue) =
+            pollster::block_on(adapter.request_device(&desc)).map_err(|e| GpuError::Device {
+                adapter: describe(&info),
+                msg: e.to_string(),
+            })?;
+        Ok(GpuContext {
+            adapter,
+            device,
+            queue,
+            info,
+            limits,
+            features,
+            kernels: Mutex::new(HashMap::new()),
+        })
+    }
+
+    pub fn summary(&self) -> String {
+        describe(&self.info)
+    }
+
+    pub fn has_timestamps(&self) -> bool {
+        self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+
+    /// The pipeline of a stage for a model header (cached by the expanded source).
+    pub fn kernel(
+        &self,
+        stage: &str,
+        header: &str,
+        model_impl: &str,
+        n_storage: u32,
+    ) -> Result<Arc<Kernel>, GpuError> {
+        let stage_err = |msg: String| GpuError::Stage {
+            stage: stage.to_string(),
+            adapter: self.summary(),
+            msg,
+        };
+        let src = super::shaders::expand(stage, header, model_impl).map_err(stage_err)?;
+        let key = format!("{stage}\n{src}");
+        if let Some(k) = self.kernels.lock().unwrap().get(&key) {
+            return Ok(k.clone());
+        }
+        let lim = self.limits.max_storage_buffers_per_shader_stage;
+        if n_storage > lim {
+            return Err(stage_err(format!(
+                "it binds {n_storage} storage buffers and the adapter allows {lim} per shader stage"
+            )));
+        }
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let module = self
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(stage),
+                source: wgpu::ShaderSource::Wgsl(src.into()),
+            });
+        let mut entries = vec![wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        }];
+        for i in 0..n_storage {
+            entries.push(wgpu::BindGroupLayoutEntry {
+                binding: i + 1,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage { read_only: false },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            });
+        }
+        let layout = self
+            .device
+            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: Some(stage),
+                entries: &entries,
+            });
+        let pl = self
+            .device
+            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: Some(stage),
+                bind_group_layouts: &[Some(&layout)],
+                immediate_size: 0,
+            });
+        let pipeline = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(stage),
+                layout: Some(&pl),
+                module: &module,
+                entry_point: Some("main"),
+                compilation_options: Default::default(),
+                cache: None,
+            });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(stage_err(e.to_string()));
+        }
+        let k = Arc::new(Kernel {
+            name: stage.to_string(),
+            pipeline,
+            layout,
+            n_storage,
+        });
+        self.kernels.lock().unwrap().insert(key, k.clone());
+        Ok(k)
+    }
+
+    pub fn storage(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer, GpuError> {
+        let size = bytes.max(16).div_ceil(16) * 16;
+        if size > self.limits.max_storage_buffer_binding_size as u64
+            || size > self.limits.max_buffer_size
+        {
+            return Err(GpuError::Usage(format!(
+                "buffer {label} needs {size} bytes; the adapter binds at most {} (max buffer {}); \
+                 use fewer particles or trajectories",
+                self.limits.max_storage_buffer_binding_size, self.limits.max_buffer_size
+            )));
+        }
+        Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        }))
+    }
+
+    /// Copy `bytes` of `buf` from `offset` back to the host (waits for the queue).
+    pub fn read(
+        &self,
+        what: &str,
+        buf: &wgpu::Buffer,
+        offset: u64,
+        bytes: u64,
+    ) -> Result<Vec<u8>, GpuError> {
+        let size = bytes.div_ceil(4) * 4;
+        if size == 0 {
+            return Ok(vec![]);
+        }
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        enc.copy_buffer_to_buffer(buf, offset, &staging, 0, size);
+        self.queue.submit([enc.finish()]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| GpuError::Readback {
+                what: what.into(),
+                msg: e.to_string(),
+            })?;
+        rx.recv()
+            .map_err(|e| GpuError::Readback {
+                what: what.into(),
+                msg: e.to_string(),
+            })?
+            .map_err(|e| GpuError::Readback {
+                what: what.into(),
+                msg: e.to_string(),
+            })?;
+        let view = staging
+            .get_mapped_range(..)
+            .map_err(|e| GpuError::Readback {
+                what: what.into(),
+                msg: format!("{e:?}"),
+            })?;
+        let out = view[..bytes as usize].to_vec();
+        drop(view);
+        staging.unmap();
+        Ok(out)
+    }
+}

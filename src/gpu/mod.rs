@@ -1,0 +1,52 @@
+//! The GPU path: WGSL compute kernels through wgpu (Vulkan first, then GL), one kernel per stage
+//! in `shaders/`, shared WGSL in `shaders/lib/` pulled in by a tiny `#include` preprocessor.
+//!
+//! `GpuBackend::new(&GpuOptions::default())` gives a [`crate::filter::Backend`]; [`info`] and
+//! [`adapter_summary`] describe the adapters for `sdpf info` and messages.
+pub mod backend;
+pub mod context;
+pub mod preprocess;
+pub mod shaders;
+
+pub use backend::{Field, GpuBackend};
+pub use context::{adapter_summary, info, GpuContext};
+
+/// Errors of the GPU path; each says which stage or step and why.
+#[derive(Debug, thiserror::Error)]
+pub enum GpuError {
+    #[error("no GPU adapter: {0}")]
+    NoAdapter(String),
+    #[error("requesting a device from {adapter} failed: {msg}")]
+    Device { adapter: String, msg: String },
+    #[error("stage {stage} cannot run on {adapter}: {msg}")]
+    Stage {
+        stage: String,
+        adapter: String,
+        msg: String,
+    },
+    #[error("reading back {what} failed: {msg}")]
+    Readback { what: String, msg: String },
+    #[error("{0}")]
+    Usage(String),
+}
+
+impl From<GpuError> for crate::filter::FilterError {
+    fn from(e: GpuError) -> Self {
+        crate::filter::FilterError::Backend(e.to_string())
+    }
+}
+
+/// How to pick the adapter and what to do with it.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Hash)]
+pub struct GpuOptions {
+    /// "vulkan", "gl", "metal", "dx12" (a comma list is fine); `None` reads `WGPU_BACKEND`, and
+    /// without it tries Vulkan first, then GL.
+    pub backend: Option<String>,
+    /// Pick the first adapter whose name contains this (case-insensitive).
+    pub adapter: Option<String>,
+    /// Record per-stage timestamp queries (where the adapter supports them).
+    pub profile: bool,
+    /// Fill every tape buffer with garbage (NaN / 0xDEADBEEF) when it is allocated, so tests
+    /// catch kernels that rely on zeroed memory.
+    pub fill_garbage: bool,
+}

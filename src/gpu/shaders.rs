@@ -1,0 +1,26 @@
+//! The WGSL sources (embedded by build.rs, which also validated them with naga) and their
+//! expansion with a generated model header.
+use super::preprocess;
+
+include!(concat!(env!("OUT_DIR"), "/shaders.rs"));
+
+pub fn source(name: &str) -> Option<&'static str> {
+    SOURCES.iter().find(|(n, _)| *n == name).map(|(_, s)| *s)
+}
+
+/// The expanded source of `shaders/<stage>.wgsl`. `header` replaces the "model_header" include
+/// and `model_impl` (e.g. "lib/nf.wgsl") is what "model" pulls in after it.
+pub fn expand(stage: &str, header: &str, model_impl: &str) -> Result<String, String> {
+    let file = format!("{stage}.wgsl");
+    let src = source(&file).ok_or_else(|| format!("no shader {file}"))?;
+    let resolve = |inc: &str| -> Option<String> {
+        match inc {
+            "model_header" => Some(header.to_string()),
+            "model" => Some(format!(
+                "#include \"model_header\"\n#include \"{model_impl}\"\n"
+            )),
+            other => source(other).map(str::to_string),
+        }
+    };
+    preprocess::expand(&file, src, &resolve)
+}

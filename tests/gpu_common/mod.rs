@@ -1,0 +1,57 @@
+//! Shared by the tests/gpu_*.rs suites: the backend (or a loud skip), random inputs, errors.
+#![allow(dead_code)]
+use sdpf::gpu::{GpuBackend, GpuError, GpuOptions};
+
+/// A GPU backend whose buffers start as garbage. Without an adapter: None after saying so, or a
+/// failure when CI=true (a CI run must not pass silently without its GPU tests).
+pub fn backend_with(opts: GpuOptions) -> Option<GpuBackend> {
+    match GpuBackend::new(&opts) {
+        Ok(b) => Some(b),
+        Err(e @ GpuError::NoAdapter(_)) => {
+            if std::env::var("CI").is_ok_and(|v| v == "true") {
+                panic!("CI=true but the GPU tests cannot run: {e}");
+            }
+            eprintln!("SKIPPED (no GPU adapter): {e}");
+            None
+        }
+        Err(e) => panic!("GPU backend: {e}"),
+    }
+}
+
+pub fn backend() -> Option<GpuBackend> {
+    backend_with(GpuOptions {
+        fill_garbage: true,
+        ..Default::default()
+    })
+}
+
+/// max |a - b| / max(max |b|, floor): relative to the scale of the reference.
+pub fn max_rel(a: &[f32], b: &[f32], floor: f64) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let scale = b.iter().map(|v| (*v as f64).abs()).fold(floor, f64::max);
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).abs())
+        .fold(0.0, f64::max)
+        / scale
+}
+
+/// Elementwise max |a - b| / max(|b|, floor).
+pub fn max_rel_elem(a: &[f32], b: &[f32], floor: f64) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).abs() / (*y as f64).abs().max(floor))
+        .fold(0.0, f64::max)
+}
+
+pub fn rel_norm(a: &[f64], b: &[f64]) -> f64 {
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    let den: f64 = b.iter().map(|y| y * y).sum::<f64>().sqrt();
+    num / den.max(1e-300)
+}
