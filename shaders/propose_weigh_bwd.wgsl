@@ -34,8 +34,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     }
     GBASE = c * P.np;
     let total = P.b * P.n;
-    let g_end = min((c + 1u) * P.chunk, total);
-    for (var g = c * P.chunk; g < g_end; g++) {
+    for (var kk = 0u; kk < P.chunk; kk++) {
+        let g = c * P.chunk + kk;
+        if g >= total {
+            break;
+        }
         let b = g / P.n;
         let i = g % P.n;
         let j = b * P.n + anc[g];

@@ -44,9 +44,13 @@ struct Params {
 /// Uniform slots are 256 bytes apart (the largest offset alignment wgpu allows an adapter).
 const SLOT: usize = 256;
 const SLOTS: usize = 2048;
-/// Upper bound on the threads of the chunked backward kernels: each owns a gradient slice of
+/// Target thread count of the chunked backward kernels: each owns a gradient slice of
 /// n_params floats, so this bounds that scratch memory.
 const MAX_CHUNKS: usize = 1024;
+/// Upper bound on particles per chunk. On lavapipe (Mesa 22.3) the NF backward loop computes a
+/// wrong dL/dparent at loop iteration 26 of every thread (cause not found: not the gradient
+/// writes, not the loop form); chunks of at most 16 avoid it, at the cost of scratch memory.
+const MAX_CHUNK_LEN: usize = 16;
 const WG: usize = 64;
 
 /// A tape or scratch buffer, for tests and tools that inspect or inject stage inputs.
@@ -754,7 +758,12 @@ impl Backend for GpuBackend {
         let (nchunks, chunk) = if np == 0 {
             (bn, 1)
         } else {
-            let c = bn.div_ceil(bn.min(MAX_CHUNKS));
+            let max_chunks = std::env::var("SDPF_GPU_MAX_CHUNKS")
+                .ok()
+                .and_then(|v| v.parse::<usize>().ok())
+                .unwrap_or(MAX_CHUNKS)
+                .max(1);
+            let c = bn.div_ceil(bn.min(max_chunks)).min(MAX_CHUNK_LEN);
             (bn.div_ceil(c), c)
         };
         let (prior_kind, prior_vals): (u32, Vec<f32>) = match &p.prior {

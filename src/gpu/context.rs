@@ -259,6 +259,7 @@ impl GpuContext {
                 "it binds {n_storage} storage buffers and the adapter allows {lim} per shader stage"
             )));
         }
+        let t0 = std::time::Instant::now();
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let module = self
             .device
@@ -313,6 +314,12 @@ impl GpuContext {
             });
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(stage_err(e.to_string()));
+        }
+        if std::env::var("SDPF_GPU_TRACE").is_ok() {
+            eprintln!(
+                "[sdpf gpu] compiled {stage} in {:.2}s",
+                t0.elapsed().as_secs_f64()
+            );
         }
         let k = Arc::new(Kernel {
             name: stage.to_string(),

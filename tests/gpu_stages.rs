@@ -1,0 +1,377 @@
+//! Per-stage parity of the WGSL kernels with their CPU twins (src/cpu/*.rs) on random inputs
+//! at awkward sizes: N = 1, N = 1000 (not a multiple of any workgroup) with B = 1 and B = 64,
+//! and N = 2^17 + 3 with B = 1. Device buffers start as garbage (NaN / 0xDEADBEEF).
+#[path = "common/mod.rs"]
+mod common;
+mod gpu_common;
+
+use gpu_common::{max_rel, max_rel_elem};
+use rand::{Rng as _, SeedableRng};
+use sdpf::cpu;
+use sdpf::cpu::propose_weigh::Dims;
+use sdpf::filter::{Backend, FilterConfig, Prior, Problem};
+use sdpf::gpu::{Field, GpuBackend};
+use sdpf::model::{KnownLinear, Model, Proposal};
+use sdpf::rng::Rng;
+
+const SIZES: [(usize, usize); 5] = [(1, 1), (64, 1), (1, 1000), (64, 1000), (1, (1 << 17) + 3)];
+/// Relative tolerance reached by every stage (scale-relative max error).
+const TOL: f64 = 1e-4;
+
+fn rng(seed: u64) -> rand_chacha::ChaCha8Rng {
+    rand_chacha::ChaCha8Rng::seed_from_u64(seed)
+}
+
+fn randv(r: &mut impl rand::Rng, n: usize, lo: f32, hi: f32) -> Vec<f32> {
+    (0..n).map(|_| r.gen_range(lo..hi)).collect()
+}
+
+/// Normalised log-weights per trajectory, with a spread that varies by trajectory so that some
+/// resample (ESS < N/2) and some do not.
+fn log_weights(r: &mut impl rand::Rng, b: usize, n: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(b * n);
+    for bi in 0..b {
+        let spread = [0.1f32, 3.0, 0.5, 6.0][bi % 4];
+        let raw: Vec<f32> = (0..n).map(|_| r.gen_range(-spread..spread)).collect();
+        let z = sdpf::real::logsumexp(&raw);
+        v.extend(raw.iter().map(|x| x - z));
+    }
+    v
+}
+
+/// Sorted random ancestors in [0, N).
+fn ancestors(r: &mut impl rand::Rng, b: usize, n: usize) -> Vec<u32> {
+    let mut v = Vec::with_capacity(b * n);
+    for _ in 0..b {
+        let mut a: Vec<u32> = (0..n).map(|_| r.gen_range(0..n as u32)).collect();
+        a.sort();
+        v.extend(a);
+    }
+    v
+}
+
+struct Case<'a> {
+    model: &'a Model,
+    params: Vec<f64>,
+    obs: Vec<f32>,
+    b: usize,
+    n: usize,
+    prior: Prior,
+}
+
+impl Case<'_> {
+    fn problem(&self, kappa: f64) -> Problem<'_> {
+        Problem {
+            model: self.model,
+            params: &self.params,
+            obs: &self.obs,
+            b: self.b,
+            t: 1,
+            cfg: FilterConfig {
+                n: self.n,
+                kappa,
+                alpha: 0.6,
+                seed: 77,
+                pl_block: 10,
+            },
+            prior: self.prior.clone(),
+        }
+    }
+}
+
+fn case<'a>(model: &'a Model, b: usize, n: usize, seed: u64) -> Case<'a> {
+    let mut r = rng(seed);
+    let d = model.d();
+    Case {
+        model,
+        params: common::random_params(model, seed, 0.3),
+        obs: randv(&mut r, b * model.m(), -2.0, 2.0),
+        b,
+        n,
+        prior: Prior::Uniform {
+            lo: vec![-1.5; d],
+            hi: vec![2.0; d],
+        },
+    }
+}
+
+fn report(stage: &str, b: usize, n: usize, err: f64) {
+    eprintln!("{stage:>18} B={b:<3} N={n:<7} rel err {err:.2e}");
+    assert!(err <= TOL, "{stage} B={b} N={n}: rel err {err:.3e} > {TOL}");
+}
+
+fn init_case(gpu: &mut GpuBackend, c: &Case) {
+    let (b, n, d) = (c.b, c.n, c.model.d());
+    for prior in [c.prior.clone(), Prior::standard_normal(d)] {
+        let mut p = c.problem(0.5);
+        p.prior = prior.clone();
+        gpu.setup(&p).unwrap();
+        gpu.init_particles().unwrap();
+        let xg = gpu.read_f32(Field::X(0)).unwrap();
+        let lg = gpu.read_f32(Field::Lw(0)).unwrap();
+        let mut xc = vec![0f32; b * n * d];
+        let mut lc = vec![0f32; b * n];
+        cpu::init_particles::run(&prior, &Rng::new(77), n, d, &mut xc, &mut lc);
+        report(
+            "init_particles",
+            b,
+            n,
+            max_rel(&xg, &xc, 1.0).max(max_rel(&lg, &lc, 1.0)),
+        );
+    }
+}
+
+fn resample_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
+    let (b, n) = (c.b, c.n);
+    let mut r = rng(seed);
+    // kappa = 1 resamples every trajectory, 0.5 only the degenerate ones
+    let kappa = if b == 1 { 1.0 } else { 0.5 };
+    let p = c.problem(kappa);
+    gpu.setup(&p).unwrap();
+    let lw = log_weights(&mut r, b, n);
+    gpu.write_f32(Field::Lw(0), &lw).unwrap();
+    gpu.resample(1).unwrap();
+    let ag = gpu.read_u32(Field::Anc(1)).unwrap();
+    let tg = gpu.read_f32(Field::Lwt(1)).unwrap();
+    let fg = gpu.read_u32(Field::Flags).unwrap();
+    let mut ac = vec![0u32; b * n];
+    let mut tc = vec![0f32; b * n];
+    let mut fc = vec![0u32; b];
+    cpu::resample::run(
+        &Rng::new(77),
+        1,
+        n,
+        kappa,
+        0.6,
+        &lw,
+        &mut ac,
+        &mut tc,
+        &mut fc,
+    );
+    assert_eq!(fg, fc, "resampling decisions");
+    let diff: Vec<usize> = (0..b * n).filter(|&i| ag[i] != ac[i]).collect();
+    // a differing ancestor must be a floating-point tie: off by one, position at a CDF boundary
+    for &i in &diff {
+        assert!(
+            ag[i].abs_diff(ac[i]) <= 1,
+            "ancestor {i}: gpu {} cpu {}",
+            ag[i],
+            ac[i]
+        );
+    }
+    assert!(
+        diff.len() * 1000 <= (b * n).max(1000),
+        "{} ancestors differ",
+        diff.len()
+    );
+    // log W~ where the ancestors agree
+    let keep: Vec<usize> = (0..b * n).filter(|&i| ag[i] == ac[i]).collect();
+    let g: Vec<f32> = keep.iter().map(|&i| tg[i]).collect();
+    let cc: Vec<f32> = keep.iter().map(|&i| tc[i]).collect();
+    eprintln!(
+        "{:>18} B={b:<3} N={n:<7} ancestors differing (ties) {}/{}; resampled {}/{b}",
+        "resample",
+        diff.len(),
+        b * n,
+        fc.iter().sum::<u32>()
+    );
+    report("resample log W~", b, n, max_rel(&g, &cc, 1.0));
+}
+
+fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
+    let (b, n, d, m) = (c.b, c.n, c.model.d(), c.model.m());
+    let mut r = rng(seed);
+    let p = c.problem(0.5);
+    gpu.setup(&p).unwrap();
+    let x0 = randv(&mut r, b * n * d, -1.0, 1.0);
+    let anc = ancestors(&mut r, b, n);
+    gpu.write_f32(Field::X(0), &x0).unwrap();
+    gpu.write_u32(Field::Anc(1), &anc).unwrap();
+    gpu.propose_weigh(1).unwrap();
+    let xg = gpu.read_f32(Field::X(1)).unwrap();
+    let lg = gpu.read_f32(Field::Logr).unwrap();
+    let pf: Vec<f32> = c.params.iter().map(|&v| v as f32).collect();
+    let dims = Dims { n, d, m, t_len: 1 };
+    let mut xc = vec![0f32; b * n * d];
+    let mut lc = vec![0f32; b * n];
+    cpu::propose_weigh::run(
+        c.model,
+        &pf,
+        &Rng::new(77),
+        1,
+        dims,
+        &c.obs,
+        &x0,
+        &anc,
+        &mut xc,
+        &mut lc,
+    );
+    let name = format!("propose_weigh {}", c.model.name());
+    report(
+        &name,
+        b,
+        n,
+        max_rel(&xg, &xc, 1.0).max(max_rel_elem(&lg, &lc, 1.0)),
+    );
+
+    // backward at the same inputs
+    let dx = randv(&mut r, b * n * d, -1.0, 1.0);
+    let du = randv(&mut r, b * n, -1.0, 1.0);
+    gpu.begin_backward(&vec![0.0; b * d], &vec![0.0; b])
+        .unwrap();
+    gpu.write_f32(Field::Dx, &dx).unwrap();
+    gpu.write_f32(Field::Du, &du).unwrap();
+    gpu.propose_weigh_bwd(1).unwrap();
+    let gg = gpu.read_f32(Field::Gpar).unwrap();
+    let grad_g = gpu.read_grads().unwrap();
+    let mut gc = vec![0f32; b * n * d];
+    let grad_c = cpu::propose_weigh::bwd(
+        c.model,
+        &pf,
+        &Rng::new(77),
+        1,
+        dims,
+        &c.obs,
+        &x0,
+        &anc,
+        &dx,
+        &du,
+        &mut gc,
+    );
+    let grad_c: Vec<f64> = grad_c.iter().map(|&v| v as f64).collect();
+    let gerr = if grad_c.is_empty() {
+        0.0
+    } else {
+        gpu_common::rel_norm(&grad_g, &grad_c)
+    };
+    let perr = max_rel(&gg, &gc, 1.0);
+    if perr.max(gerr) > TOL {
+        eprintln!("dL/dparent err {perr:.2e}, parameter gradient err {gerr:.2e}");
+        let bad: Vec<usize> = (0..b * n)
+            .filter(|&i| (0..d).any(|k| (gg[i * d + k] - gc[i * d + k]).abs() > 1e-3))
+            .collect();
+        eprintln!(
+            "{} bad particles, first {:?}",
+            bad.len(),
+            &bad[..bad.len().min(10)]
+        );
+    }
+    report(&format!("{name} bwd"), b, n, perr.max(gerr));
+}
+
+fn normalise_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
+    let (b, n, d) = (c.b, c.n, c.model.d());
+    let mut r = rng(seed);
+    let p = c.problem(0.5);
+    gpu.setup(&p).unwrap();
+    let lwt = log_weights(&mut r, b, n);
+    let logr = randv(&mut r, b * n, -30.0, 5.0);
+    let x = randv(&mut r, b * n * d, -3.0, 3.0);
+    gpu.write_f32(Field::Lwt(1), &lwt).unwrap();
+    gpu.write_f32(Field::Logr, &logr).unwrap();
+    gpu.write_f32(Field::X(1), &x).unwrap();
+    gpu.normalise(1).unwrap();
+    let lwg = gpu.read_f32(Field::Lw(1)).unwrap();
+    let zg = gpu.read_f32(Field::Logz).unwrap();
+    let xhg = gpu.read_f32(Field::Xhat).unwrap();
+    let mut lwc = vec![0f32; b * n];
+    let mut zc = vec![0f32; b];
+    let mut xhc = vec![0f32; b * d];
+    cpu::normalise::run(n, d, &lwt, &logr, &x, &mut lwc, &mut zc, &mut xhc);
+    let e = max_rel(&lwg, &lwc, 1.0)
+        .max(max_rel_elem(&zg, &zc, 1.0))
+        .max(max_rel(&xhg, &xhc, 1.0));
+    report("normalise", b, n, e);
+
+    // backward
+    let dxhat = randv(&mut r, b * d, -1.0, 1.0);
+    let dlogz = randv(&mut r, b, -1.0, 1.0);
+    let dx0 = randv(&mut r, b * n * d, -1.0, 1.0);
+    let dlw = randv(&mut r, b * n, -1.0, 1.0);
+    let f64v = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
+    gpu.begin_backward(&f64v(&dxhat), &f64v(&dlogz)).unwrap();
+    gpu.write_f32(Field::Dx, &dx0).unwrap();
+    gpu.write_f32(Field::Dlw, &dlw).unwrap();
+    gpu.normalise_bwd(1).unwrap();
+    let dxg = gpu.read_f32(Field::Dx).unwrap();
+    let dug = gpu.read_f32(Field::Du).unwrap();
+    let mut dxc = dx0.clone();
+    let mut duc = vec![0f32; b * n];
+    cpu::normalise::bwd(n, d, &lwc, &x, &dxhat, &dlogz, &mut dxc, &dlw, &mut duc);
+    report(
+        "normalise_bwd",
+        b,
+        n,
+        max_rel(&dxg, &dxc, 1.0).max(max_rel(&dug, &duc, 1.0)),
+    );
+}
+
+fn resample_bwd_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
+    let (b, n, d) = (c.b, c.n, c.model.d());
+    let mut r = rng(seed);
+    let p = c.problem(0.5);
+    gpu.setup(&p).unwrap();
+    let lw = log_weights(&mut r, b, n);
+    let anc = ancestors(&mut r, b, n);
+    let lwt = log_weights(&mut r, b, n);
+    let flags: Vec<u32> = (0..b).map(|i| (i % 3 != 1) as u32).collect();
+    let du = randv(&mut r, b * n, -1.0, 1.0);
+    let gpar = randv(&mut r, b * n * d, -1.0, 1.0);
+    gpu.begin_backward(&vec![0.0; b * d], &vec![0.0; b])
+        .unwrap();
+    gpu.write_f32(Field::Lw(0), &lw).unwrap();
+    gpu.write_u32(Field::Anc(1), &anc).unwrap();
+    gpu.write_f32(Field::Lwt(1), &lwt).unwrap();
+    gpu.write_u32(Field::Flags, &flags).unwrap();
+    gpu.write_f32(Field::Du, &du).unwrap();
+    gpu.write_f32(Field::Gpar, &gpar).unwrap();
+    gpu.resample_bwd(1).unwrap();
+    // the outputs are now the current adjoints
+    let dxg = gpu.read_f32(Field::Dx).unwrap();
+    let dlg = gpu.read_f32(Field::Dlw).unwrap();
+    let mut dxc = vec![0f32; b * n * d];
+    let mut dlc = vec![0f32; b * n];
+    cpu::resample::bwd(
+        n, d, 0.6, &lw, &anc, &lwt, &flags, &du, &gpar, &mut dxc, &mut dlc,
+    );
+    report(
+        "resample_bwd",
+        b,
+        n,
+        max_rel(&dxg, &dxc, 1.0).max(max_rel(&dlg, &dlc, 1.0)),
+    );
+}
+
+#[test]
+fn gpu_stage_parity_known_model() {
+    let Some(mut gpu) = gpu_common::backend() else {
+        return;
+    };
+    for prop in [Proposal::Bootstrap, Proposal::Optimal] {
+        let model = Model::Known(KnownLinear::paper(3, prop));
+        for (k, &(b, n)) in SIZES.iter().enumerate() {
+            let c = case(&model, b, n, 10 + k as u64);
+            if prop == Proposal::Bootstrap {
+                init_case(&mut gpu, &c);
+                resample_case(&mut gpu, &c, 20 + k as u64);
+                normalise_case(&mut gpu, &c, 30 + k as u64);
+                resample_bwd_case(&mut gpu, &c, 40 + k as u64);
+            }
+            propose_case(&mut gpu, &c, 50 + k as u64);
+        }
+    }
+}
+
+#[test]
+fn gpu_stage_parity_nf_models() {
+    let Some(mut gpu) = gpu_common::backend() else {
+        return;
+    };
+    for boot in [false, true] {
+        let model = common::nf_model(3, 2, boot);
+        for (k, &(b, n)) in SIZES.iter().enumerate().rev() {
+            let c = case(&model, b, n, 60 + k as u64);
+            propose_case(&mut gpu, &c, 70 + k as u64);
+        }
+    }
+}
