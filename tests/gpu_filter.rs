@@ -212,7 +212,11 @@ fn grad_case(model: &Model, params: &[f64], label: &str) {
 
 #[test]
 fn gpu_nf_gradients_match_cpu() {
-    let model = Model::Nf(NfDpf::new(NfDpfSpec::new(10, 10)));
+    // d = 10 with width-32 MLPs compiles for minutes on lavapipe; the gradient is checked at a
+    // smaller width (the d = 10 forward is compared above)
+    let mut spec = NfDpfSpec::new(6, 6);
+    spec.hidden = vec![12];
+    let model = Model::Nf(NfDpf::new(spec));
     let params = nf_problem_params(&model, 2);
     grad_case(&model, &params, "nf-dpf");
 }

@@ -6,7 +6,7 @@ mod common;
 mod gpu_common;
 
 use gpu_common::{max_rel, max_rel_elem};
-use rand::{Rng as _, SeedableRng};
+use rand::SeedableRng;
 use sdpf::cpu;
 use sdpf::cpu::propose_weigh::Dims;
 use sdpf::filter::{Backend, FilterConfig, Prior, Problem};

@@ -150,6 +150,9 @@ struct Profiler {
     period_ns: f64,
 }
 
+/// Raw Philox words and Box-Muller normals of one address.
+pub type ProbeOut = ([u32; 4], [f32; 4]);
+
 pub struct GpuBackend {
     ctx: Arc<GpuContext>,
     opts: GpuOptions,
@@ -590,7 +593,7 @@ impl GpuBackend {
         &mut self,
         seed: u64,
         addrs: &[[u32; 5]],
-    ) -> std::result::Result<Vec<([u32; 4], [f32; 4])>, GpuError> {
+    ) -> std::result::Result<Vec<ProbeOut>, GpuError> {
         let k = self.ctx.kernel("philox_test", "", "", 2)?;
         let flat: Vec<u32> = addrs.iter().flatten().cloned().collect();
         let a = self.ctx.storage("addr", 4 * flat.len() as u64)?;
@@ -620,6 +623,7 @@ impl GpuBackend {
             .collect())
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn alloc(
         &self,
         shape: &ShapeKey,

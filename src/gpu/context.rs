@@ -172,8 +172,8 @@ pub fn info_for(opts: &GpuOptions) -> String {
     s
 }
 
-static CONTEXTS: OnceLock<Mutex<HashMap<(Option<String>, Option<String>), Arc<GpuContext>>>> =
-    OnceLock::new();
+type ContextKey = (Option<String>, Option<String>);
+static CONTEXTS: OnceLock<Mutex<HashMap<ContextKey, Arc<GpuContext>>>> = OnceLock::new();
 
 impl GpuContext {
     /// The process-wide context for these adapter options (created once: device creation and
@@ -333,8 +333,7 @@ impl GpuContext {
 
     pub fn storage(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer, GpuError> {
         let size = bytes.max(16).div_ceil(16) * 16;
-        if size > self.limits.max_storage_buffer_binding_size as u64
-            || size > self.limits.max_buffer_size
+        if size > self.limits.max_storage_buffer_binding_size || size > self.limits.max_buffer_size
         {
             return Err(GpuError::Usage(format!(
                 "buffer {label} needs {size} bytes; the adapter binds at most {} (max buffer {}); \
