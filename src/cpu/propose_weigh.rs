@@ -59,6 +59,9 @@ pub fn run<F: Real>(
 
 /// Backward: given dL/dx_t (`dx`) and dL/dlog r (`du`), writes dL/dparent per particle (`gpar`)
 /// and returns the parameter gradient (chunk partials summed in chunk order: deterministic).
+/// Particles with no incoming adjoint (zero dL/dx and dL/dlog r, e.g. weights that underflow)
+/// or a -inf log-weight contribute exactly zero: they are skipped, since their intermediate
+/// values may be infinite and 0 x inf would poison the gradient with NaN.
 #[allow(clippy::too_many_arguments)]
 pub fn bwd<F: Real>(
     model: &Model,
@@ -69,6 +72,7 @@ pub fn bwd<F: Real>(
     obs: &[F],
     x_prev: &[F],
     anc: &[u32],
+    lw: &[F],
     dx: &[F],
     du: &[F],
     gpar: &mut [F],
@@ -90,6 +94,12 @@ pub fn bwd<F: Real>(
                 let y = &obs[(b * t_len + t - 1) * m..(b * t_len + t) * m];
                 noise(rng, t, b, i, &mut raw, &mut eps);
                 gi.iter_mut().for_each(|v| *v = F::zero());
+                let gx = &dx[g * d..(g + 1) * d];
+                if lw[g] == F::neg_infinity()
+                    || (du[g] == F::zero() && gx.iter().all(|&v| v == F::zero()))
+                {
+                    continue;
+                }
                 model.propose_weigh_bwd(
                     p,
                     &x_prev[j * d..(j + 1) * d],

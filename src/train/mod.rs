@@ -75,7 +75,7 @@ pub fn label_mask(n_traj: usize, t: usize, ratio: f64, seed: u64) -> Result<Vec<
     let total = n_traj * t;
     let k = ((ratio * total as f64).round() as usize).clamp(1, total);
     let mut idx: Vec<usize> = (0..total).collect();
-    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x1abe_1ed);
+    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x01ab_e1ed);
     idx.shuffle(&mut r);
     let mut mask = vec![false; total];
     for &i in &idx[..k] {
@@ -108,7 +108,7 @@ impl Default for TrainConfig {
             ratio: 1.0,
             lambda: 1.0,
             iterations: 200,
-            lr: 0.01,
+            lr: 0.001,
             batch: 0,
             filter: FilterConfig::default(),
             val_every: 10,
@@ -118,10 +118,28 @@ impl Default for TrainConfig {
     }
 }
 
+/// JSON has no NaN: write non-finite numbers as null and read null back as NaN.
+pub mod nan_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() {
+            s.serialize_f64(*v)
+        } else {
+            s.serialize_none()
+        }
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    }
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct CurvePoint {
     pub iter: usize,
+    /// Training loss of this iteration (NaN at iteration 0, before any step).
+    #[serde(with = "nan_as_null")]
     pub loss: f64,
+    #[serde(with = "nan_as_null")]
     pub val_rmse: f64,
 }
 
@@ -134,7 +152,13 @@ pub struct TrainResult {
     pub curve: Vec<CurvePoint>,
     pub iterations_run: usize,
     pub labels: usize,
+    /// Numerical failures met during training, each followed by a restart from the best
+    /// parameters with half the learning rate.
+    pub recoveries: Vec<String>,
 }
+
+/// Numerical failures tolerated in one training run before it is reported as failed.
+pub const MAX_RECOVERIES: usize = 5;
 
 /// Filter a dataset with fixed noise and return the RMSE against its states.
 pub fn evaluate(
@@ -203,6 +227,7 @@ pub fn train(
     let (t, d, m) = (train.t, train.d, train.m);
     let mut since_best = 0;
     let mut iters = 0;
+    let mut recoveries: Vec<String> = Vec::new();
     for it in 1..=cfg.iterations {
         let mut order: Vec<usize> = (0..train.n_traj).collect();
         if batch < train.n_traj {
@@ -238,7 +263,21 @@ pub fn train(
             w_elbo,
             w_pl,
         };
-        let (lv, g, _) = filter::loss_and_grad(bk, &pr, &spec)?;
+        let (lv, g) = match filter::loss_and_grad(bk, &pr, &spec) {
+            Ok((lv, g, _)) => (lv, g),
+            Err(FilterError::Numerical { step, traj, what })
+                if recoveries.len() < MAX_RECOVERIES =>
+            {
+                // A learnt dynamic model can run away (flows amplify large states); go back to
+                // the best parameters with half the step size, and say so in the result.
+                recoveries.push(format!("iteration {it}: step {step}, trajectory {traj}: {what}; restarted from the parameters of iteration {} with lr {:.2e}", best.1, adam.lr * 0.5));
+                p = best.2.clone();
+                adam = Adam::new(p.len(), adam.lr * 0.5);
+                progress(it, f64::NAN, None);
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
         adam.step(&mut p, &g);
         if let Some(i) = p.iter().position(|v| !v.is_finite()) {
             return Err(FilterError::Numerical {
@@ -281,6 +320,7 @@ pub fn train(
         curve,
         iterations_run: iters,
         labels: n_labels,
+        recoveries,
     })
 }
 
