@@ -57,10 +57,17 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         }
         let w = exp(lw_te[g]);
         let gw = w * P.coef;
+        var jp = 0u;
+        if s > P.s0 {
+            jp = anc_s[b * P.n + j];
+            lin[prv + g] = jp;
+        }
+        if w == 0.0 {
+            // no weight: its score may be -inf and 0 x -inf is NaN (the lineage is still traced)
+            continue;
+        }
         var score = model_log_obs(xc, y);
         if s > P.s0 {
-            let jp = anc_s[b * P.n + j];
-            lin[prv + g] = jp;
             var xp: V;
             for (var k = 0u; k < D; k++) {
                 xp[k] = x_prev[(b * P.n + jp) * D + k];

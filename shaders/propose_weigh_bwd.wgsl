@@ -2,7 +2,9 @@
 // partition is fixed by the host): it recomputes each particle's forward from the stored parent
 // and the RNG, writes dL/dparent per particle, and adds the parameter gradient into its own
 // slice gacc[chunk * NP ..] in particle order. No two threads share a slot and no float atomics
-// are used, so the later reduction is independent of scheduling.
+// are used, so the later reduction is independent of scheduling. Particles without an incoming
+// adjoint or with a -inf log-weight contribute exactly zero and are skipped (their intermediate
+// values may be infinite, and 0 x inf would turn the gradient into NaN), as on the CPU.
 #include "lib/philox.wgsl"
 
 @group(0) @binding(1) var<storage, read_write> pbuf: array<f32>;
@@ -13,6 +15,7 @@
 @group(0) @binding(6) var<storage, read_write> du: array<f32>;
 @group(0) @binding(7) var<storage, read_write> gpar: array<f32>;
 @group(0) @binding(8) var<storage, read_write> gacc: array<f32>;
+@group(0) @binding(9) var<storage, read_write> lw: array<f32>;
 
 var<private> GBASE: u32;
 
@@ -49,6 +52,17 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         for (var k = 0u; k < D; k++) {
             parent[k] = x_prev[j * D + k];
             gx[k] = dx[g * D + k];
+        }
+        var zero_adj = du[g] == 0.0;
+        for (var k = 0u; k < D; k++) {
+            zero_adj = zero_adj && gx[k] == 0.0;
+        }
+        let l = lw[g];
+        if zero_adj || (!is_finite(l) && l < 0.0) {
+            for (var k = 0u; k < D; k++) {
+                gpar[g * D + k] = 0.0;
+            }
+            continue;
         }
         let yo = (b * P.t_len + P.t - 1u) * M;
         for (var k = 0u; k < M; k++) {

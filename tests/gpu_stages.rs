@@ -150,19 +150,67 @@ fn resample_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     );
     assert_eq!(fg, fc, "resampling decisions");
     let diff: Vec<usize> = (0..b * n).filter(|&i| ag[i] != ac[i]).collect();
-    // a differing ancestor must be a floating-point tie: off by one, position at a CDF boundary
+    // a differing ancestor must be a floating-point tie: every CDF boundary between the two
+    // choices lies within rounding of the position (exact CDF in f64; the CPU's sequential f32
+    // CDF drifts by ~1e-5 at N = 2^17)
     for &i in &diff {
-        assert!(
-            ag[i].abs_diff(ac[i]) <= 1,
-            "ancestor {i}: gpu {} cpu {}",
-            ag[i],
-            ac[i]
-        );
+        let (bi, k) = (i / n, i % n);
+        let q: Vec<f64> = lw[bi * n..(bi + 1) * n]
+            .iter()
+            .map(|&l| 0.6 * (l as f64).exp() + 0.4 / n as f64)
+            .collect();
+        let tot: f64 = q.iter().sum();
+        let u0 = Rng::new(77).uniform(sdpf::rng::STREAM_RESAMPLE, 1, bi as u32, 0) as f64;
+        let pos = (k as f64 + u0) / n as f64;
+        let (lo, hi) = (ag[i].min(ac[i]) as usize, ag[i].max(ac[i]) as usize);
+        let mut c: f64 = q[..lo].iter().sum::<f64>() / tot;
+        for qj in &q[lo..hi] {
+            c += qj / tot;
+            assert!(
+                (c - pos).abs() < 3e-5,
+                "ancestor {i}: gpu {} cpu {} is no tie",
+                ag[i],
+                ac[i]
+            );
+        }
     }
+    // the CPU's sequential f32 CDF drifts (by ~1e-5 at N = 2^17, moving many ancestors by a few
+    // places); the GPU's hierarchical CDF must agree with the exact (f64) ancestors except at
+    // ties
+    let mut exact = vec![0u32; b * n];
+    for bi in 0..b {
+        let l = &lw[bi * n..(bi + 1) * n];
+        if fc[bi] == 0 {
+            (0..n).for_each(|i| exact[bi * n + i] = i as u32);
+            continue;
+        }
+        let q: Vec<f64> = l
+            .iter()
+            .map(|&v| 0.6 * (v as f64).exp() + 0.4 / n as f64)
+            .collect();
+        let tot: f64 = q.iter().sum();
+        let u0 = Rng::new(77).uniform(sdpf::rng::STREAM_RESAMPLE, 1, bi as u32, 0) as f64;
+        let (mut j, mut c) = (0usize, q[0] / tot);
+        for i in 0..n {
+            let pos = (i as f64 + u0) / n as f64;
+            while j + 1 < n && c <= pos {
+                j += 1;
+                c += q[j] / tot;
+            }
+            exact[bi * n + i] = j as u32;
+        }
+    }
+    let off_exact = (0..b * n).filter(|&i| ag[i] != exact[i]).count();
+    eprintln!(
+        "{:>18} B={b:<3} N={n:<7} GPU ancestors differing from exact f64: {off_exact}",
+        "resample"
+    );
+    // f32 resolves a CDF value near 1/2 to ~6e-8, so a fraction ~2 N x 6e-8 of the positions
+    // sit within rounding of a boundary (about 1.6% at N = 2^17)
+    let allowed = (b * n) as f64 * (2.0 * n as f64 * 1.2e-7).max(1e-3);
     assert!(
-        diff.len() * 1000 <= (b * n).max(1000),
-        "{} ancestors differ",
-        diff.len()
+        off_exact as f64 <= allowed,
+        "{off_exact} GPU ancestors differ from the exact ones (allowed {allowed:.0})"
     );
     // log W~ where the ancestors agree
     let keep: Vec<usize> = (0..b * n).filter(|&i| ag[i] == ac[i]).collect();
@@ -215,12 +263,22 @@ fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     );
 
     // backward at the same inputs
-    let dx = randv(&mut r, b * n * d, -1.0, 1.0);
-    let du = randv(&mut r, b * n, -1.0, 1.0);
+    let mut dx = randv(&mut r, b * n * d, -1.0, 1.0);
+    let mut du = randv(&mut r, b * n, -1.0, 1.0);
+    // some particles without weight or without adjoint: both backends skip them
+    let mut lw1 = log_weights(&mut r, b, n);
+    for i in (0..b * n).step_by(7) {
+        lw1[i] = f32::NEG_INFINITY;
+    }
+    for i in (3..b * n).step_by(11) {
+        du[i] = 0.0;
+        dx[i * d..(i + 1) * d].iter_mut().for_each(|v| *v = 0.0);
+    }
     gpu.begin_backward(&vec![0.0; b * d], &vec![0.0; b])
         .unwrap();
     gpu.write_f32(Field::Dx, &dx).unwrap();
     gpu.write_f32(Field::Du, &du).unwrap();
+    gpu.write_f32(Field::Lw(1), &lw1).unwrap();
     gpu.propose_weigh_bwd(1).unwrap();
     let gg = gpu.read_f32(Field::Gpar).unwrap();
     let grad_g = gpu.read_grads().unwrap();
@@ -234,6 +292,7 @@ fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
         &c.obs,
         &x0,
         &anc,
+        &lw1,
         &dx,
         &du,
         &mut gc,

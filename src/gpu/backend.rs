@@ -793,7 +793,7 @@ impl Backend for GpuBackend {
                 propose: k("propose_weigh", 6)?,
                 normalise: k("normalise", 6)?,
                 normalise_bwd: k("normalise_bwd", 7)?,
-                propose_bwd: k("propose_weigh_bwd", 8)?,
+                propose_bwd: k("propose_weigh_bwd", 9)?,
                 resample_bwd: k("resample_bwd", 8)?,
                 loss_pl: k("loss_pl", 8)?,
                 reduce: k("reduce_grads", 2)?,
@@ -996,6 +996,7 @@ impl Backend for GpuBackend {
             tp.du.clone(),
             tp.gpar.clone(),
             tp.gacc.clone(),
+            tp.lw[t].clone(),
         ];
         let nc = st.nchunks;
         let p = self.params(t);
