@@ -54,18 +54,56 @@ pub fn make(args: &BackendArgs, quiet: bool) -> Result<Box<dyn Backend>, String>
     match args.backend {
         BackendChoice::Cpu => Ok(make_cpu(args)),
         BackendChoice::Gpu => make_gpu(args, quiet),
-        BackendChoice::Auto => match make_gpu(args, quiet) {
-            Ok(b) => Ok(b),
-            Err(e) => {
+        BackendChoice::Auto => {
+            if args.checkpoint_every > 1 || args.tape_memory_gb.is_some() {
                 if !quiet {
-                    eprintln!("note: no GPU path ({e}); using the CPU path");
+                    eprintln!("note: gradient checkpointing is implemented on the CPU path only; using it");
                 }
-                Ok(make_cpu(args))
+                return Ok(make_cpu(args));
             }
-        },
+            match gpu_context(args) {
+                // measured (BENCHMARKS.md): on a software adapter (lavapipe, llvmpipe) the CPU
+                // path is faster, so `auto` takes the GPU path only on real hardware
+                Ok(ctx) if ctx.info.device_type == wgpu::DeviceType::Cpu => {
+                    if !quiet {
+                        eprintln!("note: the only adapter is a software one ({}); the CPU path is faster there, using it (--backend gpu forces the adapter)", ctx.summary());
+                    }
+                    Ok(make_cpu(args))
+                }
+                Ok(_) => make_gpu(args, quiet),
+                Err(e) => {
+                    if !quiet {
+                        eprintln!("note: no GPU path ({e}); using the CPU path");
+                    }
+                    Ok(make_cpu(args))
+                }
+            }
+        }
     }
 }
 
-fn make_gpu(_args: &BackendArgs, _quiet: bool) -> Result<Box<dyn Backend>, String> {
-    Err("this build has no GPU backend".into())
+fn gpu_options(args: &BackendArgs) -> crate::gpu::GpuOptions {
+    crate::gpu::GpuOptions {
+        adapter: args.adapter.clone(),
+        ..Default::default()
+    }
+}
+
+fn gpu_context(
+    args: &BackendArgs,
+) -> Result<std::sync::Arc<crate::gpu::context::GpuContext>, String> {
+    crate::gpu::context::GpuContext::get(&gpu_options(args)).map_err(|e| e.to_string())
+}
+
+fn make_gpu(args: &BackendArgs, quiet: bool) -> Result<Box<dyn Backend>, String> {
+    if args.checkpoint_every > 1 || args.tape_memory_gb.is_some() {
+        return Err(
+            "gradient checkpointing is implemented on the CPU path only: use --backend cpu".into(),
+        );
+    }
+    let bk = crate::gpu::GpuBackend::new(&gpu_options(args)).map_err(|e| e.to_string())?;
+    if !quiet {
+        eprintln!("GPU path on {}", bk.context().summary());
+    }
+    Ok(Box::new(bk))
 }

@@ -32,6 +32,8 @@ enum Cmd {
     Filter(FilterArgs),
     /// Train a DPF (DPF, SDPF-ELBO or SDPF-PL).
     Train(TrainArgs),
+    /// Adapters found, the one chosen, its limits and features.
+    Info,
     /// Particle-steps per second, GPU path vs CPU path, with peak memory.
     Bench(BenchArgs),
     /// The paper's experiments.
@@ -665,6 +667,11 @@ fn main() -> ExitCode {
         }),
         Some(Cmd::Experiment(ExperimentCmd::Linear(a))) => cmd_experiment_linear(a),
         Some(Cmd::Bench(a)) => cmd_bench(a),
+        Some(Cmd::Info) => {
+            println!("{}", sdpf::gpu::info());
+            println!("CPU path: {} threads (rayon)", rayon::current_num_threads());
+            Ok(())
+        }
         Some(Cmd::Simulate(SimCmd::Linear(a))) => cmd_simulate_linear(a),
         Some(Cmd::Kalman(a)) => cmd_kalman(a),
         Some(Cmd::Filter(a)) => cmd_filter(a),
