@@ -138,9 +138,38 @@ fn gpu_nf_forward_matches_cpu() {
         prior: Prior::uniform_box(states, d),
     };
     let c = compare_forward(&mut gpu, &p);
-    // with resampling the first floating-point tie of a trajectory makes it diverge (see
-    // gpu_divergence_diagnostic); the ELBO then agrees to Monte Carlo accuracy
+    // Free-running, the first floating-point tie of a trajectory makes it diverge (see
+    // gpu_divergence_diagnostic); the ELBO then agrees only to Monte Carlo accuracy.
     assert!(c.elbo < 2e-3, "ELBO rel {}", c.elbo);
+    // On the same lineage (the CPU replays the GPU's resampling decisions and ancestors) the
+    // two backends must give the same numbers to 1e-4; count where the CPU's own systematic
+    // choice differed (ties).
+    let og = forward(&mut gpu, &p).unwrap();
+    let flags = gpu.read_u32(Field::Flags).unwrap();
+    let anc: Vec<Vec<u32>> = (1..=t)
+        .map(|s| gpu.read_u32(Field::Anc(s)).unwrap())
+        .collect();
+    let mut cpu = CpuBackend::<f32>::new().with_replayed_resampling(flags, anc);
+    let oc = forward(&mut cpu, &p).unwrap();
+    let (anc_diff, flag_diff) = cpu.replay_differences();
+    let elbo = |o: &sdpf::filter::ForwardOut| -o.logz.iter().sum::<f64>() / o.logz.len() as f64;
+    let e_rel = ((elbo(&og) - elbo(&oc)) / elbo(&oc)).abs();
+    let lz = gpu_common::rel_norm(&og.logz, &oc.logz);
+    let xh = gpu_common::rel_norm(&og.xhat, &oc.xhat);
+    eprintln!(
+        "same lineage: ELBO rel {e_rel:.2e}, log Zhat rel {lz:.2e}, xhat rel {xh:.2e}; \
+         CPU's own choice differed at {anc_diff} of {} ancestors and {flag_diff} of {} flags",
+        b * n * t,
+        b * t
+    );
+    assert!(
+        e_rel < 1e-4 && lz < 1e-4 && xh < 1e-4,
+        "same-lineage agreement"
+    );
+    assert!(
+        anc_diff * 100 < b * n * t,
+        "ties should be rare: {anc_diff}"
+    );
     // without resampling (no ties) the whole run agrees to f32 rounding
     let mut p0 = p.clone();
     p0.cfg.kappa = 0.0;

@@ -57,6 +57,10 @@ pub struct CpuBackend<F: Real> {
     xhat: Vec<F>,
     tape_now: usize,
     tape_peak: usize,
+    /// Another run's resampling flags [T][B] and ancestors (per step [B][N]) to follow, and how
+    /// many of this backend's own choices differed from them (ancestors, flags).
+    replay: Option<(Vec<u32>, Vec<Vec<u32>>)>,
+    replay_diff: (usize, usize),
     // backward state
     dxhat: Vec<F>,
     dlogz: Vec<F>,
@@ -115,6 +119,8 @@ impl<F: Real> CpuBackend<F> {
             xhat: vec![],
             tape_now: 0,
             tape_peak: 0,
+            replay: None,
+            replay_diff: (0, 0),
             dxhat: vec![],
             dlogz: vec![],
             dx: vec![],
@@ -137,6 +143,19 @@ impl<F: Real> CpuBackend<F> {
     pub fn with_memory_budget(mut self, bytes: usize) -> Self {
         self.memory_budget = Some(bytes);
         self
+    }
+
+    /// Follow another run's lineage: its resampling flags [T][B] and ancestors (`anc[t - 1]` is
+    /// step t's [B][N]). Comparing two backends on the same lineage separates arithmetic
+    /// differences from the divergence a single floating-point tie in resampling causes.
+    pub fn with_replayed_resampling(mut self, flags: Vec<u32>, anc: Vec<Vec<u32>>) -> Self {
+        self.replay = Some((flags, anc));
+        self
+    }
+
+    /// Under replay: how many ancestors and flags this backend would have chosen differently.
+    pub fn replay_differences(&self) -> (usize, usize) {
+        self.replay_diff
     }
 
     /// The checkpoint interval of the last run (1: every step kept).
@@ -232,6 +251,22 @@ impl<F: Real> CpuBackend<F> {
             &mut cur.lwt,
             &mut self.flag[(t - 1) * self.b..t * self.b],
         );
+        if let Some((rf, ra)) = &self.replay {
+            let flags = &mut self.flag[(t - 1) * self.b..t * self.b];
+            let (rf, ra) = (&rf[(t - 1) * self.b..t * self.b], &ra[t - 1]);
+            self.replay_diff.0 += cur.anc.iter().zip(ra).filter(|(a, b)| a != b).count();
+            self.replay_diff.1 += flags.iter().zip(rf).filter(|(a, b)| a != b).count();
+            flags.copy_from_slice(rf);
+            cur.anc.copy_from_slice(ra);
+            resample::apply(
+                self.n,
+                self.cfg.alpha,
+                &prev.lw,
+                flags,
+                &cur.anc,
+                &mut cur.lwt,
+            );
+        }
     }
 
     fn stage_propose(&mut self, t: usize) {

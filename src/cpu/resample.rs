@@ -135,3 +135,30 @@ pub fn bwd<F: Real>(
             }
         });
 }
+
+/// Log W~ for given decisions and ancestors (used to replay another backend's resampling).
+pub fn apply<F: Real>(
+    n: usize,
+    alpha: f64,
+    lw_prev: &[F],
+    flag: &[u32],
+    anc: &[u32],
+    lwt: &mut [F],
+) {
+    let alpha_f = F::c(alpha);
+    let nf = F::c(n as f64);
+    for (b, &fl) in flag.iter().enumerate() {
+        let lw = &lw_prev[b * n..(b + 1) * n];
+        let lt = &mut lwt[b * n..(b + 1) * n];
+        if fl == 0 {
+            lt.copy_from_slice(lw);
+            continue;
+        }
+        for i in 0..n {
+            let j = anc[b * n + i] as usize;
+            lt[i] = lw[j] - mix(lw[j], alpha_f, nf).ln();
+        }
+        let z = logsumexp(lt);
+        lt.iter_mut().for_each(|v| *v -= z);
+    }
+}
