@@ -658,7 +658,27 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
     Ok(())
 }
 
+/// Mesa's window-system code prints "error: XDG_RUNTIME_DIR is invalid" on every adapter probe
+/// when the variable is unset (headless machines, CI); sdpf never presents to a window, so give
+/// it a private directory instead of letting that read like a failure.
+fn quiet_headless_mesa() {
+    if std::env::var_os("XDG_RUNTIME_DIR").is_some() {
+        return;
+    }
+    let who = std::env::var("USER").unwrap_or_else(|_| "user".into());
+    let dir = std::env::temp_dir().join(format!("sdpf-xdg-{who}"));
+    if std::fs::create_dir_all(&dir).is_ok() {
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let _ = std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700));
+        }
+        std::env::set_var("XDG_RUNTIME_DIR", &dir);
+    }
+}
+
 fn main() -> ExitCode {
+    quiet_headless_mesa();
     let cli = Cli::parse();
     let r = match &cli.cmd {
         None => cmd_experiment_linear(&ExpLinearArgs {
