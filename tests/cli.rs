@@ -282,3 +282,25 @@ fn bench_writes_every_configuration() {
         .filter(|r| r["backend"].as_str().unwrap().starts_with("cpu"))
         .all(|r| r["skipped"].is_null()));
 }
+
+#[test]
+fn partly_labelled_states_load() {
+    // null states mark unlabelled steps, also before the first labelled one
+    let text = r#"{"observations": [[[0.1], [0.2], [0.3]]], "states": [[null, [1.5], null]]}"#;
+    let ds = sdpf::data::Dataset::from_json_str(text, "inline").unwrap();
+    assert_eq!(ds.d, 1);
+    assert_eq!(ds.state(0, 0), None);
+    assert_eq!(ds.state(0, 1), Some(&[1.5f32][..]));
+    assert_eq!(ds.state(0, 2), None);
+    assert!(ds
+        .full_states()
+        .unwrap_err()
+        .contains("trajectory 0 step 0 is missing"));
+    // a save/load round trip keeps the gaps
+    let p = tmp("partial.json");
+    ds.save(&p).unwrap();
+    assert_eq!(
+        sdpf::data::Dataset::load(&p).unwrap().state_mask,
+        ds.state_mask
+    );
+}

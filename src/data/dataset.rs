@@ -339,19 +339,9 @@ fn parse3(
                         ));
                     }
                     width = Some(vals.len());
-                    // earlier null rows were written with width 0: pad them now
-                    let nulls = mask.iter().filter(|&&m| !m).count();
-                    let mut padded = Vec::with_capacity(out.len() + nulls * vals.len());
-                    let mut k = 0;
-                    for &present in &mask {
-                        if present {
-                            unreachable!("a present row before the width was known");
-                        }
-                        padded.extend(std::iter::repeat_n(0.0, vals.len()));
-                        k += 1;
-                    }
-                    let _ = k;
-                    out = padded;
+                    // every earlier row was null (a present row fixes the width), written
+                    // with width 0: give them their zeros now
+                    out = vec![0.0; mask.len() * vals.len()];
                 }
                 Some(w) if w != vals.len() => {
                     return Err(format!(
