@@ -55,3 +55,74 @@ pub fn fd_grad(f: &mut dyn FnMut(&[f64]) -> f64, x: &[f64], h: f64) -> Vec<f64> 
         })
         .collect()
 }
+
+/// A small training run (d = 2, T = 30, 15 training trajectories, all labelled) on any backend:
+/// shared by the CPU and GPU training tests so both train the same problem.
+pub fn tiny_training_run(
+    bk: &mut dyn sdpf::filter::Backend,
+    method: sdpf::train::Method,
+    n: usize,
+    iterations: usize,
+) -> sdpf::train::TrainResult {
+    use sdpf::data::linear::{simulate, LinearSpec};
+    use sdpf::filter::{FilterConfig, Prior};
+    use sdpf::train::{train, TrainConfig};
+    let d = 2;
+    let data = simulate(&LinearSpec {
+        d,
+        t: 30,
+        trajectories: 25,
+        seed: 3,
+    });
+    let parts = data.split(&[3, 1, 1]);
+    let mut spec = NfDpfSpec::new(d, d);
+    spec.hidden = vec![8];
+    let nf = NfDpf::new(spec);
+    let p0: Vec<f64> = nf.init_params(1).iter().map(|&v| v as f64).collect();
+    let model = Model::Nf(nf);
+    let prior = Prior::uniform_box(parts[0].full_states().unwrap(), d);
+    let cfg = TrainConfig {
+        method,
+        ratio: 1.0,
+        lambda: 1.0,
+        iterations,
+        lr: 0.003,
+        batch: 0,
+        filter: FilterConfig {
+            n,
+            kappa: 0.5,
+            alpha: 0.5,
+            seed: 0,
+            pl_block: 10,
+        },
+        val_every: 20,
+        patience: 0,
+        seed: 5,
+    };
+    let r = train(
+        bk,
+        &model,
+        p0,
+        &parts[0],
+        &parts[1],
+        &prior,
+        &cfg,
+        &mut |_, _, _| {},
+    )
+    .unwrap();
+    let curve: Vec<String> = r
+        .curve
+        .iter()
+        .map(|c| format!("{}:{:.3}", c.iter, c.val_rmse))
+        .collect();
+    println!(
+        "{} on {}: val RMSE {:.4} -> {:.4} at iteration {} [{}]",
+        method.name(),
+        bk.name(),
+        r.initial_val_rmse,
+        r.best_val_rmse,
+        r.best_iter,
+        curve.join(" ")
+    );
+    r
+}
