@@ -44,8 +44,14 @@ pub struct BenchRow {
     pub fwd_bwd_steps_per_s: Option<f64>,
     /// Peak resident memory of the process during this configuration (bytes), where known.
     pub peak_rss: Option<u64>,
+    /// Checkpoint intervals (outer, inner; 1 = none) the CPU path chose for the budget.
+    #[serde(default)]
+    pub checkpoint: Option<(usize, usize)>,
     pub skipped: Option<String>,
 }
+
+/// Share of the memory budget the CPU path may plan its tape and backward buffers in.
+const CPU_BUDGET_SHARE: f64 = 0.9;
 
 /// Estimated tape bytes of one forward+backward (particles, weights, ancestors, adjoints).
 pub fn tape_bytes(n: usize, b: usize, t: usize, d: usize) -> u64 {
@@ -74,11 +80,14 @@ pub fn run(
     let (d, t) = (cfg.d, cfg.t);
     let mut rows = Vec::new();
     for &choice in &cfg.backends {
+        // the CPU path checkpoints automatically to stay within the memory budget (margin for
+        // the rest of the process); the GPU path keeps its whole tape
+        let cpu_auto = choice == BackendChoice::Cpu && cfg.checkpoint_every <= 1;
         let args = BackendArgs {
             backend: choice,
             adapter: adapter.clone(),
             checkpoint_every: cfg.checkpoint_every,
-            tape_memory_gb: None,
+            tape_memory_gb: cpu_auto.then(|| CPU_BUDGET_SHARE * cfg.memory_budget as f64 / 1e9),
         };
         let mut bk = match backend::make(&args, true) {
             Ok(b) => b,
@@ -96,6 +105,7 @@ pub fn run(
                                 fwd_bwd_s: None,
                                 fwd_bwd_steps_per_s: None,
                                 peak_rss: None,
+                                checkpoint: None,
                                 skipped: Some(e.clone()),
                             };
                             progress(&row);
@@ -133,14 +143,22 @@ pub fn run(
                         fwd_bwd_s: None,
                         fwd_bwd_steps_per_s: None,
                         peak_rss: None,
+                        checkpoint: None,
                         skipped: None,
                     };
-                    let kept = if cfg.checkpoint_every > 1 {
-                        t / cfg.checkpoint_every + cfg.checkpoint_every + 1
+                    let need = if cpu_auto {
+                        let budget = (CPU_BUDGET_SHARE * cfg.memory_budget as f64) as usize;
+                        let plan = crate::cpu::plan_memory(n * b, d, t, 10, 4, budget);
+                        row.checkpoint = Some((plan.k, plan.k2));
+                        plan.bytes as u64
                     } else {
-                        t
+                        let kept = if cfg.checkpoint_every > 1 {
+                            t / cfg.checkpoint_every + cfg.checkpoint_every + 1
+                        } else {
+                            t
+                        };
+                        tape_bytes(n, b, kept, d)
                     };
-                    let need = tape_bytes(n, b, kept, d);
                     if need > cfg.memory_budget {
                         row.skipped = Some(format!(
                             "needs about {:.1} GB of tape, over the {:.1} GB budget",
@@ -203,7 +221,7 @@ pub fn run(
 /// The table with the GPU/CPU ratio of configurations measured on both, in this run.
 pub fn table(rows: &[BenchRow]) -> String {
     let mut s = format!(
-        "{:<28} {:>5} {:>8} {:>3} {:>13} {:>13} {:>9} {:>9} {:>10}\n",
+        "{:<28} {:>5} {:>8} {:>3} {:>13} {:>13} {:>9} {:>9} {:>10} {:>8}\n",
         "backend",
         "model",
         "N",
@@ -212,7 +230,8 @@ pub fn table(rows: &[BenchRow]) -> String {
         "f+b steps/s",
         "gpu/cpu f",
         "gpu/cpu fb",
-        "peak RSS"
+        "peak RSS",
+        "ckpt"
     );
     for r in rows {
         if let Some(why) = &r.skipped {
@@ -244,7 +263,7 @@ pub fn table(rows: &[BenchRow]) -> String {
             None => ("-".into(), "-".into()),
         };
         s += &format!(
-            "{:<28} {:>5} {:>8} {:>3} {:>13.3e} {:>13.3e} {:>9} {:>9} {:>8.0}MB\n",
+            "{:<28} {:>5} {:>8} {:>3} {:>13.3e} {:>13.3e} {:>9} {:>9} {:>8.0}MB {:>8}\n",
             r.backend.chars().take(28).collect::<String>(),
             format!("{:?}", r.model).to_lowercase(),
             r.n,
@@ -253,7 +272,12 @@ pub fn table(rows: &[BenchRow]) -> String {
             r.fwd_bwd_steps_per_s.unwrap_or(f64::NAN),
             rf,
             rfb,
-            r.peak_rss.unwrap_or(0) as f64 / 1e6
+            r.peak_rss.unwrap_or(0) as f64 / 1e6,
+            match r.checkpoint {
+                Some((1, _)) | None => "-".to_string(),
+                Some((k, 1)) => format!("{k}"),
+                Some((k, k2)) => format!("{k}/{k2}"),
+            }
         );
     }
     s

@@ -84,3 +84,37 @@ fn checkpointing_lowers_tape_memory() {
     );
     assert_eq!(g_auto, g_plain);
 }
+
+#[test]
+fn two_level_checkpointing_is_exact_and_smaller() {
+    use sdpf::cpu::{choose_checkpointing, peak_slots};
+    let t = 100;
+    // the replayed keep/drop rules predict what the backend holds
+    assert_eq!(peak_slots(t, 1, 1, Some(5)), t + 1);
+    let single = peak_slots(t, 10, 1, Some(5));
+    let double = peak_slots(t, 30, 6, Some(5));
+    assert!(double < single, "two levels {double} vs one {single}");
+    for w in [(1.0, 1.0, 0.0), (0.5, 0.0, 1.0)] {
+        let mut plain = CpuBackend::<f32>::new();
+        let (g0, l0) = grads(&mut plain, t, w);
+        // one step's slot: particles [B][N][d] and log-weights in f32, ancestors in u32 (the slot
+        // of step 0 has no ancestors)
+        let slot = 3 * 40 * (3 + 2) * 4;
+        assert_eq!(plain.peak_tape_bytes(), slot * (t + 1) - 3 * 40 * 4);
+        // room for fewer slots than any single-level scheme needs: two levels are chosen
+        let mut two = CpuBackend::<f32>::new().with_memory_budget(slot * (single - 1));
+        let (g2, l2) = grads(&mut two, t, w);
+        let (k, k2) = (two.checkpoint_interval(), two.inner_checkpoint_interval());
+        println!(
+            "w = {w:?}: k = {k}, k2 = {k2}; peak tape {} slots (one level: {single})",
+            two.peak_tape_bytes().div_ceil(slot)
+        );
+        assert!(k2 > 1, "k = {k}, k2 = {k2}");
+        assert_eq!((k, k2), choose_checkpointing(t, 5, single - 1));
+        let p = peak_slots(t, k, k2, (w.2 != 0.0).then_some(5));
+        assert!(two.peak_tape_bytes() <= slot * p && two.peak_tape_bytes() > slot * (p - 1));
+        assert!(two.peak_tape_bytes() < slot * single);
+        assert_eq!(l0, l2, "loss");
+        assert_eq!(g0, g2, "gradient");
+    }
+}

@@ -12,20 +12,102 @@ use crate::real::Real;
 use crate::rng::Rng;
 use propose_weigh::Dims;
 
-/// One step of the tape: particles [B][N][d], log W [B][N], and for t >= 1 log W~ [B][N] and
-/// ancestors [B][N].
+/// One step of the tape: particles [B][N][d], log W [B][N], and for t >= 1 ancestors [B][N].
+/// log W~ is not kept: the backward recomputes it from log W_{t-1}, the flags and the ancestors.
 #[derive(Default)]
 struct Slot<F> {
     x: Vec<F>,
     lw: Vec<F>,
-    lwt: Vec<F>,
     anc: Vec<u32>,
 }
 
 impl<F> Slot<F> {
     fn bytes(&self) -> usize {
-        (self.x.len() + self.lw.len() + self.lwt.len()) * std::mem::size_of::<F>()
-            + self.anc.len() * 4
+        (self.x.len() + self.lw.len()) * std::mem::size_of::<F>() + self.anc.len() * 4
+    }
+}
+
+/// Peak number of tape slots the checkpointing scheme (outer interval `k`, inner `k2`; 1: none)
+/// holds over one forward pass, the backward pass and (`pl_block` set) the PL pass over T steps,
+/// by replaying the backend's keep/drop rules.
+pub fn peak_slots(t_len: usize, k: usize, k2: usize, pl_block: Option<usize>) -> usize {
+    struct Sim {
+        present: Vec<bool>,
+        now: usize,
+        peak: usize,
+    }
+    impl Sim {
+        fn add(&mut self, u: usize) {
+            if !self.present[u] {
+                self.present[u] = true;
+                self.now += 1;
+                self.peak = self.peak.max(self.now);
+            }
+        }
+        fn drop(&mut self, u: usize) {
+            if self.present[u] {
+                self.present[u] = false;
+                self.now -= 1;
+            }
+        }
+        fn materialise(&mut self, target: usize, k2: usize) {
+            if self.present[target] {
+                return;
+            }
+            let s = (0..target).rev().find(|&s| self.present[s]).unwrap();
+            let keep_every = segment_keep_every(target - s, k2);
+            for u in s + 1..=target {
+                self.add(u);
+                if u - 1 > s && !(u - 1).is_multiple_of(keep_every) {
+                    self.drop(u - 1);
+                }
+            }
+        }
+    }
+    let outer = |u: usize| u.is_multiple_of(k.max(1)) || u == t_len;
+    let mut sim = Sim {
+        present: vec![false; t_len + 1],
+        now: 0,
+        peak: 0,
+    };
+    sim.add(0);
+    for u in 1..=t_len {
+        sim.add(u);
+        if u > 1 && !outer(u - 1) {
+            sim.drop(u - 1);
+        }
+    }
+    for t in (1..=t_len).rev() {
+        sim.materialise(t - 1, k2);
+        sim.materialise(t, k2);
+        if !outer(t) {
+            sim.drop(t);
+        }
+    }
+    if let Some(block) = pl_block {
+        let block = block.max(1);
+        for k0 in 0..t_len.div_ceil(block) {
+            let (lo, hi) = (k0 * block, ((k0 + 1) * block).min(t_len));
+            for u in lo..=hi {
+                sim.materialise(u, k2);
+            }
+            for u in 0..=hi {
+                if !outer(u) {
+                    sim.drop(u);
+                }
+            }
+        }
+    }
+    sim.peak
+}
+
+/// While recomputing a gap of `gap` steps below a needed step: keep every `k2`-th step when the
+/// gap is longer than k2 (second level), else keep them all.
+fn segment_keep_every(gap: usize, k2: usize) -> usize {
+    if k2 > 1 && gap > k2 {
+        k2
+    } else {
+        1
     }
 }
 
@@ -44,10 +126,14 @@ pub struct CpuBackend<F: Real> {
     /// Keep every k-th step in the forward (0: every step); the backward recomputes the others
     /// from the kept step and the RNG.
     checkpoint_every: usize,
-    /// Choose `checkpoint_every` from this many bytes of tape when set.
+    /// Choose the checkpoint intervals so the tape and the backward buffers stay within this
+    /// many bytes when set.
     memory_budget: Option<usize>,
-    /// The k in force for the current run.
+    /// The outer and inner checkpoint intervals in force for the current run (1: none).
     k: usize,
+    k2: usize,
+    /// log W~ of the step being computed (scratch, [B][N]).
+    lwt: Vec<F>,
     /// Tape, one slot per step 0..=T; `None` where dropped by checkpointing.
     slots: Vec<Option<Slot<F>>>,
     /// Resampling flags [T][B], log Zhat [T][B] and estimates [T][B][d] are always kept.
@@ -112,6 +198,8 @@ impl<F: Real> CpuBackend<F> {
             checkpoint_every: 0,
             memory_budget: None,
             k: 1,
+            k2: 1,
+            lwt: vec![],
             slots: vec![],
             flag: vec![],
             logr: vec![],
@@ -139,7 +227,8 @@ impl<F: Real> CpuBackend<F> {
         self
     }
 
-    /// Choose the checkpoint interval so the tape stays within `bytes` where it can.
+    /// Choose the checkpoint intervals so the tape plus the backward buffers stay within `bytes`
+    /// where they can (see `plan_memory`).
     pub fn with_memory_budget(mut self, bytes: usize) -> Self {
         self.memory_budget = Some(bytes);
         self
@@ -163,6 +252,11 @@ impl<F: Real> CpuBackend<F> {
         self.k
     }
 
+    /// The inner (second-level) checkpoint interval of the last run (1: single level).
+    pub fn inner_checkpoint_interval(&self) -> usize {
+        self.k2
+    }
+
     fn model(&self) -> &Model {
         self.model.as_ref().expect("setup() first")
     }
@@ -176,9 +270,6 @@ impl<F: Real> CpuBackend<F> {
             m: self.m,
             t_len: self.t_len,
         }
-    }
-    fn slot_bytes(&self) -> usize {
-        self.bn() * (self.d + 2) * std::mem::size_of::<F>() + self.bn() * 4
     }
     /// Bytes the tape holds now, and the most it held since setup.
     pub fn tape_bytes(&self) -> usize {
@@ -220,7 +311,6 @@ impl<F: Real> CpuBackend<F> {
             let slot = Slot {
                 x: vec![z; bn * d],
                 lw: vec![z; bn],
-                lwt: if t > 0 { vec![z; bn] } else { vec![] },
                 anc: if t > 0 { vec![0; bn] } else { vec![] },
             };
             self.tape_now += slot.bytes();
@@ -248,7 +338,7 @@ impl<F: Real> CpuBackend<F> {
             self.cfg.alpha,
             &prev.lw,
             &mut cur.anc,
-            &mut cur.lwt,
+            &mut self.lwt,
             &mut self.flag[(t - 1) * self.b..t * self.b],
         );
         if let Some((rf, ra)) = &self.replay {
@@ -264,7 +354,7 @@ impl<F: Real> CpuBackend<F> {
                 &prev.lw,
                 flags,
                 &cur.anc,
-                &mut cur.lwt,
+                &mut self.lwt,
             );
         }
     }
@@ -294,7 +384,7 @@ impl<F: Real> CpuBackend<F> {
         normalise::run(
             self.n,
             d,
-            &cur.lwt,
+            &self.lwt,
             &self.logr,
             &cur.x,
             &mut cur.lw,
@@ -309,8 +399,10 @@ impl<F: Real> CpuBackend<F> {
         self.stage_normalise(t);
     }
 
-    /// Make step t present, recomputing from the checkpoint below it (the same stages and RNG
-    /// addresses give the same numbers) and keeping the recomputed steps up to t.
+    /// Make step t present, recomputing from the nearest kept step below it (the same stages
+    /// and RNG addresses give the same numbers). Short gaps keep every recomputed step; gaps
+    /// longer than the inner interval keep only its multiples (second-level checkpoints), which
+    /// later calls refine.
     fn materialise(&mut self, t: usize) {
         if self.slots[t].is_some() {
             return;
@@ -319,8 +411,12 @@ impl<F: Real> CpuBackend<F> {
         while self.slots[s].is_none() {
             s -= 1;
         }
+        let keep_every = segment_keep_every(t - s, self.k2);
         for u in s + 1..=t {
             self.step_forward(u);
+            if u - 1 > s && !(u - 1).is_multiple_of(keep_every) {
+                self.drop_slot(u - 1);
+            }
         }
     }
 }
@@ -352,18 +448,25 @@ impl<F: Real> Backend for CpuBackend<F> {
             .and_then(|v| v.checked_mul(t + 1))
             .ok_or_else(|| FilterError::Input("problem too large".into()))?;
         self.k = self.checkpoint_every.max(1);
-        if let Some(budget) = self.memory_budget {
-            let full = (t + 1) * self.slot_bytes();
-            if full > budget {
-                // checkpoints (T/k) plus one recomputed segment (k): about 2 sqrt(T) slots at best
-                let k = (1..=t).min_by_key(|&k| t / k + k).unwrap_or(1);
-                self.k = self.k.max(k);
-            }
-        }
+        self.k2 = 1;
         if self.k > 1 && pr.cfg.pl_block > 0 && !self.k.is_multiple_of(pr.cfg.pl_block) {
             // PL blocks must not straddle recomputed segments
             self.k = self.k.div_ceil(pr.cfg.pl_block) * pr.cfg.pl_block;
         }
+        if let Some(budget) = self.memory_budget {
+            let plan = plan_memory(
+                self.bn(),
+                self.d,
+                t,
+                pr.cfg.pl_block,
+                std::mem::size_of::<F>(),
+                budget,
+            );
+            if plan.k > self.k {
+                (self.k, self.k2) = (plan.k, plan.k2);
+            }
+        }
+        self.lwt = vec![F::zero(); self.bn()];
         self.slots = (0..=t).map(|_| None).collect();
         self.tape_now = 0;
         self.tape_peak = 0;
@@ -510,13 +613,22 @@ impl<F: Real> Backend for CpuBackend<F> {
     fn resample_bwd(&mut self, t: usize) -> Result<()> {
         let prev = self.slots[t - 1].as_ref().unwrap();
         let cur = self.slots[t].as_ref().unwrap();
+        let flags = &self.flag[(t - 1) * self.b..t * self.b];
+        resample::apply(
+            self.n,
+            self.cfg.alpha,
+            &prev.lw,
+            flags,
+            &cur.anc,
+            &mut self.lwt,
+        );
         resample::bwd(
             self.n,
             self.d,
             self.cfg.alpha,
             &prev.lw,
             &cur.anc,
-            &cur.lwt,
+            &self.lwt,
             &self.flag[(t - 1) * self.b..t * self.b],
             &self.du,
             &self.gpar,
@@ -596,5 +708,71 @@ impl<F: Real> Backend for CpuBackend<F> {
 
     fn read_grads(&mut self) -> Result<Vec<f64>> {
         Ok(self.grad.iter().map(|v| v.to64()).collect())
+    }
+}
+
+/// The checkpoint intervals (outer k, inner k2) with the smallest peak tape for T steps, given
+/// room for `slots` slots: none when the whole tape fits, else one level (one extra forward),
+/// else two levels (two extra forwards). k stays a multiple of the PL block; the PL pass is
+/// counted. When nothing fits, the smallest peak.
+pub fn choose_checkpointing(t_len: usize, pl_block: usize, slots: usize) -> (usize, usize) {
+    if t_len < slots {
+        return (1, 1);
+    }
+    let step = pl_block.max(1);
+    let peak = |k, k2| peak_slots(t_len, k, k2, Some(step));
+    let outer: Vec<usize> = (1..=t_len.div_ceil(step)).map(|i| i * step).collect();
+    let one = outer
+        .iter()
+        .map(|&k| (peak(k, 1), k))
+        .min()
+        .unwrap_or((t_len + 1, 1));
+    if one.0 <= slots {
+        return (one.1, 1);
+    }
+    let mut best = (one.0, one.1, 1);
+    for &k in &outer {
+        for k2 in 2..k {
+            let p = peak(k, k2);
+            if p < best.0 {
+                best = (p, k, k2);
+            }
+        }
+    }
+    (best.1, best.2)
+}
+
+/// A checkpointing plan and the bytes it needs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MemoryPlan {
+    pub k: usize,
+    pub k2: usize,
+    /// Peak tape slots and peak bytes (tape plus the backward's per-particle buffers).
+    pub slots: usize,
+    pub bytes: usize,
+}
+
+/// The checkpointing for `bn` = B x N particles of dimension d over T steps (scalar of
+/// `scalar_bytes`) that fits `budget` bytes: the tape (slots of particles, log-weights and
+/// ancestors) plus what the backward holds regardless (dL/dx twice, dL/dparent, three
+/// per-particle adjoints, log r and log W~).
+pub fn plan_memory(
+    bn: usize,
+    d: usize,
+    t_len: usize,
+    pl_block: usize,
+    scalar_bytes: usize,
+    budget: usize,
+) -> MemoryPlan {
+    let slot = bn * ((d + 1) * scalar_bytes + 4);
+    let fixed = bn * (3 * d + 5) * scalar_bytes;
+    let slots = budget.saturating_sub(fixed) / slot.max(1);
+    let (k, k2) = choose_checkpointing(t_len, pl_block, slots);
+    let peak = peak_slots(t_len, k, k2, Some(pl_block));
+    MemoryPlan {
+        k,
+        k2,
+        slots: peak,
+        bytes: peak * slot + fixed,
     }
 }

@@ -136,7 +136,8 @@ pub fn bwd<F: Real>(
         });
 }
 
-/// Log W~ for given decisions and ancestors (used to replay another backend's resampling).
+/// Log W~ for given decisions and ancestors: replays another backend's resampling, and
+/// recomputes log W~ in the backward (the tape does not keep it). Same arithmetic as `run`.
 pub fn apply<F: Real>(
     n: usize,
     alpha: f64,
@@ -147,18 +148,20 @@ pub fn apply<F: Real>(
 ) {
     let alpha_f = F::c(alpha);
     let nf = F::c(n as f64);
-    for (b, &fl) in flag.iter().enumerate() {
-        let lw = &lw_prev[b * n..(b + 1) * n];
-        let lt = &mut lwt[b * n..(b + 1) * n];
-        if fl == 0 {
-            lt.copy_from_slice(lw);
-            continue;
-        }
-        for i in 0..n {
-            let j = anc[b * n + i] as usize;
-            lt[i] = lw[j] - mix(lw[j], alpha_f, nf).ln();
-        }
-        let z = logsumexp(lt);
-        lt.iter_mut().for_each(|v| *v -= z);
-    }
+    lwt.par_chunks_mut(n)
+        .zip(flag.par_iter())
+        .enumerate()
+        .for_each(|(b, (lt, &fl))| {
+            let lw = &lw_prev[b * n..(b + 1) * n];
+            if fl == 0 {
+                lt.copy_from_slice(lw);
+                return;
+            }
+            for i in 0..n {
+                let j = anc[b * n + i] as usize;
+                lt[i] = lw[j] - mix(lw[j], alpha_f, nf).ln();
+            }
+            let z = logsumexp(lt);
+            lt.iter_mut().for_each(|v| *v -= z);
+        });
 }

@@ -229,6 +229,7 @@ pub struct LossSpec<'a> {
 pub struct LossValues {
     pub mse: f64,
     pub elbo: f64,
+    /// NaN when not computed (w_pl = 0).
     pub pl: f64,
     pub total: f64,
 }
@@ -330,8 +331,14 @@ pub fn loss_and_grad<B: Backend + ?Sized>(
         bk.propose_weigh_bwd(t)?;
         bk.resample_bwd(t)?;
     }
-    lv.pl = bk.loss_pl(loss.w_pl)?;
-    lv.total = loss.w_mse * lv.mse + loss.w_elbo * lv.elbo + loss.w_pl * lv.pl;
+    // PL walks every lineage again (and re-materialises checkpointed steps): only when asked.
+    lv.total = loss.w_mse * lv.mse + loss.w_elbo * lv.elbo;
+    if loss.w_pl != 0.0 {
+        lv.pl = bk.loss_pl(loss.w_pl)?;
+        lv.total += loss.w_pl * lv.pl;
+    } else {
+        lv.pl = f64::NAN;
+    }
     let g = bk.read_grads()?;
     if let Some(i) = g.iter().position(|v| !v.is_finite()) {
         return Err(FilterError::Numerical {

@@ -1,7 +1,7 @@
 //! The known linear-Gaussian model (true parameters, nothing learnt): the correctness oracle.
 //! x_t = A x_{t-1} + N(0, Q), y_t = B x_t + N(0, R); bootstrap or locally optimal proposal.
 use super::gaussian::{full_logpdf, full_logpdf_grad_x, matvec};
-use crate::real::Real;
+use crate::real::{Real, HALF_LOG_2PI};
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
@@ -52,11 +52,24 @@ pub struct Mats<F> {
     opt_l: Vec<F>,
     h: Vec<F>,
     s_prec: Vec<F>,
+    /// The diagonals of B and R^-1 when both matrices are diagonal (and B is square).
+    b_diag: Option<Vec<F>>,
+    r_prec_diag: Option<Vec<F>>,
+}
+
+/// The diagonal of a row-major n x n matrix whose off-diagonal entries are all zero.
+fn diagonal(m: &[f64], rows: usize, cols: usize) -> Option<Vec<f64>> {
+    if rows != cols {
+        return None;
+    }
+    let off_zero = (0..rows).all(|r| (0..cols).all(|c| r == c || m[r * cols + c] == 0.0));
+    off_zero.then(|| (0..rows).map(|i| m[i * cols + i]).collect())
 }
 
 impl<F: Real> Mats<F> {
     fn from(k: &KnownLinear) -> Self {
         let c = |v: &[f64]| v.iter().map(|&x| F::c(x)).collect::<Vec<F>>();
+        let both = diagonal(&k.b, k.m, k.d).zip(diagonal(&k.r_prec, k.m, k.m));
         Mats {
             a: c(&k.a),
             b: c(&k.b),
@@ -68,6 +81,8 @@ impl<F: Real> Mats<F> {
             opt_l: c(&k.opt_l),
             h: c(&k.h),
             s_prec: c(&k.s_prec),
+            b_diag: both.as_ref().map(|(b, _)| c(b)),
+            r_prec_diag: both.as_ref().map(|(_, r)| c(r)),
         }
     }
 }
@@ -206,10 +221,28 @@ impl KnownLinear {
             .expect("scalar type is f32 or f64")
     }
 
+    /// log p(y | x) = log N(y; B x, R).
     pub fn log_obs<F: Real>(&self, x: &[F], y: &[F]) -> F {
-        let mut mu = vec![F::zero(); self.m];
-        matvec(&self.mats::<F>().b, x, None, &mut mu);
-        full_logpdf(y, &mu, &self.mats::<F>().r_prec, F::c(self.r_logdet))
+        with_scratch(self.m, |mu| self.log_obs_with(x, y, mu))
+    }
+
+    fn log_obs_with<F: Real>(&self, x: &[F], y: &[F], mu: &mut [F]) -> F {
+        let mt = self.mats::<F>();
+        match (&mt.b_diag, &mt.r_prec_diag) {
+            // The paper's B and R are diagonal: O(d) instead of two O(d^2) products.
+            (Some(bd), Some(pd)) => {
+                let mut q = F::zero();
+                for i in 0..self.m {
+                    let e = y[i] - bd[i] * x[i];
+                    q += e * pd[i] * e;
+                }
+                -F::c(0.5) * q - F::c(0.5 * self.r_logdet) - F::c(self.m as f64 * HALF_LOG_2PI)
+            }
+            _ => {
+                matvec(&mt.b, x, None, mu);
+                full_logpdf(y, mu, &mt.r_prec, F::c(self.r_logdet))
+            }
+        }
     }
 
     pub fn log_dyn<F: Real>(&self, parent: &[F], x: &[F]) -> F {
@@ -220,21 +253,37 @@ impl KnownLinear {
 
     pub fn propose_weigh<F: Real>(&self, parent: &[F], y: &[F], eps: &[F], x: &mut [F]) -> F {
         let d = self.d;
-        let mut noise = vec![F::zero(); d];
+        with_scratch(2 * d + self.m, |s| {
+            let (noise, rest) = s.split_at_mut(d);
+            let (ky, mu) = rest.split_at_mut(d);
+            self.propose_weigh_with(parent, y, eps, x, noise, ky, mu)
+        })
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn propose_weigh_with<F: Real>(
+        &self,
+        parent: &[F],
+        y: &[F],
+        eps: &[F],
+        x: &mut [F],
+        noise: &mut [F],
+        ky: &mut [F],
+        mu: &mut [F],
+    ) -> F {
+        let mt = self.mats::<F>();
         match self.proposal {
             Proposal::Bootstrap => {
-                matvec(&self.mats::<F>().lq, eps, None, &mut noise);
-                matvec(&self.mats::<F>().a, parent, Some(&noise), x);
-                self.log_obs(x, y)
+                lower_matvec(&mt.lq, eps, noise);
+                matvec(&mt.a, parent, Some(noise), x);
+                self.log_obs_with(x, y, mu)
             }
             Proposal::Optimal => {
-                matvec(&self.mats::<F>().opt_l, eps, None, &mut noise);
-                let mut ky = vec![F::zero(); d];
-                matvec(&self.mats::<F>().opt_k, y, Some(&noise), &mut ky);
-                matvec(&self.mats::<F>().opt_m, parent, Some(&ky), x);
-                let mut mu = vec![F::zero(); self.m];
-                matvec(&self.mats::<F>().h, parent, None, &mut mu);
-                full_logpdf(y, &mu, &self.mats::<F>().s_prec, F::c(self.s_logdet))
+                matvec(&mt.opt_l, eps, None, noise);
+                matvec(&mt.opt_k, y, Some(noise), ky);
+                matvec(&mt.opt_m, parent, Some(ky), x);
+                matvec(&mt.h, parent, None, mu);
+                full_logpdf(y, mu, &mt.s_prec, F::c(self.s_logdet))
             }
         }
     }
@@ -249,43 +298,88 @@ impl KnownLinear {
         glogr: F,
         gparent: &mut [F],
     ) {
-        let d = self.d;
-        let mut x = vec![F::zero(); d];
-        self.propose_weigh(parent, y, eps, &mut x);
-        let mut gx = gx_in.to_vec();
-        let (mat, h) = match self.proposal {
-            Proposal::Bootstrap => {
-                // log r = log N(y; B x, R): d/dx = B^T R^-1 (y - B x)
-                let mut mu = vec![F::zero(); self.m];
-                matvec(&self.mats::<F>().b, &x, None, &mut mu);
-                let mut gmu = vec![F::zero(); self.m];
-                // d/dmu log N(y; mu, R) = -d/dy
-                full_logpdf_grad_x(&mu, y, &self.mats::<F>().r_prec, glogr, &mut gmu);
-                let bm = &self.mats::<F>().b;
-                for r in 0..self.m {
-                    for c in 0..d {
-                        gx[c] += bm[r * d + c] * gmu[r];
+        let (d, m) = (self.d, self.m);
+        let mt = self.mats::<F>();
+        with_scratch(4 * d + 3 * m, |s| {
+            let (x, s) = s.split_at_mut(d);
+            let (gx, s) = s.split_at_mut(d);
+            let (noise, s) = s.split_at_mut(d);
+            let (ky, s) = s.split_at_mut(d);
+            let (mu, s) = s.split_at_mut(m);
+            let (gmu, mu2) = s.split_at_mut(m);
+            gx.copy_from_slice(gx_in);
+            let mat = match self.proposal {
+                Proposal::Bootstrap => {
+                    // log r = log N(y; B x, R): d/dx = B^T R^-1 (y - B x); x = A parent + noise.
+                    self.propose_weigh_with(parent, y, eps, x, noise, ky, mu2);
+                    match (&mt.b_diag, &mt.r_prec_diag) {
+                        (Some(bd), Some(pd)) => {
+                            for i in 0..m {
+                                gx[i] += glogr * bd[i] * pd[i] * (y[i] - bd[i] * x[i]);
+                            }
+                        }
+                        _ => {
+                            matvec(&mt.b, x, None, mu);
+                            // d/dmu log N(y; mu, R) = -d/dy
+                            gmu.iter_mut().for_each(|v| *v = F::zero());
+                            full_logpdf_grad_x(mu, y, &mt.r_prec, glogr, gmu);
+                            for r in 0..m {
+                                for c in 0..d {
+                                    gx[c] += mt.b[r * d + c] * gmu[r];
+                                }
+                            }
+                        }
                     }
+                    &mt.a
                 }
-                (&self.mats::<F>().a, None)
-            }
-            Proposal::Optimal => (&self.mats::<F>().opt_m, Some(&self.mats::<F>().h)),
-        };
-        for r in 0..d {
-            for c in 0..d {
-                gparent[c] += mat[r * d + c] * gx[r];
-            }
-        }
-        if let Some(h) = h {
-            let mut mu = vec![F::zero(); self.m];
-            matvec(h, parent, None, &mut mu);
-            let mut gmu = vec![F::zero(); self.m];
-            full_logpdf_grad_x(&mu, y, &self.mats::<F>().s_prec, glogr, &mut gmu);
-            for r in 0..self.m {
+                Proposal::Optimal => {
+                    // x = M parent + K y + L eps, log r = log N(y; H parent, S): x itself is
+                    // not needed.
+                    matvec(&mt.h, parent, None, mu);
+                    gmu.iter_mut().for_each(|v| *v = F::zero());
+                    full_logpdf_grad_x(mu, y, &mt.s_prec, glogr, gmu);
+                    for r in 0..m {
+                        for c in 0..d {
+                            gparent[c] += mt.h[r * d + c] * gmu[r];
+                        }
+                    }
+                    &mt.opt_m
+                }
+            };
+            for r in 0..d {
+                let g = gx[r];
                 for c in 0..d {
-                    gparent[c] += h[r * d + c] * gmu[r];
+                    gparent[c] += mat[r * d + c] * g;
                 }
             }
+        })
+    }
+}
+
+/// Run `f` on a zeroed scratch slice of `len` values: on the stack when small (the per-particle
+/// hot path), on the heap otherwise.
+#[inline]
+fn with_scratch<F: Real, R>(len: usize, f: impl FnOnce(&mut [F]) -> R) -> R {
+    const STACK: usize = 512;
+    if len <= STACK {
+        let mut a = [F::zero(); STACK];
+        f(&mut a[..len])
+    } else {
+        let mut v = vec![F::zero(); len];
+        f(&mut v)
+    }
+}
+
+/// out = L v for a row-major lower-triangular L (the Cholesky factor): skips the zero half.
+#[inline]
+fn lower_matvec<F: Real>(l: &[F], v: &[F], out: &mut [F]) {
+    let n = v.len();
+    for r in 0..n {
+        let row = &l[r * n..r * n + r + 1];
+        let mut acc = F::zero();
+        for c in 0..=r {
+            acc += row[c] * v[c];
         }
+        out[r] = acc;
     }
 }
