@@ -292,6 +292,7 @@ fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
         &c.obs,
         &x0,
         &anc,
+        &xc,
         &lw1,
         &dx,
         &du,

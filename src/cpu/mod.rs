@@ -587,6 +587,7 @@ impl<F: Real> Backend for CpuBackend<F> {
             &self.obs,
             &prev.x,
             &cur.anc,
+            &cur.x,
             &cur.lw,
             &self.dx,
             &self.du,

@@ -57,7 +57,7 @@ pub fn run<F: Real>(
         });
 }
 
-/// Backward: given dL/dx_t (`dx`) and dL/dlog r (`du`), writes dL/dparent per particle (`gpar`)
+/// Backward: given x_t (`x`, from the tape), dL/dx_t (`dx`) and dL/dlog r (`du`), writes dL/dparent per particle (`gpar`)
 /// and returns the parameter gradient (chunk partials summed in chunk order: deterministic).
 /// Particles with no incoming adjoint (zero dL/dx and dL/dlog r, e.g. weights that underflow)
 /// or a -inf log-weight contribute exactly zero: they are skipped, since their intermediate
@@ -72,6 +72,7 @@ pub fn bwd<F: Real>(
     obs: &[F],
     x_prev: &[F],
     anc: &[u32],
+    x: &[F],
     lw: &[F],
     dx: &[F],
     du: &[F],
@@ -79,6 +80,7 @@ pub fn bwd<F: Real>(
 ) -> Vec<F> {
     let Dims { n, d, m, t_len } = dims;
     let np = model.n_params();
+    let uses_noise = model.bwd_uses_noise();
     let partials: Vec<Vec<F>> = gpar
         .par_chunks_mut(CHUNK * d)
         .enumerate()
@@ -92,7 +94,6 @@ pub fn bwd<F: Real>(
                 let (b, i) = (g / n, g % n);
                 let j = b * n + anc[g] as usize;
                 let y = &obs[(b * t_len + t - 1) * m..(b * t_len + t) * m];
-                noise(rng, t, b, i, &mut raw, &mut eps);
                 gi.iter_mut().for_each(|v| *v = F::zero());
                 let gx = &dx[g * d..(g + 1) * d];
                 if lw[g] == F::neg_infinity()
@@ -100,11 +101,15 @@ pub fn bwd<F: Real>(
                 {
                     continue;
                 }
+                if uses_noise {
+                    noise(rng, t, b, i, &mut raw, &mut eps);
+                }
                 model.propose_weigh_bwd(
                     p,
                     &x_prev[j * d..(j + 1) * d],
                     y,
                     &eps,
+                    &x[g * d..(g + 1) * d],
                     &dx[g * d..(g + 1) * d],
                     du[g],
                     &mut s,

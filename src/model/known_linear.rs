@@ -288,30 +288,26 @@ impl KnownLinear {
         }
     }
 
-    /// Backward: adds dL/dparent given dL/dx and dL/dlog r (the model has no parameters).
+    /// Backward: adds dL/dparent given the output x_t, dL/dx_t and dL/dlog r (the model has no
+    /// parameters, and x_t = (linear in the parent) + noise, so nothing is recomputed).
     pub fn propose_weigh_bwd<F: Real>(
         &self,
         parent: &[F],
         y: &[F],
-        eps: &[F],
+        x: &[F],
         gx_in: &[F],
         glogr: F,
         gparent: &mut [F],
     ) {
         let (d, m) = (self.d, self.m);
         let mt = self.mats::<F>();
-        with_scratch(4 * d + 3 * m, |s| {
-            let (x, s) = s.split_at_mut(d);
+        with_scratch(d + 2 * m, |s| {
             let (gx, s) = s.split_at_mut(d);
-            let (noise, s) = s.split_at_mut(d);
-            let (ky, s) = s.split_at_mut(d);
-            let (mu, s) = s.split_at_mut(m);
-            let (gmu, mu2) = s.split_at_mut(m);
+            let (mu, gmu) = s.split_at_mut(m);
             gx.copy_from_slice(gx_in);
             let mat = match self.proposal {
                 Proposal::Bootstrap => {
                     // log r = log N(y; B x, R): d/dx = B^T R^-1 (y - B x); x = A parent + noise.
-                    self.propose_weigh_with(parent, y, eps, x, noise, ky, mu2);
                     match (&mt.b_diag, &mt.r_prec_diag) {
                         (Some(bd), Some(pd)) => {
                             for i in 0..m {
@@ -321,7 +317,6 @@ impl KnownLinear {
                         _ => {
                             matvec(&mt.b, x, None, mu);
                             // d/dmu log N(y; mu, R) = -d/dy
-                            gmu.iter_mut().for_each(|v| *v = F::zero());
                             full_logpdf_grad_x(mu, y, &mt.r_prec, glogr, gmu);
                             for r in 0..m {
                                 for c in 0..d {
@@ -333,10 +328,8 @@ impl KnownLinear {
                     &mt.a
                 }
                 Proposal::Optimal => {
-                    // x = M parent + K y + L eps, log r = log N(y; H parent, S): x itself is
-                    // not needed.
+                    // x = M parent + K y + L eps, log r = log N(y; H parent, S)
                     matvec(&mt.h, parent, None, mu);
-                    gmu.iter_mut().for_each(|v| *v = F::zero());
                     full_logpdf_grad_x(mu, y, &mt.s_prec, glogr, gmu);
                     for r in 0..m {
                         for c in 0..d {
@@ -346,10 +339,10 @@ impl KnownLinear {
                     &mt.opt_m
                 }
             };
-            for r in 0..d {
-                let g = gx[r];
-                for c in 0..d {
-                    gparent[c] += mat[r * d + c] * g;
+            for (r, &g) in gx.iter().enumerate() {
+                let row = &mat[r * d..(r + 1) * d];
+                for (gp, &a) in gparent.iter_mut().zip(row) {
+                    *gp += a * g;
                 }
             }
         })

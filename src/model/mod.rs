@@ -74,6 +74,7 @@ impl Model {
         }
     }
 
+    /// Backward of `propose_weigh`; `x` is its output x_t (kept on the tape).
     #[allow(clippy::too_many_arguments)]
     #[inline]
     pub fn propose_weigh_bwd<F: Real>(
@@ -82,6 +83,7 @@ impl Model {
         parent: &[F],
         y: &[F],
         eps: &[F],
+        x: &[F],
         gx: &[F],
         glogr: F,
         s: &mut Scratch<F>,
@@ -90,8 +92,14 @@ impl Model {
     ) {
         match self {
             Model::Nf(m) => m.propose_weigh_bwd(p, parent, y, eps, gx, glogr, s, gparent, gp),
-            Model::Known(k) => k.propose_weigh_bwd(parent, y, eps, gx, glogr, gparent),
+            Model::Known(k) => k.propose_weigh_bwd(parent, y, x, gx, glogr, gparent),
         }
+    }
+
+    /// Whether the backward of propose_weigh needs the proposal noise (the flows recompute
+    /// their intermediates from it; the known model's backward needs only x_t and the parent).
+    pub fn bwd_uses_noise(&self) -> bool {
+        matches!(self, Model::Nf(_))
     }
 
     pub fn log_dyn<F: Real>(&self, p: &[F], parent: &[F], x: &[F], s: &mut Scratch<F>) -> F {
