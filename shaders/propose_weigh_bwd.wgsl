@@ -1,6 +1,6 @@
 // Backward of propose_weigh. One thread per chunk of consecutive particles (the chunk
-// partition is fixed by the host): it recomputes each particle's forward from the stored parent
-// and the RNG, writes dL/dparent per particle, and adds the parameter gradient into its own
+// partition is fixed by the host): it recomputes what the model needs of each particle's forward
+// from the stored parent, x_t and (for the flows) the RNG, writes dL/dparent per particle, and adds the parameter gradient into its own
 // slice gacc[chunk * NP ..] in particle order. No two threads share a slot and no float atomics
 // are used, so the later reduction is independent of scheduling. Particles without an incoming
 // adjoint or with a -inf log-weight contribute exactly zero and are skipped (their intermediate
@@ -16,6 +16,7 @@
 @group(0) @binding(7) var<storage, read_write> gpar: array<f32>;
 @group(0) @binding(8) var<storage, read_write> gacc: array<f32>;
 @group(0) @binding(9) var<storage, read_write> lw: array<f32>;
+@group(0) @binding(10) var<storage, read_write> x: array<f32>;
 
 var<private> GBASE: u32;
 
@@ -49,9 +50,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         var eps: V;
         var y: V;
         var gx: V;
+        var xc: V;
         for (var k = 0u; k < D; k++) {
             parent[k] = x_prev[j * D + k];
             gx[k] = dx[g * D + k];
+            xc[k] = x[g * D + k];
         }
         var zero_adj = du[g] == 0.0;
         for (var k = 0u; k < D; k++) {
@@ -68,15 +71,17 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         for (var k = 0u; k < M; k++) {
             y[k] = obs[yo + k];
         }
-        for (var blk = 0u; blk * 4u < D; blk++) {
-            let z = rng_normal4(STREAM_PROPOSAL, blk, P.t, b, i);
-            for (var q = 0u; q < 4u; q++) {
-                if blk * 4u + q < D {
-                    eps[blk * 4u + q] = z[q];
+        if MODEL_BWD_USES_NOISE {
+            for (var blk = 0u; blk * 4u < D; blk++) {
+                let z = rng_normal4(STREAM_PROPOSAL, blk, P.t, b, i);
+                for (var q = 0u; q < 4u; q++) {
+                    if blk * 4u + q < D {
+                        eps[blk * 4u + q] = z[q];
+                    }
                 }
             }
         }
-        let gp = model_propose_weigh_bwd(parent, y, eps, gx, du[g], GBASE);
+        let gp = model_propose_weigh_bwd_x(parent, y, eps, xc, gx, du[g], GBASE);
         for (var k = 0u; k < D; k++) {
             gpar[g * D + k] = gp[k];
         }

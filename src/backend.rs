@@ -28,6 +28,9 @@ pub struct BackendArgs {
     /// Choose the checkpoint interval automatically to keep the tape under this many GB.
     #[arg(long)]
     pub tape_memory_gb: Option<f64>,
+    /// Per-stage device timing on the GPU path (timestamp queries); set by `sdpf bench`.
+    #[arg(skip)]
+    pub profile: bool,
 }
 
 impl Default for BackendArgs {
@@ -37,6 +40,7 @@ impl Default for BackendArgs {
             adapter: None,
             checkpoint_every: 0,
             tape_memory_gb: None,
+            profile: false,
         }
     }
 }
@@ -85,6 +89,7 @@ pub fn make(args: &BackendArgs, quiet: bool) -> Result<Box<dyn Backend>, String>
 fn gpu_options(args: &BackendArgs) -> crate::gpu::GpuOptions {
     crate::gpu::GpuOptions {
         adapter: args.adapter.clone(),
+        profile: args.profile,
         ..Default::default()
     }
 }

@@ -30,6 +30,9 @@ pub struct BenchConfig {
     /// Gradient checkpointing interval (0: keep every step).
     #[serde(default)]
     pub checkpoint_every: usize,
+    /// Per-stage device times (GPU path) of the forward+backward run.
+    #[serde(default)]
+    pub profile: bool,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -47,6 +50,9 @@ pub struct BenchRow {
     /// Checkpoint intervals (outer, inner; 1 = none) the CPU path chose for the budget.
     #[serde(default)]
     pub checkpoint: Option<(usize, usize)>,
+    /// Device seconds per stage (and dispatch count) of one forward+backward, with --profile.
+    #[serde(default)]
+    pub stages: Vec<(String, f64, usize)>,
     pub skipped: Option<String>,
 }
 
@@ -88,6 +94,7 @@ pub fn run(
             adapter: adapter.clone(),
             checkpoint_every: cfg.checkpoint_every,
             tape_memory_gb: cpu_auto.then(|| CPU_BUDGET_SHARE * cfg.memory_budget as f64 / 1e9),
+            profile: cfg.profile,
         };
         let mut bk = match backend::make(&args, true) {
             Ok(b) => b,
@@ -106,6 +113,7 @@ pub fn run(
                                 fwd_bwd_steps_per_s: None,
                                 peak_rss: None,
                                 checkpoint: None,
+                                stages: vec![],
                                 skipped: Some(e.clone()),
                             };
                             progress(&row);
@@ -125,6 +133,36 @@ pub fn run(
                 Model::Nf(nf) => nf.init_params(0).iter().map(|&v| v as f64).collect(),
                 _ => vec![],
             };
+            // one small untimed run first: the GPU path compiles its pipelines on first use
+            {
+                let data = simulate(&LinearSpec {
+                    d,
+                    t: 2,
+                    trajectories: 1,
+                    seed: 0,
+                });
+                let pr = Problem {
+                    model: &model,
+                    params: &params,
+                    obs: &data.observations,
+                    b: 1,
+                    t: 2,
+                    cfg: FilterConfig {
+                        n: 64,
+                        kappa: 1.0,
+                        alpha: 0.5,
+                        seed: 1,
+                        pl_block: 10,
+                    },
+                    prior: Prior::standard_normal(d),
+                };
+                let spec = LossSpec {
+                    w_elbo: 1.0,
+                    ..Default::default()
+                };
+                filter::loss_and_grad(bk.as_mut(), &pr, &spec)
+                    .map_err(|e| format!("{} warm-up: {e}", bk.name()))?;
+            }
             for &b in &cfg.batches {
                 let data = simulate(&LinearSpec {
                     d,
@@ -144,6 +182,7 @@ pub fn run(
                         fwd_bwd_steps_per_s: None,
                         peak_rss: None,
                         checkpoint: None,
+                        stages: vec![],
                         skipped: None,
                     };
                     let need = if cpu_auto {
@@ -191,6 +230,10 @@ pub fn run(
                         w_pl: 0.0,
                     };
                     reset_peak();
+                    // buffers are allocated once per shape (the GPU path keeps them between calls,
+                    // as in training): not part of the timed runs
+                    bk.setup(&pr)
+                        .map_err(|e| format!("{} N={n} B={b}: {e}", bk.name()))?;
                     let steps = (n * b * t) as f64;
                     let mut best_f = f64::INFINITY;
                     let mut best_fb = f64::INFINITY;
@@ -199,10 +242,12 @@ pub fn run(
                         filter::forward(bk.as_mut(), &pr)
                             .map_err(|e| format!("{} N={n} B={b}: {e}", bk.name()))?;
                         best_f = best_f.min(t0.elapsed().as_secs_f64());
+                        bk.reset_stage_times();
                         let t0 = Instant::now();
                         filter::loss_and_grad(bk.as_mut(), &pr, &spec)
                             .map_err(|e| format!("{} N={n} B={b}: {e}", bk.name()))?;
                         best_fb = best_fb.min(t0.elapsed().as_secs_f64());
+                        row.stages = bk.stage_times();
                     }
                     row.forward_s = Some(best_f);
                     row.forward_steps_per_s = Some(steps / best_f);

@@ -68,6 +68,9 @@ struct BenchArgs {
     checkpoint_every: usize,
     #[arg(long)]
     adapter: Option<String>,
+    /// Time each GPU stage with timestamp queries (printed and written to the JSON).
+    #[arg(long)]
+    profile: bool,
     #[arg(long, default_value = "results/bench.json")]
     out: PathBuf,
 }
@@ -86,6 +89,7 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
         repeats: a.repeats,
         memory_budget: (a.memory_gb * 1e9) as u64,
         checkpoint_every: a.checkpoint_every,
+        profile: a.profile,
     };
     let rows = sdpf::bench::run(&cfg, a.adapter.clone(), &mut |r| {
         eprintln!(
@@ -99,7 +103,20 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
                 (_, Some(f), Some(fb)) => format!("forward {f:.3e}/s, forward+backward {fb:.3e}/s"),
                 _ => String::new(),
             }
-        )
+        );
+        if !r.stages.is_empty() {
+            let total: f64 = r.stages.iter().map(|s| s.1).sum();
+            let parts: Vec<String> = r
+                .stages
+                .iter()
+                .map(|(s, sec, c)| format!("{s} {:.1} ms ({c})", sec * 1e3))
+                .collect();
+            eprintln!(
+                "    device time of forward+backward {:.1} ms: {}",
+                total * 1e3,
+                parts.join(", ")
+            );
+        }
     })?;
     println!("{}", sdpf::bench::table(&rows));
     ensure_parent(&a.out)?;

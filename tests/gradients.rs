@@ -113,7 +113,9 @@ fn check_propose(model: &Model, seed: u64) {
     let mut s = Scratch::default();
     let mut x = vec![0.0; d];
     model.propose_weigh(&p, &parent, &y, &eps, &mut x, &mut s);
-    model.propose_weigh_bwd(&p, &parent, &y, &eps, &x, &coef, cr, &mut s, &mut gpar, &mut gp);
+    model.propose_weigh_bwd(
+        &p, &parent, &y, &eps, &x, &coef, cr, &mut s, &mut gpar, &mut gp,
+    );
     let e = rel_err(&[gp, gpar].concat(), &fd);
     println!("{} propose_weigh rel err {e:.2e}", model.name());
     assert!(e < TOL, "{}: {e}", model.name());

@@ -1,71 +1,47 @@
-// The known linear-Gaussian model (src/model/known_linear.rs), reading its f32 matrices from the
-// stage's `par` accessor; offsets K_* come from the generated model header. It has no
-// parameters, so its parameter-gradient hooks do nothing.
-alias V = array<f32, MAXV>;
+// The known linear-Gaussian model (src/model/known_linear.rs). The host generates kn_<matrix>
+// functions (M v, bias + M v, M^T v, e^T M e) as straight-line code with the model's f32
+// matrices folded in and zero entries left out (gpu/backend.rs, `known_matrix_fns`): no loads,
+// and the diagonal B, Q, R of the paper cost O(d). The model has no parameters, so its
+// parameter-gradient hooks do nothing. (V is declared by the header.) Its backward needs x_t and the parent, not the noise.
+const MODEL_BWD_USES_NOISE: bool = false;
 
-fn k_mv(off: u32, rows: u32, cols: u32, v: V) -> V {
-    var vv = v;
+fn k_diff(a: V, b: V, n: u32) -> V {
+    var aa = a;
+    var bb = b;
     var out: V;
-    for (var r = 0u; r < rows; r++) {
-        var acc = 0.0;
-        for (var c = 0u; c < cols; c++) {
-            acc += par(off + r * cols + c) * vv[c];
-        }
-        out[r] = acc;
+    for (var k = 0u; k < n; k++) {
+        out[k] = aa[k] - bb[k];
     }
     return out;
 }
 
-fn k_mv_b(off: u32, rows: u32, cols: u32, v: V, bias: V) -> V {
-    var vv = v;
-    var bb = bias;
+fn k_scale(a: V, s: f32) -> V {
+    var aa = a;
     var out: V;
-    for (var r = 0u; r < rows; r++) {
-        var acc = bb[r];
-        for (var c = 0u; c < cols; c++) {
-            acc += par(off + r * cols + c) * vv[c];
-        }
-        out[r] = acc;
+    for (var k = 0u; k < MAXV; k++) {
+        out[k] = aa[k] * s;
     }
     return out;
 }
 
-fn k_logpdf(x: V, mu: V, prec: u32, n: u32, ld: u32, cst: u32) -> f32 {
-    var xx = x;
-    var mm = mu;
-    var q = 0.0;
-    for (var i = 0u; i < n; i++) {
-        let di = xx[i] - mm[i];
-        for (var j = 0u; j < n; j++) {
-            q += di * par(prec + i * n + j) * (xx[j] - mm[j]);
-        }
-    }
-    return -0.5 * q - 0.5 * par(ld) - par(cst);
-}
-
-// g * d/dx log N(x; mu, P^-1) = -g P (x - mu).
-fn k_logpdf_grad_x(x: V, mu: V, prec: u32, n: u32, g: f32) -> V {
-    var xx = x;
-    var mm = mu;
+fn k_add(a: V, b: V) -> V {
+    var aa = a;
+    var bb = b;
     var out: V;
-    for (var i = 0u; i < n; i++) {
-        var acc = 0.0;
-        for (var j = 0u; j < n; j++) {
-            acc += par(prec + i * n + j) * (xx[j] - mm[j]);
-        }
-        out[i] = 0.0 - g * acc;
+    for (var k = 0u; k < MAXV; k++) {
+        out[k] = aa[k] + bb[k];
     }
     return out;
 }
 
 fn model_log_obs(x: V, y: V) -> f32 {
-    let mu = k_mv(K_B, M, D, x);
-    return k_logpdf(y, mu, K_RPREC, M, K_RLD, K_MCONST);
+    let e = k_diff(y, kn_b(x), M);
+    return -0.5 * kn_rprec_quad(e) - 0.5 * par(K_RLD) - par(K_MCONST);
 }
 
 fn model_log_dyn(parent: V, x: V) -> f32 {
-    let mu = k_mv(K_A, D, D, parent);
-    return k_logpdf(x, mu, K_QPREC, D, K_QLD, K_DCONST);
+    let e = k_diff(x, kn_a(parent), D);
+    return -0.5 * kn_qprec_quad(e) - 0.5 * par(K_QLD) - par(K_DCONST);
 }
 
 fn model_log_obs_bwd(x: V, y: V, g: f32, gbase: u32) {}
@@ -74,50 +50,26 @@ fn model_log_dyn_bwd(parent: V, x: V, g: f32, gbase: u32) {}
 
 fn model_propose_weigh(parent: V, y: V, eps: V, x: ptr<function, V>) -> f32 {
     if KNOWN_OPTIMAL {
-        let noise = k_mv(K_OPTL, D, D, eps);
-        let ky = k_mv_b(K_OPTK, D, M, y, noise);
-        *x = k_mv_b(K_OPTM, D, D, parent, ky);
-        let mu = k_mv(K_H, M, D, parent);
-        return k_logpdf(y, mu, K_SPREC, M, K_SLD, K_MCONST);
+        let noise = kn_optl(eps);
+        let ky = kn_optk_b(y, noise);
+        *x = kn_optm_b(parent, ky);
+        let e = k_diff(y, kn_h(parent), M);
+        return -0.5 * kn_sprec_quad(e) - 0.5 * par(K_SLD) - par(K_MCONST);
     }
-    let noise = k_mv(K_LQ, D, D, eps);
-    let xx = k_mv_b(K_A, D, D, parent, noise);
+    let xx = kn_a_b(parent, kn_lq(eps));
     *x = xx;
     return model_log_obs(xx, y);
 }
 
-// Returns dL/dparent given dL/dx and dL/dlog r.
-fn model_propose_weigh_bwd(parent: V, y: V, eps: V, gx_in: V, glogr: f32, gbase: u32) -> V {
-    var gx = gx_in;
-    var gp: V;
+// Returns dL/dparent given x_t, dL/dx_t and dL/dlog r.
+fn model_propose_weigh_bwd_x(parent: V, y: V, eps: V, x: V, gx_in: V, glogr: f32, gbase: u32) -> V {
     if KNOWN_OPTIMAL {
-        for (var r = 0u; r < D; r++) {
-            for (var c = 0u; c < D; c++) {
-                gp[c] += par(K_OPTM + r * D + c) * gx[r];
-            }
-        }
-        let mu = k_mv(K_H, M, D, parent);
-        var gmu = k_logpdf_grad_x(mu, y, K_SPREC, M, glogr);
-        for (var r = 0u; r < M; r++) {
-            for (var c = 0u; c < D; c++) {
-                gp[c] += par(K_H + r * D + c) * gmu[r];
-            }
-        }
-        return gp;
+        // log r = log N(y; H parent, S): d/dparent = H^T S^-1 (y - H parent); x = M parent + ...
+        let e = k_diff(y, kn_h(parent), M);
+        return k_add(kn_optm_t(gx_in), kn_h_t(k_scale(kn_sprec(e), glogr)));
     }
-    var x: V;
-    _ = model_propose_weigh(parent, y, eps, &x);
-    let mu = k_mv(K_B, M, D, x);
-    var gmu = k_logpdf_grad_x(mu, y, K_RPREC, M, glogr);
-    for (var r = 0u; r < M; r++) {
-        for (var c = 0u; c < D; c++) {
-            gx[c] += par(K_B + r * D + c) * gmu[r];
-        }
-    }
-    for (var r = 0u; r < D; r++) {
-        for (var c = 0u; c < D; c++) {
-            gp[c] += par(K_A + r * D + c) * gx[r];
-        }
-    }
-    return gp;
+    // log r = log N(y; B x, R): d/dx = B^T R^-1 (y - B x); x = A parent + noise
+    let e = k_diff(y, kn_b(x), M);
+    let gx = k_add(gx_in, kn_b_t(k_scale(kn_rprec(e), glogr)));
+    return kn_a_t(gx);
 }

@@ -495,3 +495,9 @@ fn model_propose_weigh_bwd(parent: V, y: V, eps: V, gx_in: V, glogr: f32, gbase:
     p_mv_b_bwd(OFF_AMAT, OFF_ABIAS, D, D, parent, gmu, &gparent, true);
     return gparent;
 }
+const MODEL_BWD_USES_NOISE: bool = true;
+
+// The flows recompute their intermediates from the noise; x_t is not needed.
+fn model_propose_weigh_bwd_x(parent: V, y: V, eps: V, x: V, gx_in: V, glogr: f32, gbase: u32) -> V {
+    return model_propose_weigh_bwd(parent, y, eps, gx_in, glogr, gbase);
+}

@@ -191,6 +191,13 @@ pub trait Backend {
     /// The accumulated parameter gradient (sum of the per-particle parts, reduced
     /// deterministically).
     fn read_grads(&mut self) -> Result<Vec<f64>>;
+
+    /// Device time per stage since the last reset (name, seconds, dispatches), where the
+    /// backend measures it (the GPU path with timestamp queries and profiling on).
+    fn stage_times(&mut self) -> Vec<(String, f64, usize)> {
+        vec![]
+    }
+    fn reset_stage_times(&mut self) {}
 }
 
 #[derive(Clone, Debug, Default)]

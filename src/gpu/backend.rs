@@ -180,6 +180,7 @@ fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32
                 buf.extend(v.iter().map(|&x| x as f32));
             };
             h.push_str("const NP: u32 = 0u;\nconst HAS_PARAMS: bool = false;\n");
+            h.push_str("alias V = array<f32, MAXV>;\n");
             h.push_str(&format!(
                 "const KNOWN_OPTIMAL: bool = {};\n",
                 k.proposal == Proposal::Optimal
@@ -204,6 +205,20 @@ fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32
             }
             push("DCONST", &[d as f64 * HALF_LOG_2PI], &mut h);
             push("MCONST", &[m as f64 * HALF_LOG_2PI], &mut h);
+            for (name, mat, rows, cols) in [
+                ("a", &k.a, d, d),
+                ("lq", &der["lq"], d, d),
+                ("b", &k.b, m, d),
+                ("rprec", &der["r_prec"], m, m),
+                ("qprec", &der["q_prec"], d, d),
+                ("optl", &der["opt_l"], d, d),
+                ("optk", &der["opt_k"], d, m),
+                ("optm", &der["opt_m"], d, d),
+                ("h", &der["h"], m, d),
+                ("sprec", &der["s_prec"], m, m),
+            ] {
+                h.push_str(&known_matrix_fns(name, mat, rows, cols));
+            }
             (h, "lib/known.wgsl", buf)
         }
         Model::Nf(nf) => {
@@ -273,6 +288,66 @@ fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32
             (h, "lib/nf.wgsl", params.iter().map(|&v| v as f32).collect())
         }
     }
+}
+
+/// WGSL for one known-model matrix as straight-line code: kn_NAME(v) = M v, kn_NAME_b(v, bias)
+/// = bias + M v (the CPU's summation order), kn_NAME_t(v) = M^T v and, when square,
+/// kn_NAME_quad(e) = e^T M e. Entries are f32 literals; exact zeros are left out.
+fn known_matrix_fns(name: &str, mat: &[f64], rows: usize, cols: usize) -> String {
+    let lit = |x: f64| format!("{:e}f", x as f32);
+    let nz = |r: usize, c: usize| (mat[r * cols + c] as f32 != 0.0).then(|| lit(mat[r * cols + c]));
+    let mut s = String::new();
+    let body = |bias: bool| -> String {
+        let mut b = String::from("    var o: V;\n");
+        for r in 0..rows {
+            let mut terms: Vec<String> = if bias {
+                vec![format!("bias[{r}]")]
+            } else {
+                vec![]
+            };
+            terms.extend((0..cols).filter_map(|c| nz(r, c).map(|a| format!("{a} * v[{c}]"))));
+            if terms.is_empty() {
+                terms.push("0.0".into());
+            }
+            b.push_str(&format!("    o[{r}] = {};\n", terms.join(" + ")));
+        }
+        b + "    return o;\n"
+    };
+    s.push_str(&format!("fn kn_{name}(v: V) -> V {{\n{}}}\n", body(false)));
+    s.push_str(&format!(
+        "fn kn_{name}_b(v: V, bias: V) -> V {{\n{}}}\n",
+        body(true)
+    ));
+    let mut t = String::from("    var o: V;\n");
+    for c in 0..cols {
+        let terms: Vec<String> = (0..rows)
+            .filter_map(|r| nz(r, c).map(|a| format!("{a} * v[{r}]")))
+            .collect();
+        let e = if terms.is_empty() {
+            "0.0".to_string()
+        } else {
+            terms.join(" + ")
+        };
+        t.push_str(&format!("    o[{c}] = {e};\n"));
+    }
+    s.push_str(&format!(
+        "fn kn_{name}_t(v: V) -> V {{\n{t}    return o;\n}}\n"
+    ));
+    if rows == cols {
+        let terms: Vec<String> = (0..rows)
+            .flat_map(|i| (0..cols).map(move |j| (i, j)))
+            .filter_map(|(i, j)| nz(i, j).map(|a| format!("e[{i}] * {a} * e[{j}]")))
+            .collect();
+        let e = if terms.is_empty() {
+            "0.0".to_string()
+        } else {
+            terms.join(" + ")
+        };
+        s.push_str(&format!(
+            "fn kn_{name}_quad(e: V) -> f32 {{\n    return {e};\n}}\n"
+        ));
+    }
+    s
 }
 
 fn groups(n: usize) -> u32 {
@@ -793,7 +868,7 @@ impl Backend for GpuBackend {
                 propose: k("propose_weigh", 6)?,
                 normalise: k("normalise", 6)?,
                 normalise_bwd: k("normalise_bwd", 7)?,
-                propose_bwd: k("propose_weigh_bwd", 9)?,
+                propose_bwd: k("propose_weigh_bwd", 10)?,
                 resample_bwd: k("resample_bwd", 8)?,
                 loss_pl: k("loss_pl", 8)?,
                 reduce: k("reduce_grads", 2)?,
@@ -997,6 +1072,7 @@ impl Backend for GpuBackend {
             tp.gpar.clone(),
             tp.gacc.clone(),
             tp.lw[t].clone(),
+            tp.x[t].clone(),
         ];
         let nc = st.nchunks;
         let p = self.params(t);
@@ -1074,10 +1150,22 @@ impl Backend for GpuBackend {
         Ok(scale * sc.iter().map(|&v| v as f64).sum::<f64>())
     }
 
+    fn stage_times(&mut self) -> Vec<(String, f64, usize)> {
+        self.profile()
+    }
+
+    fn reset_stage_times(&mut self) {
+        self.reset_profile();
+    }
+
     fn read_grads(&mut self) -> Result<Vec<f64>> {
         let st = self.st()?;
         let np = st.np;
         if np == 0 {
+            // nothing to reduce, but the recorded backward must still run (and finish) here,
+            // not inside the next call: read back one adjoint to wait for it
+            let dx = st.tape.dx.clone();
+            self.read_raw("dL/dx", &dx, 0, 4)?;
             return Ok(vec![]);
         }
         let k = st.k.reduce.clone();
