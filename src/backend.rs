@@ -25,7 +25,8 @@ pub struct BackendArgs {
     /// backward pass (0: keep all).
     #[arg(long, default_value_t = 0)]
     pub checkpoint_every: usize,
-    /// Choose the checkpoint interval automatically to keep the tape under this many GB.
+    /// Keep the filter's memory under this many GB: the CPU path chooses checkpoint intervals,
+    /// the GPU path runs the trajectories in groups that fit.
     #[arg(long)]
     pub tape_memory_gb: Option<f64>,
     /// Per-stage device timing on the GPU path (timestamp queries); set by `sdpf bench`.
@@ -59,7 +60,7 @@ pub fn make(args: &BackendArgs, quiet: bool) -> Result<Box<dyn Backend>, String>
         BackendChoice::Cpu => Ok(make_cpu(args)),
         BackendChoice::Gpu => make_gpu(args, quiet),
         BackendChoice::Auto => {
-            if args.checkpoint_every > 1 || args.tape_memory_gb.is_some() {
+            if args.checkpoint_every > 1 {
                 if !quiet {
                     eprintln!("note: gradient checkpointing is implemented on the CPU path only; using it");
                 }
@@ -90,6 +91,7 @@ fn gpu_options(args: &BackendArgs) -> crate::gpu::GpuOptions {
     crate::gpu::GpuOptions {
         adapter: args.adapter.clone(),
         profile: args.profile,
+        memory_budget: args.tape_memory_gb.map(|gb| (gb * 1e9) as usize),
         ..Default::default()
     }
 }
@@ -101,9 +103,9 @@ fn gpu_context(
 }
 
 fn make_gpu(args: &BackendArgs, quiet: bool) -> Result<Box<dyn Backend>, String> {
-    if args.checkpoint_every > 1 || args.tape_memory_gb.is_some() {
+    if args.checkpoint_every > 1 {
         return Err(
-            "gradient checkpointing is implemented on the CPU path only: use --backend cpu".into(),
+            "gradient checkpointing (--checkpoint-every) is implemented on the CPU path only: use --backend cpu, or --tape-memory-gb to bound the GPU path's memory by running trajectories in groups".into(),
         );
     }
     let bk = crate::gpu::GpuBackend::new(&gpu_options(args)).map_err(|e| e.to_string())?;

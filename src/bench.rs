@@ -50,6 +50,9 @@ pub struct BenchRow {
     /// Checkpoint intervals (outer, inner; 1 = none) the CPU path chose for the budget.
     #[serde(default)]
     pub checkpoint: Option<(usize, usize)>,
+    /// Trajectory groups the GPU path planned for the budget (1: one pass).
+    #[serde(default)]
+    pub groups: Option<usize>,
     /// Device seconds per stage (and dispatch count) of one forward+backward, with --profile.
     #[serde(default)]
     pub stages: Vec<(String, f64, usize)>,
@@ -86,14 +89,16 @@ pub fn run(
     let (d, t) = (cfg.d, cfg.t);
     let mut rows = Vec::new();
     for &choice in &cfg.backends {
-        // the CPU path checkpoints automatically to stay within the memory budget (margin for
-        // the rest of the process); the GPU path keeps its whole tape
+        // within the memory budget (with a margin for the rest of the process) the CPU path
+        // checkpoints and the GPU path runs the trajectories in groups
         let cpu_auto = choice == BackendChoice::Cpu && cfg.checkpoint_every <= 1;
+        let gpu_auto = choice == BackendChoice::Gpu;
         let args = BackendArgs {
             backend: choice,
             adapter: adapter.clone(),
             checkpoint_every: cfg.checkpoint_every,
-            tape_memory_gb: cpu_auto.then(|| CPU_BUDGET_SHARE * cfg.memory_budget as f64 / 1e9),
+            tape_memory_gb: (cpu_auto || gpu_auto)
+                .then(|| CPU_BUDGET_SHARE * cfg.memory_budget as f64 / 1e9),
             profile: cfg.profile,
         };
         let mut bk = match backend::make(&args, true) {
@@ -113,6 +118,7 @@ pub fn run(
                                 fwd_bwd_steps_per_s: None,
                                 peak_rss: None,
                                 checkpoint: None,
+                                groups: None,
                                 stages: vec![],
                                 skipped: Some(e.clone()),
                             };
@@ -182,6 +188,7 @@ pub fn run(
                         fwd_bwd_steps_per_s: None,
                         peak_rss: None,
                         checkpoint: None,
+                        groups: None,
                         stages: vec![],
                         skipped: None,
                     };
@@ -190,6 +197,9 @@ pub fn run(
                         let plan = crate::cpu::plan_memory(n * b, d, t, 10, 4, budget);
                         row.checkpoint = Some((plan.k, plan.k2));
                         plan.bytes as u64
+                    } else if gpu_auto {
+                        // one trajectory's pass is the least the GPU path can hold
+                        crate::gpu::backend::gpu_buffer_bytes(1, n, d, d, t, model.n_params()).1
                     } else {
                         let kept = if cfg.checkpoint_every > 1 {
                             t / cfg.checkpoint_every + cfg.checkpoint_every + 1
@@ -232,8 +242,17 @@ pub fn run(
                     reset_peak();
                     // buffers are allocated once per shape (the GPU path keeps them between calls,
                     // as in training): not part of the timed runs
-                    bk.setup(&pr)
+                    let gs = bk.max_trajectories(&pr).clamp(1, b);
+                    let first = Problem {
+                        obs: &data.observations[..gs * t * d],
+                        b: gs,
+                        ..pr.clone()
+                    };
+                    bk.setup(&first)
                         .map_err(|e| format!("{} N={n} B={b}: {e}", bk.name()))?;
+                    if gpu_auto {
+                        row.groups = Some(b.div_ceil(gs));
+                    }
                     let steps = (n * b * t) as f64;
                     let mut best_f = f64::INFINITY;
                     let mut best_fb = f64::INFINITY;
@@ -318,10 +337,11 @@ pub fn table(rows: &[BenchRow]) -> String {
             rf,
             rfb,
             r.peak_rss.unwrap_or(0) as f64 / 1e6,
-            match r.checkpoint {
-                Some((1, _)) | None => "-".to_string(),
-                Some((k, 1)) => format!("{k}"),
-                Some((k, k2)) => format!("{k}/{k2}"),
+            match (r.checkpoint, r.groups) {
+                (_, Some(g)) if g > 1 => format!("{g} groups"),
+                (Some((1, _)), _) | (None, _) => "-".to_string(),
+                (Some((k, 1)), _) => format!("{k}"),
+                (Some((k, k2)), _) => format!("{k}/{k2}"),
             }
         );
     }

@@ -55,18 +55,35 @@ pub fn u32_to_unit(x: u32) -> f32 {
 #[derive(Clone, Copy, Debug)]
 pub struct Rng {
     pub key: [u32; 2],
+    /// Added to every trajectory index: a group of trajectories run on its own draws the same
+    /// noise as in the whole problem.
+    pub traj0: u32,
 }
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
         Rng {
             key: [seed as u32, (seed >> 32) as u32],
+            traj0: 0,
         }
+    }
+
+    pub fn with_traj_offset(mut self, traj0: usize) -> Self {
+        self.traj0 = traj0 as u32;
+        self
     }
 
     #[inline]
     pub fn raw(&self, stream: u32, block: u32, step: u32, traj: u32, particle: u32) -> [u32; 4] {
-        philox4x32_10([(block << 4) | stream, step, traj, particle], self.key)
+        philox4x32_10(
+            [
+                (block << 4) | stream,
+                step,
+                traj.wrapping_add(self.traj0),
+                particle,
+            ],
+            self.key,
+        )
     }
 
     /// Four uniforms in (0, 1) for block `block` of an address.

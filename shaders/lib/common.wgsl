@@ -5,7 +5,7 @@ struct Params {
     nchunks: u32, chunk: u32, np: u32, always: u32,
     s0: u32, te: u32, lin: u32, want: u32,
     kappa_n: f32, alpha: f32, log_inv_n: f32, coef: f32,
-    prior_kind: u32, count: u32, pad0: u32, pad1: u32,
+    prior_kind: u32, count: u32, traj0: u32, pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;

@@ -41,8 +41,10 @@ fn u32_to_unit(x: u32) -> f32 {
     return (f32(x >> 9u) + 0.5) * (1.0 / 8388608.0);
 }
 
+// `traj` is the trajectory within this pass; P.traj0 offsets it to its index in the whole
+// problem when the driver runs the trajectories in groups (the same noise either way).
 fn rng_raw(stream: u32, block: u32, step: u32, traj: u32, particle: u32) -> vec4<u32> {
-    return philox4x32_10(vec4<u32>((block << 4u) | stream, step, traj, particle), vec2<u32>(P.key0, P.key1));
+    return philox4x32_10(vec4<u32>((block << 4u) | stream, step, traj + P.traj0, particle), vec2<u32>(P.key0, P.key1));
 }
 
 fn rng_uniform4(stream: u32, block: u32, step: u32, traj: u32, particle: u32) -> vec4<f32> {

@@ -129,6 +129,10 @@ pub struct CpuBackend<F: Real> {
     /// Choose the checkpoint intervals so the tape and the backward buffers stay within this
     /// many bytes when set.
     memory_budget: Option<usize>,
+    /// Index of this pass's first trajectory in the whole problem (RNG addresses).
+    traj0: usize,
+    /// At most this many trajectories per pass (the driver groups the rest).
+    max_traj: usize,
     /// The outer and inner checkpoint intervals in force for the current run (1: none).
     k: usize,
     k2: usize,
@@ -197,6 +201,8 @@ impl<F: Real> CpuBackend<F> {
             rng: Rng::new(0),
             checkpoint_every: 0,
             memory_budget: None,
+            traj0: 0,
+            max_traj: usize::MAX,
             k: 1,
             k2: 1,
             lwt: vec![],
@@ -224,6 +230,13 @@ impl<F: Real> CpuBackend<F> {
     /// Gradient checkpointing: keep every k-th step (0 or 1: keep all).
     pub fn with_checkpoint_every(mut self, k: usize) -> Self {
         self.checkpoint_every = k;
+        self
+    }
+
+    /// Run at most `b` trajectories per pass: the driver runs larger problems in groups, with
+    /// the same noise and results.
+    pub fn with_max_trajectories(mut self, b: usize) -> Self {
+        self.max_traj = b.max(1);
         self
     }
 
@@ -441,7 +454,7 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.m = pr.model.m();
         self.cfg = pr.cfg.clone();
         self.prior = Some(pr.prior.clone());
-        self.rng = Rng::new(pr.cfg.seed);
+        self.rng = Rng::new(pr.cfg.seed).with_traj_offset(self.traj0);
         let t = self.t_len;
         self.bn()
             .checked_mul(self.d + 2)
@@ -709,6 +722,14 @@ impl<F: Real> Backend for CpuBackend<F> {
 
     fn read_grads(&mut self) -> Result<Vec<f64>> {
         Ok(self.grad.iter().map(|v| v.to64()).collect())
+    }
+
+    fn set_traj_offset(&mut self, traj0: usize) {
+        self.traj0 = traj0;
+    }
+
+    fn max_trajectories(&mut self, _p: &Problem) -> usize {
+        self.max_traj
     }
 }
 

@@ -192,6 +192,15 @@ pub trait Backend {
     /// deterministically).
     fn read_grads(&mut self) -> Result<Vec<f64>>;
 
+    /// Number this pass's trajectories from `traj0` in the RNG addresses, so a problem run in
+    /// groups of trajectories draws the same noise as run whole.
+    fn set_traj_offset(&mut self, traj0: usize);
+    /// The most trajectories of `p` one pass can hold (device buffer limits, memory budget);
+    /// the driver runs larger problems in groups.
+    fn max_trajectories(&mut self, _p: &Problem) -> usize {
+        usize::MAX
+    }
+
     /// Device time per stage since the last reset (name, seconds, dispatches), where the
     /// backend measures it (the GPU path with timestamp queries and profiling on).
     fn stage_times(&mut self) -> Vec<(String, f64, usize)> {
@@ -241,9 +250,49 @@ pub struct LossValues {
     pub total: f64,
 }
 
-/// Run the forward filter and check for numerical failure.
+/// Run the forward filter and check for numerical failure. Problems with more trajectories
+/// than the backend holds in one pass run in groups (same noise, same results).
 pub fn forward<B: Backend + ?Sized>(bk: &mut B, p: &Problem) -> Result<ForwardOut> {
     p.validate()?;
+    let gs = bk.max_trajectories(p).clamp(1, p.b);
+    let mut all = ForwardOut::default();
+    for g0 in (0..p.b).step_by(gs) {
+        let sub = group(p, g0, gs);
+        bk.set_traj_offset(g0);
+        let out = forward_pass(bk, &sub).map_err(|e| shift_traj(e, g0));
+        bk.set_traj_offset(0);
+        let out = out?;
+        all.xhat.extend(out.xhat);
+        all.logz.extend(out.logz);
+        all.resampled += out.resampled;
+    }
+    Ok(all)
+}
+
+/// Trajectories g0 .. g0 + gs of a problem.
+fn group<'a>(p: &Problem<'a>, g0: usize, gs: usize) -> Problem<'a> {
+    let bg = gs.min(p.b - g0);
+    let m = p.model.m();
+    Problem {
+        obs: &p.obs[g0 * p.t * m..(g0 + bg) * p.t * m],
+        b: bg,
+        ..p.clone()
+    }
+}
+
+/// A group's error with the trajectory numbered in the whole problem.
+fn shift_traj(e: FilterError, g0: usize) -> FilterError {
+    match e {
+        FilterError::Numerical { step, traj, what } => FilterError::Numerical {
+            step,
+            traj: traj + g0,
+            what,
+        },
+        e => e,
+    }
+}
+
+fn forward_pass<B: Backend + ?Sized>(bk: &mut B, p: &Problem) -> Result<ForwardOut> {
     bk.setup(p)?;
     bk.init_particles()?;
     for t in 1..=p.t {
@@ -290,6 +339,19 @@ pub fn check_forward(out: &ForwardOut, p: &Problem) -> Result<()> {
 /// MSE over the labelled (b, t), and its gradient with respect to the estimates.
 pub fn mse_loss(xhat: &[f64], labels: &Labels, d: usize, scale: f64, dxhat: &mut [f64]) -> f64 {
     let n_lab = labels.mask.iter().filter(|&&m| m).count();
+    mse_part(xhat, labels, d, scale, n_lab, dxhat)
+}
+
+/// The labelled squared errors of some trajectories over `n_lab` labels in all, and their
+/// gradient (scaled by `scale`).
+fn mse_part(
+    xhat: &[f64],
+    labels: &Labels,
+    d: usize,
+    scale: f64,
+    n_lab: usize,
+    dxhat: &mut [f64],
+) -> f64 {
     if n_lab == 0 {
         return 0.0;
     }
@@ -305,16 +367,16 @@ pub fn mse_loss(xhat: &[f64], labels: &Labels, d: usize, scale: f64, dxhat: &mut
 }
 
 /// Forward, losses and the gradient of the weighted loss with respect to the parameters.
+/// Problems with more trajectories than the backend holds in one pass run in groups: each
+/// group's forward and backward in turn, with the losses' normalisers of the whole problem, so
+/// the losses and gradient are those of the whole problem (up to summation order).
 pub fn loss_and_grad<B: Backend + ?Sized>(
     bk: &mut B,
     p: &Problem,
     loss: &LossSpec,
 ) -> Result<(LossValues, Vec<f64>, ForwardOut)> {
-    let out = forward(bk, p)?;
+    p.validate()?;
     let d = p.model.d();
-    let mut dxhat = vec![0.0; p.b * p.t * d];
-    let mut dlogz = vec![0.0; p.b * p.t];
-    let mut lv = LossValues::default();
     if let Some(lab) = &loss.labels {
         if lab.mask.len() != p.b * p.t || lab.states.len() != p.b * p.t * d {
             return Err(FilterError::Input(format!(
@@ -325,35 +387,87 @@ pub fn loss_and_grad<B: Backend + ?Sized>(
                 p.b * p.t * d
             )));
         }
-        lv.mse = mse_loss(&out.xhat, lab, d, loss.w_mse, &mut dxhat);
     }
-    let bt = (p.b * p.t) as f64;
+    let n_lab = loss
+        .labels
+        .as_ref()
+        .map_or(0, |l| l.mask.iter().filter(|&&m| m).count());
+    let gs = bk.max_trajectories(p).clamp(1, p.b);
+    let mut lv = LossValues::default();
+    let mut grad = vec![0.0; p.model.n_params()];
+    let mut all = ForwardOut::default();
+    for g0 in (0..p.b).step_by(gs) {
+        let sub = group(p, g0, gs);
+        bk.set_traj_offset(g0);
+        let r = group_loss_and_grad(bk, &sub, p.b, g0, loss, n_lab).map_err(|e| shift_traj(e, g0));
+        bk.set_traj_offset(0);
+        let (part, g, out) = r?;
+        lv.mse += part.mse;
+        lv.elbo += part.elbo;
+        lv.pl += part.pl;
+        for (a, v) in grad.iter_mut().zip(g) {
+            *a += v;
+        }
+        all.xhat.extend(out.xhat);
+        all.logz.extend(out.logz);
+        all.resampled += out.resampled;
+    }
+    // PL walks every lineage again (and re-materialises checkpointed steps): only when asked.
+    lv.total = loss.w_mse * lv.mse + loss.w_elbo * lv.elbo;
+    if loss.w_pl != 0.0 {
+        lv.total += loss.w_pl * lv.pl;
+    } else {
+        lv.pl = f64::NAN;
+    }
+    if let Some(i) = grad.iter().position(|v| !v.is_finite()) {
+        return Err(FilterError::Numerical {
+            step: 0,
+            traj: 0,
+            what: format!("gradient of {} is {}", p.model.layout().name_of(i), grad[i]),
+        });
+    }
+    Ok((lv, grad, all))
+}
+
+/// One group's share: trajectories g0 .. g0 + sub.b of a problem of `b_all`, with `n_lab`
+/// labels in all. Returns the group's parts of the (whole-problem) loss values.
+fn group_loss_and_grad<B: Backend + ?Sized>(
+    bk: &mut B,
+    sub: &Problem,
+    b_all: usize,
+    g0: usize,
+    loss: &LossSpec,
+    n_lab: usize,
+) -> Result<(LossValues, Vec<f64>, ForwardOut)> {
+    let out = forward_pass(bk, sub)?;
+    let (d, t) = (sub.model.d(), sub.t);
+    let mut dxhat = vec![0.0; sub.b * t * d];
+    let mut dlogz = vec![0.0; sub.b * t];
+    let mut lv = LossValues::default();
+    if let Some(lab) = &loss.labels {
+        let part = Labels {
+            states: &lab.states[g0 * t * d..(g0 + sub.b) * t * d],
+            mask: &lab.mask[g0 * t..(g0 + sub.b) * t],
+        };
+        lv.mse = mse_part(&out.xhat, &part, d, loss.w_mse, n_lab, &mut dxhat);
+    }
+    let bt = (b_all * t) as f64;
     lv.elbo = -out.logz.iter().sum::<f64>() / bt;
     if loss.w_elbo != 0.0 {
         dlogz.iter_mut().for_each(|v| *v = -loss.w_elbo / bt);
     }
     bk.begin_backward(&dxhat, &dlogz)?;
-    for t in (1..=p.t).rev() {
-        bk.normalise_bwd(t)?;
-        bk.propose_weigh_bwd(t)?;
-        bk.resample_bwd(t)?;
+    for s in (1..=t).rev() {
+        bk.normalise_bwd(s)?;
+        bk.propose_weigh_bwd(s)?;
+        bk.resample_bwd(s)?;
     }
-    // PL walks every lineage again (and re-materialises checkpointed steps): only when asked.
-    lv.total = loss.w_mse * lv.mse + loss.w_elbo * lv.elbo;
     if loss.w_pl != 0.0 {
-        lv.pl = bk.loss_pl(loss.w_pl)?;
-        lv.total += loss.w_pl * lv.pl;
-    } else {
-        lv.pl = f64::NAN;
+        // the backend normalises its PL by its own B x T
+        let share = sub.b as f64 / b_all as f64;
+        lv.pl = share * bk.loss_pl(loss.w_pl * share)?;
     }
     let g = bk.read_grads()?;
-    if let Some(i) = g.iter().position(|v| !v.is_finite()) {
-        return Err(FilterError::Numerical {
-            step: 0,
-            traj: 0,
-            what: format!("gradient of {} is {}", p.model.layout().name_of(i), g[i]),
-        });
-    }
     Ok((lv, g, out))
 }
 

@@ -37,7 +37,7 @@ struct Params {
     coef: f32,
     prior_kind: u32,
     count: u32,
-    pad0: u32,
+    traj0: u32,
     pad1: u32,
 }
 
@@ -162,6 +162,8 @@ pub struct GpuBackend {
     slots_used: usize,
     ubuf: wgpu::Buffer,
     prof: Option<Profiler>,
+    /// Index of this pass's first trajectory in the whole problem (RNG addresses).
+    traj0: usize,
 }
 
 /// The generated model header (WGSL constants), the model implementation file, and the f32
@@ -350,6 +352,32 @@ fn known_matrix_fns(name: &str, mat: &[f64], rows: usize, cols: usize) -> String
     s
 }
 
+/// Chunks of the backward's parameter-gradient partials (count, particles each).
+fn grad_chunks(bn: usize, np: usize) -> (usize, usize) {
+    if np == 0 {
+        return (bn, 1);
+    }
+    let max_chunks = std::env::var("SDPF_GPU_MAX_CHUNKS")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .unwrap_or(MAX_CHUNKS)
+        .max(1);
+    let c = bn.div_ceil(bn.min(max_chunks)).min(MAX_CHUNK_LEN);
+    (bn.div_ceil(c), c)
+}
+
+/// The largest single buffer and the total device memory of a pass over `b` trajectories:
+/// the tape (particles, log W, log W~, ancestors per step) and the backward's buffers.
+pub fn gpu_buffer_bytes(b: usize, n: usize, d: usize, m: usize, t: usize, np: usize) -> (u64, u64) {
+    let bn = (b * n) as u64;
+    let (nchunks, _) = grad_chunks(b * n, np);
+    let gacc = (nchunks * np) as u64 * 4 + bn * 4;
+    let largest = (bn * d as u64 * 4).max(gacc);
+    let tape = (t as u64 + 1) * bn * (d as u64 + 3) * 4;
+    let fixed = bn * (3 * d as u64 + 8) * 4 + gacc + (b * t * (2 * d + m + 3)) as u64 * 4;
+    (largest, tape + fixed)
+}
+
 fn groups(n: usize) -> u32 {
     n.div_ceil(WG) as u32
 }
@@ -393,6 +421,7 @@ impl GpuBackend {
             slots_used: 0,
             ubuf,
             prof,
+            traj0: 0,
         })
     }
 
@@ -834,17 +863,7 @@ impl Backend for GpuBackend {
         };
         let np = p.model.n_params();
         let bn = p.b * p.cfg.n;
-        let (nchunks, chunk) = if np == 0 {
-            (bn, 1)
-        } else {
-            let max_chunks = std::env::var("SDPF_GPU_MAX_CHUNKS")
-                .ok()
-                .and_then(|v| v.parse::<usize>().ok())
-                .unwrap_or(MAX_CHUNKS)
-                .max(1);
-            let c = bn.div_ceil(bn.min(max_chunks)).min(MAX_CHUNK_LEN);
-            (bn.div_ceil(c), c)
-        };
+        let (nchunks, chunk) = grad_chunks(bn, np);
         let (prior_kind, prior_vals): (u32, Vec<f32>) = match &p.prior {
             Prior::Gaussian { mean, std } => (
                 0,
@@ -905,6 +924,7 @@ impl Backend for GpuBackend {
             alpha: p.cfg.alpha as f32,
             log_inv_n: -(p.cfg.n as f32).ln(),
             prior_kind,
+            traj0: self.traj0 as u32,
             ..Default::default()
         };
         let (pb, ob, prb) = (
@@ -1148,6 +1168,24 @@ impl Backend for GpuBackend {
         let sc: &[f32] = bytemuck::cast_slice(&raw);
         // log mu(x_start) is a constant of the state box and is left out (as on the CPU)
         Ok(scale * sc.iter().map(|&v| v as f64).sum::<f64>())
+    }
+
+    fn set_traj_offset(&mut self, traj0: usize) {
+        self.traj0 = traj0;
+    }
+
+    fn max_trajectories(&mut self, p: &Problem) -> usize {
+        let limits = self.ctx.device.limits();
+        let (n, d, np) = (p.cfg.n, p.model.d(), p.model.n_params());
+        let fits = |bg: usize| {
+            let (bind, total) = gpu_buffer_bytes(bg, n, d, p.model.m(), p.t, np);
+            bind <= limits.max_storage_buffer_binding_size as u64
+                && bind <= limits.max_buffer_size
+                && self.opts.memory_budget.is_none_or(|m| total <= m as u64)
+        };
+        // the largest group that fits (at least one trajectory: a single one that does not
+        // fit fails at allocation with the buffer named)
+        (1..=p.b).rev().find(|&bg| fits(bg)).unwrap_or(1)
     }
 
     fn stage_times(&mut self) -> Vec<(String, f64, usize)> {

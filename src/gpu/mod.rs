@@ -49,4 +49,7 @@ pub struct GpuOptions {
     /// Fill every tape buffer with garbage (NaN / 0xDEADBEEF) when it is allocated, so tests
     /// catch kernels that rely on zeroed memory.
     pub fill_garbage: bool,
+    /// Run the trajectories in groups small enough that a pass's device memory stays within
+    /// this many bytes (the driver splits the problem; the results do not change).
+    pub memory_budget: Option<usize>,
 }
