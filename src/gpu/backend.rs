@@ -1179,7 +1179,7 @@ impl Backend for GpuBackend {
         let (n, d, np) = (p.cfg.n, p.model.d(), p.model.n_params());
         let fits = |bg: usize| {
             let (bind, total) = gpu_buffer_bytes(bg, n, d, p.model.m(), p.t, np);
-            bind <= limits.max_storage_buffer_binding_size as u64
+            bind <= limits.max_storage_buffer_binding_size
                 && bind <= limits.max_buffer_size
                 && self.opts.memory_budget.is_none_or(|m| total <= m as u64)
         };
