@@ -1,6 +1,6 @@
 // Backward of resample, per trajectory (one workgroup each). The systematic ancestors are
-// sorted, so the children of ancestor j are one contiguous range, found by binary search; each
-// ancestor sums its own range (no atomics, deterministic). Gradients flow through W and q, not
+// sorted, so the children of ancestor j are one contiguous range; each range is summed by one
+// thread in child order (no atomics, deterministic). Gradients flow through W and q, not
 // through the discrete choice.
 #include "lib/common.wgsl"
 #include "lib/reduce.wgsl"
@@ -14,19 +14,30 @@
 @group(0) @binding(7) var<storage, read_write> dx_prev: array<f32>;
 @group(0) @binding(8) var<storage, read_write> dlw_prev: array<f32>;
 
-// First child index i in [0, n] with anc[i] >= j.
-fn lower_bound(base: u32, n: u32, j: u32) -> u32 {
-    var a = 0u;
-    var z = n;
-    while a < z {
-        let mid = (a + z) / 2u;
-        if anc[base + mid] < j {
-            a = mid + 1u;
-        } else {
-            z = mid;
-        }
+// One ancestor's contiguous range of children [c0, c1): dL/dx_{t-1} is the sum of the children's
+// dL/dparent, dL/dlog W_{t-1} goes through W and q.
+fn ancestor_bwd(base: u32, n: u32, d: u32, j: u32, c0: u32, c1: u32, sum_dl: f32) {
+    var g = 0.0;
+    for (var i = c0; i < c1; i++) {
+        g += du[base + i] - exp(lwt[base + i]) * sum_dl;
     }
-    return a;
+    for (var k = 0u; k < d; k++) {
+        var acc = 0.0;
+        for (var i = c0; i < c1; i++) {
+            acc += gpar[(base + i) * d + k];
+        }
+        dx_prev[(base + j) * d + k] = acc;
+    }
+    let l = lw_prev[base + j];
+    let q = P.alpha * exp(l) + (1.0 - P.alpha) / f32(n);
+    dlw_prev[base + j] = g * (1.0 - P.alpha * exp(l) / q);
+}
+
+fn ancestor_zero(base: u32, d: u32, j: u32) {
+    for (var k = 0u; k < d; k++) {
+        dx_prev[(base + j) * d + k] = 0.0;
+    }
+    dlw_prev[base + j] = 0.0;
 }
 
 @compute @workgroup_size(256)
@@ -56,23 +67,36 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         sl += du[base + i];
     }
     let sum_dl = wg_sum(li, sl);
-    let nf = f32(n);
-    for (var j = lo; j < hi; j++) {
-        let c0 = lower_bound(base, n, j);
-        let c1 = lower_bound(base, n, j + 1u);
-        var g = 0.0;
-        for (var i = c0; i < c1; i++) {
-            g += du[base + i] - exp(lwt[base + i]) * sum_dl;
+    // One linear pass over this thread's children (no searches): the thread holding a range's
+    // first child owns that range (reading past its block if the range runs on) and zeroes the
+    // childless ancestors between the previous range and it.
+    var c0 = lo;
+    if c0 > 0u && c0 < n {
+        // skip the tail of a range that began in the previous block
+        let prev = anc[base + c0 - 1u];
+        while c0 < hi && anc[base + c0] == prev {
+            c0++;
         }
-        for (var k = 0u; k < d; k++) {
-            var acc = 0.0;
-            for (var i = c0; i < c1; i++) {
-                acc += gpar[(base + i) * d + k];
+    }
+    while c0 < hi {
+        let j = anc[base + c0];
+        var gap_lo = 0u;
+        if c0 > 0u {
+            gap_lo = anc[base + c0 - 1u] + 1u;
+        }
+        for (var z = gap_lo; z < j; z++) {
+            ancestor_zero(base, d, z);
+        }
+        var c1 = c0 + 1u;
+        while c1 < n && anc[base + c1] == j {
+            c1++;
+        }
+        ancestor_bwd(base, n, d, j, c0, c1, sum_dl);
+        if c1 == n {
+            for (var z = j + 1u; z < n; z++) {
+                ancestor_zero(base, d, z);
             }
-            dx_prev[(base + j) * d + k] = acc;
         }
-        let l = lw_prev[base + j];
-        let q = P.alpha * exp(l) + (1.0 - P.alpha) / nf;
-        dlw_prev[base + j] = g * (1.0 - P.alpha * exp(l) / q);
+        c0 = c1;
     }
 }
