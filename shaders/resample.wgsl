@@ -67,18 +67,25 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let u0 = rng_uniform4(STREAM_RESAMPLE, 0u, P.t, b, 0u).x;
     let nf = f32(n);
     var mx = -FLT_MAX;
-    for (var i = lo; i < hi; i++) {
-        let pos = (f32(i) + u0) / nf;
-        // first j with cdf[j] > pos
-        var a = 0u;
+    // first j with cdf[j] > pos: a binary search for the thread's first position, then a walk
+    // (the positions are sorted and the CDF is monotone, so both find the same j)
+    var a = 0u;
+    if lo < hi {
+        let pos0 = (f32(lo) + u0) / nf;
         var z = n - 1u;
         while a < z {
             let mid = (a + z) / 2u;
-            if cdf[base + mid] > pos {
+            if cdf[base + mid] > pos0 {
                 z = mid;
             } else {
                 a = mid + 1u;
             }
+        }
+    }
+    for (var i = lo; i < hi; i++) {
+        let pos = (f32(i) + u0) / nf;
+        while a < n - 1u && cdf[base + a] <= pos {
+            a++;
         }
         anc[base + i] = a;
         let lj = lw_prev[base + a];
