@@ -30,6 +30,10 @@ pub struct BenchConfig {
     /// Gradient checkpointing interval (0: keep every step).
     #[serde(default)]
     pub checkpoint_every: usize,
+    /// Skip configurations with more than this many particle-steps (N x B x T) per run, to bound
+    /// the benchmark's wall time (0: no limit).
+    #[serde(default)]
+    pub max_particle_steps: u64,
     /// Per-stage device times (GPU path) of the forward+backward run.
     #[serde(default)]
     pub profile: bool,
@@ -192,6 +196,16 @@ pub fn run(
                         stages: vec![],
                         skipped: None,
                     };
+                    let steps_per_run = (n * b * t) as u64;
+                    if cfg.max_particle_steps > 0 && steps_per_run > cfg.max_particle_steps {
+                        row.skipped = Some(format!(
+                            "{steps_per_run:.1e} particle-steps per run, over --max-particle-steps {:.1e}",
+                            cfg.max_particle_steps as f64
+                        ));
+                        progress(&row);
+                        rows.push(row);
+                        continue;
+                    }
                     let need = if cpu_auto {
                         let budget = (CPU_BUDGET_SHARE * cfg.memory_budget as f64) as usize;
                         let plan = crate::cpu::plan_memory(n * b, d, t, 10, 4, budget);

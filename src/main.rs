@@ -68,6 +68,9 @@ struct BenchArgs {
     checkpoint_every: usize,
     #[arg(long)]
     adapter: Option<String>,
+    /// Skip configurations with more than this many particle-steps (N x B x T) per run (0: none).
+    #[arg(long, default_value_t = 0.0)]
+    max_particle_steps: f64,
     /// Time each GPU stage with timestamp queries (printed and written to the JSON).
     #[arg(long)]
     profile: bool,
@@ -90,6 +93,7 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
         memory_budget: (a.memory_gb * 1e9) as u64,
         checkpoint_every: a.checkpoint_every,
         profile: a.profile,
+        max_particle_steps: a.max_particle_steps as u64,
     };
     let rows = sdpf::bench::run(&cfg, a.adapter.clone(), &mut |r| {
         eprintln!(
