@@ -2,7 +2,8 @@
 // thread per chunk of particles (the same partition as propose_weigh_bwd): each particle's
 // lineage index at step s is in lin[P.lin], its parent's goes to lin[1 - P.lin]; the weighted
 // score W_te * (log p(y_s | x_s) + log p(x_s | x_{s-1})) is added to the particle's own slot,
-// and (when P.want) coef x its parameter gradient to the chunk's own slice.
+// and (when P.want) coef x its parameter gradient to the chunk's own slice. The chunks are those
+// of propose_weigh_bwd (per run); coef is the run's own, from runs[4r + 2].
 #include "lib/common.wgsl"
 
 @group(0) @binding(1) var<storage, read_write> pbuf: array<f32>;
@@ -13,11 +14,14 @@
 @group(0) @binding(6) var<storage, read_write> lw_te: array<f32>;
 @group(0) @binding(7) var<storage, read_write> lin: array<u32>;
 @group(0) @binding(8) var<storage, read_write> gacc: array<f32>;
+@group(0) @binding(9) var<storage, read_write> runs: array<u32>;
 
 var<private> GBASE: u32;
+// Start of the current run's parameters.
+var<private> PBASE: u32;
 
 fn par(i: u32) -> f32 {
-    return pbuf[i];
+    return pbuf[PBASE + i];
 }
 
 fn gadd(i: u32, v: f32) {
@@ -38,8 +42,13 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let s = P.t;
     let cur = P.lin * total;
     let prv = (1u - P.lin) * total;
-    let g_end = min((c + 1u) * P.chunk, total);
-    for (var g = c * P.chunk; g < g_end; g++) {
+    let r = c / P.ncr;
+    PBASE = r * NP;
+    let coef = bitcast<f32>(runs[4u * r + 2u]);
+    let run_len = P.br * P.n;
+    let g0 = r * run_len + (c - r * P.ncr) * P.chunk;
+    let g_end = min(g0 + P.chunk, (r + 1u) * run_len);
+    for (var g = g0; g < g_end; g++) {
         let b = g / P.n;
         let i = g % P.n;
         var j = i;
@@ -56,7 +65,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
             y[k] = obs[yo + k];
         }
         let w = exp(lw_te[g]);
-        let gw = w * P.coef;
+        let gw = w * coef;
         var jp = 0u;
         if s > P.s0 {
             jp = anc_s[b * P.n + j];

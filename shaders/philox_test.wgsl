@@ -11,6 +11,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     if a >= P.count {
         return;
     }
+    RNG_KEY = vec2<u32>(P.key0, P.key1);
     let r = rng_raw(addr[a * 5u], addr[a * 5u + 1u], addr[a * 5u + 2u], addr[a * 5u + 3u], addr[a * 5u + 4u]);
     let z = rng_normal4(addr[a * 5u], addr[a * 5u + 1u], addr[a * 5u + 2u], addr[a * 5u + 3u], addr[a * 5u + 4u]);
     for (var k = 0u; k < 4u; k++) {

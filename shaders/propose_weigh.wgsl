@@ -8,9 +8,13 @@
 @group(0) @binding(4) var<storage, read_write> anc: array<u32>;
 @group(0) @binding(5) var<storage, read_write> x: array<f32>;
 @group(0) @binding(6) var<storage, read_write> logr: array<f32>;
+@group(0) @binding(7) var<storage, read_write> runs: array<u32>;
+
+// Start of the current run's parameters.
+var<private> PBASE: u32;
 
 fn par(i: u32) -> f32 {
-    return pbuf[i];
+    return pbuf[PBASE + i];
 }
 
 // The forward pass accumulates no gradient.
@@ -27,6 +31,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let b = g / P.n;
     let i = g % P.n;
     let j = b * P.n + anc[g];
+    let r = run_of(b);
+    PBASE = r * NP;
+    RNG_KEY = vec2<u32>(runs[4u * r], runs[4u * r + 1u]);
     var parent: V;
     var eps: V;
     var y: V;
@@ -38,7 +45,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         y[k] = obs[yo + k];
     }
     for (var blk = 0u; blk * 4u < D; blk++) {
-        let z = rng_normal4(STREAM_PROPOSAL, blk, P.t, b, i);
+        let z = rng_normal4(STREAM_PROPOSAL, blk, P.t, b - r * P.br, i);
         for (var c = 0u; c < 4u; c++) {
             if blk * 4u + c < D {
                 eps[blk * 4u + c] = z[c];

@@ -16,11 +16,14 @@
 @group(0) @binding(7) var<storage, read_write> gpar: array<f32>;
 @group(0) @binding(8) var<storage, read_write> gacc: array<f32>;
 @group(0) @binding(9) var<storage, read_write> lw: array<f32>;
+@group(0) @binding(10) var<storage, read_write> runs: array<u32>;
 
 var<private> GBASE: u32;
+// Start of the current run's parameters.
+var<private> PBASE: u32;
 
 fn par(i: u32) -> f32 {
-    return pbuf[i];
+    return pbuf[PBASE + i];
 }
 
 fn gadd(i: u32, v: f32) {
@@ -36,12 +39,16 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         return;
     }
     GBASE = c * P.np;
-    let total = P.b * P.n;
+    let r = c / P.ncr;
+    PBASE = r * NP;
+    RNG_KEY = vec2<u32>(runs[4u * r], runs[4u * r + 1u]);
+    let run_len = P.br * P.n;
     for (var kk = 0u; kk < P.chunk; kk++) {
-        let g = c * P.chunk + kk;
-        if g >= total {
+        let gl = (c - r * P.ncr) * P.chunk + kk;
+        if gl >= run_len {
             break;
         }
+        let g = r * run_len + gl;
         let b = g / P.n;
         let i = g % P.n;
         let j = b * P.n + anc[g];
@@ -69,7 +76,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
             y[k] = obs[yo + k];
         }
         for (var blk = 0u; blk * 4u < D; blk++) {
-            let z = rng_normal4(STREAM_PROPOSAL, blk, P.t, b, i);
+            let z = rng_normal4(STREAM_PROPOSAL, blk, P.t, b - r * P.br, i);
             for (var q = 0u; q < 4u; q++) {
                 if blk * 4u + q < D {
                     eps[blk * 4u + q] = z[q];

@@ -11,6 +11,7 @@
 @group(0) @binding(3) var<storage, read_write> lwt: array<f32>;
 @group(0) @binding(4) var<storage, read_write> flags: array<u32>;
 @group(0) @binding(5) var<storage, read_write> cdf: array<f32>;
+@group(0) @binding(6) var<storage, read_write> runs: array<u32>;
 
 fn mixq(l: f32) -> f32 {
     return P.alpha * exp(l) + (1.0 - P.alpha) / f32(P.n);
@@ -64,7 +65,10 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         cdf[base + n - 1u] = 1.0;
     }
     storageBarrier();
-    let u0 = rng_uniform4(STREAM_RESAMPLE, 0u, P.t, b, 0u).x;
+    // the run's own key and trajectory index: the same draw as the run alone
+    let r = run_of(b);
+    RNG_KEY = vec2<u32>(runs[4u * r], runs[4u * r + 1u]);
+    let u0 = rng_uniform4(STREAM_RESAMPLE, 0u, P.t, b - r * P.br, 0u).x;
     let nf = f32(n);
     var mx = -FLT_MAX;
     for (var i = lo; i < hi; i++) {

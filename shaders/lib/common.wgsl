@@ -5,10 +5,17 @@ struct Params {
     nchunks: u32, chunk: u32, np: u32, always: u32,
     s0: u32, te: u32, lin: u32, want: u32,
     kappa_n: f32, alpha: f32, log_inv_n: f32, coef: f32,
-    prior_kind: u32, count: u32, pad0: u32, pad1: u32,
+    prior_kind: u32, count: u32, br: u32, ncr: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
+
+// The run axis: R independent runs side by side, trajectories run-major, P.br trajectories
+// per run (P.br = P.b for one run). Run r's parameters start at r * NP in the parameter buffer;
+// its filter key and PL coefficient are in runs[4r .. 4r + 3] (key0, key1, coef bits, unused).
+fn run_of(b: u32) -> u32 {
+    return b / P.br;
+}
 
 const STREAM_PRIOR: u32 = 0u;
 const STREAM_RESAMPLE: u32 = 1u;

@@ -41,8 +41,11 @@ fn u32_to_unit(x: u32) -> f32 {
     return (f32(x >> 9u) + 0.5) * (1.0 / 8388608.0);
 }
 
+// The key of the current run: each kernel sets it (per thread) before drawing.
+var<private> RNG_KEY: vec2<u32>;
+
 fn rng_raw(stream: u32, block: u32, step: u32, traj: u32, particle: u32) -> vec4<u32> {
-    return philox4x32_10(vec4<u32>((block << 4u) | stream, step, traj, particle), vec2<u32>(P.key0, P.key1));
+    return philox4x32_10(vec4<u32>((block << 4u) | stream, step, traj, particle), RNG_KEY);
 }
 
 fn rng_uniform4(stream: u32, block: u32, step: u32, traj: u32, particle: u32) -> vec4<f32> {

@@ -5,7 +5,7 @@
 use crate::model::Model;
 use serde::{Deserialize, Serialize};
 
-#[derive(Debug, thiserror::Error)]
+#[derive(Clone, Debug, thiserror::Error)]
 pub enum FilterError {
     #[error("numerical failure at step {step}, trajectory {traj}: {what}")]
     Numerical {
@@ -189,8 +189,87 @@ pub trait Backend {
     /// L_PL (value) with `coef` x its parameter gradient added to the gradient accumulator.
     fn loss_pl(&mut self, coef: f64) -> Result<f64>;
     /// The accumulated parameter gradient (sum of the per-particle parts, reduced
-    /// deterministically).
+    /// deterministically); after `setup_runs`, [R][n_params] run-major.
     fn read_grads(&mut self) -> Result<Vec<f64>>;
+
+    /// Whether the stages carry a run axis (`setup_runs`, `loss_pl_runs`). Without one the
+    /// batched drivers run the runs one after another through `setup`.
+    fn has_run_axis(&self) -> bool {
+        false
+    }
+    /// Allocate the tape for R runs side by side (B = R x B_r trajectories, run-major) and
+    /// upload each run's parameters, observations, prior and filter key.
+    fn setup_runs(&mut self, _runs: &Runs) -> Result<()> {
+        Err(FilterError::Backend(format!(
+            "{} has no run axis: train the runs one after another",
+            self.name()
+        )))
+    }
+    /// Per-run L_PL with `coefs[r]` x run r's parameter gradient added to run r's accumulator.
+    fn loss_pl_runs(&mut self, coefs: &[f64]) -> Result<Vec<f64>> {
+        match coefs {
+            [c] => Ok(vec![self.loss_pl(*c)?]),
+            _ => Err(FilterError::Backend(format!(
+                "{} has no run axis: got {} PL coefficients, expected 1",
+                self.name(),
+                coefs.len()
+            ))),
+        }
+    }
+}
+
+/// One run of a batch: its own parameters, observations [B_r][T][m], prior and filter seed.
+#[derive(Clone, Debug)]
+pub struct Run<'a> {
+    pub params: &'a [f64],
+    pub obs: &'a [f32],
+    pub prior: Prior,
+    pub seed: u64,
+}
+
+/// R independent runs of one model shape, filtered side by side: every run has B_r = `b`
+/// trajectories of `t` steps and the filter settings `cfg` (whose seed is replaced by each
+/// run's own). Run r alone is `problem(r)`; side by side it draws the same noise.
+#[derive(Clone, Debug)]
+pub struct Runs<'a> {
+    pub model: &'a Model,
+    pub b: usize,
+    pub t: usize,
+    pub cfg: FilterConfig,
+    pub runs: Vec<Run<'a>>,
+}
+
+impl<'a> Runs<'a> {
+    /// Run `r` as a problem of its own.
+    pub fn problem(&self, r: usize) -> Problem<'a> {
+        let run = &self.runs[r];
+        Problem {
+            model: self.model,
+            params: run.params,
+            obs: run.obs,
+            b: self.b,
+            t: self.t,
+            cfg: FilterConfig {
+                seed: run.seed,
+                ..self.cfg.clone()
+            },
+            prior: run.prior.clone(),
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if self.runs.is_empty() {
+            return Err(FilterError::Input(
+                "a batch needs at least one run, got 0".into(),
+            ));
+        }
+        for r in 0..self.runs.len() {
+            self.problem(r)
+                .validate()
+                .map_err(|e| FilterError::Input(format!("run {r}: {e}")))?;
+        }
+        Ok(())
+    }
 }
 
 #[derive(Clone, Debug, Default)]
@@ -296,16 +375,16 @@ pub fn mse_loss(xhat: &[f64], labels: &Labels, d: usize, scale: f64, dxhat: &mut
     l / n_lab as f64
 }
 
-/// Forward, losses and the gradient of the weighted loss with respect to the parameters.
-pub fn loss_and_grad<B: Backend + ?Sized>(
-    bk: &mut B,
+/// The MSE and ELBO values of one run and their adjoint seeds dL/dxhat, dL/dlog Zhat (added into
+/// `dxhat` [B][T][d] and `dlogz` [B][T]).
+fn adjoint_seeds(
+    out: &ForwardOut,
     p: &Problem,
     loss: &LossSpec,
-) -> Result<(LossValues, Vec<f64>, ForwardOut)> {
-    let out = forward(bk, p)?;
+    dxhat: &mut [f64],
+    dlogz: &mut [f64],
+) -> Result<LossValues> {
     let d = p.model.d();
-    let mut dxhat = vec![0.0; p.b * p.t * d];
-    let mut dlogz = vec![0.0; p.b * p.t];
     let mut lv = LossValues::default();
     if let Some(lab) = &loss.labels {
         if lab.mask.len() != p.b * p.t || lab.states.len() != p.b * p.t * d {
@@ -317,13 +396,39 @@ pub fn loss_and_grad<B: Backend + ?Sized>(
                 p.b * p.t * d
             )));
         }
-        lv.mse = mse_loss(&out.xhat, lab, d, loss.w_mse, &mut dxhat);
+        lv.mse = mse_loss(&out.xhat, lab, d, loss.w_mse, dxhat);
     }
     let bt = (p.b * p.t) as f64;
     lv.elbo = -out.logz.iter().sum::<f64>() / bt;
     if loss.w_elbo != 0.0 {
         dlogz.iter_mut().for_each(|v| *v = -loss.w_elbo / bt);
     }
+    Ok(lv)
+}
+
+/// The first non-finite gradient entry as a numerical failure.
+fn check_grads(g: &[f64], p: &Problem) -> Result<()> {
+    if let Some(i) = g.iter().position(|v| !v.is_finite()) {
+        return Err(FilterError::Numerical {
+            step: 0,
+            traj: 0,
+            what: format!("gradient of {} is {}", p.model.layout().name_of(i), g[i]),
+        });
+    }
+    Ok(())
+}
+
+/// Forward, losses and the gradient of the weighted loss with respect to the parameters.
+pub fn loss_and_grad<B: Backend + ?Sized>(
+    bk: &mut B,
+    p: &Problem,
+    loss: &LossSpec,
+) -> Result<(LossValues, Vec<f64>, ForwardOut)> {
+    let out = forward(bk, p)?;
+    let d = p.model.d();
+    let mut dxhat = vec![0.0; p.b * p.t * d];
+    let mut dlogz = vec![0.0; p.b * p.t];
+    let mut lv = adjoint_seeds(&out, p, loss, &mut dxhat, &mut dlogz)?;
     bk.begin_backward(&dxhat, &dlogz)?;
     for t in (1..=p.t).rev() {
         bk.normalise_bwd(t)?;
@@ -333,14 +438,130 @@ pub fn loss_and_grad<B: Backend + ?Sized>(
     lv.pl = bk.loss_pl(loss.w_pl)?;
     lv.total = loss.w_mse * lv.mse + loss.w_elbo * lv.elbo + loss.w_pl * lv.pl;
     let g = bk.read_grads()?;
-    if let Some(i) = g.iter().position(|v| !v.is_finite()) {
-        return Err(FilterError::Numerical {
-            step: 0,
-            traj: 0,
-            what: format!("gradient of {} is {}", p.model.layout().name_of(i), g[i]),
+    check_grads(&g, p)?;
+    Ok((lv, g, out))
+}
+
+/// Per-run outcome of a batched call: a numerical failure of one run is its own `Err` and leaves
+/// the other runs' results as they would be alone.
+pub type RunResults<T> = Vec<Result<T>>;
+
+/// Whether an error belongs to one run (numerical) rather than to the whole batch.
+fn is_run_error(e: &FilterError) -> bool {
+    matches!(e, FilterError::Numerical { .. })
+}
+
+/// Run r's slice of a batched forward output.
+fn run_slice(out: &ForwardOut, r: usize, b: usize, t: usize, d: usize) -> ForwardOut {
+    ForwardOut {
+        xhat: out.xhat[r * b * t * d..(r + 1) * b * t * d].to_vec(),
+        logz: out.logz[r * b * t..(r + 1) * b * t].to_vec(),
+        // the flags are not split per run; the count is of the whole batch
+        resampled: out.resampled,
+    }
+}
+
+/// The forward filter of every run. On a backend with a run axis all runs go in one pass;
+/// otherwise one after another.
+pub fn forward_runs<B: Backend + ?Sized>(
+    bk: &mut B,
+    runs: &Runs,
+) -> Result<RunResults<ForwardOut>> {
+    runs.validate()?;
+    if !bk.has_run_axis() {
+        return (0..runs.runs.len())
+            .map(|r| match forward(bk, &runs.problem(r)) {
+                Err(e) if !is_run_error(&e) => Err(e),
+                res => Ok(res),
+            })
+            .collect();
+    }
+    bk.setup_runs(runs)?;
+    bk.init_particles()?;
+    for t in 1..=runs.t {
+        bk.resample(t)?;
+        bk.propose_weigh(t)?;
+        bk.normalise(t)?;
+    }
+    let out = bk.read_forward()?;
+    let d = runs.model.d();
+    Ok((0..runs.runs.len())
+        .map(|r| {
+            let o = run_slice(&out, r, runs.b, runs.t, d);
+            check_forward(&o, &runs.problem(r)).map(|_| o)
+        })
+        .collect())
+}
+
+/// `loss_and_grad` of every run with its own loss weights (`losses[r]`, labels [B_r][T]). On a
+/// backend with a run axis: one forward and one backward pass over all runs; a run whose forward
+/// fails gets zero adjoints (its tape may hold NaN, which stays inside its own trajectories and
+/// gradient chunks) and its error.
+pub fn loss_and_grad_runs<B: Backend + ?Sized>(
+    bk: &mut B,
+    runs: &Runs,
+    losses: &[LossSpec],
+) -> Result<RunResults<(LossValues, Vec<f64>, ForwardOut)>> {
+    let nr = runs.runs.len();
+    if losses.len() != nr {
+        return Err(FilterError::Input(format!(
+            "{} loss specifications for {nr} runs",
+            losses.len()
+        )));
+    }
+    if !bk.has_run_axis() {
+        runs.validate()?;
+        return (0..nr)
+            .map(|r| match loss_and_grad(bk, &runs.problem(r), &losses[r]) {
+                Err(e) if !is_run_error(&e) => Err(e),
+                res => Ok(res),
+            })
+            .collect();
+    }
+    let fw = forward_runs(bk, runs)?;
+    let (b, t, d) = (runs.b, runs.t, runs.model.d());
+    let mut dxhat = vec![0.0; nr * b * t * d];
+    let mut dlogz = vec![0.0; nr * b * t];
+    let mut lvs: Vec<Result<LossValues>> = Vec::with_capacity(nr);
+    for (r, f) in fw.iter().enumerate() {
+        lvs.push(match f {
+            // bad labels are the caller's error, for the whole batch
+            Ok(o) => Ok(adjoint_seeds(
+                o,
+                &runs.problem(r),
+                &losses[r],
+                &mut dxhat[r * b * t * d..(r + 1) * b * t * d],
+                &mut dlogz[r * b * t..(r + 1) * b * t],
+            )?),
+            Err(e) => Err(e.clone()),
         });
     }
-    Ok((lv, g, out))
+    bk.begin_backward(&dxhat, &dlogz)?;
+    for s in (1..=t).rev() {
+        bk.normalise_bwd(s)?;
+        bk.propose_weigh_bwd(s)?;
+        bk.resample_bwd(s)?;
+    }
+    let coefs: Vec<f64> = (0..nr)
+        .map(|r| if lvs[r].is_ok() { losses[r].w_pl } else { 0.0 })
+        .collect();
+    let pls = bk.loss_pl_runs(&coefs)?;
+    let g = bk.read_grads()?;
+    let np = runs.model.n_params();
+    Ok(fw
+        .into_iter()
+        .zip(lvs)
+        .enumerate()
+        .map(|(r, (f, lv))| {
+            let (o, mut lv) = (f?, lv?);
+            let loss = &losses[r];
+            lv.pl = pls[r];
+            lv.total = loss.w_mse * lv.mse + loss.w_elbo * lv.elbo + loss.w_pl * lv.pl;
+            let gr = g[r * np..(r + 1) * np].to_vec();
+            check_grads(&gr, &runs.problem(r))?;
+            Ok((lv, gr, o))
+        })
+        .collect())
 }
 
 /// RMSE = sqrt(mean over (b, t, coordinate) of (x* - xhat)^2).

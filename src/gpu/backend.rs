@@ -5,7 +5,9 @@
 //! is submitted when its results are read (`read_forward`), the backward when the gradient is.
 use super::context::{GpuContext, Kernel};
 use super::{GpuError, GpuOptions};
-use crate::filter::{Backend, FilterConfig, FilterError, ForwardOut, Prior, Problem, Result};
+use crate::filter::{
+    Backend, FilterConfig, FilterError, ForwardOut, Prior, Problem, Result, Run, Runs,
+};
 use crate::model::{Model, Proposal};
 use crate::real::HALF_LOG_2PI;
 use std::collections::HashMap;
@@ -37,8 +39,10 @@ struct Params {
     coef: f32,
     prior_kind: u32,
     count: u32,
-    pad0: u32,
-    pad1: u32,
+    /// Trajectories per run (the run axis; = b for one run).
+    br: u32,
+    /// Backward chunks per run.
+    ncr: u32,
 }
 
 /// Uniform slots are 256 bytes apart (the largest offset alignment wgpu allows an adapter).
@@ -106,6 +110,8 @@ struct Tape {
     pbuf: wgpu::Buffer,
     obs: wgpu::Buffer,
     prior: wgpu::Buffer,
+    /// Per run: key0, key1, PL coefficient (f32 bits), unused.
+    runs: wgpu::Buffer,
 }
 
 struct Kernels {
@@ -122,6 +128,8 @@ struct Kernels {
 
 #[derive(Clone, PartialEq)]
 struct ShapeKey {
+    /// Runs side by side; b is their total trajectory count.
+    r: usize,
     b: usize,
     n: usize,
     t: usize,
@@ -135,6 +143,10 @@ struct State {
     np: usize,
     nchunks: usize,
     chunk: usize,
+    /// Trajectories per run.
+    br: usize,
+    /// Filter keys of the runs (loss_pl rewrites the run table with its coefficients).
+    seeds: Vec<u64>,
     cfg: FilterConfig,
     base: Params,
     tape: Tape,
@@ -634,6 +646,7 @@ impl GpuBackend {
         pbuf_len: usize,
         prior_len: usize,
     ) -> std::result::Result<Tape, GpuError> {
+        let nruns = shape.r as u64;
         let c = &self.ctx;
         let (b, n, t) = (shape.b, shape.n, shape.t);
         let bn = (b * n) as u64;
@@ -670,11 +683,12 @@ impl GpuBackend {
             du: c.storage("du", bn * f)?,
             gpar: c.storage("gpar", bn * d as u64 * f)?,
             gacc: c.storage("gacc", ((nchunks * np) as u64 + bn) * f)?,
-            grads: c.storage("grads", np as u64 * f)?,
+            grads: c.storage("grads", (nruns * np as u64).max(1) * f)?,
             lin: c.storage("lin", 2 * bn * f)?,
             pbuf: c.storage("pbuf", pbuf_len as u64 * f)?,
             obs: c.storage("obs", (b * t * m) as u64 * f)?,
             prior: c.storage("prior", prior_len as u64 * f)?,
+            runs: c.storage("runs", 4 * nruns * f)?,
         })
     }
 
@@ -727,6 +741,153 @@ impl GpuBackend {
         Ok(())
     }
 
+    /// Allocate (or reuse) the tape for `runs.len()` runs of `br` trajectories each and upload
+    /// their parameters ([R][NP]; the known model's constants once), observations, priors
+    /// ([R][2d]) and keys. One run is the plain `setup`.
+    fn setup_impl(
+        &mut self,
+        model: &Model,
+        br: usize,
+        t_len: usize,
+        cfg: &FilterConfig,
+        runs: &[Run],
+    ) -> Result<()> {
+        let (d, m) = (model.d(), model.m());
+        let nr = runs.len();
+        let b = nr * br;
+        let (header, model_impl, mut pvals) = model_header(model, runs[0].params);
+        let np = model.n_params();
+        if np > 0 {
+            for run in &runs[1..] {
+                pvals.extend(run.params.iter().map(|&v| v as f32));
+            }
+        }
+        let shape = ShapeKey {
+            r: nr,
+            b,
+            n: cfg.n,
+            t: t_len,
+            header: header.clone(),
+            model_impl,
+        };
+        // chunks never straddle runs: each run is partitioned as it would be alone, so a run's
+        // gradient sums the same slices in the same order side by side as alone
+        let bn_r = br * cfg.n;
+        let (ncr, chunk) = if np == 0 {
+            (bn_r, 1)
+        } else {
+            let max_chunks = std::env::var("SDPF_GPU_MAX_CHUNKS")
+                .ok()
+                .and_then(|v| v.parse::<usize>().ok())
+                .unwrap_or(MAX_CHUNKS)
+                .max(1);
+            let c = bn_r.div_ceil(bn_r.min(max_chunks)).min(MAX_CHUNK_LEN);
+            (bn_r.div_ceil(c), c)
+        };
+        let nchunks = nr * ncr;
+        let mut prior_kind = None;
+        let mut prior_vals: Vec<f32> = Vec::with_capacity(nr * 2 * d);
+        for (r, run) in runs.iter().enumerate() {
+            let (kind, vals): (u32, Vec<f32>) = match &run.prior {
+                Prior::Gaussian { mean, std } => (
+                    0,
+                    mean.iter().chain(std.iter()).map(|&v| v as f32).collect(),
+                ),
+                Prior::Uniform { lo, hi } => (
+                    1,
+                    lo.iter()
+                        .map(|&v| v as f32)
+                        .chain(lo.iter().zip(hi).map(|(l, h)| (h - l) as f32))
+                        .collect(),
+                ),
+            };
+            if *prior_kind.get_or_insert(kind) != kind {
+                return Err(FilterError::Input(format!(
+                    "run {r}: its prior is of another kind than run 0's (the run axis needs one kind)"
+                )));
+            }
+            prior_vals.extend(vals);
+        }
+        let reuse = self.st.as_ref().is_some_and(|s| s.shape == shape);
+        if !reuse {
+            self.st = None;
+            let k = |name: &str, ns: u32| self.ctx.kernel(name, &header, model_impl, ns);
+            let kernels = Kernels {
+                init: k("init_particles", 4)?,
+                resample: k("resample", 6)?,
+                propose: k("propose_weigh", 7)?,
+                normalise: k("normalise", 6)?,
+                normalise_bwd: k("normalise_bwd", 7)?,
+                propose_bwd: k("propose_weigh_bwd", 10)?,
+                resample_bwd: k("resample_bwd", 8)?,
+                loss_pl: k("loss_pl", 9)?,
+                reduce: k("reduce_grads", 2)?,
+            };
+            let tape = self.alloc(&shape, d, m, np, nchunks, pvals.len(), prior_vals.len())?;
+            self.st = Some(State {
+                shape: shape.clone(),
+                d,
+                np,
+                nchunks,
+                chunk,
+                br,
+                seeds: vec![],
+                cfg: cfg.clone(),
+                base: Params::default(),
+                tape,
+                k: kernels,
+            });
+        }
+        let st = self.st.as_mut().unwrap();
+        st.cfg = cfg.clone();
+        st.seeds = runs.iter().map(|r| r.seed).collect();
+        st.base = Params {
+            b: b as u32,
+            n: cfg.n as u32,
+            d: d as u32,
+            m: m as u32,
+            t: 0,
+            t_len: t_len as u32,
+            key0: cfg.seed as u32,
+            key1: (cfg.seed >> 32) as u32,
+            nchunks: nchunks as u32,
+            chunk: chunk as u32,
+            np: np as u32,
+            always: (cfg.kappa >= 1.0) as u32,
+            kappa_n: (cfg.kappa * cfg.n as f64) as f32,
+            alpha: cfg.alpha as f32,
+            log_inv_n: -(cfg.n as f32).ln(),
+            prior_kind: prior_kind.unwrap_or(0),
+            br: br as u32,
+            ncr: ncr as u32,
+            ..Default::default()
+        };
+        let (pb, prb) = (st.tape.pbuf.clone(), st.tape.prior.clone());
+        let ob = st.tape.obs.clone();
+        if self.opts.fill_garbage {
+            self.fill_garbage()?;
+        }
+        self.write_raw(&pb, bytemuck::cast_slice(&pvals))?;
+        let obs: Vec<f32> = runs.iter().flat_map(|r| r.obs.iter().copied()).collect();
+        self.write_raw(&ob, bytemuck::cast_slice(&obs))?;
+        self.write_raw(&prb, bytemuck::cast_slice(&prior_vals))?;
+        self.write_run_table(&vec![0.0; nr])?;
+        Ok(())
+    }
+
+    /// The run table: each run's filter key and its PL coefficient.
+    fn write_run_table(&mut self, coefs: &[f64]) -> std::result::Result<(), GpuError> {
+        let st = self.st.as_ref().unwrap();
+        let tab: Vec<u32> = st
+            .seeds
+            .iter()
+            .zip(coefs)
+            .flat_map(|(&s, &c)| [s as u32, (s >> 32) as u32, (c as f32).to_bits(), 0])
+            .collect();
+        let buf = st.tape.runs.clone();
+        self.write_raw(&buf, bytemuck::cast_slice(&tab))
+    }
+
     fn params(&self, t: usize) -> Params {
         let st = self.st.as_ref().unwrap();
         Params {
@@ -748,102 +909,22 @@ impl Backend for GpuBackend {
     }
 
     fn setup(&mut self, p: &Problem) -> Result<()> {
-        let (d, m) = (p.model.d(), p.model.m());
-        let (header, model_impl, pvals) = model_header(p.model, p.params);
-        let shape = ShapeKey {
-            b: p.b,
-            n: p.cfg.n,
-            t: p.t,
-            header: header.clone(),
-            model_impl,
+        let run = Run {
+            params: p.params,
+            obs: p.obs,
+            prior: p.prior.clone(),
+            seed: p.cfg.seed,
         };
-        let np = p.model.n_params();
-        let bn = p.b * p.cfg.n;
-        let (nchunks, chunk) = if np == 0 {
-            (bn, 1)
-        } else {
-            let max_chunks = std::env::var("SDPF_GPU_MAX_CHUNKS")
-                .ok()
-                .and_then(|v| v.parse::<usize>().ok())
-                .unwrap_or(MAX_CHUNKS)
-                .max(1);
-            let c = bn.div_ceil(bn.min(max_chunks)).min(MAX_CHUNK_LEN);
-            (bn.div_ceil(c), c)
-        };
-        let (prior_kind, prior_vals): (u32, Vec<f32>) = match &p.prior {
-            Prior::Gaussian { mean, std } => (
-                0,
-                mean.iter().chain(std.iter()).map(|&v| v as f32).collect(),
-            ),
-            Prior::Uniform { lo, hi } => (
-                1,
-                lo.iter()
-                    .map(|&v| v as f32)
-                    .chain(lo.iter().zip(hi).map(|(l, h)| (h - l) as f32))
-                    .collect(),
-            ),
-        };
-        let reuse = self.st.as_ref().is_some_and(|s| s.shape == shape);
-        if !reuse {
-            self.st = None;
-            let k = |name: &str, ns: u32| self.ctx.kernel(name, &header, model_impl, ns);
-            let kernels = Kernels {
-                init: k("init_particles", 3)?,
-                resample: k("resample", 5)?,
-                propose: k("propose_weigh", 6)?,
-                normalise: k("normalise", 6)?,
-                normalise_bwd: k("normalise_bwd", 7)?,
-                propose_bwd: k("propose_weigh_bwd", 9)?,
-                resample_bwd: k("resample_bwd", 8)?,
-                loss_pl: k("loss_pl", 8)?,
-                reduce: k("reduce_grads", 2)?,
-            };
-            let tape = self.alloc(&shape, d, m, np, nchunks, pvals.len(), prior_vals.len())?;
-            self.st = Some(State {
-                shape: shape.clone(),
-                d,
-                np,
-                nchunks,
-                chunk,
-                cfg: p.cfg.clone(),
-                base: Params::default(),
-                tape,
-                k: kernels,
-            });
-        }
-        let st = self.st.as_mut().unwrap();
-        st.cfg = p.cfg.clone();
-        st.base = Params {
-            b: p.b as u32,
-            n: p.cfg.n as u32,
-            d: d as u32,
-            m: m as u32,
-            t: 0,
-            t_len: p.t as u32,
-            key0: p.cfg.seed as u32,
-            key1: (p.cfg.seed >> 32) as u32,
-            nchunks: nchunks as u32,
-            chunk: chunk as u32,
-            np: np as u32,
-            always: (p.cfg.kappa >= 1.0) as u32,
-            kappa_n: (p.cfg.kappa * p.cfg.n as f64) as f32,
-            alpha: p.cfg.alpha as f32,
-            log_inv_n: -(p.cfg.n as f32).ln(),
-            prior_kind,
-            ..Default::default()
-        };
-        let (pb, ob, prb) = (
-            st.tape.pbuf.clone(),
-            st.tape.obs.clone(),
-            st.tape.prior.clone(),
-        );
-        if self.opts.fill_garbage {
-            self.fill_garbage()?;
-        }
-        self.write_raw(&pb, bytemuck::cast_slice(&pvals))?;
-        self.write_raw(&ob, bytemuck::cast_slice(p.obs))?;
-        self.write_raw(&prb, bytemuck::cast_slice(&prior_vals))?;
-        Ok(())
+        self.setup_impl(p.model, p.b, p.t, &p.cfg, std::slice::from_ref(&run))
+    }
+
+    fn has_run_axis(&self) -> bool {
+        true
+    }
+
+    fn setup_runs(&mut self, runs: &Runs) -> Result<()> {
+        runs.validate()?;
+        self.setup_impl(runs.model, runs.b, runs.t, &runs.cfg, &runs.runs)
     }
 
     fn init_particles(&mut self) -> Result<()> {
@@ -853,6 +934,7 @@ impl Backend for GpuBackend {
             st.tape.prior.clone(),
             st.tape.x[0].clone(),
             st.tape.lw[0].clone(),
+            st.tape.runs.clone(),
         ];
         let n = st.shape.b * st.shape.n;
         let p = self.params(0);
@@ -870,6 +952,7 @@ impl Backend for GpuBackend {
             tp.lwt[t - 1].clone(),
             tp.flags.clone(),
             tp.cdf.clone(),
+            tp.runs.clone(),
         ];
         let b = st.shape.b as u32;
         let p = self.params(t);
@@ -888,6 +971,7 @@ impl Backend for GpuBackend {
             tp.anc[t - 1].clone(),
             tp.x[t].clone(),
             tp.logr.clone(),
+            tp.runs.clone(),
         ];
         let n = st.shape.b * st.shape.n;
         let p = self.params(t);
@@ -997,6 +1081,7 @@ impl Backend for GpuBackend {
             tp.gpar.clone(),
             tp.gacc.clone(),
             tp.lw[t].clone(),
+            tp.runs.clone(),
         ];
         let nc = st.nchunks;
         let p = self.params(t);
@@ -1028,16 +1113,29 @@ impl Backend for GpuBackend {
     }
 
     fn loss_pl(&mut self, coef: f64) -> Result<f64> {
+        Ok(self.loss_pl_runs(&[coef])?[0])
+    }
+
+    fn loss_pl_runs(&mut self, coefs: &[f64]) -> Result<Vec<f64>> {
         let st = self.st()?;
-        let (b, n, t_len) = (st.shape.b, st.shape.n, st.shape.t);
+        let (b, n, t_len, nr, br) = (st.shape.b, st.shape.n, st.shape.t, st.shape.r, st.br);
+        if coefs.len() != nr {
+            return Err(FilterError::Input(format!(
+                "{} PL coefficients for {nr} runs",
+                coefs.len()
+            )));
+        }
         let block = st.cfg.pl_block;
         let k = st.k.loss_pl.clone();
         let score_off = (st.nchunks * st.np * 4) as u64;
         let bn = b * n;
-        let want = coef != 0.0 && st.np > 0;
-        let scale = -1.0 / (b * t_len) as f64;
+        let want = coefs.iter().any(|&c| c != 0.0) && st.np > 0;
+        // each run's L_PL is averaged over its own trajectories
+        let scale = -1.0 / (br * t_len) as f64;
         let nc = st.nchunks;
         let gacc = st.tape.gacc.clone();
+        let scaled: Vec<f64> = coefs.iter().map(|&c| c * scale).collect();
+        self.write_run_table(&scaled)?;
         self.clear(&gacc, score_off, Some(4 * bn as u64));
         let nblocks = t_len.div_ceil(block);
         for kb in 0..nblocks {
@@ -1055,13 +1153,13 @@ impl Backend for GpuBackend {
                     tp.lw[te].clone(),
                     tp.lin.clone(),
                     tp.gacc.clone(),
+                    tp.runs.clone(),
                 ];
                 let p = Params {
                     s0: s0 as u32,
                     te: te as u32,
                     lin,
                     want: want as u32,
-                    coef: (coef * scale) as f32,
                     ..self.params(s)
                 };
                 self.dispatch(&k, "loss_pl", p, &bufs.each_ref(), groups(nc))?;
@@ -1071,7 +1169,10 @@ impl Backend for GpuBackend {
         let raw = self.read_raw("PL scores", &gacc, score_off, 4 * bn as u64)?;
         let sc: &[f32] = bytemuck::cast_slice(&raw);
         // log mu(x_start) is a constant of the state box and is left out (as on the CPU)
-        Ok(scale * sc.iter().map(|&v| v as f64).sum::<f64>())
+        Ok(sc
+            .chunks(br * n)
+            .map(|run| scale * run.iter().map(|&v| v as f64).sum::<f64>())
+            .collect())
     }
 
     fn read_grads(&mut self) -> Result<Vec<f64>> {
@@ -1080,11 +1181,12 @@ impl Backend for GpuBackend {
         if np == 0 {
             return Ok(vec![]);
         }
+        let len = st.shape.r * np;
         let k = st.k.reduce.clone();
         let bufs = [st.tape.gacc.clone(), st.tape.grads.clone()];
         let p = self.params(0);
-        self.dispatch(&k, "reduce_grads", p, &bufs.each_ref(), groups(np))?;
-        let raw = self.read_raw("gradient", &bufs[1], 0, 4 * np as u64)?;
+        self.dispatch(&k, "reduce_grads", p, &bufs.each_ref(), groups(len))?;
+        let raw = self.read_raw("gradient", &bufs[1], 0, 4 * len as u64)?;
         let g: &[f32] = bytemuck::cast_slice(&raw);
         Ok(g.iter().map(|&v| v as f64).collect())
     }

@@ -1,7 +1,9 @@
 //! Training: Adam, fixed label masks, the mini-batch loop with validation, early stopping and
 //! the best parameters kept.
 use crate::data::Dataset;
-use crate::filter::{self, Backend, FilterConfig, FilterError, Labels, LossSpec, Prior, Problem};
+use crate::filter::{
+    self, Backend, FilterConfig, FilterError, Labels, LossSpec, Prior, Problem, Run, Runs,
+};
 use crate::model::Model;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -183,6 +185,51 @@ pub fn evaluate(
     Ok(filter::rmse(&out.xhat, states))
 }
 
+/// The validation RMSE of several runs (each with its own parameters, data set, prior and
+/// filter seed), side by side where the backend has a run axis. The data sets must share their
+/// shape.
+pub fn evaluate_runs(
+    bk: &mut dyn Backend,
+    model: &Model,
+    runs: &[(&[f64], &Dataset, &Prior, u64)],
+    cfg: &FilterConfig,
+) -> Result<Vec<Result<f64, FilterError>>, FilterError> {
+    let Some(&(_, d0, _, _)) = runs.first() else {
+        return Ok(vec![]);
+    };
+    let mut states = Vec::with_capacity(runs.len());
+    for (r, &(_, ds, _, _)) in runs.iter().enumerate() {
+        if (ds.n_traj, ds.t) != (d0.n_traj, d0.t) {
+            return Err(FilterError::Input(format!(
+                "run {r}: data set {} has {} trajectories of {} steps, run 0's {} has {} of {}",
+                ds.name, ds.n_traj, ds.t, d0.name, d0.n_traj, d0.t
+            )));
+        }
+        states.push(ds.full_states().map_err(FilterError::Input)?);
+    }
+    let rr = Runs {
+        model,
+        b: d0.n_traj,
+        t: d0.t,
+        cfg: cfg.clone(),
+        runs: runs
+            .iter()
+            .map(|&(params, ds, prior, seed)| Run {
+                params,
+                obs: &ds.observations,
+                prior: prior.clone(),
+                seed,
+            })
+            .collect(),
+    };
+    let outs = filter::forward_runs(bk, &rr)?;
+    Ok(outs
+        .into_iter()
+        .zip(states)
+        .map(|(o, st)| o.map(|o| filter::rmse(&o.xhat, st)))
+        .collect())
+}
+
 /// Train `model` from `params` on `train` (labels drawn with the config's ratio and seed),
 /// validating on `val`. `progress(iter, loss, val)` is called after every iteration.
 #[allow(clippy::too_many_arguments)]
@@ -196,132 +243,313 @@ pub fn train(
     cfg: &TrainConfig,
     progress: &mut dyn FnMut(usize, f64, Option<f64>),
 ) -> Result<TrainResult, FilterError> {
-    let states = train.full_states().map_err(FilterError::Input)?;
-    let mask =
-        label_mask(train.n_traj, train.t, cfg.ratio, cfg.seed).map_err(FilterError::Input)?;
-    let n_labels = mask.iter().filter(|&&m| m).count();
-    let (w_elbo, w_pl) = match cfg.method {
-        Method::Dpf => (0.0, 0.0),
-        Method::SdpfElbo => (cfg.lambda, 0.0),
-        Method::SdpfPl => (0.0, cfg.lambda),
+    let run = TrainRun {
+        params,
+        train,
+        val,
+        prior,
+        cfg: cfg.clone(),
     };
-    let mut p = params;
-    let mut adam = Adam::new(p.len(), cfg.lr);
-    let val_cfg = FilterConfig {
-        seed: cfg.seed.wrapping_mul(7919).wrapping_add(1),
-        ..cfg.filter.clone()
-    };
-    let initial = evaluate(bk, model, &p, val, prior, &val_cfg)?;
-    let mut best = (initial, 0usize, p.clone());
-    let mut curve = vec![CurvePoint {
-        iter: 0,
-        loss: f64::NAN,
-        val_rmse: initial,
-    }];
-    let batch = if cfg.batch == 0 {
-        train.n_traj
-    } else {
-        cfg.batch.min(train.n_traj)
-    };
-    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xba7c4);
-    let (t, d, m) = (train.t, train.d, train.m);
-    let mut since_best = 0;
-    let mut iters = 0;
-    let mut recoveries: Vec<String> = Vec::new();
-    for it in 1..=cfg.iterations {
-        let mut order: Vec<usize> = (0..train.n_traj).collect();
-        if batch < train.n_traj {
-            order.shuffle(&mut r);
-        }
-        let sel = &order[..batch];
-        let mut obs = Vec::with_capacity(batch * t * m);
-        let mut st = Vec::with_capacity(batch * t * d);
-        let mut mk = Vec::with_capacity(batch * t);
-        for &b in sel {
-            obs.extend_from_slice(&train.observations[b * t * m..(b + 1) * t * m]);
-            st.extend_from_slice(&states[b * t * d..(b + 1) * t * d]);
-            mk.extend_from_slice(&mask[b * t..(b + 1) * t]);
-        }
-        let pr = Problem {
-            model,
-            params: &p,
-            obs: &obs,
-            b: batch,
-            t,
-            cfg: FilterConfig {
-                seed: cfg.seed.wrapping_mul(1_000_003).wrapping_add(it as u64),
-                ..cfg.filter.clone()
-            },
-            prior: prior.clone(),
-        };
-        let spec = LossSpec {
-            labels: Some(Labels {
-                states: &st,
-                mask: &mk,
-            }),
-            w_mse: 1.0,
-            w_elbo,
-            w_pl,
-        };
-        let (lv, g) = match filter::loss_and_grad(bk, &pr, &spec) {
-            Ok((lv, g, _)) => (lv, g),
-            Err(FilterError::Numerical { step, traj, what })
-                if recoveries.len() < MAX_RECOVERIES =>
-            {
-                // A learnt dynamic model can run away (flows amplify large states); go back to
-                // the best parameters with half the step size, and say so in the result.
-                recoveries.push(format!("iteration {it}: step {step}, trajectory {traj}: {what}; restarted from the parameters of iteration {} with lr {:.2e}", best.1, adam.lr * 0.5));
-                p = best.2.clone();
-                adam = Adam::new(p.len(), adam.lr * 0.5);
-                progress(it, f64::NAN, None);
-                continue;
-            }
-            Err(e) => return Err(e),
-        };
-        adam.step(&mut p, &g);
-        if let Some(i) = p.iter().position(|v| !v.is_finite()) {
-            return Err(FilterError::Numerical {
-                step: 0,
-                traj: 0,
-                what: format!(
-                    "iteration {it}: parameter {} became {} after the Adam step",
-                    model.layout().name_of(i),
-                    p[i]
-                ),
-            });
-        }
-        iters = it;
-        let mut vr = None;
-        if it % cfg.val_every.max(1) == 0 || it == cfg.iterations {
-            let v = evaluate(bk, model, &p, val, prior, &val_cfg)?;
-            curve.push(CurvePoint {
-                iter: it,
-                loss: lv.total,
-                val_rmse: v,
-            });
-            vr = Some(v);
-            if v < best.0 {
-                best = (v, it, p.clone());
-                since_best = 0;
-            } else {
-                since_best += 1;
-            }
-        }
-        progress(it, lv.total, vr);
-        if cfg.patience > 0 && since_best >= cfg.patience {
-            break;
+    let mut res = train_runs(bk, model, vec![run], &mut |_, it, l, v| progress(it, l, v))?;
+    res.pop().unwrap()
+}
+
+/// One run of `train_runs`: its start, data, prior and configuration.
+#[derive(Clone, Debug)]
+pub struct TrainRun<'a> {
+    pub params: Vec<f64>,
+    pub train: &'a Dataset,
+    pub val: &'a Dataset,
+    pub prior: &'a Prior,
+    pub cfg: TrainConfig,
+}
+
+/// Where one run of `train_runs` stands.
+struct RunState<'a> {
+    p: Vec<f64>,
+    adam: Adam,
+    best: (f64, usize, Vec<f64>),
+    initial: f64,
+    curve: Vec<CurvePoint>,
+    since_best: usize,
+    iters: usize,
+    recoveries: Vec<String>,
+    rng: rand_chacha::ChaCha8Rng,
+    states: &'a [f32],
+    mask: Vec<bool>,
+    n_labels: usize,
+    w_elbo: f64,
+    w_pl: f64,
+    val_seed: u64,
+    done: Option<Result<TrainResult, FilterError>>,
+}
+
+impl RunState<'_> {
+    fn result(&self) -> TrainResult {
+        TrainResult {
+            best_params: self.best.2.clone(),
+            best_val_rmse: self.best.0,
+            best_iter: self.best.1,
+            initial_val_rmse: self.initial,
+            curve: self.curve.clone(),
+            iterations_run: self.iters,
+            labels: self.n_labels,
+            recoveries: self.recoveries.clone(),
         }
     }
-    Ok(TrainResult {
-        best_params: best.2,
-        best_val_rmse: best.0,
-        best_iter: best.1,
-        initial_val_rmse: initial,
-        curve,
-        iterations_run: iters,
-        labels: n_labels,
-        recoveries,
-    })
+}
+
+/// Train several independent runs of one model shape side by side: each iteration filters all
+/// unfinished runs' mini-batches in one batched pass (on a backend with a run axis; else one
+/// after another) and steps each run's own Adam. Every run keeps its own learning rate, label
+/// set, mini-batch order, filter noise, validation curve, best parameters, early stopping and
+/// numerical-failure recoveries, exactly as `train` alone would: a failure in one run restarts
+/// (or ends) only that run. Runs must share the training-batch size, trajectory length,
+/// validation-set shape and filter settings (all but the seed). `progress(run, iter, loss, val)`.
+pub fn train_runs(
+    bk: &mut dyn Backend,
+    model: &Model,
+    runs: Vec<TrainRun>,
+    progress: &mut dyn FnMut(usize, usize, f64, Option<f64>),
+) -> Result<Vec<Result<TrainResult, FilterError>>, FilterError> {
+    let Some(r0) = runs.first() else {
+        return Ok(vec![]);
+    };
+    let batch_of = |r: &TrainRun| {
+        if r.cfg.batch == 0 {
+            r.train.n_traj
+        } else {
+            r.cfg.batch.min(r.train.n_traj)
+        }
+    };
+    let batch = batch_of(r0);
+    let fcfg = FilterConfig {
+        seed: 0,
+        ..r0.cfg.filter.clone()
+    };
+    for (i, r) in runs.iter().enumerate() {
+        let same_filter = FilterConfig {
+            seed: 0,
+            ..r.cfg.filter.clone()
+        } == fcfg;
+        let shape = (batch_of(r), r.train.t, r.val.n_traj, r.val.t);
+        let shape0 = (batch, r0.train.t, r0.val.n_traj, r0.val.t);
+        if shape != shape0 || !same_filter {
+            return Err(FilterError::Input(format!(
+                "run {i} cannot train beside run 0: (training batch, T, validation trajectories, \
+                 validation T) = {shape:?} vs {shape0:?}, filter settings {:?} vs {fcfg:?}",
+                r.cfg.filter
+            )));
+        }
+    }
+    let nr = runs.len();
+    let mut st: Vec<RunState> = Vec::with_capacity(nr);
+    for r in &runs {
+        let cfg = &r.cfg;
+        let (w_elbo, w_pl) = match cfg.method {
+            Method::Dpf => (0.0, 0.0),
+            Method::SdpfElbo => (cfg.lambda, 0.0),
+            Method::SdpfPl => (0.0, cfg.lambda),
+        };
+        let mut done = None;
+        let states = r.train.full_states().unwrap_or_else(|e| {
+            done = Some(Err(FilterError::Input(e)));
+            &[]
+        });
+        let mask = label_mask(r.train.n_traj, r.train.t, cfg.ratio, cfg.seed).unwrap_or_else(|e| {
+            done = Some(Err(FilterError::Input(e)));
+            vec![]
+        });
+        st.push(RunState {
+            p: r.params.clone(),
+            adam: Adam::new(r.params.len(), cfg.lr),
+            best: (f64::NAN, 0, r.params.clone()),
+            initial: f64::NAN,
+            curve: vec![],
+            since_best: 0,
+            iters: 0,
+            recoveries: vec![],
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xba7c4),
+            states,
+            n_labels: mask.iter().filter(|&&m| m).count(),
+            mask,
+            w_elbo,
+            w_pl,
+            val_seed: cfg.seed.wrapping_mul(7919).wrapping_add(1),
+            done,
+        });
+    }
+    // validate the runs in `which` with their current parameters: (run, RMSE or error)
+    let validate = |bk: &mut dyn Backend,
+                    st: &[RunState],
+                    which: &[usize]|
+     -> Result<Vec<Result<f64, FilterError>>, FilterError> {
+        let items: Vec<(&[f64], &Dataset, &Prior, u64)> = which
+            .iter()
+            .map(|&r| (&st[r].p[..], runs[r].val, runs[r].prior, st[r].val_seed))
+            .collect();
+        evaluate_runs(bk, model, &items, &fcfg)
+    };
+    let live: Vec<usize> = (0..nr).filter(|&r| st[r].done.is_none()).collect();
+    for (&r, v) in live.iter().zip(validate(bk, &st, &live)?) {
+        match v {
+            Ok(v) => {
+                let s = &mut st[r];
+                s.initial = v;
+                s.best = (v, 0, s.p.clone());
+                s.curve.push(CurvePoint {
+                    iter: 0,
+                    loss: f64::NAN,
+                    val_rmse: v,
+                });
+            }
+            Err(e) => st[r].done = Some(Err(e)),
+        }
+    }
+    let (t, d, m) = (r0.train.t, r0.train.d, r0.train.m);
+    let max_iters = runs.iter().map(|r| r.cfg.iterations).max().unwrap_or(0);
+    for it in 1..=max_iters {
+        let active: Vec<usize> = (0..nr).filter(|&r| st[r].done.is_none()).collect();
+        if active.is_empty() {
+            break;
+        }
+        // each run's mini-batch, drawn from its own RNG as `train` alone draws it
+        let mut obs = vec![Vec::with_capacity(batch * t * m); active.len()];
+        let mut sts = vec![Vec::with_capacity(batch * t * d); active.len()];
+        let mut mks = vec![Vec::with_capacity(batch * t); active.len()];
+        for (k, &r) in active.iter().enumerate() {
+            let (tr, s) = (runs[r].train, &mut st[r]);
+            let mut order: Vec<usize> = (0..tr.n_traj).collect();
+            if batch < tr.n_traj {
+                order.shuffle(&mut s.rng);
+            }
+            for &b in &order[..batch] {
+                obs[k].extend_from_slice(&tr.observations[b * t * m..(b + 1) * t * m]);
+                sts[k].extend_from_slice(&s.states[b * t * d..(b + 1) * t * d]);
+                mks[k].extend_from_slice(&s.mask[b * t..(b + 1) * t]);
+            }
+        }
+        let results = {
+            let rr = Runs {
+                model,
+                b: batch,
+                t,
+                cfg: fcfg.clone(),
+                runs: active
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &r)| Run {
+                        params: &st[r].p,
+                        obs: &obs[k],
+                        prior: runs[r].prior.clone(),
+                        seed: runs[r]
+                            .cfg
+                            .seed
+                            .wrapping_mul(1_000_003)
+                            .wrapping_add(it as u64),
+                    })
+                    .collect(),
+            };
+            let specs: Vec<LossSpec> = active
+                .iter()
+                .enumerate()
+                .map(|(k, &r)| LossSpec {
+                    labels: Some(Labels {
+                        states: &sts[k],
+                        mask: &mks[k],
+                    }),
+                    w_mse: 1.0,
+                    w_elbo: st[r].w_elbo,
+                    w_pl: st[r].w_pl,
+                })
+                .collect();
+            filter::loss_and_grad_runs(bk, &rr, &specs)?
+        };
+        let mut to_val: Vec<(usize, f64)> = Vec::new();
+        for (&r, res) in active.iter().zip(results) {
+            let cfg = &runs[r].cfg;
+            let s = &mut st[r];
+            let (lv, g) = match res {
+                Ok((lv, g, _)) => (lv, g),
+                Err(FilterError::Numerical { step, traj, what })
+                    if s.recoveries.len() < MAX_RECOVERIES =>
+                {
+                    // A learnt dynamic model can run away (flows amplify large states); go back
+                    // to the best parameters with half the step size, and say so in the result.
+                    s.recoveries.push(format!("iteration {it}: step {step}, trajectory {traj}: {what}; restarted from the parameters of iteration {} with lr {:.2e}", s.best.1, s.adam.lr * 0.5));
+                    s.p = s.best.2.clone();
+                    s.adam = Adam::new(s.p.len(), s.adam.lr * 0.5);
+                    progress(r, it, f64::NAN, None);
+                    if it == cfg.iterations {
+                        s.done = Some(Ok(s.result()));
+                    }
+                    continue;
+                }
+                Err(e) => {
+                    s.done = Some(Err(e));
+                    continue;
+                }
+            };
+            s.adam.step(&mut s.p, &g);
+            if let Some(i) = s.p.iter().position(|v| !v.is_finite()) {
+                s.done = Some(Err(FilterError::Numerical {
+                    step: 0,
+                    traj: 0,
+                    what: format!(
+                        "iteration {it}: parameter {} became {} after the Adam step",
+                        model.layout().name_of(i),
+                        s.p[i]
+                    ),
+                }));
+                continue;
+            }
+            s.iters = it;
+            if it % cfg.val_every.max(1) == 0 || it == cfg.iterations {
+                to_val.push((r, lv.total));
+            } else {
+                progress(r, it, lv.total, None);
+            }
+        }
+        let which: Vec<usize> = to_val.iter().map(|&(r, _)| r).collect();
+        let vals = if which.is_empty() {
+            vec![]
+        } else {
+            validate(bk, &st, &which)?
+        };
+        for (&(r, loss), v) in to_val.iter().zip(vals) {
+            let s = &mut st[r];
+            match v {
+                Ok(v) => {
+                    s.curve.push(CurvePoint {
+                        iter: it,
+                        loss,
+                        val_rmse: v,
+                    });
+                    if v < s.best.0 {
+                        s.best = (v, it, s.p.clone());
+                        s.since_best = 0;
+                    } else {
+                        s.since_best += 1;
+                    }
+                    progress(r, it, loss, Some(v));
+                }
+                Err(e) => s.done = Some(Err(e)),
+            }
+        }
+        for &r in &active {
+            let cfg = &runs[r].cfg;
+            let s = &mut st[r];
+            if s.done.is_none()
+                && (it == cfg.iterations || (cfg.patience > 0 && s.since_best >= cfg.patience))
+            {
+                s.done = Some(Ok(s.result()));
+            }
+        }
+    }
+    Ok(st
+        .into_iter()
+        .map(|mut s| s.done.take().unwrap_or_else(|| Ok(s.result())))
+        .collect())
 }
 
 /// A saved model: its description, parameter layout and values.
