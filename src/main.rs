@@ -152,6 +152,12 @@ struct ExpLinearArgs {
     /// Output folder; a sweep started again with the same folder resumes.
     #[arg(long, default_value = "results/linear")]
     out: PathBuf,
+    /// Train up to K runs of one state dimension side by side: on the GPU path one batched pass
+    /// per iteration fills the device with all K models (each run's result is the same as
+    /// alone); on the CPU path they run one after another. Default: 16 on the GPU path,
+    /// 1 on the CPU path.
+    #[arg(long, value_name = "K")]
+    batch_runs: Option<usize>,
     #[command(flatten)]
     backend: BackendArgs,
 }
@@ -553,7 +559,7 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
 }
 
 fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
-    use sdpf::experiment::linear::{run_sweep, LinearConfig};
+    use sdpf::experiment::linear::{run_sweep_batched, LinearConfig};
     let mut cfg = match a.preset.unwrap_or(Preset::Default) {
         Preset::Default => LinearConfig::reduced(),
         Preset::Paper => LinearConfig::paper(),
@@ -584,10 +590,15 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
     }
     cfg.validate()?;
     let total = cfg.runs().len();
-    {
+    let batch_runs = {
         let bk = backend::make(&a.backend, false)?;
+        let k = match a.batch_runs {
+            Some(k) => k,
+            None if bk.has_run_axis() => sdpf::experiment::linear::GPU_BATCH_RUNS,
+            None => 1,
+        };
         println!(
-            "experiment linear: {} runs (dims {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} iterations, backend {}; results in {}",
+            "experiment linear: {} runs (dims {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} iterations, backend {}, up to {k} runs side by side; results in {}",
             total,
             cfg.dims,
             cfg.ratios,
@@ -598,7 +609,8 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
             bk.name(),
             a.out.display()
         );
-    }
+        k
+    };
     let bar = indicatif::ProgressBar::new(total as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template(
@@ -608,10 +620,11 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
     );
     let mut reused = 0;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let rep = run_sweep(
+    let rep = run_sweep_batched(
         &cfg,
         &a.out,
         &a.backend,
+        batch_runs,
         &mut |done, total, r, was_reused| {
             reused += was_reused as usize;
             if !tty {

@@ -360,3 +360,90 @@ fn batched_training_equals_each_run_trained_alone() {
         assert!(last != b.initial_val_rmse, "run {r} did not train");
     }
 }
+
+fn sweep_dir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("sdpf-runs-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn batched_sweep_equals_one_run_at_a_time_and_resumes() {
+    use sdpf::backend::{BackendArgs, BackendChoice};
+    use sdpf::experiment::linear::{run_sweep_batched, LinearConfig};
+    if gpu_common::backend().is_none() {
+        return;
+    }
+    let cfg = LinearConfig {
+        dims: vec![2],
+        ratios: vec![0.01, 1.0],
+        seeds: vec![0, 1],
+        lambdas: vec![1.0, 1e-2],
+        particles: 8,
+        iterations: 4,
+        val_every: 2,
+        trajectories: 10,
+        steps: 10,
+        hidden: vec![6],
+        ..LinearConfig::reduced()
+    };
+    let be = BackendArgs {
+        backend: BackendChoice::Gpu,
+        ..Default::default()
+    };
+    let (one, batched) = (sweep_dir("one"), sweep_dir("batched"));
+    let alone = run_sweep_batched(&cfg, &one, &be, 1, &mut |_, _, _, _| {}).unwrap();
+    // 20 runs in batches of 7, 7 and 6: batches cross from seed 0's runs into seed 1's
+    let mut fresh = 0;
+    let side = run_sweep_batched(&cfg, &batched, &be, 7, &mut |_, _, _, reused| {
+        fresh += !reused as usize
+    })
+    .unwrap();
+    assert_eq!((alone.runs.len(), fresh), (20, 20));
+    let check = |rep: &sdpf::experiment::types::SweepReport, what: &str| {
+        for (a, b) in rep.runs.iter().zip(&alone.runs) {
+            assert_eq!(a.key, b.key);
+            let va: Vec<f64> = a.curve.iter().map(|c| c.val_rmse).collect();
+            let vb: Vec<f64> = b.curve.iter().map(|c| c.val_rmse).collect();
+            let e = (
+                ((a.test_rmse - b.test_rmse) / b.test_rmse).abs(),
+                rel(&va, &vb),
+            );
+            assert!(e.0 < 1e-6 && e.1 < 1e-6, "{what} {}: {e:?}", a.key.id());
+            assert!(a.test_rmse.is_finite());
+        }
+    };
+    check(&side, "batched");
+    // resume: three unfinished runs, apart in the sweep, make one new batch; the others are
+    // neither retrained nor rewritten
+    let runs = batched.join("runs");
+    let mut files: Vec<_> = std::fs::read_dir(&runs)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    files.sort();
+    for i in [1, 8, 15] {
+        std::fs::remove_file(&files[i]).unwrap();
+    }
+    let mtimes: Vec<_> = files
+        .iter()
+        .filter(|p| p.exists())
+        .map(|p| (p.clone(), std::fs::metadata(p).unwrap().modified().unwrap()))
+        .collect();
+    let mut retrained = 0;
+    let resumed = run_sweep_batched(&cfg, &batched, &be, 7, &mut |_, _, _, reused| {
+        retrained += !reused as usize
+    })
+    .unwrap();
+    assert_eq!(retrained, 3);
+    for (p, t) in mtimes {
+        assert_eq!(
+            std::fs::metadata(&p).unwrap().modified().unwrap(),
+            t,
+            "{p:?}"
+        );
+    }
+    check(&resumed, "resumed");
+    let _ = std::fs::remove_dir_all(&one);
+    let _ = std::fs::remove_dir_all(&batched);
+}

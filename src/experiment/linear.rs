@@ -7,7 +7,7 @@ use crate::data::kalman;
 use crate::data::linear::{simulate, LinearSpec};
 use crate::filter::{rmse, FilterConfig, Prior};
 use crate::model::{KnownLinear, Model, NfDpf, NfDpfSpec, Proposal};
-use crate::train::{self, Method, TrainConfig};
+use crate::train::{self, Method, TrainConfig, TrainRun};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -204,12 +204,16 @@ pub fn run_one(
     sd: &SeedData,
     bk: &mut dyn crate::filter::Backend,
 ) -> Result<RunResult, String> {
+    run_batch(cfg, std::slice::from_ref(key), &[sd], bk)?
+        .pop()
+        .unwrap()
+}
+
+/// The model of a run's dimension and the run's training settings.
+fn run_setup(cfg: &LinearConfig, key: &RunKey) -> (NfDpf, TrainConfig) {
     let mut spec = NfDpfSpec::new(key.dim, key.dim);
     spec.hidden = cfg.hidden.clone();
     spec.layers = cfg.layers;
-    let nf = NfDpf::new(spec);
-    let p0: Vec<f64> = nf.init_params(key.seed).iter().map(|&v| v as f64).collect();
-    let model = Model::Nf(nf);
     let tc = TrainConfig {
         method: key.method,
         ratio: key.ratio,
@@ -228,44 +232,102 @@ pub fn run_one(
         patience: cfg.patience,
         seed: key.seed,
     };
-    let t0 = std::time::Instant::now();
-    let res = train::train(
-        bk,
-        &model,
-        p0,
-        &sd.parts[0],
-        &sd.parts[1],
-        &sd.prior,
-        &tc,
-        &mut |_, _, _| {},
-    )
-    .map_err(|e| format!("run {}: {e}", key.id()))?;
-    let test_cfg = FilterConfig {
-        seed: key.seed.wrapping_add(0x7e57),
-        ..tc.filter.clone()
-    };
-    let test_rmse = train::evaluate(
-        bk,
-        &model,
-        &res.best_params,
-        &sd.parts[2],
-        &sd.prior,
-        &test_cfg,
-    )
-    .map_err(|e| format!("run {} (test): {e}", key.id()))?;
-    Ok(RunResult {
-        key: key.clone(),
-        initial_val_rmse: res.initial_val_rmse,
-        best_val_rmse: res.best_val_rmse,
-        best_iter: res.best_iter,
-        test_rmse,
-        labels: res.labels,
-        iterations_run: res.iterations_run,
-        seconds: t0.elapsed().as_secs_f64(),
-        recoveries: res.recoveries,
-        curve: res.curve,
-    })
+    (NfDpf::new(spec), tc)
 }
+
+/// Train runs of one dimension side by side (`train::train_runs`: one batched pass per
+/// iteration on a backend with a run axis) and measure each on its test split. `sds[i]` is the
+/// seed data of `keys[i]`. Each run's result is what it would be trained alone; `seconds` is the
+/// batch's wall time shared out equally over its runs.
+pub fn run_batch(
+    cfg: &LinearConfig,
+    keys: &[RunKey],
+    sds: &[&SeedData],
+    bk: &mut dyn crate::filter::Backend,
+) -> Result<Vec<Result<RunResult, String>>, String> {
+    let Some(k0) = keys.first() else {
+        return Ok(vec![]);
+    };
+    if let Some(k) = keys.iter().find(|k| k.dim != k0.dim) {
+        return Err(format!(
+            "runs {} and {} have different dimensions and cannot train side by side",
+            k0.id(),
+            k.id()
+        ));
+    }
+    let (nf, _) = run_setup(cfg, k0);
+    let model = Model::Nf(nf.clone());
+    let runs: Vec<TrainRun> = keys
+        .iter()
+        .zip(sds)
+        .map(|(key, sd)| TrainRun {
+            params: nf.init_params(key.seed).iter().map(|&v| v as f64).collect(),
+            train: &sd.parts[0],
+            val: &sd.parts[1],
+            prior: &sd.prior,
+            cfg: run_setup(cfg, key).1,
+        })
+        .collect();
+    let what = match keys {
+        [k] => format!("run {}", k.id()),
+        _ => format!("batch of {} runs from {}", keys.len(), k0.id()),
+    };
+    let t0 = std::time::Instant::now();
+    let trained = train::train_runs(bk, &model, runs.clone(), &mut |_, _, _, _| {})
+        .map_err(|e| format!("{what}: {e}"))?;
+    // the test split of every run that trained, side by side as well
+    let ok: Vec<usize> = (0..keys.len()).filter(|&i| trained[i].is_ok()).collect();
+    let items: Vec<(&[f64], &crate::data::Dataset, &Prior, u64)> = ok
+        .iter()
+        .map(|&i| {
+            let res = trained[i].as_ref().unwrap();
+            (
+                &res.best_params[..],
+                &sds[i].parts[2],
+                &sds[i].prior,
+                keys[i].seed.wrapping_add(0x7e57),
+            )
+        })
+        .collect();
+    let test_cfg = FilterConfig {
+        seed: 0,
+        ..runs[0].cfg.filter.clone()
+    };
+    let tests = train::evaluate_runs(bk, &model, &items, &test_cfg)
+        .map_err(|e| format!("{what} (test): {e}"))?;
+    let mut test_of = vec![None; keys.len()];
+    for (&i, t) in ok.iter().zip(tests) {
+        test_of[i] = Some(t);
+    }
+    let seconds = t0.elapsed().as_secs_f64() / keys.len() as f64;
+    Ok(keys
+        .iter()
+        .zip(trained)
+        .zip(test_of)
+        .map(|((key, tr), te)| {
+            let res = tr.map_err(|e| format!("run {}: {e}", key.id()))?;
+            let test_rmse = te
+                .unwrap()
+                .map_err(|e| format!("run {} (test): {e}", key.id()))?;
+            Ok(RunResult {
+                key: key.clone(),
+                initial_val_rmse: res.initial_val_rmse,
+                best_val_rmse: res.best_val_rmse,
+                best_iter: res.best_iter,
+                test_rmse,
+                labels: res.labels,
+                iterations_run: res.iterations_run,
+                seconds,
+                recoveries: res.recoveries,
+                curve: res.curve,
+            })
+        })
+        .collect())
+}
+
+/// Runs trained side by side by default on a backend with a run axis (the GPU path); see
+/// EXPERIMENTS.md, "Batched runs on the GPU path".
+pub const GPU_BATCH_RUNS: usize = 16;
 
 /// Progress of a sweep: (runs done, runs total, the run just finished or reused).
 pub type Progress<'a> = dyn FnMut(usize, usize, &RunResult, bool) + 'a;
@@ -277,7 +339,23 @@ pub fn run_sweep(
     be: &BackendArgs,
     progress: &mut Progress,
 ) -> Result<SweepReport, String> {
+    run_sweep_batched(cfg, out, be, 1, progress)
+}
+
+/// `run_sweep` training up to `batch_runs` unfinished runs of one dimension side by side
+/// (`run_batch`); finished runs are saved at once, so a resumed sweep rebuilds its batches from
+/// the unfinished runs only.
+pub fn run_sweep_batched(
+    cfg: &LinearConfig,
+    out: &Path,
+    be: &BackendArgs,
+    batch_runs: usize,
+    progress: &mut Progress,
+) -> Result<SweepReport, String> {
     cfg.validate()?;
+    if batch_runs == 0 {
+        return Err("--batch-runs must be at least 1, got 0".into());
+    }
     std::fs::create_dir_all(out.join("runs")).map_err(|e| format!("{}: {e}", out.display()))?;
     let fp = cfg.run_fingerprint();
     let keys = cfg.runs();
@@ -285,28 +363,66 @@ pub fn run_sweep(
     let t0 = std::time::Instant::now();
     let mut bk = backend::make(be, true)?;
     let backend_name = bk.name();
-    let mut results = Vec::with_capacity(total);
     let mut kalman_rows = Vec::new();
-    let mut current: Option<((usize, u64), SeedData)> = None;
+    let mut seed_sets: Vec<((usize, u64), SeedData)> = Vec::new();
     for key in &keys {
         let sk = (key.dim, key.seed);
-        if current.as_ref().is_none_or(|c| c.0 != sk) {
+        if !seed_sets.iter().any(|(k, _)| *k == sk) {
             let sd = seed_data(cfg, key.dim, key.seed);
             kalman_rows.push((key.dim, key.seed, sd.kalman_test_rmse));
-            current = Some((sk, sd));
+            seed_sets.push((sk, sd));
         }
-        let sd = &current.as_ref().unwrap().1;
-        let (r, reused) = match load_done(out, key, &fp) {
-            Some(r) => (r, true),
-            None => {
-                let r = run_one(cfg, key, sd, bk.as_mut())?;
-                save_done(out, &fp, &r)?;
-                (r, false)
-            }
-        };
-        results.push(r);
-        progress(results.len(), total, results.last().unwrap(), reused);
     }
+    let sd_of = |key: &RunKey| {
+        &seed_sets
+            .iter()
+            .find(|(k, _)| *k == (key.dim, key.seed))
+            .unwrap()
+            .1
+    };
+    let mut results: Vec<Option<RunResult>> = vec![None; total];
+    let mut done = 0;
+    let mut pending: Vec<usize> = Vec::new();
+    for (i, key) in keys.iter().enumerate() {
+        if let Some(r) = load_done(out, key, &fp) {
+            done += 1;
+            progress(done, total, &r, true);
+            results[i] = Some(r);
+        } else {
+            pending.push(i);
+        }
+    }
+    // consecutive unfinished runs of one dimension, up to batch_runs at a time
+    let mut batches: Vec<Vec<usize>> = Vec::new();
+    for i in pending {
+        match batches.last_mut() {
+            Some(b) if b.len() < batch_runs && keys[b[0]].dim == keys[i].dim => b.push(i),
+            _ => batches.push(vec![i]),
+        }
+    }
+    for batch in batches {
+        let bkeys: Vec<RunKey> = batch.iter().map(|&i| keys[i].clone()).collect();
+        let sds: Vec<&SeedData> = bkeys.iter().map(sd_of).collect();
+        let mut first_err = None;
+        for (&i, r) in batch.iter().zip(run_batch(cfg, &bkeys, &sds, bk.as_mut())?) {
+            match r {
+                Ok(r) => {
+                    // saved before any error is reported, so a rerun resumes after it
+                    save_done(out, &fp, &r)?;
+                    done += 1;
+                    progress(done, total, &r, false);
+                    results[i] = Some(r);
+                }
+                Err(e) => {
+                    first_err.get_or_insert(e);
+                }
+            }
+        }
+        if let Some(e) = first_err {
+            return Err(e);
+        }
+    }
+    let results: Vec<RunResult> = results.into_iter().map(Option::unwrap).collect();
     let selected = select(&results);
     Ok(SweepReport {
         experiment: "linear".into(),

@@ -781,7 +781,19 @@ impl GpuBackend {
                 .and_then(|v| v.parse::<usize>().ok())
                 .unwrap_or(MAX_CHUNKS)
                 .max(1);
-            let c = bn_r.div_ceil(bn_r.min(max_chunks)).min(MAX_CHUNK_LEN);
+            let mut c = bn_r.div_ceil(bn_r.min(max_chunks)).min(MAX_CHUNK_LEN);
+            // many runs side by side: longer chunks (up to the cap) keep the gradient slices
+            // [R x chunks][NP] within one binding; a run's gradient then sums its particles in
+            // fewer, longer slices (the same sum up to f32 rounding)
+            let lim = self
+                .ctx
+                .limits
+                .max_storage_buffer_binding_size
+                .min(self.ctx.limits.max_buffer_size);
+            let bytes = |c: usize| 4 * (nr * bn_r.div_ceil(c) * np + nr * bn_r) as u64;
+            while c < MAX_CHUNK_LEN && bytes(c) > lim {
+                c += 1;
+            }
             (bn_r.div_ceil(c), c)
         };
         let nchunks = nr * ncr;
