@@ -202,11 +202,8 @@ fn batched_loss_and_grad_equals_each_run_alone() {
     }
     // the runs really differ (a batch that gave every run run 0's result would fail here)
     let g0 = &batched[0].as_ref().unwrap().1;
-    for r in 1..4 {
-        assert!(
-            rel(&batched[r].as_ref().unwrap().1, g0) > 1e-2,
-            "run {r} vs run 0"
-        );
+    for (r, res) in batched.iter().enumerate().skip(1) {
+        assert!(rel(&res.as_ref().unwrap().1, g0) > 1e-2, "run {r} vs run 0");
     }
 }
 
