@@ -82,6 +82,12 @@ pub fn make(args: &BackendArgs, quiet: bool) -> Result<Box<dyn Backend>, String>
     }
 }
 
+/// Whether the GPU path's adapter is a software one (lavapipe, llvmpipe): there the kernels run
+/// on the CPU and batching runs side by side does not pay (EXPERIMENTS.md).
+pub fn software_adapter(args: &BackendArgs) -> bool {
+    gpu_context(args).is_ok_and(|c| c.info.device_type == wgpu::DeviceType::Cpu)
+}
+
 fn gpu_options(args: &BackendArgs) -> crate::gpu::GpuOptions {
     crate::gpu::GpuOptions {
         adapter: args.adapter.clone(),

@@ -154,8 +154,8 @@ struct ExpLinearArgs {
     out: PathBuf,
     /// Train up to K runs of one state dimension side by side: on the GPU path one batched pass
     /// per iteration fills the device with all K models (each run's result is the same as
-    /// alone); on the CPU path they run one after another. Default: 16 on the GPU path,
-    /// 1 on the CPU path.
+    /// alone); on the CPU path they run one after another. Default: 16 on a hardware GPU, 1 on
+    /// a software adapter (lavapipe: measured slower batched, EXPERIMENTS.md) and the CPU path.
     #[arg(long, value_name = "K")]
     batch_runs: Option<usize>,
     #[command(flatten)]
@@ -594,7 +594,9 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
         let bk = backend::make(&a.backend, false)?;
         let k = match a.batch_runs {
             Some(k) => k,
-            None if bk.has_run_axis() => sdpf::experiment::linear::GPU_BATCH_RUNS,
+            None if bk.has_run_axis() && !backend::software_adapter(&a.backend) => {
+                sdpf::experiment::linear::GPU_BATCH_RUNS
+            }
             None => 1,
         };
         println!(

@@ -3,6 +3,14 @@
 //! (particles [T+1][B][N][d], log W, log W~, ancestors, flags, log Zhat, estimates), held as one
 //! buffer per step so no binding grows with T. Stage calls only record dispatches; the forward
 //! is submitted when its results are read (`read_forward`), the backward when the gradient is.
+//!
+//! Run axis (`setup_runs`): R runs of one model shape side by side, trajectories run-major
+//! (trajectory b is run b / B_r's). The parameter buffer holds [R][NP] (kernels read run r's at
+//! r * NP), the prior buffer [R][2d], and a run table [R][4] each run's Philox key and PL
+//! coefficient; every draw uses the run's key and its own trajectory index, so a run draws the
+//! noise it draws alone. Backward chunks never straddle runs (run r owns chunks
+//! [r * ncr, (r + 1) * ncr), partitioned as alone) and `reduce_grads` sums each run's chunks in
+//! order into grads [R][NP]. One run is the plain `setup`.
 use super::context::{GpuContext, Kernel};
 use super::{GpuError, GpuOptions};
 use crate::filter::{
