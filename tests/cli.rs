@@ -119,6 +119,20 @@ fn bad_datasets_name_the_problem() {
 
 #[test]
 fn bad_options_name_the_problem() {
+    let sweep = tmp("sweep0").display().to_string();
+    fails_with(
+        &[
+            "experiment",
+            "linear",
+            "--batch-runs",
+            "0",
+            "--backend",
+            "cpu",
+            "--out",
+            &sweep,
+        ],
+        "--batch-runs must be at least 1, got 0",
+    );
     let data = tmp("lin2.json").display().to_string();
     assert!(
         sdpf(&[
