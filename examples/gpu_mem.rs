@@ -1,0 +1,63 @@
+//! Resident memory over many GPU-path passes (alternating shapes, as training with validation
+//! does): `cargo run --release --example gpu_mem [passes]`.
+use sdpf::data::linear::{simulate, LinearSpec};
+use sdpf::filter::{forward, loss_and_grad, FilterConfig, LossSpec, Prior, Problem};
+use sdpf::gpu::{GpuBackend, GpuOptions};
+use sdpf::model::{Model, NfDpf, NfDpfSpec};
+
+fn rss_mb() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    s.lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        .unwrap_or(0.0)
+        / 1024.0
+}
+
+fn main() {
+    let passes: usize = std::env::args()
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(200);
+    let mut gpu = GpuBackend::new(&GpuOptions::default()).expect("GPU adapter");
+    let d = 2;
+    let model = Model::Nf(NfDpf::new(NfDpfSpec::new(d, d)));
+    let params: Vec<f64> = match &model {
+        Model::Nf(nf) => nf.init_params(0).iter().map(|&v| v as f64).collect(),
+        _ => vec![],
+    };
+    let data = simulate(&LinearSpec {
+        d,
+        t: 100,
+        trajectories: 30,
+        seed: 0,
+    });
+    let spec = LossSpec {
+        w_elbo: 1.0,
+        ..Default::default()
+    };
+    for i in 0..passes {
+        let b = if i % 5 == 4 { 10 } else { 30 };
+        let p = Problem {
+            model: &model,
+            params: &params,
+            obs: &data.observations[..b * 100 * d],
+            b,
+            t: 100,
+            cfg: FilterConfig {
+                n: 16,
+                seed: i as u64,
+                ..Default::default()
+            },
+            prior: Prior::standard_normal(d),
+        };
+        if b == 10 {
+            forward(&mut gpu, &p).unwrap();
+        } else {
+            loss_and_grad(&mut gpu, &p, &spec).unwrap();
+        }
+        if i % 20 == 0 || i + 1 == passes {
+            println!("pass {i}: RSS {:.0} MB", rss_mb());
+        }
+    }
+}
