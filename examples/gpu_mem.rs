@@ -1,9 +1,9 @@
 //! Resident memory over many GPU-path passes (alternating shapes, as training with validation
-//! does): `cargo run --release --example gpu_mem [passes]`.
+//! does): `cargo run --release --example gpu_mem [passes] [nf]`.
 use sdpf::data::linear::{simulate, LinearSpec};
 use sdpf::filter::{forward, loss_and_grad, FilterConfig, LossSpec, Prior, Problem};
 use sdpf::gpu::{GpuBackend, GpuOptions};
-use sdpf::model::{Model, NfDpf, NfDpfSpec};
+use sdpf::model::{KnownLinear, Model, NfDpf, NfDpfSpec, Proposal};
 
 fn rss_mb() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
@@ -21,7 +21,12 @@ fn main() {
         .unwrap_or(200);
     let mut gpu = GpuBackend::new(&GpuOptions::default()).expect("GPU adapter");
     let d = 2;
-    let model = Model::Nf(NfDpf::new(NfDpfSpec::new(d, d)));
+    // `nf` as the second argument: the NF-DPF (slow on software adapters); else the known model
+    let model = if std::env::args().nth(2).as_deref() == Some("nf") {
+        Model::Nf(NfDpf::new(NfDpfSpec::new(d, d)))
+    } else {
+        Model::Known(KnownLinear::paper(d, Proposal::Bootstrap))
+    };
     let params: Vec<f64> = match &model {
         Model::Nf(nf) => nf.init_params(0).iter().map(|&v| v as f64).collect(),
         _ => vec![],

@@ -63,6 +63,17 @@ pub struct BenchRow {
     pub skipped: Option<String>,
 }
 
+/// The benchmark's filter: resampling at every step, alpha = 0.5.
+fn bench_filter(n: usize) -> FilterConfig {
+    FilterConfig {
+        n,
+        kappa: 1.0,
+        alpha: 0.5,
+        seed: 1,
+        pl_block: 10,
+    }
+}
+
 /// Share of the memory budget the CPU path may plan its tape and backward buffers in.
 const CPU_BUDGET_SHARE: f64 = 0.9;
 
@@ -157,13 +168,7 @@ pub fn run(
                     obs: &data.observations,
                     b: 1,
                     t: 2,
-                    cfg: FilterConfig {
-                        n: 64,
-                        kappa: 1.0,
-                        alpha: 0.5,
-                        seed: 1,
-                        pl_block: 10,
-                    },
+                    cfg: bench_filter(64),
                     prior: Prior::standard_normal(d),
                 };
                 let spec = LossSpec {
@@ -238,13 +243,7 @@ pub fn run(
                         obs: &data.observations,
                         b,
                         t,
-                        cfg: FilterConfig {
-                            n,
-                            kappa: 1.0,
-                            alpha: 0.5,
-                            seed: 1,
-                            pl_block: 10,
-                        },
+                        cfg: bench_filter(n),
                         prior: Prior::standard_normal(d),
                     };
                     let spec = LossSpec {

@@ -455,18 +455,7 @@ pub fn loss_and_grad<B: Backend + ?Sized>(
     loss: &LossSpec,
 ) -> Result<(LossValues, Vec<f64>, ForwardOut)> {
     p.validate()?;
-    let d = p.model.d();
-    if let Some(lab) = &loss.labels {
-        if lab.mask.len() != p.b * p.t || lab.states.len() != p.b * p.t * d {
-            return Err(FilterError::Input(format!(
-                "labels hold {} mask entries and {} state values, expected {} and {}",
-                lab.mask.len(),
-                lab.states.len(),
-                p.b * p.t,
-                p.b * p.t * d
-            )));
-        }
-    }
+    check_labels(p, loss)?;
     let n_lab = loss
         .labels
         .as_ref()
@@ -506,6 +495,23 @@ pub fn loss_and_grad<B: Backend + ?Sized>(
         });
     }
     Ok((lv, grad, all))
+}
+
+/// Labels must cover every (trajectory, step) of the problem.
+fn check_labels(p: &Problem, loss: &LossSpec) -> Result<()> {
+    let d = p.model.d();
+    if let Some(lab) = &loss.labels {
+        if lab.mask.len() != p.b * p.t || lab.states.len() != p.b * p.t * d {
+            return Err(FilterError::Input(format!(
+                "labels hold {} mask entries and {} state values, expected {} and {}",
+                lab.mask.len(),
+                lab.states.len(),
+                p.b * p.t,
+                p.b * p.t * d
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// One group's share: trajectories g0 .. g0 + sub.b of a problem of `b_all`, with `n_lab`
@@ -561,16 +567,8 @@ fn adjoint_seeds(
 ) -> Result<LossValues> {
     let d = p.model.d();
     let mut lv = LossValues::default();
+    check_labels(p, loss)?;
     if let Some(lab) = &loss.labels {
-        if lab.mask.len() != p.b * p.t || lab.states.len() != p.b * p.t * d {
-            return Err(FilterError::Input(format!(
-                "labels hold {} mask entries and {} state values, expected {} and {}",
-                lab.mask.len(),
-                lab.states.len(),
-                p.b * p.t,
-                p.b * p.t * d
-            )));
-        }
         lv.mse = mse_loss(&out.xhat, lab, d, loss.w_mse, dxhat);
     }
     let bt = (p.b * p.t) as f64;
