@@ -1,5 +1,6 @@
 //! Resident memory over many GPU-path passes (alternating shapes, as training with validation
-//! does): `cargo run --release --example gpu_mem [passes] [nf]`.
+//! does): `cargo run --release --example gpu_mem [passes] [nf]`; SAME_SHAPE=1 keeps one shape,
+//! FWD_ONLY=1 runs forward passes only.
 use sdpf::data::linear::{simulate, LinearSpec};
 use sdpf::filter::{forward, loss_and_grad, FilterConfig, LossSpec, Prior, Problem};
 use sdpf::gpu::{GpuBackend, GpuOptions};
@@ -42,7 +43,8 @@ fn main() {
         ..Default::default()
     };
     for i in 0..passes {
-        let b = if i % 5 == 4 { 10 } else { 30 };
+        let same = std::env::var("SAME_SHAPE").is_ok();
+        let b = if i % 5 == 4 && !same { 10 } else { 30 };
         let p = Problem {
             model: &model,
             params: &params,
@@ -56,7 +58,7 @@ fn main() {
             },
             prior: Prior::standard_normal(d),
         };
-        if b == 10 {
+        if b == 10 || std::env::var("FWD_ONLY").is_ok() {
             forward(&mut gpu, &p).unwrap();
         } else {
             loss_and_grad(&mut gpu, &p, &spec).unwrap();
