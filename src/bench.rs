@@ -63,6 +63,27 @@ pub struct BenchRow {
     pub skipped: Option<String>,
 }
 
+impl BenchRow {
+    /// A configuration with nothing measured yet.
+    fn new(backend: String, model: BenchModel, n: usize, b: usize) -> Self {
+        BenchRow {
+            backend,
+            model,
+            n,
+            b,
+            forward_s: None,
+            forward_steps_per_s: None,
+            fwd_bwd_s: None,
+            fwd_bwd_steps_per_s: None,
+            peak_rss: None,
+            checkpoint: None,
+            groups: None,
+            stages: vec![],
+            skipped: None,
+        }
+    }
+}
+
 /// The benchmark's filter: resampling at every step, alpha = 0.5.
 fn bench_filter(n: usize) -> FilterConfig {
     FilterConfig {
@@ -123,19 +144,8 @@ pub fn run(
                     for &b in &cfg.batches {
                         for &n in &cfg.particles {
                             let row = BenchRow {
-                                backend: format!("{choice:?}").to_lowercase(),
-                                model,
-                                n,
-                                b,
-                                forward_s: None,
-                                forward_steps_per_s: None,
-                                fwd_bwd_s: None,
-                                fwd_bwd_steps_per_s: None,
-                                peak_rss: None,
-                                checkpoint: None,
-                                groups: None,
-                                stages: vec![],
                                 skipped: Some(e.clone()),
+                                ..BenchRow::new(format!("{choice:?}").to_lowercase(), model, n, b)
                             };
                             progress(&row);
                             rows.push(row);
@@ -186,21 +196,7 @@ pub fn run(
                     seed: 0,
                 });
                 for &n in &cfg.particles {
-                    let mut row = BenchRow {
-                        backend: bk.name(),
-                        model: model_kind,
-                        n,
-                        b,
-                        forward_s: None,
-                        forward_steps_per_s: None,
-                        fwd_bwd_s: None,
-                        fwd_bwd_steps_per_s: None,
-                        peak_rss: None,
-                        checkpoint: None,
-                        groups: None,
-                        stages: vec![],
-                        skipped: None,
-                    };
+                    let mut row = BenchRow::new(bk.name(), model_kind, n, b);
                     let steps_per_run = (n * b * t) as u64;
                     if cfg.max_particle_steps > 0 && steps_per_run > cfg.max_particle_steps {
                         row.skipped = Some(format!(

@@ -296,6 +296,13 @@ pub struct ForwardOut {
 }
 
 impl ForwardOut {
+    /// Append the next trajectories' output (a later group of the same problem).
+    fn append(&mut self, o: ForwardOut) {
+        self.xhat.extend(o.xhat);
+        self.logz.extend(o.logz);
+        self.resampled += o.resampled;
+    }
+
     /// Sum over t of log Zhat_t per trajectory: log of the likelihood estimate.
     pub fn log_lik(&self, b: usize, t: usize) -> Vec<f64> {
         (0..b)
@@ -340,10 +347,7 @@ pub fn forward<B: Backend + ?Sized>(bk: &mut B, p: &Problem) -> Result<ForwardOu
         bk.set_traj_offset(g0);
         let out = forward_pass(bk, &sub).map_err(|e| shift_traj(e, g0));
         bk.set_traj_offset(0);
-        let out = out?;
-        all.xhat.extend(out.xhat);
-        all.logz.extend(out.logz);
-        all.resampled += out.resampled;
+        all.append(out?);
     }
     Ok(all)
 }
@@ -476,25 +480,22 @@ pub fn loss_and_grad<B: Backend + ?Sized>(
         for (a, v) in grad.iter_mut().zip(g) {
             *a += v;
         }
-        all.xhat.extend(out.xhat);
-        all.logz.extend(out.logz);
-        all.resampled += out.resampled;
+        all.append(out);
     }
-    // PL walks every lineage again (and re-materialises checkpointed steps): only when asked.
+    set_total(&mut lv, loss);
+    check_grads(&grad, p)?;
+    Ok((lv, grad, all))
+}
+
+/// The weighted total; PL (walking every lineage again, and re-materialising checkpointed
+/// steps) is only computed when its weight is non-zero, and is NaN otherwise.
+fn set_total(lv: &mut LossValues, loss: &LossSpec) {
     lv.total = loss.w_mse * lv.mse + loss.w_elbo * lv.elbo;
     if loss.w_pl != 0.0 {
         lv.total += loss.w_pl * lv.pl;
     } else {
         lv.pl = f64::NAN;
     }
-    if let Some(i) = grad.iter().position(|v| !v.is_finite()) {
-        return Err(FilterError::Numerical {
-            step: 0,
-            traj: 0,
-            what: format!("gradient of {} is {}", p.model.layout().name_of(i), grad[i]),
-        });
-    }
-    Ok((lv, grad, all))
 }
 
 /// Labels must cover every (trajectory, step) of the problem.
@@ -528,19 +529,7 @@ fn group_loss_and_grad<B: Backend + ?Sized>(
     let (d, t) = (sub.model.d(), sub.t);
     let mut dxhat = vec![0.0; sub.b * t * d];
     let mut dlogz = vec![0.0; sub.b * t];
-    let mut lv = LossValues::default();
-    if let Some(lab) = &loss.labels {
-        let part = Labels {
-            states: &lab.states[g0 * t * d..(g0 + sub.b) * t * d],
-            mask: &lab.mask[g0 * t..(g0 + sub.b) * t],
-        };
-        lv.mse = mse_part(&out.xhat, &part, d, loss.w_mse, n_lab, &mut dxhat);
-    }
-    let bt = (b_all * t) as f64;
-    lv.elbo = -out.logz.iter().sum::<f64>() / bt;
-    if loss.w_elbo != 0.0 {
-        dlogz.iter_mut().for_each(|v| *v = -loss.w_elbo / bt);
-    }
+    let mut lv = seeds(&out, sub, loss, g0, b_all, n_lab, &mut dxhat, &mut dlogz);
     bk.begin_backward(&dxhat, &dlogz)?;
     for s in (1..=t).rev() {
         bk.normalise_bwd(s)?;
@@ -565,18 +554,42 @@ fn adjoint_seeds(
     dxhat: &mut [f64],
     dlogz: &mut [f64],
 ) -> Result<LossValues> {
-    let d = p.model.d();
-    let mut lv = LossValues::default();
     check_labels(p, loss)?;
+    let n_lab = loss
+        .labels
+        .as_ref()
+        .map_or(0, |l| l.mask.iter().filter(|&&m| m).count());
+    Ok(seeds(out, p, loss, 0, p.b, n_lab, dxhat, dlogz))
+}
+
+/// MSE and ELBO parts and adjoint seeds of trajectories g0 .. g0 + p.b of a problem of `b_all`
+/// trajectories with `n_lab` labels in all (the whole problem's normalisers).
+#[allow(clippy::too_many_arguments)]
+fn seeds(
+    out: &ForwardOut,
+    p: &Problem,
+    loss: &LossSpec,
+    g0: usize,
+    b_all: usize,
+    n_lab: usize,
+    dxhat: &mut [f64],
+    dlogz: &mut [f64],
+) -> LossValues {
+    let (d, t) = (p.model.d(), p.t);
+    let mut lv = LossValues::default();
     if let Some(lab) = &loss.labels {
-        lv.mse = mse_loss(&out.xhat, lab, d, loss.w_mse, dxhat);
+        let part = Labels {
+            states: &lab.states[g0 * t * d..(g0 + p.b) * t * d],
+            mask: &lab.mask[g0 * t..(g0 + p.b) * t],
+        };
+        lv.mse = mse_part(&out.xhat, &part, d, loss.w_mse, n_lab, dxhat);
     }
-    let bt = (p.b * p.t) as f64;
+    let bt = (b_all * t) as f64;
     lv.elbo = -out.logz.iter().sum::<f64>() / bt;
     if loss.w_elbo != 0.0 {
         dlogz.iter_mut().for_each(|v| *v = -loss.w_elbo / bt);
     }
-    Ok(lv)
+    lv
 }
 
 /// The first non-finite gradient entry as a numerical failure.
@@ -709,13 +722,8 @@ pub fn loss_and_grad_runs<B: Backend + ?Sized>(
         .map(|(r, (f, lv))| {
             let (o, mut lv) = (f?, lv?);
             let loss = &losses[r];
-            lv.total = loss.w_mse * lv.mse + loss.w_elbo * lv.elbo;
-            if loss.w_pl != 0.0 {
-                lv.pl = pls[r];
-                lv.total += loss.w_pl * lv.pl;
-            } else {
-                lv.pl = f64::NAN;
-            }
+            lv.pl = pls[r];
+            set_total(&mut lv, loss);
             let gr = g[r * np..(r + 1) * np].to_vec();
             check_grads(&gr, &runs.problem(r))?;
             Ok((lv, gr, o))

@@ -891,14 +891,9 @@ impl GpuBackend {
         // gradient sums the same slices in the same order side by side as alone
         let bn_r = br * cfg.n;
         let (ncr, chunk) = if np == 0 {
-            (bn_r, 1)
+            grad_chunks(bn_r, np)
         } else {
-            let max_chunks = std::env::var("SDPF_GPU_MAX_CHUNKS")
-                .ok()
-                .and_then(|v| v.parse::<usize>().ok())
-                .unwrap_or(MAX_CHUNKS)
-                .max(1);
-            let mut c = bn_r.div_ceil(bn_r.min(max_chunks)).min(MAX_CHUNK_LEN);
+            let mut c = grad_chunks(bn_r, np).1;
             // many runs side by side: longer chunks (up to the cap) keep the gradient slices
             // [R x chunks][NP] within one binding; a run's gradient then sums its particles in
             // fewer, longer slices (the same sum up to f32 rounding)

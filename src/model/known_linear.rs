@@ -1,6 +1,6 @@
 //! The known linear-Gaussian model (true parameters, nothing learnt): the correctness oracle.
 //! x_t = A x_{t-1} + N(0, Q), y_t = B x_t + N(0, R); bootstrap or locally optimal proposal.
-use super::gaussian::{full_logpdf, full_logpdf_grad_x, matvec};
+use super::gaussian::{full_logpdf, full_logpdf_grad_x, matvec, matvec_bwd};
 use crate::real::{Real, HALF_LOG_2PI};
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
@@ -318,11 +318,7 @@ impl KnownLinear {
                             matvec(&mt.b, x, None, mu);
                             // d/dmu log N(y; mu, R) = -d/dy
                             full_logpdf_grad_x(mu, y, &mt.r_prec, glogr, gmu);
-                            for r in 0..m {
-                                for c in 0..d {
-                                    gx[c] += mt.b[r * d + c] * gmu[r];
-                                }
-                            }
+                            matvec_bwd(&mt.b, x, gmu, None, None, gx);
                         }
                     }
                     &mt.a
@@ -331,20 +327,12 @@ impl KnownLinear {
                     // x = M parent + K y + L eps, log r = log N(y; H parent, S)
                     matvec(&mt.h, parent, None, mu);
                     full_logpdf_grad_x(mu, y, &mt.s_prec, glogr, gmu);
-                    for r in 0..m {
-                        for c in 0..d {
-                            gparent[c] += mt.h[r * d + c] * gmu[r];
-                        }
-                    }
+                    matvec_bwd(&mt.h, parent, gmu, None, None, gparent);
                     &mt.opt_m
                 }
             };
-            for (r, &g) in gx.iter().enumerate() {
-                let row = &mat[r * d..(r + 1) * d];
-                for (gp, &a) in gparent.iter_mut().zip(row) {
-                    *gp += a * g;
-                }
-            }
+            // gparent += mat^T gx
+            matvec_bwd(mat, parent, gx, None, None, gparent);
         })
     }
 }
