@@ -44,6 +44,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         logz[tb] = lz;
     }
     let ok = is_finite(lz);
+    // unrolled (see the preprocessor): constant indices keep acc in registers
     var acc: array<f32, D>;
     for (var i = lo; i < hi; i++) {
         if !ok {
@@ -53,14 +54,15 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         let l = lw[base + i] - lz;
         lw[base + i] = l;
         let w = exp(l);
-        for (var k = 0u; k < D; k++) {
-            acc[k] += w * x[(base + i) * D + k];
-        }
+        let e = (base + i) * D;
+#unroll k D
+        acc[{k}] += w * x[e + {k}u];
+#end
     }
-    for (var k = 0u; k < D; k++) {
-        let v = wg_sum(li, acc[k]);
-        if li == 0u {
-            xhat[tb * D + k] = select(f32_nan(), v, ok);
-        }
+#unroll k D
+    let v{k} = wg_sum(li, acc[{k}]);
+    if li == 0u {
+        xhat[tb * D + {k}u] = select(f32_nan(), v{k}, ok);
     }
+#end
 }

@@ -25,19 +25,20 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let lo = min(li * per, n);
     let hi = min(lo + per, n);
     let tb = (P.t - 1u) * P.b + b;
+    // unrolled (see the preprocessor): constant indices keep g in registers
     var g: array<f32, D>;
-    for (var k = 0u; k < D; k++) {
-        g[k] = dxhat[tb * D + k];
-    }
+#unroll k D
+    g[{k}] = dxhat[tb * D + {k}u];
+#end
     var sl = 0.0;
     for (var i = lo; i < hi; i++) {
         let w = exp(lw[base + i]);
         var dot = 0.0;
-        for (var k = 0u; k < D; k++) {
-            let e = (base + i) * D + k;
-            dx[e] = dx[e] + w * g[k];
-            dot += x[e] * g[k];
-        }
+        let e = (base + i) * D;
+#unroll k D
+        dx[e + {k}u] = dx[e + {k}u] + w * g[{k}];
+        dot += x[e + {k}u] * g[{k}];
+#end
         let dl = dlw[base + i] + w * dot;
         du[base + i] = dl;
         sl += dl;

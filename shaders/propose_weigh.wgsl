@@ -34,28 +34,27 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let r = run_of(b);
     PBASE = r * NP;
     RNG_KEY = vec2<u32>(runs[4u * r], runs[4u * r + 1u]);
+    // unrolled (see lib preprocess): constant indices keep these arrays in registers
     var parent: V;
     var eps: V;
     var y: V;
-    for (var k = 0u; k < D; k++) {
-        parent[k] = x_prev[j * D + k];
-    }
+#unroll k D
+    parent[{k}] = x_prev[j * D + {k}u];
+#end
     let yo = (b * P.t_len + P.t - 1u) * M;
-    for (var k = 0u; k < M; k++) {
-        y[k] = obs[yo + k];
-    }
-    for (var blk = 0u; blk * 4u < D; blk++) {
-        let z = rng_normal4(STREAM_PROPOSAL, blk, P.t, b - r * P.br, i);
-        for (var c = 0u; c < 4u; c++) {
-            if blk * 4u + c < D {
-                eps[blk * 4u + c] = z[c];
-            }
-        }
-    }
+#unroll k M
+    y[{k}] = obs[yo + {k}u];
+#end
+#unroll q DB
+    let z{q} = rng_normal4(STREAM_PROPOSAL, {q}u, P.t, b - r * P.br, i);
+#end
+#unroll k D
+    eps[{k}] = z{k/4}[{k%4}];
+#end
     var xo: V;
     let lr = model_propose_weigh(parent, y, eps, &xo);
-    for (var k = 0u; k < D; k++) {
-        x[g * D + k] = xo[k];
-    }
+#unroll k D
+    x[g * D + {k}u] = xo[{k}];
+#end
     logr[g] = lr;
 }

@@ -33,6 +33,52 @@ fn gadd(i: u32, v: f32) {
 
 #include "model"
 
+// One particle's backward (g: its index in the pass, r: its run).
+fn particle_bwd(g: u32, r: u32) {
+    let b = g / P.n;
+    let i = g % P.n;
+    let j = b * P.n + anc[g];
+    var parent: V;
+    var eps: V;
+    var y: V;
+    var gx: V;
+    var xc: V;
+    // unrolled (see the preprocessor): constant indices keep these arrays in registers
+    let dug = du[g];
+    var zero_adj = dug == 0.0;
+#unroll k D
+    gx[{k}] = dx[g * D + {k}u];
+    zero_adj = zero_adj && gx[{k}] == 0.0;
+#end
+    let l = lw[g];
+    if zero_adj || (!is_finite(l) && l < 0.0) {
+#unroll k D
+        gpar[g * D + {k}u] = 0.0;
+#end
+        return;
+    }
+#unroll k D
+    parent[{k}] = x_prev[j * D + {k}u];
+    xc[{k}] = x[g * D + {k}u];
+#end
+    let yo = (b * P.t_len + P.t - 1u) * M;
+#unroll k M
+    y[{k}] = obs[yo + {k}u];
+#end
+    if MODEL_BWD_USES_NOISE {
+#unroll q DB
+        let z{q} = rng_normal4(STREAM_PROPOSAL, {q}u, P.t, b - r * P.br, i);
+#end
+#unroll k D
+        eps[{k}] = z{k/4}[{k%4}];
+#end
+    }
+    let gp = model_propose_weigh_bwd_x(parent, y, eps, xc, gx, dug, GBASE);
+#unroll k D
+    gpar[g * D + {k}u] = gp[{k}];
+#end
+}
+
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
     let c = flat_wg(wid, nwg) * 64u + li;
@@ -43,54 +89,17 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let r = c / P.ncr;
     PBASE = r * NP;
     RNG_KEY = vec2<u32>(runs[4u * r], runs[4u * r + 1u]);
+    if NP == 0u {
+        // one particle per chunk (grad_chunks): no loop, which software adapters run slower
+        particle_bwd(c, r);
+        return;
+    }
     let run_len = P.br * P.n;
     for (var kk = 0u; kk < P.chunk; kk++) {
         let gl = (c - r * P.ncr) * P.chunk + kk;
         if gl >= run_len {
             break;
         }
-        let g = r * run_len + gl;
-        let b = g / P.n;
-        let i = g % P.n;
-        let j = b * P.n + anc[g];
-        var parent: V;
-        var eps: V;
-        var y: V;
-        var gx: V;
-        var xc: V;
-        for (var k = 0u; k < D; k++) {
-            parent[k] = x_prev[j * D + k];
-            gx[k] = dx[g * D + k];
-            xc[k] = x[g * D + k];
-        }
-        var zero_adj = du[g] == 0.0;
-        for (var k = 0u; k < D; k++) {
-            zero_adj = zero_adj && gx[k] == 0.0;
-        }
-        let l = lw[g];
-        if zero_adj || (!is_finite(l) && l < 0.0) {
-            for (var k = 0u; k < D; k++) {
-                gpar[g * D + k] = 0.0;
-            }
-            continue;
-        }
-        let yo = (b * P.t_len + P.t - 1u) * M;
-        for (var k = 0u; k < M; k++) {
-            y[k] = obs[yo + k];
-        }
-        if MODEL_BWD_USES_NOISE {
-            for (var blk = 0u; blk * 4u < D; blk++) {
-                let z = rng_normal4(STREAM_PROPOSAL, blk, P.t, b - r * P.br, i);
-                for (var q = 0u; q < 4u; q++) {
-                    if blk * 4u + q < D {
-                        eps[blk * 4u + q] = z[q];
-                    }
-                }
-            }
-        }
-        let gp = model_propose_weigh_bwd_x(parent, y, eps, xc, gx, du[g], GBASE);
-        for (var k = 0u; k < D; k++) {
-            gpar[g * D + k] = gp[k];
-        }
+        particle_bwd(r * run_len + gl, r);
     }
 }

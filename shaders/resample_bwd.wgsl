@@ -2,6 +2,7 @@
 // sorted, so the children of ancestor j are one contiguous range; each range is summed by one
 // thread in child order (no atomics, deterministic). Gradients flow through W and q, not
 // through the discrete choice.
+#include "model_header"
 #include "lib/common.wgsl"
 #include "lib/reduce.wgsl"
 
@@ -16,27 +17,31 @@
 
 // One ancestor's contiguous range of children [c0, c1): dL/dx_{t-1} is the sum of the children's
 // dL/dparent, dL/dlog W_{t-1} goes through W and q.
-fn ancestor_bwd(base: u32, n: u32, d: u32, j: u32, c0: u32, c1: u32, sum_dl: f32) {
+fn ancestor_bwd(base: u32, n: u32, j: u32, c0: u32, c1: u32, sum_dl: f32) {
     var g = 0.0;
+    // unrolled (see the preprocessor): constant indices keep acc in registers
+    var acc: array<f32, D>;
     for (var i = c0; i < c1; i++) {
         g += du[base + i] - exp(lwt[base + i]) * sum_dl;
+        let e = (base + i) * D;
+#unroll k D
+        acc[{k}] += gpar[e + {k}u];
+#end
     }
-    for (var k = 0u; k < d; k++) {
-        var acc = 0.0;
-        for (var i = c0; i < c1; i++) {
-            acc += gpar[(base + i) * d + k];
-        }
-        dx_prev[(base + j) * d + k] = acc;
-    }
+    let o = (base + j) * D;
+#unroll k D
+    dx_prev[o + {k}u] = acc[{k}];
+#end
     let l = lw_prev[base + j];
     let q = P.alpha * exp(l) + (1.0 - P.alpha) / f32(n);
     dlw_prev[base + j] = g * (1.0 - P.alpha * exp(l) / q);
 }
 
-fn ancestor_zero(base: u32, d: u32, j: u32) {
-    for (var k = 0u; k < d; k++) {
-        dx_prev[(base + j) * d + k] = 0.0;
-    }
+fn ancestor_zero(base: u32, j: u32) {
+    let o = (base + j) * D;
+#unroll k D
+    dx_prev[o + {k}u] = 0.0;
+#end
     dlw_prev[base + j] = 0.0;
 }
 
@@ -47,7 +52,6 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         return;
     }
     let n = P.n;
-    let d = P.d;
     let base = b * n;
     let per = (n + RWG - 1u) / RWG;
     let lo = min(li * per, n);
@@ -55,9 +59,10 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let fl = wg_bcast_u32(li, flags[(P.t - 1u) * P.b + b]);
     if fl == 0u {
         for (var i = lo; i < hi; i++) {
-            for (var k = 0u; k < d; k++) {
-                dx_prev[(base + i) * d + k] = gpar[(base + i) * d + k];
-            }
+            let e = (base + i) * D;
+#unroll k D
+            dx_prev[e + {k}u] = gpar[e + {k}u];
+#end
             dlw_prev[base + i] = du[base + i];
         }
         return;
@@ -85,16 +90,16 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
             gap_lo = anc[base + c0 - 1u] + 1u;
         }
         for (var z = gap_lo; z < j; z++) {
-            ancestor_zero(base, d, z);
+            ancestor_zero(base, z);
         }
         var c1 = c0 + 1u;
         while c1 < n && anc[base + c1] == j {
             c1++;
         }
-        ancestor_bwd(base, n, d, j, c0, c1, sum_dl);
+        ancestor_bwd(base, n, j, c0, c1, sum_dl);
         if c1 == n {
             for (var z = j + 1u; z < n; z++) {
-                ancestor_zero(base, d, z);
+                ancestor_zero(base, z);
             }
         }
         c0 = c1;

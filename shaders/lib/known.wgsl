@@ -5,43 +5,39 @@
 // parameter-gradient hooks do nothing. (V is declared by the header.) Its backward needs x_t and the parent, not the noise.
 const MODEL_BWD_USES_NOISE: bool = false;
 
-fn k_diff(a: V, b: V, n: u32) -> V {
-    var aa = a;
-    var bb = b;
+// Element-wise helpers over all MAXV entries (unrolled: entries past D or M are unused).
+fn k_diff(a: V, b: V) -> V {
     var out: V;
-    for (var k = 0u; k < n; k++) {
-        out[k] = aa[k] - bb[k];
-    }
+#unroll k MAXV
+    out[{k}] = a[{k}] - b[{k}];
+#end
     return out;
 }
 
 fn k_scale(a: V, s: f32) -> V {
-    var aa = a;
     var out: V;
-    for (var k = 0u; k < MAXV; k++) {
-        out[k] = aa[k] * s;
-    }
+#unroll k MAXV
+    out[{k}] = a[{k}] * s;
+#end
     return out;
 }
 
 fn k_add(a: V, b: V) -> V {
-    var aa = a;
-    var bb = b;
     var out: V;
-    for (var k = 0u; k < MAXV; k++) {
-        out[k] = aa[k] + bb[k];
-    }
+#unroll k MAXV
+    out[{k}] = a[{k}] + b[{k}];
+#end
     return out;
 }
 
 fn model_log_obs(x: V, y: V) -> f32 {
-    let e = k_diff(y, kn_b(x), M);
-    return -0.5 * kn_rprec_quad(e) - 0.5 * par(K_RLD) - par(K_MCONST);
+    let e = k_diff(y, kn_b(x));
+    return -0.5 * kn_rprec_quad(e) - 0.5 * KC_RLD - KC_MCONST;
 }
 
 fn model_log_dyn(parent: V, x: V) -> f32 {
-    let e = k_diff(x, kn_a(parent), D);
-    return -0.5 * kn_qprec_quad(e) - 0.5 * par(K_QLD) - par(K_DCONST);
+    let e = k_diff(x, kn_a(parent));
+    return -0.5 * kn_qprec_quad(e) - 0.5 * KC_QLD - KC_DCONST;
 }
 
 fn model_log_obs_bwd(x: V, y: V, g: f32, gbase: u32) {}
@@ -53,8 +49,8 @@ fn model_propose_weigh(parent: V, y: V, eps: V, x: ptr<function, V>) -> f32 {
         let noise = kn_optl(eps);
         let ky = kn_optk_b(y, noise);
         *x = kn_optm_b(parent, ky);
-        let e = k_diff(y, kn_h(parent), M);
-        return -0.5 * kn_sprec_quad(e) - 0.5 * par(K_SLD) - par(K_MCONST);
+        let e = k_diff(y, kn_h(parent));
+        return -0.5 * kn_sprec_quad(e) - 0.5 * KC_SLD - KC_MCONST;
     }
     let xx = kn_a_b(parent, kn_lq(eps));
     *x = xx;
@@ -65,11 +61,11 @@ fn model_propose_weigh(parent: V, y: V, eps: V, x: ptr<function, V>) -> f32 {
 fn model_propose_weigh_bwd_x(parent: V, y: V, eps: V, x: V, gx_in: V, glogr: f32, gbase: u32) -> V {
     if KNOWN_OPTIMAL {
         // log r = log N(y; H parent, S): d/dparent = H^T S^-1 (y - H parent); x = M parent + ...
-        let e = k_diff(y, kn_h(parent), M);
+        let e = k_diff(y, kn_h(parent));
         return k_add(kn_optm_t(gx_in), kn_h_t(k_scale(kn_sprec(e), glogr)));
     }
     // log r = log N(y; B x, R): d/dx = B^T R^-1 (y - B x); x = A parent + noise
-    let e = k_diff(y, kn_b(x), M);
+    let e = k_diff(y, kn_b(x));
     let gx = k_add(gx_in, kn_b_t(k_scale(kn_rprec(e), glogr)));
     return kn_a_t(gx);
 }

@@ -196,8 +196,9 @@ pub struct GpuBackend {
 fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32>) {
     let (d, m) = (model.d(), model.m());
     let mut h = format!(
-        "const D: u32 = {d}u;\nconst M: u32 = {m}u;\nconst MAXV: u32 = {}u;\n",
-        d.max(m)
+        "const D: u32 = {d}u;\nconst M: u32 = {m}u;\nconst MAXV: u32 = {}u;\nconst DB: u32 = {}u;\n",
+        d.max(m),
+        d.div_ceil(4)
     );
     match model {
         Model::Known(k) => {
@@ -232,6 +233,17 @@ fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32
             }
             push("DCONST", &[d as f64 * HALF_LOG_2PI], &mut h);
             push("MCONST", &[m as f64 * HALF_LOG_2PI], &mut h);
+            // the scalars also as WGSL constants: a storage load costs a per-lane loop on
+            // software adapters
+            for (name, v) in [
+                ("RLD", der["r_logdet"][0]),
+                ("QLD", der["q_logdet"][0]),
+                ("SLD", der["s_logdet"][0]),
+                ("DCONST", d as f64 * HALF_LOG_2PI),
+                ("MCONST", m as f64 * HALF_LOG_2PI),
+            ] {
+                h.push_str(&format!("const KC_{name}: f32 = {:e}f;\n", v as f32));
+            }
             for (name, mat, rows, cols) in [
                 ("a", &k.a, d, d),
                 ("lq", &der["lq"], d, d),

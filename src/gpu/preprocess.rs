@@ -1,7 +1,13 @@
 //! The tiny WGSL preprocessor shared by build.rs (validation) and the runtime (pipelines):
 //! a line `#include "name"` is replaced by the text the resolver returns for `name`, each name
 //! at most once per expansion (so shared libraries can include each other freely).
-use std::collections::HashSet;
+//!
+//! Lines between `#unroll k BOUND` and `#end` are repeated for k = 0 .. BOUND - 1 (BOUND an
+//! integer or a `const NAME: u32 = <n>u;` of the expanded source), with `{k}`, `{k/n}`, `{k%n}`,
+//! `{k*n}` and `{k+n}` replaced by the value. Software adapters (lavapipe) keep small private
+//! arrays in registers only when every index is a constant, and run loops over them several
+//! times slower than straight-line code, so the per-dimension loops are unrolled here.
+use std::collections::{HashMap, HashSet};
 
 /// Expand `#include "..."` lines recursively; `resolve` maps an include name to its text.
 pub fn expand(
@@ -12,6 +18,143 @@ pub fn expand(
     let mut seen = HashSet::new();
     let mut out = String::new();
     expand_into(name, src, resolve, &mut seen, &mut out, 0)?;
+    unroll(name, &out)
+}
+
+/// The `const NAME: u32 = <n>u;` declarations of a source.
+fn u32_consts(src: &str) -> HashMap<String, u64> {
+    let mut m = HashMap::new();
+    for line in src.lines() {
+        let Some(rest) = line.trim().strip_prefix("const ") else {
+            continue;
+        };
+        let Some((name, val)) = rest.split_once(": u32 =") else {
+            continue;
+        };
+        let v = val.trim().trim_end_matches(';').trim_end_matches('u');
+        if let Ok(v) = v.parse::<u64>() {
+            m.insert(name.trim().to_string(), v);
+        }
+    }
+    m
+}
+
+/// Expand the `#unroll` blocks (nested blocks allowed).
+fn unroll(name: &str, src: &str) -> Result<String, String> {
+    let consts = u32_consts(src);
+    let lines: Vec<&str> = src.lines().collect();
+    let mut out = String::new();
+    let mut i = 0;
+    while i < lines.len() {
+        i = unroll_line(name, &lines, i, &consts, &[], &mut out)?;
+    }
+    Ok(out)
+}
+
+/// Emit line `i` (or the whole block it opens) with the enclosing loop variables substituted;
+/// returns the index of the next line.
+fn unroll_line(
+    name: &str,
+    lines: &[&str],
+    i: usize,
+    consts: &HashMap<String, u64>,
+    vars: &[(String, u64)],
+    out: &mut String,
+) -> Result<usize, String> {
+    let t = lines[i].trim();
+    if let Some(rest) = t.strip_prefix("#unroll") {
+        let mut it = rest.split_whitespace();
+        let (Some(var), Some(bound), None) = (it.next(), it.next(), it.next()) else {
+            return Err(format!("{name}: malformed unroll: {t}"));
+        };
+        let n = match bound.parse::<u64>() {
+            Ok(n) => n,
+            Err(_) => *consts
+                .get(bound)
+                .ok_or_else(|| format!("{name}: unroll bound {bound} is not a u32 constant"))?,
+        };
+        // find the matching #end
+        let mut depth = 0;
+        let mut end = None;
+        for (j, l) in lines.iter().enumerate().skip(i + 1) {
+            let l = l.trim();
+            if l.starts_with("#unroll") {
+                depth += 1;
+            } else if l == "#end" {
+                if depth == 0 {
+                    end = Some(j);
+                    break;
+                }
+                depth -= 1;
+            }
+        }
+        let end = end.ok_or_else(|| format!("{name}: #unroll {var} without #end"))?;
+        for v in 0..n {
+            let mut vs = vars.to_vec();
+            vs.push((var.to_string(), v));
+            let mut j = i + 1;
+            while j < end {
+                j = unroll_line(name, lines, j, consts, &vs, out)?;
+            }
+        }
+        return Ok(end + 1);
+    }
+    if t == "#end" {
+        return Err(format!("{name}: #end without #unroll"));
+    }
+    out.push_str(&substitute(name, lines[i], vars)?);
+    out.push('\n');
+    Ok(i + 1)
+}
+
+/// Replace `{k}`, `{k/n}`, `{k%n}`, `{k*n}`, `{k+n}` for the loop variables in scope (other
+/// braces, WGSL's own, are left alone).
+fn substitute(name: &str, line: &str, vars: &[(String, u64)]) -> Result<String, String> {
+    if vars.is_empty() {
+        return Ok(line.to_string());
+    }
+    let mut out = String::new();
+    let mut rest = line;
+    while let Some(p) = rest.find('{') {
+        out.push_str(&rest[..p]);
+        let after = &rest[p + 1..];
+        let close = after.find('}');
+        let inner = close.map(|c| &after[..c]);
+        let val = inner.and_then(|e| {
+            let (v, op, n) = match e.find(['/', '%', '*', '+']) {
+                Some(k) => (
+                    &e[..k],
+                    Some(e.as_bytes()[k]),
+                    e[k + 1..].trim().parse::<u64>().ok(),
+                ),
+                None => (e, None, Some(0)),
+            };
+            let x = vars.iter().rev().find(|(n, _)| n == v.trim())?.1;
+            let n = n?;
+            Some(match op {
+                None => x,
+                Some(b'/') if n > 0 => x / n,
+                Some(b'%') if n > 0 => x % n,
+                Some(b'*') => x * n,
+                Some(b'+') => x + n,
+                _ => return None,
+            })
+        });
+        match (val, close) {
+            (Some(v), Some(c)) => {
+                out.push_str(&v.to_string());
+                rest = &after[c + 1..];
+            }
+            _ => {
+                if inner.is_some_and(|e| vars.iter().any(|(n, _)| e.trim() == n)) {
+                    return Err(format!("{name}: bad placeholder in: {line}"));
+                }
+                out.push('{');
+                rest = after;
+            }
+        }
+    }
+    out.push_str(rest);
     Ok(out)
 }
 
@@ -45,4 +188,40 @@ fn expand_into(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(src: &str) -> Result<String, String> {
+        expand("t", src, &|_| None)
+    }
+
+    #[test]
+    fn unroll_repeats_with_substitution_and_nesting() {
+        let src =
+            "const D: u32 = 3u;\n#unroll k D\nx[{k}] = z{k/2}[{k%2}] + {k*4} + {k+1};\n#end\n";
+        assert_eq!(
+            run(src).unwrap(),
+            "const D: u32 = 3u;\nx[0] = z0[0] + 0 + 1;\nx[1] = z0[1] + 4 + 2;\nx[2] = z1[0] + 8 + 3;\n"
+        );
+        let nested = "#unroll i 2\n#unroll j 2\na{i}{j} {\n#end\n#end\n";
+        assert_eq!(run(nested).unwrap(), "a00 {\na01 {\na10 {\na11 {\n");
+        // WGSL braces and unknown names are left alone
+        assert_eq!(
+            run("#unroll k 1\nfn f() { {q} }\n#end\n").unwrap(),
+            "fn f() { {q} }\n"
+        );
+    }
+
+    #[test]
+    fn unroll_errors_name_the_problem() {
+        assert!(run("#unroll k NOPE\n#end\n").unwrap_err().contains("NOPE"));
+        assert!(run("#unroll k 2\nx\n")
+            .unwrap_err()
+            .contains("without #end"));
+        assert!(run("#end\n").unwrap_err().contains("without #unroll"));
+        assert!(run("#unroll k\n#end\n").unwrap_err().contains("malformed"));
+    }
 }

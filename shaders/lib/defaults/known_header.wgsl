@@ -1,6 +1,7 @@
 // Stand-in for the generated model header (build-time validation only).
 const D: u32 = 4u;
 const M: u32 = 3u;
+const DB: u32 = 1u;
 const MAXV: u32 = 4u;
 const NP: u32 = 0u;
 const HAS_PARAMS: bool = false;
@@ -20,6 +21,11 @@ const K_QLD: u32 = 135u;
 const K_SLD: u32 = 136u;
 const K_DCONST: u32 = 137u;
 const K_MCONST: u32 = 138u;
+const KC_RLD: f32 = 0.1f;
+const KC_QLD: f32 = 0.2f;
+const KC_SLD: f32 = 0.3f;
+const KC_DCONST: f32 = 3.6757541f;
+const KC_MCONST: f32 = 2.7568156f;
 alias V = array<f32, MAXV>;
 
 // The generated header defines these as straight-line code with the model's matrices folded in

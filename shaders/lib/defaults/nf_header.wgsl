@@ -1,6 +1,7 @@
 // Stand-in for the generated model header (build-time validation only).
 const D: u32 = 3u;
 const M: u32 = 2u;
+const DB: u32 = 1u;
 const MAXV: u32 = 3u;
 const NP: u32 = 500u;
 const HAS_PARAMS: bool = true;
