@@ -7,6 +7,7 @@ pub mod cpu;
 pub mod data;
 pub mod experiment;
 pub mod filter;
+pub mod fpmode;
 pub mod gpu;
 pub mod maze;
 pub mod model;

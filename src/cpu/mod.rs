@@ -434,63 +434,22 @@ impl<F: Real> CpuBackend<F> {
     }
 }
 
-impl<F: Real> Backend for CpuBackend<F> {
-    fn name(&self) -> String {
-        format!(
-            "cpu ({} threads, {})",
-            rayon::current_num_threads(),
-            std::any::type_name::<F>()
-        )
-    }
+/// The CPU path's thread pool: rayon's default size, threads flushing denormals (crate::fpmode).
+/// The stages run inside it, so the caller's own floating-point mode is left alone.
+fn fp_pool() -> &'static rayon::ThreadPool {
+    static POOL: std::sync::OnceLock<rayon::ThreadPool> = std::sync::OnceLock::new();
+    POOL.get_or_init(|| {
+        rayon::ThreadPoolBuilder::new()
+            .thread_name(|i| format!("sdpf-cpu-{i}"))
+            .start_handler(|_| crate::fpmode::flush_denormals_in_this_thread())
+            .build()
+            .expect("the CPU path's thread pool")
+    })
+}
 
-    fn setup(&mut self, pr: &Problem) -> Result<()> {
-        self.model = Some(pr.model.clone());
-        self.p = pr.params.iter().map(|&v| F::c(v)).collect();
-        self.obs = pr.obs.iter().map(|&v| F::f(v)).collect();
-        self.b = pr.b;
-        self.t_len = pr.t;
-        self.n = pr.cfg.n;
-        self.d = pr.model.d();
-        self.m = pr.model.m();
-        self.cfg = pr.cfg.clone();
-        self.prior = Some(pr.prior.clone());
-        self.rng = Rng::new(pr.cfg.seed).with_traj_offset(self.traj0);
-        let t = self.t_len;
-        self.bn()
-            .checked_mul(self.d + 2)
-            .and_then(|v| v.checked_mul(t + 1))
-            .ok_or_else(|| FilterError::Input("problem too large".into()))?;
-        self.k = self.checkpoint_every.max(1);
-        self.k2 = 1;
-        if self.k > 1 && pr.cfg.pl_block > 0 && !self.k.is_multiple_of(pr.cfg.pl_block) {
-            // PL blocks must not straddle recomputed segments
-            self.k = self.k.div_ceil(pr.cfg.pl_block) * pr.cfg.pl_block;
-        }
-        if let Some(budget) = self.memory_budget {
-            let plan = plan_memory(
-                self.bn(),
-                self.d,
-                t,
-                pr.cfg.pl_block,
-                std::mem::size_of::<F>(),
-                budget,
-            );
-            if plan.k > self.k {
-                (self.k, self.k2) = (plan.k, plan.k2);
-            }
-        }
-        self.lwt = vec![F::zero(); self.bn()];
-        self.slots = (0..=t).map(|_| None).collect();
-        self.tape_now = 0;
-        self.tape_peak = 0;
-        self.flag = vec![0; t * self.b];
-        self.logr = vec![F::zero(); self.bn()];
-        self.logz = vec![F::zero(); t * self.b];
-        self.xhat = vec![F::zero(); t * self.b * self.d];
-        Ok(())
-    }
-
-    fn init_particles(&mut self) -> Result<()> {
+impl<F: Real> CpuBackend<F> {
+    // The Backend stages, run on the flush-to-zero pool (fp_pool).
+    fn init_particles_impl(&mut self) -> Result<()> {
         self.alloc_slot(0);
         let (n, d) = (self.n, self.d);
         let slot = self.slots[0].as_mut().unwrap();
@@ -505,17 +464,17 @@ impl<F: Real> Backend for CpuBackend<F> {
         Ok(())
     }
 
-    fn resample(&mut self, t: usize) -> Result<()> {
+    fn resample_impl(&mut self, t: usize) -> Result<()> {
         self.stage_resample(t);
         Ok(())
     }
 
-    fn propose_weigh(&mut self, t: usize) -> Result<()> {
+    fn propose_weigh_impl(&mut self, t: usize) -> Result<()> {
         self.stage_propose(t);
         Ok(())
     }
 
-    fn normalise(&mut self, t: usize) -> Result<()> {
+    fn normalise_impl(&mut self, t: usize) -> Result<()> {
         self.stage_normalise(t);
         if t > 1 && !self.is_checkpoint(t - 1) {
             self.drop_slot(t - 1);
@@ -523,49 +482,7 @@ impl<F: Real> Backend for CpuBackend<F> {
         Ok(())
     }
 
-    fn read_forward(&mut self) -> Result<ForwardOut> {
-        // tape is step-major; the interface is trajectory-major
-        let (b, t, d) = (self.b, self.t_len, self.d);
-        let mut xhat = vec![0.0; b * t * d];
-        let mut logz = vec![0.0; b * t];
-        for s in 0..t {
-            for bi in 0..b {
-                logz[bi * t + s] = self.logz[s * b + bi].to64();
-                for k in 0..d {
-                    xhat[(bi * t + s) * d + k] = self.xhat[(s * b + bi) * d + k].to64();
-                }
-            }
-        }
-        Ok(ForwardOut {
-            xhat,
-            logz,
-            resampled: self.flag.iter().filter(|&&f| f != 0).count(),
-        })
-    }
-
-    fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()> {
-        let (b, t, d, bn) = (self.b, self.t_len, self.d, self.bn());
-        self.dxhat = vec![F::zero(); t * b * d];
-        self.dlogz = vec![F::zero(); t * b];
-        for s in 0..t {
-            for bi in 0..b {
-                self.dlogz[s * b + bi] = F::c(dlogz[bi * t + s]);
-                for k in 0..d {
-                    self.dxhat[(s * b + bi) * d + k] = F::c(dxhat[(bi * t + s) * d + k]);
-                }
-            }
-        }
-        self.dx = vec![F::zero(); bn * d];
-        self.dx_prev = vec![F::zero(); bn * d];
-        self.gpar = vec![F::zero(); bn * d];
-        self.dlw = vec![F::zero(); bn];
-        self.dlw_prev = vec![F::zero(); bn];
-        self.du = vec![F::zero(); bn];
-        self.grad = vec![F::zero(); self.model().n_params()];
-        Ok(())
-    }
-
-    fn normalise_bwd(&mut self, t: usize) -> Result<()> {
+    fn normalise_bwd_impl(&mut self, t: usize) -> Result<()> {
         self.materialise(t - 1);
         self.materialise(t);
         let (b, d) = (self.b, self.d);
@@ -585,7 +502,7 @@ impl<F: Real> Backend for CpuBackend<F> {
         check_finite(&self.dx, self.n, self.d, t, "dL/dx")
     }
 
-    fn propose_weigh_bwd(&mut self, t: usize) -> Result<()> {
+    fn propose_weigh_bwd_impl(&mut self, t: usize) -> Result<()> {
         self.materialise(t);
         let dims = self.dims();
         let prev = self.slots[t - 1].as_ref().unwrap();
@@ -624,7 +541,7 @@ impl<F: Real> Backend for CpuBackend<F> {
         Ok(())
     }
 
-    fn resample_bwd(&mut self, t: usize) -> Result<()> {
+    fn resample_bwd_impl(&mut self, t: usize) -> Result<()> {
         let prev = self.slots[t - 1].as_ref().unwrap();
         let cur = self.slots[t].as_ref().unwrap();
         let flags = &self.flag[(t - 1) * self.b..t * self.b];
@@ -657,7 +574,7 @@ impl<F: Real> Backend for CpuBackend<F> {
         Ok(())
     }
 
-    fn loss_pl(&mut self, coef: f64) -> Result<f64> {
+    fn loss_pl_impl(&mut self, coef: f64) -> Result<f64> {
         let (t_len, block) = (self.t_len, self.cfg.pl_block);
         let nb = loss_pl::n_blocks(t_len, block);
         // one segment of blocks at a time, so checkpointed tapes recompute only what they drop
@@ -718,6 +635,137 @@ impl<F: Real> Backend for CpuBackend<F> {
             k0 = k1;
         }
         Ok(total)
+    }
+}
+
+impl<F: Real> Backend for CpuBackend<F> {
+    fn name(&self) -> String {
+        format!(
+            "cpu ({} threads, {})",
+            fp_pool().current_num_threads(),
+            std::any::type_name::<F>()
+        )
+    }
+
+    fn setup(&mut self, pr: &Problem) -> Result<()> {
+        self.model = Some(pr.model.clone());
+        self.p = pr.params.iter().map(|&v| F::c(v)).collect();
+        self.obs = pr.obs.iter().map(|&v| F::f(v)).collect();
+        self.b = pr.b;
+        self.t_len = pr.t;
+        self.n = pr.cfg.n;
+        self.d = pr.model.d();
+        self.m = pr.model.m();
+        self.cfg = pr.cfg.clone();
+        self.prior = Some(pr.prior.clone());
+        self.rng = Rng::new(pr.cfg.seed).with_traj_offset(self.traj0);
+        let t = self.t_len;
+        self.bn()
+            .checked_mul(self.d + 2)
+            .and_then(|v| v.checked_mul(t + 1))
+            .ok_or_else(|| FilterError::Input("problem too large".into()))?;
+        self.k = self.checkpoint_every.max(1);
+        self.k2 = 1;
+        if self.k > 1 && pr.cfg.pl_block > 0 && !self.k.is_multiple_of(pr.cfg.pl_block) {
+            // PL blocks must not straddle recomputed segments
+            self.k = self.k.div_ceil(pr.cfg.pl_block) * pr.cfg.pl_block;
+        }
+        if let Some(budget) = self.memory_budget {
+            let plan = plan_memory(
+                self.bn(),
+                self.d,
+                t,
+                pr.cfg.pl_block,
+                std::mem::size_of::<F>(),
+                budget,
+            );
+            if plan.k > self.k {
+                (self.k, self.k2) = (plan.k, plan.k2);
+            }
+        }
+        self.lwt = vec![F::zero(); self.bn()];
+        self.slots = (0..=t).map(|_| None).collect();
+        self.tape_now = 0;
+        self.tape_peak = 0;
+        self.flag = vec![0; t * self.b];
+        self.logr = vec![F::zero(); self.bn()];
+        self.logz = vec![F::zero(); t * self.b];
+        self.xhat = vec![F::zero(); t * self.b * self.d];
+        Ok(())
+    }
+
+    fn init_particles(&mut self) -> Result<()> {
+        fp_pool().install(|| self.init_particles_impl())
+    }
+
+    fn resample(&mut self, t: usize) -> Result<()> {
+        fp_pool().install(|| self.resample_impl(t))
+    }
+
+    fn propose_weigh(&mut self, t: usize) -> Result<()> {
+        fp_pool().install(|| self.propose_weigh_impl(t))
+    }
+
+    fn normalise(&mut self, t: usize) -> Result<()> {
+        fp_pool().install(|| self.normalise_impl(t))
+    }
+
+    fn read_forward(&mut self) -> Result<ForwardOut> {
+        // tape is step-major; the interface is trajectory-major
+        let (b, t, d) = (self.b, self.t_len, self.d);
+        let mut xhat = vec![0.0; b * t * d];
+        let mut logz = vec![0.0; b * t];
+        for s in 0..t {
+            for bi in 0..b {
+                logz[bi * t + s] = self.logz[s * b + bi].to64();
+                for k in 0..d {
+                    xhat[(bi * t + s) * d + k] = self.xhat[(s * b + bi) * d + k].to64();
+                }
+            }
+        }
+        Ok(ForwardOut {
+            xhat,
+            logz,
+            resampled: self.flag.iter().filter(|&&f| f != 0).count(),
+        })
+    }
+
+    fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()> {
+        let (b, t, d, bn) = (self.b, self.t_len, self.d, self.bn());
+        self.dxhat = vec![F::zero(); t * b * d];
+        self.dlogz = vec![F::zero(); t * b];
+        for s in 0..t {
+            for bi in 0..b {
+                self.dlogz[s * b + bi] = F::c(dlogz[bi * t + s]);
+                for k in 0..d {
+                    self.dxhat[(s * b + bi) * d + k] = F::c(dxhat[(bi * t + s) * d + k]);
+                }
+            }
+        }
+        self.dx = vec![F::zero(); bn * d];
+        self.dx_prev = vec![F::zero(); bn * d];
+        self.gpar = vec![F::zero(); bn * d];
+        self.dlw = vec![F::zero(); bn];
+        self.dlw_prev = vec![F::zero(); bn];
+        self.du = vec![F::zero(); bn];
+        self.grad = vec![F::zero(); self.model().n_params()];
+        Ok(())
+    }
+
+    fn normalise_bwd(&mut self, t: usize) -> Result<()> {
+        fp_pool().install(|| self.normalise_bwd_impl(t))
+    }
+
+    fn propose_weigh_bwd(&mut self, t: usize) -> Result<()> {
+        fp_pool().install(|| self.propose_weigh_bwd_impl(t))
+    }
+
+    fn resample_bwd(&mut self, t: usize) -> Result<()> {
+        fp_pool().install(|| self.resample_bwd_impl(t))
+    }
+
+    fn loss_pl(&mut self, coef: f64) -> Result<f64> {
+        fp_pool().install(|| self.loss_pl_impl(coef))
     }
 
     fn read_grads(&mut self) -> Result<Vec<f64>> {

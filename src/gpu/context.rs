@@ -172,48 +172,6 @@ pub fn info_for(opts: &GpuOptions) -> String {
     s
 }
 
-/// Sets FTZ and DAZ in this thread's MXCSR for its lifetime (x86-64; elsewhere nothing).
-struct FlushDenormals {
-    #[cfg(target_arch = "x86_64")]
-    old: u32,
-}
-
-impl FlushDenormals {
-    fn new() -> Self {
-        #[cfg(target_arch = "x86_64")]
-        {
-            let old = mxcsr();
-            // FTZ (bit 15) and DAZ (bit 6)
-            set_mxcsr(old | 0x8040);
-            FlushDenormals { old }
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        FlushDenormals {}
-    }
-}
-
-impl Drop for FlushDenormals {
-    fn drop(&mut self) {
-        #[cfg(target_arch = "x86_64")]
-        set_mxcsr(self.old);
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-fn mxcsr() -> u32 {
-    let mut v: u32 = 0;
-    // SAFETY: stmxcsr stores the 32-bit control register into `v`.
-    unsafe { std::arch::asm!("stmxcsr [{}]", in(reg) &mut v, options(nostack)) };
-    v
-}
-
-#[cfg(target_arch = "x86_64")]
-fn set_mxcsr(v: u32) {
-    // SAFETY: ldmxcsr loads a control word read back from the register with only mode bits
-    // changed; no memory but `v` is touched.
-    unsafe { std::arch::asm!("ldmxcsr [{}]", in(reg) &v, options(nostack, readonly)) };
-}
-
 type ContextKey = (Option<String>, Option<String>);
 static CONTEXTS: OnceLock<Mutex<HashMap<ContextKey, Arc<GpuContext>>>> = OnceLock::new();
 
@@ -246,7 +204,7 @@ impl GpuContext {
         // their SIMD code treats denormals as 0, as hardware GPUs do, instead of taking a
         // ~100-cycle assist per operation (a kernel over tiny adjoints ran 20x slower). This
         // thread's own mode is restored when the guard drops.
-        let _fp = FlushDenormals::new();
+        let _fp = crate::fpmode::FlushDenormals::new();
         let adapter = choose(opts)?;
         let info = adapter.get_info();
         // the adapter's own limits: the defaults allow only 8 storage buffers per stage
