@@ -1,7 +1,10 @@
 // Backward of resample, per trajectory (one workgroup each). The systematic ancestors are
-// sorted, so the children of ancestor j are one contiguous range; each range is summed by one
-// thread in child order (no atomics, deterministic). Gradients flow through W and q, not
-// through the discrete choice.
+// sorted, so the children of ancestor j are one contiguous range. Each thread sums the ranges in
+// its own block of children in child order; a range that runs on past the block is finished
+// by the thread holding its first child, which adds the partial sums the following threads left
+// in workgroup memory, in thread order (no atomics, deterministic, and a heavy ancestor's many
+// children are spread over the threads instead of one thread walking them all). Gradients flow
+// through W and q, not through the discrete choice.
 #include "model_header"
 #include "lib/common.wgsl"
 #include "lib/reduce.wgsl"
@@ -15,19 +18,14 @@
 @group(0) @binding(7) var<storage, read_write> dx_prev: array<f32>;
 @group(0) @binding(8) var<storage, read_write> dlw_prev: array<f32>;
 
-// One ancestor's contiguous range of children [c0, c1): dL/dx_{t-1} is the sum of the children's
-// dL/dparent, dL/dlog W_{t-1} goes through W and q.
-fn ancestor_bwd(base: u32, n: u32, j: u32, c0: u32, c1: u32, sum_dl: f32) {
-    var g = 0.0;
-    // unrolled (see the preprocessor): constant indices keep acc in registers
-    var acc: array<f32, D>;
-    for (var i = c0; i < c1; i++) {
-        g += du[base + i] - exp(lwt[base + i]) * sum_dl;
-        let e = (base + i) * D;
-#unroll k D
-        acc[{k}] += gpar[e + {k}u];
-#end
-    }
+const NONE: u32 = 0xffffffffu;
+// A block's leading partial range (one that began in an earlier block): D sums, then g.
+var<workgroup> head_part: array<f32, RWG * (D + 1u)>;
+// Whether that range runs on past the block's end.
+var<workgroup> head_cont: array<u32, RWG>;
+
+// Ancestor j's adjoints from its children's sums.
+fn ancestor_write(base: u32, n: u32, j: u32, acc: array<f32, D>, g: f32) {
     let o = (base + j) * D;
 #unroll k D
     dx_prev[o + {k}u] = acc[{k}];
@@ -37,12 +35,15 @@ fn ancestor_bwd(base: u32, n: u32, j: u32, c0: u32, c1: u32, sum_dl: f32) {
     dlw_prev[base + j] = g * (1.0 - P.alpha * exp(l) / q);
 }
 
-fn ancestor_zero(base: u32, j: u32) {
-    let o = (base + j) * D;
+// Ancestors z0 .. z1 - 1 have no children.
+fn ancestors_zero(base: u32, z0: u32, z1: u32) {
+    for (var z = z0; z < z1; z++) {
+        let o = (base + z) * D;
 #unroll k D
-    dx_prev[o + {k}u] = 0.0;
+        dx_prev[o + {k}u] = 0.0;
 #end
-    dlw_prev[base + j] = 0.0;
+        dlw_prev[base + z] = 0.0;
+    }
 }
 
 @compute @workgroup_size(256)
@@ -72,36 +73,86 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         sl += du[base + i];
     }
     let sum_dl = wg_sum(li, sl);
-    // One linear pass over this thread's children (no searches): the thread holding a range's
-    // first child owns that range (reading past its block if the range runs on) and zeroes the
-    // childless ancestors between the previous range and it.
-    var c0 = lo;
-    if c0 > 0u && c0 < n {
-        // skip the tail of a range that began in the previous block
-        let prev = anc[base + c0 - 1u];
-        while c0 < hi && anc[base + c0] == prev {
-            c0++;
+    // unrolled (see the preprocessor): constant indices keep acc in registers
+    var acc: array<f32, D>;
+    var g = 0.0;
+    var cur = NONE;
+    var owned = false;
+    var tail_open = false;
+    head_cont[li] = 0u;
+    if lo < hi {
+        var prev = NONE;
+        if lo > 0u {
+            prev = anc[base + lo - 1u];
+        }
+        for (var i = lo; i < hi; i++) {
+            let a = anc[base + i];
+            if a != cur {
+                if i > lo {
+                    // the segment [.., i) ends inside the block
+                    if owned {
+                        ancestor_write(base, n, cur, acc, g);
+                    } else {
+#unroll k D
+                        head_part[li * (D + 1u) + {k}u] = acc[{k}];
+#end
+                        head_part[li * (D + 1u) + D] = g;
+                    }
+                }
+                owned = !(i == lo && a == prev);
+                if owned {
+                    // the childless ancestors between the previous range and this one
+                    var last = prev;
+                    if i > lo {
+                        last = cur;
+                    }
+                    ancestors_zero(base, last + 1u, a);
+                }
+                cur = a;
+#unroll k D
+                acc[{k}] = 0.0;
+#end
+                g = 0.0;
+            }
+            let e = (base + i) * D;
+#unroll k D
+            acc[{k}] += gpar[e + {k}u];
+#end
+            g += du[base + i] - exp(lwt[base + i]) * sum_dl;
+        }
+        let cont = hi < n && anc[base + hi] == cur;
+        if owned {
+            if cont {
+                tail_open = true;
+            } else {
+                ancestor_write(base, n, cur, acc, g);
+            }
+        } else {
+#unroll k D
+            head_part[li * (D + 1u) + {k}u] = acc[{k}];
+#end
+            head_part[li * (D + 1u) + D] = g;
+            head_cont[li] = select(0u, 1u, cont);
+        }
+        if hi == n {
+            ancestors_zero(base, cur + 1u, n);
         }
     }
-    while c0 < hi {
-        let j = anc[base + c0];
-        var gap_lo = 0u;
-        if c0 > 0u {
-            gap_lo = anc[base + c0 - 1u] + 1u;
-        }
-        for (var z = gap_lo; z < j; z++) {
-            ancestor_zero(base, z);
-        }
-        var c1 = c0 + 1u;
-        while c1 < n && anc[base + c1] == j {
-            c1++;
-        }
-        ancestor_bwd(base, n, j, c0, c1, sum_dl);
-        if c1 == n {
-            for (var z = j + 1u; z < n; z++) {
-                ancestor_zero(base, z);
+    workgroupBarrier();
+    if tail_open {
+        // the following blocks' leading partials, in order, until the range ends
+        var k = li + 1u;
+        loop {
+            let o = k * (D + 1u);
+#unroll q D
+            acc[{q}] += head_part[o + {q}u];
+#end
+            g += head_part[o + D];
+            if head_cont[k] == 0u {
+                break;
             }
+            k++;
         }
-        c0 = c1;
+        ancestor_write(base, n, cur, acc, g);
     }
 }

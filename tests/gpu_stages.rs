@@ -50,6 +50,26 @@ fn ancestors(r: &mut impl rand::Rng, b: usize, n: usize) -> Vec<u32> {
     v
 }
 
+/// Sorted ancestors dominated by a few heavy particles, as after weight degeneracy: runs of
+/// children many threads' blocks long, long childless gaps, none at the start or the end.
+fn heavy_ancestors(r: &mut impl rand::Rng, b: usize, n: usize) -> Vec<u32> {
+    let mut v = Vec::with_capacity(b * n);
+    for _ in 0..b {
+        let heavy = [n as u32 / 5, n as u32 / 2, n as u32 / 2 + 1];
+        let mut a: Vec<u32> = (0..n)
+            .map(|i| match i * 10 / n {
+                0..=2 => heavy[0],
+                3..=5 => heavy[1],
+                6 => heavy[2],
+                _ => r.gen_range(n as u32 / 2 + 2..n as u32 - 1),
+            })
+            .collect();
+        a.sort();
+        v.extend(a);
+    }
+    v
+}
+
 struct Case<'a> {
     model: &'a Model,
     params: Vec<f64>,
@@ -371,12 +391,32 @@ fn resample_bwd_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     let mut r = rng(seed);
     let p = c.problem(0.5);
     gpu.setup(&p).unwrap();
-    let lw = log_weights(&mut r, b, n);
-    let anc = ancestors(&mut r, b, n);
-    let lwt = log_weights(&mut r, b, n);
+    for heavy in [false, true] {
+        let lw = log_weights(&mut r, b, n);
+        let anc = if heavy {
+            heavy_ancestors(&mut r, b, n)
+        } else {
+            ancestors(&mut r, b, n)
+        };
+        let lwt = log_weights(&mut r, b, n);
+        resample_bwd_one(gpu, c, &mut r, &lw, &anc, &lwt, heavy);
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn resample_bwd_one(
+    gpu: &mut GpuBackend,
+    c: &Case,
+    r: &mut impl rand::Rng,
+    lw: &[f32],
+    anc: &[u32],
+    lwt: &[f32],
+    heavy: bool,
+) {
+    let (b, n, d) = (c.b, c.n, c.model.d());
     let flags: Vec<u32> = (0..b).map(|i| (i % 3 != 1) as u32).collect();
-    let du = randv(&mut r, b * n, -1.0, 1.0);
-    let gpar = randv(&mut r, b * n * d, -1.0, 1.0);
+    let du = randv(r, b * n, -1.0, 1.0);
+    let gpar = randv(r, b * n * d, -1.0, 1.0);
     gpu.begin_backward(&vec![0.0; b * d], &vec![0.0; b])
         .unwrap();
     gpu.write_f32(Field::Lw(0), &lw).unwrap();
@@ -392,10 +432,14 @@ fn resample_bwd_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     let mut dxc = vec![0f32; b * n * d];
     let mut dlc = vec![0f32; b * n];
     cpu::resample::bwd(
-        n, d, 0.6, &lw, &anc, &lwt, &flags, &du, &gpar, &mut dxc, &mut dlc,
+        n, d, 0.6, lw, anc, lwt, &flags, &du, &gpar, &mut dxc, &mut dlc,
     );
     report(
-        "resample_bwd",
+        if heavy {
+            "resample_bwd heavy"
+        } else {
+            "resample_bwd"
+        },
         b,
         n,
         max_rel(&dxg, &dxc, 1.0).max(max_rel(&dlg, &dlc, 1.0)),
