@@ -387,7 +387,7 @@ fn normalise_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
 }
 
 fn resample_bwd_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
-    let (b, n, d) = (c.b, c.n, c.model.d());
+    let (b, n) = (c.b, c.n);
     let mut r = rng(seed);
     let p = c.problem(0.5);
     gpu.setup(&p).unwrap();
@@ -419,9 +419,9 @@ fn resample_bwd_one(
     let gpar = randv(r, b * n * d, -1.0, 1.0);
     gpu.begin_backward(&vec![0.0; b * d], &vec![0.0; b])
         .unwrap();
-    gpu.write_f32(Field::Lw(0), &lw).unwrap();
-    gpu.write_u32(Field::Anc(1), &anc).unwrap();
-    gpu.write_f32(Field::Lwt(1), &lwt).unwrap();
+    gpu.write_f32(Field::Lw(0), lw).unwrap();
+    gpu.write_u32(Field::Anc(1), anc).unwrap();
+    gpu.write_f32(Field::Lwt(1), lwt).unwrap();
     gpu.write_u32(Field::Flags, &flags).unwrap();
     gpu.write_f32(Field::Du, &du).unwrap();
     gpu.write_f32(Field::Gpar, &gpar).unwrap();
