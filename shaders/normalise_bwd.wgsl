@@ -1,17 +1,20 @@
-// Backward of normalise, per trajectory (one workgroup each). On entry dx and dlw hold the
-// adjoints of x_t and log W_t from later steps; adds the estimate's part to dx and writes
-// du = dL/du (= dL/dlog r = dL/dlog W~).
+// Backward of normalise, per trajectory (one workgroup each): only what needs the whole
+// trajectory. With u = log W~ + log r, log W = u - log Zhat and xhat = sum W x,
+//   dL/du_i = dl_i - W_i s + W_i dL/dlog Zhat,  dl_i = dL/dlog W_i + W_i (x_i . dL/dxhat),
+//   s = sum_i dl_i = sum_i dL/dlog W_i + xhat . dL/dxhat   (sum_i W_i x_i = xhat),
+// so s needs one sum over the particles and no pass over x. This stage writes dL/dxhat,
+// dL/dlog Zhat and s per trajectory (ncoef); propose_weigh_bwd, which reads x_t and dL/dx_t
+// anyway, applies the per-particle part (dL/dx_i += W_i dL/dxhat, dL/du_i) before the model's
+// backward: the separate pass over x, dx and du that this stage used to make is gone.
 #include "model_header"
 #include "lib/common.wgsl"
 #include "lib/reduce.wgsl"
 
-@group(0) @binding(1) var<storage, read_write> lw: array<f32>;
-@group(0) @binding(2) var<storage, read_write> x: array<f32>;
+@group(0) @binding(1) var<storage, read_write> dlw: array<f32>;
+@group(0) @binding(2) var<storage, read_write> xhat: array<f32>;
 @group(0) @binding(3) var<storage, read_write> dxhat: array<f32>;
 @group(0) @binding(4) var<storage, read_write> dlogz: array<f32>;
-@group(0) @binding(5) var<storage, read_write> dx: array<f32>;
-@group(0) @binding(6) var<storage, read_write> dlw: array<f32>;
-@group(0) @binding(7) var<storage, read_write> du: array<f32>;
+@group(0) @binding(5) var<storage, read_write> ncoef: array<f32>;
 
 @compute @workgroup_size(256)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
@@ -24,29 +27,21 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let per = (n + RWG - 1u) / RWG;
     let lo = min(li * per, n);
     let hi = min(lo + per, n);
-    let tb = (P.t - 1u) * P.b + b;
-    // unrolled (see the preprocessor): constant indices keep g in registers
-    var g: array<f32, D>;
-#unroll k D
-    g[{k}] = dxhat[tb * D + {k}u];
-#end
     var sl = 0.0;
     for (var i = lo; i < hi; i++) {
-        let w = exp(lw[base + i]);
-        var dot = 0.0;
-        let e = (base + i) * D;
-#unroll k D
-        dx[e + {k}u] = dx[e + {k}u] + w * g[{k}];
-        dot += x[e + {k}u] * g[{k}];
-#end
-        let dl = dlw[base + i] + w * dot;
-        du[base + i] = dl;
-        sl += dl;
+        sl += dlw[base + i];
     }
     let s = wg_sum(li, sl);
-    let dz = dlogz[tb];
-    for (var i = lo; i < hi; i++) {
-        let w = exp(lw[base + i]);
-        du[base + i] = du[base + i] - w * s + w * dz;
+    if li == 0u {
+        let tb = (P.t - 1u) * P.b + b;
+        let o = b * (D + 2u);
+        var dot = 0.0;
+#unroll k D
+        let g{k} = dxhat[tb * D + {k}u];
+        dot += xhat[tb * D + {k}u] * g{k};
+        ncoef[o + {k}u] = g{k};
+#end
+        ncoef[o + D] = dlogz[tb];
+        ncoef[o + D + 1u] = s + dot;
     }
 }

@@ -1,7 +1,9 @@
-// Backward of propose_weigh. One thread per chunk of consecutive particles (the chunk
-// partition is fixed by the host): it recomputes what the model needs of each particle's forward
-// from the stored parent, x_t and (for the flows) the RNG, writes dL/dparent per particle, and adds the parameter gradient into its own
-// slice gacc[chunk * NP ..] in particle order. No two threads share a slot and no float atomics
+// Backward of propose_weigh, after normalise's per-particle backward (which needs x_t and
+// dL/dx_t too, so it is done here: normalise_bwd.wgsl). One thread per chunk of consecutive
+// particles (the chunk partition is fixed by the host): it recomputes what the model needs of
+// each particle's forward from the stored parent, x_t and (for the flows) the RNG, writes dL/du
+// and dL/dparent per particle, and adds the parameter gradient into its own slice
+// gacc[chunk * NP ..] in particle order. No two threads share a slot and no float atomics
 // are used, so the later reduction is independent of scheduling. Particles without an incoming
 // adjoint or with a -inf log-weight contribute exactly zero and are skipped (their intermediate
 // values may be infinite, and 0 x inf would turn the gradient into NaN), as on the CPU.
@@ -18,6 +20,8 @@
 @group(0) @binding(9) var<storage, read_write> lw: array<f32>;
 @group(0) @binding(10) var<storage, read_write> runs: array<u32>;
 @group(0) @binding(11) var<storage, read_write> x: array<f32>;
+@group(0) @binding(12) var<storage, read_write> dlw: array<f32>;
+@group(0) @binding(13) var<storage, read_write> ncoef: array<f32>;
 
 var<private> GBASE: u32;
 // Start of the current run's parameters.
@@ -44,13 +48,24 @@ fn particle_bwd(g: u32, r: u32) {
     var gx: V;
     var xc: V;
     // unrolled (see the preprocessor): constant indices keep these arrays in registers
-    let dug = du[g];
+    // normalise's per-particle backward first (normalise_bwd.wgsl): dL/dx_t += W dL/dxhat and
+    // dL/du = dL/dlog W + W (x . dL/dxhat) - W s + W dL/dlog Zhat
+    let l = lw[g];
+    let w = exp(l);
+    let co = b * (D + 2u);
+    var dot = 0.0;
+#unroll k D
+    xc[{k}] = x[g * D + {k}u];
+    let cg{k} = ncoef[co + {k}u];
+    dot += xc[{k}] * cg{k};
+#end
+    let dug = dlw[g] + w * dot - w * ncoef[co + D + 1u] + w * ncoef[co + D];
+    du[g] = dug;
     var zero_adj = dug == 0.0;
 #unroll k D
-    gx[{k}] = dx[g * D + {k}u];
+    gx[{k}] = dx[g * D + {k}u] + w * cg{k};
     zero_adj = zero_adj && gx[{k}] == 0.0;
 #end
-    let l = lw[g];
     if zero_adj || (!is_finite(l) && l < 0.0) {
 #unroll k D
         gpar[g * D + {k}u] = 0.0;
@@ -59,7 +74,6 @@ fn particle_bwd(g: u32, r: u32) {
     }
 #unroll k D
     parent[{k}] = x_prev[j * D + {k}u];
-    xc[{k}] = x[g * D + {k}u];
 #end
     let yo = (b * P.t_len + P.t - 1u) * M;
 #unroll k M

@@ -294,14 +294,31 @@ fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
         du[i] = 0.0;
         dx[i * d..(i + 1) * d].iter_mut().for_each(|v| *v = 0.0);
     }
+    // the GPU applies normalise's per-particle backward inside propose_weigh_bwd: feed `du`
+    // as dL/dlog W with no estimate or likelihood adjoint, and give the CPU normalise's du
     gpu.begin_backward(&vec![0.0; b * d], &vec![0.0; b])
         .unwrap();
+    gpu.write_f32(Field::Xhat, &vec![0.0; b * d]).unwrap();
     gpu.write_f32(Field::Dx, &dx).unwrap();
-    gpu.write_f32(Field::Du, &du).unwrap();
+    gpu.write_f32(Field::Dlw, &du).unwrap();
     gpu.write_f32(Field::Lw(1), &lw1).unwrap();
+    gpu.normalise_bwd(1).unwrap();
     gpu.propose_weigh_bwd(1).unwrap();
     let gg = gpu.read_f32(Field::Gpar).unwrap();
+    let dug = gpu.read_f32(Field::Du).unwrap();
     let grad_g = gpu.read_grads().unwrap();
+    let dlw_in = du.clone();
+    cpu::normalise::bwd(
+        n,
+        d,
+        &lw1,
+        &xc,
+        &vec![0.0; b * d],
+        &vec![0.0; b],
+        &mut dx,
+        &dlw_in,
+        &mut du,
+    );
     let mut gc = vec![0f32; b * n * d];
     let grad_c = cpu::propose_weigh::bwd(
         c.model,
@@ -324,7 +341,7 @@ fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     } else {
         gpu_common::rel_norm(&grad_g, &grad_c)
     };
-    let perr = max_rel(&gg, &gc, 1.0);
+    let perr = max_rel(&gg, &gc, 1.0).max(max_rel(&dug, &du, 1.0));
     if perr.max(gerr) > TOL {
         eprintln!("dL/dparent err {perr:.2e}, parameter gradient err {gerr:.2e}");
         let bad: Vec<usize> = (0..b * n)
@@ -372,17 +389,47 @@ fn normalise_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     gpu.begin_backward(&f64v(&dxhat), &f64v(&dlogz)).unwrap();
     gpu.write_f32(Field::Dx, &dx0).unwrap();
     gpu.write_f32(Field::Dlw, &dlw).unwrap();
+    // the per-particle part runs inside propose_weigh_bwd (normalise_bwd.wgsl): compare
+    // dL/du and what propose_weigh_bwd makes of dL/dx_t (the parents' adjoints)
+    let x0 = randv(&mut r, b * n * d, -1.0, 1.0);
+    let anc = ancestors(&mut r, b, n);
+    gpu.write_f32(Field::X(0), &x0).unwrap();
+    gpu.write_u32(Field::Anc(1), &anc).unwrap();
     gpu.normalise_bwd(1).unwrap();
-    let dxg = gpu.read_f32(Field::Dx).unwrap();
+    gpu.propose_weigh_bwd(1).unwrap();
     let dug = gpu.read_f32(Field::Du).unwrap();
+    let gg = gpu.read_f32(Field::Gpar).unwrap();
     let mut dxc = dx0.clone();
     let mut duc = vec![0f32; b * n];
     cpu::normalise::bwd(n, d, &lwc, &x, &dxhat, &dlogz, &mut dxc, &dlw, &mut duc);
+    let pf: Vec<f32> = c.params.iter().map(|&v| v as f32).collect();
+    let dims = Dims {
+        n,
+        d,
+        m: c.model.m(),
+        t_len: 1,
+    };
+    let mut gc = vec![0f32; b * n * d];
+    cpu::propose_weigh::bwd(
+        c.model,
+        &pf,
+        &Rng::new(77),
+        1,
+        dims,
+        &c.obs,
+        &x0,
+        &anc,
+        &x,
+        &lwc,
+        &dxc,
+        &duc,
+        &mut gc,
+    );
     report(
         "normalise_bwd",
         b,
         n,
-        max_rel(&dxg, &dxc, 1.0).max(max_rel(&dug, &duc, 1.0)),
+        max_rel(&dug, &duc, 1.0).max(max_rel(&gg, &gc, 1.0)),
     );
 }
 

@@ -111,6 +111,9 @@ struct Tape {
     cdf: wgpu::Buffer,
     dxhat: wgpu::Buffer,
     dlogz: wgpu::Buffer,
+    /// Per trajectory of the current backward step: dL/dxhat (d), dL/dlog Zhat, and
+    /// s = sum_i dL/dlog W_i + xhat . dL/dxhat (normalise_bwd writes it, propose_weigh_bwd reads it).
+    ncoef: wgpu::Buffer,
     dx: wgpu::Buffer,
     dx_prev: wgpu::Buffer,
     dlw: wgpu::Buffer,
@@ -411,7 +414,10 @@ pub fn gpu_buffer_bytes(b: usize, n: usize, d: usize, m: usize, t: usize, np: us
     let gacc = (nchunks * np) as u64 * 4 + bn * 4;
     let largest = (bn * d as u64 * 4).max(gacc);
     let tape = (t as u64 + 1) * bn * (d as u64 + 3) * 4;
-    let fixed = bn * (3 * d as u64 + 8) * 4 + gacc + (b * t * (2 * d + m + 3)) as u64 * 4;
+    let fixed = bn * (3 * d as u64 + 8) * 4
+        + gacc
+        + (b * t * (2 * d + m + 3)) as u64 * 4
+        + (b * (d + 2)) as u64 * 4;
     (largest, tape + fixed)
 }
 
@@ -805,6 +811,7 @@ impl GpuBackend {
             cdf: c.storage("cdf", bn * f)?,
             dxhat: c.storage("dxhat", tb * d as u64 * f)?,
             dlogz: c.storage("dlogz", tb * f)?,
+            ncoef: c.storage("ncoef", b as u64 * (d as u64 + 2) * f)?,
             dx: c.storage("dx", bn * d as u64 * f)?,
             dx_prev: c.storage("dx_prev", bn * d as u64 * f)?,
             dlw: c.storage("dlw", bn * f)?,
@@ -953,8 +960,8 @@ impl GpuBackend {
                 resample: k("resample", 6)?,
                 propose: k("propose_weigh", 7)?,
                 normalise: k("normalise", 6)?,
-                normalise_bwd: k("normalise_bwd", 7)?,
-                propose_bwd: k("propose_weigh_bwd", 11)?,
+                normalise_bwd: k("normalise_bwd", 5)?,
+                propose_bwd: k("propose_weigh_bwd", 13)?,
                 resample_bwd: k("resample_bwd", 8)?,
                 loss_pl: k("loss_pl", 9)?,
                 reduce: k("reduce_grads", 2)?,
@@ -1190,13 +1197,11 @@ impl Backend for GpuBackend {
         let k = st.k.normalise_bwd.clone();
         let tp = &st.tape;
         let bufs = [
-            tp.lw[t].clone(),
-            tp.x[t].clone(),
+            tp.dlw.clone(),
+            tp.xhat.clone(),
             tp.dxhat.clone(),
             tp.dlogz.clone(),
-            tp.dx.clone(),
-            tp.dlw.clone(),
-            tp.du.clone(),
+            tp.ncoef.clone(),
         ];
         let b = st.shape.b as u32;
         let p = self.params(t);
@@ -1220,6 +1225,8 @@ impl Backend for GpuBackend {
             tp.lw[t].clone(),
             tp.runs.clone(),
             tp.x[t].clone(),
+            tp.dlw.clone(),
+            tp.ncoef.clone(),
         ];
         let nc = st.nchunks;
         let p = self.params(t);
