@@ -1,10 +1,15 @@
 //! Resident memory over many GPU-path passes (alternating shapes, as training with validation
 //! does): `cargo run --release --example gpu_mem [passes] [nf]`; SAME_SHAPE=1 keeps one shape,
-//! FWD_ONLY=1 runs forward passes only.
+//! FWD_ONLY=1 runs forward passes only, TRIM=1 calls glibc's malloc_trim before each report (to
+//! tell memory still held from memory freed but kept by the allocator).
 use sdpf::data::linear::{simulate, LinearSpec};
 use sdpf::filter::{forward, loss_and_grad, FilterConfig, LossSpec, Prior, Problem};
 use sdpf::gpu::{GpuBackend, GpuOptions};
 use sdpf::model::{KnownLinear, Model, NfDpf, NfDpfSpec, Proposal};
+
+extern "C" {
+    fn malloc_trim(pad: usize) -> i32;
+}
 
 fn rss_mb() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
@@ -63,8 +68,16 @@ fn main() {
         } else {
             loss_and_grad(&mut gpu, &p, &spec).unwrap();
         }
-        if i % 20 == 0 || i + 1 == passes {
-            println!("pass {i}: RSS {:.0} MB", rss_mb());
+        if i % 10 == 0 || i + 1 == passes {
+            let before = rss_mb();
+            if std::env::var("TRIM").is_ok() {
+                // SAFETY: malloc_trim only returns free heap pages to the kernel.
+                unsafe { malloc_trim(0) };
+            }
+            println!(
+                "pass {i}: RSS {before:.0} MB, after trim {:.0} MB",
+                rss_mb()
+            );
         }
     }
 }

@@ -8,6 +8,11 @@
 //! the CPU path's forward+backward 1.5x slower. Only values below f32's smallest normal
 //! (1.2e-38; f64: 2.2e-308) are affected, far below the resolution of any sum they enter.
 
+/// Whether to flush: on unless `SDPF_DENORMALS=keep` (to compare, or for IEEE denormals).
+fn wanted() -> bool {
+    std::env::var("SDPF_DENORMALS").map_or(true, |v| v != "keep")
+}
+
 /// Sets FTZ and DAZ in this thread's MXCSR for its lifetime, then restores the old mode
 /// (x86-64; elsewhere nothing).
 pub struct FlushDenormals {
@@ -21,7 +26,9 @@ impl FlushDenormals {
         #[cfg(target_arch = "x86_64")]
         {
             let old = mxcsr();
-            set_mxcsr(old | FTZ_DAZ);
+            if wanted() {
+                set_mxcsr(old | FTZ_DAZ);
+            }
             FlushDenormals { old }
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -39,7 +46,9 @@ impl Drop for FlushDenormals {
 /// Sets FTZ and DAZ for the rest of this thread's life (pool threads at start).
 pub fn flush_denormals_in_this_thread() {
     #[cfg(target_arch = "x86_64")]
-    set_mxcsr(mxcsr() | FTZ_DAZ);
+    if wanted() {
+        set_mxcsr(mxcsr() | FTZ_DAZ);
+    }
 }
 
 /// Whether this thread flushes denormals (tests).

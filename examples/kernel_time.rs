@@ -1,0 +1,207 @@
+//! Times one stage kernel as sdpf expanded it, outside the filter, on synthetic buffers: the
+//! loop for tuning a kernel on a software adapter, where whole-filter timings are noisy.
+//!
+//!   SDPF_GPU_DUMP=/tmp/k sdpf bench --backends gpu --models known --particles 1000 --batches 1 --steps 2
+//!   cargo run --release --example kernel_time /tmp/k/propose_weigh_bwd.wgsl [more.wgsl ...]
+//!
+//! The kernels run at N = 1e4, B = 32, d = m = 10 (the uniform follows shaders/lib/common.wgsl).
+//! Storage buffers are filled by name and type: u32 arrays with sorted-ish ancestors, `flags`
+//! with 1, `lw*` with log-weights, the rest with small positive floats times SCALE (default 1;
+//! SCALE=1e-36 makes denormal adjoints). REPS dispatches per timing (default 10), best of 3.
+//! NO_FTZ=1 creates the device without flush-to-zero (sdpf::fpmode) to see what it buys.
+use std::time::Instant;
+
+fn main() {
+    let files: Vec<String> = std::env::args().skip(1).collect();
+    if files.is_empty() {
+        eprintln!("usage: kernel_time KERNEL.wgsl ... (dump them with SDPF_GPU_DUMP=dir)");
+        std::process::exit(2);
+    }
+    let (n, b, d) = (10_000u32, 32u32, 10u32);
+    let bn = n * b;
+    let env = |k: &str| std::env::var(k).ok();
+    let reps: u32 = env("REPS").and_then(|v| v.parse().ok()).unwrap_or(10);
+    let scale: f32 = env("SCALE").and_then(|v| v.parse().ok()).unwrap_or(1.0);
+    let (device, queue) = {
+        let _fp = env("NO_FTZ")
+            .is_none()
+            .then(sdpf::fpmode::FlushDenormals::new);
+        let inst = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle());
+        let adapter = pollster::block_on(inst.request_adapter(&Default::default()))
+            .expect("an adapter (lavapipe: apt-get install mesa-vulkan-drivers)");
+        println!("{}", adapter.get_info().name);
+        let limits = adapter.limits();
+        pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            required_limits: limits,
+            ..Default::default()
+        }))
+        .expect("device")
+    };
+    let words = (bn * (d + 2)) as usize;
+    let floats: Vec<u32> = (0..words)
+        .map(|i| ((0.01 + (i % 97) as f32 * 0.003) * scale).to_bits())
+        .collect();
+    let logw: Vec<u32> = (0..words)
+        .map(|i| (-9.21 - (i % 7) as f32 * 0.01).to_bits())
+        .collect();
+    let anc: Vec<u32> = (0..words as u32).map(|i| (i % n) / 2 * 2).collect();
+    let ones: Vec<u32> = vec![1; words];
+    let storage = |v: &[u32]| {
+        let buf = device.create_buffer(&wgpu::BufferDescriptor {
+            label: None,
+            size: (v.len() * 4) as u64,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        queue.write_buffer(&buf, 0, bytemuck::cast_slice(v));
+        buf
+    };
+    // b n d m | t t_len key0 key1 | nchunks chunk np always | s0 te lin want |
+    // kappa_n alpha log_inv_n coef | prior_kind count br ncr | traj0 pads
+    let half = 0.5f32.to_bits();
+    let params: [u32; 28] = [
+        b,
+        n,
+        d,
+        d,
+        1,
+        20,
+        1,
+        2,
+        bn,
+        1,
+        0,
+        1,
+        0,
+        0,
+        0,
+        0,
+        half,
+        half,
+        (-(n as f32).ln()).to_bits(),
+        0,
+        0,
+        0,
+        b,
+        bn,
+        0,
+        0,
+        0,
+        0,
+    ];
+    let ubuf = device.create_buffer(&wgpu::BufferDescriptor {
+        label: None,
+        size: std::mem::size_of_val(&params) as u64,
+        usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    });
+    queue.write_buffer(&ubuf, 0, bytemuck::cast_slice(&params));
+    let entry = |binding: u32, ty| wgpu::BindGroupLayoutEntry {
+        binding,
+        visibility: wgpu::ShaderStages::COMPUTE,
+        ty: wgpu::BindingType::Buffer {
+            ty,
+            has_dynamic_offset: false,
+            min_binding_size: None,
+        },
+        count: None,
+    };
+    for f in &files {
+        let src = std::fs::read_to_string(f).unwrap_or_else(|e| panic!("{f}: {e}"));
+        let bufs: Vec<wgpu::Buffer> = src
+            .lines()
+            .filter(|l| l.contains("var<storage"))
+            .map(|l| {
+                let name = l
+                    .split('>')
+                    .nth(1)
+                    .and_then(|r| r.split(':').next())
+                    .unwrap_or("");
+                let name = name.trim();
+                storage(if name == "flags" {
+                    &ones
+                } else if l.contains("array<u32>") {
+                    &anc
+                } else if name.starts_with("lw") {
+                    &logw
+                } else {
+                    &floats
+                })
+            })
+            .collect();
+        let mut entries = vec![entry(0, wgpu::BufferBindingType::Uniform)];
+        for i in 0..bufs.len() {
+            entries.push(entry(
+                i as u32 + 1,
+                wgpu::BufferBindingType::Storage { read_only: false },
+            ));
+        }
+        let bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: None,
+            entries: &entries,
+        });
+        let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: None,
+            bind_group_layouts: &[Some(&bgl)],
+            immediate_size: 0,
+        });
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: None,
+            source: wgpu::ShaderSource::Wgsl(src.as_str().into()),
+        });
+        let pipe = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: None,
+            layout: Some(&pl),
+            module: &module,
+            entry_point: Some("main"),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        let mut be = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: ubuf.as_entire_binding(),
+        }];
+        for (i, buf) in bufs.iter().enumerate() {
+            be.push(wgpu::BindGroupEntry {
+                binding: i as u32 + 1,
+                resource: buf.as_entire_binding(),
+            });
+        }
+        let bg = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &bgl,
+            entries: &be,
+        });
+        // per-trajectory stages run one workgroup of 256 per trajectory, the rest 64 per group
+        let groups = if src.contains("@workgroup_size(256)") {
+            b
+        } else {
+            bn.div_ceil(64)
+        };
+        let run = |r: u32| {
+            let mut enc = device.create_command_encoder(&Default::default());
+            {
+                let mut cp = enc.begin_compute_pass(&Default::default());
+                cp.set_pipeline(&pipe);
+                cp.set_bind_group(0, &bg, &[]);
+                for _ in 0..r {
+                    cp.dispatch_workgroups(groups, 1, 1);
+                }
+            }
+            queue.submit([enc.finish()]);
+            device.poll(wgpu::PollType::wait_indefinitely()).unwrap();
+        };
+        run(1);
+        let mut best = f64::MAX;
+        for _ in 0..3 {
+            let t = Instant::now();
+            run(reps);
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+        println!(
+            "{:40} {:8.2} ns per particle",
+            f.rsplit('/').next().unwrap_or(f),
+            best * 1e9 / (bn as f64 * reps as f64)
+        );
+    }
+}
