@@ -1,7 +1,8 @@
 //! Resident memory over many GPU-path passes (alternating shapes, as training with validation
 //! does): `cargo run --release --example gpu_mem [passes] [nf]`; SAME_SHAPE=1 keeps one shape,
 //! FWD_ONLY=1 runs forward passes only, TRIM=1 calls glibc's malloc_trim before each report (to
-//! tell memory still held from memory freed but kept by the allocator).
+//! tell memory still held from memory freed but kept by the allocator), SMAPS=1 prints the
+//! largest resident mappings at the end.
 use sdpf::data::linear::{simulate, LinearSpec};
 use sdpf::filter::{forward, loss_and_grad, FilterConfig, LossSpec, Prior, Problem};
 use sdpf::gpu::{GpuBackend, GpuOptions};
@@ -78,6 +79,28 @@ fn main() {
                 "pass {i}: RSS {before:.0} MB, after trim {:.0} MB",
                 rss_mb()
             );
+        }
+    }
+    if std::env::var("SMAPS").is_ok() {
+        // resident memory by mapping (heap, anonymous, memfd device memory, ...)
+        let sm = std::fs::read_to_string("/proc/self/smaps").unwrap_or_default();
+        let mut by: std::collections::BTreeMap<String, u64> = Default::default();
+        let mut cur = String::new();
+        for l in sm.lines() {
+            let f: Vec<&str> = l.split_whitespace().collect();
+            if f.len() >= 5 && f[0].contains('-') && !l.starts_with("Rss") {
+                cur = f.get(5..).map(|v| v.join(" ")).unwrap_or_default();
+                if cur.is_empty() {
+                    cur = "[anon]".into();
+                }
+            } else if f.first() == Some(&"Rss:") {
+                *by.entry(cur.clone()).or_default() += f[1].parse::<u64>().unwrap_or(0);
+            }
+        }
+        let mut v: Vec<_> = by.into_iter().collect();
+        v.sort_by_key(|e| std::cmp::Reverse(e.1));
+        for (name, kb) in v.iter().take(6) {
+            println!("  {:>8} MB  {name}", kb / 1024);
         }
     }
 }
