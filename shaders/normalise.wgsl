@@ -16,7 +16,7 @@ var<workgroup> red_v: array<f32, RWG * (D + 1u)>;
 @group(0) @binding(5) var<storage, read_write> logz: array<f32>;
 @group(0) @binding(6) var<storage, read_write> xhat: array<f32>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(RWG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
     let b = flat_wg(wid, nwg);
     if b >= P.b {

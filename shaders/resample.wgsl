@@ -3,6 +3,7 @@
 // sums, workgroup scan, thread prefixes) and pinned to exactly 1 at the end, ancestors by binary
 // search of the positions (i + u0) / N (so they come out sorted), log W~ = log W_a - log q_a
 // renormalised. Without resampling a_i = i and W~ = W.
+#include "model_header"
 #include "lib/philox.wgsl"
 #include "lib/reduce.wgsl"
 
@@ -17,7 +18,7 @@ fn mixq(l: f32) -> f32 {
     return P.alpha * exp(l) + (1.0 - P.alpha) / f32(P.n);
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(RWG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
     let b = flat_wg(wid, nwg);
     if b >= P.b {

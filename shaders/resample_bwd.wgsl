@@ -46,7 +46,7 @@ fn ancestors_zero(base: u32, z0: u32, z1: u32) {
     }
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(RWG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
     let b = flat_wg(wid, nwg);
     if b >= P.b {

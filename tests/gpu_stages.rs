@@ -10,7 +10,7 @@ use rand::SeedableRng;
 use sdpf::cpu;
 use sdpf::cpu::propose_weigh::Dims;
 use sdpf::filter::{Backend, FilterConfig, Prior, Problem};
-use sdpf::gpu::{Field, GpuBackend};
+use sdpf::gpu::{Field, GpuBackend, GpuOptions};
 use sdpf::model::{KnownLinear, Model, Proposal};
 use sdpf::rng::Rng;
 
@@ -495,9 +495,21 @@ fn resample_bwd_one(
 
 #[test]
 fn gpu_stage_parity_known_model() {
-    let Some(mut gpu) = gpu_common::backend() else {
+    let Some(gpu) = gpu_common::backend() else {
         return;
     };
+    known_model_cases(gpu);
+    // the per-trajectory stages at a hardware GPU's workgroup size too (lavapipe's default is 8)
+    let wide = gpu_common::backend_with(GpuOptions {
+        fill_garbage: true,
+        trajectory_workgroup: Some(256),
+        ..Default::default()
+    })
+    .expect("the adapter found above");
+    known_model_cases(wide);
+}
+
+fn known_model_cases(mut gpu: GpuBackend) {
     for prop in [Proposal::Bootstrap, Proposal::Optimal] {
         let model = Model::Known(KnownLinear::paper(3, prop));
         for (k, &(b, n)) in SIZES.iter().enumerate() {
@@ -525,4 +537,32 @@ fn gpu_stage_parity_nf_models() {
             propose_case(&mut gpu, &c, 70 + k as u64);
         }
     }
+}
+
+/// llvmpipe ends a kernel's loops after 65535 iterations in all: the per-trajectory workgroup
+/// grows with N to stay under it (N = 2^17 + 3 above), and a trajectory that cannot fit is an
+/// error naming the limit, not silently unwritten ancestors.
+#[test]
+fn software_adapter_loop_limit() {
+    use sdpf::gpu::{trajectory_loop_bound, SOFTWARE_LOOP_LIMIT};
+    // 8 threads at N = 2^17 + 3 is what left ancestors unwritten; 32 fits
+    assert!(trajectory_loop_bound(131_075, 8, 0.6) > SOFTWARE_LOOP_LIMIT);
+    assert!(trajectory_loop_bound(131_075, 32, 0.6) <= SOFTWARE_LOOP_LIMIT);
+    // alpha = 1: a thread's walk may cross every ancestor
+    assert!(trajectory_loop_bound(70_000, 256, 1.0) > SOFTWARE_LOOP_LIMIT);
+    let Some(mut gpu) = gpu_common::backend() else {
+        return;
+    };
+    if !gpu.adapter_is_software() {
+        return;
+    }
+    let model = Model::Known(KnownLinear::paper(3, Proposal::Bootstrap));
+    let mut c = case(&model, 1, 70_000, 5);
+    c.prior = Prior::standard_normal(3);
+    let mut p = c.problem(0.5);
+    p.cfg.alpha = 1.0;
+    let e = gpu.setup(&p).unwrap_err().to_string();
+    assert!(e.contains("65535") && e.contains("N = 70000"), "{e}");
+    p.cfg.alpha = 0.5;
+    gpu.setup(&p).unwrap();
 }

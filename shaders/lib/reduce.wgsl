@@ -1,7 +1,8 @@
 // Workgroup reductions and scan for the per-trajectory stages (one workgroup per trajectory,
 // several elements per thread first). Results are broadcast with workgroupUniformLoad so
 // callers may branch on them in uniform control flow. No subgroup size is assumed.
-const RWG: u32 = 256u;
+// RWG, the workgroup size (a power of two), comes from the model header: the host picks it for
+// the adapter (gpu/backend.rs, trajectory_workgroup).
 
 var<workgroup> red_a: array<f32, RWG>;
 var<workgroup> red_b: array<f32, RWG>;

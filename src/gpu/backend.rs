@@ -64,9 +64,11 @@ const SLOTS: usize = 2048;
 /// Target thread count of the chunked backward kernels: each owns a gradient slice of
 /// n_params floats, so this bounds that scratch memory.
 const MAX_CHUNKS: usize = 1024;
-/// Upper bound on particles per chunk. On lavapipe (Mesa 22.3) the NF backward loop computes a
-/// wrong dL/dparent at loop iteration 26 of every thread (cause not found: not the gradient
-/// writes, not the loop form); chunks of at most 16 avoid it, at the cost of scratch memory.
+/// Upper bound on particles per chunk. On lavapipe (Mesa 22.3) the NF backward loop computed a
+/// wrong dL/dparent from particle 26 of every thread on: the NF model's inner loops reach
+/// llvmpipe's SOFTWARE_LOOP_LIMIT of 65535 iterations per kernel there (found later, with the
+/// per-trajectory stages). Chunks of at most 16 stay under it for the flows tested, at the
+/// cost of scratch memory; wider flows could reach it again.
 const MAX_CHUNK_LEN: usize = 16;
 const WG: usize = 64;
 
@@ -392,6 +394,83 @@ fn known_matrix_fns(name: &str, mat: &[f64], rows: usize, cols: usize) -> String
     s
 }
 
+/// Threads per workgroup of the per-trajectory stages (normalise, resample and their backwards;
+/// a power of two). Hardware GPUs want many threads per workgroup. A software adapter runs a
+/// whole workgroup on one core as SIMD-8 groups that switch at every barrier, so there a small
+/// workgroup does the same work with fewer switches, as long as each thread's loops stay under
+/// llvmpipe's loop limit (SOFTWARE_LOOP_LIMIT). GpuOptions or `SDPF_GPU_RWG` override (tuning,
+/// tests); values that are not a power of two up to 256 are ignored.
+fn trajectory_workgroup(
+    info: &wgpu::AdapterInfo,
+    opt: Option<u32>,
+    n: usize,
+    alpha: f64,
+) -> std::result::Result<u32, GpuError> {
+    let valid = |v: &u32| v.is_power_of_two() && *v <= 256;
+    let forced = opt.filter(valid).or_else(|| {
+        std::env::var("SDPF_GPU_RWG")
+            .ok()
+            .and_then(|v| v.parse::<u32>().ok())
+            .filter(valid)
+    });
+    if info.device_type != wgpu::DeviceType::Cpu {
+        return Ok(forced.unwrap_or(256));
+    }
+    let fits = |r: u32| trajectory_loop_bound(n, r as usize, alpha) <= SOFTWARE_LOOP_LIMIT;
+    let choice = match forced {
+        Some(r) => Some(r).filter(|&r| fits(r)),
+        None => {
+            // at most SOFTWARE_PER particles per thread: each thread sums its block of the CDF
+            // in sequence, so longer blocks drift further from the exact CDF
+            let lo = (n.div_ceil(SOFTWARE_PER).next_power_of_two() as u32).max(SOFTWARE_RWG);
+            (lo.min(256).trailing_zeros()..=8)
+                .map(|k| 1u32 << k)
+                .find(|&r| fits(r))
+        }
+    };
+    choice.ok_or_else(|| {
+        GpuError::Usage(format!(
+            "N = {n} particles per trajectory (alpha = {alpha}) is more than the software \
+             adapter {} can filter: llvmpipe stops a kernel's loops after {SOFTWARE_LOOP_LIMIT} \
+             iterations in all, and a per-trajectory stage would need up to {} per thread{}; \
+             use fewer particles, alpha < 1, a hardware GPU or --backend cpu",
+            info.name,
+            trajectory_loop_bound(n, forced.unwrap_or(256) as usize, alpha),
+            forced.map_or(String::new(), |r| format!(" at a workgroup of {r}"))
+        ))
+    })
+}
+
+/// llvmpipe (lavapipe, and GL on llvmpipe) ends every loop of a kernel, without an error, once
+/// the kernel's loops have run this many iterations in all per SIMD group (gallivm's
+/// LP_MAX_TGSI_LOOP_ITERATIONS, shared by all loops of a shader). Found when 8-thread
+/// workgroups at N = 131075 left ancestors unwritten.
+pub const SOFTWARE_LOOP_LIMIT: usize = 65535;
+
+/// An upper bound of one thread's loop iterations in a per-trajectory stage at N particles and
+/// `rwg` threads: six passes over its block (resample), the ancestors its walk or its childless
+/// gaps cross (each ancestor holds CDF mass >= (1 - alpha) / N, so at most per / (1 - alpha) + 1;
+/// with alpha = 1 up to all N), the reductions, a binary search.
+pub fn trajectory_loop_bound(n: usize, rwg: usize, alpha: f64) -> usize {
+    let per = n.div_ceil(rwg.max(1));
+    let cross = if alpha < 1.0 {
+        ((per as f64 / (1.0 - alpha)).ceil() as usize + 1).min(n)
+    } else {
+        n
+    };
+    6 * per + cross + 2 * rwg + 64
+}
+
+/// The software adapter's smallest per-trajectory workgroup: one SIMD-8 group on lavapipe
+/// (measured against 32, 64 and 256 in BENCHMARKS.md; correct for any power of two). Larger N
+/// takes the smallest power of two that keeps at most SOFTWARE_PER particles per thread and the
+/// loops under SOFTWARE_LOOP_LIMIT.
+const SOFTWARE_RWG: u32 = 8;
+
+/// Particles per thread above which the software adapter takes a wider workgroup (512: what 256
+/// threads give at N = 2^17, where the CDF's rounding was measured against the exact one).
+const SOFTWARE_PER: usize = 512;
+
 /// Chunks of the backward's parameter-gradient partials (count, particles each).
 fn grad_chunks(bn: usize, np: usize) -> (usize, usize) {
     if np == 0 {
@@ -691,6 +770,11 @@ impl GpuBackend {
     }
 
     /// Overwrite a tape buffer (tests inject random stage inputs this way).
+    /// Whether the adapter runs on the CPU (lavapipe, llvmpipe).
+    pub fn adapter_is_software(&self) -> bool {
+        self.ctx.info.device_type == wgpu::DeviceType::Cpu
+    }
+
     pub fn write_f32(&mut self, f: Field, data: &[f32]) -> std::result::Result<(), GpuError> {
         let (buf, len) = self.field(f)?;
         if data.len() != len {
@@ -891,7 +975,16 @@ impl GpuBackend {
         let (d, m) = (model.d(), model.m());
         let nr = runs.len();
         let b = nr * br;
-        let (header, model_impl, mut pvals) = model_header(model, runs[0].params);
+        let (mut header, model_impl, mut pvals) = model_header(model, runs[0].params);
+        header.push_str(&format!(
+            "const RWG: u32 = {}u;\n",
+            trajectory_workgroup(
+                &self.ctx.info,
+                self.opts.trajectory_workgroup,
+                cfg.n,
+                cfg.alpha
+            )?
+        ));
         let np = model.n_params();
         if np > 0 {
             for run in &runs[1..] {

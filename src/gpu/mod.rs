@@ -8,7 +8,7 @@ pub mod context;
 pub mod preprocess;
 pub mod shaders;
 
-pub use backend::{Field, GpuBackend};
+pub use backend::{trajectory_loop_bound, Field, GpuBackend, SOFTWARE_LOOP_LIMIT};
 pub use context::{adapter_summary, info, GpuContext};
 
 /// Errors of the GPU path; each says which stage or step and why.
@@ -52,4 +52,7 @@ pub struct GpuOptions {
     /// Run the trajectories in groups small enough that a pass's device memory stays within
     /// this many bytes (the driver splits the problem; the results do not change).
     pub memory_budget: Option<usize>,
+    /// Threads per workgroup of the per-trajectory stages (a power of two up to 256); `None`
+    /// reads `SDPF_GPU_RWG`, else 256 on hardware GPUs and 8 on software adapters.
+    pub trajectory_workgroup: Option<u32>,
 }

@@ -2,6 +2,7 @@
 const D: u32 = 4u;
 const M: u32 = 3u;
 const DB: u32 = 1u;
+const RWG: u32 = 256u;
 const MAXV: u32 = 4u;
 const NP: u32 = 0u;
 const HAS_PARAMS: bool = false;

@@ -2,6 +2,7 @@
 const D: u32 = 3u;
 const M: u32 = 2u;
 const DB: u32 = 1u;
+const RWG: u32 = 256u;
 const MAXV: u32 = 3u;
 const NP: u32 = 500u;
 const HAS_PARAMS: bool = true;
