@@ -21,6 +21,7 @@ fn par(i: u32) -> f32 {
 fn gadd(i: u32, v: f32) {}
 
 #include "model"
+#include "lib/propose_io.wgsl"
 
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
@@ -34,23 +35,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let r = run_of(b);
     PBASE = r * NP;
     RNG_KEY = vec2<u32>(runs[4u * r], runs[4u * r + 1u]);
-    // unrolled (see lib preprocess): constant indices keep these arrays in registers
-    var parent: V;
-    var eps: V;
-    var y: V;
-#unroll k D
-    parent[{k}] = x_prev[j * D + {k}u];
-#end
-    let yo = (b * P.t_len + P.t - 1u) * M;
-#unroll k M
-    y[{k}] = obs[yo + {k}u];
-#end
-#unroll q DB
-    let z{q} = rng_normal4(STREAM_PROPOSAL, {q}u, P.t, b - r * P.br, i);
-#end
-#unroll k D
-    eps[{k}] = z{k/4}[{k%4}];
-#end
+    let parent = load_parent(j);
+    let y = load_obs(b);
+    let eps = proposal_noise(b - r * P.br, i);
     var xo: V;
     let lr = model_propose_weigh(parent, y, eps, &xo);
 #unroll k D

@@ -36,15 +36,13 @@ fn gadd(i: u32, v: f32) {
 }
 
 #include "model"
+#include "lib/propose_io.wgsl"
 
 // One particle's backward (g: its index in the pass, r: its run).
 fn particle_bwd(g: u32, r: u32) {
     let b = g / P.n;
     let i = g % P.n;
     let j = b * P.n + anc[g];
-    var parent: V;
-    var eps: V;
-    var y: V;
     var gx: V;
     var xc: V;
     // unrolled (see the preprocessor): constant indices keep these arrays in registers
@@ -72,20 +70,11 @@ fn particle_bwd(g: u32, r: u32) {
 #end
         return;
     }
-#unroll k D
-    parent[{k}] = x_prev[j * D + {k}u];
-#end
-    let yo = (b * P.t_len + P.t - 1u) * M;
-#unroll k M
-    y[{k}] = obs[yo + {k}u];
-#end
+    let parent = load_parent(j);
+    let y = load_obs(b);
+    var eps: V;
     if MODEL_BWD_USES_NOISE {
-#unroll q DB
-        let z{q} = rng_normal4(STREAM_PROPOSAL, {q}u, P.t, b - r * P.br, i);
-#end
-#unroll k D
-        eps[{k}] = z{k/4}[{k%4}];
-#end
+        eps = proposal_noise(b - r * P.br, i);
     }
     let gp = model_propose_weigh_bwd_x(parent, y, eps, xc, gx, dug, GBASE);
 #unroll k D

@@ -24,6 +24,14 @@ var<workgroup> head_part: array<f32, RWG * (D + 1u)>;
 // Whether that range runs on past the block's end.
 var<workgroup> head_cont: array<u32, RWG>;
 
+// Thread li's leading partial range: its D sums and g.
+fn head_save(li: u32, acc: array<f32, D>, g: f32) {
+#unroll k D
+    head_part[li * (D + 1u) + {k}u] = acc[{k}];
+#end
+    head_part[li * (D + 1u) + D] = g;
+}
+
 // Ancestor j's adjoints from its children's sums.
 fn ancestor_write(base: u32, n: u32, j: u32, acc: array<f32, D>, g: f32) {
     let o = (base + j) * D;
@@ -93,10 +101,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
                     if owned {
                         ancestor_write(base, n, cur, acc, g);
                     } else {
-#unroll k D
-                        head_part[li * (D + 1u) + {k}u] = acc[{k}];
-#end
-                        head_part[li * (D + 1u) + D] = g;
+                        head_save(li, acc, g);
                     }
                 }
                 owned = !(i == lo && a == prev);
@@ -128,10 +133,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
                 ancestor_write(base, n, cur, acc, g);
             }
         } else {
-#unroll k D
-            head_part[li * (D + 1u) + {k}u] = acc[{k}];
-#end
-            head_part[li * (D + 1u) + D] = g;
+            head_save(li, acc, g);
             head_cont[li] = select(0u, 1u, cont);
         }
         if hi == n {

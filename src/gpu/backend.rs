@@ -207,39 +207,16 @@ fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32
     );
     match model {
         Model::Known(k) => {
-            let mut buf: Vec<f32> = Vec::new();
-            let mut push = |name: &str, v: &[f64], h: &mut String| {
-                h.push_str(&format!("const K_{name}: u32 = {}u;\n", buf.len()));
-                buf.extend(v.iter().map(|&x| x as f32));
-            };
             h.push_str("const NP: u32 = 0u;\nconst HAS_PARAMS: bool = false;\n");
             h.push_str("alias V = array<f32, MAXV>;\n");
             h.push_str(&format!(
                 "const KNOWN_OPTIMAL: bool = {};\n",
                 k.proposal == Proposal::Optimal
             ));
-            push("A", &k.a, &mut h);
-            push("B", &k.b, &mut h);
             let der: HashMap<&str, Vec<f64>> = k.derived().into_iter().collect();
-            for (name, key) in [
-                ("LQ", "lq"),
-                ("RPREC", "r_prec"),
-                ("QPREC", "q_prec"),
-                ("OPTM", "opt_m"),
-                ("OPTK", "opt_k"),
-                ("OPTL", "opt_l"),
-                ("H", "h"),
-                ("SPREC", "s_prec"),
-                ("RLD", "r_logdet"),
-                ("QLD", "q_logdet"),
-                ("SLD", "s_logdet"),
-            ] {
-                push(name, &der[key], &mut h);
-            }
-            push("DCONST", &[d as f64 * HALF_LOG_2PI], &mut h);
-            push("MCONST", &[m as f64 * HALF_LOG_2PI], &mut h);
-            // the scalars also as WGSL constants: a storage load costs a per-lane loop on
-            // software adapters
+            // everything the kernels need is folded into the WGSL (no parameter buffer): the
+            // scalars as constants, the matrices as straight-line functions below; a storage
+            // load costs a per-lane loop on software adapters
             for (name, v) in [
                 ("RLD", der["r_logdet"][0]),
                 ("QLD", der["q_logdet"][0]),
@@ -263,7 +240,7 @@ fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32
             ] {
                 h.push_str(&known_matrix_fns(name, mat, rows, cols));
             }
-            (h, "lib/known.wgsl", buf)
+            (h, "lib/known.wgsl", Vec::new())
         }
         Model::Nf(nf) => {
             let s = &nf.spec;
