@@ -319,23 +319,7 @@ fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
         &dlw_in,
         &mut du,
     );
-    let mut gc = vec![0f32; b * n * d];
-    let grad_c = cpu::propose_weigh::bwd(
-        c.model,
-        &pf,
-        &Rng::new(77),
-        1,
-        dims,
-        &c.obs,
-        &x0,
-        &anc,
-        &xc,
-        &lw1,
-        &dx,
-        &du,
-        &mut gc,
-    );
-    let grad_c: Vec<f64> = grad_c.iter().map(|&v| v as f64).collect();
+    let (gc, grad_c) = cpu_propose_bwd(c, &x0, &anc, &xc, &lw1, &dx, &du);
     let gerr = if grad_c.is_empty() {
         0.0
     } else {
@@ -354,6 +338,44 @@ fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
         );
     }
     report(&format!("{name} bwd"), b, n, perr.max(gerr));
+}
+
+/// The CPU's propose_weigh backward of step 1 (the GPU cases' seed and layout): dL/dparent per
+/// particle and the parameter gradient.
+fn cpu_propose_bwd(
+    c: &Case,
+    x0: &[f32],
+    anc: &[u32],
+    x: &[f32],
+    lw: &[f32],
+    dx: &[f32],
+    du: &[f32],
+) -> (Vec<f32>, Vec<f64>) {
+    let (n, d) = (c.n, c.model.d());
+    let pf: Vec<f32> = c.params.iter().map(|&v| v as f32).collect();
+    let dims = Dims {
+        n,
+        d,
+        m: c.model.m(),
+        t_len: 1,
+    };
+    let mut gc = vec![0f32; c.b * n * d];
+    let grad = cpu::propose_weigh::bwd(
+        c.model,
+        &pf,
+        &Rng::new(77),
+        1,
+        dims,
+        &c.obs,
+        x0,
+        anc,
+        x,
+        lw,
+        dx,
+        du,
+        &mut gc,
+    );
+    (gc, grad.iter().map(|&v| v as f64).collect())
 }
 
 fn normalise_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
@@ -402,29 +424,7 @@ fn normalise_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     let mut dxc = dx0.clone();
     let mut duc = vec![0f32; b * n];
     cpu::normalise::bwd(n, d, &lwc, &x, &dxhat, &dlogz, &mut dxc, &dlw, &mut duc);
-    let pf: Vec<f32> = c.params.iter().map(|&v| v as f32).collect();
-    let dims = Dims {
-        n,
-        d,
-        m: c.model.m(),
-        t_len: 1,
-    };
-    let mut gc = vec![0f32; b * n * d];
-    cpu::propose_weigh::bwd(
-        c.model,
-        &pf,
-        &Rng::new(77),
-        1,
-        dims,
-        &c.obs,
-        &x0,
-        &anc,
-        &x,
-        &lwc,
-        &dxc,
-        &duc,
-        &mut gc,
-    );
+    let (gc, _) = cpu_propose_bwd(c, &x0, &anc, &x, &lwc, &dxc, &duc);
     report(
         "normalise_bwd",
         b,
