@@ -172,8 +172,9 @@ fn main() {
             layout: &bgl,
             entries: &be,
         });
-        // per-trajectory stages run one workgroup of 256 per trajectory, the rest 64 per group
-        let groups = if src.contains("@workgroup_size(256)") {
+        // per-trajectory stages run one workgroup (of RWG threads) per trajectory, the rest 64
+        // threads per group
+        let groups = if src.contains("@workgroup_size(RWG)") {
             b
         } else {
             bn.div_ceil(64)
