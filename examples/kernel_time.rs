@@ -7,7 +7,8 @@
 //! The kernels run at N = 1e4, B = 32, d = m = 10 (the uniform follows shaders/lib/common.wgsl).
 //! Storage buffers are filled by name and type: u32 arrays with sorted-ish ancestors, `flags`
 //! with 1, `lw*` with log-weights, the rest with small positive floats times SCALE (default 1;
-//! SCALE=1e-36 makes denormal adjoints). REPS dispatches per timing (default 10), best of 3.
+//! SCALE=1e-36 makes denormal adjoints). REPS dispatches per timing (default 10), best of BEST
+//! (default 3).
 //! NO_FTZ=1 creates the device without flush-to-zero (sdpf::fpmode) to see what it buys.
 use std::time::Instant;
 
@@ -21,6 +22,8 @@ fn main() {
     let bn = n * b;
     let env = |k: &str| std::env::var(k).ok();
     let reps: u32 = env("REPS").and_then(|v| v.parse().ok()).unwrap_or(10);
+    // the best of BEST timed runs (short runs and a high BEST see past a busy shared machine)
+    let best_of: u32 = env("BEST").and_then(|v| v.parse().ok()).unwrap_or(3);
     let scale: f32 = env("SCALE").and_then(|v| v.parse().ok()).unwrap_or(1.0);
     let (device, queue) = {
         let _fp = env("NO_FTZ")
@@ -174,8 +177,24 @@ fn main() {
         });
         // per-trajectory stages run one workgroup (of RWG threads) per trajectory, the rest 64
         // threads per group
+        // (propose_weigh: PPT particles per thread, PPT from the dumped header)
+        let ppt = src
+            .lines()
+            .find_map(|l| l.strip_prefix("const PPT: u32 = "))
+            .and_then(|v| v.trim_end_matches(['u', ';']).parse::<u32>().ok())
+            .unwrap_or(1);
         let groups = if src.contains("@workgroup_size(RWG)") {
             b
+        } else if src.contains("var<storage, read_write> rbblk") {
+            // resample_bwd(_tail): one thread per block of RBP children
+            let rbp = src
+                .lines()
+                .find_map(|l| l.strip_prefix("const RBP: u32 = "))
+                .and_then(|v| v.trim_end_matches(['u', ';']).parse::<u32>().ok())
+                .unwrap_or(1);
+            (b * (bn / b).div_ceil(rbp)).div_ceil(64)
+        } else if src.contains("var<storage, read_write> npart") {
+            (b * (bn / b).div_ceil(ppt)).div_ceil(64)
         } else {
             bn.div_ceil(64)
         };
@@ -194,7 +213,7 @@ fn main() {
         };
         run(1);
         let mut best = f64::MAX;
-        for _ in 0..3 {
+        for _ in 0..best_of {
             let t = Instant::now();
             run(reps);
             best = best.min(t.elapsed().as_secs_f64());

@@ -1,7 +1,8 @@
-// Stage normalise: per trajectory (one workgroup each) u = log W~ + log r, log Zhat =
-// max-shifted logsumexp of u, log W = u - log Zhat, xhat = sum W x (computed as
-// sum exp(u - m) x / sum exp(u - m), m = max u). A non-finite log Zhat
-// writes NaN weights and estimate (the driver reports the step and trajectory).
+// Stage normalise: per trajectory (one workgroup each) log Zhat = logsumexp of u (the
+// max-shifted sums came from propose_weigh as one partial (m, sum exp(u - m),
+// sum exp(u - m) x) per propose thread), log W = u - log Zhat in place, xhat = sum W x.
+// A non-finite log Zhat writes NaN weights and estimate (the driver reports the step and
+// trajectory).
 #include "model_header"
 #include "lib/common.wgsl"
 #include "lib/reduce.wgsl"
@@ -9,12 +10,10 @@
 // The D + 1 sums of each thread (the normaliser first), reduced together.
 var<workgroup> red_v: array<f32, RWG * (D + 1u)>;
 
-@group(0) @binding(1) var<storage, read_write> lwt: array<f32>;
-@group(0) @binding(2) var<storage, read_write> logr: array<f32>;
-@group(0) @binding(3) var<storage, read_write> x: array<f32>;
-@group(0) @binding(4) var<storage, read_write> lw: array<f32>;
-@group(0) @binding(5) var<storage, read_write> logz: array<f32>;
-@group(0) @binding(6) var<storage, read_write> xhat: array<f32>;
+@group(0) @binding(1) var<storage, read_write> npart: array<f32>;
+@group(0) @binding(2) var<storage, read_write> lw: array<f32>;
+@group(0) @binding(3) var<storage, read_write> logz: array<f32>;
+@group(0) @binding(4) var<storage, read_write> xhat: array<f32>;
 
 @compute @workgroup_size(RWG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
@@ -24,28 +23,26 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     }
     let n = P.n;
     let base = b * n;
-    let per = (n + RWG - 1u) / RWG;
-    let lo = min(li * per, n);
-    let hi = min(lo + per, n);
+    let nch = (n + PPT - 1u) / PPT;
+    let pbase = b * nch;
+    let per = (nch + RWG - 1u) / RWG;
+    let lo = min(li * per, nch);
+    let hi = min(lo + per, nch);
     var mx = -FLT_MAX;
-    for (var i = lo; i < hi; i++) {
-        let u = lwt[base + i] + logr[base + i];
-        lw[base + i] = u;
-        mx = max(mx, u);
+    for (var j = lo; j < hi; j++) {
+        mx = max(mx, npart[(pbase + j) * (D + 2u)]);
     }
     let m = wg_max(li, mx);
-    // one pass for the normaliser and the unnormalised estimate sum exp(u - m) x, then one
-    // reduction of all D + 1 sums (one exp per particle, not one per sum)
     var se = 0.0;
     // unrolled (see the preprocessor): constant indices keep acc in registers
     var acc: array<f32, D>;
     if m > -FLT_MAX {
-        for (var i = lo; i < hi; i++) {
-            let e = exp(lw[base + i] - m);
-            se += e;
-            let o = (base + i) * D;
+        for (var j = lo; j < hi; j++) {
+            let o = (pbase + j) * (D + 2u);
+            let e = exp(npart[o] - m);
+            se += e * npart[o + 1u];
 #unroll k D
-            acc[{k}] += e * x[o + {k}u];
+            acc[{k}] += e * npart[o + {k+2}u];
 #end
         }
     }
@@ -79,7 +76,10 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         xhat[tb * D + {k}u] = select(f32_nan(), red_v[{k+1}u] / s, ok);
 #end
     }
-    for (var i = lo; i < hi; i++) {
+    let pn = (n + RWG - 1u) / RWG;
+    let plo = min(li * pn, n);
+    let phi = min(plo + pn, n);
+    for (var i = plo; i < phi; i++) {
         if ok {
             lw[base + i] = lw[base + i] - lz;
         } else {

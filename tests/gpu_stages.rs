@@ -253,11 +253,14 @@ fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     gpu.setup(&p).unwrap();
     let x0 = randv(&mut r, b * n * d, -1.0, 1.0);
     let anc = ancestors(&mut r, b, n);
+    // propose_weigh writes u = log W~ + log r (normalise makes log W of it in place)
+    let lwt = log_weights(&mut r, b, n);
     gpu.write_f32(Field::X(0), &x0).unwrap();
     gpu.write_u32(Field::Anc(1), &anc).unwrap();
+    gpu.write_f32(Field::Lwt(1), &lwt).unwrap();
     gpu.propose_weigh(1).unwrap();
     let xg = gpu.read_f32(Field::X(1)).unwrap();
-    let lg = gpu.read_f32(Field::Logr).unwrap();
+    let ug = gpu.read_f32(Field::Lw(1)).unwrap();
     let pf: Vec<f32> = c.params.iter().map(|&v| v as f32).collect();
     let dims = Dims { n, d, m, t_len: 1 };
     let mut xc = vec![0f32; b * n * d];
@@ -275,11 +278,12 @@ fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
         &mut lc,
     );
     let name = format!("propose_weigh {}", c.model.name());
+    let uc: Vec<f32> = lwt.iter().zip(&lc).map(|(w, l)| w + l).collect();
     report(
         &name,
         b,
         n,
-        max_rel(&xg, &xc, 1.0).max(max_rel_elem(&lg, &lc, 1.0)),
+        max_rel(&xg, &xc, 1.0).max(max_rel_elem(&ug, &uc, 1.0)),
     );
 
     // backward at the same inputs
@@ -379,20 +383,42 @@ fn cpu_propose_bwd(
 }
 
 fn normalise_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
-    let (b, n, d) = (c.b, c.n, c.model.d());
+    let (b, n, d, m) = (c.b, c.n, c.model.d(), c.model.m());
     let mut r = rng(seed);
     let p = c.problem(0.5);
     gpu.setup(&p).unwrap();
-    let lwt = log_weights(&mut r, b, n);
-    let logr = randv(&mut r, b * n, -30.0, 5.0);
-    let x = randv(&mut r, b * n * d, -3.0, 3.0);
+    // normalise's sums start in propose_weigh (one partial per propose thread): compare the
+    // pair against the CPU's propose_weigh then normalise. Some particles carry no weight.
+    let mut lwt = log_weights(&mut r, b, n);
+    for i in (2..b * n).step_by(5) {
+        lwt[i] = f32::NEG_INFINITY;
+    }
+    let xp = randv(&mut r, b * n * d, -3.0, 3.0);
+    let anc = ancestors(&mut r, b, n);
+    gpu.write_f32(Field::X(0), &xp).unwrap();
+    gpu.write_u32(Field::Anc(1), &anc).unwrap();
     gpu.write_f32(Field::Lwt(1), &lwt).unwrap();
-    gpu.write_f32(Field::Logr, &logr).unwrap();
-    gpu.write_f32(Field::X(1), &x).unwrap();
+    gpu.propose_weigh(1).unwrap();
     gpu.normalise(1).unwrap();
     let lwg = gpu.read_f32(Field::Lw(1)).unwrap();
     let zg = gpu.read_f32(Field::Logz).unwrap();
     let xhg = gpu.read_f32(Field::Xhat).unwrap();
+    let pf: Vec<f32> = c.params.iter().map(|&v| v as f32).collect();
+    let dims = Dims { n, d, m, t_len: 1 };
+    let mut x = vec![0f32; b * n * d];
+    let mut logr = vec![0f32; b * n];
+    cpu::propose_weigh::run(
+        c.model,
+        &pf,
+        &Rng::new(77),
+        1,
+        dims,
+        &c.obs,
+        &xp,
+        &anc,
+        &mut x,
+        &mut logr,
+    );
     let mut lwc = vec![0f32; b * n];
     let mut zc = vec![0f32; b];
     let mut xhc = vec![0f32; b * d];
@@ -400,9 +426,11 @@ fn normalise_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     let e = max_rel(&lwg, &lwc, 1.0)
         .max(max_rel_elem(&zg, &zc, 1.0))
         .max(max_rel(&xhg, &xhc, 1.0));
-    report("normalise", b, n, e);
+    report("propose_weigh + normalise", b, n, e);
 
-    // backward
+    // backward, from the CPU's forward values on both
+    gpu.write_f32(Field::X(1), &x).unwrap();
+    gpu.write_f32(Field::Lw(1), &lwc).unwrap();
     let dxhat = randv(&mut r, b * d, -1.0, 1.0);
     let dlogz = randv(&mut r, b, -1.0, 1.0);
     let dx0 = randv(&mut r, b * n * d, -1.0, 1.0);
@@ -431,6 +459,27 @@ fn normalise_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
         n,
         max_rel(&dug, &duc, 1.0).max(max_rel(&gg, &gc, 1.0)),
     );
+
+    // all weights -inf in trajectory 0: log Zhat = -inf, NaN weights and estimate on both
+    for v in &mut lwt[..n] {
+        *v = f32::NEG_INFINITY;
+    }
+    gpu.write_f32(Field::Lwt(1), &lwt).unwrap();
+    gpu.propose_weigh(1).unwrap();
+    gpu.normalise(1).unwrap();
+    let zg0 = gpu.read_f32(Field::Logz).unwrap()[0];
+    let lwg0 = gpu.read_f32(Field::Lw(1)).unwrap();
+    let xhg0 = gpu.read_f32(Field::Xhat).unwrap();
+    let (mut lwc0, mut zc0, mut xhc0) = (vec![0f32; b * n], vec![0f32; b], vec![0f32; b * d]);
+    cpu::normalise::run(n, d, &lwt, &logr, &x, &mut lwc0, &mut zc0, &mut xhc0);
+    assert_eq!(
+        zg0,
+        f32::NEG_INFINITY,
+        "log Zhat of a trajectory without weight"
+    );
+    assert_eq!(zc0[0], f32::NEG_INFINITY);
+    assert!(lwg0[..n].iter().chain(&xhg0[..d]).all(|v| v.is_nan()));
+    assert!(lwc0[..n].iter().chain(&xhc0[..d]).all(|v| v.is_nan()));
 }
 
 fn resample_bwd_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
@@ -499,10 +548,12 @@ fn gpu_stage_parity_known_model() {
         return;
     };
     known_model_cases(gpu);
-    // the per-trajectory stages at a hardware GPU's workgroup size too (lavapipe's default is 8)
+    // the per-trajectory stages at a hardware GPU's workgroup size too (lavapipe's default is 8),
+    // and a hardware GPU's particles per propose thread and resample_bwd blocks
     let wide = gpu_common::backend_with(GpuOptions {
         fill_garbage: true,
         trajectory_workgroup: Some(256),
+        hardware_shapes: true,
         ..Default::default()
     })
     .expect("the adapter found above");
@@ -530,11 +581,26 @@ fn gpu_stage_parity_nf_models() {
     let Some(mut gpu) = gpu_common::backend() else {
         return;
     };
+    nf_cases(&mut gpu);
+    // a hardware GPU's 4 particles per propose thread (1 on lavapipe for these models)
+    let mut hw = gpu_common::backend_with(GpuOptions {
+        fill_garbage: true,
+        hardware_shapes: true,
+        ..Default::default()
+    })
+    .expect("the adapter found above");
+    nf_cases(&mut hw);
+}
+
+fn nf_cases(gpu: &mut GpuBackend) {
     for boot in [false, true] {
         let model = common::nf_model(3, 2, boot);
         for (k, &(b, n)) in SIZES.iter().enumerate().rev() {
             let c = case(&model, b, n, 60 + k as u64);
-            propose_case(&mut gpu, &c, 70 + k as u64);
+            propose_case(gpu, &c, 70 + k as u64);
+            if boot {
+                normalise_case(gpu, &c, 80 + k as u64);
+            }
         }
     }
 }

@@ -83,8 +83,9 @@ pub enum Field {
     Lwt(usize),
     /// Ancestors of step t >= 1, [B][N].
     Anc(usize),
-    /// log r of the latest propose_weigh, [B][N].
-    Logr,
+    /// propose_weigh's partial sums for normalise, [B][ceil(N / ppt)][d + 2] (ppt: particles
+    /// per propose thread, `propose_ppt`).
+    Npart,
     /// Resampling flags [T][B].
     Flags,
     /// log Zhat [T][B].
@@ -106,7 +107,13 @@ struct Tape {
     lw: Vec<wgpu::Buffer>,
     lwt: Vec<wgpu::Buffer>,
     anc: Vec<wgpu::Buffer>,
-    logr: wgpu::Buffer,
+    /// propose_weigh's per-thread partials of normalise's sums (Field::Npart).
+    npart: wgpu::Buffer,
+    /// resample_bwd: per trajectory the sum of dL/dlog W~; per block of children its partial
+    /// ranges (floats) and their flags and tail ancestor (u32), see lib/resample_bwd_io.wgsl.
+    rbsum: wgpu::Buffer,
+    rbblk: wgpu::Buffer,
+    rbidx: wgpu::Buffer,
     flags: wgpu::Buffer,
     logz: wgpu::Buffer,
     xhat: wgpu::Buffer,
@@ -139,7 +146,9 @@ struct Kernels {
     normalise: Arc<Kernel>,
     normalise_bwd: Arc<Kernel>,
     propose_bwd: Arc<Kernel>,
+    resample_bwd_sum: Arc<Kernel>,
     resample_bwd: Arc<Kernel>,
+    resample_bwd_tail: Arc<Kernel>,
     loss_pl: Arc<Kernel>,
     reduce: Arc<Kernel>,
 }
@@ -153,6 +162,10 @@ struct ShapeKey {
     t: usize,
     header: String,
     model_impl: &'static str,
+    /// Particles per propose_weigh thread (`propose_ppt`).
+    ppt: usize,
+    /// Children per resample_bwd block (`resample_bwd_block`).
+    rbp: usize,
 }
 
 struct State {
@@ -468,13 +481,47 @@ pub fn gpu_buffer_bytes(b: usize, n: usize, d: usize, m: usize, t: usize, np: us
     let bn = (b * n) as u64;
     let (nchunks, _) = grad_chunks(b * n, np);
     let gacc = (nchunks * np) as u64 * 4 + bn * 4;
-    let largest = (bn * d as u64 * 4).max(gacc);
+    // the smallest ppt an adapter may take for this model (most partials)
+    let npart = npart_len(b, n, d, if np > 0 { 1 } else { 4 }) as u64 * 4;
+    let largest = (bn * d as u64 * 4).max(gacc).max(npart);
     let tape = (t as u64 + 1) * bn * (d as u64 + 3) * 4;
-    let fixed = bn * (3 * d as u64 + 8) * 4
+    let rb = (b * n.div_ceil(resample_bwd_block(false, n)) * (2 * d + 5) + b) as u64 * 4;
+    let fixed = bn * (3 * d as u64 + 7) * 4
+        + npart
+        + rb
         + gacc
         + (b * t * (2 * d + m + 3)) as u64 * 4
         + (b * (d + 2)) as u64 * 4;
     (largest, tape + fixed)
+}
+
+/// Particles per propose_weigh thread. Each thread writes one partial of normalise's sums
+/// (d + 2 floats) for its particles, so more particles per thread mean fewer partials to write
+/// and read. The known model's body is unrolled over the thread's particles: on lavapipe
+/// (N = 1e4, B = 32) 4 per thread took propose_weigh + normalise from 65 to 58 ns per particle
+/// (2: 63; 8 and 16 made propose_weigh itself slower, 68 and 88 against 47). A model with
+/// parameters takes 1 on a software adapter, since its flows' loops would add up past llvmpipe's
+/// loop limit (SOFTWARE_LOOP_LIMIT) over several particles. Hardware GPUs take 4 (enough
+/// threads at small N; interleaved particles keep neighbouring threads' accesses together).
+pub fn propose_ppt(software: bool, np: usize) -> usize {
+    match (software, np) {
+        (true, 0) => 4,
+        (true, _) => 1,
+        (false, _) => 4,
+    }
+}
+
+/// Children per block of the resample backward (one thread each): 16 on a hardware GPU (many
+/// threads), 128 on a software adapter (fewer workgroups: 42 against 60 ns per particle at
+/// 16, N = 1e4, B = 32 on lavapipe), or more where a trajectory would have over 4096 blocks,
+/// which bounds the walk over following blocks that finishes a range (resample_bwd_tail).
+pub fn resample_bwd_block(software: bool, n: usize) -> usize {
+    n.div_ceil(4096).max(if software { 128 } else { 16 })
+}
+
+/// Floats of the normalise partials for `b` trajectories of `n` particles.
+fn npart_len(b: usize, n: usize, d: usize, ppt: usize) -> usize {
+    b * n.div_ceil(ppt) * (d + 2)
 }
 
 fn groups(n: usize) -> u32 {
@@ -733,7 +780,7 @@ impl GpuBackend {
                     .ok_or_else(|| bad("ancestors", s))?,
                 bn,
             ),
-            Field::Logr => (&tp.logr, bn),
+            Field::Npart => (&tp.npart, npart_len(b, n, d, st.shape.ppt)),
             Field::Flags => (&tp.flags, t * b),
             Field::Logz => (&tp.logz, t * b),
             Field::Xhat => (&tp.xhat, t * b * d),
@@ -865,7 +912,13 @@ impl GpuBackend {
             lw,
             lwt,
             anc,
-            logr: c.storage("logr", bn * f)?,
+            npart: c.storage("npart", npart_len(b, n, d, shape.ppt) as u64 * f)?,
+            rbsum: c.storage("rbsum", b as u64 * f)?,
+            rbblk: c.storage(
+                "rbblk",
+                (b * n.div_ceil(shape.rbp) * (2 * d + 2)) as u64 * f,
+            )?,
+            rbidx: c.storage("rbidx", (b * n.div_ceil(shape.rbp) * 3) as u64 * f)?,
             flags: c.storage("flags", tb * f)?,
             logz: c.storage("logz", tb * f)?,
             xhat: c.storage("xhat", tb * d as u64 * f)?,
@@ -900,7 +953,9 @@ impl GpuBackend {
         }
         list.extend(tp.anc.iter().map(|b| (b.clone(), beef)));
         for b in [
-            &tp.logr,
+            &tp.npart,
+            &tp.rbsum,
+            &tp.rbblk,
             &tp.logz,
             &tp.xhat,
             &tp.cdf,
@@ -918,6 +973,7 @@ impl GpuBackend {
             list.push((b.clone(), nan));
         }
         list.push((tp.flags.clone(), beef));
+        list.push((tp.rbidx.clone(), beef));
         list.push((tp.lin.clone(), beef));
         self.flush()?;
         for (b, pat) in list {
@@ -963,6 +1019,17 @@ impl GpuBackend {
             )?
         ));
         let np = model.n_params();
+        let software = self.adapter_is_software() && !self.opts.hardware_shapes;
+        // SDPF_GPU_PPT overrides (tuning)
+        let ppt = std::env::var("SDPF_GPU_PPT")
+            .ok()
+            .and_then(|v| v.parse::<usize>().ok())
+            .filter(|&v| v >= 1)
+            .unwrap_or_else(|| propose_ppt(software, np));
+        let rbp = resample_bwd_block(software, cfg.n);
+        header.push_str(&format!(
+            "const PPT: u32 = {ppt}u;\nconst RBP: u32 = {rbp}u;\n"
+        ));
         if np > 0 {
             for run in &runs[1..] {
                 pvals.extend(run.params.iter().map(|&v| v as f32));
@@ -975,6 +1042,8 @@ impl GpuBackend {
             t: t_len,
             header: header.clone(),
             model_impl,
+            ppt,
+            rbp,
         };
         // chunks never straddle runs: each run is partitioned as it would be alone, so a run's
         // gradient sums the same slices in the same order side by side as alone
@@ -1028,11 +1097,13 @@ impl GpuBackend {
             let kernels = Kernels {
                 init: k("init_particles", 4)?,
                 resample: k("resample", 6)?,
-                propose: k("propose_weigh", 7)?,
-                normalise: k("normalise", 6)?,
+                propose: k("propose_weigh", 9)?,
+                normalise: k("normalise", 4)?,
                 normalise_bwd: k("normalise_bwd", 5)?,
                 propose_bwd: k("propose_weigh_bwd", 13)?,
-                resample_bwd: k("resample_bwd", 8)?,
+                resample_bwd_sum: k("resample_bwd_sum", 2)?,
+                resample_bwd: k("resample_bwd", 11)?,
+                resample_bwd_tail: k("resample_bwd_tail", 6)?,
                 loss_pl: k("loss_pl", 9)?,
                 reduce: k("reduce_grads", 2)?,
             };
@@ -1184,12 +1255,14 @@ impl Backend for GpuBackend {
             tp.x[t - 1].clone(),
             tp.anc[t - 1].clone(),
             tp.x[t].clone(),
-            tp.logr.clone(),
+            tp.lw[t].clone(),
             tp.runs.clone(),
+            tp.lwt[t - 1].clone(),
+            tp.npart.clone(),
         ];
-        let n = st.shape.b * st.shape.n;
+        let threads = st.shape.b * st.shape.n.div_ceil(st.shape.ppt);
         let p = self.params(t);
-        self.dispatch(&k, "propose_weigh", p, &bufs.each_ref(), groups(n))?;
+        self.dispatch(&k, "propose_weigh", p, &bufs.each_ref(), groups(threads))?;
         Ok(())
     }
 
@@ -1198,9 +1271,7 @@ impl Backend for GpuBackend {
         let k = st.k.normalise.clone();
         let tp = &st.tape;
         let bufs = [
-            tp.lwt[t - 1].clone(),
-            tp.logr.clone(),
-            tp.x[t].clone(),
+            tp.npart.clone(),
             tp.lw[t].clone(),
             tp.logz.clone(),
             tp.xhat.clone(),
@@ -1306,9 +1377,14 @@ impl Backend for GpuBackend {
 
     fn resample_bwd(&mut self, t: usize) -> Result<()> {
         let st = self.st()?;
-        let k = st.k.resample_bwd.clone();
         let tp = &st.tape;
-        let bufs = [
+        let (ks, km, kt) = (
+            st.k.resample_bwd_sum.clone(),
+            st.k.resample_bwd.clone(),
+            st.k.resample_bwd_tail.clone(),
+        );
+        let sum_bufs = [tp.du.clone(), tp.rbsum.clone()];
+        let main_bufs = [
             tp.lw[t - 1].clone(),
             tp.anc[t - 1].clone(),
             tp.lwt[t - 1].clone(),
@@ -1317,10 +1393,36 @@ impl Backend for GpuBackend {
             tp.gpar.clone(),
             tp.dx_prev.clone(),
             tp.dlw_prev.clone(),
+            tp.rbsum.clone(),
+            tp.rbblk.clone(),
+            tp.rbidx.clone(),
         ];
-        let b = st.shape.b as u32;
+        let tail_bufs = [
+            tp.lw[t - 1].clone(),
+            tp.flags.clone(),
+            tp.dx_prev.clone(),
+            tp.dlw_prev.clone(),
+            tp.rbblk.clone(),
+            tp.rbidx.clone(),
+        ];
+        let b = st.shape.b;
+        let blocks = b * st.shape.n.div_ceil(st.shape.rbp);
         let p = self.params(t);
-        self.dispatch(&k, "resample_bwd", p, &bufs.each_ref(), b)?;
+        self.dispatch(&ks, "resample_bwd_sum", p, &sum_bufs.each_ref(), b as u32)?;
+        self.dispatch(
+            &km,
+            "resample_bwd",
+            p,
+            &main_bufs.each_ref(),
+            groups(blocks),
+        )?;
+        self.dispatch(
+            &kt,
+            "resample_bwd_tail",
+            p,
+            &tail_bufs.each_ref(),
+            groups(blocks),
+        )?;
         let tp = &mut self.st.as_mut().unwrap().tape;
         std::mem::swap(&mut tp.dx, &mut tp.dx_prev);
         std::mem::swap(&mut tp.dlw, &mut tp.dlw_prev);

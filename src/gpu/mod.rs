@@ -55,4 +55,7 @@ pub struct GpuOptions {
     /// Threads per workgroup of the per-trajectory stages (a power of two up to 256); `None`
     /// reads `SDPF_GPU_RWG`, else 256 on hardware GPUs and 8 on software adapters.
     pub trajectory_workgroup: Option<u32>,
+    /// Hardware-GPU kernel shapes on any adapter (4 particles per propose_weigh thread, 16
+    /// children per resample_bwd block), so tests on lavapipe cover what a GPU runs.
+    pub hardware_shapes: bool,
 }

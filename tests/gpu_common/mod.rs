@@ -25,13 +25,30 @@ pub fn backend() -> Option<GpuBackend> {
     })
 }
 
-/// max |a - b| / max(max |b|, floor): relative to the scale of the reference.
+/// |a - b| where equal values (the same infinity included) differ by 0 and a NaN or an
+/// infinity on one side only by infinity: `f64::max` would skip a NaN difference, and a stage
+/// that left a garbage NaN behind would pass.
+fn diff(x: f32, y: f32) -> f64 {
+    if x == y || (x.is_nan() && y.is_nan()) {
+        0.0
+    } else if !x.is_finite() || !y.is_finite() {
+        f64::INFINITY
+    } else {
+        (x as f64 - y as f64).abs()
+    }
+}
+
+/// max |a - b| / max(max |b|, floor): relative to the scale of the reference (finite values).
 pub fn max_rel(a: &[f32], b: &[f32], floor: f64) -> f64 {
     assert_eq!(a.len(), b.len());
-    let scale = b.iter().map(|v| (*v as f64).abs()).fold(floor, f64::max);
+    let scale = b
+        .iter()
+        .filter(|v| v.is_finite())
+        .map(|v| (*v as f64).abs())
+        .fold(floor, f64::max);
     a.iter()
         .zip(b)
-        .map(|(x, y)| (*x as f64 - *y as f64).abs())
+        .map(|(x, y)| diff(*x, *y))
         .fold(0.0, f64::max)
         / scale
 }
@@ -41,7 +58,14 @@ pub fn max_rel_elem(a: &[f32], b: &[f32], floor: f64) -> f64 {
     assert_eq!(a.len(), b.len());
     a.iter()
         .zip(b)
-        .map(|(x, y)| (*x as f64 - *y as f64).abs() / (*y as f64).abs().max(floor))
+        .map(|(x, y)| {
+            let e = diff(*x, *y);
+            if e == 0.0 {
+                0.0
+            } else {
+                e / (*y as f64).abs().max(floor)
+            }
+        })
         .fold(0.0, f64::max)
 }
 
