@@ -183,7 +183,9 @@ fn main() {
             .find_map(|l| l.strip_prefix("const PPT: u32 = "))
             .and_then(|v| v.trim_end_matches(['u', ';']).parse::<u32>().ok())
             .unwrap_or(1);
-        let groups = if src.contains("@workgroup_size(RWG)") {
+        let groups = if let Some(g) = env("GROUPS").and_then(|v| v.parse::<u32>().ok()) {
+            g
+        } else if src.contains("@workgroup_size(RWG)") {
             b
         } else if src.contains("var<storage, read_write> rbblk") {
             // resample_bwd(_tail): one thread per block of RBP children

@@ -52,6 +52,8 @@ pub fn logsumexp<F: Real>(v: &[F]) -> F {
     if m == F::neg_infinity() {
         return m;
     }
-    let s: F = v.iter().map(|&x| (x - m).exp()).sum();
-    m + s.ln()
+    // summed in f64: an f32 running sum over 1e5 terms drifts by ~1e-5 relative (log Zhat off
+    // by 6e-5 at N = 131075 against 2e-8 for the GPU's tree), for no measurable cost
+    let s: f64 = v.iter().map(|&x| (x - m).exp().to64()).sum();
+    m + F::c(s.ln())
 }
