@@ -15,6 +15,8 @@
 @group(0) @binding(7) var<storage, read_write> lin: array<u32>;
 @group(0) @binding(8) var<storage, read_write> gacc: array<f32>;
 @group(0) @binding(9) var<storage, read_write> runs: array<u32>;
+// Set (bit 4) when llvmpipe's loop limit cut this kernel short (lib/common.wgsl).
+@group(0) @binding(10) var<storage, read_write> lcheck: array<atomic<u32>>;
 
 var<private> GBASE: u32;
 // Start of the current run's parameters.
@@ -90,5 +92,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
             model_log_obs_bwd(xc, y, gw, GBASE);
         }
         gacc[score_off + g] += w * score;
+    }
+    if loop_budget_spent() {
+        atomicOr(&lcheck[0], 4u);
     }
 }

@@ -16,6 +16,8 @@
 @group(0) @binding(7) var<storage, read_write> runs: array<u32>;
 @group(0) @binding(8) var<storage, read_write> lwt: array<f32>;
 @group(0) @binding(9) var<storage, read_write> npart: array<f32>;
+// Set (bit 1) when llvmpipe's loop limit cut this kernel short (lib/common.wgsl).
+@group(0) @binding(10) var<storage, read_write> lcheck: array<atomic<u32>>;
 
 // Start of the current run's parameters.
 var<private> PBASE: u32;
@@ -79,4 +81,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
 #unroll k D
     npart[o + {k+2}u] = acc[{k}];
 #end
+    if HAS_PARAMS && loop_budget_spent() {
+        atomicOr(&lcheck[0], 1u);
+    }
 }

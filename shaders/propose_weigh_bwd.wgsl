@@ -22,6 +22,8 @@
 @group(0) @binding(11) var<storage, read_write> x: array<f32>;
 @group(0) @binding(12) var<storage, read_write> dlw: array<f32>;
 @group(0) @binding(13) var<storage, read_write> ncoef: array<f32>;
+// Set (bit 2) when llvmpipe's loop limit cut this kernel short (lib/common.wgsl).
+@group(0) @binding(14) var<storage, read_write> lcheck: array<atomic<u32>>;
 
 var<private> GBASE: u32;
 // Start of the current run's parameters.
@@ -104,5 +106,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
             break;
         }
         particle_bwd(r * run_len + gl, r);
+    }
+    if loop_budget_spent() {
+        atomicOr(&lcheck[0], 2u);
     }
 }

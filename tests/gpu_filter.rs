@@ -10,7 +10,7 @@ use sdpf::data::linear::{simulate, LinearSpec};
 use sdpf::filter::{
     forward, loss_and_grad, Backend, FilterConfig, Labels, LossSpec, Prior, Problem,
 };
-use sdpf::gpu::{Field, GpuBackend};
+use sdpf::gpu::{Field, GpuBackend, GpuOptions};
 use sdpf::model::{KnownLinear, Model, NfDpf, NfDpfSpec, Proposal};
 
 fn cfg(n: usize, kappa: f64, seed: u64) -> FilterConfig {
@@ -338,5 +338,70 @@ fn gpu_divergence_diagnostic() {
             }
         }
         eprintln!("traj {b}: first step with differing ancestors (step, count): {first:?}");
+    }
+}
+
+/// The default NF-DPF (d = 10, width 32) at a size where a hardware GPU's backward chunks
+/// would hold several particles: llvmpipe's loop limit cut such chunks short and gave a
+/// gradient 52-77% off, silently (examples/nf_grad_check.rs). The software adapter now takes
+/// one particle per chunk, and a chunk forced longer is reported, not returned wrong.
+#[test]
+fn gpu_nf_default_width_gradient_and_loop_limit() {
+    let Some(mut gpu) = gpu_common::backend() else {
+        return;
+    };
+    let (d, t, b, n) = (10, 2, 8, 512);
+    let model = Model::Nf(NfDpf::new(NfDpfSpec::new(d, d)));
+    let params = nf_problem_params(&model, 2);
+    let data = simulate(&LinearSpec {
+        d,
+        t,
+        trajectories: b,
+        seed: 8,
+    });
+    let states = data.full_states().unwrap();
+    let p = Problem {
+        model: &model,
+        params: &params,
+        obs: &data.observations,
+        b,
+        t,
+        cfg: cfg(n, 0.5, 4),
+        prior: Prior::uniform_box(states, d),
+    };
+    let spec = LossSpec {
+        labels: None,
+        w_mse: 0.0,
+        w_elbo: 1.0,
+        w_pl: 0.0,
+    };
+    let (_, gc, _) = loss_and_grad(&mut CpuBackend::<f32>::new(), &p, &spec).unwrap();
+    let (_, gg, _) = loss_and_grad(&mut gpu, &p, &spec).unwrap();
+    let r = gpu_common::rel_norm(&gg, &gc);
+    eprintln!(
+        "default NF-DPF, chunks {:?}: gradient rel diff {r:.2e}",
+        gpu.chunks()
+    );
+    assert!(r < 1e-3, "gradient rel {r}");
+    // 4 particles per chunk (4096 particles in 1024 chunks) exceed the limit on llvmpipe
+    let mut long = gpu_common::backend_with(GpuOptions {
+        fill_garbage: true,
+        max_chunk_len: Some(16),
+        ..Default::default()
+    })
+    .expect("the adapter found above");
+    let res = loss_and_grad(&mut long, &p, &spec);
+    if long.adapter_is_software() {
+        let e = res
+            .expect_err("a loop-limit error, not a wrong gradient")
+            .to_string();
+        eprintln!("{e}");
+        assert!(
+            e.contains("propose_weigh_bwd") && e.contains("65535"),
+            "{e}"
+        );
+    } else {
+        let (_, gl, _) = res.unwrap();
+        assert!(gpu_common::rel_norm(&gl, &gc) < 1e-3);
     }
 }

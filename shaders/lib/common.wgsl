@@ -6,7 +6,7 @@ struct Params {
     s0: u32, te: u32, lin: u32, want: u32,
     kappa_n: f32, alpha: f32, log_inv_n: f32, coef: f32,
     prior_kind: u32, count: u32, br: u32, ncr: u32,
-    traj0: u32, pad1: u32, pad2: u32, pad3: u32,
+    traj0: u32, probe: u32, pad2: u32, pad3: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -49,4 +49,16 @@ fn f32_neg_inf() -> f32 {
 // drivers that build tanh from exp.
 fn tanh_safe(x: f32) -> f32 {
     return tanh(clamp(x, -15.0, 15.0));
+}
+
+// llvmpipe ends every loop of a kernel, silently, once the kernel's loops have run 65535
+// iterations in all per SIMD group (gpu::SOFTWARE_LOOP_LIMIT). Run last, this loop of
+// P.probe = 2 iterations (a run-time count, so it is not unrolled away) stops after one when
+// that budget is spent; hardware GPUs always run both.
+fn loop_budget_spent() -> bool {
+    var k = 0u;
+    for (var i = 0u; i < P.probe; i++) {
+        k++;
+    }
+    return k < P.probe;
 }

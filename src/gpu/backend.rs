@@ -53,7 +53,8 @@ struct Params {
     ncr: u32,
     /// Index of this pass's first trajectory in the whole problem (trajectory groups).
     traj0: u32,
-    pad1: u32,
+    /// 2: the iteration count of loop_budget_spent (lib/common.wgsl).
+    probe: u32,
     pad2: u32,
     pad3: u32,
 }
@@ -64,11 +65,8 @@ const SLOTS: usize = 2048;
 /// Target thread count of the chunked backward kernels: each owns a gradient slice of
 /// n_params floats, so this bounds that scratch memory.
 const MAX_CHUNKS: usize = 1024;
-/// Upper bound on particles per chunk. On lavapipe (Mesa 22.3) the NF backward loop computed a
-/// wrong dL/dparent from particle 26 of every thread on: the NF model's inner loops reach
-/// llvmpipe's SOFTWARE_LOOP_LIMIT of 65535 iterations per kernel there (found later, with the
-/// per-trajectory stages). Chunks of at most 16 stay under it for the flows tested, at the
-/// cost of scratch memory; wider flows could reach it again.
+/// Upper bound on particles per chunk on a hardware GPU (software adapters: SOFTWARE_CHUNK_LEN,
+/// since llvmpipe's loop limit counts all of a chunk's loop iterations).
 const MAX_CHUNK_LEN: usize = 16;
 const WG: usize = 64;
 
@@ -137,6 +135,8 @@ struct Tape {
     prior: wgpu::Buffer,
     /// Per run: key0, key1, PL coefficient (f32 bits), unused.
     runs: wgpu::Buffer,
+    /// One u32: bits set by kernels that llvmpipe's loop limit cut short (check_loop_limit).
+    lcheck: wgpu::Buffer,
 }
 
 struct Kernels {
@@ -461,8 +461,16 @@ const SOFTWARE_RWG: u32 = 8;
 /// threads give at N = 2^17, where the CDF's rounding was measured against the exact one).
 const SOFTWARE_PER: usize = 512;
 
-/// Chunks of the backward's parameter-gradient partials (count, particles each).
-fn grad_chunks(bn: usize, np: usize) -> (usize, usize) {
+/// Particles per backward chunk on a software adapter for a model with parameters: 1. The NF
+/// kernels' loops run tens of thousands of iterations per particle (d = 10, width 32: one
+/// particle fits under SOFTWARE_LOOP_LIMIT, four do not and gave a gradient 52-77% off, found
+/// this session with examples/nf_grad_check.rs), and the limit counts a thread's whole chunk.
+/// Kernels still check the limit (lib/common.wgsl, loop_budget_spent) for wider flows.
+pub const SOFTWARE_CHUNK_LEN: usize = 1;
+
+/// Chunks of the backward's parameter-gradient partials (count, particles each), at most
+/// `cap` particles each.
+fn grad_chunks(bn: usize, np: usize, cap: usize) -> (usize, usize) {
     if np == 0 {
         return (bn, 1);
     }
@@ -471,15 +479,29 @@ fn grad_chunks(bn: usize, np: usize) -> (usize, usize) {
         .and_then(|v| v.parse::<usize>().ok())
         .unwrap_or(MAX_CHUNKS)
         .max(1);
-    let c = bn.div_ceil(bn.min(max_chunks)).min(MAX_CHUNK_LEN);
+    let c = bn.div_ceil(bn.min(max_chunks)).min(cap.max(1));
     (bn.div_ceil(c), c)
 }
 
 /// The largest single buffer and the total device memory of a pass over `b` trajectories:
-/// the tape (particles, log W, log W~, ancestors per step) and the backward's buffers.
+/// the tape (particles, log W, log W~, ancestors per step) and the backward's buffers, with a
+/// hardware GPU's backward chunks.
 pub fn gpu_buffer_bytes(b: usize, n: usize, d: usize, m: usize, t: usize, np: usize) -> (u64, u64) {
+    gpu_buffer_bytes_at(b, n, d, m, t, np, MAX_CHUNK_LEN)
+}
+
+/// `gpu_buffer_bytes` with backward chunks of at most `chunk_cap` particles.
+pub fn gpu_buffer_bytes_at(
+    b: usize,
+    n: usize,
+    d: usize,
+    m: usize,
+    t: usize,
+    np: usize,
+    chunk_cap: usize,
+) -> (u64, u64) {
     let bn = (b * n) as u64;
-    let (nchunks, _) = grad_chunks(b * n, np);
+    let (nchunks, _) = grad_chunks(b * n, np, chunk_cap);
     let gacc = (nchunks * np) as u64 * 4 + bn * 4;
     // the smallest ppt an adapter may take for this model (most partials)
     let npart = npart_len(b, n, d, if np > 0 { 1 } else { 4 }) as u64 * 4;
@@ -794,6 +816,47 @@ impl GpuBackend {
     }
 
     /// Overwrite a tape buffer (tests inject random stage inputs this way).
+    /// An error when a kernel found llvmpipe's loop limit had cut it short (its results would
+    /// be wrong); the flag is cleared.
+    fn check_loop_limit(&mut self) -> Result<()> {
+        let buf = self.st()?.tape.lcheck.clone();
+        let raw = self.read_raw("loop check", &buf, 0, 4)?;
+        let bits = u32::from_le_bytes([raw[0], raw[1], raw[2], raw[3]]);
+        if bits == 0 {
+            return Ok(());
+        }
+        self.write_raw(&buf, &[0u8; 4])?;
+        let stages: Vec<&str> = [
+            (1, "propose_weigh"),
+            (2, "propose_weigh_bwd"),
+            (4, "loss_pl"),
+        ]
+        .iter()
+        .filter(|(b, _)| bits & b != 0)
+        .map(|(_, s)| *s)
+        .collect();
+        Err(FilterError::Backend(format!(
+            "{}: the adapter ended the loops of {} early (llvmpipe stops a kernel's loops after \
+             {SOFTWARE_LOOP_LIMIT} iterations in all, and this model's flows need more per \
+             thread), so the results would be wrong; use narrower flows, a hardware GPU or \
+             --backend cpu",
+            self.ctx.info.name,
+            stages.join(", ")
+        )))
+    }
+
+    /// Most particles per backward chunk (GpuOptions::max_chunk_len, else SOFTWARE_CHUNK_LEN
+    /// on a software adapter, MAX_CHUNK_LEN on a hardware GPU).
+    fn chunk_cap(&self) -> usize {
+        self.opts
+            .max_chunk_len
+            .unwrap_or(if self.adapter_is_software() {
+                SOFTWARE_CHUNK_LEN
+            } else {
+                MAX_CHUNK_LEN
+            })
+    }
+
     /// Whether the adapter runs on the CPU (lavapipe, llvmpipe).
     pub fn adapter_is_software(&self) -> bool {
         self.ctx.info.device_type == wgpu::DeviceType::Cpu
@@ -939,6 +1002,7 @@ impl GpuBackend {
             obs: c.storage("obs", (b * t * m) as u64 * f)?,
             prior: c.storage("prior", prior_len as u64 * f)?,
             runs: c.storage("runs", 4 * nruns * f)?,
+            lcheck: c.storage("lcheck", f)?,
         })
     }
 
@@ -1048,10 +1112,11 @@ impl GpuBackend {
         // chunks never straddle runs: each run is partitioned as it would be alone, so a run's
         // gradient sums the same slices in the same order side by side as alone
         let bn_r = br * cfg.n;
+        let cap = self.chunk_cap();
         let (ncr, chunk) = if np == 0 {
-            grad_chunks(bn_r, np)
+            grad_chunks(bn_r, np, cap)
         } else {
-            let mut c = grad_chunks(bn_r, np).1;
+            let mut c = grad_chunks(bn_r, np, cap).1;
             // many runs side by side: longer chunks (up to the cap) keep the gradient slices
             // [R x chunks][NP] within one binding; a run's gradient then sums its particles in
             // fewer, longer slices (the same sum up to f32 rounding)
@@ -1061,7 +1126,7 @@ impl GpuBackend {
                 .max_storage_buffer_binding_size
                 .min(self.ctx.limits.max_buffer_size);
             let bytes = |c: usize| 4 * (nr * bn_r.div_ceil(c) * np + nr * bn_r) as u64;
-            while c < MAX_CHUNK_LEN && bytes(c) > lim {
+            while c < cap && bytes(c) > lim {
                 c += 1;
             }
             (bn_r.div_ceil(c), c)
@@ -1097,14 +1162,14 @@ impl GpuBackend {
             let kernels = Kernels {
                 init: k("init_particles", 4)?,
                 resample: k("resample", 6)?,
-                propose: k("propose_weigh", 9)?,
+                propose: k("propose_weigh", 10)?,
                 normalise: k("normalise", 4)?,
                 normalise_bwd: k("normalise_bwd", 5)?,
-                propose_bwd: k("propose_weigh_bwd", 13)?,
+                propose_bwd: k("propose_weigh_bwd", 14)?,
                 resample_bwd_sum: k("resample_bwd_sum", 2)?,
                 resample_bwd: k("resample_bwd", 11)?,
                 resample_bwd_tail: k("resample_bwd_tail", 6)?,
-                loss_pl: k("loss_pl", 9)?,
+                loss_pl: k("loss_pl", 10)?,
                 reduce: k("reduce_grads", 2)?,
             };
             let tape = self.alloc(&shape, d, m, np, nchunks, pvals.len(), prior_vals.len())?;
@@ -1145,6 +1210,7 @@ impl GpuBackend {
             br: br as u32,
             ncr: ncr as u32,
             traj0: self.traj0 as u32,
+            probe: 2,
             ..Default::default()
         };
         let (pb, prb) = (st.tape.pbuf.clone(), st.tape.prior.clone());
@@ -1156,6 +1222,8 @@ impl GpuBackend {
         let obs: Vec<f32> = runs.iter().flat_map(|r| r.obs.iter().copied()).collect();
         self.write_raw(&ob, bytemuck::cast_slice(&obs))?;
         self.write_raw(&prb, bytemuck::cast_slice(&prior_vals))?;
+        let lc = self.st.as_ref().unwrap().tape.lcheck.clone();
+        self.write_raw(&lc, &[0u8; 4])?;
         self.write_run_table(&vec![0.0; nr])?;
         Ok(())
     }
@@ -1259,6 +1327,7 @@ impl Backend for GpuBackend {
             tp.runs.clone(),
             tp.lwt[t - 1].clone(),
             tp.npart.clone(),
+            tp.lcheck.clone(),
         ];
         let threads = st.shape.b * st.shape.n.div_ceil(st.shape.ppt);
         let p = self.params(t);
@@ -1283,6 +1352,7 @@ impl Backend for GpuBackend {
     }
 
     fn read_forward(&mut self) -> Result<ForwardOut> {
+        self.check_loop_limit()?;
         let (b, t, d) = {
             let st = self.st()?;
             (st.shape.b, st.shape.t, st.d)
@@ -1368,6 +1438,7 @@ impl Backend for GpuBackend {
             tp.x[t].clone(),
             tp.dlw.clone(),
             tp.ncoef.clone(),
+            tp.lcheck.clone(),
         ];
         let nc = st.nchunks;
         let p = self.params(t);
@@ -1471,6 +1542,7 @@ impl Backend for GpuBackend {
                     tp.lin.clone(),
                     tp.gacc.clone(),
                     tp.runs.clone(),
+                    tp.lcheck.clone(),
                 ];
                 let p = Params {
                     s0: s0 as u32,
@@ -1484,6 +1556,7 @@ impl Backend for GpuBackend {
             }
         }
         let raw = self.read_raw("PL scores", &gacc, score_off, 4 * bn as u64)?;
+        self.check_loop_limit()?;
         let sc: &[f32] = bytemuck::cast_slice(&raw);
         // log mu(x_start) is a constant of the state box and is left out (as on the CPU)
         Ok(sc
@@ -1498,9 +1571,10 @@ impl Backend for GpuBackend {
 
     fn max_trajectories(&mut self, p: &Problem) -> usize {
         let limits = self.ctx.device.limits();
+        let cap = self.chunk_cap();
         let (n, d, np) = (p.cfg.n, p.model.d(), p.model.n_params());
         let fits = |bg: usize| {
-            let (bind, total) = gpu_buffer_bytes(bg, n, d, p.model.m(), p.t, np);
+            let (bind, total) = gpu_buffer_bytes_at(bg, n, d, p.model.m(), p.t, np, cap);
             bind <= limits.max_storage_buffer_binding_size
                 && bind <= limits.max_buffer_size
                 && self.opts.memory_budget.is_none_or(|m| total <= m as u64)
@@ -1526,6 +1600,7 @@ impl Backend for GpuBackend {
             // not inside the next call: read back one adjoint to wait for it
             let dx = st.tape.dx.clone();
             self.read_raw("dL/dx", &dx, 0, 4)?;
+            self.check_loop_limit()?;
             return Ok(vec![]);
         }
         let len = st.shape.r * np;
@@ -1534,6 +1609,7 @@ impl Backend for GpuBackend {
         let p = self.params(0);
         self.dispatch(&k, "reduce_grads", p, &bufs.each_ref(), groups(len))?;
         let raw = self.read_raw("gradient", &bufs[1], 0, 4 * len as u64)?;
+        self.check_loop_limit()?;
         let g: &[f32] = bytemuck::cast_slice(&raw);
         Ok(g.iter().map(|&v| v as f64).collect())
     }

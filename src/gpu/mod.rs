@@ -58,4 +58,7 @@ pub struct GpuOptions {
     /// Hardware-GPU kernel shapes on any adapter (4 particles per propose_weigh thread, 16
     /// children per resample_bwd block), so tests on lavapipe cover what a GPU runs.
     pub hardware_shapes: bool,
+    /// Most particles per backward chunk of a model with parameters (`None`: 1 on a software
+    /// adapter, backend::SOFTWARE_CHUNK_LEN; 16 on a hardware GPU).
+    pub max_chunk_len: Option<usize>,
 }
