@@ -118,7 +118,10 @@ fn gpu_nf_forward_matches_cpu() {
     let Some(mut gpu) = gpu_common::backend() else {
         return;
     };
-    let (d, t, b, n) = (10, 100, 8, 1000);
+    // B = 4: on a software adapter each particle keeps its own gradient slice (one particle
+    // per backward chunk), so at B = 8 the pass would run in trajectory groups and the tape
+    // read back below would hold only the last group
+    let (d, t, b, n) = (10, 100, 4, 1000);
     let data = simulate(&LinearSpec {
         d,
         t,
@@ -137,6 +140,7 @@ fn gpu_nf_forward_matches_cpu() {
         cfg: cfg(n, 0.5, 21),
         prior: Prior::uniform_box(states, d),
     };
+    assert_eq!(gpu.max_trajectories(&p), b, "one pass holds the problem");
     let c = compare_forward(&mut gpu, &p);
     // Free-running, the first floating-point tie of a trajectory makes it diverge (see
     // gpu_divergence_diagnostic); the ELBO then agrees only to Monte Carlo accuracy.
