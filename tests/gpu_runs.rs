@@ -10,7 +10,7 @@ use sdpf::filter::{
     loss_and_grad, loss_and_grad_runs, Backend, FilterConfig, FilterError, Labels, LossSpec,
     LossValues, Prior, Run, Runs,
 };
-use sdpf::gpu::Field;
+use sdpf::gpu::{Field, GpuOptions};
 use sdpf::model::{Model, NfDpf, NfDpfSpec};
 use sdpf::train::{train, train_runs, Method, TrainConfig, TrainResult, TrainRun};
 
@@ -115,7 +115,14 @@ fn solo(bk: &mut dyn Backend, runs: &Runs, sp: &[LossSpec]) -> Vec<Result<Out, F
 
 #[test]
 fn batched_loss_and_grad_equals_each_run_alone() {
-    let Some(mut gpu) = gpu_common::backend() else {
+    // chunks of several particles, as on a hardware GPU (a software adapter takes one particle
+    // per chunk by default; this small model stays under llvmpipe's loop limit at two, and the
+    // kernels would report it otherwise)
+    let Some(mut gpu) = gpu_common::backend_with(GpuOptions {
+        fill_garbage: true,
+        max_chunk_len: Some(16),
+        ..Default::default()
+    }) else {
         return;
     };
     let model = common::nf_model(2, 2, false);
