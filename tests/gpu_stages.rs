@@ -578,7 +578,13 @@ fn known_model_cases(mut gpu: GpuBackend) {
 
 #[test]
 fn gpu_stage_parity_nf_models() {
-    let Some(mut gpu) = gpu_common::backend() else {
+    // chunks of up to 16 particles, as on a hardware GPU (a software adapter's one or two at
+    // N = 2^17 give 65538+ gradient slices, whose f32 reduction alone is off by ~1e-2)
+    let Some(mut gpu) = gpu_common::backend_with(GpuOptions {
+        fill_garbage: true,
+        max_chunk_len: Some(16),
+        ..Default::default()
+    }) else {
         return;
     };
     nf_cases(&mut gpu);
@@ -586,6 +592,7 @@ fn gpu_stage_parity_nf_models() {
     let mut hw = gpu_common::backend_with(GpuOptions {
         fill_garbage: true,
         hardware_shapes: true,
+        max_chunk_len: Some(16),
         ..Default::default()
     })
     .expect("the adapter found above");

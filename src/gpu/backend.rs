@@ -1126,7 +1126,10 @@ impl GpuBackend {
                 .max_storage_buffer_binding_size
                 .min(self.ctx.limits.max_buffer_size);
             let bytes = |c: usize| 4 * (nr * bn_r.div_ceil(c) * np + nr * bn_r) as u64;
-            while c < cap && bytes(c) > lim {
+            // (past a software adapter's cap of one particle too, up to a hardware GPU's 16,
+            // when one pass must hold more particles than one-particle slices allow: the
+            // kernels then check llvmpipe's loop limit and report it)
+            while c < cap.max(MAX_CHUNK_LEN) && bytes(c) > lim {
                 c += 1;
             }
             (bn_r.div_ceil(c), c)
