@@ -177,26 +177,16 @@ fn main() {
         });
         // per-trajectory stages run one workgroup (of RWG threads) per trajectory, the rest 64
         // threads per group
-        // (propose_weigh: PPT particles per thread, PPT from the dumped header)
-        let ppt = src
-            .lines()
-            .find_map(|l| l.strip_prefix("const PPT: u32 = "))
-            .and_then(|v| v.trim_end_matches(['u', ';']).parse::<u32>().ok())
-            .unwrap_or(1);
         let groups = if let Some(g) = env("GROUPS").and_then(|v| v.parse::<u32>().ok()) {
             g
         } else if src.contains("@workgroup_size(RWG)") {
             b
         } else if src.contains("var<storage, read_write> rbblk") {
             // resample_bwd(_tail): one thread per block of RBP children
-            let rbp = src
-                .lines()
-                .find_map(|l| l.strip_prefix("const RBP: u32 = "))
-                .and_then(|v| v.trim_end_matches(['u', ';']).parse::<u32>().ok())
-                .unwrap_or(1);
-            (b * (bn / b).div_ceil(rbp)).div_ceil(64)
+            (b * (bn / b).div_ceil(header_const(&src, "RBP"))).div_ceil(64)
         } else if src.contains("var<storage, read_write> npart") {
-            (b * (bn / b).div_ceil(ppt)).div_ceil(64)
+            // propose_weigh: PPT particles per thread
+            (b * (bn / b).div_ceil(header_const(&src, "PPT"))).div_ceil(64)
         } else {
             bn.div_ceil(64)
         };
@@ -226,4 +216,13 @@ fn main() {
             best * 1e9 / (bn as f64 * reps as f64)
         );
     }
+}
+
+/// A `const NAME: u32 = Vu;` of the dumped header (1 if absent).
+fn header_const(src: &str, name: &str) -> u32 {
+    let prefix = format!("const {name}: u32 = ");
+    src.lines()
+        .find_map(|l| l.strip_prefix(prefix.as_str()))
+        .and_then(|v| v.trim_end_matches(['u', ';']).parse::<u32>().ok())
+        .unwrap_or(1)
 }

@@ -247,7 +247,7 @@ fn resample_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
 }
 
 fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
-    let (b, n, d, m) = (c.b, c.n, c.model.d(), c.model.m());
+    let (b, n, d) = (c.b, c.n, c.model.d());
     let mut r = rng(seed);
     let p = c.problem(0.5);
     gpu.setup(&p).unwrap();
@@ -261,22 +261,7 @@ fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     gpu.propose_weigh(1).unwrap();
     let xg = gpu.read_f32(Field::X(1)).unwrap();
     let ug = gpu.read_f32(Field::Lw(1)).unwrap();
-    let pf: Vec<f32> = c.params.iter().map(|&v| v as f32).collect();
-    let dims = Dims { n, d, m, t_len: 1 };
-    let mut xc = vec![0f32; b * n * d];
-    let mut lc = vec![0f32; b * n];
-    cpu::propose_weigh::run(
-        c.model,
-        &pf,
-        &Rng::new(77),
-        1,
-        dims,
-        &c.obs,
-        &x0,
-        &anc,
-        &mut xc,
-        &mut lc,
-    );
+    let (xc, lc) = cpu_propose(c, &x0, &anc);
     let name = format!("propose_weigh {}", c.model.name());
     let uc: Vec<f32> = lwt.iter().zip(&lc).map(|(w, l)| w + l).collect();
     report(
@@ -344,6 +329,33 @@ fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     report(&format!("{name} bwd"), b, n, perr.max(gerr));
 }
 
+/// The CPU's propose_weigh of step 1 (the GPU cases' seed and layout): x_1 and log r.
+fn cpu_propose(c: &Case, x0: &[f32], anc: &[u32]) -> (Vec<f32>, Vec<f32>) {
+    let (b, n, d) = (c.b, c.n, c.model.d());
+    let pf: Vec<f32> = c.params.iter().map(|&v| v as f32).collect();
+    let dims = Dims {
+        n,
+        d,
+        m: c.model.m(),
+        t_len: 1,
+    };
+    let mut x = vec![0f32; b * n * d];
+    let mut logr = vec![0f32; b * n];
+    cpu::propose_weigh::run(
+        c.model,
+        &pf,
+        &Rng::new(77),
+        1,
+        dims,
+        &c.obs,
+        x0,
+        anc,
+        &mut x,
+        &mut logr,
+    );
+    (x, logr)
+}
+
 /// The CPU's propose_weigh backward of step 1 (the GPU cases' seed and layout): dL/dparent per
 /// particle and the parameter gradient.
 fn cpu_propose_bwd(
@@ -383,7 +395,7 @@ fn cpu_propose_bwd(
 }
 
 fn normalise_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
-    let (b, n, d, m) = (c.b, c.n, c.model.d(), c.model.m());
+    let (b, n, d) = (c.b, c.n, c.model.d());
     let mut r = rng(seed);
     let p = c.problem(0.5);
     gpu.setup(&p).unwrap();
@@ -403,22 +415,7 @@ fn normalise_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     let lwg = gpu.read_f32(Field::Lw(1)).unwrap();
     let zg = gpu.read_f32(Field::Logz).unwrap();
     let xhg = gpu.read_f32(Field::Xhat).unwrap();
-    let pf: Vec<f32> = c.params.iter().map(|&v| v as f32).collect();
-    let dims = Dims { n, d, m, t_len: 1 };
-    let mut x = vec![0f32; b * n * d];
-    let mut logr = vec![0f32; b * n];
-    cpu::propose_weigh::run(
-        c.model,
-        &pf,
-        &Rng::new(77),
-        1,
-        dims,
-        &c.obs,
-        &xp,
-        &anc,
-        &mut x,
-        &mut logr,
-    );
+    let (x, logr) = cpu_propose(c, &xp, &anc);
     let mut lwc = vec![0f32; b * n];
     let mut zc = vec![0f32; b];
     let mut xhc = vec![0f32; b * d];

@@ -817,8 +817,12 @@ impl GpuBackend {
 
     /// Overwrite a tape buffer (tests inject random stage inputs this way).
     /// An error when a kernel found llvmpipe's loop limit had cut it short (its results would
-    /// be wrong); the flag is cleared.
+    /// be wrong); the flag is cleared. Only software adapters have the limit, so a hardware
+    /// GPU skips the readback.
     fn check_loop_limit(&mut self) -> Result<()> {
+        if !self.adapter_is_software() {
+            return Ok(());
+        }
         let buf = self.st()?.tape.lcheck.clone();
         let raw = self.read_raw("loop check", &buf, 0, 4)?;
         let bits = u32::from_le_bytes([raw[0], raw[1], raw[2], raw[3]]);
