@@ -45,12 +45,30 @@ fn main() {
         ),
     ];
     let mut errors = Vec::new();
+    // Philox's wide multiply both ways: u64 (adapters with SHADER_INT64) and 16-bit halves.
+    let mulwide = [
+        (
+            "u16",
+            "lib/mulwide16.wgsl",
+            naga::valid::Capabilities::empty(),
+        ),
+        (
+            "u64",
+            "lib/mulwide64.wgsl",
+            naga::valid::Capabilities::SHADER_INT64,
+        ),
+    ];
     for (stage, src) in texts.iter().filter(|(k, _)| !k.starts_with("lib/")) {
-        for (vname, header, imp) in variants {
+        for ((vname, header, imp), (mname, mfile, caps)) in variants
+            .iter()
+            .flat_map(|v| mulwide.iter().map(move |m| (v, m)))
+        {
+            let vname = format!("{vname}, {mname}");
             let resolve = |inc: &str| -> Option<String> {
                 match inc {
-                    "model_header" => texts.get(header).cloned(),
+                    "model_header" => texts.get(*header).cloned(),
                     "model" => Some(format!("#include \"model_header\"\n#include \"{imp}\"\n")),
+                    "lib/mulwide" => texts.get(*mfile).cloned(),
                     other => texts.get(other).cloned(),
                 }
             };
@@ -68,10 +86,7 @@ fn main() {
                     continue;
                 }
             };
-            let mut v = naga::valid::Validator::new(
-                naga::valid::ValidationFlags::all(),
-                naga::valid::Capabilities::empty(),
-            );
+            let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), *caps);
             if let Err(e) = v.validate(&module) {
                 errors.push(format!("{stage} [{vname}]:\n{}", e.emit_to_string(&full)));
             }

@@ -14,10 +14,6 @@
 @group(0) @binding(5) var<storage, read_write> cdf: array<f32>;
 @group(0) @binding(6) var<storage, read_write> runs: array<u32>;
 
-fn mixq(l: f32) -> f32 {
-    return P.alpha * exp(l) + (1.0 - P.alpha) / f32(P.n);
-}
-
 @compute @workgroup_size(RWG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
     let b = flat_wg(wid, nwg);
@@ -29,12 +25,16 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let per = (n + RWG - 1u) / RWG;
     let lo = min(li * per, n);
     let hi = min(lo + per, n);
+    let cq = (1.0 - P.alpha) / f32(n);
+    // one exp per particle: W for the ESS and q, kept in `cdf` until the CDF replaces it
     var s2 = 0.0;
     var sq = 0.0;
     for (var i = lo; i < hi; i++) {
-        let l = lw_prev[base + i];
-        s2 += exp(l + l);
-        sq += mixq(l);
+        let w = exp(lw_prev[base + i]);
+        s2 += w * w;
+        let q = P.alpha * w + cq;
+        sq += q;
+        cdf[base + i] = q;
     }
     let sums = wg_sum2(li, s2, sq);
     var do_rs = P.always != 0u;
@@ -52,13 +52,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         return;
     }
     let total = sums.y;
-    var own = 0.0;
+    var c = wg_scan_excl(li, sq / total);
     for (var i = lo; i < hi; i++) {
-        own += mixq(lw_prev[base + i]) / total;
-    }
-    var c = wg_scan_excl(li, own);
-    for (var i = lo; i < hi; i++) {
-        c += mixq(lw_prev[base + i]) / total;
+        c += cdf[base + i] / total;
         // clamped so the CDF stays monotone up to the pinned 1
         cdf[base + i] = min(c, 1.0);
     }
@@ -71,7 +67,6 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     RNG_KEY = vec2<u32>(runs[4u * r], runs[4u * r + 1u]);
     let u0 = rng_uniform4(STREAM_RESAMPLE, 0u, P.t, b - r * P.br, 0u).x;
     let nf = f32(n);
-    var mx = -FLT_MAX;
     // first j with cdf[j] > pos: a binary search for the thread's first position, then a walk
     // (the positions are sorted and the CDF is monotone, so both find the same j)
     var a = 0u;
@@ -87,6 +82,12 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
             }
         }
     }
+    // exp(log W~) = W_a / q_a <= min(1 / alpha, N) cannot overflow, so the normaliser is the
+    // plain sum of W_a / q_a (no max pass, no second exp). The sum is about N (the draws follow
+    // q and sum W = 1); where it is tiny (drawn W_a flushed to 0: alpha near 0 after
+    // degeneracy), or NaN, the max-shifted sum takes over.
+    var mx = -FLT_MAX;
+    var se = 0.0;
     for (var i = lo; i < hi; i++) {
         let pos = (f32(i) + u0) / nf;
         while a < n - 1u && cdf[base + a] <= pos {
@@ -94,16 +95,23 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         }
         anc[base + i] = a;
         let lj = lw_prev[base + a];
-        let r = lj - log(mixq(lj));
+        let wj = exp(lj);
+        let qj = P.alpha * wj + cq;
+        let r = lj - log(qj);
         lwt[base + i] = r;
         mx = max(mx, r);
+        se += wj / qj;
     }
-    let m = wg_max(li, mx);
-    var se = 0.0;
-    for (var i = lo; i < hi; i++) {
-        se += exp(lwt[base + i] - m);
+    let sd = wg_sum(li, se);
+    var z = log(sd);
+    if !(sd > 1e-6) {
+        let m = wg_max(li, mx);
+        var sm = 0.0;
+        for (var i = lo; i < hi; i++) {
+            sm += exp(lwt[base + i] - m);
+        }
+        z = m + log(wg_sum(li, sm));
     }
-    let z = m + log(wg_sum(li, se));
     for (var i = lo; i < hi; i++) {
         lwt[base + i] = lwt[base + i] - z;
     }

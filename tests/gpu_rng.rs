@@ -8,6 +8,18 @@ fn gpu_philox_matches_cpu() {
     let Some(mut gpu) = gpu_common::backend() else {
         return;
     };
+    // both wide multiplies where the adapter has u64 (lavapipe does; llvmpipe's GL does not)
+    let mut variants = vec![false];
+    if gpu.has_int64() {
+        variants.push(true);
+    }
+    for int64 in variants {
+        eprintln!("u64 products: {int64}");
+        check_philox(&mut gpu, int64);
+    }
+}
+
+fn check_philox(gpu: &mut sdpf::gpu::GpuBackend, int64: bool) {
     // the known-answer vectors of Random123 first (key = counter words 4..5 of each line)
     let kat: [([u32; 4], [u32; 2], [u32; 4]); 2] = [
         (
@@ -26,7 +38,11 @@ fn gpu_philox_matches_cpu() {
         let seed = key[0] as u64 | (key[1] as u64) << 32;
         // address whose counter is `ctr`: stream | block << 4 = ctr[0]
         let got = gpu
-            .philox_probe(seed, &[[ctr[0] & 15, ctr[0] >> 4, ctr[1], ctr[2], ctr[3]]])
+            .philox_probe_with(
+                seed,
+                &[[ctr[0] & 15, ctr[0] >> 4, ctr[1], ctr[2], ctr[3]]],
+                int64,
+            )
             .unwrap();
         assert_eq!(got[0].0, want, "KAT on the device");
     }
@@ -37,7 +53,7 @@ fn gpu_philox_matches_cpu() {
     }
     for seed in [0u64, 42, 0xDEAD_BEEF_1234_5678] {
         let rng = Rng::new(seed);
-        let got = gpu.philox_probe(seed, &addrs).unwrap();
+        let got = gpu.philox_probe_with(seed, &addrs, int64).unwrap();
         let mut worst = 0f64;
         for (ad, (raw, z)) in addrs.iter().zip(&got) {
             let want = rng.raw(ad[0], ad[1], ad[2], ad[3], ad[4]);

@@ -141,14 +141,18 @@ fn init_case(gpu: &mut GpuBackend, c: &Case) {
     }
 }
 
-fn resample_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
+/// `shift` is added to the normalised log-weights: -100 puts every W below f32's normal range
+/// (flushed to 0 on the GPU), so the GPU's plain sum of W_a / q_a is 0 and its max-shifted
+/// fallback must give log W~.
+fn resample_case(gpu: &mut GpuBackend, c: &Case, seed: u64, shift: f32) {
     let (b, n) = (c.b, c.n);
     let mut r = rng(seed);
     // kappa = 1 resamples every trajectory, 0.5 only the degenerate ones
-    let kappa = if b == 1 { 1.0 } else { 0.5 };
+    let kappa = if b == 1 || shift != 0.0 { 1.0 } else { 0.5 };
     let p = c.problem(kappa);
     gpu.setup(&p).unwrap();
-    let lw = log_weights(&mut r, b, n);
+    let mut lw = log_weights(&mut r, b, n);
+    lw.iter_mut().for_each(|l| *l += shift);
     gpu.write_f32(Field::Lw(0), &lw).unwrap();
     gpu.resample(1).unwrap();
     let ag = gpu.read_u32(Field::Anc(1)).unwrap();
@@ -227,9 +231,10 @@ fn resample_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     );
     // f32 resolves a CDF value near 1/2 to ~6e-8, so a fraction ~2 N x 6e-8 of the positions
     // sit within rounding of a boundary (about 1.6% at N = 2^17)
+    // (not with the shift: flat q, every CDF boundary a rounding away from its position)
     let allowed = (b * n) as f64 * (2.0 * n as f64 * 1.2e-7).max(1e-3);
     assert!(
-        off_exact as f64 <= allowed,
+        shift != 0.0 || off_exact as f64 <= allowed,
         "{off_exact} GPU ancestors differ from the exact ones (allowed {allowed:.0})"
     );
     // log W~ where the ancestors agree
@@ -237,13 +242,20 @@ fn resample_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     let g: Vec<f32> = keep.iter().map(|&i| tg[i]).collect();
     let cc: Vec<f32> = keep.iter().map(|&i| tc[i]).collect();
     eprintln!(
-        "{:>18} B={b:<3} N={n:<7} ancestors differing (ties) {}/{}; resampled {}/{b}",
+        "{:>18} B={b:<3} N={n:<7} ancestors differing (ties) {}/{}; resampled {}/{b}; log W shifted by {shift}",
         "resample",
         diff.len(),
         b * n,
         fc.iter().sum::<u32>()
     );
-    report("resample log W~", b, n, max_rel(&g, &cc, 1.0));
+    if shift == 0.0 {
+        report("resample log W~", b, n, max_rel(&g, &cc, 1.0));
+    }
+    // and everywhere, against the CPU's log W~ on the GPU's own ancestors (tied ancestors move
+    // the normaliser, so the comparison above only holds where the ties are few)
+    let mut tr = vec![0f32; b * n];
+    cpu::resample::apply(n, 0.6, &lw, &fg, &ag, &mut tr);
+    report("resample replayed", b, n, max_rel(&tg, &tr, 1.0));
 }
 
 fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
@@ -564,7 +576,10 @@ fn known_model_cases(mut gpu: GpuBackend) {
             let c = case(&model, b, n, 10 + k as u64);
             if prop == Proposal::Bootstrap {
                 init_case(&mut gpu, &c);
-                resample_case(&mut gpu, &c, 20 + k as u64);
+                resample_case(&mut gpu, &c, 20 + k as u64, 0.0);
+                if k == 3 {
+                    resample_case(&mut gpu, &c, 25, -100.0);
+                }
                 normalise_case(&mut gpu, &c, 30 + k as u64);
                 resample_bwd_case(&mut gpu, &c, 40 + k as u64);
             }
@@ -575,11 +590,10 @@ fn known_model_cases(mut gpu: GpuBackend) {
 
 #[test]
 fn gpu_stage_parity_nf_models() {
-    // chunks of up to 16 particles, as on a hardware GPU (a software adapter's one or two at
-    // N = 2^17 give 65538+ gradient slices, whose f32 reduction alone is off by ~1e-2)
+    // the adapter's own chunk lengths (on lavapipe one or two particles: N = 2^17 gives 65538+
+    // gradient slices, which the two-level reduce_grads sums)
     let Some(mut gpu) = gpu_common::backend_with(GpuOptions {
         fill_garbage: true,
-        max_chunk_len: Some(16),
         ..Default::default()
     }) else {
         return;

@@ -23,6 +23,8 @@ const STREAM_RESAMPLE: u32 = 1u;
 const STREAM_PROPOSAL: u32 = 2u;
 const HALF_LOG_2PI: f32 = 0.9189385332046727;
 const FLT_MAX: f32 = 3.40282347e38;
+// Gradient slices per block of reduce_grads_blocks (backend.rs REDUCE_BLOCK).
+const RGL: u32 = 256u;
 
 // Dispatches past 65535 workgroups are tiled into 2D by the host.
 fn flat_wg(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {

@@ -1,24 +1,13 @@
-// Philox4x32-10, bit-identical to src/rng.rs. WGSL has no u64, so the high half of the 32x32
-// product is built from 16-bit halves.
+// Philox4x32-10, bit-identical to src/rng.rs. The 32x32 -> 64 products come from "lib/mulwide":
+// one u64 multiply where the adapter has SHADER_INT64 (lib/mulwide64.wgsl), 16-bit halves
+// elsewhere (lib/mulwide16.wgsl); the host picks one (gpu/shaders.rs).
 #include "lib/common.wgsl"
+#include "lib/mulwide"
 
 const PHILOX_M0: u32 = 0xD2511F53u;
 const PHILOX_M1: u32 = 0xCD9E8D57u;
 const PHILOX_W0: u32 = 0x9E3779B9u;
 const PHILOX_W1: u32 = 0xBB67AE85u;
-
-fn mulhi32(a: u32, b: u32) -> u32 {
-    let a0 = a & 0xffffu;
-    let a1 = a >> 16u;
-    let b0 = b & 0xffffu;
-    let b1 = b >> 16u;
-    let p00 = a0 * b0;
-    let p01 = a0 * b1;
-    let p10 = a1 * b0;
-    let p11 = a1 * b1;
-    let mid = (p00 >> 16u) + (p01 & 0xffffu) + (p10 & 0xffffu);
-    return p11 + (p01 >> 16u) + (p10 >> 16u) + (mid >> 16u);
-}
 
 fn philox4x32_10(ctr: vec4<u32>, key: vec2<u32>) -> vec4<u32> {
     var c = ctr;
@@ -27,11 +16,9 @@ fn philox4x32_10(ctr: vec4<u32>, key: vec2<u32>) -> vec4<u32> {
         if r > 0u {
             k = k + vec2<u32>(PHILOX_W0, PHILOX_W1);
         }
-        let hi0 = mulhi32(PHILOX_M0, c.x);
-        let lo0 = PHILOX_M0 * c.x;
-        let hi1 = mulhi32(PHILOX_M1, c.z);
-        let lo1 = PHILOX_M1 * c.z;
-        c = vec4<u32>(hi1 ^ c.y ^ k.x, lo1, hi0 ^ c.w ^ k.y, lo0);
+        let p0 = mulwide(PHILOX_M0, c.x);
+        let p1 = mulwide(PHILOX_M1, c.z);
+        c = vec4<u32>(p1.y ^ c.y ^ k.x, p1.x, p0.y ^ c.w ^ k.y, p0.x);
     }
     return c;
 }

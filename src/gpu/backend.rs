@@ -128,6 +128,8 @@ struct Tape {
     du: wgpu::Buffer,
     gpar: wgpu::Buffer,
     gacc: wgpu::Buffer,
+    /// Per run, block of REDUCE_BLOCK chunks and parameter: the block's gradient sum.
+    gpart: wgpu::Buffer,
     grads: wgpu::Buffer,
     lin: wgpu::Buffer,
     pbuf: wgpu::Buffer,
@@ -150,6 +152,7 @@ struct Kernels {
     resample_bwd: Arc<Kernel>,
     resample_bwd_tail: Arc<Kernel>,
     loss_pl: Arc<Kernel>,
+    reduce_blocks: Arc<Kernel>,
     reduce: Arc<Kernel>,
 }
 
@@ -483,6 +486,16 @@ fn grad_chunks(bn: usize, np: usize, cap: usize) -> (usize, usize) {
     (bn.div_ceil(c), c)
 }
 
+/// Gradient chunk slices per block of reduce_grads_blocks (RGL in lib/common.wgsl): the f32
+/// reduction adds about REDUCE_BLOCK + chunks / REDUCE_BLOCK terms in sequence, not every chunk.
+pub const REDUCE_BLOCK: usize = 256;
+
+/// Floats of the block sums of the gradient reduction: `nchunks` chunks over at most `nruns`
+/// runs (each run's block count rounds up), `np` parameters each.
+fn gpart_len(nchunks: usize, nruns: usize, np: usize) -> usize {
+    ((nchunks.div_ceil(REDUCE_BLOCK) + nruns) * np).max(1)
+}
+
 /// The largest single buffer and the total device memory of a pass over `b` trajectories:
 /// the tape (particles, log W, log W~, ancestors per step) and the backward's buffers, with a
 /// hardware GPU's backward chunks.
@@ -503,6 +516,8 @@ pub fn gpu_buffer_bytes_at(
     let bn = (b * n) as u64;
     let (nchunks, _) = grad_chunks(b * n, np, chunk_cap);
     let gacc = (nchunks * np) as u64 * 4 + bn * 4;
+    // a run's block count rounds up: at most one extra block per run (at most b runs)
+    let gpart = gpart_len(nchunks, b, np) as u64 * 4;
     // the smallest ppt an adapter may take for this model (most partials)
     let npart = npart_len(b, n, d, if np > 0 { 1 } else { 4 }) as u64 * 4;
     let largest = (bn * d as u64 * 4).max(gacc).max(npart);
@@ -512,6 +527,7 @@ pub fn gpu_buffer_bytes_at(
         + npart
         + rb
         + gacc
+        + gpart
         + (b * t * (2 * d + m + 3)) as u64 * 4
         + (b * (d + 2)) as u64 * 4;
     (largest, tape + fixed)
@@ -916,7 +932,23 @@ impl GpuBackend {
         seed: u64,
         addrs: &[[u32; 5]],
     ) -> std::result::Result<Vec<ProbeOut>, GpuError> {
-        let k = self.ctx.kernel("philox_test", "", "", 2)?;
+        self.philox_probe_with(seed, addrs, self.ctx.has_int64())
+    }
+
+    /// Whether the device runs Philox with u64 products (else 16-bit halves).
+    pub fn has_int64(&self) -> bool {
+        self.ctx.has_int64()
+    }
+
+    /// `philox_probe` with the wide multiply chosen: u64 (`int64`, needs `has_int64`) or
+    /// 16-bit halves, so both versions are tested where the adapter has both.
+    pub fn philox_probe_with(
+        &mut self,
+        seed: u64,
+        addrs: &[[u32; 5]],
+        int64: bool,
+    ) -> std::result::Result<Vec<ProbeOut>, GpuError> {
+        let k = self.ctx.kernel_with("philox_test", "", "", 2, int64)?;
         let flat: Vec<u32> = addrs.iter().flatten().cloned().collect();
         let a = self.ctx.storage("addr", 4 * flat.len() as u64)?;
         let out = self.ctx.storage("out", 32 * addrs.len() as u64)?;
@@ -1000,6 +1032,7 @@ impl GpuBackend {
             du: c.storage("du", bn * f)?,
             gpar: c.storage("gpar", bn * d as u64 * f)?,
             gacc: c.storage("gacc", ((nchunks * np) as u64 + bn) * f)?,
+            gpart: c.storage("gpart", gpart_len(nchunks, nruns as usize, np) as u64 * f)?,
             grads: c.storage("grads", (nruns * np as u64).max(1) * f)?,
             lin: c.storage("lin", 2 * bn * f)?,
             pbuf: c.storage("pbuf", pbuf_len as u64 * f)?,
@@ -1036,6 +1069,7 @@ impl GpuBackend {
             &tp.du,
             &tp.gpar,
             &tp.gacc,
+            &tp.gpart,
             &tp.grads,
         ] {
             list.push((b.clone(), nan));
@@ -1177,6 +1211,7 @@ impl GpuBackend {
                 resample_bwd: k("resample_bwd", 11)?,
                 resample_bwd_tail: k("resample_bwd_tail", 6)?,
                 loss_pl: k("loss_pl", 10)?,
+                reduce_blocks: k("reduce_grads_blocks", 2)?,
                 reduce: k("reduce_grads", 2)?,
             };
             let tape = self.alloc(&shape, d, m, np, nchunks, pvals.len(), prior_vals.len())?;
@@ -1611,11 +1646,20 @@ impl Backend for GpuBackend {
             return Ok(vec![]);
         }
         let len = st.shape.r * np;
-        let k = st.k.reduce.clone();
-        let bufs = [st.tape.gacc.clone(), st.tape.grads.clone()];
+        let nblk = (st.nchunks / st.shape.r).div_ceil(REDUCE_BLOCK);
+        let (kb, k) = (st.k.reduce_blocks.clone(), st.k.reduce.clone());
+        let blocks = [st.tape.gacc.clone(), st.tape.gpart.clone()];
+        let fin = [st.tape.gpart.clone(), st.tape.grads.clone()];
         let p = self.params(0);
-        self.dispatch(&k, "reduce_grads", p, &bufs.each_ref(), groups(len))?;
-        let raw = self.read_raw("gradient", &bufs[1], 0, 4 * len as u64)?;
+        self.dispatch(
+            &kb,
+            "reduce_grads_blocks",
+            p,
+            &blocks.each_ref(),
+            groups(len * nblk),
+        )?;
+        self.dispatch(&k, "reduce_grads", p, &fin.each_ref(), groups(len))?;
+        let raw = self.read_raw("gradient", &fin[1], 0, 4 * len as u64)?;
         self.check_loop_limit()?;
         let g: &[f32] = bytemuck::cast_slice(&raw);
         Ok(g.iter().map(|&v| v as f64).collect())

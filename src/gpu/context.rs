@@ -209,7 +209,12 @@ impl GpuContext {
         let info = adapter.get_info();
         // the adapter's own limits: the defaults allow only 8 storage buffers per stage
         let limits = adapter.limits();
-        let want = wgpu::Features::TIMESTAMP_QUERY;
+        // SHADER_INT64 only for Philox's wide multiply (one u64 product instead of four 16-bit
+        // ones); SDPF_GPU_INT64=0 leaves it off, to time or test the fallback.
+        let mut want = wgpu::Features::TIMESTAMP_QUERY;
+        if std::env::var("SDPF_GPU_INT64").map_or(true, |v| v != "0") {
+            want |= wgpu::Features::SHADER_INT64;
+        }
         let features = adapter.features() & want;
         let desc = wgpu::DeviceDescriptor {
             label: Some("sdpf"),
@@ -237,6 +242,11 @@ impl GpuContext {
         describe(&self.info)
     }
 
+    /// Whether kernels may use u64 (the device was created with SHADER_INT64).
+    pub fn has_int64(&self) -> bool {
+        self.features.contains(wgpu::Features::SHADER_INT64)
+    }
+
     pub fn has_timestamps(&self) -> bool {
         self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
     }
@@ -249,12 +259,30 @@ impl GpuContext {
         model_impl: &str,
         n_storage: u32,
     ) -> Result<Arc<Kernel>, GpuError> {
+        self.kernel_with(stage, header, model_impl, n_storage, self.has_int64())
+    }
+
+    /// As `kernel`, with Philox's wide multiply chosen by the caller (`int64` needs
+    /// `has_int64`): the RNG test runs both versions on one adapter.
+    pub fn kernel_with(
+        &self,
+        stage: &str,
+        header: &str,
+        model_impl: &str,
+        n_storage: u32,
+        int64: bool,
+    ) -> Result<Arc<Kernel>, GpuError> {
         let stage_err = |msg: String| GpuError::Stage {
             stage: stage.to_string(),
             adapter: self.summary(),
             msg,
         };
-        let src = super::shaders::expand(stage, header, model_impl).map_err(stage_err)?;
+        if int64 && !self.has_int64() {
+            return Err(stage_err(
+                "u64 arithmetic asked for, and the device has no SHADER_INT64".into(),
+            ));
+        }
+        let src = super::shaders::expand(stage, header, model_impl, int64).map_err(stage_err)?;
         if let Ok(dir) = std::env::var("SDPF_GPU_DUMP") {
             // the expanded source, for reading and profiling a kernel outside sdpf
             let _ = std::fs::write(format!("{dir}/{stage}.wgsl"), &src);

@@ -9,8 +9,10 @@ pub fn source(name: &str) -> Option<&'static str> {
 }
 
 /// The expanded source of `shaders/<stage>.wgsl`. `header` replaces the "model_header" include
-/// and `model_impl` (e.g. "lib/nf.wgsl") is what "model" pulls in after it.
-pub fn expand(stage: &str, header: &str, model_impl: &str) -> Result<String, String> {
+/// and `model_impl` (e.g. "lib/nf.wgsl") is what "model" pulls in after it. `int64`: the
+/// adapter has SHADER_INT64, so "lib/mulwide" (Philox's 32x32 -> 64 products) is one u64
+/// multiply instead of four 16-bit ones.
+pub fn expand(stage: &str, header: &str, model_impl: &str, int64: bool) -> Result<String, String> {
     let file = format!("{stage}.wgsl");
     let src = source(&file).ok_or_else(|| format!("no shader {file}"))?;
     let resolve = |inc: &str| -> Option<String> {
@@ -19,6 +21,12 @@ pub fn expand(stage: &str, header: &str, model_impl: &str) -> Result<String, Str
             "model" => Some(format!(
                 "#include \"model_header\"\n#include \"{model_impl}\"\n"
             )),
+            "lib/mulwide" => source(if int64 {
+                "lib/mulwide64.wgsl"
+            } else {
+                "lib/mulwide16.wgsl"
+            })
+            .map(str::to_string),
             other => source(other).map(str::to_string),
         }
     };
