@@ -25,11 +25,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let base = b * n;
     let nch = (n + PPT - 1u) / PPT;
     let pbase = b * nch;
-    let per = (nch + RWG - 1u) / RWG;
-    let lo = min(li * per, nch);
-    let hi = min(lo + per, nch);
+    // the thread's partials and particles interleaved (j = li, li + RWG, ...): neighbouring
+    // threads read neighbouring elements, so llvmpipe loads a SIMD vector at once instead of
+    // gathering from RWG places (the sums' order is free: a rounding difference)
     var mx = -FLT_MAX;
-    for (var j = lo; j < hi; j++) {
+    for (var j = li; j < nch; j += RWG) {
         mx = max(mx, npart[(pbase + j) * (D + 2u)]);
     }
     let m = wg_max(li, mx);
@@ -37,7 +37,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     // unrolled (see the preprocessor): constant indices keep acc in registers
     var acc: array<f32, D>;
     if m > -FLT_MAX {
-        for (var j = lo; j < hi; j++) {
+        for (var j = li; j < nch; j += RWG) {
             let o = (pbase + j) * (D + 2u);
             let e = exp(npart[o] - m);
             se += e * npart[o + 1u];
@@ -76,10 +76,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         xhat[tb * D + {k}u] = select(f32_nan(), red_v[{k+1}u] / s, ok);
 #end
     }
-    let pn = (n + RWG - 1u) / RWG;
-    let plo = min(li * pn, n);
-    let phi = min(plo + pn, n);
-    for (var i = plo; i < phi; i++) {
+    for (var i = li; i < n; i += RWG) {
         if ok {
             lw[base + i] = lw[base + i] - lz;
         } else {

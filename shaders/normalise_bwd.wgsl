@@ -24,11 +24,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     }
     let n = P.n;
     let base = b * n;
-    let per = (n + RWG - 1u) / RWG;
-    let lo = min(li * per, n);
-    let hi = min(lo + per, n);
     var sl = 0.0;
-    for (var i = lo; i < hi; i++) {
+    // interleaved: neighbouring threads read neighbouring elements (one SIMD load on llvmpipe)
+    for (var i = li; i < n; i += RWG) {
         sl += dlw[base + i];
     }
     let s = wg_sum(li, sl);

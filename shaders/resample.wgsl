@@ -45,7 +45,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         flags[(P.t - 1u) * P.b + b] = select(0u, 1u, do_rs);
     }
     if !do_rs {
-        for (var i = lo; i < hi; i++) {
+        for (var i = li; i < n; i += RWG) {
             anc[base + i] = i;
             lwt[base + i] = lw_prev[base + i];
         }
@@ -112,7 +112,10 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         }
         z = m + log(wg_sum(li, sm));
     }
-    for (var i = lo; i < hi; i++) {
+    // interleaved (neighbouring threads, neighbouring elements: one SIMD access on llvmpipe);
+    // each thread's own lwt writes above are visible to it, the others' after this barrier
+    storageBarrier();
+    for (var i = li; i < n; i += RWG) {
         lwt[base + i] = lwt[base + i] - z;
     }
 }
