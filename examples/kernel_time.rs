@@ -34,8 +34,10 @@ fn main() {
             .expect("an adapter (lavapipe: apt-get install mesa-vulkan-drivers)");
         println!("{}", adapter.get_info().name);
         let limits = adapter.limits();
+        // u64 for Philox's wide products, as sdpf asks for it (lib/mulwide64.wgsl)
         pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             required_limits: limits,
+            required_features: adapter.features() & wgpu::Features::SHADER_INT64,
             ..Default::default()
         }))
         .expect("device")
