@@ -69,6 +69,9 @@ fn main() {
                     "model_header" => texts.get(*header).cloned(),
                     "model" => Some(format!("#include \"model_header\"\n#include \"{imp}\"\n")),
                     "lib/mulwide" => texts.get(*mfile).cloned(),
+                    "lib/pvec_fwd" | "lib/pvec_bwd" => {
+                        preprocess::particle_vectors(texts.get(*header)?, inc)
+                    }
                     other => texts.get(other).cloned(),
                 }
             };

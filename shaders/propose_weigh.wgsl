@@ -9,9 +9,9 @@
 
 @group(0) @binding(1) var<storage, read_write> pbuf: array<f32>;
 @group(0) @binding(2) var<storage, read_write> obs: array<f32>;
-@group(0) @binding(3) var<storage, read_write> x_prev: array<f32>;
+@group(0) @binding(3) var<storage, read_write> x_prev: array<PX>;
 @group(0) @binding(4) var<storage, read_write> anc: array<u32>;
-@group(0) @binding(5) var<storage, read_write> x: array<f32>;
+@group(0) @binding(5) var<storage, read_write> x: array<PX>;
 @group(0) @binding(6) var<storage, read_write> lw: array<f32>;
 @group(0) @binding(7) var<storage, read_write> runs: array<u32>;
 @group(0) @binding(8) var<storage, read_write> lwt: array<f32>;
@@ -31,6 +31,8 @@ fn gadd(i: u32, v: f32) {}
 
 #include "model"
 #include "lib/propose_io.wgsl"
+// x_{t-1} and x_t as vec2 where D is even (generated for the header's D)
+#include "lib/pvec_fwd"
 
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
@@ -60,9 +62,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
             let eps = proposal_noise(b - r * P.br, i);
             var xo: V;
             let u = lwt[gi] + model_propose_weigh(parent, y, eps, &xo);
-#unroll k D
-            x[gi * D + {k}u] = xo[{k}];
-#end
+            px_store_x(gi, xo);
             lw[gi] = u;
             let mn = max(m, u);
             let sa = exp(m - mn);

@@ -11,15 +11,15 @@
 
 @group(0) @binding(1) var<storage, read_write> pbuf: array<f32>;
 @group(0) @binding(2) var<storage, read_write> obs: array<f32>;
-@group(0) @binding(3) var<storage, read_write> x_prev: array<f32>;
+@group(0) @binding(3) var<storage, read_write> x_prev: array<PX>;
 @group(0) @binding(4) var<storage, read_write> anc: array<u32>;
-@group(0) @binding(5) var<storage, read_write> dx: array<f32>;
+@group(0) @binding(5) var<storage, read_write> dx: array<PX>;
 @group(0) @binding(6) var<storage, read_write> du: array<f32>;
-@group(0) @binding(7) var<storage, read_write> gpar: array<f32>;
+@group(0) @binding(7) var<storage, read_write> gpar: array<PX>;
 @group(0) @binding(8) var<storage, read_write> gacc: array<f32>;
 @group(0) @binding(9) var<storage, read_write> lw: array<f32>;
 @group(0) @binding(10) var<storage, read_write> runs: array<u32>;
-@group(0) @binding(11) var<storage, read_write> x: array<f32>;
+@group(0) @binding(11) var<storage, read_write> x: array<PX>;
 @group(0) @binding(12) var<storage, read_write> dlw: array<f32>;
 @group(0) @binding(13) var<storage, read_write> ncoef: array<f32>;
 // Set (bit 2) when llvmpipe's loop limit cut this kernel short (lib/common.wgsl).
@@ -39,6 +39,8 @@ fn gadd(i: u32, v: f32) {
 
 #include "model"
 #include "lib/propose_io.wgsl"
+// x_{t-1}, x_t, dL/dx_t and dL/dparent as vec2 where D is even (generated for the header's D)
+#include "lib/pvec_bwd"
 
 // One particle's backward (g: its index in the pass, r: its run).
 fn particle_bwd(g: u32, r: u32) {
@@ -54,8 +56,9 @@ fn particle_bwd(g: u32, r: u32) {
     let w = exp(l);
     let co = b * (D + 2u);
     var dot = 0.0;
+    xc = px_load_x(g);
+    let dxg = px_load_dx(g);
 #unroll k D
-    xc[{k}] = x[g * D + {k}u];
     let cg{k} = ncoef[co + {k}u];
     dot += xc[{k}] * cg{k};
 #end
@@ -63,13 +66,12 @@ fn particle_bwd(g: u32, r: u32) {
     du[g] = dug;
     var zero_adj = dug == 0.0;
 #unroll k D
-    gx[{k}] = dx[g * D + {k}u] + w * cg{k};
+    gx[{k}] = dxg[{k}] + w * cg{k};
     zero_adj = zero_adj && gx[{k}] == 0.0;
 #end
     if zero_adj || (!is_finite(l) && l < 0.0) {
-#unroll k D
-        gpar[g * D + {k}u] = 0.0;
-#end
+        var zero: V;
+        px_store_gpar(g, zero);
         return;
     }
     let parent = load_parent(j);
@@ -79,9 +81,7 @@ fn particle_bwd(g: u32, r: u32) {
         eps = proposal_noise(b - r * P.br, i);
     }
     let gp = model_propose_weigh_bwd_x(parent, y, eps, xc, gx, dug, GBASE);
-#unroll k D
-    gpar[g * D + {k}u] = gp[{k}];
-#end
+    px_store_gpar(g, gp);
 }
 
 @compute @workgroup_size(64)

@@ -4,11 +4,8 @@
 
 // Parent particle j of x_{t-1}.
 fn load_parent(j: u32) -> V {
-    var v: V;
-#unroll k D
-    v[{k}] = x_prev[j * D + {k}u];
-#end
-    return v;
+    // through the including stage's generated accessors (lib/pvec_fwd or lib/pvec_bwd)
+    return px_load_x_prev(j);
 }
 
 // Trajectory b's observation y_t.

@@ -190,6 +190,65 @@ fn expand_into(
     Ok(())
 }
 
+/// The particle-vector accessors of the propose kernels, generated for the header's D: the
+/// "lib/pvec_fwd" include (propose_weigh: loads of `x_prev`, stores of `x`) and "lib/pvec_bwd"
+/// (propose_weigh_bwd: loads of `x_prev`, `x` and `dx`, stores of `gpar`). With D even those
+/// bindings are arrays of vec2 (PX) and a particle's D floats move as D / 2 vec2 accesses. On
+/// llvmpipe every storage access is a loop over the SIMD lanes, and this took the known model's
+/// propose_weigh_bwd from 601 to 444 ms (N = 1e4, B = 32, T = 20, median of 6; BENCHMARKS.md).
+/// With D odd a particle's start is not 8-byte aligned, so the accessors stay scalar.
+pub fn particle_vectors(header: &str, which: &str) -> Option<String> {
+    let (loads, stores): (&[&str], &[&str]) = match which {
+        "lib/pvec_fwd" => (&["x_prev"], &["x"]),
+        "lib/pvec_bwd" => (&["x_prev", "x", "dx"], &["gpar"]),
+        _ => return None,
+    };
+    let d: usize = header
+        .lines()
+        .find_map(|l| l.strip_prefix("const D: u32 = "))
+        .and_then(|r| r.trim_end_matches(';').trim_end_matches('u').parse().ok())
+        .unwrap_or(1);
+    let w = if d.is_multiple_of(2) { 2 } else { 1 };
+    let h = d / w;
+    let mut s = format!(
+        "// generated for D = {d} (gpu/preprocess.rs, particle_vectors)\nalias PX = {};\n",
+        if w == 2 { "vec2<f32>" } else { "f32" }
+    );
+    for name in loads {
+        s.push_str(&format!(
+            "fn px_load_{name}(g: u32) -> V {{\n    var v: V;\n"
+        ));
+        for j in 0..h {
+            if w == 2 {
+                s.push_str(&format!(
+                    "    let a{j} = {name}[g * {h}u + {j}u];\n    v[{}] = a{j}.x;\n    v[{}] = a{j}.y;\n",
+                    2 * j,
+                    2 * j + 1
+                ));
+            } else {
+                s.push_str(&format!("    v[{j}] = {name}[g * {h}u + {j}u];\n"));
+            }
+        }
+        s.push_str("    return v;\n}\n");
+    }
+    for name in stores {
+        s.push_str(&format!("fn px_store_{name}(g: u32, v: V) {{\n"));
+        for j in 0..h {
+            if w == 2 {
+                s.push_str(&format!(
+                    "    {name}[g * {h}u + {j}u] = vec2<f32>(v[{}], v[{}]);\n",
+                    2 * j,
+                    2 * j + 1
+                ));
+            } else {
+                s.push_str(&format!("    {name}[g * {h}u + {j}u] = v[{j}];\n"));
+            }
+        }
+        s.push_str("}\n");
+    }
+    Some(s)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

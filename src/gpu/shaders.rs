@@ -21,6 +21,7 @@ pub fn expand(stage: &str, header: &str, model_impl: &str, int64: bool) -> Resul
             "model" => Some(format!(
                 "#include \"model_header\"\n#include \"{model_impl}\"\n"
             )),
+            "lib/pvec_fwd" | "lib/pvec_bwd" => preprocess::particle_vectors(header, inc),
             "lib/mulwide" => source(if int64 {
                 "lib/mulwide64.wgsl"
             } else {
