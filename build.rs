@@ -47,19 +47,11 @@ fn main() {
     let mut errors = Vec::new();
     // Philox's wide multiply both ways: u64 (adapters with SHADER_INT64) and 16-bit halves.
     let mulwide = [
-        (
-            "u16",
-            "lib/mulwide16.wgsl",
-            naga::valid::Capabilities::empty(),
-        ),
-        (
-            "u64",
-            "lib/mulwide64.wgsl",
-            naga::valid::Capabilities::SHADER_INT64,
-        ),
+        ("u16", false, naga::valid::Capabilities::empty()),
+        ("u64", true, naga::valid::Capabilities::SHADER_INT64),
     ];
     for (stage, src) in texts.iter().filter(|(k, _)| !k.starts_with("lib/")) {
-        for ((vname, header, imp), (mname, mfile, caps)) in variants
+        for ((vname, header, imp), (mname, int64, caps)) in variants
             .iter()
             .flat_map(|v| mulwide.iter().map(move |m| (v, m)))
         {
@@ -68,7 +60,7 @@ fn main() {
                 match inc {
                     "model_header" => texts.get(*header).cloned(),
                     "model" => Some(format!("#include \"model_header\"\n#include \"{imp}\"\n")),
-                    "lib/mulwide" => texts.get(*mfile).cloned(),
+                    "lib/mulwide" => texts.get(preprocess::mulwide_file(*int64)).cloned(),
                     "lib/pvec_fwd" | "lib/pvec_bwd" => {
                         preprocess::particle_vectors(texts.get(*header)?, inc)
                     }

@@ -341,16 +341,21 @@ fn propose_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     report(&format!("{name} bwd"), b, n, perr.max(gerr));
 }
 
-/// The CPU's propose_weigh of step 1 (the GPU cases' seed and layout): x_1 and log r.
-fn cpu_propose(c: &Case, x0: &[f32], anc: &[u32]) -> (Vec<f32>, Vec<f32>) {
-    let (b, n, d) = (c.b, c.n, c.model.d());
-    let pf: Vec<f32> = c.params.iter().map(|&v| v as f32).collect();
+/// The f32 parameters and step-1 dimensions the CPU propose stages take for a case.
+fn cpu_inputs(c: &Case) -> (Vec<f32>, Dims) {
     let dims = Dims {
-        n,
-        d,
+        n: c.n,
+        d: c.model.d(),
         m: c.model.m(),
         t_len: 1,
     };
+    (c.params.iter().map(|&v| v as f32).collect(), dims)
+}
+
+/// The CPU's propose_weigh of step 1 (the GPU cases' seed and layout): x_1 and log r.
+fn cpu_propose(c: &Case, x0: &[f32], anc: &[u32]) -> (Vec<f32>, Vec<f32>) {
+    let (b, n, d) = (c.b, c.n, c.model.d());
+    let (pf, dims) = cpu_inputs(c);
     let mut x = vec![0f32; b * n * d];
     let mut logr = vec![0f32; b * n];
     cpu::propose_weigh::run(
@@ -380,13 +385,7 @@ fn cpu_propose_bwd(
     du: &[f32],
 ) -> (Vec<f32>, Vec<f64>) {
     let (n, d) = (c.n, c.model.d());
-    let pf: Vec<f32> = c.params.iter().map(|&v| v as f32).collect();
-    let dims = Dims {
-        n,
-        d,
-        m: c.model.m(),
-        t_len: 1,
-    };
+    let (pf, dims) = cpu_inputs(c);
     let mut gc = vec![0f32; c.b * n * d];
     let grad = cpu::propose_weigh::bwd(
         c.model,

@@ -190,13 +190,24 @@ fn expand_into(
     Ok(())
 }
 
+/// The file behind Philox's "lib/mulwide" include: one u64 multiply where the device has
+/// SHADER_INT64, 16-bit halves elsewhere.
+pub fn mulwide_file(int64: bool) -> &'static str {
+    if int64 {
+        "lib/mulwide64.wgsl"
+    } else {
+        "lib/mulwide16.wgsl"
+    }
+}
+
 /// The particle-vector accessors of the propose kernels, generated for the header's D: the
 /// "lib/pvec_fwd" include (propose_weigh: loads of `x_prev`, stores of `x`) and "lib/pvec_bwd"
 /// (propose_weigh_bwd: loads of `x_prev`, `x` and `dx`, stores of `gpar`). With D even those
 /// bindings are arrays of vec2 (PX) and a particle's D floats move as D / 2 vec2 accesses. On
 /// llvmpipe every storage access is a loop over the SIMD lanes, and this took the known model's
 /// propose_weigh_bwd from 601 to 444 ms (N = 1e4, B = 32, T = 20, median of 6; BENCHMARKS.md).
-/// With D odd a particle's start is not 8-byte aligned, so the accessors stay scalar.
+/// With D odd a particle's start is not 8-byte aligned, so the accessors stay scalar. `None`
+/// (reported as an include not found) for another name or a header without D.
 pub fn particle_vectors(header: &str, which: &str) -> Option<String> {
     let (loads, stores): (&[&str], &[&str]) = match which {
         "lib/pvec_fwd" => (&["x_prev"], &["x"]),
@@ -206,8 +217,7 @@ pub fn particle_vectors(header: &str, which: &str) -> Option<String> {
     let d: usize = header
         .lines()
         .find_map(|l| l.strip_prefix("const D: u32 = "))
-        .and_then(|r| r.trim_end_matches(';').trim_end_matches('u').parse().ok())
-        .unwrap_or(1);
+        .and_then(|r| r.trim_end_matches(';').trim_end_matches('u').parse().ok())?;
     let w = if d.is_multiple_of(2) { 2 } else { 1 };
     let h = d / w;
     let mut s = format!(

@@ -22,12 +22,7 @@ pub fn expand(stage: &str, header: &str, model_impl: &str, int64: bool) -> Resul
                 "#include \"model_header\"\n#include \"{model_impl}\"\n"
             )),
             "lib/pvec_fwd" | "lib/pvec_bwd" => preprocess::particle_vectors(header, inc),
-            "lib/mulwide" => source(if int64 {
-                "lib/mulwide64.wgsl"
-            } else {
-                "lib/mulwide16.wgsl"
-            })
-            .map(str::to_string),
+            "lib/mulwide" => source(preprocess::mulwide_file(int64)).map(str::to_string),
             other => source(other).map(str::to_string),
         }
     };
