@@ -61,7 +61,7 @@ fn main() {
                     "model_header" => texts.get(*header).cloned(),
                     "model" => Some(format!("#include \"model_header\"\n#include \"{imp}\"\n")),
                     "lib/mulwide" => texts.get(preprocess::mulwide_file(*int64)).cloned(),
-                    "lib/pvec_fwd" | "lib/pvec_bwd" => {
+                    "lib/pvec_fwd" | "lib/pvec_bwd" | "lib/pvec_rbwd" | "lib/pvec_rtail" => {
                         preprocess::particle_vectors(texts.get(*header)?, inc)
                     }
                     other => texts.get(other).cloned(),

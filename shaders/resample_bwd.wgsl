@@ -14,24 +14,24 @@
 @group(0) @binding(3) var<storage, read_write> lwt: array<f32>;
 @group(0) @binding(4) var<storage, read_write> flags: array<u32>;
 @group(0) @binding(5) var<storage, read_write> du: array<f32>;
-@group(0) @binding(6) var<storage, read_write> gpar: array<f32>;
-@group(0) @binding(7) var<storage, read_write> dx_prev: array<f32>;
+@group(0) @binding(6) var<storage, read_write> gpar: array<PX>;
+@group(0) @binding(7) var<storage, read_write> dx_prev: array<PX>;
 @group(0) @binding(8) var<storage, read_write> dlw_prev: array<f32>;
 @group(0) @binding(9) var<storage, read_write> rbsum: array<f32>;
 @group(0) @binding(10) var<storage, read_write> rbblk: array<f32>;
 @group(0) @binding(11) var<storage, read_write> rbidx: array<u32>;
 
+// dL/dparent and dL/dx_{t-1} as vec2 where D is even (generated for the header's D)
+#include "lib/pvec_rbwd"
 #include "lib/resample_bwd_io.wgsl"
 
 const NONE: u32 = 0xffffffffu;
 
 // Ancestors z0 .. z1 - 1 have no children.
 fn ancestors_zero(base: u32, z0: u32, z1: u32) {
+    var zero: array<f32, D>;
     for (var z = z0; z < z1; z++) {
-        let o = (base + z) * D;
-#unroll k D
-        dx_prev[o + {k}u] = 0.0;
-#end
+        px_store_dx_prev(base + z, zero);
         dlw_prev[base + z] = 0.0;
     }
 }
@@ -60,10 +60,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let hi = min(lo + RBP, n);
     if flags[(P.t - 1u) * P.b + b] == 0u {
         for (var i = lo; i < hi; i++) {
-            let e = (base + i) * D;
-#unroll k D
-            dx_prev[e + {k}u] = gpar[e + {k}u];
-#end
+            px_store_dx_prev(base + i, px_load_gpar(base + i));
             dlw_prev[base + i] = du[base + i];
         }
         return;
@@ -106,9 +103,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
 #end
             g = 0.0;
         }
-        let e = (base + i) * D;
+        let gp = px_load_gpar(base + i);
 #unroll k D
-        acc[{k}] += gpar[e + {k}u];
+        acc[{k}] += gp[{k}];
 #end
         g += du[base + i] - exp(lwt[base + i]) * sum_dl;
     }

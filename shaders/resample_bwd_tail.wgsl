@@ -6,11 +6,13 @@
 
 @group(0) @binding(1) var<storage, read_write> lw_prev: array<f32>;
 @group(0) @binding(2) var<storage, read_write> flags: array<u32>;
-@group(0) @binding(3) var<storage, read_write> dx_prev: array<f32>;
+@group(0) @binding(3) var<storage, read_write> dx_prev: array<PX>;
 @group(0) @binding(4) var<storage, read_write> dlw_prev: array<f32>;
 @group(0) @binding(5) var<storage, read_write> rbblk: array<f32>;
 @group(0) @binding(6) var<storage, read_write> rbidx: array<u32>;
 
+// dL/dx_{t-1} as vec2 where D is even (generated for the header's D)
+#include "lib/pvec_rtail"
 #include "lib/resample_bwd_io.wgsl"
 
 @compute @workgroup_size(64)

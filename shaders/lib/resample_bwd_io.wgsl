@@ -1,5 +1,6 @@
 // Shared by the resample backward kernels (resample_bwd, resample_bwd_tail). The includer
-// declares the lw_prev, dx_prev, dlw_prev, rbblk and rbidx bindings.
+// declares the lw_prev, dx_prev, dlw_prev, rbblk and rbidx bindings, and includes the
+// particle-vector accessors (px_store_dx_prev).
 //
 // Each trajectory's children are cut into blocks of RBP (header) consecutive children, one
 // thread each. A block's record in rbblk (stride RB_STRIDE floats):
@@ -16,10 +17,7 @@ const RB_STRIDE: u32 = 2u * D + 2u;
 
 // Ancestor j's adjoints from its children's sums.
 fn ancestor_write(base: u32, n: u32, j: u32, acc: array<f32, D>, g: f32) {
-    let o = (base + j) * D;
-#unroll k D
-    dx_prev[o + {k}u] = acc[{k}];
-#end
+    px_store_dx_prev(base + j, acc);
     let l = lw_prev[base + j];
     let q = P.alpha * exp(l) + (1.0 - P.alpha) / f32(n);
     dlw_prev[base + j] = g * (1.0 - P.alpha * exp(l) / q);

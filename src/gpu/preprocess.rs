@@ -200,18 +200,24 @@ pub fn mulwide_file(int64: bool) -> &'static str {
     }
 }
 
-/// The particle-vector accessors of the propose kernels, generated for the header's D: the
-/// "lib/pvec_fwd" include (propose_weigh: loads of `x_prev`, stores of `x`) and "lib/pvec_bwd"
-/// (propose_weigh_bwd: loads of `x_prev`, `x` and `dx`, stores of `gpar`). With D even those
+/// The particle-vector accessors, generated for the header's D: the "lib/pvec_fwd" include
+/// (propose_weigh: loads of `x_prev`, stores of `x`), "lib/pvec_bwd" (propose_weigh_bwd: loads
+/// of `x_prev`, `x` and `dx`, stores of `gpar`), "lib/pvec_rbwd" (resample_bwd: loads of
+/// `gpar`, stores of `dx_prev`) and "lib/pvec_rtail" (resample_bwd_tail: stores of `dx_prev`;
+/// every kernel that includes one declares exactly its bindings). With D even those
 /// bindings are arrays of vec2 (PX) and a particle's D floats move as D / 2 vec2 accesses. On
 /// llvmpipe every storage access is a loop over the SIMD lanes, and this took the known model's
 /// propose_weigh_bwd from 601 to 444 ms (N = 1e4, B = 32, T = 20, median of 6; BENCHMARKS.md).
 /// With D odd a particle's start is not 8-byte aligned, so the accessors stay scalar. `None`
 /// (reported as an include not found) for another name or a header without D.
 pub fn particle_vectors(header: &str, which: &str) -> Option<String> {
-    let (loads, stores): (&[&str], &[&str]) = match which {
-        "lib/pvec_fwd" => (&["x_prev"], &["x"]),
-        "lib/pvec_bwd" => (&["x_prev", "x", "dx"], &["gpar"]),
+    // the propose kernels hold particles as the model's V; the resample kernels include no
+    // model, so theirs are D floats
+    let (loads, stores, ty): (&[&str], &[&str], &str) = match which {
+        "lib/pvec_fwd" => (&["x_prev"], &["x"], "V"),
+        "lib/pvec_bwd" => (&["x_prev", "x", "dx"], &["gpar"], "V"),
+        "lib/pvec_rbwd" => (&["gpar"], &["dx_prev"], "array<f32, D>"),
+        "lib/pvec_rtail" => (&[], &["dx_prev"], "array<f32, D>"),
         _ => return None,
     };
     let d: usize = header
@@ -226,7 +232,7 @@ pub fn particle_vectors(header: &str, which: &str) -> Option<String> {
     );
     for name in loads {
         s.push_str(&format!(
-            "fn px_load_{name}(g: u32) -> V {{\n    var v: V;\n"
+            "fn px_load_{name}(g: u32) -> {ty} {{\n    var v: {ty};\n"
         ));
         for j in 0..h {
             if w == 2 {
@@ -242,7 +248,7 @@ pub fn particle_vectors(header: &str, which: &str) -> Option<String> {
         s.push_str("    return v;\n}\n");
     }
     for name in stores {
-        s.push_str(&format!("fn px_store_{name}(g: u32, v: V) {{\n"));
+        s.push_str(&format!("fn px_store_{name}(g: u32, v: {ty}) {{\n"));
         for j in 0..h {
             if w == 2 {
                 s.push_str(&format!(
