@@ -55,15 +55,18 @@ fn main() {
             .iter()
             .flat_map(|v| mulwide.iter().map(move |m| (v, m)))
         {
+            // the fused backward is only built for models without parameters (gpu/backend.rs)
+            if stage.as_str() == "propose_resample_bwd.wgsl" && *vname != "known" {
+                continue;
+            }
             let vname = format!("{vname}, {mname}");
             let resolve = |inc: &str| -> Option<String> {
                 match inc {
                     "model_header" => texts.get(*header).cloned(),
                     "model" => Some(format!("#include \"model_header\"\n#include \"{imp}\"\n")),
                     "lib/mulwide" => texts.get(preprocess::mulwide_file(*int64)).cloned(),
-                    "lib/pvec_fwd" | "lib/pvec_bwd" | "lib/pvec_rbwd" | "lib/pvec_rtail" => {
-                        preprocess::particle_vectors(texts.get(*header)?, inc)
-                    }
+                    "lib/pvec_fwd" | "lib/pvec_bwd" | "lib/pvec_rbwd" | "lib/pvec_rtail"
+                    | "lib/pvec_fused" => preprocess::particle_vectors(texts.get(*header)?, inc),
                     other => texts.get(other).cloned(),
                 }
             };

@@ -550,22 +550,135 @@ fn resample_bwd_one(
     );
 }
 
+/// The adapter's own shapes, and (`wide`) a hardware GPU's workgroup size for the per-trajectory
+/// stages (lavapipe's default is 8), particles per propose thread and resample_bwd blocks.
+fn known_options(wide: bool, separate_backward: bool) -> GpuOptions {
+    GpuOptions {
+        fill_garbage: true,
+        trajectory_workgroup: wide.then_some(256),
+        hardware_shapes: wide,
+        separate_backward,
+        ..Default::default()
+    }
+}
+
 #[test]
 fn gpu_stage_parity_known_model() {
-    let Some(gpu) = gpu_common::backend() else {
+    // each backward stage on its own (the known model fuses them by default: the next test)
+    let Some(gpu) = gpu_common::backend_with(known_options(false, true)) else {
         return;
     };
     known_model_cases(gpu);
-    // the per-trajectory stages at a hardware GPU's workgroup size too (lavapipe's default is 8),
-    // and a hardware GPU's particles per propose thread and resample_bwd blocks
-    let wide = gpu_common::backend_with(GpuOptions {
-        fill_garbage: true,
-        trajectory_workgroup: Some(256),
-        hardware_shapes: true,
-        ..Default::default()
-    })
-    .expect("the adapter found above");
+    let wide =
+        gpu_common::backend_with(known_options(true, true)).expect("the adapter found above");
     known_model_cases(wide);
+}
+
+/// propose_weigh_bwd + resample_bwd as the one kernel a model without parameters runs
+/// (propose_resample_bwd.wgsl) against the CPU's normalise, propose_weigh and resample
+/// backward in a row, at odd D (scalar accesses) and even D (vec2).
+#[test]
+fn gpu_fused_backward_known_model() {
+    for wide in [false, true] {
+        let Some(mut gpu) = gpu_common::backend_with(known_options(wide, false)) else {
+            return;
+        };
+        for d in [3, 4] {
+            for prop in [Proposal::Bootstrap, Proposal::Optimal] {
+                let model = Model::Known(KnownLinear::paper(d, prop));
+                for (k, &(b, n)) in SIZES.iter().enumerate() {
+                    let c = case(&model, b, n, 60 + k as u64);
+                    fused_bwd_case(&mut gpu, &c, 70 + k as u64);
+                }
+            }
+        }
+    }
+}
+
+fn fused_bwd_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
+    let (b, n, d) = (c.b, c.n, c.model.d());
+    let mut r = rng(seed);
+    gpu.setup(&c.problem(0.5)).unwrap();
+    for heavy in [false, true] {
+        // the step-1 tape as a forward leaves it: normalised log W_1 (some particles without
+        // weight) and xhat = sum W x, which the fused kernel's sum of dL/du relies on
+        let x0 = randv(&mut r, b * n * d, -1.0, 1.0);
+        let x1 = randv(&mut r, b * n * d, -1.0, 1.0);
+        let lw0 = log_weights(&mut r, b, n);
+        let lwt = log_weights(&mut r, b, n);
+        let anc = if heavy {
+            heavy_ancestors(&mut r, b, n)
+        } else {
+            ancestors(&mut r, b, n)
+        };
+        let mut lw1 = log_weights(&mut r, b, n);
+        if n > 1 {
+            for i in (0..b * n).step_by(7) {
+                lw1[i] = f32::NEG_INFINITY;
+            }
+        }
+        let mut xhat = vec![0f32; b * d];
+        for bi in 0..b {
+            let z = sdpf::real::logsumexp(&lw1[bi * n..(bi + 1) * n]);
+            for v in &mut lw1[bi * n..(bi + 1) * n] {
+                *v -= z;
+            }
+            for k in 0..d {
+                xhat[bi * d + k] = (bi * n..(bi + 1) * n)
+                    .map(|i| (lw1[i] as f64).exp() * x1[i * d + k] as f64)
+                    .sum::<f64>() as f32;
+            }
+        }
+        let flags: Vec<u32> = (0..b).map(|i| (i % 3 != 1) as u32).collect();
+        let dxhat = randv(&mut r, b * d, -1.0, 1.0);
+        let dlogz = randv(&mut r, b, -1.0, 1.0);
+        let mut dx = randv(&mut r, b * n * d, -1.0, 1.0);
+        let mut dlw = randv(&mut r, b * n, -1.0, 1.0);
+        for i in (3..b * n).step_by(11) {
+            dlw[i] = 0.0;
+            dx[i * d..(i + 1) * d].iter_mut().for_each(|v| *v = 0.0);
+        }
+        let f64v = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
+        gpu.begin_backward(&f64v(&dxhat), &f64v(&dlogz)).unwrap();
+        gpu.write_f32(Field::X(0), &x0).unwrap();
+        gpu.write_f32(Field::X(1), &x1).unwrap();
+        gpu.write_f32(Field::Lw(0), &lw0).unwrap();
+        gpu.write_f32(Field::Lw(1), &lw1).unwrap();
+        gpu.write_f32(Field::Lwt(1), &lwt).unwrap();
+        gpu.write_u32(Field::Anc(1), &anc).unwrap();
+        gpu.write_u32(Field::Flags, &flags).unwrap();
+        gpu.write_f32(Field::Xhat, &xhat).unwrap();
+        gpu.write_f32(Field::Dx, &dx).unwrap();
+        gpu.write_f32(Field::Dlw, &dlw).unwrap();
+        gpu.normalise_bwd(1).unwrap();
+        gpu.propose_weigh_bwd(1).unwrap();
+        gpu.resample_bwd(1).unwrap();
+        let dxg = gpu.read_f32(Field::Dx).unwrap();
+        let dlg = gpu.read_f32(Field::Dlw).unwrap();
+        let mut du = vec![0f32; b * n];
+        cpu::normalise::bwd(n, d, &lw1, &x1, &dxhat, &dlogz, &mut dx, &dlw, &mut du);
+        let (gpar, _) = cpu_propose_bwd(c, &x0, &anc, &x1, &lw1, &dx, &du);
+        let mut dxc = vec![0f32; b * n * d];
+        let mut dlc = vec![0f32; b * n];
+        cpu::resample::bwd(
+            n, d, 0.6, &lw0, &anc, &lwt, &flags, &du, &gpar, &mut dxc, &mut dlc,
+        );
+        let name = format!(
+            "fused bwd d={d}{}{}",
+            if c.model.name().contains("optimal") {
+                " opt"
+            } else {
+                ""
+            },
+            if heavy { " heavy" } else { "" }
+        );
+        report(
+            &name,
+            b,
+            n,
+            max_rel(&dxg, &dxc, 1.0).max(max_rel(&dlg, &dlc, 1.0)),
+        );
+    }
 }
 
 fn known_model_cases(mut gpu: GpuBackend) {

@@ -2,8 +2,11 @@
 // functions (M v, bias + M v, M^T v, e^T M e) as straight-line code with the model's f32
 // matrices folded in and zero entries left out (gpu/backend.rs, `known_matrix_fns`): no loads,
 // and the diagonal B, Q, R of the paper cost O(d). The model has no parameters, so its
-// parameter-gradient hooks do nothing. (V is declared by the header.) Its backward needs x_t and the parent, not the noise.
+// parameter-gradient hooks do nothing. (V is declared by the header.) Its backward needs x_t
+// and, with the optimal proposal only, the parent (propose_resample_bwd skips the load
+// otherwise); not the noise.
 const MODEL_BWD_USES_NOISE: bool = false;
+const MODEL_BWD_USES_PARENT: bool = KNOWN_OPTIMAL;
 
 // Element-wise helpers over all MAXV entries (unrolled: entries past D or M are unused).
 fn k_diff(a: V, b: V) -> V {

@@ -184,6 +184,8 @@ pub trait Backend {
     /// Start the backward pass with dL/dxhat [B][T][d] and dL/dlog Zhat [B][T]; zero the gradient.
     fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()>;
     fn normalise_bwd(&mut self, t: usize) -> Result<()>;
+    /// Always followed by resample_bwd(t): a backend may defer this stage's work into it (the
+    /// GPU path does for models without parameters, one kernel for both).
     fn propose_weigh_bwd(&mut self, t: usize) -> Result<()>;
     fn resample_bwd(&mut self, t: usize) -> Result<()>;
     /// L_PL (value) with `coef` x its parameter gradient added to the gradient accumulator.

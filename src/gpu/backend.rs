@@ -69,6 +69,8 @@ const MAX_CHUNKS: usize = 1024;
 /// since llvmpipe's loop limit counts all of a chunk's loop iterations).
 const MAX_CHUNK_LEN: usize = 16;
 const WG: usize = 64;
+/// Storage buffers of propose_resample_bwd (GL adapters may allow as few as 16 per stage).
+const FUSED_BWD_STORAGE: u32 = 15;
 
 /// A tape or scratch buffer, for tests and tools that inspect or inject stage inputs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -151,6 +153,9 @@ struct Kernels {
     resample_bwd_sum: Arc<Kernel>,
     resample_bwd: Arc<Kernel>,
     resample_bwd_tail: Arc<Kernel>,
+    /// propose_weigh_bwd, resample_bwd_sum and resample_bwd in one (models without parameters,
+    /// unless GpuOptions::separate_backward).
+    fused_bwd: Option<Arc<Kernel>>,
     loss_pl: Arc<Kernel>,
     reduce_blocks: Arc<Kernel>,
     reduce: Arc<Kernel>,
@@ -185,6 +190,8 @@ struct State {
     base: Params,
     tape: Tape,
     k: Kernels,
+    /// With the fused backward: the step whose propose_weigh_bwd waits for its resample_bwd.
+    pending_bwd: Option<usize>,
 }
 
 struct Profiler {
@@ -679,6 +686,72 @@ impl GpuBackend {
                 e.1 += 1;
             }
         }
+        Ok(())
+    }
+
+    /// The backward of propose_weigh and resample at step t in one kernel, then resample_bwd's
+    /// tail (models without parameters; propose_weigh_bwd(t) only marked the step).
+    fn propose_resample_bwd(&mut self, t: usize) -> Result<()> {
+        let st = self
+            .st
+            .as_mut()
+            .ok_or_else(|| FilterError::Backend("resample_bwd before setup".into()))?;
+        if st.pending_bwd.take() != Some(t) {
+            return Err(FilterError::Backend(format!(
+                "resample_bwd({t}) without propose_weigh_bwd({t}) just before it (the fused \
+                 backward runs both in resample_bwd)"
+            )));
+        }
+        let st = self.st()?;
+        let tp = &st.tape;
+        let (kf, kt) = (
+            st.k.fused_bwd.clone().expect("fused backward kernel"),
+            st.k.resample_bwd_tail.clone(),
+        );
+        let bufs = [
+            tp.obs.clone(),
+            tp.x[t - 1].clone(),
+            tp.anc[t - 1].clone(),
+            tp.x[t].clone(),
+            tp.dx.clone(),
+            tp.lw[t].clone(),
+            tp.dlw.clone(),
+            tp.ncoef.clone(),
+            tp.lw[t - 1].clone(),
+            tp.lwt[t - 1].clone(),
+            tp.flags.clone(),
+            tp.dx_prev.clone(),
+            tp.dlw_prev.clone(),
+            tp.rbblk.clone(),
+            tp.rbidx.clone(),
+        ];
+        let tail_bufs = [
+            tp.lw[t - 1].clone(),
+            tp.flags.clone(),
+            tp.dx_prev.clone(),
+            tp.dlw_prev.clone(),
+            tp.rbblk.clone(),
+            tp.rbidx.clone(),
+        ];
+        let blocks = st.shape.b * st.shape.n.div_ceil(st.shape.rbp);
+        let p = self.params(t);
+        self.dispatch(
+            &kf,
+            "propose_resample_bwd",
+            p,
+            &bufs.each_ref(),
+            groups(blocks),
+        )?;
+        self.dispatch(
+            &kt,
+            "resample_bwd_tail",
+            p,
+            &tail_bufs.each_ref(),
+            groups(blocks),
+        )?;
+        let tp = &mut self.st.as_mut().unwrap().tape;
+        std::mem::swap(&mut tp.dx, &mut tp.dx_prev);
+        std::mem::swap(&mut tp.dlw, &mut tp.dlw_prev);
         Ok(())
     }
 
@@ -1210,6 +1283,14 @@ impl GpuBackend {
                 resample_bwd_sum: k("resample_bwd_sum", 2)?,
                 resample_bwd: k("resample_bwd", 11)?,
                 resample_bwd_tail: k("resample_bwd_tail", 6)?,
+                fused_bwd: if np == 0
+                    && !self.opts.separate_backward
+                    && self.ctx.limits.max_storage_buffers_per_shader_stage >= FUSED_BWD_STORAGE
+                {
+                    Some(k("propose_resample_bwd", FUSED_BWD_STORAGE)?)
+                } else {
+                    None
+                },
                 loss_pl: k("loss_pl", 10)?,
                 reduce_blocks: k("reduce_grads_blocks", 2)?,
                 reduce: k("reduce_grads", 2)?,
@@ -1227,6 +1308,7 @@ impl GpuBackend {
                 base: Params::default(),
                 tape,
                 k: kernels,
+                pending_bwd: None,
             });
         }
         let st = self.st.as_mut().unwrap();
@@ -1463,6 +1545,11 @@ impl Backend for GpuBackend {
     }
 
     fn propose_weigh_bwd(&mut self, t: usize) -> Result<()> {
+        if let Some(st) = self.st.as_mut().filter(|s| s.k.fused_bwd.is_some()) {
+            // done inside resample_bwd(t), which comes next (propose_resample_bwd.wgsl)
+            st.pending_bwd = Some(t);
+            return Ok(());
+        }
         let st = self.st()?;
         let k = st.k.propose_bwd.clone();
         let tp = &st.tape;
@@ -1489,6 +1576,9 @@ impl Backend for GpuBackend {
     }
 
     fn resample_bwd(&mut self, t: usize) -> Result<()> {
+        if self.st()?.k.fused_bwd.is_some() {
+            return self.propose_resample_bwd(t);
+        }
         let st = self.st()?;
         let tp = &st.tape;
         let (ks, km, kt) = (

@@ -61,4 +61,9 @@ pub struct GpuOptions {
     /// Most particles per backward chunk of a model with parameters (`None`: 1 on a software
     /// adapter, backend::SOFTWARE_CHUNK_LEN; 16 on a hardware GPU).
     pub max_chunk_len: Option<usize>,
+    /// Keep propose_weigh_bwd and resample_bwd separate for a model without parameters too.
+    /// By default such a model runs them as one kernel (propose_resample_bwd.wgsl), which
+    /// leaves dL/du and dL/dparent (Field::Du, Field::Gpar) unwritten; the stage tests set this
+    /// to read them.
+    pub separate_backward: bool,
 }

@@ -203,21 +203,23 @@ pub fn mulwide_file(int64: bool) -> &'static str {
 /// The particle-vector accessors, generated for the header's D: the "lib/pvec_fwd" include
 /// (propose_weigh: loads of `x_prev`, stores of `x`), "lib/pvec_bwd" (propose_weigh_bwd: loads
 /// of `x_prev`, `x` and `dx`, stores of `gpar`), "lib/pvec_rbwd" (resample_bwd: loads of
-/// `gpar`, stores of `dx_prev`) and "lib/pvec_rtail" (resample_bwd_tail: stores of `dx_prev`;
-/// every kernel that includes one declares exactly its bindings). With D even those
+/// `gpar`, stores of `dx_prev`), "lib/pvec_rtail" (resample_bwd_tail: stores of `dx_prev`) and
+/// "lib/pvec_fused" (propose_resample_bwd: loads of `x_prev`, `x` and `dx`, stores of
+/// `dx_prev`; every kernel that includes one declares exactly its bindings). With D even those
 /// bindings are arrays of vec2 (PX) and a particle's D floats move as D / 2 vec2 accesses. On
 /// llvmpipe every storage access is a loop over the SIMD lanes, and this took the known model's
 /// propose_weigh_bwd from 601 to 444 ms (N = 1e4, B = 32, T = 20, median of 6; BENCHMARKS.md).
 /// With D odd a particle's start is not 8-byte aligned, so the accessors stay scalar. `None`
 /// (reported as an include not found) for another name or a header without D.
 pub fn particle_vectors(header: &str, which: &str) -> Option<String> {
-    // the propose kernels hold particles as the model's V; the resample kernels include no
-    // model, so theirs are D floats
-    let (loads, stores, ty): (&[&str], &[&str], &str) = match which {
-        "lib/pvec_fwd" => (&["x_prev"], &["x"], "V"),
-        "lib/pvec_bwd" => (&["x_prev", "x", "dx"], &["gpar"], "V"),
-        "lib/pvec_rbwd" => (&["gpar"], &["dx_prev"], "array<f32, D>"),
-        "lib/pvec_rtail" => (&[], &["dx_prev"], "array<f32, D>"),
+    // the propose kernels hold particles as the model's V; the resample kernels' sums are D
+    // floats (resample_bwd and its tail include no model)
+    let (loads, stores, load_ty, store_ty): (&[&str], &[&str], &str, &str) = match which {
+        "lib/pvec_fwd" => (&["x_prev"], &["x"], "V", "V"),
+        "lib/pvec_bwd" => (&["x_prev", "x", "dx"], &["gpar"], "V", "V"),
+        "lib/pvec_rbwd" => (&["gpar"], &["dx_prev"], "array<f32, D>", "array<f32, D>"),
+        "lib/pvec_rtail" => (&[], &["dx_prev"], "", "array<f32, D>"),
+        "lib/pvec_fused" => (&["x_prev", "x", "dx"], &["dx_prev"], "V", "array<f32, D>"),
         _ => return None,
     };
     let d: usize = header
@@ -232,7 +234,7 @@ pub fn particle_vectors(header: &str, which: &str) -> Option<String> {
     );
     for name in loads {
         s.push_str(&format!(
-            "fn px_load_{name}(g: u32) -> {ty} {{\n    var v: {ty};\n"
+            "fn px_load_{name}(g: u32) -> {load_ty} {{\n    var v: {load_ty};\n"
         ));
         for j in 0..h {
             if w == 2 {
@@ -248,7 +250,7 @@ pub fn particle_vectors(header: &str, which: &str) -> Option<String> {
         s.push_str("    return v;\n}\n");
     }
     for name in stores {
-        s.push_str(&format!("fn px_store_{name}(g: u32, v: {ty}) {{\n"));
+        s.push_str(&format!("fn px_store_{name}(g: u32, v: {store_ty}) {{\n"));
         for j in 0..h {
             if w == 2 {
                 s.push_str(&format!(

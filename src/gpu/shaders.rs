@@ -21,9 +21,8 @@ pub fn expand(stage: &str, header: &str, model_impl: &str, int64: bool) -> Resul
             "model" => Some(format!(
                 "#include \"model_header\"\n#include \"{model_impl}\"\n"
             )),
-            "lib/pvec_fwd" | "lib/pvec_bwd" | "lib/pvec_rbwd" | "lib/pvec_rtail" => {
-                preprocess::particle_vectors(header, inc)
-            }
+            "lib/pvec_fwd" | "lib/pvec_bwd" | "lib/pvec_rbwd" | "lib/pvec_rtail"
+            | "lib/pvec_fused" => preprocess::particle_vectors(header, inc),
             "lib/mulwide" => source(preprocess::mulwide_file(int64)).map(str::to_string),
             other => source(other).map(str::to_string),
         }
