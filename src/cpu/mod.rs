@@ -140,6 +140,10 @@ pub struct CpuBackend<F: Real> {
     lwt: Vec<F>,
     /// Tape, one slot per step 0..=T; `None` where dropped by checkpointing.
     slots: Vec<Option<Slot<F>>>,
+    /// Dropped slots of the current shape, reused by the next allocations: fresh memory costs
+    /// a page fault per 4 KB at first write (about 750k faults in a N = 1e4, B = 32 bench run
+    /// before this), and a slot's every element is written before it is read.
+    spare: Vec<Slot<F>>,
     /// Resampling flags [T][B], log Zhat [T][B] and estimates [T][B][d] are always kept.
     flag: Vec<u32>,
     logr: Vec<F>,
@@ -185,6 +189,20 @@ fn check_finite<F: Real>(buf: &[F], n: usize, w: usize, step: usize, what: &str)
     }
 }
 
+/// `len` copies of `val` in memory written now (`vec!` of zeros maps untouched pages, which
+/// fault at first write).
+fn touched<T: Copy>(len: usize, val: T) -> Vec<T> {
+    let mut v = Vec::with_capacity(len);
+    v.resize(len, val);
+    v
+}
+
+/// `v` as `len` copies of `val`, in its own memory where it has the capacity.
+fn refill<T: Copy>(v: &mut Vec<T>, len: usize, val: T) {
+    v.clear();
+    v.resize(len, val);
+}
+
 impl<F: Real> CpuBackend<F> {
     pub fn new() -> Self {
         CpuBackend {
@@ -207,6 +225,7 @@ impl<F: Real> CpuBackend<F> {
             k2: 1,
             lwt: vec![],
             slots: vec![],
+            spare: vec![],
             flag: vec![],
             logr: vec![],
             logz: vec![],
@@ -321,10 +340,21 @@ impl<F: Real> CpuBackend<F> {
         if self.slots[t].is_none() {
             let (bn, d) = (self.bn(), self.d);
             let z = F::zero();
-            let slot = Slot {
-                x: vec![z; bn * d],
-                lw: vec![z; bn],
-                anc: if t > 0 { vec![0; bn] } else { vec![] },
+            let slot = match self.spare.pop() {
+                Some(mut s) => {
+                    // step 0 keeps no ancestors
+                    if t == 0 {
+                        s.anc = vec![];
+                    } else if s.anc.is_empty() {
+                        s.anc = vec![0; bn];
+                    }
+                    s
+                }
+                None => Slot {
+                    x: vec![z; bn * d],
+                    lw: vec![z; bn],
+                    anc: if t > 0 { vec![0; bn] } else { vec![] },
+                },
             };
             self.tape_now += slot.bytes();
             self.tape_peak = self.tape_peak.max(self.tape_now);
@@ -335,6 +365,7 @@ impl<F: Real> CpuBackend<F> {
     fn drop_slot(&mut self, t: usize) {
         if let Some(s) = self.slots[t].take() {
             self.tape_now -= s.bytes();
+            self.spare.push(s);
         }
     }
 
@@ -683,12 +714,35 @@ impl<F: Real> Backend for CpuBackend<F> {
                 (self.k, self.k2) = (plan.k, plan.k2);
             }
         }
-        self.lwt = vec![F::zero(); self.bn()];
+        let bn = self.bn();
+        refill(&mut self.lwt, bn, F::zero());
+        // the last run's slots, where they have this run's shape (see `spare`)
+        let d = self.d;
+        let old: Vec<Slot<F>> = self.slots.drain(..).flatten().collect();
+        self.spare.extend(old);
+        self.spare
+            .retain(|s| s.x.len() == bn * d && s.lw.len() == bn);
+        // no more than this run holds at its peak: checkpointing's budget holds for the spares
+        let keep = if self.k > 1 {
+            peak_slots(t, self.k, self.k2, Some(self.cfg.pl_block))
+        } else {
+            t + 1
+        };
+        self.spare.truncate(keep);
+        // and the rest allocated and written now, as the GPU path allocates its tape in setup:
+        // a pass then starts on memory that is already mapped
+        while self.spare.len() < keep {
+            self.spare.push(Slot {
+                x: touched(bn * d, F::zero()),
+                lw: touched(bn, F::zero()),
+                anc: touched(bn, 0),
+            });
+        }
         self.slots = (0..=t).map(|_| None).collect();
         self.tape_now = 0;
         self.tape_peak = 0;
         self.flag = vec![0; t * self.b];
-        self.logr = vec![F::zero(); self.bn()];
+        refill(&mut self.logr, bn, F::zero());
         self.logz = vec![F::zero(); t * self.b];
         self.xhat = vec![F::zero(); t * self.b * self.d];
         Ok(())
@@ -742,12 +796,14 @@ impl<F: Real> Backend for CpuBackend<F> {
                 }
             }
         }
-        self.dx = vec![F::zero(); bn * d];
-        self.dx_prev = vec![F::zero(); bn * d];
-        self.gpar = vec![F::zero(); bn * d];
-        self.dlw = vec![F::zero(); bn];
-        self.dlw_prev = vec![F::zero(); bn];
-        self.du = vec![F::zero(); bn];
+        // zeroed in place: the last pass's memory, without fresh pages (see `spare`)
+        let z = F::zero();
+        refill(&mut self.dx, bn * d, z);
+        refill(&mut self.dx_prev, bn * d, z);
+        refill(&mut self.gpar, bn * d, z);
+        refill(&mut self.dlw, bn, z);
+        refill(&mut self.dlw_prev, bn, z);
+        refill(&mut self.du, bn, z);
         self.grad = vec![F::zero(); self.model().n_params()];
         Ok(())
     }

@@ -1116,7 +1116,8 @@ impl GpuBackend {
         })
     }
 
-    fn fill_garbage(&mut self) -> std::result::Result<(), GpuError> {
+    /// Every tape buffer, with the garbage pattern `fill_garbage` gives it.
+    fn tape_buffers(&self) -> Vec<(wgpu::Buffer, u32)> {
         let st = self.st.as_ref().unwrap();
         let tp = &st.tape;
         let nan = 0x7FC0_DEADu32;
@@ -1150,6 +1151,26 @@ impl GpuBackend {
         list.push((tp.flags.clone(), beef));
         list.push((tp.rbidx.clone(), beef));
         list.push((tp.lin.clone(), beef));
+        list
+    }
+
+    /// Write every tape buffer once and wait, when the tape is allocated: the device's first
+    /// touch of its memory (wgpu's lazy zeroing, and on a software adapter the page faults of
+    /// gigabytes of fresh host memory) then belongs to the allocation, not to the first pass.
+    fn touch_tape(&mut self) -> std::result::Result<(), GpuError> {
+        for (b, _) in self.tape_buffers() {
+            self.clear(&b, 0, None);
+        }
+        self.flush()?;
+        self.ctx
+            .device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| GpuError::Usage(format!("touching the tape: {e}")))?;
+        Ok(())
+    }
+
+    fn fill_garbage(&mut self) -> std::result::Result<(), GpuError> {
+        let list = self.tape_buffers();
         self.flush()?;
         for (b, pat) in list {
             let words = (b.size() / 4) as usize;
@@ -1310,6 +1331,7 @@ impl GpuBackend {
                 k: kernels,
                 pending_bwd: None,
             });
+            self.touch_tape()?;
         }
         let st = self.st.as_mut().unwrap();
         st.cfg = cfg.clone();
