@@ -722,16 +722,21 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.spare.extend(old);
         self.spare
             .retain(|s| s.x.len() == bn * d && s.lw.len() == bn);
-        // no more than this run holds at its peak: checkpointing's budget holds for the spares
-        let keep = if self.k > 1 {
-            peak_slots(t, self.k, self.k2, Some(self.cfg.pl_block))
+        // no more than this run holds at its peak (with a PL pass: `keep`), so checkpointing's
+        // budget holds for the spares; up to the forward+backward peak (`fill`) allocated and
+        // written now, as the GPU path allocates its tape in setup, so that a pass starts on
+        // memory already mapped. (Filling to `keep` measured 7.63 GB at N = 1e6, B = 8 without
+        // PL, against 6.22 GB.)
+        let (fill, keep) = if self.k > 1 {
+            (
+                peak_slots(t, self.k, self.k2, None),
+                peak_slots(t, self.k, self.k2, Some(self.cfg.pl_block)),
+            )
         } else {
-            t + 1
+            (t + 1, t + 1)
         };
         self.spare.truncate(keep);
-        // and the rest allocated and written now, as the GPU path allocates its tape in setup:
-        // a pass then starts on memory that is already mapped
-        while self.spare.len() < keep {
+        while self.spare.len() < fill {
             self.spare.push(Slot {
                 x: touched(bn * d, F::zero()),
                 lw: touched(bn, F::zero()),
