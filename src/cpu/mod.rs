@@ -192,8 +192,8 @@ fn check_finite<F: Real>(buf: &[F], n: usize, w: usize, step: usize, what: &str)
 /// `len` copies of `val` in memory written now (`vec!` of zeros maps untouched pages, which
 /// fault at first write).
 fn touched<T: Copy>(len: usize, val: T) -> Vec<T> {
-    let mut v = Vec::with_capacity(len);
-    v.resize(len, val);
+    let mut v = Vec::new();
+    refill(&mut v, len, val);
     v
 }
 

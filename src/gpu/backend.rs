@@ -704,10 +704,7 @@ impl GpuBackend {
         }
         let st = self.st()?;
         let tp = &st.tape;
-        let (kf, kt) = (
-            st.k.fused_bwd.clone().expect("fused backward kernel"),
-            st.k.resample_bwd_tail.clone(),
-        );
+        let kf = st.k.fused_bwd.clone().expect("fused backward kernel");
         let bufs = [
             tp.obs.clone(),
             tp.x[t - 1].clone(),
@@ -725,7 +722,26 @@ impl GpuBackend {
             tp.rbblk.clone(),
             tp.rbidx.clone(),
         ];
-        let tail_bufs = [
+        let blocks = st.shape.b * st.shape.n.div_ceil(st.shape.rbp);
+        let p = self.params(t);
+        self.dispatch(
+            &kf,
+            "propose_resample_bwd",
+            p,
+            &bufs.each_ref(),
+            groups(blocks),
+        )?;
+        self.resample_bwd_finish(t)
+    }
+
+    /// The last kernel of the resample backward at step t (the ranges that run past their
+    /// block), after resample_bwd or propose_resample_bwd; then dL/dx_{t-1} and dL/dlog W_{t-1}
+    /// become the current adjoints.
+    fn resample_bwd_finish(&mut self, t: usize) -> Result<()> {
+        let st = self.st()?;
+        let tp = &st.tape;
+        let kt = st.k.resample_bwd_tail.clone();
+        let bufs = [
             tp.lw[t - 1].clone(),
             tp.flags.clone(),
             tp.dx_prev.clone(),
@@ -736,17 +752,10 @@ impl GpuBackend {
         let blocks = st.shape.b * st.shape.n.div_ceil(st.shape.rbp);
         let p = self.params(t);
         self.dispatch(
-            &kf,
-            "propose_resample_bwd",
-            p,
-            &bufs.each_ref(),
-            groups(blocks),
-        )?;
-        self.dispatch(
             &kt,
             "resample_bwd_tail",
             p,
-            &tail_bufs.each_ref(),
+            &bufs.each_ref(),
             groups(blocks),
         )?;
         let tp = &mut self.st.as_mut().unwrap().tape;
@@ -1603,11 +1612,7 @@ impl Backend for GpuBackend {
         }
         let st = self.st()?;
         let tp = &st.tape;
-        let (ks, km, kt) = (
-            st.k.resample_bwd_sum.clone(),
-            st.k.resample_bwd.clone(),
-            st.k.resample_bwd_tail.clone(),
-        );
+        let (ks, km) = (st.k.resample_bwd_sum.clone(), st.k.resample_bwd.clone());
         let sum_bufs = [tp.du.clone(), tp.rbsum.clone()];
         let main_bufs = [
             tp.lw[t - 1].clone(),
@@ -1622,14 +1627,6 @@ impl Backend for GpuBackend {
             tp.rbblk.clone(),
             tp.rbidx.clone(),
         ];
-        let tail_bufs = [
-            tp.lw[t - 1].clone(),
-            tp.flags.clone(),
-            tp.dx_prev.clone(),
-            tp.dlw_prev.clone(),
-            tp.rbblk.clone(),
-            tp.rbidx.clone(),
-        ];
         let b = st.shape.b;
         let blocks = b * st.shape.n.div_ceil(st.shape.rbp);
         let p = self.params(t);
@@ -1641,17 +1638,7 @@ impl Backend for GpuBackend {
             &main_bufs.each_ref(),
             groups(blocks),
         )?;
-        self.dispatch(
-            &kt,
-            "resample_bwd_tail",
-            p,
-            &tail_bufs.each_ref(),
-            groups(blocks),
-        )?;
-        let tp = &mut self.st.as_mut().unwrap().tape;
-        std::mem::swap(&mut tp.dx, &mut tp.dx_prev);
-        std::mem::swap(&mut tp.dlw, &mut tp.dlw_prev);
-        Ok(())
+        self.resample_bwd_finish(t)
     }
 
     fn loss_pl(&mut self, coef: f64) -> Result<f64> {
