@@ -49,14 +49,21 @@ pub struct BenchRow {
     pub forward_steps_per_s: Option<f64>,
     pub fwd_bwd_s: Option<f64>,
     pub fwd_bwd_steps_per_s: Option<f64>,
-    /// Peak resident memory of the process during this configuration (bytes), where known.
+    /// Peak resident memory of the process during this configuration's forward+backward
+    /// (bytes), where known.
     pub peak_rss: Option<u64>,
+    /// The same during its forward alone, which keeps no tape (`filter::forward`).
+    #[serde(default)]
+    pub forward_peak_rss: Option<u64>,
     /// Checkpoint intervals (outer, inner; 1 = none) the CPU path chose for the budget.
     #[serde(default)]
     pub checkpoint: Option<(usize, usize)>,
-    /// Trajectory groups the GPU path planned for the budget (1: one pass).
+    /// Trajectory groups the GPU path planned for the budget (1: one pass), for the
+    /// forward+backward and for the forward alone (no tape: larger groups).
     #[serde(default)]
     pub groups: Option<usize>,
+    #[serde(default)]
+    pub forward_groups: Option<usize>,
     /// Device seconds per stage (and dispatch count) of one forward+backward, with --profile.
     #[serde(default)]
     pub stages: Vec<(String, f64, usize)>,
@@ -76,8 +83,10 @@ impl BenchRow {
             fwd_bwd_s: None,
             fwd_bwd_steps_per_s: None,
             peak_rss: None,
+            forward_peak_rss: None,
             checkpoint: None,
             groups: None,
+            forward_groups: None,
             stages: vec![],
             skipped: None,
         }
@@ -207,11 +216,11 @@ pub fn run(
                         rows.push(row);
                         continue;
                     }
+                    let cpu_budget = (CPU_BUDGET_SHARE * cfg.memory_budget as f64) as usize;
                     let need = if cpu_auto {
-                        let budget = (CPU_BUDGET_SHARE * cfg.memory_budget as f64) as usize;
-                        let plan = crate::cpu::plan_memory(n * b, d, t, 10, 4, budget);
-                        row.checkpoint = Some((plan.k, plan.k2));
-                        plan.bytes as u64
+                        // one trajectory's checkpointed pass is the least the CPU path can hold
+                        // (it runs larger problems in groups)
+                        crate::cpu::plan_memory(n, d, t, 10, 4, cpu_budget).bytes as u64
                     } else if gpu_auto {
                         // one trajectory's pass is the least the GPU path can hold
                         crate::gpu::backend::gpu_buffer_bytes(1, n, d, d, t, model.n_params()).1
@@ -248,32 +257,47 @@ pub fn run(
                         w_elbo: 1.0,
                         w_pl: 0.0,
                     };
-                    reset_peak();
-                    // buffers are allocated once per shape (the GPU path keeps them between calls,
-                    // as in training): not part of the timed runs
-                    let gs = bk.max_trajectories(&pr).clamp(1, b);
-                    let first = Problem {
+                    let name = bk.name();
+                    let err = |e: filter::FilterError| format!("{name} N={n} B={b}: {e}");
+                    let group = |gs: usize| Problem {
                         obs: &data.observations[..gs * t * d],
                         b: gs,
                         ..pr.clone()
                     };
-                    bk.setup(&first)
-                        .map_err(|e| format!("{} N={n} B={b}: {e}", bk.name()))?;
-                    if gpu_auto {
-                        row.groups = Some(b.div_ceil(gs));
-                    }
                     let steps = (n * b * t) as f64;
+                    let repeats = cfg.repeats.max(1);
+                    // buffers are allocated once per shape (the GPU path keeps them between calls,
+                    // as in training): not part of the timed runs. The forward alone keeps no
+                    // tape (filter::forward), so it has its own shape and groups.
+                    reset_peak();
+                    bk.set_keep_tape(false);
+                    let gf = bk.max_trajectories(&pr).clamp(1, b);
+                    let set = bk.setup(&group(gf)).map_err(err);
+                    bk.set_keep_tape(true);
+                    set?;
                     let mut best_f = f64::INFINITY;
-                    let mut best_fb = f64::INFINITY;
-                    for _ in 0..cfg.repeats.max(1) {
+                    for _ in 0..repeats {
                         let t0 = Instant::now();
-                        filter::forward(bk.as_mut(), &pr)
-                            .map_err(|e| format!("{} N={n} B={b}: {e}", bk.name()))?;
+                        filter::forward(bk.as_mut(), &pr).map_err(err)?;
                         best_f = best_f.min(t0.elapsed().as_secs_f64());
+                    }
+                    row.forward_peak_rss = read_status("VmHWM:");
+                    reset_peak();
+                    let gs = bk.max_trajectories(&pr).clamp(1, b);
+                    bk.setup(&group(gs)).map_err(err)?;
+                    if cpu_auto {
+                        let plan = crate::cpu::plan_memory(n * gs, d, t, 10, 4, cpu_budget);
+                        row.checkpoint = Some((plan.k, plan.k2));
+                    }
+                    if cpu_auto || gpu_auto {
+                        row.groups = Some(b.div_ceil(gs));
+                        row.forward_groups = Some(b.div_ceil(gf));
+                    }
+                    let mut best_fb = f64::INFINITY;
+                    for _ in 0..repeats {
                         bk.reset_stage_times();
                         let t0 = Instant::now();
-                        filter::loss_and_grad(bk.as_mut(), &pr, &spec)
-                            .map_err(|e| format!("{} N={n} B={b}: {e}", bk.name()))?;
+                        filter::loss_and_grad(bk.as_mut(), &pr, &spec).map_err(err)?;
                         best_fb = best_fb.min(t0.elapsed().as_secs_f64());
                         row.stages = bk.stage_times();
                     }
@@ -294,7 +318,7 @@ pub fn run(
 /// The table with the GPU/CPU ratio of configurations measured on both, in this run.
 pub fn table(rows: &[BenchRow]) -> String {
     let mut s = format!(
-        "{:<28} {:>5} {:>8} {:>3} {:>13} {:>13} {:>9} {:>9} {:>10} {:>8}\n",
+        "{:<28} {:>5} {:>8} {:>3} {:>13} {:>13} {:>9} {:>9} {:>10} {:>16}\n",
         "backend",
         "model",
         "N",
@@ -304,7 +328,7 @@ pub fn table(rows: &[BenchRow]) -> String {
         "gpu/cpu f",
         "gpu/cpu fb",
         "peak RSS",
-        "ckpt"
+        "plan"
     );
     for r in rows {
         if let Some(why) = &r.skipped {
@@ -336,7 +360,7 @@ pub fn table(rows: &[BenchRow]) -> String {
             None => ("-".into(), "-".into()),
         };
         s += &format!(
-            "{:<28} {:>5} {:>8} {:>3} {:>13.3e} {:>13.3e} {:>9} {:>9} {:>8.0}MB {:>8}\n",
+            "{:<28} {:>5} {:>8} {:>3} {:>13.3e} {:>13.3e} {:>9} {:>9} {:>8.0}MB {:>16}\n",
             r.backend.chars().take(28).collect::<String>(),
             format!("{:?}", r.model).to_lowercase(),
             r.n,
@@ -346,13 +370,30 @@ pub fn table(rows: &[BenchRow]) -> String {
             rf,
             rfb,
             r.peak_rss.unwrap_or(0) as f64 / 1e6,
-            match (r.checkpoint, r.groups) {
-                (_, Some(g)) if g > 1 => format!("{g} groups"),
-                (Some((1, _)), _) | (None, _) => "-".to_string(),
-                (Some((k, 1)), _) => format!("{k}"),
-                (Some((k, k2)), _) => format!("{k}/{k2}"),
-            }
+            plan_text(r)
         );
     }
     s
+}
+
+/// The memory plan of a row: checkpoint intervals (outer/inner) and trajectory groups
+/// (forward alone / forward+backward), "-" when neither applies.
+fn plan_text(r: &BenchRow) -> String {
+    let mut parts = vec![];
+    match r.checkpoint {
+        Some((k, 1)) if k > 1 => parts.push(format!("ckpt {k}")),
+        Some((k, k2)) if k > 1 => parts.push(format!("ckpt {k}/{k2}")),
+        _ => {}
+    }
+    if let Some(g) = r.groups {
+        let f = r.forward_groups.unwrap_or(g);
+        if g > 1 || f > 1 {
+            parts.push(format!("{f}/{g} groups"));
+        }
+    }
+    if parts.is_empty() {
+        "-".into()
+    } else {
+        parts.join(", ")
+    }
 }

@@ -8,7 +8,7 @@ mod gpu_common;
 use sdpf::cpu::CpuBackend;
 use sdpf::data::linear::{simulate, LinearSpec};
 use sdpf::filter::{
-    forward, loss_and_grad, Backend, FilterConfig, Labels, LossSpec, Prior, Problem,
+    forward, forward_taped, loss_and_grad, Backend, FilterConfig, Labels, LossSpec, Prior, Problem,
 };
 use sdpf::gpu::{Field, GpuBackend, GpuOptions};
 use sdpf::model::{KnownLinear, Model, NfDpf, NfDpfSpec, Proposal};
@@ -34,10 +34,11 @@ struct Cmp {
 fn compare_forward(gpu: &mut GpuBackend, p: &Problem) -> Cmp {
     let mut cpu = CpuBackend::<f32>::new();
     let t0 = std::time::Instant::now();
-    let oc = forward(&mut cpu, p).unwrap();
+    // taped: the ancestors of every step are compared below
+    let oc = forward_taped(&mut cpu, p).unwrap();
     let tc = t0.elapsed().as_secs_f64();
     let t0 = std::time::Instant::now();
-    let og = forward(gpu, p).unwrap();
+    let og = forward_taped(gpu, p).unwrap();
     let tg = t0.elapsed().as_secs_f64();
     let rel = |a: &[f64], b: &[f64]| gpu_common::rel_norm(a, b);
     let elbo = |o: &sdpf::filter::ForwardOut| -o.logz.iter().sum::<f64>() / o.logz.len() as f64;
@@ -148,7 +149,7 @@ fn gpu_nf_forward_matches_cpu() {
     // On the same lineage (the CPU replays the GPU's resampling decisions and ancestors) the
     // two backends must give the same numbers to 1e-4; count where the CPU's own systematic
     // choice differed (ties).
-    let og = forward(&mut gpu, &p).unwrap();
+    let og = forward_taped(&mut gpu, &p).unwrap();
     let flags = gpu.read_u32(Field::Flags).unwrap();
     let anc: Vec<Vec<u32>> = (1..=t)
         .map(|s| gpu.read_u32(Field::Anc(s)).unwrap())
@@ -327,8 +328,8 @@ fn gpu_divergence_diagnostic() {
         prior: Prior::standard_normal(10),
     };
     let mut cpu = CpuBackend::<f32>::new();
-    forward(&mut cpu, &p).unwrap();
-    forward(&mut gpu, &p).unwrap();
+    forward_taped(&mut cpu, &p).unwrap();
+    forward_taped(&mut gpu, &p).unwrap();
     for b in 0..8 {
         let mut first = None;
         for t in 1..=50 {

@@ -118,6 +118,34 @@ fn cpu_groups_equal_the_whole_problem() {
 }
 
 #[test]
+fn cpu_memory_budget_groups_trajectories() {
+    // NF-DPF in f64: a budget that holds two trajectories' checkpointed pass but not three
+    let c = Case::new(nf_model(3, 2, false), 5, 7, 6);
+    let p = c.problem(30);
+    let plan = |g: usize| sdpf::cpu::plan_memory(g * 30, 3, 7, 3, 8, usize::MAX);
+    let two = sdpf::cpu::plan_memory(2 * 30, 3, 7, 3, 8, plan(2).bytes / 2);
+    assert!(two.k > 1, "the budget makes two trajectories checkpoint");
+    let three = sdpf::cpu::plan_memory(3 * 30, 3, 7, 3, 8, two.bytes);
+    assert!(three.bytes > two.bytes, "three do not fit");
+    let mut bk = CpuBackend::<f64>::new().with_memory_budget(two.bytes);
+    assert_eq!(bk.max_trajectories(&p), 2);
+    let (l0, g0, o0) = loss_and_grad(&mut CpuBackend::<f64>::new(), &p, &c.spec()).unwrap();
+    let (l1, g1, o1) = loss_and_grad(&mut bk, &p, &c.spec()).unwrap();
+    let e = rel(&g1, &g0);
+    println!("budget groups of 2: gradient rel err {e:.2e}");
+    assert!(e < 1e-12, "{e}");
+    assert!((l1.total - l0.total).abs() <= 1e-12 * l0.total.abs().max(1.0));
+    assert_eq!(o1.xhat, o0.xhat);
+    assert!(
+        bk.peak_tape_bytes() <= two.bytes,
+        "the group's tape stays in the budget"
+    );
+    // the forward alone (two slots) fits all five trajectories in that budget
+    bk.set_keep_tape(false);
+    assert_eq!(bk.max_trajectories(&p), 5);
+}
+
+#[test]
 fn cpu_group_errors_name_the_whole_problem_trajectory() {
     // trajectory 3 gets an observation far outside the model: its weights all underflow
     let mut c = Case::new(
@@ -165,14 +193,18 @@ fn gpu_groups_equal_the_whole_problem() {
         prior: Prior::standard_normal(d),
     };
     let o0 = forward(&mut whole, &p).unwrap();
-    // a budget that holds two trajectories' pass but not three
-    let (_, two) = sdpf::gpu::backend::gpu_buffer_bytes(2, 300, d, d, 6, 0);
+    // a budget that holds two trajectories' forward-only pass but not three
+    let (_, two) = sdpf::gpu::backend::gpu_forward_bytes(2, 300, d, d, 6, 0);
     let mut grouped = gpu_common::backend_with(GpuOptions {
         memory_budget: Some(two as usize),
         ..Default::default()
     })
     .unwrap();
+    grouped.set_keep_tape(false);
     assert_eq!(grouped.max_trajectories(&p), 2);
+    grouped.set_keep_tape(true);
+    // the taped pass of one trajectory does not fit that budget
+    assert_eq!(grouped.max_trajectories(&p), 1);
     let o1 = forward(&mut grouped, &p).unwrap();
     assert_eq!(o0.logz, o1.logz);
     assert_eq!(o0.xhat, o1.xhat);

@@ -133,6 +133,11 @@ pub struct CpuBackend<F: Real> {
     traj0: usize,
     /// At most this many trajectories per pass (the driver groups the rest).
     max_traj: usize,
+    /// Whether the next setups keep the tape for a backward pass (`Backend::set_keep_tape`),
+    /// and whether the current run does: without it each step's slot is dropped (to the
+    /// spares) once the next step is computed, so a forward holds two slots.
+    keep_tape: bool,
+    taped: bool,
     /// The outer and inner checkpoint intervals in force for the current run (1: none).
     k: usize,
     k2: usize,
@@ -221,6 +226,8 @@ impl<F: Real> CpuBackend<F> {
             memory_budget: None,
             traj0: 0,
             max_traj: usize::MAX,
+            keep_tape: true,
+            taped: true,
             k: 1,
             k2: 1,
             lwt: vec![],
@@ -330,6 +337,18 @@ impl<F: Real> CpuBackend<F> {
     /// Replace the parameters while keeping the tape (the PL check holds particles fixed).
     pub fn set_params(&mut self, p: &[f64]) {
         self.p = p.iter().map(|&v| F::c(v)).collect();
+    }
+
+    /// An error unless the current run keeps its tape.
+    fn need_tape(&self, what: &str) -> Result<()> {
+        if self.taped {
+            Ok(())
+        } else {
+            Err(FilterError::Backend(format!(
+                "{what} needs the tape, which this forward-only pass did not keep \
+                 (Backend::set_keep_tape; filter::loss_and_grad keeps it)"
+            )))
+        }
     }
 
     fn is_checkpoint(&self, t: usize) -> bool {
@@ -507,7 +526,7 @@ impl<F: Real> CpuBackend<F> {
 
     fn normalise_impl(&mut self, t: usize) -> Result<()> {
         self.stage_normalise(t);
-        if t > 1 && !self.is_checkpoint(t - 1) {
+        if !self.taped || (t > 1 && !self.is_checkpoint(t - 1)) {
             self.drop_slot(t - 1);
         }
         Ok(())
@@ -727,7 +746,12 @@ impl<F: Real> Backend for CpuBackend<F> {
         // written now, as the GPU path allocates its tape in setup, so that a pass starts on
         // memory already mapped. (Filling to `keep` measured 7.63 GB at N = 1e6, B = 8 without
         // PL, against 6.22 GB.)
-        let (fill, keep) = if self.k > 1 {
+        self.taped = self.keep_tape;
+        // a forward-only run cycles two slots; it keeps the spares a taped run left (no
+        // reallocation when one follows), within that run's budget
+        let (fill, keep) = if !self.taped {
+            (2, self.spare.len().max(2))
+        } else if self.k > 1 {
             (
                 peak_slots(t, self.k, self.k2, None),
                 peak_slots(t, self.k, self.k2, Some(self.cfg.pl_block)),
@@ -790,6 +814,7 @@ impl<F: Real> Backend for CpuBackend<F> {
     }
 
     fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()> {
+        self.need_tape("a backward pass")?;
         let (b, t, d, bn) = (self.b, self.t_len, self.d, self.bn());
         self.dxhat = vec![F::zero(); t * b * d];
         self.dlogz = vec![F::zero(); t * b];
@@ -826,6 +851,7 @@ impl<F: Real> Backend for CpuBackend<F> {
     }
 
     fn loss_pl(&mut self, coef: f64) -> Result<f64> {
+        self.need_tape("the PL loss")?;
         fp_pool().install(|| self.loss_pl_impl(coef))
     }
 
@@ -837,8 +863,28 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.traj0 = traj0;
     }
 
-    fn max_trajectories(&mut self, _p: &Problem) -> usize {
-        self.max_traj
+    /// Within a memory budget: the largest group whose pass fits it (the forward alone: two
+    /// slots and its scratch; with the tape: the checkpointing `plan_memory` finds), so that
+    /// a problem too large for checkpointing alone runs in groups of trajectories.
+    fn max_trajectories(&mut self, p: &Problem) -> usize {
+        let Some(budget) = self.memory_budget else {
+            return self.max_traj;
+        };
+        let (n, d, sb) = (p.cfg.n, p.model.d(), std::mem::size_of::<F>());
+        let fits = |g: usize| {
+            if self.keep_tape {
+                plan_memory(g * n, d, p.t, p.cfg.pl_block, sb, budget).bytes <= budget
+            } else {
+                // two slots, log W~ and log r
+                g * n * (2 * ((d + 1) * sb + 4) + 2 * sb) <= budget
+            }
+        };
+        let most = self.max_traj.min(p.b.max(1));
+        (1..=most).rev().find(|&g| fits(g)).unwrap_or(1)
+    }
+
+    fn set_keep_tape(&mut self, keep: bool) {
+        self.keep_tape = keep;
     }
 }
 

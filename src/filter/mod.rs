@@ -227,6 +227,12 @@ pub trait Backend {
     fn max_trajectories(&mut self, _p: &Problem) -> usize {
         usize::MAX
     }
+    /// Whether the passes set up from now on keep every step for a backward pass (the
+    /// default). The forward-only drivers (`forward`, `forward_runs`) turn it off for their
+    /// passes: a backend may then hold only the two steps a forward step reads and no backward
+    /// buffers, and `max_trajectories` may grow accordingly. The stages of a backward pass
+    /// after a pass set up without the tape are an error.
+    fn set_keep_tape(&mut self, _keep: bool) {}
 
     /// Device time per stage since the last reset (name, seconds, dispatches), where the
     /// backend measures it (the GPU path with timestamp queries and profiling on).
@@ -339,8 +345,23 @@ pub struct LossValues {
 }
 
 /// Run the forward filter and check for numerical failure. Problems with more trajectories
-/// than the backend holds in one pass run in groups (same noise, same results).
+/// than the backend holds in one pass run in groups (same noise, same results). The backend
+/// keeps no tape for a backward pass (`Backend::set_keep_tape`): memory independent of T.
 pub fn forward<B: Backend + ?Sized>(bk: &mut B, p: &Problem) -> Result<ForwardOut> {
+    bk.set_keep_tape(false);
+    let r = forward_grouped(bk, p);
+    bk.set_keep_tape(true);
+    r
+}
+
+/// `forward` with the whole tape kept, for tools and tests that inspect the stages' buffers
+/// afterwards.
+pub fn forward_taped<B: Backend + ?Sized>(bk: &mut B, p: &Problem) -> Result<ForwardOut> {
+    bk.set_keep_tape(true);
+    forward_grouped(bk, p)
+}
+
+fn forward_grouped<B: Backend + ?Sized>(bk: &mut B, p: &Problem) -> Result<ForwardOut> {
     p.validate()?;
     let gs = bk.max_trajectories(p).clamp(1, p.b);
     let mut all = ForwardOut::default();
@@ -462,6 +483,7 @@ pub fn loss_and_grad<B: Backend + ?Sized>(
 ) -> Result<(LossValues, Vec<f64>, ForwardOut)> {
     p.validate()?;
     check_labels(p, loss)?;
+    bk.set_keep_tape(true);
     let n_lab = loss
         .labels
         .as_ref()
@@ -640,6 +662,16 @@ pub fn forward_runs<B: Backend + ?Sized>(
             })
             .collect();
     }
+    bk.set_keep_tape(false);
+    let r = forward_runs_pass(bk, runs);
+    bk.set_keep_tape(true);
+    r
+}
+
+fn forward_runs_pass<B: Backend + ?Sized>(
+    bk: &mut B,
+    runs: &Runs,
+) -> Result<RunResults<ForwardOut>> {
     bk.setup_runs(runs)?;
     bk.init_particles()?;
     for t in 1..=runs.t {
@@ -682,7 +714,9 @@ pub fn loss_and_grad_runs<B: Backend + ?Sized>(
             })
             .collect();
     }
-    let fw = forward_runs(bk, runs)?;
+    runs.validate()?;
+    bk.set_keep_tape(true);
+    let fw = forward_runs_pass(bk, runs)?;
     let (b, t, d) = (runs.b, runs.t, runs.model.d());
     let mut dxhat = vec![0.0; nr * b * t * d];
     let mut dlogz = vec![0.0; nr * b * t];

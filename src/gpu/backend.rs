@@ -143,6 +143,22 @@ struct Tape {
     lcheck: wgpu::Buffer,
 }
 
+impl Tape {
+    // The buffers of step s (>= 1 for log W~ and ancestors) in the slots the tape keeps.
+    fn xs(&self, s: usize) -> &wgpu::Buffer {
+        &self.x[s % self.x.len()]
+    }
+    fn lws(&self, s: usize) -> &wgpu::Buffer {
+        &self.lw[s % self.lw.len()]
+    }
+    fn lwts(&self, s: usize) -> &wgpu::Buffer {
+        &self.lwt[(s - 1) % self.lwt.len()]
+    }
+    fn ancs(&self, s: usize) -> &wgpu::Buffer {
+        &self.anc[(s - 1) % self.anc.len()]
+    }
+}
+
 struct Kernels {
     init: Arc<Kernel>,
     resample: Arc<Kernel>,
@@ -174,6 +190,10 @@ struct ShapeKey {
     ppt: usize,
     /// Children per resample_bwd block (`resample_bwd_block`).
     rbp: usize,
+    /// Every step kept for a backward pass; else (a forward-only pass) two steps of particles
+    /// and log W, one of ancestors and log W~ (step s in slot s mod the count), and no
+    /// backward buffers.
+    taped: bool,
 }
 
 struct State {
@@ -217,6 +237,8 @@ pub struct GpuBackend {
     prof: Option<Profiler>,
     /// Index of this pass's first trajectory in the whole problem (RNG addresses).
     traj0: usize,
+    /// Whether the next setups keep the tape (`Backend::set_keep_tape`).
+    keep_tape: bool,
 }
 
 /// The generated model header (WGSL constants), the model implementation file, and the f32
@@ -520,7 +542,42 @@ pub fn gpu_buffer_bytes_at(
     np: usize,
     chunk_cap: usize,
 ) -> (u64, u64) {
+    gpu_bytes(b, n, d, m, t, np, chunk_cap, true)
+}
+
+/// `gpu_buffer_bytes` of a forward-only pass (`Backend::set_keep_tape(false)`): two steps,
+/// no backward buffers.
+pub fn gpu_forward_bytes(
+    b: usize,
+    n: usize,
+    d: usize,
+    m: usize,
+    t: usize,
+    np: usize,
+) -> (u64, u64) {
+    gpu_bytes(b, n, d, m, t, np, MAX_CHUNK_LEN, false)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn gpu_bytes(
+    b: usize,
+    n: usize,
+    d: usize,
+    m: usize,
+    t: usize,
+    np: usize,
+    chunk_cap: usize,
+    taped: bool,
+) -> (u64, u64) {
     let bn = (b * n) as u64;
+    if !taped {
+        let npart = npart_len(b, n, d, if np > 0 { 1 } else { 4 }) as u64 * 4;
+        let largest = (bn * d as u64 * 4).max(npart);
+        // x and log W of two steps, ancestors, log W~ and the CDF of one
+        let steps = bn * (2 * d as u64 + 5) * 4;
+        let fixed = npart + (b * t * (d + m + 3)) as u64 * 4 + (b * (d + 2)) as u64 * 4;
+        return (largest, steps + fixed);
+    }
     let (nchunks, _) = grad_chunks(b * n, np, chunk_cap);
     let gacc = (nchunks * np) as u64 * 4 + bn * 4;
     // a run's block count rounds up: at most one extra block per run (at most b runs)
@@ -613,6 +670,7 @@ impl GpuBackend {
             ubuf,
             prof,
             traj0: 0,
+            keep_tape: true,
         })
     }
 
@@ -884,20 +942,29 @@ impl GpuBackend {
         let (b, n, t, d) = (st.shape.b, st.shape.n, st.shape.t, st.d);
         let bn = b * n;
         let tp = &st.tape;
-        let bad = |what: &str, s: usize| GpuError::Usage(format!("no {what} for step {s}"));
+        let bad = |what: &str, s: usize| {
+            GpuError::Usage(if st.shape.taped {
+                format!("no {what} for step {s}")
+            } else {
+                format!("no {what} for step {s}: a forward-only pass keeps no tape (filter::forward_taped keeps it)")
+            })
+        };
+        let taped = st.shape.taped;
+        fn kept(v: &[wgpu::Buffer], i: usize, taped: bool) -> Option<&wgpu::Buffer> {
+            v.get(i).filter(|_| taped)
+        }
         Ok(match f {
-            Field::X(s) => (tp.x.get(s).ok_or_else(|| bad("particles", s))?, bn * d),
-            Field::Lw(s) => (tp.lw.get(s).ok_or_else(|| bad("log W", s))?, bn),
+            Field::X(s) => (
+                kept(&tp.x, s, taped).ok_or_else(|| bad("particles", s))?,
+                bn * d,
+            ),
+            Field::Lw(s) => (kept(&tp.lw, s, taped).ok_or_else(|| bad("log W", s))?, bn),
             Field::Lwt(s) => (
-                tp.lwt
-                    .get(s.wrapping_sub(1))
-                    .ok_or_else(|| bad("log W~", s))?,
+                kept(&tp.lwt, s.wrapping_sub(1), taped).ok_or_else(|| bad("log W~", s))?,
                 bn,
             ),
             Field::Anc(s) => (
-                tp.anc
-                    .get(s.wrapping_sub(1))
-                    .ok_or_else(|| bad("ancestors", s))?,
+                kept(&tp.anc, s.wrapping_sub(1), taped).ok_or_else(|| bad("ancestors", s))?,
                 bn,
             ),
             Field::Npart => (&tp.npart, npart_len(b, n, d, st.shape.ppt)),
@@ -917,6 +984,18 @@ impl GpuBackend {
     /// An error when a kernel found llvmpipe's loop limit had cut it short (its results would
     /// be wrong); the flag is cleared. Only software adapters have the limit, so a hardware
     /// GPU skips the readback.
+    /// An error unless the current pass keeps its tape.
+    fn need_tape(&self, what: &str) -> Result<()> {
+        if self.st()?.shape.taped {
+            Ok(())
+        } else {
+            Err(FilterError::Backend(format!(
+                "{what} needs the tape, which this forward-only pass did not keep \
+                 (Backend::set_keep_tape; filter::loss_and_grad keeps it)"
+            )))
+        }
+    }
+
     fn check_loop_limit(&mut self) -> Result<()> {
         if !self.adapter_is_software() {
             return Ok(());
@@ -1075,48 +1154,55 @@ impl GpuBackend {
         let (b, n, t) = (shape.b, shape.n, shape.t);
         let bn = (b * n) as u64;
         let f = 4u64;
-        let x = (0..=t)
+        // a forward-only pass: two steps of particles and log W, one of the rest (Tape::xs)
+        let (steps, rs) = if shape.taped { (t + 1, t) } else { (2, 1) };
+        let x = (0..steps)
             .map(|s| c.storage(&format!("x[{s}]"), bn * d as u64 * f))
             .collect::<std::result::Result<Vec<_>, _>>()?;
-        let lw = (0..=t)
+        let lw = (0..steps)
             .map(|s| c.storage(&format!("lw[{s}]"), bn * f))
             .collect::<std::result::Result<Vec<_>, _>>()?;
-        let lwt = (1..=t)
+        let lwt = (1..=rs)
             .map(|s| c.storage(&format!("lwt[{s}]"), bn * f))
             .collect::<std::result::Result<Vec<_>, _>>()?;
-        let anc = (1..=t)
+        let anc = (1..=rs)
             .map(|s| c.storage(&format!("anc[{s}]"), bn * f))
             .collect::<std::result::Result<Vec<_>, _>>()?;
         let tb = (t * b) as u64;
+        // the backward's buffers: one word each in a forward-only pass (never bound)
+        let bw = |len: u64| if shape.taped { len } else { f };
         Ok(Tape {
             x,
             lw,
             lwt,
             anc,
             npart: c.storage("npart", npart_len(b, n, d, shape.ppt) as u64 * f)?,
-            rbsum: c.storage("rbsum", b as u64 * f)?,
+            rbsum: c.storage("rbsum", bw(b as u64 * f))?,
             rbblk: c.storage(
                 "rbblk",
-                (b * n.div_ceil(shape.rbp) * (2 * d + 2)) as u64 * f,
+                bw((b * n.div_ceil(shape.rbp) * (2 * d + 2)) as u64 * f),
             )?,
-            rbidx: c.storage("rbidx", (b * n.div_ceil(shape.rbp) * 3) as u64 * f)?,
+            rbidx: c.storage("rbidx", bw((b * n.div_ceil(shape.rbp) * 3) as u64 * f))?,
             flags: c.storage("flags", tb * f)?,
             logz: c.storage("logz", tb * f)?,
             xhat: c.storage("xhat", tb * d as u64 * f)?,
             cdf: c.storage("cdf", bn * f)?,
-            dxhat: c.storage("dxhat", tb * d as u64 * f)?,
-            dlogz: c.storage("dlogz", tb * f)?,
-            ncoef: c.storage("ncoef", b as u64 * (d as u64 + 2) * f)?,
-            dx: c.storage("dx", bn * d as u64 * f)?,
-            dx_prev: c.storage("dx_prev", bn * d as u64 * f)?,
-            dlw: c.storage("dlw", bn * f)?,
-            dlw_prev: c.storage("dlw_prev", bn * f)?,
-            du: c.storage("du", bn * f)?,
-            gpar: c.storage("gpar", bn * d as u64 * f)?,
-            gacc: c.storage("gacc", ((nchunks * np) as u64 + bn) * f)?,
-            gpart: c.storage("gpart", gpart_len(nchunks, nruns as usize, np) as u64 * f)?,
+            dxhat: c.storage("dxhat", bw(tb * d as u64 * f))?,
+            dlogz: c.storage("dlogz", bw(tb * f))?,
+            ncoef: c.storage("ncoef", bw(b as u64 * (d as u64 + 2) * f))?,
+            dx: c.storage("dx", bw(bn * d as u64 * f))?,
+            dx_prev: c.storage("dx_prev", bw(bn * d as u64 * f))?,
+            dlw: c.storage("dlw", bw(bn * f))?,
+            dlw_prev: c.storage("dlw_prev", bw(bn * f))?,
+            du: c.storage("du", bw(bn * f))?,
+            gpar: c.storage("gpar", bw(bn * d as u64 * f))?,
+            gacc: c.storage("gacc", bw(((nchunks * np) as u64 + bn) * f))?,
+            gpart: c.storage(
+                "gpart",
+                bw(gpart_len(nchunks, nruns as usize, np) as u64 * f),
+            )?,
             grads: c.storage("grads", (nruns * np as u64).max(1) * f)?,
-            lin: c.storage("lin", 2 * bn * f)?,
+            lin: c.storage("lin", bw(2 * bn * f))?,
             pbuf: c.storage("pbuf", pbuf_len as u64 * f)?,
             obs: c.storage("obs", (b * t * m) as u64 * f)?,
             prior: c.storage("prior", prior_len as u64 * f)?,
@@ -1161,6 +1247,23 @@ impl GpuBackend {
         list.push((tp.rbidx.clone(), beef));
         list.push((tp.lin.clone(), beef));
         list
+    }
+
+    /// Bytes of the device buffers the current pass allocated (tape, scratch, backward and
+    /// problem buffers; 0 before setup).
+    pub fn allocated_bytes(&self) -> u64 {
+        let Some(st) = self.st.as_ref() else {
+            return 0;
+        };
+        let tp = &st.tape;
+        let rest = [
+            &tp.ncoef, &tp.pbuf, &tp.obs, &tp.prior, &tp.runs, &tp.lcheck,
+        ];
+        self.tape_buffers()
+            .iter()
+            .map(|(b, _)| b.size())
+            .sum::<u64>()
+            + rest.iter().map(|b| b.size()).sum::<u64>()
     }
 
     /// Write every tape buffer once and wait, when the tape is allocated: the device's first
@@ -1249,6 +1352,7 @@ impl GpuBackend {
             model_impl,
             ppt,
             rbp,
+            taped: self.keep_tape,
         };
         // chunks never straddle runs: each run is partitioned as it would be alone, so a run's
         // gradient sums the same slices in the same order side by side as alone
@@ -1299,7 +1403,17 @@ impl GpuBackend {
             }
             prior_vals.extend(vals);
         }
-        let reuse = self.st.as_ref().is_some_and(|s| s.shape == shape);
+        // a forward-only pass runs on a kept tape of its shape (no reallocation between the
+        // validation and training passes of one shape)
+        let reuse = self.st.as_ref().is_some_and(|s| {
+            s.shape == shape
+                || (!shape.taped
+                    && s.shape
+                        == ShapeKey {
+                            taped: true,
+                            ..shape.clone()
+                        })
+        });
         if !reuse {
             self.st = None;
             let k = |name: &str, ns: u32| self.ctx.kernel(name, &header, model_impl, ns);
@@ -1440,8 +1554,8 @@ impl Backend for GpuBackend {
         let k = st.k.init.clone();
         let bufs = [
             st.tape.prior.clone(),
-            st.tape.x[0].clone(),
-            st.tape.lw[0].clone(),
+            st.tape.xs(0).clone(),
+            st.tape.lws(0).clone(),
             st.tape.runs.clone(),
         ];
         let n = st.shape.b * st.shape.n;
@@ -1455,9 +1569,9 @@ impl Backend for GpuBackend {
         let k = st.k.resample.clone();
         let tp = &st.tape;
         let bufs = [
-            tp.lw[t - 1].clone(),
-            tp.anc[t - 1].clone(),
-            tp.lwt[t - 1].clone(),
+            tp.lws(t - 1).clone(),
+            tp.ancs(t).clone(),
+            tp.lwts(t).clone(),
             tp.flags.clone(),
             tp.cdf.clone(),
             tp.runs.clone(),
@@ -1475,12 +1589,12 @@ impl Backend for GpuBackend {
         let bufs = [
             tp.pbuf.clone(),
             tp.obs.clone(),
-            tp.x[t - 1].clone(),
-            tp.anc[t - 1].clone(),
-            tp.x[t].clone(),
-            tp.lw[t].clone(),
+            tp.xs(t - 1).clone(),
+            tp.ancs(t).clone(),
+            tp.xs(t).clone(),
+            tp.lws(t).clone(),
             tp.runs.clone(),
-            tp.lwt[t - 1].clone(),
+            tp.lwts(t).clone(),
             tp.npart.clone(),
             tp.lcheck.clone(),
         ];
@@ -1496,7 +1610,7 @@ impl Backend for GpuBackend {
         let tp = &st.tape;
         let bufs = [
             tp.npart.clone(),
-            tp.lw[t].clone(),
+            tp.lws(t).clone(),
             tp.logz.clone(),
             tp.xhat.clone(),
         ];
@@ -1534,6 +1648,7 @@ impl Backend for GpuBackend {
     }
 
     fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()> {
+        self.need_tape("a backward pass")?;
         let (b, t, d) = {
             let st = self.st()?;
             (st.shape.b, st.shape.t, st.d)
@@ -1646,6 +1761,7 @@ impl Backend for GpuBackend {
     }
 
     fn loss_pl_runs(&mut self, coefs: &[f64]) -> Result<Vec<f64>> {
+        self.need_tape("the PL loss")?;
         let st = self.st()?;
         let (b, n, t_len, nr, br) = (st.shape.b, st.shape.n, st.shape.t, st.shape.r, st.br);
         if coefs.len() != nr {
@@ -1710,12 +1826,17 @@ impl Backend for GpuBackend {
         self.traj0 = traj0;
     }
 
+    fn set_keep_tape(&mut self, keep: bool) {
+        self.keep_tape = keep;
+    }
+
     fn max_trajectories(&mut self, p: &Problem) -> usize {
         let limits = self.ctx.device.limits();
         let cap = self.chunk_cap();
         let (n, d, np) = (p.cfg.n, p.model.d(), p.model.n_params());
+        let taped = self.keep_tape;
         let fits = |bg: usize| {
-            let (bind, total) = gpu_buffer_bytes_at(bg, n, d, p.model.m(), p.t, np, cap);
+            let (bind, total) = gpu_bytes(bg, n, d, p.model.m(), p.t, np, cap, taped);
             bind <= limits.max_storage_buffer_binding_size
                 && bind <= limits.max_buffer_size
                 && self.opts.memory_budget.is_none_or(|m| total <= m as u64)
