@@ -339,18 +339,6 @@ impl<F: Real> CpuBackend<F> {
         self.p = p.iter().map(|&v| F::c(v)).collect();
     }
 
-    /// An error unless the current run keeps its tape.
-    fn need_tape(&self, what: &str) -> Result<()> {
-        if self.taped {
-            Ok(())
-        } else {
-            Err(FilterError::Backend(format!(
-                "{what} needs the tape, which this forward-only pass did not keep \
-                 (Backend::set_keep_tape; filter::loss_and_grad keeps it)"
-            )))
-        }
-    }
-
     fn is_checkpoint(&self, t: usize) -> bool {
         t.is_multiple_of(self.k) || t == self.t_len
     }
@@ -814,7 +802,7 @@ impl<F: Real> Backend for CpuBackend<F> {
     }
 
     fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()> {
-        self.need_tape("a backward pass")?;
+        crate::filter::need_tape(self.taped, "a backward pass")?;
         let (b, t, d, bn) = (self.b, self.t_len, self.d, self.bn());
         self.dxhat = vec![F::zero(); t * b * d];
         self.dlogz = vec![F::zero(); t * b];
@@ -851,7 +839,7 @@ impl<F: Real> Backend for CpuBackend<F> {
     }
 
     fn loss_pl(&mut self, coef: f64) -> Result<f64> {
-        self.need_tape("the PL loss")?;
+        crate::filter::need_tape(self.taped, "the PL loss")?;
         fp_pool().install(|| self.loss_pl_impl(coef))
     }
 

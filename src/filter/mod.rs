@@ -354,6 +354,19 @@ pub fn forward<B: Backend + ?Sized>(bk: &mut B, p: &Problem) -> Result<ForwardOu
     r
 }
 
+/// `Ok` when the current pass kept its tape, else the error a backend gives for `what` (a
+/// backward or PL pass) after a forward-only pass. Shared by the backends.
+pub fn need_tape(taped: bool, what: &str) -> Result<()> {
+    if taped {
+        Ok(())
+    } else {
+        Err(FilterError::Backend(format!(
+            "{what} needs the tape, which this forward-only pass did not keep \
+             (Backend::set_keep_tape; filter::loss_and_grad keeps it)"
+        )))
+    }
+}
+
 /// `forward` with the whole tape kept, for tools and tests that inspect the stages' buffers
 /// afterwards.
 pub fn forward_taped<B: Backend + ?Sized>(bk: &mut B, p: &Problem) -> Result<ForwardOut> {

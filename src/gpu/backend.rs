@@ -942,14 +942,14 @@ impl GpuBackend {
         let (b, n, t, d) = (st.shape.b, st.shape.n, st.shape.t, st.d);
         let bn = b * n;
         let tp = &st.tape;
+        let taped = st.shape.taped;
         let bad = |what: &str, s: usize| {
-            GpuError::Usage(if st.shape.taped {
+            GpuError::Usage(if taped {
                 format!("no {what} for step {s}")
             } else {
                 format!("no {what} for step {s}: a forward-only pass keeps no tape (filter::forward_taped keeps it)")
             })
         };
-        let taped = st.shape.taped;
         fn kept(v: &[wgpu::Buffer], i: usize, taped: bool) -> Option<&wgpu::Buffer> {
             v.get(i).filter(|_| taped)
         }
@@ -980,22 +980,9 @@ impl GpuBackend {
         })
     }
 
-    /// Overwrite a tape buffer (tests inject random stage inputs this way).
     /// An error when a kernel found llvmpipe's loop limit had cut it short (its results would
     /// be wrong); the flag is cleared. Only software adapters have the limit, so a hardware
     /// GPU skips the readback.
-    /// An error unless the current pass keeps its tape.
-    fn need_tape(&self, what: &str) -> Result<()> {
-        if self.st()?.shape.taped {
-            Ok(())
-        } else {
-            Err(FilterError::Backend(format!(
-                "{what} needs the tape, which this forward-only pass did not keep \
-                 (Backend::set_keep_tape; filter::loss_and_grad keeps it)"
-            )))
-        }
-    }
-
     fn check_loop_limit(&mut self) -> Result<()> {
         if !self.adapter_is_software() {
             return Ok(());
@@ -1043,6 +1030,7 @@ impl GpuBackend {
         self.ctx.info.device_type == wgpu::DeviceType::Cpu
     }
 
+    /// Overwrite a tape buffer (tests inject random stage inputs this way).
     pub fn write_f32(&mut self, f: Field, data: &[f32]) -> std::result::Result<(), GpuError> {
         let (buf, len) = self.field(f)?;
         if data.len() != len {
@@ -1648,7 +1636,7 @@ impl Backend for GpuBackend {
     }
 
     fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()> {
-        self.need_tape("a backward pass")?;
+        crate::filter::need_tape(self.st()?.shape.taped, "a backward pass")?;
         let (b, t, d) = {
             let st = self.st()?;
             (st.shape.b, st.shape.t, st.d)
@@ -1761,7 +1749,7 @@ impl Backend for GpuBackend {
     }
 
     fn loss_pl_runs(&mut self, coefs: &[f64]) -> Result<Vec<f64>> {
-        self.need_tape("the PL loss")?;
+        crate::filter::need_tape(self.st()?.shape.taped, "the PL loss")?;
         let st = self.st()?;
         let (b, n, t_len, nr, br) = (st.shape.b, st.shape.n, st.shape.t, st.shape.r, st.br);
         if coefs.len() != nr {
