@@ -4,11 +4,15 @@
 //!   SDPF_GPU_DUMP=/tmp/k sdpf bench --backends gpu --models known --particles 1000 --batches 1 --steps 2
 //!   cargo run --release --example kernel_time /tmp/k/propose_weigh_bwd.wgsl [more.wgsl ...]
 //!
-//! The kernels run at N = 1e4, B = 32, d = m = 10 (the uniform follows shaders/lib/common.wgsl).
-//! Storage buffers are filled by name and type: u32 arrays with sorted-ish ancestors, `flags`
-//! with 1, `lw*` with log-weights, the rest with small positive floats times SCALE (default 1;
-//! SCALE=1e-36 makes denormal adjoints). REPS dispatches per timing (default 10), best of BEST
-//! (default 3).
+//! The kernels run at N = 1e4 (or N), B = 32, d = m = 10 (the uniform follows
+//! shaders/lib/common.wgsl). Storage buffers are filled by name and type: u32 arrays with
+//! sorted-ish ancestors, `flags` with 1, `lw*` with log-weights, `gacc` with zeros (NP slots per
+//! backward chunk of CHUNK particles, default 1), the rest with small positive floats times
+//! SCALE (default 1; SCALE=1e-36 makes denormal adjoints); a uniform parameter array (the NF
+//! model's, lib/params) gets 64 KiB of such floats. REPS dispatches per timing (default 10),
+//! best of BEST (default 3). On llvmpipe the first dispatch includes part of the compile, so
+//! "compiled in" undercounts it. For the NF-DPF's backward use a small N (e.g. N=1000
+//! CHUNK=16): its gradient slices must fit one 128 MB binding.
 //! NO_FTZ=1 creates the device without flush-to-zero (sdpf::fpmode) to see what it buys.
 use std::time::Instant;
 
@@ -18,12 +22,19 @@ fn main() {
         eprintln!("usage: kernel_time KERNEL.wgsl ... (dump them with SDPF_GPU_DUMP=dir)");
         std::process::exit(2);
     }
-    let (n, b, d) = (10_000u32, 32u32, 10u32);
+    let (b, d) = (32u32, 10u32);
+    // particles per trajectory (N; a smaller one keeps the NF backward's gradient slices bindable)
+    let n: u32 = std::env::var("N")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(10_000);
     let bn = n * b;
     let env = |k: &str| std::env::var(k).ok();
     let reps: u32 = env("REPS").and_then(|v| v.parse().ok()).unwrap_or(10);
     // the best of BEST timed runs (short runs and a high BEST see past a busy shared machine)
     let best_of: u32 = env("BEST").and_then(|v| v.parse().ok()).unwrap_or(3);
+    // particles per backward chunk (P.chunk; P.nchunks = ceil(B N / CHUNK))
+    let chunk: u32 = env("CHUNK").and_then(|v| v.parse().ok()).unwrap_or(1);
     let scale: f32 = env("SCALE").and_then(|v| v.parse().ok()).unwrap_or(1.0);
     let (device, queue) = {
         let _fp = env("NO_FTZ")
@@ -64,7 +75,7 @@ fn main() {
     // b n d m | t t_len key0 key1 | nchunks chunk np always | s0 te lin want |
     // kappa_n alpha log_inv_n coef | prior_kind count br ncr | traj0 pads
     let half = 0.5f32.to_bits();
-    let params: [u32; 28] = [
+    let mut params: [u32; 28] = [
         b,
         n,
         d,
@@ -73,8 +84,8 @@ fn main() {
         20,
         1,
         2,
-        bn,
-        1,
+        bn.div_ceil(chunk),
+        chunk,
         0,
         1,
         0,
@@ -113,17 +124,44 @@ fn main() {
     };
     for f in &files {
         let src = std::fs::read_to_string(f).unwrap_or_else(|e| panic!("{f}: {e}"));
-        let bufs: Vec<wgpu::Buffer> = src
+        // P.np: each backward chunk owns NP gradient slots of a zeroed `gacc`
+        let np = if src.contains("const NP: u32 = ") {
+            header_const(&src, "NP")
+        } else {
+            0
+        };
+        params[10] = np;
+        queue.write_buffer(&ubuf, 0, bytemuck::cast_slice(&params));
+        let gacc_words = (bn.div_ceil(chunk) as usize) * np as usize + bn as usize;
+        // (buffer, is uniform) per binding after 0; a `var<uniform>` array there (the model's
+        // parameters, where they fit a uniform binding) gets 64 KiB of small floats
+        let bufs: Vec<(wgpu::Buffer, bool)> = src
             .lines()
-            .filter(|l| l.contains("var<storage"))
+            .filter(|l| {
+                l.contains("var<storage")
+                    || (l.contains("var<uniform>") && !l.contains("binding(0)"))
+            })
             .map(|l| {
+                if l.contains("var<uniform>") {
+                    let buf = device.create_buffer(&wgpu::BufferDescriptor {
+                        label: None,
+                        size: 65536,
+                        usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                        mapped_at_creation: false,
+                    });
+                    queue.write_buffer(&buf, 0, bytemuck::cast_slice(&floats[..16384]));
+                    return (buf, true);
+                }
                 let name = l
                     .split('>')
                     .nth(1)
                     .and_then(|r| r.split(':').next())
                     .unwrap_or("");
                 let name = name.trim();
-                storage(if name == "flags" {
+                if name == "gacc" {
+                    return (storage(&vec![0u32; gacc_words]), false);
+                }
+                let buf = storage(if name == "flags" {
                     &ones
                 } else if l.contains("array<u32>") {
                     &anc
@@ -131,14 +169,19 @@ fn main() {
                     &logw
                 } else {
                     &floats
-                })
+                });
+                (buf, false)
             })
             .collect();
         let mut entries = vec![entry(0, wgpu::BufferBindingType::Uniform)];
-        for i in 0..bufs.len() {
+        for (i, (_, uniform)) in bufs.iter().enumerate() {
             entries.push(entry(
                 i as u32 + 1,
-                wgpu::BufferBindingType::Storage { read_only: false },
+                if *uniform {
+                    wgpu::BufferBindingType::Uniform
+                } else {
+                    wgpu::BufferBindingType::Storage { read_only: false }
+                },
             ));
         }
         let bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
@@ -150,6 +193,7 @@ fn main() {
             bind_group_layouts: &[Some(&bgl)],
             immediate_size: 0,
         });
+        let t_compile = Instant::now();
         let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: None,
             source: wgpu::ShaderSource::Wgsl(src.as_str().into()),
@@ -162,11 +206,13 @@ fn main() {
             compilation_options: Default::default(),
             cache: None,
         });
+        // llvmpipe compiles at pipeline creation (long straight-line kernels take seconds)
+        eprintln!("compiled in {:.1} s", t_compile.elapsed().as_secs_f64());
         let mut be = vec![wgpu::BindGroupEntry {
             binding: 0,
             resource: ubuf.as_entire_binding(),
         }];
-        for (i, buf) in bufs.iter().enumerate() {
+        for (i, (buf, _)) in bufs.iter().enumerate() {
             be.push(wgpu::BindGroupEntry {
                 binding: i as u32 + 1,
                 resource: buf.as_entire_binding(),
@@ -189,6 +235,9 @@ fn main() {
         } else if src.contains("var<storage, read_write> npart") {
             // propose_weigh: PPT particles per thread
             (b * (bn / b).div_ceil(header_const(&src, "PPT"))).div_ceil(64)
+        } else if src.contains("var<storage, read_write> gacc") {
+            // propose_weigh_bwd, loss_pl: one thread per chunk
+            bn.div_ceil(chunk).div_ceil(64)
         } else {
             bn.div_ceil(64)
         };

@@ -7,7 +7,8 @@
 // include; PPT (header) is chosen by the host per adapter and model.
 #include "lib/philox.wgsl"
 
-@group(0) @binding(1) var<storage, read_write> pbuf: array<f32>;
+// binding 1: the parameters `pbuf` and `par(i)` (lib/params)
+#include "lib/params"
 @group(0) @binding(2) var<storage, read_write> obs: array<f32>;
 @group(0) @binding(3) var<storage, read_write> x_prev: array<PX>;
 @group(0) @binding(4) var<storage, read_write> anc: array<u32>;
@@ -18,13 +19,6 @@
 @group(0) @binding(9) var<storage, read_write> npart: array<f32>;
 // Set (bit 1) when llvmpipe's loop limit cut this kernel short (lib/common.wgsl).
 @group(0) @binding(10) var<storage, read_write> lcheck: array<atomic<u32>>;
-
-// Start of the current run's parameters.
-var<private> PBASE: u32;
-
-fn par(i: u32) -> f32 {
-    return pbuf[PBASE + i];
-}
 
 // The forward pass accumulates no gradient.
 fn gadd(i: u32, v: f32) {}

@@ -9,7 +9,8 @@
 // values may be infinite, and 0 x inf would turn the gradient into NaN), as on the CPU.
 #include "lib/philox.wgsl"
 
-@group(0) @binding(1) var<storage, read_write> pbuf: array<f32>;
+// binding 1: the parameters `pbuf` and `par(i)` (lib/params)
+#include "lib/params"
 @group(0) @binding(2) var<storage, read_write> obs: array<f32>;
 @group(0) @binding(3) var<storage, read_write> x_prev: array<PX>;
 @group(0) @binding(4) var<storage, read_write> anc: array<u32>;
@@ -26,13 +27,6 @@
 @group(0) @binding(14) var<storage, read_write> lcheck: array<atomic<u32>>;
 
 var<private> GBASE: u32;
-// Start of the current run's parameters.
-var<private> PBASE: u32;
-
-fn par(i: u32) -> f32 {
-    return pbuf[PBASE + i];
-}
-
 fn gadd(i: u32, v: f32) {
     gacc[GBASE + i] += v;
 }

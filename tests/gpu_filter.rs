@@ -346,10 +346,11 @@ fn gpu_divergence_diagnostic() {
     }
 }
 
-/// The default NF-DPF (d = 10, width 32) at a size where a hardware GPU's backward chunks
-/// would hold several particles: llvmpipe's loop limit cut such chunks short and gave a
-/// gradient 52-77% off, silently (examples/nf_grad_check.rs). The software adapter now takes
-/// one particle per chunk, and a chunk forced longer is reported, not returned wrong.
+/// The default NF-DPF (d = 10, width 32) with the backward's default chunks of several
+/// particles: llvmpipe's loop limit once cut such chunks short and gave a gradient 52-77% off,
+/// silently (examples/nf_grad_check.rs); the generated flows now loop a few hundred times per
+/// particle. A chunk forced past the limit (all 4096 particles in one) is reported, not
+/// returned wrong.
 #[test]
 fn gpu_nf_default_width_gradient_and_loop_limit() {
     let Some(mut gpu) = gpu_common::backend() else {
@@ -388,10 +389,12 @@ fn gpu_nf_default_width_gradient_and_loop_limit() {
         gpu.chunks()
     );
     assert!(r < 1e-3, "gradient rel {r}");
-    // 4 particles per chunk (4096 particles in 1024 chunks) exceed the limit on llvmpipe
+    assert!(gpu.chunks().unwrap().1 > 1, "chunks {:?}", gpu.chunks());
+    // one chunk of all 4096 particles: about 1.4e6 loop iterations in one thread
     let mut long = gpu_common::backend_with(GpuOptions {
         fill_garbage: true,
-        max_chunk_len: Some(16),
+        max_chunk_len: Some(4096),
+        max_chunks: Some(1),
         ..Default::default()
     })
     .expect("the adapter found above");

@@ -241,9 +241,10 @@ pub struct GpuBackend {
     keep_tape: bool,
 }
 
-/// The generated model header (WGSL constants), the model implementation file, and the f32
-/// contents of the parameter/constant buffer.
-fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32>) {
+/// The generated model header (WGSL constants), the model implementation file, the f32
+/// contents of the parameter/constant buffer, and the generated functions (nfgen; empty for
+/// the known model, whose are constants-only helpers in the header).
+fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32>, String) {
     let (d, m) = (model.d(), model.m());
     let mut h = format!(
         "const D: u32 = {d}u;\nconst M: u32 = {m}u;\nconst MAXV: u32 = {}u;\nconst DB: u32 = {}u;\n",
@@ -285,73 +286,16 @@ fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32
             ] {
                 h.push_str(&known_matrix_fns(name, mat, rows, cols));
             }
-            (h, "lib/known.wgsl", Vec::new())
+            (h, "lib/known.wgsl", Vec::new(), String::new())
         }
         Model::Nf(nf) => {
-            let s = &nf.spec;
-            let nl = s.layers;
-            let nh = s.hidden.len();
-            let nhx = nh.max(1);
-            let mut hid = s.hidden.clone();
-            hid.resize(nhx, 0);
-            let mut hoff = vec![0usize; nhx];
-            for k in 1..nh {
-                hoff[k] = hoff[k - 1] + s.hidden[k - 1];
-            }
-            let nact = s.hidden.iter().sum::<usize>().max(1);
-            let maxv = d.max(m);
-            let half = maxv.div_ceil(2);
-            let maxw = s
-                .hidden
-                .iter()
-                .cloned()
-                .chain([half + d.max(m), 2 * half])
-                .max()
-                .unwrap();
-            let mut w_off = Vec::new();
-            let mut b_off = Vec::new();
-            for f in [Some(&nf.flow_t), nf.flow_f.as_ref(), Some(&nf.flow_g)] {
-                for l in 0..nl {
-                    for k in 0..=nh {
-                        let (w, b) = f
-                            .map(|f| (f.layers[l].mlp.w_off[k], f.layers[l].mlp.b_off[k]))
-                            .unwrap_or((0, 0));
-                        w_off.push(format!("{w}u"));
-                        b_off.push(format!("{b}u"));
-                    }
-                }
-            }
-            let list = |v: &[usize]| {
-                v.iter()
-                    .map(|x| format!("{x}u"))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            };
-            h.push_str(&format!(
-                "const NP: u32 = {}u;\nconst HAS_PARAMS: bool = true;\nconst NF_BOOTSTRAP: bool = {};\n\
-                 const OFF_AMAT: u32 = {}u;\nconst OFF_ABIAS: u32 = {}u;\nconst OFF_LOGSIG: u32 = {}u;\n\
-                 const OFF_CMAT: u32 = {}u;\nconst OFF_CBIAS: u32 = {}u;\nconst OFF_LOGS: u32 = {}u;\n\
-                 const NL: u32 = {nl}u;\nconst NH: u32 = {nh}u;\nconst NHX: u32 = {nhx}u;\n\
-                 const NACT: u32 = {nact}u;\nconst MAXW: u32 = {maxw}u;\nconst NW: u32 = {}u;\n\
-                 var<private> HID: array<u32, NHX> = array<u32, NHX>({});\n\
-                 var<private> HOFF: array<u32, NHX> = array<u32, NHX>({});\n\
-                 var<private> W_OFF: array<u32, NW> = array<u32, NW>({});\n\
-                 var<private> B_OFF: array<u32, NW> = array<u32, NW>({});\n",
-                nf.layout.len,
-                s.bootstrap,
-                nf.off_a_mat,
-                nf.off_a_bias,
-                nf.off_logsig,
-                nf.off_c_mat,
-                nf.off_c_bias,
-                nf.off_logs,
-                w_off.len(),
-                list(&hid),
-                list(&hoff),
-                w_off.join(", "),
-                b_off.join(", "),
-            ));
-            (h, "lib/nf.wgsl", params.iter().map(|&v| v as f32).collect())
+            h.push_str(&super::nfgen::nf_header(nf));
+            (
+                h,
+                "lib/nf.wgsl",
+                params.iter().map(|&v| v as f32).collect(),
+                super::nfgen::nf_functions(nf),
+            )
         }
     }
 }
@@ -493,22 +437,31 @@ const SOFTWARE_RWG: u32 = 8;
 /// threads give at N = 2^17, where the CDF's rounding was measured against the exact one).
 const SOFTWARE_PER: usize = 512;
 
-/// Particles per backward chunk on a software adapter for a model with parameters: 1. The NF
-/// kernels' loops run tens of thousands of iterations per particle (d = 10, width 32: one
-/// particle fits under SOFTWARE_LOOP_LIMIT, four do not and gave a gradient 52-77% off, found
-/// this session with examples/nf_grad_check.rs), and the limit counts a thread's whole chunk.
-/// Kernels still check the limit (lib/common.wgsl, loop_budget_spent) for wider flows.
-pub const SOFTWARE_CHUNK_LEN: usize = 1;
+/// Particles per backward chunk on a software adapter for a model with parameters: 16, as on a
+/// hardware GPU. llvmpipe's loop limit (SOFTWARE_LOOP_LIMIT) counts all of a thread's chunk;
+/// the NF flows are straight-line code now (gpu/nfgen.rs) except one loop over each layer's
+/// units in the weight gradient, 336 iterations per particle at d = 10, width 32 (the loops
+/// of the earlier generic flows ran tens of thousands per particle, which held chunks to one
+/// particle). Kernels still check the limit (lib/common.wgsl, loop_budget_spent).
+pub const SOFTWARE_CHUNK_LEN: usize = 16;
 
 /// Chunks of the backward's parameter-gradient partials (count, particles each), at most
 /// `cap` particles each.
 fn grad_chunks(bn: usize, np: usize, cap: usize) -> (usize, usize) {
+    grad_chunks_max(bn, np, cap, None)
+}
+
+/// As `grad_chunks`, with GpuOptions::max_chunks (else `SDPF_GPU_MAX_CHUNKS`, else MAX_CHUNKS).
+fn grad_chunks_max(bn: usize, np: usize, cap: usize, max: Option<usize>) -> (usize, usize) {
     if np == 0 {
         return (bn, 1);
     }
-    let max_chunks = std::env::var("SDPF_GPU_MAX_CHUNKS")
-        .ok()
-        .and_then(|v| v.parse::<usize>().ok())
+    let max_chunks = max
+        .or_else(|| {
+            std::env::var("SDPF_GPU_MAX_CHUNKS")
+                .ok()
+                .and_then(|v| v.parse::<usize>().ok())
+        })
         .unwrap_or(MAX_CHUNKS)
         .max(1);
     let c = bn.div_ceil(bn.min(max_chunks)).min(cap.max(1));
@@ -602,8 +555,9 @@ fn gpu_bytes(
 /// and read. The known model's body is unrolled over the thread's particles: on lavapipe
 /// (N = 1e4, B = 32) 4 per thread took propose_weigh + normalise from 65 to 58 ns per particle
 /// (2: 63; 8 and 16 made propose_weigh itself slower, 68 and 88 against 47). A model with
-/// parameters takes 1 on a software adapter, since its flows' loops would add up past llvmpipe's
-/// loop limit (SOFTWARE_LOOP_LIMIT) over several particles. Hardware GPUs take 4 (enough
+/// parameters takes 1 on a software adapter: the kernel repeats the model per particle, and the
+/// NF-DPF's generated flows (gpu/nfgen.rs) are thousands of lines that llvmpipe compiles for
+/// seconds each. Hardware GPUs take 4 (enough
 /// threads at small N; interleaved particles keep neighbouring threads' accesses together).
 pub fn propose_ppt(software: bool, np: usize) -> usize {
     match (software, np) {
@@ -1191,7 +1145,7 @@ impl GpuBackend {
             )?,
             grads: c.storage("grads", (nruns * np as u64).max(1) * f)?,
             lin: c.storage("lin", bw(2 * bn * f))?,
-            pbuf: c.storage("pbuf", pbuf_len as u64 * f)?,
+            pbuf: c.params_buffer(pbuf_len as u64 * f)?,
             obs: c.storage("obs", (b * t * m) as u64 * f)?,
             prior: c.storage("prior", prior_len as u64 * f)?,
             runs: c.storage("runs", 4 * nruns * f)?,
@@ -1304,7 +1258,7 @@ impl GpuBackend {
         let (d, m) = (model.d(), model.m());
         let nr = runs.len();
         let b = nr * br;
-        let (mut header, model_impl, mut pvals) = model_header(model, runs[0].params);
+        let (mut header, model_impl, mut pvals, gen) = model_header(model, runs[0].params);
         header.push_str(&format!(
             "const RWG: u32 = {}u;\n",
             trajectory_workgroup(
@@ -1326,6 +1280,21 @@ impl GpuBackend {
         header.push_str(&format!(
             "const PPT: u32 = {ppt}u;\nconst RBP: u32 = {rbp}u;\n"
         ));
+        // the parameters as a uniform where they fit one binding (lib/params); SDPF_GPU_PAR_STORAGE
+        // keeps them in storage (A/B)
+        let par_words = pvals.len() + if np > 0 { (nr - 1) * np } else { 0 };
+        let par_uniform = np > 0
+            && (par_words.div_ceil(4) * 16) as u64
+                <= self.ctx.limits.max_uniform_buffer_binding_size
+            && std::env::var_os("SDPF_GPU_PAR_STORAGE").is_none();
+        header.push_str(&format!(
+            "const PAR_UNIFORM: bool = {par_uniform};\nconst NPV: u32 = {}u;\nconst NRUNS: u32 = {nr}u;\n",
+            par_words.div_ceil(4).max(1)
+        ));
+        if !gen.is_empty() {
+            header.push_str(super::preprocess::GEN_MARK);
+            header.push_str(&gen);
+        }
         if np > 0 {
             for run in &runs[1..] {
                 pvals.extend(run.params.iter().map(|&v| v as f32));
@@ -1346,10 +1315,11 @@ impl GpuBackend {
         // gradient sums the same slices in the same order side by side as alone
         let bn_r = br * cfg.n;
         let cap = self.chunk_cap();
+        let max_chunks = self.opts.max_chunks;
         let (ncr, chunk) = if np == 0 {
             grad_chunks(bn_r, np, cap)
         } else {
-            let mut c = grad_chunks(bn_r, np, cap).1;
+            let mut c = grad_chunks_max(bn_r, np, cap, max_chunks).1;
             // many runs side by side: longer chunks (up to the cap) keep the gradient slices
             // [R x chunks][NP] within one binding; a run's gradient then sums its particles in
             // fewer, longer slices (the same sum up to f32 rounding)
@@ -1359,9 +1329,8 @@ impl GpuBackend {
                 .max_storage_buffer_binding_size
                 .min(self.ctx.limits.max_buffer_size);
             let bytes = |c: usize| 4 * (nr * bn_r.div_ceil(c) * np + nr * bn_r) as u64;
-            // (past a software adapter's cap of one particle too, up to a hardware GPU's 16,
-            // when one pass must hold more particles than one-particle slices allow: the
-            // kernels then check llvmpipe's loop limit and report it)
+            // (past a lower cap too, up to MAX_CHUNK_LEN, when one pass must hold more
+            // particles than the capped slices allow: the kernels check llvmpipe's loop limit)
             while c < cap.max(MAX_CHUNK_LEN) && bytes(c) > lim {
                 c += 1;
             }

@@ -287,6 +287,13 @@ impl GpuContext {
             // the expanded source, for reading and profiling a kernel outside sdpf
             let _ = std::fs::write(format!("{dir}/{stage}.wgsl"), &src);
         }
+        // bindings after 0 are storage buffers unless the source declares them uniform (the
+        // parameters, lib/params)
+        let uniform: Vec<u32> = src
+            .lines()
+            .filter(|l| l.contains("var<uniform>"))
+            .filter_map(|l| l.split("@binding(").nth(1)?.split(')').next()?.parse().ok())
+            .collect();
         let key = format!("{stage}\n{src}");
         if let Some(k) = self.kernels.lock().unwrap().get(&key) {
             return Ok(k.clone());
@@ -320,7 +327,11 @@ impl GpuContext {
                 binding: i + 1,
                 visibility: wgpu::ShaderStages::COMPUTE,
                 ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Storage { read_only: false },
+                    ty: if uniform.contains(&(i + 1)) {
+                        wgpu::BufferBindingType::Uniform
+                    } else {
+                        wgpu::BufferBindingType::Storage { read_only: false }
+                    },
                     has_dynamic_offset: false,
                     min_binding_size: None,
                 },
@@ -367,6 +378,26 @@ impl GpuContext {
         });
         self.kernels.lock().unwrap().insert(key, k.clone());
         Ok(k)
+    }
+
+    /// The parameter buffer: a storage buffer that can also be bound as a uniform (lib/params).
+    pub fn params_buffer(&self, bytes: u64) -> Result<wgpu::Buffer, GpuError> {
+        let size = bytes.max(16).div_ceil(16) * 16;
+        if size > self.limits.max_storage_buffer_binding_size {
+            return Err(GpuError::Usage(format!(
+                "the parameters need {size} bytes; the adapter binds at most {}",
+                self.limits.max_storage_buffer_binding_size
+            )));
+        }
+        Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("pbuf"),
+            size,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::UNIFORM
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        }))
     }
 
     pub fn storage(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer, GpuError> {

@@ -5,6 +5,7 @@
 //! [`adapter_summary`] describe the adapters for `sdpf info` and messages.
 pub mod backend;
 pub mod context;
+pub mod nfgen;
 pub mod preprocess;
 pub mod shaders;
 
@@ -58,9 +59,12 @@ pub struct GpuOptions {
     /// Hardware-GPU kernel shapes on any adapter (4 particles per propose_weigh thread, 16
     /// children per resample_bwd block), so tests on lavapipe cover what a GPU runs.
     pub hardware_shapes: bool,
-    /// Most particles per backward chunk of a model with parameters (`None`: 1 on a software
-    /// adapter, backend::SOFTWARE_CHUNK_LEN; 16 on a hardware GPU).
+    /// Most particles per backward chunk of a model with parameters (`None`: 16,
+    /// backend::SOFTWARE_CHUNK_LEN on a software adapter and MAX_CHUNK_LEN on a hardware GPU).
     pub max_chunk_len: Option<usize>,
+    /// Target count of backward chunks per run (`None`: `SDPF_GPU_MAX_CHUNKS`, else 1024);
+    /// with `max_chunk_len`, tests force long chunks.
+    pub max_chunks: Option<usize>,
     /// Keep propose_weigh_bwd and resample_bwd separate for a model without parameters too.
     /// By default such a model runs them as one kernel (propose_resample_bwd.wgsl), which
     /// leaves dL/du and dL/dparent (Field::Du, Field::Gpar) unwritten; the stage tests set this

@@ -9,6 +9,19 @@
 //! times slower than straight-line code, so the per-dimension loops are unrolled here.
 use std::collections::{HashMap, HashSet};
 
+/// Marks where a model header's generated functions start (src/gpu/nfgen.rs). "model_header"
+/// (included by every stage) is the text before it: constants only, since the functions use
+/// the model stages' `par` and `gadd`; "model_gen" (pulled in with "model") is the rest.
+pub const GEN_MARK: &str = "// @model_gen: functions generated for the model (src/gpu/nfgen.rs)\n";
+
+/// (constants, generated functions) of a model header.
+pub fn split_header(header: &str) -> (&str, &str) {
+    match header.find(GEN_MARK) {
+        Some(i) => (&header[..i], &header[i + GEN_MARK.len()..]),
+        None => (header, ""),
+    }
+}
+
 /// Expand `#include "..."` lines recursively; `resolve` maps an include name to its text.
 pub fn expand(
     name: &str,
@@ -198,6 +211,30 @@ pub fn mulwide_file(int64: bool) -> &'static str {
     } else {
         "lib/mulwide16.wgsl"
     }
+}
+
+/// The "lib/params" include: binding 1, the parameters of every run (run r's from r * NP,
+/// PBASE set by the stage), and `par(i)`, parameter i of the current run. Where the header
+/// says `const PAR_UNIFORM: bool = true;` they are a uniform array of NPV vec4s: llvmpipe loads
+/// a uniform at a constant offset once for all lanes, where a storage load is a loop over the
+/// lanes (and the generated flows read thousands of parameters at constant offsets); with one
+/// run (NRUNS = 1) the offset is that constant. Otherwise a storage array.
+pub fn params_decl(header: &str) -> String {
+    let mut s =
+        String::from("// Start of the current run's parameters.\nvar<private> PBASE: u32;\n");
+    if header.contains("const PAR_UNIFORM: bool = true;") {
+        s.push_str(
+            "@group(0) @binding(1) var<uniform> pbuf: array<vec4<f32>, NPV>;\n\
+             fn par(i: u32) -> f32 {\n    if NRUNS == 1u {\n        return pbuf[i >> 2u][i & 3u];\n    }\n\
+             \x20   let k = PBASE + i;\n    return pbuf[k >> 2u][k & 3u];\n}\n",
+        );
+    } else {
+        s.push_str(
+            "@group(0) @binding(1) var<storage, read_write> pbuf: array<f32>;\n\
+             fn par(i: u32) -> f32 {\n    return pbuf[PBASE + i];\n}\n",
+        );
+    }
+    s
 }
 
 /// The particle-vector accessors, generated for the header's D: the "lib/pvec_fwd" include

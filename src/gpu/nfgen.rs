@@ -1,0 +1,369 @@
+//! Straight-line WGSL for the NF-DPF's flows, generated for one model's shapes (the include
+//! "model_header" carries it; lib/nf.wgsl composes the model from it).
+//!
+//! Why generated: a software adapter (lavapipe) runs each SIMD lane's access to a private array
+//! at a run-time index, and each storage load at a non-constant offset, as a loop over the
+//! lanes, and llvmpipe ends a kernel's loops after 65535 iterations in all. The generic loops
+//! over layers, units and inputs did all three for every multiply-add of the coupling MLPs.
+//! Here every index and parameter offset is a literal, so the arrays stay in registers and no
+//! flow code loops. The arithmetic is the loops' own, in the same order (the results do not
+//! change), and the backward reuses the forward's coupling outputs instead of recomputing them.
+//!
+//! Per flow f (0 = dynamic T, 1 = proposal F, 2 = measurement G; a missing flow gets stubs that
+//! are never called) and coupling layer l:
+//! - `nfl_st_f_l(keep, ctx) -> St`: the layer's MLP input, hidden activations, s, tanh(s/3), t;
+//! - `nfl_bwd_f_l(st, gout, want) -> WV`: dL/d(MLP input), adding the parameter gradient
+//!   through `gadd` when `want`;
+//! - `nfl_fwd_f`, `nfl_inv_f`, `nfl_fwd_bwd_f`, `nfl_inv_bwd_f`: the whole flow and its inverse
+//!   with their backward passes (signatures as in lib/nf.wgsl).
+use crate::model::nf_dpf::NfDpf;
+use crate::model::realnvp::{Coupling, Flow};
+use std::fmt::Write;
+
+/// The NF part of the model header's constants (parameter offsets, array sizes); the caller has
+/// declared D, M, MAXV and DB. The functions (`nf_functions`) follow preprocess::GEN_MARK.
+pub fn nf_header(nf: &NfDpf) -> String {
+    let s = &nf.spec;
+    let (d, m) = (s.d, s.m);
+    let nact = s.hidden.iter().sum::<usize>().max(1);
+    let half = d.max(m).div_ceil(2);
+    // widest MLP input, hidden layer or output
+    let maxw = s
+        .hidden
+        .iter()
+        .cloned()
+        .chain([half + d.max(m), 2 * half])
+        .max()
+        .unwrap();
+    format!(
+        "const NP: u32 = {}u;\nconst HAS_PARAMS: bool = true;\nconst NF_BOOTSTRAP: bool = {};\n\
+         const OFF_AMAT: u32 = {}u;\nconst OFF_ABIAS: u32 = {}u;\nconst OFF_LOGSIG: u32 = {}u;\n\
+         const OFF_CMAT: u32 = {}u;\nconst OFF_CBIAS: u32 = {}u;\nconst OFF_LOGS: u32 = {}u;\n\
+         const NACT: u32 = {nact}u;\nconst MAXW: u32 = {maxw}u;\nconst NL: u32 = {}u;\nconst NPG: u32 = {}u;\n",
+        nf.layout.len,
+        s.bootstrap,
+        nf.off_a_mat,
+        nf.off_a_bias,
+        nf.off_logsig,
+        nf.off_c_mat,
+        nf.off_c_bias,
+        nf.off_logs,
+        s.layers,
+        nf.layout.len.max(1),
+    )
+}
+
+/// The generated functions for `nf`.
+pub fn nf_functions(nf: &NfDpf) -> String {
+    let hid = &nf.spec.hidden;
+    // activation offsets of each hidden layer in St.acts
+    let mut hoff = vec![0usize; hid.len()];
+    for k in 1..hid.len() {
+        hoff[k] = hoff[k - 1] + hid[k - 1];
+    }
+    let mut s = String::new();
+    for (f, flow) in [Some(&nf.flow_t), nf.flow_f.as_ref(), Some(&nf.flow_g)]
+        .into_iter()
+        .enumerate()
+    {
+        match flow {
+            Some(flow) => {
+                for (l, c) in flow.layers.iter().enumerate() {
+                    s.push_str(&coupling_st(f, l, c, &hoff));
+                    s.push_str(&coupling_bwd(f, l, c, &hoff));
+                }
+                s.push_str(&flow_fns(f, flow));
+            }
+            None => s.push_str(&stubs(f)),
+        }
+    }
+    s
+}
+
+fn lit(i: usize) -> String {
+    format!("{i}u")
+}
+
+/// `par(b) + par(w + i) * in[i] + ...` for output unit `o` of a dense layer with inputs `inp`.
+fn dense(w: usize, b: usize, ni: usize, o: usize, inp: &dyn Fn(usize) -> String) -> String {
+    let mut e = format!("par({})", lit(b + o));
+    for i in 0..ni {
+        write!(e, " + par({}) * {}", lit(w + o * ni + i), inp(i)).unwrap();
+    }
+    e
+}
+
+fn coupling_st(f: usize, l: usize, c: &Coupling, hoff: &[usize]) -> String {
+    let m = &c.mlp;
+    let (na, nb, nc) = (c.ia.len(), c.ib.len(), c.ctx);
+    let nh = m.n_layers() - 1;
+    let mut s = format!("fn nfl_st_{f}_{l}(keep: V, ctx: V) -> St {{\n    var r: St;\n");
+    for (k, &i) in c.ia.iter().enumerate() {
+        writeln!(s, "    r.inp[{k}] = keep[{i}];").unwrap();
+    }
+    for k in 0..nc {
+        writeln!(s, "    r.inp[{}] = ctx[{k}];", na + k).unwrap();
+    }
+    let layer_in = |k: usize| -> Box<dyn Fn(usize) -> String> {
+        if k == 0 {
+            Box::new(|i| format!("r.inp[{i}]"))
+        } else {
+            let o = hoff[k - 1];
+            Box::new(move |i| format!("r.acts[{}]", o + i))
+        }
+    };
+    for k in 0..nh {
+        let (ni, no) = (m.dims[k], m.dims[k + 1]);
+        let inp = layer_in(k);
+        for o in 0..no {
+            writeln!(
+                s,
+                "    r.acts[{}] = tanh_safe({});",
+                hoff[k] + o,
+                dense(m.w_off[k], m.b_off[k], ni, o, &*inp)
+            )
+            .unwrap();
+        }
+    }
+    let inp = layer_in(nh);
+    let ni = m.dims[nh];
+    for j in 0..nb {
+        writeln!(
+            s,
+            "    r.th[{j}] = tanh_safe(({}) / SCALE_BOUND);\n    r.s[{j}] = SCALE_BOUND * r.th[{j}];\n    r.t[{j}] = {};",
+            dense(m.w_off[nh], m.b_off[nh], ni, j, &*inp),
+            dense(m.w_off[nh], m.b_off[nh], ni, nb + j, &*inp)
+        )
+        .unwrap();
+    }
+    s.push_str("    return r;\n}\n");
+    s
+}
+
+/// Reverse mode of the coupling MLP (lib/nf.wgsl's former mlp_bwd, unrolled): from dL/d(out)
+/// in `gout` to dL/d(input); the hidden activations come from the forward's St.
+fn coupling_bwd(f: usize, l: usize, c: &Coupling, hoff: &[usize]) -> String {
+    let m = &c.mlp;
+    let nh = m.n_layers() - 1;
+    let mut s = format!("fn nfl_bwd_{f}_{l}(st: St, gout: WV, want: bool) -> WV {{\n");
+    // g{k}: dL/d(output of layer k) (pre-activation for hidden layers)
+    let act = |k: usize, i: usize| -> String {
+        if k == 0 {
+            format!("st.inp[{i}]")
+        } else {
+            format!("st.acts[{}]", hoff[k - 1] + i)
+        }
+    };
+    let mut gname = "gout".to_string();
+    for k in (0..=nh).rev() {
+        let (ni, no) = (m.dims[k], m.dims[k + 1]);
+        let (w, b) = (m.w_off[k], m.b_off[k]);
+        // the weight gradient g_o * a_i: a loop over the units, unrolled over the inputs. A
+        // storage update is a loop over the SIMD lanes on llvmpipe, so one site per input
+        // instead of one per weight keeps the kernel small enough to compile in seconds;
+        // its offset is not constant either way (each thread has its own slice)
+        writeln!(
+            s,
+            "    if want {{\n        var gv = {gname};\n        for (var o = 0u; o < {no}u; o++) {{\n            let go = gv[o];\n            gadd({} + o, go);\n            let wo = {} + o * {ni}u;",
+            lit(b),
+            lit(w)
+        )
+        .unwrap();
+        for i in 0..ni {
+            writeln!(s, "            gadd(wo + {}, go * {});", lit(i), act(k, i)).unwrap();
+        }
+        s.push_str("        }\n    }\n");
+        writeln!(s, "    var g{k}: WV;").unwrap();
+        for i in 0..ni {
+            let terms: Vec<String> = (0..no)
+                .map(|o| format!("{gname}[{o}] * par({})", lit(w + o * ni + i)))
+                .collect();
+            if k > 0 {
+                let a = act(k, i);
+                writeln!(
+                    s,
+                    "    g{k}[{i}] = ({}) * (1.0 - {a} * {a});",
+                    terms.join(" + ")
+                )
+                .unwrap();
+            } else {
+                writeln!(s, "    g{k}[{i}] = {};", terms.join(" + ")).unwrap();
+            }
+        }
+        gname = format!("g{k}");
+    }
+    writeln!(s, "    return {gname};\n}}").unwrap();
+    s
+}
+
+fn flow_fns(f: usize, flow: &Flow) -> String {
+    let nl = flow.layers.len();
+    let mut s = String::new();
+    // forward and inverse, recording each layer's input and St for the backward
+    writeln!(
+        s,
+        "fn nfl_fwd_{f}(x: ptr<function, V>, ctx: V, rec: ptr<function, FR>) -> f32 {{\n    var ld = 0.0;"
+    )
+    .unwrap();
+    for (l, c) in flow.layers.iter().enumerate() {
+        writeln!(
+            s,
+            "    {{\n        (*rec).ins[{l}] = *x;\n        let st = nfl_st_{f}_{l}(*x, ctx);\n        (*rec).sts[{l}] = st;"
+        )
+        .unwrap();
+        for (j, &i) in c.ib.iter().enumerate() {
+            writeln!(
+                s,
+                "        (*x)[{i}] = (*x)[{i}] * exp(st.s[{j}]) + st.t[{j}];\n        ld += st.s[{j}];"
+            )
+            .unwrap();
+        }
+        s.push_str("    }\n");
+    }
+    s.push_str("    return ld;\n}\n");
+    writeln!(
+        s,
+        "fn nfl_inv_{f}(y: ptr<function, V>, ctx: V, rec: ptr<function, FR>) -> f32 {{\n    var ld = 0.0;"
+    )
+    .unwrap();
+    for l in (0..nl).rev() {
+        let c = &flow.layers[l];
+        writeln!(
+            s,
+            "    {{\n        (*rec).ins[{l}] = *y;\n        let st = nfl_st_{f}_{l}(*y, ctx);\n        (*rec).sts[{l}] = st;"
+        )
+        .unwrap();
+        for (j, &i) in c.ib.iter().enumerate() {
+            writeln!(
+                s,
+                "        (*y)[{i}] = ((*y)[{i}] - st.t[{j}]) * exp(-st.s[{j}]);\n        ld -= st.s[{j}];"
+            )
+            .unwrap();
+        }
+        s.push_str("    }\n");
+    }
+    s.push_str("    return ld;\n}\n");
+
+    // backward of the forward: g holds dL/dy on entry, dL/dx on exit
+    writeln!(
+        s,
+        "fn nfl_fwd_bwd_{f}(rec: FR, g: ptr<function, V>, gld: f32, gc: ptr<function, V>, want: bool) {{"
+    )
+    .unwrap();
+    for l in (0..nl).rev() {
+        let c = &flow.layers[l];
+        let nb = c.ib.len();
+        writeln!(
+            s,
+            "    {{\n        let inp = rec.ins[{l}];\n        let st = rec.sts[{l}];\n        var gout: WV;"
+        )
+        .unwrap();
+        for (j, &i) in c.ib.iter().enumerate() {
+            writeln!(
+                s,
+                "        {{\n            let gy = (*g)[{i}];\n            let e = exp(st.s[{j}]);\n            let gs = gy * inp[{i}] * e + gld;\n            (*g)[{i}] = gy * e;\n            gout[{j}] = gs * (1.0 - st.th[{j}] * st.th[{j}]);\n            gout[{}] = gy;\n        }}",
+                nb + j
+            )
+            .unwrap();
+        }
+        s.push_str(&bwd_tail(f, l, c));
+    }
+    s.push_str("}\n");
+
+    // backward of the inverse: g holds dL/dx on entry, dL/dy on exit
+    writeln!(
+        s,
+        "fn nfl_inv_bwd_{f}(rec: FR, g: ptr<function, V>, gld: f32, gc: ptr<function, V>, want: bool) {{"
+    )
+    .unwrap();
+    for (l, c) in flow.layers.iter().enumerate() {
+        let nb = c.ib.len();
+        writeln!(
+            s,
+            "    {{\n        let inp = rec.ins[{l}];\n        let st = rec.sts[{l}];\n        var gout: WV;"
+        )
+        .unwrap();
+        for (j, &i) in c.ib.iter().enumerate() {
+            writeln!(
+                s,
+                "        {{\n            let gx = (*g)[{i}];\n            let e = exp(-st.s[{j}]);\n            let out_b = (inp[{i}] - st.t[{j}]) * e;\n            let gs = -gx * out_b - gld;\n            (*g)[{i}] = gx * e;\n            gout[{j}] = gs * (1.0 - st.th[{j}] * st.th[{j}]);\n            gout[{}] = -gx * e;\n        }}",
+                nb + j
+            )
+            .unwrap();
+        }
+        s.push_str(&bwd_tail(f, l, c));
+    }
+    s.push_str("}\n");
+    s
+}
+
+/// The MLP backward of layer l and the scatter of dL/d(input) to the kept half and context.
+fn bwd_tail(f: usize, l: usize, c: &Coupling) -> String {
+    let na = c.ia.len();
+    let mut s = format!("        let gin = nfl_bwd_{f}_{l}(st, gout, want);\n");
+    for (k, &i) in c.ia.iter().enumerate() {
+        writeln!(s, "        (*g)[{i}] += gin[{k}];").unwrap();
+    }
+    for k in 0..c.ctx {
+        writeln!(s, "        (*gc)[{k}] += gin[{}];", na + k).unwrap();
+    }
+    s.push_str("    }\n");
+    s
+}
+
+fn stubs(f: usize) -> String {
+    format!(
+        "fn nfl_fwd_{f}(x: ptr<function, V>, ctx: V, rec: ptr<function, FR>) -> f32 {{\n    return 0.0;\n}}\n\
+         fn nfl_inv_{f}(y: ptr<function, V>, ctx: V, rec: ptr<function, FR>) -> f32 {{\n    return 0.0;\n}}\n\
+         fn nfl_fwd_bwd_{f}(rec: FR, g: ptr<function, V>, gld: f32, gc: ptr<function, V>, want: bool) {{}}\n\
+         fn nfl_inv_bwd_{f}(rec: FR, g: ptr<function, V>, gld: f32, gc: ptr<function, V>, want: bool) {{}}\n"
+    )
+}
+
+/// The build-time stand-in header of lib/defaults/ for a small NF-DPF (d = 3, m = 2, two
+/// coupling layers of width 4): build.rs validates every stage against it.
+pub fn stand_in_header(bootstrap: bool) -> String {
+    use crate::model::nf_dpf::NfDpfSpec;
+    let mut spec = NfDpfSpec::new(3, 2);
+    spec.hidden = vec![4];
+    spec.bootstrap = bootstrap;
+    let nf = NfDpf::new(spec);
+    format!(
+        "// Stand-in for the generated model header (build-time validation only), written by\n\
+         // src/gpu/nfgen.rs's test `stand_in_headers_are_current` (SDPF_BLESS=1 rewrites it).\n\
+         const D: u32 = 3u;\nconst M: u32 = 2u;\nconst MAXV: u32 = 3u;\nconst DB: u32 = 1u;\n\
+         const RWG: u32 = 256u;\nconst PPT: u32 = 4u;\nconst RBP: u32 = 16u;\n\
+         const PAR_UNIFORM: bool = {};\nconst NPV: u32 = {}u;\nconst NRUNS: u32 = 2u;\n{}{}{}",
+        // one stand-in binds the parameters as a uniform, the other as storage (lib/params)
+        !bootstrap,
+        (2 * nf.layout.len).div_ceil(4),
+        nf_header(&nf),
+        crate::gpu::preprocess::GEN_MARK,
+        nf_functions(&nf)
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// build.rs validates the stages against lib/defaults/nf*_header.wgsl: they must be what
+    /// this generator writes, or a WGSL error in generated code would pass the build.
+    #[test]
+    fn stand_in_headers_are_current() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders/lib/defaults");
+        for (file, boot) in [("nf_header.wgsl", false), ("nf_boot_header.wgsl", true)] {
+            let want = stand_in_header(boot);
+            let path = dir.join(file);
+            if std::env::var("SDPF_BLESS").is_ok() {
+                std::fs::write(&path, &want).unwrap();
+            }
+            let got = std::fs::read_to_string(&path).unwrap();
+            assert!(
+                got == want,
+                "{} is stale: run SDPF_BLESS=1 cargo test --lib stand_in_headers",
+                path.display()
+            );
+        }
+    }
+}
