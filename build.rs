@@ -94,7 +94,10 @@ fn main() {
             }
         }
     }
-    if !errors.is_empty() {
+    // SDPF_STAND_INS_STALE=1: build anyway, so that the test stand_in_headers_are_current can
+    // rewrite the generated stand-in headers (SDPF_BLESS=1) after the generator changed
+    println!("cargo:rerun-if-env-changed=SDPF_STAND_INS_STALE");
+    if !errors.is_empty() && std::env::var_os("SDPF_STAND_INS_STALE").is_none() {
         panic!("WGSL validation failed:\n{}", errors.join("\n\n"));
     }
     let mut gen = String::from("/// (name, source) of every file under shaders/.\npub static SOURCES: &[(&str, &str)] = &[\n");

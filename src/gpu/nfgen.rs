@@ -61,7 +61,10 @@ pub fn nf_functions(nf: &NfDpf) -> String {
     for k in 1..hid.len() {
         hoff[k] = hoff[k - 1] + hid[k - 1];
     }
-    let mut s = String::new();
+    let (d, m) = (nf.spec.d, nf.spec.m);
+    let mut s = diag_fns("d", d) + &diag_fns("m", m);
+    s.push_str(&pmv_fns("a", d, d, nf.off_a_mat, nf.off_a_bias));
+    s.push_str(&pmv_fns("c", m, d, nf.off_c_mat, nf.off_c_bias));
     for (f, flow) in [Some(&nf.flow_t), nf.flow_f.as_ref(), Some(&nf.flow_g)]
         .into_iter()
         .enumerate()
@@ -77,6 +80,76 @@ pub fn nf_functions(nf: &NfDpf) -> String {
             None => s.push_str(&stubs(f)),
         }
     }
+    s
+}
+
+/// `diag_logpdf_{sfx}(x, mu, logs)`: log N(x; mu, diag exp(logs)^2) over the first n entries,
+/// and its backward `diag_logpdf_bwd_{sfx}`.
+fn diag_fns(sfx: &str, n: usize) -> String {
+    let mut s =
+        format!("fn diag_logpdf_{sfx}(x: V, mu: V, logs: u32) -> f32 {{\n    var lp = 0.0;\n");
+    for i in 0..n {
+        writeln!(
+            s,
+            "    {{\n        let ls = par(logs + {i}u);\n        let z = (x[{i}] - mu[{i}]) * exp(-ls);\n        lp -= 0.5 * z * z + ls + HALF_LOG_2PI;\n    }}"
+        )
+        .unwrap();
+    }
+    s.push_str("    return lp;\n}\n");
+    writeln!(
+        s,
+        "fn diag_logpdf_bwd_{sfx}(x: V, mu: V, logs: u32, g: f32, gx: ptr<function, V>, gmu: ptr<function, V>, glogs: ptr<function, V>) {{"
+    )
+    .unwrap();
+    for i in 0..n {
+        writeln!(
+            s,
+            "    {{\n        let inv = exp(-par(logs + {i}u));\n        let z = (x[{i}] - mu[{i}]) * inv;\n        (*gx)[{i}] -= g * z * inv;\n        (*gmu)[{i}] += g * z * inv;\n        (*glogs)[{i}] += g * (z * z - 1.0);\n    }}"
+        )
+        .unwrap();
+    }
+    s.push_str("}\n");
+    s
+}
+
+/// `pmv_{name}(v) = W v + b` for the (rows x cols) matrix at `w` and bias at `b` (the CPU's
+/// order: bias first), and `pmv_{name}_bwd(v, g, gv, want)`: the parameter gradient (when
+/// `want`) and dL/dv added to gv.
+fn pmv_fns(name: &str, rows: usize, cols: usize, w: usize, b: usize) -> String {
+    let mut s = format!("fn pmv_{name}(v: V) -> V {{\n    var out: V;\n");
+    for r in 0..rows {
+        writeln!(
+            s,
+            "    out[{r}] = {};",
+            dense(w, b, cols, r, &|c| format!("v[{c}]"))
+        )
+        .unwrap();
+    }
+    s.push_str("    return out;\n}\n");
+    writeln!(
+        s,
+        "fn pmv_{name}_bwd(v: V, g: V, gv: ptr<function, V>, want: bool) {{\n    if want {{"
+    )
+    .unwrap();
+    for r in 0..rows {
+        for c in 0..cols {
+            writeln!(
+                s,
+                "        gadd({}, g[{r}] * v[{c}]);",
+                lit(w + r * cols + c)
+            )
+            .unwrap();
+        }
+        writeln!(s, "        gadd({}, g[{r}]);", lit(b + r)).unwrap();
+    }
+    s.push_str("    }\n");
+    for c in 0..cols {
+        let terms: Vec<String> = (0..rows)
+            .map(|r| format!("par({}) * g[{r}]", lit(w + r * cols + c)))
+            .collect();
+        writeln!(s, "    (*gv)[{c}] += {};", terms.join(" + ")).unwrap();
+    }
+    s.push_str("}\n");
     s
 }
 
@@ -245,51 +318,45 @@ fn flow_fns(f: usize, flow: &Flow) -> String {
     s.push_str("    return ld;\n}\n");
 
     // backward of the forward: g holds dL/dy on entry, dL/dx on exit
-    writeln!(
-        s,
-        "fn nfl_fwd_bwd_{f}(rec: FR, g: ptr<function, V>, gld: f32, gc: ptr<function, V>, want: bool) {{"
-    )
-    .unwrap();
-    for l in (0..nl).rev() {
-        let c = &flow.layers[l];
-        let nb = c.ib.len();
-        writeln!(
-            s,
-            "    {{\n        let inp = rec.ins[{l}];\n        let st = rec.sts[{l}];\n        var gout: WV;"
+    let fwd_j = |j: usize, i: usize, nb: usize| {
+        format!(
+            "            let gy = (*g)[{i}];\n            let e = exp(st.s[{j}]);\n            let gs = gy * inp[{i}] * e + gld;\n            (*g)[{i}] = gy * e;\n            gout[{j}] = gs * (1.0 - st.th[{j}] * st.th[{j}]);\n            gout[{}] = gy;\n",
+            nb + j
         )
-        .unwrap();
-        for (j, &i) in c.ib.iter().enumerate() {
-            writeln!(
-                s,
-                "        {{\n            let gy = (*g)[{i}];\n            let e = exp(st.s[{j}]);\n            let gs = gy * inp[{i}] * e + gld;\n            (*g)[{i}] = gy * e;\n            gout[{j}] = gs * (1.0 - st.th[{j}] * st.th[{j}]);\n            gout[{}] = gy;\n        }}",
-                nb + j
-            )
-            .unwrap();
-        }
-        s.push_str(&bwd_tail(f, l, c));
-    }
-    s.push_str("}\n");
-
+    };
+    s.push_str(&flow_bwd(f, "fwd", flow, (0..nl).rev(), &fwd_j));
     // backward of the inverse: g holds dL/dx on entry, dL/dy on exit
-    writeln!(
-        s,
-        "fn nfl_inv_bwd_{f}(rec: FR, g: ptr<function, V>, gld: f32, gc: ptr<function, V>, want: bool) {{"
-    )
-    .unwrap();
-    for (l, c) in flow.layers.iter().enumerate() {
-        let nb = c.ib.len();
+    let inv_j = |j: usize, i: usize, nb: usize| {
+        format!(
+            "            let gx = (*g)[{i}];\n            let e = exp(-st.s[{j}]);\n            let out_b = (inp[{i}] - st.t[{j}]) * e;\n            let gs = -gx * out_b - gld;\n            (*g)[{i}] = gx * e;\n            gout[{j}] = gs * (1.0 - st.th[{j}] * st.th[{j}]);\n            gout[{}] = -gx * e;\n",
+            nb + j
+        )
+    };
+    s.push_str(&flow_bwd(f, "inv", flow, 0..nl, &inv_j));
+    s
+}
+
+/// `nfl_{dir}_bwd_f`: the layers in `order`, each from its recorded input and St: `per_j(j, i,
+/// nb)` turns dL/d(output x_B[j] = x[i]) into dL/d(input) and the MLP's output adjoint `gout`.
+fn flow_bwd(
+    f: usize,
+    dir: &str,
+    flow: &Flow,
+    order: impl Iterator<Item = usize>,
+    per_j: &dyn Fn(usize, usize, usize) -> String,
+) -> String {
+    let mut s = format!(
+        "fn nfl_{dir}_bwd_{f}(rec: FR, g: ptr<function, V>, gld: f32, gc: ptr<function, V>, want: bool) {{\n"
+    );
+    for l in order {
+        let c = &flow.layers[l];
         writeln!(
             s,
             "    {{\n        let inp = rec.ins[{l}];\n        let st = rec.sts[{l}];\n        var gout: WV;"
         )
         .unwrap();
         for (j, &i) in c.ib.iter().enumerate() {
-            writeln!(
-                s,
-                "        {{\n            let gx = (*g)[{i}];\n            let e = exp(-st.s[{j}]);\n            let out_b = (inp[{i}] - st.t[{j}]) * e;\n            let gs = -gx * out_b - gld;\n            (*g)[{i}] = gx * e;\n            gout[{j}] = gs * (1.0 - st.th[{j}] * st.th[{j}]);\n            gout[{}] = -gx * e;\n        }}",
-                nb + j
-            )
-            .unwrap();
+            writeln!(s, "        {{\n{}        }}", per_j(j, i, c.ib.len())).unwrap();
         }
         s.push_str(&bwd_tail(f, l, c));
     }
@@ -361,7 +428,8 @@ mod tests {
             let got = std::fs::read_to_string(&path).unwrap();
             assert!(
                 got == want,
-                "{} is stale: run SDPF_BLESS=1 cargo test --lib stand_in_headers",
+                "{} is stale: run SDPF_STAND_INS_STALE=1 SDPF_BLESS=1 cargo test --lib \
+                 stand_in_headers, then build without SDPF_STAND_INS_STALE",
                 path.display()
             );
         }

@@ -24,6 +24,125 @@ const MAXW: u32 = 5u;
 const NL: u32 = 2u;
 const NPG: u32 = 135u;
 // @model_gen: functions generated for the model (src/gpu/nfgen.rs)
+fn diag_logpdf_d(x: V, mu: V, logs: u32) -> f32 {
+    var lp = 0.0;
+    {
+        let ls = par(logs + 0u);
+        let z = (x[0] - mu[0]) * exp(-ls);
+        lp -= 0.5 * z * z + ls + HALF_LOG_2PI;
+    }
+    {
+        let ls = par(logs + 1u);
+        let z = (x[1] - mu[1]) * exp(-ls);
+        lp -= 0.5 * z * z + ls + HALF_LOG_2PI;
+    }
+    {
+        let ls = par(logs + 2u);
+        let z = (x[2] - mu[2]) * exp(-ls);
+        lp -= 0.5 * z * z + ls + HALF_LOG_2PI;
+    }
+    return lp;
+}
+fn diag_logpdf_bwd_d(x: V, mu: V, logs: u32, g: f32, gx: ptr<function, V>, gmu: ptr<function, V>, glogs: ptr<function, V>) {
+    {
+        let inv = exp(-par(logs + 0u));
+        let z = (x[0] - mu[0]) * inv;
+        (*gx)[0] -= g * z * inv;
+        (*gmu)[0] += g * z * inv;
+        (*glogs)[0] += g * (z * z - 1.0);
+    }
+    {
+        let inv = exp(-par(logs + 1u));
+        let z = (x[1] - mu[1]) * inv;
+        (*gx)[1] -= g * z * inv;
+        (*gmu)[1] += g * z * inv;
+        (*glogs)[1] += g * (z * z - 1.0);
+    }
+    {
+        let inv = exp(-par(logs + 2u));
+        let z = (x[2] - mu[2]) * inv;
+        (*gx)[2] -= g * z * inv;
+        (*gmu)[2] += g * z * inv;
+        (*glogs)[2] += g * (z * z - 1.0);
+    }
+}
+fn diag_logpdf_m(x: V, mu: V, logs: u32) -> f32 {
+    var lp = 0.0;
+    {
+        let ls = par(logs + 0u);
+        let z = (x[0] - mu[0]) * exp(-ls);
+        lp -= 0.5 * z * z + ls + HALF_LOG_2PI;
+    }
+    {
+        let ls = par(logs + 1u);
+        let z = (x[1] - mu[1]) * exp(-ls);
+        lp -= 0.5 * z * z + ls + HALF_LOG_2PI;
+    }
+    return lp;
+}
+fn diag_logpdf_bwd_m(x: V, mu: V, logs: u32, g: f32, gx: ptr<function, V>, gmu: ptr<function, V>, glogs: ptr<function, V>) {
+    {
+        let inv = exp(-par(logs + 0u));
+        let z = (x[0] - mu[0]) * inv;
+        (*gx)[0] -= g * z * inv;
+        (*gmu)[0] += g * z * inv;
+        (*glogs)[0] += g * (z * z - 1.0);
+    }
+    {
+        let inv = exp(-par(logs + 1u));
+        let z = (x[1] - mu[1]) * inv;
+        (*gx)[1] -= g * z * inv;
+        (*gmu)[1] += g * z * inv;
+        (*glogs)[1] += g * (z * z - 1.0);
+    }
+}
+fn pmv_a(v: V) -> V {
+    var out: V;
+    out[0] = par(9u) + par(0u) * v[0] + par(1u) * v[1] + par(2u) * v[2];
+    out[1] = par(10u) + par(3u) * v[0] + par(4u) * v[1] + par(5u) * v[2];
+    out[2] = par(11u) + par(6u) * v[0] + par(7u) * v[1] + par(8u) * v[2];
+    return out;
+}
+fn pmv_a_bwd(v: V, g: V, gv: ptr<function, V>, want: bool) {
+    if want {
+        gadd(0u, g[0] * v[0]);
+        gadd(1u, g[0] * v[1]);
+        gadd(2u, g[0] * v[2]);
+        gadd(9u, g[0]);
+        gadd(3u, g[1] * v[0]);
+        gadd(4u, g[1] * v[1]);
+        gadd(5u, g[1] * v[2]);
+        gadd(10u, g[1]);
+        gadd(6u, g[2] * v[0]);
+        gadd(7u, g[2] * v[1]);
+        gadd(8u, g[2] * v[2]);
+        gadd(11u, g[2]);
+    }
+    (*gv)[0] += par(0u) * g[0] + par(3u) * g[1] + par(6u) * g[2];
+    (*gv)[1] += par(1u) * g[0] + par(4u) * g[1] + par(7u) * g[2];
+    (*gv)[2] += par(2u) * g[0] + par(5u) * g[1] + par(8u) * g[2];
+}
+fn pmv_c(v: V) -> V {
+    var out: V;
+    out[0] = par(71u) + par(65u) * v[0] + par(66u) * v[1] + par(67u) * v[2];
+    out[1] = par(72u) + par(68u) * v[0] + par(69u) * v[1] + par(70u) * v[2];
+    return out;
+}
+fn pmv_c_bwd(v: V, g: V, gv: ptr<function, V>, want: bool) {
+    if want {
+        gadd(65u, g[0] * v[0]);
+        gadd(66u, g[0] * v[1]);
+        gadd(67u, g[0] * v[2]);
+        gadd(71u, g[0]);
+        gadd(68u, g[1] * v[0]);
+        gadd(69u, g[1] * v[1]);
+        gadd(70u, g[1] * v[2]);
+        gadd(72u, g[1]);
+    }
+    (*gv)[0] += par(65u) * g[0] + par(68u) * g[1];
+    (*gv)[1] += par(66u) * g[0] + par(69u) * g[1];
+    (*gv)[2] += par(67u) * g[0] + par(70u) * g[1];
+}
 fn nfl_st_0_0(keep: V, ctx: V) -> St {
     var r: St;
     r.inp[0] = keep[0];
