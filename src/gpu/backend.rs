@@ -165,14 +165,17 @@ struct Kernels {
     propose: Arc<Kernel>,
     normalise: Arc<Kernel>,
     normalise_bwd: Arc<Kernel>,
-    propose_bwd: Arc<Kernel>,
+    /// Compiled on first use (`lazy_kernel`): a forward alone never needs it, and llvmpipe
+    /// takes half a minute over the NF-DPF's.
+    propose_bwd: std::sync::OnceLock<Arc<Kernel>>,
     resample_bwd_sum: Arc<Kernel>,
     resample_bwd: Arc<Kernel>,
     resample_bwd_tail: Arc<Kernel>,
     /// propose_weigh_bwd, resample_bwd_sum and resample_bwd in one (models without parameters,
     /// unless GpuOptions::separate_backward).
     fused_bwd: Option<Arc<Kernel>>,
-    loss_pl: Arc<Kernel>,
+    /// Compiled on first use, as propose_bwd.
+    loss_pl: std::sync::OnceLock<Arc<Kernel>>,
     reduce_blocks: Arc<Kernel>,
     reduce: Arc<Kernel>,
 }
@@ -652,6 +655,23 @@ impl GpuBackend {
         if let Some(p) = &mut self.prof {
             p.totals.clear();
         }
+    }
+
+    /// propose_weigh_bwd or loss_pl of the current shape, compiled on first use.
+    fn lazy_kernel(&self, stage: &'static str) -> Result<Arc<Kernel>> {
+        let st = self.st()?;
+        let (cell, n_storage) = match stage {
+            "propose_weigh_bwd" => (&st.k.propose_bwd, 14),
+            "loss_pl" => (&st.k.loss_pl, 10),
+            _ => unreachable!("no lazy kernel {stage}"),
+        };
+        if let Some(k) = cell.get() {
+            return Ok(k.clone());
+        }
+        let k = self
+            .ctx
+            .kernel(stage, &st.shape.header, st.shape.model_impl, n_storage)?;
+        Ok(cell.get_or_init(|| k).clone())
     }
 
     fn st(&self) -> Result<&State> {
@@ -1380,7 +1400,7 @@ impl GpuBackend {
                 propose: k("propose_weigh", 10)?,
                 normalise: k("normalise", 4)?,
                 normalise_bwd: k("normalise_bwd", 5)?,
-                propose_bwd: k("propose_weigh_bwd", 14)?,
+                propose_bwd: Default::default(),
                 resample_bwd_sum: k("resample_bwd_sum", 2)?,
                 resample_bwd: k("resample_bwd", 11)?,
                 resample_bwd_tail: k("resample_bwd_tail", 6)?,
@@ -1392,7 +1412,7 @@ impl GpuBackend {
                 } else {
                     None
                 },
-                loss_pl: k("loss_pl", 10)?,
+                loss_pl: Default::default(),
                 reduce_blocks: k("reduce_grads_blocks", 2)?,
                 reduce: k("reduce_grads", 2)?,
             };
@@ -1653,8 +1673,8 @@ impl Backend for GpuBackend {
             st.pending_bwd = Some(t);
             return Ok(());
         }
+        let k = self.lazy_kernel("propose_weigh_bwd")?;
         let st = self.st()?;
-        let k = st.k.propose_bwd.clone();
         let tp = &st.tape;
         let bufs = [
             tp.pbuf.clone(),
@@ -1719,6 +1739,7 @@ impl Backend for GpuBackend {
 
     fn loss_pl_runs(&mut self, coefs: &[f64]) -> Result<Vec<f64>> {
         crate::filter::need_tape(self.st()?.shape.taped, "the PL loss")?;
+        let k = self.lazy_kernel("loss_pl")?;
         let st = self.st()?;
         let (b, n, t_len, nr, br) = (st.shape.b, st.shape.n, st.shape.t, st.shape.r, st.br);
         if coefs.len() != nr {
@@ -1728,7 +1749,6 @@ impl Backend for GpuBackend {
             )));
         }
         let block = st.cfg.pl_block;
-        let k = st.k.loss_pl.clone();
         let score_off = (st.nchunks * st.np * 4) as u64;
         let bn = b * n;
         let want = coefs.iter().any(|&c| c != 0.0) && st.np > 0;

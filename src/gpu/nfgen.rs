@@ -1,13 +1,16 @@
 //! Straight-line WGSL for the NF-DPF's flows, generated for one model's shapes (the include
-//! "model_header" carries it; lib/nf.wgsl composes the model from it).
+//! "model_gen", after preprocess::GEN_MARK in the header; lib/nf.wgsl composes the model).
 //!
 //! Why generated: a software adapter (lavapipe) runs each SIMD lane's access to a private array
 //! at a run-time index, and each storage load at a non-constant offset, as a loop over the
 //! lanes, and llvmpipe ends a kernel's loops after 65535 iterations in all. The generic loops
 //! over layers, units and inputs did all three for every multiply-add of the coupling MLPs.
-//! Here every index and parameter offset is a literal, so the arrays stay in registers and no
-//! flow code loops. The arithmetic is the loops' own, in the same order (the results do not
-//! change), and the backward reuses the forward's coupling outputs instead of recomputing them.
+//! Here every index and parameter offset is a literal, so the arrays stay in registers, and the
+//! parameters (a uniform binding where they fit, lib/params) load once per SIMD group. The one
+//! loop left is over each layer's units in the weight gradient (a storage update per weight,
+//! whose offset is per thread anyway; unrolled it made the kernel too long to compile). The
+//! arithmetic is the loops' own, in their order (the input adjoint of pmv_*_bwd sums a column
+//! before adding it), and the backward reuses the forward's coupling outputs (FR records).
 //!
 //! Per flow f (0 = dynamic T, 1 = proposal F, 2 = measurement G; a missing flow gets stubs that
 //! are never called) and coupling layer l:
@@ -39,7 +42,7 @@ pub fn nf_header(nf: &NfDpf) -> String {
         "const NP: u32 = {}u;\nconst HAS_PARAMS: bool = true;\nconst NF_BOOTSTRAP: bool = {};\n\
          const OFF_AMAT: u32 = {}u;\nconst OFF_ABIAS: u32 = {}u;\nconst OFF_LOGSIG: u32 = {}u;\n\
          const OFF_CMAT: u32 = {}u;\nconst OFF_CBIAS: u32 = {}u;\nconst OFF_LOGS: u32 = {}u;\n\
-         const NACT: u32 = {nact}u;\nconst MAXW: u32 = {maxw}u;\nconst NL: u32 = {}u;\nconst NPG: u32 = {}u;\n",
+         const NACT: u32 = {nact}u;\nconst MAXW: u32 = {maxw}u;\nconst NL: u32 = {}u;\n",
         nf.layout.len,
         s.bootstrap,
         nf.off_a_mat,
@@ -49,7 +52,6 @@ pub fn nf_header(nf: &NfDpf) -> String {
         nf.off_c_bias,
         nf.off_logs,
         s.layers,
-        nf.layout.len.max(1),
     )
 }
 

@@ -22,7 +22,6 @@ const OFF_LOGS: u32 = 73u;
 const NACT: u32 = 4u;
 const MAXW: u32 = 5u;
 const NL: u32 = 2u;
-const NPG: u32 = 135u;
 // @model_gen: functions generated for the model (src/gpu/nfgen.rs)
 fn diag_logpdf_d(x: V, mu: V, logs: u32) -> f32 {
     var lp = 0.0;
