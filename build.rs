@@ -62,16 +62,9 @@ fn main() {
             let vname = format!("{vname}, {mname}");
             let resolve = |inc: &str| -> Option<String> {
                 match inc {
-                    "model_header" => Some(preprocess::split_header(texts.get(*header)?).0.into()),
-                    "model_gen" => Some(preprocess::split_header(texts.get(*header)?).1.into()),
-                    "model" => Some(format!(
-                        "#include \"model_header\"\n#include \"model_gen\"\n#include \"{imp}\"\n"
-                    )),
                     "lib/mulwide" => texts.get(preprocess::mulwide_file(*int64)).cloned(),
-                    "lib/params" => Some(preprocess::params_decl(texts.get(*header)?)),
-                    "lib/pvec_fwd" | "lib/pvec_bwd" | "lib/pvec_rbwd" | "lib/pvec_rtail"
-                    | "lib/pvec_fused" => preprocess::particle_vectors(texts.get(*header)?, inc),
-                    other => texts.get(other).cloned(),
+                    other => preprocess::header_include(other, texts.get(*header)?, imp)
+                        .or_else(|| texts.get(other).cloned()),
                 }
             };
             let full = match preprocess::expand(stage, src, &resolve) {

@@ -22,14 +22,11 @@ fn main() {
         eprintln!("usage: kernel_time KERNEL.wgsl ... (dump them with SDPF_GPU_DUMP=dir)");
         std::process::exit(2);
     }
+    let env = |k: &str| std::env::var(k).ok();
     let (b, d) = (32u32, 10u32);
     // particles per trajectory (N; a smaller one keeps the NF backward's gradient slices bindable)
-    let n: u32 = std::env::var("N")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(10_000);
+    let n: u32 = env("N").and_then(|v| v.parse().ok()).unwrap_or(10_000);
     let bn = n * b;
-    let env = |k: &str| std::env::var(k).ok();
     let reps: u32 = env("REPS").and_then(|v| v.parse().ok()).unwrap_or(10);
     // the best of BEST timed runs (short runs and a high BEST see past a busy shared machine)
     let best_of: u32 = env("BEST").and_then(|v| v.parse().ok()).unwrap_or(3);
@@ -206,7 +203,8 @@ fn main() {
             compilation_options: Default::default(),
             cache: None,
         });
-        // llvmpipe compiles at pipeline creation (long straight-line kernels take seconds)
+        // most of llvmpipe's compile (seconds for long straight-line kernels); the first
+        // dispatch below adds the rest, untimed
         eprintln!("compiled in {:.1} s", t_compile.elapsed().as_secs_f64());
         let mut be = vec![wgpu::BindGroupEntry {
             binding: 0,

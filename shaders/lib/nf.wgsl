@@ -2,10 +2,11 @@
 // RealNVP coupling flows whose tanh MLPs read their weights through the stage's `par`, and the
 // hand-written reverse mode. Parameter gradients go through the stage's `gadd(i, v)` into the
 // calling thread's own slice (deterministic: no two threads share a slot). The flows and their
-// backward passes (nfl_*) are straight-line code generated for the model's shapes in the
-// header (src/gpu/nfgen.rs); backward passes recompute the particle's forward from the stored
-// parent and noise (the tape keeps no activations), recording what the flows' backward needs. Flows: 0 = dynamic T (dim D, no context), 1 =
-// proposal F (dim D, context y), 2 = measurement G (dim M, context x).
+// backward passes (nfl_*) are straight-line code generated for the model's shapes
+// (src/gpu/nfgen.rs, the include "model_gen"); backward passes recompute the particle's
+// forward from the stored parent and noise (the tape keeps no activations), recording what
+// the flows' backward needs. Flows: 0 = dynamic T (dim D, no context), 1 = proposal F (dim D,
+// context y), 2 = measurement G (dim M, context x).
 alias V = array<f32, MAXV>;
 alias WV = array<f32, MAXW>;
 alias ACT = array<f32, NACT>;

@@ -245,8 +245,9 @@ pub struct GpuBackend {
 }
 
 /// The generated model header (WGSL constants), the model implementation file, the f32
-/// contents of the parameter/constant buffer, and the generated functions (nfgen; empty for
-/// the known model, whose are constants-only helpers in the header).
+/// contents of the parameter/constant buffer, and the generated functions that go after
+/// preprocess::GEN_MARK (nfgen; none for the known model, whose matrix helpers read no
+/// parameters and so sit in the header itself).
 fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32>, String) {
     let (d, m) = (model.d(), model.m());
     let mut h = format!(
@@ -1300,9 +1301,14 @@ impl GpuBackend {
         header.push_str(&format!(
             "const PPT: u32 = {ppt}u;\nconst RBP: u32 = {rbp}u;\n"
         ));
+        if np > 0 {
+            for run in &runs[1..] {
+                pvals.extend(run.params.iter().map(|&v| v as f32));
+            }
+        }
         // the parameters as a uniform where they fit one binding (lib/params); SDPF_GPU_PAR_STORAGE
         // keeps them in storage (A/B)
-        let par_words = pvals.len() + if np > 0 { (nr - 1) * np } else { 0 };
+        let par_words = pvals.len();
         let par_uniform = np > 0
             && (par_words.div_ceil(4) * 16) as u64
                 <= self.ctx.limits.max_uniform_buffer_binding_size
@@ -1314,11 +1320,6 @@ impl GpuBackend {
         if !gen.is_empty() {
             header.push_str(super::preprocess::GEN_MARK);
             header.push_str(&gen);
-        }
-        if np > 0 {
-            for run in &runs[1..] {
-                pvals.extend(run.params.iter().map(|&v| v as f32));
-            }
         }
         let shape = ShapeKey {
             r: nr,

@@ -382,25 +382,20 @@ impl GpuContext {
 
     /// The parameter buffer: a storage buffer that can also be bound as a uniform (lib/params).
     pub fn params_buffer(&self, bytes: u64) -> Result<wgpu::Buffer, GpuError> {
-        let size = bytes.max(16).div_ceil(16) * 16;
-        if size > self.limits.max_storage_buffer_binding_size {
-            return Err(GpuError::Usage(format!(
-                "the parameters need {size} bytes; the adapter binds at most {}",
-                self.limits.max_storage_buffer_binding_size
-            )));
-        }
-        Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("pbuf"),
-            size,
-            usage: wgpu::BufferUsages::STORAGE
-                | wgpu::BufferUsages::UNIFORM
-                | wgpu::BufferUsages::COPY_SRC
-                | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        }))
+        self.storage_with("pbuf", bytes, wgpu::BufferUsages::UNIFORM)
     }
 
     pub fn storage(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer, GpuError> {
+        self.storage_with(label, bytes, wgpu::BufferUsages::empty())
+    }
+
+    /// A storage buffer (also copyable both ways, and `extra`) of `bytes` rounded up to 16.
+    fn storage_with(
+        &self,
+        label: &str,
+        bytes: u64,
+        extra: wgpu::BufferUsages,
+    ) -> Result<wgpu::Buffer, GpuError> {
         let size = bytes.max(16).div_ceil(16) * 16;
         if size > self.limits.max_storage_buffer_binding_size || size > self.limits.max_buffer_size
         {
@@ -415,7 +410,8 @@ impl GpuContext {
             size,
             usage: wgpu::BufferUsages::STORAGE
                 | wgpu::BufferUsages::COPY_SRC
-                | wgpu::BufferUsages::COPY_DST,
+                | wgpu::BufferUsages::COPY_DST
+                | extra,
             mapped_at_creation: false,
         }))
     }

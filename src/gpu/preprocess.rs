@@ -22,6 +22,25 @@ pub fn split_header(header: &str) -> (&str, &str) {
     }
 }
 
+/// The includes generated from a model header, shared by the runtime and build.rs's
+/// validation: "model_header" and "model_gen" (the header's two parts, `split_header`),
+/// "model" (both, then `model_impl`), "lib/params" and the "lib/pvec_*" accessors. `None` for
+/// any other name (a file; "lib/mulwide" depends on the adapter).
+pub fn header_include(inc: &str, header: &str, model_impl: &str) -> Option<String> {
+    match inc {
+        "model_header" => Some(split_header(header).0.to_string()),
+        "model_gen" => Some(split_header(header).1.to_string()),
+        "model" => Some(format!(
+            "#include \"model_header\"\n#include \"model_gen\"\n#include \"{model_impl}\"\n"
+        )),
+        "lib/params" => Some(params_decl(header)),
+        "lib/pvec_fwd" | "lib/pvec_bwd" | "lib/pvec_rbwd" | "lib/pvec_rtail" | "lib/pvec_fused" => {
+            particle_vectors(header, inc)
+        }
+        _ => None,
+    }
+}
+
 /// Expand `#include "..."` lines recursively; `resolve` maps an include name to its text.
 pub fn expand(
     name: &str,

@@ -18,16 +18,9 @@ pub fn expand(stage: &str, header: &str, model_impl: &str, int64: bool) -> Resul
     let src = source(&file).ok_or_else(|| format!("no shader {file}"))?;
     let resolve = |inc: &str| -> Option<String> {
         match inc {
-            "model_header" => Some(preprocess::split_header(header).0.to_string()),
-            "model_gen" => Some(preprocess::split_header(header).1.to_string()),
-            "model" => Some(format!(
-                "#include \"model_header\"\n#include \"model_gen\"\n#include \"{model_impl}\"\n"
-            )),
-            "lib/pvec_fwd" | "lib/pvec_bwd" | "lib/pvec_rbwd" | "lib/pvec_rtail"
-            | "lib/pvec_fused" => preprocess::particle_vectors(header, inc),
-            "lib/params" => Some(preprocess::params_decl(header)),
             "lib/mulwide" => source(preprocess::mulwide_file(int64)).map(str::to_string),
-            other => source(other).map(str::to_string),
+            other => preprocess::header_include(other, header, model_impl)
+                .or_else(|| source(other).map(str::to_string)),
         }
     };
     preprocess::expand(&file, src, &resolve)
