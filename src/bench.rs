@@ -34,6 +34,11 @@ pub struct BenchConfig {
     /// the benchmark's wall time (0: no limit).
     #[serde(default)]
     pub max_particle_steps: u64,
+    /// Configurations over `max_particle_steps` are measured on their first this many
+    /// trajectories instead of skipped (0: skip them). The rate is then particle-steps of the
+    /// sample over its time; N, T and the per-group shapes are the configuration's own.
+    #[serde(default)]
+    pub sample_trajectories: usize,
     /// Per-stage device times (GPU path) of the forward+backward run.
     #[serde(default)]
     pub profile: bool,
@@ -67,6 +72,10 @@ pub struct BenchRow {
     /// Device seconds per stage (and dispatch count) of one forward+backward, with --profile.
     #[serde(default)]
     pub stages: Vec<(String, f64, usize)>,
+    /// Trajectories actually run when the configuration was sampled (`sample_trajectories`);
+    /// the rates are over these, `b` stays the configuration's.
+    #[serde(default)]
+    pub sampled_b: Option<usize>,
     pub skipped: Option<String>,
 }
 
@@ -88,6 +97,7 @@ impl BenchRow {
             groups: None,
             forward_groups: None,
             stages: vec![],
+            sampled_b: None,
             skipped: None,
         }
     }
@@ -207,7 +217,15 @@ pub fn run(
                 for &n in &cfg.particles {
                     let mut row = BenchRow::new(bk.name(), model_kind, n, b);
                     let steps_per_run = (n * b * t) as u64;
-                    if cfg.max_particle_steps > 0 && steps_per_run > cfg.max_particle_steps {
+                    let over = cfg.max_particle_steps > 0 && steps_per_run > cfg.max_particle_steps;
+                    // the trajectories this run times: all, or the sample of an oversized one
+                    let br = if over && cfg.sample_trajectories > 0 {
+                        row.sampled_b = Some(cfg.sample_trajectories.min(b));
+                        cfg.sample_trajectories.min(b)
+                    } else {
+                        b
+                    };
+                    if over && row.sampled_b.is_none() {
                         row.skipped = Some(format!(
                             "{steps_per_run:.1e} particle-steps per run, over --max-particle-steps {:.1e}",
                             cfg.max_particle_steps as f64
@@ -242,7 +260,8 @@ pub fn run(
                         rows.push(row);
                         continue;
                     }
-                    let pr = Problem {
+                    // the whole configuration (its memory plan) and the part of it that is run
+                    let full = Problem {
                         model: &model,
                         params: &params,
                         obs: &data.observations,
@@ -250,6 +269,11 @@ pub fn run(
                         t,
                         cfg: bench_filter(n),
                         prior: Prior::standard_normal(d),
+                    };
+                    let pr = Problem {
+                        obs: &data.observations[..br * t * d],
+                        b: br,
+                        ..full.clone()
                     };
                     let spec = LossSpec {
                         labels: None,
@@ -264,15 +288,15 @@ pub fn run(
                         b: gs,
                         ..pr.clone()
                     };
-                    let steps = (n * b * t) as f64;
+                    let steps = (n * br * t) as f64;
                     let repeats = cfg.repeats.max(1);
                     // buffers are allocated once per shape (the GPU path keeps them between calls,
                     // as in training): not part of the timed runs. The forward alone keeps no
                     // tape (filter::forward), so it has its own shape and groups.
                     reset_peak();
                     bk.set_keep_tape(false);
-                    let gf = bk.max_trajectories(&pr).clamp(1, b);
-                    let set = bk.setup(&group(gf)).map_err(err);
+                    let gf = bk.max_trajectories(&full).clamp(1, b);
+                    let set = bk.setup(&group(gf.min(br))).map_err(err);
                     bk.set_keep_tape(true);
                     set?;
                     let mut best_f = f64::INFINITY;
@@ -283,10 +307,10 @@ pub fn run(
                     }
                     row.forward_peak_rss = read_status("VmHWM:");
                     reset_peak();
-                    let gs = bk.max_trajectories(&pr).clamp(1, b);
-                    bk.setup(&group(gs)).map_err(err)?;
+                    let gs = bk.max_trajectories(&full).clamp(1, b);
+                    bk.setup(&group(gs.min(br))).map_err(err)?;
                     if cpu_auto {
-                        let plan = crate::cpu::plan_memory(n * gs, d, t, 10, 4, cpu_budget);
+                        let plan = crate::cpu::plan_memory(n * gs.min(br), d, t, 10, 4, cpu_budget);
                         row.checkpoint = Some((plan.k, plan.k2));
                     }
                     if cpu_auto || gpu_auto {
@@ -390,6 +414,9 @@ fn plan_text(r: &BenchRow) -> String {
         if g > 1 || f > 1 {
             parts.push(format!("{f}/{g} groups"));
         }
+    }
+    if let Some(sb) = r.sampled_b {
+        parts.push(format!("ran {sb} of {}", r.b));
     }
     if parts.is_empty() {
         "-".into()

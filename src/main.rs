@@ -71,6 +71,10 @@ struct BenchArgs {
     /// Skip configurations with more than this many particle-steps (N x B x T) per run (0: none).
     #[arg(long, default_value_t = 0.0)]
     max_particle_steps: f64,
+    /// Measure configurations over --max-particle-steps on their first S trajectories instead
+    /// of skipping them (0: skip); the table marks them "ran S of B".
+    #[arg(long, default_value_t = 0)]
+    sample_trajectories: usize,
     /// Time each GPU stage with timestamp queries (printed and written to the JSON).
     #[arg(long)]
     profile: bool,
@@ -94,8 +98,24 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
         checkpoint_every: a.checkpoint_every,
         profile: a.profile,
         max_particle_steps: a.max_particle_steps as u64,
+        sample_trajectories: a.sample_trajectories,
     };
+    ensure_parent(&a.out)?;
+    // the JSON is rewritten after every configuration, so a long run that is stopped keeps
+    // what it measured ("complete": false until the end)
+    let write = |rows: &[sdpf::bench::BenchRow], complete: bool| {
+        let json = serde_json::json!({"config": cfg, "rows": rows, "complete": complete,
+            "version": env!("CARGO_PKG_VERSION")});
+        std::fs::write(&a.out, serde_json::to_string_pretty(&json).unwrap())
+            .map_err(|e| format!("{}: {e}", a.out.display()))
+    };
+    let mut done: Vec<sdpf::bench::BenchRow> = vec![];
+    let mut write_err = None;
     let rows = sdpf::bench::run(&cfg, a.adapter.clone(), &mut |r| {
+        done.push(r.clone());
+        if let Err(e) = write(&done, false) {
+            write_err.get_or_insert(e);
+        }
         eprintln!(
             "{} {:?} N={} B={}: {}",
             r.backend,
@@ -123,11 +143,10 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
         }
     })?;
     println!("{}", sdpf::bench::table(&rows));
-    ensure_parent(&a.out)?;
-    let json =
-        serde_json::json!({"config": cfg, "rows": rows, "version": env!("CARGO_PKG_VERSION")});
-    std::fs::write(&a.out, serde_json::to_string_pretty(&json).unwrap())
-        .map_err(|e| format!("{}: {e}", a.out.display()))?;
+    if let Some(e) = write_err {
+        return Err(e);
+    }
+    write(&rows, true)?;
     println!("wrote {}", a.out.display());
     Ok(())
 }

@@ -255,6 +255,53 @@ fn train_writes_a_result() {
 }
 
 #[test]
+fn bench_samples_oversized_configurations() {
+    // N x B x T = 20 x 4 x 3 = 240 is over the limit of 100: measured on 1 trajectory of 4
+    let out = tmp("bench_sampled.json").display().to_string();
+    let (ok, stdout, err) = sdpf(&[
+        "bench",
+        "--backends",
+        "cpu",
+        "--models",
+        "known",
+        "--particles",
+        "5,20",
+        "--batches",
+        "4",
+        "--steps",
+        "3",
+        "--dim",
+        "2",
+        "--max-particle-steps",
+        "100",
+        "--sample-trajectories",
+        "1",
+        "--out",
+        &out,
+    ]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("ran 1 of 4"), "{stdout}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(v["complete"], true);
+    let rows = v["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    for r in rows {
+        assert!(r["skipped"].is_null(), "{r}");
+        assert_eq!(r["b"], 4);
+        assert!(r["fwd_bwd_steps_per_s"].as_f64().is_some_and(|x| x > 0.0));
+        let sampled = r["n"] == 20;
+        assert_eq!(r["sampled_b"].as_u64(), sampled.then_some(1), "{r}");
+        // forward seconds of N x sampled trajectories x T particle-steps
+        let br = if sampled { 1.0 } else { 4.0 };
+        let steps = r["n"].as_f64().unwrap() * br * 3.0;
+        let rate = steps / r["forward_s"].as_f64().unwrap();
+        let got = r["forward_steps_per_s"].as_f64().unwrap();
+        assert!((rate / got - 1.0).abs() < 1e-9, "{rate} vs {got}");
+    }
+}
+
+#[test]
 fn bench_writes_every_configuration() {
     let out = tmp("bench.json").display().to_string();
     let (ok, stdout, err) = sdpf(&[
@@ -278,6 +325,7 @@ fn bench_writes_every_configuration() {
     assert!(stdout.contains("f+b steps/s"), "{stdout}");
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(v["complete"], true);
     let rows = v["rows"].as_array().unwrap();
     assert_eq!(
         rows.len(),
