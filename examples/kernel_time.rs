@@ -6,7 +6,7 @@
 //!
 //! The kernels run at N = 1e4 (or N), B = 32, d = m = 10 (the uniform follows
 //! shaders/lib/common.wgsl). Storage buffers are filled by name and type: u32 arrays with
-//! sorted-ish ancestors, `flags` with 1, `lw*` with log-weights, `gacc` with zeros (NP slots per
+//! sorted-ish ancestors, `flags` with 1, `lw*` with log-weights, `gacc` with zeros (NPG slots per
 //! backward chunk of CHUNK particles, default 1), the rest with small positive floats times
 //! SCALE (default 1; SCALE=1e-36 makes denormal adjoints); a uniform parameter array (the NF
 //! model's, lib/params) gets 64 KiB of such floats. REPS dispatches per timing (default 10),
@@ -121,15 +121,17 @@ fn main() {
     };
     for f in &files {
         let src = std::fs::read_to_string(f).unwrap_or_else(|e| panic!("{f}: {e}"));
-        // P.np: each backward chunk owns NP gradient slots of a zeroed `gacc`
-        let np = if src.contains("const NP: u32 = ") {
-            header_const(&src, "NP")
+        // P.np: each backward chunk owns NPG gradient slots (the padded layout, nfgen) of a
+        // zeroed `gacc`
+        let np = if src.contains("const NPG: u32 = ") {
+            header_const(&src, "NPG")
         } else {
             0
         };
         params[10] = np;
         queue.write_buffer(&ubuf, 0, bytemuck::cast_slice(&params));
-        let gacc_words = (bn.div_ceil(chunk) as usize) * np as usize + bn as usize;
+        let gacc_words =
+            ((bn.div_ceil(chunk) as usize) * np as usize + bn as usize).next_multiple_of(4);
         // (buffer, is uniform) per binding after 0; a `var<uniform>` array there (the model's
         // parameters, where they fit a uniform binding) gets 64 KiB of small floats
         let bufs: Vec<(wgpu::Buffer, bool)> = src

@@ -14,15 +14,12 @@
 @group(0) @binding(5) var<storage, read_write> anc_s: array<u32>;
 @group(0) @binding(6) var<storage, read_write> lw_te: array<f32>;
 @group(0) @binding(7) var<storage, read_write> lin: array<u32>;
-@group(0) @binding(8) var<storage, read_write> gacc: array<f32>;
+@group(0) @binding(8) var<storage, read_write> gacc: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read_write> runs: array<u32>;
 // Set (bit 4) when llvmpipe's loop limit cut this kernel short (lib/common.wgsl).
 @group(0) @binding(10) var<storage, read_write> lcheck: array<atomic<u32>>;
 
-var<private> GBASE: u32;
-fn gadd(i: u32, v: f32) {
-    gacc[GBASE + i] += v;
-}
+#include "lib/gacc.wgsl"
 
 #include "model"
 
@@ -85,7 +82,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         if P.want != 0u {
             model_log_obs_bwd(xc, y, gw, GBASE);
         }
-        gacc[score_off + g] += w * score;
+        let so = score_off + g;
+        gacc[so >> 2u][so & 3u] += w * score;
     }
     if loop_budget_spent() {
         atomicOr(&lcheck[0], 4u);

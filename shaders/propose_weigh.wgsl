@@ -22,6 +22,7 @@
 
 // The forward pass accumulates no gradient.
 fn gadd(i: u32, v: f32) {}
+fn gadd4(q: u32, v: vec4<f32>) {}
 
 #include "model"
 #include "lib/propose_io.wgsl"

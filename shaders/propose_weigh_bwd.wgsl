@@ -2,8 +2,8 @@
 // dL/dx_t too, so it is done here: normalise_bwd.wgsl). One thread per chunk of consecutive
 // particles (the chunk partition is fixed by the host): it recomputes what the model needs of
 // each particle's forward from the stored parent, x_t and (for the flows) the RNG, writes dL/du
-// and dL/dparent per particle, and adds the parameter gradient into its own slice
-// gacc[chunk * NP ..] in particle order. No two threads share a slot and no float atomics
+// and dL/dparent per particle, and adds the parameter gradient into its own slice of
+// gacc (NPG slots per chunk, lib/gacc.wgsl) in particle order. No two threads share a slot and no float atomics
 // are used, so the later reduction is independent of scheduling. Particles without an incoming
 // adjoint or with a -inf log-weight contribute exactly zero and are skipped (their intermediate
 // values may be infinite, and 0 x inf would turn the gradient into NaN), as on the CPU.
@@ -17,7 +17,7 @@
 @group(0) @binding(5) var<storage, read_write> dx: array<PX>;
 @group(0) @binding(6) var<storage, read_write> du: array<f32>;
 @group(0) @binding(7) var<storage, read_write> gpar: array<PX>;
-@group(0) @binding(8) var<storage, read_write> gacc: array<f32>;
+@group(0) @binding(8) var<storage, read_write> gacc: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read_write> lw: array<f32>;
 @group(0) @binding(10) var<storage, read_write> runs: array<u32>;
 @group(0) @binding(11) var<storage, read_write> x: array<PX>;
@@ -26,10 +26,7 @@
 // Set (bit 2) when llvmpipe's loop limit cut this kernel short (lib/common.wgsl).
 @group(0) @binding(14) var<storage, read_write> lcheck: array<atomic<u32>>;
 
-var<private> GBASE: u32;
-fn gadd(i: u32, v: f32) {
-    gacc[GBASE + i] += v;
-}
+#include "lib/gacc.wgsl"
 
 #include "model"
 #include "lib/propose_io.wgsl"

@@ -241,7 +241,10 @@ pub fn run(
                         crate::cpu::plan_memory(n, d, t, 10, 4, cpu_budget).bytes as u64
                     } else if gpu_auto {
                         // one trajectory's pass is the least the GPU path can hold
-                        crate::gpu::backend::gpu_buffer_bytes(1, n, d, d, t, model.n_params()).1
+                        {
+                            let np = crate::gpu::backend::grad_layout(&model).len;
+                            crate::gpu::backend::gpu_buffer_bytes(1, n, d, d, t, np).1
+                        }
                     } else {
                         let kept = if cfg.checkpoint_every > 1 {
                             t / cfg.checkpoint_every + cfg.checkpoint_every + 1

@@ -218,7 +218,8 @@ fn gpu_groups_equal_the_whole_problem() {
     let c = Case::new(nf_model(3, 2, false), 5, 6, 5);
     let p = c.problem(64);
     let (l0, g0, _) = loss_and_grad(&mut whole, &p, &c.spec()).unwrap();
-    let np = c.model.n_params();
+    // the GPU path's gradient slots (padded weight rows), as max_trajectories counts them
+    let np = sdpf::gpu::backend::grad_layout(&c.model).len;
     let (_, two) = sdpf::gpu::backend::gpu_buffer_bytes(2, 64, 3, 2, 6, np);
     let mut grouped = gpu_common::backend_with(GpuOptions {
         memory_budget: Some(two as usize),

@@ -61,7 +61,7 @@ fn log_obs_bwd_inner(x: V, y: V, fw: ObsFwd, g: f32, gx: ptr<function, V>, want:
     diag_logpdf_bwd_m(fw.v, fw.mu, OFF_LOGS, g, &gv, &gmu, &glogs);
     if want {
 #unroll i M
-        gadd(OFF_LOGS + {i}u, glogs[{i}]);
+        gadd(GOFF_LOGS + {i}u, glogs[{i}]);
 #end
     }
     pmv_c_bwd(x, gmu, gx, want);
@@ -89,7 +89,7 @@ fn log_dyn_bwd_inner(parent: V, x: V, fw: ObsFwd, g: f32, gx: ptr<function, V>, 
     diag_logpdf_bwd_d(fw.v, fw.mu, OFF_LOGSIG, g, &gw, &gmu, &glogsig);
     if want {
 #unroll i D
-        gadd(OFF_LOGSIG + {i}u, glogsig[{i}]);
+        gadd(GOFF_LOGSIG + {i}u, glogsig[{i}]);
 #end
     }
     pmv_a_bwd(parent, gmu, gparent, want);
@@ -206,7 +206,7 @@ fn model_propose_weigh_bwd(parent: V, y: V, eps: V, gx_in: V, glogr: f32, gbase:
 #unroll i D
     gmu[{i}] += g_xdot[{i}];
     glogsig[{i}] += g_xdot[{i}] * exp(par(OFF_LOGSIG + {i}u)) * eps[{i}];
-    gadd(OFF_LOGSIG + {i}u, glogsig[{i}]);
+    gadd(GOFF_LOGSIG + {i}u, glogsig[{i}]);
 #end
     pmv_a_bwd(parent, gmu, &gparent, true);
     return gparent;

@@ -202,7 +202,9 @@ struct ShapeKey {
 struct State {
     shape: ShapeKey,
     d: usize,
+    /// Gradient slots per chunk and run (grad_layout's len); parameter p's is gslot[p].
     np: usize,
+    gslot: Vec<usize>,
     nchunks: usize,
     chunk: usize,
     /// Trajectories per run.
@@ -248,6 +250,18 @@ pub struct GpuBackend {
 /// contents of the parameter/constant buffer, and the generated functions that go after
 /// preprocess::GEN_MARK (nfgen; none for the known model, whose matrix helpers read no
 /// parameters and so sit in the header itself).
+/// The GPU's gradient slots for `model`'s parameters (nfgen::GradLayout; models without
+/// flows keep the parameters' own order).
+pub fn grad_layout(model: &Model) -> super::nfgen::GradLayout {
+    match model {
+        Model::Nf(nf) => super::nfgen::grad_layout(nf),
+        _ => super::nfgen::GradLayout {
+            slot: (0..model.n_params()).collect(),
+            len: model.n_params(),
+        },
+    }
+}
+
 fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32>, String) {
     let (d, m) = (model.d(), model.m());
     let mut h = format!(
@@ -1159,7 +1173,11 @@ impl GpuBackend {
             dlw_prev: c.storage("dlw_prev", bw(bn * f))?,
             du: c.storage("du", bw(bn * f))?,
             gpar: c.storage("gpar", bw(bn * d as u64 * f))?,
-            gacc: c.storage("gacc", bw(((nchunks * np) as u64 + bn) * f))?,
+            // read as vec4 by the stages that add into it (lib/gacc.wgsl)
+            gacc: c.storage(
+                "gacc",
+                bw(((nchunks * np) as u64 + bn).next_multiple_of(4) * f),
+            )?,
             gpart: c.storage(
                 "gpart",
                 bw(gpart_len(nchunks, nruns as usize, np) as u64 * f),
@@ -1289,7 +1307,10 @@ impl GpuBackend {
                 cfg.alpha
             )?
         ));
-        let np = model.n_params();
+        // from here on `np` counts the GPU's gradient slots per chunk (grad_layout: padded
+        // weight rows), which the parameter count maps into when the gradient is read back
+        let gl = grad_layout(model);
+        let np = gl.len;
         let software = self.adapter_is_software() && !self.opts.hardware_shapes;
         // SDPF_GPU_PPT overrides (tuning)
         let ppt = std::env::var("SDPF_GPU_PPT")
@@ -1422,6 +1443,7 @@ impl GpuBackend {
                 shape: shape.clone(),
                 d,
                 np,
+                gslot: gl.slot,
                 nchunks,
                 chunk,
                 br,
@@ -1811,7 +1833,7 @@ impl Backend for GpuBackend {
     fn max_trajectories(&mut self, p: &Problem) -> usize {
         let limits = self.ctx.device.limits();
         let cap = self.chunk_cap();
-        let (n, d, np) = (p.cfg.n, p.model.d(), p.model.n_params());
+        let (n, d, np) = (p.cfg.n, p.model.d(), grad_layout(p.model).len);
         let taped = self.keep_tape;
         let fits = |bg: usize| {
             let (bind, total) = gpu_bytes(bg, n, d, p.model.m(), p.t, np, cap, taped);
@@ -1860,6 +1882,10 @@ impl Backend for GpuBackend {
         let raw = self.read_raw("gradient", &fin[1], 0, 4 * len as u64)?;
         self.check_loop_limit()?;
         let g: &[f32] = bytemuck::cast_slice(&raw);
-        Ok(g.iter().map(|&v| v as f64).collect())
+        // each run's slots back to the parameters' order (the padding holds zeros)
+        let slot = &self.st()?.gslot;
+        Ok(g.chunks(np)
+            .flat_map(|gr| slot.iter().map(|&k| gr[k] as f64))
+            .collect())
     }
 }

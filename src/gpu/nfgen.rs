@@ -7,8 +7,8 @@
 //! over layers, units and inputs did all three for every multiply-add of the coupling MLPs.
 //! Here every index and parameter offset is a literal, so the arrays stay in registers, and the
 //! parameters (a uniform binding where they fit, lib/params) load once per SIMD group. The one
-//! loop left is over each layer's units in the weight gradient (a storage update per weight,
-//! whose offset is per thread anyway; unrolled it made the kernel too long to compile). The
+//! loop left is over each layer's units in the weight gradient (a vec4 storage update per four
+//! weights, whose offset is per thread anyway; unrolled it made the kernel too long to compile). The
 //! arithmetic is the loops' own, in their order (the input adjoint of pmv_*_bwd sums a column
 //! before adding it), and the backward reuses the forward's coupling outputs (FR records).
 //!
@@ -16,7 +16,7 @@
 //! are never called) and coupling layer l:
 //! - `nfl_st_f_l(keep, ctx) -> St`: the layer's MLP input, hidden activations, s, tanh(s/3), t;
 //! - `nfl_bwd_f_l(st, gout, want) -> WV`: dL/d(MLP input), adding the parameter gradient
-//!   through `gadd` when `want`;
+//!   through `gadd` (a bias) and `gadd4` (four slots of a weight row, GradLayout) when `want`;
 //! - `nfl_fwd_f`, `nfl_inv_f`, `nfl_fwd_bwd_f`, `nfl_inv_bwd_f`: the whole flow and its inverse
 //!   with their backward passes (signatures as in lib/nf.wgsl).
 use crate::model::nf_dpf::NfDpf;
@@ -27,6 +27,7 @@ use std::fmt::Write;
 /// declared D, M, MAXV and DB. The functions (`nf_functions`) follow preprocess::GEN_MARK.
 pub fn nf_header(nf: &NfDpf) -> String {
     let s = &nf.spec;
+    let g = grad_layout(nf);
     let (d, m) = (s.d, s.m);
     let nact = s.hidden.iter().sum::<usize>().max(1);
     let half = d.max(m).div_ceil(2);
@@ -42,7 +43,8 @@ pub fn nf_header(nf: &NfDpf) -> String {
         "const NP: u32 = {}u;\nconst HAS_PARAMS: bool = true;\nconst NF_BOOTSTRAP: bool = {};\n\
          const OFF_AMAT: u32 = {}u;\nconst OFF_ABIAS: u32 = {}u;\nconst OFF_LOGSIG: u32 = {}u;\n\
          const OFF_CMAT: u32 = {}u;\nconst OFF_CBIAS: u32 = {}u;\nconst OFF_LOGS: u32 = {}u;\n\
-         const NACT: u32 = {nact}u;\nconst MAXW: u32 = {maxw}u;\nconst NL: u32 = {}u;\n",
+         const NACT: u32 = {nact}u;\nconst MAXW: u32 = {maxw}u;\nconst NL: u32 = {}u;\n\
+         const NPG: u32 = {}u;\nconst GOFF_LOGSIG: u32 = {}u;\nconst GOFF_LOGS: u32 = {}u;\n",
         nf.layout.len,
         s.bootstrap,
         nf.off_a_mat,
@@ -52,7 +54,69 @@ pub fn nf_header(nf: &NfDpf) -> String {
         nf.off_c_bias,
         nf.off_logs,
         s.layers,
+        g.len,
+        g.slot[nf.off_logsig],
+        g.slot[nf.off_logs],
     )
+}
+
+/// Where each parameter's gradient goes in a GPU gradient slice (gacc, [chunk][len]): every
+/// coupling MLP's weight matrix starts at a multiple of 4 slots and each of its rows takes its
+/// inputs rounded up to 4 (zero padding), so a row's updates go as whole vec4s (`gadd4`: a
+/// quarter of the storage updates, each a loop over the SIMD lanes on llvmpipe); every other
+/// parameter keeps its order, packed. `len` is a multiple of 4 too. The host reads parameter p's
+/// gradient from `slot[p]` (GpuBackend::read_grads).
+pub struct GradLayout {
+    pub slot: Vec<usize>,
+    pub len: usize,
+}
+
+pub fn grad_layout(nf: &NfDpf) -> GradLayout {
+    let np = nf.layout.len;
+    // (offset, inputs, outputs) of every coupling MLP's weight matrix, in parameter order
+    let mut mats: Vec<(usize, usize, usize)> = flows(nf)
+        .into_iter()
+        .flatten()
+        .flat_map(|f| f.layers.iter())
+        .flat_map(|c| {
+            let m = &c.mlp;
+            (0..m.n_layers()).map(|k| (m.w_off[k], m.dims[k], m.dims[k + 1]))
+        })
+        .collect();
+    mats.sort_unstable();
+    let mut slot = vec![usize::MAX; np];
+    let (mut p, mut cur) = (0usize, 0usize);
+    let mut next = mats.iter().peekable();
+    while p < np {
+        match next.peek() {
+            Some(&&(w, ni, no)) if w == p => {
+                next.next();
+                cur = cur.next_multiple_of(4);
+                let ni4 = ni.next_multiple_of(4);
+                for o in 0..no {
+                    for i in 0..ni {
+                        slot[w + o * ni + i] = cur + o * ni4 + i;
+                    }
+                }
+                cur += no * ni4;
+                p += no * ni;
+            }
+            _ => {
+                slot[p] = cur;
+                cur += 1;
+                p += 1;
+            }
+        }
+    }
+    GradLayout {
+        slot,
+        len: cur.next_multiple_of(4),
+    }
+}
+
+/// The model's flows: 0 = dynamic T, 1 = proposal F (absent for the bootstrap), 2 = measurement G.
+fn flows(nf: &NfDpf) -> [Option<&Flow>; 3] {
+    [Some(&nf.flow_t), nf.flow_f.as_ref(), Some(&nf.flow_g)]
 }
 
 /// The generated functions for `nf`.
@@ -64,18 +128,16 @@ pub fn nf_functions(nf: &NfDpf) -> String {
         hoff[k] = hoff[k - 1] + hid[k - 1];
     }
     let (d, m) = (nf.spec.d, nf.spec.m);
+    let g = grad_layout(nf);
     let mut s = diag_fns("d", d) + &diag_fns("m", m);
-    s.push_str(&pmv_fns("a", d, d, nf.off_a_mat, nf.off_a_bias));
-    s.push_str(&pmv_fns("c", m, d, nf.off_c_mat, nf.off_c_bias));
-    for (f, flow) in [Some(&nf.flow_t), nf.flow_f.as_ref(), Some(&nf.flow_g)]
-        .into_iter()
-        .enumerate()
-    {
+    s.push_str(&pmv_fns("a", d, d, nf.off_a_mat, nf.off_a_bias, &g));
+    s.push_str(&pmv_fns("c", m, d, nf.off_c_mat, nf.off_c_bias, &g));
+    for (f, flow) in flows(nf).into_iter().enumerate() {
         match flow {
             Some(flow) => {
                 for (l, c) in flow.layers.iter().enumerate() {
                     s.push_str(&coupling_st(f, l, c, &hoff));
-                    s.push_str(&coupling_bwd(f, l, c, &hoff));
+                    s.push_str(&coupling_bwd(f, l, c, &hoff, &g));
                 }
                 s.push_str(&flow_fns(f, flow));
             }
@@ -117,7 +179,7 @@ fn diag_fns(sfx: &str, n: usize) -> String {
 /// `pmv_{name}(v) = W v + b` for the (rows x cols) matrix at `w` and bias at `b` (the CPU's
 /// order: bias first), and `pmv_{name}_bwd(v, g, gv, want)`: the parameter gradient (when
 /// `want`) and dL/dv added to gv.
-fn pmv_fns(name: &str, rows: usize, cols: usize, w: usize, b: usize) -> String {
+fn pmv_fns(name: &str, rows: usize, cols: usize, w: usize, b: usize, g: &GradLayout) -> String {
     let mut s = format!("fn pmv_{name}(v: V) -> V {{\n    var out: V;\n");
     for r in 0..rows {
         writeln!(
@@ -138,11 +200,11 @@ fn pmv_fns(name: &str, rows: usize, cols: usize, w: usize, b: usize) -> String {
             writeln!(
                 s,
                 "        gadd({}, g[{r}] * v[{c}]);",
-                lit(w + r * cols + c)
+                lit(g.slot[w + r * cols + c])
             )
             .unwrap();
         }
-        writeln!(s, "        gadd({}, g[{r}]);", lit(b + r)).unwrap();
+        writeln!(s, "        gadd({}, g[{r}]);", lit(g.slot[b + r])).unwrap();
     }
     s.push_str("    }\n");
     for c in 0..cols {
@@ -217,7 +279,7 @@ fn coupling_st(f: usize, l: usize, c: &Coupling, hoff: &[usize]) -> String {
 
 /// Reverse mode of the coupling MLP (lib/nf.wgsl's former mlp_bwd, unrolled): from dL/d(out)
 /// in `gout` to dL/d(input); the hidden activations come from the forward's St.
-fn coupling_bwd(f: usize, l: usize, c: &Coupling, hoff: &[usize]) -> String {
+fn coupling_bwd(f: usize, l: usize, c: &Coupling, hoff: &[usize], g: &GradLayout) -> String {
     let m = &c.mlp;
     let nh = m.n_layers() - 1;
     let mut s = format!("fn nfl_bwd_{f}_{l}(st: St, gout: WV, want: bool) -> WV {{\n");
@@ -233,19 +295,33 @@ fn coupling_bwd(f: usize, l: usize, c: &Coupling, hoff: &[usize]) -> String {
     for k in (0..=nh).rev() {
         let (ni, no) = (m.dims[k], m.dims[k + 1]);
         let (w, b) = (m.w_off[k], m.b_off[k]);
-        // the weight gradient g_o * a_i: a loop over the units, unrolled over the inputs. A
-        // storage update is a loop over the SIMD lanes on llvmpipe, so one site per input
-        // instead of one per weight keeps the kernel small enough to compile in seconds;
-        // its offset is not constant either way (each thread has its own slice)
+        // the weight gradient g_o * a_i: a loop over the units, unrolled over the inputs in
+        // fours. A storage update is a loop over the SIMD lanes on llvmpipe, so one site per
+        // four inputs instead of one per weight keeps the kernel small enough to compile in
+        // seconds; its offset is not constant either way (each thread has its own slice).
+        // The row's slots are 4-aligned (grad_layout), its padding gets zeros.
+        let (gb, gw, ni4) = (g.slot[b], g.slot[w], ni.next_multiple_of(4));
+        debug_assert!((0..no).all(|o| g.slot[b + o] == gb + o) && gw % 4 == 0);
+        writeln!(s, "    if want {{\n        var gv = {gname};").unwrap();
         writeln!(
             s,
-            "    if want {{\n        var gv = {gname};\n        for (var o = 0u; o < {no}u; o++) {{\n            let go = gv[o];\n            gadd({} + o, go);\n            let wo = {} + o * {ni}u;",
-            lit(b),
-            lit(w)
+            "        for (var o = 0u; o < {no}u; o++) {{\n            let go = gv[o];\n            gadd({} + o, go);\n            let wo = {} + o * {}u;",
+            lit(gb),
+            lit(gw / 4),
+            ni4 / 4
         )
         .unwrap();
-        for i in 0..ni {
-            writeln!(s, "            gadd(wo + {}, go * {});", lit(i), act(k, i)).unwrap();
+        for q in 0..ni4 / 4 {
+            let a: Vec<String> = (4 * q..4 * q + 4)
+                .map(|i| if i < ni { act(k, i) } else { "0.0".into() })
+                .collect();
+            writeln!(
+                s,
+                "            gadd4(wo + {}, go * vec4<f32>({}));",
+                lit(q),
+                a.join(", ")
+            )
+            .unwrap();
         }
         s.push_str("        }\n    }\n");
         writeln!(s, "    var g{k}: WV;").unwrap();
@@ -434,6 +510,49 @@ mod tests {
                  stand_in_headers, then build without SDPF_STAND_INS_STALE",
                 path.display()
             );
+        }
+    }
+
+    /// Every parameter gets its own slot inside the slice, the weight rows start at multiples
+    /// of 4, and everything else keeps the parameters' order.
+    #[test]
+    fn grad_layout_is_injective_and_aligned() {
+        use crate::model::nf_dpf::NfDpfSpec;
+        for (d, m, boot) in [(10, 10, false), (3, 2, false), (5, 3, true)] {
+            let mut spec = NfDpfSpec::new(d, m);
+            spec.bootstrap = boot;
+            let nf = NfDpf::new(spec);
+            let g = grad_layout(&nf);
+            assert_eq!(g.slot.len(), nf.layout.len);
+            assert_eq!(g.len % 4, 0);
+            let mut seen = vec![false; g.len];
+            for &k in &g.slot {
+                assert!(k < g.len && !seen[k], "slot {k} of {}", g.len);
+                seen[k] = true;
+            }
+            // slots increase with the parameter index (padding only inserts gaps)
+            assert!(g.slot.windows(2).all(|w| w[0] < w[1]));
+            for f in flows(&nf).into_iter().flatten() {
+                for c in &f.layers {
+                    let mm = &c.mlp;
+                    for k in 0..mm.n_layers() {
+                        let (ni, no) = (mm.dims[k], mm.dims[k + 1]);
+                        for o in 0..no {
+                            assert_eq!(g.slot[mm.w_off[k] + o * ni] % 4, 0);
+                        }
+                    }
+                }
+            }
+            // padding stays small: under 20% at the paper's d = 10
+            if d == 10 {
+                assert!(
+                    g.len < nf.layout.len * 6 / 5,
+                    "{} vs {}",
+                    g.len,
+                    nf.layout.len
+                );
+                println!("d = 10: {} slots for {} parameters", g.len, nf.layout.len);
+            }
         }
     }
 }

@@ -22,6 +22,9 @@ const OFF_LOGS: u32 = 73u;
 const NACT: u32 = 4u;
 const MAXW: u32 = 5u;
 const NL: u32 = 2u;
+const NPG: u32 = 164u;
+const GOFF_LOGSIG: u32 = 12u;
+const GOFF_LOGS: u32 = 96u;
 // @model_gen: functions generated for the model (src/gpu/nfgen.rs)
 fn diag_logpdf_d(x: V, mu: V, logs: u32) -> f32 {
     var lp = 0.0;
@@ -129,14 +132,14 @@ fn pmv_c(v: V) -> V {
 }
 fn pmv_c_bwd(v: V, g: V, gv: ptr<function, V>, want: bool) {
     if want {
-        gadd(65u, g[0] * v[0]);
-        gadd(66u, g[0] * v[1]);
-        gadd(67u, g[0] * v[2]);
-        gadd(71u, g[0]);
-        gadd(68u, g[1] * v[0]);
-        gadd(69u, g[1] * v[1]);
-        gadd(70u, g[1] * v[2]);
-        gadd(72u, g[1]);
+        gadd(88u, g[0] * v[0]);
+        gadd(89u, g[0] * v[1]);
+        gadd(90u, g[0] * v[2]);
+        gadd(94u, g[0]);
+        gadd(91u, g[1] * v[0]);
+        gadd(92u, g[1] * v[1]);
+        gadd(93u, g[1] * v[2]);
+        gadd(95u, g[1]);
     }
     (*gv)[0] += par(65u) * g[0] + par(68u) * g[1];
     (*gv)[1] += par(66u) * g[0] + par(69u) * g[1];
@@ -160,12 +163,9 @@ fn nfl_bwd_0_0(st: St, gout: WV, want: bool) -> WV {
         var gv = gout;
         for (var o = 0u; o < 2u; o++) {
             let go = gv[o];
-            gadd(35u + o, go);
-            let wo = 27u + o * 4u;
-            gadd(wo + 0u, go * st.acts[0]);
-            gadd(wo + 1u, go * st.acts[1]);
-            gadd(wo + 2u, go * st.acts[2]);
-            gadd(wo + 3u, go * st.acts[3]);
+            gadd(44u + o, go);
+            let wo = 9u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
         }
     }
     var g1: WV;
@@ -177,10 +177,9 @@ fn nfl_bwd_0_0(st: St, gout: WV, want: bool) -> WV {
         var gv = g1;
         for (var o = 0u; o < 4u; o++) {
             let go = gv[o];
-            gadd(23u + o, go);
-            let wo = 15u + o * 2u;
-            gadd(wo + 0u, go * st.inp[0]);
-            gadd(wo + 1u, go * st.inp[1]);
+            gadd(32u + o, go);
+            let wo = 4u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], 0.0, 0.0));
         }
     }
     var g0: WV;
@@ -208,12 +207,9 @@ fn nfl_bwd_0_1(st: St, gout: WV, want: bool) -> WV {
         var gv = gout;
         for (var o = 0u; o < 4u; o++) {
             let go = gv[o];
-            gadd(61u + o, go);
-            let wo = 45u + o * 4u;
-            gadd(wo + 0u, go * st.acts[0]);
-            gadd(wo + 1u, go * st.acts[1]);
-            gadd(wo + 2u, go * st.acts[2]);
-            gadd(wo + 3u, go * st.acts[3]);
+            gadd(84u + o, go);
+            let wo = 17u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
         }
     }
     var g1: WV;
@@ -225,9 +221,9 @@ fn nfl_bwd_0_1(st: St, gout: WV, want: bool) -> WV {
         var gv = g1;
         for (var o = 0u; o < 4u; o++) {
             let go = gv[o];
-            gadd(41u + o, go);
-            let wo = 37u + o * 1u;
-            gadd(wo + 0u, go * st.inp[0]);
+            gadd(64u + o, go);
+            let wo = 12u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], 0.0, 0.0, 0.0));
         }
     }
     var g0: WV;
@@ -387,12 +383,9 @@ fn nfl_bwd_2_0(st: St, gout: WV, want: bool) -> WV {
         var gv = gout;
         for (var o = 0u; o < 2u; o++) {
             let go = gv[o];
-            gadd(103u + o, go);
-            let wo = 95u + o * 4u;
-            gadd(wo + 0u, go * st.acts[0]);
-            gadd(wo + 1u, go * st.acts[1]);
-            gadd(wo + 2u, go * st.acts[2]);
-            gadd(wo + 3u, go * st.acts[3]);
+            gadd(128u + o, go);
+            let wo = 30u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
         }
     }
     var g1: WV;
@@ -404,12 +397,9 @@ fn nfl_bwd_2_0(st: St, gout: WV, want: bool) -> WV {
         var gv = g1;
         for (var o = 0u; o < 4u; o++) {
             let go = gv[o];
-            gadd(91u + o, go);
-            let wo = 75u + o * 4u;
-            gadd(wo + 0u, go * st.inp[0]);
-            gadd(wo + 1u, go * st.inp[1]);
-            gadd(wo + 2u, go * st.inp[2]);
-            gadd(wo + 3u, go * st.inp[3]);
+            gadd(116u + o, go);
+            let wo = 25u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
         }
     }
     var g0: WV;
@@ -439,12 +429,9 @@ fn nfl_bwd_2_1(st: St, gout: WV, want: bool) -> WV {
         var gv = gout;
         for (var o = 0u; o < 2u; o++) {
             let go = gv[o];
-            gadd(133u + o, go);
-            let wo = 125u + o * 4u;
-            gadd(wo + 0u, go * st.acts[0]);
-            gadd(wo + 1u, go * st.acts[1]);
-            gadd(wo + 2u, go * st.acts[2]);
-            gadd(wo + 3u, go * st.acts[3]);
+            gadd(160u + o, go);
+            let wo = 38u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
         }
     }
     var g1: WV;
@@ -456,12 +443,9 @@ fn nfl_bwd_2_1(st: St, gout: WV, want: bool) -> WV {
         var gv = g1;
         for (var o = 0u; o < 4u; o++) {
             let go = gv[o];
-            gadd(121u + o, go);
-            let wo = 105u + o * 4u;
-            gadd(wo + 0u, go * st.inp[0]);
-            gadd(wo + 1u, go * st.inp[1]);
-            gadd(wo + 2u, go * st.inp[2]);
-            gadd(wo + 3u, go * st.inp[3]);
+            gadd(148u + o, go);
+            let wo = 33u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
         }
     }
     var g0: WV;

@@ -22,6 +22,9 @@ const OFF_LOGS: u32 = 139u;
 const NACT: u32 = 4u;
 const MAXW: u32 = 5u;
 const NL: u32 = 2u;
+const NPG: u32 = 236u;
+const GOFF_LOGSIG: u32 = 12u;
+const GOFF_LOGS: u32 = 168u;
 // @model_gen: functions generated for the model (src/gpu/nfgen.rs)
 fn diag_logpdf_d(x: V, mu: V, logs: u32) -> f32 {
     var lp = 0.0;
@@ -129,14 +132,14 @@ fn pmv_c(v: V) -> V {
 }
 fn pmv_c_bwd(v: V, g: V, gv: ptr<function, V>, want: bool) {
     if want {
-        gadd(131u, g[0] * v[0]);
-        gadd(132u, g[0] * v[1]);
-        gadd(133u, g[0] * v[2]);
-        gadd(137u, g[0]);
-        gadd(134u, g[1] * v[0]);
-        gadd(135u, g[1] * v[1]);
-        gadd(136u, g[1] * v[2]);
-        gadd(138u, g[1]);
+        gadd(160u, g[0] * v[0]);
+        gadd(161u, g[0] * v[1]);
+        gadd(162u, g[0] * v[2]);
+        gadd(166u, g[0]);
+        gadd(163u, g[1] * v[0]);
+        gadd(164u, g[1] * v[1]);
+        gadd(165u, g[1] * v[2]);
+        gadd(167u, g[1]);
     }
     (*gv)[0] += par(131u) * g[0] + par(134u) * g[1];
     (*gv)[1] += par(132u) * g[0] + par(135u) * g[1];
@@ -160,12 +163,9 @@ fn nfl_bwd_0_0(st: St, gout: WV, want: bool) -> WV {
         var gv = gout;
         for (var o = 0u; o < 2u; o++) {
             let go = gv[o];
-            gadd(35u + o, go);
-            let wo = 27u + o * 4u;
-            gadd(wo + 0u, go * st.acts[0]);
-            gadd(wo + 1u, go * st.acts[1]);
-            gadd(wo + 2u, go * st.acts[2]);
-            gadd(wo + 3u, go * st.acts[3]);
+            gadd(44u + o, go);
+            let wo = 9u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
         }
     }
     var g1: WV;
@@ -177,10 +177,9 @@ fn nfl_bwd_0_0(st: St, gout: WV, want: bool) -> WV {
         var gv = g1;
         for (var o = 0u; o < 4u; o++) {
             let go = gv[o];
-            gadd(23u + o, go);
-            let wo = 15u + o * 2u;
-            gadd(wo + 0u, go * st.inp[0]);
-            gadd(wo + 1u, go * st.inp[1]);
+            gadd(32u + o, go);
+            let wo = 4u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], 0.0, 0.0));
         }
     }
     var g0: WV;
@@ -208,12 +207,9 @@ fn nfl_bwd_0_1(st: St, gout: WV, want: bool) -> WV {
         var gv = gout;
         for (var o = 0u; o < 4u; o++) {
             let go = gv[o];
-            gadd(61u + o, go);
-            let wo = 45u + o * 4u;
-            gadd(wo + 0u, go * st.acts[0]);
-            gadd(wo + 1u, go * st.acts[1]);
-            gadd(wo + 2u, go * st.acts[2]);
-            gadd(wo + 3u, go * st.acts[3]);
+            gadd(84u + o, go);
+            let wo = 17u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
         }
     }
     var g1: WV;
@@ -225,9 +221,9 @@ fn nfl_bwd_0_1(st: St, gout: WV, want: bool) -> WV {
         var gv = g1;
         for (var o = 0u; o < 4u; o++) {
             let go = gv[o];
-            gadd(41u + o, go);
-            let wo = 37u + o * 1u;
-            gadd(wo + 0u, go * st.inp[0]);
+            gadd(64u + o, go);
+            let wo = 12u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], 0.0, 0.0, 0.0));
         }
     }
     var g0: WV;
@@ -379,12 +375,9 @@ fn nfl_bwd_1_0(st: St, gout: WV, want: bool) -> WV {
         var gv = gout;
         for (var o = 0u; o < 2u; o++) {
             let go = gv[o];
-            gadd(93u + o, go);
-            let wo = 85u + o * 4u;
-            gadd(wo + 0u, go * st.acts[0]);
-            gadd(wo + 1u, go * st.acts[1]);
-            gadd(wo + 2u, go * st.acts[2]);
-            gadd(wo + 3u, go * st.acts[3]);
+            gadd(116u + o, go);
+            let wo = 27u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
         }
     }
     var g1: WV;
@@ -396,12 +389,9 @@ fn nfl_bwd_1_0(st: St, gout: WV, want: bool) -> WV {
         var gv = g1;
         for (var o = 0u; o < 4u; o++) {
             let go = gv[o];
-            gadd(81u + o, go);
-            let wo = 65u + o * 4u;
-            gadd(wo + 0u, go * st.inp[0]);
-            gadd(wo + 1u, go * st.inp[1]);
-            gadd(wo + 2u, go * st.inp[2]);
-            gadd(wo + 3u, go * st.inp[3]);
+            gadd(104u + o, go);
+            let wo = 22u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
         }
     }
     var g0: WV;
@@ -433,12 +423,9 @@ fn nfl_bwd_1_1(st: St, gout: WV, want: bool) -> WV {
         var gv = gout;
         for (var o = 0u; o < 4u; o++) {
             let go = gv[o];
-            gadd(127u + o, go);
-            let wo = 111u + o * 4u;
-            gadd(wo + 0u, go * st.acts[0]);
-            gadd(wo + 1u, go * st.acts[1]);
-            gadd(wo + 2u, go * st.acts[2]);
-            gadd(wo + 3u, go * st.acts[3]);
+            gadd(156u + o, go);
+            let wo = 35u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
         }
     }
     var g1: WV;
@@ -450,11 +437,9 @@ fn nfl_bwd_1_1(st: St, gout: WV, want: bool) -> WV {
         var gv = g1;
         for (var o = 0u; o < 4u; o++) {
             let go = gv[o];
-            gadd(107u + o, go);
-            let wo = 95u + o * 3u;
-            gadd(wo + 0u, go * st.inp[0]);
-            gadd(wo + 1u, go * st.inp[1]);
-            gadd(wo + 2u, go * st.inp[2]);
+            gadd(136u + o, go);
+            let wo = 30u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], 0.0));
         }
     }
     var g0: WV;
@@ -616,12 +601,9 @@ fn nfl_bwd_2_0(st: St, gout: WV, want: bool) -> WV {
         var gv = gout;
         for (var o = 0u; o < 2u; o++) {
             let go = gv[o];
-            gadd(169u + o, go);
-            let wo = 161u + o * 4u;
-            gadd(wo + 0u, go * st.acts[0]);
-            gadd(wo + 1u, go * st.acts[1]);
-            gadd(wo + 2u, go * st.acts[2]);
-            gadd(wo + 3u, go * st.acts[3]);
+            gadd(200u + o, go);
+            let wo = 48u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
         }
     }
     var g1: WV;
@@ -633,12 +615,9 @@ fn nfl_bwd_2_0(st: St, gout: WV, want: bool) -> WV {
         var gv = g1;
         for (var o = 0u; o < 4u; o++) {
             let go = gv[o];
-            gadd(157u + o, go);
-            let wo = 141u + o * 4u;
-            gadd(wo + 0u, go * st.inp[0]);
-            gadd(wo + 1u, go * st.inp[1]);
-            gadd(wo + 2u, go * st.inp[2]);
-            gadd(wo + 3u, go * st.inp[3]);
+            gadd(188u + o, go);
+            let wo = 43u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
         }
     }
     var g0: WV;
@@ -668,12 +647,9 @@ fn nfl_bwd_2_1(st: St, gout: WV, want: bool) -> WV {
         var gv = gout;
         for (var o = 0u; o < 2u; o++) {
             let go = gv[o];
-            gadd(199u + o, go);
-            let wo = 191u + o * 4u;
-            gadd(wo + 0u, go * st.acts[0]);
-            gadd(wo + 1u, go * st.acts[1]);
-            gadd(wo + 2u, go * st.acts[2]);
-            gadd(wo + 3u, go * st.acts[3]);
+            gadd(232u + o, go);
+            let wo = 56u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
         }
     }
     var g1: WV;
@@ -685,12 +661,9 @@ fn nfl_bwd_2_1(st: St, gout: WV, want: bool) -> WV {
         var gv = g1;
         for (var o = 0u; o < 4u; o++) {
             let go = gv[o];
-            gadd(187u + o, go);
-            let wo = 171u + o * 4u;
-            gadd(wo + 0u, go * st.inp[0]);
-            gadd(wo + 1u, go * st.inp[1]);
-            gadd(wo + 2u, go * st.inp[2]);
-            gadd(wo + 3u, go * st.inp[3]);
+            gadd(220u + o, go);
+            let wo = 51u + o * 1u;
+            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
         }
     }
     var g0: WV;
