@@ -296,43 +296,53 @@ pub fn run(
                     // buffers are allocated once per shape (the GPU path keeps them between calls,
                     // as in training): not part of the timed runs. The forward alone keeps no
                     // tape (filter::forward), so it has its own shape and groups.
-                    reset_peak();
-                    bk.set_keep_tape(false);
-                    let gf = bk.max_trajectories(&full).clamp(1, b);
-                    let set = bk.setup(&group(gf.min(br))).map_err(err);
-                    bk.set_keep_tape(true);
-                    set?;
-                    let mut best_f = f64::INFINITY;
-                    for _ in 0..repeats {
-                        let t0 = Instant::now();
-                        filter::forward(bk.as_mut(), &pr).map_err(err)?;
-                        best_f = best_f.min(t0.elapsed().as_secs_f64());
+                    // a configuration that fails (a buffer over the adapter's binding limit,
+                    // a numerical failure) is reported in its row; the matrix goes on
+                    let mut measure = || -> Result<(), String> {
+                        reset_peak();
+                        bk.set_keep_tape(false);
+                        let gf = bk.max_trajectories(&full).clamp(1, b);
+                        let set = bk.setup(&group(gf.min(br))).map_err(err);
+                        bk.set_keep_tape(true);
+                        set?;
+                        let mut best_f = f64::INFINITY;
+                        for _ in 0..repeats {
+                            let t0 = Instant::now();
+                            filter::forward(bk.as_mut(), &pr).map_err(err)?;
+                            best_f = best_f.min(t0.elapsed().as_secs_f64());
+                        }
+                        row.forward_peak_rss = read_status("VmHWM:");
+                        reset_peak();
+                        let gs = bk.max_trajectories(&full).clamp(1, b);
+                        bk.setup(&group(gs.min(br))).map_err(err)?;
+                        if cpu_auto {
+                            let plan =
+                                crate::cpu::plan_memory(n * gs.min(br), d, t, 10, 4, cpu_budget);
+                            row.checkpoint = Some((plan.k, plan.k2));
+                        }
+                        if cpu_auto || gpu_auto {
+                            row.groups = Some(b.div_ceil(gs));
+                            row.forward_groups = Some(b.div_ceil(gf));
+                        }
+                        let mut best_fb = f64::INFINITY;
+                        for _ in 0..repeats {
+                            bk.reset_stage_times();
+                            let t0 = Instant::now();
+                            filter::loss_and_grad(bk.as_mut(), &pr, &spec).map_err(err)?;
+                            best_fb = best_fb.min(t0.elapsed().as_secs_f64());
+                            row.stages = bk.stage_times();
+                        }
+                        row.forward_s = Some(best_f);
+                        row.forward_steps_per_s = Some(steps / best_f);
+                        row.fwd_bwd_s = Some(best_fb);
+                        row.fwd_bwd_steps_per_s = Some(steps / best_fb);
+                        row.peak_rss = read_status("VmHWM:");
+                        Ok(())
+                    };
+                    if let Err(e) = measure() {
+                        bk.set_keep_tape(true);
+                        row.skipped = Some(format!("failed: {e}"));
                     }
-                    row.forward_peak_rss = read_status("VmHWM:");
-                    reset_peak();
-                    let gs = bk.max_trajectories(&full).clamp(1, b);
-                    bk.setup(&group(gs.min(br))).map_err(err)?;
-                    if cpu_auto {
-                        let plan = crate::cpu::plan_memory(n * gs.min(br), d, t, 10, 4, cpu_budget);
-                        row.checkpoint = Some((plan.k, plan.k2));
-                    }
-                    if cpu_auto || gpu_auto {
-                        row.groups = Some(b.div_ceil(gs));
-                        row.forward_groups = Some(b.div_ceil(gf));
-                    }
-                    let mut best_fb = f64::INFINITY;
-                    for _ in 0..repeats {
-                        bk.reset_stage_times();
-                        let t0 = Instant::now();
-                        filter::loss_and_grad(bk.as_mut(), &pr, &spec).map_err(err)?;
-                        best_fb = best_fb.min(t0.elapsed().as_secs_f64());
-                        row.stages = bk.stage_times();
-                    }
-                    row.forward_s = Some(best_f);
-                    row.forward_steps_per_s = Some(steps / best_f);
-                    row.fwd_bwd_s = Some(best_fb);
-                    row.fwd_bwd_steps_per_s = Some(steps / best_fb);
-                    row.peak_rss = read_status("VmHWM:");
                     progress(&row);
                     rows.push(row);
                 }

@@ -68,6 +68,10 @@ const MAX_CHUNKS: usize = 1024;
 /// Upper bound on particles per chunk on a hardware GPU (software adapters: SOFTWARE_CHUNK_LEN,
 /// since llvmpipe's loop limit counts all of a chunk's loop iterations).
 const MAX_CHUNK_LEN: usize = 16;
+/// Longest chunk a pass grows to when its gradient slices would not fit one binding with
+/// shorter ones (the NF-DPF at N = 1e6 on lavapipe: 154 particles per chunk within 128 MB).
+/// On a software adapter the kernels' loop-limit check reports a chunk too long for llvmpipe.
+const GROW_CHUNK_LEN: usize = 1024;
 const WG: usize = 64;
 /// Storage buffers of propose_resample_bwd (GL adapters may allow as few as 16 per stage).
 const FUSED_BWD_STORAGE: u32 = 15;
@@ -550,7 +554,8 @@ fn gpu_bytes(
         return (largest, steps + fixed);
     }
     let (nchunks, _) = grad_chunks(b * n, np, chunk_cap);
-    let gacc = (nchunks * np) as u64 * 4 + bn * 4;
+    // (rounded to whole vec4s, as allocated)
+    let gacc = ((nchunks * np) as u64 + bn).next_multiple_of(4) * 4;
     // a run's block count rounds up: at most one extra block per run (at most b runs)
     let gpart = gpart_len(nchunks, b, np) as u64 * 4;
     // the smallest ppt an adapter may take for this model (most partials)
@@ -1371,9 +1376,9 @@ impl GpuBackend {
                 .max_storage_buffer_binding_size
                 .min(self.ctx.limits.max_buffer_size);
             let bytes = |c: usize| 4 * (nr * bn_r.div_ceil(c) * np + nr * bn_r) as u64;
-            // (past a lower cap too, up to MAX_CHUNK_LEN, when one pass must hold more
-            // particles than the capped slices allow: the kernels check llvmpipe's loop limit)
-            while c < cap.max(MAX_CHUNK_LEN) && bytes(c) > lim {
+            // (past the cap too, up to GROW_CHUNK_LEN, when one pass must hold more particles
+            // than the capped slices allow: the kernels check llvmpipe's loop limit)
+            while c < cap.max(GROW_CHUNK_LEN) && bytes(c) > lim {
                 c += 1;
             }
             (bn_r.div_ceil(c), c)
