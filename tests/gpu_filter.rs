@@ -390,6 +390,19 @@ fn gpu_nf_default_width_gradient_and_loop_limit() {
     );
     assert!(r < 1e-3, "gradient rel {r}");
     assert!(gpu.chunks().unwrap().1 > 1, "chunks {:?}", gpu.chunks());
+    // chunks of 154 particles, what N = 1e6 grows them to on lavapipe (its 128 MB binding):
+    // within llvmpipe's loop limit at this width, and the same gradient
+    let mut grown = gpu_common::backend_with(GpuOptions {
+        max_chunk_len: Some(154),
+        max_chunks: Some(4096 / 154),
+        ..Default::default()
+    })
+    .expect("the adapter found above");
+    let (_, gw, _) = loss_and_grad(&mut grown, &p, &spec).unwrap();
+    assert_eq!(grown.chunks().unwrap().1, 154, "{:?}", grown.chunks());
+    let r = gpu_common::rel_norm(&gw, &gc);
+    eprintln!("chunks of 154: gradient rel diff {r:.2e}");
+    assert!(r < 1e-3, "gradient rel {r}");
     // one chunk of all 4096 particles: about 1.4e6 loop iterations in one thread
     let mut long = gpu_common::backend_with(GpuOptions {
         fill_garbage: true,
