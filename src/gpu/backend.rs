@@ -1007,11 +1007,18 @@ impl GpuBackend {
         )))
     }
 
-    /// Most particles per backward chunk (GpuOptions::max_chunk_len, else SOFTWARE_CHUNK_LEN
-    /// on a software adapter, MAX_CHUNK_LEN on a hardware GPU).
+    /// Most particles per backward chunk (GpuOptions::max_chunk_len, else SDPF_GPU_CHUNK_LEN,
+    /// else SOFTWARE_CHUNK_LEN on a software adapter, MAX_CHUNK_LEN on a hardware GPU).
     fn chunk_cap(&self) -> usize {
         self.opts
             .max_chunk_len
+            .or_else(|| {
+                // tuning override
+                std::env::var("SDPF_GPU_CHUNK_LEN")
+                    .ok()
+                    .and_then(|v| v.parse::<usize>().ok())
+                    .filter(|&v| v >= 1)
+            })
             .unwrap_or(if self.adapter_is_software() {
                 SOFTWARE_CHUNK_LEN
             } else {
