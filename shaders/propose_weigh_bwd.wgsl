@@ -2,9 +2,9 @@
 // dL/dx_t too, so it is done here: normalise_bwd.wgsl). One thread per chunk of consecutive
 // particles (the chunk partition is fixed by the host): it recomputes what the model needs of
 // each particle's forward from the stored parent, x_t and (for the flows) the RNG, writes dL/du
-// and dL/dparent per particle, and adds the parameter gradient into its own slice of
-// gacc (NPG slots per chunk, lib/gacc.wgsl) in particle order. No two threads share a slot and no float atomics
-// are used, so the later reduction is independent of scheduling. Particles without an incoming
+// and dL/dparent per particle, and adds the parameter gradient into its own slice of gacc
+// (NPG slots per chunk, lib/gacc.wgsl) in particle order. No two threads share a slot and no
+// float atomics are used, so the later reduction is independent of scheduling. Particles without an incoming
 // adjoint or with a -inf log-weight contribute exactly zero and are skipped (their intermediate
 // values may be infinite, and 0 x inf would turn the gradient into NaN), as on the CPU.
 #include "lib/philox.wgsl"

@@ -219,12 +219,9 @@ pub fn run(
                     let steps_per_run = (n * b * t) as u64;
                     let over = cfg.max_particle_steps > 0 && steps_per_run > cfg.max_particle_steps;
                     // the trajectories this run times: all, or the sample of an oversized one
-                    let br = if over && cfg.sample_trajectories > 0 {
-                        row.sampled_b = Some(cfg.sample_trajectories.min(b));
-                        cfg.sample_trajectories.min(b)
-                    } else {
-                        b
-                    };
+                    row.sampled_b = (over && cfg.sample_trajectories > 0)
+                        .then(|| cfg.sample_trajectories.min(b));
+                    let br = row.sampled_b.unwrap_or(b);
                     if over && row.sampled_b.is_none() {
                         row.skipped = Some(format!(
                             "{steps_per_run:.1e} particle-steps per run, over --max-particle-steps {:.1e}",
@@ -240,11 +237,10 @@ pub fn run(
                         // (it runs larger problems in groups)
                         crate::cpu::plan_memory(n, d, t, 10, 4, cpu_budget).bytes as u64
                     } else if gpu_auto {
-                        // one trajectory's pass is the least the GPU path can hold
-                        {
-                            let np = crate::gpu::backend::grad_layout(&model).len;
-                            crate::gpu::backend::gpu_buffer_bytes(1, n, d, d, t, np).1
-                        }
+                        // one trajectory's pass is the least the GPU path can hold (its
+                        // gradient slices in the GPU's padded layout)
+                        let np = crate::gpu::backend::grad_layout(&model).len;
+                        crate::gpu::backend::gpu_buffer_bytes(1, n, d, d, t, np).1
                     } else {
                         let kept = if cfg.checkpoint_every > 1 {
                             t / cfg.checkpoint_every + cfg.checkpoint_every + 1

@@ -250,10 +250,6 @@ pub struct GpuBackend {
     keep_tape: bool,
 }
 
-/// The generated model header (WGSL constants), the model implementation file, the f32
-/// contents of the parameter/constant buffer, and the generated functions that go after
-/// preprocess::GEN_MARK (nfgen; none for the known model, whose matrix helpers read no
-/// parameters and so sit in the header itself).
 /// The GPU's gradient slots for `model`'s parameters (nfgen::GradLayout; models without
 /// flows keep the parameters' own order).
 pub fn grad_layout(model: &Model) -> super::nfgen::GradLayout {
@@ -266,7 +262,17 @@ pub fn grad_layout(model: &Model) -> super::nfgen::GradLayout {
     }
 }
 
-fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32>, String) {
+/// The generated model header (WGSL constants), the model implementation file, the f32
+/// contents of the parameter/constant buffer, and the generated functions that go after
+/// preprocess::GEN_MARK (nfgen; none for the known model, whose matrix helpers read no
+/// parameters and so sit in the header itself).
+/// `grad` is the model's gradient layout (`grad_layout`), which the NF header and backward
+/// address.
+fn model_header(
+    model: &Model,
+    params: &[f64],
+    grad: &super::nfgen::GradLayout,
+) -> (String, &'static str, Vec<f32>, String) {
     let (d, m) = (model.d(), model.m());
     let mut h = format!(
         "const D: u32 = {d}u;\nconst M: u32 = {m}u;\nconst MAXV: u32 = {}u;\nconst DB: u32 = {}u;\n",
@@ -311,12 +317,12 @@ fn model_header(model: &Model, params: &[f64]) -> (String, &'static str, Vec<f32
             (h, "lib/known.wgsl", Vec::new(), String::new())
         }
         Model::Nf(nf) => {
-            h.push_str(&super::nfgen::nf_header(nf));
+            h.push_str(&super::nfgen::nf_header(nf, grad));
             (
                 h,
                 "lib/nf.wgsl",
                 params.iter().map(|&v| v as f32).collect(),
-                super::nfgen::nf_functions(nf),
+                super::nfgen::nf_functions(nf, grad),
             )
         }
     }
@@ -1309,7 +1315,10 @@ impl GpuBackend {
         let (d, m) = (model.d(), model.m());
         let nr = runs.len();
         let b = nr * br;
-        let (mut header, model_impl, mut pvals, gen) = model_header(model, runs[0].params);
+        // the GPU's gradient slots (padded weight rows), computed once for the header, the
+        // generated backward and the read-back
+        let gl = grad_layout(model);
+        let (mut header, model_impl, mut pvals, gen) = model_header(model, runs[0].params, &gl);
         header.push_str(&format!(
             "const RWG: u32 = {}u;\n",
             trajectory_workgroup(
@@ -1319,9 +1328,8 @@ impl GpuBackend {
                 cfg.alpha
             )?
         ));
-        // from here on `np` counts the GPU's gradient slots per chunk (grad_layout: padded
-        // weight rows), which the parameter count maps into when the gradient is read back
-        let gl = grad_layout(model);
+        // from here on `np` counts the GPU's gradient slots per chunk, which the parameters
+        // map into when the gradient is read back
         let np = gl.len;
         let software = self.adapter_is_software() && !self.opts.hardware_shapes;
         // SDPF_GPU_PPT overrides (tuning)

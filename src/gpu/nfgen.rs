@@ -25,9 +25,8 @@ use std::fmt::Write;
 
 /// The NF part of the model header's constants (parameter offsets, array sizes); the caller has
 /// declared D, M, MAXV and DB. The functions (`nf_functions`) follow preprocess::GEN_MARK.
-pub fn nf_header(nf: &NfDpf) -> String {
+pub fn nf_header(nf: &NfDpf, g: &GradLayout) -> String {
     let s = &nf.spec;
-    let g = grad_layout(nf);
     let (d, m) = (s.d, s.m);
     let nact = s.hidden.iter().sum::<usize>().max(1);
     let half = d.max(m).div_ceil(2);
@@ -120,7 +119,7 @@ fn flows(nf: &NfDpf) -> [Option<&Flow>; 3] {
 }
 
 /// The generated functions for `nf`.
-pub fn nf_functions(nf: &NfDpf) -> String {
+pub fn nf_functions(nf: &NfDpf, g: &GradLayout) -> String {
     let hid = &nf.spec.hidden;
     // activation offsets of each hidden layer in St.acts
     let mut hoff = vec![0usize; hid.len()];
@@ -128,16 +127,15 @@ pub fn nf_functions(nf: &NfDpf) -> String {
         hoff[k] = hoff[k - 1] + hid[k - 1];
     }
     let (d, m) = (nf.spec.d, nf.spec.m);
-    let g = grad_layout(nf);
     let mut s = diag_fns("d", d) + &diag_fns("m", m);
-    s.push_str(&pmv_fns("a", d, d, nf.off_a_mat, nf.off_a_bias, &g));
-    s.push_str(&pmv_fns("c", m, d, nf.off_c_mat, nf.off_c_bias, &g));
+    s.push_str(&pmv_fns("a", d, d, nf.off_a_mat, nf.off_a_bias, g));
+    s.push_str(&pmv_fns("c", m, d, nf.off_c_mat, nf.off_c_bias, g));
     for (f, flow) in flows(nf).into_iter().enumerate() {
         match flow {
             Some(flow) => {
                 for (l, c) in flow.layers.iter().enumerate() {
                     s.push_str(&coupling_st(f, l, c, &hoff));
-                    s.push_str(&coupling_bwd(f, l, c, &hoff, &g));
+                    s.push_str(&coupling_bwd(f, l, c, &hoff, g));
                 }
                 s.push_str(&flow_fns(f, flow));
             }
@@ -473,6 +471,7 @@ pub fn stand_in_header(bootstrap: bool) -> String {
     spec.hidden = vec![4];
     spec.bootstrap = bootstrap;
     let nf = NfDpf::new(spec);
+    let g = grad_layout(&nf);
     format!(
         "// Stand-in for the generated model header (build-time validation only), written by\n\
          // src/gpu/nfgen.rs's test `stand_in_headers_are_current` (SDPF_BLESS=1 rewrites it).\n\
@@ -482,9 +481,9 @@ pub fn stand_in_header(bootstrap: bool) -> String {
         // one stand-in binds the parameters as a uniform, the other as storage (lib/params)
         !bootstrap,
         (2 * nf.layout.len).div_ceil(4),
-        nf_header(&nf),
+        nf_header(&nf, &g),
         crate::gpu::preprocess::GEN_MARK,
-        nf_functions(&nf)
+        nf_functions(&nf, &g)
     )
 }
 
