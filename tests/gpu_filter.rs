@@ -347,10 +347,11 @@ fn gpu_divergence_diagnostic() {
 }
 
 /// The default NF-DPF (d = 10, width 32) with the backward's default chunks of several
-/// particles: llvmpipe's loop limit once cut such chunks short and gave a gradient 52-77% off,
-/// silently (examples/nf_grad_check.rs); the generated flows now loop a few hundred times per
-/// particle. A chunk forced past the limit (all 4096 particles in one) is reported, not
-/// returned wrong.
+/// particles: llvmpipe's loop limit (Mesa 22; Mesa 25 has none) once cut such chunks short and
+/// gave a gradient 52-77% off, silently (examples/nf_grad_check.rs); the generated flows loop
+/// 512 times per particle at this width (one loop over each coupling's hidden units). A chunk
+/// forced past Mesa 22's limit (1024 particles) is reported there, and right where the adapter
+/// has no limit: never returned wrong.
 #[test]
 fn gpu_nf_default_width_gradient_and_loop_limit() {
     let Some(mut gpu) = gpu_common::backend() else {
@@ -390,39 +391,42 @@ fn gpu_nf_default_width_gradient_and_loop_limit() {
     );
     assert!(r < 1e-3, "gradient rel {r}");
     assert!(gpu.chunks().unwrap().1 > 1, "chunks {:?}", gpu.chunks());
-    // chunks of 154 particles, what N = 1e6 grows them to on lavapipe (its 128 MB binding):
-    // within llvmpipe's loop limit at this width, and the same gradient
+    // grown chunks of 120 particles (the most Mesa 22's loop limit allows at this width):
+    // the same gradient
     let mut grown = gpu_common::backend_with(GpuOptions {
-        max_chunk_len: Some(154),
-        max_chunks: Some(4096 / 154),
+        max_chunk_len: Some(120),
+        max_chunks: Some(4096 / 120),
         ..Default::default()
     })
     .expect("the adapter found above");
     let (_, gw, _) = loss_and_grad(&mut grown, &p, &spec).unwrap();
-    assert_eq!(grown.chunks().unwrap().1, 154, "{:?}", grown.chunks());
+    assert_eq!(grown.chunks().unwrap().1, 120, "{:?}", grown.chunks());
     let r = gpu_common::rel_norm(&gw, &gc);
-    eprintln!("chunks of 154: gradient rel diff {r:.2e}");
+    eprintln!("chunks of 120: gradient rel diff {r:.2e}");
     assert!(r < 1e-3, "gradient rel {r}");
-    // one chunk of all 4096 particles: about 1.4e6 loop iterations in one thread
+    // chunks of 1024 particles: about 5.2e5 loop iterations per thread
     let mut long = gpu_common::backend_with(GpuOptions {
         fill_garbage: true,
-        max_chunk_len: Some(4096),
-        max_chunks: Some(1),
+        max_chunk_len: Some(1024),
+        max_chunks: Some(4),
         ..Default::default()
     })
     .expect("the adapter found above");
-    let res = loss_and_grad(&mut long, &p, &spec);
-    if long.adapter_is_software() {
-        let e = res
-            .expect_err("a loop-limit error, not a wrong gradient")
-            .to_string();
-        eprintln!("{e}");
-        assert!(
-            e.contains("propose_weigh_bwd") && e.contains("65535"),
-            "{e}"
-        );
-    } else {
-        let (_, gl, _) = res.unwrap();
-        assert!(gpu_common::rel_norm(&gl, &gc) < 1e-3);
+    match loss_and_grad(&mut long, &p, &spec) {
+        Err(e) => {
+            // only an adapter with a loop limit may refuse, and it must say why
+            let e = e.to_string();
+            eprintln!("{e}");
+            assert!(long.adapter_is_software(), "{e}");
+            assert!(
+                e.contains("propose_weigh_bwd") && e.contains("65535"),
+                "{e}"
+            );
+        }
+        Ok((_, gl, _)) => {
+            let r = gpu_common::rel_norm(&gl, &gc);
+            eprintln!("chunks of 1024 (no loop limit): gradient rel diff {r:.2e}");
+            assert!(r < 1e-3, "gradient rel {r}");
+        }
     }
 }

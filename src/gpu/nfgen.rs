@@ -28,11 +28,13 @@ use std::fmt::Write;
 pub fn nf_header(nf: &NfDpf, g: &GradLayout) -> String {
     let s = &nf.spec;
     let (d, m) = (s.d, s.m);
-    let nact = s.hidden.iter().sum::<usize>().max(1);
+    // the last hidden layer's activations are never stored: the generated coupling computes
+    // them one unit at a time inside its loop (coupling_st, coupling_bwd)
+    let stored = &s.hidden[..s.hidden.len().saturating_sub(1)];
+    let nact = stored.iter().sum::<usize>().max(1);
     let half = d.max(m).div_ceil(2);
-    // widest MLP input, hidden layer or output
-    let maxw = s
-        .hidden
+    // widest MLP input, stored hidden layer or output
+    let maxw = stored
         .iter()
         .cloned()
         .chain([half + d.max(m), 2 * half])
@@ -59,12 +61,16 @@ pub fn nf_header(nf: &NfDpf, g: &GradLayout) -> String {
     )
 }
 
-/// Where each parameter's gradient goes in a GPU gradient slice (gacc, [chunk][len]): every
-/// coupling MLP's weight matrix starts at a multiple of 4 slots and each of its rows takes its
-/// inputs rounded up to 4 (zero padding), so a row's updates go as whole vec4s (`gadd4`: a
-/// quarter of the storage updates, each a loop over the SIMD lanes on llvmpipe); every other
-/// parameter keeps its order, packed. `len` is a multiple of 4 too. The host reads parameter p's
-/// gradient from `slot[p]` (GpuBackend::read_grads).
+/// Where each parameter's gradient goes in a GPU gradient slice (gacc, [chunk][len]). The
+/// generated coupling backward loops over the units of the MLP's last hidden layer, and for
+/// unit u adds the weight gradient of u's row of the layer before (its inputs) and of u's
+/// column of the output layer. So every hidden-layer weight matrix is stored row by row, each
+/// row's inputs rounded up to 4 slots, and every output-layer matrix that follows a hidden layer
+/// column by column (transposed), each column's outputs rounded up to 4: either way one unit's
+/// updates go as whole vec4s (`gadd4`: a quarter of the storage updates, each a loop over the
+/// SIMD lanes on llvmpipe). Matrices start at multiples of 4 slots (zero padding); every other
+/// parameter keeps its order, packed. `len` is a multiple of 4 too. The host reads parameter
+/// p's gradient from `slot[p]` (GpuBackend::read_grads).
 pub struct GradLayout {
     pub slot: Vec<usize>,
     pub len: usize,
@@ -72,14 +78,17 @@ pub struct GradLayout {
 
 pub fn grad_layout(nf: &NfDpf) -> GradLayout {
     let np = nf.layout.len;
-    // (offset, inputs, outputs) of every coupling MLP's weight matrix, in parameter order
-    let mut mats: Vec<(usize, usize, usize)> = flows(nf)
+    // (offset, inputs, outputs, transposed) of every coupling MLP's weight matrix, in
+    // parameter order
+    let mut mats: Vec<(usize, usize, usize, bool)> = flows(nf)
         .into_iter()
         .flatten()
         .flat_map(|f| f.layers.iter())
         .flat_map(|c| {
             let m = &c.mlp;
-            (0..m.n_layers()).map(|k| (m.w_off[k], m.dims[k], m.dims[k + 1]))
+            let nh = m.n_layers() - 1;
+            (0..m.n_layers())
+                .map(move |k| (m.w_off[k], m.dims[k], m.dims[k + 1], k == nh && nh > 0))
         })
         .collect();
     mats.sort_unstable();
@@ -88,16 +97,26 @@ pub fn grad_layout(nf: &NfDpf) -> GradLayout {
     let mut next = mats.iter().peekable();
     while p < np {
         match next.peek() {
-            Some(&&(w, ni, no)) if w == p => {
+            Some(&&(w, ni, no, tr)) if w == p => {
                 next.next();
                 cur = cur.next_multiple_of(4);
-                let ni4 = ni.next_multiple_of(4);
-                for o in 0..no {
-                    for i in 0..ni {
-                        slot[w + o * ni + i] = cur + o * ni4 + i;
+                if tr {
+                    let no4 = no.next_multiple_of(4);
+                    for o in 0..no {
+                        for i in 0..ni {
+                            slot[w + o * ni + i] = cur + i * no4 + o;
+                        }
                     }
+                    cur += ni * no4;
+                } else {
+                    let ni4 = ni.next_multiple_of(4);
+                    for o in 0..no {
+                        for i in 0..ni {
+                            slot[w + o * ni + i] = cur + o * ni4 + i;
+                        }
+                    }
+                    cur += no * ni4;
                 }
-                cur += no * ni4;
                 p += no * ni;
             }
             _ => {
@@ -228,6 +247,32 @@ fn dense(w: usize, b: usize, ni: usize, o: usize, inp: &dyn Fn(usize) -> String)
     e
 }
 
+/// The input of layer k of a coupling MLP as WGSL, for `base` = "r" (forward) or "st" (a
+/// recorded St): the MLP input for k = 0, else hidden layer k - 1's stored activations.
+fn layer_in(base: &str, k: usize, hoff: &[usize]) -> Box<dyn Fn(usize) -> String> {
+    let base = base.to_string();
+    if k == 0 {
+        Box::new(move |i| format!("{base}.inp[{i}]"))
+    } else {
+        let o = hoff[k - 1];
+        Box::new(move |i| format!("{base}.acts[{}]", o + i))
+    }
+}
+
+/// `par(w + u * ni + 0) * in(0) + ...`: unit u's row of a dense layer (u a WGSL loop variable).
+fn row_dot(w: usize, ni: usize, inp: &dyn Fn(usize) -> String) -> String {
+    (0..ni)
+        .map(|i| format!("par({w}u + u * {ni}u + {i}u) * {}", inp(i)))
+        .collect::<Vec<_>>()
+        .join(" + ")
+}
+
+/// The forward of coupling layer l of flow f (`nfl_st_f_l`). Hidden layers before the last
+/// are straight-line code into St.acts; the last hidden layer and the output layer are one
+/// loop over the last hidden layer's units (unit u's activation, then its contribution to
+/// every output), so the code grows with the layer widths' sum, not their product: the
+/// straight-line products made kernels that Mesa 25's LLVM did not finish compiling in 30
+/// minutes. Each output sums its bias, then the units in order, as on the CPU.
 fn coupling_st(f: usize, l: usize, c: &Coupling, hoff: &[usize]) -> String {
     let m = &c.mlp;
     let (na, nb, nc) = (c.ia.len(), c.ib.len(), c.ctx);
@@ -239,17 +284,9 @@ fn coupling_st(f: usize, l: usize, c: &Coupling, hoff: &[usize]) -> String {
     for k in 0..nc {
         writeln!(s, "    r.inp[{}] = ctx[{k}];", na + k).unwrap();
     }
-    let layer_in = |k: usize| -> Box<dyn Fn(usize) -> String> {
-        if k == 0 {
-            Box::new(|i| format!("r.inp[{i}]"))
-        } else {
-            let o = hoff[k - 1];
-            Box::new(move |i| format!("r.acts[{}]", o + i))
-        }
-    };
-    for k in 0..nh {
+    for k in 0..nh.saturating_sub(1) {
         let (ni, no) = (m.dims[k], m.dims[k + 1]);
-        let inp = layer_in(k);
+        let inp = layer_in("r", k, hoff);
         for o in 0..no {
             writeln!(
                 s,
@@ -260,14 +297,37 @@ fn coupling_st(f: usize, l: usize, c: &Coupling, hoff: &[usize]) -> String {
             .unwrap();
         }
     }
-    let inp = layer_in(nh);
-    let ni = m.dims[nh];
+    let nout = 2 * nb;
+    let (wo, bo) = (m.w_off[nh], m.b_off[nh]);
+    if nh == 0 {
+        let inp = layer_in("r", 0, hoff);
+        for j in 0..nout {
+            writeln!(s, "    let o{j} = {};", dense(wo, bo, m.dims[0], j, &*inp)).unwrap();
+        }
+    } else {
+        let k = nh - 1;
+        let (ni, hw) = (m.dims[k], m.dims[nh]);
+        let inp = layer_in("r", k, hoff);
+        for j in 0..nout {
+            writeln!(s, "    var o{j} = par({}u);", bo + j).unwrap();
+        }
+        writeln!(
+            s,
+            "    for (var u = 0u; u < {hw}u; u++) {{\n        let h = tanh_safe(par({}u + u) + {});",
+            m.b_off[k],
+            row_dot(m.w_off[k], ni, &*inp)
+        )
+        .unwrap();
+        for j in 0..nout {
+            writeln!(s, "        o{j} += par({}u + u) * h;", wo + j * hw).unwrap();
+        }
+        s.push_str("    }\n");
+    }
     for j in 0..nb {
         writeln!(
             s,
-            "    r.th[{j}] = tanh_safe(({}) / SCALE_BOUND);\n    r.s[{j}] = SCALE_BOUND * r.th[{j}];\n    r.t[{j}] = {};",
-            dense(m.w_off[nh], m.b_off[nh], ni, j, &*inp),
-            dense(m.w_off[nh], m.b_off[nh], ni, nb + j, &*inp)
+            "    r.th[{j}] = tanh_safe(o{j} / SCALE_BOUND);\n    r.s[{j}] = SCALE_BOUND * r.th[{j}];\n    r.t[{j}] = o{};",
+            nb + j
         )
         .unwrap();
     }
@@ -275,71 +335,144 @@ fn coupling_st(f: usize, l: usize, c: &Coupling, hoff: &[usize]) -> String {
     s
 }
 
-/// Reverse mode of the coupling MLP (lib/nf.wgsl's former mlp_bwd, unrolled): from dL/d(out)
-/// in `gout` to dL/d(input); the hidden activations come from the forward's St.
+/// `vec4<f32>(e(4q), .., e(4q + 3))` with zeros past n.
+fn vec4_of(q: usize, n: usize, e: &dyn Fn(usize) -> String) -> String {
+    let a: Vec<String> = (4 * q..4 * q + 4)
+        .map(|i| if i < n { e(i) } else { "0.0".into() })
+        .collect();
+    format!("vec4<f32>({})", a.join(", "))
+}
+
+/// Reverse mode of the coupling MLP: from dL/d(out) in `gout` to dL/d(input). The last hidden
+/// layer and the output layer are one loop over the hidden units, as in the forward: unit u's
+/// activation is recomputed from the layer's input (St keeps no last-layer activations), then
+/// dL/d(unit u) from the output adjoints, u's column of the output weights' gradient, u's row
+/// of the hidden weights' gradient (both vec4 updates, grad_layout) and u's terms of
+/// dL/d(input). Earlier hidden layers are straight-line code from St.acts (with a loop over
+/// their units for the weight gradient). The sums run in the CPU's order (Mlp::backward).
 fn coupling_bwd(f: usize, l: usize, c: &Coupling, hoff: &[usize], g: &GradLayout) -> String {
     let m = &c.mlp;
     let nh = m.n_layers() - 1;
     let mut s = format!("fn nfl_bwd_{f}_{l}(st: St, gout: WV, want: bool) -> WV {{\n");
-    // g{k}: dL/d(output of layer k) (pre-activation for hidden layers)
-    let act = |k: usize, i: usize| -> String {
-        if k == 0 {
-            format!("st.inp[{i}]")
-        } else {
-            format!("st.acts[{}]", hoff[k - 1] + i)
+    let act = |k: usize, i: usize| -> String { layer_in("st", k, hoff)(i) };
+    let nout = m.dims[nh + 1];
+    let (wo, bo) = (m.w_off[nh], m.b_off[nh]);
+    // the straight-line layers still to do, from `top` down, and the adjoint of `top`'s output
+    let (mut gname, top) = if nh == 0 {
+        ("gout".to_string(), Some(0))
+    } else {
+        let k = nh - 1;
+        let (ni, hw) = (m.dims[k], m.dims[nh]);
+        let (wk, bk) = (m.w_off[k], m.b_off[k]);
+        let (gbo, gbk) = (g.slot[bo], g.slot[bk]);
+        let (gwo, gwk) = (g.slot[wo], g.slot[wk]);
+        let (no4, ni4) = (nout.next_multiple_of(4), ni.next_multiple_of(4));
+        debug_assert!((0..nout).all(|o| g.slot[bo + o] == gbo + o));
+        debug_assert!((0..hw).all(|o| g.slot[bk + o] == gbk + o));
+        debug_assert!(gwo % 4 == 0 && gwk % 4 == 0);
+        debug_assert!(nout < 2 || g.slot[wo + hw] == gwo + 1);
+        let inp = layer_in("st", k, hoff);
+        writeln!(s, "    var gi: WV;").unwrap();
+        writeln!(s, "    if want {{").unwrap();
+        for j in 0..nout {
+            writeln!(s, "        gadd({}u, gout[{j}]);", gbo + j).unwrap();
         }
-    };
-    let mut gname = "gout".to_string();
-    for k in (0..=nh).rev() {
-        let (ni, no) = (m.dims[k], m.dims[k + 1]);
-        let (w, b) = (m.w_off[k], m.b_off[k]);
-        // the weight gradient g_o * a_i: a loop over the units, unrolled over the inputs in
-        // fours. A storage update is a loop over the SIMD lanes on llvmpipe, so one site per
-        // four inputs instead of one per weight keeps the kernel small enough to compile in
-        // seconds; its offset is not constant either way (each thread has its own slice).
-        // The row's slots are 4-aligned (grad_layout), its padding gets zeros.
-        let (gb, gw, ni4) = (g.slot[b], g.slot[w], ni.next_multiple_of(4));
-        debug_assert!((0..no).all(|o| g.slot[b + o] == gb + o) && gw % 4 == 0);
-        writeln!(s, "    if want {{\n        var gv = {gname};").unwrap();
+        s.push_str("    }\n");
         writeln!(
             s,
-            "        for (var o = 0u; o < {no}u; o++) {{\n            let go = gv[o];\n            gadd({} + o, go);\n            let wo = {} + o * {}u;",
-            lit(gb),
-            lit(gw / 4),
-            ni4 / 4
+            "    for (var u = 0u; u < {hw}u; u++) {{\n        let h = tanh_safe(par({bk}u + u) + {});",
+            row_dot(wk, ni, &*inp)
         )
         .unwrap();
-        for q in 0..ni4 / 4 {
-            let a: Vec<String> = (4 * q..4 * q + 4)
-                .map(|i| if i < ni { act(k, i) } else { "0.0".into() })
-                .collect();
+        let gh: Vec<String> = (0..nout)
+            .map(|j| format!("gout[{j}] * par({}u + u)", wo + j * hw))
+            .collect();
+        writeln!(
+            s,
+            "        let gp = ({}) * (1.0 - h * h);\n        if want {{\n            gadd({gbk}u + u, gp);",
+            gh.join(" + ")
+        )
+        .unwrap();
+        for q in 0..no4 / 4 {
             writeln!(
                 s,
-                "            gadd4(wo + {}, go * vec4<f32>({}));",
-                lit(q),
-                a.join(", ")
+                "            gadd4({}u + u * {}u, h * {});",
+                gwo / 4 + q,
+                no4 / 4,
+                vec4_of(q, nout, &|j| format!("gout[{j}]"))
             )
             .unwrap();
         }
-        s.push_str("        }\n    }\n");
-        writeln!(s, "    var g{k}: WV;").unwrap();
+        for q in 0..ni4 / 4 {
+            writeln!(
+                s,
+                "            gadd4({}u + u * {}u, gp * {});",
+                gwk / 4 + q,
+                ni4 / 4,
+                vec4_of(q, ni, &*inp)
+            )
+            .unwrap();
+        }
+        s.push_str("        }\n");
         for i in 0..ni {
-            let terms: Vec<String> = (0..no)
-                .map(|o| format!("{gname}[{o}] * par({})", lit(w + o * ni + i)))
-                .collect();
-            if k > 0 {
+            writeln!(s, "        gi[{i}] += gp * par({wk}u + u * {ni}u + {i}u);").unwrap();
+        }
+        s.push_str("    }\n");
+        if k > 0 {
+            // through the tanh of the hidden layer before
+            for i in 0..ni {
                 let a = act(k, i);
-                writeln!(
-                    s,
-                    "    g{k}[{i}] = ({}) * (1.0 - {a} * {a});",
-                    terms.join(" + ")
-                )
-                .unwrap();
-            } else {
-                writeln!(s, "    g{k}[{i}] = {};", terms.join(" + ")).unwrap();
+                writeln!(s, "    gi[{i}] *= 1.0 - {a} * {a};").unwrap();
             }
         }
-        gname = format!("g{k}");
+        ("gi".to_string(), k.checked_sub(1))
+    };
+    if let Some(top) = top {
+        for k in (0..=top).rev() {
+            let (ni, no) = (m.dims[k], m.dims[k + 1]);
+            let (w, b) = (m.w_off[k], m.b_off[k]);
+            // the weight gradient g_o * a_i: a loop over the units, unrolled over the inputs
+            // in fours (the rows' slots are 4-aligned, grad_layout; padding gets zeros)
+            let (gb, gw, ni4) = (g.slot[b], g.slot[w], ni.next_multiple_of(4));
+            debug_assert!((0..no).all(|o| g.slot[b + o] == gb + o) && gw % 4 == 0);
+            writeln!(s, "    if want {{\n        var gv = {gname};").unwrap();
+            writeln!(
+                s,
+                "        for (var o = 0u; o < {no}u; o++) {{\n            let go = gv[o];\n            gadd({} + o, go);\n            let wo = {} + o * {}u;",
+                lit(gb),
+                lit(gw / 4),
+                ni4 / 4
+            )
+            .unwrap();
+            for q in 0..ni4 / 4 {
+                writeln!(
+                    s,
+                    "            gadd4(wo + {}, go * {});",
+                    lit(q),
+                    vec4_of(q, ni, &|i| act(k, i))
+                )
+                .unwrap();
+            }
+            s.push_str("        }\n    }\n");
+            writeln!(s, "    var g{k}: WV;").unwrap();
+            for i in 0..ni {
+                let terms: Vec<String> = (0..no)
+                    .map(|o| format!("{gname}[{o}] * par({})", lit(w + o * ni + i)))
+                    .collect();
+                if k > 0 {
+                    let a = act(k, i);
+                    writeln!(
+                        s,
+                        "    g{k}[{i}] = ({}) * (1.0 - {a} * {a});",
+                        terms.join(" + ")
+                    )
+                    .unwrap();
+                } else {
+                    writeln!(s, "    g{k}[{i}] = {};", terms.join(" + ")).unwrap();
+                }
+            }
+            gname = format!("g{k}");
+        }
     }
     writeln!(s, "    return {gname};\n}}").unwrap();
     s
@@ -529,19 +662,39 @@ mod tests {
                 assert!(k < g.len && !seen[k], "slot {k} of {}", g.len);
                 seen[k] = true;
             }
-            // slots increase with the parameter index (padding only inserts gaps)
-            assert!(g.slot.windows(2).all(|w| w[0] < w[1]));
+            // hidden-layer weight rows and output-layer weight columns start at multiples of 4
+            // and are contiguous; everything else keeps the parameters' order
+            let mut in_mat = vec![false; nf.layout.len];
             for f in flows(&nf).into_iter().flatten() {
                 for c in &f.layers {
                     let mm = &c.mlp;
+                    let nh = mm.n_layers() - 1;
                     for k in 0..mm.n_layers() {
-                        let (ni, no) = (mm.dims[k], mm.dims[k + 1]);
-                        for o in 0..no {
-                            assert_eq!(g.slot[mm.w_off[k] + o * ni] % 4, 0);
+                        let (ni, no, w) = (mm.dims[k], mm.dims[k + 1], mm.w_off[k]);
+                        in_mat[w..w + ni * no].iter_mut().for_each(|v| *v = true);
+                        if k == nh && nh > 0 {
+                            for i in 0..ni {
+                                assert_eq!(g.slot[w + i] % 4, 0, "column {i}");
+                                for o in 1..no {
+                                    assert_eq!(g.slot[w + o * ni + i], g.slot[w + i] + o);
+                                }
+                            }
+                        } else {
+                            for o in 0..no {
+                                assert_eq!(g.slot[w + o * ni] % 4, 0, "row {o}");
+                                for i in 1..ni {
+                                    assert_eq!(g.slot[w + o * ni + i], g.slot[w + o * ni] + i);
+                                }
+                            }
                         }
                     }
                 }
             }
+            let rest: Vec<usize> = (0..nf.layout.len)
+                .filter(|&p| !in_mat[p])
+                .map(|p| g.slot[p])
+                .collect();
+            assert!(rest.windows(2).all(|w| w[0] < w[1]));
             // padding stays small: under 20% at the paper's d = 10
             if d == 10 {
                 assert!(

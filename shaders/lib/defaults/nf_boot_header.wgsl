@@ -19,12 +19,12 @@ const OFF_LOGSIG: u32 = 12u;
 const OFF_CMAT: u32 = 65u;
 const OFF_CBIAS: u32 = 71u;
 const OFF_LOGS: u32 = 73u;
-const NACT: u32 = 4u;
+const NACT: u32 = 1u;
 const MAXW: u32 = 5u;
 const NL: u32 = 2u;
-const NPG: u32 = 164u;
+const NPG: u32 = 188u;
 const GOFF_LOGSIG: u32 = 12u;
-const GOFF_LOGS: u32 = 96u;
+const GOFF_LOGS: u32 = 104u;
 // @model_gen: functions generated for the model (src/gpu/nfgen.rs)
 fn diag_logpdf_d(x: V, mu: V, logs: u32) -> f32 {
     var lp = 0.0;
@@ -132,14 +132,14 @@ fn pmv_c(v: V) -> V {
 }
 fn pmv_c_bwd(v: V, g: V, gv: ptr<function, V>, want: bool) {
     if want {
-        gadd(88u, g[0] * v[0]);
-        gadd(89u, g[0] * v[1]);
-        gadd(90u, g[0] * v[2]);
-        gadd(94u, g[0]);
-        gadd(91u, g[1] * v[0]);
-        gadd(92u, g[1] * v[1]);
-        gadd(93u, g[1] * v[2]);
-        gadd(95u, g[1]);
+        gadd(96u, g[0] * v[0]);
+        gadd(97u, g[0] * v[1]);
+        gadd(98u, g[0] * v[2]);
+        gadd(102u, g[0]);
+        gadd(99u, g[1] * v[0]);
+        gadd(100u, g[1] * v[1]);
+        gadd(101u, g[1] * v[2]);
+        gadd(103u, g[1]);
     }
     (*gv)[0] += par(65u) * g[0] + par(68u) * g[1];
     (*gv)[1] += par(66u) * g[0] + par(69u) * g[1];
@@ -149,86 +149,78 @@ fn nfl_st_0_0(keep: V, ctx: V) -> St {
     var r: St;
     r.inp[0] = keep[0];
     r.inp[1] = keep[2];
-    r.acts[0] = tanh_safe(par(23u) + par(15u) * r.inp[0] + par(16u) * r.inp[1]);
-    r.acts[1] = tanh_safe(par(24u) + par(17u) * r.inp[0] + par(18u) * r.inp[1]);
-    r.acts[2] = tanh_safe(par(25u) + par(19u) * r.inp[0] + par(20u) * r.inp[1]);
-    r.acts[3] = tanh_safe(par(26u) + par(21u) * r.inp[0] + par(22u) * r.inp[1]);
-    r.th[0] = tanh_safe((par(35u) + par(27u) * r.acts[0] + par(28u) * r.acts[1] + par(29u) * r.acts[2] + par(30u) * r.acts[3]) / SCALE_BOUND);
+    var o0 = par(35u);
+    var o1 = par(36u);
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(23u + u) + par(15u + u * 2u + 0u) * r.inp[0] + par(15u + u * 2u + 1u) * r.inp[1]);
+        o0 += par(27u + u) * h;
+        o1 += par(31u + u) * h;
+    }
+    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
     r.s[0] = SCALE_BOUND * r.th[0];
-    r.t[0] = par(36u) + par(31u) * r.acts[0] + par(32u) * r.acts[1] + par(33u) * r.acts[2] + par(34u) * r.acts[3];
+    r.t[0] = o1;
     return r;
 }
 fn nfl_bwd_0_0(st: St, gout: WV, want: bool) -> WV {
+    var gi: WV;
     if want {
-        var gv = gout;
-        for (var o = 0u; o < 2u; o++) {
-            let go = gv[o];
-            gadd(44u + o, go);
-            let wo = 9u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
-        }
+        gadd(52u, gout[0]);
+        gadd(53u, gout[1]);
     }
-    var g1: WV;
-    g1[0] = (gout[0] * par(27u) + gout[1] * par(31u)) * (1.0 - st.acts[0] * st.acts[0]);
-    g1[1] = (gout[0] * par(28u) + gout[1] * par(32u)) * (1.0 - st.acts[1] * st.acts[1]);
-    g1[2] = (gout[0] * par(29u) + gout[1] * par(33u)) * (1.0 - st.acts[2] * st.acts[2]);
-    g1[3] = (gout[0] * par(30u) + gout[1] * par(34u)) * (1.0 - st.acts[3] * st.acts[3]);
-    if want {
-        var gv = g1;
-        for (var o = 0u; o < 4u; o++) {
-            let go = gv[o];
-            gadd(32u + o, go);
-            let wo = 4u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], 0.0, 0.0));
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(23u + u) + par(15u + u * 2u + 0u) * st.inp[0] + par(15u + u * 2u + 1u) * st.inp[1]);
+        let gp = (gout[0] * par(27u + u) + gout[1] * par(31u + u)) * (1.0 - h * h);
+        if want {
+            gadd(32u + u, gp);
+            gadd4(9u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
+            gadd4(4u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], 0.0, 0.0));
         }
+        gi[0] += gp * par(15u + u * 2u + 0u);
+        gi[1] += gp * par(15u + u * 2u + 1u);
     }
-    var g0: WV;
-    g0[0] = g1[0] * par(15u) + g1[1] * par(17u) + g1[2] * par(19u) + g1[3] * par(21u);
-    g0[1] = g1[0] * par(16u) + g1[1] * par(18u) + g1[2] * par(20u) + g1[3] * par(22u);
-    return g0;
+    return gi;
 }
 fn nfl_st_0_1(keep: V, ctx: V) -> St {
     var r: St;
     r.inp[0] = keep[1];
-    r.acts[0] = tanh_safe(par(41u) + par(37u) * r.inp[0]);
-    r.acts[1] = tanh_safe(par(42u) + par(38u) * r.inp[0]);
-    r.acts[2] = tanh_safe(par(43u) + par(39u) * r.inp[0]);
-    r.acts[3] = tanh_safe(par(44u) + par(40u) * r.inp[0]);
-    r.th[0] = tanh_safe((par(61u) + par(45u) * r.acts[0] + par(46u) * r.acts[1] + par(47u) * r.acts[2] + par(48u) * r.acts[3]) / SCALE_BOUND);
+    var o0 = par(61u);
+    var o1 = par(62u);
+    var o2 = par(63u);
+    var o3 = par(64u);
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(41u + u) + par(37u + u * 1u + 0u) * r.inp[0]);
+        o0 += par(45u + u) * h;
+        o1 += par(49u + u) * h;
+        o2 += par(53u + u) * h;
+        o3 += par(57u + u) * h;
+    }
+    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
     r.s[0] = SCALE_BOUND * r.th[0];
-    r.t[0] = par(63u) + par(53u) * r.acts[0] + par(54u) * r.acts[1] + par(55u) * r.acts[2] + par(56u) * r.acts[3];
-    r.th[1] = tanh_safe((par(62u) + par(49u) * r.acts[0] + par(50u) * r.acts[1] + par(51u) * r.acts[2] + par(52u) * r.acts[3]) / SCALE_BOUND);
+    r.t[0] = o2;
+    r.th[1] = tanh_safe(o1 / SCALE_BOUND);
     r.s[1] = SCALE_BOUND * r.th[1];
-    r.t[1] = par(64u) + par(57u) * r.acts[0] + par(58u) * r.acts[1] + par(59u) * r.acts[2] + par(60u) * r.acts[3];
+    r.t[1] = o3;
     return r;
 }
 fn nfl_bwd_0_1(st: St, gout: WV, want: bool) -> WV {
+    var gi: WV;
     if want {
-        var gv = gout;
-        for (var o = 0u; o < 4u; o++) {
-            let go = gv[o];
-            gadd(84u + o, go);
-            let wo = 17u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
-        }
+        gadd(92u, gout[0]);
+        gadd(93u, gout[1]);
+        gadd(94u, gout[2]);
+        gadd(95u, gout[3]);
     }
-    var g1: WV;
-    g1[0] = (gout[0] * par(45u) + gout[1] * par(49u) + gout[2] * par(53u) + gout[3] * par(57u)) * (1.0 - st.acts[0] * st.acts[0]);
-    g1[1] = (gout[0] * par(46u) + gout[1] * par(50u) + gout[2] * par(54u) + gout[3] * par(58u)) * (1.0 - st.acts[1] * st.acts[1]);
-    g1[2] = (gout[0] * par(47u) + gout[1] * par(51u) + gout[2] * par(55u) + gout[3] * par(59u)) * (1.0 - st.acts[2] * st.acts[2]);
-    g1[3] = (gout[0] * par(48u) + gout[1] * par(52u) + gout[2] * par(56u) + gout[3] * par(60u)) * (1.0 - st.acts[3] * st.acts[3]);
-    if want {
-        var gv = g1;
-        for (var o = 0u; o < 4u; o++) {
-            let go = gv[o];
-            gadd(64u + o, go);
-            let wo = 12u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], 0.0, 0.0, 0.0));
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(41u + u) + par(37u + u * 1u + 0u) * st.inp[0]);
+        let gp = (gout[0] * par(45u + u) + gout[1] * par(49u + u) + gout[2] * par(53u + u) + gout[3] * par(57u + u)) * (1.0 - h * h);
+        if want {
+            gadd(72u + u, gp);
+            gadd4(19u + u * 1u, h * vec4<f32>(gout[0], gout[1], gout[2], gout[3]));
+            gadd4(14u + u * 1u, gp * vec4<f32>(st.inp[0], 0.0, 0.0, 0.0));
         }
+        gi[0] += gp * par(37u + u * 1u + 0u);
     }
-    var g0: WV;
-    g0[0] = g1[0] * par(37u) + g1[1] * par(38u) + g1[2] * par(39u) + g1[3] * par(40u);
-    return g0;
+    return gi;
 }
 fn nfl_fwd_0(x: ptr<function, V>, ctx: V, rec: ptr<function, FR>) -> f32 {
     var ld = 0.0;
@@ -369,45 +361,38 @@ fn nfl_st_2_0(keep: V, ctx: V) -> St {
     r.inp[1] = ctx[0];
     r.inp[2] = ctx[1];
     r.inp[3] = ctx[2];
-    r.acts[0] = tanh_safe(par(91u) + par(75u) * r.inp[0] + par(76u) * r.inp[1] + par(77u) * r.inp[2] + par(78u) * r.inp[3]);
-    r.acts[1] = tanh_safe(par(92u) + par(79u) * r.inp[0] + par(80u) * r.inp[1] + par(81u) * r.inp[2] + par(82u) * r.inp[3]);
-    r.acts[2] = tanh_safe(par(93u) + par(83u) * r.inp[0] + par(84u) * r.inp[1] + par(85u) * r.inp[2] + par(86u) * r.inp[3]);
-    r.acts[3] = tanh_safe(par(94u) + par(87u) * r.inp[0] + par(88u) * r.inp[1] + par(89u) * r.inp[2] + par(90u) * r.inp[3]);
-    r.th[0] = tanh_safe((par(103u) + par(95u) * r.acts[0] + par(96u) * r.acts[1] + par(97u) * r.acts[2] + par(98u) * r.acts[3]) / SCALE_BOUND);
+    var o0 = par(103u);
+    var o1 = par(104u);
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(91u + u) + par(75u + u * 4u + 0u) * r.inp[0] + par(75u + u * 4u + 1u) * r.inp[1] + par(75u + u * 4u + 2u) * r.inp[2] + par(75u + u * 4u + 3u) * r.inp[3]);
+        o0 += par(95u + u) * h;
+        o1 += par(99u + u) * h;
+    }
+    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
     r.s[0] = SCALE_BOUND * r.th[0];
-    r.t[0] = par(104u) + par(99u) * r.acts[0] + par(100u) * r.acts[1] + par(101u) * r.acts[2] + par(102u) * r.acts[3];
+    r.t[0] = o1;
     return r;
 }
 fn nfl_bwd_2_0(st: St, gout: WV, want: bool) -> WV {
+    var gi: WV;
     if want {
-        var gv = gout;
-        for (var o = 0u; o < 2u; o++) {
-            let go = gv[o];
-            gadd(128u + o, go);
-            let wo = 30u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
-        }
+        gadd(144u, gout[0]);
+        gadd(145u, gout[1]);
     }
-    var g1: WV;
-    g1[0] = (gout[0] * par(95u) + gout[1] * par(99u)) * (1.0 - st.acts[0] * st.acts[0]);
-    g1[1] = (gout[0] * par(96u) + gout[1] * par(100u)) * (1.0 - st.acts[1] * st.acts[1]);
-    g1[2] = (gout[0] * par(97u) + gout[1] * par(101u)) * (1.0 - st.acts[2] * st.acts[2]);
-    g1[3] = (gout[0] * par(98u) + gout[1] * par(102u)) * (1.0 - st.acts[3] * st.acts[3]);
-    if want {
-        var gv = g1;
-        for (var o = 0u; o < 4u; o++) {
-            let go = gv[o];
-            gadd(116u + o, go);
-            let wo = 25u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(91u + u) + par(75u + u * 4u + 0u) * st.inp[0] + par(75u + u * 4u + 1u) * st.inp[1] + par(75u + u * 4u + 2u) * st.inp[2] + par(75u + u * 4u + 3u) * st.inp[3]);
+        let gp = (gout[0] * par(95u + u) + gout[1] * par(99u + u)) * (1.0 - h * h);
+        if want {
+            gadd(124u + u, gp);
+            gadd4(32u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
+            gadd4(27u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
         }
+        gi[0] += gp * par(75u + u * 4u + 0u);
+        gi[1] += gp * par(75u + u * 4u + 1u);
+        gi[2] += gp * par(75u + u * 4u + 2u);
+        gi[3] += gp * par(75u + u * 4u + 3u);
     }
-    var g0: WV;
-    g0[0] = g1[0] * par(75u) + g1[1] * par(79u) + g1[2] * par(83u) + g1[3] * par(87u);
-    g0[1] = g1[0] * par(76u) + g1[1] * par(80u) + g1[2] * par(84u) + g1[3] * par(88u);
-    g0[2] = g1[0] * par(77u) + g1[1] * par(81u) + g1[2] * par(85u) + g1[3] * par(89u);
-    g0[3] = g1[0] * par(78u) + g1[1] * par(82u) + g1[2] * par(86u) + g1[3] * par(90u);
-    return g0;
+    return gi;
 }
 fn nfl_st_2_1(keep: V, ctx: V) -> St {
     var r: St;
@@ -415,45 +400,38 @@ fn nfl_st_2_1(keep: V, ctx: V) -> St {
     r.inp[1] = ctx[0];
     r.inp[2] = ctx[1];
     r.inp[3] = ctx[2];
-    r.acts[0] = tanh_safe(par(121u) + par(105u) * r.inp[0] + par(106u) * r.inp[1] + par(107u) * r.inp[2] + par(108u) * r.inp[3]);
-    r.acts[1] = tanh_safe(par(122u) + par(109u) * r.inp[0] + par(110u) * r.inp[1] + par(111u) * r.inp[2] + par(112u) * r.inp[3]);
-    r.acts[2] = tanh_safe(par(123u) + par(113u) * r.inp[0] + par(114u) * r.inp[1] + par(115u) * r.inp[2] + par(116u) * r.inp[3]);
-    r.acts[3] = tanh_safe(par(124u) + par(117u) * r.inp[0] + par(118u) * r.inp[1] + par(119u) * r.inp[2] + par(120u) * r.inp[3]);
-    r.th[0] = tanh_safe((par(133u) + par(125u) * r.acts[0] + par(126u) * r.acts[1] + par(127u) * r.acts[2] + par(128u) * r.acts[3]) / SCALE_BOUND);
+    var o0 = par(133u);
+    var o1 = par(134u);
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(121u + u) + par(105u + u * 4u + 0u) * r.inp[0] + par(105u + u * 4u + 1u) * r.inp[1] + par(105u + u * 4u + 2u) * r.inp[2] + par(105u + u * 4u + 3u) * r.inp[3]);
+        o0 += par(125u + u) * h;
+        o1 += par(129u + u) * h;
+    }
+    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
     r.s[0] = SCALE_BOUND * r.th[0];
-    r.t[0] = par(134u) + par(129u) * r.acts[0] + par(130u) * r.acts[1] + par(131u) * r.acts[2] + par(132u) * r.acts[3];
+    r.t[0] = o1;
     return r;
 }
 fn nfl_bwd_2_1(st: St, gout: WV, want: bool) -> WV {
+    var gi: WV;
     if want {
-        var gv = gout;
-        for (var o = 0u; o < 2u; o++) {
-            let go = gv[o];
-            gadd(160u + o, go);
-            let wo = 38u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
-        }
+        gadd(184u, gout[0]);
+        gadd(185u, gout[1]);
     }
-    var g1: WV;
-    g1[0] = (gout[0] * par(125u) + gout[1] * par(129u)) * (1.0 - st.acts[0] * st.acts[0]);
-    g1[1] = (gout[0] * par(126u) + gout[1] * par(130u)) * (1.0 - st.acts[1] * st.acts[1]);
-    g1[2] = (gout[0] * par(127u) + gout[1] * par(131u)) * (1.0 - st.acts[2] * st.acts[2]);
-    g1[3] = (gout[0] * par(128u) + gout[1] * par(132u)) * (1.0 - st.acts[3] * st.acts[3]);
-    if want {
-        var gv = g1;
-        for (var o = 0u; o < 4u; o++) {
-            let go = gv[o];
-            gadd(148u + o, go);
-            let wo = 33u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(121u + u) + par(105u + u * 4u + 0u) * st.inp[0] + par(105u + u * 4u + 1u) * st.inp[1] + par(105u + u * 4u + 2u) * st.inp[2] + par(105u + u * 4u + 3u) * st.inp[3]);
+        let gp = (gout[0] * par(125u + u) + gout[1] * par(129u + u)) * (1.0 - h * h);
+        if want {
+            gadd(164u + u, gp);
+            gadd4(42u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
+            gadd4(37u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
         }
+        gi[0] += gp * par(105u + u * 4u + 0u);
+        gi[1] += gp * par(105u + u * 4u + 1u);
+        gi[2] += gp * par(105u + u * 4u + 2u);
+        gi[3] += gp * par(105u + u * 4u + 3u);
     }
-    var g0: WV;
-    g0[0] = g1[0] * par(105u) + g1[1] * par(109u) + g1[2] * par(113u) + g1[3] * par(117u);
-    g0[1] = g1[0] * par(106u) + g1[1] * par(110u) + g1[2] * par(114u) + g1[3] * par(118u);
-    g0[2] = g1[0] * par(107u) + g1[1] * par(111u) + g1[2] * par(115u) + g1[3] * par(119u);
-    g0[3] = g1[0] * par(108u) + g1[1] * par(112u) + g1[2] * par(116u) + g1[3] * par(120u);
-    return g0;
+    return gi;
 }
 fn nfl_fwd_2(x: ptr<function, V>, ctx: V, rec: ptr<function, FR>) -> f32 {
     var ld = 0.0;

@@ -19,12 +19,12 @@ const OFF_LOGSIG: u32 = 12u;
 const OFF_CMAT: u32 = 131u;
 const OFF_CBIAS: u32 = 137u;
 const OFF_LOGS: u32 = 139u;
-const NACT: u32 = 4u;
+const NACT: u32 = 1u;
 const MAXW: u32 = 5u;
 const NL: u32 = 2u;
-const NPG: u32 = 236u;
+const NPG: u32 = 268u;
 const GOFF_LOGSIG: u32 = 12u;
-const GOFF_LOGS: u32 = 168u;
+const GOFF_LOGS: u32 = 184u;
 // @model_gen: functions generated for the model (src/gpu/nfgen.rs)
 fn diag_logpdf_d(x: V, mu: V, logs: u32) -> f32 {
     var lp = 0.0;
@@ -132,14 +132,14 @@ fn pmv_c(v: V) -> V {
 }
 fn pmv_c_bwd(v: V, g: V, gv: ptr<function, V>, want: bool) {
     if want {
-        gadd(160u, g[0] * v[0]);
-        gadd(161u, g[0] * v[1]);
-        gadd(162u, g[0] * v[2]);
-        gadd(166u, g[0]);
-        gadd(163u, g[1] * v[0]);
-        gadd(164u, g[1] * v[1]);
-        gadd(165u, g[1] * v[2]);
-        gadd(167u, g[1]);
+        gadd(176u, g[0] * v[0]);
+        gadd(177u, g[0] * v[1]);
+        gadd(178u, g[0] * v[2]);
+        gadd(182u, g[0]);
+        gadd(179u, g[1] * v[0]);
+        gadd(180u, g[1] * v[1]);
+        gadd(181u, g[1] * v[2]);
+        gadd(183u, g[1]);
     }
     (*gv)[0] += par(131u) * g[0] + par(134u) * g[1];
     (*gv)[1] += par(132u) * g[0] + par(135u) * g[1];
@@ -149,86 +149,78 @@ fn nfl_st_0_0(keep: V, ctx: V) -> St {
     var r: St;
     r.inp[0] = keep[0];
     r.inp[1] = keep[2];
-    r.acts[0] = tanh_safe(par(23u) + par(15u) * r.inp[0] + par(16u) * r.inp[1]);
-    r.acts[1] = tanh_safe(par(24u) + par(17u) * r.inp[0] + par(18u) * r.inp[1]);
-    r.acts[2] = tanh_safe(par(25u) + par(19u) * r.inp[0] + par(20u) * r.inp[1]);
-    r.acts[3] = tanh_safe(par(26u) + par(21u) * r.inp[0] + par(22u) * r.inp[1]);
-    r.th[0] = tanh_safe((par(35u) + par(27u) * r.acts[0] + par(28u) * r.acts[1] + par(29u) * r.acts[2] + par(30u) * r.acts[3]) / SCALE_BOUND);
+    var o0 = par(35u);
+    var o1 = par(36u);
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(23u + u) + par(15u + u * 2u + 0u) * r.inp[0] + par(15u + u * 2u + 1u) * r.inp[1]);
+        o0 += par(27u + u) * h;
+        o1 += par(31u + u) * h;
+    }
+    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
     r.s[0] = SCALE_BOUND * r.th[0];
-    r.t[0] = par(36u) + par(31u) * r.acts[0] + par(32u) * r.acts[1] + par(33u) * r.acts[2] + par(34u) * r.acts[3];
+    r.t[0] = o1;
     return r;
 }
 fn nfl_bwd_0_0(st: St, gout: WV, want: bool) -> WV {
+    var gi: WV;
     if want {
-        var gv = gout;
-        for (var o = 0u; o < 2u; o++) {
-            let go = gv[o];
-            gadd(44u + o, go);
-            let wo = 9u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
-        }
+        gadd(52u, gout[0]);
+        gadd(53u, gout[1]);
     }
-    var g1: WV;
-    g1[0] = (gout[0] * par(27u) + gout[1] * par(31u)) * (1.0 - st.acts[0] * st.acts[0]);
-    g1[1] = (gout[0] * par(28u) + gout[1] * par(32u)) * (1.0 - st.acts[1] * st.acts[1]);
-    g1[2] = (gout[0] * par(29u) + gout[1] * par(33u)) * (1.0 - st.acts[2] * st.acts[2]);
-    g1[3] = (gout[0] * par(30u) + gout[1] * par(34u)) * (1.0 - st.acts[3] * st.acts[3]);
-    if want {
-        var gv = g1;
-        for (var o = 0u; o < 4u; o++) {
-            let go = gv[o];
-            gadd(32u + o, go);
-            let wo = 4u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], 0.0, 0.0));
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(23u + u) + par(15u + u * 2u + 0u) * st.inp[0] + par(15u + u * 2u + 1u) * st.inp[1]);
+        let gp = (gout[0] * par(27u + u) + gout[1] * par(31u + u)) * (1.0 - h * h);
+        if want {
+            gadd(32u + u, gp);
+            gadd4(9u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
+            gadd4(4u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], 0.0, 0.0));
         }
+        gi[0] += gp * par(15u + u * 2u + 0u);
+        gi[1] += gp * par(15u + u * 2u + 1u);
     }
-    var g0: WV;
-    g0[0] = g1[0] * par(15u) + g1[1] * par(17u) + g1[2] * par(19u) + g1[3] * par(21u);
-    g0[1] = g1[0] * par(16u) + g1[1] * par(18u) + g1[2] * par(20u) + g1[3] * par(22u);
-    return g0;
+    return gi;
 }
 fn nfl_st_0_1(keep: V, ctx: V) -> St {
     var r: St;
     r.inp[0] = keep[1];
-    r.acts[0] = tanh_safe(par(41u) + par(37u) * r.inp[0]);
-    r.acts[1] = tanh_safe(par(42u) + par(38u) * r.inp[0]);
-    r.acts[2] = tanh_safe(par(43u) + par(39u) * r.inp[0]);
-    r.acts[3] = tanh_safe(par(44u) + par(40u) * r.inp[0]);
-    r.th[0] = tanh_safe((par(61u) + par(45u) * r.acts[0] + par(46u) * r.acts[1] + par(47u) * r.acts[2] + par(48u) * r.acts[3]) / SCALE_BOUND);
+    var o0 = par(61u);
+    var o1 = par(62u);
+    var o2 = par(63u);
+    var o3 = par(64u);
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(41u + u) + par(37u + u * 1u + 0u) * r.inp[0]);
+        o0 += par(45u + u) * h;
+        o1 += par(49u + u) * h;
+        o2 += par(53u + u) * h;
+        o3 += par(57u + u) * h;
+    }
+    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
     r.s[0] = SCALE_BOUND * r.th[0];
-    r.t[0] = par(63u) + par(53u) * r.acts[0] + par(54u) * r.acts[1] + par(55u) * r.acts[2] + par(56u) * r.acts[3];
-    r.th[1] = tanh_safe((par(62u) + par(49u) * r.acts[0] + par(50u) * r.acts[1] + par(51u) * r.acts[2] + par(52u) * r.acts[3]) / SCALE_BOUND);
+    r.t[0] = o2;
+    r.th[1] = tanh_safe(o1 / SCALE_BOUND);
     r.s[1] = SCALE_BOUND * r.th[1];
-    r.t[1] = par(64u) + par(57u) * r.acts[0] + par(58u) * r.acts[1] + par(59u) * r.acts[2] + par(60u) * r.acts[3];
+    r.t[1] = o3;
     return r;
 }
 fn nfl_bwd_0_1(st: St, gout: WV, want: bool) -> WV {
+    var gi: WV;
     if want {
-        var gv = gout;
-        for (var o = 0u; o < 4u; o++) {
-            let go = gv[o];
-            gadd(84u + o, go);
-            let wo = 17u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
-        }
+        gadd(92u, gout[0]);
+        gadd(93u, gout[1]);
+        gadd(94u, gout[2]);
+        gadd(95u, gout[3]);
     }
-    var g1: WV;
-    g1[0] = (gout[0] * par(45u) + gout[1] * par(49u) + gout[2] * par(53u) + gout[3] * par(57u)) * (1.0 - st.acts[0] * st.acts[0]);
-    g1[1] = (gout[0] * par(46u) + gout[1] * par(50u) + gout[2] * par(54u) + gout[3] * par(58u)) * (1.0 - st.acts[1] * st.acts[1]);
-    g1[2] = (gout[0] * par(47u) + gout[1] * par(51u) + gout[2] * par(55u) + gout[3] * par(59u)) * (1.0 - st.acts[2] * st.acts[2]);
-    g1[3] = (gout[0] * par(48u) + gout[1] * par(52u) + gout[2] * par(56u) + gout[3] * par(60u)) * (1.0 - st.acts[3] * st.acts[3]);
-    if want {
-        var gv = g1;
-        for (var o = 0u; o < 4u; o++) {
-            let go = gv[o];
-            gadd(64u + o, go);
-            let wo = 12u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], 0.0, 0.0, 0.0));
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(41u + u) + par(37u + u * 1u + 0u) * st.inp[0]);
+        let gp = (gout[0] * par(45u + u) + gout[1] * par(49u + u) + gout[2] * par(53u + u) + gout[3] * par(57u + u)) * (1.0 - h * h);
+        if want {
+            gadd(72u + u, gp);
+            gadd4(19u + u * 1u, h * vec4<f32>(gout[0], gout[1], gout[2], gout[3]));
+            gadd4(14u + u * 1u, gp * vec4<f32>(st.inp[0], 0.0, 0.0, 0.0));
         }
+        gi[0] += gp * par(37u + u * 1u + 0u);
     }
-    var g0: WV;
-    g0[0] = g1[0] * par(37u) + g1[1] * par(38u) + g1[2] * par(39u) + g1[3] * par(40u);
-    return g0;
+    return gi;
 }
 fn nfl_fwd_0(x: ptr<function, V>, ctx: V, rec: ptr<function, FR>) -> f32 {
     var ld = 0.0;
@@ -361,92 +353,84 @@ fn nfl_st_1_0(keep: V, ctx: V) -> St {
     r.inp[1] = keep[2];
     r.inp[2] = ctx[0];
     r.inp[3] = ctx[1];
-    r.acts[0] = tanh_safe(par(81u) + par(65u) * r.inp[0] + par(66u) * r.inp[1] + par(67u) * r.inp[2] + par(68u) * r.inp[3]);
-    r.acts[1] = tanh_safe(par(82u) + par(69u) * r.inp[0] + par(70u) * r.inp[1] + par(71u) * r.inp[2] + par(72u) * r.inp[3]);
-    r.acts[2] = tanh_safe(par(83u) + par(73u) * r.inp[0] + par(74u) * r.inp[1] + par(75u) * r.inp[2] + par(76u) * r.inp[3]);
-    r.acts[3] = tanh_safe(par(84u) + par(77u) * r.inp[0] + par(78u) * r.inp[1] + par(79u) * r.inp[2] + par(80u) * r.inp[3]);
-    r.th[0] = tanh_safe((par(93u) + par(85u) * r.acts[0] + par(86u) * r.acts[1] + par(87u) * r.acts[2] + par(88u) * r.acts[3]) / SCALE_BOUND);
+    var o0 = par(93u);
+    var o1 = par(94u);
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(81u + u) + par(65u + u * 4u + 0u) * r.inp[0] + par(65u + u * 4u + 1u) * r.inp[1] + par(65u + u * 4u + 2u) * r.inp[2] + par(65u + u * 4u + 3u) * r.inp[3]);
+        o0 += par(85u + u) * h;
+        o1 += par(89u + u) * h;
+    }
+    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
     r.s[0] = SCALE_BOUND * r.th[0];
-    r.t[0] = par(94u) + par(89u) * r.acts[0] + par(90u) * r.acts[1] + par(91u) * r.acts[2] + par(92u) * r.acts[3];
+    r.t[0] = o1;
     return r;
 }
 fn nfl_bwd_1_0(st: St, gout: WV, want: bool) -> WV {
+    var gi: WV;
     if want {
-        var gv = gout;
-        for (var o = 0u; o < 2u; o++) {
-            let go = gv[o];
-            gadd(116u + o, go);
-            let wo = 27u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
-        }
+        gadd(132u, gout[0]);
+        gadd(133u, gout[1]);
     }
-    var g1: WV;
-    g1[0] = (gout[0] * par(85u) + gout[1] * par(89u)) * (1.0 - st.acts[0] * st.acts[0]);
-    g1[1] = (gout[0] * par(86u) + gout[1] * par(90u)) * (1.0 - st.acts[1] * st.acts[1]);
-    g1[2] = (gout[0] * par(87u) + gout[1] * par(91u)) * (1.0 - st.acts[2] * st.acts[2]);
-    g1[3] = (gout[0] * par(88u) + gout[1] * par(92u)) * (1.0 - st.acts[3] * st.acts[3]);
-    if want {
-        var gv = g1;
-        for (var o = 0u; o < 4u; o++) {
-            let go = gv[o];
-            gadd(104u + o, go);
-            let wo = 22u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(81u + u) + par(65u + u * 4u + 0u) * st.inp[0] + par(65u + u * 4u + 1u) * st.inp[1] + par(65u + u * 4u + 2u) * st.inp[2] + par(65u + u * 4u + 3u) * st.inp[3]);
+        let gp = (gout[0] * par(85u + u) + gout[1] * par(89u + u)) * (1.0 - h * h);
+        if want {
+            gadd(112u + u, gp);
+            gadd4(29u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
+            gadd4(24u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
         }
+        gi[0] += gp * par(65u + u * 4u + 0u);
+        gi[1] += gp * par(65u + u * 4u + 1u);
+        gi[2] += gp * par(65u + u * 4u + 2u);
+        gi[3] += gp * par(65u + u * 4u + 3u);
     }
-    var g0: WV;
-    g0[0] = g1[0] * par(65u) + g1[1] * par(69u) + g1[2] * par(73u) + g1[3] * par(77u);
-    g0[1] = g1[0] * par(66u) + g1[1] * par(70u) + g1[2] * par(74u) + g1[3] * par(78u);
-    g0[2] = g1[0] * par(67u) + g1[1] * par(71u) + g1[2] * par(75u) + g1[3] * par(79u);
-    g0[3] = g1[0] * par(68u) + g1[1] * par(72u) + g1[2] * par(76u) + g1[3] * par(80u);
-    return g0;
+    return gi;
 }
 fn nfl_st_1_1(keep: V, ctx: V) -> St {
     var r: St;
     r.inp[0] = keep[1];
     r.inp[1] = ctx[0];
     r.inp[2] = ctx[1];
-    r.acts[0] = tanh_safe(par(107u) + par(95u) * r.inp[0] + par(96u) * r.inp[1] + par(97u) * r.inp[2]);
-    r.acts[1] = tanh_safe(par(108u) + par(98u) * r.inp[0] + par(99u) * r.inp[1] + par(100u) * r.inp[2]);
-    r.acts[2] = tanh_safe(par(109u) + par(101u) * r.inp[0] + par(102u) * r.inp[1] + par(103u) * r.inp[2]);
-    r.acts[3] = tanh_safe(par(110u) + par(104u) * r.inp[0] + par(105u) * r.inp[1] + par(106u) * r.inp[2]);
-    r.th[0] = tanh_safe((par(127u) + par(111u) * r.acts[0] + par(112u) * r.acts[1] + par(113u) * r.acts[2] + par(114u) * r.acts[3]) / SCALE_BOUND);
+    var o0 = par(127u);
+    var o1 = par(128u);
+    var o2 = par(129u);
+    var o3 = par(130u);
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(107u + u) + par(95u + u * 3u + 0u) * r.inp[0] + par(95u + u * 3u + 1u) * r.inp[1] + par(95u + u * 3u + 2u) * r.inp[2]);
+        o0 += par(111u + u) * h;
+        o1 += par(115u + u) * h;
+        o2 += par(119u + u) * h;
+        o3 += par(123u + u) * h;
+    }
+    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
     r.s[0] = SCALE_BOUND * r.th[0];
-    r.t[0] = par(129u) + par(119u) * r.acts[0] + par(120u) * r.acts[1] + par(121u) * r.acts[2] + par(122u) * r.acts[3];
-    r.th[1] = tanh_safe((par(128u) + par(115u) * r.acts[0] + par(116u) * r.acts[1] + par(117u) * r.acts[2] + par(118u) * r.acts[3]) / SCALE_BOUND);
+    r.t[0] = o2;
+    r.th[1] = tanh_safe(o1 / SCALE_BOUND);
     r.s[1] = SCALE_BOUND * r.th[1];
-    r.t[1] = par(130u) + par(123u) * r.acts[0] + par(124u) * r.acts[1] + par(125u) * r.acts[2] + par(126u) * r.acts[3];
+    r.t[1] = o3;
     return r;
 }
 fn nfl_bwd_1_1(st: St, gout: WV, want: bool) -> WV {
+    var gi: WV;
     if want {
-        var gv = gout;
-        for (var o = 0u; o < 4u; o++) {
-            let go = gv[o];
-            gadd(156u + o, go);
-            let wo = 35u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
-        }
+        gadd(172u, gout[0]);
+        gadd(173u, gout[1]);
+        gadd(174u, gout[2]);
+        gadd(175u, gout[3]);
     }
-    var g1: WV;
-    g1[0] = (gout[0] * par(111u) + gout[1] * par(115u) + gout[2] * par(119u) + gout[3] * par(123u)) * (1.0 - st.acts[0] * st.acts[0]);
-    g1[1] = (gout[0] * par(112u) + gout[1] * par(116u) + gout[2] * par(120u) + gout[3] * par(124u)) * (1.0 - st.acts[1] * st.acts[1]);
-    g1[2] = (gout[0] * par(113u) + gout[1] * par(117u) + gout[2] * par(121u) + gout[3] * par(125u)) * (1.0 - st.acts[2] * st.acts[2]);
-    g1[3] = (gout[0] * par(114u) + gout[1] * par(118u) + gout[2] * par(122u) + gout[3] * par(126u)) * (1.0 - st.acts[3] * st.acts[3]);
-    if want {
-        var gv = g1;
-        for (var o = 0u; o < 4u; o++) {
-            let go = gv[o];
-            gadd(136u + o, go);
-            let wo = 30u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], 0.0));
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(107u + u) + par(95u + u * 3u + 0u) * st.inp[0] + par(95u + u * 3u + 1u) * st.inp[1] + par(95u + u * 3u + 2u) * st.inp[2]);
+        let gp = (gout[0] * par(111u + u) + gout[1] * par(115u + u) + gout[2] * par(119u + u) + gout[3] * par(123u + u)) * (1.0 - h * h);
+        if want {
+            gadd(152u + u, gp);
+            gadd4(39u + u * 1u, h * vec4<f32>(gout[0], gout[1], gout[2], gout[3]));
+            gadd4(34u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], 0.0));
         }
+        gi[0] += gp * par(95u + u * 3u + 0u);
+        gi[1] += gp * par(95u + u * 3u + 1u);
+        gi[2] += gp * par(95u + u * 3u + 2u);
     }
-    var g0: WV;
-    g0[0] = g1[0] * par(95u) + g1[1] * par(98u) + g1[2] * par(101u) + g1[3] * par(104u);
-    g0[1] = g1[0] * par(96u) + g1[1] * par(99u) + g1[2] * par(102u) + g1[3] * par(105u);
-    g0[2] = g1[0] * par(97u) + g1[1] * par(100u) + g1[2] * par(103u) + g1[3] * par(106u);
-    return g0;
+    return gi;
 }
 fn nfl_fwd_1(x: ptr<function, V>, ctx: V, rec: ptr<function, FR>) -> f32 {
     var ld = 0.0;
@@ -587,45 +571,38 @@ fn nfl_st_2_0(keep: V, ctx: V) -> St {
     r.inp[1] = ctx[0];
     r.inp[2] = ctx[1];
     r.inp[3] = ctx[2];
-    r.acts[0] = tanh_safe(par(157u) + par(141u) * r.inp[0] + par(142u) * r.inp[1] + par(143u) * r.inp[2] + par(144u) * r.inp[3]);
-    r.acts[1] = tanh_safe(par(158u) + par(145u) * r.inp[0] + par(146u) * r.inp[1] + par(147u) * r.inp[2] + par(148u) * r.inp[3]);
-    r.acts[2] = tanh_safe(par(159u) + par(149u) * r.inp[0] + par(150u) * r.inp[1] + par(151u) * r.inp[2] + par(152u) * r.inp[3]);
-    r.acts[3] = tanh_safe(par(160u) + par(153u) * r.inp[0] + par(154u) * r.inp[1] + par(155u) * r.inp[2] + par(156u) * r.inp[3]);
-    r.th[0] = tanh_safe((par(169u) + par(161u) * r.acts[0] + par(162u) * r.acts[1] + par(163u) * r.acts[2] + par(164u) * r.acts[3]) / SCALE_BOUND);
+    var o0 = par(169u);
+    var o1 = par(170u);
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(157u + u) + par(141u + u * 4u + 0u) * r.inp[0] + par(141u + u * 4u + 1u) * r.inp[1] + par(141u + u * 4u + 2u) * r.inp[2] + par(141u + u * 4u + 3u) * r.inp[3]);
+        o0 += par(161u + u) * h;
+        o1 += par(165u + u) * h;
+    }
+    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
     r.s[0] = SCALE_BOUND * r.th[0];
-    r.t[0] = par(170u) + par(165u) * r.acts[0] + par(166u) * r.acts[1] + par(167u) * r.acts[2] + par(168u) * r.acts[3];
+    r.t[0] = o1;
     return r;
 }
 fn nfl_bwd_2_0(st: St, gout: WV, want: bool) -> WV {
+    var gi: WV;
     if want {
-        var gv = gout;
-        for (var o = 0u; o < 2u; o++) {
-            let go = gv[o];
-            gadd(200u + o, go);
-            let wo = 48u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
-        }
+        gadd(224u, gout[0]);
+        gadd(225u, gout[1]);
     }
-    var g1: WV;
-    g1[0] = (gout[0] * par(161u) + gout[1] * par(165u)) * (1.0 - st.acts[0] * st.acts[0]);
-    g1[1] = (gout[0] * par(162u) + gout[1] * par(166u)) * (1.0 - st.acts[1] * st.acts[1]);
-    g1[2] = (gout[0] * par(163u) + gout[1] * par(167u)) * (1.0 - st.acts[2] * st.acts[2]);
-    g1[3] = (gout[0] * par(164u) + gout[1] * par(168u)) * (1.0 - st.acts[3] * st.acts[3]);
-    if want {
-        var gv = g1;
-        for (var o = 0u; o < 4u; o++) {
-            let go = gv[o];
-            gadd(188u + o, go);
-            let wo = 43u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(157u + u) + par(141u + u * 4u + 0u) * st.inp[0] + par(141u + u * 4u + 1u) * st.inp[1] + par(141u + u * 4u + 2u) * st.inp[2] + par(141u + u * 4u + 3u) * st.inp[3]);
+        let gp = (gout[0] * par(161u + u) + gout[1] * par(165u + u)) * (1.0 - h * h);
+        if want {
+            gadd(204u + u, gp);
+            gadd4(52u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
+            gadd4(47u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
         }
+        gi[0] += gp * par(141u + u * 4u + 0u);
+        gi[1] += gp * par(141u + u * 4u + 1u);
+        gi[2] += gp * par(141u + u * 4u + 2u);
+        gi[3] += gp * par(141u + u * 4u + 3u);
     }
-    var g0: WV;
-    g0[0] = g1[0] * par(141u) + g1[1] * par(145u) + g1[2] * par(149u) + g1[3] * par(153u);
-    g0[1] = g1[0] * par(142u) + g1[1] * par(146u) + g1[2] * par(150u) + g1[3] * par(154u);
-    g0[2] = g1[0] * par(143u) + g1[1] * par(147u) + g1[2] * par(151u) + g1[3] * par(155u);
-    g0[3] = g1[0] * par(144u) + g1[1] * par(148u) + g1[2] * par(152u) + g1[3] * par(156u);
-    return g0;
+    return gi;
 }
 fn nfl_st_2_1(keep: V, ctx: V) -> St {
     var r: St;
@@ -633,45 +610,38 @@ fn nfl_st_2_1(keep: V, ctx: V) -> St {
     r.inp[1] = ctx[0];
     r.inp[2] = ctx[1];
     r.inp[3] = ctx[2];
-    r.acts[0] = tanh_safe(par(187u) + par(171u) * r.inp[0] + par(172u) * r.inp[1] + par(173u) * r.inp[2] + par(174u) * r.inp[3]);
-    r.acts[1] = tanh_safe(par(188u) + par(175u) * r.inp[0] + par(176u) * r.inp[1] + par(177u) * r.inp[2] + par(178u) * r.inp[3]);
-    r.acts[2] = tanh_safe(par(189u) + par(179u) * r.inp[0] + par(180u) * r.inp[1] + par(181u) * r.inp[2] + par(182u) * r.inp[3]);
-    r.acts[3] = tanh_safe(par(190u) + par(183u) * r.inp[0] + par(184u) * r.inp[1] + par(185u) * r.inp[2] + par(186u) * r.inp[3]);
-    r.th[0] = tanh_safe((par(199u) + par(191u) * r.acts[0] + par(192u) * r.acts[1] + par(193u) * r.acts[2] + par(194u) * r.acts[3]) / SCALE_BOUND);
+    var o0 = par(199u);
+    var o1 = par(200u);
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(187u + u) + par(171u + u * 4u + 0u) * r.inp[0] + par(171u + u * 4u + 1u) * r.inp[1] + par(171u + u * 4u + 2u) * r.inp[2] + par(171u + u * 4u + 3u) * r.inp[3]);
+        o0 += par(191u + u) * h;
+        o1 += par(195u + u) * h;
+    }
+    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
     r.s[0] = SCALE_BOUND * r.th[0];
-    r.t[0] = par(200u) + par(195u) * r.acts[0] + par(196u) * r.acts[1] + par(197u) * r.acts[2] + par(198u) * r.acts[3];
+    r.t[0] = o1;
     return r;
 }
 fn nfl_bwd_2_1(st: St, gout: WV, want: bool) -> WV {
+    var gi: WV;
     if want {
-        var gv = gout;
-        for (var o = 0u; o < 2u; o++) {
-            let go = gv[o];
-            gadd(232u + o, go);
-            let wo = 56u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.acts[0], st.acts[1], st.acts[2], st.acts[3]));
-        }
+        gadd(264u, gout[0]);
+        gadd(265u, gout[1]);
     }
-    var g1: WV;
-    g1[0] = (gout[0] * par(191u) + gout[1] * par(195u)) * (1.0 - st.acts[0] * st.acts[0]);
-    g1[1] = (gout[0] * par(192u) + gout[1] * par(196u)) * (1.0 - st.acts[1] * st.acts[1]);
-    g1[2] = (gout[0] * par(193u) + gout[1] * par(197u)) * (1.0 - st.acts[2] * st.acts[2]);
-    g1[3] = (gout[0] * par(194u) + gout[1] * par(198u)) * (1.0 - st.acts[3] * st.acts[3]);
-    if want {
-        var gv = g1;
-        for (var o = 0u; o < 4u; o++) {
-            let go = gv[o];
-            gadd(220u + o, go);
-            let wo = 51u + o * 1u;
-            gadd4(wo + 0u, go * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
+    for (var u = 0u; u < 4u; u++) {
+        let h = tanh_safe(par(187u + u) + par(171u + u * 4u + 0u) * st.inp[0] + par(171u + u * 4u + 1u) * st.inp[1] + par(171u + u * 4u + 2u) * st.inp[2] + par(171u + u * 4u + 3u) * st.inp[3]);
+        let gp = (gout[0] * par(191u + u) + gout[1] * par(195u + u)) * (1.0 - h * h);
+        if want {
+            gadd(244u + u, gp);
+            gadd4(62u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
+            gadd4(57u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
         }
+        gi[0] += gp * par(171u + u * 4u + 0u);
+        gi[1] += gp * par(171u + u * 4u + 1u);
+        gi[2] += gp * par(171u + u * 4u + 2u);
+        gi[3] += gp * par(171u + u * 4u + 3u);
     }
-    var g0: WV;
-    g0[0] = g1[0] * par(171u) + g1[1] * par(175u) + g1[2] * par(179u) + g1[3] * par(183u);
-    g0[1] = g1[0] * par(172u) + g1[1] * par(176u) + g1[2] * par(180u) + g1[3] * par(184u);
-    g0[2] = g1[0] * par(173u) + g1[1] * par(177u) + g1[2] * par(181u) + g1[3] * par(185u);
-    g0[3] = g1[0] * par(174u) + g1[1] * par(178u) + g1[2] * par(182u) + g1[3] * par(186u);
-    return g0;
+    return gi;
 }
 fn nfl_fwd_2(x: ptr<function, V>, ctx: V, rec: ptr<function, FR>) -> f32 {
     var ld = 0.0;
