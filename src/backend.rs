@@ -55,7 +55,42 @@ fn make_cpu(args: &BackendArgs) -> Box<dyn Backend> {
     Box::new(bk)
 }
 
+/// What a command will run, for `--backend auto` on a software adapter.
+#[derive(Clone, Copy, Debug)]
+pub struct Workload {
+    /// A model with learnt parameters (NF-DPF, bootstrap DPF); false for the known model.
+    pub learnt: bool,
+    /// Particles per trajectory.
+    pub particles: usize,
+    /// Trajectories filtered together.
+    pub trajectories: usize,
+}
+
+/// Particles x trajectories from which `auto` takes lavapipe for the known model (the CPU path
+/// below). Measured with Mesa 25.0.7 on 2 cores (BENCHMARKS.md, "Choosing the path on a
+/// software adapter").
+pub const SOFTWARE_GPU_MIN_PARTICLES: usize = 32_000;
+
+/// Whether `auto` takes a software adapter (lavapipe, llvmpipe) for this workload: measured on
+/// Mesa 25 (BENCHMARKS.md), lavapipe runs the known model 2-3x faster than the CPU path from
+/// about 3e4 particles in a pass, and the NF-DPF's forward+backward at about half its speed,
+/// so a model with learnt parameters takes the CPU path there.
+pub fn software_takes_gpu(w: &Workload) -> bool {
+    !w.learnt && w.particles * w.trajectories >= SOFTWARE_GPU_MIN_PARTICLES
+}
+
+/// Build the backend; `quiet` suppresses the one-line message naming it. `auto` on a software
+/// adapter takes the CPU path (the workload is not known here; `make_for` decides by it).
 pub fn make(args: &BackendArgs, quiet: bool) -> Result<Box<dyn Backend>, String> {
+    make_for(args, quiet, None)
+}
+
+/// As `make`, with `auto` on a software adapter decided by the workload (software_takes_gpu).
+pub fn make_for(
+    args: &BackendArgs,
+    quiet: bool,
+    work: Option<Workload>,
+) -> Result<Box<dyn Backend>, String> {
     match args.backend {
         BackendChoice::Cpu => Ok(make_cpu(args)),
         BackendChoice::Gpu => make_gpu(args, quiet),
@@ -67,11 +102,15 @@ pub fn make(args: &BackendArgs, quiet: bool) -> Result<Box<dyn Backend>, String>
                 return Ok(make_cpu(args));
             }
             match gpu_context(args) {
-                // measured (BENCHMARKS.md): on a software adapter (lavapipe, llvmpipe) the CPU
-                // path is faster, so `auto` takes the GPU path only on real hardware
                 Ok(ctx) if ctx.info.device_type == wgpu::DeviceType::Cpu => {
+                    if work.as_ref().is_some_and(software_takes_gpu) {
+                        if !quiet {
+                            eprintln!("note: the only adapter is a software one ({}); it runs the known model faster than the CPU path at this size (BENCHMARKS.md), using it (--backend cpu forces the CPU path)", ctx.summary());
+                        }
+                        return make_gpu(args, true);
+                    }
                     if !quiet {
-                        eprintln!("note: the only adapter is a software one ({}); the CPU path is faster there, using it (--backend gpu forces the adapter)", ctx.summary());
+                        eprintln!("note: the only adapter is a software one ({}); the CPU path is faster there for this model and size, using it (--backend gpu forces the adapter)", ctx.summary());
                     }
                     Ok(make_cpu(args))
                 }

@@ -407,7 +407,12 @@ fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
         },
         prior,
     };
-    let mut bk = backend::make(&a.backend, false)?;
+    let work = backend::Workload {
+        learnt: !known,
+        particles: a.particles,
+        trajectories: data.n_traj,
+    };
+    let mut bk = backend::make_for(&a.backend, false, Some(work))?;
     let t0 = std::time::Instant::now();
     let out = filter::forward(bk.as_mut(), &pr).map_err(|e| e.to_string())?;
     let secs = t0.elapsed().as_secs_f64();

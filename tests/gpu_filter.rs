@@ -391,18 +391,18 @@ fn gpu_nf_default_width_gradient_and_loop_limit() {
     );
     assert!(r < 1e-3, "gradient rel {r}");
     assert!(gpu.chunks().unwrap().1 > 1, "chunks {:?}", gpu.chunks());
-    // grown chunks of 120 particles (the most Mesa 22's loop limit allows at this width):
-    // the same gradient
+    // grown chunks of 100 particles (about 51,300 loop iterations per thread, within Mesa 22's
+    // limit of 65,535): the same gradient
     let mut grown = gpu_common::backend_with(GpuOptions {
-        max_chunk_len: Some(120),
-        max_chunks: Some(4096 / 120),
+        max_chunk_len: Some(100),
+        max_chunks: Some(4096 / 100 + 1),
         ..Default::default()
     })
     .expect("the adapter found above");
     let (_, gw, _) = loss_and_grad(&mut grown, &p, &spec).unwrap();
-    assert_eq!(grown.chunks().unwrap().1, 120, "{:?}", grown.chunks());
+    assert_eq!(grown.chunks().unwrap().1, 100, "{:?}", grown.chunks());
     let r = gpu_common::rel_norm(&gw, &gc);
-    eprintln!("chunks of 120: gradient rel diff {r:.2e}");
+    eprintln!("chunks of 100: gradient rel diff {r:.2e}");
     assert!(r < 1e-3, "gradient rel {r}");
     // chunks of 1024 particles: about 5.2e5 loop iterations per thread
     let mut long = gpu_common::backend_with(GpuOptions {

@@ -466,11 +466,12 @@ const SOFTWARE_RWG: u32 = 8;
 const SOFTWARE_PER: usize = 512;
 
 /// Particles per backward chunk on a software adapter for a model with parameters: 16, as on a
-/// hardware GPU. llvmpipe's loop limit (SOFTWARE_LOOP_LIMIT) counts all of a thread's chunk;
-/// the NF flows are straight-line code now (gpu/nfgen.rs) except one loop over each layer's
-/// units in the weight gradient, 336 iterations per particle at d = 10, width 32 (the loops
-/// of the earlier generic flows ran tens of thousands per particle, which held chunks to one
-/// particle). Kernels still check the limit (lib/common.wgsl, loop_budget_spent).
+/// hardware GPU. Mesa 22's llvmpipe ends a kernel's loops after SOFTWARE_LOOP_LIMIT iterations
+/// in all per thread; the generated NF flows (gpu/nfgen.rs) loop over each coupling's hidden
+/// units, 512 iterations per particle at d = 10, width 32, so chunks of up to 127 particles fit
+/// there. Mesa 25's llvmpipe has no such limit (tests/gpu_filter.rs runs 1024-particle chunks);
+/// longer chunks measured within the noise of 16 on lavapipe (BENCHMARKS.md). Kernels still
+/// check the limit (lib/common.wgsl, loop_budget_spent) and report a chunk cut short.
 pub const SOFTWARE_CHUNK_LEN: usize = 16;
 
 /// Chunks of the backward's parameter-gradient partials (count, particles each), at most

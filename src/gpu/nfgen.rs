@@ -1,16 +1,19 @@
-//! Straight-line WGSL for the NF-DPF's flows, generated for one model's shapes (the include
-//! "model_gen", after preprocess::GEN_MARK in the header; lib/nf.wgsl composes the model).
+//! WGSL for the NF-DPF's flows, generated for one model's shapes (the include "model_gen",
+//! after preprocess::GEN_MARK in the header; lib/nf.wgsl composes the model).
 //!
 //! Why generated: a software adapter (lavapipe) runs each SIMD lane's access to a private array
 //! at a run-time index, and each storage load at a non-constant offset, as a loop over the
-//! lanes, and llvmpipe ends a kernel's loops after 65535 iterations in all. The generic loops
-//! over layers, units and inputs did all three for every multiply-add of the coupling MLPs.
-//! Here every index and parameter offset is a literal, so the arrays stay in registers, and the
-//! parameters (a uniform binding where they fit, lib/params) load once per SIMD group. The one
-//! loop left is over each layer's units in the weight gradient (a vec4 storage update per four
-//! weights, whose offset is per thread anyway; unrolled it made the kernel too long to compile). The
-//! arithmetic is the loops' own, in their order (the input adjoint of pmv_*_bwd sums a column
-//! before adding it), and the backward reuses the forward's coupling outputs (FR records).
+//! lanes. The generic loops over layers, units and inputs did that for every multiply-add of
+//! the coupling MLPs. Here every private-array index is a literal, so the arrays stay in
+//! registers, and the parameters (a uniform binding where they fit, lib/params) are read at
+//! offsets that are the same for every lane. The layers are not fully unrolled either: each
+//! coupling's last hidden layer and its output layer are one loop over the hidden units, whose
+//! body is unrolled over the layer's inputs and outputs. Fully straight-line products (about
+//! 300 KB of WGSL per kernel at d = 10) compiled in seconds on Mesa 22 but did not finish in 30
+//! minutes on Mesa 25 (LLVM's register allocator on one enormous block); the loop keeps every
+//! kernel under 100 KB and a few seconds to compile on both. The arithmetic is the CPU's, in its
+//! order (bias first, then the units in order; the input adjoint sums over the units in
+//! order), and the backward reuses the forward's coupling outputs (FR records).
 //!
 //! Per flow f (0 = dynamic T, 1 = proposal F, 2 = measurement G; a missing flow gets stubs that
 //! are never called) and coupling layer l:
