@@ -66,17 +66,22 @@ pub struct Workload {
     pub trajectories: usize,
 }
 
-/// Particles x trajectories from which `auto` takes lavapipe for the known model (the CPU path
-/// below). Measured with Mesa 25.0.7 on 2 cores (BENCHMARKS.md, "Choosing the path on a
-/// software adapter").
-pub const SOFTWARE_GPU_MIN_PARTICLES: usize = 32_000;
+/// Particles x trajectories from which `auto` takes lavapipe for the known model, given at least
+/// SOFTWARE_GPU_MIN_TRAJECTORIES trajectories (the CPU path otherwise). Measured with Mesa
+/// 25.0.7 on 2 cores (BENCHMARKS.md, "Choosing the path on a software adapter").
+pub const SOFTWARE_GPU_MIN_PARTICLES: usize = 3_200;
+/// One trajectory runs lavapipe's per-trajectory stages in one workgroup: 0.06-0.3x the CPU
+/// path at N = 1e2 and 1e4 (1.2x at N = 1e3).
+pub const SOFTWARE_GPU_MIN_TRAJECTORIES: usize = 2;
 
 /// Whether `auto` takes a software adapter (lavapipe, llvmpipe) for this workload: measured on
-/// Mesa 25 (BENCHMARKS.md), lavapipe runs the known model 2-3x faster than the CPU path from
-/// about 3e4 particles in a pass, and the NF-DPF's forward+backward at about half its speed,
-/// so a model with learnt parameters takes the CPU path there.
+/// Mesa 25 (BENCHMARKS.md), lavapipe runs the known model 1.5-3x faster than the CPU path from
+/// 3,200 particles in a pass over several trajectories, and the NF-DPF's forward+backward at
+/// about half its speed, so a model with learnt parameters takes the CPU path there.
 pub fn software_takes_gpu(w: &Workload) -> bool {
-    !w.learnt && w.particles * w.trajectories >= SOFTWARE_GPU_MIN_PARTICLES
+    !w.learnt
+        && w.trajectories >= SOFTWARE_GPU_MIN_TRAJECTORIES
+        && w.particles * w.trajectories >= SOFTWARE_GPU_MIN_PARTICLES
 }
 
 /// Build the backend; `quiet` suppresses the one-line message naming it. `auto` on a software
