@@ -521,6 +521,7 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
         val_every: a.val_every,
         patience: a.patience,
         seed: a.seed,
+        ..Default::default()
     };
     let mut bk = backend::make(&a.backend, false)?;
     let bar = indicatif::ProgressBar::new(a.iterations as u64);

@@ -279,6 +279,7 @@ fn tiny_training(d: usize, seed: u64, method: Method, ratio: f64, lambda: f64) -
         val_every: 2,
         patience: 0,
         seed: seed + d as u64,
+        ..Default::default()
     }
 }
 

@@ -19,3 +19,59 @@ fn dpf_mse_lowers_validation_rmse() {
     let (a, b) = run(Method::Dpf);
     assert!(b < 0.8 * a, "{a} -> {b}");
 }
+
+/// Issue 21's reproduction (d = 10, every step labelled, N = 64, mini-batches of 8, lr 5e-3):
+/// from A = I the learnt proposal ran away (particles near 1e13 by step 100, about 1.8x per
+/// step) and the backward overflowed to NaN by iteration 10. From the default initialisation
+/// the first 20 iterations need no recovery.
+#[test]
+fn d10_training_starts_without_numerical_failure() {
+    use sdpf::data::linear::{simulate, LinearSpec};
+    use sdpf::filter::{FilterConfig, Prior};
+    use sdpf::model::{Model, NfDpf, NfDpfSpec};
+    use sdpf::train::{train, TrainConfig};
+    let data = simulate(&LinearSpec {
+        d: 10,
+        t: 100,
+        trajectories: 50,
+        seed: 3,
+    });
+    let parts = data.split(&[3, 1, 1]);
+    let nf = NfDpf::new(NfDpfSpec::new(10, 10));
+    let p0: Vec<f64> = nf.init_params(0).iter().map(|&v| v as f64).collect();
+    let model = Model::Nf(nf);
+    let prior = Prior::uniform_box(parts[0].full_states().unwrap(), 10);
+    let cfg = TrainConfig {
+        method: Method::Dpf,
+        iterations: 20,
+        lr: 0.005,
+        batch: 8,
+        filter: FilterConfig {
+            n: 64,
+            kappa: 0.5,
+            alpha: 0.5,
+            seed: 0,
+            pl_block: 10,
+        },
+        val_every: 10,
+        ..Default::default()
+    };
+    let r = train(
+        &mut CpuBackend::<f32>::new(),
+        &model,
+        p0,
+        &parts[0],
+        &parts[1],
+        &prior,
+        &cfg,
+        &mut |_, _, _| {},
+    )
+    .unwrap();
+    assert!(r.recoveries.is_empty(), "{:?}", r.recoveries);
+    assert!(
+        r.best_val_rmse < r.initial_val_rmse,
+        "{} -> {}",
+        r.initial_val_rmse,
+        r.best_val_rmse
+    );
+}

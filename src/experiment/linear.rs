@@ -231,6 +231,7 @@ fn run_setup(cfg: &LinearConfig, key: &RunKey) -> (NfDpf, TrainConfig) {
         val_every: cfg.val_every,
         patience: cfg.patience,
         seed: key.seed,
+        ..Default::default()
     };
     (NfDpf::new(spec), tc)
 }

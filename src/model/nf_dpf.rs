@@ -7,6 +7,13 @@ use crate::real::Real;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
+/// Diagonal of the initial dynamic matrix A: a contraction. From A = I (a random walk, on the
+/// edge of stability) the first Adam steps on the flows' scales made the learnt transition
+/// expansive (about 1.8x per step at d = 10), the particles ran away (1e13 by step 100) and the
+/// backward overflowed to NaN, or every log-weight became -inf (EXPERIMENTS.md, training at
+/// d = 10).
+pub const INIT_A_DIAG: f32 = 0.5;
+
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct NfDpfSpec {
     pub d: usize,
@@ -84,14 +91,14 @@ impl NfDpf {
         }
     }
 
-    /// Initial parameters: A = I (random walk), unit noise scales, C = I where m = d, and
+    /// Initial parameters: A = `INIT_A_DIAG` I, unit noise scales, C = I where m = d, and
     /// identity flows (last MLP layers zero).
     pub fn init_params(&self, seed: u64) -> Vec<f32> {
         let (d, m) = (self.spec.d, self.spec.m);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let mut p = vec![0.0f32; self.layout.len];
         for i in 0..d {
-            p[self.off_a_mat + i * d + i] = 1.0;
+            p[self.off_a_mat + i * d + i] = INIT_A_DIAG;
         }
         for r in 0..m {
             for c in 0..d {

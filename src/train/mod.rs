@@ -101,6 +101,17 @@ pub struct TrainConfig {
     /// Stop after this many validations without improvement (0: never).
     pub patience: usize,
     pub seed: u64,
+    /// Scale the gradient down to this Euclidean norm when it is longer (0: never).
+    #[serde(default)]
+    pub clip: f64,
+    /// Cosine decay of the learning rate from `lr` to `lr_final x lr` at the last iteration
+    /// (1: constant).
+    #[serde(default = "one")]
+    pub lr_final: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl Default for TrainConfig {
@@ -116,8 +127,30 @@ impl Default for TrainConfig {
             val_every: 10,
             patience: 0,
             seed: 0,
+            clip: 0.0,
+            lr_final: 1.0,
         }
     }
+}
+
+/// The learning rate of iteration `it` (1-based) of `iters` under a cosine decay from `lr` to
+/// `lr * fin`.
+pub fn scheduled_lr(lr: f64, fin: f64, it: usize, iters: usize) -> f64 {
+    if fin == 1.0 || iters <= 1 {
+        return lr;
+    }
+    let f = (it.saturating_sub(1)) as f64 / (iters - 1) as f64;
+    lr * (fin + (1.0 - fin) * 0.5 * (1.0 + (std::f64::consts::PI * f).cos()))
+}
+
+/// Scale `g` to Euclidean norm `max` when longer (`max` = 0: unchanged); returns the norm before.
+pub fn clip_norm(g: &mut [f64], max: f64) -> f64 {
+    let norm = g.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if max > 0.0 && norm > max {
+        let k = max / norm;
+        g.iter_mut().for_each(|v| *v *= k);
+    }
+    norm
 }
 
 /// JSON has no NaN: write non-finite numbers as null and read null back as NaN.
@@ -268,6 +301,8 @@ pub struct TrainRun<'a> {
 struct RunState<'a> {
     p: Vec<f64>,
     adam: Adam,
+    /// The learning rate before the schedule (halved at each recovery).
+    lr: f64,
     best: (f64, usize, Vec<f64>),
     initial: f64,
     curve: Vec<CurvePoint>,
@@ -363,6 +398,7 @@ pub fn train_runs(
         st.push(RunState {
             p: r.params.clone(),
             adam: Adam::new(r.params.len(), cfg.lr),
+            lr: cfg.lr,
             best: (f64::NAN, 0, r.params.clone()),
             initial: f64::NAN,
             curve: vec![],
@@ -469,16 +505,17 @@ pub fn train_runs(
         for (&r, res) in active.iter().zip(results) {
             let cfg = &runs[r].cfg;
             let s = &mut st[r];
-            let (lv, g) = match res {
+            let (lv, mut g) = match res {
                 Ok((lv, g, _)) => (lv, g),
                 Err(FilterError::Numerical { step, traj, what })
                     if s.recoveries.len() < MAX_RECOVERIES =>
                 {
                     // A learnt dynamic model can run away (flows amplify large states); go back
                     // to the best parameters with half the step size, and say so in the result.
-                    s.recoveries.push(format!("iteration {it}: step {step}, trajectory {traj}: {what}; restarted from the parameters of iteration {} with lr {:.2e}", s.best.1, s.adam.lr * 0.5));
+                    s.lr *= 0.5;
+                    s.recoveries.push(format!("iteration {it}: step {step}, trajectory {traj}: {what}; restarted from the parameters of iteration {} with lr {:.2e}", s.best.1, s.lr));
                     s.p = s.best.2.clone();
-                    s.adam = Adam::new(s.p.len(), s.adam.lr * 0.5);
+                    s.adam = Adam::new(s.p.len(), s.lr);
                     progress(r, it, f64::NAN, None);
                     if it == cfg.iterations {
                         s.done = Some(Ok(s.result()));
@@ -490,6 +527,8 @@ pub fn train_runs(
                     continue;
                 }
             };
+            clip_norm(&mut g, cfg.clip);
+            s.adam.lr = scheduled_lr(s.lr, cfg.lr_final, it, cfg.iterations);
             s.adam.step(&mut s.p, &g);
             if let Some(i) = s.p.iter().position(|v| !v.is_finite()) {
                 s.done = Some(Err(FilterError::Numerical {

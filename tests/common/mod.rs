@@ -98,6 +98,7 @@ pub fn tiny_training_run(
         val_every: 20,
         patience: 0,
         seed: 5,
+        ..Default::default()
     };
     let r = train(
         bk,
