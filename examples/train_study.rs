@@ -7,7 +7,7 @@
 //! val_every (10), layers (2; 0: flows off, a linear-Gaussian model), hidden (32),
 //! bootstrap (0), seed (0), a0 (diagonal of the initial A, the model's default), prior (box | normal),
 //! clip (gradient-norm clip, 0: none), decay (cosine decay of lr to this fraction, 1: none),
-//! patience (0), method (dpf | elbo | pl), lambda (1).
+//! warmup (iterations of linear lr ramp, 0), patience (0), method (dpf | elbo | pl), lambda (1).
 use sdpf::cpu::CpuBackend;
 use sdpf::data::kalman;
 use sdpf::data::linear::{simulate, LinearSpec};
@@ -20,14 +20,14 @@ use std::collections::HashMap;
 fn main() {
     let kv: HashMap<String, String> = std::env::args()
         .skip(1)
-        .filter_map(|a| a.split_once('=').map(|(k, v)| (k.to_string(), v.to_string())))
+        .filter_map(|a| {
+            a.split_once('=')
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+        })
         .collect();
     let get = |k: &str, d: &str| kv.get(k).cloned().unwrap_or_else(|| d.to_string());
-    let num = |k: &str, d: &str| -> f64 {
-        get(k, d)
-            .parse()
-            .unwrap_or_else(|e| panic!("{k}: {e}"))
-    };
+    let num =
+        |k: &str, d: &str| -> f64 { get(k, d).parse().unwrap_or_else(|e| panic!("{k}: {e}")) };
     let data = match kv.get("data") {
         Some(p) => Dataset::load(std::path::Path::new(p)).expect("dataset"),
         None => simulate(&LinearSpec {
@@ -82,6 +82,7 @@ fn main() {
         seed,
         clip: num("clip", "0"),
         lr_final: num("decay", "1"),
+        warmup: num("warmup", "0") as usize,
     };
     let model = Model::Nf(nf.clone());
     let mut bk = CpuBackend::<f32>::new();
@@ -98,6 +99,19 @@ fn main() {
     let km = KnownLinear::paper(d, Proposal::Bootstrap);
     let kf = kalman::filter_std_prior(&km, te);
     let kal = rmse(&kf.means, te.full_states().unwrap());
+    // the particle filter with the true parameters on the same split, prior and noise: what N
+    // particles allow with the bootstrap and the locally optimal proposal
+    let reference = |prop: Proposal, bk: &mut CpuBackend<f32>| {
+        let known = Model::Known(KnownLinear::paper(d, prop));
+        train::evaluate(bk, &known, &[], te, &prior, &test_cfg).expect("reference filter")
+    };
+    let (pf_boot, pf_opt) = (
+        reference(Proposal::Bootstrap, &mut bk),
+        reference(Proposal::Optimal, &mut bk),
+    );
+    println!(
+        "true-parameter PF with N = {n}: bootstrap {pf_boot:.4}, optimal proposal {pf_opt:.4}"
+    );
     let curve: Vec<String> = res
         .curve
         .iter()
@@ -117,7 +131,8 @@ fn main() {
             a_err = a_err.max((p[nf.off_a_mat + i * d + j] - t).abs());
         }
     }
-    let mean = |off: usize, f: &dyn Fn(f64) -> f64| (0..d).map(|i| f(p[off + i])).sum::<f64>() / d as f64;
+    let mean =
+        |off: usize, f: &dyn Fn(f64) -> f64| (0..d).map(|i| f(p[off + i])).sum::<f64>() / d as f64;
     let c_diag = (0..d).map(|i| p[nf.off_c_mat + i * d + i]).sum::<f64>() / d as f64;
     println!(
         "params max|A - A*| {:.3}, mean diag C {:.3} (0.5), mean sigma {:.3} (1), mean s {:.3} (0.316), mean |a| {:.3}, mean |c0| {:.3}",
@@ -129,7 +144,7 @@ fn main() {
         mean(nf.off_c_bias, &|v| v.abs()),
     );
     println!(
-        "result val {:.4} -> {:.4} (best at {}), test {:.4}, kalman {:.4}, ratio {:.3}, recoveries {}, {:.0} s",
+        "result val {:.4} -> {:.4} (best at {}), test {:.4}, kalman {:.4}, ratio {:.3}, recoveries {}, clipped {}, {:.0} s",
         res.initial_val_rmse,
         res.best_val_rmse,
         res.best_iter,
@@ -137,6 +152,7 @@ fn main() {
         kal,
         test / kal,
         res.recoveries.len(),
+        res.clipped,
         secs
     );
 }

@@ -287,6 +287,13 @@ struct TrainArgs {
     /// Trajectories per mini-batch (0: all training trajectories).
     #[arg(long, default_value_t = 0)]
     batch: usize,
+    /// Scale each gradient down to at most this Euclidean norm (0: never). The gradient through
+    /// the particle filter has rare spikes 1e3-1e8 times its usual norm (EXPERIMENTS.md).
+    #[arg(long, default_value_t = 10.0)]
+    clip: f64,
+    /// Ramp the learning rate up linearly over the first this many iterations (0: none).
+    #[arg(long, default_value_t = 50)]
+    warmup: usize,
     #[arg(long, default_value_t = 10)]
     val_every: usize,
     #[arg(long, default_value_t = 0)]
@@ -521,6 +528,8 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
         val_every: a.val_every,
         patience: a.patience,
         seed: a.seed,
+        clip: a.clip,
+        warmup: a.warmup,
         ..Default::default()
     };
     let mut bk = backend::make(&a.backend, false)?;
@@ -579,7 +588,7 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
         "method": a.method.name(), "ratio": a.ratio, "lambda": a.lambda, "config": cfg,
         "dataset": data.name, "backend": bk.name(), "seconds": secs,
         "initial_val_rmse": res.initial_val_rmse, "best_val_rmse": res.best_val_rmse, "best_iter": res.best_iter,
-        "test_rmse": test_rmse, "labels": res.labels, "curve": res.curve, "recoveries": res.recoveries,
+        "test_rmse": test_rmse, "labels": res.labels, "curve": res.curve, "recoveries": res.recoveries, "clipped": res.clipped,
         "version": env!("CARGO_PKG_VERSION"),
     });
     std::fs::write(&a.out, serde_json::to_string_pretty(&out).unwrap())

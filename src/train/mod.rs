@@ -108,6 +108,9 @@ pub struct TrainConfig {
     /// (1: constant).
     #[serde(default = "one")]
     pub lr_final: f64,
+    /// Ramp the learning rate up linearly over the first this many iterations (0: none).
+    #[serde(default)]
+    pub warmup: usize,
 }
 
 fn one() -> f64 {
@@ -129,18 +132,24 @@ impl Default for TrainConfig {
             seed: 0,
             clip: 0.0,
             lr_final: 1.0,
+            warmup: 0,
         }
     }
 }
 
-/// The learning rate of iteration `it` (1-based) of `iters` under a cosine decay from `lr` to
-/// `lr * fin`.
-pub fn scheduled_lr(lr: f64, fin: f64, it: usize, iters: usize) -> f64 {
+/// The learning rate of iteration `it` (1-based) of `iters`: a linear ramp over the first
+/// `warmup` iterations, then a cosine decay from `lr` to `lr * fin`.
+pub fn scheduled_lr(lr: f64, fin: f64, warmup: usize, it: usize, iters: usize) -> f64 {
+    let ramp = if it < warmup {
+        it as f64 / warmup as f64
+    } else {
+        1.0
+    };
     if fin == 1.0 || iters <= 1 {
-        return lr;
+        return lr * ramp;
     }
     let f = (it.saturating_sub(1)) as f64 / (iters - 1) as f64;
-    lr * (fin + (1.0 - fin) * 0.5 * (1.0 + (std::f64::consts::PI * f).cos()))
+    ramp * lr * (fin + (1.0 - fin) * 0.5 * (1.0 + (std::f64::consts::PI * f).cos()))
 }
 
 /// Scale `g` to Euclidean norm `max` when longer (`max` = 0: unchanged); returns the norm before.
@@ -190,6 +199,9 @@ pub struct TrainResult {
     /// Numerical failures met during training, each followed by a restart from the best
     /// parameters with half the learning rate.
     pub recoveries: Vec<String>,
+    /// Iterations whose gradient was scaled down to `TrainConfig::clip`.
+    #[serde(default)]
+    pub clipped: usize,
 }
 
 /// Numerical failures tolerated in one training run before it is reported as failed.
@@ -309,6 +321,7 @@ struct RunState<'a> {
     since_best: usize,
     iters: usize,
     recoveries: Vec<String>,
+    clipped: usize,
     rng: rand_chacha::ChaCha8Rng,
     states: &'a [f32],
     mask: Vec<bool>,
@@ -330,6 +343,7 @@ impl RunState<'_> {
             iterations_run: self.iters,
             labels: self.n_labels,
             recoveries: self.recoveries.clone(),
+            clipped: self.clipped,
         }
     }
 }
@@ -405,6 +419,7 @@ pub fn train_runs(
             since_best: 0,
             iters: 0,
             recoveries: vec![],
+            clipped: 0,
             rng: rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xba7c4),
             states,
             n_labels: mask.iter().filter(|&&m| m).count(),
@@ -527,8 +542,14 @@ pub fn train_runs(
                     continue;
                 }
             };
-            clip_norm(&mut g, cfg.clip);
-            s.adam.lr = scheduled_lr(s.lr, cfg.lr_final, it, cfg.iterations);
+            let gn = clip_norm(&mut g, cfg.clip);
+            if std::env::var("SDPF_TRACE").is_ok() {
+                eprintln!(
+                    "TRACE it {it} loss {:.4} gnorm {gn:.3e} lr {:.2e}",
+                    lv.total, s.adam.lr
+                );
+            }
+            s.adam.lr = scheduled_lr(s.lr, cfg.lr_final, cfg.warmup, it, cfg.iterations);
             s.adam.step(&mut s.p, &g);
             if let Some(i) = s.p.iter().position(|v| !v.is_finite()) {
                 s.done = Some(Err(FilterError::Numerical {
