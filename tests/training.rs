@@ -75,3 +75,19 @@ fn d10_training_starts_without_numerical_failure() {
         r.best_val_rmse
     );
 }
+
+#[test]
+fn gradient_clip_and_lr_schedule() {
+    use sdpf::train::{clip_norm, scheduled_lr};
+    let mut g = vec![3.0, 4.0];
+    assert_eq!(clip_norm(&mut g, 10.0), 5.0);
+    assert_eq!(g, vec![3.0, 4.0]);
+    assert_eq!(clip_norm(&mut g, 1.0), 5.0);
+    assert!((g[0] - 0.6).abs() < 1e-12 && (g[1] - 0.8).abs() < 1e-12, "{g:?}");
+    assert!((clip_norm(&mut g, 0.0) - 1.0).abs() < 1e-12);
+    // warm-up ramps to lr at iteration `warmup`; the cosine ends at lr * fin
+    assert!((scheduled_lr(0.01, 1.0, 50, 10, 300) - 0.002).abs() < 1e-12);
+    assert_eq!(scheduled_lr(0.01, 1.0, 50, 50, 300), 0.01);
+    assert!((scheduled_lr(0.01, 0.1, 0, 300, 300) - 0.001).abs() < 1e-12);
+    assert_eq!(scheduled_lr(0.01, 0.1, 0, 1, 300), 0.01);
+}
