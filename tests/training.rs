@@ -83,7 +83,10 @@ fn gradient_clip_and_lr_schedule() {
     assert_eq!(clip_norm(&mut g, 10.0), 5.0);
     assert_eq!(g, vec![3.0, 4.0]);
     assert_eq!(clip_norm(&mut g, 1.0), 5.0);
-    assert!((g[0] - 0.6).abs() < 1e-12 && (g[1] - 0.8).abs() < 1e-12, "{g:?}");
+    assert!(
+        (g[0] - 0.6).abs() < 1e-12 && (g[1] - 0.8).abs() < 1e-12,
+        "{g:?}"
+    );
     assert!((clip_norm(&mut g, 0.0) - 1.0).abs() < 1e-12);
     // warm-up ramps to lr at iteration `warmup`; the cosine ends at lr * fin
     assert!((scheduled_lr(0.01, 1.0, 50, 10, 300) - 0.002).abs() < 1e-12);
