@@ -333,6 +333,19 @@ struct RunState<'a> {
 }
 
 impl RunState<'_> {
+    /// After a numerical failure: a learnt dynamic model can run away (flows amplify large
+    /// states), so go back to the best parameters with half the step size, and say so in the
+    /// result.
+    fn recover(&mut self, what: &str) {
+        self.lr *= 0.5;
+        self.recoveries.push(format!(
+            "{what}; restarted from the parameters of iteration {} with lr {:.2e}",
+            self.best.1, self.lr
+        ));
+        self.p = self.best.2.clone();
+        self.adam = Adam::new(self.p.len(), self.lr);
+    }
+
     fn result(&self) -> TrainResult {
         TrainResult {
             best_params: self.best.2.clone(),
@@ -525,12 +538,9 @@ pub fn train_runs(
                 Err(FilterError::Numerical { step, traj, what })
                     if s.recoveries.len() < MAX_RECOVERIES =>
                 {
-                    // A learnt dynamic model can run away (flows amplify large states); go back
-                    // to the best parameters with half the step size, and say so in the result.
-                    s.lr *= 0.5;
-                    s.recoveries.push(format!("iteration {it}: step {step}, trajectory {traj}: {what}; restarted from the parameters of iteration {} with lr {:.2e}", s.best.1, s.lr));
-                    s.p = s.best.2.clone();
-                    s.adam = Adam::new(s.p.len(), s.lr);
+                    s.recover(&format!(
+                        "iteration {it}: step {step}, trajectory {traj}: {what}"
+                    ));
                     progress(r, it, f64::NAN, None);
                     if it == cfg.iterations {
                         s.done = Some(Ok(s.result()));
@@ -592,6 +602,15 @@ pub fn train_runs(
                         s.since_best += 1;
                     }
                     progress(r, it, loss, Some(v));
+                }
+                // the validation filter of a run-away model fails as its training filter does
+                Err(FilterError::Numerical { step, traj, what })
+                    if s.recoveries.len() < MAX_RECOVERIES =>
+                {
+                    s.recover(&format!(
+                        "iteration {it}, validation: step {step}, trajectory {traj}: {what}"
+                    ));
+                    progress(r, it, loss, None);
                 }
                 Err(e) => s.done = Some(Err(e)),
             }
