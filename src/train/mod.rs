@@ -101,6 +101,20 @@ pub struct TrainConfig {
     /// Stop after this many validations without improvement (0: never).
     pub patience: usize,
     pub seed: u64,
+    /// Scale the gradient down to this Euclidean norm when it is longer (0: never).
+    #[serde(default)]
+    pub clip: f64,
+    /// Cosine decay of the learning rate from `lr` to `lr_final x lr` at the last iteration
+    /// (1: constant).
+    #[serde(default = "one")]
+    pub lr_final: f64,
+    /// Ramp the learning rate up linearly over the first this many iterations (0: none).
+    #[serde(default)]
+    pub warmup: usize,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl Default for TrainConfig {
@@ -116,8 +130,36 @@ impl Default for TrainConfig {
             val_every: 10,
             patience: 0,
             seed: 0,
+            clip: 0.0,
+            lr_final: 1.0,
+            warmup: 0,
         }
     }
+}
+
+/// The learning rate of iteration `it` (1-based) of `iters`: a linear ramp over the first
+/// `warmup` iterations, then a cosine decay from `lr` to `lr * fin`.
+pub fn scheduled_lr(lr: f64, fin: f64, warmup: usize, it: usize, iters: usize) -> f64 {
+    let ramp = if it < warmup {
+        it as f64 / warmup as f64
+    } else {
+        1.0
+    };
+    if fin == 1.0 || iters <= 1 {
+        return lr * ramp;
+    }
+    let f = (it.saturating_sub(1)) as f64 / (iters - 1) as f64;
+    ramp * lr * (fin + (1.0 - fin) * 0.5 * (1.0 + (std::f64::consts::PI * f).cos()))
+}
+
+/// Scale `g` to Euclidean norm `max` when longer (`max` = 0: unchanged); returns the norm before.
+pub fn clip_norm(g: &mut [f64], max: f64) -> f64 {
+    let norm = g.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if max > 0.0 && norm > max {
+        let k = max / norm;
+        g.iter_mut().for_each(|v| *v *= k);
+    }
+    norm
 }
 
 /// JSON has no NaN: write non-finite numbers as null and read null back as NaN.
@@ -157,6 +199,9 @@ pub struct TrainResult {
     /// Numerical failures met during training, each followed by a restart from the best
     /// parameters with half the learning rate.
     pub recoveries: Vec<String>,
+    /// Iterations whose gradient was scaled down to `TrainConfig::clip`.
+    #[serde(default)]
+    pub clipped: usize,
 }
 
 /// Numerical failures tolerated in one training run before it is reported as failed.
@@ -268,12 +313,15 @@ pub struct TrainRun<'a> {
 struct RunState<'a> {
     p: Vec<f64>,
     adam: Adam,
+    /// The learning rate before the schedule (halved at each recovery).
+    lr: f64,
     best: (f64, usize, Vec<f64>),
     initial: f64,
     curve: Vec<CurvePoint>,
     since_best: usize,
     iters: usize,
     recoveries: Vec<String>,
+    clipped: usize,
     rng: rand_chacha::ChaCha8Rng,
     states: &'a [f32],
     mask: Vec<bool>,
@@ -285,6 +333,19 @@ struct RunState<'a> {
 }
 
 impl RunState<'_> {
+    /// After a numerical failure: a learnt dynamic model can run away (flows amplify large
+    /// states), so go back to the best parameters with half the step size, and say so in the
+    /// result.
+    fn recover(&mut self, what: &str) {
+        self.lr *= 0.5;
+        self.recoveries.push(format!(
+            "{what}; restarted from the parameters of iteration {} with lr {:.2e}",
+            self.best.1, self.lr
+        ));
+        self.p = self.best.2.clone();
+        self.adam = Adam::new(self.p.len(), self.lr);
+    }
+
     fn result(&self) -> TrainResult {
         TrainResult {
             best_params: self.best.2.clone(),
@@ -295,6 +356,7 @@ impl RunState<'_> {
             iterations_run: self.iters,
             labels: self.n_labels,
             recoveries: self.recoveries.clone(),
+            clipped: self.clipped,
         }
     }
 }
@@ -363,12 +425,14 @@ pub fn train_runs(
         st.push(RunState {
             p: r.params.clone(),
             adam: Adam::new(r.params.len(), cfg.lr),
+            lr: cfg.lr,
             best: (f64::NAN, 0, r.params.clone()),
             initial: f64::NAN,
             curve: vec![],
             since_best: 0,
             iters: 0,
             recoveries: vec![],
+            clipped: 0,
             rng: rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xba7c4),
             states,
             n_labels: mask.iter().filter(|&&m| m).count(),
@@ -469,16 +533,14 @@ pub fn train_runs(
         for (&r, res) in active.iter().zip(results) {
             let cfg = &runs[r].cfg;
             let s = &mut st[r];
-            let (lv, g) = match res {
+            let (lv, mut g) = match res {
                 Ok((lv, g, _)) => (lv, g),
                 Err(FilterError::Numerical { step, traj, what })
                     if s.recoveries.len() < MAX_RECOVERIES =>
                 {
-                    // A learnt dynamic model can run away (flows amplify large states); go back
-                    // to the best parameters with half the step size, and say so in the result.
-                    s.recoveries.push(format!("iteration {it}: step {step}, trajectory {traj}: {what}; restarted from the parameters of iteration {} with lr {:.2e}", s.best.1, s.adam.lr * 0.5));
-                    s.p = s.best.2.clone();
-                    s.adam = Adam::new(s.p.len(), s.adam.lr * 0.5);
+                    s.recover(&format!(
+                        "iteration {it}: step {step}, trajectory {traj}: {what}"
+                    ));
                     progress(r, it, f64::NAN, None);
                     if it == cfg.iterations {
                         s.done = Some(Ok(s.result()));
@@ -490,6 +552,14 @@ pub fn train_runs(
                     continue;
                 }
             };
+            let gn = clip_norm(&mut g, cfg.clip);
+            if std::env::var("SDPF_TRACE").is_ok() {
+                eprintln!(
+                    "TRACE it {it} loss {:.4} gnorm {gn:.3e} lr {:.2e}",
+                    lv.total, s.adam.lr
+                );
+            }
+            s.adam.lr = scheduled_lr(s.lr, cfg.lr_final, cfg.warmup, it, cfg.iterations);
             s.adam.step(&mut s.p, &g);
             if let Some(i) = s.p.iter().position(|v| !v.is_finite()) {
                 s.done = Some(Err(FilterError::Numerical {
@@ -532,6 +602,15 @@ pub fn train_runs(
                         s.since_best += 1;
                     }
                     progress(r, it, loss, Some(v));
+                }
+                // the validation filter of a run-away model fails as its training filter does
+                Err(FilterError::Numerical { step, traj, what })
+                    if s.recoveries.len() < MAX_RECOVERIES =>
+                {
+                    s.recover(&format!(
+                        "iteration {it}, validation: step {step}, trajectory {traj}: {what}"
+                    ));
+                    progress(r, it, loss, None);
                 }
                 Err(e) => s.done = Some(Err(e)),
             }
