@@ -60,9 +60,10 @@ fn log_obs_bwd_inner(x: V, y: V, fw: ObsFwd, g: f32, gx: ptr<function, V>, want:
     var glogs: V;
     diag_logpdf_bwd_m(fw.v, fw.mu, OFF_LOGS, g, &gv, &gmu, &glogs);
     if want {
-#unroll i M
-        gadd(GOFF_LOGS + {i}u, glogs[{i}]);
-#end
+        // a loop: one update site (a loop over the SIMD lanes on llvmpipe) instead of M
+        for (var i = 0u; i < M; i++) {
+            gadd(GOFF_LOGS + i, glogs[i]);
+        }
     }
     pmv_c_bwd(x, gmu, gx, want);
     // v = G^-1(y; x): the gradient reaches x through the context
@@ -88,9 +89,9 @@ fn log_dyn_bwd_inner(parent: V, x: V, fw: ObsFwd, g: f32, gx: ptr<function, V>, 
     var glogsig: V;
     diag_logpdf_bwd_d(fw.v, fw.mu, OFF_LOGSIG, g, &gw, &gmu, &glogsig);
     if want {
-#unroll i D
-        gadd(GOFF_LOGSIG + {i}u, glogsig[{i}]);
-#end
+        for (var i = 0u; i < D; i++) {
+            gadd(GOFF_LOGSIG + i, glogsig[i]);
+        }
     }
     pmv_a_bwd(parent, gmu, gparent, want);
     var none: V;
@@ -206,8 +207,10 @@ fn model_propose_weigh_bwd(parent: V, y: V, eps: V, gx_in: V, glogr: f32, gbase:
 #unroll i D
     gmu[{i}] += g_xdot[{i}];
     glogsig[{i}] += g_xdot[{i}] * exp(par(OFF_LOGSIG + {i}u)) * eps[{i}];
-    gadd(GOFF_LOGSIG + {i}u, glogsig[{i}]);
 #end
+    for (var i = 0u; i < D; i++) {
+        gadd(GOFF_LOGSIG + i, glogsig[i]);
+    }
     pmv_a_bwd(parent, gmu, &gparent, true);
     return gparent;
 }

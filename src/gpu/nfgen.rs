@@ -93,6 +93,11 @@ pub fn grad_layout(nf: &NfDpf) -> GradLayout {
             (0..m.n_layers())
                 .map(move |k| (m.w_off[k], m.dims[k], m.dims[k + 1], k == nh && nh > 0))
         })
+        // the dynamic mean A and measurement mean C, row by row (pmv_fns)
+        .chain([
+            (nf.off_a_mat, nf.spec.d, nf.spec.d, false),
+            (nf.off_c_mat, nf.spec.d, nf.spec.m, false),
+        ])
         .collect();
     mats.sort_unstable();
     let mut slot = vec![usize::MAX; np];
@@ -210,23 +215,27 @@ fn pmv_fns(name: &str, rows: usize, cols: usize, w: usize, b: usize, g: &GradLay
         .unwrap();
     }
     s.push_str("    return out;\n}\n");
+    // the parameter gradient: a loop over the rows, each row's weights as vec4 updates (its
+    // slots are 4-aligned, grad_layout): a few update sites instead of one per weight, which
+    // llvmpipe turns into a loop over the SIMD lanes each
+    let (gb, gw, c4) = (g.slot[b], g.slot[w], cols.next_multiple_of(4));
+    debug_assert!((0..rows).all(|r| g.slot[b + r] == gb + r) && gw % 4 == 0);
     writeln!(
         s,
-        "fn pmv_{name}_bwd(v: V, g: V, gv: ptr<function, V>, want: bool) {{\n    if want {{"
+        "fn pmv_{name}_bwd(v: V, g: V, gv: ptr<function, V>, want: bool) {{\n    if want {{\n        var gg = g;\n        for (var r = 0u; r < {rows}u; r++) {{\n            let gr = gg[r];\n            gadd({gb}u + r, gr);"
     )
     .unwrap();
-    for r in 0..rows {
-        for c in 0..cols {
-            writeln!(
-                s,
-                "        gadd({}, g[{r}] * v[{c}]);",
-                lit(g.slot[w + r * cols + c])
-            )
-            .unwrap();
-        }
-        writeln!(s, "        gadd({}, g[{r}]);", lit(g.slot[b + r])).unwrap();
+    for q in 0..c4 / 4 {
+        writeln!(
+            s,
+            "            gadd4({}u + r * {}u, gr * {});",
+            gw / 4 + q,
+            c4 / 4,
+            vec4_of(q, cols, &|c| format!("v[{c}]"))
+        )
+        .unwrap();
     }
-    s.push_str("    }\n");
+    s.push_str("        }\n    }\n");
     for c in 0..cols {
         let terms: Vec<String> = (0..rows)
             .map(|r| format!("par({}) * g[{r}]", lit(w + r * cols + c)))
@@ -690,6 +699,17 @@ mod tests {
                                 }
                             }
                         }
+                    }
+                }
+            }
+            for (w, rows, cols) in [(nf.off_a_mat, d, d), (nf.off_c_mat, m, d)] {
+                in_mat[w..w + rows * cols]
+                    .iter_mut()
+                    .for_each(|v| *v = true);
+                for r in 0..rows {
+                    assert_eq!(g.slot[w + r * cols] % 4, 0, "mean matrix row {r}");
+                    for c in 1..cols {
+                        assert_eq!(g.slot[w + r * cols + c], g.slot[w + r * cols] + c);
                     }
                 }
             }

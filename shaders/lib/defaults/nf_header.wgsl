@@ -22,9 +22,9 @@ const OFF_LOGS: u32 = 139u;
 const NACT: u32 = 1u;
 const MAXW: u32 = 5u;
 const NL: u32 = 2u;
-const NPG: u32 = 268u;
-const GOFF_LOGSIG: u32 = 12u;
-const GOFF_LOGS: u32 = 184u;
+const NPG: u32 = 272u;
+const GOFF_LOGSIG: u32 = 15u;
+const GOFF_LOGS: u32 = 190u;
 // @model_gen: functions generated for the model (src/gpu/nfgen.rs)
 fn diag_logpdf_d(x: V, mu: V, logs: u32) -> f32 {
     var lp = 0.0;
@@ -107,18 +107,12 @@ fn pmv_a(v: V) -> V {
 }
 fn pmv_a_bwd(v: V, g: V, gv: ptr<function, V>, want: bool) {
     if want {
-        gadd(0u, g[0] * v[0]);
-        gadd(1u, g[0] * v[1]);
-        gadd(2u, g[0] * v[2]);
-        gadd(9u, g[0]);
-        gadd(3u, g[1] * v[0]);
-        gadd(4u, g[1] * v[1]);
-        gadd(5u, g[1] * v[2]);
-        gadd(10u, g[1]);
-        gadd(6u, g[2] * v[0]);
-        gadd(7u, g[2] * v[1]);
-        gadd(8u, g[2] * v[2]);
-        gadd(11u, g[2]);
+        var gg = g;
+        for (var r = 0u; r < 3u; r++) {
+            let gr = gg[r];
+            gadd(12u + r, gr);
+            gadd4(0u + r * 1u, gr * vec4<f32>(v[0], v[1], v[2], 0.0));
+        }
     }
     (*gv)[0] += par(0u) * g[0] + par(3u) * g[1] + par(6u) * g[2];
     (*gv)[1] += par(1u) * g[0] + par(4u) * g[1] + par(7u) * g[2];
@@ -132,14 +126,12 @@ fn pmv_c(v: V) -> V {
 }
 fn pmv_c_bwd(v: V, g: V, gv: ptr<function, V>, want: bool) {
     if want {
-        gadd(176u, g[0] * v[0]);
-        gadd(177u, g[0] * v[1]);
-        gadd(178u, g[0] * v[2]);
-        gadd(182u, g[0]);
-        gadd(179u, g[1] * v[0]);
-        gadd(180u, g[1] * v[1]);
-        gadd(181u, g[1] * v[2]);
-        gadd(183u, g[1]);
+        var gg = g;
+        for (var r = 0u; r < 2u; r++) {
+            let gr = gg[r];
+            gadd(188u + r, gr);
+            gadd4(45u + r * 1u, gr * vec4<f32>(v[0], v[1], v[2], 0.0));
+        }
     }
     (*gv)[0] += par(131u) * g[0] + par(134u) * g[1];
     (*gv)[1] += par(132u) * g[0] + par(135u) * g[1];
@@ -164,16 +156,16 @@ fn nfl_st_0_0(keep: V, ctx: V) -> St {
 fn nfl_bwd_0_0(st: St, gout: WV, want: bool) -> WV {
     var gi: WV;
     if want {
-        gadd(52u, gout[0]);
-        gadd(53u, gout[1]);
+        gadd(56u, gout[0]);
+        gadd(57u, gout[1]);
     }
     for (var u = 0u; u < 4u; u++) {
         let h = tanh_safe(par(23u + u) + par(15u + u * 2u + 0u) * st.inp[0] + par(15u + u * 2u + 1u) * st.inp[1]);
         let gp = (gout[0] * par(27u + u) + gout[1] * par(31u + u)) * (1.0 - h * h);
         if want {
-            gadd(32u + u, gp);
-            gadd4(9u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
-            gadd4(4u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], 0.0, 0.0));
+            gadd(36u + u, gp);
+            gadd4(10u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
+            gadd4(5u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], 0.0, 0.0));
         }
         gi[0] += gp * par(15u + u * 2u + 0u);
         gi[1] += gp * par(15u + u * 2u + 1u);
@@ -205,18 +197,18 @@ fn nfl_st_0_1(keep: V, ctx: V) -> St {
 fn nfl_bwd_0_1(st: St, gout: WV, want: bool) -> WV {
     var gi: WV;
     if want {
-        gadd(92u, gout[0]);
-        gadd(93u, gout[1]);
-        gadd(94u, gout[2]);
-        gadd(95u, gout[3]);
+        gadd(96u, gout[0]);
+        gadd(97u, gout[1]);
+        gadd(98u, gout[2]);
+        gadd(99u, gout[3]);
     }
     for (var u = 0u; u < 4u; u++) {
         let h = tanh_safe(par(41u + u) + par(37u + u * 1u + 0u) * st.inp[0]);
         let gp = (gout[0] * par(45u + u) + gout[1] * par(49u + u) + gout[2] * par(53u + u) + gout[3] * par(57u + u)) * (1.0 - h * h);
         if want {
-            gadd(72u + u, gp);
-            gadd4(19u + u * 1u, h * vec4<f32>(gout[0], gout[1], gout[2], gout[3]));
-            gadd4(14u + u * 1u, gp * vec4<f32>(st.inp[0], 0.0, 0.0, 0.0));
+            gadd(76u + u, gp);
+            gadd4(20u + u * 1u, h * vec4<f32>(gout[0], gout[1], gout[2], gout[3]));
+            gadd4(15u + u * 1u, gp * vec4<f32>(st.inp[0], 0.0, 0.0, 0.0));
         }
         gi[0] += gp * par(37u + u * 1u + 0u);
     }
@@ -368,16 +360,16 @@ fn nfl_st_1_0(keep: V, ctx: V) -> St {
 fn nfl_bwd_1_0(st: St, gout: WV, want: bool) -> WV {
     var gi: WV;
     if want {
-        gadd(132u, gout[0]);
-        gadd(133u, gout[1]);
+        gadd(136u, gout[0]);
+        gadd(137u, gout[1]);
     }
     for (var u = 0u; u < 4u; u++) {
         let h = tanh_safe(par(81u + u) + par(65u + u * 4u + 0u) * st.inp[0] + par(65u + u * 4u + 1u) * st.inp[1] + par(65u + u * 4u + 2u) * st.inp[2] + par(65u + u * 4u + 3u) * st.inp[3]);
         let gp = (gout[0] * par(85u + u) + gout[1] * par(89u + u)) * (1.0 - h * h);
         if want {
-            gadd(112u + u, gp);
-            gadd4(29u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
-            gadd4(24u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
+            gadd(116u + u, gp);
+            gadd4(30u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
+            gadd4(25u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
         }
         gi[0] += gp * par(65u + u * 4u + 0u);
         gi[1] += gp * par(65u + u * 4u + 1u);
@@ -413,18 +405,18 @@ fn nfl_st_1_1(keep: V, ctx: V) -> St {
 fn nfl_bwd_1_1(st: St, gout: WV, want: bool) -> WV {
     var gi: WV;
     if want {
-        gadd(172u, gout[0]);
-        gadd(173u, gout[1]);
-        gadd(174u, gout[2]);
-        gadd(175u, gout[3]);
+        gadd(176u, gout[0]);
+        gadd(177u, gout[1]);
+        gadd(178u, gout[2]);
+        gadd(179u, gout[3]);
     }
     for (var u = 0u; u < 4u; u++) {
         let h = tanh_safe(par(107u + u) + par(95u + u * 3u + 0u) * st.inp[0] + par(95u + u * 3u + 1u) * st.inp[1] + par(95u + u * 3u + 2u) * st.inp[2]);
         let gp = (gout[0] * par(111u + u) + gout[1] * par(115u + u) + gout[2] * par(119u + u) + gout[3] * par(123u + u)) * (1.0 - h * h);
         if want {
-            gadd(152u + u, gp);
-            gadd4(39u + u * 1u, h * vec4<f32>(gout[0], gout[1], gout[2], gout[3]));
-            gadd4(34u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], 0.0));
+            gadd(156u + u, gp);
+            gadd4(40u + u * 1u, h * vec4<f32>(gout[0], gout[1], gout[2], gout[3]));
+            gadd4(35u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], 0.0));
         }
         gi[0] += gp * par(95u + u * 3u + 0u);
         gi[1] += gp * par(95u + u * 3u + 1u);
@@ -586,16 +578,16 @@ fn nfl_st_2_0(keep: V, ctx: V) -> St {
 fn nfl_bwd_2_0(st: St, gout: WV, want: bool) -> WV {
     var gi: WV;
     if want {
-        gadd(224u, gout[0]);
-        gadd(225u, gout[1]);
+        gadd(228u, gout[0]);
+        gadd(229u, gout[1]);
     }
     for (var u = 0u; u < 4u; u++) {
         let h = tanh_safe(par(157u + u) + par(141u + u * 4u + 0u) * st.inp[0] + par(141u + u * 4u + 1u) * st.inp[1] + par(141u + u * 4u + 2u) * st.inp[2] + par(141u + u * 4u + 3u) * st.inp[3]);
         let gp = (gout[0] * par(161u + u) + gout[1] * par(165u + u)) * (1.0 - h * h);
         if want {
-            gadd(204u + u, gp);
-            gadd4(52u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
-            gadd4(47u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
+            gadd(208u + u, gp);
+            gadd4(53u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
+            gadd4(48u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
         }
         gi[0] += gp * par(141u + u * 4u + 0u);
         gi[1] += gp * par(141u + u * 4u + 1u);
@@ -625,16 +617,16 @@ fn nfl_st_2_1(keep: V, ctx: V) -> St {
 fn nfl_bwd_2_1(st: St, gout: WV, want: bool) -> WV {
     var gi: WV;
     if want {
-        gadd(264u, gout[0]);
-        gadd(265u, gout[1]);
+        gadd(268u, gout[0]);
+        gadd(269u, gout[1]);
     }
     for (var u = 0u; u < 4u; u++) {
         let h = tanh_safe(par(187u + u) + par(171u + u * 4u + 0u) * st.inp[0] + par(171u + u * 4u + 1u) * st.inp[1] + par(171u + u * 4u + 2u) * st.inp[2] + par(171u + u * 4u + 3u) * st.inp[3]);
         let gp = (gout[0] * par(191u + u) + gout[1] * par(195u + u)) * (1.0 - h * h);
         if want {
-            gadd(244u + u, gp);
-            gadd4(62u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
-            gadd4(57u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
+            gadd(248u + u, gp);
+            gadd4(63u + u * 1u, h * vec4<f32>(gout[0], gout[1], 0.0, 0.0));
+            gadd4(58u + u * 1u, gp * vec4<f32>(st.inp[0], st.inp[1], st.inp[2], st.inp[3]));
         }
         gi[0] += gp * par(171u + u * 4u + 0u);
         gi[1] += gp * par(171u + u * 4u + 1u);
