@@ -69,8 +69,9 @@ const MAX_CHUNKS: usize = 1024;
 /// since llvmpipe's loop limit counts all of a chunk's loop iterations).
 const MAX_CHUNK_LEN: usize = 16;
 /// Longest chunk a pass grows to when its gradient slices would not fit one binding with
-/// shorter ones (the NF-DPF at N = 1e6 on lavapipe: 154 particles per chunk within 128 MB).
-/// On a software adapter the kernels' loop-limit check reports a chunk too long for llvmpipe.
+/// shorter ones (the NF-DPF at N = 1e6 on lavapipe: 154 particles per chunk within 128 MB;
+/// Mesa 25 runs it, and on Mesa 22, whose loop limit allows 127 at d = 10, the kernels'
+/// loop-limit check reports the chunk as too long).
 const GROW_CHUNK_LEN: usize = 1024;
 const WG: usize = 64;
 /// Storage buffers of propose_resample_bwd (GL adapters may allow as few as 16 per stage).
