@@ -13,12 +13,7 @@ extern "C" {
 }
 
 fn rss_mb() -> f64 {
-    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    s.lines()
-        .find(|l| l.starts_with("VmRSS:"))
-        .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-        .unwrap_or(0.0)
-        / 1024.0
+    sdpf::bench::read_status("VmRSS:").unwrap_or(0) as f64 / 1048576.0
 }
 
 fn main() {

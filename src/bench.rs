@@ -124,7 +124,8 @@ pub fn tape_bytes(n: usize, b: usize, t: usize, d: usize) -> u64 {
     per_step * (t as u64 + 1) + bn * (4 * d as u64 + 4) * 4
 }
 
-fn read_status(key: &str) -> Option<u64> {
+/// A byte count from /proc/self/status (`key` as "VmRSS:" or "VmHWM:"; None off Linux).
+pub fn read_status(key: &str) -> Option<u64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = s.lines().find(|l| l.starts_with(key))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;

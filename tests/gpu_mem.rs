@@ -10,12 +10,7 @@ use sdpf::filter::{forward, loss_and_grad, FilterConfig, LossSpec, Prior, Proble
 use sdpf::model::{KnownLinear, Model, Proposal};
 
 fn rss_mb() -> f64 {
-    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    s.lines()
-        .find(|l| l.starts_with("VmRSS:"))
-        .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-        .unwrap_or(0.0)
-        / 1024.0
+    sdpf::bench::read_status("VmRSS:").unwrap_or(0) as f64 / 1048576.0
 }
 
 /// Growth allowed over the last 20 of 25 passes. Mesa 22.3.6 grew about 800 MB over as many;
