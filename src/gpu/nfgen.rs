@@ -10,8 +10,10 @@
 //! coupling's last hidden layer and its output layer are one loop over the hidden units, whose
 //! body is unrolled over the layer's inputs and outputs. Fully straight-line products (about
 //! 300 KB of WGSL per kernel at d = 10) compiled in seconds on Mesa 22 but did not finish in 30
-//! minutes on Mesa 25 (LLVM's register allocator on one enormous block); the loop keeps every
-//! kernel under 100 KB and a few seconds to compile on both. The arithmetic is the CPU's, in its
+//! minutes on Mesa 25 (LLVM's coroutine splitting, which llvmpipe runs on every compute kernel,
+//! on one enormous block). With the loop every kernel is under 100 KB; on Mesa 25 the forward
+//! compiles in about 3 s and the backward in about 75 s, most of it for its gradient update
+//! sites (BENCHMARKS.md, "Mesa 25"). The arithmetic is the CPU's, in its
 //! order (bias first, then the units in order; the input adjoint sums over the units in
 //! order), and the backward reuses the forward's coupling outputs (FR records).
 //!
@@ -271,12 +273,23 @@ fn layer_in(base: &str, k: usize, hoff: &[usize]) -> Box<dyn Fn(usize) -> String
     }
 }
 
-/// `par(w + u * ni + 0) * in(0) + ...`: unit u's row of a dense layer (u a WGSL loop variable).
-fn row_dot(w: usize, ni: usize, inp: &dyn Fn(usize) -> String) -> String {
-    (0..ni)
+/// The head of the loop over the last hidden layer's units: `for (var u ...) {` and unit u's
+/// activation `h = tanh(b_u + W_u . in)` for the layer with weights at `w`, biases at `b`,
+/// `ni` inputs `inp` and `hw` units (coupling_st and coupling_bwd share it).
+fn unit_loop_head(
+    w: usize,
+    b: usize,
+    ni: usize,
+    hw: usize,
+    inp: &dyn Fn(usize) -> String,
+) -> String {
+    let dot: Vec<String> = (0..ni)
         .map(|i| format!("par({w}u + u * {ni}u + {i}u) * {}", inp(i)))
-        .collect::<Vec<_>>()
-        .join(" + ")
+        .collect();
+    format!(
+        "    for (var u = 0u; u < {hw}u; u++) {{\n        let h = tanh_safe(par({b}u + u) + {});\n",
+        dot.join(" + ")
+    )
 }
 
 /// The forward of coupling layer l of flow f (`nfl_st_f_l`). Hidden layers before the last
@@ -323,13 +336,7 @@ fn coupling_st(f: usize, l: usize, c: &Coupling, hoff: &[usize]) -> String {
         for j in 0..nout {
             writeln!(s, "    var o{j} = par({}u);", bo + j).unwrap();
         }
-        writeln!(
-            s,
-            "    for (var u = 0u; u < {hw}u; u++) {{\n        let h = tanh_safe(par({}u + u) + {});",
-            m.b_off[k],
-            row_dot(m.w_off[k], ni, &*inp)
-        )
-        .unwrap();
+        s.push_str(&unit_loop_head(m.w_off[k], m.b_off[k], ni, hw, &*inp));
         for j in 0..nout {
             writeln!(s, "        o{j} += par({}u + u) * h;", wo + j * hw).unwrap();
         }
@@ -390,12 +397,7 @@ fn coupling_bwd(f: usize, l: usize, c: &Coupling, hoff: &[usize], g: &GradLayout
             writeln!(s, "        gadd({}u, gout[{j}]);", gbo + j).unwrap();
         }
         s.push_str("    }\n");
-        writeln!(
-            s,
-            "    for (var u = 0u; u < {hw}u; u++) {{\n        let h = tanh_safe(par({bk}u + u) + {});",
-            row_dot(wk, ni, &*inp)
-        )
-        .unwrap();
+        s.push_str(&unit_loop_head(wk, bk, ni, hw, &*inp));
         let gh: Vec<String> = (0..nout)
             .map(|j| format!("gout[{j}] * par({}u + u)", wo + j * hw))
             .collect();
