@@ -11,6 +11,7 @@ pub mod fpmode;
 pub mod gpu;
 pub mod maze;
 pub mod model;
+pub mod nn;
 pub mod real;
 pub mod report;
 pub mod rng;

@@ -39,8 +39,27 @@ pub trait Real:
         let e = (x + x).exp();
         (e - Self::one()) / (e + Self::one())
     }
+    /// v = tanh_fast(v) over a buffer (f32: vectorised, nn::act).
+    #[inline]
+    fn tanh_slice(v: &mut [Self]) {
+        v.iter_mut().for_each(|x| *x = x.tanh_fast());
+    }
+    /// v = e^v over a buffer of bounded arguments ([-87, 88]; f32: vectorised, nn::act).
+    #[inline]
+    fn exp_slice(v: &mut [Self]) {
+        v.iter_mut().for_each(|x| *x = x.exp());
+    }
 }
-impl Real for f32 {}
+impl Real for f32 {
+    #[inline]
+    fn tanh_slice(v: &mut [Self]) {
+        crate::nn::act::tanh_slice_f32(v)
+    }
+    #[inline]
+    fn exp_slice(v: &mut [Self]) {
+        crate::nn::act::exp_slice_f32(v)
+    }
+}
 impl Real for f64 {}
 
 /// log(2 pi) / 2.

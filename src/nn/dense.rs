@@ -1,0 +1,178 @@
+//! A dense (fully connected) layer over a block of rows.
+use super::{matmul, Strides};
+use crate::real::Real;
+use serde::{Deserialize, Serialize};
+
+/// Y = X W^T + b with W [n_out][n_in] row-major at `w` and b [n_out] at `b` in the flat
+/// parameter vector.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Dense {
+    pub n_in: usize,
+    pub n_out: usize,
+    pub w: usize,
+    pub b: usize,
+}
+
+impl Dense {
+    /// y [rows][ldy] (its first n_out columns) = x [rows][ldx] (first n_in columns) W^T + b.
+    pub fn forward<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        x: &[F],
+        ldx: usize,
+        y: &mut [F],
+        ldy: usize,
+    ) {
+        let (ni, no) = (self.n_in, self.n_out);
+        let b = &p[self.b..self.b + no];
+        for r in 0..rows {
+            y[r * ldy..r * ldy + no].copy_from_slice(b);
+        }
+        let w = &p[self.w..self.w + no * ni];
+        matmul(
+            rows,
+            no,
+            ni,
+            y,
+            Strides::rows(ldy),
+            true,
+            x,
+            Strides::rows(ldx),
+            w,
+            Strides::cols(ni),
+        );
+    }
+
+    /// Backward over the block: gp[W] += dY^T X and gp[b] += the column sums of dY (summed over
+    /// the rows in order), and, when given, dX = dY W (overwritten, or added to with
+    /// `accumulate_gx`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        x: &[F],
+        ldx: usize,
+        gy: &[F],
+        ldgy: usize,
+        gp: &mut [F],
+        gx: Option<(&mut [F], usize)>,
+        accumulate_gx: bool,
+    ) {
+        let (ni, no) = (self.n_in, self.n_out);
+        if rows == 0 {
+            return;
+        }
+        matmul(
+            no,
+            ni,
+            rows,
+            &mut gp[self.w..self.w + no * ni],
+            Strides::rows(ni),
+            true,
+            gy,
+            Strides::cols(ldgy),
+            x,
+            Strides::rows(ldx),
+        );
+        let gb = &mut gp[self.b..self.b + no];
+        for r in 0..rows {
+            for (g, &v) in gb.iter_mut().zip(&gy[r * ldgy..r * ldgy + no]) {
+                *g += v;
+            }
+        }
+        if let Some((gx, ldgx)) = gx {
+            let w = &p[self.w..self.w + no * ni];
+            matmul(
+                rows,
+                ni,
+                no,
+                gx,
+                Strides::rows(ldgx),
+                accumulate_gx,
+                gy,
+                Strides::rows(ldgy),
+                w,
+                Strides::rows(ni),
+            );
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The layer against per-row dot products, and its backward against central differences of
+    /// L = sum(G . Y) at awkward row counts.
+    #[test]
+    fn dense_forward_and_backward() {
+        for &rows in &[1usize, 63, 65] {
+            let (ni, no) = (7, 5);
+            let layer = Dense {
+                n_in: ni,
+                n_out: no,
+                w: 3,
+                b: 3 + ni * no,
+            };
+            let np = 3 + ni * no + no;
+            let p: Vec<f64> = (0..np)
+                .map(|i| ((i * 7919) % 17) as f64 / 8.0 - 1.0)
+                .collect();
+            let ldx = ni + 2;
+            let x: Vec<f64> = (0..rows * ldx).map(|i| (i as f64 * 0.3).sin()).collect();
+            let g: Vec<f64> = (0..rows * no).map(|i| (i as f64 * 0.7).cos()).collect();
+            let mut y = vec![0.0; rows * no];
+            layer.forward(&p, rows, &x, ldx, &mut y, no);
+            for r in 0..rows {
+                for o in 0..no {
+                    let want = p[layer.b + o]
+                        + (0..ni)
+                            .map(|i| p[layer.w + o * ni + i] * x[r * ldx + i])
+                            .sum::<f64>();
+                    assert!((y[r * no + o] - want).abs() < 1e-12);
+                }
+            }
+            let loss = |p: &[f64], x: &[f64]| {
+                let mut y = vec![0.0; rows * no];
+                layer.forward(p, rows, x, ldx, &mut y, no);
+                y.iter().zip(&g).map(|(a, b)| a * b).sum::<f64>()
+            };
+            let mut gp = vec![0.0; np];
+            let mut gx = vec![9.0; rows * ni];
+            layer.backward(
+                &p,
+                rows,
+                &x,
+                ldx,
+                &g,
+                no,
+                &mut gp,
+                Some((&mut gx, ni)),
+                false,
+            );
+            let h = 1e-6;
+            for k in 3..np {
+                let (mut a, mut b) = (p.clone(), p.clone());
+                a[k] += h;
+                b[k] -= h;
+                let fd = (loss(&a, &x) - loss(&b, &x)) / (2.0 * h);
+                assert!(
+                    (fd - gp[k]).abs() < 1e-6,
+                    "rows {rows} param {k}: {fd} vs {}",
+                    gp[k]
+                );
+            }
+            for r in [0, rows - 1] {
+                for i in 0..ni {
+                    let (mut a, mut b) = (x.clone(), x.clone());
+                    a[r * ldx + i] += h;
+                    b[r * ldx + i] -= h;
+                    let fd = (loss(&p, &a) - loss(&p, &b)) / (2.0 * h);
+                    assert!((fd - gx[r * ni + i]).abs() < 1e-6);
+                }
+            }
+        }
+    }
+}
