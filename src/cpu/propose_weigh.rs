@@ -1,12 +1,40 @@
 //! Stage `propose_weigh`: draw x_t from the proposal given the ancestor and y_t, and compute
 //! log r = log p(x_t | parent) + log p(y_t | x_t) - log q(x_t | parent, y_t); and its backward.
-use crate::model::{Model, Scratch};
+//!
+//! The NF-DPF runs in blocks of CHUNK particles (`NfDpf::propose_weigh_block`): each coupling
+//! MLP is a matrix product over the block, and the backward reduces each block's parameter
+//! gradient with matrix products (dW = dY^T X) instead of adding it particle by particle.
+//! The known model runs particle by particle (it has no parameters to reduce).
+use crate::model::nf_dpf::NfBlock;
+use crate::model::{Model, NfDpf, Scratch};
 use crate::real::Real;
 use crate::rng::{Rng, STREAM_PROPOSAL};
 use rayon::prelude::*;
+use std::any::{Any, TypeId};
+use std::cell::RefCell;
+use std::collections::HashMap;
 
-/// Particles per parallel task; also the unit of the deterministic gradient reduction.
+/// Particles per parallel task of the forward and per block of the NF-DPF.
 pub const CHUNK: usize = 128;
+/// Particles per task of the backward, whose parameter-gradient partials are summed in task
+/// order (deterministic for any thread count): GRAD_BLOCKS blocks of CHUNK.
+pub const GRAD_BLOCKS: usize = 8;
+
+/// Runs `f` on this thread's reusable value of type T (created on first use), so the block
+/// buffers are allocated once per thread, not per block or step.
+pub fn with_thread_scratch<T: Default + 'static, R>(f: impl FnOnce(&mut T) -> R) -> R {
+    thread_local! {
+        static SLOTS: RefCell<HashMap<TypeId, Box<dyn Any>>> = RefCell::new(HashMap::new());
+    }
+    // taken out while in use, so a nested call of the same type gets a fresh value
+    let mut v: Box<T> = SLOTS
+        .with(|s| s.borrow_mut().remove(&TypeId::of::<T>()))
+        .and_then(|b| b.downcast::<T>().ok())
+        .unwrap_or_default();
+    let r = f(&mut v);
+    SLOTS.with(|s| s.borrow_mut().insert(TypeId::of::<T>(), v));
+    r
+}
 
 /// Shapes of one step.
 #[derive(Clone, Copy, Debug)]
@@ -39,6 +67,9 @@ pub fn run<F: Real>(
     logr: &mut [F],
 ) {
     let Dims { n, d, m, t_len } = dims;
+    if let Model::Nf(nf) = model {
+        return run_nf(nf, p, rng, t, dims, obs, x_prev, anc, x, logr);
+    }
     x.par_chunks_mut(CHUNK * d)
         .zip(logr.par_chunks_mut(CHUNK))
         .enumerate()
@@ -79,6 +110,9 @@ pub fn bwd<F: Real>(
     gpar: &mut [F],
 ) -> Vec<F> {
     let Dims { n, d, m, t_len } = dims;
+    if let Model::Nf(nf) = model {
+        return bwd_nf(nf, p, rng, t, dims, obs, x_prev, anc, lw, dx, du, gpar);
+    }
     let np = model.n_params();
     let uses_noise = model.bwd_uses_noise();
     let partials: Vec<Vec<F>> = gpar
@@ -117,6 +151,142 @@ pub fn bwd<F: Real>(
                     &mut gp,
                 );
             }
+            gp
+        })
+        .collect();
+    let mut total = vec![F::zero(); np];
+    for part in partials {
+        for (a, b) in total.iter_mut().zip(part) {
+            *a += b;
+        }
+    }
+    total
+}
+
+/// Gathers particle g's inputs into row `r` of the block: its ancestor's state, its
+/// trajectory's observation y_t and its proposal noise.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn gather<F: Real>(
+    blk: &mut NfBlock<F>,
+    r: usize,
+    g: usize,
+    rng: &Rng,
+    t: usize,
+    dims: Dims,
+    obs: &[F],
+    x_prev: &[F],
+    anc: &[u32],
+    raw: &mut [f32],
+) {
+    let Dims { n, d, m, t_len } = dims;
+    let (b, i) = (g / n, g % n);
+    let j = b * n + anc[g] as usize;
+    blk.parent[r * d..(r + 1) * d].copy_from_slice(&x_prev[j * d..(j + 1) * d]);
+    blk.y[r * m..(r + 1) * m].copy_from_slice(&obs[(b * t_len + t - 1) * m..(b * t_len + t) * m]);
+    noise(rng, t, b, i, raw, &mut blk.eps[r * d..(r + 1) * d]);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_nf<F: Real>(
+    nf: &NfDpf,
+    p: &[F],
+    rng: &Rng,
+    t: usize,
+    dims: Dims,
+    obs: &[F],
+    x_prev: &[F],
+    anc: &[u32],
+    x: &mut [F],
+    logr: &mut [F],
+) {
+    let Dims { d, m, .. } = dims;
+    x.par_chunks_mut(CHUNK * d)
+        .zip(logr.par_chunks_mut(CHUNK))
+        .enumerate()
+        .for_each(|(c, (xc, lc))| {
+            with_thread_scratch(|blk: &mut NfBlock<F>| {
+                let rows = lc.len();
+                blk.prepare(rows, d, m);
+                let mut raw = [0f32; crate::model::mlp::Mlp::MAX_WIDTH];
+                for r in 0..rows {
+                    gather(
+                        blk,
+                        r,
+                        c * CHUNK + r,
+                        rng,
+                        t,
+                        dims,
+                        obs,
+                        x_prev,
+                        anc,
+                        &mut raw[..d],
+                    );
+                }
+                nf.propose_weigh_block(p, rows, blk);
+                xc.copy_from_slice(&blk.x[..rows * d]);
+                lc.copy_from_slice(&blk.logr[..rows]);
+            })
+        });
+}
+
+/// The NF-DPF's backward in blocks. Only particles with an incoming adjoint and a finite
+/// log-weight enter a block (the others contribute exactly zero, and their intermediates may be
+/// infinite: 0 x inf would be NaN), so a block holds up to CHUNK active particles of its task.
+#[allow(clippy::too_many_arguments)]
+fn bwd_nf<F: Real>(
+    nf: &NfDpf,
+    p: &[F],
+    rng: &Rng,
+    t: usize,
+    dims: Dims,
+    obs: &[F],
+    x_prev: &[F],
+    anc: &[u32],
+    lw: &[F],
+    dx: &[F],
+    du: &[F],
+    gpar: &mut [F],
+) -> Vec<F> {
+    let Dims { d, m, .. } = dims;
+    let np = nf.layout.len;
+    let task = CHUNK * GRAD_BLOCKS;
+    let partials: Vec<Vec<F>> = gpar
+        .par_chunks_mut(task * d)
+        .enumerate()
+        .map(|(c, gc)| {
+            let mut gp = vec![F::zero(); np];
+            gc.iter_mut().for_each(|v| *v = F::zero());
+            with_thread_scratch(|blk: &mut NfBlock<F>| {
+                blk.prepare(CHUNK, d, m);
+                let mut raw = [0f32; crate::model::mlp::Mlp::MAX_WIDTH];
+                let mut rows_of = [0usize; CHUNK];
+                let count = gc.len() / d;
+                let mut k = 0;
+                while k < count {
+                    let mut rows = 0;
+                    while k < count && rows < CHUNK {
+                        let g = c * task + k;
+                        let gx = &dx[g * d..(g + 1) * d];
+                        let idle = du[g] == F::zero() && gx.iter().all(|&v| v == F::zero());
+                        if lw[g] != F::neg_infinity() && !idle {
+                            gather(blk, rows, g, rng, t, dims, obs, x_prev, anc, &mut raw[..d]);
+                            blk.gx[rows * d..(rows + 1) * d].copy_from_slice(gx);
+                            blk.glogr[rows] = du[g];
+                            rows_of[rows] = k;
+                            rows += 1;
+                        }
+                        k += 1;
+                    }
+                    if rows > 0 {
+                        nf.propose_weigh_bwd_block(p, rows, blk, &mut gp);
+                        for (r, &kk) in rows_of[..rows].iter().enumerate() {
+                            gc[kk * d..(kk + 1) * d]
+                                .copy_from_slice(&blk.gparent[r * d..(r + 1) * d]);
+                        }
+                    }
+                }
+            });
             gp
         })
         .collect();

@@ -1,5 +1,6 @@
 //! A small tanh MLP reading its weights from the flat parameter vector.
 use super::params::Layout;
+use crate::nn::{ensure, Activation, Dense};
 use crate::real::Real;
 use serde::{Deserialize, Serialize};
 
@@ -15,6 +16,15 @@ pub struct Mlp {
 #[derive(Clone, Debug, Default)]
 pub struct MlpCache<F> {
     pub act: Vec<F>,
+}
+
+/// Activations of one block evaluation: `acts[k]` holds layer k's input for every row
+/// ([rows][dims[k]]: the MLP input, then each hidden layer after tanh); `grads` the backward's
+/// buffers of the same shapes.
+#[derive(Clone, Debug, Default)]
+pub struct MlpBlock<F> {
+    pub acts: Vec<Vec<F>>,
+    grads: Vec<Vec<F>>,
 }
 
 impl Mlp {
@@ -140,5 +150,100 @@ impl Mlp {
             end = start;
         }
         g_in.copy_from_slice(&ga[..g_in.len()]);
+    }
+
+    fn dense(&self, k: usize) -> Dense {
+        Dense {
+            n_in: self.dims[k],
+            n_out: self.dims[k + 1],
+            w: self.w_off[k],
+            b: self.b_off[k],
+        }
+    }
+
+    /// Sizes the block buffers for `rows` rows (grow-only); the caller then writes the input
+    /// rows into `blk.acts[0]`.
+    pub fn prepare_block<F: Real>(&self, rows: usize, blk: &mut MlpBlock<F>) {
+        let l = self.n_layers();
+        blk.acts.resize_with(l, Vec::new);
+        blk.grads.resize_with(l, Vec::new);
+        for k in 0..l {
+            ensure(&mut blk.acts[k], rows * self.dims[k]);
+            ensure(&mut blk.grads[k], rows * self.dims[k]);
+        }
+    }
+
+    /// out [rows][n_out] = MLP(blk.acts[0]) for every row: one matrix product per layer.
+    pub fn forward_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        blk: &mut MlpBlock<F>,
+        out: &mut [F],
+    ) {
+        let l = self.n_layers();
+        for k in 0..l {
+            let layer = self.dense(k);
+            let no = layer.n_out;
+            if k + 1 == l {
+                layer.forward(p, rows, &blk.acts[k], layer.n_in, out, no);
+            } else {
+                let (lo, hi) = blk.acts.split_at_mut(k + 1);
+                let dst = &mut hi[0][..rows * no];
+                layer.forward(p, rows, &lo[k], layer.n_in, dst, no);
+                Activation::Tanh.forward(dst);
+            }
+        }
+    }
+
+    /// Backward of `forward_block` from dL/dout [rows][n_out]: adds the parameter gradient
+    /// (reduced over the rows) to `gp` and writes dL/dinput [rows][n_in] to `g_in`.
+    pub fn backward_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        blk: &mut MlpBlock<F>,
+        g_out: &[F],
+        gp: &mut [F],
+        g_in: &mut [F],
+    ) {
+        let l = self.n_layers();
+        for k in (0..l).rev() {
+            let layer = self.dense(k);
+            let (ni, no) = (layer.n_in, layer.n_out);
+            let (glo, ghi) = blk.grads.split_at_mut(k + 1);
+            let gy: &[F] = if k + 1 == l {
+                g_out
+            } else {
+                &ghi[0][..rows * no]
+            };
+            if k == 0 {
+                layer.backward(
+                    p,
+                    rows,
+                    &blk.acts[0],
+                    ni,
+                    gy,
+                    no,
+                    gp,
+                    Some((g_in, ni)),
+                    false,
+                );
+            } else {
+                let gx = &mut glo[k][..rows * ni];
+                layer.backward(
+                    p,
+                    rows,
+                    &blk.acts[k],
+                    ni,
+                    gy,
+                    no,
+                    gp,
+                    Some((&mut *gx, ni)),
+                    false,
+                );
+                Activation::Tanh.backward(&blk.acts[k][..rows * ni], gx);
+            }
+        }
     }
 }

@@ -2,8 +2,9 @@
 //! the dynamic model as its proposal).
 use super::gaussian::{diag_logpdf, diag_logpdf_bwd, matvec, matvec_bwd};
 use super::params::Layout;
-use super::realnvp::{Flow, FlowCache};
-use crate::real::Real;
+use super::realnvp::{Flow, FlowBlock, FlowCache};
+use crate::nn::{ensure, Dense};
+use crate::real::{Real, HALF_LOG_2PI};
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
@@ -429,4 +430,473 @@ struct Fwd<F> {
     dyn_parts: (Vec<F>, Vec<F>),
     /// G^-1(y; x) and the measurement mean.
     obs_parts: (Vec<F>, Vec<F>),
+}
+
+/// Buffers of one block evaluation of `propose_weigh` and its backward, [rows][..] each, kept
+/// across blocks (grow-only) so the hot loop allocates nothing. The caller fills `parent`, `y`
+/// and `eps` (and for the backward `gx`, `glogr`); the block writes `x`, `logr` (and `gparent`).
+#[derive(Default)]
+pub struct NfBlock<F> {
+    pub parent: Vec<F>,
+    pub y: Vec<F>,
+    pub eps: Vec<F>,
+    pub x: Vec<F>,
+    pub logr: Vec<F>,
+    pub gx: Vec<F>,
+    pub glogr: Vec<F>,
+    pub gparent: Vec<F>,
+    mu: Vec<F>,
+    xdot: Vec<F>,
+    z1: Vec<F>,
+    w: Vec<F>,
+    v: Vec<F>,
+    muo: Vec<F>,
+    ld_t: Vec<F>,
+    ld_f: Vec<F>,
+    ld_ti: Vec<F>,
+    ld_g: Vec<F>,
+    zeros: Vec<F>,
+    g: Vec<F>,
+    gw: Vec<F>,
+    gv: Vec<F>,
+    gmu: Vec<F>,
+    gmuo: Vec<F>,
+    /// exp(log sigma), exp(-log sigma), exp(-log s) and the block's log-scale gradients [d or m].
+    sig: Vec<F>,
+    inv_sig: Vec<F>,
+    inv_s: Vec<F>,
+    glogsig: Vec<F>,
+    glogs: Vec<F>,
+    ct: FlowBlock<F>,
+    cf: FlowBlock<F>,
+    cti: FlowBlock<F>,
+    cgi: FlowBlock<F>,
+}
+
+impl<F: Real> NfBlock<F> {
+    /// Sizes every buffer for `rows` rows of a model with state d and observation m.
+    pub fn prepare(&mut self, rows: usize, d: usize, m: usize) {
+        for v in [
+            &mut self.parent,
+            &mut self.eps,
+            &mut self.x,
+            &mut self.gx,
+            &mut self.gparent,
+            &mut self.mu,
+            &mut self.xdot,
+            &mut self.z1,
+            &mut self.w,
+            &mut self.g,
+            &mut self.gw,
+            &mut self.gmu,
+        ] {
+            ensure(v, rows * d);
+        }
+        for v in [
+            &mut self.y,
+            &mut self.v,
+            &mut self.muo,
+            &mut self.gv,
+            &mut self.gmuo,
+        ] {
+            ensure(v, rows * m);
+        }
+        for v in [
+            &mut self.logr,
+            &mut self.glogr,
+            &mut self.ld_t,
+            &mut self.ld_f,
+            &mut self.ld_ti,
+            &mut self.ld_g,
+            &mut self.zeros,
+        ] {
+            ensure(v, rows);
+        }
+        for v in [&mut self.sig, &mut self.inv_sig, &mut self.glogsig] {
+            ensure(v, d);
+        }
+        for v in [&mut self.inv_s, &mut self.glogs] {
+            ensure(v, m);
+        }
+    }
+}
+
+/// Adds log N(x_r; mu_r, diag(1 / inv)^2) per row to `out` [rows] (`logs` = -log inv).
+fn logpdf_rows<F: Real>(
+    rows: usize,
+    k: usize,
+    x: &[F],
+    mu: &[F],
+    logs: &[F],
+    inv: &[F],
+    out: &mut [F],
+    sign: F,
+) {
+    for r in 0..rows {
+        let mut lp = F::zero();
+        for i in 0..k {
+            let z = (x[r * k + i] - mu[r * k + i]) * inv[i];
+            lp -= F::c(0.5) * z * z + logs[i] + F::c(HALF_LOG_2PI);
+        }
+        out[r] += sign * lp;
+    }
+}
+
+/// Backward of `logpdf_rows` with weight g_r per row: gx -= g z inv, gmu += g z inv (each
+/// written, or added with `add`), glogs += g (z^2 - 1) summed over the rows in order.
+#[allow(clippy::too_many_arguments)]
+fn logpdf_rows_bwd<F: Real>(
+    rows: usize,
+    k: usize,
+    x: &[F],
+    mu: &[F],
+    inv: &[F],
+    g: &[F],
+    scale: F,
+    gx: &mut [F],
+    gmu: &mut [F],
+    add: bool,
+    glogs: &mut [F],
+) {
+    for r in 0..rows {
+        let gr = g[r] * scale;
+        for i in 0..k {
+            let q = r * k + i;
+            let z = (x[q] - mu[q]) * inv[i];
+            let a = gr * z * inv[i];
+            if add {
+                gx[q] -= a;
+                gmu[q] += a;
+            } else {
+                gx[q] = -a;
+                gmu[q] = a;
+            }
+            glogs[i] += gr * (z * z - F::one());
+        }
+    }
+}
+
+impl NfDpf {
+    fn dyn_dense(&self) -> Dense {
+        let d = self.spec.d;
+        Dense {
+            n_in: d,
+            n_out: d,
+            w: self.off_a_mat,
+            b: self.off_a_bias,
+        }
+    }
+
+    fn obs_dense(&self) -> Dense {
+        let (d, m) = (self.spec.d, self.spec.m);
+        Dense {
+            n_in: d,
+            n_out: m,
+            w: self.off_c_mat,
+            b: self.off_c_bias,
+        }
+    }
+
+    /// log p(y | x) per row into blk.logr (added), for the states in `xs` (blk.x or blk.z1).
+    fn log_obs_block<F: Real>(&self, p: &[F], rows: usize, blk: &mut NfBlock<F>, use_z1: bool) {
+        let (d, m) = (self.spec.d, self.spec.m);
+        let xs = if use_z1 { &blk.z1 } else { &blk.x };
+        blk.v[..rows * m].copy_from_slice(&blk.y[..rows * m]);
+        self.flow_g
+            .inverse_block(p, rows, &mut blk.v, xs, &mut blk.ld_g, &mut blk.cgi);
+        self.obs_dense().forward(p, rows, xs, d, &mut blk.muo, m);
+        let logs = &p[self.off_logs..self.off_logs + m];
+        for r in 0..rows {
+            blk.logr[r] += blk.ld_g[r];
+        }
+        logpdf_rows(
+            rows,
+            m,
+            &blk.v,
+            &blk.muo,
+            logs,
+            &blk.inv_s,
+            &mut blk.logr,
+            F::one(),
+        );
+    }
+
+    /// `propose_weigh` for a block of rows: x [rows][d] and log r [rows] from blk.parent, blk.y
+    /// and blk.eps. The same arithmetic as the per-particle code (summed in another order), each
+    /// coupling MLP as one matrix product per layer over the block.
+    pub fn propose_weigh_block<F: Real>(&self, p: &[F], rows: usize, blk: &mut NfBlock<F>) {
+        let (d, m) = (self.spec.d, self.spec.m);
+        blk.prepare(rows, d, m);
+        let logsig = &p[self.off_logsig..self.off_logsig + d];
+        for i in 0..d {
+            blk.sig[i] = logsig[i].exp();
+            blk.inv_sig[i] = (-logsig[i]).exp();
+        }
+        for i in 0..m {
+            blk.inv_s[i] = (-p[self.off_logs + i]).exp();
+        }
+        self.dyn_dense()
+            .forward(p, rows, &blk.parent, d, &mut blk.mu, d);
+        for r in 0..rows {
+            for i in 0..d {
+                let q = r * d + i;
+                blk.xdot[q] = blk.mu[q] + blk.sig[i] * blk.eps[q];
+            }
+        }
+        blk.z1[..rows * d].copy_from_slice(&blk.xdot[..rows * d]);
+        self.flow_t
+            .forward_block(p, rows, &mut blk.z1, &[], &mut blk.ld_t, &mut blk.ct);
+        blk.logr[..rows].iter_mut().for_each(|v| *v = F::zero());
+        if let Some(ff) = &self.flow_f {
+            blk.x[..rows * d].copy_from_slice(&blk.z1[..rows * d]);
+            ff.forward_block(p, rows, &mut blk.x, &blk.y, &mut blk.ld_f, &mut blk.cf);
+            // log r = log p(x | parent) + log p(y | x) - (log q0(xdot) - ldT - ldF)
+            for r in 0..rows {
+                blk.logr[r] = blk.ld_t[r] + blk.ld_f[r];
+            }
+            logpdf_rows(
+                rows,
+                d,
+                &blk.xdot,
+                &blk.mu,
+                logsig,
+                &blk.inv_sig,
+                &mut blk.logr,
+                -F::one(),
+            );
+            blk.w[..rows * d].copy_from_slice(&blk.x[..rows * d]);
+            self.flow_t
+                .inverse_block(p, rows, &mut blk.w, &[], &mut blk.ld_ti, &mut blk.cti);
+            for r in 0..rows {
+                blk.logr[r] += blk.ld_ti[r];
+            }
+            logpdf_rows(
+                rows,
+                d,
+                &blk.w,
+                &blk.mu,
+                logsig,
+                &blk.inv_sig,
+                &mut blk.logr,
+                F::one(),
+            );
+            self.log_obs_block(p, rows, blk, false);
+        } else {
+            blk.x[..rows * d].copy_from_slice(&blk.z1[..rows * d]);
+            self.log_obs_block(p, rows, blk, true);
+        }
+    }
+
+    /// Backward of `propose_weigh_block`: from blk.gx (dL/dx) and blk.glogr (dL/dlog r), writes
+    /// blk.gparent and adds the block's parameter gradient to `gp`, each weight matrix's share
+    /// reduced over the rows by one matrix product. Recomputes the forward first.
+    pub fn propose_weigh_bwd_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        blk: &mut NfBlock<F>,
+        gp: &mut [F],
+    ) {
+        let (d, m) = (self.spec.d, self.spec.m);
+        self.propose_weigh_block(p, rows, blk);
+        blk.glogsig[..d].iter_mut().for_each(|v| *v = F::zero());
+        blk.glogs[..m].iter_mut().for_each(|v| *v = F::zero());
+        blk.zeros[..rows].iter_mut().for_each(|v| *v = F::zero());
+        blk.g[..rows * d].copy_from_slice(&blk.gx[..rows * d]);
+        // log p(y | x): through the measurement mean and the measurement flow (x is its context)
+        let bootstrap = self.flow_f.is_none();
+        {
+            let xs = if bootstrap { &blk.z1 } else { &blk.x };
+            logpdf_rows_bwd(
+                rows,
+                m,
+                &blk.v,
+                &blk.muo,
+                &blk.inv_s,
+                &blk.glogr,
+                F::one(),
+                &mut blk.gv,
+                &mut blk.gmuo,
+                false,
+                &mut blk.glogs,
+            );
+            self.obs_dense().backward(
+                p,
+                rows,
+                xs,
+                d,
+                &blk.gmuo,
+                m,
+                gp,
+                Some((&mut blk.g, d)),
+                true,
+            );
+            self.flow_g.inverse_bwd_block(
+                p,
+                rows,
+                &mut blk.cgi,
+                &mut blk.gv,
+                &blk.glogr,
+                gp,
+                Some(&mut blk.g),
+            );
+        }
+        for i in 0..m {
+            gp[self.off_logs + i] += blk.glogs[i];
+        }
+        let logsig_off = self.off_logsig;
+        if let Some(ff) = &self.flow_f {
+            // log p(x | parent) = log N(T^-1(x); mu, sigma) + ld
+            logpdf_rows_bwd(
+                rows,
+                d,
+                &blk.w,
+                &blk.mu,
+                &blk.inv_sig,
+                &blk.glogr,
+                F::one(),
+                &mut blk.gw,
+                &mut blk.gmu,
+                false,
+                &mut blk.glogsig,
+            );
+            self.flow_t
+                .inverse_bwd_block(p, rows, &mut blk.cti, &mut blk.gw, &blk.glogr, gp, None);
+            for q in 0..rows * d {
+                blk.g[q] += blk.gw[q];
+            }
+            // -log q = -log q0(xdot) + ldT + ldF: the flows' log-dets carry dL/dlog r
+            ff.forward_bwd_block(p, rows, &mut blk.cf, &mut blk.g, &blk.glogr, gp, None);
+            self.flow_t
+                .forward_bwd_block(p, rows, &mut blk.ct, &mut blk.g, &blk.glogr, gp, None);
+            // blk.g = dL/dxdot from the flows; the base density adds with weight -dL/dlog r
+            logpdf_rows_bwd(
+                rows,
+                d,
+                &blk.xdot,
+                &blk.mu,
+                &blk.inv_sig,
+                &blk.glogr,
+                -F::one(),
+                &mut blk.g,
+                &mut blk.gmu,
+                true,
+                &mut blk.glogsig,
+            );
+        } else {
+            self.flow_t
+                .forward_bwd_block(p, rows, &mut blk.ct, &mut blk.g, &blk.zeros, gp, None);
+            blk.gmu[..rows * d].iter_mut().for_each(|v| *v = F::zero());
+        }
+        // xdot = mu + sigma * eps
+        for r in 0..rows {
+            for i in 0..d {
+                let q = r * d + i;
+                blk.gmu[q] += blk.g[q];
+                blk.glogsig[i] += blk.g[q] * blk.sig[i] * blk.eps[q];
+            }
+        }
+        for i in 0..d {
+            gp[logsig_off + i] += blk.glogsig[i];
+        }
+        self.dyn_dense().backward(
+            p,
+            rows,
+            &blk.parent,
+            d,
+            &blk.gmu,
+            d,
+            gp,
+            Some((&mut blk.gparent, d)),
+            false,
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The blocked forward and backward against the per-particle code, in f64, for the NF-DPF
+    /// and the bootstrap DPF, at block sizes with awkward tails.
+    #[test]
+    fn blocked_matches_per_particle() {
+        for bootstrap in [false, true] {
+            let mut spec = NfDpfSpec::new(5, 3);
+            spec.bootstrap = bootstrap;
+            let model = NfDpf::new(spec);
+            // random (not identity) flows so every path carries gradient
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+            let p: Vec<f64> = model
+                .init_params(1)
+                .iter()
+                .map(|&v| v as f64 + rand::Rng::gen_range(&mut rng, -0.3..0.3))
+                .collect();
+            let (d, m) = (5, 3);
+            for rows in [1usize, 63, 65] {
+                let val = |i: usize, s: f64| ((i as f64 + 1.0) * s).sin();
+                let mut blk = NfBlock::<f64>::default();
+                blk.prepare(rows, d, m);
+                for q in 0..rows * d {
+                    blk.parent[q] = val(q, 0.7);
+                    blk.eps[q] = val(q, 1.3);
+                    blk.gx[q] = val(q, 0.9) * 0.5;
+                }
+                for q in 0..rows * m {
+                    blk.y[q] = val(q, 0.4) * 2.0;
+                }
+                for r in 0..rows {
+                    blk.glogr[r] = val(r, 2.1);
+                }
+                let mut gp_blk = vec![0.0; model.layout.len];
+                model.propose_weigh_bwd_block(&p, rows, &mut blk, &mut gp_blk);
+                let mut gp_ref = vec![0.0; model.layout.len];
+                let mut s = NfScratch::default();
+                for r in 0..rows {
+                    let (par, y, eps) = (
+                        &blk.parent[r * d..(r + 1) * d],
+                        &blk.y[r * m..(r + 1) * m],
+                        &blk.eps[r * d..(r + 1) * d],
+                    );
+                    let mut x = vec![0.0; d];
+                    let lr = model.propose_weigh(&p, par, y, eps, &mut x, &mut s);
+                    assert!(
+                        (lr - blk.logr[r]).abs() < 1e-10,
+                        "log r row {r}: {lr} vs {}",
+                        blk.logr[r]
+                    );
+                    for i in 0..d {
+                        assert!((x[i] - blk.x[r * d + i]).abs() < 1e-10);
+                    }
+                    let mut gpar = vec![0.0; d];
+                    model.propose_weigh_bwd(
+                        &p,
+                        par,
+                        y,
+                        eps,
+                        &blk.gx[r * d..(r + 1) * d],
+                        blk.glogr[r],
+                        &mut s,
+                        &mut gpar,
+                        &mut gp_ref,
+                    );
+                    for i in 0..d {
+                        let (a, b) = (gpar[i], blk.gparent[r * d + i]);
+                        assert!(
+                            (a - b).abs() < 1e-9 * (1.0 + a.abs()),
+                            "dparent row {r}: {a} vs {b}"
+                        );
+                    }
+                }
+                let scale = gp_ref.iter().fold(0f64, |a, &v| a.max(v.abs()));
+                for (k, (a, b)) in gp_ref.iter().zip(&gp_blk).enumerate() {
+                    assert!(
+                        (a - b).abs() < 1e-10 * scale.max(1.0),
+                        "bootstrap {bootstrap} rows {rows} param {k} ({}): {a} vs {b}",
+                        model.layout.name_of(k)
+                    );
+                }
+            }
+        }
+    }
 }

@@ -2,8 +2,9 @@
 //!
 //! Layer k keeps x_A (indices i with i % 2 == k % 2) and transforms x_B:
 //! y_B = x_B * exp(s) + t, (s_raw, t) = MLP([x_A, c]), s = S tanh(s_raw / S), log|det| = sum s.
-use super::mlp::{Mlp, MlpCache};
+use super::mlp::{Mlp, MlpBlock, MlpCache};
 use super::params::Layout;
+use crate::nn::ensure;
 use crate::real::Real;
 use serde::{Deserialize, Serialize};
 
@@ -29,6 +30,22 @@ pub struct CouplingCache<F> {
     s: Vec<F>,
     th: Vec<F>,
     mlp: MlpCache<F>,
+}
+
+/// What one layer keeps for the backward of a block evaluation ([rows][..] each).
+#[derive(Clone, Debug, Default)]
+pub struct CouplingBlock<F> {
+    mlp: MlpBlock<F>,
+    /// The MLP's outputs (raw s, then t) [rows][2 nb].
+    out: Vec<F>,
+    s: Vec<F>,
+    th: Vec<F>,
+    /// exp(s) (forward) or exp(-s) (inverse).
+    e: Vec<F>,
+    in_b: Vec<F>,
+    out_b: Vec<F>,
+    g_out: Vec<F>,
+    g_in: Vec<F>,
 }
 
 impl Coupling {
@@ -219,6 +236,203 @@ impl Coupling {
         }
         self.st_backward(p, cache, &gs[..nb], &gt[..nb], gp, g, gc);
     }
+
+    fn n_in(&self) -> usize {
+        self.ia.len() + self.ctx
+    }
+
+    /// (s, t) for a block: `keep` [rows][d] holds x_A (forward) or y_A, `c` [rows][ctx].
+    fn st_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        keep: &[F],
+        c: &[F],
+        blk: &mut CouplingBlock<F>,
+    ) {
+        let (d, na, nb, nin) = (self.d, self.ia.len(), self.ib.len(), self.n_in());
+        self.mlp.prepare_block(rows, &mut blk.mlp);
+        let inp = &mut blk.mlp.acts[0];
+        for r in 0..rows {
+            let row = &mut inp[r * nin..(r + 1) * nin];
+            for (k, &i) in self.ia.iter().enumerate() {
+                row[k] = keep[r * d + i];
+            }
+            row[na..].copy_from_slice(&c[r * self.ctx..(r + 1) * self.ctx]);
+        }
+        for v in [&mut blk.out, &mut blk.g_out] {
+            ensure(v, rows * 2 * nb);
+        }
+        for v in [
+            &mut blk.s,
+            &mut blk.th,
+            &mut blk.e,
+            &mut blk.in_b,
+            &mut blk.out_b,
+        ] {
+            ensure(v, rows * nb);
+        }
+        ensure(&mut blk.g_in, rows * nin);
+        self.mlp
+            .forward_block(p, rows, &mut blk.mlp, &mut blk.out[..rows * 2 * nb]);
+        let sb = F::c(SCALE_BOUND);
+        for r in 0..rows {
+            for j in 0..nb {
+                blk.th[r * nb + j] = blk.out[r * 2 * nb + j] / sb;
+            }
+        }
+        F::tanh_slice(&mut blk.th[..rows * nb]);
+        for (s, &th) in blk.s[..rows * nb].iter_mut().zip(&blk.th[..rows * nb]) {
+            *s = sb * th;
+        }
+    }
+
+    /// `forward` for a block, in place on x [rows][d]; adds each row's log|det J| to `ld`.
+    pub fn forward_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        x: &mut [F],
+        c: &[F],
+        ld: &mut [F],
+        blk: &mut CouplingBlock<F>,
+    ) {
+        self.st_block(p, rows, x, c, blk);
+        let (d, nb) = (self.d, self.ib.len());
+        blk.e[..rows * nb].copy_from_slice(&blk.s[..rows * nb]);
+        F::exp_slice(&mut blk.e[..rows * nb]);
+        for r in 0..rows {
+            for (j, &i) in self.ib.iter().enumerate() {
+                let q = r * nb + j;
+                let xi = x[r * d + i];
+                let v = xi * blk.e[q] + blk.out[r * 2 * nb + nb + j];
+                blk.in_b[q] = xi;
+                blk.out_b[q] = v;
+                x[r * d + i] = v;
+                ld[r] += blk.s[q];
+            }
+        }
+    }
+
+    /// `inverse` for a block, in place on y [rows][d]; adds each row's log|det J_{f^-1}| to `ld`.
+    pub fn inverse_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        y: &mut [F],
+        c: &[F],
+        ld: &mut [F],
+        blk: &mut CouplingBlock<F>,
+    ) {
+        self.st_block(p, rows, y, c, blk);
+        let (d, nb) = (self.d, self.ib.len());
+        for (e, &s) in blk.e[..rows * nb].iter_mut().zip(&blk.s[..rows * nb]) {
+            *e = -s;
+        }
+        F::exp_slice(&mut blk.e[..rows * nb]);
+        for r in 0..rows {
+            for (j, &i) in self.ib.iter().enumerate() {
+                let q = r * nb + j;
+                let yi = y[r * d + i];
+                let v = (yi - blk.out[r * 2 * nb + nb + j]) * blk.e[q];
+                blk.in_b[q] = yi;
+                blk.out_b[q] = v;
+                y[r * d + i] = v;
+                ld[r] -= blk.s[q];
+            }
+        }
+    }
+
+    /// MLP backward of a block from blk.g_out, adding the A-part input gradient into `g`
+    /// [rows][d] and the context gradient into `gc` [rows][ctx] when given.
+    fn st_backward_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        blk: &mut CouplingBlock<F>,
+        gp: &mut [F],
+        g: &mut [F],
+        gc: Option<&mut [F]>,
+    ) {
+        let (d, na, nb, nin) = (self.d, self.ia.len(), self.ib.len(), self.n_in());
+        self.mlp.backward_block(
+            p,
+            rows,
+            &mut blk.mlp,
+            &blk.g_out[..rows * 2 * nb],
+            gp,
+            &mut blk.g_in[..rows * nin],
+        );
+        for r in 0..rows {
+            for (k, &i) in self.ia.iter().enumerate() {
+                g[r * d + i] += blk.g_in[r * nin + k];
+            }
+        }
+        if let Some(gc) = gc {
+            for r in 0..rows {
+                for k in 0..self.ctx {
+                    gc[r * self.ctx + k] += blk.g_in[r * nin + na + k];
+                }
+            }
+        }
+    }
+
+    /// Backward of `forward_block`: `g` [rows][d] holds dL/dy and becomes dL/dx; `gld` [rows] is
+    /// dL/dlogdet per row.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_bwd_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        blk: &mut CouplingBlock<F>,
+        g: &mut [F],
+        gld: &[F],
+        gp: &mut [F],
+        gc: Option<&mut [F]>,
+    ) {
+        let (d, nb) = (self.d, self.ib.len());
+        for r in 0..rows {
+            for (j, &i) in self.ib.iter().enumerate() {
+                let q = r * nb + j;
+                let gy = g[r * d + i];
+                let e = blk.e[q];
+                let gs = gy * blk.in_b[q] * e + gld[r];
+                let th = blk.th[q];
+                blk.g_out[r * 2 * nb + j] = gs * (F::one() - th * th);
+                blk.g_out[r * 2 * nb + nb + j] = gy;
+                g[r * d + i] = gy * e;
+            }
+        }
+        self.st_backward_block(p, rows, blk, gp, g, gc);
+    }
+
+    /// Backward of `inverse_block`: `g` holds dL/dx and becomes dL/dy.
+    #[allow(clippy::too_many_arguments)]
+    pub fn inverse_bwd_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        blk: &mut CouplingBlock<F>,
+        g: &mut [F],
+        gld: &[F],
+        gp: &mut [F],
+        gc: Option<&mut [F]>,
+    ) {
+        let (d, nb) = (self.d, self.ib.len());
+        for r in 0..rows {
+            for (j, &i) in self.ib.iter().enumerate() {
+                let q = r * nb + j;
+                let gx = g[r * d + i];
+                let e = blk.e[q];
+                let gs = -gx * blk.out_b[q] - gld[r];
+                let th = blk.th[q];
+                blk.g_out[r * 2 * nb + j] = gs * (F::one() - th * th);
+                blk.g_out[r * 2 * nb + nb + j] = -gx * e;
+                g[r * d + i] = gx * e;
+            }
+        }
+        self.st_backward_block(p, rows, blk, gp, g, gc);
+    }
 }
 
 /// A stack of coupling layers with alternating masks, all conditioned on the same context.
@@ -227,6 +441,12 @@ pub struct Flow {
     pub d: usize,
     pub ctx: usize,
     pub layers: Vec<Coupling>,
+}
+
+/// Per-layer buffers of one block evaluation of a flow.
+#[derive(Clone, Debug, Default)]
+pub struct FlowBlock<F> {
+    layers: Vec<CouplingBlock<F>>,
 }
 
 /// Per-layer caches of one flow evaluation.
@@ -333,6 +553,74 @@ impl Flow {
     ) {
         for (l, lc) in self.layers.iter().zip(cache.layers.iter()) {
             l.inverse_bwd(p, lc, g, gld, gp, gc);
+        }
+    }
+
+    /// y = T(x; c) for a block, in place on x [rows][d]; `ld` [rows] receives log|det J_T|.
+    pub fn forward_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        x: &mut [F],
+        c: &[F],
+        ld: &mut [F],
+        blk: &mut FlowBlock<F>,
+    ) {
+        blk.layers.resize_with(self.layers.len(), Default::default);
+        ld[..rows].iter_mut().for_each(|v| *v = F::zero());
+        for (l, lb) in self.layers.iter().zip(blk.layers.iter_mut()) {
+            l.forward_block(p, rows, x, c, ld, lb);
+        }
+    }
+
+    /// x = T^-1(y; c) for a block, in place on y; `ld` receives log|det J_{T^-1}|.
+    pub fn inverse_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        y: &mut [F],
+        c: &[F],
+        ld: &mut [F],
+        blk: &mut FlowBlock<F>,
+    ) {
+        blk.layers.resize_with(self.layers.len(), Default::default);
+        ld[..rows].iter_mut().for_each(|v| *v = F::zero());
+        for (l, lb) in self.layers.iter().zip(blk.layers.iter_mut()).rev() {
+            l.inverse_block(p, rows, y, c, ld, lb);
+        }
+    }
+
+    /// Backward of `forward_block`: `g` holds dL/dy and becomes dL/dx; adds dL/dc to `gc`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_bwd_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        blk: &mut FlowBlock<F>,
+        g: &mut [F],
+        gld: &[F],
+        gp: &mut [F],
+        mut gc: Option<&mut [F]>,
+    ) {
+        for (l, lb) in self.layers.iter().zip(blk.layers.iter_mut()).rev() {
+            l.forward_bwd_block(p, rows, lb, g, gld, gp, gc.as_deref_mut());
+        }
+    }
+
+    /// Backward of `inverse_block`: `g` holds dL/dx and becomes dL/dy.
+    #[allow(clippy::too_many_arguments)]
+    pub fn inverse_bwd_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        blk: &mut FlowBlock<F>,
+        g: &mut [F],
+        gld: &[F],
+        gp: &mut [F],
+        mut gc: Option<&mut [F]>,
+    ) {
+        for (l, lb) in self.layers.iter().zip(blk.layers.iter_mut()) {
+            l.inverse_bwd_block(p, rows, lb, g, gld, gp, gc.as_deref_mut());
         }
     }
 }

@@ -51,11 +51,12 @@ const ROUND: f32 = 12_582_912.0;
 
 /// e^x for x in [-87, 88] (clamped there: callers pass bounded arguments). x = n ln 2 + r with
 /// |r| <= ln 2 / 2, e^r by its Taylor series to degree 7 (remainder below 6e-9 relative), times
-/// 2^n built in the exponent bits.
+/// 2^n built in the exponent bits. NaN stays NaN.
 #[inline(always)]
 pub fn exp_f32(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E + ROUND) - ROUND;
+    let shifted = x * LOG2E + ROUND;
+    let n = shifted - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = 1.0
         + r * (1.0
@@ -63,7 +64,14 @@ pub fn exp_f32(x: f32) -> f32 {
                 + r * (1.0 / 6.0
                     + r * (1.0 / 24.0
                         + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
-    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    // shifted's low mantissa bits hold n (its bits are ROUND's plus n): 2^n from integer
+    // arithmetic alone, since `as i32` (saturating) would not vectorise
+    let two_n = (shifted
+        .to_bits()
+        .wrapping_sub(ROUND.to_bits())
+        .wrapping_add(127))
+        << 23;
+    p * f32::from_bits(two_n)
 }
 
 /// tanh as `Real::tanh_fast` computes it ((e^2x - 1) / (e^2x + 1), a cubic near 0), with the
@@ -149,6 +157,7 @@ mod tests {
         // 2 ulp of f32 relative for exp; a few ulp of 1 absolute for tanh (as tanh_fast)
         assert!(worst_exp < 2.5e-7, "exp relative error {worst_exp}");
         assert!(worst_tanh < 4e-7, "tanh absolute error {worst_tanh}");
+        assert!(exp_f32(f32::NAN).is_nan() && tanh_f32(f32::NAN).is_nan());
         let mut v: Vec<f32> = (0..1000).map(|i| i as f32 * 0.01 - 5.0).collect();
         let want: Vec<f32> = v.iter().map(|&x| tanh_f32(x)).collect();
         tanh_slice_f32(&mut v);
