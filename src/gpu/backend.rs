@@ -11,160 +11,36 @@
 //! noise it draws alone. Backward chunks never straddle runs (run r owns chunks
 //! [r * ncr, (r + 1) * ncr), partitioned as alone) and `reduce_grads` sums each run's chunks in
 //! order into grads [R][NP]. One run is the plain `setup`.
+//!
+//! This file holds `GpuBackend`, its setup (`setup_impl`: header, chunking, kernels, tape,
+//! uploads) and its `Backend` impl, the stage calls. The rest of the GPU driver is split by
+//! concern: the WGSL header in `header`, memory and work planning in `plan`, the tape's
+//! buffers in `tape`, recording and submitting dispatches in `dispatch`. Their public items
+//! are re-exported here.
 use super::context::{GpuContext, Kernel};
+use super::dispatch::{groups, Params, Profiler, SLOT, SLOTS};
+use super::header::{model_header, shape_header, ShapeConsts};
+use super::plan::{chunk_cap, gpu_bytes, run_chunks, trajectory_workgroup};
+use super::tape::{ShapeKey, Tape};
 use super::{GpuError, GpuOptions};
 use crate::filter::{
     Backend, FilterConfig, FilterError, ForwardOut, Prior, Problem, Result, Run, Runs,
 };
-use crate::model::{Model, Proposal};
-use crate::real::HALF_LOG_2PI;
-use std::collections::HashMap;
+use crate::model::Model;
 use std::sync::Arc;
 
-/// Per-dispatch parameters; mirrors `struct Params` in shaders/lib/common.wgsl.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    b: u32,
-    n: u32,
-    d: u32,
-    m: u32,
-    t: u32,
-    t_len: u32,
-    key0: u32,
-    key1: u32,
-    nchunks: u32,
-    chunk: u32,
-    np: u32,
-    always: u32,
-    s0: u32,
-    te: u32,
-    lin: u32,
-    want: u32,
-    kappa_n: f32,
-    alpha: f32,
-    log_inv_n: f32,
-    coef: f32,
-    prior_kind: u32,
-    count: u32,
-    /// Trajectories per run (the run axis; = b for one run).
-    br: u32,
-    /// Backward chunks per run.
-    ncr: u32,
-    /// Index of this pass's first trajectory in the whole problem (trajectory groups).
-    traj0: u32,
-    /// 2: the iteration count of loop_budget_spent (lib/common.wgsl).
-    probe: u32,
-    pad2: u32,
-    pad3: u32,
-}
+pub use super::header::grad_layout;
+pub use super::plan::{
+    gpu_buffer_bytes, gpu_buffer_bytes_at, gpu_forward_bytes, propose_ppt, resample_bwd_block,
+    trajectory_loop_bound, REDUCE_BLOCK, SOFTWARE_CHUNK_LEN, SOFTWARE_LOOP_LIMIT,
+};
+pub use super::tape::Field;
 
-/// Uniform slots are 256 bytes apart (the largest offset alignment wgpu allows an adapter).
-const SLOT: usize = 256;
-const SLOTS: usize = 2048;
-/// Target thread count of the chunked backward kernels: each owns a gradient slice of
-/// n_params floats, so this bounds that scratch memory.
-const MAX_CHUNKS: usize = 1024;
-/// Upper bound on particles per chunk on a hardware GPU (software adapters: SOFTWARE_CHUNK_LEN,
-/// since llvmpipe's loop limit counts all of a chunk's loop iterations).
-const MAX_CHUNK_LEN: usize = 16;
-/// Longest chunk a pass grows to when its gradient slices would not fit one binding with
-/// shorter ones (the NF-DPF at N = 1e6 on lavapipe: 154 particles per chunk within 128 MB;
-/// Mesa 25 runs it, and on Mesa 22, whose loop limit allows 127 at d = 10, the kernels'
-/// loop-limit check reports the chunk as too long).
-const GROW_CHUNK_LEN: usize = 1024;
-const WG: usize = 64;
 /// Storage buffers of propose_resample_bwd (GL adapters may allow as few as 16 per stage).
 const FUSED_BWD_STORAGE: u32 = 15;
 
-/// A tape or scratch buffer, for tests and tools that inspect or inject stage inputs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Field {
-    /// Particles of step t, [B][N][d].
-    X(usize),
-    /// Normalised log-weights of step t, [B][N].
-    Lw(usize),
-    /// Resampled log-weights of step t >= 1, [B][N].
-    Lwt(usize),
-    /// Ancestors of step t >= 1, [B][N].
-    Anc(usize),
-    /// propose_weigh's partial sums for normalise, [B][ceil(N / ppt)][d + 2] (ppt: particles
-    /// per propose thread, `propose_ppt`).
-    Npart,
-    /// Resampling flags [T][B].
-    Flags,
-    /// log Zhat [T][B].
-    Logz,
-    /// Estimates [T][B][d].
-    Xhat,
-    /// Backward: dL/dx_t, dL/dlog W_t, dL/du, dL/dparent per particle.
-    Dx,
-    Dlw,
-    Du,
-    Gpar,
-    /// Backward inputs [T][B][d] and [T][B].
-    Dxhat,
-    Dlogz,
-}
-
-struct Tape {
-    x: Vec<wgpu::Buffer>,
-    lw: Vec<wgpu::Buffer>,
-    lwt: Vec<wgpu::Buffer>,
-    anc: Vec<wgpu::Buffer>,
-    /// propose_weigh's per-thread partials of normalise's sums (Field::Npart).
-    npart: wgpu::Buffer,
-    /// resample_bwd: per trajectory the sum of dL/dlog W~; per block of children its partial
-    /// ranges (floats) and their flags and tail ancestor (u32), see lib/resample_bwd_io.wgsl.
-    rbsum: wgpu::Buffer,
-    rbblk: wgpu::Buffer,
-    rbidx: wgpu::Buffer,
-    flags: wgpu::Buffer,
-    logz: wgpu::Buffer,
-    xhat: wgpu::Buffer,
-    cdf: wgpu::Buffer,
-    dxhat: wgpu::Buffer,
-    dlogz: wgpu::Buffer,
-    /// Per trajectory of the current backward step: dL/dxhat (d), dL/dlog Zhat, and
-    /// s = sum_i dL/dlog W_i + xhat . dL/dxhat (normalise_bwd writes it, propose_weigh_bwd reads it).
-    ncoef: wgpu::Buffer,
-    dx: wgpu::Buffer,
-    dx_prev: wgpu::Buffer,
-    dlw: wgpu::Buffer,
-    dlw_prev: wgpu::Buffer,
-    du: wgpu::Buffer,
-    gpar: wgpu::Buffer,
-    gacc: wgpu::Buffer,
-    /// Per run, block of REDUCE_BLOCK chunks and parameter: the block's gradient sum.
-    gpart: wgpu::Buffer,
-    grads: wgpu::Buffer,
-    lin: wgpu::Buffer,
-    pbuf: wgpu::Buffer,
-    obs: wgpu::Buffer,
-    prior: wgpu::Buffer,
-    /// Per run: key0, key1, PL coefficient (f32 bits), unused.
-    runs: wgpu::Buffer,
-    /// One u32: bits set by kernels that llvmpipe's loop limit cut short (check_loop_limit).
-    lcheck: wgpu::Buffer,
-}
-
-impl Tape {
-    // The buffers of step s (>= 1 for log W~ and ancestors) in the slots the tape keeps.
-    fn xs(&self, s: usize) -> &wgpu::Buffer {
-        &self.x[s % self.x.len()]
-    }
-    fn lws(&self, s: usize) -> &wgpu::Buffer {
-        &self.lw[s % self.lw.len()]
-    }
-    fn lwts(&self, s: usize) -> &wgpu::Buffer {
-        &self.lwt[(s - 1) % self.lwt.len()]
-    }
-    fn ancs(&self, s: usize) -> &wgpu::Buffer {
-        &self.anc[(s - 1) % self.anc.len()]
-    }
-}
-
-struct Kernels {
+/// The compiled stage kernels of one shape (`ShapeKey`).
+pub(super) struct Kernels {
     init: Arc<Kernel>,
     resample: Arc<Kernel>,
     propose: Arc<Kernel>,
@@ -185,28 +61,10 @@ struct Kernels {
     reduce: Arc<Kernel>,
 }
 
-#[derive(Clone, PartialEq)]
-struct ShapeKey {
-    /// Runs side by side; b is their total trajectory count.
-    r: usize,
-    b: usize,
-    n: usize,
-    t: usize,
-    header: String,
-    model_impl: &'static str,
-    /// Particles per propose_weigh thread (`propose_ppt`).
-    ppt: usize,
-    /// Children per resample_bwd block (`resample_bwd_block`).
-    rbp: usize,
-    /// Every step kept for a backward pass; else (a forward-only pass) two steps of particles
-    /// and log W, one of ancestors and log W~ (step s in slot s mod the count), and no
-    /// backward buffers.
-    taped: bool,
-}
-
-struct State {
-    shape: ShapeKey,
-    d: usize,
+/// What `setup` establishes: the shape, its chunking, the run keys, the tape and the kernels.
+pub(super) struct State {
+    pub(super) shape: ShapeKey,
+    pub(super) d: usize,
     /// Gradient slots per chunk and run (grad_layout's len); parameter p's is gslot[p].
     np: usize,
     gslot: Vec<usize>,
@@ -217,402 +75,29 @@ struct State {
     /// Filter keys of the runs (loss_pl rewrites the run table with its coefficients).
     seeds: Vec<u64>,
     cfg: FilterConfig,
-    base: Params,
-    tape: Tape,
+    pub(super) base: Params,
+    pub(super) tape: Tape,
     k: Kernels,
     /// With the fused backward: the step whose propose_weigh_bwd waits for its resample_bwd.
     pending_bwd: Option<usize>,
-}
-
-struct Profiler {
-    qs: wgpu::QuerySet,
-    resolve: wgpu::Buffer,
-    cap: u32,
-    pending: Vec<&'static str>,
-    totals: HashMap<&'static str, (f64, usize)>,
-    period_ns: f64,
 }
 
 /// Raw Philox words and Box-Muller normals of one address.
 pub type ProbeOut = ([u32; 4], [f32; 4]);
 
 pub struct GpuBackend {
-    ctx: Arc<GpuContext>,
+    pub(super) ctx: Arc<GpuContext>,
     opts: GpuOptions,
-    st: Option<State>,
-    enc: Option<wgpu::CommandEncoder>,
-    ring: Vec<u8>,
-    slots_used: usize,
-    ubuf: wgpu::Buffer,
-    prof: Option<Profiler>,
+    pub(super) st: Option<State>,
+    pub(super) enc: Option<wgpu::CommandEncoder>,
+    pub(super) ring: Vec<u8>,
+    pub(super) slots_used: usize,
+    pub(super) ubuf: wgpu::Buffer,
+    pub(super) prof: Option<Profiler>,
     /// Index of this pass's first trajectory in the whole problem (RNG addresses).
     traj0: usize,
     /// Whether the next setups keep the tape (`Backend::set_keep_tape`).
     keep_tape: bool,
-}
-
-/// The GPU's gradient slots for `model`'s parameters (nfgen::GradLayout; models without
-/// flows keep the parameters' own order).
-pub fn grad_layout(model: &Model) -> super::nfgen::GradLayout {
-    match model {
-        Model::Nf(nf) => super::nfgen::grad_layout(nf),
-        _ => super::nfgen::GradLayout {
-            slot: (0..model.n_params()).collect(),
-            len: model.n_params(),
-        },
-    }
-}
-
-/// The generated model header (WGSL constants), the model implementation file, the f32
-/// contents of the parameter/constant buffer, and the generated functions that go after
-/// preprocess::GEN_MARK (nfgen; none for the known model, whose matrix helpers read no
-/// parameters and so sit in the header itself).
-/// `grad` is the model's gradient layout (`grad_layout`), which the NF header and backward
-/// address.
-fn model_header(
-    model: &Model,
-    params: &[f64],
-    grad: &super::nfgen::GradLayout,
-) -> (String, &'static str, Vec<f32>, String) {
-    let (d, m) = (model.d(), model.m());
-    let mut h = format!(
-        "const D: u32 = {d}u;\nconst M: u32 = {m}u;\nconst MAXV: u32 = {}u;\nconst DB: u32 = {}u;\n",
-        d.max(m),
-        d.div_ceil(4)
-    );
-    match model {
-        Model::Known(k) => {
-            h.push_str("const NP: u32 = 0u;\nconst HAS_PARAMS: bool = false;\n");
-            h.push_str("alias V = array<f32, MAXV>;\n");
-            h.push_str(&format!(
-                "const KNOWN_OPTIMAL: bool = {};\n",
-                k.proposal == Proposal::Optimal
-            ));
-            let der: HashMap<&str, Vec<f64>> = k.derived().into_iter().collect();
-            // everything the kernels need is folded into the WGSL (no parameter buffer): the
-            // scalars as constants, the matrices as straight-line functions below; a storage
-            // load costs a per-lane loop on software adapters
-            for (name, v) in [
-                ("RLD", der["r_logdet"][0]),
-                ("QLD", der["q_logdet"][0]),
-                ("SLD", der["s_logdet"][0]),
-                ("DCONST", d as f64 * HALF_LOG_2PI),
-                ("MCONST", m as f64 * HALF_LOG_2PI),
-            ] {
-                h.push_str(&format!("const KC_{name}: f32 = {:e}f;\n", v as f32));
-            }
-            for (name, mat, rows, cols) in [
-                ("a", &k.a, d, d),
-                ("lq", &der["lq"], d, d),
-                ("b", &k.b, m, d),
-                ("rprec", &der["r_prec"], m, m),
-                ("qprec", &der["q_prec"], d, d),
-                ("optl", &der["opt_l"], d, d),
-                ("optk", &der["opt_k"], d, m),
-                ("optm", &der["opt_m"], d, d),
-                ("h", &der["h"], m, d),
-                ("sprec", &der["s_prec"], m, m),
-            ] {
-                h.push_str(&known_matrix_fns(name, mat, rows, cols));
-            }
-            (h, "lib/known.wgsl", Vec::new(), String::new())
-        }
-        Model::Nf(nf) => {
-            h.push_str(&super::nfgen::nf_header(nf, grad));
-            (
-                h,
-                "lib/nf.wgsl",
-                params.iter().map(|&v| v as f32).collect(),
-                super::nfgen::nf_functions(nf, grad),
-            )
-        }
-    }
-}
-
-/// WGSL for one known-model matrix as straight-line code: kn_NAME(v) = M v, kn_NAME_b(v, bias)
-/// = bias + M v (the CPU's summation order), kn_NAME_t(v) = M^T v and, when square,
-/// kn_NAME_quad(e) = e^T M e. Entries are f32 literals; exact zeros are left out.
-fn known_matrix_fns(name: &str, mat: &[f64], rows: usize, cols: usize) -> String {
-    let lit = |x: f64| format!("{:e}f", x as f32);
-    let nz = |r: usize, c: usize| (mat[r * cols + c] as f32 != 0.0).then(|| lit(mat[r * cols + c]));
-    let mut s = String::new();
-    let body = |bias: bool| -> String {
-        let mut b = String::from("    var o: V;\n");
-        for r in 0..rows {
-            let mut terms: Vec<String> = if bias {
-                vec![format!("bias[{r}]")]
-            } else {
-                vec![]
-            };
-            terms.extend((0..cols).filter_map(|c| nz(r, c).map(|a| format!("{a} * v[{c}]"))));
-            if terms.is_empty() {
-                terms.push("0.0".into());
-            }
-            b.push_str(&format!("    o[{r}] = {};\n", terms.join(" + ")));
-        }
-        b + "    return o;\n"
-    };
-    s.push_str(&format!("fn kn_{name}(v: V) -> V {{\n{}}}\n", body(false)));
-    s.push_str(&format!(
-        "fn kn_{name}_b(v: V, bias: V) -> V {{\n{}}}\n",
-        body(true)
-    ));
-    let mut t = String::from("    var o: V;\n");
-    for c in 0..cols {
-        let terms: Vec<String> = (0..rows)
-            .filter_map(|r| nz(r, c).map(|a| format!("{a} * v[{r}]")))
-            .collect();
-        let e = if terms.is_empty() {
-            "0.0".to_string()
-        } else {
-            terms.join(" + ")
-        };
-        t.push_str(&format!("    o[{c}] = {e};\n"));
-    }
-    s.push_str(&format!(
-        "fn kn_{name}_t(v: V) -> V {{\n{t}    return o;\n}}\n"
-    ));
-    if rows == cols {
-        let terms: Vec<String> = (0..rows)
-            .flat_map(|i| (0..cols).map(move |j| (i, j)))
-            .filter_map(|(i, j)| nz(i, j).map(|a| format!("e[{i}] * {a} * e[{j}]")))
-            .collect();
-        let e = if terms.is_empty() {
-            "0.0".to_string()
-        } else {
-            terms.join(" + ")
-        };
-        s.push_str(&format!(
-            "fn kn_{name}_quad(e: V) -> f32 {{\n    return {e};\n}}\n"
-        ));
-    }
-    s
-}
-
-/// Threads per workgroup of the per-trajectory stages (normalise, resample and their backwards;
-/// a power of two). Hardware GPUs want many threads per workgroup. A software adapter runs a
-/// whole workgroup on one core as SIMD-8 groups that switch at every barrier, so there a small
-/// workgroup does the same work with fewer switches, as long as each thread's loops stay under
-/// llvmpipe's loop limit (SOFTWARE_LOOP_LIMIT). GpuOptions or `SDPF_GPU_RWG` override (tuning,
-/// tests); values that are not a power of two up to 256 are ignored.
-fn trajectory_workgroup(
-    info: &wgpu::AdapterInfo,
-    opt: Option<u32>,
-    n: usize,
-    alpha: f64,
-) -> std::result::Result<u32, GpuError> {
-    let valid = |v: &u32| v.is_power_of_two() && *v <= 256;
-    let forced = opt.filter(valid).or_else(|| {
-        std::env::var("SDPF_GPU_RWG")
-            .ok()
-            .and_then(|v| v.parse::<u32>().ok())
-            .filter(valid)
-    });
-    if info.device_type != wgpu::DeviceType::Cpu {
-        return Ok(forced.unwrap_or(256));
-    }
-    let fits = |r: u32| trajectory_loop_bound(n, r as usize, alpha) <= SOFTWARE_LOOP_LIMIT;
-    let choice = match forced {
-        Some(r) => Some(r).filter(|&r| fits(r)),
-        None => {
-            // at most SOFTWARE_PER particles per thread: each thread sums its block of the CDF
-            // in sequence, so longer blocks drift further from the exact CDF
-            let lo = (n.div_ceil(SOFTWARE_PER).next_power_of_two() as u32).max(SOFTWARE_RWG);
-            (lo.min(256).trailing_zeros()..=8)
-                .map(|k| 1u32 << k)
-                .find(|&r| fits(r))
-        }
-    };
-    choice.ok_or_else(|| {
-        GpuError::Usage(format!(
-            "N = {n} particles per trajectory (alpha = {alpha}) is more than the software \
-             adapter {} can filter: llvmpipe stops a kernel's loops after {SOFTWARE_LOOP_LIMIT} \
-             iterations in all, and a per-trajectory stage would need up to {} per thread{}; \
-             use fewer particles, alpha < 1, a hardware GPU or --backend cpu",
-            info.name,
-            trajectory_loop_bound(n, forced.unwrap_or(256) as usize, alpha),
-            forced.map_or(String::new(), |r| format!(" at a workgroup of {r}"))
-        ))
-    })
-}
-
-/// llvmpipe (lavapipe, and GL on llvmpipe) ends every loop of a kernel, without an error, once
-/// the kernel's loops have run this many iterations in all per SIMD group (gallivm's
-/// LP_MAX_TGSI_LOOP_ITERATIONS, shared by all loops of a shader). Found when 8-thread
-/// workgroups at N = 131075 left ancestors unwritten.
-pub const SOFTWARE_LOOP_LIMIT: usize = 65535;
-
-/// An upper bound of one thread's loop iterations in a per-trajectory stage at N particles and
-/// `rwg` threads: six passes over its block (resample), the ancestors its walk or its childless
-/// gaps cross (each ancestor holds CDF mass >= (1 - alpha) / N, so at most per / (1 - alpha) + 1;
-/// with alpha = 1 up to all N), the reductions, a binary search.
-pub fn trajectory_loop_bound(n: usize, rwg: usize, alpha: f64) -> usize {
-    let per = n.div_ceil(rwg.max(1));
-    let cross = if alpha < 1.0 {
-        ((per as f64 / (1.0 - alpha)).ceil() as usize + 1).min(n)
-    } else {
-        n
-    };
-    6 * per + cross + 2 * rwg + 64
-}
-
-/// The software adapter's smallest per-trajectory workgroup: one SIMD-8 group on lavapipe
-/// (measured against 32, 64 and 256 in BENCHMARKS.md; correct for any power of two). Larger N
-/// takes the smallest power of two that keeps at most SOFTWARE_PER particles per thread and the
-/// loops under SOFTWARE_LOOP_LIMIT.
-const SOFTWARE_RWG: u32 = 8;
-
-/// Particles per thread above which the software adapter takes a wider workgroup (512: what 256
-/// threads give at N = 2^17, where the CDF's rounding was measured against the exact one).
-const SOFTWARE_PER: usize = 512;
-
-/// Particles per backward chunk on a software adapter for a model with parameters: 16, as on a
-/// hardware GPU. Mesa 22's llvmpipe ends a kernel's loops after SOFTWARE_LOOP_LIMIT iterations
-/// in all per thread; the generated NF flows (gpu/nfgen.rs) loop over each coupling's hidden
-/// units, 512 iterations per particle at d = 10, width 32, so chunks of up to 127 particles fit
-/// there. Mesa 25's llvmpipe has no such limit (tests/gpu_filter.rs runs 1024-particle chunks);
-/// longer chunks measured within the noise of 16 on lavapipe (BENCHMARKS.md). Kernels still
-/// check the limit (lib/common.wgsl, loop_budget_spent) and report a chunk cut short.
-pub const SOFTWARE_CHUNK_LEN: usize = 16;
-
-/// Chunks of the backward's parameter-gradient partials (count, particles each), at most
-/// `cap` particles each.
-fn grad_chunks(bn: usize, np: usize, cap: usize) -> (usize, usize) {
-    grad_chunks_max(bn, np, cap, None)
-}
-
-/// As `grad_chunks`, with GpuOptions::max_chunks (else `SDPF_GPU_MAX_CHUNKS`, else MAX_CHUNKS).
-fn grad_chunks_max(bn: usize, np: usize, cap: usize, max: Option<usize>) -> (usize, usize) {
-    if np == 0 {
-        return (bn, 1);
-    }
-    let max_chunks = max
-        .or_else(|| {
-            std::env::var("SDPF_GPU_MAX_CHUNKS")
-                .ok()
-                .and_then(|v| v.parse::<usize>().ok())
-        })
-        .unwrap_or(MAX_CHUNKS)
-        .max(1);
-    let c = bn.div_ceil(bn.min(max_chunks)).min(cap.max(1));
-    (bn.div_ceil(c), c)
-}
-
-/// Gradient chunk slices per block of reduce_grads_blocks (RGL in lib/common.wgsl): the f32
-/// reduction adds about REDUCE_BLOCK + chunks / REDUCE_BLOCK terms in sequence, not every chunk.
-pub const REDUCE_BLOCK: usize = 256;
-
-/// Floats of the block sums of the gradient reduction: `nchunks` chunks over at most `nruns`
-/// runs (each run's block count rounds up), `np` parameters each.
-fn gpart_len(nchunks: usize, nruns: usize, np: usize) -> usize {
-    ((nchunks.div_ceil(REDUCE_BLOCK) + nruns) * np).max(1)
-}
-
-/// The largest single buffer and the total device memory of a pass over `b` trajectories:
-/// the tape (particles, log W, log W~, ancestors per step) and the backward's buffers, with a
-/// hardware GPU's backward chunks.
-pub fn gpu_buffer_bytes(b: usize, n: usize, d: usize, m: usize, t: usize, np: usize) -> (u64, u64) {
-    gpu_buffer_bytes_at(b, n, d, m, t, np, MAX_CHUNK_LEN)
-}
-
-/// `gpu_buffer_bytes` with backward chunks of at most `chunk_cap` particles.
-pub fn gpu_buffer_bytes_at(
-    b: usize,
-    n: usize,
-    d: usize,
-    m: usize,
-    t: usize,
-    np: usize,
-    chunk_cap: usize,
-) -> (u64, u64) {
-    gpu_bytes(b, n, d, m, t, np, chunk_cap, true)
-}
-
-/// `gpu_buffer_bytes` of a forward-only pass (`Backend::set_keep_tape(false)`): two steps,
-/// no backward buffers.
-pub fn gpu_forward_bytes(
-    b: usize,
-    n: usize,
-    d: usize,
-    m: usize,
-    t: usize,
-    np: usize,
-) -> (u64, u64) {
-    gpu_bytes(b, n, d, m, t, np, MAX_CHUNK_LEN, false)
-}
-
-#[allow(clippy::too_many_arguments)]
-fn gpu_bytes(
-    b: usize,
-    n: usize,
-    d: usize,
-    m: usize,
-    t: usize,
-    np: usize,
-    chunk_cap: usize,
-    taped: bool,
-) -> (u64, u64) {
-    let bn = (b * n) as u64;
-    if !taped {
-        let npart = npart_len(b, n, d, if np > 0 { 1 } else { 4 }) as u64 * 4;
-        let largest = (bn * d as u64 * 4).max(npart);
-        // x and log W of two steps, ancestors, log W~ and the CDF of one
-        let steps = bn * (2 * d as u64 + 5) * 4;
-        let fixed = npart + (b * t * (d + m + 3)) as u64 * 4 + (b * (d + 2)) as u64 * 4;
-        return (largest, steps + fixed);
-    }
-    let (nchunks, _) = grad_chunks(b * n, np, chunk_cap);
-    // (rounded to whole vec4s, as allocated)
-    let gacc = ((nchunks * np) as u64 + bn).next_multiple_of(4) * 4;
-    // a run's block count rounds up: at most one extra block per run (at most b runs)
-    let gpart = gpart_len(nchunks, b, np) as u64 * 4;
-    // the smallest ppt an adapter may take for this model (most partials)
-    let npart = npart_len(b, n, d, if np > 0 { 1 } else { 4 }) as u64 * 4;
-    let largest = (bn * d as u64 * 4).max(gacc).max(npart);
-    let tape = (t as u64 + 1) * bn * (d as u64 + 3) * 4;
-    let rb = (b * n.div_ceil(resample_bwd_block(false, n)) * (2 * d + 5) + b) as u64 * 4;
-    let fixed = bn * (3 * d as u64 + 7) * 4
-        + npart
-        + rb
-        + gacc
-        + gpart
-        + (b * t * (2 * d + m + 3)) as u64 * 4
-        + (b * (d + 2)) as u64 * 4;
-    (largest, tape + fixed)
-}
-
-/// Particles per propose_weigh thread. Each thread writes one partial of normalise's sums
-/// (d + 2 floats) for its particles, so more particles per thread mean fewer partials to write
-/// and read. The known model's body is unrolled over the thread's particles: on lavapipe
-/// (N = 1e4, B = 32) 4 per thread took propose_weigh + normalise from 65 to 58 ns per particle
-/// (2: 63; 8 and 16 made propose_weigh itself slower, 68 and 88 against 47). A model with
-/// parameters takes 1 on a software adapter: the kernel repeats the model per particle, and the
-/// NF-DPF's generated flows (gpu/nfgen.rs) are thousands of lines that llvmpipe compiles for
-/// seconds each. Hardware GPUs take 4 (enough
-/// threads at small N; interleaved particles keep neighbouring threads' accesses together).
-pub fn propose_ppt(software: bool, np: usize) -> usize {
-    match (software, np) {
-        (true, 0) => 4,
-        (true, _) => 1,
-        (false, _) => 4,
-    }
-}
-
-/// Children per block of the resample backward (one thread each): 16 on a hardware GPU (many
-/// threads), 128 on a software adapter (fewer workgroups: 42 against 60 ns per particle at
-/// 16, N = 1e4, B = 32 on lavapipe), or more where a trajectory would have over 4096 blocks,
-/// which bounds the walk over following blocks that finishes a range (resample_bwd_tail).
-pub fn resample_bwd_block(software: bool, n: usize) -> usize {
-    n.div_ceil(4096).max(if software { 128 } else { 16 })
-}
-
-/// Floats of the normalise partials for `b` trajectories of `n` particles.
-fn npart_len(b: usize, n: usize, d: usize, ppt: usize) -> usize {
-    b * n.div_ceil(ppt) * (d + 2)
-}
-
-fn groups(n: usize) -> u32 {
-    n.div_ceil(WG) as u32
 }
 
 impl GpuBackend {
@@ -625,26 +110,7 @@ impl GpuBackend {
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let prof = (opts.profile && ctx.has_timestamps()).then(|| {
-            let cap = 2048u32;
-            Profiler {
-                qs: ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
-                    label: Some("stage timestamps"),
-                    ty: wgpu::QueryType::Timestamp,
-                    count: 2 * cap,
-                }),
-                resolve: ctx.device.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some("timestamps"),
-                    size: 16 * cap as u64,
-                    usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
-                    mapped_at_creation: false,
-                }),
-                cap,
-                pending: vec![],
-                totals: HashMap::new(),
-                period_ns: ctx.queue.get_timestamp_period() as f64,
-            }
-        });
+        let prof = (opts.profile && ctx.has_timestamps()).then(|| Profiler::new(&ctx));
         Ok(GpuBackend {
             ctx,
             opts: opts.clone(),
@@ -661,28 +127,6 @@ impl GpuBackend {
 
     pub fn context(&self) -> &GpuContext {
         &self.ctx
-    }
-
-    /// Whether per-stage timing is active (asked for and supported by the adapter).
-    pub fn profiling(&self) -> bool {
-        self.prof.is_some()
-    }
-
-    /// Accumulated device seconds per stage (from timestamp queries), sorted by stage name.
-    pub fn profile(&self) -> Vec<(String, f64, usize)> {
-        let mut v: Vec<(String, f64, usize)> = self
-            .prof
-            .iter()
-            .flat_map(|p| p.totals.iter().map(|(k, (s, c))| (k.to_string(), *s, *c)))
-            .collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
-    }
-
-    pub fn reset_profile(&mut self) {
-        if let Some(p) = &mut self.prof {
-            p.totals.clear();
-        }
     }
 
     /// propose_weigh_bwd or loss_pl of the current shape, compiled on first use.
@@ -706,47 +150,6 @@ impl GpuBackend {
         self.st
             .as_ref()
             .ok_or_else(|| FilterError::Backend("GPU backend: setup() first".into()))
-    }
-
-    /// Submit everything recorded so far.
-    fn flush(&mut self) -> std::result::Result<(), GpuError> {
-        if self.enc.is_none() && self.slots_used == 0 {
-            return Ok(());
-        }
-        let mut enc = self.enc.take().unwrap_or_else(|| {
-            self.ctx
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
-        });
-        if self.slots_used > 0 {
-            self.ctx
-                .queue
-                .write_buffer(&self.ubuf, 0, &self.ring[..self.slots_used * SLOT]);
-        }
-        let n_ts = self.prof.as_ref().map_or(0, |p| p.pending.len() as u32);
-        if let Some(p) = &self.prof {
-            if n_ts > 0 {
-                enc.resolve_query_set(&p.qs, 0..2 * n_ts, &p.resolve, 0);
-            }
-        }
-        self.ctx.queue.submit([enc.finish()]);
-        self.slots_used = 0;
-        if n_ts > 0 {
-            let raw = {
-                let p = self.prof.as_ref().unwrap();
-                self.ctx
-                    .read("timestamps", &p.resolve, 0, 16 * n_ts as u64)?
-            };
-            let ts: &[u64] = bytemuck::cast_slice(&raw);
-            let p = self.prof.as_mut().unwrap();
-            for (i, stage) in p.pending.drain(..).enumerate() {
-                let dt = ts[2 * i + 1].saturating_sub(ts[2 * i]) as f64 * p.period_ns * 1e-9;
-                let e = p.totals.entry(stage).or_insert((0.0, 0));
-                e.0 += dt;
-                e.1 += 1;
-            }
-        }
-        Ok(())
     }
 
     /// The backward of propose_weigh and resample at step t in one kernel, then resample_bwd's
@@ -824,164 +227,6 @@ impl GpuBackend {
         Ok(())
     }
 
-    /// Record one dispatch of `k` over `n_groups` workgroups (tiled into 2D past the adapter's
-    /// per-dimension limit) with `p` at binding 0 and `bufs` at bindings 1...
-    fn dispatch(
-        &mut self,
-        k: &Kernel,
-        stage: &'static str,
-        p: Params,
-        bufs: &[&wgpu::Buffer],
-        n_groups: u32,
-    ) -> std::result::Result<(), GpuError> {
-        if n_groups == 0 {
-            return Ok(());
-        }
-        debug_assert_eq!(bufs.len() as u32, k.n_storage, "{}", k.name);
-        let full = self
-            .prof
-            .as_ref()
-            .is_some_and(|pr| pr.pending.len() as u32 >= pr.cap);
-        if self.slots_used == SLOTS || full {
-            self.flush()?;
-        }
-        let slot = self.slots_used;
-        self.slots_used += 1;
-        let bytes = bytemuck::bytes_of(&p);
-        self.ring[slot * SLOT..slot * SLOT + bytes.len()].copy_from_slice(bytes);
-        let mut entries = vec![wgpu::BindGroupEntry {
-            binding: 0,
-            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                buffer: &self.ubuf,
-                offset: (slot * SLOT) as u64,
-                size: wgpu::BufferSize::new(bytes.len() as u64),
-            }),
-        }];
-        for (i, b) in bufs.iter().enumerate() {
-            entries.push(wgpu::BindGroupEntry {
-                binding: i as u32 + 1,
-                resource: b.as_entire_binding(),
-            });
-        }
-        let bg = self
-            .ctx
-            .device
-            .create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some(stage),
-                layout: &k.layout,
-                entries: &entries,
-            });
-        let maxd = self.ctx.limits.max_compute_workgroups_per_dimension.max(1);
-        let gx = n_groups.min(maxd);
-        let gy = n_groups.div_ceil(gx);
-        if gy > maxd {
-            return Err(GpuError::Usage(format!(
-                "stage {stage}: {n_groups} workgroups exceed {maxd} x {maxd}"
-            )));
-        }
-        let mut enc = self.enc.take().unwrap_or_else(|| {
-            self.ctx
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
-        });
-        {
-            let tw = self.prof.as_mut().map(|pr| {
-                let i = pr.pending.len() as u32;
-                pr.pending.push(stage);
-                wgpu::ComputePassTimestampWrites {
-                    query_set: &pr.qs,
-                    beginning_of_pass_write_index: Some(2 * i),
-                    end_of_pass_write_index: Some(2 * i + 1),
-                }
-            });
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some(stage),
-                timestamp_writes: tw,
-            });
-            pass.set_pipeline(&k.pipeline);
-            pass.set_bind_group(0, &bg, &[]);
-            pass.dispatch_workgroups(gx, gy, 1);
-        }
-        self.enc = Some(enc);
-        Ok(())
-    }
-
-    fn clear(&mut self, buf: &wgpu::Buffer, offset: u64, size: Option<u64>) {
-        let mut enc = self.enc.take().unwrap_or_else(|| {
-            self.ctx
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
-        });
-        enc.clear_buffer(buf, offset, size);
-        self.enc = Some(enc);
-    }
-
-    fn write_raw(&mut self, buf: &wgpu::Buffer, data: &[u8]) -> std::result::Result<(), GpuError> {
-        // queue writes land before the next submission: submit what came before them first
-        self.flush()?;
-        if !data.is_empty() {
-            self.ctx.queue.write_buffer(buf, 0, data);
-        }
-        Ok(())
-    }
-
-    fn read_raw(
-        &mut self,
-        what: &str,
-        buf: &wgpu::Buffer,
-        offset: u64,
-        bytes: u64,
-    ) -> std::result::Result<Vec<u8>, GpuError> {
-        self.flush()?;
-        self.ctx.read(what, buf, offset, bytes)
-    }
-
-    fn field(&self, f: Field) -> std::result::Result<(&wgpu::Buffer, usize), GpuError> {
-        let st = self
-            .st
-            .as_ref()
-            .ok_or_else(|| GpuError::Usage("setup() first".into()))?;
-        let (b, n, t, d) = (st.shape.b, st.shape.n, st.shape.t, st.d);
-        let bn = b * n;
-        let tp = &st.tape;
-        let taped = st.shape.taped;
-        let bad = |what: &str, s: usize| {
-            GpuError::Usage(if taped {
-                format!("no {what} for step {s}")
-            } else {
-                format!("no {what} for step {s}: a forward-only pass keeps no tape (filter::forward_taped keeps it)")
-            })
-        };
-        fn kept(v: &[wgpu::Buffer], i: usize, taped: bool) -> Option<&wgpu::Buffer> {
-            v.get(i).filter(|_| taped)
-        }
-        Ok(match f {
-            Field::X(s) => (
-                kept(&tp.x, s, taped).ok_or_else(|| bad("particles", s))?,
-                bn * d,
-            ),
-            Field::Lw(s) => (kept(&tp.lw, s, taped).ok_or_else(|| bad("log W", s))?, bn),
-            Field::Lwt(s) => (
-                kept(&tp.lwt, s.wrapping_sub(1), taped).ok_or_else(|| bad("log W~", s))?,
-                bn,
-            ),
-            Field::Anc(s) => (
-                kept(&tp.anc, s.wrapping_sub(1), taped).ok_or_else(|| bad("ancestors", s))?,
-                bn,
-            ),
-            Field::Npart => (&tp.npart, npart_len(b, n, d, st.shape.ppt)),
-            Field::Flags => (&tp.flags, t * b),
-            Field::Logz => (&tp.logz, t * b),
-            Field::Xhat => (&tp.xhat, t * b * d),
-            Field::Dx => (&tp.dx, bn * d),
-            Field::Dlw => (&tp.dlw, bn),
-            Field::Du => (&tp.du, bn),
-            Field::Gpar => (&tp.gpar, bn * d),
-            Field::Dxhat => (&tp.dxhat, t * b * d),
-            Field::Dlogz => (&tp.dlogz, t * b),
-        })
-    }
-
     /// An error when a kernel found llvmpipe's loop limit had cut it short (its results would
     /// be wrong); the flag is cleared. Only software adapters have the limit, so a hardware
     /// GPU skips the readback.
@@ -1015,67 +260,14 @@ impl GpuBackend {
         )))
     }
 
-    /// Most particles per backward chunk (GpuOptions::max_chunk_len, else SDPF_GPU_CHUNK_LEN,
-    /// else SOFTWARE_CHUNK_LEN on a software adapter, MAX_CHUNK_LEN on a hardware GPU).
+    /// Most particles per backward chunk (`plan::chunk_cap`).
     fn chunk_cap(&self) -> usize {
-        self.opts
-            .max_chunk_len
-            .or_else(|| {
-                // tuning override
-                std::env::var("SDPF_GPU_CHUNK_LEN")
-                    .ok()
-                    .and_then(|v| v.parse::<usize>().ok())
-                    .filter(|&v| v >= 1)
-            })
-            .unwrap_or(if self.adapter_is_software() {
-                SOFTWARE_CHUNK_LEN
-            } else {
-                MAX_CHUNK_LEN
-            })
+        chunk_cap(self.opts.max_chunk_len, self.adapter_is_software())
     }
 
     /// Whether the adapter runs on the CPU (lavapipe, llvmpipe).
     pub fn adapter_is_software(&self) -> bool {
         self.ctx.info.device_type == wgpu::DeviceType::Cpu
-    }
-
-    /// Overwrite a tape buffer (tests inject random stage inputs this way).
-    pub fn write_f32(&mut self, f: Field, data: &[f32]) -> std::result::Result<(), GpuError> {
-        let (buf, len) = self.field(f)?;
-        if data.len() != len {
-            return Err(GpuError::Usage(format!(
-                "{f:?} holds {len} values, got {}",
-                data.len()
-            )));
-        }
-        let buf = buf.clone();
-        self.write_raw(&buf, bytemuck::cast_slice(data))
-    }
-
-    pub fn write_u32(&mut self, f: Field, data: &[u32]) -> std::result::Result<(), GpuError> {
-        let (buf, len) = self.field(f)?;
-        if data.len() != len {
-            return Err(GpuError::Usage(format!(
-                "{f:?} holds {len} values, got {}",
-                data.len()
-            )));
-        }
-        let buf = buf.clone();
-        self.write_raw(&buf, bytemuck::cast_slice(data))
-    }
-
-    pub fn read_f32(&mut self, f: Field) -> std::result::Result<Vec<f32>, GpuError> {
-        let (buf, len) = self.field(f)?;
-        let buf = buf.clone();
-        let raw = self.read_raw(&format!("{f:?}"), &buf, 0, 4 * len as u64)?;
-        Ok(bytemuck::cast_slice(&raw).to_vec())
-    }
-
-    pub fn read_u32(&mut self, f: Field) -> std::result::Result<Vec<u32>, GpuError> {
-        let (buf, len) = self.field(f)?;
-        let buf = buf.clone();
-        let raw = self.read_raw(&format!("{f:?}"), &buf, 0, 4 * len as u64)?;
-        Ok(bytemuck::cast_slice(&raw).to_vec())
     }
 
     /// The chunked-backward partition: (chunks, particles per chunk).
@@ -1135,174 +327,6 @@ impl GpuBackend {
             .collect())
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn alloc(
-        &self,
-        shape: &ShapeKey,
-        d: usize,
-        m: usize,
-        np: usize,
-        nchunks: usize,
-        pbuf_len: usize,
-        prior_len: usize,
-    ) -> std::result::Result<Tape, GpuError> {
-        let nruns = shape.r as u64;
-        let c = &self.ctx;
-        let (b, n, t) = (shape.b, shape.n, shape.t);
-        let bn = (b * n) as u64;
-        let f = 4u64;
-        // a forward-only pass: two steps of particles and log W, one of the rest (Tape::xs)
-        let (steps, rs) = if shape.taped { (t + 1, t) } else { (2, 1) };
-        let x = (0..steps)
-            .map(|s| c.storage(&format!("x[{s}]"), bn * d as u64 * f))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
-        let lw = (0..steps)
-            .map(|s| c.storage(&format!("lw[{s}]"), bn * f))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
-        let lwt = (1..=rs)
-            .map(|s| c.storage(&format!("lwt[{s}]"), bn * f))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
-        let anc = (1..=rs)
-            .map(|s| c.storage(&format!("anc[{s}]"), bn * f))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
-        let tb = (t * b) as u64;
-        // the backward's buffers: one word each in a forward-only pass (never bound)
-        let bw = |len: u64| if shape.taped { len } else { f };
-        Ok(Tape {
-            x,
-            lw,
-            lwt,
-            anc,
-            npart: c.storage("npart", npart_len(b, n, d, shape.ppt) as u64 * f)?,
-            rbsum: c.storage("rbsum", bw(b as u64 * f))?,
-            rbblk: c.storage(
-                "rbblk",
-                bw((b * n.div_ceil(shape.rbp) * (2 * d + 2)) as u64 * f),
-            )?,
-            rbidx: c.storage("rbidx", bw((b * n.div_ceil(shape.rbp) * 3) as u64 * f))?,
-            flags: c.storage("flags", tb * f)?,
-            logz: c.storage("logz", tb * f)?,
-            xhat: c.storage("xhat", tb * d as u64 * f)?,
-            cdf: c.storage("cdf", bn * f)?,
-            dxhat: c.storage("dxhat", bw(tb * d as u64 * f))?,
-            dlogz: c.storage("dlogz", bw(tb * f))?,
-            ncoef: c.storage("ncoef", bw(b as u64 * (d as u64 + 2) * f))?,
-            dx: c.storage("dx", bw(bn * d as u64 * f))?,
-            dx_prev: c.storage("dx_prev", bw(bn * d as u64 * f))?,
-            dlw: c.storage("dlw", bw(bn * f))?,
-            dlw_prev: c.storage("dlw_prev", bw(bn * f))?,
-            du: c.storage("du", bw(bn * f))?,
-            gpar: c.storage("gpar", bw(bn * d as u64 * f))?,
-            // read as vec4 by the stages that add into it (lib/gacc.wgsl)
-            gacc: c.storage(
-                "gacc",
-                bw(((nchunks * np) as u64 + bn).next_multiple_of(4) * f),
-            )?,
-            gpart: c.storage(
-                "gpart",
-                bw(gpart_len(nchunks, nruns as usize, np) as u64 * f),
-            )?,
-            grads: c.storage("grads", (nruns * np as u64).max(1) * f)?,
-            lin: c.storage("lin", bw(2 * bn * f))?,
-            pbuf: c.params_buffer(pbuf_len as u64 * f)?,
-            obs: c.storage("obs", (b * t * m) as u64 * f)?,
-            prior: c.storage("prior", prior_len as u64 * f)?,
-            runs: c.storage("runs", 4 * nruns * f)?,
-            lcheck: c.storage("lcheck", f)?,
-        })
-    }
-
-    /// Every tape buffer, with the garbage pattern `fill_garbage` gives it.
-    fn tape_buffers(&self) -> Vec<(wgpu::Buffer, u32)> {
-        let st = self.st.as_ref().unwrap();
-        let tp = &st.tape;
-        let nan = 0x7FC0_DEADu32;
-        let beef = 0xDEAD_BEEFu32;
-        let mut list: Vec<(wgpu::Buffer, u32)> = Vec::new();
-        for bufs in [&tp.x, &tp.lw, &tp.lwt] {
-            list.extend(bufs.iter().map(|b| (b.clone(), nan)));
-        }
-        list.extend(tp.anc.iter().map(|b| (b.clone(), beef)));
-        for b in [
-            &tp.npart,
-            &tp.rbsum,
-            &tp.rbblk,
-            &tp.logz,
-            &tp.xhat,
-            &tp.cdf,
-            &tp.dxhat,
-            &tp.dlogz,
-            &tp.dx,
-            &tp.dx_prev,
-            &tp.dlw,
-            &tp.dlw_prev,
-            &tp.du,
-            &tp.gpar,
-            &tp.gacc,
-            &tp.gpart,
-            &tp.grads,
-        ] {
-            list.push((b.clone(), nan));
-        }
-        list.push((tp.flags.clone(), beef));
-        list.push((tp.rbidx.clone(), beef));
-        list.push((tp.lin.clone(), beef));
-        list
-    }
-
-    /// Bytes of the device buffers the current pass allocated (tape, scratch, backward and
-    /// problem buffers; 0 before setup).
-    pub fn allocated_bytes(&self) -> u64 {
-        let Some(st) = self.st.as_ref() else {
-            return 0;
-        };
-        let tp = &st.tape;
-        let rest = [
-            &tp.ncoef, &tp.pbuf, &tp.obs, &tp.prior, &tp.runs, &tp.lcheck,
-        ];
-        self.tape_buffers()
-            .iter()
-            .map(|(b, _)| b.size())
-            .sum::<u64>()
-            + rest.iter().map(|b| b.size()).sum::<u64>()
-    }
-
-    /// Write every tape buffer once and wait, when the tape is allocated: the device's first
-    /// touch of its memory (wgpu's lazy zeroing, and on a software adapter the page faults of
-    /// gigabytes of fresh host memory) then belongs to the allocation, not to the first pass.
-    fn touch_tape(&mut self) -> std::result::Result<(), GpuError> {
-        for (b, _) in self.tape_buffers() {
-            self.clear(&b, 0, None);
-        }
-        self.flush()?;
-        self.ctx
-            .device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| GpuError::Usage(format!("touching the tape: {e}")))?;
-        Ok(())
-    }
-
-    fn fill_garbage(&mut self) -> std::result::Result<(), GpuError> {
-        let list = self.tape_buffers();
-        self.flush()?;
-        for (b, pat) in list {
-            let words = (b.size() / 4) as usize;
-            let chunk = words.min(1 << 22);
-            let data = vec![pat; chunk];
-            let mut off = 0usize;
-            while off < words {
-                let len = chunk.min(words - off);
-                self.ctx.queue.write_buffer(
-                    &b,
-                    (off * 4) as u64,
-                    bytemuck::cast_slice(&data[..len]),
-                );
-                off += len;
-            }
-        }
-        Ok(())
-    }
-
     /// Allocate (or reuse) the tape for `runs.len()` runs of `br` trajectories each and upload
     /// their parameters ([R][NP]; the known model's constants once), observations, priors
     /// ([R][2d]) and keys. One run is the plain `setup`.
@@ -1320,16 +344,13 @@ impl GpuBackend {
         // the GPU's gradient slots (padded weight rows), computed once for the header, the
         // generated backward and the read-back
         let gl = grad_layout(model);
-        let (mut header, model_impl, mut pvals, gen) = model_header(model, runs[0].params, &gl);
-        header.push_str(&format!(
-            "const RWG: u32 = {}u;\n",
-            trajectory_workgroup(
-                &self.ctx.info,
-                self.opts.trajectory_workgroup,
-                cfg.n,
-                cfg.alpha
-            )?
-        ));
+        let (model_h, model_impl, mut pvals, gen) = model_header(model, runs[0].params, &gl);
+        let rwg = trajectory_workgroup(
+            &self.ctx.info,
+            self.opts.trajectory_workgroup,
+            cfg.n,
+            cfg.alpha,
+        )?;
         // from here on `np` counts the GPU's gradient slots per chunk, which the parameters
         // map into when the gradient is read back
         let np = gl.len;
@@ -1341,9 +362,6 @@ impl GpuBackend {
             .filter(|&v| v >= 1)
             .unwrap_or_else(|| propose_ppt(software, np));
         let rbp = resample_bwd_block(software, cfg.n);
-        header.push_str(&format!(
-            "const PPT: u32 = {ppt}u;\nconst RBP: u32 = {rbp}u;\n"
-        ));
         if np > 0 {
             for run in &runs[1..] {
                 pvals.extend(run.params.iter().map(|&v| v as f32));
@@ -1356,14 +374,15 @@ impl GpuBackend {
             && (par_words.div_ceil(4) * 16) as u64
                 <= self.ctx.limits.max_uniform_buffer_binding_size
             && std::env::var_os("SDPF_GPU_PAR_STORAGE").is_none();
-        header.push_str(&format!(
-            "const PAR_UNIFORM: bool = {par_uniform};\nconst NPV: u32 = {}u;\nconst NRUNS: u32 = {nr}u;\n",
-            par_words.div_ceil(4).max(1)
-        ));
-        if !gen.is_empty() {
-            header.push_str(super::preprocess::GEN_MARK);
-            header.push_str(&gen);
-        }
+        let consts = ShapeConsts {
+            rwg,
+            ppt,
+            rbp,
+            par_uniform,
+            npv: par_words.div_ceil(4).max(1),
+            nruns: nr,
+        };
+        let header = shape_header(model_h, &gen, &consts);
         let shape = ShapeKey {
             r: nr,
             b,
@@ -1375,31 +394,19 @@ impl GpuBackend {
             rbp,
             taped: self.keep_tape,
         };
-        // chunks never straddle runs: each run is partitioned as it would be alone, so a run's
-        // gradient sums the same slices in the same order side by side as alone
-        let bn_r = br * cfg.n;
-        let cap = self.chunk_cap();
-        let max_chunks = self.opts.max_chunks;
-        let (ncr, chunk) = if np == 0 {
-            grad_chunks(bn_r, np, cap)
-        } else {
-            let mut c = grad_chunks_max(bn_r, np, cap, max_chunks).1;
-            // many runs side by side: longer chunks (up to the cap) keep the gradient slices
-            // [R x chunks][NP] within one binding; a run's gradient then sums its particles in
-            // fewer, longer slices (the same sum up to f32 rounding)
-            let lim = self
-                .ctx
-                .limits
-                .max_storage_buffer_binding_size
-                .min(self.ctx.limits.max_buffer_size);
-            let bytes = |c: usize| 4 * (nr * bn_r.div_ceil(c) * np + nr * bn_r) as u64;
-            // (past the cap too, up to GROW_CHUNK_LEN, when one pass must hold more particles
-            // than the capped slices allow: the kernels check llvmpipe's loop limit)
-            while c < cap.max(GROW_CHUNK_LEN) && bytes(c) > lim {
-                c += 1;
-            }
-            (bn_r.div_ceil(c), c)
-        };
+        let lim = self
+            .ctx
+            .limits
+            .max_storage_buffer_binding_size
+            .min(self.ctx.limits.max_buffer_size);
+        let (ncr, chunk) = run_chunks(
+            br * cfg.n,
+            nr,
+            np,
+            self.chunk_cap(),
+            self.opts.max_chunks,
+            lim,
+        );
         let nchunks = nr * ncr;
         let mut prior_kind = None;
         let mut prior_vals: Vec<f32> = Vec::with_capacity(nr * 2 * d);
@@ -1530,14 +537,6 @@ impl GpuBackend {
             .collect();
         let buf = st.tape.runs.clone();
         self.write_raw(&buf, bytemuck::cast_slice(&tab))
-    }
-
-    fn params(&self, t: usize) -> Params {
-        let st = self.st.as_ref().unwrap();
-        Params {
-            t: t as u32,
-            ..st.base
-        }
     }
 }
 

@@ -3,11 +3,21 @@
 //!
 //! `GpuBackend::new(&GpuOptions::default())` gives a [`crate::filter::Backend`]; [`info`] and
 //! [`adapter_summary`] describe the adapters for `sdpf info` and messages.
+//!
+//! The driver, by concern: `backend` (GpuBackend, its setup and the `Backend` impl), `header`
+//! (the generated WGSL header and the gradient layout), `plan` (workgroups, loop limits,
+//! backward chunks, device memory), `tape` (the tape's buffers), `dispatch` (recording and
+//! submitting dispatches), `context` (adapter, device, kernel compilation), `nfgen` (the
+//! NF-DPF's generated flows), `preprocess` and `shaders` (the WGSL sources).
 pub mod backend;
 pub mod context;
+mod dispatch;
+pub mod header;
 pub mod nfgen;
+pub mod plan;
 pub mod preprocess;
 pub mod shaders;
+pub mod tape;
 
 pub use backend::{trajectory_loop_bound, Field, GpuBackend, SOFTWARE_LOOP_LIMIT};
 pub use context::{adapter_summary, info, GpuContext};
@@ -60,7 +70,7 @@ pub struct GpuOptions {
     /// children per resample_bwd block), so tests on lavapipe cover what a GPU runs.
     pub hardware_shapes: bool,
     /// Most particles per backward chunk of a model with parameters (`None`: 16,
-    /// backend::SOFTWARE_CHUNK_LEN on a software adapter and MAX_CHUNK_LEN on a hardware GPU).
+    /// plan::SOFTWARE_CHUNK_LEN on a software adapter and MAX_CHUNK_LEN on a hardware GPU).
     pub max_chunk_len: Option<usize>,
     /// Target count of backward chunks per run (`None`: `SDPF_GPU_MAX_CHUNKS`, else 1024);
     /// with `max_chunk_len`, tests force long chunks.

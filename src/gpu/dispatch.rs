@@ -1,0 +1,282 @@
+//! Recording and submitting work: the per-dispatch parameters (`Params`, a slot each in a ring
+//! of uniform slots), one dispatch of a kernel with its bind group (`GpuBackend::dispatch`),
+//! buffer clears, queue writes and read-backs, submission (`flush`), and the per-stage
+//! timestamp profiler.
+use super::backend::GpuBackend;
+use super::context::{GpuContext, Kernel};
+use super::GpuError;
+use std::collections::HashMap;
+
+/// Per-dispatch parameters; mirrors `struct Params` in shaders/lib/common.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub(super) struct Params {
+    pub(super) b: u32,
+    pub(super) n: u32,
+    pub(super) d: u32,
+    pub(super) m: u32,
+    pub(super) t: u32,
+    pub(super) t_len: u32,
+    pub(super) key0: u32,
+    pub(super) key1: u32,
+    pub(super) nchunks: u32,
+    pub(super) chunk: u32,
+    pub(super) np: u32,
+    pub(super) always: u32,
+    pub(super) s0: u32,
+    pub(super) te: u32,
+    pub(super) lin: u32,
+    pub(super) want: u32,
+    pub(super) kappa_n: f32,
+    pub(super) alpha: f32,
+    pub(super) log_inv_n: f32,
+    pub(super) coef: f32,
+    pub(super) prior_kind: u32,
+    pub(super) count: u32,
+    /// Trajectories per run (the run axis; = b for one run).
+    pub(super) br: u32,
+    /// Backward chunks per run.
+    pub(super) ncr: u32,
+    /// Index of this pass's first trajectory in the whole problem (trajectory groups).
+    pub(super) traj0: u32,
+    /// 2: the iteration count of loop_budget_spent (lib/common.wgsl).
+    pub(super) probe: u32,
+    pub(super) pad2: u32,
+    pub(super) pad3: u32,
+}
+
+/// Uniform slots are 256 bytes apart (the largest offset alignment wgpu allows an adapter).
+pub(super) const SLOT: usize = 256;
+pub(super) const SLOTS: usize = 2048;
+
+/// Threads per workgroup of the kernels dispatched over items (`@workgroup_size(64)`).
+const WG: usize = 64;
+
+/// Timestamp queries of the passes recorded since the last submission and the accumulated
+/// device seconds and pass count per stage (`GpuOptions::profile`).
+pub(super) struct Profiler {
+    qs: wgpu::QuerySet,
+    resolve: wgpu::Buffer,
+    cap: u32,
+    pending: Vec<&'static str>,
+    totals: HashMap<&'static str, (f64, usize)>,
+    period_ns: f64,
+}
+
+impl Profiler {
+    /// Timestamp queries for up to 2048 passes between submissions.
+    pub(super) fn new(ctx: &GpuContext) -> Profiler {
+        let cap = 2048u32;
+        Profiler {
+            qs: ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
+                label: Some("stage timestamps"),
+                ty: wgpu::QueryType::Timestamp,
+                count: 2 * cap,
+            }),
+            resolve: ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("timestamps"),
+                size: 16 * cap as u64,
+                usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+                mapped_at_creation: false,
+            }),
+            cap,
+            pending: vec![],
+            totals: HashMap::new(),
+            period_ns: ctx.queue.get_timestamp_period() as f64,
+        }
+    }
+}
+
+/// Workgroups of WG threads that cover `n` items.
+pub(super) fn groups(n: usize) -> u32 {
+    n.div_ceil(WG) as u32
+}
+
+impl GpuBackend {
+    /// Whether per-stage timing is active (asked for and supported by the adapter).
+    pub fn profiling(&self) -> bool {
+        self.prof.is_some()
+    }
+
+    /// Accumulated device seconds per stage (from timestamp queries), sorted by stage name.
+    pub fn profile(&self) -> Vec<(String, f64, usize)> {
+        let mut v: Vec<(String, f64, usize)> = self
+            .prof
+            .iter()
+            .flat_map(|p| p.totals.iter().map(|(k, (s, c))| (k.to_string(), *s, *c)))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    pub fn reset_profile(&mut self) {
+        if let Some(p) = &mut self.prof {
+            p.totals.clear();
+        }
+    }
+
+    /// Submit everything recorded so far.
+    pub(super) fn flush(&mut self) -> std::result::Result<(), GpuError> {
+        if self.enc.is_none() && self.slots_used == 0 {
+            return Ok(());
+        }
+        let mut enc = self.enc.take().unwrap_or_else(|| {
+            self.ctx
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
+        });
+        if self.slots_used > 0 {
+            self.ctx
+                .queue
+                .write_buffer(&self.ubuf, 0, &self.ring[..self.slots_used * SLOT]);
+        }
+        let n_ts = self.prof.as_ref().map_or(0, |p| p.pending.len() as u32);
+        if let Some(p) = &self.prof {
+            if n_ts > 0 {
+                enc.resolve_query_set(&p.qs, 0..2 * n_ts, &p.resolve, 0);
+            }
+        }
+        self.ctx.queue.submit([enc.finish()]);
+        self.slots_used = 0;
+        if n_ts > 0 {
+            let raw = {
+                let p = self.prof.as_ref().unwrap();
+                self.ctx
+                    .read("timestamps", &p.resolve, 0, 16 * n_ts as u64)?
+            };
+            let ts: &[u64] = bytemuck::cast_slice(&raw);
+            let p = self.prof.as_mut().unwrap();
+            for (i, stage) in p.pending.drain(..).enumerate() {
+                let dt = ts[2 * i + 1].saturating_sub(ts[2 * i]) as f64 * p.period_ns * 1e-9;
+                let e = p.totals.entry(stage).or_insert((0.0, 0));
+                e.0 += dt;
+                e.1 += 1;
+            }
+        }
+        Ok(())
+    }
+
+    /// Record one dispatch of `k` over `n_groups` workgroups (tiled into 2D past the adapter's
+    /// per-dimension limit) with `p` at binding 0 and `bufs` at bindings 1...
+    pub(super) fn dispatch(
+        &mut self,
+        k: &Kernel,
+        stage: &'static str,
+        p: Params,
+        bufs: &[&wgpu::Buffer],
+        n_groups: u32,
+    ) -> std::result::Result<(), GpuError> {
+        if n_groups == 0 {
+            return Ok(());
+        }
+        debug_assert_eq!(bufs.len() as u32, k.n_storage, "{}", k.name);
+        let full = self
+            .prof
+            .as_ref()
+            .is_some_and(|pr| pr.pending.len() as u32 >= pr.cap);
+        if self.slots_used == SLOTS || full {
+            self.flush()?;
+        }
+        let slot = self.slots_used;
+        self.slots_used += 1;
+        let bytes = bytemuck::bytes_of(&p);
+        self.ring[slot * SLOT..slot * SLOT + bytes.len()].copy_from_slice(bytes);
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: &self.ubuf,
+                offset: (slot * SLOT) as u64,
+                size: wgpu::BufferSize::new(bytes.len() as u64),
+            }),
+        }];
+        for (i, b) in bufs.iter().enumerate() {
+            entries.push(wgpu::BindGroupEntry {
+                binding: i as u32 + 1,
+                resource: b.as_entire_binding(),
+            });
+        }
+        let bg = self
+            .ctx
+            .device
+            .create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(stage),
+                layout: &k.layout,
+                entries: &entries,
+            });
+        let maxd = self.ctx.limits.max_compute_workgroups_per_dimension.max(1);
+        let gx = n_groups.min(maxd);
+        let gy = n_groups.div_ceil(gx);
+        if gy > maxd {
+            return Err(GpuError::Usage(format!(
+                "stage {stage}: {n_groups} workgroups exceed {maxd} x {maxd}"
+            )));
+        }
+        let mut enc = self.enc.take().unwrap_or_else(|| {
+            self.ctx
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
+        });
+        {
+            let tw = self.prof.as_mut().map(|pr| {
+                let i = pr.pending.len() as u32;
+                pr.pending.push(stage);
+                wgpu::ComputePassTimestampWrites {
+                    query_set: &pr.qs,
+                    beginning_of_pass_write_index: Some(2 * i),
+                    end_of_pass_write_index: Some(2 * i + 1),
+                }
+            });
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(stage),
+                timestamp_writes: tw,
+            });
+            pass.set_pipeline(&k.pipeline);
+            pass.set_bind_group(0, &bg, &[]);
+            pass.dispatch_workgroups(gx, gy, 1);
+        }
+        self.enc = Some(enc);
+        Ok(())
+    }
+
+    pub(super) fn clear(&mut self, buf: &wgpu::Buffer, offset: u64, size: Option<u64>) {
+        let mut enc = self.enc.take().unwrap_or_else(|| {
+            self.ctx
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
+        });
+        enc.clear_buffer(buf, offset, size);
+        self.enc = Some(enc);
+    }
+
+    pub(super) fn write_raw(
+        &mut self,
+        buf: &wgpu::Buffer,
+        data: &[u8],
+    ) -> std::result::Result<(), GpuError> {
+        // queue writes land before the next submission: submit what came before them first
+        self.flush()?;
+        if !data.is_empty() {
+            self.ctx.queue.write_buffer(buf, 0, data);
+        }
+        Ok(())
+    }
+
+    pub(super) fn read_raw(
+        &mut self,
+        what: &str,
+        buf: &wgpu::Buffer,
+        offset: u64,
+        bytes: u64,
+    ) -> std::result::Result<Vec<u8>, GpuError> {
+        self.flush()?;
+        self.ctx.read(what, buf, offset, bytes)
+    }
+
+    pub(super) fn params(&self, t: usize) -> Params {
+        let st = self.st.as_ref().unwrap();
+        Params {
+            t: t as u32,
+            ..st.base
+        }
+    }
+}
