@@ -23,7 +23,7 @@ const STREAM_RESAMPLE: u32 = 1u;
 const STREAM_PROPOSAL: u32 = 2u;
 const HALF_LOG_2PI: f32 = 0.9189385332046727;
 const FLT_MAX: f32 = 3.40282347e38;
-// Gradient slices per block of reduce_grads_blocks (backend.rs REDUCE_BLOCK).
+// Gradient slices per block of reduce_grads_blocks (gpu/plan.rs REDUCE_BLOCK).
 const RGL: u32 = 256u;
 
 // Dispatches past 65535 workgroups are tiled into 2D by the host.

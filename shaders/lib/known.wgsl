@@ -1,6 +1,6 @@
 // The known linear-Gaussian model (src/model/known_linear.rs). The host generates kn_<matrix>
 // functions (M v, bias + M v, M^T v, e^T M e) as straight-line code with the model's f32
-// matrices folded in and zero entries left out (gpu/backend.rs, `known_matrix_fns`): no loads,
+// matrices folded in and zero entries left out (gpu/header.rs, `known_matrix_fns`): no loads,
 // and the diagonal B, Q, R of the paper cost O(d). The model has no parameters, so its
 // parameter-gradient hooks do nothing. (V is declared by the header.) Its backward needs x_t
 // and, with the optimal proposal only, the parent (propose_resample_bwd skips the load

@@ -2,7 +2,7 @@
 // several elements per thread first). Results are broadcast with workgroupUniformLoad so
 // callers may branch on them in uniform control flow. No subgroup size is assumed.
 // RWG, the workgroup size (a power of two), comes from the model header: the host picks it for
-// the adapter (gpu/backend.rs, trajectory_workgroup).
+// the adapter (gpu/plan.rs, trajectory_workgroup).
 
 var<workgroup> red_a: array<f32, RWG>;
 var<workgroup> red_b: array<f32, RWG>;

@@ -17,7 +17,7 @@ const KC_MCONST: f32 = 2.7568156f;
 alias V = array<f32, MAXV>;
 
 // The generated header defines these as straight-line code with the model's matrices folded in
-// (gpu/backend.rs, known_matrix_fns); these stand-ins only have the same signatures.
+// (gpu/header.rs, known_matrix_fns); these stand-ins only have the same signatures.
 fn kn_a(v: V) -> V { var o: V; for (var i = 0u; i < D; i++) { for (var j = 0u; j < D; j++) { o[i] += 0.5 * v[j]; } } return o; }
 fn kn_a_b(v: V, bias: V) -> V { var o = bias; for (var i = 0u; i < D; i++) { for (var j = 0u; j < D; j++) { o[i] += 0.5 * v[j]; } } return o; }
 fn kn_a_t(v: V) -> V { var o: V; for (var i = 0u; i < D; i++) { for (var j = 0u; j < D; j++) { o[j] += 0.5 * v[i]; } } return o; }
