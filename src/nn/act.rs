@@ -96,16 +96,81 @@ fn map_generic(v: &mut [f32], f: impl Fn(f32) -> f32) {
     }
 }
 
+/// AVX2 + FMA versions of exp_f32 and tanh_f32, 8 lanes at a time: the same range reduction
+/// and polynomial with fused multiply-adds, and tanh's division as a reciprocal estimate with
+/// one Newton step (relative error about 1e-7; vdivps was half of tanh's time).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn tanh_avx2(v: &mut [f32]) {
-    map_generic(v, tanh_f32)
-}
+mod avx2 {
+    use super::{LN2_HI, LN2_LO, LOG2E, ROUND};
+    use std::arch::x86_64::*;
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn exp_avx2(v: &mut [f32]) {
-    map_generic(v, exp_f32)
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn exp8(x: __m256) -> __m256 {
+        // max(c, x) / min(c, x) return x when x is NaN, so NaN stays NaN
+        let x = _mm256_min_ps(_mm256_set1_ps(88.0), _mm256_max_ps(_mm256_set1_ps(-87.0), x));
+        let shifted = _mm256_fmadd_ps(x, _mm256_set1_ps(LOG2E), _mm256_set1_ps(ROUND));
+        let n = _mm256_sub_ps(shifted, _mm256_set1_ps(ROUND));
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), r);
+        let mut p = _mm256_set1_ps(1.0 / 5040.0);
+        for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        }
+        let bits = _mm256_sub_epi32(
+            _mm256_castps_si256(shifted),
+            _mm256_set1_epi32(ROUND.to_bits() as i32 - 127),
+        );
+        _mm256_mul_ps(p, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(bits)))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn tanh8(x: __m256) -> __m256 {
+        let x = _mm256_min_ps(_mm256_set1_ps(15.0), _mm256_max_ps(_mm256_set1_ps(-15.0), x));
+        let e = exp8(_mm256_add_ps(x, x));
+        let one = _mm256_set1_ps(1.0);
+        let den = _mm256_add_ps(e, one);
+        let rc = _mm256_rcp_ps(den);
+        let rc = _mm256_mul_ps(rc, _mm256_fnmadd_ps(den, rc, _mm256_set1_ps(2.0)));
+        let big = _mm256_mul_ps(_mm256_sub_ps(e, one), rc);
+        let x2 = _mm256_mul_ps(x, x);
+        let small = _mm256_mul_ps(x, _mm256_fnmadd_ps(x2, _mm256_set1_ps(1.0 / 3.0), one));
+        let ax = _mm256_andnot_ps(_mm256_set1_ps(-0.0), x);
+        let is_small = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, _mm256_set1_ps(0.0005));
+        _mm256_blendv_ps(big, small, is_small)
+    }
+
+    /// Applies `$f` to `$v` in lanes of 8; the tail goes through a padded lane so every
+    /// element gets the same arithmetic wherever it sits. (A macro, not a function taking a
+    /// closure: closures do not inherit target features, so the lane function would not inline.)
+    macro_rules! map8 {
+        ($v:expr, $f:ident) => {{
+            let mut chunks = $v.chunks_exact_mut(8);
+            for c in &mut chunks {
+                // SAFETY: c holds exactly 8 floats; unaligned loads and stores
+                unsafe { _mm256_storeu_ps(c.as_mut_ptr(), $f(_mm256_loadu_ps(c.as_ptr()))) };
+            }
+            let tail = chunks.into_remainder();
+            if !tail.is_empty() {
+                let mut buf = [0f32; 8];
+                buf[..tail.len()].copy_from_slice(tail);
+                // SAFETY: buf holds 8 floats
+                unsafe { _mm256_storeu_ps(buf.as_mut_ptr(), $f(_mm256_loadu_ps(buf.as_ptr()))) };
+                tail.copy_from_slice(&buf[..tail.len()]);
+            }
+        }};
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub fn tanh(v: &mut [f32]) {
+        map8!(v, tanh8)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub fn exp(v: &mut [f32]) {
+        map8!(v, exp8)
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -120,7 +185,7 @@ pub fn tanh_slice_f32(v: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if has_avx2() {
         // SAFETY: the CPU has AVX2 and FMA (checked above)
-        return unsafe { tanh_avx2(v) };
+        return unsafe { avx2::tanh(v) };
     }
     map_generic(v, tanh_f32)
 }
@@ -130,7 +195,7 @@ pub fn exp_slice_f32(v: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if has_avx2() {
         // SAFETY: as in tanh_slice_f32
-        return unsafe { exp_avx2(v) };
+        return unsafe { avx2::exp(v) };
     }
     map_generic(v, exp_f32)
 }
@@ -141,30 +206,37 @@ mod tests {
 
     #[test]
     fn exp_and_tanh_match_libm() {
-        let mut worst_exp = 0f64;
-        let mut worst_tanh = 0f64;
-        let mut x = -87.0f32;
-        while x < 88.0 {
-            let e = exp_f32(x) as f64;
-            let want = (x as f64).exp();
-            worst_exp = worst_exp.max(((e - want) / want).abs());
-            if x.abs() < 16.0 {
-                let t = tanh_f32(x) as f64;
-                worst_tanh = worst_tanh.max((t - (x as f64).tanh()).abs());
+        let xs: Vec<f32> = (0..240_000).map(|i| -87.0 + i as f32 * 0.000_72).collect();
+        let check = |name: &str, exp: &[f32], tanh: &[f32]| {
+            let mut worst_exp = 0f64;
+            let mut worst_tanh = 0f64;
+            for (k, &x) in xs.iter().enumerate() {
+                let want = (x as f64).exp();
+                worst_exp = worst_exp.max(((exp[k] as f64 - want) / want).abs());
+                worst_tanh = worst_tanh.max((tanh[k] as f64 - (x as f64).tanh()).abs());
             }
-            x += 0.000_731;
-        }
-        // 2 ulp of f32 relative for exp; a few ulp of 1 absolute for tanh (as tanh_fast)
-        assert!(worst_exp < 2.5e-7, "exp relative error {worst_exp}");
-        assert!(worst_tanh < 4e-7, "tanh absolute error {worst_tanh}");
+            // 2 ulp of f32 relative for exp; a few ulp of 1 absolute for tanh (as tanh_fast)
+            assert!(worst_exp < 2.5e-7, "{name}: exp relative error {worst_exp}");
+            assert!(worst_tanh < 4e-7, "{name}: tanh absolute error {worst_tanh}");
+        };
+        let scalar_exp: Vec<f32> = xs.iter().map(|&x| exp_f32(x)).collect();
+        let scalar_tanh: Vec<f32> = xs.iter().map(|&x| tanh_f32(x)).collect();
+        check("scalar", &scalar_exp, &scalar_tanh);
+        let (mut e, mut t) = (xs.clone(), xs.clone());
+        exp_slice_f32(&mut e);
+        tanh_slice_f32(&mut t);
+        check("slice", &e, &t);
+        // an element's value does not depend on where it sits (SIMD body or padded tail)
+        let mut shifted = xs[3..1000].to_vec();
+        tanh_slice_f32(&mut shifted);
+        assert_eq!(shifted, t[3..1000].to_vec());
+        let mut nan = [f32::NAN, 1.0, f32::NAN];
+        tanh_slice_f32(&mut nan);
+        assert!(nan[0].is_nan() && nan[2].is_nan() && !nan[1].is_nan());
+        let mut nan = [f32::NAN; 9];
+        exp_slice_f32(&mut nan);
+        assert!(nan.iter().all(|v| v.is_nan()));
         assert!(exp_f32(f32::NAN).is_nan() && tanh_f32(f32::NAN).is_nan());
-        let mut v: Vec<f32> = (0..1000).map(|i| i as f32 * 0.01 - 5.0).collect();
-        let want: Vec<f32> = v.iter().map(|&x| tanh_f32(x)).collect();
-        tanh_slice_f32(&mut v);
-        assert_eq!(
-            v, want,
-            "the SIMD slice and the scalar function agree bit for bit"
-        );
     }
 
     #[test]
