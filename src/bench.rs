@@ -76,6 +76,10 @@ pub struct BenchRow {
     /// the rates are over these, `b` stays the configuration's.
     #[serde(default)]
     pub sampled_b: Option<usize>,
+    /// Matrix-product flops per particle-step of the model (forward, forward+backward;
+    /// `NfDpf::matmul_flops`), for the arithmetic rate.
+    #[serde(default)]
+    pub flops_per_step: Option<(f64, f64)>,
     pub skipped: Option<String>,
 }
 
@@ -98,6 +102,7 @@ impl BenchRow {
             forward_groups: None,
             stages: vec![],
             sampled_b: None,
+            flops_per_step: None,
             skipped: None,
         }
     }
@@ -336,6 +341,9 @@ pub fn run(
                         row.peak_rss = read_status("VmHWM:");
                         Ok(())
                     };
+                    if let Model::Nf(nf) = &model {
+                        row.flops_per_step = Some(nf.matmul_flops());
+                    }
                     if let Err(e) = measure() {
                         bk.set_keep_tape(true);
                         row.skipped = Some(format!("failed: {e}"));
@@ -405,6 +413,69 @@ pub fn table(rows: &[BenchRow]) -> String {
             rfb,
             r.peak_rss.unwrap_or(0) as f64 / 1e6,
             plan_text(r)
+        );
+    }
+    s
+}
+
+/// The CPU's peak f32 rate in GFLOP/s: threads x 32 flops per cycle (two 8-lane AVX2 FMA units)
+/// x the clock /proc/cpuinfo reports; None where it reports none.
+pub fn cpu_peak_gflops(threads: usize) -> Option<(f64, f64)> {
+    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let mhz: f64 = info
+        .lines()
+        .find(|l| l.starts_with("cpu MHz"))?
+        .split(':')
+        .nth(1)?
+        .trim()
+        .parse()
+        .ok()?;
+    Some((mhz / 1e3, threads as f64 * 32.0 * mhz / 1e3))
+}
+
+/// The arithmetic rate of rows with a flop count: GFLOP/s of the matrix products, and for CPU
+/// rows the share of the CPU's peak (`cpu_peak_gflops`).
+pub fn arithmetic(rows: &[BenchRow]) -> String {
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let peak = cpu_peak_gflops(threads);
+    let mut s = String::new();
+    for r in rows.iter().filter(|r| r.skipped.is_none()) {
+        let (Some((ff, ffb)), Some(f), Some(fb)) = (
+            r.flops_per_step,
+            r.forward_steps_per_s,
+            r.fwd_bwd_steps_per_s,
+        ) else {
+            continue;
+        };
+        if s.is_empty() {
+            s += &format!(
+                "matrix arithmetic ({:.0} / {:.0} flop per particle-step forward / forward+backward)\n",
+                ff, ffb
+            );
+        }
+        let (gf, gfb) = (f * ff / 1e9, fb * ffb / 1e9);
+        let share = match peak {
+            Some((_, p)) if r.backend.starts_with("cpu") => {
+                format!(
+                    " ({:.1}% / {:.1}% of peak)",
+                    100.0 * gf / p,
+                    100.0 * gfb / p
+                )
+            }
+            _ => String::new(),
+        };
+        s += &format!(
+            "  {:<28} N={:<8} B={:<3} {:>6.1} / {:>6.1} GFLOP/s{share}\n",
+            r.backend.chars().take(28).collect::<String>(),
+            r.n,
+            r.b,
+            gf,
+            gfb
+        );
+    }
+    if let (false, Some((ghz, p))) = (s.is_empty(), peak) {
+        s += &format!(
+            "  CPU peak: {threads} threads x 32 flop/cycle (AVX2 FMA) x {ghz:.2} GHz = {p:.0} GFLOP/s\n"
         );
     }
     s

@@ -143,6 +143,7 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
         }
     })?;
     println!("{}", sdpf::bench::table(&rows));
+    print!("{}", sdpf::bench::arithmetic(&rows));
     if let Some(e) = write_err {
         return Err(e);
     }

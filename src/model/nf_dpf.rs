@@ -577,6 +577,32 @@ fn logpdf_rows_bwd<F: Real>(
 }
 
 impl NfDpf {
+    /// Floating-point operations of the matrix products (a multiply-add counts 2) per particle
+    /// and step: (forward, forward + backward). The forward evaluates T, F, T^-1 and G^-1 (the
+    /// bootstrap DPF: T and G^-1) and the means A x + a and C x + c0; the backward recomputes the
+    /// forward and then does two products per layer (dX = dY W, dW += dY^T X), so a
+    /// forward+backward costs four forwards.
+    pub fn matmul_flops(&self) -> (f64, f64) {
+        let (d, m) = (self.spec.d as f64, self.spec.m as f64);
+        let flow = |f: &Flow| -> f64 {
+            f.layers
+                .iter()
+                .map(|c| {
+                    c.mlp
+                        .dims
+                        .windows(2)
+                        .map(|w| 2.0 * (w[0] * w[1]) as f64)
+                        .sum::<f64>()
+                })
+                .sum()
+        };
+        let mut fwd = flow(&self.flow_t) + flow(&self.flow_g) + 2.0 * d * d + 2.0 * m * d;
+        if let Some(ff) = &self.flow_f {
+            fwd += flow(ff) + flow(&self.flow_t);
+        }
+        (fwd, 4.0 * fwd)
+    }
+
     fn dyn_dense(&self) -> Dense {
         let d = self.spec.d;
         Dense {

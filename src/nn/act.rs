@@ -108,13 +108,24 @@ mod avx2 {
     #[target_feature(enable = "avx2,fma")]
     fn exp8(x: __m256) -> __m256 {
         // max(c, x) / min(c, x) return x when x is NaN, so NaN stays NaN
-        let x = _mm256_min_ps(_mm256_set1_ps(88.0), _mm256_max_ps(_mm256_set1_ps(-87.0), x));
+        let x = _mm256_min_ps(
+            _mm256_set1_ps(88.0),
+            _mm256_max_ps(_mm256_set1_ps(-87.0), x),
+        );
         let shifted = _mm256_fmadd_ps(x, _mm256_set1_ps(LOG2E), _mm256_set1_ps(ROUND));
         let n = _mm256_sub_ps(shifted, _mm256_set1_ps(ROUND));
         let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), x);
         let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), r);
         let mut p = _mm256_set1_ps(1.0 / 5040.0);
-        for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        for c in [
+            1.0 / 720.0,
+            1.0 / 120.0,
+            1.0 / 24.0,
+            1.0 / 6.0,
+            0.5,
+            1.0,
+            1.0,
+        ] {
             p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
         }
         let bits = _mm256_sub_epi32(
@@ -127,7 +138,10 @@ mod avx2 {
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     fn tanh8(x: __m256) -> __m256 {
-        let x = _mm256_min_ps(_mm256_set1_ps(15.0), _mm256_max_ps(_mm256_set1_ps(-15.0), x));
+        let x = _mm256_min_ps(
+            _mm256_set1_ps(15.0),
+            _mm256_max_ps(_mm256_set1_ps(-15.0), x),
+        );
         let e = exp8(_mm256_add_ps(x, x));
         let one = _mm256_set1_ps(1.0);
         let den = _mm256_add_ps(e, one);
@@ -217,7 +231,10 @@ mod tests {
             }
             // 2 ulp of f32 relative for exp; a few ulp of 1 absolute for tanh (as tanh_fast)
             assert!(worst_exp < 2.5e-7, "{name}: exp relative error {worst_exp}");
-            assert!(worst_tanh < 4e-7, "{name}: tanh absolute error {worst_tanh}");
+            assert!(
+                worst_tanh < 4e-7,
+                "{name}: tanh absolute error {worst_tanh}"
+            );
         };
         let scalar_exp: Vec<f32> = xs.iter().map(|&x| exp_f32(x)).collect();
         let scalar_tanh: Vec<f32> = xs.iter().map(|&x| tanh_f32(x)).collect();
