@@ -241,6 +241,13 @@ impl Coupling {
         self.ia.len() + self.ctx
     }
 
+    /// First index of x_A and of x_B: the halves are every other index from there (usize::MAX
+    /// for an empty half, so that iterating from it yields nothing).
+    fn starts(&self) -> (usize, usize) {
+        let first = |v: &[usize]| v.first().copied().unwrap_or(usize::MAX);
+        (first(&self.ia), first(&self.ib))
+    }
+
     /// (s, t) for a block: `keep` [rows][d] holds x_A (forward) or y_A, `c` [rows][ctx].
     fn st_block<F: Real>(
         &self,
@@ -250,15 +257,22 @@ impl Coupling {
         c: &[F],
         blk: &mut CouplingBlock<F>,
     ) {
-        let (d, na, nb, nin) = (self.d, self.ia.len(), self.ib.len(), self.n_in());
+        let (d, na, nb, nin, ctx) = (self.d, self.ia.len(), self.ib.len(), self.n_in(), self.ctx);
+        let (sa, _) = self.starts();
         self.mlp.prepare_block(rows, &mut blk.mlp);
-        let inp = &mut blk.mlp.acts[0];
-        for r in 0..rows {
-            let row = &mut inp[r * nin..(r + 1) * nin];
-            for (k, &i) in self.ia.iter().enumerate() {
-                row[k] = keep[r * d + i];
+        if nin > 0 {
+            let inp = &mut blk.mlp.acts[0][..rows * nin];
+            for (r, (row, k)) in inp
+                .chunks_exact_mut(nin)
+                .zip(keep.chunks_exact(d))
+                .enumerate()
+            {
+                let (ra, rc) = row.split_at_mut(na);
+                for (dst, &v) in ra.iter_mut().zip(k.iter().skip(sa).step_by(2)) {
+                    *dst = v;
+                }
+                rc.copy_from_slice(&c[r * ctx..(r + 1) * ctx]);
             }
-            row[na..].copy_from_slice(&c[r * self.ctx..(r + 1) * self.ctx]);
         }
         for v in [&mut blk.out, &mut blk.g_out] {
             ensure(v, rows * 2 * nb);
@@ -275,15 +289,66 @@ impl Coupling {
         ensure(&mut blk.g_in, rows * nin);
         self.mlp
             .forward_block(p, rows, &mut blk.mlp, &mut blk.out[..rows * 2 * nb]);
+        if nb == 0 {
+            return;
+        }
         let sb = F::c(SCALE_BOUND);
-        for r in 0..rows {
-            for j in 0..nb {
-                blk.th[r * nb + j] = blk.out[r * 2 * nb + j] / sb;
+        let th = &mut blk.th[..rows * nb];
+        for (t, o) in th.chunks_exact_mut(nb).zip(blk.out.chunks_exact(2 * nb)) {
+            for (t, &o) in t.iter_mut().zip(o) {
+                *t = o / sb;
             }
         }
-        F::tanh_slice(&mut blk.th[..rows * nb]);
-        for (s, &th) in blk.s[..rows * nb].iter_mut().zip(&blk.th[..rows * nb]) {
+        F::tanh_slice(th);
+        for (s, &th) in blk.s[..rows * nb].iter_mut().zip(&*th) {
             *s = sb * th;
+        }
+    }
+
+    /// The B half's update of a block: for every row and j, with x_i = x[r][ib[j]], records
+    /// x_i, writes v = f(x_i, e, t) back, records v, and adds `sign` s to the row's log-det.
+    #[inline(always)]
+    fn apply_block<F: Real>(
+        &self,
+        rows: usize,
+        x: &mut [F],
+        ld: &mut [F],
+        blk: &mut CouplingBlock<F>,
+        sign: F,
+        f: impl Fn(F, F, F) -> F,
+    ) {
+        let (d, nb) = (self.d, self.ib.len());
+        if nb == 0 {
+            return;
+        }
+        let (_, sb) = self.starts();
+        let it = x[..rows * d]
+            .chunks_exact_mut(d)
+            .zip(ld[..rows].iter_mut())
+            .zip(blk.out.chunks_exact(2 * nb))
+            .zip(blk.e.chunks_exact(nb))
+            .zip(blk.s.chunks_exact(nb))
+            .zip(
+                blk.in_b
+                    .chunks_exact_mut(nb)
+                    .zip(blk.out_b.chunks_exact_mut(nb)),
+            );
+        for (((((xr, ldr), out), e), s), (inb, outb)) in it {
+            let t = &out[nb..];
+            let lanes = xr
+                .iter_mut()
+                .skip(sb)
+                .step_by(2)
+                .zip(inb.iter_mut().zip(outb.iter_mut()));
+            for (k, (xi, (ib, ob))) in lanes.enumerate() {
+                let v = f(*xi, e[k], t[k]);
+                *ib = *xi;
+                *ob = v;
+                *xi = v;
+            }
+            for &sk in s {
+                *ldr += sign * sk;
+            }
         }
     }
 
@@ -298,20 +363,10 @@ impl Coupling {
         blk: &mut CouplingBlock<F>,
     ) {
         self.st_block(p, rows, x, c, blk);
-        let (d, nb) = (self.d, self.ib.len());
+        let nb = self.ib.len();
         blk.e[..rows * nb].copy_from_slice(&blk.s[..rows * nb]);
         F::exp_slice(&mut blk.e[..rows * nb]);
-        for r in 0..rows {
-            for (j, &i) in self.ib.iter().enumerate() {
-                let q = r * nb + j;
-                let xi = x[r * d + i];
-                let v = xi * blk.e[q] + blk.out[r * 2 * nb + nb + j];
-                blk.in_b[q] = xi;
-                blk.out_b[q] = v;
-                x[r * d + i] = v;
-                ld[r] += blk.s[q];
-            }
-        }
+        self.apply_block(rows, x, ld, blk, F::one(), |x, e, t| x * e + t);
     }
 
     /// `inverse` for a block, in place on y [rows][d]; adds each row's log|det J_{f^-1}| to `ld`.
@@ -325,22 +380,12 @@ impl Coupling {
         blk: &mut CouplingBlock<F>,
     ) {
         self.st_block(p, rows, y, c, blk);
-        let (d, nb) = (self.d, self.ib.len());
+        let nb = self.ib.len();
         for (e, &s) in blk.e[..rows * nb].iter_mut().zip(&blk.s[..rows * nb]) {
             *e = -s;
         }
         F::exp_slice(&mut blk.e[..rows * nb]);
-        for r in 0..rows {
-            for (j, &i) in self.ib.iter().enumerate() {
-                let q = r * nb + j;
-                let yi = y[r * d + i];
-                let v = (yi - blk.out[r * 2 * nb + nb + j]) * blk.e[q];
-                blk.in_b[q] = yi;
-                blk.out_b[q] = v;
-                y[r * d + i] = v;
-                ld[r] -= blk.s[q];
-            }
-        }
+        self.apply_block(rows, y, ld, blk, -F::one(), |y, e, t| (y - t) * e);
     }
 
     /// MLP backward of a block from blk.g_out, adding the A-part input gradient into `g`
@@ -354,7 +399,7 @@ impl Coupling {
         g: &mut [F],
         gc: Option<&mut [F]>,
     ) {
-        let (d, na, nb, nin) = (self.d, self.ia.len(), self.ib.len(), self.n_in());
+        let (d, na, nb, nin, ctx) = (self.d, self.ia.len(), self.ib.len(), self.n_in(), self.ctx);
         self.mlp.backward_block(
             p,
             rows,
@@ -363,16 +408,58 @@ impl Coupling {
             gp,
             &mut blk.g_in[..rows * nin],
         );
-        for r in 0..rows {
-            for (k, &i) in self.ia.iter().enumerate() {
-                g[r * d + i] += blk.g_in[r * nin + k];
+        if nin == 0 {
+            return;
+        }
+        let (sa, _) = self.starts();
+        let gin = &blk.g_in[..rows * nin];
+        for (gr, gi) in g[..rows * d].chunks_exact_mut(d).zip(gin.chunks_exact(nin)) {
+            for (gk, &v) in gr.iter_mut().skip(sa).step_by(2).zip(&gi[..na]) {
+                *gk += v;
             }
         }
-        if let Some(gc) = gc {
-            for r in 0..rows {
-                for k in 0..self.ctx {
-                    gc[r * self.ctx + k] += blk.g_in[r * nin + na + k];
+        if let (Some(gc), true) = (gc, ctx > 0) {
+            for (gcr, gi) in gc[..rows * ctx]
+                .chunks_exact_mut(ctx)
+                .zip(gin.chunks_exact(nin))
+            {
+                for (a, &v) in gcr.iter_mut().zip(&gi[na..]) {
+                    *a += v;
                 }
+            }
+        }
+    }
+
+    /// The B half of a block backward: for every row and j, with g_i = g[r][ib[j]], sets
+    /// (dL/ds_raw, dL/dt) in blk.g_out from `f(g_i, e, in_b, out_b, dL/dlogdet) = (g_s, g_t,
+    /// new g_i)` and writes the new g_i back.
+    #[inline(always)]
+    fn unapply_block<F: Real>(
+        &self,
+        rows: usize,
+        g: &mut [F],
+        gld: &[F],
+        blk: &mut CouplingBlock<F>,
+        f: impl Fn(F, F, F, F, F) -> (F, F, F),
+    ) {
+        let (d, nb) = (self.d, self.ib.len());
+        if nb == 0 {
+            return;
+        }
+        let (_, sb) = self.starts();
+        let it = g[..rows * d]
+            .chunks_exact_mut(d)
+            .zip(gld[..rows].iter())
+            .zip(blk.g_out.chunks_exact_mut(2 * nb))
+            .zip(blk.e.chunks_exact(nb).zip(blk.th.chunks_exact(nb)))
+            .zip(blk.in_b.chunks_exact(nb).zip(blk.out_b.chunks_exact(nb)));
+        for ((((gr, &gl), go), (e, th)), (inb, outb)) in it {
+            let (gs_out, gt_out) = go.split_at_mut(nb);
+            for (k, gi) in gr.iter_mut().skip(sb).step_by(2).enumerate().take(nb) {
+                let (gs, gt, gnew) = f(*gi, e[k], inb[k], outb[k], gl);
+                gs_out[k] = gs * (F::one() - th[k] * th[k]);
+                gt_out[k] = gt;
+                *gi = gnew;
             }
         }
     }
@@ -390,19 +477,10 @@ impl Coupling {
         gp: &mut [F],
         gc: Option<&mut [F]>,
     ) {
-        let (d, nb) = (self.d, self.ib.len());
-        for r in 0..rows {
-            for (j, &i) in self.ib.iter().enumerate() {
-                let q = r * nb + j;
-                let gy = g[r * d + i];
-                let e = blk.e[q];
-                let gs = gy * blk.in_b[q] * e + gld[r];
-                let th = blk.th[q];
-                blk.g_out[r * 2 * nb + j] = gs * (F::one() - th * th);
-                blk.g_out[r * 2 * nb + nb + j] = gy;
-                g[r * d + i] = gy * e;
-            }
-        }
+        // y = x e^s + t: dL/ds = gy x e^s + dL/dlogdet, dL/dt = gy, dL/dx = gy e^s
+        self.unapply_block(rows, g, gld, blk, |gy, e, x, _, gl| {
+            (gy * x * e + gl, gy, gy * e)
+        });
         self.st_backward_block(p, rows, blk, gp, g, gc);
     }
 
@@ -418,19 +496,11 @@ impl Coupling {
         gp: &mut [F],
         gc: Option<&mut [F]>,
     ) {
-        let (d, nb) = (self.d, self.ib.len());
-        for r in 0..rows {
-            for (j, &i) in self.ib.iter().enumerate() {
-                let q = r * nb + j;
-                let gx = g[r * d + i];
-                let e = blk.e[q];
-                let gs = -gx * blk.out_b[q] - gld[r];
-                let th = blk.th[q];
-                blk.g_out[r * 2 * nb + j] = gs * (F::one() - th * th);
-                blk.g_out[r * 2 * nb + nb + j] = -gx * e;
-                g[r * d + i] = gx * e;
-            }
-        }
+        // x = (y - t) e^-s, log-det -sum s: dL/ds = -gx x - dL/dlogdet, dL/dt = -gx e^-s,
+        // dL/dy = gx e^-s
+        self.unapply_block(rows, g, gld, blk, |gx, e, _, x, gl| {
+            (-gx * x - gl, -gx * e, gx * e)
+        });
         self.st_backward_block(p, rows, blk, gp, g, gc);
     }
 }
