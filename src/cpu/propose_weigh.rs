@@ -15,10 +15,10 @@ use std::cell::RefCell;
 use std::collections::HashMap;
 
 /// Particles per parallel task of the forward and per block of the NF-DPF.
-pub const CHUNK: usize = 128;
+pub const CHUNK: usize = 256;
 /// Particles per task of the backward, whose parameter-gradient partials are summed in task
 /// order (deterministic for any thread count): GRAD_BLOCKS blocks of CHUNK.
-pub const GRAD_BLOCKS: usize = 8;
+pub const GRAD_BLOCKS: usize = 4;
 
 /// Runs `f` on this thread's reusable value of type T (created on first use), so the block
 /// buffers are allocated once per thread, not per block or step.
