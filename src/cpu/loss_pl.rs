@@ -1,9 +1,17 @@
 //! Stage `loss_pl`: the block pseudo-likelihood of DESIGN section 2. Particles and weights are
 //! held fixed; lineages are traced back through the stored ancestors; the gradient flows only
 //! through the model's log-densities.
-use crate::model::{Model, Scratch};
+//!
+//! The NF-DPF's terms are evaluated in blocks: for each step of a PL block, the lineage states
+//! of a chunk's weighted particles form the rows of one `NfDpf::log_densities_block` call.
+use super::propose_weigh::with_thread_scratch;
+use crate::model::nf_dpf::NfBlock;
+use crate::model::{Model, NfDpf, Scratch};
 use crate::real::Real;
 use rayon::prelude::*;
+
+/// Particles per task of the NF-DPF's blocked evaluation.
+const NF_CHUNK: usize = 256;
 
 pub struct PlInputs<'a, F> {
     pub model: &'a Model,
@@ -32,6 +40,25 @@ pub fn n_blocks(t_len: usize, block: usize) -> usize {
 
 /// Returns L_PL and adds `coef` x dL_PL/dtheta to `grad` (when coef != 0).
 pub fn run<F: Real>(inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> f64 {
+    let PlInputs {
+        model,
+        p,
+        b,
+        n,
+        d,
+        m,
+        t_len,
+        block,
+        ..
+    } = *inp;
+    if let Model::Nf(nf) = model {
+        return run_nf(nf, inp, coef, grad);
+    }
+    run_particles(inp, coef, grad)
+}
+
+/// `run` one particle at a time (the known model; the NF-DPF's reference in tests).
+fn run_particles<F: Real>(inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> f64 {
     let PlInputs {
         model,
         p,
@@ -119,4 +146,188 @@ pub fn run<F: Real>(inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> f64 {
     }
     // log mu(x_start) is a constant of the state box and is left out
     scale * total
+}
+
+/// `run` for the NF-DPF in blocks: per task (trajectory, PL block, chunk of NF_CHUNK
+/// particles), the chunk's particles with non-zero weight are traced back once, then each step's
+/// lineage states are scored as one block (and its parameter gradient reduced over the block).
+fn run_nf<F: Real>(nf: &NfDpf, inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> f64 {
+    let PlInputs {
+        p,
+        b,
+        n,
+        d,
+        m,
+        t_len,
+        block,
+        ..
+    } = *inp;
+    let nchunks = n.div_ceil(NF_CHUNK);
+    let tasks: Vec<(usize, usize, usize)> = (0..b)
+        .flat_map(|bi| {
+            inp.blocks
+                .clone()
+                .flat_map(move |k| (0..nchunks).map(move |c| (bi, k, c)))
+        })
+        .collect();
+    let scale = -1.0 / (b * t_len) as f64;
+    let want_grad = coef != 0.0;
+    let np = nf.layout.len;
+    let parts: Vec<(f64, Vec<F>)> = tasks
+        .par_iter()
+        .map(|&(bi, k, c)| {
+            let s0 = k * block + 1;
+            let te = ((k + 1) * block).min(t_len);
+            let len = te - s0 + 1;
+            let mut gp = vec![F::zero(); if want_grad { np } else { 0 }];
+            // the chunk's weighted particles and their lineages: lineage[(s - s0) * rows + r]
+            let mut idx = Vec::with_capacity(NF_CHUNK);
+            let mut ws = Vec::with_capacity(NF_CHUNK);
+            for i in c * NF_CHUNK..((c + 1) * NF_CHUNK).min(n) {
+                let w = inp.lw[te][bi * n + i].exp();
+                // no weight: its score may be -inf and 0 x -inf is NaN
+                if w != F::zero() {
+                    idx.push(i);
+                    ws.push(w);
+                }
+            }
+            let rows = idx.len();
+            if rows == 0 {
+                return (0.0, gp);
+            }
+            let mut lineage = vec![0usize; len * rows];
+            for (r, &i) in idx.iter().enumerate() {
+                let mut j = i;
+                for sidx in (s0..=te).rev() {
+                    lineage[(sidx - s0) * rows + r] = j;
+                    if sidx > s0 {
+                        j = inp.anc[sidx][bi * n + j] as usize;
+                    }
+                }
+            }
+            let mut score = vec![F::zero(); rows];
+            with_thread_scratch(|blk: &mut NfBlock<F>| {
+                blk.prepare(rows, d, m);
+                for sidx in s0..=te {
+                    let lin = &lineage[(sidx - s0) * rows..(sidx - s0 + 1) * rows];
+                    let xs = inp.x[sidx];
+                    for (r, &j) in lin.iter().enumerate() {
+                        let g = bi * n + j;
+                        blk.x[r * d..(r + 1) * d].copy_from_slice(&xs[g * d..(g + 1) * d]);
+                    }
+                    let y = &inp.obs[(bi * t_len + sidx - 1) * m..(bi * t_len + sidx) * m];
+                    for r in 0..rows {
+                        blk.y[r * m..(r + 1) * m].copy_from_slice(y);
+                    }
+                    let with_dyn = sidx > s0;
+                    if with_dyn {
+                        let prev = &lineage[(sidx - 1 - s0) * rows..(sidx - s0) * rows];
+                        let xp = inp.x[sidx - 1];
+                        for (r, &j) in prev.iter().enumerate() {
+                            let g = bi * n + j;
+                            blk.parent[r * d..(r + 1) * d].copy_from_slice(&xp[g * d..(g + 1) * d]);
+                        }
+                    }
+                    nf.log_densities_block(p, rows, blk, with_dyn);
+                    for (sc, &v) in score.iter_mut().zip(&blk.logr[..rows]) {
+                        *sc += v;
+                    }
+                    if want_grad {
+                        for (g, &w) in blk.glogr[..rows].iter_mut().zip(&ws) {
+                            *g = w * F::c(coef * scale);
+                        }
+                        nf.log_densities_bwd_block(p, rows, blk, with_dyn, &mut gp);
+                    }
+                }
+            });
+            let q: f64 = ws.iter().zip(&score).map(|(&w, &sc)| (w * sc).to64()).sum();
+            (q, gp)
+        })
+        .collect();
+    let mut total = 0.0;
+    for (q, gp) in parts {
+        total += q;
+        if want_grad {
+            for (a, v) in grad.iter_mut().zip(gp) {
+                *a += v;
+            }
+        }
+    }
+    // log mu(x_start) is a constant of the state box and is left out
+    scale * total
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::NfDpfSpec;
+    use rand::{Rng, SeedableRng};
+
+    /// The blocked NF-DPF pseudo-likelihood and its gradient against the per-particle code, in
+    /// f64, with chunk tails, zero weights and a partial last PL block.
+    #[test]
+    fn blocked_pl_matches_per_particle() {
+        let (b, n, d, m, t_len, block) = (2, 300, 3, 2, 5, 2);
+        let nf = NfDpf::new(NfDpfSpec::new(d, m));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let p: Vec<f64> = nf
+            .init_params(2)
+            .iter()
+            .map(|&v| v as f64 + rng.gen_range(-0.3..0.3))
+            .collect();
+        let model = Model::Nf(nf);
+        let obs: Vec<f64> = (0..b * t_len * m)
+            .map(|_| rng.gen_range(-1.0..1.0))
+            .collect();
+        let xs: Vec<Vec<f64>> = (0..=t_len)
+            .map(|_| (0..b * n * d).map(|_| rng.gen_range(-2.0..2.0)).collect())
+            .collect();
+        let lws: Vec<Vec<f64>> = (0..=t_len)
+            .map(|_| {
+                (0..b * n)
+                    .map(|i| {
+                        if i % 7 == 3 {
+                            f64::NEG_INFINITY
+                        } else {
+                            rng.gen_range(-8.0..-4.0)
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        let ancs: Vec<Vec<u32>> = (0..=t_len)
+            .map(|_| (0..b * n).map(|_| rng.gen_range(0..n as u32)).collect())
+            .collect();
+        let x: Vec<&[f64]> = xs.iter().map(|v| &v[..]).collect();
+        let lw: Vec<&[f64]> = lws.iter().map(|v| &v[..]).collect();
+        let anc: Vec<&[u32]> = ancs.iter().map(|v| &v[..]).collect();
+        let inp = PlInputs {
+            model: &model,
+            p: &p,
+            b,
+            n,
+            d,
+            m,
+            t_len,
+            block,
+            obs: &obs,
+            x: &x,
+            lw: &lw,
+            anc: &anc,
+            blocks: 0..n_blocks(t_len, block),
+        };
+        let mut g_blk = vec![0.0; p.len()];
+        let mut g_ref = vec![0.0; p.len()];
+        let l_blk = run(&inp, 0.7, &mut g_blk);
+        let l_ref = run_particles(&inp, 0.7, &mut g_ref);
+        assert!(
+            (l_blk - l_ref).abs() < 1e-10 * l_ref.abs().max(1.0),
+            "{l_blk} vs {l_ref}"
+        );
+        let scale = g_ref.iter().fold(0f64, |a, &v| a.max(v.abs()));
+        assert!(scale > 0.0);
+        for (k, (a, b)) in g_ref.iter().zip(&g_blk).enumerate() {
+            assert!((a - b).abs() < 1e-10 * scale, "param {k}: {a} vs {b}");
+        }
+    }
 }

@@ -647,6 +647,149 @@ impl NfDpf {
         );
     }
 
+    /// Backward of `log_obs_block` with weight blk.glogr[r] per row: the parameter gradient
+    /// into `gp` and, with `want_gx`, dL/dx (through the mean and the flow's context) added to
+    /// blk.g.
+    fn log_obs_bwd_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        blk: &mut NfBlock<F>,
+        use_z1: bool,
+        want_gx: bool,
+        gp: &mut [F],
+    ) {
+        let (d, m) = (self.spec.d, self.spec.m);
+        let xs = if use_z1 { &blk.z1 } else { &blk.x };
+        blk.glogs[..m].iter_mut().for_each(|v| *v = F::zero());
+        logpdf_rows_bwd(
+            rows,
+            m,
+            &blk.v,
+            &blk.muo,
+            &blk.inv_s,
+            &blk.glogr,
+            F::one(),
+            &mut blk.gv,
+            &mut blk.gmuo,
+            false,
+            &mut blk.glogs,
+        );
+        let gx = want_gx.then_some((&mut blk.g[..], d));
+        self.obs_dense()
+            .backward(p, rows, xs, d, &blk.gmuo, m, gp, gx, true);
+        let gc = want_gx.then_some(&mut blk.g[..]);
+        self.flow_g
+            .inverse_bwd_block(p, rows, &mut blk.cgi, &mut blk.gv, &blk.glogr, gp, gc);
+        for i in 0..m {
+            gp[self.off_logs + i] += blk.glogs[i];
+        }
+    }
+
+    /// log p(x | parent) = log N(T^-1(x); mu, sigma) + log|det J_{T^-1}| per row added to
+    /// blk.logr, for blk.x, with the dynamic mean already in blk.mu.
+    fn log_dyn_block<F: Real>(&self, p: &[F], rows: usize, blk: &mut NfBlock<F>) {
+        let d = self.spec.d;
+        let logsig = &p[self.off_logsig..self.off_logsig + d];
+        blk.w[..rows * d].copy_from_slice(&blk.x[..rows * d]);
+        self.flow_t
+            .inverse_block(p, rows, &mut blk.w, &[], &mut blk.ld_ti, &mut blk.cti);
+        for r in 0..rows {
+            blk.logr[r] += blk.ld_ti[r];
+        }
+        logpdf_rows(
+            rows,
+            d,
+            &blk.w,
+            &blk.mu,
+            logsig,
+            &blk.inv_sig,
+            &mut blk.logr,
+            F::one(),
+        );
+    }
+
+    /// Backward of `log_dyn_block` with weight blk.glogr[r] per row: dL/dmu into blk.gmu
+    /// (written), dL/dx into blk.gw (written), dL/dlog sigma added to blk.glogsig and the flow's
+    /// parameter gradient into `gp`.
+    fn log_dyn_bwd_block<F: Real>(&self, p: &[F], rows: usize, blk: &mut NfBlock<F>, gp: &mut [F]) {
+        let d = self.spec.d;
+        logpdf_rows_bwd(
+            rows,
+            d,
+            &blk.w,
+            &blk.mu,
+            &blk.inv_sig,
+            &blk.glogr,
+            F::one(),
+            &mut blk.gw,
+            &mut blk.gmu,
+            false,
+            &mut blk.glogsig,
+        );
+        self.flow_t
+            .inverse_bwd_block(p, rows, &mut blk.cti, &mut blk.gw, &blk.glogr, gp, None);
+    }
+
+    /// The scale factors of a block evaluation (exp(+-log sigma), exp(-log s)).
+    fn block_scales<F: Real>(&self, p: &[F], blk: &mut NfBlock<F>) {
+        let (d, m) = (self.spec.d, self.spec.m);
+        for i in 0..d {
+            let ls = p[self.off_logsig + i];
+            blk.sig[i] = ls.exp();
+            blk.inv_sig[i] = (-ls).exp();
+        }
+        for i in 0..m {
+            blk.inv_s[i] = (-p[self.off_logs + i]).exp();
+        }
+    }
+
+    /// The pseudo-likelihood's terms for a block (loss_pl): log p(y_r | x_r), plus
+    /// log p(x_r | parent_r) when `with_dyn`, per row into blk.logr, for blk.x, blk.y and
+    /// blk.parent.
+    pub fn log_densities_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        blk: &mut NfBlock<F>,
+        with_dyn: bool,
+    ) {
+        let (d, m) = (self.spec.d, self.spec.m);
+        blk.prepare(rows, d, m);
+        self.block_scales(p, blk);
+        blk.logr[..rows].iter_mut().for_each(|v| *v = F::zero());
+        self.log_obs_block(p, rows, blk, false);
+        if with_dyn {
+            self.dyn_dense()
+                .forward(p, rows, &blk.parent, d, &mut blk.mu, d);
+            self.log_dyn_block(p, rows, blk);
+        }
+    }
+
+    /// Parameter gradient of sum_r blk.glogr[r] x (the terms of `log_densities_block`), added
+    /// to `gp` (states held fixed), right after `log_densities_block` on the same block (it
+    /// reads that evaluation's buffers).
+    pub fn log_densities_bwd_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        blk: &mut NfBlock<F>,
+        with_dyn: bool,
+        gp: &mut [F],
+    ) {
+        let d = self.spec.d;
+        self.log_obs_bwd_block(p, rows, blk, false, false, gp);
+        if with_dyn {
+            blk.glogsig[..d].iter_mut().for_each(|v| *v = F::zero());
+            self.log_dyn_bwd_block(p, rows, blk, gp);
+            for i in 0..d {
+                gp[self.off_logsig + i] += blk.glogsig[i];
+            }
+            self.dyn_dense()
+                .backward(p, rows, &blk.parent, d, &blk.gmu, d, gp, None, false);
+        }
+    }
+
     /// `propose_weigh` for a block of rows: x [rows][d] and log r [rows] from blk.parent, blk.y
     /// and blk.eps. The same arithmetic as the per-particle code (summed in another order), each
     /// coupling MLP as one matrix product per layer over the block.
@@ -654,13 +797,7 @@ impl NfDpf {
         let (d, m) = (self.spec.d, self.spec.m);
         blk.prepare(rows, d, m);
         let logsig = &p[self.off_logsig..self.off_logsig + d];
-        for i in 0..d {
-            blk.sig[i] = logsig[i].exp();
-            blk.inv_sig[i] = (-logsig[i]).exp();
-        }
-        for i in 0..m {
-            blk.inv_s[i] = (-p[self.off_logs + i]).exp();
-        }
+        self.block_scales(p, blk);
         self.dyn_dense()
             .forward(p, rows, &blk.parent, d, &mut blk.mu, d);
         for r in 0..rows {
@@ -690,22 +827,7 @@ impl NfDpf {
                 &mut blk.logr,
                 -F::one(),
             );
-            blk.w[..rows * d].copy_from_slice(&blk.x[..rows * d]);
-            self.flow_t
-                .inverse_block(p, rows, &mut blk.w, &[], &mut blk.ld_ti, &mut blk.cti);
-            for r in 0..rows {
-                blk.logr[r] += blk.ld_ti[r];
-            }
-            logpdf_rows(
-                rows,
-                d,
-                &blk.w,
-                &blk.mu,
-                logsig,
-                &blk.inv_sig,
-                &mut blk.logr,
-                F::one(),
-            );
+            self.log_dyn_block(p, rows, blk);
             self.log_obs_block(p, rows, blk, false);
         } else {
             blk.x[..rows * d].copy_from_slice(&blk.z1[..rows * d]);
@@ -729,65 +851,11 @@ impl NfDpf {
         blk.glogs[..m].iter_mut().for_each(|v| *v = F::zero());
         blk.zeros[..rows].iter_mut().for_each(|v| *v = F::zero());
         blk.g[..rows * d].copy_from_slice(&blk.gx[..rows * d]);
-        // log p(y | x): through the measurement mean and the measurement flow (x is its context)
         let bootstrap = self.flow_f.is_none();
-        {
-            let xs = if bootstrap { &blk.z1 } else { &blk.x };
-            logpdf_rows_bwd(
-                rows,
-                m,
-                &blk.v,
-                &blk.muo,
-                &blk.inv_s,
-                &blk.glogr,
-                F::one(),
-                &mut blk.gv,
-                &mut blk.gmuo,
-                false,
-                &mut blk.glogs,
-            );
-            self.obs_dense().backward(
-                p,
-                rows,
-                xs,
-                d,
-                &blk.gmuo,
-                m,
-                gp,
-                Some((&mut blk.g, d)),
-                true,
-            );
-            self.flow_g.inverse_bwd_block(
-                p,
-                rows,
-                &mut blk.cgi,
-                &mut blk.gv,
-                &blk.glogr,
-                gp,
-                Some(&mut blk.g),
-            );
-        }
-        for i in 0..m {
-            gp[self.off_logs + i] += blk.glogs[i];
-        }
+        self.log_obs_bwd_block(p, rows, blk, bootstrap, true, gp);
         let logsig_off = self.off_logsig;
         if let Some(ff) = &self.flow_f {
-            // log p(x | parent) = log N(T^-1(x); mu, sigma) + ld
-            logpdf_rows_bwd(
-                rows,
-                d,
-                &blk.w,
-                &blk.mu,
-                &blk.inv_sig,
-                &blk.glogr,
-                F::one(),
-                &mut blk.gw,
-                &mut blk.gmu,
-                false,
-                &mut blk.glogsig,
-            );
-            self.flow_t
-                .inverse_bwd_block(p, rows, &mut blk.cti, &mut blk.gw, &blk.glogr, gp, None);
+            self.log_dyn_bwd_block(p, rows, blk, gp);
             for q in 0..rows * d {
                 blk.g[q] += blk.gw[q];
             }
