@@ -40,18 +40,7 @@ pub fn n_blocks(t_len: usize, block: usize) -> usize {
 
 /// Returns L_PL and adds `coef` x dL_PL/dtheta to `grad` (when coef != 0).
 pub fn run<F: Real>(inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> f64 {
-    let PlInputs {
-        model,
-        p,
-        b,
-        n,
-        d,
-        m,
-        t_len,
-        block,
-        ..
-    } = *inp;
-    if let Model::Nf(nf) = model {
+    if let Model::Nf(nf) = inp.model {
         return run_nf(nf, inp, coef, grad);
     }
     run_particles(inp, coef, grad)
