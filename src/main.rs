@@ -199,6 +199,15 @@ struct ExpLinearArgs {
     /// a software adapter (lavapipe: measured slower batched, EXPERIMENTS.md) and the CPU path.
     #[arg(long, value_name = "K")]
     batch_runs: Option<usize>,
+    /// Train only the K-th of N disjoint slices of the runs (run i belongs to slice
+    /// i mod N + 1) into --out, e.g. one slice per Slurm array task; then merge with
+    /// --report-only. A shard writes runs/ only, no report.
+    #[arg(long, value_name = "K/N", value_parser = sdpf::experiment::linear::Shard::parse)]
+    shard: Option<sdpf::experiment::linear::Shard>,
+    /// Train nothing: write the report (results.json, summary.md, figures) over the finished
+    /// runs in --out, e.g. after the shards of a sweep have run. Give the sweep's own flags.
+    #[arg(long, conflicts_with = "shard")]
+    report_only: bool,
     #[command(flatten)]
     backend: BackendArgs,
 }
@@ -615,7 +624,7 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
 }
 
 fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
-    use sdpf::experiment::linear::{run_sweep_batched, LinearConfig};
+    use sdpf::experiment::linear::{run_sweep_with, LinearConfig, SweepOptions};
     let mut cfg = match a.preset.unwrap_or(Preset::Default) {
         Preset::Default => LinearConfig::reduced(),
         Preset::Paper => LinearConfig::paper(),
@@ -645,8 +654,18 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
         cfg.lr = v;
     }
     cfg.validate()?;
-    let total = cfg.runs().len();
-    let batch_runs = {
+    let total = match a.shard {
+        Some(sh) => (0..cfg.runs().len()).filter(|&i| sh.owns(i)).count(),
+        None => cfg.runs().len(),
+    };
+    let batch_runs = if a.report_only {
+        println!(
+            "experiment linear: report over the finished runs of {} in {}",
+            total,
+            a.out.display()
+        );
+        1
+    } else {
         let bk = backend::make(&a.backend, false)?;
         let k = match a.batch_runs {
             Some(k) => k,
@@ -655,8 +674,12 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
             }
             None => 1,
         };
+        let slice = a
+            .shard
+            .map(|sh| format!(" (shard {}/{})", sh.k, sh.n))
+            .unwrap_or_default();
         println!(
-            "experiment linear: {} runs (dims {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} iterations, backend {}, up to {k} runs side by side; results in {}",
+            "experiment linear: {}{slice} runs (dims {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} iterations, backend {}, up to {k} runs side by side; results in {}",
             total,
             cfg.dims,
             cfg.ratios,
@@ -678,11 +701,16 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
     );
     let mut reused = 0;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let rep = run_sweep_batched(
+    let opts = SweepOptions {
+        batch_runs,
+        shard: a.shard,
+        report_only: a.report_only,
+    };
+    let outcome = run_sweep_with(
         &cfg,
         &a.out,
         &a.backend,
-        batch_runs,
+        opts,
         &mut |done, total, r, was_reused| {
             reused += was_reused as usize;
             if !tty {
@@ -709,7 +737,30 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
         },
     )?;
     bar.finish_and_clear();
-    if reused > 0 {
+    let rep = outcome.report;
+    if let Some(sh) = a.shard {
+        println!(
+            "shard {}/{}: {} runs done in {} ({reused} were already there, {:.1} s); merge all \
+             shards with `sdpf experiment linear --report-only --out {}` and the sweep's flags",
+            sh.k,
+            sh.n,
+            rep.runs.len(),
+            a.out.display(),
+            rep.wall_seconds,
+            a.out.display()
+        );
+        return Ok(());
+    }
+    if a.report_only {
+        if outcome.missing > 0 {
+            println!(
+                "report over {} of {} runs: {} not finished yet",
+                rep.runs.len(),
+                outcome.total,
+                outcome.missing
+            );
+        }
+    } else if reused > 0 {
         println!(
             "resumed: {reused} of {total} runs were already done in {}",
             a.out.display()

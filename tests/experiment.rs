@@ -137,3 +137,52 @@ fn killed_sweep_resumes_without_redoing_runs() {
         assert_eq!(a.best_val_rmse, b.best_val_rmse, "{:?}", a.key);
     }
 }
+
+#[test]
+fn two_shards_merged_give_the_unsharded_results() {
+    let full = tmp("unsharded");
+    let o = cmd(&full, "cpu").output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let reference = load(&full);
+
+    let out = tmp("sharded");
+    for shard in ["1/2", "2/2"] {
+        let o = cmd(&out, "cpu").args(["--shard", shard]).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let stdout = String::from_utf8_lossy(&o.stdout);
+        assert!(
+            stdout.contains(&format!("shard {shard}: 10 runs done")),
+            "{stdout}"
+        );
+        // a shard writes runs only, no report
+        assert!(!out.join("results.json").exists());
+    }
+    let o = cmd(&out, "cpu").arg("--report-only").output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let merged = check_files(&out);
+    assert_eq!(merged.runs.len(), reference.runs.len());
+    for (a, b) in merged.runs.iter().zip(&reference.runs) {
+        assert_eq!(a.key, b.key);
+        assert_eq!(a.test_rmse, b.test_rmse, "{:?}", a.key);
+        assert_eq!(a.best_val_rmse, b.best_val_rmse, "{:?}", a.key);
+    }
+    assert_eq!(
+        serde_json::to_value(&merged.selected).unwrap(),
+        serde_json::to_value(&reference.selected).unwrap()
+    );
+    assert_eq!(merged.kalman_test_rmse, reference.kalman_test_rmse);
+
+    // bad shards and an empty folder are named errors
+    for bad in ["0/2", "3/2", "2", "a/b"] {
+        let o = cmd(&out, "cpu").args(["--shard", bad]).output().unwrap();
+        assert!(!o.status.success());
+        assert!(
+            String::from_utf8_lossy(&o.stderr).contains("--shard"),
+            "{bad}"
+        );
+    }
+    let empty = tmp("empty");
+    let o = cmd(&empty, "cpu").arg("--report-only").output().unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--report-only"));
+}

@@ -343,6 +343,53 @@ pub fn run_sweep(
     run_sweep_batched(cfg, out, be, 1, progress)
 }
 
+/// One of `n` disjoint slices of a sweep's runs (1-based `k`): run i of `LinearConfig::runs`
+/// belongs to slice i mod n + 1, so every slice gets a share of each dimension and method.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    pub k: usize,
+    pub n: usize,
+}
+
+impl Shard {
+    /// "K/N" with 1 <= K <= N.
+    pub fn parse(s: &str) -> Result<Shard, String> {
+        let bad = || format!("--shard: expected K/N with 1 <= K <= N (e.g. 3/8), got {s:?}");
+        let (k, n) = s.split_once('/').ok_or_else(bad)?;
+        let (k, n): (usize, usize) = (
+            k.trim().parse().map_err(|_| bad())?,
+            n.trim().parse().map_err(|_| bad())?,
+        );
+        if k == 0 || k > n {
+            return Err(bad());
+        }
+        Ok(Shard { k, n })
+    }
+
+    pub fn owns(&self, run_index: usize) -> bool {
+        run_index % self.n == self.k - 1
+    }
+}
+
+/// How a sweep runs: runs side by side, which slice of the runs, or no training at all.
+#[derive(Clone, Copy, Debug)]
+pub struct SweepOptions {
+    /// Up to this many unfinished runs of one dimension trained side by side (`run_batch`).
+    pub batch_runs: usize,
+    /// Train only this slice's runs (the others are not touched).
+    pub shard: Option<Shard>,
+    /// Train nothing: report over the finished runs present in the folder.
+    pub report_only: bool,
+}
+
+/// The report of a sweep and how many of its runs it covers (fewer than all for a shard or a
+/// report over a folder with runs missing).
+pub struct SweepOutcome {
+    pub report: SweepReport,
+    pub total: usize,
+    pub missing: usize,
+}
+
 /// `run_sweep` training up to `batch_runs` unfinished runs of one dimension side by side
 /// (`run_batch`); finished runs are saved at once, so a resumed sweep rebuilds its batches from
 /// the unfinished runs only.
@@ -353,17 +400,54 @@ pub fn run_sweep_batched(
     batch_runs: usize,
     progress: &mut Progress,
 ) -> Result<SweepReport, String> {
+    let opts = SweepOptions {
+        batch_runs,
+        shard: None,
+        report_only: false,
+    };
+    Ok(run_sweep_with(cfg, out, be, opts, progress)?.report)
+}
+
+/// The sweep with its options: a shard trains its slice of the runs into `out`'s layout (runs
+/// of other slices or earlier sweeps in the folder are reused as usual); `report_only` trains
+/// nothing and reports over the finished runs present, so shards run anywhere merge into one
+/// report. The report covers the runs present (of the slice, for a shard).
+pub fn run_sweep_with(
+    cfg: &LinearConfig,
+    out: &Path,
+    be: &BackendArgs,
+    opts: SweepOptions,
+    progress: &mut Progress,
+) -> Result<SweepOutcome, String> {
     cfg.validate()?;
+    let batch_runs = opts.batch_runs;
     if batch_runs == 0 {
         return Err("--batch-runs must be at least 1, got 0".into());
     }
+    if opts.report_only && !out.join("runs").is_dir() {
+        return Err(format!(
+            "--report-only: {} holds no runs/ folder (nothing to report)",
+            out.display()
+        ));
+    }
     std::fs::create_dir_all(out.join("runs")).map_err(|e| format!("{}: {e}", out.display()))?;
     let fp = cfg.run_fingerprint();
-    let keys = cfg.runs();
+    let all_keys = cfg.runs();
+    let keys: Vec<RunKey> = all_keys
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| opts.shard.is_none_or(|s| s.owns(*i)))
+        .map(|(_, k)| k.clone())
+        .collect();
     let total = keys.len();
     let t0 = std::time::Instant::now();
-    let mut bk = backend::make(be, true)?;
-    let backend_name = bk.name();
+    let (mut bk, backend_name) = if opts.report_only {
+        (None, "none (report only)".to_string())
+    } else {
+        let bk = backend::make(be, true)?;
+        let name = bk.name();
+        (Some(bk), name)
+    };
     let mut kalman_rows = Vec::new();
     let mut seed_sets: Vec<((usize, u64), SeedData)> = Vec::new();
     for key in &keys {
@@ -389,9 +473,16 @@ pub fn run_sweep_batched(
             done += 1;
             progress(done, total, &r, true);
             results[i] = Some(r);
-        } else {
+        } else if !opts.report_only {
             pending.push(i);
         }
+    }
+    if opts.report_only && done == 0 {
+        return Err(format!(
+            "--report-only: none of the sweep's {total} runs is finished in {} (same flags as \
+             the sweep that wrote them?)",
+            out.display()
+        ));
     }
     // consecutive unfinished runs of one dimension, up to batch_runs at a time
     let mut batches: Vec<Vec<usize>> = Vec::new();
@@ -405,6 +496,7 @@ pub fn run_sweep_batched(
         let bkeys: Vec<RunKey> = batch.iter().map(|&i| keys[i].clone()).collect();
         let sds: Vec<&SeedData> = bkeys.iter().map(sd_of).collect();
         let mut first_err = None;
+        let bk = bk.as_mut().expect("a backend whenever runs are pending");
         for (&i, r) in batch.iter().zip(run_batch(cfg, &bkeys, &sds, bk.as_mut())?) {
             match r {
                 Ok(r) => {
@@ -423,16 +515,21 @@ pub fn run_sweep_batched(
             return Err(e);
         }
     }
-    let results: Vec<RunResult> = results.into_iter().map(Option::unwrap).collect();
+    let missing = results.iter().filter(|r| r.is_none()).count();
+    let results: Vec<RunResult> = results.into_iter().flatten().collect();
     let selected = select(&results);
-    Ok(SweepReport {
-        experiment: "linear".into(),
-        config: serde_json::to_value(cfg).unwrap(),
-        backend: backend_name,
-        version: env!("CARGO_PKG_VERSION").into(),
-        wall_seconds: t0.elapsed().as_secs_f64(),
-        runs: results,
-        selected,
-        kalman_test_rmse: kalman_rows,
+    Ok(SweepOutcome {
+        report: SweepReport {
+            experiment: "linear".into(),
+            config: serde_json::to_value(cfg).unwrap(),
+            backend: backend_name,
+            version: env!("CARGO_PKG_VERSION").into(),
+            wall_seconds: t0.elapsed().as_secs_f64(),
+            runs: results,
+            selected,
+            kalman_test_rmse: kalman_rows,
+        },
+        total,
+        missing,
     })
 }
