@@ -200,33 +200,30 @@ fn run_nf<F: Real>(
     x: &mut [F],
     logr: &mut [F],
 ) {
-    let Dims { d, m, .. } = dims;
-    x.par_chunks_mut(CHUNK * d)
-        .zip(logr.par_chunks_mut(CHUNK))
+    let Dims { n, d, m, .. } = dims;
+    // blocks never straddle trajectories, so a trajectory's particles get the same arithmetic
+    // whichever trajectories share the pass (trajectory groups, checkpoint replays)
+    x.par_chunks_mut(n * d)
+        .zip(logr.par_chunks_mut(n))
         .enumerate()
-        .for_each(|(c, (xc, lc))| {
-            with_thread_scratch(|blk: &mut NfBlock<F>| {
-                let rows = lc.len();
-                blk.prepare(rows, d, m);
-                let mut raw = [0f32; crate::model::mlp::Mlp::MAX_WIDTH];
-                for r in 0..rows {
-                    gather(
-                        blk,
-                        r,
-                        c * CHUNK + r,
-                        rng,
-                        t,
-                        dims,
-                        obs,
-                        x_prev,
-                        anc,
-                        &mut raw[..d],
-                    );
-                }
-                nf.propose_weigh_block(p, rows, blk);
-                xc.copy_from_slice(&blk.x[..rows * d]);
-                lc.copy_from_slice(&blk.logr[..rows]);
-            })
+        .for_each(|(bi, (xt, lt))| {
+            xt.par_chunks_mut(CHUNK * d)
+                .zip(lt.par_chunks_mut(CHUNK))
+                .enumerate()
+                .for_each(|(c, (xc, lc))| {
+                    with_thread_scratch(|blk: &mut NfBlock<F>| {
+                        let rows = lc.len();
+                        blk.prepare(rows, d, m);
+                        let mut raw = [0f32; crate::model::mlp::Mlp::MAX_WIDTH];
+                        for r in 0..rows {
+                            let g = bi * n + c * CHUNK + r;
+                            gather(blk, r, g, rng, t, dims, obs, x_prev, anc, &mut raw[..d]);
+                        }
+                        nf.propose_weigh_block(p, rows, blk);
+                        xc.copy_from_slice(&blk.x[..rows * d]);
+                        lc.copy_from_slice(&blk.logr[..rows]);
+                    })
+                })
         });
 }
 
@@ -248,47 +245,69 @@ fn bwd_nf<F: Real>(
     du: &[F],
     gpar: &mut [F],
 ) -> Vec<F> {
-    let Dims { d, m, .. } = dims;
+    let Dims { n, d, m, .. } = dims;
     let np = nf.layout.len;
     let task = CHUNK * GRAD_BLOCKS;
+    // tasks (and so blocks) within one trajectory, as in the forward; partials kept in
+    // (trajectory, task) order for the fixed-order sum
     let partials: Vec<Vec<F>> = gpar
-        .par_chunks_mut(task * d)
+        .par_chunks_mut(n * d)
         .enumerate()
-        .map(|(c, gc)| {
-            let mut gp = vec![F::zero(); np];
-            gc.iter_mut().for_each(|v| *v = F::zero());
-            with_thread_scratch(|blk: &mut NfBlock<F>| {
-                blk.prepare(CHUNK, d, m);
-                let mut raw = [0f32; crate::model::mlp::Mlp::MAX_WIDTH];
-                let mut rows_of = [0usize; CHUNK];
-                let count = gc.len() / d;
-                let mut k = 0;
-                while k < count {
-                    let mut rows = 0;
-                    while k < count && rows < CHUNK {
-                        let g = c * task + k;
-                        let gx = &dx[g * d..(g + 1) * d];
-                        let idle = du[g] == F::zero() && gx.iter().all(|&v| v == F::zero());
-                        if lw[g] != F::neg_infinity() && !idle {
-                            gather(blk, rows, g, rng, t, dims, obs, x_prev, anc, &mut raw[..d]);
-                            blk.gx[rows * d..(rows + 1) * d].copy_from_slice(gx);
-                            blk.glogr[rows] = du[g];
-                            rows_of[rows] = k;
-                            rows += 1;
+        .map(|(bi, gt)| {
+            gt.par_chunks_mut(task * d)
+                .enumerate()
+                .map(|(c, gc)| {
+                    let first = bi * n + c * task;
+                    let mut gp = vec![F::zero(); np];
+                    gc.iter_mut().for_each(|v| *v = F::zero());
+                    with_thread_scratch(|blk: &mut NfBlock<F>| {
+                        blk.prepare(CHUNK, d, m);
+                        let mut raw = [0f32; crate::model::mlp::Mlp::MAX_WIDTH];
+                        let mut rows_of = [0usize; CHUNK];
+                        let count = gc.len() / d;
+                        let mut k = 0;
+                        while k < count {
+                            let mut rows = 0;
+                            while k < count && rows < CHUNK {
+                                let g = first + k;
+                                let gx = &dx[g * d..(g + 1) * d];
+                                let idle = du[g] == F::zero() && gx.iter().all(|&v| v == F::zero());
+                                if lw[g] != F::neg_infinity() && !idle {
+                                    gather(
+                                        blk,
+                                        rows,
+                                        g,
+                                        rng,
+                                        t,
+                                        dims,
+                                        obs,
+                                        x_prev,
+                                        anc,
+                                        &mut raw[..d],
+                                    );
+                                    blk.gx[rows * d..(rows + 1) * d].copy_from_slice(gx);
+                                    blk.glogr[rows] = du[g];
+                                    rows_of[rows] = k;
+                                    rows += 1;
+                                }
+                                k += 1;
+                            }
+                            if rows > 0 {
+                                nf.propose_weigh_bwd_block(p, rows, blk, &mut gp);
+                                for (r, &kk) in rows_of[..rows].iter().enumerate() {
+                                    gc[kk * d..(kk + 1) * d]
+                                        .copy_from_slice(&blk.gparent[r * d..(r + 1) * d]);
+                                }
+                            }
                         }
-                        k += 1;
-                    }
-                    if rows > 0 {
-                        nf.propose_weigh_bwd_block(p, rows, blk, &mut gp);
-                        for (r, &kk) in rows_of[..rows].iter().enumerate() {
-                            gc[kk * d..(kk + 1) * d]
-                                .copy_from_slice(&blk.gparent[r * d..(r + 1) * d]);
-                        }
-                    }
-                }
-            });
-            gp
+                    });
+                    gp
+                })
+                .collect::<Vec<_>>()
         })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .flatten()
         .collect();
     let mut total = vec![F::zero(); np];
     for part in partials {
