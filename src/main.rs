@@ -190,6 +190,14 @@ struct ExpLinearArgs {
     iterations: Option<usize>,
     #[arg(long)]
     lr: Option<f64>,
+    /// Scale each run's gradient down to this norm when longer (0: off; default: 10 in the
+    /// paper preset, 0 in the reduced default).
+    #[arg(long)]
+    clip: Option<f64>,
+    /// Ramp each run's learning rate up over its first this many iterations (default: 50 in
+    /// the paper preset, 0 in the reduced default).
+    #[arg(long)]
+    warmup: Option<usize>,
     /// Output folder; a sweep started again with the same folder resumes.
     #[arg(long, default_value = "results/linear")]
     out: PathBuf,
@@ -652,6 +660,12 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
     }
     if let Some(v) = a.lr {
         cfg.lr = v;
+    }
+    if let Some(v) = a.clip {
+        cfg.clip = v;
+    }
+    if let Some(v) = a.warmup {
+        cfg.warmup = v;
     }
     cfg.validate()?;
     let total = match a.shard {

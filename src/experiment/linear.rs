@@ -29,6 +29,12 @@ pub struct LinearConfig {
     pub alpha: f64,
     pub hidden: Vec<usize>,
     pub layers: usize,
+    /// Gradient-norm clip of every run (`TrainConfig::clip`; 0: off).
+    #[serde(default)]
+    pub clip: f64,
+    /// Learning-rate warm-up iterations of every run (`TrainConfig::warmup`).
+    #[serde(default)]
+    pub warmup: usize,
 }
 
 impl LinearConfig {
@@ -52,6 +58,10 @@ impl LinearConfig {
             alpha: 0.5,
             hidden: vec![32],
             layers: 2,
+            // what `sdpf train` defaults to: the settings that made training at d = 10 stable
+            // (EXPERIMENTS.md, "Training at d = 10 with every step labelled")
+            clip: 10.0,
+            warmup: 50,
         }
     }
 
@@ -69,6 +79,9 @@ impl LinearConfig {
             hidden: vec![16],
             val_every: 10,
             patience: 0,
+            // 40 iterations: no clipping or warm-up (none of its runs needs a recovery)
+            clip: 0.0,
+            warmup: 0,
             ..Self::paper()
         }
     }
@@ -76,6 +89,12 @@ impl LinearConfig {
     pub fn validate(&self) -> Result<(), String> {
         for &r in &self.ratios {
             train::label_mask(1, 1, r, 0)?;
+        }
+        if !(self.clip.is_finite() && self.clip >= 0.0) {
+            return Err(format!(
+                "--clip must be a finite number >= 0, got {}",
+                self.clip
+            ));
         }
         if self.dims.contains(&0) {
             return Err("--dims: every dimension must be at least 1".into());
@@ -136,7 +155,7 @@ impl LinearConfig {
             "particles": self.particles, "iterations": self.iterations, "lr": self.lr,
             "val_every": self.val_every, "patience": self.patience, "trajectories": self.trajectories,
             "steps": self.steps, "kappa": self.kappa, "alpha": self.alpha, "hidden": self.hidden,
-            "layers": self.layers,
+            "layers": self.layers, "clip": self.clip, "warmup": self.warmup,
         })
     }
 }
@@ -231,6 +250,8 @@ fn run_setup(cfg: &LinearConfig, key: &RunKey) -> (NfDpf, TrainConfig) {
         val_every: cfg.val_every,
         patience: cfg.patience,
         seed: key.seed,
+        clip: cfg.clip,
+        warmup: cfg.warmup,
         ..Default::default()
     };
     (NfDpf::new(spec), tc)
