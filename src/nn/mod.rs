@@ -8,6 +8,7 @@
 //! flat parameter vector (`model::Layout`), W row-major [n_out][n_in] as the per-particle code
 //! and the GPU kernels read it. Nothing here allocates: callers own the buffers and reuse them.
 pub mod act;
+pub mod conv;
 pub mod dense;
 
 pub use act::Activation;
