@@ -28,6 +28,7 @@
 pub mod cli;
 mod geometry;
 mod io;
+pub mod model;
 mod render;
 mod rng;
 mod sim;

@@ -1,0 +1,733 @@
+//! The maze DPF's learnt measurement model (after Wen et al. 2021): an observation encoder
+//! e_o (convolutions), a state encoder e_s (MLP), the cosine likelihood
+//! l = 1 / (1e-8 + 1 - cos(e_o(y), e_s(x))), and the decoder of the auto-encoder loss, with
+//! exact backward passes over blocks of images and particles.
+//!
+//! All layers run over whole blocks through `crate::nn` (matrix products via `gemm`): the
+//! observation encoder and decoder over a batch of images, the state encoder over all particles
+//! of a block of trajectories and steps.
+use super::sim::MazeDataset;
+use crate::model::Layout;
+use crate::nn::conv::{dropout_backward, dropout_forward, Conv, ConvT, Grid};
+use crate::nn::{ensure, Activation, Dense};
+use crate::real::Real;
+use rand::{Rng as _, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+/// Values of one normalised 24x24x3 observation.
+pub const IMG: usize = 24 * 24 * 3;
+/// Width of the encodings.
+pub const ENC: usize = 128;
+/// Width of the state features ((x - m)/s, (y - m)/s, cos w, sin w).
+pub const FEAT: usize = 4;
+/// Flattened 3x3x64 feature map between the convolutions and the dense layers.
+const FLAT: usize = 576;
+/// Epsilon of the likelihood's denominator.
+pub const LIK_EPS: f64 = 1e-8;
+/// Epsilon under the square roots of the encodings' norms (an all-zero encoding has cos 0).
+const NORM_EPS: f64 = 1e-12;
+
+/// Normalisation constants from the training split.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct MazeNorm {
+    /// Per-pixel mean image (0..255 scale, HWC).
+    pub pix_mean: Vec<f32>,
+    /// Per-channel standard deviation of the mean-subtracted pixels.
+    pub chan_std: [f32; 3],
+    /// Mean position of the training states.
+    pub pos_mean: [f32; 2],
+    /// Mean of the x and y standard deviations of the training states.
+    pub pos_scale: f32,
+    /// Mean step length of the training trajectories (the supervised loss's position unit).
+    pub step_len: f32,
+}
+
+impl MazeNorm {
+    pub fn from_train(d: &MazeDataset) -> MazeNorm {
+        let n_img = d.n_traj * d.t_len;
+        let mut mean = vec![0f64; IMG];
+        for k in 0..n_img {
+            for (m, &v) in mean.iter_mut().zip(&d.images[k * IMG..(k + 1) * IMG]) {
+                *m += v as f64;
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= n_img.max(1) as f64);
+        let mut var = [0f64; 3];
+        for k in 0..n_img {
+            for (i, &v) in d.images[k * IMG..(k + 1) * IMG].iter().enumerate() {
+                let e = v as f64 - mean[i];
+                var[i % 3] += e * e;
+            }
+        }
+        let per = (n_img * IMG / 3).max(1) as f64;
+        let chan_std = var.map(|v| ((v / per).sqrt().max(1e-3)) as f32);
+        let (mut sx, mut sy, mut sxx, mut syy) = (0f64, 0f64, 0f64, 0f64);
+        for s in &d.states {
+            sx += s[0] as f64;
+            sy += s[1] as f64;
+            sxx += (s[0] as f64).powi(2);
+            syy += (s[1] as f64).powi(2);
+        }
+        let n = d.states.len().max(1) as f64;
+        let (mx, my) = (sx / n, sy / n);
+        let sdx = (sxx / n - mx * mx).max(0.0).sqrt();
+        let sdy = (syy / n - my * my).max(0.0).sqrt();
+        let (mut len, mut cnt) = (0f64, 0usize);
+        for i in 0..d.n_traj {
+            for t in 1..d.t_len {
+                let (a, b) = (d.state(i, t - 1), d.state(i, t));
+                len += ((b[0] - a[0]) as f64).hypot((b[1] - a[1]) as f64);
+                cnt += 1;
+            }
+        }
+        MazeNorm {
+            pix_mean: mean.iter().map(|&v| v as f32).collect(),
+            chan_std,
+            pos_mean: [mx as f32, my as f32],
+            pos_scale: ((sdx + sdy) / 2.0).max(1e-3) as f32,
+            step_len: if cnt > 0 {
+                (len / cnt as f64).max(1e-3) as f32
+            } else {
+                1.0
+            },
+        }
+    }
+
+    /// out [IMG] = the normalised image.
+    pub fn image<F: Real>(&self, img: &[u8], out: &mut [F]) {
+        for (i, (o, &v)) in out.iter_mut().zip(img).enumerate() {
+            *o = F::f((v as f32 - self.pix_mean[i]) / self.chan_std[i % 3]);
+        }
+    }
+
+    /// The state features of a pose.
+    pub fn features<F: Real>(&self, x: &[F], out: &mut [F]) {
+        let s = F::f(self.pos_scale);
+        out[0] = (x[0] - F::f(self.pos_mean[0])) / s;
+        out[1] = (x[1] - F::f(self.pos_mean[1])) / s;
+        out[2] = x[2].cos();
+        out[3] = x[2].sin();
+    }
+}
+
+/// Layer geometry and parameter offsets of the maze model.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct MazeNet {
+    pub layout: Layout,
+    pub conv: [Conv; 3],
+    pub enc_fc: Dense,
+    pub se: [Dense; 4],
+    pub dec_fc: Dense,
+    pub deconv: [ConvT; 3],
+}
+
+impl Default for MazeNet {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+fn dense(l: &mut Layout, name: &str, n_in: usize, n_out: usize) -> Dense {
+    let w = l.push(format!("{name}.w"), &[n_out, n_in]);
+    let b = l.push(format!("{name}.b"), &[n_out]);
+    Dense { n_in, n_out, w, b }
+}
+
+impl MazeNet {
+    /// The reference architecture: e_o 3x3/2 convolutions with 16, 32, 64 channels
+    /// (24 -> 12 -> 6 -> 3), dense 576 -> 128; e_s 4 -> 16 -> 32 -> 64 -> 128; decoder dense
+    /// 128 -> 576, 3x3/2 transposed convolutions with 32, 16, 3 channels (3 -> 6 -> 12 -> 24).
+    pub fn new() -> MazeNet {
+        let mut l = Layout::default();
+        let chans = [3usize, 16, 32, 64];
+        let mut grid = Grid { h: 24, w: 24 };
+        let conv = std::array::from_fn(|k| {
+            let (ci, co) = (chans[k], chans[k + 1]);
+            let w = l.push(format!("enc.conv{k}.w"), &[co, 9 * ci]);
+            let b = l.push(format!("enc.conv{k}.b"), &[co]);
+            let c = Conv {
+                grid,
+                c_in: ci,
+                c_out: co,
+                w,
+                b,
+            };
+            let (h, ww) = grid.small();
+            grid = Grid { h, w: ww };
+            c
+        });
+        let enc_fc = dense(&mut l, "enc.fc", FLAT, ENC);
+        let dims = [FEAT, 16, 32, 64, ENC];
+        let se = std::array::from_fn(|k| dense(&mut l, &format!("se.fc{k}"), dims[k], dims[k + 1]));
+        let dec_fc = dense(&mut l, "dec.fc", ENC, FLAT);
+        let dchans = [64usize, 32, 16, 3];
+        let dgrids = [6usize, 12, 24];
+        let deconv = std::array::from_fn(|k| {
+            let (ci, co) = (dchans[k], dchans[k + 1]);
+            let w = l.push(format!("dec.deconv{k}.w"), &[9 * co, ci]);
+            let b = l.push(format!("dec.deconv{k}.b"), &[co]);
+            ConvT {
+                grid: Grid {
+                    h: dgrids[k],
+                    w: dgrids[k],
+                },
+                c_in: ci,
+                c_out: co,
+                w,
+                b,
+            }
+        });
+        MazeNet {
+            layout: l,
+            conv,
+            enc_fc,
+            se,
+            dec_fc,
+            deconv,
+        }
+    }
+
+    pub fn n_params(&self) -> usize {
+        self.layout.len
+    }
+
+    /// He-normal weights (std sqrt(2 / fan_in)) for the ReLU layers, std sqrt(1 / fan_in) for
+    /// the linear outputs (e_s's last layer, the decoder's last layer), zero biases.
+    pub fn init_params(&self, seed: u64) -> Vec<f32> {
+        let mut p = vec![0f32; self.n_params()];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6d61_7a65);
+        let mut fill = |off: usize, n: usize, fan_in: usize, gain: f32| {
+            let s = (gain / fan_in as f32).sqrt();
+            for v in &mut p[off..off + n] {
+                let (u1, u2): (f32, f32) = (rng.gen_range(1e-7..1.0), rng.gen());
+                *v = s * (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos();
+            }
+        };
+        for c in &self.conv {
+            fill(c.w, 9 * c.c_in * c.c_out, 9 * c.c_in, 2.0);
+        }
+        fill(
+            self.enc_fc.w,
+            self.enc_fc.n_in * self.enc_fc.n_out,
+            FLAT,
+            2.0,
+        );
+        for (k, d) in self.se.iter().enumerate() {
+            fill(
+                d.w,
+                d.n_in * d.n_out,
+                d.n_in,
+                if k == 3 { 1.0 } else { 2.0 },
+            );
+        }
+        fill(self.dec_fc.w, ENC * FLAT, ENC, 2.0);
+        for (k, c) in self.deconv.iter().enumerate() {
+            // fan-in of a transposed-convolution output: about 9/4 taps x c_in
+            let fan = (9 * c.c_in).div_ceil(4);
+            fill(
+                c.w,
+                9 * c.c_in * c.c_out,
+                fan,
+                if k == 2 { 1.0 } else { 2.0 },
+            );
+        }
+        p
+    }
+}
+
+/// What the observation encoder's backward needs, for a block of images.
+#[derive(Clone, Debug, Default)]
+pub struct ObsCache<F> {
+    pub n: usize,
+    /// Normalised images [n][IMG].
+    pub x: Vec<F>,
+    a: [Vec<F>; 3],
+    /// Flattened conv output after dropout [n][576].
+    drop: Vec<F>,
+    /// Encodings [n][ENC] (after the ReLU).
+    pub e: Vec<F>,
+    /// Dropout mask over [n][576] (empty: no dropout).
+    pub mask: Vec<bool>,
+    pub rate: f64,
+    cols: Vec<F>,
+    dcols: Vec<F>,
+    g: [Vec<F>; 3],
+    gdrop: Vec<F>,
+}
+
+/// What the state encoder's backward needs, for a block of rows.
+#[derive(Clone, Debug, Default)]
+pub struct StateCache<F> {
+    pub rows: usize,
+    /// Features [rows][FEAT].
+    pub f: Vec<F>,
+    h: [Vec<F>; 3],
+    /// Encodings [rows][ENC] (linear output).
+    pub s: Vec<F>,
+    g: [Vec<F>; 3],
+}
+
+/// The decoder's activations for a block of images.
+#[derive(Clone, Debug, Default)]
+pub struct DecCache<F> {
+    pub n: usize,
+    h: Vec<F>,
+    d: [Vec<F>; 2],
+    /// Reconstructions [n][IMG].
+    pub out: Vec<F>,
+    cols: Vec<F>,
+    g: [Vec<F>; 3],
+    gout: Vec<F>,
+}
+
+impl MazeNet {
+    /// Encode `cache.n` normalised images in `cache.x` into `cache.e`, with dropout on the
+    /// flattened conv output when `cache.mask` is non-empty.
+    pub fn encode_obs<F: Real>(&self, p: &[F], c: &mut ObsCache<F>) {
+        let n = c.n;
+        for (k, l) in self.conv.iter().enumerate() {
+            let mut y = std::mem::take(&mut c.a[k]);
+            ensure(&mut y, n * l.out_len());
+            let x: &[F] = if k == 0 { &c.x } else { &c.a[k - 1] };
+            l.forward(p, n, x, &mut y, &mut c.cols);
+            Activation::Relu.forward(&mut y[..n * l.out_len()]);
+            c.a[k] = y;
+        }
+        ensure(&mut c.drop, n * FLAT);
+        c.drop[..n * FLAT].copy_from_slice(&c.a[2][..n * FLAT]);
+        if !c.mask.is_empty() {
+            assert_eq!(c.mask.len(), n * FLAT, "dropout mask shape");
+            dropout_forward(&mut c.drop[..n * FLAT], &c.mask, c.rate);
+        }
+        ensure(&mut c.e, n * ENC);
+        self.enc_fc.forward(p, n, &c.drop, FLAT, &mut c.e, ENC);
+        Activation::Relu.forward(&mut c.e[..n * ENC]);
+    }
+
+    /// gp += dL/dparams of the observation encoder, from `ge` = dL/de [n][ENC] (clobbered).
+    pub fn encode_obs_bwd<F: Real>(
+        &self,
+        p: &[F],
+        c: &mut ObsCache<F>,
+        ge: &mut [F],
+        gp: &mut [F],
+    ) {
+        let n = c.n;
+        Activation::Relu.backward(&c.e[..n * ENC], &mut ge[..n * ENC]);
+        ensure(&mut c.gdrop, n * FLAT);
+        self.enc_fc.backward(
+            p,
+            n,
+            &c.drop,
+            FLAT,
+            ge,
+            ENC,
+            gp,
+            Some((&mut c.gdrop[..], FLAT)),
+            false,
+        );
+        if !c.mask.is_empty() {
+            dropout_backward(&mut c.gdrop[..n * FLAT], &c.mask, c.rate);
+        }
+        ensure(&mut c.g[2], n * FLAT);
+        c.g[2][..n * FLAT].copy_from_slice(&c.gdrop[..n * FLAT]);
+        for k in (0..3).rev() {
+            let l = &self.conv[k];
+            Activation::Relu.backward(&c.a[k][..n * l.out_len()], &mut c.g[k][..n * l.out_len()]);
+            let (lo, hi) = c.g.split_at_mut(k);
+            let gy = &hi[0];
+            let x: &[F] = if k == 0 { &c.x } else { &c.a[k - 1] };
+            let gx = if k == 0 {
+                None
+            } else {
+                ensure(&mut lo[k - 1], n * l.in_len());
+                Some(&mut lo[k - 1][..])
+            };
+            l.backward(p, n, x, gy, gp, gx, &mut c.cols, &mut c.dcols);
+        }
+    }
+
+    /// Encode the features in rows r0 .. r0 + rows of `c.f` into `c.s` (the cache holds
+    /// `c.rows` rows in all; call `StateCache::reserve` first).
+    pub fn encode_states<F: Real>(&self, p: &[F], c: &mut StateCache<F>, r0: usize, rows: usize) {
+        let widths = [16usize, 32, 64];
+        let relu =
+            |y: &mut [F], w: usize| Activation::Relu.forward(&mut y[r0 * w..(r0 + rows) * w]);
+        let [h0, h1, h2] = &mut c.h;
+        let se = &self.se;
+        se[0].forward(p, rows, &c.f[r0 * FEAT..], FEAT, &mut h0[r0 * 16..], 16);
+        relu(h0, 16);
+        se[1].forward(p, rows, &h0[r0 * 16..], 16, &mut h1[r0 * 32..], 32);
+        relu(h1, 32);
+        se[2].forward(p, rows, &h1[r0 * 32..], 32, &mut h2[r0 * 64..], 64);
+        relu(h2, 64);
+        se[3].forward(
+            p,
+            rows,
+            &h2[r0 * widths[2]..],
+            64,
+            &mut c.s[r0 * ENC..],
+            ENC,
+        );
+    }
+
+    /// gp += dL/dparams of the state encoder over all `c.rows` rows, from `gs` [rows][ENC].
+    pub fn encode_states_bwd<F: Real>(
+        &self,
+        p: &[F],
+        c: &mut StateCache<F>,
+        gs: &[F],
+        gp: &mut [F],
+    ) {
+        let rows = c.rows;
+        let widths = [16usize, 32, 64];
+        for k in (0..4).rev() {
+            let l = &self.se[k];
+            let (x, ldx): (&[F], usize) = if k == 0 {
+                (&c.f, FEAT)
+            } else {
+                (&c.h[k - 1], widths[k - 1])
+            };
+            let (lo, hi) = c.g.split_at_mut(k.min(3));
+            let gy: &[F] = if k == 3 { gs } else { &hi[0] };
+            let gx = if k == 0 {
+                None
+            } else {
+                ensure(&mut lo[k - 1], rows * widths[k - 1]);
+                Some((&mut lo[k - 1][..], widths[k - 1]))
+            };
+            l.backward(p, rows, x, ldx, gy, l.n_out, gp, gx, false);
+            if k > 0 {
+                let w = widths[k - 1];
+                Activation::Relu.backward(&c.h[k - 1][..rows * w], &mut c.g[k - 1][..rows * w]);
+            }
+        }
+    }
+
+    /// Decode `n` encodings [n][ENC] into `c.out`.
+    pub fn decode<F: Real>(&self, p: &[F], n: usize, e: &[F], c: &mut DecCache<F>) {
+        c.n = n;
+        ensure(&mut c.h, n * FLAT);
+        self.dec_fc.forward(p, n, e, ENC, &mut c.h, FLAT);
+        Activation::Relu.forward(&mut c.h[..n * FLAT]);
+        for k in 0..3 {
+            let l = &self.deconv[k];
+            let mut y = if k < 2 {
+                std::mem::take(&mut c.d[k])
+            } else {
+                std::mem::take(&mut c.out)
+            };
+            ensure(&mut y, n * l.out_len());
+            let x: &[F] = if k == 0 { &c.h } else { &c.d[k - 1] };
+            l.forward(p, n, x, &mut y, &mut c.cols);
+            if k < 2 {
+                Activation::Relu.forward(&mut y[..n * l.out_len()]);
+                c.d[k] = y;
+            } else {
+                c.out = y;
+            }
+        }
+    }
+
+    /// The auto-encoder loss of `c.n` images: mean over all values of (decode(e) - x)^2 against
+    /// the normalised images `x`; adds `w` x its gradient to `gp` and to `ge` [n][ENC]. `scale`
+    /// divides the sum (pass n x IMG for a plain mean; a larger count for a block's share).
+    #[allow(clippy::too_many_arguments)]
+    pub fn ae_loss<F: Real>(
+        &self,
+        p: &[F],
+        n: usize,
+        e: &[F],
+        x: &[F],
+        count: usize,
+        w: f64,
+        c: &mut DecCache<F>,
+        gp: &mut [F],
+        ge: &mut [F],
+    ) -> f64 {
+        self.decode(p, n, e, c);
+        let len = n * IMG;
+        ensure(&mut c.gout, len);
+        let mut sum = 0f64;
+        let k = F::c(2.0 * w / count as f64);
+        for i in 0..len {
+            let r = c.out[i] - x[i];
+            sum += (r * r).to64();
+            c.gout[i] = k * r;
+        }
+        if w != 0.0 {
+            let [l0, l1, l2] = &self.deconv;
+            let mut dc = std::mem::take(&mut c.cols);
+            ensure(&mut c.g[1], n * l2.in_len());
+            l2.backward(p, n, &c.d[1], &c.gout, gp, Some(&mut c.g[1][..]), &mut dc);
+            let m = n * l2.in_len();
+            Activation::Relu.backward(&c.d[1][..m], &mut c.g[1][..m]);
+            ensure(&mut c.g[0], n * l1.in_len());
+            {
+                let (g0, g1) = c.g.split_at_mut(1);
+                l1.backward(p, n, &c.d[0], &g1[0], gp, Some(&mut g0[0][..]), &mut dc);
+            }
+            let m = n * l1.in_len();
+            Activation::Relu.backward(&c.d[0][..m], &mut c.g[0][..m]);
+            ensure(&mut c.g[2], n * FLAT);
+            {
+                let (lo, hi) = c.g.split_at_mut(2);
+                l0.backward(p, n, &c.h, &lo[0], gp, Some(&mut hi[0][..]), &mut dc);
+            }
+            Activation::Relu.backward(&c.h[..n * FLAT], &mut c.g[2][..n * FLAT]);
+            self.dec_fc
+                .backward(p, n, e, ENC, &c.g[2], FLAT, gp, Some((ge, ENC)), true);
+            c.cols = dc;
+        }
+        sum / count as f64
+    }
+}
+
+impl<F: Real> StateCache<F> {
+    /// Room for `rows` rows.
+    pub fn reserve(&mut self, rows: usize) {
+        self.rows = rows;
+        ensure(&mut self.f, rows * FEAT);
+        for (k, w) in [16usize, 32, 64].iter().enumerate() {
+            ensure(&mut self.h[k], rows * w);
+        }
+        ensure(&mut self.s, rows * ENC);
+    }
+}
+
+/// Cosine log-likelihoods: logr[i] = -ln(1e-8 + 1 - cos(o, s_i)) for the rows of `s`
+/// ([rows][ENC]); `cos` keeps the cosines for the backward.
+pub fn cosine_loglik<F: Real>(o: &[F], s: &[F], logr: &mut [F], cos: &mut [F]) {
+    let no = (dot(o, o) + F::c(NORM_EPS)).sqrt();
+    for (i, (lr, c)) in logr.iter_mut().zip(cos.iter_mut()).enumerate() {
+        let si = &s[i * ENC..(i + 1) * ENC];
+        let ns = (dot(si, si) + F::c(NORM_EPS)).sqrt();
+        *c = dot(o, si) / (no * ns);
+        *lr = -(F::c(LIK_EPS) + F::one() - *c).ln();
+    }
+}
+
+/// Backward of `cosine_loglik`: adds dL/do to `go` and writes dL/ds_i into `gs` rows, from
+/// `glogr` = dL/dlogr.
+pub fn cosine_loglik_bwd<F: Real>(
+    o: &[F],
+    s: &[F],
+    cos: &[F],
+    glogr: &[F],
+    go: &mut [F],
+    gs: &mut [F],
+) {
+    let no = (dot(o, o) + F::c(NORM_EPS)).sqrt();
+    for (i, (&c, &g)) in cos.iter().zip(glogr).enumerate() {
+        let si = &s[i * ENC..(i + 1) * ENC];
+        let gsi = &mut gs[i * ENC..(i + 1) * ENC];
+        if g == F::zero() {
+            gsi.iter_mut().for_each(|v| *v = F::zero());
+            continue;
+        }
+        let ns = (dot(si, si) + F::c(NORM_EPS)).sqrt();
+        // dlogr/dcos = 1 / (eps + 1 - cos)
+        let gc = g / (F::c(LIK_EPS) + F::one() - c);
+        let a = gc / (no * ns);
+        let bs = gc * c / (ns * ns);
+        let bo = gc * c / (no * no);
+        for k in 0..ENC {
+            gsi[k] = a * o[k] - bs * si[k];
+            go[k] += a * si[k] - bo * o[k];
+        }
+    }
+}
+
+#[inline]
+fn dot<F: Real>(a: &[F], b: &[F]) -> F {
+    // four partial sums: lets the loop vectorise without reassociation
+    let mut acc = [F::zero(); 4];
+    let n = a.len() / 4 * 4;
+    for k in (0..n).step_by(4) {
+        for j in 0..4 {
+            acc[j] += a[k + j] * b[k + j];
+        }
+    }
+    let mut s = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+    for k in n..a.len() {
+        s += a[k] * b[k];
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(net: &MazeNet) -> Vec<f64> {
+        // biases non-zero too, so every path is exercised
+        let mut p: Vec<f64> = net.init_params(3).iter().map(|&v| v as f64).collect();
+        for (i, v) in p.iter_mut().enumerate() {
+            *v += 0.02 * ((i as f64) * 0.77).sin();
+        }
+        p
+    }
+
+    /// Parameter indices to check: a few from every entry of the layout.
+    fn sample_idx(net: &MazeNet, prefix: &str) -> Vec<usize> {
+        let mut v = vec![];
+        for e in net
+            .layout
+            .entries
+            .iter()
+            .filter(|e| e.name.starts_with(prefix))
+        {
+            let n = e.len();
+            for j in 0..5 {
+                v.push(e.offset + (j * 7919 + 13) % n);
+            }
+        }
+        v
+    }
+
+    fn fd_check(p: &[f64], idx: &[usize], grad: &[f64], loss: &dyn Fn(&[f64]) -> f64, what: &str) {
+        let h = 1e-6;
+        for &k in idx {
+            let (mut a, mut b) = (p.to_vec(), p.to_vec());
+            a[k] += h;
+            b[k] -= h;
+            let fd = (loss(&a) - loss(&b)) / (2.0 * h);
+            let tol = 1e-6 * (1.0 + fd.abs().max(grad[k].abs())) + 1e-7;
+            assert!(
+                (fd - grad[k]).abs() < tol,
+                "{what} {k}: fd {fd} vs {}",
+                grad[k]
+            );
+        }
+    }
+
+    fn images(n: usize) -> Vec<f64> {
+        (0..n * IMG)
+            .map(|i| ((i as f64) * 0.013).sin() * 1.3)
+            .collect()
+    }
+
+    #[test]
+    fn observation_encoder_gradient_with_dropout() {
+        let net = MazeNet::new();
+        let p = params(&net);
+        let n = 2;
+        let x = images(n);
+        let g: Vec<f64> = (0..n * ENC).map(|i| (i as f64 * 0.31).cos()).collect();
+        let mask: Vec<bool> = (0..n * FLAT).map(|i| i % 5 != 0).collect();
+        let mk = || ObsCache {
+            n,
+            x: x.clone(),
+            mask: mask.clone(),
+            rate: 0.2,
+            ..Default::default()
+        };
+        let loss = |p: &[f64]| {
+            let mut c = mk();
+            net.encode_obs(p, &mut c);
+            c.e.iter().zip(&g).map(|(a, b)| a * b).sum::<f64>()
+        };
+        let mut c = mk();
+        net.encode_obs(&p, &mut c);
+        let mut gp = vec![0.0; p.len()];
+        let mut ge = g.clone();
+        net.encode_obs_bwd(&p, &mut c, &mut ge, &mut gp);
+        fd_check(&p, &sample_idx(&net, "enc."), &gp, &loss, "e_o");
+    }
+
+    #[test]
+    fn state_encoder_and_cosine_likelihood_gradient() {
+        let net = MazeNet::new();
+        let p = params(&net);
+        let rows = 7;
+        let f: Vec<f64> = (0..rows * FEAT).map(|i| (i as f64 * 0.53).sin()).collect();
+        let o0: Vec<f64> = (0..ENC).map(|i| (i as f64 * 0.21).cos().abs()).collect();
+        let g: Vec<f64> = (0..rows).map(|i| 1.0 + i as f64 * 0.1).collect();
+        let run = |p: &[f64], o: &[f64]| {
+            let mut c = StateCache::default();
+            c.reserve(rows);
+            c.f[..rows * FEAT].copy_from_slice(&f);
+            net.encode_states(p, &mut c, 0, 3);
+            net.encode_states(p, &mut c, 3, rows - 3);
+            let mut logr = vec![0.0; rows];
+            let mut cos = vec![0.0; rows];
+            cosine_loglik(o, &c.s, &mut logr, &mut cos);
+            (c, logr, cos)
+        };
+        let loss = |p: &[f64], o: &[f64]| {
+            let (_, logr, _) = run(p, o);
+            logr.iter().zip(&g).map(|(a, b)| a * b).sum::<f64>()
+        };
+        let (mut c, _, cos) = run(&p, &o0);
+        let mut go = vec![0.0; ENC];
+        let mut gs = vec![0.0; rows * ENC];
+        cosine_loglik_bwd(&o0, &c.s, &cos, &g, &mut go, &mut gs);
+        let mut gp = vec![0.0; p.len()];
+        net.encode_states_bwd(&p, &mut c, &gs, &mut gp);
+        fd_check(&p, &sample_idx(&net, "se."), &gp, &|p| loss(p, &o0), "e_s");
+        fd_check(
+            &o0,
+            &(0..ENC).step_by(9).collect::<Vec<_>>(),
+            &go,
+            &|o| loss(&p, o),
+            "cos/o",
+        );
+    }
+
+    #[test]
+    fn decoder_ae_loss_gradient() {
+        let net = MazeNet::new();
+        let p = params(&net);
+        let n = 2;
+        let x = images(n);
+        let e0: Vec<f64> = (0..n * ENC)
+            .map(|i| (i as f64 * 0.41).sin().abs())
+            .collect();
+        let loss = |p: &[f64], e: &[f64]| {
+            let mut c = DecCache::default();
+            let mut gp = vec![0.0; p.len()];
+            let mut ge = vec![0.0; n * ENC];
+            net.ae_loss(p, n, e, &x, n * IMG, 0.0, &mut c, &mut gp, &mut ge)
+        };
+        let mut c = DecCache::default();
+        let mut gp = vec![0.0; p.len()];
+        let mut ge = vec![0.0; n * ENC];
+        let w = 1.5;
+        let l = net.ae_loss(&p, n, &e0, &x, n * IMG, w, &mut c, &mut gp, &mut ge);
+        assert!(l.is_finite() && l > 0.0);
+        let gp1: Vec<f64> = gp.iter().map(|v| v / w).collect();
+        let ge1: Vec<f64> = ge.iter().map(|v| v / w).collect();
+        fd_check(
+            &p,
+            &sample_idx(&net, "dec."),
+            &gp1,
+            &|p| loss(p, &e0),
+            "dec",
+        );
+        fd_check(
+            &e0,
+            &(0..n * ENC).step_by(17).collect::<Vec<_>>(),
+            &ge1,
+            &|e| loss(&p, e),
+            "dec/e",
+        );
+    }
+
+    #[test]
+    fn parameter_count() {
+        let net = MazeNet::new();
+        let want = (27 * 16 + 16)
+            + (144 * 32 + 32)
+            + (288 * 64 + 64)
+            + (576 * 128 + 128)
+            + (4 * 16 + 16)
+            + (16 * 32 + 32)
+            + (32 * 64 + 64)
+            + (64 * 128 + 128)
+            + (128 * 576 + 576)
+            + (576 * 32 + 32)
+            + (288 * 16 + 16)
+            + (144 * 3 + 3);
+        assert_eq!(net.n_params(), want);
+    }
+}
