@@ -26,6 +26,7 @@
 //!   scale), clamped and stored as u8, row-major HWC.
 
 pub mod cli;
+pub mod dpf;
 mod geometry;
 mod io;
 pub mod model;

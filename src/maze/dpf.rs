@@ -1,0 +1,642 @@
+//! The maze DPF on the CPU: a bootstrap particle filter over poses (x, y, omega) with the
+//! odometry motion model, soft resampling and the learnt cosine likelihood, run over a block of
+//! trajectories, with the supervised, ELBO, pseudo-likelihood and auto-encoder losses and their
+//! exact gradient.
+//!
+//! It reuses the CPU path's stage functions (`cpu::resample` for the ESS test and soft
+//! systematic resampling, `cpu::normalise` for the weights and estimate, both with their
+//! backward) but not the `Model` enum: the measurement model here encodes one image per
+//! (trajectory, step) and every particle of a step through matrix products over the whole block
+//! (docs/maze.md says why). Bootstrap proposal: particles move by the fixed motion model, so
+//! they do not depend on the parameters; the gradient flows through the log-weights only.
+use super::geometry::wrap_angle;
+use super::model::{cosine_loglik, cosine_loglik_bwd, MazeNet, MazeNorm, ObsCache, StateCache};
+use super::model::{DecCache, ENC, FEAT, IMG};
+use super::sim::{motion_model, MazeDataset, MOTION_NOISE_STD};
+use crate::cpu::{normalise, resample};
+use crate::real::Real;
+use crate::rng::{Rng, STREAM_PRIOR, STREAM_PROPOSAL};
+use rand::{Rng as _, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+/// Filter settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DpfConfig {
+    /// Particles per trajectory.
+    pub particles: usize,
+    /// Resample when ESS < kappa N (>= 1: every step).
+    pub kappa: f64,
+    /// Soft-resampling mixture weight (1 = plain systematic resampling).
+    pub alpha: f64,
+    /// Block length of the pseudo-likelihood.
+    pub pl_block: usize,
+    /// Dropout rate on the observation encoder's flattened features while training.
+    pub dropout: f64,
+}
+
+impl Default for DpfConfig {
+    fn default() -> Self {
+        DpfConfig {
+            particles: 100,
+            kappa: 0.5,
+            alpha: 0.5,
+            pl_block: 10,
+            dropout: 0.2,
+        }
+    }
+}
+
+/// Weights of the loss terms: L = sup L_sup + elbo L_ELBO + pl L_PL + ae L_AE.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LossWeights {
+    pub sup: f64,
+    pub elbo: f64,
+    pub pl: f64,
+    pub ae: f64,
+}
+
+/// Loss values (each already divided by its whole-batch normaliser; a block's share sums).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LossParts {
+    pub sup: f64,
+    pub elbo: f64,
+    pub pl: f64,
+    pub ae: f64,
+    pub total: f64,
+}
+
+impl LossParts {
+    pub fn add(&mut self, o: &LossParts) {
+        self.sup += o.sup;
+        self.elbo += o.elbo;
+        self.pl += o.pl;
+        self.ae += o.ae;
+        self.total += o.total;
+    }
+}
+
+/// One block of trajectories of a data set, and the normalisers of the whole batch it is part
+/// of (so that block shares of losses and gradients sum to the batch's).
+#[derive(Clone, Copy, Debug)]
+pub struct Block<'a> {
+    pub data: &'a MazeDataset,
+    /// Trajectory indices into `data`.
+    pub trajs: &'a [usize],
+    /// Label mask over all of `data` (index i * t_len + t), for the supervised loss.
+    pub mask: Option<&'a [bool]>,
+    /// Trajectories in the whole batch.
+    pub b_all: usize,
+    /// Labelled steps in the whole batch.
+    pub n_lab_all: usize,
+    /// Seed of the filter noise (initial particles, resampling, motion noise).
+    pub seed: u64,
+    /// Offset of this block's trajectories in the random streams.
+    pub traj0: usize,
+    /// Seed of the dropout masks; `None`: no dropout (evaluation).
+    pub dropout_seed: Option<u64>,
+}
+
+/// What a block's filter produced.
+#[derive(Clone, Debug, Default)]
+pub struct BlockOut {
+    pub loss: LossParts,
+    /// Estimates (x, y, omega) per (trajectory of the block, step).
+    pub xhat: Vec<[f64; 3]>,
+    /// Particles per step [t][b][i] and their normalised log-weights, when kept.
+    pub particles: Vec<Vec<[f32; 3]>>,
+    pub log_weights: Vec<Vec<f32>>,
+}
+
+/// Reusable buffers of a block.
+#[derive(Debug, Default)]
+pub struct Workspace<F> {
+    obs: ObsCache<F>,
+    st: StateCache<F>,
+    dec: DecCache<F>,
+}
+
+/// Per-step filter tape.
+struct Tape<F> {
+    x: Vec<F>,
+    f4: Vec<F>,
+    lwt: Vec<F>,
+    logr: Vec<F>,
+    cos: Vec<F>,
+    lw: Vec<F>,
+    logz: Vec<F>,
+    xh4: Vec<F>,
+    anc: Vec<u32>,
+    flag: Vec<u32>,
+}
+
+/// An angle difference wrapped to [-pi, pi), in f64.
+fn wrap64(a: f64) -> f64 {
+    use std::f64::consts::PI;
+    (a + PI).rem_euclid(2.0 * PI) - PI
+}
+
+/// Uniform over the maze's free space (the simulator's clearance), uniform heading, by
+/// rejection on addressable draws (so a particle's start does not depend on the others).
+fn init_particle(data: &MazeDataset, rng: &Rng, b: usize, i: usize) -> [f32; 3] {
+    let m = &data.maze;
+    for attempt in 0..10_000u32 {
+        let u = rng.uniform4(STREAM_PRIOR, attempt, 0, b as u32, i as u32);
+        let p = [u[0] * m.width, u[1] * m.height];
+        if m.is_free(p, data.options.clearance) {
+            return [
+                p[0],
+                p[1],
+                wrap_angle((u[2] * 2.0 - 1.0) * std::f32::consts::PI),
+            ];
+        }
+    }
+    [m.width / 2.0, m.height / 2.0, 0.0]
+}
+
+/// Runs the filter over a block and returns its losses; when `grad` is given, adds the
+/// gradient of the weighted loss to it. `keep` keeps the particle clouds (for pictures).
+#[allow(clippy::too_many_arguments)]
+pub fn run_block<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+    w: &LossWeights,
+    grad: Option<&mut [F]>,
+    keep: bool,
+    ws: &mut Workspace<F>,
+) -> Result<BlockOut, String> {
+    let data = blk.data;
+    let (bk, t_len, n) = (blk.trajs.len(), data.t_len, cfg.particles);
+    if n == 0 {
+        return Err("particle count must be at least 1, got 0".into());
+    }
+    if bk == 0 || t_len == 0 {
+        return Err("a block needs at least one trajectory of at least one step".into());
+    }
+    let want_grad = grad.is_some();
+    let rng = Rng::new(blk.seed).with_traj_offset(blk.traj0);
+    let bn = bk * n;
+
+    // observation encodings of every (b, t), images ordered b-major
+    let obs = &mut ws.obs;
+    obs.n = bk * t_len;
+    crate::nn::ensure(&mut obs.x, obs.n * IMG);
+    for (b, &i) in blk.trajs.iter().enumerate() {
+        for t in 0..t_len {
+            let k = b * t_len + t;
+            norm.image(data.image(i, t), &mut obs.x[k * IMG..(k + 1) * IMG]);
+        }
+    }
+    obs.mask.clear();
+    obs.rate = cfg.dropout;
+    if let Some(seed) = blk.dropout_seed {
+        if cfg.dropout > 0.0 {
+            let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            obs.mask
+                .extend((0..obs.n * 576).map(|_| r.gen::<f64>() >= cfg.dropout));
+        }
+    }
+    net.encode_obs(p, obs);
+
+    let mut tape: Vec<Tape<F>> = Vec::with_capacity(t_len);
+    ws.st.reserve(t_len * bn);
+    let lw0 = -F::c(n as f64).ln();
+    for t in 0..t_len {
+        let mut s = Tape {
+            x: vec![F::zero(); bn * 3],
+            f4: vec![F::zero(); bn * 4],
+            lwt: vec![lw0; bn],
+            logr: vec![F::zero(); bn],
+            cos: vec![F::zero(); bn],
+            lw: vec![F::zero(); bn],
+            logz: vec![F::zero(); bk],
+            xh4: vec![F::zero(); bk * 4],
+            anc: vec![0; bn],
+            flag: vec![0; bk],
+        };
+        if t == 0 {
+            for b in 0..bk {
+                for i in 0..n {
+                    let x0 = init_particle(data, &rng, b, i);
+                    for k in 0..3 {
+                        s.x[(b * n + i) * 3 + k] = F::f(x0[k]);
+                    }
+                }
+            }
+        } else {
+            let prev = &tape[t - 1];
+            resample::run(
+                &rng,
+                t,
+                n,
+                cfg.kappa,
+                cfg.alpha,
+                &prev.lw,
+                &mut s.anc,
+                &mut s.lwt,
+                &mut s.flag,
+            );
+            let mut z = [0f32; 3];
+            for (b, &tr) in blk.trajs.iter().enumerate() {
+                let a = data.action(tr, t);
+                for i in 0..n {
+                    let j = b * n + s.anc[b * n + i] as usize;
+                    let px = [
+                        prev.x[j * 3].to64() as f32,
+                        prev.x[j * 3 + 1].to64() as f32,
+                        prev.x[j * 3 + 2].to64() as f32,
+                    ];
+                    let mv = motion_model(px, a);
+                    rng.normals(STREAM_PROPOSAL, t as u32, b as u32, i as u32, &mut z);
+                    let o = (b * n + i) * 3;
+                    s.x[o] = F::f(mv[0] + MOTION_NOISE_STD[0] * z[0]);
+                    s.x[o + 1] = F::f(mv[1] + MOTION_NOISE_STD[1] * z[1]);
+                    s.x[o + 2] = F::f(wrap_angle(mv[2] + MOTION_NOISE_STD[2] * z[2]));
+                }
+            }
+        }
+        // state features and encodings, rows (t, b, i)
+        let r0 = t * bn;
+        for r in 0..bn {
+            let xr = &s.x[r * 3..r * 3 + 3];
+            norm.features(xr, &mut ws.st.f[(r0 + r) * FEAT..(r0 + r + 1) * FEAT]);
+            s.f4[r * 4] = xr[0];
+            s.f4[r * 4 + 1] = xr[1];
+            s.f4[r * 4 + 2] = xr[2].cos();
+            s.f4[r * 4 + 3] = xr[2].sin();
+        }
+        net.encode_states(p, &mut ws.st, r0, bn);
+        for b in 0..bk {
+            let o = &obs.e[(b * t_len + t) * ENC..(b * t_len + t + 1) * ENC];
+            let rows = &ws.st.s[(r0 + b * n) * ENC..(r0 + (b + 1) * n) * ENC];
+            cosine_loglik(
+                o,
+                rows,
+                &mut s.logr[b * n..(b + 1) * n],
+                &mut s.cos[b * n..(b + 1) * n],
+            );
+        }
+        normalise::run(
+            n,
+            4,
+            &s.lwt,
+            &s.logr,
+            &s.f4,
+            &mut s.lw,
+            &mut s.logz,
+            &mut s.xh4,
+        );
+        if let Some(b) = s.logz.iter().position(|v| !v.is_finite()) {
+            return Err(format!(
+                "numerical failure at step {t}, trajectory {}: log normaliser is {:?}",
+                blk.trajs[b],
+                s.logz[b].to64()
+            ));
+        }
+        tape.push(s);
+    }
+
+    let mut out = BlockOut::default();
+    let bt_all = (blk.b_all * t_len) as f64;
+    // estimates and the supervised loss
+    let unit = norm.step_len as f64;
+    let mut dxh4 = vec![vec![F::zero(); bk * 4]; t_len];
+    out.xhat = vec![[0.0; 3]; bk * t_len];
+    let mut sup = 0.0;
+    for (b, &tr) in blk.trajs.iter().enumerate() {
+        for t in 0..t_len {
+            let h = &tape[t].xh4[b * 4..b * 4 + 4];
+            let (c, sn) = (h[2].to64(), h[3].to64());
+            let om = sn.atan2(c);
+            out.xhat[b * t_len + t] = [h[0].to64(), h[1].to64(), om];
+            let labelled = blk.mask.is_some_and(|m| m[tr * t_len + t]);
+            if labelled && blk.n_lab_all > 0 {
+                let st = data.state(tr, t);
+                let e = [
+                    (h[0].to64() - st[0] as f64) / unit,
+                    (h[1].to64() - st[1] as f64) / unit,
+                    wrap64(om - st[2] as f64),
+                ];
+                sup += (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / blk.n_lab_all as f64;
+                if want_grad && w.sup != 0.0 {
+                    let k = 2.0 * w.sup / blk.n_lab_all as f64;
+                    let r2 = (c * c + sn * sn).max(1e-30);
+                    let g = &mut dxh4[t][b * 4..b * 4 + 4];
+                    g[0] = F::c(k * e[0] / unit);
+                    g[1] = F::c(k * e[1] / unit);
+                    g[2] = F::c(k * e[2] * (-sn / r2));
+                    g[3] = F::c(k * e[2] * (c / r2));
+                }
+            }
+        }
+    }
+    let elbo = -tape
+        .iter()
+        .map(|s| s.logz.iter().map(|v| v.to64()).sum::<f64>())
+        .sum::<f64>()
+        / bt_all;
+
+    // pseudo-likelihood: block lineages traced from the block's last step, weights fixed
+    let mut glogr: Vec<Vec<F>> = if want_grad {
+        vec![vec![F::zero(); bn]; t_len]
+    } else {
+        vec![]
+    };
+    let mut pl = 0.0;
+    let pl_scale = -1.0 / bt_all;
+    if w.pl != 0.0 {
+        let lb = cfg.pl_block.max(1);
+        let inv_var = MOTION_NOISE_STD.map(|s| 1.0 / (s as f64 * s as f64));
+        let log_norm: f64 = MOTION_NOISE_STD
+            .iter()
+            .map(|&s| -(s as f64).ln() - crate::real::HALF_LOG_2PI)
+            .sum();
+        let mut lineage = vec![0usize; lb];
+        for (b, &tr) in blk.trajs.iter().enumerate() {
+            for s0 in (0..t_len).step_by(lb) {
+                let te = (s0 + lb).min(t_len) - 1;
+                for i in 0..n {
+                    let wte = tape[te].lw[b * n + i].to64().exp();
+                    if wte == 0.0 {
+                        continue;
+                    }
+                    let mut j = i;
+                    for s in (s0..=te).rev() {
+                        lineage[s - s0] = j;
+                        if s > s0 {
+                            j = tape[s].anc[b * n + j] as usize;
+                        }
+                    }
+                    let mut score = 0.0;
+                    for s in s0..=te {
+                        let jj = b * n + lineage[s - s0];
+                        score += tape[s].logr[jj].to64();
+                        if want_grad {
+                            glogr[s][jj] += F::c(w.pl * pl_scale * wte);
+                        }
+                        if s > s0 {
+                            let jp = b * n + lineage[s - 1 - s0];
+                            let xp = &tape[s - 1].x[jp * 3..jp * 3 + 3];
+                            let xc = &tape[s].x[jj * 3..jj * 3 + 3];
+                            let f = motion_model(
+                                [
+                                    xp[0].to64() as f32,
+                                    xp[1].to64() as f32,
+                                    xp[2].to64() as f32,
+                                ],
+                                data.action(tr, s),
+                            );
+                            let r = [
+                                xc[0].to64() - f[0] as f64,
+                                xc[1].to64() - f[1] as f64,
+                                wrap64(xc[2].to64() - f[2] as f64),
+                            ];
+                            score += log_norm
+                                - 0.5
+                                    * (r[0] * r[0] * inv_var[0]
+                                        + r[1] * r[1] * inv_var[1]
+                                        + r[2] * r[2] * inv_var[2]);
+                        }
+                    }
+                    pl += wte * score;
+                }
+            }
+        }
+        pl *= pl_scale;
+    }
+
+    // auto-encoder loss on every image of the block
+    let mut ae = 0.0;
+    let ae_count = blk.b_all * t_len * IMG;
+    let mut ge = vec![F::zero(); if want_grad { bk * t_len * ENC } else { 0 }];
+    if w.ae != 0.0 && !want_grad {
+        ae = net.ae_loss(
+            p,
+            obs.n,
+            &obs.e,
+            &obs.x,
+            ae_count,
+            0.0,
+            &mut ws.dec,
+            &mut [],
+            &mut [],
+        );
+    }
+
+    if let Some(gp) = grad {
+        if w.ae != 0.0 {
+            ae = net.ae_loss(
+                p,
+                obs.n,
+                &obs.e,
+                &obs.x,
+                ae_count,
+                w.ae,
+                &mut ws.dec,
+                gp,
+                &mut ge,
+            );
+        }
+        // backward through time over the weights: normalise, then soft resampling
+        let mut dlw = vec![F::zero(); bn];
+        let mut dlw_prev = vec![F::zero(); bn];
+        let mut du = vec![F::zero(); bn];
+        let mut dx4 = vec![F::zero(); bn * 4];
+        let zeros = vec![F::zero(); bn];
+        let mut dxp = vec![F::zero(); bn];
+        let dlogz = vec![F::c(-w.elbo / bt_all); bk];
+        for t in (0..t_len).rev() {
+            let s = &tape[t];
+            normalise::bwd(
+                n, 4, &s.lw, &s.f4, &dxh4[t], &dlogz, &mut dx4, &dlw, &mut du,
+            );
+            for (g, &v) in glogr[t].iter_mut().zip(&du) {
+                *g += v;
+            }
+            if t > 0 {
+                resample::bwd(
+                    n,
+                    1,
+                    cfg.alpha,
+                    &tape[t - 1].lw,
+                    &s.anc,
+                    &s.lwt,
+                    &s.flag,
+                    &du,
+                    &zeros,
+                    &mut dxp,
+                    &mut dlw_prev,
+                );
+                std::mem::swap(&mut dlw, &mut dlw_prev);
+            }
+        }
+        // cosine likelihood, then the encoders over the whole block
+        let mut gs = vec![F::zero(); t_len * bn * ENC];
+        for (t, s) in tape.iter().enumerate() {
+            let r0 = t * bn;
+            for b in 0..bk {
+                let k = b * t_len + t;
+                cosine_loglik_bwd(
+                    &obs.e[k * ENC..(k + 1) * ENC],
+                    &ws.st.s[(r0 + b * n) * ENC..(r0 + (b + 1) * n) * ENC],
+                    &s.cos[b * n..(b + 1) * n],
+                    &glogr[t][b * n..(b + 1) * n],
+                    &mut ge[k * ENC..(k + 1) * ENC],
+                    &mut gs[(r0 + b * n) * ENC..(r0 + (b + 1) * n) * ENC],
+                );
+            }
+        }
+        net.encode_states_bwd(p, &mut ws.st, &gs, gp);
+        net.encode_obs_bwd(p, obs, &mut ge, gp);
+    }
+
+    out.loss = LossParts {
+        sup,
+        elbo,
+        pl,
+        ae,
+        total: w.sup * sup + w.elbo * elbo + w.pl * pl + w.ae * ae,
+    };
+    if keep {
+        for s in &tape {
+            out.particles.push(
+                s.x.chunks(3)
+                    .map(|v| [v[0].to64() as f32, v[1].to64() as f32, v[2].to64() as f32])
+                    .collect(),
+            );
+            out.log_weights
+                .push(s.lw.iter().map(|v| v.to64() as f32).collect());
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::maze::{simulate, Maze, SimOptions};
+
+    fn tiny() -> (MazeNet, MazeNorm, MazeDataset, Vec<f64>) {
+        let maze = Maze::load("nav01").unwrap();
+        let data = simulate(&maze, 3, 5, 7, SimOptions::default());
+        let norm = MazeNorm::from_train(&data);
+        let net = MazeNet::new();
+        let mut p: Vec<f64> = net.init_params(1).iter().map(|&v| v as f64).collect();
+        for (i, v) in p.iter_mut().enumerate() {
+            *v += 0.01 * ((i as f64) * 0.37).sin();
+        }
+        (net, norm, data, p)
+    }
+
+    /// The loss of trajectories 0 and 2 as a block of a batch of 3, and its gradient.
+    fn loss_grad(
+        net: &MazeNet,
+        norm: &MazeNorm,
+        data: &MazeDataset,
+        cfg: &DpfConfig,
+        w: &LossWeights,
+        p: &[f64],
+        grad: bool,
+    ) -> (f64, Vec<f64>) {
+        let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
+        let blk = Block {
+            data,
+            trajs: &[0, 2],
+            mask: Some(&mask),
+            b_all: 3,
+            n_lab_all: 9,
+            seed: 5,
+            traj0: 0,
+            dropout_seed: Some(11),
+        };
+        let mut g = vec![0.0; p.len()];
+        let mut ws = Workspace::default();
+        let out = run_block(
+            net,
+            p,
+            norm,
+            cfg,
+            &blk,
+            w,
+            if grad { Some(&mut g) } else { None },
+            false,
+            &mut ws,
+        )
+        .unwrap();
+        (out.loss.total, g)
+    }
+
+    fn check(cfg: &DpfConfig, w: &LossWeights) {
+        let (net, norm, data, p) = tiny();
+        let (l0, g) = loss_grad(&net, &norm, &data, cfg, w, &p, true);
+        assert!(l0.is_finite());
+        let (l1, _) = loss_grad(&net, &norm, &data, cfg, w, &p, false);
+        assert_eq!(
+            l0, l1,
+            "the loss does not depend on whether the gradient is taken"
+        );
+        let h = 1e-6;
+        let mut checked = 0;
+        for e in &net.layout.entries {
+            for j in 0..3 {
+                let k = e.offset + (j * 104_729 + 7) % e.len();
+                let (mut a, mut b) = (p.clone(), p.clone());
+                a[k] += h;
+                b[k] -= h;
+                let la = loss_grad(&net, &norm, &data, cfg, w, &a, false).0;
+                let lb = loss_grad(&net, &norm, &data, cfg, w, &b, false).0;
+                let fd = (la - lb) / (2.0 * h);
+                let tol = 1e-5 * (1.0 + fd.abs().max(g[k].abs()));
+                assert!(
+                    (fd - g[k]).abs() < tol,
+                    "{}: fd {fd} vs {}",
+                    net.layout.name_of(k),
+                    g[k]
+                );
+                checked += 1;
+            }
+        }
+        assert!(checked > 60);
+    }
+
+    /// Supervised + ELBO + AE through soft resampling at every step: the exact gradient.
+    #[test]
+    fn whole_loss_gradient_matches_finite_differences() {
+        let cfg = DpfConfig {
+            particles: 6,
+            kappa: 1.0,
+            alpha: 0.5,
+            pl_block: 2,
+            dropout: 0.2,
+        };
+        let w = LossWeights {
+            sup: 1.0,
+            elbo: 0.5,
+            pl: 0.0,
+            ae: 0.3,
+        };
+        check(&cfg, &w);
+    }
+
+    /// The PL's gradient holds the weights fixed; with one particle the weights are 1 and
+    /// resampling is the identity, so it is the whole derivative of the PL's value.
+    #[test]
+    fn pseudo_likelihood_gradient_with_one_particle() {
+        let cfg = DpfConfig {
+            particles: 1,
+            kappa: 1.0,
+            alpha: 0.5,
+            pl_block: 2,
+            dropout: 0.0,
+        };
+        let w = LossWeights {
+            sup: 0.5,
+            elbo: 0.0,
+            pl: 1.0,
+            ae: 0.0,
+        };
+        check(&cfg, &w);
+    }
+}
