@@ -1,6 +1,7 @@
 //! Experiment 1 of the paper: DPF, SDPF-ELBO and SDPF-PL on the linear-Gaussian model over
 //! labelled ratios, lambda chosen on validation, repeated over seeds. Each finished run is saved
 //! at once under `<out>/runs/`, so an interrupted sweep resumes without redoing any.
+use super::store::RunStore;
 use super::types::{select, RunKey, RunResult, SweepReport};
 use crate::backend::{self, BackendArgs};
 use crate::data::kalman;
@@ -9,7 +10,7 @@ use crate::filter::{rmse, FilterConfig, Prior};
 use crate::model::{KnownLinear, Model, NfDpf, NfDpfSpec, Proposal};
 use crate::train::{self, Method, TrainConfig, TrainRun};
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct LinearConfig {
@@ -167,34 +168,9 @@ pub fn seed_data(cfg: &LinearConfig, dim: usize, seed: u64) -> SeedData {
     }
 }
 
-#[derive(Serialize, Deserialize)]
-struct RunFile {
-    fingerprint: serde_json::Value,
-    result: RunResult,
-}
-
-fn run_path(out: &Path, key: &RunKey) -> PathBuf {
-    out.join("runs").join(format!("{}.json", key.id()))
-}
-
 /// A finished run saved by an earlier (possibly interrupted) sweep with the same settings.
-fn load_done(out: &Path, key: &RunKey, fp: &serde_json::Value) -> Option<RunResult> {
-    let s = std::fs::read_to_string(run_path(out, key)).ok()?;
-    let f: RunFile = serde_json::from_str(&s).ok()?;
-    (f.fingerprint == *fp && f.result.key == *key).then_some(f.result)
-}
-
-fn save_done(out: &Path, fp: &serde_json::Value, r: &RunResult) -> Result<(), String> {
-    let p = run_path(out, &r.key);
-    let tmp = p.with_extension("json.tmp");
-    let s = serde_json::to_string(&RunFile {
-        fingerprint: fp.clone(),
-        result: r.clone(),
-    })
-    .unwrap();
-    std::fs::write(&tmp, s).map_err(|e| format!("{}: {e}", tmp.display()))?;
-    // rename is atomic: a kill leaves either no file or a whole one
-    std::fs::rename(&tmp, &p).map_err(|e| format!("{}: {e}", p.display()))
+fn load_done(store: &RunStore, key: &RunKey) -> Option<RunResult> {
+    store.load::<RunResult>(&key.id()).filter(|r| r.key == *key)
 }
 
 /// Train one run and measure it on the test split.
@@ -357,8 +333,7 @@ pub fn run_sweep_batched(
     if batch_runs == 0 {
         return Err("--batch-runs must be at least 1, got 0".into());
     }
-    std::fs::create_dir_all(out.join("runs")).map_err(|e| format!("{}: {e}", out.display()))?;
-    let fp = cfg.run_fingerprint();
+    let store = RunStore::new(out, cfg.run_fingerprint())?;
     let keys = cfg.runs();
     let total = keys.len();
     let t0 = std::time::Instant::now();
@@ -385,7 +360,7 @@ pub fn run_sweep_batched(
     let mut done = 0;
     let mut pending: Vec<usize> = Vec::new();
     for (i, key) in keys.iter().enumerate() {
-        if let Some(r) = load_done(out, key, &fp) {
+        if let Some(r) = load_done(&store, key) {
             done += 1;
             progress(done, total, &r, true);
             results[i] = Some(r);
@@ -409,7 +384,7 @@ pub fn run_sweep_batched(
             match r {
                 Ok(r) => {
                     // saved before any error is reported, so a rerun resumes after it
-                    save_done(out, &fp, &r)?;
+                    store.save(&r.key.id(), &r)?;
                     done += 1;
                     progress(done, total, &r, false);
                     results[i] = Some(r);

@@ -33,6 +33,7 @@ pub mod model;
 mod render;
 mod rng;
 mod sim;
+pub mod train;
 
 pub use geometry::{wrap_angle, Bounds, Maze, Wall, DEFAULT_CLEARANCE};
 pub use render::{

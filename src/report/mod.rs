@@ -5,6 +5,7 @@
 //! Everything is drawn from a [`SweepReport`]. Non-finite values (a diverged run) are skipped
 //! wherever statistics are taken, and every place that skipped one says so. Statistics over seeds
 //! are the mean and the sample standard deviation (zero for a single seed).
+pub mod maze;
 mod plot;
 
 use crate::experiment::types::{select, RunResult, Selected, SweepReport};
@@ -93,7 +94,7 @@ fn decimals_for(v: f64) -> Option<usize> {
     Some((3 - a.log10().floor() as i64).max(0) as usize)
 }
 
-fn fmt_num(v: f64) -> String {
+pub(crate) fn fmt_num(v: f64) -> String {
     match decimals_for(v) {
         _ if !v.is_finite() => format!("{v}"),
         Some(d) => format!("{v:.d$}"),
@@ -102,7 +103,7 @@ fn fmt_num(v: f64) -> String {
 }
 
 /// "mean ± std", the std at the precision of the mean.
-fn fmt_mean_std(s: &Stat) -> String {
+pub(crate) fn fmt_mean_std(s: &Stat) -> String {
     match decimals_for(s.mean) {
         Some(d) => format!("{:.d$} ± {:.d$}", s.mean, s.std),
         None => format!("{:.3e} ± {:.2e}", s.mean, s.std),
@@ -249,7 +250,8 @@ pub(crate) struct Pt {
 /// One method's line: runs of consecutive points (split where a point had no finite value).
 #[derive(Clone, Debug)]
 pub(crate) struct Line {
-    pub method: Method,
+    /// Colour and marker index (the method's place in its experiment's fixed order).
+    pub style: usize,
     pub label: String,
     pub segments: Vec<Vec<Pt>>,
 }
@@ -321,7 +323,7 @@ pub(crate) fn fig1a_lines(view: &View, dim: usize, ratio: f64) -> (Vec<Line>, Ve
             m.name().to_string()
         };
         lines.push(Line {
-            method: m,
+            style: method_index(m),
             label,
             segments,
         });
@@ -367,7 +369,7 @@ pub(crate) fn fig1b_lines(view: &View, dim: usize) -> (Vec<Line>, Vec<String>) {
             ));
         }
         lines.push(Line {
-            method: m,
+            style: method_index(m),
             label: m.name().to_string(),
             segments,
         });
@@ -548,7 +550,7 @@ fn curves_csv(rep: &SweepReport) -> String {
     s
 }
 
-fn write_file(path: &Path, contents: &str) -> Result<(), String> {
+pub(crate) fn write_file(path: &Path, contents: &str) -> Result<(), String> {
     std::fs::write(path, contents).map_err(|e| format!("writing {}: {e}", path.display()))
 }
 

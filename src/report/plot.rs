@@ -1,8 +1,5 @@
 //! Figures 1a and 1b with plotters, each drawn once as SVG and once as PNG from one description.
-use super::{
-    fig1a_lines, fig1b_lines, fmt_lambda, fmt_percent, fmt_ratio, method_index, Line, View,
-};
-use crate::train::Method;
+use super::{fig1a_lines, fig1b_lines, fmt_lambda, fmt_percent, fmt_ratio, Line, View};
 use plotters::coord::ranged1d::{AsRangedCoord, ValueFormatter};
 use plotters::coord::Shift;
 use plotters::element::DashedPathElement;
@@ -16,38 +13,43 @@ const HEIGHT: u32 = 680;
 const LEGEND_W: u32 = 380;
 const FONT: &str = "sans-serif";
 
-/// Colours per method (in `METHOD_ORDER`): blue, orange, green; the Kalman filter is black.
-const COLORS: [RGBColor; 3] = [
+/// Colours per line style (a method's index in its experiment's fixed order): blue, orange,
+/// green, red, purple; reference lines are black and grey.
+const COLORS: [RGBColor; 5] = [
     RGBColor(31, 119, 180),
     RGBColor(230, 115, 0),
     RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
 ];
+/// Colours of the dashed reference lines, in order.
+const REF_COLORS: [RGBColor; 3] = [BLACK, RGBColor(120, 120, 120), RGBColor(150, 90, 40)];
 const BAND_ALPHA: f64 = 0.18;
 
-fn color(m: Method) -> RGBColor {
-    COLORS[method_index(m) % COLORS.len()]
+fn color(style: usize) -> RGBColor {
+    COLORS[style % COLORS.len()]
 }
 
 fn pe<E: std::fmt::Debug>(e: E) -> String {
     format!("plotting: {e:?}")
 }
 
-/// A figure, independent of the backend it is drawn on.
-struct Figure {
-    title: String,
-    x_label: &'static str,
-    y_label: &'static str,
-    x_log: bool,
+/// A figure, independent of the backend it is drawn on (shared by the experiments' reports).
+pub(crate) struct Figure {
+    pub title: String,
+    pub x_label: &'static str,
+    pub y_label: &'static str,
+    pub x_log: bool,
     /// Tick labels of the x axis as percentages (the values are already in percent).
-    x_percent: bool,
-    markers: bool,
-    lines: Vec<Line>,
-    /// A dashed horizontal reference line: (y, legend label).
-    hline: Option<(f64, String)>,
+    pub x_percent: bool,
+    pub markers: bool,
+    pub lines: Vec<Line>,
+    /// Dashed horizontal reference lines: (y, legend label).
+    pub hlines: Vec<(f64, String)>,
     /// What the lines and bands are, for the legend panel.
-    band_note: String,
+    pub band_note: String,
     /// Skipped values and the like, printed under the legend.
-    notes: Vec<String>,
+    pub notes: Vec<String>,
 }
 
 /// Draw Figures 1a and 1b of one state dimension into `out_dir`; returns the paths written and
@@ -81,7 +83,7 @@ pub(super) fn figures(
         x_percent: false,
         markers: false,
         lines,
-        hline: None,
+        hlines: vec![],
         band_note,
         notes: notes.clone(),
     };
@@ -129,7 +131,10 @@ pub(super) fn figures(
         x_percent: true,
         markers: true,
         lines,
-        hline: kalman.map(|k| (k.mean, "Kalman filter (true parameters)".to_string())),
+        hlines: kalman
+            .map(|k| (k.mean, "Kalman filter (true parameters)".to_string()))
+            .into_iter()
+            .collect(),
         band_note,
         notes: lambdas.into_iter().chain(notes.iter().cloned()).collect(),
     };
@@ -138,7 +143,8 @@ pub(super) fn figures(
     Ok((paths, all_notes))
 }
 
-fn draw_both(fig: &Figure, out_dir: &Path, stem: &str) -> Result<Vec<PathBuf>, String> {
+/// Draw `fig` as `{stem}.svg` and `{stem}.png` in `out_dir`.
+pub(crate) fn draw_both(fig: &Figure, out_dir: &Path, stem: &str) -> Result<Vec<PathBuf>, String> {
     let svg = out_dir.join(format!("{stem}.svg"));
     render(
         SVGBackend::new(&svg, (WIDTH, HEIGHT)).into_drawing_area(),
@@ -186,7 +192,7 @@ fn y_range(fig: &Figure) -> (f64, f64, bool) {
         .flat_map(|p| [p.lo, p.mean, p.hi])
         .filter(|v| v.is_finite())
         .collect();
-    if let Some((y, _)) = fig.hline {
+    for &(y, _) in &fig.hlines {
         if y.is_finite() {
             vals.push(y);
         }
@@ -198,7 +204,7 @@ fn y_range(fig: &Figure) -> (f64, f64, bool) {
     let hi = vals.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let means: Vec<f64> = points(fig)
         .map(|p| p.mean)
-        .chain(fig.hline.as_ref().map(|h| h.0))
+        .chain(fig.hlines.iter().map(|h| h.0))
         .filter(|v| v.is_finite())
         .collect();
     let min_mean = means.iter().copied().fold(f64::INFINITY, f64::min);
@@ -278,11 +284,11 @@ fn render<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, fig: &Figure) -> Res
 fn marker<DB: DrawingBackend, C: Copy>(
     area: &DrawingArea<DB, impl CoordTranslate<From = C>>,
     c: C,
-    m: Method,
+    m: usize,
     size: i32,
 ) -> Result<(), String> {
     let style = color(m).filled();
-    match method_index(m) {
+    match m % 3 {
         0 => area.draw(&Circle::new(c, size, style)).map_err(pe),
         1 => area
             .draw(&TriangleMarker::new(c, size + 2, style))
@@ -357,7 +363,7 @@ where
 
     // Bands first, so that every line is drawn over every band.
     for line in &fig.lines {
-        let band = color(line.method).mix(BAND_ALPHA).filled();
+        let band = color(line.style).mix(BAND_ALPHA).filled();
         for seg in &line.segments {
             if !seg.iter().any(|p| p.hi > p.lo) {
                 continue;
@@ -367,7 +373,7 @@ where
                 chart
                     .draw_series(std::iter::once(PathElement::new(
                         vec![(p.x, clamp(p.lo)), (p.x, clamp(p.hi))],
-                        color(line.method).mix(0.5).stroke_width(6),
+                        color(line.style).mix(0.5).stroke_width(6),
                     )))
                     .map_err(pe)?;
                 continue;
@@ -382,18 +388,18 @@ where
                 .map_err(pe)?;
         }
     }
-    if let Some((y, _)) = &fig.hline {
+    for (k, (y, _)) in fig.hlines.iter().enumerate() {
         chart
             .draw_series(std::iter::once(DashedPathElement::new(
                 vec![(xr.0, *y), (xr.1, *y)],
                 12,
                 7,
-                BLACK.stroke_width(2),
+                REF_COLORS[k % REF_COLORS.len()].stroke_width(2),
             )))
             .map_err(pe)?;
     }
     for line in &fig.lines {
-        let c = color(line.method);
+        let c = color(line.style);
         for seg in &line.segments {
             chart
                 .draw_series(LineSeries::new(
@@ -403,7 +409,7 @@ where
                 .map_err(pe)?;
             if fig.markers {
                 for p in seg {
-                    marker(chart.plotting_area(), (p.x, p.mean), line.method, 6)?;
+                    marker(chart.plotting_area(), (p.x, p.mean), line.style, 6)?;
                 }
             } else if seg.len() == 1 {
                 chart
@@ -461,7 +467,7 @@ fn draw_legend<DB: DrawingBackend>(
     let (x0, x1, xt) = (12, 62, 74);
     let mut y = 40;
     for line in &fig.lines {
-        let c = color(line.method);
+        let c = color(line.style);
         if line.segments.iter().flatten().any(|p| p.hi > p.lo) {
             area.draw(&Rectangle::new(
                 [(x0, y - 10), (x1, y + 10)],
@@ -472,18 +478,18 @@ fn draw_legend<DB: DrawingBackend>(
         area.draw(&PathElement::new(vec![(x0, y), (x1, y)], c.stroke_width(3)))
             .map_err(pe)?;
         if fig.markers {
-            marker(area, ((x0 + x1) / 2, y), line.method, 6)?;
+            marker(area, ((x0 + x1) / 2, y), line.style, 6)?;
         }
         area.draw(&Text::new(line.label.clone(), (xt, y), label.clone()))
             .map_err(pe)?;
         y += 34;
     }
-    if let Some((_, l)) = &fig.hline {
+    for (k, (_, l)) in fig.hlines.iter().enumerate() {
         area.draw(&DashedPathElement::new(
             vec![(x0, y), (x1, y)],
             12,
             7,
-            BLACK.stroke_width(2),
+            REF_COLORS[k % REF_COLORS.len()].stroke_width(2),
         ))
         .map_err(pe)?;
         let mut lines = wrap(l, 34).into_iter();

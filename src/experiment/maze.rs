@@ -1,0 +1,471 @@
+//! Experiment 2 (paper section 5.2): robot localisation in a maze from images and odometry,
+//! the five methods over labelled ratios, lambdas and seeds, with per-run files and resume
+//! (`experiment::store`), and the reference lines (the untrained filter, dead reckoning).
+use super::store::RunStore;
+use crate::maze::dpf::DpfConfig;
+use crate::maze::model::{MazeNet, MazeNorm};
+use crate::maze::train::{
+    self as mtrain, dead_reckoning, label_mask, metrics, MazeCurvePoint, MazeMethod, MazeMetrics,
+    MazeTrainConfig, EVAL_SEED,
+};
+use crate::maze::{simulate, Maze, MazeDataset, SimOptions};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct MazeConfig {
+    /// Bundled maze (nav01, nav02, nav03); ignored when `data` is given.
+    pub maze: String,
+    /// A data file (`sdpf simulate maze`) instead of simulating.
+    pub data: Option<PathBuf>,
+    /// Train, validation and test trajectories (simulated), or the split proportions of `data`.
+    pub split: [usize; 3],
+    /// Steps per trajectory (simulated data).
+    pub steps: usize,
+    /// Seed of the simulated data set (one data set for all runs).
+    pub data_seed: u64,
+    pub ratios: Vec<f64>,
+    pub seeds: Vec<u64>,
+    pub methods: Vec<MazeMethod>,
+    pub lambdas: Vec<f64>,
+    pub particles: usize,
+    pub epochs: usize,
+    /// Trajectories per gradient step.
+    pub batch: usize,
+    pub lr: f64,
+    pub ae_weight: f64,
+    pub dropout: f64,
+    pub kappa: f64,
+    pub alpha: f64,
+    pub pl_block: usize,
+}
+
+impl MazeConfig {
+    /// The paper's setting: nav01, 2000 x 100 steps split 900:100:1000, 100 particles, seven
+    /// ratios, 20 seeds, Adam 1e-3.
+    pub fn paper() -> Self {
+        MazeConfig {
+            maze: "nav01".into(),
+            data: None,
+            split: [900, 100, 1000],
+            steps: 100,
+            data_seed: 0,
+            ratios: vec![0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0],
+            seeds: (0..20).collect(),
+            methods: MazeMethod::ALL.to_vec(),
+            lambdas: vec![0.01, 0.1, 1.0],
+            particles: 100,
+            epochs: 50,
+            batch: 8,
+            lr: 1e-3,
+            ae_weight: 0.1,
+            dropout: 0.2,
+            kappa: 0.5,
+            alpha: 0.5,
+            pl_block: 10,
+        }
+    }
+
+    /// Minutes on a 2-core CPU: 150 training trajectories of 100 steps, 50 particles, two
+    /// ratios, one seed, one lambda, 8 epochs.
+    pub fn reduced() -> Self {
+        MazeConfig {
+            split: [150, 20, 100],
+            ratios: vec![0.01, 1.0],
+            seeds: vec![0],
+            lambdas: vec![0.1],
+            particles: 50,
+            epochs: 8,
+            batch: 4,
+            ..Self::paper()
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if self.particles == 0 {
+            return Err("particle count must be at least 1, got 0".into());
+        }
+        if let Some(r) = self.ratios.iter().find(|&&r| !(r > 0.0 && r <= 1.0)) {
+            return Err(format!("labelled ratios must lie in (0, 1], got {r}"));
+        }
+        if self.ratios.is_empty() || self.seeds.is_empty() || self.methods.is_empty() {
+            return Err("at least one ratio, seed and method are needed".into());
+        }
+        if self.methods.iter().any(|m| m.uses_lambda()) && self.lambdas.is_empty() {
+            return Err("methods with an unsupervised term need at least one lambda".into());
+        }
+        if let Some(l) = self.lambdas.iter().find(|&&l| !(l.is_finite() && l >= 0.0)) {
+            return Err(format!("lambdas must be finite and non-negative, got {l}"));
+        }
+        if self.epochs == 0 || self.batch == 0 {
+            return Err("epochs and batch must be at least 1".into());
+        }
+        if self.split[0] == 0 || self.split[1] == 0 || self.split[2] == 0 {
+            return Err(format!(
+                "train, validation and test need at least one trajectory each, got {:?}",
+                self.split
+            ));
+        }
+        if self.data.is_none() && self.steps == 0 {
+            return Err("trajectories need at least one step".into());
+        }
+        Ok(())
+    }
+
+    /// Every run: DBPF and DBPF-vanilla once per (ratio, seed), the others once per lambda.
+    pub fn runs(&self) -> Vec<MazeRunKey> {
+        let mut v = Vec::new();
+        for &method in &self.methods {
+            for &ratio in &self.ratios {
+                let lambdas = if method.uses_lambda() {
+                    self.lambdas.clone()
+                } else {
+                    vec![0.0]
+                };
+                for &lambda in &lambdas {
+                    for &seed in &self.seeds {
+                        v.push(MazeRunKey {
+                            method,
+                            ratio,
+                            lambda,
+                            seed,
+                        });
+                    }
+                }
+            }
+        }
+        v
+    }
+
+    /// The settings a run's result depends on besides its key.
+    fn fingerprint(&self) -> serde_json::Value {
+        serde_json::json!({
+            "maze": self.maze, "data": self.data, "split": self.split, "steps": self.steps,
+            "data_seed": self.data_seed, "particles": self.particles, "epochs": self.epochs,
+            "batch": self.batch, "lr": self.lr, "ae_weight": self.ae_weight,
+            "dropout": self.dropout, "kappa": self.kappa, "alpha": self.alpha,
+            "pl_block": self.pl_block,
+        })
+    }
+
+    fn train_config(&self, key: &MazeRunKey) -> MazeTrainConfig {
+        MazeTrainConfig {
+            epochs: self.epochs,
+            batch: self.batch,
+            lr: self.lr,
+            ae_weight: self.ae_weight,
+            lambda: key.lambda,
+            seed: key.seed,
+            dpf: self.dpf(),
+            block: self
+                .batch
+                .div_ceil(rayon::current_num_threads().max(1))
+                .max(1),
+        }
+    }
+
+    pub fn dpf(&self) -> DpfConfig {
+        DpfConfig {
+            particles: self.particles,
+            kappa: self.kappa,
+            alpha: self.alpha,
+            pl_block: self.pl_block,
+            dropout: self.dropout,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+pub struct MazeRunKey {
+    pub method: MazeMethod,
+    pub ratio: f64,
+    /// 0 for the methods without an unsupervised term.
+    pub lambda: f64,
+    pub seed: u64,
+}
+
+impl MazeRunKey {
+    pub fn id(&self) -> String {
+        format!(
+            "{}-r{:e}-l{:e}-s{}",
+            self.method.key(),
+            self.ratio,
+            self.lambda,
+            self.seed
+        )
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct MazeRunResult {
+    pub key: MazeRunKey,
+    pub initial_val: MazeMetrics,
+    pub best_val: MazeMetrics,
+    pub best_epoch: usize,
+    pub test: MazeMetrics,
+    pub labels: usize,
+    pub seconds: f64,
+    pub curve: Vec<MazeCurvePoint>,
+}
+
+/// The lambda chosen for one (method, ratio) and the test metrics over seeds at it.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct MazeSelected {
+    pub method: MazeMethod,
+    pub ratio: f64,
+    pub lambda: f64,
+    /// Mean over seeds of the best validation position RMSE per lambda tried.
+    pub val_by_lambda: Vec<(f64, f64)>,
+    pub test_pos_rmse: Vec<f64>,
+    pub test_heading_rmse: Vec<f64>,
+    pub seeds: Vec<u64>,
+}
+
+/// Everything `results.json` holds and the report draws from.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct MazeReport {
+    pub experiment: String,
+    pub config: MazeConfig,
+    pub backend: String,
+    pub version: String,
+    pub wall_seconds: f64,
+    pub runs: Vec<MazeRunResult>,
+    pub selected: Vec<MazeSelected>,
+    /// The untrained filter (each seed's initialisation) on the test split: (seed, metrics).
+    pub untrained_test: Vec<(u64, MazeMetrics)>,
+    /// Dead reckoning from the true start pose with the noisy odometry.
+    pub dead_reckoning_test: MazeMetrics,
+    pub dead_reckoning_val: MazeMetrics,
+}
+
+/// Choose lambda per (method, ratio) by the mean best validation position RMSE over seeds
+/// (non-finite values count as worst).
+pub fn select(runs: &[MazeRunResult]) -> Vec<MazeSelected> {
+    let mut groups: Vec<(MazeMethod, f64)> = Vec::new();
+    for r in runs {
+        if !groups.contains(&(r.key.method, r.key.ratio)) {
+            groups.push((r.key.method, r.key.ratio));
+        }
+    }
+    let mean = |v: &[f64]| {
+        if v.iter().any(|x| !x.is_finite()) {
+            f64::INFINITY
+        } else {
+            v.iter().sum::<f64>() / v.len().max(1) as f64
+        }
+    };
+    groups
+        .into_iter()
+        .map(|(method, ratio)| {
+            let g: Vec<&MazeRunResult> = runs
+                .iter()
+                .filter(|r| r.key.method == method && r.key.ratio == ratio)
+                .collect();
+            let mut lambdas: Vec<f64> = Vec::new();
+            for r in &g {
+                if !lambdas.contains(&r.key.lambda) {
+                    lambdas.push(r.key.lambda);
+                }
+            }
+            let val_by_lambda: Vec<(f64, f64)> = lambdas
+                .iter()
+                .map(|&l| {
+                    let v: Vec<f64> = g
+                        .iter()
+                        .filter(|r| r.key.lambda == l)
+                        .map(|r| r.best_val.pos_rmse)
+                        .collect();
+                    (l, mean(&v))
+                })
+                .collect();
+            let lambda = val_by_lambda
+                .iter()
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .map_or(0.0, |x| x.0);
+            let mut at: Vec<&&MazeRunResult> =
+                g.iter().filter(|r| r.key.lambda == lambda).collect();
+            at.sort_by_key(|r| r.key.seed);
+            MazeSelected {
+                method,
+                ratio,
+                lambda,
+                val_by_lambda,
+                test_pos_rmse: at.iter().map(|r| r.test.pos_rmse).collect(),
+                test_heading_rmse: at.iter().map(|r| r.test.heading_rmse).collect(),
+                seeds: at.iter().map(|r| r.key.seed).collect(),
+            }
+        })
+        .collect()
+}
+
+/// The train, validation and test splits of a configuration.
+pub fn load_data(cfg: &MazeConfig) -> Result<(MazeDataset, MazeDataset, MazeDataset), String> {
+    let d = match &cfg.data {
+        Some(p) => MazeDataset::load(p).map_err(|e| e.to_string())?,
+        None => {
+            let maze = Maze::load(&cfg.maze).map_err(|e| e.to_string())?;
+            let n: usize = cfg.split.iter().sum();
+            simulate(&maze, n, cfg.steps, cfg.data_seed, SimOptions::default())
+        }
+    };
+    let parts = d.split_with(cfg.split);
+    if parts.0.n_traj == 0 || parts.1.n_traj == 0 || parts.2.n_traj == 0 {
+        return Err(format!(
+            "the data set's {} trajectories split {:?} leave an empty part ({} / {} / {})",
+            d.n_traj, cfg.split, parts.0.n_traj, parts.1.n_traj, parts.2.n_traj
+        ));
+    }
+    Ok(parts)
+}
+
+/// A trained maze DPF as `sdpf render maze --model` reads it.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct MazeModelFile {
+    /// Always "maze-dpf".
+    pub model: String,
+    pub net: MazeNet,
+    pub norm: MazeNorm,
+    pub dpf: DpfConfig,
+    pub key: Option<MazeRunKey>,
+    pub params: Vec<f32>,
+}
+
+pub const MAZE_MODEL_KIND: &str = "maze-dpf";
+
+impl MazeModelFile {
+    pub fn save(&self, path: &Path) -> Result<(), String> {
+        let s = serde_json::to_string(self).map_err(|e| e.to_string())?;
+        std::fs::write(path, s).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// Reads a model file; a file of another model (for example an Experiment 1 model from
+    /// `sdpf train`) is an error that says so.
+    pub fn load(path: &Path) -> Result<MazeModelFile, String> {
+        let s = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let v: serde_json::Value = serde_json::from_str(&s)
+            .map_err(|e| format!("{}: not a JSON model file: {e}", path.display()))?;
+        match v.get("model").and_then(|m| m.as_str()) {
+            Some(MAZE_MODEL_KIND) => {}
+            other => {
+                return Err(format!(
+                    "{}: not a maze DPF model file (its \"model\" field is {}; expected \"{MAZE_MODEL_KIND}\")",
+                    path.display(),
+                    other.map_or("missing".to_string(), |m| format!("\"{m}\""))
+                ))
+            }
+        }
+        let f: MazeModelFile =
+            serde_json::from_value(v).map_err(|e| format!("{}: {e}", path.display()))?;
+        if f.params.len() != f.net.n_params() || f.net != MazeNet::new() {
+            return Err(format!(
+                "{}: the model holds {} parameters for another architecture (expected {})",
+                path.display(),
+                f.params.len(),
+                MazeNet::new().n_params()
+            ));
+        }
+        Ok(f)
+    }
+}
+
+/// Progress of a sweep: (runs done, runs total, the run just finished or reused, reused).
+pub type Progress<'a> = dyn FnMut(usize, usize, &MazeRunResult, bool) + 'a;
+
+/// Run (or resume) the sweep in `out`, saving each run as it finishes, and the trained model
+/// of every run at the largest ratio and first seed to `out/models/ID.json`.
+pub fn run_sweep(
+    cfg: &MazeConfig,
+    out: &Path,
+    progress: &mut Progress,
+) -> Result<MazeReport, String> {
+    cfg.validate()?;
+    let t0 = std::time::Instant::now();
+    let (train, val, test) = load_data(cfg)?;
+    // every ratio must label at least one training step
+    for &r in &cfg.ratios {
+        label_mask(train.n_traj, train.t_len, r, 0)?;
+    }
+    let store = RunStore::new(out, cfg.fingerprint())?;
+    let models = out.join("models");
+    std::fs::create_dir_all(&models).map_err(|e| format!("{}: {e}", models.display()))?;
+    let norm = MazeNorm::from_train(&train);
+    let net = MazeNet::new();
+    let dpf = cfg.dpf();
+    let block = cfg
+        .batch
+        .div_ceil(rayon::current_num_threads().max(1))
+        .max(1);
+    let mut untrained = Vec::new();
+    for &seed in &cfg.seeds {
+        let p = net.init_params(seed);
+        let m = mtrain::evaluate(&net, &p, &norm, &test, &dpf, block, EVAL_SEED)?;
+        untrained.push((seed, m));
+    }
+    let keys = cfg.runs();
+    let total = keys.len();
+    let max_ratio = cfg.ratios.iter().copied().fold(0.0, f64::max);
+    let mut runs = Vec::with_capacity(total);
+    for (done, key) in keys.iter().enumerate() {
+        if let Some(r) = store
+            .load::<MazeRunResult>(&key.id())
+            .filter(|r| r.key == *key)
+        {
+            progress(done + 1, total, &r, true);
+            runs.push(r);
+            continue;
+        }
+        let start = std::time::Instant::now();
+        let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
+        let tc = cfg.train_config(key);
+        let res = mtrain::train(
+            &net,
+            &norm,
+            &train,
+            &val,
+            &mask,
+            key.method,
+            &tc,
+            &mut |_| {},
+        )
+        .map_err(|e| format!("run {}: {e}", key.id()))?;
+        let test_m = mtrain::evaluate(&net, &res.params, &norm, &test, &dpf, block, EVAL_SEED)
+            .map_err(|e| format!("run {} (test): {e}", key.id()))?;
+        let r = MazeRunResult {
+            key: *key,
+            initial_val: res.curve[0].val,
+            best_val: res.best_val,
+            best_epoch: res.best_epoch,
+            test: test_m,
+            labels: mask.iter().filter(|&&m| m).count(),
+            seconds: start.elapsed().as_secs_f64(),
+            curve: res.curve,
+        };
+        if key.ratio == max_ratio && key.seed == cfg.seeds[0] {
+            MazeModelFile {
+                model: MAZE_MODEL_KIND.into(),
+                net: net.clone(),
+                norm: norm.clone(),
+                dpf: dpf.clone(),
+                key: Some(*key),
+                params: res.params,
+            }
+            .save(&models.join(format!("{}.json", key.id())))?;
+        }
+        store.save(&key.id(), &r)?;
+        progress(done + 1, total, &r, false);
+        runs.push(r);
+    }
+    let selected = select(&runs);
+    Ok(MazeReport {
+        experiment: "maze".into(),
+        config: cfg.clone(),
+        backend: "cpu".into(),
+        version: env!("CARGO_PKG_VERSION").into(),
+        wall_seconds: t0.elapsed().as_secs_f64(),
+        runs,
+        selected,
+        untrained_test: untrained,
+        dead_reckoning_test: metrics(&dead_reckoning(&test), &test),
+        dead_reckoning_val: metrics(&dead_reckoning(&val), &val),
+    })
+}

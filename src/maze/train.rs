@@ -1,0 +1,501 @@
+//! Training the maze DPF: the five methods, Adam over mini-batches of trajectories (blocks of
+//! each batch in parallel), validation after every epoch with the best parameters kept, and
+//! the evaluation metrics (position RMSE in maze units, heading RMSE in radians).
+use super::dpf::{run_block, Block, DpfConfig, LossParts, LossWeights, Workspace};
+use super::model::{MazeNet, MazeNorm};
+use super::sim::{motion_model, MazeDataset};
+use crate::train::Adam;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// The five methods of the paper's Experiment 2.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    Hash,
+    PartialOrd,
+    Ord,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
+)]
+pub enum MazeMethod {
+    /// Supervised + auto-encoder.
+    Dbpf,
+    /// Supervised only.
+    DbpfVanilla,
+    /// Supervised + lambda x ELBO + auto-encoder.
+    SdbpfElbo,
+    /// Supervised + lambda x PL + auto-encoder.
+    SdbpfPl,
+    /// Supervised + lambda x PL.
+    SdbpfPlVanilla,
+}
+
+impl MazeMethod {
+    pub const ALL: [MazeMethod; 5] = [
+        MazeMethod::Dbpf,
+        MazeMethod::DbpfVanilla,
+        MazeMethod::SdbpfElbo,
+        MazeMethod::SdbpfPl,
+        MazeMethod::SdbpfPlVanilla,
+    ];
+    pub fn name(&self) -> &'static str {
+        match self {
+            MazeMethod::Dbpf => "DBPF",
+            MazeMethod::DbpfVanilla => "DBPF-vanilla",
+            MazeMethod::SdbpfElbo => "SDBPF-ELBO",
+            MazeMethod::SdbpfPl => "SDBPF-PL",
+            MazeMethod::SdbpfPlVanilla => "SDBPF-PL-vanilla",
+        }
+    }
+    /// The command-line spelling.
+    pub fn key(&self) -> &'static str {
+        match self {
+            MazeMethod::Dbpf => "dbpf",
+            MazeMethod::DbpfVanilla => "dbpf-vanilla",
+            MazeMethod::SdbpfElbo => "sdbpf-elbo",
+            MazeMethod::SdbpfPl => "sdbpf-pl",
+            MazeMethod::SdbpfPlVanilla => "sdbpf-pl-vanilla",
+        }
+    }
+    pub fn uses_lambda(&self) -> bool {
+        matches!(
+            self,
+            MazeMethod::SdbpfElbo | MazeMethod::SdbpfPl | MazeMethod::SdbpfPlVanilla
+        )
+    }
+    pub fn uses_ae(&self) -> bool {
+        matches!(
+            self,
+            MazeMethod::Dbpf | MazeMethod::SdbpfElbo | MazeMethod::SdbpfPl
+        )
+    }
+    /// The loss weights for a given lambda and auto-encoder weight.
+    pub fn weights(&self, lambda: f64, ae: f64) -> LossWeights {
+        LossWeights {
+            sup: 1.0,
+            elbo: if *self == MazeMethod::SdbpfElbo {
+                lambda
+            } else {
+                0.0
+            },
+            pl: if matches!(self, MazeMethod::SdbpfPl | MazeMethod::SdbpfPlVanilla) {
+                lambda
+            } else {
+                0.0
+            },
+            ae: if self.uses_ae() { ae } else { 0.0 },
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MazeTrainConfig {
+    pub epochs: usize,
+    /// Trajectories per gradient step.
+    pub batch: usize,
+    pub lr: f64,
+    /// Weight of the auto-encoder loss (methods with AE).
+    pub ae_weight: f64,
+    pub lambda: f64,
+    /// Seed of the initialisation, the batch order, the filter noise and the dropout masks.
+    pub seed: u64,
+    pub dpf: DpfConfig,
+    /// Trajectories per parallel block (memory: about 10 MB per trajectory of 100 steps and
+    /// 100 particles while training).
+    pub block: usize,
+}
+
+impl Default for MazeTrainConfig {
+    fn default() -> Self {
+        MazeTrainConfig {
+            epochs: 10,
+            batch: 8,
+            lr: 1e-3,
+            ae_weight: 0.1,
+            lambda: 1.0,
+            seed: 0,
+            dpf: DpfConfig::default(),
+            block: 4,
+        }
+    }
+}
+
+/// Position RMSE (Euclidean, maze units) and heading RMSE (wrapped, radians) over all steps.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct MazeMetrics {
+    pub pos_rmse: f64,
+    pub heading_rmse: f64,
+}
+
+/// Metrics of estimates [traj][t] against the data set's states.
+pub fn metrics(xhat: &[[f64; 3]], data: &MazeDataset) -> MazeMetrics {
+    assert_eq!(xhat.len(), data.states.len());
+    let (mut p, mut h) = (0.0, 0.0);
+    for (e, s) in xhat.iter().zip(&data.states) {
+        p += (e[0] - s[0] as f64).powi(2) + (e[1] - s[1] as f64).powi(2);
+        let d = e[2] - s[2] as f64;
+        let d = (d + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+        h += d * d;
+    }
+    let n = xhat.len().max(1) as f64;
+    MazeMetrics {
+        pos_rmse: (p / n).sqrt(),
+        heading_rmse: (h / n).sqrt(),
+    }
+}
+
+/// Dead reckoning: the motion model's mean from the true start pose with the noisy odometry.
+pub fn dead_reckoning(data: &MazeDataset) -> Vec<[f64; 3]> {
+    let mut out = Vec::with_capacity(data.states.len());
+    for i in 0..data.n_traj {
+        let mut x = data.state(i, 0);
+        for t in 0..data.t_len {
+            if t > 0 {
+                x = motion_model(x, data.action(i, t));
+            }
+            out.push([x[0] as f64, x[1] as f64, x[2] as f64]);
+        }
+    }
+    out
+}
+
+/// The filter's estimates over a whole data set (no dropout), blocks in parallel; the filter
+/// noise depends on `seed` and the trajectory index only.
+pub fn estimate(
+    net: &MazeNet,
+    p: &[f32],
+    norm: &MazeNorm,
+    data: &MazeDataset,
+    dpf: &DpfConfig,
+    block: usize,
+    seed: u64,
+) -> Result<Vec<[f64; 3]>, String> {
+    let block = block.max(1);
+    let idx: Vec<usize> = (0..data.n_traj).collect();
+    let parts: Vec<Result<Vec<[f64; 3]>, String>> = idx
+        .par_chunks(block)
+        .map(|trajs| {
+            let blk = Block {
+                data,
+                trajs,
+                mask: None,
+                b_all: data.n_traj,
+                n_lab_all: 0,
+                seed,
+                traj0: trajs[0],
+                dropout_seed: None,
+            };
+            let mut ws = Workspace::<f32>::default();
+            let w = LossWeights::default();
+            run_block(net, p, norm, dpf, &blk, &w, None, false, &mut ws).map(|o| o.xhat)
+        })
+        .collect();
+    let mut out = Vec::with_capacity(data.states.len());
+    for r in parts {
+        out.extend(r?);
+    }
+    Ok(out)
+}
+
+/// Metrics of the filter on a data set.
+pub fn evaluate(
+    net: &MazeNet,
+    p: &[f32],
+    norm: &MazeNorm,
+    data: &MazeDataset,
+    dpf: &DpfConfig,
+    block: usize,
+    seed: u64,
+) -> Result<MazeMetrics, String> {
+    Ok(metrics(
+        &estimate(net, p, norm, data, dpf, block, seed)?,
+        data,
+    ))
+}
+
+/// Seed of the validation and test filter noise (the same for every run, so runs compare).
+pub const EVAL_SEED: u64 = 0x5eed_e7a1;
+
+/// The fixed label mask over the training steps; an error when the ratio is outside (0, 1] or
+/// labels no step at all.
+pub fn label_mask(n_traj: usize, t_len: usize, ratio: f64, seed: u64) -> Result<Vec<bool>, String> {
+    if !(ratio > 0.0 && ratio <= 1.0) {
+        return Err(format!("labelled ratio must lie in (0, 1], got {ratio}"));
+    }
+    let total = n_traj * t_len;
+    if (ratio * total as f64).round() < 1.0 {
+        return Err(format!(
+            "labelled ratio {ratio} labels no step of the {total} training steps \
+             ({n_traj} trajectories x {t_len}); use a larger ratio or more trajectories"
+        ));
+    }
+    crate::train::label_mask(n_traj, t_len, ratio, seed)
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MazeCurvePoint {
+    pub epoch: usize,
+    /// Mean training loss over the epoch's batches (0 for epoch 0: before training).
+    pub train_loss: f64,
+    pub val: MazeMetrics,
+    pub seconds: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MazeTrainResult {
+    /// The parameters of the epoch with the lowest validation position RMSE.
+    pub params: Vec<f32>,
+    pub best_epoch: usize,
+    pub best_val: MazeMetrics,
+    pub curve: Vec<MazeCurvePoint>,
+    pub last_loss: LossParts,
+}
+
+/// Trains from the initialisation of `cfg.seed`. `on_epoch` sees every validation point
+/// (epoch 0 is the untrained model).
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    net: &MazeNet,
+    norm: &MazeNorm,
+    train: &MazeDataset,
+    val: &MazeDataset,
+    mask: &[bool],
+    method: MazeMethod,
+    cfg: &MazeTrainConfig,
+    on_epoch: &mut dyn FnMut(&MazeCurvePoint),
+) -> Result<MazeTrainResult, String> {
+    if cfg.dpf.particles == 0 {
+        return Err("particle count must be at least 1, got 0".into());
+    }
+    if train.n_traj == 0 || val.n_traj == 0 {
+        return Err("training and validation sets need at least one trajectory each".into());
+    }
+    if mask.len() != train.n_traj * train.t_len {
+        return Err(format!(
+            "label mask holds {} entries, the training set has {} steps",
+            mask.len(),
+            train.n_traj * train.t_len
+        ));
+    }
+    if !mask.iter().any(|&m| m) {
+        return Err("the training set has no labelled step".into());
+    }
+    let start = std::time::Instant::now();
+    let w = method.weights(cfg.lambda, cfg.ae_weight);
+    let p32 = net.init_params(cfg.seed);
+    let mut p: Vec<f64> = p32.iter().map(|&v| v as f64).collect();
+    let mut pf = p32;
+    let mut adam = Adam::new(p.len(), cfg.lr);
+    let eval = |pf: &[f32]| evaluate(net, pf, norm, val, &cfg.dpf, cfg.block, EVAL_SEED);
+    let v0 = eval(&pf)?;
+    let mut best = (0usize, v0, pf.clone());
+    let mut curve = vec![MazeCurvePoint {
+        epoch: 0,
+        train_loss: 0.0,
+        val: v0,
+        seconds: start.elapsed().as_secs_f64(),
+    }];
+    on_epoch(&curve[0]);
+    let mut order: Vec<usize> = (0..train.n_traj).collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0bad_5eed);
+    let mut last = LossParts::default();
+    let mut step = 0u64;
+    let t_len = train.t_len;
+    for epoch in 1..=cfg.epochs {
+        order.shuffle(&mut rng);
+        let (mut sum, mut cnt) = (0.0, 0usize);
+        for batch in order.chunks(cfg.batch.max(1)) {
+            step += 1;
+            let n_lab: usize = batch
+                .iter()
+                .map(|&i| {
+                    mask[i * t_len..(i + 1) * t_len]
+                        .iter()
+                        .filter(|&&m| m)
+                        .count()
+                })
+                .sum();
+            let blocks: Vec<&[usize]> = batch.chunks(cfg.block.max(1)).collect();
+            let parts: Vec<Result<(LossParts, Vec<f32>), String>> = blocks
+                .par_iter()
+                .enumerate()
+                .map(|(k, trajs)| {
+                    let blk = Block {
+                        data: train,
+                        trajs,
+                        mask: Some(mask),
+                        b_all: batch.len(),
+                        n_lab_all: n_lab,
+                        seed: cfg.seed.wrapping_mul(1_000_003).wrapping_add(step),
+                        traj0: k * cfg.block.max(1),
+                        dropout_seed: Some(
+                            (cfg.seed << 32) ^ step.wrapping_mul(0x9e37_79b9) ^ k as u64,
+                        ),
+                    };
+                    let mut ws = Workspace::<f32>::default();
+                    let mut g = vec![0f32; net.n_params()];
+                    let o = run_block(
+                        net,
+                        &pf,
+                        norm,
+                        &cfg.dpf,
+                        &blk,
+                        &w,
+                        Some(&mut g),
+                        false,
+                        &mut ws,
+                    )?;
+                    Ok((o.loss, g))
+                })
+                .collect();
+            let mut grad = vec![0f64; p.len()];
+            let mut lp = LossParts::default();
+            for r in parts {
+                let (l, g) = r.map_err(|e| format!("epoch {epoch}: {e}"))?;
+                lp.add(&l);
+                for (a, v) in grad.iter_mut().zip(g) {
+                    *a += v as f64;
+                }
+            }
+            if let Some(k) = grad.iter().position(|v| !v.is_finite()) {
+                return Err(format!(
+                    "epoch {epoch}: non-finite gradient of {} (loss {:?})",
+                    net.layout.name_of(k),
+                    lp
+                ));
+            }
+            if !lp.total.is_finite() {
+                return Err(format!("epoch {epoch}: non-finite loss {lp:?}"));
+            }
+            adam.step(&mut p, &grad);
+            for (a, &v) in pf.iter_mut().zip(&p) {
+                *a = v as f32;
+            }
+            sum += lp.total;
+            cnt += 1;
+            last = lp;
+        }
+        let v = eval(&pf)?;
+        let pt = MazeCurvePoint {
+            epoch,
+            train_loss: sum / cnt.max(1) as f64,
+            val: v,
+            seconds: start.elapsed().as_secs_f64(),
+        };
+        on_epoch(&pt);
+        curve.push(pt);
+        if v.pos_rmse < best.1.pos_rmse {
+            best = (epoch, v, pf.clone());
+        }
+    }
+    Ok(MazeTrainResult {
+        params: best.2,
+        best_epoch: best.0,
+        best_val: best.1,
+        curve,
+        last_loss: last,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::maze::{simulate, Maze, SimOptions};
+
+    #[test]
+    fn bad_input_is_a_clear_error() {
+        assert!(label_mask(10, 10, 0.0, 1).unwrap_err().contains("(0, 1]"));
+        assert!(label_mask(10, 10, 1.5, 1).unwrap_err().contains("(0, 1]"));
+        assert!(label_mask(2, 10, 0.001, 1)
+            .unwrap_err()
+            .contains("labels no step"));
+        assert_eq!(
+            label_mask(10, 10, 0.05, 1)
+                .unwrap()
+                .iter()
+                .filter(|&&m| m)
+                .count(),
+            5
+        );
+        let maze = Maze::load("nav01").unwrap();
+        let d = simulate(&maze, 2, 3, 1, SimOptions::default());
+        let norm = MazeNorm::from_train(&d);
+        let net = MazeNet::new();
+        let mut cfg = MazeTrainConfig::default();
+        cfg.dpf.particles = 0;
+        let mask = vec![true; 6];
+        let e = train(
+            &net,
+            &norm,
+            &d,
+            &d,
+            &mask,
+            MazeMethod::Dbpf,
+            &cfg,
+            &mut |_| {},
+        );
+        assert!(e.unwrap_err().contains("particle count"));
+        cfg.dpf.particles = 4;
+        let e = train(
+            &net,
+            &norm,
+            &d,
+            &d,
+            &[false; 6],
+            MazeMethod::Dbpf,
+            &cfg,
+            &mut |_| {},
+        );
+        assert!(e.unwrap_err().contains("no labelled step"));
+    }
+
+    #[test]
+    fn dead_reckoning_with_true_odometry_is_exact() {
+        let maze = Maze::load("nav01").unwrap();
+        let mut d = simulate(&maze, 2, 20, 3, SimOptions::default());
+        d.actions = d.actions_true.clone();
+        let m = metrics(&dead_reckoning(&d), &d);
+        assert!(m.pos_rmse < 1e-2 && m.heading_rmse < 1e-4, "{m:?}");
+    }
+
+    /// A few epochs of supervised training on a small set lower the validation error.
+    #[test]
+    fn training_lowers_the_validation_error() {
+        let maze = Maze::load("nav01").unwrap();
+        let d = simulate(&maze, 24, 20, 5, SimOptions::default());
+        let (tr, va, _) = d.split_with([16, 8, 0]);
+        let norm = MazeNorm::from_train(&tr);
+        let net = MazeNet::new();
+        let cfg = MazeTrainConfig {
+            epochs: 6,
+            batch: 4,
+            lr: 3e-3,
+            dpf: DpfConfig {
+                particles: 30,
+                ..DpfConfig::default()
+            },
+            ..MazeTrainConfig::default()
+        };
+        let mask = label_mask(16, 20, 1.0, 0).unwrap();
+        let r = train(
+            &net,
+            &norm,
+            &tr,
+            &va,
+            &mask,
+            MazeMethod::Dbpf,
+            &cfg,
+            &mut |_| {},
+        )
+        .unwrap();
+        let (first, best) = (r.curve[0].val.pos_rmse, r.best_val.pos_rmse);
+        assert!(best < 0.9 * first, "validation RMSE {first} -> {best}");
+    }
+}
