@@ -155,6 +155,53 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
 enum ExperimentCmd {
     /// Experiment 1: DPF vs SDPF-PL vs SDPF-ELBO on the linear-Gaussian model over labelled ratios.
     Linear(ExpLinearArgs),
+    /// Experiment 2: robot localisation in a maze from images and odometry, five methods.
+    Maze(ExpMazeArgs),
+}
+
+#[derive(Args, Default)]
+struct ExpMazeArgs {
+    /// default: minutes on a 2-core CPU (150 training trajectories, 50 particles, ratios 1%
+    /// and 100%, one seed, one lambda, 8 epochs); paper: the paper's setting.
+    #[arg(long, value_enum)]
+    preset: Option<Preset>,
+    /// Bundled maze: nav01, nav02 or nav03.
+    #[arg(long)]
+    maze: Option<String>,
+    /// A data file from `sdpf simulate maze` instead of simulating (split by --split).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Train, validation and test trajectories (or proportions of --data), e.g. 900,100,1000.
+    #[arg(long, value_delimiter = ',')]
+    split: Option<Vec<usize>>,
+    /// Labelled ratios in (0, 1], e.g. 0.001,0.01,1.
+    #[arg(long, value_delimiter = ',')]
+    ratios: Option<Vec<f64>>,
+    /// Number of seeds (0, 1, ..., n-1): initialisation, label set, filter noise, batch order.
+    #[arg(long)]
+    seeds: Option<u64>,
+    #[arg(long, value_delimiter = ',', value_enum)]
+    methods: Option<Vec<sdpf::maze::train::MazeMethod>>,
+    /// Candidate lambdas, chosen per method and ratio by validation position RMSE.
+    #[arg(long, value_delimiter = ',')]
+    lambdas: Option<Vec<f64>>,
+    #[arg(long)]
+    particles: Option<usize>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Only the CPU path runs the maze DPF.
+    #[arg(long, value_enum, default_value = "cpu")]
+    backend: MazeBackend,
+    /// Output folder; a sweep started again with the same folder resumes.
+    #[arg(long, default_value = "results/maze")]
+    out: PathBuf,
+}
+
+#[derive(Clone, Copy, Default, clap::ValueEnum)]
+enum MazeBackend {
+    #[default]
+    Cpu,
+    Gpu,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -728,6 +775,115 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
     Ok(())
 }
 
+fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
+    use sdpf::experiment::maze::{run_sweep, MazeConfig};
+    if matches!(a.backend, MazeBackend::Gpu) {
+        return Err(
+            "the maze DPF runs on the CPU path only (its GPU kernels are a separate issue); use --backend cpu"
+                .into(),
+        );
+    }
+    let mut cfg = match a.preset.unwrap_or(Preset::Default) {
+        Preset::Default => MazeConfig::reduced(),
+        Preset::Paper => MazeConfig::paper(),
+    };
+    if let Some(v) = &a.maze {
+        cfg.maze = v.clone();
+    }
+    if a.data.is_some() {
+        cfg.data = a.data.clone();
+    }
+    if let Some(v) = &a.split {
+        let [tr, va, te] = v[..] else {
+            return Err(format!(
+                "--split takes three counts (train,validation,test), got {} value(s)",
+                v.len()
+            ));
+        };
+        cfg.split = [tr, va, te];
+    }
+    if let Some(v) = &a.ratios {
+        cfg.ratios = v.clone();
+    }
+    if let Some(n) = a.seeds {
+        cfg.seeds = (0..n).collect();
+    }
+    if let Some(v) = &a.methods {
+        cfg.methods = v.clone();
+    }
+    if let Some(v) = &a.lambdas {
+        cfg.lambdas = v.clone();
+    }
+    if let Some(v) = a.particles {
+        cfg.particles = v;
+    }
+    if let Some(v) = a.epochs {
+        cfg.epochs = v;
+    }
+    cfg.validate()?;
+    let total = cfg.runs().len();
+    println!(
+        "experiment maze: {} runs ({}, split {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} epochs, backend cpu; results in {}",
+        total,
+        cfg.data.as_ref().map_or(cfg.maze.clone(), |p| p.display().to_string()),
+        cfg.split,
+        cfg.ratios,
+        cfg.seeds.len(),
+        cfg.lambdas,
+        cfg.particles,
+        cfg.epochs,
+        a.out.display()
+    );
+    let bar = indicatif::ProgressBar::new(total as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} runs, {elapsed} (left {eta}) {msg}",
+        )
+        .unwrap(),
+    );
+    let mut reused = 0;
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let rep = run_sweep(&cfg, &a.out, &mut |done, total, r, was_reused| {
+        reused += was_reused as usize;
+        let msg = format!(
+            "{} ratio {} lambda {:e} seed {}: test position RMSE {:.1}",
+            r.key.method.name(),
+            r.key.ratio,
+            r.key.lambda,
+            r.key.seed,
+            r.test.pos_rmse
+        );
+        if !tty {
+            eprintln!(
+                "[{done}/{total}] {} {msg} ({:.0} s)",
+                if was_reused { "reused" } else { "done" },
+                r.seconds
+            );
+        }
+        bar.set_position(done as u64);
+        bar.set_message(msg);
+    })?;
+    bar.finish_and_clear();
+    if reused > 0 {
+        println!(
+            "resumed: {reused} of {total} runs were already done in {}",
+            a.out.display()
+        );
+    }
+    let files = sdpf::report::maze::write_report(&rep, &a.out)?;
+    println!("{}", sdpf::report::maze::terminal_table(&rep));
+    println!(
+        "wall time {:.1} s; wrote {}",
+        rep.wall_seconds,
+        files
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(())
+}
+
 /// Mesa's window-system code prints "error: XDG_RUNTIME_DIR is invalid" on every adapter probe
 /// when the variable is unset (headless machines, CI); sdpf never presents to a window, so give
 /// it a private directory instead of letting that read like a failure.
@@ -756,6 +912,7 @@ fn main() -> ExitCode {
             ..Default::default()
         }),
         Some(Cmd::Experiment(ExperimentCmd::Linear(a))) => cmd_experiment_linear(a),
+        Some(Cmd::Experiment(ExperimentCmd::Maze(a))) => cmd_experiment_maze(a),
         Some(Cmd::Bench(a)) => cmd_bench(a),
         Some(Cmd::Info) => {
             println!("{}", sdpf::gpu::info());

@@ -113,6 +113,27 @@ pub struct Workspace<F> {
     obs: ObsCache<F>,
     st: StateCache<F>,
     dec: DecCache<F>,
+    gs: Vec<F>,
+}
+
+/// Workspaces kept between calls (one per concurrent block), so the large buffers are not
+/// allocated and faulted in again at every gradient step.
+pub struct WorkspacePool<F>(std::sync::Mutex<Vec<Workspace<F>>>);
+
+impl<F: Real> Default for WorkspacePool<F> {
+    fn default() -> Self {
+        WorkspacePool(std::sync::Mutex::new(Vec::new()))
+    }
+}
+
+impl<F: Real> WorkspacePool<F> {
+    /// Runs `f` with a workspace from the pool (a new one when all are in use).
+    pub fn with<R>(&self, f: impl FnOnce(&mut Workspace<F>) -> R) -> R {
+        let mut ws = self.0.lock().unwrap().pop().unwrap_or_default();
+        let r = f(&mut ws);
+        self.0.lock().unwrap().push(ws);
+        r
+    }
 }
 
 /// Per-step filter tape.
@@ -473,7 +494,8 @@ pub fn run_block<F: Real>(
             }
         }
         // cosine likelihood, then the encoders over the whole block
-        let mut gs = vec![F::zero(); t_len * bn * ENC];
+        let mut gs = std::mem::take(&mut ws.gs);
+        crate::nn::ensure(&mut gs, t_len * bn * ENC);
         for (t, s) in tape.iter().enumerate() {
             let r0 = t * bn;
             for b in 0..bk {
@@ -489,7 +511,8 @@ pub fn run_block<F: Real>(
             }
         }
         net.encode_states_bwd(p, &mut ws.st, &gs, gp);
-        net.encode_obs_bwd(p, obs, &mut ge, gp);
+        ws.gs = gs;
+        net.encode_obs_bwd(p, &mut ws.obs, &mut ge, gp);
     }
 
     out.loss = LossParts {

@@ -1,7 +1,7 @@
 //! Training the maze DPF: the five methods, Adam over mini-batches of trajectories (blocks of
 //! each batch in parallel), validation after every epoch with the best parameters kept, and
 //! the evaluation metrics (position RMSE in maze units, heading RMSE in radians).
-use super::dpf::{run_block, Block, DpfConfig, LossParts, LossWeights, Workspace};
+use super::dpf::{run_block, Block, DpfConfig, LossParts, LossWeights, WorkspacePool};
 use super::model::{MazeNet, MazeNorm};
 use super::sim::{motion_model, MazeDataset};
 use crate::train::Adam;
@@ -192,9 +192,8 @@ pub fn estimate(
                 traj0: trajs[0],
                 dropout_seed: None,
             };
-            let mut ws = Workspace::<f32>::default();
             let w = LossWeights::default();
-            run_block(net, p, norm, dpf, &blk, &w, None, false, &mut ws).map(|o| o.xhat)
+            POOL.with(|ws| run_block(net, p, norm, dpf, &blk, &w, None, false, ws).map(|o| o.xhat))
         })
         .collect();
     let mut out = Vec::with_capacity(data.states.len());
@@ -219,6 +218,10 @@ pub fn evaluate(
         data,
     ))
 }
+
+/// The workspaces of the f32 blocks (evaluation and training).
+static POOL: std::sync::LazyLock<WorkspacePool<f32>> =
+    std::sync::LazyLock::new(WorkspacePool::default);
 
 /// Seed of the validation and test filter noise (the same for every run, so runs compare).
 pub const EVAL_SEED: u64 = 0x5eed_e7a1;
@@ -339,19 +342,10 @@ pub fn train(
                             (cfg.seed << 32) ^ step.wrapping_mul(0x9e37_79b9) ^ k as u64,
                         ),
                     };
-                    let mut ws = Workspace::<f32>::default();
                     let mut g = vec![0f32; net.n_params()];
-                    let o = run_block(
-                        net,
-                        &pf,
-                        norm,
-                        &cfg.dpf,
-                        &blk,
-                        &w,
-                        Some(&mut g),
-                        false,
-                        &mut ws,
-                    )?;
+                    let o = POOL.with(|ws| {
+                        run_block(net, &pf, norm, &cfg.dpf, &blk, &w, Some(&mut g), false, ws)
+                    })?;
                     Ok((o.loss, g))
                 })
                 .collect();
