@@ -174,6 +174,9 @@ struct ExpMazeArgs {
     /// Train, validation and test trajectories (or proportions of --data), e.g. 900,100,1000.
     #[arg(long, value_delimiter = ',')]
     split: Option<Vec<usize>>,
+    /// Steps per simulated trajectory.
+    #[arg(long)]
+    steps: Option<usize>,
     /// Labelled ratios in (0, 1], e.g. 0.001,0.01,1.
     #[arg(long, value_delimiter = ',')]
     ratios: Option<Vec<f64>>,
@@ -801,6 +804,9 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
             ));
         };
         cfg.split = [tr, va, te];
+    }
+    if let Some(v) = a.steps {
+        cfg.steps = v;
     }
     if let Some(v) = &a.ratios {
         cfg.ratios = v.clone();

@@ -498,6 +498,8 @@ fn cli_simulate_and_render_write_files() {
         out_dir: dir.join("png"),
         every: 5,
         scale: 4,
+        model: None,
+        clouds: None,
     };
     run_render(&args).unwrap();
     for f in ["nav01_topdown.png", "nav01_views.png"] {

@@ -62,6 +62,14 @@ pub struct RenderMazeArgs {
     /// Upscaling factor of the views.
     #[arg(long, default_value_t = 4)]
     pub scale: usize,
+    /// A trained maze DPF (`models/*.json` of `sdpf experiment maze`): also filter the
+    /// trajectory and draw `<maze>_filter.png` with the estimate and the particle clouds.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Steps whose particle clouds are drawn (default: 0 and three more spread over the
+    /// trajectory).
+    #[arg(long, value_delimiter = ',')]
+    pub clouds: Option<Vec<usize>>,
 }
 
 /// Run `sdpf simulate maze`.
@@ -140,5 +148,82 @@ pub fn run_render(args: &RenderMazeArgs) -> Result<(), String> {
     let strip = args.out_dir.join(format!("{name}_views.png"));
     write_png(&strip, w, h, &px).map_err(|e| e.to_string())?;
     println!("wrote {} and {}", top.display(), strip.display());
+    if let Some(mp) = &args.model {
+        let f = render_model(args, mp, &ds, k, &traj)?;
+        println!("wrote {}", f.display());
+    }
     Ok(())
+}
+
+/// Filter trajectory `k` of `ds` with a trained model and draw it from above.
+fn render_model(
+    args: &RenderMazeArgs,
+    model: &std::path::Path,
+    ds: &MazeDataset,
+    k: usize,
+    traj: &[[f32; 3]],
+) -> Result<PathBuf, String> {
+    use crate::experiment::maze::MazeModelFile;
+    use crate::maze::dpf::{run_block, Block, LossWeights, Workspace};
+    let m = MazeModelFile::load(model)?;
+    let one = [k];
+    let blk = Block {
+        data: ds,
+        trajs: &one,
+        mask: None,
+        b_all: 1,
+        n_lab_all: 0,
+        seed: crate::maze::train::EVAL_SEED,
+        traj0: k,
+        dropout_seed: None,
+    };
+    let mut ws = Workspace::<f32>::default();
+    let out = run_block(
+        &m.net,
+        &m.params,
+        &m.norm,
+        &m.dpf,
+        &blk,
+        &LossWeights::default(),
+        None,
+        true,
+        &mut ws,
+    )?;
+    let t_len = ds.t_len;
+    let steps = match &args.clouds {
+        Some(v) => {
+            if let Some(&t) = v.iter().find(|&&t| t >= t_len) {
+                return Err(format!(
+                    "--clouds: step {t} is past the trajectory's {t_len} steps"
+                ));
+            }
+            v.clone()
+        }
+        None => {
+            let mut v = vec![0, t_len / 10, t_len / 3, t_len - 1];
+            v.dedup();
+            v
+        }
+    };
+    let clouds: Vec<(usize, Vec<[f32; 3]>, Vec<f32>)> = steps
+        .iter()
+        .map(|&t| {
+            let w = out.log_weights[t].iter().map(|l| l.exp()).collect();
+            (t, out.particles[t].clone(), w)
+        })
+        .collect();
+    let est: Vec<[f32; 3]> = out
+        .xhat
+        .iter()
+        .map(|e| [e[0] as f32, e[1] as f32, e[2] as f32])
+        .collect();
+    let met = crate::maze::train::metrics(&out.xhat, &ds.subset(k..k + 1));
+    let (w, h, px) = crate::maze::render_filter(&ds.maze, traj, &est, &clouds);
+    let p = args.out_dir.join(format!("{}_filter.png", ds.maze.name));
+    write_png(&p, w, h, &px).map_err(|e| e.to_string())?;
+    println!(
+        "trajectory {k}: position RMSE {:.1}, heading RMSE {:.3} rad; clouds at steps {:?}",
+        met.pos_rmse, met.heading_rmse, steps
+    );
+    Ok(p)
 }

@@ -37,8 +37,8 @@ pub mod train;
 
 pub use geometry::{wrap_angle, Bounds, Maze, Wall, DEFAULT_CLEARANCE};
 pub use render::{
-    crop_and_noise, render_strip, render_topdown, render_view, render_view_into, write_png,
-    CLEAN_SIZE, FOV_DEG, NOISY_SIZE,
+    crop_and_noise, render_filter, render_strip, render_topdown, render_view, render_view_into,
+    write_png, CLEAN_SIZE, FOV_DEG, NOISY_SIZE,
 };
 pub use sim::{motion_model, simulate, MazeDataset, SimOptions, MOTION_NOISE_STD, PAPER_SPLIT};
 

@@ -196,16 +196,13 @@ impl Canvas {
     }
 }
 
-/// Top-down figure: free space (white; the clearance band grey), walls in
-/// their view colours, the trajectory as a polyline with a dot every `every`
-/// steps, the start as a green disc with a heading tick, the end as a red
-/// disc. Returns `(width, height, rgb)`.
-pub fn render_topdown(maze: &Maze, traj: &[[f32; 3]], every: usize) -> (usize, usize, Vec<u8>) {
+/// The map part of the top-down figures: free space, clearance band, walls. Returns the
+/// canvas and the maze-to-pixel map's (scale, margin, height).
+fn map_canvas(maze: &Maze) -> (Canvas, f32, f32, usize) {
     let scale = 800.0 / maze.width.max(maze.height);
     let margin = 12.0;
     let w = (maze.width * scale + 2.0 * margin).ceil() as usize;
     let h = (maze.height * scale + 2.0 * margin).ceil() as usize;
-    // y points up in the maze, down in the image.
     let to_px = |p: [f32; 2]| [margin + p[0] * scale, h as f32 - margin - p[1] * scale];
     let mut cv = Canvas::new(w, h, [255, 255, 255]);
     for y in 0..h {
@@ -230,6 +227,18 @@ pub fn render_topdown(maze: &Maze, traj: &[[f32; 3]], every: usize) -> (usize, u
             shade(wall_colour(i), 0.8),
         );
     }
+    (cv, scale, margin, h)
+}
+
+/// Top-down figure: free space (white; the clearance band grey), walls in
+/// their view colours, the trajectory as a polyline with a dot every `every`
+/// steps, the start as a green disc with a heading tick, the end as a red
+/// disc. Returns `(width, height, rgb)`.
+pub fn render_topdown(maze: &Maze, traj: &[[f32; 3]], every: usize) -> (usize, usize, Vec<u8>) {
+    let (mut cv, scale, margin, h) = map_canvas(maze);
+    let w = cv.w;
+    // y points up in the maze, down in the image.
+    let to_px = |p: [f32; 2]| [margin + p[0] * scale, h as f32 - margin - p[1] * scale];
     for pair in traj.windows(2) {
         cv.line(
             to_px([pair[0][0], pair[0][1]]),
@@ -251,6 +260,63 @@ pub fn render_topdown(maze: &Maze, traj: &[[f32; 3]], every: usize) -> (usize, u
         ]);
         cv.line(s, tip, 3.0, [0, 140, 0]);
         cv.disc(s, 7.0, [0, 170, 0]);
+        cv.disc(to_px([last[0], last[1]]), 5.0, [210, 0, 0]);
+    }
+    (w, h, cv.px)
+}
+
+/// Colours of the particle clouds in `render_filter`, in step order.
+pub const CLOUD_COLOURS: [[u8; 3]; 5] = [
+    [150, 60, 200],
+    [0, 150, 160],
+    [230, 120, 0],
+    [200, 0, 120],
+    [90, 140, 0],
+];
+
+/// A filtered trajectory from above: the map, the particle clouds at a few steps (one colour
+/// per step, `CLOUD_COLOURS`; larger dots for larger weights, the true pose at that step as a
+/// black ring), the true path (black) and the filter's estimate (blue), start green, end red.
+/// `clouds` holds (step, particles, normalised weights).
+pub fn render_filter(
+    maze: &Maze,
+    truth: &[[f32; 3]],
+    estimate: &[[f32; 3]],
+    clouds: &[(usize, Vec<[f32; 3]>, Vec<f32>)],
+) -> (usize, usize, Vec<u8>) {
+    let (mut cv, scale, margin, h) = map_canvas(maze);
+    let w = cv.w;
+    let to_px = |p: [f32; 2]| [margin + p[0] * scale, h as f32 - margin - p[1] * scale];
+    for (k, (t, xs, ws)) in clouds.iter().enumerate() {
+        let c = CLOUD_COLOURS[k % CLOUD_COLOURS.len()];
+        let wmax = ws.iter().cloned().fold(0.0f32, f32::max).max(1e-30);
+        for (x, &wt) in xs.iter().zip(ws) {
+            cv.disc(to_px([x[0], x[1]]), 1.5 + 3.0 * (wt / wmax).sqrt(), c);
+        }
+        if let Some(s) = truth.get(*t) {
+            let p = to_px([s[0], s[1]]);
+            cv.disc(p, 7.0, [0, 0, 0]);
+            cv.disc(p, 4.5, c);
+        }
+    }
+    for pair in truth.windows(2) {
+        cv.line(
+            to_px([pair[0][0], pair[0][1]]),
+            to_px([pair[1][0], pair[1][1]]),
+            2.0,
+            [20, 20, 20],
+        );
+    }
+    for pair in estimate.windows(2) {
+        cv.line(
+            to_px([pair[0][0], pair[0][1]]),
+            to_px([pair[1][0], pair[1][1]]),
+            2.0,
+            [30, 90, 230],
+        );
+    }
+    if let (Some(first), Some(last)) = (truth.first(), truth.last()) {
+        cv.disc(to_px([first[0], first[1]]), 6.0, [0, 170, 0]);
         cv.disc(to_px([last[0], last[1]]), 5.0, [210, 0, 0]);
     }
     (w, h, cv.px)

@@ -1,0 +1,145 @@
+//! `sdpf experiment maze` end to end on a tiny problem: the files, resume, the model picture,
+//! and the clear errors for bad input.
+use sdpf::experiment::maze::MazeReport;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("sdpf-mazeexp-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+const TINY: &[&str] = &[
+    "experiment",
+    "maze",
+    "--split",
+    "6,3,3",
+    "--steps",
+    "12",
+    "--ratios",
+    "0.5,1",
+    "--lambdas",
+    "0.1,1",
+    "--particles",
+    "8",
+    "--epochs",
+    "1",
+];
+
+fn sdpf(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_sdpf"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn sweep(out: &Path) -> Output {
+    let mut a: Vec<&str> = TINY.to_vec();
+    a.extend(["--out", out.to_str().unwrap()]);
+    sdpf(&a)
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn tiny_sweep_files_resume_and_model_picture() {
+    let out = tmp("sweep");
+    let o = sweep(&out);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rep: MazeReport =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    // DBPF and DBPF-vanilla once per ratio, the three others once per (ratio, lambda)
+    assert_eq!(rep.runs.len(), 2 * 2 + 3 * 2 * 2);
+    assert_eq!(rep.selected.len(), 5 * 2);
+    assert!(rep.dead_reckoning_test.pos_rmse.is_finite());
+    assert_eq!(rep.untrained_test.len(), 1);
+    for r in &rep.runs {
+        assert!(r.test.pos_rmse.is_finite() && r.curve.len() == 2, "{r:?}");
+    }
+    for f in ["summary.md", "curves.csv", "fig2a.svg", "fig2b.svg"] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    for f in ["fig2a.png", "fig2b.png"] {
+        assert_eq!(&std::fs::read(out.join(f)).unwrap()[1..4], b"PNG");
+    }
+    let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert!(summary.contains("SDBPF-PL-vanilla") && summary.contains("Dead reckoning"));
+
+    // a second start reuses every run
+    let o = sweep(&out);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(s.contains("resumed: 16 of 16"), "{s}");
+
+    // the picture of a trained model filtering a trajectory
+    let model = out.join("models").join("dbpf-r1e0-l0e0-s0.json");
+    assert!(model.exists());
+    let png = out.join("png");
+    let o = sdpf(&[
+        "render",
+        "maze",
+        "--steps",
+        "12",
+        "--model",
+        model.to_str().unwrap(),
+        "--out-dir",
+        png.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        &std::fs::read(png.join("nav01_filter.png")).unwrap()[1..4],
+        b"PNG"
+    );
+}
+
+#[test]
+fn bad_input_gets_a_clear_error() {
+    let out = tmp("bad");
+    let o_str = out.to_str().unwrap();
+    let run = |extra: &[&str]| {
+        // TINY with the flags of `extra` replaced
+        let mut a: Vec<&str> = TINY[..2].to_vec();
+        for pair in TINY[2..].chunks(2) {
+            if !extra.contains(&pair[0]) {
+                a.extend(pair);
+            }
+        }
+        a.extend(extra);
+        a.extend(["--out", o_str]);
+        let o = sdpf(&a);
+        assert!(!o.status.success());
+        stderr(&o)
+    };
+    assert!(run(&["--ratios", "0"]).contains("(0, 1]"));
+    assert!(run(&["--ratios", "1.5"]).contains("(0, 1]"));
+    assert!(run(&["--particles", "0"]).contains("particle count"));
+    assert!(run(&["--ratios", "0.001"]).contains("labels no step"));
+    // a maze data file of the wrong shape
+    let bad = out.join("bad.bin");
+    std::fs::write(&bad, b"SDPFMAZE\x01\x00\x00\x00garbage").unwrap();
+    let e = run(&["--data", bad.to_str().unwrap()]);
+    assert!(e.contains("bad.bin"), "{e}");
+    // a model file for another model
+    let other = out.join("other.json");
+    std::fs::write(&other, r#"{"model": "nf-dpf", "params": [1.0]}"#).unwrap();
+    let o = sdpf(&[
+        "render",
+        "maze",
+        "--steps",
+        "5",
+        "--model",
+        other.to_str().unwrap(),
+        "--out-dir",
+        o_str,
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("not a maze DPF model file"),
+        "{}",
+        stderr(&o)
+    );
+}
