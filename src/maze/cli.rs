@@ -205,7 +205,7 @@ fn render_model(
             v
         }
     };
-    let clouds: Vec<(usize, Vec<[f32; 3]>, Vec<f32>)> = steps
+    let clouds: Vec<crate::maze::render::Cloud> = steps
         .iter()
         .map(|&t| {
             let w = out.log_weights[t].iter().map(|l| l.exp()).collect();

@@ -30,7 +30,7 @@ pub mod dpf;
 mod geometry;
 mod io;
 pub mod model;
-mod render;
+pub mod render;
 mod rng;
 mod sim;
 pub mod train;

@@ -265,6 +265,9 @@ pub fn render_topdown(maze: &Maze, traj: &[[f32; 3]], every: usize) -> (usize, u
     (w, h, cv.px)
 }
 
+/// A particle cloud to draw: (step, particles, normalised weights).
+pub type Cloud = (usize, Vec<[f32; 3]>, Vec<f32>);
+
 /// Colours of the particle clouds in `render_filter`, in step order.
 pub const CLOUD_COLOURS: [[u8; 3]; 5] = [
     [150, 60, 200],
@@ -282,7 +285,7 @@ pub fn render_filter(
     maze: &Maze,
     truth: &[[f32; 3]],
     estimate: &[[f32; 3]],
-    clouds: &[(usize, Vec<[f32; 3]>, Vec<f32>)],
+    clouds: &[Cloud],
 ) -> (usize, usize, Vec<u8>) {
     let (mut cv, scale, margin, h) = map_canvas(maze);
     let w = cv.w;
