@@ -13,6 +13,8 @@ pub enum BenchModel {
     Known,
     /// The normalising-flow DPF.
     Nf,
+    /// The maze DPF (CPU path, its own row: `maze::bench`).
+    Maze,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -160,7 +162,7 @@ pub fn run(
         let mut bk = match backend::make(&args, true) {
             Ok(b) => b,
             Err(e) => {
-                for &model in &cfg.models {
+                for &model in cfg.models.iter().filter(|&&m| m != BenchModel::Maze) {
                     for &b in &cfg.batches {
                         for &n in &cfg.particles {
                             let row = BenchRow {
@@ -175,10 +177,11 @@ pub fn run(
                 continue;
             }
         };
-        for &model_kind in &cfg.models {
+        for &model_kind in cfg.models.iter().filter(|&&m| m != BenchModel::Maze) {
             let model = match model_kind {
                 BenchModel::Known => Model::Known(KnownLinear::paper(d, Proposal::Bootstrap)),
                 BenchModel::Nf => Model::Nf(NfDpf::new(NfDpfSpec::new(d, d))),
+                BenchModel::Maze => unreachable!("filtered out above"),
             };
             let params: Vec<f64> = match &model {
                 Model::Nf(nf) => nf.init_params(0).iter().map(|&v| v as f64).collect(),

@@ -80,6 +80,12 @@ struct BenchArgs {
     profile: bool,
     #[arg(long, default_value = "results/bench.json")]
     out: PathBuf,
+    /// Training trajectories of the maze row (--models maze; the paper's split has 900).
+    #[arg(long, default_value_t = 900)]
+    maze_trajectories: usize,
+    /// Particles of the maze row.
+    #[arg(long, default_value_t = 100)]
+    maze_particles: usize,
 }
 
 fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
@@ -142,12 +148,42 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
             );
         }
     })?;
-    println!("{}", sdpf::bench::table(&rows));
     if let Some(e) = write_err {
         return Err(e);
     }
-    write(&rows, true)?;
-    println!("wrote {}", a.out.display());
+    if !rows.is_empty() {
+        println!("{}", sdpf::bench::table(&rows));
+        write(&rows, true)?;
+    }
+    if a.models.contains(&sdpf::bench::BenchModel::Maze) {
+        let m = sdpf::maze::bench::run(a.maze_trajectories, a.steps, a.maze_particles)?;
+        println!(
+            "maze DPF (CPU, {} threads): one training epoch of {} trajectories x {} steps x {} particles (DBPF: supervised + AE, batch {}) in {:.1} s: {:.0} images/s through the encoders and decoder, {:.3e} particle-steps/s (forward and backward); forward only {:.1} s; peak RSS {:.0} MB",
+            m.threads,
+            m.trajectories,
+            m.steps,
+            m.particles,
+            m.batch,
+            m.epoch_s,
+            m.images_per_s,
+            m.particle_steps_per_s,
+            m.forward_s,
+            m.peak_rss.unwrap_or(0) as f64 / 1e6
+        );
+        let p = a.out.with_file_name(format!(
+            "{}_maze.json",
+            a.out
+                .file_stem()
+                .and_then(|s| s.to_str())
+                .unwrap_or("bench")
+        ));
+        std::fs::write(&p, serde_json::to_string_pretty(&m).unwrap())
+            .map_err(|e| format!("{}: {e}", p.display()))?;
+        println!("wrote {}", p.display());
+    }
+    if !rows.is_empty() {
+        println!("wrote {}", a.out.display());
+    }
     Ok(())
 }
 

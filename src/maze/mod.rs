@@ -25,6 +25,7 @@
 //!   additive pixel noise `N(0, 20^2)` (20 = standard deviation on the 0..255
 //!   scale), clamped and stored as u8, row-major HWC.
 
+pub mod bench;
 pub mod cli;
 pub mod dpf;
 mod geometry;
