@@ -469,3 +469,81 @@ pub fn run_sweep(
         dead_reckoning_val: metrics(&dead_reckoning(&val), &val),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::maze::train::MazeCurvePoint;
+
+    #[test]
+    fn presets_and_run_keys() {
+        let d = MazeConfig::reduced();
+        d.validate().unwrap();
+        // one lambda: every method once per (ratio, seed)
+        assert_eq!(d.runs().len(), 5 * 2);
+        let p = MazeConfig::paper();
+        p.validate().unwrap();
+        assert_eq!(p.runs().len(), (2 + 3 * 3) * 7 * 20);
+        assert_eq!(p.split, [900, 100, 1000]);
+        let ids: std::collections::HashSet<String> = p.runs().iter().map(|k| k.id()).collect();
+        assert_eq!(ids.len(), p.runs().len(), "run ids are unique");
+        let bad = MazeConfig {
+            ratios: vec![0.0],
+            ..MazeConfig::reduced()
+        };
+        assert!(bad.validate().unwrap_err().contains("(0, 1]"));
+        let bad = MazeConfig {
+            particles: 0,
+            ..MazeConfig::reduced()
+        };
+        assert!(bad.validate().unwrap_err().contains("particle count"));
+    }
+
+    fn run(method: MazeMethod, lambda: f64, seed: u64, val: f64, test: f64) -> MazeRunResult {
+        let m = |p| MazeMetrics {
+            pos_rmse: p,
+            heading_rmse: 1.0,
+        };
+        MazeRunResult {
+            key: MazeRunKey {
+                method,
+                ratio: 0.1,
+                lambda,
+                seed,
+            },
+            initial_val: m(500.0),
+            best_val: m(val),
+            best_epoch: 1,
+            test: m(test),
+            labels: 1,
+            seconds: 0.0,
+            curve: vec![MazeCurvePoint {
+                epoch: 0,
+                train_loss: 0.0,
+                val: m(500.0),
+                seconds: 0.0,
+            }],
+        }
+    }
+
+    #[test]
+    fn lambda_is_chosen_by_mean_validation_and_nan_is_worst() {
+        let runs = vec![
+            run(MazeMethod::SdbpfPl, 0.1, 0, 200.0, 210.0),
+            run(MazeMethod::SdbpfPl, 0.1, 1, 220.0, 230.0),
+            run(MazeMethod::SdbpfPl, 1.0, 0, 190.0, 180.0),
+            run(MazeMethod::SdbpfPl, 1.0, 1, f64::NAN, 170.0),
+            run(MazeMethod::Dbpf, 0.0, 0, 300.0, 310.0),
+        ];
+        let sel = select(&runs);
+        let pl = sel
+            .iter()
+            .find(|s| s.method == MazeMethod::SdbpfPl)
+            .unwrap();
+        assert_eq!(pl.lambda, 0.1);
+        assert_eq!(pl.test_pos_rmse, vec![210.0, 230.0]);
+        assert_eq!(pl.seeds, vec![0, 1]);
+        let d = sel.iter().find(|s| s.method == MazeMethod::Dbpf).unwrap();
+        assert_eq!((d.lambda, d.test_pos_rmse.clone()), (0.0, vec![310.0]));
+    }
+}
