@@ -463,21 +463,21 @@ mod tests {
     #[test]
     fn training_lowers_the_validation_error() {
         let maze = Maze::load("nav01").unwrap();
-        let d = simulate(&maze, 24, 20, 5, SimOptions::default());
-        let (tr, va, _) = d.split_with([16, 8, 0]);
+        let d = simulate(&maze, 40, 60, 5, SimOptions::default());
+        let (tr, va, _) = d.split_with([30, 10, 0]);
         let norm = MazeNorm::from_train(&tr);
         let net = MazeNet::new();
         let cfg = MazeTrainConfig {
-            epochs: 6,
-            batch: 4,
-            lr: 3e-3,
+            epochs: 4,
+            batch: 2,
+            lr: 1e-3,
             dpf: DpfConfig {
-                particles: 30,
+                particles: 20,
                 ..DpfConfig::default()
             },
             ..MazeTrainConfig::default()
         };
-        let mask = label_mask(16, 20, 1.0, 0).unwrap();
+        let mask = label_mask(30, 60, 1.0, 0).unwrap();
         let r = train(
             &net,
             &norm,
