@@ -197,10 +197,8 @@ enum ExperimentCmd {
 
 #[derive(Args, Default)]
 struct ExpMazeArgs {
-    /// default: minutes on a 2-core CPU (150 training trajectories, 50 particles, ratios 1%
-    /// and 100%, one seed, one lambda, 8 epochs); paper: the paper's setting.
     #[arg(long, value_enum)]
-    preset: Option<Preset>,
+    preset: Option<MazePreset>,
     /// Bundled maze: nav01, nav02 or nav03.
     #[arg(long)]
     maze: Option<String>,
@@ -224,8 +222,10 @@ struct ExpMazeArgs {
     /// Candidate lambdas, chosen per method and ratio by validation position RMSE.
     #[arg(long, value_delimiter = ',')]
     lambdas: Option<Vec<f64>>,
+    /// Particles per trajectory.
     #[arg(long)]
     particles: Option<usize>,
+    /// Training epochs (passes over the training trajectories).
     #[arg(long)]
     epochs: Option<usize>,
     /// Only the CPU path runs the maze DPF.
@@ -234,6 +234,15 @@ struct ExpMazeArgs {
     /// Output folder; a sweep started again with the same folder resumes.
     #[arg(long, default_value = "results/maze")]
     out: PathBuf,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum MazePreset {
+    /// About 10 minutes on a 2-core CPU: 150/20/100 trajectories, 50 particles, ratios 1% and
+    /// 100%, one seed, lambda 0.1, 8 epochs.
+    Default,
+    /// The paper's setting: 900/100/1000 x 100 steps, 100 particles, seven ratios, 20 seeds.
+    Paper,
 }
 
 #[derive(Clone, Copy, Default, clap::ValueEnum)]
@@ -822,9 +831,9 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
                 .into(),
         );
     }
-    let mut cfg = match a.preset.unwrap_or(Preset::Default) {
-        Preset::Default => MazeConfig::reduced(),
-        Preset::Paper => MazeConfig::paper(),
+    let mut cfg = match a.preset.unwrap_or(MazePreset::Default) {
+        MazePreset::Default => MazeConfig::reduced(),
+        MazePreset::Paper => MazeConfig::paper(),
     };
     if let Some(v) = &a.maze {
         cfg.maze = v.clone();
