@@ -429,9 +429,10 @@ impl MazeNet {
         }
     }
 
-    /// The auto-encoder loss of `c.n` images: mean over all values of (decode(e) - x)^2 against
-    /// the normalised images `x`; adds `w` x its gradient to `gp` and to `ge` [n][ENC]. `scale`
-    /// divides the sum (pass n x IMG for a plain mean; a larger count for a block's share).
+    /// The auto-encoder loss of `n` images: the sum over all values of (decode(e) - x)^2
+    /// against the normalised images `x`, divided by `count` (n x IMG for a plain mean; the
+    /// whole batch's count for a block's share); adds `w` x its gradient to `gp` and to `ge`
+    /// [n][ENC] (nothing when `w` is 0).
     #[allow(clippy::too_many_arguments)]
     pub fn ae_loss<F: Real>(
         &self,
