@@ -25,17 +25,21 @@
 //!   additive pixel noise `N(0, 20^2)` (20 = standard deviation on the 0..255
 //!   scale), clamped and stored as u8, row-major HWC.
 
+pub mod bench;
 pub mod cli;
+pub mod dpf;
 mod geometry;
 mod io;
-mod render;
+pub mod model;
+pub mod render;
 mod rng;
 mod sim;
+pub mod train;
 
 pub use geometry::{wrap_angle, Bounds, Maze, Wall, DEFAULT_CLEARANCE};
 pub use render::{
-    crop_and_noise, render_strip, render_topdown, render_view, render_view_into, write_png,
-    CLEAN_SIZE, FOV_DEG, NOISY_SIZE,
+    crop_and_noise, render_filter, render_strip, render_topdown, render_view, render_view_into,
+    write_png, CLEAN_SIZE, FOV_DEG, NOISY_SIZE,
 };
 pub use sim::{motion_model, simulate, MazeDataset, SimOptions, MOTION_NOISE_STD, PAPER_SPLIT};
 
