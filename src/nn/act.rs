@@ -187,8 +187,9 @@ mod avx2 {
     }
 }
 
+/// Whether this CPU runs the AVX2 + FMA kernels (checked once).
 #[cfg(target_arch = "x86_64")]
-fn has_avx2() -> bool {
+pub fn has_avx2() -> bool {
     use std::sync::OnceLock;
     static HAS: OnceLock<bool> = OnceLock::new();
     *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))

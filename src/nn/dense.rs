@@ -1,6 +1,20 @@
 //! A dense (fully connected) layer over a block of rows.
-use super::{matmul, Strides};
+use super::{matmul, small, Strides};
 use crate::real::Real;
+use std::any::TypeId;
+
+/// `v` as f32 when F is f32 (the narrow-layer kernel is f32 only).
+fn as_f32<F: Real>(v: &[F]) -> Option<&[f32]> {
+    // SAFETY: F is f32 (same layout), checked by TypeId
+    (TypeId::of::<F>() == TypeId::of::<f32>())
+        .then(|| unsafe { std::slice::from_raw_parts(v.as_ptr() as *const f32, v.len()) })
+}
+
+fn as_f32_mut<F: Real>(v: &mut [F]) -> Option<&mut [f32]> {
+    // SAFETY: as in as_f32
+    (TypeId::of::<F>() == TypeId::of::<f32>())
+        .then(|| unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr() as *mut f32, v.len()) })
+}
 use serde::{Deserialize, Serialize};
 
 /// Y = X W^T + b with W [n_out][n_in] row-major at `w` and b [n_out] at `b` in the flat
@@ -26,10 +40,18 @@ impl Dense {
     ) {
         let (ni, no) = (self.n_in, self.n_out);
         let b = &p[self.b..self.b + no];
+        let w = &p[self.w..self.w + no * ni];
+        if let (Some(x32), Some(y32), Some(w32), Some(b32)) =
+            (as_f32(x), as_f32_mut(y), as_f32(w), as_f32(b))
+        {
+            let right = small::Right::W(w32);
+            if small::try_mm(rows, ni, no, x32, ldx, right, Some(b32), y32, ldy, false) {
+                return;
+            }
+        }
         for r in 0..rows {
             y[r * ldy..r * ldy + no].copy_from_slice(b);
         }
-        let w = &p[self.w..self.w + no * ni];
         matmul(
             rows,
             no,
@@ -84,6 +106,23 @@ impl Dense {
         }
         if let Some((gx, ldgx)) = gx {
             let w = &p[self.w..self.w + no * ni];
+            if let (Some(gy32), Some(gx32), Some(w32)) = (as_f32(gy), as_f32_mut(gx), as_f32(w)) {
+                // W [no][ni] is already the [k][n] operand of dX = dY W
+                if small::try_mm(
+                    rows,
+                    no,
+                    ni,
+                    gy32,
+                    ldgy,
+                    small::Right::Wt(w32),
+                    None,
+                    gx32,
+                    ldgx,
+                    accumulate_gx,
+                ) {
+                    return;
+                }
+            }
             matmul(
                 rows,
                 ni,

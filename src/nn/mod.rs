@@ -10,6 +10,7 @@
 pub mod act;
 pub mod conv;
 pub mod dense;
+pub mod small;
 
 pub use act::Activation;
 pub use dense::Dense;

@@ -1,0 +1,290 @@
+//! The matrix product of narrow layers, Y [rows][n] = (Y +) (b +) X [rows][k] . Wt [k][n] for
+//! n, k <= 64, as AVX2 + FMA register tiles: a tile of R rows keeps R x ceil(n / 8) vector
+//! accumulators in registers, broadcasts one X value per row and input, and reuses each loaded
+//! row of Wt for all R rows. The coupling MLPs' layers (5, 10 or 15 inputs to 32 units, 32 units
+//! to 10 outputs) are too small for a general GEMM's packing to pay: measured, `gemm` ran them
+//! at about 20 GFLOP/s per core, below half of this kernel. Sums run over the inputs in order,
+//! after the bias. f32 with AVX2 and FMA only; `try_mm` says when it does not apply.
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+/// Largest n and k the kernel takes.
+pub const MAX: usize = 64;
+
+/// The right operand of `try_mm`: Wt [k][n] row-major, or W [n][k] row-major (Wt = W^T, a
+/// dense layer's own weights).
+#[derive(Clone, Copy, Debug)]
+pub enum Right<'a> {
+    Wt(&'a [f32]),
+    W(&'a [f32]),
+}
+
+/// y (+)= bias + x . Wt for row-major x [rows][ldx] (first k columns), Wt [k][n] (`right`) and
+/// y [rows][ldy] (first n columns; with `accumulate` added to, else overwritten). Returns false
+/// (and touches nothing) where the kernel does not apply: no AVX2/FMA, or n or k above MAX.
+#[allow(clippy::too_many_arguments)]
+pub fn try_mm(
+    rows: usize,
+    k: usize,
+    n: usize,
+    x: &[f32],
+    ldx: usize,
+    right: Right,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ldy: usize,
+    accumulate: bool,
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if n == 0 || n > MAX || k > MAX || !super::act::has_avx2() {
+            return false;
+        }
+        if rows == 0 {
+            return true;
+        }
+        assert!(
+            x.len() >= (rows - 1) * ldx + k,
+            "small::try_mm: x too short"
+        );
+        assert!(
+            y.len() >= (rows - 1) * ldy + n,
+            "small::try_mm: y too short"
+        );
+        assert!(bias.is_none_or(|b| b.len() >= n));
+        // Wt and the bias padded to whole vectors (zeros beyond n); only the k x ld values
+        // used are written (a zeroed 16 KB buffer per call was measurable)
+        let nv = n.div_ceil(8);
+        let ld = nv * 8;
+        let mut wbuf = [std::mem::MaybeUninit::<f32>::uninit(); MAX * MAX];
+        for i in 0..k {
+            let row = &mut wbuf[i * ld..(i + 1) * ld];
+            match right {
+                Right::Wt(wt) => {
+                    for (c, v) in row[..n].iter_mut().enumerate() {
+                        v.write(wt[i * n + c]);
+                    }
+                }
+                Right::W(w) => {
+                    for (c, v) in row[..n].iter_mut().enumerate() {
+                        v.write(w[c * k + i]);
+                    }
+                }
+            }
+            for v in &mut row[n..] {
+                v.write(0.0);
+            }
+        }
+        // SAFETY: the first k * ld values were all written above, and the kernel reads no others
+        let wp: &[f32] = unsafe { std::slice::from_raw_parts(wbuf.as_ptr() as *const f32, k * ld) };
+        let mut bp = [0f32; MAX];
+        if let Some(b) = bias {
+            bp[..n].copy_from_slice(&b[..n]);
+        }
+        let a = Args {
+            rows,
+            k,
+            n,
+            x,
+            ldx,
+            wp,
+            bias: bias.is_some().then_some(&bp[..]),
+            y,
+            ldy,
+            accumulate,
+        };
+        // SAFETY: AVX2 and FMA are present (checked above); every access is within the
+        // lengths asserted above (rows, k, n) or the padded local buffers
+        unsafe {
+            match nv {
+                1 => tiles::<1, 8>(a),
+                2 => tiles::<2, 4>(a),
+                3 => tiles::<3, 3>(a),
+                4 => tiles::<4, 2>(a),
+                5 => tiles::<5, 2>(a),
+                6 => tiles::<6, 1>(a),
+                7 => tiles::<7, 1>(a),
+                _ => tiles::<8, 1>(a),
+            }
+        }
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (rows, k, n, x, ldx, wt, bias, y, ldy, accumulate);
+        false
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+struct Args<'a> {
+    rows: usize,
+    k: usize,
+    n: usize,
+    x: &'a [f32],
+    ldx: usize,
+    wp: &'a [f32],
+    bias: Option<&'a [f32]>,
+    y: &'a mut [f32],
+    ldy: usize,
+    accumulate: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tiles<const NV: usize, const R: usize>(mut a: Args) {
+    let mut r = 0;
+    while r + R <= a.rows {
+        tile::<NV, R>(&mut a, r);
+        r += R;
+    }
+    while r < a.rows {
+        tile::<NV, 1>(&mut a, r);
+        r += 1;
+    }
+}
+
+/// Rows r0 .. r0 + RR.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tile<const NV: usize, const RR: usize>(a: &mut Args, r0: usize) {
+    let ld = NV * 8;
+    let tail = a.n - (NV - 1) * 8;
+    let lanes: [i32; 8] = std::array::from_fn(|l| if l < tail { -1 } else { 0 });
+    let mask = _mm256_loadu_si256(lanes.as_ptr() as *const __m256i);
+    let xp = a.x.as_ptr();
+    let wp = a.wp.as_ptr();
+    let yp = a.y.as_mut_ptr();
+    let mut acc = [[_mm256_setzero_ps(); NV]; RR];
+    for (rr, row) in acc.iter_mut().enumerate() {
+        let yr = yp.add((r0 + rr) * a.ldy);
+        for (v, av) in row.iter_mut().enumerate() {
+            let mut s = match a.bias {
+                Some(b) => _mm256_loadu_ps(b.as_ptr().add(v * 8)),
+                None => _mm256_setzero_ps(),
+            };
+            if a.accumulate {
+                let old = if v + 1 < NV {
+                    _mm256_loadu_ps(yr.add(v * 8))
+                } else {
+                    _mm256_maskload_ps(yr.add(v * 8), mask)
+                };
+                s = _mm256_add_ps(old, s);
+            }
+            *av = s;
+        }
+    }
+    for i in 0..a.k {
+        let mut w = [_mm256_setzero_ps(); NV];
+        for (v, wv) in w.iter_mut().enumerate() {
+            *wv = _mm256_loadu_ps(wp.add(i * ld + v * 8));
+        }
+        for (rr, row) in acc.iter_mut().enumerate() {
+            let xb = _mm256_set1_ps(*xp.add((r0 + rr) * a.ldx + i));
+            for (av, &wv) in row.iter_mut().zip(&w) {
+                *av = _mm256_fmadd_ps(xb, wv, *av);
+            }
+        }
+    }
+    for (rr, row) in acc.iter().enumerate() {
+        let yr = yp.add((r0 + rr) * a.ldy);
+        for (v, &av) in row.iter().enumerate() {
+            if v + 1 < NV {
+                _mm256_storeu_ps(yr.add(v * 8), av);
+            } else {
+                _mm256_maskstore_ps(yr.add(v * 8), mask, av);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Against a plain f64 product at every vector width and row tails, with and without bias
+    /// and accumulation, strided rows; the columns beyond n are never written.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn matches_plain_product() {
+        if !crate::nn::act::has_avx2() {
+            return;
+        }
+        for &(rows, k, n) in &[
+            (1, 5, 32),
+            (7, 15, 32),
+            (65, 32, 10),
+            (9, 3, 5),
+            (13, 64, 64),
+            (3, 0, 12),
+            (17, 10, 41),
+        ] {
+            let ldx = k + 3;
+            let ldy = n + 2;
+            let x: Vec<f32> = (0..rows * ldx)
+                .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
+                .collect();
+            let wt: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 53 % 89) as f32 / 44.0) - 1.0)
+                .collect();
+            let b: Vec<f32> = (0..n).map(|i| i as f32 * 0.1 - 0.7).collect();
+            for (bias, acc) in [(false, false), (true, false), (true, true), (false, true)] {
+                let y0: Vec<f32> = (0..rows * ldy).map(|i| (i % 7) as f32 - 3.0).collect();
+                let mut y = y0.clone();
+                // both layouts of the right operand
+                let w: Vec<f32> = (0..n * k).map(|q| wt[(q % k) * n + q / k]).collect();
+                let right = if acc { Right::W(&w) } else { Right::Wt(&wt) };
+                let used = try_mm(
+                    rows,
+                    k,
+                    n,
+                    &x,
+                    ldx,
+                    right,
+                    bias.then_some(&b[..]),
+                    &mut y,
+                    ldy,
+                    acc,
+                );
+                assert!(used);
+                for r in 0..rows {
+                    for c in 0..ldy {
+                        let q = r * ldy + c;
+                        if c >= n {
+                            assert_eq!(y[q], y0[q], "column {c} beyond n written");
+                            continue;
+                        }
+                        let mut want = if acc { y0[q] as f64 } else { 0.0 };
+                        if bias {
+                            want += b[c] as f64;
+                        }
+                        for i in 0..k {
+                            want += x[r * ldx + i] as f64 * wt[i * n + c] as f64;
+                        }
+                        assert!(
+                            (y[q] as f64 - want).abs() < 1e-5 * (1.0 + want.abs()),
+                            "{rows}x{k}x{n} bias {bias} acc {acc} ({r},{c}): {} vs {want}",
+                            y[q]
+                        );
+                    }
+                }
+            }
+        }
+        // not applicable: nothing touched
+        let mut y = vec![1.0; 65];
+        assert!(!try_mm(
+            1,
+            1,
+            65,
+            &[1.0],
+            1,
+            Right::Wt(&[1.0; 65]),
+            None,
+            &mut y,
+            65,
+            false
+        ));
+        assert!(y.iter().all(|&v| v == 1.0));
+    }
+}
