@@ -2,8 +2,9 @@
 //! n, k <= 64, as AVX2 + FMA register tiles: a tile of R rows keeps R x ceil(n / 8) vector
 //! accumulators in registers, broadcasts one X value per row and input, and reuses each loaded
 //! row of Wt for all R rows. The coupling MLPs' layers (5, 10 or 15 inputs to 32 units, 32 units
-//! to 10 outputs) are too small for a general GEMM's packing to pay: measured, `gemm` ran them
-//! at about 20 GFLOP/s per core, below half of this kernel. Sums run over the inputs in order,
+//! to 10 outputs) are too small for a general GEMM's packing to pay: `gemm` ran them at 13-26
+//! GFLOP/s per core, and the NF-DPF bench took about 7% less CPU time with this kernel for the
+//! forward and input-gradient products (BENCHMARKS.md). Sums run over the inputs in order,
 //! after the bias. f32 with AVX2 and FMA only; `try_mm` says when it does not apply.
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
