@@ -262,18 +262,28 @@ struct FilterArgs {
     alpha: f64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Write the filtering means per trajectory and step and the per-step log-likelihood
+    /// increments to this file: .json, .csv or .npy by its extension (README.md).
+    #[arg(long)]
+    out: Option<PathBuf>,
     #[command(flatten)]
     backend: BackendArgs,
 }
 
 #[derive(Args)]
 struct TrainArgs {
-    /// Dataset JSON (default: the paper's linear-Gaussian data simulated with --seed).
+    /// Training data set (default: the paper's linear-Gaussian data simulated with --seed). Its
+    /// present states are the labels; null (unlabelled) steps feed only the unsupervised term.
     #[arg(long)]
     data: Option<PathBuf>,
+    /// Validation data set (default: the training file's trajectories split 3:1:1 into
+    /// training, validation and test). Without labels, the best parameters are chosen by -ELBO.
+    #[arg(long)]
+    valid: Option<PathBuf>,
     #[arg(long, value_enum, default_value = "sdpf-elbo")]
     method: Method,
-    /// Fraction of training time steps with a label, in (0, 1].
+    /// Keep this fraction of the training data's labels (its present states), drawn once per
+    /// --seed, in (0, 1]; 1 keeps them all.
     #[arg(long, default_value_t = 1.0)]
     ratio: f64,
     #[arg(long, default_value_t = 1.0)]
@@ -399,6 +409,10 @@ fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
             model.m()
         ));
     }
+    if let Some(o) = &a.out {
+        // a bad extension fails before the filter runs
+        sdpf::data::estimates::Format::of(o)?;
+    }
     let prior = Prior::standard_normal(model.d());
     let pr = Problem {
         model: &model,
@@ -473,6 +487,18 @@ fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
         secs,
         (a.particles * data.n_traj * data.t) as f64 / secs
     );
+    if let Some(o) = &a.out {
+        ensure_parent(o)?;
+        let est = sdpf::data::estimates::Estimates {
+            n_traj: data.n_traj,
+            t: data.t,
+            d: model.d(),
+            means: out.xhat.clone(),
+            log_lik_increments: out.logz.clone(),
+        };
+        est.save(o)?;
+        println!("wrote {}", o.display());
+    }
     Ok(())
 }
 
@@ -494,21 +520,52 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
             ..Default::default()
         }),
     };
-    data.full_states().map_err(|e| {
-        format!("training needs the states of every step (labels are drawn from them): {e}")
-    })?;
-    train::label_mask(1, 1, a.ratio, 0)?;
+    let data_name = a
+        .data
+        .as_ref()
+        .map(|p| p.display().to_string())
+        .unwrap_or_else(|| data.name.clone());
+    if data.states.is_none() {
+        return Err(format!(
+            "{data_name}: no `states`: training needs the state dimension, so label at least \
+             one step (the other steps may be null)"
+        ));
+    }
+    train::training_labels(&data, a.ratio, 0)?;
     if a.particles == 0 {
         return Err("--particles must be at least 1, got 0".into());
     }
-    let parts = data.split(&[3, 1, 1]);
-    let (tr, va, te) = (&parts[0], &parts[1], &parts[2]);
-    if tr.n_traj == 0 || va.n_traj == 0 || te.n_traj == 0 {
-        return Err(format!(
-            "{} has {} trajectories: too few for a 3:1:1 train/validation/test split",
-            data.name, data.n_traj
-        ));
-    }
+    let (tr, va, te) = match &a.valid {
+        Some(vp) => {
+            let va = load_data(vp)?;
+            if va.m != data.m || (va.states.is_some() && va.d != data.d) {
+                return Err(format!(
+                    "{}: dimensions (state d, observation m) = ({}, {}), the training data {} has ({}, {})",
+                    vp.display(),
+                    va.d,
+                    va.m,
+                    data_name,
+                    data.d,
+                    data.m
+                ));
+            }
+            (data.clone(), va, None)
+        }
+        None => {
+            let mut parts = data.split(&[3, 1, 1]);
+            if parts.iter().any(|p| p.n_traj == 0) {
+                return Err(format!(
+                    "{} has {} trajectories: too few for a 3:1:1 train/validation/test split \
+                     (give --valid to validate on another file)",
+                    data_name, data.n_traj
+                ));
+            }
+            let te = parts.pop();
+            let va = parts.pop().unwrap();
+            (parts.pop().unwrap(), va, te)
+        }
+    };
+    let (tr, va) = (&tr, &va);
     let mut spec = NfDpfSpec::new(data.d, data.m);
     spec.bootstrap = a.bootstrap;
     let model = Model::Nf(NfDpf::new(spec));
@@ -516,7 +573,21 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
         unreachable!()
     };
     let p0: Vec<f64> = nf.init_params(a.seed).iter().map(|&v| v as f64).collect();
-    let prior = Prior::uniform_box(tr.full_states()?, data.d);
+    // the initial particles: uniform over the box of the labelled training states (of the whole
+    // file where the training part has none)
+    let labelled = if tr.n_labels() > 0 {
+        tr.present_states()
+    } else {
+        data.present_states()
+    };
+    let prior = Prior::uniform_box(&labelled, data.d);
+    let metric = train::ValMetric::of(va);
+    if metric == train::ValMetric::NegElbo {
+        println!(
+            "the validation data has no labels: the best parameters are chosen by the \
+             unsupervised objective (-ELBO per trajectory) instead of the validation RMSE"
+        );
+    }
     let cfg = TrainConfig {
         method: a.method,
         ratio: a.ratio,
@@ -561,7 +632,10 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
                 last_val = v;
             }
             bar.set_position(it as u64);
-            bar.set_message(format!("loss {loss:.4} val RMSE {last_val:.4}"));
+            bar.set_message(format!(
+                "loss {loss:.4} val {} {last_val:.4}",
+                metric.name()
+            ));
         },
     )
     .map_err(|e| e.to_string())?;
@@ -574,17 +648,28 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
         seed: a.seed + 12345,
         ..cfg.filter.clone()
     };
-    let test_rmse = train::evaluate(bk.as_mut(), &model, &res.best_params, te, &prior, &test_cfg)
-        .map_err(|e| e.to_string())?;
+    let test_rmse = match &te {
+        Some(te) if te.n_labels() > 0 => Some(
+            train::evaluate(bk.as_mut(), &model, &res.best_params, te, &prior, &test_cfg)
+                .map_err(|e| e.to_string())?,
+        ),
+        _ => None,
+    };
+    let test_text = match (&te, test_rmse) {
+        (_, Some(r)) => format!("test RMSE {r:.4}"),
+        (Some(_), None) => "no test RMSE (the test part has no labels)".to_string(),
+        (None, None) => "no test set (--valid given)".to_string(),
+    };
     println!(
-        "{} ratio {} lambda {}: validation RMSE {:.4} -> {:.4} (best at iteration {}), test RMSE {:.4}, {} labels, {:.1} s on {}",
+        "{} ratio {} lambda {}: validation {} {:.4} -> {:.4} (best at iteration {}), {}, {} labels, {:.1} s on {}",
         a.method.name(),
         a.ratio,
         a.lambda,
+        metric.name(),
         res.initial_val_rmse,
         res.best_val_rmse,
         res.best_iter,
-        test_rmse,
+        test_text,
         res.labels,
         secs,
         bk.name()
@@ -594,7 +679,7 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
         "method": a.method.name(), "ratio": a.ratio, "lambda": a.lambda, "config": cfg,
         "dataset": data.name, "backend": bk.name(), "seconds": secs,
         "initial_val_rmse": res.initial_val_rmse, "best_val_rmse": res.best_val_rmse, "best_iter": res.best_iter,
-        "test_rmse": test_rmse, "labels": res.labels, "curve": res.curve, "recoveries": res.recoveries, "clipped": res.clipped,
+        "test_rmse": test_rmse, "labels": res.labels, "val_metric": metric, "curve": res.curve, "recoveries": res.recoveries, "clipped": res.clipped,
         "version": env!("CARGO_PKG_VERSION"),
     });
     std::fs::write(&a.out, serde_json::to_string_pretty(&out).unwrap())

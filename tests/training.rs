@@ -94,3 +94,164 @@ fn gradient_clip_and_lr_schedule() {
     assert!((scheduled_lr(0.01, 0.1, 0, 300, 300) - 0.001).abs() < 1e-12);
     assert_eq!(scheduled_lr(0.01, 0.1, 0, 1, 300), 0.01);
 }
+
+/// A small DPF training run on `train` (validated on `val`), returning its result.
+fn partial_run(
+    train_ds: &sdpf::data::Dataset,
+    val: &sdpf::data::Dataset,
+    method: Method,
+    ratio: f64,
+) -> sdpf::train::TrainResult {
+    use sdpf::filter::{FilterConfig, Prior};
+    use sdpf::model::{Model, NfDpf, NfDpfSpec};
+    use sdpf::train::{train, TrainConfig};
+    let mut spec = NfDpfSpec::new(train_ds.d, train_ds.m);
+    spec.hidden = vec![4];
+    let nf = NfDpf::new(spec);
+    let p0: Vec<f64> = nf.init_params(1).iter().map(|&v| v as f64).collect();
+    let model = Model::Nf(nf);
+    let prior = Prior::standard_normal(train_ds.d);
+    let cfg = TrainConfig {
+        method,
+        ratio,
+        iterations: 4,
+        lr: 0.01,
+        filter: FilterConfig {
+            n: 16,
+            ..Default::default()
+        },
+        val_every: 2,
+        seed: 2,
+        ..Default::default()
+    };
+    train(
+        &mut CpuBackend::<f32>::new(),
+        &model,
+        p0,
+        train_ds,
+        val,
+        &prior,
+        &cfg,
+        &mut |_, _, _| {},
+    )
+    .unwrap()
+}
+
+fn small_data() -> sdpf::data::Dataset {
+    sdpf::data::linear::simulate(&sdpf::data::linear::LinearSpec {
+        d: 2,
+        t: 8,
+        trajectories: 6,
+        seed: 4,
+    })
+}
+
+/// Every label removed but trajectory 2's: training counts exactly its T labels, the values
+/// under the removed labels never reach the supervised term (garbage there changes nothing),
+/// and one kept label's value does.
+#[test]
+fn partial_labels_train_on_exactly_the_states_present() {
+    let full = small_data();
+    let (tr, va) = (full.subset(0..4), full.subset(4..6));
+    let mut partial = tr.clone();
+    partial.state_mask = Some((0..4 * 8).map(|k| k / 8 == 2).collect());
+    let a = partial_run(&partial, &va, Method::Dpf, 1.0);
+    assert_eq!(a.labels, 8);
+    // garbage under the unlabelled steps: the same training, bit for bit
+    let mut garbage = partial.clone();
+    let s = garbage.states.as_mut().unwrap();
+    for (k, v) in s.iter_mut().enumerate() {
+        if k / (8 * 2) != 2 {
+            *v = 1e3 + k as f32;
+        }
+    }
+    let b = partial_run(&garbage, &va, Method::Dpf, 1.0);
+    assert_eq!(a.best_params, b.best_params);
+    assert_eq!(a.curve.len(), b.curve.len());
+    // a labelled value moved: a different training
+    let mut moved = partial.clone();
+    moved.states.as_mut().unwrap()[2 * 8 * 2 + 3] += 5.0;
+    let c = partial_run(&moved, &va, Method::Dpf, 1.0);
+    assert_ne!(a.best_params, c.best_params);
+    // the fully labelled file trains on all 32
+    assert_eq!(partial_run(&tr, &va, Method::Dpf, 1.0).labels, 32);
+}
+
+/// --ratio subsamples the labels present, never adding unlabelled steps; on a fully labelled
+/// data set it is the experiments' `label_mask`.
+#[test]
+fn ratio_subsamples_the_present_labels() {
+    use sdpf::train::{label_mask, training_labels};
+    let full = small_data();
+    assert_eq!(
+        training_labels(&full, 0.3, 7).unwrap(),
+        label_mask(full.n_traj, full.t, 0.3, 7).unwrap()
+    );
+    let mut partial = full.clone();
+    let present: Vec<bool> = (0..full.n_traj * full.t).map(|k| k % 3 == 0).collect();
+    partial.state_mask = Some(present.clone());
+    let n_present = present.iter().filter(|&&p| p).count();
+    let m = training_labels(&partial, 0.5, 7).unwrap();
+    assert_eq!(
+        m.iter().filter(|&&v| v).count(),
+        (0.5 * n_present as f64).round() as usize
+    );
+    assert!(m.iter().zip(&present).all(|(&m, &p)| !m || p));
+    assert_eq!(training_labels(&partial, 1.0, 7).unwrap(), present);
+    assert!(training_labels(&partial, 0.0, 7).is_err());
+}
+
+/// A trajectory without any label still trains the unsupervised term (SDPF-ELBO on a file
+/// with no labels in training changes the parameters); DPF refuses it by name; a validation
+/// set without labels selects by -ELBO.
+#[test]
+fn unlabelled_data_trains_the_unsupervised_term() {
+    use sdpf::train::ValMetric;
+    let full = small_data();
+    let (tr, va) = (full.subset(0..4), full.subset(4..6));
+    let mut none = tr.clone();
+    none.state_mask = Some(vec![false; 4 * 8]);
+    let mut va_none = va.clone();
+    va_none.states = None;
+    va_none.d = 0;
+    let r = partial_run(&none, &va_none, Method::SdpfElbo, 1.0);
+    assert_eq!(r.labels, 0);
+    assert_eq!(r.val_metric, ValMetric::NegElbo);
+    assert!(r.curve.iter().all(|c| c.val_rmse.is_finite()));
+    assert_eq!(
+        partial_run(&tr, &va, Method::SdpfElbo, 1.0).val_metric,
+        ValMetric::Rmse
+    );
+    // the training loss is the unsupervised term alone: finite and non-zero
+    let losses: Vec<f64> = r.curve.iter().skip(1).map(|c| c.loss).collect();
+    assert_eq!(losses.len(), 2);
+    assert!(
+        losses.iter().all(|l| l.is_finite() && *l != 0.0),
+        "{losses:?}"
+    );
+    use sdpf::filter::{FilterConfig, Prior};
+    use sdpf::model::{Model, NfDpf, NfDpfSpec};
+    let mut spec = NfDpfSpec::new(2, 2);
+    spec.hidden = vec![4];
+    let model = Model::Nf(NfDpf::new(spec));
+    let err = sdpf::train::train(
+        &mut CpuBackend::<f32>::new(),
+        &model,
+        vec![0.0; model.n_params()],
+        &none,
+        &va,
+        &Prior::standard_normal(2),
+        &sdpf::train::TrainConfig {
+            method: Method::Dpf,
+            iterations: 1,
+            filter: FilterConfig {
+                n: 8,
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+        &mut |_, _, _| {},
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("has none"), "{err}");
+}

@@ -63,6 +63,33 @@ impl Dataset {
         }
     }
 
+    /// [B][T]: whether the state of (trajectory, step) is present (a label).
+    pub fn present(&self) -> Vec<bool> {
+        match (&self.states, &self.state_mask) {
+            (None, _) => vec![false; self.n_traj * self.t],
+            (Some(_), None) => vec![true; self.n_traj * self.t],
+            (Some(_), Some(m)) => m.clone(),
+        }
+    }
+
+    /// How many (trajectory, step) states are present.
+    pub fn n_labels(&self) -> usize {
+        self.present().iter().filter(|&&v| v).count()
+    }
+
+    /// The present states one after another ([k][d] flattened), in (trajectory, step) order.
+    pub fn present_states(&self) -> Vec<f32> {
+        let mut out = Vec::new();
+        for b in 0..self.n_traj {
+            for s in 0..self.t {
+                if let Some(x) = self.state(b, s) {
+                    out.extend_from_slice(x);
+                }
+            }
+        }
+        out
+    }
+
     /// Trajectories `range` as a new dataset.
     pub fn subset(&self, range: std::ops::Range<usize>) -> Dataset {
         let (t, d, m) = (self.t, self.d, self.m);

@@ -86,6 +86,79 @@ pub fn label_mask(n_traj: usize, t: usize, ratio: f64, seed: u64) -> Result<Vec<
     Ok(mask)
 }
 
+/// The labels training uses: the data set's present states, subsampled to round(ratio x present)
+/// of them (at least one where any exist), drawn once per seed. On a fully labelled data set this
+/// is `label_mask`; a data set without labels gives no labels.
+pub fn training_labels(data: &Dataset, ratio: f64, seed: u64) -> Result<Vec<bool>, String> {
+    if !(ratio > 0.0 && ratio <= 1.0) {
+        return Err(format!("labelled ratio must lie in (0, 1], got {ratio}"));
+    }
+    let present = data.present();
+    let n_present = present.iter().filter(|&&v| v).count();
+    if n_present == 0 || ratio == 1.0 {
+        return Ok(present);
+    }
+    let k = ((ratio * n_present as f64).round() as usize).clamp(1, n_present);
+    // the same draw as `label_mask`: shuffle every (trajectory, step), keep the first k present
+    let mut idx: Vec<usize> = (0..present.len()).collect();
+    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x01ab_e1ed);
+    idx.shuffle(&mut r);
+    let mut mask = vec![false; present.len()];
+    for &i in idx.iter().filter(|&&i| present[i]).take(k) {
+        mask[i] = true;
+    }
+    Ok(mask)
+}
+
+/// What validation measures: the RMSE over the validation data's labelled steps, or, where it
+/// has no labels, minus the mean log-likelihood estimate (ELBO) per trajectory.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ValMetric {
+    #[default]
+    Rmse,
+    NegElbo,
+}
+
+impl ValMetric {
+    pub fn of(data: &Dataset) -> ValMetric {
+        if data.n_labels() > 0 {
+            ValMetric::Rmse
+        } else {
+            ValMetric::NegElbo
+        }
+    }
+    pub fn name(&self) -> &'static str {
+        match self {
+            ValMetric::Rmse => "RMSE",
+            ValMetric::NegElbo => "-ELBO",
+        }
+    }
+}
+
+/// The score of a filter's output on `data` by `ValMetric::of(data)` (lower is better).
+pub fn score(out: &filter::ForwardOut, data: &Dataset) -> f64 {
+    let present = data.present();
+    let d = data.d;
+    match (ValMetric::of(data), &data.states) {
+        (ValMetric::Rmse, Some(s)) => {
+            let mut sum = 0.0;
+            let mut n = 0usize;
+            for (k, _) in present.iter().enumerate().filter(|(_, &p)| p) {
+                for j in 0..d {
+                    sum += (out.xhat[k * d + j] - s[k * d + j] as f64).powi(2);
+                }
+                n += d;
+            }
+            (sum / n as f64).sqrt()
+        }
+        _ => {
+            let ll = out.log_lik(data.n_traj, data.t);
+            -ll.iter().sum::<f64>() / ll.len() as f64
+        }
+    }
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainConfig {
     pub method: Method,
@@ -202,12 +275,16 @@ pub struct TrainResult {
     /// Iterations whose gradient was scaled down to `TrainConfig::clip`.
     #[serde(default)]
     pub clipped: usize,
+    /// What `best_val_rmse`, `initial_val_rmse` and the curve's `val_rmse` measure.
+    #[serde(default)]
+    pub val_metric: ValMetric,
 }
 
 /// Numerical failures tolerated in one training run before it is reported as failed.
 pub const MAX_RECOVERIES: usize = 5;
 
-/// Filter a dataset with fixed noise and return the RMSE against its states.
+/// Filter a dataset with fixed noise and return its `score`: the RMSE against its labelled
+/// states (all of them on a fully labelled data set), or minus the mean ELBO where it has none.
 pub fn evaluate(
     bk: &mut dyn Backend,
     model: &Model,
@@ -216,7 +293,6 @@ pub fn evaluate(
     prior: &Prior,
     cfg: &FilterConfig,
 ) -> Result<f64, FilterError> {
-    let states = data.full_states().map_err(FilterError::Input)?;
     let pr = Problem {
         model,
         params,
@@ -227,10 +303,10 @@ pub fn evaluate(
         prior: prior.clone(),
     };
     let out = filter::forward(bk, &pr)?;
-    Ok(filter::rmse(&out.xhat, states))
+    Ok(score(&out, data))
 }
 
-/// The validation RMSE of several runs (each with its own parameters, data set, prior and
+/// The validation `score` of several runs (each with its own parameters, data set, prior and
 /// filter seed), side by side where the backend has a run axis. The data sets must share their
 /// shape.
 pub fn evaluate_runs(
@@ -242,7 +318,6 @@ pub fn evaluate_runs(
     let Some(&(_, d0, _, _)) = runs.first() else {
         return Ok(vec![]);
     };
-    let mut states = Vec::with_capacity(runs.len());
     for (r, &(_, ds, _, _)) in runs.iter().enumerate() {
         if (ds.n_traj, ds.t) != (d0.n_traj, d0.t) {
             return Err(FilterError::Input(format!(
@@ -250,7 +325,6 @@ pub fn evaluate_runs(
                 ds.name, ds.n_traj, ds.t, d0.name, d0.n_traj, d0.t
             )));
         }
-        states.push(ds.full_states().map_err(FilterError::Input)?);
     }
     let rr = Runs {
         model,
@@ -270,13 +344,13 @@ pub fn evaluate_runs(
     let outs = filter::forward_runs(bk, &rr)?;
     Ok(outs
         .into_iter()
-        .zip(states)
-        .map(|(o, st)| o.map(|o| filter::rmse(&o.xhat, st)))
+        .zip(runs)
+        .map(|(o, &(_, ds, _, _))| o.map(|o| score(&o, ds)))
         .collect())
 }
 
-/// Train `model` from `params` on `train` (labels drawn with the config's ratio and seed),
-/// validating on `val`. `progress(iter, loss, val)` is called after every iteration.
+/// Train `model` from `params` on `train` (its present states are the labels, subsampled by the
+/// config's ratio and seed: `training_labels`), validating on `val` (`score`). `progress(iter, loss, val)` is called after every iteration.
 #[allow(clippy::too_many_arguments)]
 pub fn train(
     bk: &mut dyn Backend,
@@ -323,12 +397,13 @@ struct RunState<'a> {
     recoveries: Vec<String>,
     clipped: usize,
     rng: rand_chacha::ChaCha8Rng,
-    states: &'a [f32],
+    states: std::borrow::Cow<'a, [f32]>,
     mask: Vec<bool>,
     n_labels: usize,
     w_elbo: f64,
     w_pl: f64,
     val_seed: u64,
+    val_metric: ValMetric,
     done: Option<Result<TrainResult, FilterError>>,
 }
 
@@ -357,6 +432,7 @@ impl RunState<'_> {
             labels: self.n_labels,
             recoveries: self.recoveries.clone(),
             clipped: self.clipped,
+            val_metric: self.val_metric,
         }
     }
 }
@@ -414,14 +490,22 @@ pub fn train_runs(
             Method::SdpfPl => (0.0, cfg.lambda),
         };
         let mut done = None;
-        let states = r.train.full_states().unwrap_or_else(|e| {
+        let tr = r.train;
+        let states = match &tr.states {
+            Some(s) => std::borrow::Cow::Borrowed(&s[..]),
+            None => std::borrow::Cow::Owned(vec![0.0; tr.n_traj * tr.t * tr.d]),
+        };
+        let mask = training_labels(tr, cfg.ratio, cfg.seed).unwrap_or_else(|e| {
             done = Some(Err(FilterError::Input(e)));
-            &[]
+            vec![false; tr.n_traj * tr.t]
         });
-        let mask = label_mask(r.train.n_traj, r.train.t, cfg.ratio, cfg.seed).unwrap_or_else(|e| {
-            done = Some(Err(FilterError::Input(e)));
-            vec![]
-        });
+        if cfg.method == Method::Dpf && done.is_none() && !mask.contains(&true) {
+            done = Some(Err(FilterError::Input(format!(
+                "data set {}: method DPF trains on labels alone and it has none; use sdpf-elbo or \
+                 sdpf-pl, whose unsupervised term needs no labels",
+                tr.name
+            ))));
+        }
         st.push(RunState {
             p: r.params.clone(),
             adam: Adam::new(r.params.len(), cfg.lr),
@@ -440,6 +524,7 @@ pub fn train_runs(
             w_elbo,
             w_pl,
             val_seed: cfg.seed.wrapping_mul(7919).wrapping_add(1),
+            val_metric: ValMetric::of(r.val),
             done,
         });
     }
