@@ -62,9 +62,11 @@ pub fn parse(bytes: &[u8]) -> Result<NpyArray, String> {
         "<f4" => (4, |b| f32::from_le_bytes(b.try_into().unwrap()) as f64),
         "<i8" => (8, |b| i64::from_le_bytes(b.try_into().unwrap()) as f64),
         "<i4" => (4, |b| i32::from_le_bytes(b.try_into().unwrap()) as f64),
-        other => return Err(format!(
+        other => {
+            return Err(format!(
             "dtype {other} is not supported (little-endian float32, float64, int32 or int64 are)"
-        )),
+        ))
+        }
     };
     if raw.len() != count * width {
         return Err(format!(
