@@ -31,6 +31,7 @@ enum Cmd {
     /// Run a particle filter on a dataset.
     Filter(FilterArgs),
     /// Train a DPF (DPF, SDPF-ELBO or SDPF-PL).
+    #[command(args_override_self = true)]
     Train(TrainArgs),
     /// Adapters found, the one chosen, its limits and features.
     Info,
@@ -327,8 +328,111 @@ struct TrainArgs {
     /// Where to save the trained model.
     #[arg(long)]
     model_out: Option<PathBuf>,
+    /// Read settings from this TOML file: every flag of `sdpf train` is a key (`lr = 0.003`,
+    /// `data = "train.csv"`); flags on the command line override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Print the effective configuration as TOML (usable as --config) and exit.
+    #[arg(long)]
+    print_config: bool,
     #[command(flatten)]
     backend: BackendArgs,
+}
+
+/// The `sdpf train` flags that are not settings (never read from or written to a config).
+const NOT_SETTINGS: [&str; 3] = ["config", "print-config", "help"];
+
+/// The arguments of `sdpf train` with the keys of its --config file put before the command
+/// line's own (later occurrences override), and the effective settings as a TOML table.
+fn train_command_line(argv: Vec<std::ffi::OsString>) -> Result<(TrainArgs, toml::Table), String> {
+    use clap::{CommandFactory, FromArgMatches};
+    let first = Cli::try_parse_from(&argv).map_err(|e| e.to_string())?;
+    let Some(Cmd::Train(a)) = first.cmd else {
+        unreachable!("called for `sdpf train`")
+    };
+    let at = argv.iter().position(|s| s == "train").unwrap_or(1);
+    let mut full: Vec<std::ffi::OsString> = argv[..=at].to_vec();
+    if let Some(cfg) = &a.config {
+        let f = cfg.display();
+        let text = std::fs::read_to_string(cfg).map_err(|e| format!("{f}: {e}"))?;
+        let table: toml::Table = text
+            .parse()
+            .map_err(|e| format!("{f}: not valid TOML: {e}"))?;
+        let cmd = Cli::command();
+        let train_cmd = cmd.find_subcommand("train").unwrap();
+        let longs: Vec<&str> = train_cmd
+            .get_arguments()
+            .filter_map(|x| x.get_long())
+            .filter(|l| !NOT_SETTINGS.contains(l))
+            .collect();
+        for (key, value) in &table {
+            let flag = key.replace('_', "-");
+            if !longs.contains(&flag.as_str()) {
+                return Err(format!(
+                    "{f}: unknown key `{key}`; the keys are the flags of `sdpf train`: {}",
+                    longs.join(", ")
+                ));
+            }
+            let text = match value {
+                toml::Value::Boolean(true) => {
+                    full.push(format!("--{flag}").into());
+                    continue;
+                }
+                toml::Value::Boolean(false) => continue,
+                toml::Value::String(v) => v.clone(),
+                toml::Value::Integer(v) => v.to_string(),
+                toml::Value::Float(v) => v.to_string(),
+                other => {
+                    return Err(format!(
+                        "{f}: key `{key}` is {other}; expected a string, number or boolean"
+                    ))
+                }
+            };
+            full.push(format!("--{flag}={text}").into());
+        }
+    }
+    full.extend(argv[at + 1..].iter().cloned());
+    let m = Cli::command()
+        .try_get_matches_from(&full)
+        .map_err(|e| match &a.config {
+            Some(c) => format!(
+                "{} (with the settings of {})",
+                e.to_string().trim_end(),
+                c.display()
+            ),
+            None => e.to_string(),
+        })?;
+    let cli = Cli::from_arg_matches(&m).map_err(|e| e.to_string())?;
+    let Some(Cmd::Train(a)) = cli.cmd else {
+        unreachable!()
+    };
+    let tm = m.subcommand_matches("train").unwrap();
+    let cmd = Cli::command();
+    let mut settings = toml::Table::new();
+    for arg in cmd.find_subcommand("train").unwrap().get_arguments() {
+        let (Some(long), id) = (arg.get_long(), arg.get_id().as_str()) else {
+            continue;
+        };
+        if NOT_SETTINGS.contains(&long) {
+            continue;
+        }
+        let Some(raw) = tm.get_raw(id) else {
+            continue;
+        };
+        let vals: Vec<String> = raw.map(|v| v.to_string_lossy().into_owned()).collect();
+        let Some(v) = vals.last() else { continue };
+        let value = if matches!(arg.get_action(), clap::ArgAction::SetTrue) {
+            toml::Value::Boolean(v == "true")
+        } else if let Ok(i) = v.parse::<i64>() {
+            toml::Value::Integer(i)
+        } else if let Ok(x) = v.parse::<f64>() {
+            toml::Value::Float(x)
+        } else {
+            toml::Value::String(v.clone())
+        };
+        settings.insert(long.to_string(), value);
+    }
+    Ok((a, settings))
 }
 
 fn load_data(path: &std::path::Path) -> Result<Dataset, String> {
@@ -386,11 +490,16 @@ fn cmd_kalman(a: &KalmanArgs) -> Result<(), String> {
 }
 
 fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
+    if let Some(o) = &a.out {
+        // a bad extension fails before anything runs
+        sdpf::data::estimates::Format::of(o)?;
+    }
     let data = load_data(&a.data)?;
     let proposal = match a.proposal {
         ProposalArg::Bootstrap => Proposal::Bootstrap,
         ProposalArg::Optimal => Proposal::Optimal,
     };
+    let mut model_file = None;
     let (model, params, known) = if a.model == "known-linear" {
         (
             Model::Known(paper_model_for(&data, proposal)?),
@@ -399,19 +508,27 @@ fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
         )
     } else {
         let mf = ModelFile::load(std::path::Path::new(&a.model))?;
+        model_file = Some(a.model.clone());
         (mf.model, mf.params, false)
     };
+    let built = model_file
+        .map(|f| format!("the model {f} was built for"))
+        .unwrap_or_else(|| "the model expects".into());
     if model.m() != data.m {
         return Err(format!(
-            "{}: observations have dimension {}, the model expects {}",
+            "{}: observations have dimension {}, {built} m = {}",
             a.data.display(),
             data.m,
             model.m()
         ));
     }
-    if let Some(o) = &a.out {
-        // a bad extension fails before the filter runs
-        sdpf::data::estimates::Format::of(o)?;
+    if data.states.is_some() && data.d != model.d() {
+        return Err(format!(
+            "{}: states have dimension {}, {built} d = {}",
+            a.data.display(),
+            data.d,
+            model.d()
+        ));
     }
     let prior = Prior::standard_normal(model.d());
     let pr = Problem {
@@ -511,7 +628,11 @@ fn ensure_parent(p: &std::path::Path) -> Result<(), String> {
     Ok(())
 }
 
-fn cmd_train(a: &TrainArgs) -> Result<(), String> {
+fn cmd_train(a: &TrainArgs, settings: &toml::Table) -> Result<(), String> {
+    if a.print_config {
+        print!("{}", toml::to_string(settings).map_err(|e| e.to_string())?);
+        return Ok(());
+    }
     let data = match &a.data {
         Some(p) => load_data(p)?,
         None => linear::simulate(&LinearSpec {
@@ -580,7 +701,15 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
     } else {
         data.present_states()
     };
-    let prior = Prior::uniform_box(&labelled, data.d);
+    let prior = if labelled.is_empty() {
+        println!(
+            "{data_name} has no labels: the initial particles are standard normal in each \
+             state coordinate"
+        );
+        Prior::standard_normal(data.d)
+    } else {
+        Prior::uniform_box(&labelled, data.d)
+    };
     let metric = train::ValMetric::of(va);
     if metric == train::ValMetric::NegElbo {
         println!(
@@ -682,18 +811,39 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
         "test_rmse": test_rmse, "labels": res.labels, "val_metric": metric, "curve": res.curve, "recoveries": res.recoveries, "clipped": res.clipped,
         "version": env!("CARGO_PKG_VERSION"),
     });
-    std::fs::write(&a.out, serde_json::to_string_pretty(&out).unwrap())
-        .map_err(|e| format!("{}: {e}", a.out.display()))?;
+    sdpf::data::estimates::write_atomic(
+        &a.out,
+        serde_json::to_string_pretty(&out).unwrap().as_bytes(),
+    )?;
     println!("wrote {}", a.out.display());
     if let Some(mp) = &a.model_out {
         ensure_parent(mp)?;
+        let mut data_records = vec![];
+        if let Some(p) = &a.data {
+            data_records.push(train::DataRecord::of("train", p, &data)?);
+        }
+        if let Some(p) = &a.valid {
+            data_records.push(train::DataRecord::of("valid", p, va)?);
+        }
         let mf = ModelFile {
+            format: train::MODEL_FORMAT,
             layout: model.layout(),
             model: model.clone(),
             params: res.best_params.clone(),
+            provenance: Some(train::Provenance {
+                sdpf_version: env!("CARGO_PKG_VERSION").into(),
+                command: std::env::args().collect(),
+                settings: serde_json::to_value(settings).map_err(|e| e.to_string())?,
+                data: data_records,
+                metrics: serde_json::json!({
+                    "val_metric": metric, "initial_val": res.initial_val_rmse,
+                    "best_val": res.best_val_rmse, "best_iter": res.best_iter,
+                    "test_rmse": test_rmse, "labels": res.labels,
+                    "iterations_run": res.iterations_run,
+                }),
+            }),
         };
-        std::fs::write(mp, serde_json::to_string(&mf).unwrap())
-            .map_err(|e| format!("{}: {e}", mp.display()))?;
+        mf.save(mp)?;
         println!("wrote {}", mp.display());
     }
     Ok(())
@@ -851,7 +1001,8 @@ fn main() -> ExitCode {
         Some(Cmd::Simulate(SimCmd::Linear(a))) => cmd_simulate_linear(a),
         Some(Cmd::Kalman(a)) => cmd_kalman(a),
         Some(Cmd::Filter(a)) => cmd_filter(a),
-        Some(Cmd::Train(a)) => cmd_train(a),
+        Some(Cmd::Train(_)) => train_command_line(std::env::args_os().collect())
+            .and_then(|(a, settings)| cmd_train(&a, &settings)),
         Some(Cmd::Simulate(SimCmd::Maze(a))) => sdpf::maze::cli::run_simulate(a),
         Some(Cmd::Render(RenderCmd::Maze(a))) => sdpf::maze::cli::run_render(a),
     };

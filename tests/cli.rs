@@ -366,3 +366,396 @@ fn partly_labelled_states_load() {
         ds.state_mask
     );
 }
+
+/// `sdpf` run in `dir` (for commands that write relative paths).
+fn sdpf_in(dir: &std::path::Path, args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_sdpf"))
+        .args(args)
+        .current_dir(dir)
+        .env("SDPF_NO_ADAPTER", "1")
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+fn sha256_hex(path: &std::path::Path) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(std::fs::read(path).unwrap())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// README.md's "Your own data" commands, exactly as written there, from a CSV file to a model
+/// to an estimates file; then what the model file records.
+#[test]
+fn readme_your_own_data_commands_run() {
+    let readme =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    let section = &readme[readme.find("## Your own data").expect("the section")..];
+    let block = &section[section.find("```sh\n").unwrap() + 6..];
+    let block = &block[..block.find("```").unwrap()];
+    let lines: Vec<&str> = block.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 4, "four commands: {lines:?}");
+    let dir = tmp("own-data");
+    std::fs::create_dir_all(&dir).unwrap();
+    for line in &lines {
+        let (cmd, redirect) = match line.split_once(" > ") {
+            Some((c, f)) => (c, Some(f.trim())),
+            None => (*line, None),
+        };
+        let words: Vec<&str> = cmd.split_whitespace().collect();
+        assert_eq!(words[0], "sdpf", "{line}");
+        let (ok, stdout, err) = sdpf_in(&dir, &words[1..]);
+        assert!(ok, "{line}: {err}");
+        if let Some(f) = redirect {
+            std::fs::write(dir.join(f), stdout).unwrap();
+        }
+    }
+    // the estimates: a header and one row per trajectory and step, finite
+    let est = std::fs::read_to_string(dir.join("estimates.csv")).unwrap();
+    assert_eq!(
+        est.lines().next().unwrap(),
+        "traj,t,x_1,x_2,log_lik_increment"
+    );
+    assert_eq!(est.lines().count(), 1 + 10 * 20);
+    let e = sdpf::data::estimates::Estimates::load(&dir.join("estimates.csv")).unwrap();
+    assert_eq!((e.n_traj, e.t, e.d), (10, 20, 2));
+    // the model's provenance: version, settings of the config, the data file and its hash
+    let mf = sdpf::train::ModelFile::load(&dir.join("model.json")).unwrap();
+    assert_eq!(mf.format, sdpf::train::MODEL_FORMAT);
+    let p = mf.provenance.expect("provenance");
+    assert_eq!(p.sdpf_version, env!("CARGO_PKG_VERSION"));
+    assert!(p.command.iter().any(|w| w == "run.toml"), "{:?}", p.command);
+    assert_eq!(p.settings["iterations"], 20);
+    assert_eq!(p.settings["data"], "data.csv");
+    assert_eq!(p.data.len(), 1);
+    assert_eq!(p.data[0].file, "data.csv");
+    assert_eq!(p.data[0].sha256, sha256_hex(&dir.join("data.csv")));
+    assert_eq!(p.data[0].labels, 10 * 20);
+    assert!(p.metrics["best_val"].as_f64().unwrap().is_finite());
+    assert_eq!(p.metrics["val_metric"], "rmse");
+}
+
+/// Each bad file gets its named error through the CLI and leaves no output file behind.
+#[test]
+fn bad_files_leave_no_output() {
+    let h = "traj,t,y_1,y_2,x_1,x_2\n";
+    let cases = [
+        (
+            "ragged.csv",
+            format!("{h}0,0,1,2,3,4\n0,1,1,2\n"),
+            "line 3: ragged row",
+        ),
+        (
+            "width.csv",
+            format!("{h}0,0,1,2,3,4\n0,1,1,2,,4\n"),
+            "line 3, column `x_1`: label of the wrong width",
+        ),
+        (
+            "nanobs.csv",
+            format!("{h}0,0,1,nan,3,4\n"),
+            "line 2, column `y_2`: empty or NaN",
+        ),
+        (
+            "unknown.csv",
+            "traj,t,y_1,z\n0,0,1,2\n".to_string(),
+            "unknown column `z`",
+        ),
+    ];
+    for (name, text, needle) in cases {
+        let data = write(name, &text);
+        let model = tmp(&format!("{name}.model.json"));
+        let result = tmp(&format!("{name}.result.json"));
+        let est = tmp(&format!("{name}.est.csv"));
+        let train = [
+            "train",
+            "--data",
+            &data,
+            "--iterations",
+            "1",
+            "--particles",
+            "8",
+            "--backend",
+            "cpu",
+            "--out",
+            result.to_str().unwrap(),
+            "--model-out",
+            model.to_str().unwrap(),
+        ];
+        fails_with(&train, needle);
+        fails_with(&train, &data);
+        let filter = [
+            "filter",
+            "--data",
+            &data,
+            "--backend",
+            "cpu",
+            "--out",
+            est.to_str().unwrap(),
+        ];
+        fails_with(&filter, needle);
+        for f in [&model, &result, &est] {
+            assert!(!f.exists(), "{name}: {} was written", f.display());
+        }
+    }
+    // an unknown output format fails before filtering, writing nothing
+    let good = write("good.csv", "traj,t,y_1\n0,0,1\n0,1,2\n");
+    fails_with(
+        &[
+            "filter",
+            "--data",
+            &good,
+            "--backend",
+            "cpu",
+            "--out",
+            "x.xlsx",
+        ],
+        ".json, .csv or .npy",
+    );
+    assert!(!std::path::Path::new("x.xlsx").exists());
+}
+
+/// A partially labelled file trains (issue 20's reproduction); validation without labels
+/// selects by -ELBO and says so; filter --out writes every format.
+#[test]
+fn partially_labelled_file_trains_and_filters_into_files() {
+    use sdpf::data::linear::{simulate, LinearSpec};
+    let mut ds = simulate(&LinearSpec {
+        d: 2,
+        t: 6,
+        trajectories: 5,
+        seed: 2,
+    });
+    // labels only in trajectory 1, every other step
+    ds.state_mask = Some((0..30).map(|k| k / 6 == 1 && k % 2 == 0).collect());
+    let data = tmp("partial5.json");
+    ds.save(&data).unwrap();
+    let mut unlabelled = ds.subset(0..2);
+    unlabelled.states = None;
+    unlabelled.state_mask = None;
+    unlabelled.d = 0;
+    let valid = tmp("valid_nolabels.npz");
+    unlabelled.save(&valid).unwrap();
+    let model = tmp("partial5.model.json");
+    let (ok, stdout, err) = sdpf(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--valid",
+        valid.to_str().unwrap(),
+        "--iterations",
+        "2",
+        "--particles",
+        "8",
+        "--backend",
+        "cpu",
+        "--out",
+        tmp("partial5.result.json").to_str().unwrap(),
+        "--model-out",
+        model.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(
+        stdout.contains("chosen by the unsupervised objective"),
+        "{stdout}"
+    );
+    assert!(stdout.contains(", 3 labels,"), "{stdout}");
+    assert!(stdout.contains("no test set"), "{stdout}");
+    let mf = sdpf::train::ModelFile::load(&model).unwrap();
+    let p = mf.provenance.unwrap();
+    assert_eq!(p.data[1].role, "valid");
+    assert_eq!(p.data[1].sha256, sha256_hex(&valid));
+    assert_eq!(p.metrics["val_metric"], "neg_elbo");
+    for ext in ["json", "csv", "npy"] {
+        let out = tmp(&format!("partial5.est.{ext}"));
+        let (ok, stdout, err) = sdpf(&[
+            "filter",
+            "--model",
+            model.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--particles",
+            "16",
+            "--backend",
+            "cpu",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(ok, "{err}");
+        assert!(stdout.contains("wrote"), "{stdout}");
+        let e = sdpf::data::estimates::Estimates::load(&out).unwrap();
+        assert_eq!((e.n_traj, e.t, e.d), (5, 6, 2), "{ext}");
+    }
+    // a CSV whose state columns are all empty trains the unsupervised term alone
+    let mut csv = String::from("traj,t,y_1,y_2,x_1,x_2\n");
+    for b in 0..5 {
+        for t in 0..6 {
+            csv.push_str(&format!(
+                "{b},{t},{},{},,\n",
+                ds.obs(b, t)[0],
+                ds.obs(b, t)[1]
+            ));
+        }
+    }
+    let nolabels = write("nolabels.csv", &csv);
+    let (ok, stdout, err) = sdpf(&[
+        "train",
+        "--data",
+        &nolabels,
+        "--iterations",
+        "1",
+        "--particles",
+        "8",
+        "--backend",
+        "cpu",
+        "--out",
+        tmp("nolabels.result.json").to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(
+        stdout.contains("has no labels: the initial particles are standard normal"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("no test RMSE (the test part has no labels), 0 labels"),
+        "{stdout}"
+    );
+    // DPF has nothing to learn from a file without labels
+    let (ok, _, err) = sdpf(&[
+        "train",
+        "--data",
+        valid.to_str().unwrap(),
+        "--method",
+        "dpf",
+        "--backend",
+        "cpu",
+    ]);
+    assert!(!ok && err.contains("no `states`"), "{err}");
+}
+
+/// Model files: a newer format and other dimensions are refused by name.
+#[test]
+fn model_files_of_other_versions_or_dimensions_are_refused() {
+    use sdpf::model::{Model, NfDpf, NfDpfSpec};
+    let nf = NfDpf::new(NfDpfSpec::new(2, 2));
+    let params: Vec<f64> = nf.init_params(0).iter().map(|&v| v as f64).collect();
+    let model = Model::Nf(nf);
+    let mf = sdpf::train::ModelFile {
+        format: sdpf::train::MODEL_FORMAT,
+        layout: model.layout(),
+        model,
+        params,
+        provenance: None,
+    };
+    let good = tmp("m2.json");
+    mf.save(&good).unwrap();
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&good).unwrap()).unwrap();
+    v["format"] = 99.into();
+    let newer = write("m99.json", &v.to_string());
+    let data3 = tmp("d3.json");
+    sdpf::data::linear::simulate(&sdpf::data::linear::LinearSpec {
+        d: 3,
+        t: 4,
+        trajectories: 2,
+        seed: 0,
+    })
+    .save(&data3)
+    .unwrap();
+    let d3 = data3.to_str().unwrap();
+    fails_with(
+        &[
+            "filter",
+            "--model",
+            &newer,
+            "--data",
+            d3,
+            "--backend",
+            "cpu",
+        ],
+        "model file format 99",
+    );
+    fails_with(
+        &[
+            "filter",
+            "--model",
+            good.to_str().unwrap(),
+            "--data",
+            d3,
+            "--backend",
+            "cpu",
+        ],
+        "observations have dimension 3, the model",
+    );
+    // same observations, other state dimension
+    let mut ds = sdpf::data::linear::simulate(&sdpf::data::linear::LinearSpec {
+        d: 2,
+        t: 4,
+        trajectories: 2,
+        seed: 0,
+    });
+    ds.d = 1;
+    ds.states = Some(ds.states.unwrap()[..8].to_vec());
+    let d1 = tmp("d1.json");
+    ds.save(&d1).unwrap();
+    fails_with(
+        &[
+            "filter",
+            "--model",
+            good.to_str().unwrap(),
+            "--data",
+            d1.to_str().unwrap(),
+            "--backend",
+            "cpu",
+        ],
+        "states have dimension 1, the model",
+    );
+    // a file from before provenance (format 1, no `format` field) still loads
+    v.as_object_mut().unwrap().remove("format");
+    let old = write("m1.json", &v.to_string());
+    assert_eq!(
+        sdpf::train::ModelFile::load(std::path::Path::new(&old))
+            .unwrap()
+            .format,
+        1
+    );
+}
+
+/// --config: every key a flag, the command line overrides it, unknown keys are named;
+/// --print-config writes what --config reads.
+#[test]
+fn train_config_file_and_print_config() {
+    let cfg = write(
+        "run.toml",
+        "iterations = 7\nlr = 0.25\nmethod = \"sdpf-pl\"\nbootstrap = true\nval_every = 3\n",
+    );
+    let (ok, stdout, err) = sdpf(&["train", "--config", &cfg, "--lr", "0.5", "--print-config"]);
+    assert!(ok, "{err}");
+    let t: toml::Table = stdout.parse().unwrap();
+    assert_eq!(t["iterations"].as_integer(), Some(7));
+    assert_eq!(t["lr"].as_float(), Some(0.5), "the flag overrides the file");
+    assert_eq!(t["method"].as_str(), Some("sdpf-pl"));
+    assert_eq!(t["bootstrap"].as_bool(), Some(true));
+    assert_eq!(t["val-every"].as_integer(), Some(3));
+    assert_eq!(t["particles"].as_integer(), Some(100), "defaults included");
+    assert!(!t.contains_key("print-config") && !t.contains_key("config"));
+    // the printed file reads back to the same settings
+    let again = write("again.toml", &stdout);
+    let (ok, stdout2, err) = sdpf(&["train", "--config", &again, "--print-config"]);
+    assert!(ok, "{err}");
+    assert_eq!(stdout2, stdout);
+    let bad = write("bad.toml", "iterations = 7\nlearning_rate = 0.1\n");
+    fails_with(
+        &["train", "--config", &bad, "--print-config"],
+        "unknown key `learning_rate`",
+    );
+    let badv = write("badv.toml", "iterations = \"many\"\n");
+    fails_with(&["train", "--config", &badv, "--print-config"], "many");
+    let syntax = write("syntax.toml", "iterations = \n");
+    fails_with(&["train", "--config", &syntax], "not valid TOML");
+}

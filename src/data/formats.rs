@@ -3,7 +3,8 @@
 //!
 //! CSV: a header row, then one row per trajectory and step. Columns `traj` (0..B-1), `t`
 //! (0..T-1), `y_1..y_m` observations, optional `x_1..x_d` states (all empty or NaN: unlabelled)
-//! and `a_1..a_k` actions; rows in any order, every (traj, t) once.
+//! and `a_1..a_k` actions; rows in any order, every (traj, t) once. State columns without any
+//! label still give the state dimension.
 //!
 //! NumPy: `.npz` with `observations` [B, T, m], optional `states` [B, T, d] (a step whose values
 //! are all NaN is unlabelled) and `actions` [B, T, k]; a lone `.npy` holds the observations.
@@ -190,6 +191,24 @@ pub fn from_csv_reader<R: Read>(rd: R, file: &str) -> Result<Dataset, DatasetErr
         return Err(bad(file, "no data rows after the header".into()));
     }
     let n_traj = rows.iter().map(|r| r.b).max().unwrap() + 1;
+    let t_max = rows.iter().map(|r| r.t).max().unwrap() + 1;
+    // (guards the allocations below against ids far beyond the number of rows)
+    if n_traj > rows.len() || t_max > rows.len() {
+        let r = rows
+            .iter()
+            .find(|r| r.b + 1 == n_traj || r.t + 1 == t_max)
+            .unwrap();
+        return Err(bad(
+            file,
+            format!(
+                "line {}: trajectory {} step {} with {} rows in all: trajectories must be numbered 0..B-1 and steps 0..T-1, every (traj, t) present",
+                r.line,
+                r.b,
+                r.t,
+                rows.len()
+            ),
+        ));
+    }
     let mut steps = vec![0usize; n_traj];
     for r in &rows {
         steps[r.b] = steps[r.b].max(r.t + 1);
@@ -249,15 +268,15 @@ pub fn from_csv_reader<R: Read>(rd: R, file: &str) -> Result<Dataset, DatasetErr
             ),
         ));
     }
-    let any_label = mask.iter().any(|&v| v);
+    // state columns without a single label still fix d (all steps unlabelled)
     let ds = Dataset {
         name: file.to_string(),
         n_traj,
         t: t_len,
-        d: if any_label { d } else { 0 },
+        d,
         m,
-        states: any_label.then_some(states),
-        state_mask: (any_label && !mask.iter().all(|&v| v)).then_some(mask),
+        states: (d > 0).then_some(states),
+        state_mask: (d > 0 && !mask.iter().all(|&v| v)).then_some(mask),
         observations,
         actions: (k > 0).then_some(actions),
     };
@@ -352,9 +371,7 @@ pub fn from_arrays(
                     ));
                 }
             }
-            if !mask.contains(&true) {
-                (None, None, 0)
-            } else if mask.iter().all(|&v| v) {
+            if mask.iter().all(|&v| v) {
                 (Some(s), None, d)
             } else {
                 (Some(s), Some(mask), d)

@@ -716,27 +716,109 @@ pub fn train_runs(
         .collect())
 }
 
-/// A saved model: its description, parameter layout and values.
+/// The model file format this sdpf writes and the newest it reads. Format 1 (files without a
+/// `format` field) has no provenance; format 2 adds it.
+pub const MODEL_FORMAT: u32 = 2;
+
+fn format_one() -> u32 {
+    1
+}
+
+/// A data file a model was trained or validated on.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DataRecord {
+    /// `train` or `valid`.
+    pub role: String,
+    pub file: String,
+    /// SHA-256 of the file's bytes (as `sha256sum` prints it).
+    pub sha256: String,
+    pub bytes: u64,
+    pub trajectories: usize,
+    pub steps: usize,
+    pub labels: usize,
+}
+
+impl DataRecord {
+    pub fn of(role: &str, path: &std::path::Path, data: &Dataset) -> Result<DataRecord, String> {
+        use sha2::Digest;
+        let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let hash = sha2::Sha256::digest(&bytes);
+        Ok(DataRecord {
+            role: role.to_string(),
+            file: path.display().to_string(),
+            sha256: hash.iter().map(|b| format!("{b:02x}")).collect(),
+            bytes: bytes.len() as u64,
+            trajectories: data.n_traj,
+            steps: data.t,
+            labels: data.n_labels(),
+        })
+    }
+}
+
+/// What made a model: the sdpf version, the command line, every training setting, the data
+/// (file names and content hashes) and the final validation (and test) metrics.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Provenance {
+    pub sdpf_version: String,
+    pub command: Vec<String>,
+    /// The effective `sdpf train` configuration (the keys of `--config`).
+    pub settings: serde_json::Value,
+    pub data: Vec<DataRecord>,
+    pub metrics: serde_json::Value,
+}
+
+/// A saved model: its description, parameter layout and values, and what made it.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct ModelFile {
+    #[serde(default = "format_one")]
+    pub format: u32,
     pub model: Model,
     pub layout: crate::model::Layout,
     pub params: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub provenance: Option<Provenance>,
 }
 
 impl ModelFile {
     pub fn load(path: &std::path::Path) -> Result<ModelFile, String> {
-        let s = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let mf: ModelFile = serde_json::from_str(&s)
-            .map_err(|e| format!("{}: not a sdpf model file: {e}", path.display()))?;
+        let f = path.display();
+        let s = std::fs::read_to_string(path).map_err(|e| format!("{f}: {e}"))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&s).map_err(|e| format!("{f}: not a sdpf model file: {e}"))?;
+        let format = v.get("format").and_then(|x| x.as_u64()).unwrap_or(1);
+        if format > MODEL_FORMAT as u64 {
+            let by = v
+                .pointer("/provenance/sdpf_version")
+                .and_then(|x| x.as_str())
+                .map(|s| format!("sdpf {s}"))
+                .unwrap_or_else(|| "a newer sdpf".into());
+            return Err(format!(
+                "{f}: model file format {format} (written by {by}) is newer than this sdpf {} \
+                 reads (formats up to {MODEL_FORMAT}); open it with {by} or later",
+                env!("CARGO_PKG_VERSION")
+            ));
+        }
+        let mf: ModelFile =
+            serde_json::from_value(v).map_err(|e| format!("{f}: not a sdpf model file: {e}"))?;
         if mf.params.len() != mf.model.n_params() {
             return Err(format!(
-                "{}: `params` holds {} values, the model needs {}",
-                path.display(),
+                "{f}: `params` holds {} values, the model needs {}",
                 mf.params.len(),
                 mf.model.n_params()
             ));
         }
+        if mf.layout != mf.model.layout() {
+            return Err(format!(
+                "{f}: the parameter `layout` does not match the model's: the file was edited or \
+                 written for another model version"
+            ));
+        }
         Ok(mf)
+    }
+
+    /// Write as JSON through a temporary file renamed into place.
+    pub fn save(&self, path: &std::path::Path) -> Result<(), String> {
+        let s = serde_json::to_vec(self).map_err(|e| format!("{}: {e}", path.display()))?;
+        crate::data::estimates::write_atomic(path, &s)
     }
 }
