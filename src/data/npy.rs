@@ -151,7 +151,7 @@ mod tests {
     fn reads_float32_as_numpy_writes_it() {
         let mut b = b"\x93NUMPY\x01\x00".to_vec();
         let mut h = "{'descr': '<f4', 'fortran_order': False, 'shape': (2, 2), }".to_string();
-        h.push_str(&" ".repeat(64 - 10 - h.len() - 1));
+        h.push_str(&" ".repeat((64 - (10 + h.len() + 1) % 64) % 64));
         h.push('\n');
         b.extend_from_slice(&(h.len() as u16).to_le_bytes());
         b.extend_from_slice(h.as_bytes());
