@@ -291,7 +291,7 @@ fn array3(
     expect: Option<(usize, usize)>,
     file: &str,
 ) -> Result<(Vec<f32>, usize, usize, usize), DatasetError> {
-    if a.shape.len() != 3 || a.shape.iter().any(|&s| s == 0) {
+    if a.shape.len() != 3 || a.shape.contains(&0) {
         return Err(bad(
             file,
             format!(
