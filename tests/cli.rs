@@ -503,6 +503,31 @@ fn bad_files_leave_no_output() {
             assert!(!f.exists(), "{name}: {} was written", f.display());
         }
     }
+    // a NumPy archive with NaN in the observations
+    let mut ds = sdpf::data::linear::simulate(&sdpf::data::linear::LinearSpec {
+        d: 2,
+        t: 3,
+        trajectories: 5,
+        seed: 0,
+    });
+    ds.observations[7] = f32::NAN;
+    let nan_npz = tmp("nanobs.npz");
+    std::fs::write(&nan_npz, sdpf::data::formats::to_npz(&ds)).unwrap();
+    let est = tmp("nanobs.est.json");
+    fails_with(
+        &[
+            "filter",
+            "--data",
+            nan_npz.to_str().unwrap(),
+            "--backend",
+            "cpu",
+            "--out",
+            est.to_str().unwrap(),
+        ],
+        "`observations`[1][0][1] is NaN",
+    );
+    assert!(!est.exists());
+
     // an unknown output format fails before filtering, writing nothing
     let good = write("good.csv", "traj,t,y_1\n0,0,1\n0,1,2\n");
     fails_with(
