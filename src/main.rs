@@ -267,6 +267,13 @@ struct FilterArgs {
     /// increments to this file: .json, .csv or .npy by its extension (README.md).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Write the weighted particle clouds of the --particle-steps to this file (.json, .csv or
+    /// .npy; CPU path).
+    #[arg(long, requires = "particle_steps")]
+    particles_out: Option<PathBuf>,
+    /// The 0-based steps whose clouds --particles-out writes, e.g. 0,10,99.
+    #[arg(long, value_delimiter = ',')]
+    particle_steps: Vec<usize>,
     #[command(flatten)]
     backend: BackendArgs,
 }
@@ -490,7 +497,7 @@ fn cmd_kalman(a: &KalmanArgs) -> Result<(), String> {
 }
 
 fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
-    if let Some(o) = &a.out {
+    for o in a.out.iter().chain(&a.particles_out) {
         // a bad extension fails before anything runs
         sdpf::data::estimates::Format::of(o)?;
     }
@@ -553,7 +560,17 @@ fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
     };
     let mut bk = backend::make_for(&a.backend, false, Some(work))?;
     let t0 = std::time::Instant::now();
-    let out = filter::forward(bk.as_mut(), &pr).map_err(|e| e.to_string())?;
+    let (out, clouds) = match &a.particles_out {
+        Some(_) => {
+            let (o, c) = filter::forward_with_clouds(bk.as_mut(), &pr, &a.particle_steps)
+                .map_err(|e| e.to_string())?;
+            (o, Some(c))
+        }
+        None => (
+            filter::forward(bk.as_mut(), &pr).map_err(|e| e.to_string())?,
+            None,
+        ),
+    };
     let secs = t0.elapsed().as_secs_f64();
     let ll = out.log_lik(data.n_traj, data.t);
     let mean_ll = ll.iter().sum::<f64>() / ll.len() as f64;
@@ -614,6 +631,14 @@ fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
             log_lik_increments: out.logz.clone(),
         };
         est.save(o)?;
+        println!("wrote {}", o.display());
+    }
+    if let (Some(o), Some(c)) = (&a.particles_out, &clouds) {
+        ensure_parent(o)?;
+        let f = sdpf::data::estimates::Format::of(o)?;
+        let bytes = sdpf::data::estimates::clouds_to_bytes(c, f)
+            .map_err(|e| format!("{}: not written: {e}", o.display()))?;
+        sdpf::data::estimates::write_atomic(o, &bytes)?;
         println!("wrote {}", o.display());
     }
     Ok(())

@@ -784,3 +784,64 @@ fn train_config_file_and_print_config() {
     let syntax = write("syntax.toml", "iterations = \n");
     fails_with(&["train", "--config", &syntax], "not valid TOML");
 }
+
+/// --particles-out: the clouds of the chosen steps, whose weights sum to 1 and whose weighted
+/// means are the estimates of those steps; steps beyond T are named.
+#[test]
+fn filter_writes_particle_clouds() {
+    let data = tmp("clouds.json");
+    sdpf::data::linear::simulate(&sdpf::data::linear::LinearSpec {
+        d: 2,
+        t: 5,
+        trajectories: 3,
+        seed: 1,
+    })
+    .save(&data)
+    .unwrap();
+    let (est, clouds) = (tmp("clouds.est.json"), tmp("clouds.npy"));
+    let args = |steps: &str| {
+        vec![
+            "filter".to_string(),
+            "--data".into(),
+            data.display().to_string(),
+            "--particles".into(),
+            "7".into(),
+            "--backend".into(),
+            "cpu".into(),
+            "--out".into(),
+            est.display().to_string(),
+            "--particles-out".into(),
+            clouds.display().to_string(),
+            "--particle-steps".into(),
+            steps.into(),
+        ]
+    };
+    let a = args("4,1");
+    let (ok, _, err) = sdpf(&a.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    assert!(ok, "{err}");
+    let c = sdpf::data::npy::parse(&std::fs::read(&clouds).unwrap()).unwrap();
+    assert_eq!(c.shape, vec![2, 3, 7, 3]);
+    let e = sdpf::data::estimates::Estimates::load(&est).unwrap();
+    for (k, step) in [1usize, 4].into_iter().enumerate() {
+        for b in 0..3 {
+            let rows = &c.data[(k * 3 + b) * 7 * 3..(k * 3 + b + 1) * 7 * 3];
+            let w: Vec<f64> = rows.chunks(3).map(|r| r[2].exp()).collect();
+            assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-5);
+            for j in 0..2 {
+                let mean: f64 = rows.chunks(3).zip(&w).map(|(r, w)| w * r[j]).sum();
+                let want = e.means[(b * 5 + step) * 2 + j];
+                assert!(
+                    (mean - want).abs() < 1e-5,
+                    "step {step} traj {b}: {mean} vs {want}"
+                );
+            }
+        }
+    }
+    std::fs::remove_file(&clouds).unwrap();
+    let a = args("5");
+    fails_with(
+        &a.iter().map(|s| s.as_str()).collect::<Vec<_>>(),
+        "particle step 5 is beyond the data's 5 steps",
+    );
+    assert!(!clouds.exists());
+}

@@ -781,6 +781,16 @@ impl<F: Real> Backend for CpuBackend<F> {
         fp_pool().install(|| self.normalise_impl(t))
     }
 
+    fn read_particles(&mut self, t: usize) -> Result<(Vec<f64>, Vec<f64>)> {
+        let slot = self.slots.get(t).and_then(|s| s.as_ref()).ok_or_else(|| {
+            crate::filter::FilterError::Input(format!("step {t} is not on the tape"))
+        })?;
+        Ok((
+            slot.x.iter().map(|v| v.to64()).collect(),
+            slot.lw.iter().map(|v| v.to64()).collect(),
+        ))
+    }
+
     fn read_forward(&mut self) -> Result<ForwardOut> {
         // tape is step-major; the interface is trajectory-major
         let (b, t, d) = (self.b, self.t_len, self.d);

@@ -239,6 +239,79 @@ impl Estimates {
     }
 }
 
+/// The bytes of a particle-cloud file (`sdpf filter --particles-out`) in `format`. JSON:
+/// `{"steps", "trajectories", "particles", "d", "clouds": [{"t", "particles" [B][N][d],
+/// "log_weights" [B][N]}]}`. CSV: `t,traj,particle,log_weight,x_1..x_d`. `.npy`: float64
+/// [S, B, N, d + 1], the particle then its normalised log-weight in the last column.
+pub fn clouds_to_bytes(c: &crate::filter::Clouds, format: Format) -> Result<Vec<u8>, String> {
+    let (b, n, d) = (c.b, c.n, c.d);
+    if let Some(i) = c
+        .particles
+        .iter()
+        .chain(&c.log_weights)
+        .position(|v| v.is_nan())
+    {
+        return Err(format!("the particle clouds hold NaN (value {i})"));
+    }
+    Ok(match format {
+        Format::Json => {
+            let clouds: Vec<serde_json::Value> = c
+                .steps
+                .iter()
+                .enumerate()
+                .map(|(k, &t)| {
+                    let x: Vec<Vec<&[f64]>> = (0..b)
+                        .map(|i| {
+                            (0..n)
+                                .map(|j| {
+                                    let o = ((k * b + i) * n + j) * d;
+                                    &c.particles[o..o + d]
+                                })
+                                .collect()
+                        })
+                        .collect();
+                    let lw: Vec<&[f64]> = (0..b)
+                        .map(|i| &c.log_weights[(k * b + i) * n..(k * b + i + 1) * n])
+                        .collect();
+                    json!({"t": t, "particles": x, "log_weights": lw})
+                })
+                .collect();
+            // -inf log-weights (particles of weight 0) have no JSON number: null
+            serde_json::to_vec(&json!({"steps": c.steps, "trajectories": b, "particles": n,
+                "d": d, "clouds": clouds}))
+            .expect("serialisable")
+        }
+        Format::Csv => {
+            let mut s = String::from("t,traj,particle,log_weight");
+            for j in 1..=d {
+                s.push_str(&format!(",x_{j}"));
+            }
+            s.push('\n');
+            for (k, &t) in c.steps.iter().enumerate() {
+                for i in 0..b {
+                    for j in 0..n {
+                        let r = (k * b + i) * n + j;
+                        s.push_str(&format!("{t},{i},{j},{}", c.log_weights[r]));
+                        for v in &c.particles[r * d..(r + 1) * d] {
+                            s.push_str(&format!(",{v}"));
+                        }
+                        s.push('\n');
+                    }
+                }
+            }
+            s.into_bytes()
+        }
+        Format::Npy => {
+            let mut v = Vec::with_capacity(c.log_weights.len() * (d + 1));
+            for r in 0..c.log_weights.len() {
+                v.extend_from_slice(&c.particles[r * d..(r + 1) * d]);
+                v.push(c.log_weights[r]);
+            }
+            npy::to_bytes(&[c.steps.len(), b, n, d + 1], &v)
+        }
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

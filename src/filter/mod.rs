@@ -180,6 +180,14 @@ pub trait Backend {
     fn normalise(&mut self, t: usize) -> Result<()>;
     /// Estimates [B][T][d], log Zhat [B][T], and how many (b, t) resampled.
     fn read_forward(&mut self) -> Result<ForwardOut>;
+    /// The particles [B][N][d] and normalised log-weights log W [B][N] of step t >= 1, read
+    /// right after `normalise(t)`, where the backend can (`sdpf filter --particles-out`).
+    fn read_particles(&mut self, _t: usize) -> Result<(Vec<f64>, Vec<f64>)> {
+        Err(FilterError::Input(format!(
+            "the {} backend cannot read particle clouds; use --backend cpu",
+            self.name()
+        )))
+    }
 
     /// Start the backward pass with dL/dxhat [B][T][d] and dL/dlog Zhat [B][T]; zero the gradient.
     fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()>;
@@ -409,6 +417,63 @@ fn shift_traj(e: FilterError, g0: usize) -> FilterError {
         },
         e => e,
     }
+}
+
+/// The weighted particle clouds of some steps of a forward pass.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Clouds {
+    /// The steps (0-based, as the estimates' t), ascending.
+    pub steps: Vec<usize>,
+    pub b: usize,
+    pub n: usize,
+    pub d: usize,
+    /// [S][B][N][d].
+    pub particles: Vec<f64>,
+    /// [S][B][N] normalised log-weights.
+    pub log_weights: Vec<f64>,
+}
+
+/// `forward` that also reads the particle clouds of the 0-based `steps` (those at or beyond T
+/// are an error), in one pass over all trajectories (no grouping).
+pub fn forward_with_clouds<B: Backend + ?Sized>(
+    bk: &mut B,
+    p: &Problem,
+    steps: &[usize],
+) -> Result<(ForwardOut, Clouds)> {
+    p.validate()?;
+    let mut steps = steps.to_vec();
+    steps.sort_unstable();
+    steps.dedup();
+    if let Some(&s) = steps.iter().find(|&&s| s >= p.t) {
+        return Err(FilterError::Input(format!(
+            "particle step {s} is beyond the data's {} steps (0..{})",
+            p.t,
+            p.t - 1
+        )));
+    }
+    bk.set_keep_tape(false);
+    bk.setup(p)?;
+    bk.init_particles()?;
+    let mut clouds = Clouds {
+        steps: steps.clone(),
+        b: p.b,
+        n: p.cfg.n,
+        d: p.model.d(),
+        ..Default::default()
+    };
+    for t in 1..=p.t {
+        bk.resample(t)?;
+        bk.propose_weigh(t)?;
+        bk.normalise(t)?;
+        if steps.binary_search(&(t - 1)).is_ok() {
+            let (x, lw) = bk.read_particles(t)?;
+            clouds.particles.extend(x);
+            clouds.log_weights.extend(lw);
+        }
+    }
+    let out = bk.read_forward()?;
+    check_forward(&out, p)?;
+    Ok((out, clouds))
 }
 
 fn forward_pass<B: Backend + ?Sized>(bk: &mut B, p: &Problem) -> Result<ForwardOut> {
