@@ -615,6 +615,12 @@ fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
     }
     if let Ok(s) = data.full_states() {
         println!("RMSE against the truth: {:.5}", filter::rmse(&out.xhat, s));
+    } else if data.n_labels() > 0 {
+        println!(
+            "RMSE over the {} labelled steps: {:.5}",
+            data.n_labels(),
+            train::score(&out, &data)
+        );
     }
     println!(
         "{:.3} s, {:.3e} particle-steps/s",

@@ -613,6 +613,10 @@ fn partially_labelled_file_trains_and_filters_into_files() {
         ]);
         assert!(ok, "{err}");
         assert!(stdout.contains("wrote"), "{stdout}");
+        assert!(
+            stdout.contains("RMSE over the 3 labelled steps"),
+            "{stdout}"
+        );
         let e = sdpf::data::estimates::Estimates::load(&out).unwrap();
         assert_eq!((e.n_traj, e.t, e.d), (5, 6, 2), "{ext}");
     }
