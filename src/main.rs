@@ -31,6 +31,7 @@ enum Cmd {
     /// Run a particle filter on a dataset.
     Filter(FilterArgs),
     /// Train a DPF (DPF, SDPF-ELBO or SDPF-PL).
+    #[command(args_override_self = true)]
     Train(TrainArgs),
     /// Adapters found, the one chosen, its limits and features.
     Info,
@@ -374,18 +375,35 @@ struct FilterArgs {
     alpha: f64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Write the filtering means per trajectory and step and the per-step log-likelihood
+    /// increments to this file: .json, .csv or .npy by its extension (README.md).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Write the weighted particle clouds of the --particle-steps to this file (.json, .csv or
+    /// .npy; CPU path).
+    #[arg(long, requires = "particle_steps")]
+    particles_out: Option<PathBuf>,
+    /// The 0-based steps whose clouds --particles-out writes, e.g. 0,10,99.
+    #[arg(long, value_delimiter = ',')]
+    particle_steps: Vec<usize>,
     #[command(flatten)]
     backend: BackendArgs,
 }
 
 #[derive(Args)]
 struct TrainArgs {
-    /// Dataset JSON (default: the paper's linear-Gaussian data simulated with --seed).
+    /// Training data set (default: the paper's linear-Gaussian data simulated with --seed). Its
+    /// present states are the labels; null (unlabelled) steps feed only the unsupervised term.
     #[arg(long)]
     data: Option<PathBuf>,
+    /// Validation data set (default: the training file's trajectories split 3:1:1 into
+    /// training, validation and test). Without labels, the best parameters are chosen by -ELBO.
+    #[arg(long)]
+    valid: Option<PathBuf>,
     #[arg(long, value_enum, default_value = "sdpf-elbo")]
     method: Method,
-    /// Fraction of training time steps with a label, in (0, 1].
+    /// Keep this fraction of the training data's labels (its present states), drawn once per
+    /// --seed, in (0, 1]; 1 keeps them all.
     #[arg(long, default_value_t = 1.0)]
     ratio: f64,
     #[arg(long, default_value_t = 1.0)]
@@ -429,8 +447,111 @@ struct TrainArgs {
     /// Where to save the trained model.
     #[arg(long)]
     model_out: Option<PathBuf>,
+    /// Read settings from this TOML file: every flag of `sdpf train` is a key (`lr = 0.003`,
+    /// `data = "train.csv"`); flags on the command line override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Print the effective configuration as TOML (usable as --config) and exit.
+    #[arg(long)]
+    print_config: bool,
     #[command(flatten)]
     backend: BackendArgs,
+}
+
+/// The `sdpf train` flags that are not settings (never read from or written to a config).
+const NOT_SETTINGS: [&str; 3] = ["config", "print-config", "help"];
+
+/// The arguments of `sdpf train` with the keys of its --config file put before the command
+/// line's own (later occurrences override), and the effective settings as a TOML table.
+fn train_command_line(argv: Vec<std::ffi::OsString>) -> Result<(TrainArgs, toml::Table), String> {
+    use clap::{CommandFactory, FromArgMatches};
+    let first = Cli::try_parse_from(&argv).map_err(|e| e.to_string())?;
+    let Some(Cmd::Train(a)) = first.cmd else {
+        unreachable!("called for `sdpf train`")
+    };
+    let at = argv.iter().position(|s| s == "train").unwrap_or(1);
+    let mut full: Vec<std::ffi::OsString> = argv[..=at].to_vec();
+    if let Some(cfg) = &a.config {
+        let f = cfg.display();
+        let text = std::fs::read_to_string(cfg).map_err(|e| format!("{f}: {e}"))?;
+        let table: toml::Table = text
+            .parse()
+            .map_err(|e| format!("{f}: not valid TOML: {e}"))?;
+        let cmd = Cli::command();
+        let train_cmd = cmd.find_subcommand("train").unwrap();
+        let longs: Vec<&str> = train_cmd
+            .get_arguments()
+            .filter_map(|x| x.get_long())
+            .filter(|l| !NOT_SETTINGS.contains(l))
+            .collect();
+        for (key, value) in &table {
+            let flag = key.replace('_', "-");
+            if !longs.contains(&flag.as_str()) {
+                return Err(format!(
+                    "{f}: unknown key `{key}`; the keys are the flags of `sdpf train`: {}",
+                    longs.join(", ")
+                ));
+            }
+            let text = match value {
+                toml::Value::Boolean(true) => {
+                    full.push(format!("--{flag}").into());
+                    continue;
+                }
+                toml::Value::Boolean(false) => continue,
+                toml::Value::String(v) => v.clone(),
+                toml::Value::Integer(v) => v.to_string(),
+                toml::Value::Float(v) => v.to_string(),
+                other => {
+                    return Err(format!(
+                        "{f}: key `{key}` is {other}; expected a string, number or boolean"
+                    ))
+                }
+            };
+            full.push(format!("--{flag}={text}").into());
+        }
+    }
+    full.extend(argv[at + 1..].iter().cloned());
+    let m = Cli::command()
+        .try_get_matches_from(&full)
+        .map_err(|e| match &a.config {
+            Some(c) => format!(
+                "{} (with the settings of {})",
+                e.to_string().trim_end(),
+                c.display()
+            ),
+            None => e.to_string(),
+        })?;
+    let cli = Cli::from_arg_matches(&m).map_err(|e| e.to_string())?;
+    let Some(Cmd::Train(a)) = cli.cmd else {
+        unreachable!()
+    };
+    let tm = m.subcommand_matches("train").unwrap();
+    let cmd = Cli::command();
+    let mut settings = toml::Table::new();
+    for arg in cmd.find_subcommand("train").unwrap().get_arguments() {
+        let (Some(long), id) = (arg.get_long(), arg.get_id().as_str()) else {
+            continue;
+        };
+        if NOT_SETTINGS.contains(&long) {
+            continue;
+        }
+        let Some(raw) = tm.get_raw(id) else {
+            continue;
+        };
+        let vals: Vec<String> = raw.map(|v| v.to_string_lossy().into_owned()).collect();
+        let Some(v) = vals.last() else { continue };
+        let value = if matches!(arg.get_action(), clap::ArgAction::SetTrue) {
+            toml::Value::Boolean(v == "true")
+        } else if let Ok(i) = v.parse::<i64>() {
+            toml::Value::Integer(i)
+        } else if let Ok(x) = v.parse::<f64>() {
+            toml::Value::Float(x)
+        } else {
+            toml::Value::String(v.clone())
+        };
+        settings.insert(long.to_string(), value);
+    }
+    Ok((a, settings))
 }
 
 fn load_data(path: &std::path::Path) -> Result<Dataset, String> {
@@ -488,11 +609,16 @@ fn cmd_kalman(a: &KalmanArgs) -> Result<(), String> {
 }
 
 fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
+    for o in a.out.iter().chain(&a.particles_out) {
+        // a bad extension fails before anything runs
+        sdpf::data::estimates::Format::of(o)?;
+    }
     let data = load_data(&a.data)?;
     let proposal = match a.proposal {
         ProposalArg::Bootstrap => Proposal::Bootstrap,
         ProposalArg::Optimal => Proposal::Optimal,
     };
+    let mut model_file = None;
     let (model, params, known) = if a.model == "known-linear" {
         (
             Model::Known(paper_model_for(&data, proposal)?),
@@ -501,14 +627,26 @@ fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
         )
     } else {
         let mf = ModelFile::load(std::path::Path::new(&a.model))?;
+        model_file = Some(a.model.clone());
         (mf.model, mf.params, false)
     };
+    let built = model_file
+        .map(|f| format!("the model {f} was built for"))
+        .unwrap_or_else(|| "the model expects".into());
     if model.m() != data.m {
         return Err(format!(
-            "{}: observations have dimension {}, the model expects {}",
+            "{}: observations have dimension {}, {built} m = {}",
             a.data.display(),
             data.m,
             model.m()
+        ));
+    }
+    if data.states.is_some() && data.d != model.d() {
+        return Err(format!(
+            "{}: states have dimension {}, {built} d = {}",
+            a.data.display(),
+            data.d,
+            model.d()
         ));
     }
     let prior = Prior::standard_normal(model.d());
@@ -534,7 +672,17 @@ fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
     };
     let mut bk = backend::make_for(&a.backend, false, Some(work))?;
     let t0 = std::time::Instant::now();
-    let out = filter::forward(bk.as_mut(), &pr).map_err(|e| e.to_string())?;
+    let (out, clouds) = match &a.particles_out {
+        Some(_) => {
+            let (o, c) = filter::forward_with_clouds(bk.as_mut(), &pr, &a.particle_steps)
+                .map_err(|e| e.to_string())?;
+            (o, Some(c))
+        }
+        None => (
+            filter::forward(bk.as_mut(), &pr).map_err(|e| e.to_string())?,
+            None,
+        ),
+    };
     let secs = t0.elapsed().as_secs_f64();
     let ll = out.log_lik(data.n_traj, data.t);
     let mean_ll = ll.iter().sum::<f64>() / ll.len() as f64;
@@ -579,12 +727,38 @@ fn cmd_filter(a: &FilterArgs) -> Result<(), String> {
     }
     if let Ok(s) = data.full_states() {
         println!("RMSE against the truth: {:.5}", filter::rmse(&out.xhat, s));
+    } else if data.n_labels() > 0 {
+        println!(
+            "RMSE over the {} labelled steps: {:.5}",
+            data.n_labels(),
+            train::score(&out, &data)
+        );
     }
     println!(
         "{:.3} s, {:.3e} particle-steps/s",
         secs,
         (a.particles * data.n_traj * data.t) as f64 / secs
     );
+    if let Some(o) = &a.out {
+        ensure_parent(o)?;
+        let est = sdpf::data::estimates::Estimates {
+            n_traj: data.n_traj,
+            t: data.t,
+            d: model.d(),
+            means: out.xhat.clone(),
+            log_lik_increments: out.logz.clone(),
+        };
+        est.save(o)?;
+        println!("wrote {}", o.display());
+    }
+    if let (Some(o), Some(c)) = (&a.particles_out, &clouds) {
+        ensure_parent(o)?;
+        let f = sdpf::data::estimates::Format::of(o)?;
+        let bytes = sdpf::data::estimates::clouds_to_bytes(c, f)
+            .map_err(|e| format!("{}: not written: {e}", o.display()))?;
+        sdpf::data::estimates::write_atomic(o, &bytes)?;
+        println!("wrote {}", o.display());
+    }
     Ok(())
 }
 
@@ -597,7 +771,11 @@ fn ensure_parent(p: &std::path::Path) -> Result<(), String> {
     Ok(())
 }
 
-fn cmd_train(a: &TrainArgs) -> Result<(), String> {
+fn cmd_train(a: &TrainArgs, settings: &toml::Table) -> Result<(), String> {
+    if a.print_config {
+        print!("{}", toml::to_string(settings).map_err(|e| e.to_string())?);
+        return Ok(());
+    }
     let data = match &a.data {
         Some(p) => load_data(p)?,
         None => linear::simulate(&LinearSpec {
@@ -606,21 +784,52 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
             ..Default::default()
         }),
     };
-    data.full_states().map_err(|e| {
-        format!("training needs the states of every step (labels are drawn from them): {e}")
-    })?;
-    train::label_mask(1, 1, a.ratio, 0)?;
+    let data_name = a
+        .data
+        .as_ref()
+        .map(|p| p.display().to_string())
+        .unwrap_or_else(|| data.name.clone());
+    if data.states.is_none() {
+        return Err(format!(
+            "{data_name}: no `states`: training needs the state dimension, so label at least \
+             one step (the other steps may be null)"
+        ));
+    }
+    train::training_labels(&data, a.ratio, 0)?;
     if a.particles == 0 {
         return Err("--particles must be at least 1, got 0".into());
     }
-    let parts = data.split(&[3, 1, 1]);
-    let (tr, va, te) = (&parts[0], &parts[1], &parts[2]);
-    if tr.n_traj == 0 || va.n_traj == 0 || te.n_traj == 0 {
-        return Err(format!(
-            "{} has {} trajectories: too few for a 3:1:1 train/validation/test split",
-            data.name, data.n_traj
-        ));
-    }
+    let (tr, va, te) = match &a.valid {
+        Some(vp) => {
+            let va = load_data(vp)?;
+            if va.m != data.m || (va.states.is_some() && va.d != data.d) {
+                return Err(format!(
+                    "{}: dimensions (state d, observation m) = ({}, {}), the training data {} has ({}, {})",
+                    vp.display(),
+                    va.d,
+                    va.m,
+                    data_name,
+                    data.d,
+                    data.m
+                ));
+            }
+            (data.clone(), va, None)
+        }
+        None => {
+            let mut parts = data.split(&[3, 1, 1]);
+            if parts.iter().any(|p| p.n_traj == 0) {
+                return Err(format!(
+                    "{} has {} trajectories: too few for a 3:1:1 train/validation/test split \
+                     (give --valid to validate on another file)",
+                    data_name, data.n_traj
+                ));
+            }
+            let te = parts.pop();
+            let va = parts.pop().unwrap();
+            (parts.pop().unwrap(), va, te)
+        }
+    };
+    let (tr, va) = (&tr, &va);
     let mut spec = NfDpfSpec::new(data.d, data.m);
     spec.bootstrap = a.bootstrap;
     let model = Model::Nf(NfDpf::new(spec));
@@ -628,7 +837,29 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
         unreachable!()
     };
     let p0: Vec<f64> = nf.init_params(a.seed).iter().map(|&v| v as f64).collect();
-    let prior = Prior::uniform_box(tr.full_states()?, data.d);
+    // the initial particles: uniform over the box of the labelled training states (of the whole
+    // file where the training part has none)
+    let labelled = if tr.n_labels() > 0 {
+        tr.present_states()
+    } else {
+        data.present_states()
+    };
+    let prior = if labelled.is_empty() {
+        println!(
+            "{data_name} has no labels: the initial particles are standard normal in each \
+             state coordinate"
+        );
+        Prior::standard_normal(data.d)
+    } else {
+        Prior::uniform_box(&labelled, data.d)
+    };
+    let metric = train::ValMetric::of(va);
+    if metric == train::ValMetric::NegElbo {
+        println!(
+            "the validation data has no labels: the best parameters are chosen by the \
+             unsupervised objective (-ELBO per trajectory) instead of the validation RMSE"
+        );
+    }
     let cfg = TrainConfig {
         method: a.method,
         ratio: a.ratio,
@@ -673,7 +904,10 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
                 last_val = v;
             }
             bar.set_position(it as u64);
-            bar.set_message(format!("loss {loss:.4} val RMSE {last_val:.4}"));
+            bar.set_message(format!(
+                "loss {loss:.4} val {} {last_val:.4}",
+                metric.name()
+            ));
         },
     )
     .map_err(|e| e.to_string())?;
@@ -686,17 +920,28 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
         seed: a.seed + 12345,
         ..cfg.filter.clone()
     };
-    let test_rmse = train::evaluate(bk.as_mut(), &model, &res.best_params, te, &prior, &test_cfg)
-        .map_err(|e| e.to_string())?;
+    let test_rmse = match &te {
+        Some(te) if te.n_labels() > 0 => Some(
+            train::evaluate(bk.as_mut(), &model, &res.best_params, te, &prior, &test_cfg)
+                .map_err(|e| e.to_string())?,
+        ),
+        _ => None,
+    };
+    let test_text = match (&te, test_rmse) {
+        (_, Some(r)) => format!("test RMSE {r:.4}"),
+        (Some(_), None) => "no test RMSE (the test part has no labels)".to_string(),
+        (None, None) => "no test set (--valid given)".to_string(),
+    };
     println!(
-        "{} ratio {} lambda {}: validation RMSE {:.4} -> {:.4} (best at iteration {}), test RMSE {:.4}, {} labels, {:.1} s on {}",
+        "{} ratio {} lambda {}: validation {} {:.4} -> {:.4} (best at iteration {}), {}, {} labels, {:.1} s on {}",
         a.method.name(),
         a.ratio,
         a.lambda,
+        metric.name(),
         res.initial_val_rmse,
         res.best_val_rmse,
         res.best_iter,
-        test_rmse,
+        test_text,
         res.labels,
         secs,
         bk.name()
@@ -706,21 +951,42 @@ fn cmd_train(a: &TrainArgs) -> Result<(), String> {
         "method": a.method.name(), "ratio": a.ratio, "lambda": a.lambda, "config": cfg,
         "dataset": data.name, "backend": bk.name(), "seconds": secs,
         "initial_val_rmse": res.initial_val_rmse, "best_val_rmse": res.best_val_rmse, "best_iter": res.best_iter,
-        "test_rmse": test_rmse, "labels": res.labels, "curve": res.curve, "recoveries": res.recoveries, "clipped": res.clipped,
+        "test_rmse": test_rmse, "labels": res.labels, "val_metric": metric, "curve": res.curve, "recoveries": res.recoveries, "clipped": res.clipped,
         "version": env!("CARGO_PKG_VERSION"),
     });
-    std::fs::write(&a.out, serde_json::to_string_pretty(&out).unwrap())
-        .map_err(|e| format!("{}: {e}", a.out.display()))?;
+    sdpf::data::estimates::write_atomic(
+        &a.out,
+        serde_json::to_string_pretty(&out).unwrap().as_bytes(),
+    )?;
     println!("wrote {}", a.out.display());
     if let Some(mp) = &a.model_out {
         ensure_parent(mp)?;
+        let mut data_records = vec![];
+        if let Some(p) = &a.data {
+            data_records.push(train::DataRecord::of("train", p, &data)?);
+        }
+        if let Some(p) = &a.valid {
+            data_records.push(train::DataRecord::of("valid", p, va)?);
+        }
         let mf = ModelFile {
+            format: train::MODEL_FORMAT,
             layout: model.layout(),
             model: model.clone(),
             params: res.best_params.clone(),
+            provenance: Some(train::Provenance {
+                sdpf_version: env!("CARGO_PKG_VERSION").into(),
+                command: std::env::args().collect(),
+                settings: serde_json::to_value(settings).map_err(|e| e.to_string())?,
+                data: data_records,
+                metrics: serde_json::json!({
+                    "val_metric": metric, "initial_val": res.initial_val_rmse,
+                    "best_val": res.best_val_rmse, "best_iter": res.best_iter,
+                    "test_rmse": test_rmse, "labels": res.labels,
+                    "iterations_run": res.iterations_run,
+                }),
+            }),
         };
-        std::fs::write(mp, serde_json::to_string(&mf).unwrap())
-            .map_err(|e| format!("{}: {e}", mp.display()))?;
+        mf.save(mp)?;
         println!("wrote {}", mp.display());
     }
     Ok(())
@@ -1039,7 +1305,8 @@ fn main() -> ExitCode {
         Some(Cmd::Simulate(SimCmd::Linear(a))) => cmd_simulate_linear(a),
         Some(Cmd::Kalman(a)) => cmd_kalman(a),
         Some(Cmd::Filter(a)) => cmd_filter(a),
-        Some(Cmd::Train(a)) => cmd_train(a),
+        Some(Cmd::Train(_)) => train_command_line(std::env::args_os().collect())
+            .and_then(|(a, settings)| cmd_train(&a, &settings)),
         Some(Cmd::Simulate(SimCmd::Maze(a))) => sdpf::maze::cli::run_simulate(a),
         Some(Cmd::Render(RenderCmd::Maze(a))) => sdpf::maze::cli::run_render(a),
     };
