@@ -38,6 +38,34 @@ pub fn n_blocks(t_len: usize, block: usize) -> usize {
     t_len.div_ceil(block)
 }
 
+/// The tasks of a pass, in the order their partials are summed: (trajectory, PL block, chunk of
+/// `chunk` particles).
+fn tasks<F>(inp: &PlInputs<F>, chunk: usize) -> Vec<(usize, usize, usize)> {
+    let nchunks = inp.n.div_ceil(chunk);
+    (0..inp.b)
+        .flat_map(|bi| {
+            inp.blocks
+                .clone()
+                .flat_map(move |k| (0..nchunks).map(move |c| (bi, k, c)))
+        })
+        .collect()
+}
+
+/// Sums the tasks' scores and (with `want_grad`) adds their gradient partials to `grad`, in task
+/// order. The constant log mu(x_start) of the state box is left out of the score.
+fn merge<F: Real>(parts: Vec<(f64, Vec<F>)>, want_grad: bool, grad: &mut [F]) -> f64 {
+    let mut total = 0.0;
+    for (q, gp) in parts {
+        total += q;
+        if want_grad {
+            for (a, v) in grad.iter_mut().zip(gp) {
+                *a += v;
+            }
+        }
+    }
+    total
+}
+
 /// Returns L_PL and adds `coef` x dL_PL/dtheta to `grad` (when coef != 0).
 pub fn run<F: Real>(inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> f64 {
     if let Model::Nf(nf) = inp.model {
@@ -60,15 +88,7 @@ fn run_particles<F: Real>(inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> f64 {
         ..
     } = *inp;
     let chunk = 64;
-    let nchunks = n.div_ceil(chunk);
-    let blocks = inp.blocks.clone();
-    let tasks: Vec<(usize, usize, usize)> = (0..b)
-        .flat_map(|bi| {
-            blocks
-                .clone()
-                .flat_map(move |k| (0..nchunks).map(move |c| (bi, k, c)))
-        })
-        .collect();
+    let tasks = tasks(inp, chunk);
     let scale = -1.0 / (b * t_len) as f64;
     let want_grad = coef != 0.0 && model.n_params() > 0;
     let np = model.n_params();
@@ -124,17 +144,7 @@ fn run_particles<F: Real>(inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> f64 {
             (q, gp)
         })
         .collect();
-    let mut total = 0.0;
-    for (q, gp) in parts {
-        total += q;
-        if want_grad {
-            for (a, v) in grad.iter_mut().zip(gp) {
-                *a += v;
-            }
-        }
-    }
-    // log mu(x_start) is a constant of the state box and is left out
-    scale * total
+    scale * merge(parts, want_grad, grad)
 }
 
 /// `run` for the NF-DPF in blocks: per task (trajectory, PL block, chunk of NF_CHUNK
@@ -151,14 +161,7 @@ fn run_nf<F: Real>(nf: &NfDpf, inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> 
         block,
         ..
     } = *inp;
-    let nchunks = n.div_ceil(NF_CHUNK);
-    let tasks: Vec<(usize, usize, usize)> = (0..b)
-        .flat_map(|bi| {
-            inp.blocks
-                .clone()
-                .flat_map(move |k| (0..nchunks).map(move |c| (bi, k, c)))
-        })
-        .collect();
+    let tasks = tasks(inp, NF_CHUNK);
     let scale = -1.0 / (b * t_len) as f64;
     let want_grad = coef != 0.0;
     let np = nf.layout.len;
@@ -233,17 +236,7 @@ fn run_nf<F: Real>(nf: &NfDpf, inp: &PlInputs<F>, coef: f64, grad: &mut [F]) -> 
             (q, gp)
         })
         .collect();
-    let mut total = 0.0;
-    for (q, gp) in parts {
-        total += q;
-        if want_grad {
-            for (a, v) in grad.iter_mut().zip(gp) {
-                *a += v;
-            }
-        }
-    }
-    // log mu(x_start) is a constant of the state box and is left out
-    scale * total
+    scale * merge(parts, want_grad, grad)
 }
 
 #[cfg(test)]

@@ -113,36 +113,29 @@ pub fn bwd<F: Real>(
     if let Model::Nf(nf) = model {
         return bwd_nf(nf, p, rng, t, dims, obs, x_prev, anc, lw, dx, du, gpar);
     }
+    // only models without learnt flows get here: their backward needs x_t and the parent, not
+    // the proposal noise
     let np = model.n_params();
-    let uses_noise = model.bwd_uses_noise();
     let partials: Vec<Vec<F>> = gpar
         .par_chunks_mut(CHUNK * d)
         .enumerate()
         .map(|(c, gc)| {
             let mut s = Scratch::<F>::default();
-            let mut raw = vec![0f32; d];
-            let mut eps = vec![F::zero(); d];
             let mut gp = vec![F::zero(); np];
             for (k, gi) in gc.chunks_mut(d).enumerate() {
                 let g = c * CHUNK + k;
-                let (b, i) = (g / n, g % n);
+                let b = g / n;
                 let j = b * n + anc[g] as usize;
                 let y = &obs[(b * t_len + t - 1) * m..(b * t_len + t) * m];
                 gi.iter_mut().for_each(|v| *v = F::zero());
-                let gx = &dx[g * d..(g + 1) * d];
-                if lw[g] == F::neg_infinity()
-                    || (du[g] == F::zero() && gx.iter().all(|&v| v == F::zero()))
-                {
+                if !contributes(lw[g], du[g], &dx[g * d..(g + 1) * d]) {
                     continue;
-                }
-                if uses_noise {
-                    noise(rng, t, b, i, &mut raw, &mut eps);
                 }
                 model.propose_weigh_bwd(
                     p,
                     &x_prev[j * d..(j + 1) * d],
                     y,
-                    &eps,
+                    &[],
                     &x[g * d..(g + 1) * d],
                     &dx[g * d..(g + 1) * d],
                     du[g],
@@ -154,6 +147,20 @@ pub fn bwd<F: Real>(
             gp
         })
         .collect();
+    sum_in_order(partials, np)
+}
+
+/// Whether a particle enters the backward: a finite log-weight and an incoming adjoint (dL/dlog r
+/// or dL/dx non-zero). The others contribute exactly zero, and their intermediates may be
+/// infinite (0 x inf would be NaN).
+#[inline]
+fn contributes<F: Real>(lw: F, du: F, gx: &[F]) -> bool {
+    lw != F::neg_infinity() && (du != F::zero() || gx.iter().any(|&v| v != F::zero()))
+}
+
+/// The parameter gradient: the partials summed in their order (deterministic for any thread
+/// count).
+fn sum_in_order<F: Real>(partials: Vec<Vec<F>>, np: usize) -> Vec<F> {
     let mut total = vec![F::zero(); np];
     for part in partials {
         for (a, b) in total.iter_mut().zip(part) {
@@ -271,8 +278,7 @@ fn bwd_nf<F: Real>(
                             while k < count && rows < CHUNK {
                                 let g = first + k;
                                 let gx = &dx[g * d..(g + 1) * d];
-                                let idle = du[g] == F::zero() && gx.iter().all(|&v| v == F::zero());
-                                if lw[g] != F::neg_infinity() && !idle {
+                                if contributes(lw[g], du[g], gx) {
                                     gather(
                                         blk,
                                         rows,
@@ -309,11 +315,5 @@ fn bwd_nf<F: Real>(
         .into_iter()
         .flatten()
         .collect();
-    let mut total = vec![F::zero(); np];
-    for part in partials {
-        for (a, b) in total.iter_mut().zip(part) {
-            *a += b;
-        }
-    }
-    total
+    sum_in_order(partials, np)
 }

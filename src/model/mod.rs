@@ -96,12 +96,6 @@ impl Model {
         }
     }
 
-    /// Whether the backward of propose_weigh needs the proposal noise (the flows recompute
-    /// their intermediates from it; the known model's backward needs only x_t and the parent).
-    pub fn bwd_uses_noise(&self) -> bool {
-        matches!(self, Model::Nf(_))
-    }
-
     pub fn log_dyn<F: Real>(&self, p: &[F], parent: &[F], x: &[F], s: &mut Scratch<F>) -> F {
         match self {
             Model::Nf(m) => m.log_dyn(p, parent, x, s),
