@@ -55,8 +55,14 @@ fn main() {
             .iter()
             .flat_map(|v| mulwide.iter().map(move |m| (v, m)))
         {
-            // the fused backward is only built for models without parameters (gpu/backend.rs)
-            if stage.as_str() == "propose_resample_bwd.wgsl" && *vname != "known" {
+            // each model's backward stages (gpu/backend.rs): the fused one and the one-kernel
+            // propose_weigh_bwd for the known model, the two halves for the NF-DPF
+            let known = *vname == "known";
+            let only_known = ["propose_resample_bwd.wgsl", "propose_weigh_bwd.wgsl"];
+            let only_nf = ["propose_weigh_bwd_dens.wgsl", "propose_weigh_bwd_draw.wgsl"];
+            if (only_known.contains(&stage.as_str()) && !known)
+                || (only_nf.contains(&stage.as_str()) && known)
+            {
                 continue;
             }
             let vname = format!("{vname}, {mname}");

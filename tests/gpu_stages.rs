@@ -448,11 +448,10 @@ fn normalise_case(gpu: &mut GpuBackend, c: &Case, seed: u64) {
     gpu.write_f32(Field::Dx, &dx0).unwrap();
     gpu.write_f32(Field::Dlw, &dlw).unwrap();
     // the per-particle part runs inside propose_weigh_bwd (normalise_bwd.wgsl): compare
-    // dL/du and what propose_weigh_bwd makes of dL/dx_t (the parents' adjoints)
-    let x0 = randv(&mut r, b * n * d, -1.0, 1.0);
-    let anc = ancestors(&mut r, b, n);
-    gpu.write_f32(Field::X(0), &x0).unwrap();
-    gpu.write_u32(Field::Anc(1), &anc).unwrap();
+    // dL/du and what propose_weigh_bwd makes of dL/dx_t (the parents' adjoints). x_t is the
+    // draw from the forward's parents, as in a filter: the NF-DPF's GPU backward reads the
+    // stored x_t for its density terms, the CPU's recomputes it from the parents and noise.
+    let x0 = xp;
     gpu.normalise_bwd(1).unwrap();
     gpu.propose_weigh_bwd(1).unwrap();
     let dug = gpu.read_f32(Field::Du).unwrap();

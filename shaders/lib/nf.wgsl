@@ -4,8 +4,9 @@
 // calling thread's own slice (deterministic: no two threads share a slot). The flows and their
 // backward passes (nfl_*) are straight-line code generated for the model's shapes
 // (src/gpu/nfgen.rs, the include "model_gen"); backward passes recompute the particle's
-// forward from the stored parent and noise (the tape keeps no activations), recording what
-// the flows' backward needs. Flows: 0 = dynamic T (dim D, no context), 1 = proposal F (dim D,
+// forward from the stored x_t, parent and noise (the tape keeps no activations), recording
+// what the flows' backward needs. propose_weigh's backward comes in two halves, one kernel each:
+// the density terms (model_bwd_dens) and the draw (model_bwd_draw). Flows: 0 = dynamic T (dim D, no context), 1 = proposal F (dim D,
 // context y), 2 = measurement G (dim M, context x).
 alias V = array<f32, MAXV>;
 alias WV = array<f32, MAXW>;
@@ -176,20 +177,32 @@ fn model_propose_weigh(parent: V, y: V, eps: V, x: ptr<function, V>) -> f32 {
     return r.logr;
 }
 
-// Returns dL/dparent given dL/dx and dL/dlog r; adds the parameter gradient.
-fn model_propose_weigh_bwd(parent: V, y: V, eps: V, gx_in: V, glogr: f32, gbase: u32) -> V {
+// The backward of the weight's density terms log p(y | x) + log p(x | parent) (the whole
+// log r for the bootstrap DPF) from the stored x: adds their dL/dx to gx, returns their
+// dL/dparent and adds the parameter gradient (propose_weigh_bwd_dens.wgsl).
+fn model_bwd_dens(parent: V, y: V, x: V, gx: ptr<function, V>, glogr: f32) -> V {
+    var gparent: V;
+    let fo = log_obs_fwd(x, y);
+    log_obs_bwd_inner(x, y, fo, glogr, gx, true);
+    if !NF_BOOTSTRAP {
+        let fd = log_dyn_fwd(parent, x);
+        log_dyn_bwd_inner(parent, x, fd, glogr, gx, &gparent, true);
+    }
+    return gparent;
+}
+
+// The backward through the draw x = F(T(mu(parent) + sigma eps); y) and log q, given the total
+// dL/dx (after model_bwd_dens) and dL/dlog r: returns `gparent_in` plus the draw's dL/dparent
+// and adds the parameter gradient (propose_weigh_bwd_draw.wgsl).
+fn model_bwd_draw(parent: V, y: V, eps: V, gx_in: V, glogr: f32, gparent_in: V) -> V {
     let f = prop_fwd(parent, y, eps, false);
     var gx = gx_in;
-    var gparent: V;
+    var gparent = gparent_in;
     var g_xdot: V;
     var gmu: V;
     var glogsig: V;
     var none: V;
     if !NF_BOOTSTRAP {
-        let fo = log_obs_fwd(f.x, y);
-        log_obs_bwd_inner(f.x, y, fo, glogr, &gx, true);
-        let fd = log_dyn_fwd(parent, f.x);
-        log_dyn_bwd_inner(parent, f.x, fd, glogr, &gx, &gparent, true);
         // log q = lq0 - ldT - ldF, and d log r / d log q = -1
         let glq = -glogr;
         var gy: V;
@@ -198,8 +211,6 @@ fn model_propose_weigh_bwd(parent: V, y: V, eps: V, gx_in: V, glogr: f32, gbase:
         g_xdot = gx;
         diag_logpdf_bwd_d(f.xdot, f.mu, OFF_LOGSIG, glq, &g_xdot, &gmu, &glogsig);
     } else {
-        let fo = log_obs_fwd(f.z1, y);
-        log_obs_bwd_inner(f.z1, y, fo, glogr, &gx, true);
         nfl_fwd_bwd_0(f.rec0, &gx, 0.0, &none, true);
         g_xdot = gx;
     }
@@ -213,10 +224,4 @@ fn model_propose_weigh_bwd(parent: V, y: V, eps: V, gx_in: V, glogr: f32, gbase:
     }
     pmv_a_bwd(parent, gmu, &gparent, true);
     return gparent;
-}
-const MODEL_BWD_USES_NOISE: bool = true;
-
-// The flows recompute their intermediates from the noise; x_t is not needed.
-fn model_propose_weigh_bwd_x(parent: V, y: V, eps: V, x: V, gx_in: V, glogr: f32, gbase: u32) -> V {
-    return model_propose_weigh_bwd(parent, y, eps, gx_in, glogr, gbase);
 }

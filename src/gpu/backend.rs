@@ -19,7 +19,7 @@
 //! are re-exported here.
 use super::context::{GpuContext, Kernel};
 use super::dispatch::{groups, Params, Profiler, SLOT, SLOTS};
-use super::header::{model_header, shape_header, ShapeConsts};
+use super::header::{model_header, shape_header, ShapeConsts, NF_IMPL};
 use super::plan::{chunk_cap, gpu_bytes, run_chunks, trajectory_workgroup};
 use super::tape::{ShapeKey, Tape};
 use super::{GpuError, GpuOptions};
@@ -46,9 +46,14 @@ pub(super) struct Kernels {
     propose: Arc<Kernel>,
     normalise: Arc<Kernel>,
     normalise_bwd: Arc<Kernel>,
-    /// Compiled on first use (`lazy_kernel`): a forward alone never needs it, and llvmpipe
-    /// takes half a minute over the NF-DPF's.
+    /// Compiled on first use (`lazy_kernel`): a forward alone never needs them. The known
+    /// model's one-kernel propose_weigh_bwd (where not fused).
     propose_bwd: std::sync::OnceLock<Arc<Kernel>>,
+    /// The NF-DPF's propose_weigh_bwd in two halves (propose_weigh_bwd_dens.wgsl,
+    /// propose_weigh_bwd_draw.wgsl): llvmpipe on Mesa 25 took 74-81 s to compile the one
+    /// kernel at d = 10, and takes about 36 s and 17 s over the halves.
+    propose_bwd_dens: std::sync::OnceLock<Arc<Kernel>>,
+    propose_bwd_draw: std::sync::OnceLock<Arc<Kernel>>,
     resample_bwd_sum: Arc<Kernel>,
     resample_bwd: Arc<Kernel>,
     resample_bwd_tail: Arc<Kernel>,
@@ -134,6 +139,8 @@ impl GpuBackend {
         let st = self.st()?;
         let (cell, n_storage) = match stage {
             "propose_weigh_bwd" => (&st.k.propose_bwd, 14),
+            "propose_weigh_bwd_dens" => (&st.k.propose_bwd_dens, 14),
+            "propose_weigh_bwd_draw" => (&st.k.propose_bwd_draw, 14),
             "loss_pl" => (&st.k.loss_pl, 10),
             _ => unreachable!("no lazy kernel {stage}"),
         };
@@ -452,6 +459,8 @@ impl GpuBackend {
                 normalise: k("normalise", 4)?,
                 normalise_bwd: k("normalise_bwd", 5)?,
                 propose_bwd: Default::default(),
+                propose_bwd_dens: Default::default(),
+                propose_bwd_draw: Default::default(),
                 resample_bwd_sum: k("resample_bwd_sum", 2)?,
                 resample_bwd: k("resample_bwd", 11)?,
                 resample_bwd_tail: k("resample_bwd_tail", 6)?,
@@ -717,7 +726,17 @@ impl Backend for GpuBackend {
             st.pending_bwd = Some(t);
             return Ok(());
         }
-        let k = self.lazy_kernel("propose_weigh_bwd")?;
+        // the NF-DPF's in two halves with the same bindings and chunks, the known model's in one
+        let split = self.st()?.shape.model_impl == NF_IMPL;
+        let stages: &[&'static str] = if split {
+            &["propose_weigh_bwd_dens", "propose_weigh_bwd_draw"]
+        } else {
+            &["propose_weigh_bwd"]
+        };
+        let ks = stages
+            .iter()
+            .map(|s| self.lazy_kernel(s))
+            .collect::<Result<Vec<_>>>()?;
         let st = self.st()?;
         let tp = &st.tape;
         let bufs = [
@@ -738,7 +757,9 @@ impl Backend for GpuBackend {
         ];
         let nc = st.nchunks;
         let p = self.params(t);
-        self.dispatch(&k, "propose_weigh_bwd", p, &bufs.each_ref(), groups(nc))?;
+        for (k, name) in ks.iter().zip(stages) {
+            self.dispatch(k, name, p, &bufs.each_ref(), groups(nc))?;
+        }
         Ok(())
     }
 

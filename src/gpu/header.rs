@@ -19,6 +19,9 @@ pub fn grad_layout(model: &Model) -> GradLayout {
     }
 }
 
+/// The NF-DPF's model implementation (the "model" include after the generated header).
+pub(super) const NF_IMPL: &str = "lib/nf.wgsl";
+
 /// The generated model header (WGSL constants), the model implementation file, the f32
 /// contents of the parameter/constant buffer, and the generated functions that go after
 /// preprocess::GEN_MARK (nfgen; none for the known model, whose matrix helpers read no
@@ -77,7 +80,7 @@ pub(super) fn model_header(
             h.push_str(&super::nfgen::nf_header(nf, grad));
             (
                 h,
-                "lib/nf.wgsl",
+                NF_IMPL,
                 params.iter().map(|&v| v as f32).collect(),
                 super::nfgen::nf_functions(nf, grad),
             )

@@ -12,8 +12,8 @@
 //! 300 KB of WGSL per kernel at d = 10) compiled in seconds on Mesa 22 but did not finish in 30
 //! minutes on Mesa 25 (LLVM's coroutine splitting, which llvmpipe runs on every compute kernel,
 //! on one enormous block). With the loop every kernel is under 100 KB; on Mesa 25 the forward
-//! compiles in about 3 s and the backward in about 75 s, most of it for its gradient update
-//! sites (BENCHMARKS.md, "Mesa 25"). The arithmetic is the CPU's, in its
+//! compiles in about 3 s and the backward's two kernels (density terms, draw) in about 36 s and
+//! 17 s, most of it for their gradient update sites (BENCHMARKS.md, "Mesa 25"). The arithmetic is the CPU's, in its
 //! order (bias first, then the units in order; the input adjoint sums over the units in
 //! order), and the backward reuses the forward's coupling outputs (FR records).
 //!

@@ -257,8 +257,9 @@ pub fn params_decl(header: &str) -> String {
 }
 
 /// The particle-vector accessors, generated for the header's D: the "lib/pvec_fwd" include
-/// (propose_weigh: loads of `x_prev`, stores of `x`), "lib/pvec_bwd" (propose_weigh_bwd: loads
-/// of `x_prev`, `x` and `dx`, stores of `gpar`), "lib/pvec_rbwd" (resample_bwd: loads of
+/// (propose_weigh: loads of `x_prev`, stores of `x`), "lib/pvec_bwd" (the propose_weigh_bwd
+/// stages, lib/propose_bwd.wgsl: loads of `x_prev`, `x`, `dx` and `gpar`, stores of `gpar` and
+/// `dx`), "lib/pvec_rbwd" (resample_bwd: loads of
 /// `gpar`, stores of `dx_prev`), "lib/pvec_rtail" (resample_bwd_tail: stores of `dx_prev`) and
 /// "lib/pvec_fused" (propose_resample_bwd: loads of `x_prev`, `x` and `dx`, stores of
 /// `dx_prev`; every kernel that includes one declares exactly its bindings). With D even those
@@ -272,7 +273,7 @@ pub fn particle_vectors(header: &str, which: &str) -> Option<String> {
     // floats (resample_bwd and its tail include no model)
     let (loads, stores, load_ty, store_ty): (&[&str], &[&str], &str, &str) = match which {
         "lib/pvec_fwd" => (&["x_prev"], &["x"], "V", "V"),
-        "lib/pvec_bwd" => (&["x_prev", "x", "dx"], &["gpar"], "V", "V"),
+        "lib/pvec_bwd" => (&["x_prev", "x", "dx", "gpar"], &["gpar", "dx"], "V", "V"),
         "lib/pvec_rbwd" => (&["gpar"], &["dx_prev"], "array<f32, D>", "array<f32, D>"),
         "lib/pvec_rtail" => (&[], &["dx_prev"], "", "array<f32, D>"),
         "lib/pvec_fused" => (&["x_prev", "x", "dx"], &["dx_prev"], "V", "array<f32, D>"),
