@@ -256,13 +256,14 @@ enum MazeBackend {
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum Preset {
-    /// Reduced: d = 10, four ratios, two seeds, two lambdas; minutes on a 2-core CPU.
+    /// Reduced: d = 10, seven ratios, three seeds, three lambdas, 147 runs; under 15 minutes on
+    /// a 2-core CPU.
     Default,
     /// The paper's full setting: d = 10, 5, 2; seven ratios; lambda 1e3..1e-6; 20 seeds.
     Paper,
 }
 
-#[derive(Args, Default)]
+#[derive(Args, Default, Clone)]
 struct ExpLinearArgs {
     #[arg(long, value_enum)]
     preset: Option<Preset>,
@@ -286,14 +287,22 @@ struct ExpLinearArgs {
     iterations: Option<usize>,
     #[arg(long)]
     lr: Option<f64>,
-    /// Scale each run's gradient down to this norm when longer (0: off; default: 10 in the
-    /// paper preset, 0 in the reduced default).
+    /// Scale each run's gradient down to this norm when longer (0: off; default: 10).
     #[arg(long)]
     clip: Option<f64>,
     /// Ramp each run's learning rate up over its first this many iterations (default: 50 in
-    /// the paper preset, 0 in the reduced default).
+    /// the paper preset, 20 in the default).
     #[arg(long)]
     warmup: Option<usize>,
+    /// Training trajectories per mini-batch of each run (0: all 30; default: 8 in the default,
+    /// all in the paper preset).
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Stop the gradient through the particles' states every this many steps (truncated
+    /// backpropagation through time; 0: the whole chain; CPU path only; default: 10 in the
+    /// default, 0 in the paper preset).
+    #[arg(long)]
+    bptt: Option<usize>,
     /// Output folder; a sweep started again with the same folder resumes.
     #[arg(long, default_value = "results/linear")]
     out: PathBuf,
@@ -425,6 +434,10 @@ struct TrainArgs {
     /// Ramp the learning rate up linearly over the first this many iterations (0: none).
     #[arg(long, default_value_t = 50)]
     warmup: usize,
+    /// Stop the gradient through the particles' states every this many steps (truncated
+    /// backpropagation through time; 0: the whole chain; CPU path only).
+    #[arg(long, default_value_t = 0)]
+    bptt: usize,
     #[arg(long, default_value_t = 10)]
     val_every: usize,
     #[arg(long, default_value_t = 0)]
@@ -879,6 +892,7 @@ fn cmd_train(a: &TrainArgs, settings: &toml::Table) -> Result<(), String> {
         seed: a.seed,
         clip: a.clip,
         warmup: a.warmup,
+        bptt: a.bptt,
         ..Default::default()
     };
     let mut bk = backend::make(&a.backend, false)?;
@@ -994,7 +1008,8 @@ fn cmd_train(a: &TrainArgs, settings: &toml::Table) -> Result<(), String> {
 
 fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
     use sdpf::experiment::linear::{run_sweep_with, LinearConfig, SweepOptions};
-    let mut cfg = match a.preset.unwrap_or(Preset::Default) {
+    let preset = a.preset.unwrap_or(Preset::Default);
+    let mut cfg = match preset {
         Preset::Default => LinearConfig::reduced(),
         Preset::Paper => LinearConfig::paper(),
     };
@@ -1028,18 +1043,40 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
     if let Some(v) = a.warmup {
         cfg.warmup = v;
     }
+    if let Some(v) = a.batch {
+        cfg.batch = v;
+    }
+    if let Some(v) = a.bptt {
+        cfg.bptt = v;
+    }
     cfg.validate()?;
+    // truncated backpropagation is the CPU path's alone: `auto` takes the CPU path for it
+    let mut be = a.backend.clone();
+    if cfg.bptt > 0 && matches!(be.backend, backend::BackendChoice::Auto) {
+        be.backend = backend::BackendChoice::Cpu;
+    }
+    let a = &ExpLinearArgs {
+        backend: be,
+        ..a.clone()
+    };
+    if matches!(preset, Preset::Default) && cfg == LinearConfig::reduced() && !a.report_only {
+        println!(
+            "the default: Experiment 1 at d = 10 reduced from the paper preset to fit 15 minutes \
+             on 2 cores (3 of 20 seeds, 3 of 10 lambdas, N = 32 of 100, 100 of up to 1000 \
+             iterations on mini-batches of 8 trajectories; EXPERIMENTS.md, \"The default\")"
+        );
+    }
     let total = match a.shard {
         Some(sh) => (0..cfg.runs().len()).filter(|&i| sh.owns(i)).count(),
         None => cfg.runs().len(),
     };
-    let batch_runs = if a.report_only {
+    let (batch_runs, workers) = if a.report_only {
         println!(
             "experiment linear: report over the finished runs of {} in {}",
             total,
             a.out.display()
         );
-        1
+        (1, 1)
     } else {
         let bk = backend::make(&a.backend, false)?;
         let k = match a.batch_runs {
@@ -1053,8 +1090,19 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
             .shard
             .map(|sh| format!(" (shard {}/{})", sh.k, sh.n))
             .unwrap_or_default();
+        // the CPU path: one run per core at a time (SweepOptions::workers)
+        let workers = if !bk.has_run_axis() && k == 1 {
+            rayon::current_num_threads()
+        } else {
+            1
+        };
+        let side = if workers > 1 {
+            format!("{workers} runs at once")
+        } else {
+            format!("up to {k} runs side by side")
+        };
         println!(
-            "experiment linear: {}{slice} runs (dims {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} iterations, backend {}, up to {k} runs side by side; results in {}",
+            "experiment linear: {}{slice} runs (dims {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} iterations, mini-batch {}, clip {}, warm-up {}, truncated backpropagation {}, backend {}, {side}; results in {}",
             total,
             cfg.dims,
             cfg.ratios,
@@ -1062,10 +1110,14 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
             cfg.lambdas,
             cfg.particles,
             cfg.iterations,
+            if cfg.batch == 0 { "all".to_string() } else { cfg.batch.to_string() },
+            cfg.clip,
+            cfg.warmup,
+            if cfg.bptt == 0 { "off".to_string() } else { format!("every {} steps", cfg.bptt) },
             bk.name(),
             a.out.display()
         );
-        k
+        (k, workers)
     };
     let bar = indicatif::ProgressBar::new(total as u64);
     bar.set_style(
@@ -1078,6 +1130,7 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let opts = SweepOptions {
         batch_runs,
+        workers,
         shard: a.shard,
         report_only: a.report_only,
     };

@@ -137,6 +137,8 @@ pub struct CpuBackend<F: Real> {
     /// and whether the current run does: without it each step's slot is dropped (to the
     /// spares) once the next step is computed, so a forward holds two slots.
     keep_tape: bool,
+    /// `Backend::set_grad_window` (0: the whole chain).
+    grad_window: usize,
     taped: bool,
     /// The outer and inner checkpoint intervals in force for the current run (1: none).
     k: usize,
@@ -227,6 +229,7 @@ impl<F: Real> CpuBackend<F> {
             traj0: 0,
             max_traj: usize::MAX,
             keep_tape: true,
+            grad_window: 0,
             taped: true,
             k: 1,
             k2: 1,
@@ -606,6 +609,10 @@ impl<F: Real> CpuBackend<F> {
         );
         std::mem::swap(&mut self.dx, &mut self.dx_prev);
         std::mem::swap(&mut self.dlw, &mut self.dlw_prev);
+        // truncated backpropagation through time (`Backend::set_grad_window`)
+        if self.grad_window > 0 && (t - 1) % self.grad_window == 0 {
+            self.dx.iter_mut().for_each(|v| *v = F::zero());
+        }
         if !self.is_checkpoint(t) {
             self.drop_slot(t);
         }
@@ -883,6 +890,11 @@ impl<F: Real> Backend for CpuBackend<F> {
 
     fn set_keep_tape(&mut self, keep: bool) {
         self.keep_tape = keep;
+    }
+
+    fn set_grad_window(&mut self, k: usize) -> Result<()> {
+        self.grad_window = k;
+        Ok(())
     }
 }
 

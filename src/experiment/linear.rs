@@ -11,6 +11,7 @@ use crate::model::{KnownLinear, Model, NfDpf, NfDpfSpec, Proposal};
 use crate::train::{self, Method, TrainConfig, TrainRun};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct LinearConfig {
@@ -36,6 +37,12 @@ pub struct LinearConfig {
     /// Learning-rate warm-up iterations of every run (`TrainConfig::warmup`).
     #[serde(default)]
     pub warmup: usize,
+    /// Training trajectories per mini-batch of every run (`TrainConfig::batch`; 0: all).
+    #[serde(default)]
+    pub batch: usize,
+    /// Truncated backpropagation through time of every run (`TrainConfig::bptt`; 0: off).
+    #[serde(default)]
+    pub bptt: usize,
 }
 
 impl LinearConfig {
@@ -63,26 +70,31 @@ impl LinearConfig {
             // (EXPERIMENTS.md, "Training at d = 10 with every step labelled")
             clip: 10.0,
             warmup: 50,
+            batch: 0,
+            bptt: 0,
         }
     }
 
-    /// The reduced default: finishes in minutes on a 2-core CPU and still shows the three methods
-    /// over four ratios from 0.1% to 100% (d = 2, fewer seeds, lambdas, particles, iterations).
+    /// The default (`cargo run --release`): Experiment 1 at the paper's d = 10, all seven ratios,
+    /// the three methods, 3 seeds and 3 lambdas (147 runs), sized to finish in under 15 minutes
+    /// on a 2-core CPU (EXPERIMENTS.md, "The default"). Reduced from the paper preset in
+    /// particles (32), iterations (100), mini-batches (8 of the 30 training trajectories),
+    /// seeds and lambdas; stabilised as in the d = 10 study (clip 10, initial A = 0.5 I) with a
+    /// shorter warm-up that truncated backpropagation through time (10 steps) makes safe.
     pub fn reduced() -> Self {
         LinearConfig {
-            dims: vec![2],
-            ratios: vec![0.001, 0.01, 0.1, 1.0],
-            seeds: vec![0, 1],
-            lambdas: vec![1.0, 1e-2],
-            particles: 16,
-            iterations: 40,
+            dims: vec![10],
+            seeds: vec![0, 1, 2],
+            lambdas: vec![1.0, 1e-2, 1e-4],
+            particles: 32,
+            iterations: 100,
             lr: 5e-3,
-            hidden: vec![16],
             val_every: 10,
             patience: 0,
-            // 40 iterations: no clipping or warm-up (none of its runs needs a recovery)
-            clip: 0.0,
-            warmup: 0,
+            clip: 10.0,
+            warmup: 20,
+            batch: 8,
+            bptt: 10,
             ..Self::paper()
         }
     }
@@ -157,6 +169,7 @@ impl LinearConfig {
             "val_every": self.val_every, "patience": self.patience, "trajectories": self.trajectories,
             "steps": self.steps, "kappa": self.kappa, "alpha": self.alpha, "hidden": self.hidden,
             "layers": self.layers, "clip": self.clip, "warmup": self.warmup,
+            "batch": self.batch, "bptt": self.bptt,
         })
     }
 }
@@ -215,7 +228,7 @@ fn run_setup(cfg: &LinearConfig, key: &RunKey) -> (NfDpf, TrainConfig) {
         lambda: key.lambda,
         iterations: cfg.iterations,
         lr: cfg.lr,
-        batch: 0,
+        batch: cfg.batch,
         filter: FilterConfig {
             n: cfg.particles,
             kappa: cfg.kappa,
@@ -228,6 +241,7 @@ fn run_setup(cfg: &LinearConfig, key: &RunKey) -> (NfDpf, TrainConfig) {
         seed: key.seed,
         clip: cfg.clip,
         warmup: cfg.warmup,
+        bptt: cfg.bptt,
         ..Default::default()
     };
     (NfDpf::new(spec), tc)
@@ -373,6 +387,11 @@ impl Shard {
 pub struct SweepOptions {
     /// Up to this many unfinished runs of one dimension trained side by side (`run_batch`).
     pub batch_runs: usize,
+    /// On a backend without a run axis (the CPU path) with `batch_runs` 1: train this many runs
+    /// at once, each on its own backend in its own thread (sharing the CPU path's thread pool).
+    /// A run's result does not depend on it. Small runs (d = 10, N = 32, 8 trajectories) leave
+    /// the cores idle between the stages of one run; two runs at once fill them.
+    pub workers: usize,
     /// Train only this slice's runs (the others are not touched).
     pub shard: Option<Shard>,
     /// Train nothing: report over the finished runs present in the folder.
@@ -399,6 +418,7 @@ pub fn run_sweep_batched(
 ) -> Result<SweepReport, String> {
     let opts = SweepOptions {
         batch_runs,
+        workers: 1,
         shard: None,
         report_only: false,
     };
@@ -479,6 +499,60 @@ pub fn run_sweep_with(
              the sweep that wrote them?)",
             out.display()
         ));
+    }
+    let parallel = opts.workers > 1
+        && batch_runs == 1
+        && pending.len() > 1
+        && bk.as_ref().is_some_and(|b| !b.has_run_axis());
+    if parallel {
+        let next = AtomicUsize::new(0);
+        let stop = AtomicBool::new(false);
+        let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<RunResult, String>)>();
+        let mut first_err: Option<String> = None;
+        std::thread::scope(|sc| {
+            for _ in 0..opts.workers.min(pending.len()) {
+                let tx = tx.clone();
+                let (next, stop, pending, keys, sd_of) = (&next, &stop, &pending, &keys, &sd_of);
+                sc.spawn(move || {
+                    let mut wbk = match backend::make(be, true) {
+                        Ok(b) => b,
+                        Err(e) => {
+                            let _ = tx.send((usize::MAX, Err(e)));
+                            return;
+                        }
+                    };
+                    while !stop.load(Ordering::Relaxed) {
+                        let j = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(&i) = pending.get(j) else { break };
+                        let key = std::slice::from_ref(&keys[i]);
+                        let r = run_batch(cfg, key, &[sd_of(&keys[i])], wbk.as_mut())
+                            .and_then(|mut v| v.pop().unwrap());
+                        if tx.send((i, r)).is_err() {
+                            break;
+                        }
+                    }
+                });
+            }
+            drop(tx);
+            for (i, r) in rx {
+                // saved before any error is reported, so a rerun resumes after it
+                match r.and_then(|r| store.save(&r.key.id(), &r).map(|_| r)) {
+                    Ok(r) => {
+                        done += 1;
+                        progress(done, total, &r, false);
+                        results[i] = Some(r);
+                    }
+                    Err(e) => {
+                        stop.store(true, Ordering::Relaxed);
+                        first_err.get_or_insert(e);
+                    }
+                }
+            }
+        });
+        if let Some(e) = first_err {
+            return Err(e);
+        }
+        pending = vec![];
     }
     // consecutive unfinished runs of one dimension, up to batch_runs at a time
     let mut batches: Vec<Vec<usize>> = Vec::new();

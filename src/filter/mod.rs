@@ -242,6 +242,22 @@ pub trait Backend {
     /// after a pass set up without the tape are an error.
     fn set_keep_tape(&mut self, _keep: bool) {}
 
+    /// Stop the gradient through the particles' states every `k` steps in the following
+    /// backward passes (truncated backpropagation through time: dL/dx_t is not carried into
+    /// x_{t-1} where t - 1 is a multiple of k; the log-weights' gradient still is); 0: the whole
+    /// chain. Only the CPU path has it.
+    fn set_grad_window(&mut self, k: usize) -> Result<()> {
+        if k == 0 {
+            Ok(())
+        } else {
+            Err(FilterError::Input(format!(
+                "the {} backend has no truncated backward pass (--bptt {k}); use --backend cpu \
+                 or --bptt 0",
+                self.name()
+            )))
+        }
+    }
+
     /// Device time per stage since the last reset (name, seconds, dispatches), where the
     /// backend measures it (the GPU path with timestamp queries and profiling on).
     fn stage_times(&mut self) -> Vec<(String, f64, usize)> {

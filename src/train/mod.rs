@@ -184,6 +184,12 @@ pub struct TrainConfig {
     /// Ramp the learning rate up linearly over the first this many iterations (0: none).
     #[serde(default)]
     pub warmup: usize,
+    /// Truncated backpropagation through time: stop the gradient through the particles'
+    /// states every this many steps (0: the whole chain; `Backend::set_grad_window`). Through
+    /// 100 steps the gradient of the reparameterised chain grows geometrically once the learnt
+    /// transition nears the truth's spectral radius (EXPERIMENTS.md).
+    #[serde(default)]
+    pub bptt: usize,
 }
 
 fn one() -> f64 {
@@ -206,6 +212,7 @@ impl Default for TrainConfig {
             clip: 0.0,
             lr_final: 1.0,
             warmup: 0,
+            bptt: 0,
         }
     }
 }
@@ -233,6 +240,46 @@ pub fn clip_norm(g: &mut [f64], max: f64) -> f64 {
         g.iter_mut().for_each(|v| *v *= k);
     }
     norm
+}
+
+/// The `k` parameter blocks with the largest gradient norms, as "name=norm" (for SDPF_TRACE).
+fn top_blocks(model: &Model, p: &[f64], g: &[f64], k: usize) -> String {
+    let layout = model.layout();
+    let mut v: Vec<(f64, &str)> = layout
+        .entries
+        .iter()
+        .map(|e| {
+            let b = &g[e.offset..e.offset + e.len()];
+            (b.iter().map(|x| x * x).sum::<f64>().sqrt(), e.name.as_str())
+        })
+        .collect();
+    v.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mut out: Vec<String> = v
+        .iter()
+        .take(k)
+        .map(|(n, name)| format!("{name}={n:.2e}"))
+        .collect();
+    // the learnt A's spectral radius (Gelfand: |A^64|^(1/64)): above 1 the reparameterised
+    // chain x_t(x_{t-1}) expands, and so does the gradient back through time
+    if let Some(e) = layout.entries.iter().find(|e| e.name == "dyn.A") {
+        let d = e.shape[0];
+        let a = &p[e.offset..e.offset + d * d];
+        let mut m: Vec<f64> = (0..d * d).map(|i| (i % (d + 1) == 0) as u8 as f64).collect();
+        let mut log_scale = 0.0;
+        for _ in 0..64 {
+            let mut n = vec![0.0; d * d];
+            for i in 0..d {
+                for j in 0..d {
+                    n[i * d + j] = (0..d).map(|l| a[i * d + l] * m[l * d + j]).sum();
+                }
+            }
+            let f = n.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-300);
+            log_scale += f.ln();
+            m = n.iter().map(|x| x / f).collect();
+        }
+        out.push(format!("rho(A)={:.3}", (log_scale / 64.0).exp()));
+    }
+    out.join(" ")
 }
 
 /// JSON has no NaN: write non-finite numbers as null and read null back as NaN.
@@ -470,12 +517,12 @@ pub fn train_runs(
             seed: 0,
             ..r.cfg.filter.clone()
         } == fcfg;
-        let shape = (batch_of(r), r.train.t, r.val.n_traj, r.val.t);
-        let shape0 = (batch, r0.train.t, r0.val.n_traj, r0.val.t);
+        let shape = (batch_of(r), r.train.t, r.val.n_traj, r.val.t, r.cfg.bptt);
+        let shape0 = (batch, r0.train.t, r0.val.n_traj, r0.val.t, r0.cfg.bptt);
         if shape != shape0 || !same_filter {
             return Err(FilterError::Input(format!(
                 "run {i} cannot train beside run 0: (training batch, T, validation trajectories, \
-                 validation T) = {shape:?} vs {shape0:?}, filter settings {:?} vs {fcfg:?}",
+                 validation T, bptt) = {shape:?} vs {shape0:?}, filter settings {:?} vs {fcfg:?}",
                 r.cfg.filter
             )));
         }
@@ -556,6 +603,7 @@ pub fn train_runs(
         }
     }
     let (t, d, m) = (r0.train.t, r0.train.d, r0.train.m);
+    bk.set_grad_window(r0.cfg.bptt)?;
     let max_iters = runs.iter().map(|r| r.cfg.iterations).max().unwrap_or(0);
     for it in 1..=max_iters {
         let active: Vec<usize> = (0..nr).filter(|&r| st[r].done.is_none()).collect();
@@ -637,10 +685,13 @@ pub fn train_runs(
                     continue;
                 }
             };
+            let trace = std::env::var("SDPF_TRACE").is_ok();
+            // the parameter blocks with the largest gradients, before clipping
+            let top = if trace { top_blocks(model, &s.p, &g, 3) } else { String::new() };
             let gn = clip_norm(&mut g, cfg.clip);
-            if std::env::var("SDPF_TRACE").is_ok() {
+            if trace {
                 eprintln!(
-                    "TRACE it {it} loss {:.4} gnorm {gn:.3e} lr {:.2e}",
+                    "TRACE run {r} it {it} loss {:.4} gnorm {gn:.3e} lr {:.2e} largest {top}",
                     lv.total, s.adam.lr
                 );
             }
@@ -710,6 +761,8 @@ pub fn train_runs(
             }
         }
     }
+    // the backend's later backward passes (outside training) see the whole chain again
+    bk.set_grad_window(0)?;
     Ok(st
         .into_iter()
         .map(|mut s| s.done.take().unwrap_or_else(|| Ok(s.result())))
