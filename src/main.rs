@@ -287,6 +287,9 @@ struct ExpLinearArgs {
     iterations: Option<usize>,
     #[arg(long)]
     lr: Option<f64>,
+    /// Hidden widths of every coupling layer's network, e.g. 32 (default) or 16,16.
+    #[arg(long, value_delimiter = ',')]
+    hidden: Option<Vec<usize>>,
     /// Scale each run's gradient down to this norm when longer (0: off; default: 10).
     #[arg(long)]
     clip: Option<f64>,
@@ -1036,6 +1039,9 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
     }
     if let Some(v) = a.lr {
         cfg.lr = v;
+    }
+    if let Some(v) = &a.hidden {
+        cfg.hidden = v.clone();
     }
     if let Some(v) = a.clip {
         cfg.clip = v;

@@ -392,7 +392,11 @@ fn batched_sweep_equals_one_run_at_a_time_and_resumes() {
         trajectories: 10,
         steps: 10,
         hidden: vec![6],
-        ..LinearConfig::reduced()
+        lr: 5e-3,
+        patience: 0,
+        clip: 0.0,
+        warmup: 0,
+        ..LinearConfig::paper()
     };
     let be = BackendArgs {
         backend: BackendChoice::Gpu,

@@ -264,7 +264,9 @@ fn top_blocks(model: &Model, p: &[f64], g: &[f64], k: usize) -> String {
     if let Some(e) = layout.entries.iter().find(|e| e.name == "dyn.A") {
         let d = e.shape[0];
         let a = &p[e.offset..e.offset + d * d];
-        let mut m: Vec<f64> = (0..d * d).map(|i| (i % (d + 1) == 0) as u8 as f64).collect();
+        let mut m: Vec<f64> = (0..d * d)
+            .map(|i| (i % (d + 1) == 0) as u8 as f64)
+            .collect();
         let mut log_scale = 0.0;
         for _ in 0..64 {
             let mut n = vec![0.0; d * d];
@@ -687,7 +689,11 @@ pub fn train_runs(
             };
             let trace = std::env::var("SDPF_TRACE").is_ok();
             // the parameter blocks with the largest gradients, before clipping
-            let top = if trace { top_blocks(model, &s.p, &g, 3) } else { String::new() };
+            let top = if trace {
+                top_blocks(model, &s.p, &g, 3)
+            } else {
+                String::new()
+            };
             let gn = clip_norm(&mut g, cfg.clip);
             if trace {
                 eprintln!(
