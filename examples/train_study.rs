@@ -7,7 +7,8 @@
 //! val_every (10), layers (2; 0: flows off, a linear-Gaussian model), hidden (32),
 //! bootstrap (0), seed (0), a0 (diagonal of the initial A, the model's default), prior (box | normal),
 //! clip (gradient-norm clip, 0: none), decay (cosine decay of lr to this fraction, 1: none),
-//! warmup (iterations of linear lr ramp, 0), patience (0), method (dpf | elbo | pl), lambda (1).
+//! warmup (iterations of linear lr ramp, 0), patience (0), method (dpf | elbo | pl), lambda (1),
+//! bptt (truncated backpropagation window in steps, 0: the whole chain).
 use sdpf::cpu::CpuBackend;
 use sdpf::data::kalman;
 use sdpf::data::linear::{simulate, LinearSpec};
@@ -83,6 +84,7 @@ fn main() {
         clip: num("clip", "0"),
         lr_final: num("decay", "1"),
         warmup: num("warmup", "0") as usize,
+        bptt: num("bptt", "0") as usize,
     };
     let model = Model::Nf(nf.clone());
     let mut bk = CpuBackend::<f32>::new();

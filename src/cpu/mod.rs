@@ -610,7 +610,7 @@ impl<F: Real> CpuBackend<F> {
         std::mem::swap(&mut self.dx, &mut self.dx_prev);
         std::mem::swap(&mut self.dlw, &mut self.dlw_prev);
         // truncated backpropagation through time (`Backend::set_grad_window`)
-        if self.grad_window > 0 && (t - 1) % self.grad_window == 0 {
+        if self.grad_window > 0 && (t - 1).is_multiple_of(self.grad_window) {
             self.dx.iter_mut().for_each(|v| *v = F::zero());
         }
         if !self.is_checkpoint(t) {
