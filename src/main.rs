@@ -302,7 +302,7 @@ struct ExpLinearArgs {
     #[arg(long)]
     batch: Option<usize>,
     /// Stop the gradient through the particles' states every this many steps (truncated
-    /// backpropagation through time; 0: the whole chain; CPU path only; default: 10 in the
+    /// backpropagation through time; 0: the whole chain; default: 10 in the
     /// default, 0 in the paper preset).
     #[arg(long)]
     bptt: Option<usize>,
@@ -438,7 +438,7 @@ struct TrainArgs {
     #[arg(long, default_value_t = 50)]
     warmup: usize,
     /// Stop the gradient through the particles' states every this many steps (truncated
-    /// backpropagation through time; 0: the whole chain; CPU path only).
+    /// backpropagation through time; 0: the whole chain).
     #[arg(long, default_value_t = 0)]
     bptt: usize,
     #[arg(long, default_value_t = 10)]
@@ -1056,15 +1056,6 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
         cfg.bptt = v;
     }
     cfg.validate()?;
-    // truncated backpropagation is the CPU path's alone: `auto` takes the CPU path for it
-    let mut be = a.backend.clone();
-    if cfg.bptt > 0 && matches!(be.backend, backend::BackendChoice::Auto) {
-        be.backend = backend::BackendChoice::Cpu;
-    }
-    let a = &ExpLinearArgs {
-        backend: be,
-        ..a.clone()
-    };
     if matches!(preset, Preset::Default) && cfg == LinearConfig::reduced() && !a.report_only {
         println!(
             "the default: Experiment 1 at d = 10, reduced from the paper preset to about 1,800 CPU \

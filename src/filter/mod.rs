@@ -245,7 +245,7 @@ pub trait Backend {
     /// Stop the gradient through the particles' states every `k` steps in the following
     /// backward passes (truncated backpropagation through time: dL/dx_t is not carried into
     /// x_{t-1} where t - 1 is a multiple of k; the log-weights' gradient still is); 0: the whole
-    /// chain. Only the CPU path has it.
+    /// chain. Both paths have it; a backend without it refuses k > 0.
     fn set_grad_window(&mut self, k: usize) -> Result<()> {
         if k == 0 {
             Ok(())

@@ -103,6 +103,8 @@ pub struct GpuBackend {
     traj0: usize,
     /// Whether the next setups keep the tape (`Backend::set_keep_tape`).
     keep_tape: bool,
+    /// `Backend::set_grad_window` (0: the whole chain).
+    grad_window: usize,
 }
 
 impl GpuBackend {
@@ -127,6 +129,7 @@ impl GpuBackend {
             prof,
             traj0: 0,
             keep_tape: true,
+            grad_window: 0,
         })
     }
 
@@ -231,6 +234,11 @@ impl GpuBackend {
         let tp = &mut self.st.as_mut().unwrap().tape;
         std::mem::swap(&mut tp.dx, &mut tp.dx_prev);
         std::mem::swap(&mut tp.dlw, &mut tp.dlw_prev);
+        // truncated backpropagation through time (`Backend::set_grad_window`), as on the CPU
+        if self.grad_window > 0 && (t - 1).is_multiple_of(self.grad_window) {
+            let dx = tp.dx.clone();
+            self.clear(&dx, 0, None);
+        }
         Ok(())
     }
 
@@ -870,6 +878,11 @@ impl Backend for GpuBackend {
 
     fn set_keep_tape(&mut self, keep: bool) {
         self.keep_tape = keep;
+    }
+
+    fn set_grad_window(&mut self, k: usize) -> Result<()> {
+        self.grad_window = k;
+        Ok(())
     }
 
     fn max_trajectories(&mut self, p: &Problem) -> usize {
