@@ -256,8 +256,8 @@ enum MazeBackend {
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum Preset {
-    /// Reduced: d = 10, seven ratios, three seeds, three lambdas, 147 runs; about 1,800 CPU
-    /// seconds (15 minutes on 2 free cores at best).
+    /// Reduced: d = 10, seven ratios, three seeds, three lambdas, 147 runs; 17 minutes on 2
+    /// free cores (measured).
     Default,
     /// The paper's full setting: d = 10, 5, 2; seven ratios; lambda 1e3..1e-6; 20 seeds.
     Paper,
@@ -1058,8 +1058,8 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
     cfg.validate()?;
     if matches!(preset, Preset::Default) && cfg == LinearConfig::reduced() && !a.report_only {
         println!(
-            "the default: Experiment 1 at d = 10, reduced from the paper preset to about 1,800 CPU \
-             seconds, 15 minutes on 2 free cores at best (3 of 20 seeds, 3 of 10 lambdas, N = 32 of 100, 100 of up to 1000 \
+            "the default: Experiment 1 at d = 10, reduced from the paper preset to about 17 \
+             minutes on 2 free cores (3 of 20 seeds, 3 of 10 lambdas, N = 32 of 100, 100 of up to 1000 \
              iterations on mini-batches of 8 trajectories; EXPERIMENTS.md, \"The default\")"
         );
     }
