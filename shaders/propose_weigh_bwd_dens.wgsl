@@ -4,7 +4,7 @@
 // flow's inverses, recomputed). Writes dL/du, the density terms' dL/dparent to gpar and the
 // total dL/dx_t back to dx, where propose_weigh_bwd_draw.wgsl continues through the draw.
 // Two kernels instead of one because llvmpipe on Mesa 25 took 74-81 s to compile the whole
-// backward at d = 10 (BENCHMARKS.md, "Kernel compile times"); the halves take well under a
+// backward at d = 10 (BENCHMARKS.md, "Mesa 25"); the halves take well under a
 // minute each, and the draw's half recomputes only the proposal's forward.
 #include "lib/propose_bwd.wgsl"
 
@@ -12,15 +12,12 @@ fn particle_bwd(g: u32, r: u32) {
     let b = g / P.n;
     let pr = bwd_prologue(g, b);
     var gx = pr.gx;
-    if pr.skip {
-        var zero: V;
-        px_store_gpar(g, zero);
-        px_store_dx(g, gx);
-        return;
+    // a skipped particle's dL/dparent is zero; the draw's half skips it on the same test
+    var gp: V;
+    if !pr.skip {
+        let parent = load_parent(b * P.n + anc[g]);
+        gp = model_bwd_dens(parent, load_obs(b), pr.xc, &gx, pr.dug);
     }
-    let parent = load_parent(b * P.n + anc[g]);
-    let y = load_obs(b);
-    let gp = model_bwd_dens(parent, y, pr.xc, &gx, pr.dug);
     px_store_dx(g, gx);
     px_store_gpar(g, gp);
 }

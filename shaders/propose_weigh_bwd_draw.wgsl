@@ -11,11 +11,7 @@ fn particle_bwd(g: u32, r: u32) {
     let i = g % P.n;
     let dug = du[g];
     let gx = px_load_dx(g);
-    var zero_adj = dug == 0.0;
-#unroll k D
-    zero_adj = zero_adj && gx[{k}] == 0.0;
-#end
-    if skips(zero_adj, lw[g]) {
+    if skips(dug, gx, lw[g]) {
         // the first half stored gpar = 0
         return;
     }

@@ -31,59 +31,29 @@ fn gpu_training_lowers_validation_rmse_like_cpu() {
 /// chain's.
 #[test]
 fn gpu_truncated_backward_matches_cpu() {
-    use sdpf::data::linear::{simulate, LinearSpec};
-    use sdpf::filter::{loss_and_grad, Backend, FilterConfig, Labels, LossSpec, Prior, Problem};
-    use sdpf::model::{Model, NfDpf, NfDpfSpec};
+    use sdpf::filter::{loss_and_grad, Backend};
+    use sdpf::model::NfDpfSpec;
     let Some(mut gpu) = gpu_common::backend() else {
         return;
     };
-    let data = simulate(&LinearSpec {
-        d: 2,
-        t: 30,
-        trajectories: 4,
-        seed: 5,
-    });
     let mut spec = NfDpfSpec::new(2, 2);
     spec.hidden = vec![8];
-    let nf = NfDpf::new(spec);
-    let p: Vec<f64> = nf.init_params(0).iter().map(|&v| v as f64).collect();
-    let model = Model::Nf(nf);
-    let pr = Problem {
-        model: &model,
-        params: &p,
-        obs: &data.observations,
-        b: data.n_traj,
-        t: data.t,
-        cfg: FilterConfig {
-            n: 16,
-            ..Default::default()
-        },
-        prior: Prior::standard_normal(2),
-    };
-    let mask = vec![true; data.n_traj * data.t];
-    let loss = LossSpec {
-        labels: Some(Labels {
-            states: data.states.as_ref().unwrap(),
-            mask: &mask,
-        }),
-        w_mse: 1.0,
-        w_elbo: 0.5,
-        w_pl: 0.0,
-    };
-    let mut cpu = CpuBackend::<f64>::new();
-    let grad = |bk: &mut dyn Backend, k: usize| {
-        bk.set_grad_window(k).unwrap();
-        loss_and_grad(bk, &pr, &loss).unwrap().1
-    };
-    let c10 = grad(&mut cpu, 10);
-    let g10 = grad(&mut gpu, 10);
-    let g0 = grad(&mut gpu, 0);
-    let r = gpu_common::rel_norm(&g10, &c10);
-    eprintln!("10-step window: GPU against CPU gradient rel diff {r:.2e}");
-    assert!(r < 1e-3, "gradient rel {r}");
-    let cut = gpu_common::rel_norm(&g0, &g10);
-    assert!(
-        cut > 1e-2,
-        "the window changed the GPU gradient by only {cut:.2e}"
-    );
+    common::with_labelled_problem(spec, |_, pr, loss| {
+        let mut cpu = CpuBackend::<f64>::new();
+        let grad = |bk: &mut dyn Backend, k: usize| {
+            bk.set_grad_window(k).unwrap();
+            loss_and_grad(bk, pr, loss).unwrap().1
+        };
+        let c10 = grad(&mut cpu, 10);
+        let g10 = grad(&mut gpu, 10);
+        let g0 = grad(&mut gpu, 0);
+        let r = gpu_common::rel_norm(&g10, &c10);
+        eprintln!("10-step window: GPU against CPU gradient rel diff {r:.2e}");
+        assert!(r < 1e-3, "gradient rel {r}");
+        let cut = gpu_common::rel_norm(&g0, &g10);
+        assert!(
+            cut > 1e-2,
+            "the window changed the GPU gradient by only {cut:.2e}"
+        );
+    });
 }

@@ -261,71 +261,41 @@ fn unlabelled_data_trains_the_unsupervised_term() {
 /// exactly as it was; a 10-step window changes it; the window is undone for later passes.
 #[test]
 fn truncated_backward_window() {
-    use sdpf::data::linear::{simulate, LinearSpec};
-    use sdpf::filter::{loss_and_grad, Backend, FilterConfig, Labels, LossSpec, Prior, Problem};
-    use sdpf::model::{Model, NfDpf, NfDpfSpec};
-    let data = simulate(&LinearSpec {
-        d: 3,
-        t: 30,
-        trajectories: 4,
-        seed: 5,
-    });
-    let nf = NfDpf::new(NfDpfSpec::new(3, 3));
-    let p: Vec<f64> = nf.init_params(0).iter().map(|&v| v as f64).collect();
-    let model = Model::Nf(nf);
-    let pr = Problem {
-        model: &model,
-        params: &p,
-        obs: &data.observations,
-        b: data.n_traj,
-        t: data.t,
-        cfg: FilterConfig {
-            n: 16,
-            ..Default::default()
-        },
-        prior: Prior::standard_normal(3),
-    };
-    let mask = vec![true; data.n_traj * data.t];
-    let loss = LossSpec {
-        labels: Some(Labels {
-            states: data.states.as_ref().unwrap(),
-            mask: &mask,
-        }),
-        w_mse: 1.0,
-        w_elbo: 0.5,
-        w_pl: 0.0,
-    };
-    let mut bk = CpuBackend::<f64>::new();
-    let grad = |bk: &mut CpuBackend<f64>, k: usize| {
-        bk.set_grad_window(k).unwrap();
-        loss_and_grad(bk, &pr, &loss).unwrap()
-    };
-    let (l0, g0, _) = grad(&mut bk, 0);
-    let (l30, g30, _) = grad(&mut bk, 30);
-    let (l10, g10, _) = grad(&mut bk, 10);
-    assert_eq!(l0.total, l30.total);
-    assert_eq!(
-        l0.total, l10.total,
-        "the window changes the gradient, not the loss"
-    );
-    assert_eq!(g0, g30);
-    // the cut is in the states' chain: every block of the transition and the proposal (which
-    // make the states) changes; the measurement model's gradient (at the particles' states)
-    // does not
-    // (blocks behind a zero-initialised last layer have no gradient yet either way)
-    let mut changed = 0;
-    for e in &model.layout().entries {
-        let r = e.offset..e.offset + e.len();
-        if g0[r.clone()].iter().all(|&v| v == 0.0) {
-            continue;
+    use sdpf::filter::{loss_and_grad, Backend};
+    use sdpf::model::NfDpfSpec;
+    common::with_labelled_problem(NfDpfSpec::new(3, 3), |model, pr, loss| {
+        let mut bk = CpuBackend::<f64>::new();
+        let grad = |bk: &mut CpuBackend<f64>, k: usize| {
+            bk.set_grad_window(k).unwrap();
+            loss_and_grad(bk, pr, loss).unwrap()
+        };
+        let (l0, g0, _) = grad(&mut bk, 0);
+        let (l30, g30, _) = grad(&mut bk, 30);
+        let (l10, g10, _) = grad(&mut bk, 10);
+        assert_eq!(l0.total, l30.total);
+        assert_eq!(
+            l0.total, l10.total,
+            "the window changes the gradient, not the loss"
+        );
+        assert_eq!(g0, g30);
+        // the cut is in the states' chain: every block of the transition and the proposal (which
+        // make the states) changes; the measurement model's gradient (at the particles' states)
+        // does not
+        // (blocks behind a zero-initialised last layer have no gradient yet either way)
+        let mut changed = 0;
+        for e in &model.layout().entries {
+            let r = e.offset..e.offset + e.len();
+            if g0[r.clone()].iter().all(|&v| v == 0.0) {
+                continue;
+            }
+            let same = g0[r.clone()] == g10[r];
+            assert_eq!(same, e.name.starts_with("meas."), "{}", e.name);
+            changed += !same as usize;
         }
-        let same = g0[r.clone()] == g10[r];
-        assert_eq!(same, e.name.starts_with("meas."), "{}", e.name);
-        changed += !same as usize;
-    }
-    assert!(changed >= 4, "{changed} blocks changed");
-    let (_, g_again, _) = grad(&mut bk, 0);
-    assert_eq!(g0, g_again);
+        assert!(changed >= 4, "{changed} blocks changed");
+        let (_, g_again, _) = grad(&mut bk, 0);
+        assert_eq!(g0, g_again);
+    });
 }
 
 /// The default sweep's training settings (d = 10, N = 32, mini-batches of 8, lr 5e-3, clip

@@ -5,9 +5,10 @@
 // backward passes (nfl_*) are straight-line code generated for the model's shapes
 // (src/gpu/nfgen.rs, the include "model_gen"); backward passes recompute the particle's
 // forward from the stored x_t, parent and noise (the tape keeps no activations), recording
-// what the flows' backward needs. propose_weigh's backward comes in two halves, one kernel each:
-// the density terms (model_bwd_dens) and the draw (model_bwd_draw). Flows: 0 = dynamic T (dim D, no context), 1 = proposal F (dim D,
-// context y), 2 = measurement G (dim M, context x).
+// what the flows' backward needs. propose_weigh's backward comes in two halves, one kernel
+// each: the density terms (model_bwd_dens) and the draw (model_bwd_draw). Flows: 0 = dynamic
+// T (dim D, no context), 1 = proposal F (dim D, context y), 2 = measurement G (dim M, context
+// x).
 alias V = array<f32, MAXV>;
 alias WV = array<f32, MAXW>;
 alias ACT = array<f32, NACT>;

@@ -58,16 +58,20 @@ fn bwd_prologue(g: u32, b: u32) -> Prologue {
 #end
     r.dug = dlw[g] + w * dot - w * ncoef[co + D + 1u] + w * ncoef[co + D];
     du[g] = r.dug;
-    var zero_adj = r.dug == 0.0;
 #unroll k D
     r.gx[{k}] = dxg[{k}] + w * cg{k};
-    zero_adj = zero_adj && r.gx[{k}] == 0.0;
 #end
-    r.skip = skips(zero_adj, l);
+    r.skip = skips(r.dug, r.gx, l);
     return r;
 }
 
-fn skips(zero_adj: bool, l: f32) -> bool {
+// Whether a particle with dL/du `dug`, dL/dx_t `gx` and log-weight `l` contributes exactly
+// zero (both halves of the NF-DPF's backward test it on the same values).
+fn skips(dug: f32, gx: V, l: f32) -> bool {
+    var zero_adj = dug == 0.0;
+#unroll k D
+    zero_adj = zero_adj && gx[{k}] == 0.0;
+#end
     return zero_adj || (!is_finite(l) && l < 0.0);
 }
 

@@ -127,3 +127,48 @@ pub fn tiny_training_run(
     );
     r
 }
+
+/// A small labelled problem for gradient checks of the backward's options (the truncation
+/// window): the NF-DPF `spec` at its initial parameters on simulated data of its dimension
+/// (4 trajectories of 30 steps, every step labelled), N = 16, and the loss MSE + 0.5 x ELBO;
+/// `f` gets the model, the problem and the loss.
+pub fn with_labelled_problem(
+    spec: NfDpfSpec,
+    f: impl FnOnce(&Model, &sdpf::filter::Problem, &sdpf::filter::LossSpec),
+) {
+    use sdpf::data::linear::{simulate, LinearSpec};
+    use sdpf::filter::{FilterConfig, Labels, LossSpec, Prior, Problem};
+    let d = spec.d;
+    let data = simulate(&LinearSpec {
+        d,
+        t: 30,
+        trajectories: 4,
+        seed: 5,
+    });
+    let nf = NfDpf::new(spec);
+    let p: Vec<f64> = nf.init_params(0).iter().map(|&v| v as f64).collect();
+    let model = Model::Nf(nf);
+    let pr = Problem {
+        model: &model,
+        params: &p,
+        obs: &data.observations,
+        b: data.n_traj,
+        t: data.t,
+        cfg: FilterConfig {
+            n: 16,
+            ..Default::default()
+        },
+        prior: Prior::standard_normal(d),
+    };
+    let mask = vec![true; data.n_traj * data.t];
+    let loss = LossSpec {
+        labels: Some(Labels {
+            states: data.states.as_ref().unwrap(),
+            mask: &mask,
+        }),
+        w_mse: 1.0,
+        w_elbo: 0.5,
+        w_pl: 0.0,
+    };
+    f(&model, &pr, &loss);
+}
