@@ -48,11 +48,22 @@ impl Default for BackendArgs {
 
 /// Build the backend; `quiet` suppresses the one-line message naming it.
 fn make_cpu(args: &BackendArgs) -> Box<dyn Backend> {
+    Box::new(cpu_backend(args))
+}
+
+fn cpu_backend(args: &BackendArgs) -> CpuBackend<f32> {
     let mut bk = CpuBackend::<f32>::new().with_checkpoint_every(args.checkpoint_every);
     if let Some(gb) = args.tape_memory_gb {
         bk = bk.with_memory_budget((gb * 1e9) as usize);
     }
-    Box::new(bk)
+    bk
+}
+
+/// The CPU path for one of several runs at once, each on its own thread: its stages run on the
+/// calling thread and the pool it is in (`CpuBackend::inline_stages`; the caller runs it inside
+/// a `fpmode::flushing_pool`).
+pub fn make_cpu_inline(args: &BackendArgs) -> Box<dyn Backend> {
+    Box::new(cpu_backend(args).inline_stages())
 }
 
 /// What a command will run, for `--backend auto` on a software adapter.

@@ -51,6 +51,16 @@ pub fn flush_denormals_in_this_thread() {
     }
 }
 
+/// A rayon pool of `threads` threads (0: rayon's default) named `name-i` that flush denormals.
+pub fn flushing_pool(threads: usize, name: &'static str) -> rayon::ThreadPool {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(move |i| format!("{name}-{i}"))
+        .start_handler(|_| flush_denormals_in_this_thread())
+        .build()
+        .expect("a rayon thread pool")
+}
+
 /// Whether this thread flushes denormals (tests).
 pub fn flushes_denormals() -> bool {
     #[cfg(target_arch = "x86_64")]

@@ -256,8 +256,8 @@ enum MazeBackend {
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum Preset {
-    /// Reduced: d = 10, seven ratios, three seeds, three lambdas, 147 runs; 17 minutes on 2
-    /// free cores (measured).
+    /// Reduced: d = 10, seven ratios, three seeds, three lambdas, 147 runs; under 15 minutes
+    /// on 2 free cores (EXPERIMENTS.md, "The default").
     Default,
     /// The paper's full setting: d = 10, 5, 2; seven ratios; lambda 1e3..1e-6; 20 seeds.
     Paper,
@@ -1057,10 +1057,20 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
     }
     cfg.validate()?;
     if matches!(preset, Preset::Default) && cfg == LinearConfig::reduced() && !a.report_only {
+        let (r, p) = (LinearConfig::reduced(), LinearConfig::paper());
         println!(
-            "the default: Experiment 1 at d = 10, reduced from the paper preset to about 17 \
-             minutes on 2 free cores (3 of 20 seeds, 3 of 10 lambdas, N = 32 of 100, 100 of up to 1000 \
-             iterations on mini-batches of 8 trajectories; EXPERIMENTS.md, \"The default\")"
+            "the default: Experiment 1 at d = 10, reduced from the paper preset to under 15 \
+             minutes on 2 free cores ({} of {} seeds, {} of {} lambdas, N = {} of {}, {} of up to \
+             {} iterations on mini-batches of {} trajectories; EXPERIMENTS.md, \"The default\")",
+            r.seeds.len(),
+            p.seeds.len(),
+            r.lambdas.len(),
+            p.lambdas.len(),
+            r.particles,
+            p.particles,
+            r.iterations,
+            p.iterations,
+            r.batch
         );
     }
     let total = match a.shard {
@@ -1094,7 +1104,7 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
             1
         };
         let side = if workers > 1 {
-            format!("{workers} runs at once")
+            format!("{workers} runs at once, one thread each")
         } else {
             format!("up to {k} runs side by side")
         };

@@ -186,3 +186,31 @@ fn two_shards_merged_give_the_unsharded_results() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--report-only"));
 }
+
+/// Runs trained one at a time on the shared pool and three at once, each on a thread of its
+/// own (the CPU path's workers, `CpuBackend::inline_stages`), give the same results.
+#[test]
+fn runs_at_once_give_the_results_of_runs_one_at_a_time() {
+    let mut reports = vec![];
+    for threads in ["1", "3"] {
+        let out = tmp(&format!("threads{threads}"));
+        let o = cmd(&out, "cpu")
+            .env("RAYON_NUM_THREADS", threads)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let stdout = String::from_utf8_lossy(&o.stdout);
+        let want = if threads == "1" {
+            "up to 1 runs side by side"
+        } else {
+            "3 runs at once, one thread each"
+        };
+        assert!(stdout.contains(want), "{stdout}");
+        reports.push(check_files(&out));
+    }
+    for (a, b) in reports[0].runs.iter().zip(&reports[1].runs) {
+        assert_eq!(a.key, b.key);
+        assert_eq!(a.test_rmse, b.test_rmse, "{:?}", a.key);
+        assert_eq!(a.best_val_rmse, b.best_val_rmse, "{:?}", a.key);
+    }
+}

@@ -38,7 +38,8 @@ fn gaussian_backward() {
 /// L = c . y + c_ld * logdet for flows, both directions; gradient in (params, x, context).
 fn check_flow(d: usize, ctx: usize, layers: usize, inverse: bool) {
     let mut layout = Layout::default();
-    let flow = Flow::new(&mut layout, "f", d, ctx, layers, &[5, 4]);
+    // an expansion bound unlike the contraction side's, so both branches of s are checked
+    let flow = Flow::new(&mut layout, "f", d, ctx, layers, &[5, 4], 0.5);
     let np = layout.len;
     let mut r = rng(7 + d as u64 + 10 * inverse as u64);
     let p = rand_vec(&mut r, np, 0.5);

@@ -13,10 +13,12 @@ alias V = array<f32, MAXV>;
 alias WV = array<f32, MAXW>;
 alias ACT = array<f32, NACT>;
 
+// the contracting side's bound (src/model/realnvp.rs SCALE_BOUND)
 const SCALE_BOUND: f32 = 3.0;
 
-// One coupling layer's MLP input, hidden activations (after tanh) and outputs s = 3 tanh(.),
-// th = tanh(.), t (generated nfl_st_*).
+// One coupling layer's MLP input, hidden activations (after tanh) and outputs s = b tanh(. / b)
+// (b: the coupling's expansion bound where the output is positive, SCALE_BOUND else),
+// th = tanh(. / b), t (generated nfl_st_*).
 struct St {
     s: V,
     th: V,

@@ -139,6 +139,9 @@ pub struct CpuBackend<F: Real> {
     keep_tape: bool,
     /// `Backend::set_grad_window` (0: the whole chain).
     grad_window: usize,
+    /// Run the stages on the calling thread, in whatever rayon pool it is in, rather than
+    /// handing each stage to the shared pool (`inline_stages`).
+    inline: bool,
     taped: bool,
     /// The outer and inner checkpoint intervals in force for the current run (1: none).
     k: usize,
@@ -230,6 +233,7 @@ impl<F: Real> CpuBackend<F> {
             max_traj: usize::MAX,
             keep_tape: true,
             grad_window: 0,
+            inline: false,
             taped: true,
             k: 1,
             k2: 1,
@@ -253,6 +257,26 @@ impl<F: Real> CpuBackend<F> {
             du: vec![],
             gpar: vec![],
             grad: vec![],
+        }
+    }
+
+    /// Run every stage on the calling thread and the rayon pool it is in, not on the shared
+    /// flush-to-zero pool. For a caller that runs one small problem per thread inside its own
+    /// flush-to-zero pool (the sweep's workers, `fpmode::worker_pool`): at N = 32 x 8
+    /// trajectories the per-stage hand-off to the shared pool and back, some 600 per training
+    /// iteration, cost more than the stages' own parallelism gained. The arithmetic and its
+    /// order are the same (the stages split work into fixed chunks, whatever the thread count).
+    pub fn inline_stages(mut self) -> Self {
+        self.inline = true;
+        self
+    }
+
+    /// The stage `f` on the calling thread (`inline_stages`) or on the shared pool.
+    fn on_pool<R: Send>(&mut self, f: impl FnOnce(&mut Self) -> R + Send) -> R {
+        if self.inline {
+            f(self)
+        } else {
+            fp_pool().install(|| f(self))
         }
     }
 
@@ -479,13 +503,7 @@ impl<F: Real> CpuBackend<F> {
 /// The stages run inside it, so the caller's own floating-point mode is left alone.
 fn fp_pool() -> &'static rayon::ThreadPool {
     static POOL: std::sync::OnceLock<rayon::ThreadPool> = std::sync::OnceLock::new();
-    POOL.get_or_init(|| {
-        rayon::ThreadPoolBuilder::new()
-            .thread_name(|i| format!("sdpf-cpu-{i}"))
-            .start_handler(|_| crate::fpmode::flush_denormals_in_this_thread())
-            .build()
-            .expect("the CPU path's thread pool")
-    })
+    POOL.get_or_init(|| crate::fpmode::flushing_pool(0, "sdpf-cpu"))
 }
 
 impl<F: Real> CpuBackend<F> {
@@ -685,11 +703,13 @@ impl<F: Real> CpuBackend<F> {
 
 impl<F: Real> Backend for CpuBackend<F> {
     fn name(&self) -> String {
-        format!(
-            "cpu ({} threads, {})",
-            fp_pool().current_num_threads(),
-            std::any::type_name::<F>()
-        )
+        let threads = if self.inline {
+            rayon::current_num_threads()
+        } else {
+            fp_pool().current_num_threads()
+        };
+        let unit = if threads == 1 { "thread" } else { "threads" };
+        format!("cpu ({threads} {unit}, {})", std::any::type_name::<F>())
     }
 
     fn setup(&mut self, pr: &Problem) -> Result<()> {
@@ -773,19 +793,19 @@ impl<F: Real> Backend for CpuBackend<F> {
     }
 
     fn init_particles(&mut self) -> Result<()> {
-        fp_pool().install(|| self.init_particles_impl())
+        self.on_pool(|s| s.init_particles_impl())
     }
 
     fn resample(&mut self, t: usize) -> Result<()> {
-        fp_pool().install(|| self.resample_impl(t))
+        self.on_pool(|s| s.resample_impl(t))
     }
 
     fn propose_weigh(&mut self, t: usize) -> Result<()> {
-        fp_pool().install(|| self.propose_weigh_impl(t))
+        self.on_pool(|s| s.propose_weigh_impl(t))
     }
 
     fn normalise(&mut self, t: usize) -> Result<()> {
-        fp_pool().install(|| self.normalise_impl(t))
+        self.on_pool(|s| s.normalise_impl(t))
     }
 
     fn read_particles(&mut self, t: usize) -> Result<(Vec<f64>, Vec<f64>)> {
@@ -844,20 +864,20 @@ impl<F: Real> Backend for CpuBackend<F> {
     }
 
     fn normalise_bwd(&mut self, t: usize) -> Result<()> {
-        fp_pool().install(|| self.normalise_bwd_impl(t))
+        self.on_pool(|s| s.normalise_bwd_impl(t))
     }
 
     fn propose_weigh_bwd(&mut self, t: usize) -> Result<()> {
-        fp_pool().install(|| self.propose_weigh_bwd_impl(t))
+        self.on_pool(|s| s.propose_weigh_bwd_impl(t))
     }
 
     fn resample_bwd(&mut self, t: usize) -> Result<()> {
-        fp_pool().install(|| self.resample_bwd_impl(t))
+        self.on_pool(|s| s.resample_bwd_impl(t))
     }
 
     fn loss_pl(&mut self, coef: f64) -> Result<f64> {
         crate::filter::need_tape(self.taped, "the PL loss")?;
-        fp_pool().install(|| self.loss_pl_impl(coef))
+        self.on_pool(|s| s.loss_pl_impl(coef))
     }
 
     fn read_grads(&mut self) -> Result<Vec<f64>> {

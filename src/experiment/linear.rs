@@ -90,7 +90,7 @@ impl LinearConfig {
             seeds: vec![0, 1, 2],
             lambdas: vec![1.0, 1e-2, 1e-4],
             particles: 32,
-            iterations: 100,
+            iterations: 85,
             lr: 5e-3,
             val_every: 10,
             patience: 0,
@@ -173,6 +173,7 @@ impl LinearConfig {
             "steps": self.steps, "kappa": self.kappa, "alpha": self.alpha, "hidden": self.hidden,
             "layers": self.layers, "clip": self.clip, "warmup": self.warmup,
             "batch": self.batch, "bptt": self.bptt,
+            "growth": crate::model::realnvp::GROWTH_BOUND,
         })
     }
 }
@@ -391,9 +392,10 @@ pub struct SweepOptions {
     /// Up to this many unfinished runs of one dimension trained side by side (`run_batch`).
     pub batch_runs: usize,
     /// On a backend without a run axis (the CPU path) with `batch_runs` 1: train this many runs
-    /// at once, each on its own backend in its own thread (sharing the CPU path's thread pool).
-    /// A run's result does not depend on it. Small runs (d = 10, N = 32, 8 trajectories) leave
-    /// the cores idle between the stages of one run; two runs at once fill them.
+    /// at once, each on its own backend in its own thread; on the CPU path each worker computes
+    /// on that one thread (`CpuBackend::inline_stages`). A run's result does not depend on it.
+    /// Small runs (d = 10, N = 32, 8 trajectories) leave the cores idle between the stages of
+    /// one run and pay a hand-off to the pool per stage; one run per core avoids both.
     pub workers: usize,
     /// Train only this slice's runs (the others are not touched).
     pub shard: Option<Shard>,
@@ -508,6 +510,7 @@ pub fn run_sweep_with(
         && pending.len() > 1
         && bk.as_ref().is_some_and(|b| !b.has_run_axis());
     if parallel {
+        let on_cpu = backend_name.starts_with("cpu");
         let next = AtomicUsize::new(0);
         let stop = AtomicBool::new(false);
         let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<RunResult, String>)>();
@@ -517,22 +520,35 @@ pub fn run_sweep_with(
                 let tx = tx.clone();
                 let (next, stop, pending, keys, sd_of) = (&next, &stop, &pending, &keys, &sd_of);
                 sc.spawn(move || {
-                    let mut wbk = match backend::make(be, true) {
-                        Ok(b) => b,
-                        Err(e) => {
-                            let _ = tx.send((usize::MAX, Err(e)));
-                            return;
+                    let work = || {
+                        let mut wbk = if on_cpu {
+                            backend::make_cpu_inline(be)
+                        } else {
+                            match backend::make(be, true) {
+                                Ok(b) => b,
+                                Err(e) => {
+                                    let _ = tx.send((usize::MAX, Err(e)));
+                                    return;
+                                }
+                            }
+                        };
+                        while !stop.load(Ordering::Relaxed) {
+                            let j = next.fetch_add(1, Ordering::Relaxed);
+                            let Some(&i) = pending.get(j) else { break };
+                            let key = std::slice::from_ref(&keys[i]);
+                            let r = run_batch(cfg, key, &[sd_of(&keys[i])], wbk.as_mut())
+                                .and_then(|mut v| v.pop().unwrap());
+                            if tx.send((i, r)).is_err() {
+                                break;
+                            }
                         }
                     };
-                    while !stop.load(Ordering::Relaxed) {
-                        let j = next.fetch_add(1, Ordering::Relaxed);
-                        let Some(&i) = pending.get(j) else { break };
-                        let key = std::slice::from_ref(&keys[i]);
-                        let r = run_batch(cfg, key, &[sd_of(&keys[i])], wbk.as_mut())
-                            .and_then(|mut v| v.pop().unwrap());
-                        if tx.send((i, r)).is_err() {
-                            break;
-                        }
+                    // on the CPU path each worker computes its runs on one thread of its own
+                    // (flushing denormals), with no per-stage hand-off to a shared pool
+                    if on_cpu {
+                        crate::fpmode::flushing_pool(1, "sdpf-run").install(work)
+                    } else {
+                        work()
                     }
                 });
             }

@@ -342,10 +342,12 @@ fn coupling_st(f: usize, l: usize, c: &Coupling, hoff: &[usize]) -> String {
         }
         s.push_str("    }\n");
     }
+    // the log-scale's bound: the coupling's `up` for expansion, SCALE_BOUND for contraction
+    let up = format!("{:?}", c.up as f32);
     for j in 0..nb {
         writeln!(
             s,
-            "    r.th[{j}] = tanh_safe(o{j} / SCALE_BOUND);\n    r.s[{j}] = SCALE_BOUND * r.th[{j}];\n    r.t[{j}] = o{};",
+            "    let b{j} = select(SCALE_BOUND, {up}, o{j} > 0.0);\n    r.th[{j}] = tanh_safe(o{j} / b{j});\n    r.s[{j}] = b{j} * r.th[{j}];\n    r.t[{j}] = o{};",
             nb + j
         )
         .unwrap();

@@ -25,6 +25,10 @@ pub struct NfDpfSpec {
     pub hidden: Vec<usize>,
     /// Bootstrap DPF: proposal = dynamic model, no proposal flow.
     pub bootstrap: bool,
+    /// Bound on every coupling layer's expanding log-scale (realnvp::GROWTH_BOUND; files
+    /// written without it used the contracting side's bound, 3).
+    #[serde(default = "super::realnvp::legacy_growth_bound")]
+    pub growth: f64,
 }
 
 impl NfDpfSpec {
@@ -35,6 +39,7 @@ impl NfDpfSpec {
             layers: 2,
             hidden: vec![32],
             bootstrap: false,
+            growth: super::realnvp::GROWTH_BOUND,
         }
     }
 }
@@ -70,13 +75,39 @@ impl NfDpf {
         let off_a_mat = layout.push("dyn.A", &[d, d]);
         let off_a_bias = layout.push("dyn.a", &[d]);
         let off_logsig = layout.push("dyn.log_sigma", &[d]);
-        let flow_t = Flow::new(&mut layout, "dyn.flow", d, 0, spec.layers, &spec.hidden);
+        let flow_t = Flow::new(
+            &mut layout,
+            "dyn.flow",
+            d,
+            0,
+            spec.layers,
+            &spec.hidden,
+            spec.growth,
+        );
         let flow_f = (!spec.bootstrap)
-            .then(|| Flow::new(&mut layout, "prop.flow", d, m, spec.layers, &spec.hidden));
+            .then(|| {
+            Flow::new(
+                &mut layout,
+                "prop.flow",
+                d,
+                m,
+                spec.layers,
+                &spec.hidden,
+                spec.growth,
+            )
+        });
         let off_c_mat = layout.push("meas.C", &[m, d]);
         let off_c_bias = layout.push("meas.c0", &[m]);
         let off_logs = layout.push("meas.log_s", &[m]);
-        let flow_g = Flow::new(&mut layout, "meas.flow", m, d, spec.layers, &spec.hidden);
+        let flow_g = Flow::new(
+            &mut layout,
+            "meas.flow",
+            m,
+            d,
+            spec.layers,
+            &spec.hidden,
+            spec.growth,
+        );
         NfDpf {
             spec,
             layout,

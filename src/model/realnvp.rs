@@ -1,15 +1,29 @@
 //! RealNVP affine coupling layers, optionally conditioned on a context, and flows of them.
 //!
 //! Layer k keeps x_A (indices i with i % 2 == k % 2) and transforms x_B:
-//! y_B = x_B * exp(s) + t, (s_raw, t) = MLP([x_A, c]), s = S tanh(s_raw / S), log|det| = sum s.
+//! y_B = x_B * exp(s) + t, (s_raw, t) = MLP([x_A, c]), s = b tanh(s_raw / b), log|det| = sum s,
+//! with b = `Coupling::up` where s_raw > 0 (expansion) and `SCALE_BOUND` where s_raw <= 0
+//! (contraction). ds/ds_raw = 1 - tanh(s_raw / b)^2 on both sides.
 use super::mlp::{Mlp, MlpBlock, MlpCache};
 use super::params::Layout;
 use crate::nn::ensure;
 use crate::real::Real;
 use serde::{Deserialize, Serialize};
 
-/// Bound on the log-scale of a coupling layer (keeps exp(s) finite).
+/// Bound on a coupling layer's contracting log-scale: s >= -SCALE_BOUND (keeps exp(-s) finite).
 pub const SCALE_BOUND: f64 = 3.0;
+
+/// Default bound on a coupling layer's expanding log-scale: s <= GROWTH_BOUND. Where the
+/// particles are far from the data the MLP's tanh units saturate and s is the same for every
+/// particle, so a transition whose flows may expand by e^3 per coupling ran away geometrically
+/// (states 1e12 within 40 steps) between the few labelled steps of low-ratio runs; with
+/// e^0.1 per coupling it no longer does (EXPERIMENTS.md, "The numerical failures at low ratios").
+pub const GROWTH_BOUND: f64 = 0.1;
+
+/// Files written before the expansion bound existed used SCALE_BOUND on both sides.
+pub fn legacy_growth_bound() -> f64 {
+    SCALE_BOUND
+}
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Coupling {
@@ -18,6 +32,19 @@ pub struct Coupling {
     pub ia: Vec<usize>,
     pub ib: Vec<usize>,
     pub mlp: Mlp,
+    /// Bound on the expanding log-scale (s <= up); the contracting side is SCALE_BOUND.
+    #[serde(default = "legacy_growth_bound")]
+    pub up: f64,
+}
+
+/// The coupling's log-scale bound for a raw MLP output: `up` for expansion, SCALE_BOUND else.
+#[inline(always)]
+fn side<F: Real>(raw: F, up: F, down: F) -> F {
+    if raw > F::zero() {
+        up
+    } else {
+        down
+    }
 }
 
 /// What one layer evaluation keeps for its backward.
@@ -56,6 +83,7 @@ impl Coupling {
         ctx: usize,
         parity: usize,
         hidden: &[usize],
+        up: f64,
     ) -> Self {
         assert!(
             d + ctx <= Mlp::MAX_WIDTH,
@@ -74,6 +102,7 @@ impl Coupling {
             ia,
             ib,
             mlp,
+            up,
         }
     }
 
@@ -99,13 +128,14 @@ impl Coupling {
             &mut out[..2 * nb],
             &mut cache.mlp,
         );
-        let sb = F::c(SCALE_BOUND);
+        let (su, sd) = (F::c(self.up), F::c(SCALE_BOUND));
         cache.th.clear();
         cache.s.clear();
         for &raw in &out[..nb] {
-            let th = (raw / sb).tanh_fast();
+            let b = side(raw, su, sd);
+            let th = (raw / b).tanh_fast();
             cache.th.push(th);
-            cache.s.push(sb * th);
+            cache.s.push(b * th);
         }
     }
 
@@ -292,16 +322,17 @@ impl Coupling {
         if nb == 0 {
             return;
         }
-        let sb = F::c(SCALE_BOUND);
+        let (su, sd) = (F::c(self.up), F::c(SCALE_BOUND));
         let th = &mut blk.th[..rows * nb];
         for (t, o) in th.chunks_exact_mut(nb).zip(blk.out.chunks_exact(2 * nb)) {
             for (t, &o) in t.iter_mut().zip(o) {
-                *t = o / sb;
+                *t = o / side(o, su, sd);
             }
         }
         F::tanh_slice(th);
+        // tanh keeps the sign of s_raw, so th picks the same side
         for (s, &th) in blk.s[..rows * nb].iter_mut().zip(&*th) {
-            *s = sb * th;
+            *s = th * side(th, su, sd);
         }
     }
 
@@ -533,9 +564,10 @@ impl Flow {
         ctx: usize,
         n_layers: usize,
         hidden: &[usize],
+        up: f64,
     ) -> Self {
         let layers = (0..n_layers)
-            .map(|k| Coupling::new(layout, &format!("{name}.l{k}"), d, ctx, k, hidden))
+            .map(|k| Coupling::new(layout, &format!("{name}.l{k}"), d, ctx, k, hidden, up))
             .collect();
         Flow { d, ctx, layers }
     }
@@ -692,5 +724,62 @@ impl Flow {
         for (l, lb) in self.layers.iter().zip(blk.layers.iter_mut()) {
             l.inverse_bwd_block(p, rows, lb, g, gld, gp, gc.as_deref_mut());
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// log|det| of one coupling (d = 2: one transformed coordinate) stays in
+    /// [-SCALE_BOUND, up] for MLP outputs far past both bounds, per particle and blocked, and
+    /// the two agree.
+    #[test]
+    fn log_scale_bounded_on_both_sides() {
+        let mut layout = Layout::default();
+        let up = 0.1;
+        let flow = Flow::new(&mut layout, "f", 2, 0, 1, &[8], up);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // zero biases and large output weights: the raw log-scale is an odd function of x_A,
+        // of either sign and well beyond both bounds
+        let mut p: Vec<f64> = (0..layout.len).map(|_| rng.gen_range(-4.0..4.0)).collect();
+        let m = &flow.layers[0].mlp;
+        for (k, &b) in m.b_off.iter().enumerate() {
+            p[b..b + m.dims[k + 1]].iter_mut().for_each(|v| *v = 0.0);
+        }
+        let (w, n) = (m.w_off[1], m.dims[1] * m.dims[2]);
+        p[w..w + n].iter_mut().for_each(|v| *v *= 5.0);
+        let rows = 200;
+        let x: Vec<f64> = (0..2 * rows).map(|_| rng.gen_range(-5.0..5.0)).collect();
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        let mut cache = FlowCache::default();
+        let mut xb = x.clone();
+        let mut ldb = vec![0.0; rows];
+        let mut blk = FlowBlock::default();
+        flow.forward_block(&p, rows, &mut xb, &[], &mut ldb, &mut blk);
+        for r in 0..rows {
+            let mut y = [0.0; 2];
+            let ld = flow.forward(&p, &x[2 * r..2 * r + 2], &[], &mut y, &mut cache);
+            assert!((-SCALE_BOUND..=up).contains(&ld), "row {r}: log|det| {ld}");
+            assert!((ld - ldb[r]).abs() < 1e-12, "row {r}: {ld} vs blocked {}", ldb[r]);
+            lo = lo.min(ld);
+            hi = hi.max(ld);
+        }
+        // both sides reached close to their bounds, so both were exercised
+        assert!(lo < -0.9 * SCALE_BOUND && hi > 0.9 * up, "range [{lo}, {hi}]");
+    }
+
+    /// A coupling from a file written before the expansion bound existed keeps the symmetric
+    /// bound it was trained with.
+    #[test]
+    fn files_without_the_expansion_bound_keep_the_symmetric_one() {
+        let mut layout = Layout::default();
+        let c = Coupling::new(&mut layout, "c", 4, 1, 0, &[3], GROWTH_BOUND);
+        let mut v = serde_json::to_value(&c).unwrap();
+        assert_eq!(v["up"], serde_json::json!(GROWTH_BOUND));
+        v.as_object_mut().unwrap().remove("up");
+        let old: Coupling = serde_json::from_value(v).unwrap();
+        assert_eq!(old.up, SCALE_BOUND);
     }
 }

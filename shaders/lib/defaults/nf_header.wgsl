@@ -148,8 +148,9 @@ fn nfl_st_0_0(keep: V, ctx: V) -> St {
         o0 += par(27u + u) * h;
         o1 += par(31u + u) * h;
     }
-    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
-    r.s[0] = SCALE_BOUND * r.th[0];
+    let b0 = select(SCALE_BOUND, 0.1, o0 > 0.0);
+    r.th[0] = tanh_safe(o0 / b0);
+    r.s[0] = b0 * r.th[0];
     r.t[0] = o1;
     return r;
 }
@@ -186,11 +187,13 @@ fn nfl_st_0_1(keep: V, ctx: V) -> St {
         o2 += par(53u + u) * h;
         o3 += par(57u + u) * h;
     }
-    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
-    r.s[0] = SCALE_BOUND * r.th[0];
+    let b0 = select(SCALE_BOUND, 0.1, o0 > 0.0);
+    r.th[0] = tanh_safe(o0 / b0);
+    r.s[0] = b0 * r.th[0];
     r.t[0] = o2;
-    r.th[1] = tanh_safe(o1 / SCALE_BOUND);
-    r.s[1] = SCALE_BOUND * r.th[1];
+    let b1 = select(SCALE_BOUND, 0.1, o1 > 0.0);
+    r.th[1] = tanh_safe(o1 / b1);
+    r.s[1] = b1 * r.th[1];
     r.t[1] = o3;
     return r;
 }
@@ -352,8 +355,9 @@ fn nfl_st_1_0(keep: V, ctx: V) -> St {
         o0 += par(85u + u) * h;
         o1 += par(89u + u) * h;
     }
-    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
-    r.s[0] = SCALE_BOUND * r.th[0];
+    let b0 = select(SCALE_BOUND, 0.1, o0 > 0.0);
+    r.th[0] = tanh_safe(o0 / b0);
+    r.s[0] = b0 * r.th[0];
     r.t[0] = o1;
     return r;
 }
@@ -394,11 +398,13 @@ fn nfl_st_1_1(keep: V, ctx: V) -> St {
         o2 += par(119u + u) * h;
         o3 += par(123u + u) * h;
     }
-    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
-    r.s[0] = SCALE_BOUND * r.th[0];
+    let b0 = select(SCALE_BOUND, 0.1, o0 > 0.0);
+    r.th[0] = tanh_safe(o0 / b0);
+    r.s[0] = b0 * r.th[0];
     r.t[0] = o2;
-    r.th[1] = tanh_safe(o1 / SCALE_BOUND);
-    r.s[1] = SCALE_BOUND * r.th[1];
+    let b1 = select(SCALE_BOUND, 0.1, o1 > 0.0);
+    r.th[1] = tanh_safe(o1 / b1);
+    r.s[1] = b1 * r.th[1];
     r.t[1] = o3;
     return r;
 }
@@ -570,8 +576,9 @@ fn nfl_st_2_0(keep: V, ctx: V) -> St {
         o0 += par(161u + u) * h;
         o1 += par(165u + u) * h;
     }
-    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
-    r.s[0] = SCALE_BOUND * r.th[0];
+    let b0 = select(SCALE_BOUND, 0.1, o0 > 0.0);
+    r.th[0] = tanh_safe(o0 / b0);
+    r.s[0] = b0 * r.th[0];
     r.t[0] = o1;
     return r;
 }
@@ -609,8 +616,9 @@ fn nfl_st_2_1(keep: V, ctx: V) -> St {
         o0 += par(191u + u) * h;
         o1 += par(195u + u) * h;
     }
-    r.th[0] = tanh_safe(o0 / SCALE_BOUND);
-    r.s[0] = SCALE_BOUND * r.th[0];
+    let b0 = select(SCALE_BOUND, 0.1, o0 > 0.0);
+    r.th[0] = tanh_safe(o0 / b0);
+    r.s[0] = b0 * r.th[0];
     r.t[0] = o1;
     return r;
 }
