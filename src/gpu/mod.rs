@@ -8,11 +8,13 @@
 //! (the generated WGSL header and the gradient layout), `plan` (workgroups, loop limits,
 //! backward chunks, device memory), `tape` (the tape's buffers), `dispatch` (recording and
 //! submitting dispatches), `context` (adapter, device, kernel compilation), `nfgen` (the
-//! NF-DPF's generated flows), `preprocess` and `shaders` (the WGSL sources).
+//! NF-DPF's generated flows), `preprocess` and `shaders` (the WGSL sources). `maze` holds the
+//! maze model's per-particle stage (`maze::MazeGpu`), which runs beside the `Backend` stages.
 pub mod backend;
 pub mod context;
 mod dispatch;
 pub mod header;
+pub mod maze;
 pub mod nfgen;
 pub mod plan;
 pub mod preprocess;

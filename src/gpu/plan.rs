@@ -176,6 +176,27 @@ pub(super) fn run_chunks(
     }
 }
 
+/// The maze backward's chunks (chunks per trajectory, particles per chunk): B x N particles in
+/// about `max_chunks` (GpuOptions::max_chunks, else MAX_CHUNKS) chunks of at most `cap`
+/// particles that never straddle trajectories (each chunk's dL/do belongs to one trajectory),
+/// longer (up to GROW_CHUNK_LEN) where `np` slots per chunk would not fit `lim` bytes otherwise.
+pub(super) fn traj_chunks(
+    b: usize,
+    n: usize,
+    np: usize,
+    cap: usize,
+    max_chunks: Option<usize>,
+    lim: u64,
+) -> (usize, usize) {
+    let target = max_chunks.unwrap_or(MAX_CHUNKS).max(1);
+    let mut c = (b * n).div_ceil(target).clamp(1, cap.max(1)).min(n);
+    let bytes = |c: usize| 4 * (b * n.div_ceil(c) * np) as u64;
+    while c < n.min(cap.max(GROW_CHUNK_LEN)) && bytes(c) > lim {
+        c += 1;
+    }
+    (n.div_ceil(c), c)
+}
+
 /// Gradient chunk slices per block of reduce_grads_blocks (RGL in lib/common.wgsl): the f32
 /// reduction adds about REDUCE_BLOCK + chunks / REDUCE_BLOCK terms in sequence, not every chunk.
 pub const REDUCE_BLOCK: usize = 256;

@@ -263,16 +263,24 @@ impl GpuBackend {
 
     pub(super) fn fill_garbage(&mut self) -> std::result::Result<(), GpuError> {
         let list = self.tape_buffers();
+        self.fill_buffers(&list)
+    }
+
+    /// Fill each buffer with its 32-bit pattern (after what was recorded before).
+    pub(super) fn fill_buffers(
+        &mut self,
+        list: &[(wgpu::Buffer, u32)],
+    ) -> std::result::Result<(), GpuError> {
         self.flush()?;
         for (b, pat) in list {
             let words = (b.size() / 4) as usize;
             let chunk = words.min(1 << 22);
-            let data = vec![pat; chunk];
+            let data = vec![*pat; chunk];
             let mut off = 0usize;
             while off < words {
                 let len = chunk.min(words - off);
                 self.ctx.queue.write_buffer(
-                    &b,
+                    b,
                     (off * 4) as u64,
                     bytemuck::cast_slice(&data[..len]),
                 );

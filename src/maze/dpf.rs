@@ -156,6 +156,27 @@ fn wrap64(a: f64) -> f64 {
     (a + PI).rem_euclid(2.0 * PI) - PI
 }
 
+/// The bootstrap proposal of particle (b, i) at step t >= 1 from its ancestor's pose: the
+/// motion model with the step's odometry plus noise from Philox stream `STREAM_PROPOSAL` at
+/// (t, b, i), heading wrapped (the GPU twin is shaders/lib/maze.wgsl's mz_move).
+pub fn propose_particle(
+    rng: &Rng,
+    t: usize,
+    b: usize,
+    i: usize,
+    parent: [f32; 3],
+    action: [f32; 3],
+) -> [f32; 3] {
+    let mut z = [0f32; 3];
+    let mv = motion_model(parent, action);
+    rng.normals(STREAM_PROPOSAL, t as u32, b as u32, i as u32, &mut z);
+    [
+        mv[0] + MOTION_NOISE_STD[0] * z[0],
+        mv[1] + MOTION_NOISE_STD[1] * z[1],
+        wrap_angle(mv[2] + MOTION_NOISE_STD[2] * z[2]),
+    ]
+}
+
 /// Uniform over the maze's free space (the simulator's clearance), uniform heading, by
 /// rejection on addressable draws (so a particle's start does not depend on the others).
 fn init_particle(data: &MazeDataset, rng: &Rng, b: usize, i: usize) -> [f32; 3] {
@@ -259,7 +280,6 @@ pub fn run_block<F: Real>(
                 &mut s.lwt,
                 &mut s.flag,
             );
-            let mut z = [0f32; 3];
             for (b, &tr) in blk.trajs.iter().enumerate() {
                 let a = data.action(tr, t);
                 for i in 0..n {
@@ -269,12 +289,11 @@ pub fn run_block<F: Real>(
                         prev.x[j * 3 + 1].to64() as f32,
                         prev.x[j * 3 + 2].to64() as f32,
                     ];
-                    let mv = motion_model(px, a);
-                    rng.normals(STREAM_PROPOSAL, t as u32, b as u32, i as u32, &mut z);
+                    let x = propose_particle(&rng, t, b, i, px, a);
                     let o = (b * n + i) * 3;
-                    s.x[o] = F::f(mv[0] + MOTION_NOISE_STD[0] * z[0]);
-                    s.x[o + 1] = F::f(mv[1] + MOTION_NOISE_STD[1] * z[1]);
-                    s.x[o + 2] = F::f(wrap_angle(mv[2] + MOTION_NOISE_STD[2] * z[2]));
+                    for k in 0..3 {
+                        s.x[o + k] = F::f(x[k]);
+                    }
                 }
             }
         }

@@ -5,7 +5,13 @@ use sdpf::gpu::{GpuBackend, GpuError, GpuOptions};
 /// A GPU backend whose buffers start as garbage. Without an adapter: None after saying so, or a
 /// failure when CI=true (a CI run must not pass silently without its GPU tests).
 pub fn backend_with(opts: GpuOptions) -> Option<GpuBackend> {
-    match GpuBackend::new(&opts) {
+    or_skip(GpuBackend::new(&opts))
+}
+
+/// What a GPU constructor gave, or None after saying why the tests skip (a failure when
+/// CI=true, or for any error other than a missing adapter).
+pub fn or_skip<T>(made: Result<T, GpuError>) -> Option<T> {
+    match made {
         Ok(b) => Some(b),
         Err(e @ GpuError::NoAdapter(_)) => {
             if std::env::var("CI").is_ok_and(|v| v == "true") {

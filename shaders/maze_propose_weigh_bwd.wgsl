@@ -1,0 +1,123 @@
+// Stage maze_propose_weigh_bwd (src/gpu/maze.rs): the backward of maze_propose_weigh's
+// log-likelihood from dL/dlog r. The bootstrap particles do not depend on the parameters, so
+// there is no adjoint of x: only e_s's parameter gradient and dL/do, the gradient with respect
+// to the step's observation encodings (read back for the observation encoder's backward on the
+// CPU). One thread per chunk of P.chunk consecutive particles of one trajectory (P.ncr chunks
+// per trajectory): it recomputes each particle's encoding from the stored x_t, adds e_s's
+// gradient into its chunk's slice of `gacc` ([chunk][MZ_NSE], accumulated over the steps; the
+// host clears it) and writes its particles' sum of dL/do into `goacc` ([chunk][ENC], this
+// step's). reduce_grads_blocks and reduce_grads sum the slices in a fixed order.
+#include "lib/maze.wgsl"
+
+@group(0) @binding(2) var<storage, read_write> oenc: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> x: array<f32>;
+@group(0) @binding(4) var<storage, read_write> glogr: array<f32>;
+@group(0) @binding(5) var<storage, read_write> gacc: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read_write> goacc: array<vec4<f32>>;
+// bit 2 set when llvmpipe's loop limit cut this kernel short (lib/common.wgsl)
+@group(0) @binding(7) var<storage, read_write> lcheck: array<atomic<u32>>;
+
+#include "lib/gacc.wgsl"
+
+@compute @workgroup_size(64)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
+    let g = flat_wg(wid, nwg) * 64u + li;
+    if g >= P.nchunks {
+        return;
+    }
+    let b = g / P.ncr;
+    let i0 = (g - b * P.ncr) * P.chunk;
+    let i1 = min(i0 + P.chunk, P.n);
+    GBASE = g * MZ_NSE;
+    var oo = 0.0;
+#unroll q 32
+    oo += dot(oenc[b * MZ_ENC4 + {q}u], oenc[b * MZ_ENC4 + {q}u]);
+#end
+    let no = sqrt(oo + MZ_NORM_EPS);
+    var go: array<vec4<f32>, 32>;
+    for (var i = i0; i < i1; i++) {
+        let gi = b * P.n + i;
+        let gl = glogr[gi];
+        // no adjoint, no gradient (the CPU twin writes zero rows)
+        if gl == 0.0 {
+            continue;
+        }
+        let xi = vec3<f32>(x[gi * 3u], x[gi * 3u + 1u], x[gi * 3u + 2u]);
+        let f = mz_features(xi);
+        var h: MzAct;
+        mz_encode(f, &h);
+        var os = 0.0;
+        var ss = 0.0;
+#unroll q 32
+        os += dot(oenc[b * MZ_ENC4 + {q}u], h.s[{q}]);
+        ss += dot(h.s[{q}], h.s[{q}]);
+#end
+        let ns = sqrt(ss + MZ_NORM_EPS);
+        let c = os / (no * ns);
+        // model.rs cosine_loglik_bwd: dlog r / dcos = 1 / (eps + 1 - cos)
+        let gc = gl / (MZ_LIK_EPS + 1.0 - c);
+        let ca = gc / (no * ns);
+        let cbs = gc * c / (ns * ns);
+        let cbo = gc * c / (no * no);
+        // output layer: dL/ds, then its weight rows, bias and dL/dh2
+        var g2: array<vec4<f32>, 16>;
+        for (var o = 0u; o < 32u; o++) {
+            let ov = oenc[b * MZ_ENC4 + o];
+            let sv = h.s[o];
+            let gs = ca * ov - cbs * sv;
+            go[o] += ca * sv - cbo * ov;
+            gadd4(MZ_B3 + o, gs);
+#unroll r 4
+#unroll q 16
+            gadd4(MZ_W3 + (o * 4u + {r}u) * 16u + {q}u, gs[{r}] * h.h2[{q}]);
+            g2[{q}] += gs[{r}] * sp[MZ_W3 + (o * 4u + {r}u) * 16u + {q}u];
+#end
+#end
+        }
+#unroll q 16
+        g2[{q}] = select(vec4<f32>(0.0), g2[{q}], h.h2[{q}] > vec4<f32>(0.0));
+#end
+        var g1: array<vec4<f32>, 8>;
+        for (var o = 0u; o < 16u; o++) {
+            let gy = g2[o];
+            gadd4(MZ_B2 + o, gy);
+#unroll r 4
+#unroll q 8
+            gadd4(MZ_W2 + (o * 4u + {r}u) * 8u + {q}u, gy[{r}] * h.h1[{q}]);
+            g1[{q}] += gy[{r}] * sp[MZ_W2 + (o * 4u + {r}u) * 8u + {q}u];
+#end
+#end
+        }
+#unroll q 8
+        g1[{q}] = select(vec4<f32>(0.0), g1[{q}], h.h1[{q}] > vec4<f32>(0.0));
+#end
+        var g0: array<vec4<f32>, 4>;
+        for (var o = 0u; o < 8u; o++) {
+            let gy = g1[o];
+            gadd4(MZ_B1 + o, gy);
+#unroll r 4
+#unroll q 4
+            gadd4(MZ_W1 + (o * 4u + {r}u) * 4u + {q}u, gy[{r}] * h.h0[{q}]);
+            g0[{q}] += gy[{r}] * sp[MZ_W1 + (o * 4u + {r}u) * 4u + {q}u];
+#end
+#end
+        }
+#unroll q 4
+        g0[{q}] = select(vec4<f32>(0.0), g0[{q}], h.h0[{q}] > vec4<f32>(0.0));
+#end
+        // first layer: the features are no parameters' functions, so only its gradient
+        for (var o = 0u; o < 4u; o++) {
+            let gy = g0[o];
+            gadd4(MZ_B0 + o, gy);
+#unroll r 4
+            gadd4(MZ_W0 + o * 4u + {r}u, gy[{r}] * f);
+#end
+        }
+    }
+#unroll q 32
+    goacc[g * MZ_ENC4 + {q}u] = go[{q}];
+#end
+    if loop_budget_spent() {
+        atomicOr(&lcheck[0], 2u);
+    }
+}

@@ -1,0 +1,511 @@
+//! The maze model's per-particle stage on the GPU path (`MazeGpu`): propose_weigh (the odometry
+//! motion model with the bootstrap proposal's noise, the state features, the state encoder and
+//! the cosine log-likelihood, shaders/maze_propose_weigh.wgsl) and its backward from dL/dlog r
+//! (the state encoder's parameter gradient and dL/do, shaders/maze_propose_weigh_bwd.wgsl).
+//!
+//! The observation encoder and decoder stay on the CPU (per-image work): the caller uploads
+//! each step's observation encodings [B][ENC] and reads back dL/do for the encoder's backward.
+//! The CPU twin is the maze code itself (`maze::dpf::propose_particle`, `MazeNorm::features`,
+//! `MazeNet::encode_states`, `model::cosine_loglik` and their backwards); tests/gpu_maze.rs
+//! compares them stage by stage. The draws are the CPU path's: Philox stream 2 at (step,
+//! trajectory + traj0, particle), the first three normals of block 0.
+//!
+//! Dispatches go through a `GpuBackend` without a model (its uniform ring, encoder and
+//! read-backs); the gradient slices are reduced by reduce_grads_blocks and reduce_grads.
+use super::backend::GpuBackend;
+use super::context::Kernel;
+use super::dispatch::{groups, Params};
+use super::plan::{chunk_cap, gpart_len, traj_chunks};
+use super::{GpuError, GpuOptions};
+use crate::maze::model::{MazeNet, MazeNorm, ENC};
+use std::sync::{Arc, OnceLock};
+
+/// Floats of the state encoder's parameters (one gradient slice), as lib/maze.wgsl's MZ_NSE.
+pub const NSE: usize = 11056;
+/// Floats of the parameter binding: the state encoder's parameters, then the normalisation.
+const NSP: usize = NSE + 4;
+/// Offsets in floats of se.fc{0..3}.{w,b} in a slice, as lib/maze.wgsl's MZ_* (in vec4s there).
+const SE_OFFSETS: [(&str, usize); 8] = [
+    ("se.fc0.w", 0),
+    ("se.fc0.b", 64),
+    ("se.fc1.w", 80),
+    ("se.fc1.b", 592),
+    ("se.fc2.w", 624),
+    ("se.fc2.b", 2672),
+    ("se.fc3.w", 2736),
+    ("se.fc3.b", 10928),
+];
+
+/// Where the state encoder's parameters start in the model's vector; an error unless its
+/// layout is the one the kernels are written for (contiguous, in SE_OFFSETS' order).
+pub fn se_offset(net: &MazeNet) -> Result<usize, GpuError> {
+    let first = net
+        .layout
+        .get("se.fc0.w")
+        .ok_or_else(|| GpuError::Usage("the maze model has no se.fc0.w".into()))?
+        .offset;
+    let mut end = 0;
+    for (name, off) in SE_OFFSETS {
+        let e = net.layout.get(name).ok_or_else(|| {
+            GpuError::Usage(format!(
+                "the maze model has no {name} (lib/maze.wgsl needs it)"
+            ))
+        })?;
+        if e.offset != first + off {
+            return Err(GpuError::Usage(format!(
+                "{name} is {} floats after se.fc0.w in the maze model, and lib/maze.wgsl \
+                 expects {off}",
+                e.offset as i64 - first as i64
+            )));
+        }
+        end = off + e.len();
+    }
+    if end != NSE {
+        return Err(GpuError::Usage(format!(
+            "the state encoder has {end} parameters, and lib/maze.wgsl expects {NSE}"
+        )));
+    }
+    Ok(first)
+}
+
+struct Bufs {
+    b: usize,
+    n: usize,
+    /// Chunks per trajectory and particles per chunk of the backward.
+    ncr: usize,
+    chunk: usize,
+    sp: wgpu::Buffer,
+    oenc: wgpu::Buffer,
+    x_prev: wgpu::Buffer,
+    anc: wgpu::Buffer,
+    act: wgpu::Buffer,
+    x: wgpu::Buffer,
+    logr: wgpu::Buffer,
+    cos: wgpu::Buffer,
+    senc: wgpu::Buffer,
+    glogr: wgpu::Buffer,
+    gacc: wgpu::Buffer,
+    goacc: wgpu::Buffer,
+    gpart: wgpu::Buffer,
+    grads: wgpu::Buffer,
+    lcheck: wgpu::Buffer,
+}
+
+/// Inputs of one step of `MazeGpu::propose_weigh`.
+pub struct MazeStep<'a> {
+    /// x_{t-1} [B][N][3] (t >= 1), or x_0 itself (t = 0).
+    pub x_prev: &'a [f32],
+    /// Ancestors [B][N] (t >= 1; ignored at t = 0).
+    pub anc: &'a [u32],
+    /// The step's odometry [B][3].
+    pub act: &'a [f32],
+    /// The step's observation encodings [B][ENC].
+    pub oenc: &'a [f32],
+}
+
+/// The maze stage's kernels and buffers for one shape (B trajectories of N particles).
+pub struct MazeGpu {
+    be: GpuBackend,
+    opts: GpuOptions,
+    fwd: Arc<Kernel>,
+    /// Compiled on first use: a forward alone never needs it.
+    bwd: OnceLock<Arc<Kernel>>,
+    reduce_blocks: Arc<Kernel>,
+    reduce: Arc<Kernel>,
+    bufs: Option<Bufs>,
+    /// Keys of the current step (`propose_weigh`), reused by the backward's parameters.
+    base: Params,
+}
+
+fn finite(what: &str, v: &[f32]) -> Result<(), GpuError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(GpuError::Usage(format!(
+            "maze stage: {what}[{i}] is {}, not a finite number",
+            v[i]
+        ))),
+    }
+}
+
+fn need_len(what: &str, got: usize, want: usize) -> Result<(), GpuError> {
+    if got == want {
+        Ok(())
+    } else {
+        Err(GpuError::Usage(format!(
+            "maze stage: {what} holds {got} values, expected {want}"
+        )))
+    }
+}
+
+impl MazeGpu {
+    /// The stage on the adapter the options choose; `opts.fill_garbage` fills every output and
+    /// scratch buffer with NaNs when it is allocated (the parity tests).
+    pub fn new(opts: &GpuOptions) -> Result<MazeGpu, GpuError> {
+        let be = GpuBackend::new(opts)?;
+        let ctx = &be.ctx;
+        let fwd = ctx.kernel("maze_propose_weigh", "", "", 9)?;
+        let reduce_blocks = ctx.kernel("reduce_grads_blocks", "", "", 2)?;
+        let reduce = ctx.kernel("reduce_grads", "", "", 2)?;
+        Ok(MazeGpu {
+            be,
+            opts: opts.clone(),
+            fwd,
+            bwd: OnceLock::new(),
+            reduce_blocks,
+            reduce,
+            bufs: None,
+            base: Params::default(),
+        })
+    }
+
+    pub fn adapter(&self) -> String {
+        self.be.ctx.summary()
+    }
+
+    /// The backward's partition: (chunks per trajectory, particles per chunk).
+    pub fn chunks(&self) -> Option<(usize, usize)> {
+        self.bufs.as_ref().map(|s| (s.ncr, s.chunk))
+    }
+
+    /// Buffers for B trajectories of N particles (kept when the shape is unchanged).
+    pub fn setup(&mut self, b: usize, n: usize) -> Result<(), GpuError> {
+        if b == 0 || n == 0 {
+            return Err(GpuError::Usage(format!(
+                "maze stage: needs at least one trajectory and one particle, got B = {b}, N = {n}"
+            )));
+        }
+        if self.bufs.as_ref().is_some_and(|s| s.b == b && s.n == n) {
+            return Ok(());
+        }
+        self.bufs = None;
+        let ctx = self.be.ctx.clone();
+        let lim = ctx
+            .limits
+            .max_storage_buffer_binding_size
+            .min(ctx.limits.max_buffer_size);
+        let software = self.be.adapter_is_software() && !self.opts.hardware_shapes;
+        let cap = chunk_cap(self.opts.max_chunk_len, software);
+        let (ncr, chunk) = traj_chunks(b, n, NSE, cap, self.opts.max_chunks, lim);
+        let nchunks = b * ncr;
+        let bn = b * n;
+        let f = |n: usize| 4 * n as u64;
+        let gp = gpart_len(nchunks, 1, NSE).max(gpart_len(nchunks, b, ENC));
+        let s = Bufs {
+            b,
+            n,
+            ncr,
+            chunk,
+            sp: ctx.params_buffer(f(NSP))?,
+            oenc: ctx.storage("maze oenc", f(b * ENC))?,
+            x_prev: ctx.storage("maze x_prev", f(bn * 3))?,
+            anc: ctx.storage("maze anc", f(bn))?,
+            act: ctx.storage("maze act", f(b * 3))?,
+            x: ctx.storage("maze x", f(bn * 3))?,
+            logr: ctx.storage("maze logr", f(bn))?,
+            cos: ctx.storage("maze cos", f(bn))?,
+            senc: ctx.storage("maze senc", f(bn * ENC))?,
+            glogr: ctx.storage("maze glogr", f(bn))?,
+            gacc: ctx.storage("maze gacc", f(nchunks * NSE))?,
+            goacc: ctx.storage("maze goacc", f(nchunks * ENC))?,
+            gpart: ctx.storage("maze gpart", f(gp))?,
+            grads: ctx.storage("maze grads", f(NSE.max(b * ENC)))?,
+            lcheck: ctx.storage("maze lcheck", 4)?,
+        };
+        if self.opts.fill_garbage {
+            let nan = 0x7FC0_DEADu32;
+            let list: Vec<(wgpu::Buffer, u32)> = [
+                &s.x, &s.logr, &s.cos, &s.senc, &s.gacc, &s.goacc, &s.gpart, &s.grads,
+            ]
+            .iter()
+            .map(|b| ((*b).clone(), nan))
+            .chain([(s.anc.clone(), 0xDEAD_BEEF)])
+            .collect();
+            self.be.fill_buffers(&list)?;
+        }
+        self.be.write_raw(&s.lcheck, &[0u8; 4])?;
+        self.bufs = Some(s);
+        Ok(())
+    }
+
+    fn bufs(&self) -> Result<&Bufs, GpuError> {
+        self.bufs
+            .as_ref()
+            .ok_or_else(|| GpuError::Usage("maze stage: setup() first".into()))
+    }
+
+    /// Upload the state encoder's parameters (from the model's whole vector `p`) and the
+    /// feature normalisation.
+    pub fn set_params(
+        &mut self,
+        net: &MazeNet,
+        p: &[f64],
+        norm: &MazeNorm,
+    ) -> Result<(), GpuError> {
+        need_len("the parameter vector", p.len(), net.n_params())?;
+        let off = se_offset(net)?;
+        let mut v: Vec<f32> = p[off..off + NSE].iter().map(|&x| x as f32).collect();
+        v.extend([norm.pos_mean[0], norm.pos_mean[1], norm.pos_scale, 0.0]);
+        finite("the state encoder's parameters and normalisation", &v)?;
+        if norm.pos_scale <= 0.0 {
+            return Err(GpuError::Usage(format!(
+                "maze stage: the position scale must be positive, got {}",
+                norm.pos_scale
+            )));
+        }
+        let sp = self.bufs()?.sp.clone();
+        self.be.write_raw(&sp, bytemuck::cast_slice(&v))
+    }
+
+    /// Record step t's propose_weigh: x_t, log r and the cosines (and the state encodings when
+    /// `keep_enc`) from `inp`, with the filter's `seed` and the block's first trajectory
+    /// `traj0` in the whole problem (the CPU path's `Rng::with_traj_offset`).
+    pub fn propose_weigh(
+        &mut self,
+        t: usize,
+        seed: u64,
+        traj0: usize,
+        inp: &MazeStep,
+        keep_enc: bool,
+    ) -> Result<(), GpuError> {
+        let s = self.bufs()?;
+        let (b, n) = (s.b, s.n);
+        need_len("x_prev", inp.x_prev.len(), b * n * 3)?;
+        need_len("the actions", inp.act.len(), b * 3)?;
+        need_len("the observation encodings", inp.oenc.len(), b * ENC)?;
+        finite("x_prev", inp.x_prev)?;
+        finite("the actions", inp.act)?;
+        finite("the observation encodings", inp.oenc)?;
+        if t > 0 {
+            need_len("the ancestors", inp.anc.len(), b * n)?;
+            if let Some(i) = inp.anc.iter().position(|&a| a as usize >= n) {
+                return Err(GpuError::Usage(format!(
+                    "maze stage: ancestor {i} is {}, not below N = {n}",
+                    inp.anc[i]
+                )));
+            }
+        }
+        let bufs = [
+            s.sp.clone(),
+            s.oenc.clone(),
+            s.x_prev.clone(),
+            s.anc.clone(),
+            s.act.clone(),
+            s.x.clone(),
+            s.logr.clone(),
+            s.cos.clone(),
+            s.senc.clone(),
+        ];
+        self.be
+            .write_raw(&bufs[1], bytemuck::cast_slice(inp.oenc))?;
+        self.be
+            .write_raw(&bufs[2], bytemuck::cast_slice(inp.x_prev))?;
+        if t > 0 {
+            self.be.write_raw(&bufs[3], bytemuck::cast_slice(inp.anc))?;
+        }
+        self.be.write_raw(&bufs[4], bytemuck::cast_slice(inp.act))?;
+        self.base = Params {
+            b: b as u32,
+            n: n as u32,
+            t: t as u32,
+            key0: seed as u32,
+            key1: (seed >> 32) as u32,
+            traj0: traj0 as u32,
+            want: keep_enc as u32,
+            probe: 2,
+            ..Default::default()
+        };
+        let fwd = self.fwd.clone();
+        self.be.dispatch(
+            &fwd,
+            "maze_propose_weigh",
+            self.base,
+            &bufs.each_ref(),
+            groups(b * n),
+        )
+    }
+
+    fn read(&mut self, what: &str, buf: &wgpu::Buffer, len: usize) -> Result<Vec<f32>, GpuError> {
+        let buf = buf.clone();
+        let raw = self.be.read_raw(what, &buf, 0, 4 * len as u64)?;
+        Ok(bytemuck::cast_slice(&raw).to_vec())
+    }
+
+    /// x_t [B][N][3] of the last propose_weigh.
+    pub fn read_x(&mut self) -> Result<Vec<f32>, GpuError> {
+        let s = self.bufs()?;
+        let (buf, len) = (s.x.clone(), s.b * s.n * 3);
+        self.read("maze x", &buf, len)
+    }
+
+    /// log r [B][N].
+    pub fn read_logr(&mut self) -> Result<Vec<f32>, GpuError> {
+        let s = self.bufs()?;
+        let (buf, len) = (s.logr.clone(), s.b * s.n);
+        self.read("maze log r", &buf, len)
+    }
+
+    /// cos(e_o, e_s) [B][N].
+    pub fn read_cos(&mut self) -> Result<Vec<f32>, GpuError> {
+        let s = self.bufs()?;
+        let (buf, len) = (s.cos.clone(), s.b * s.n);
+        self.read("maze cos", &buf, len)
+    }
+
+    /// The state encodings [B][N][ENC] (written by a propose_weigh with `keep_enc`).
+    pub fn read_enc(&mut self) -> Result<Vec<f32>, GpuError> {
+        let s = self.bufs()?;
+        let (buf, len) = (s.senc.clone(), s.b * s.n * ENC);
+        self.read("maze state encodings", &buf, len)
+    }
+
+    /// Clear the parameter-gradient slices (they accumulate over propose_weigh_bwd calls).
+    pub fn begin_backward(&mut self) -> Result<(), GpuError> {
+        let gacc = self.bufs()?.gacc.clone();
+        self.be.clear(&gacc, 0, None);
+        Ok(())
+    }
+
+    /// Record the backward of the last propose_weigh's log r from `glogr` = dL/dlog r [B][N]:
+    /// adds the state encoder's gradient into the slices and leaves this step's dL/do for
+    /// `read_go`.
+    pub fn propose_weigh_bwd(&mut self, glogr: &[f32]) -> Result<(), GpuError> {
+        let s = self.bufs()?;
+        need_len("dL/dlog r", glogr.len(), s.b * s.n)?;
+        finite("dL/dlog r", glogr)?;
+        let k = match self.bwd.get() {
+            Some(k) => k.clone(),
+            None => {
+                let k = self.be.ctx.kernel("maze_propose_weigh_bwd", "", "", 7)?;
+                self.bwd.get_or_init(|| k).clone()
+            }
+        };
+        let s = self.bufs()?;
+        let bufs = [
+            s.sp.clone(),
+            s.oenc.clone(),
+            s.x.clone(),
+            s.glogr.clone(),
+            s.gacc.clone(),
+            s.goacc.clone(),
+            s.lcheck.clone(),
+        ];
+        let nchunks = s.b * s.ncr;
+        let p = Params {
+            nchunks: nchunks as u32,
+            chunk: s.chunk as u32,
+            ncr: s.ncr as u32,
+            ..self.base
+        };
+        self.be.write_raw(&bufs[3], bytemuck::cast_slice(glogr))?;
+        self.be.dispatch(
+            &k,
+            "maze_propose_weigh_bwd",
+            p,
+            &bufs.each_ref(),
+            groups(nchunks),
+        )
+    }
+
+    /// Sum the chunk slices of `src` (`np` floats each, `ncr` consecutive chunks per output row)
+    /// in chunk order into grads [nchunks / ncr][np] and read them.
+    fn reduce(&mut self, src: &wgpu::Buffer, ncr: usize, np: usize) -> Result<Vec<f32>, GpuError> {
+        let s = self.bufs()?;
+        let nchunks = s.b * s.ncr;
+        let rows = nchunks / ncr;
+        let nblk = ncr.div_ceil(super::plan::REDUCE_BLOCK);
+        let (gpart, grads) = (s.gpart.clone(), s.grads.clone());
+        let p = Params {
+            nchunks: nchunks as u32,
+            ncr: ncr as u32,
+            np: np as u32,
+            ..Default::default()
+        };
+        let (kb, k) = (self.reduce_blocks.clone(), self.reduce.clone());
+        self.be.dispatch(
+            &kb,
+            "reduce_grads_blocks",
+            p,
+            &[src, &gpart],
+            groups(rows * nblk * np),
+        )?;
+        self.be
+            .dispatch(&k, "reduce_grads", p, &[&gpart, &grads], groups(rows * np))?;
+        let out = self.read("maze gradient", &grads, rows * np)?;
+        self.check_loop_limit()?;
+        Ok(out)
+    }
+
+    /// dL/do [B][ENC] of the last propose_weigh_bwd.
+    pub fn read_go(&mut self) -> Result<Vec<f32>, GpuError> {
+        let s = self.bufs()?;
+        let (src, ncr) = (s.goacc.clone(), s.ncr);
+        self.reduce(&src, ncr, ENC)
+    }
+
+    /// The state encoder's gradient accumulated since `begin_backward`, as a vector over all
+    /// of the model's parameters (zero outside the state encoder).
+    pub fn read_grads(&mut self, net: &MazeNet) -> Result<Vec<f64>, GpuError> {
+        let s = self.bufs()?;
+        let (src, nchunks) = (s.gacc.clone(), s.b * s.ncr);
+        let g = self.reduce(&src, nchunks, NSE)?;
+        let off = se_offset(net)?;
+        let mut out = vec![0.0; net.n_params()];
+        for (o, &v) in out[off..off + NSE].iter_mut().zip(&g) {
+            *o = v as f64;
+        }
+        Ok(out)
+    }
+
+    /// An error when llvmpipe's loop limit cut the backward short (its results would be wrong).
+    fn check_loop_limit(&mut self) -> Result<(), GpuError> {
+        let buf = self.bufs()?.lcheck.clone();
+        let raw = self.be.read_raw("maze loop check", &buf, 0, 4)?;
+        if raw.iter().all(|&v| v == 0) {
+            return Ok(());
+        }
+        self.be.write_raw(&buf, &[0u8; 4])?;
+        Err(GpuError::Usage(format!(
+            "{}: the adapter ended maze_propose_weigh_bwd's loops early (llvmpipe stops a \
+             kernel's loops after {} iterations in all), so the gradient would be wrong; use \
+             shorter backward chunks (GpuOptions::max_chunk_len), a hardware GPU or the CPU path",
+            self.be.ctx.info.name,
+            super::SOFTWARE_LOOP_LIMIT
+        )))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// lib/maze.wgsl's offsets (in vec4s) and sizes are the model's layout and this file's.
+    #[test]
+    fn kernel_constants_match_the_model_layout() {
+        let net = MazeNet::new();
+        let off = se_offset(&net).unwrap();
+        assert_eq!(off, net.layout.get("se.fc0.w").unwrap().offset);
+        let src = super::super::shaders::source("lib/maze.wgsl").unwrap();
+        let konst = |name: &str| -> usize {
+            let pre = format!("const {name}: u32 = ");
+            let line = src.lines().find_map(|l| l.strip_prefix(&pre)).unwrap();
+            line.trim_end_matches(';')
+                .trim_end_matches('u')
+                .parse()
+                .unwrap()
+        };
+        let names = [
+            "MZ_W0", "MZ_B0", "MZ_W1", "MZ_B1", "MZ_W2", "MZ_B2", "MZ_W3", "MZ_B3",
+        ];
+        for ((entry, floats), name) in SE_OFFSETS.iter().zip(names) {
+            assert_eq!(4 * konst(name), *floats, "{entry} / {name}");
+        }
+        assert_eq!(konst("MZ_NSE"), NSE);
+        assert_eq!(4 * konst("MZ_NORM"), NSE);
+        assert_eq!(konst("MZ_ENC"), ENC);
+        assert!(src.contains(&format!("array<vec4<f32>, {}>", NSP / 4)));
+        // a layout the kernels were not written for is an error, not wrong numbers
+        let mut other = net.clone();
+        other.layout.entries.retain(|e| e.name != "se.fc2.b");
+        assert!(se_offset(&other).is_err());
+    }
+}

@@ -1,0 +1,461 @@
+//! The maze model's per-particle stage on the GPU path (sdpf::gpu::maze, shaders/maze_*.wgsl)
+//! against its CPU twin, the maze code itself (maze::dpf::propose_particle, MazeNorm::features,
+//! MazeNet::encode_states, model::cosine_loglik and their backwards), stage by stage: the
+//! motion (x_t), the state encodings, the cosines and log r, then the backward's state-encoder
+//! gradient and dL/do. Sizes N = 1, 100, 2^17 + 3 and B = 1, 33; every output and scratch
+//! buffer starts as NaNs. Both paths draw the motion noise from the same Philox addresses.
+#[path = "common/mod.rs"]
+mod common;
+mod gpu_common;
+
+use gpu_common::{max_rel, max_rel_elem, rel_norm};
+use rand::Rng as _;
+use sdpf::gpu::maze::{MazeGpu, MazeStep};
+use sdpf::gpu::GpuOptions;
+use sdpf::maze::dpf::propose_particle;
+use sdpf::maze::model::{cosine_loglik, cosine_loglik_bwd, MazeNet, MazeNorm, StateCache};
+use sdpf::maze::model::{ENC, FEAT, IMG};
+use sdpf::real::Real;
+use sdpf::rng::Rng;
+
+/// Relative tolerance of the other stages' parity tests (tests/gpu_stages.rs).
+const TOL: f64 = 1e-4;
+const SEED: u64 = 77;
+
+fn maze_gpu(opts: GpuOptions) -> Option<MazeGpu> {
+    gpu_common::or_skip(MazeGpu::new(&opts))
+}
+
+fn poisoned() -> GpuOptions {
+    GpuOptions {
+        fill_garbage: true,
+        ..Default::default()
+    }
+}
+
+fn norm() -> MazeNorm {
+    MazeNorm {
+        pix_mean: vec![0.0; IMG],
+        chan_std: [1.0; 3],
+        pos_mean: [480.0, 310.0],
+        pos_scale: 260.0,
+        step_len: 30.0,
+    }
+}
+
+/// He-initialised parameters with non-zero biases, so every path of the encoder is used.
+fn params(net: &MazeNet, seed: u64) -> Vec<f64> {
+    let mut p: Vec<f64> = net.init_params(seed).iter().map(|&v| v as f64).collect();
+    for (i, v) in p.iter_mut().enumerate() {
+        *v += 0.05 * ((i as f64) * 0.77).sin();
+    }
+    p
+}
+
+struct Inputs {
+    b: usize,
+    n: usize,
+    t: usize,
+    traj0: usize,
+    x_prev: Vec<f32>,
+    anc: Vec<u32>,
+    act: Vec<f32>,
+    oenc: Vec<f32>,
+}
+
+fn inputs(b: usize, n: usize, t: usize, traj0: usize, seed: u64) -> Inputs {
+    let mut r = common::rng(seed);
+    let pi = std::f32::consts::PI;
+    let mut x_prev = Vec::with_capacity(b * n * 3);
+    for _ in 0..b * n {
+        x_prev.push(r.gen_range(0.0..1000.0f32));
+        x_prev.push(r.gen_range(0.0..700.0f32));
+        x_prev.push(r.gen_range(-pi..pi));
+    }
+    let mut anc = Vec::with_capacity(b * n);
+    for _ in 0..b {
+        let mut a: Vec<u32> = (0..n).map(|_| r.gen_range(0..n as u32)).collect();
+        a.sort();
+        anc.extend(a);
+    }
+    let act = (0..b)
+        .flat_map(|_| {
+            [
+                r.gen_range(0.0..40.0f32),
+                r.gen_range(-5.0..5.0f32),
+                r.gen_range(-0.4..0.4f32),
+            ]
+        })
+        .collect();
+    // encodings after a ReLU: non-negative, about a third of them zero
+    let oenc = (0..b * ENC)
+        .map(|_| r.gen_range(-0.5..1.0f32).max(0.0))
+        .collect();
+    Inputs {
+        b,
+        n,
+        t,
+        traj0,
+        x_prev,
+        anc,
+        act,
+        oenc,
+    }
+}
+
+impl Inputs {
+    fn step(&self) -> MazeStep<'_> {
+        MazeStep {
+            x_prev: &self.x_prev,
+            anc: &self.anc,
+            act: &self.act,
+            oenc: &self.oenc,
+        }
+    }
+}
+
+/// The CPU twin's x_t (the maze filter's proposal, or x_0 itself at t = 0).
+fn cpu_move(c: &Inputs) -> Vec<f32> {
+    if c.t == 0 {
+        return c.x_prev.clone();
+    }
+    let rng = Rng::new(SEED).with_traj_offset(c.traj0);
+    let mut x = vec![0f32; c.b * c.n * 3];
+    for b in 0..c.b {
+        let a = [c.act[b * 3], c.act[b * 3 + 1], c.act[b * 3 + 2]];
+        for i in 0..c.n {
+            let j = b * c.n + c.anc[b * c.n + i] as usize;
+            let p = [c.x_prev[j * 3], c.x_prev[j * 3 + 1], c.x_prev[j * 3 + 2]];
+            let o = (b * c.n + i) * 3;
+            x[o..o + 3].copy_from_slice(&propose_particle(&rng, c.t, b, i, p, a));
+        }
+    }
+    x
+}
+
+/// What the CPU twin computes in scalar type F from x_t: the state cache (features,
+/// activations, encodings), log r and the cosines.
+struct CpuWeigh<F> {
+    cache: StateCache<F>,
+    logr: Vec<F>,
+    cos: Vec<F>,
+}
+
+fn cpu_weigh<F: Real>(net: &MazeNet, p: &[F], c: &Inputs, x: &[f32]) -> CpuWeigh<F> {
+    let (b, n) = (c.b, c.n);
+    let nm = norm();
+    let mut cache = StateCache::default();
+    cache.reserve(b * n);
+    for r in 0..b * n {
+        let xr: Vec<F> = x[r * 3..r * 3 + 3].iter().map(|&v| F::f(v)).collect();
+        nm.features(&xr, &mut cache.f[r * FEAT..(r + 1) * FEAT]);
+    }
+    net.encode_states(p, &mut cache, 0, b * n);
+    let mut logr = vec![F::zero(); b * n];
+    let mut cos = vec![F::zero(); b * n];
+    let o: Vec<F> = c.oenc.iter().map(|&v| F::f(v)).collect();
+    for bi in 0..b {
+        cosine_loglik(
+            &o[bi * ENC..(bi + 1) * ENC],
+            &cache.s[bi * n * ENC..(bi + 1) * n * ENC],
+            &mut logr[bi * n..(bi + 1) * n],
+            &mut cos[bi * n..(bi + 1) * n],
+        );
+    }
+    CpuWeigh { cache, logr, cos }
+}
+
+/// The CPU twin's backward from dL/dlog r: the parameter gradient and dL/do [B][ENC].
+fn cpu_bwd<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    c: &Inputs,
+    w: &mut CpuWeigh<F>,
+    glogr: &[f32],
+) -> (Vec<f64>, Vec<f64>) {
+    let (b, n) = (c.b, c.n);
+    let o: Vec<F> = c.oenc.iter().map(|&v| F::f(v)).collect();
+    let g: Vec<F> = glogr.iter().map(|&v| F::f(v)).collect();
+    let mut go = vec![F::zero(); b * ENC];
+    let mut gs = vec![F::zero(); b * n * ENC];
+    for bi in 0..b {
+        cosine_loglik_bwd(
+            &o[bi * ENC..(bi + 1) * ENC],
+            &w.cache.s[bi * n * ENC..(bi + 1) * n * ENC],
+            &w.cos[bi * n..(bi + 1) * n],
+            &g[bi * n..(bi + 1) * n],
+            &mut go[bi * ENC..(bi + 1) * ENC],
+            &mut gs[bi * n * ENC..(bi + 1) * n * ENC],
+        );
+    }
+    let mut gp = vec![F::zero(); net.n_params()];
+    net.encode_states_bwd(p, &mut w.cache, &gs, &mut gp);
+    (
+        gp.iter().map(|v| v.to64()).collect(),
+        go.iter().map(|v| v.to64()).collect(),
+    )
+}
+
+fn f32s<F: Real>(v: &[F]) -> Vec<f32> {
+    v.iter().map(|x| x.to64() as f32).collect()
+}
+
+/// Max error of particles [.][3]: positions relative to their scale, headings as wrapped
+/// differences (a heading within rounding of -pi may wrap to either end on either path).
+fn pose_err(a: &[f32], b: &[f32]) -> f64 {
+    let pos = |v: &[f32]| -> Vec<f32> { v.chunks(3).flat_map(|p| [p[0], p[1]]).collect() };
+    let mut e = max_rel(&pos(a), &pos(b), 1.0);
+    for (p, q) in a.chunks(3).zip(b.chunks(3)) {
+        let d = p[2] as f64 - q[2] as f64;
+        let w = (d + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+        e = e.max(if w.is_finite() {
+            w.abs()
+        } else {
+            f64::INFINITY
+        });
+    }
+    e
+}
+
+fn report(stage: &str, c: &Inputs, err: f64) {
+    eprintln!(
+        "{stage:>24} B={:<3} N={:<7} t={} rel err {err:.2e}",
+        c.b, c.n, c.t
+    );
+    assert!(
+        err <= TOL,
+        "{stage} B={} N={}: rel err {err:.3e} > {TOL}",
+        c.b,
+        c.n
+    );
+}
+
+/// dL/dlog r with some zeros (particles without adjoint, skipped by both paths).
+fn adjoints(c: &Inputs, seed: u64) -> Vec<f32> {
+    let mut r = common::rng(seed);
+    (0..c.b * c.n)
+        .map(|i| {
+            if i % 7 == 3 {
+                0.0
+            } else {
+                r.gen_range(-1.0..1.0f32)
+            }
+        })
+        .collect()
+}
+
+fn parity_case(gpu: &mut MazeGpu, net: &MazeNet, p: &[f64], c: &Inputs, seed: u64) {
+    gpu.setup(c.b, c.n).unwrap();
+    gpu.set_params(net, p, &norm()).unwrap();
+    gpu.propose_weigh(c.t, SEED, c.traj0, &c.step(), true)
+        .unwrap();
+    let xg = gpu.read_x().unwrap();
+    let eg = gpu.read_enc().unwrap();
+    let cg = gpu.read_cos().unwrap();
+    let lg = gpu.read_logr().unwrap();
+    let xc = cpu_move(c);
+    report("maze motion x_t", c, pose_err(&xg, &xc));
+    // the encoder on the GPU's own particles, so a heading that wrapped differently (by 2 pi,
+    // the same pose) does not count twice
+    let pf: Vec<f32> = p.iter().map(|&v| v as f32).collect();
+    let mut w32 = cpu_weigh(net, &pf, c, &xg);
+    let mut w64 = cpu_weigh(net, p, c, &xg);
+    report(
+        "maze state encoder",
+        c,
+        max_rel(&eg, &f32s(&w32.cache.s[..c.b * c.n * ENC]), 1.0),
+    );
+    report("maze cosine", c, max_rel(&cg, &f32s(&w32.cos), 1.0));
+    report("maze log r", c, max_rel_elem(&lg, &f32s(&w32.logr), 1.0));
+    let e64 = max_rel_elem(&lg, &f32s(&w64.logr), 1.0);
+    report("maze log r (f64 twin)", c, e64);
+
+    // backward at the same inputs, over two calls (the slices accumulate)
+    let gl = adjoints(c, seed);
+    gpu.begin_backward().unwrap();
+    gpu.propose_weigh_bwd(&gl).unwrap();
+    let go1 = gpu.read_go().unwrap();
+    let half: Vec<f32> = gl.iter().map(|v| 0.5 * v).collect();
+    gpu.propose_weigh_bwd(&half).unwrap();
+    let go2 = gpu.read_go().unwrap();
+    let gg = gpu.read_grads(net).unwrap();
+    let (gp32, go32) = cpu_bwd(net, &pf, c, &mut w32, &gl);
+    let (gp64, go64) = cpu_bwd(net, p, c, &mut w64, &gl);
+    let gg1: Vec<f64> = gg.iter().map(|v| v / 1.5).collect();
+    let to32 = |v: &[f64]| -> Vec<f32> { v.iter().map(|&x| x as f32).collect() };
+    report("maze bwd e_s gradient", c, rel_norm(&gg1, &gp32));
+    report("maze bwd e_s (f64 twin)", c, rel_norm(&gg1, &gp64));
+    report("maze bwd dL/do", c, max_rel(&go1, &to32(&go32), 1e-6));
+    report(
+        "maze bwd dL/do (f64 twin)",
+        c,
+        max_rel(&go1, &to32(&go64), 1e-6),
+    );
+    let go2x: Vec<f32> = go2.iter().map(|v| 2.0 * v).collect();
+    report("maze bwd dL/do, step 2", c, max_rel(&go2x, &go1, 1e-6));
+    // nothing outside the state encoder
+    let off = sdpf::gpu::maze::se_offset(net).unwrap();
+    assert!(gg[..off]
+        .iter()
+        .chain(&gg[off + sdpf::gpu::maze::NSE..])
+        .all(|&v| v == 0.0));
+    eprintln!("{:>24} chunks {:?}", "", gpu.chunks().unwrap());
+}
+
+#[test]
+fn maze_stage_parity() {
+    let Some(mut gpu) = maze_gpu(poisoned()) else {
+        return;
+    };
+    eprintln!("adapter: {}", gpu.adapter());
+    let net = MazeNet::new();
+    let p = params(&net, 3);
+    let sizes = [(1, 1), (33, 1), (1, 100), (33, 100), (1, (1 << 17) + 3)];
+    for (k, &(b, n)) in sizes.iter().enumerate() {
+        let c = inputs(b, n, 3, 5 * k, 100 + k as u64);
+        parity_case(&mut gpu, &net, &p, &c, 200 + k as u64);
+    }
+    // step 0: the uploaded particles themselves
+    let c = inputs(33, 100, 0, 0, 120);
+    parity_case(&mut gpu, &net, &p, &c, 220);
+}
+
+/// Backward chunks of one particle and of a whole trajectory (the kernel's loop over a chunk,
+/// the per-trajectory dL/do sums over one or many slices).
+#[test]
+fn maze_stage_parity_chunk_lengths() {
+    let net = MazeNet::new();
+    let p = params(&net, 4);
+    // (at one particle per chunk, 33 x 100 slices of the gradient would not fit a binding)
+    for (b, len) in [(9, 1), (33, 100)] {
+        let Some(mut gpu) = maze_gpu(GpuOptions {
+            max_chunk_len: Some(len),
+            max_chunks: Some(1),
+            ..poisoned()
+        }) else {
+            return;
+        };
+        let c = inputs(b, 100, 2, 0, 300 + len as u64);
+        parity_case(&mut gpu, &net, &p, &c, 310);
+        assert_eq!(gpu.chunks(), Some((100 / len, len)));
+    }
+}
+
+/// L = sum_i g_i log r_i: the GPU backward's gradient against directional central differences
+/// of L along random directions, one per state-encoder entry (each layer's weights and bias on
+/// their own) and three of the observation encodings. The state encoder's differences are
+/// taken of the CPU twin's forward in f64 (on the GPU's x_t) at h = 1e-5: in f32 no step is
+/// both past the forward's rounding and short of the ReLU kinks and the likelihood's curvature
+/// (at h = 1e-3 hidden-layer directions were 5-19% off in f32 and in f64 alike, and converged
+/// to the backward below 1e-4). The observation encodings' differences are of the GPU's own
+/// f32 forward too, where h = 1e-2 is in the linear range.
+#[test]
+fn maze_backward_matches_finite_differences() {
+    let Some(mut gpu) = maze_gpu(poisoned()) else {
+        return;
+    };
+    let net = MazeNet::new();
+    let p = params(&net, 5);
+    let c = inputs(2, 400, 1, 0, 400);
+    let gl = adjoints(&c, 401);
+    gpu.setup(c.b, c.n).unwrap();
+    let loss = |gpu: &mut MazeGpu, p: &[f64], oenc: &[f32]| -> f64 {
+        gpu.set_params(&net, p, &norm()).unwrap();
+        let step = MazeStep { oenc, ..c.step() };
+        gpu.propose_weigh(c.t, SEED, 0, &step, false).unwrap();
+        let lr = gpu.read_logr().unwrap();
+        lr.iter().zip(&gl).map(|(&l, &g)| l as f64 * g as f64).sum()
+    };
+    let l0 = loss(&mut gpu, &p, &c.oenc);
+    assert!(l0.is_finite());
+    let xg = gpu.read_x().unwrap();
+    gpu.begin_backward().unwrap();
+    gpu.propose_weigh_bwd(&gl).unwrap();
+    let go = gpu.read_go().unwrap();
+    let gp = gpu.read_grads(&net).unwrap();
+    let loss64 = |p: &[f64], oenc: &[f32]| -> f64 {
+        let c2 = Inputs {
+            oenc: oenc.to_vec(),
+            x_prev: vec![],
+            anc: vec![],
+            act: vec![],
+            ..c
+        };
+        let w = cpu_weigh(&net, p, &c2, &xg);
+        w.logr.iter().zip(&gl).map(|(a, &g)| a * g as f64).sum()
+    };
+    let mut r = common::rng(402);
+    let check = |what: &str, fd: f64, an: f64, tol: f64| {
+        let err = (fd - an).abs() / an.abs().max(fd.abs());
+        eprintln!("{what:>22}: fd {fd:.7e} backward {an:.7e} rel err {err:.2e}");
+        assert!(err < tol, "{what}: fd {fd} vs backward {an}");
+    };
+    for e in net
+        .layout
+        .entries
+        .iter()
+        .filter(|e| e.name.starts_with("se."))
+    {
+        // each parameter moved relative to its own scale
+        let mut v = vec![0.0; net.n_params()];
+        for k in e.offset..e.offset + e.len() {
+            v[k] = r.gen_range(-1.0..1.0) * (p[k].abs() + 0.05);
+        }
+        let h = 1e-5;
+        let pa: Vec<f64> = p.iter().zip(&v).map(|(a, b)| a + h * b).collect();
+        let pb: Vec<f64> = p.iter().zip(&v).map(|(a, b)| a - h * b).collect();
+        let fd = (loss64(&pa, &c.oenc) - loss64(&pb, &c.oenc)) / (2.0 * h);
+        let an: f64 = gp.iter().zip(&v).map(|(g, v)| g * v).sum();
+        check(&e.name, fd, an, TOL);
+    }
+    for trial in 0..3 {
+        // observation encodings (kept positive, as after the ReLU)
+        let u: Vec<f32> = c
+            .oenc
+            .iter()
+            .map(|&o| r.gen_range(-1.0..1.0f32) * (o + 0.05))
+            .collect();
+        let h = 1e-2f32;
+        let oa: Vec<f32> = c.oenc.iter().zip(&u).map(|(a, b)| a + h * b).collect();
+        let ob: Vec<f32> = c.oenc.iter().zip(&u).map(|(a, b)| a - h * b).collect();
+        // the step actually taken in f32
+        let du: Vec<f64> = oa
+            .iter()
+            .zip(&ob)
+            .map(|(a, b)| (*a as f64 - *b as f64) / 2.0)
+            .collect();
+        let an: f64 = go.iter().zip(&du).map(|(g, d)| *g as f64 * d).sum();
+        let fd = loss(&mut gpu, &p, &oa) - loss(&mut gpu, &p, &ob);
+        check(&format!("e_o {trial} (f32, GPU)"), fd / 2.0, an, 1e-3);
+        let fd = loss64(&p, &oa) - loss64(&p, &ob);
+        check(&format!("e_o {trial} (f64, CPU)"), fd / 2.0, an, 1e-3);
+    }
+}
+
+/// Bad input is an error that names it, not NaNs downstream.
+#[test]
+fn maze_stage_rejects_bad_input() {
+    let Some(mut gpu) = maze_gpu(poisoned()) else {
+        return;
+    };
+    let net = MazeNet::new();
+    let p = params(&net, 6);
+    let mut c = inputs(2, 10, 1, 0, 500);
+    gpu.setup(c.b, c.n).unwrap();
+    gpu.set_params(&net, &p, &norm()).unwrap();
+    c.oenc[7] = f32::NAN;
+    let e = gpu.propose_weigh(1, SEED, 0, &c.step(), false).unwrap_err();
+    assert!(e.to_string().contains("observation encodings[7]"), "{e}");
+    c.oenc[7] = 0.5;
+    c.anc[3] = 10;
+    let e = gpu.propose_weigh(1, SEED, 0, &c.step(), false).unwrap_err();
+    assert!(e.to_string().contains("ancestor 3"), "{e}");
+    let mut bad = p.clone();
+    let off = sdpf::gpu::maze::se_offset(&net).unwrap();
+    bad[off + 5] = f64::INFINITY;
+    let e = gpu.set_params(&net, &bad, &norm()).unwrap_err();
+    assert!(e.to_string().contains("not a finite number"), "{e}");
+    let e = gpu.propose_weigh_bwd(&[0.0; 3]).unwrap_err();
+    assert!(e.to_string().contains("expected 20"), "{e}");
+    assert!(gpu.setup(0, 5).is_err());
+}
