@@ -459,3 +459,87 @@ fn maze_stage_rejects_bad_input() {
     assert!(e.to_string().contains("expected 20"), "{e}");
     assert!(gpu.setup(0, 5).is_err());
 }
+
+/// A whole block's losses and gradient (supervised, ELBO, PL and AE terms, soft resampling at
+/// every step, dropout) with the per-particle stage on the GPU against the CPU path, both in
+/// f32 on the same noise. Resampling on the CPU path from log-weights that differ by rounding
+/// may pick another ancestor at a floating-point tie; at these sizes none does, which the
+/// identical particle clouds check.
+#[test]
+fn maze_whole_loss_gradient_matches_the_cpu_path() {
+    use sdpf::maze::dpf::{run_block, Block, DpfConfig, LossWeights, Workspace};
+    let Some(gpu) = maze_gpu(poisoned()) else {
+        return;
+    };
+    let maze = sdpf::maze::Maze::load("nav01").unwrap();
+    let data = sdpf::maze::simulate(&maze, 4, 6, 7, sdpf::maze::SimOptions::default());
+    let nm = MazeNorm::from_train(&data);
+    let net = MazeNet::new();
+    let p: Vec<f32> = params(&net, 8).iter().map(|&v| v as f32).collect();
+    let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
+    let blk = Block {
+        data: &data,
+        trajs: &[0, 2, 3],
+        mask: Some(&mask),
+        b_all: 4,
+        n_lab_all: 14,
+        seed: 5,
+        traj0: 1,
+        dropout_seed: Some(11),
+    };
+    let cfg = DpfConfig {
+        particles: 100,
+        kappa: 1.0,
+        alpha: 0.5,
+        pl_block: 3,
+        dropout: 0.2,
+    };
+    let w = LossWeights {
+        sup: 1.0,
+        elbo: 0.5,
+        pl: 0.3,
+        ae: 0.1,
+    };
+    let run = |ws: &mut Workspace<f32>| {
+        let mut g = vec![0f32; p.len()];
+        let out = run_block(&net, &p, &nm, &cfg, &blk, &w, Some(&mut g), true, ws).unwrap();
+        (out, g)
+    };
+    let (oc, gc) = run(&mut Workspace::default());
+    let mut wsg = Workspace::default();
+    wsg.gpu = Some(gpu);
+    let (og, gg) = run(&mut wsg);
+    // the same ancestors: particles agree to rounding at every step
+    let mut xerr = 0f64;
+    for (a, b) in og.particles.iter().zip(&oc.particles) {
+        let fa: Vec<f32> = a.iter().flatten().copied().collect();
+        let fb: Vec<f32> = b.iter().flatten().copied().collect();
+        xerr = xerr.max(pose_err(&fa, &fb));
+    }
+    eprintln!("particles: max err {xerr:.2e}");
+    assert!(xerr <= TOL, "particle clouds differ: {xerr:.3e}");
+    let parts = [
+        ("sup", og.loss.sup, oc.loss.sup),
+        ("elbo", og.loss.elbo, oc.loss.elbo),
+        ("pl", og.loss.pl, oc.loss.pl),
+        ("ae", og.loss.ae, oc.loss.ae),
+        ("total", og.loss.total, oc.loss.total),
+    ];
+    for (name, a, b) in parts {
+        let err = (a - b).abs() / b.abs().max(1.0);
+        eprintln!("loss {name}: gpu {a:.7e} cpu {b:.7e} rel err {err:.2e}");
+        assert!(err <= TOL, "loss {name}: {a} vs {b}");
+    }
+    let g64 = |v: &[f32]| -> Vec<f64> { v.iter().map(|&x| x as f64).collect() };
+    let err = rel_norm(&g64(&gg), &g64(&gc));
+    eprintln!("whole gradient: rel err {err:.2e}");
+    assert!(err <= TOL, "whole gradient rel err {err:.3e}");
+    for e in &net.layout.entries {
+        let r = e.offset..e.offset + e.len();
+        let err = rel_norm(&g64(&gg[r.clone()]), &g64(&gc[r]));
+        eprintln!("{:>14}: rel err {err:.2e}", e.name);
+        assert!(err <= TOL, "{}: rel err {err:.3e}", e.name);
+    }
+    // the workspace keeps its GPU stage for the next call
+    assert!(wsg.gpu.is_some());
+}

@@ -18,6 +18,7 @@ use super::dispatch::{groups, Params};
 use super::plan::{chunk_cap, gpart_len, traj_chunks};
 use super::{GpuError, GpuOptions};
 use crate::maze::model::{MazeNet, MazeNorm, ENC};
+use crate::real::Real;
 use std::sync::{Arc, OnceLock};
 
 /// Floats of the state encoder's parameters (one gradient slice), as lib/maze.wgsl's MZ_NSE.
@@ -113,8 +114,15 @@ pub struct MazeGpu {
     reduce_blocks: Arc<Kernel>,
     reduce: Arc<Kernel>,
     bufs: Option<Bufs>,
-    /// Keys of the current step (`propose_weigh`), reused by the backward's parameters.
-    base: Params,
+}
+
+impl std::fmt::Debug for MazeGpu {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MazeGpu")
+            .field("adapter", &self.adapter())
+            .field("chunks", &self.chunks())
+            .finish()
+    }
 }
 
 fn finite(what: &str, v: &[f32]) -> Result<(), GpuError> {
@@ -154,7 +162,6 @@ impl MazeGpu {
             reduce_blocks,
             reduce,
             bufs: None,
-            base: Params::default(),
         })
     }
 
@@ -235,15 +242,15 @@ impl MazeGpu {
 
     /// Upload the state encoder's parameters (from the model's whole vector `p`) and the
     /// feature normalisation.
-    pub fn set_params(
+    pub fn set_params<F: Real>(
         &mut self,
         net: &MazeNet,
-        p: &[f64],
+        p: &[F],
         norm: &MazeNorm,
     ) -> Result<(), GpuError> {
         need_len("the parameter vector", p.len(), net.n_params())?;
         let off = se_offset(net)?;
-        let mut v: Vec<f32> = p[off..off + NSE].iter().map(|&x| x as f32).collect();
+        let mut v: Vec<f32> = p[off..off + NSE].iter().map(|x| x.to64() as f32).collect();
         v.extend([norm.pos_mean[0], norm.pos_mean[1], norm.pos_scale, 0.0]);
         finite("the state encoder's parameters and normalisation", &v)?;
         if norm.pos_scale <= 0.0 {
@@ -303,7 +310,7 @@ impl MazeGpu {
             self.be.write_raw(&bufs[3], bytemuck::cast_slice(inp.anc))?;
         }
         self.be.write_raw(&bufs[4], bytemuck::cast_slice(inp.act))?;
-        self.base = Params {
+        let p = Params {
             b: b as u32,
             n: n as u32,
             t: t as u32,
@@ -318,7 +325,7 @@ impl MazeGpu {
         self.be.dispatch(
             &fwd,
             "maze_propose_weigh",
-            self.base,
+            p,
             &bufs.each_ref(),
             groups(b * n),
         )
@@ -358,6 +365,19 @@ impl MazeGpu {
         self.read("maze state encodings", &buf, len)
     }
 
+    /// Upload step t's particles x_t [B][N][3] and observation encodings [B][ENC] for a
+    /// backward of a step other than the last propose_weigh's (the host keeps the tape).
+    pub fn load_step(&mut self, x: &[f32], oenc: &[f32]) -> Result<(), GpuError> {
+        let s = self.bufs()?;
+        need_len("x_t", x.len(), s.b * s.n * 3)?;
+        need_len("the observation encodings", oenc.len(), s.b * ENC)?;
+        finite("x_t", x)?;
+        finite("the observation encodings", oenc)?;
+        let (xb, ob) = (s.x.clone(), s.oenc.clone());
+        self.be.write_raw(&xb, bytemuck::cast_slice(x))?;
+        self.be.write_raw(&ob, bytemuck::cast_slice(oenc))
+    }
+
     /// Clear the parameter-gradient slices (they accumulate over propose_weigh_bwd calls).
     pub fn begin_backward(&mut self) -> Result<(), GpuError> {
         let gacc = self.bufs()?.gacc.clone();
@@ -391,10 +411,13 @@ impl MazeGpu {
         ];
         let nchunks = s.b * s.ncr;
         let p = Params {
+            b: s.b as u32,
+            n: s.n as u32,
             nchunks: nchunks as u32,
             chunk: s.chunk as u32,
             ncr: s.ncr as u32,
-            ..self.base
+            probe: 2,
+            ..Default::default()
         };
         self.be.write_raw(&bufs[3], bytemuck::cast_slice(glogr))?;
         self.be.dispatch(

@@ -1,4 +1,4 @@
-//! The maze DPF on the CPU: a bootstrap particle filter over poses (x, y, omega) with the
+//! The maze DPF: a bootstrap particle filter over poses (x, y, omega) with the
 //! odometry motion model, soft resampling and the learnt cosine likelihood, run over a block of
 //! trajectories, with the supervised, ELBO, pseudo-likelihood and auto-encoder losses and their
 //! exact gradient.
@@ -9,11 +9,15 @@
 //! (trajectory, step) and every particle of a step through matrix products over the whole block
 //! (docs/maze.md says why). Bootstrap proposal: particles move by the fixed motion model, so
 //! they do not depend on the parameters; the gradient flows through the log-weights only.
+//! The per-particle stage (motion, state encoder, cosine likelihood, their backward) can run
+//! on the GPU path instead (`Workspace::gpu`, `gpu::maze::MazeGpu`); `propose_particle` and
+//! the model's per-stage functions are its CPU twin.
 use super::geometry::wrap_angle;
 use super::model::{cosine_loglik, cosine_loglik_bwd, MazeNet, MazeNorm, ObsCache, StateCache};
 use super::model::{DecCache, ENC, FEAT, IMG};
 use super::sim::{motion_model, MazeDataset, MOTION_NOISE_STD};
 use crate::cpu::{normalise, resample};
+use crate::gpu::maze::{MazeGpu, MazeStep};
 use crate::real::Real;
 use crate::rng::{Rng, STREAM_PRIOR, STREAM_PROPOSAL};
 use rand::{Rng as _, SeedableRng};
@@ -114,6 +118,9 @@ pub struct Workspace<F> {
     st: StateCache<F>,
     dec: DecCache<F>,
     gs: Vec<F>,
+    /// The per-particle stage (motion, state encoder, cosine likelihood and their backward)
+    /// on the GPU path when set; the CPU runs the rest of the filter around it.
+    pub gpu: Option<MazeGpu>,
 }
 
 /// Workspaces kept between calls (one per concurrent block), so the large buffers are not
@@ -196,7 +203,9 @@ fn init_particle(data: &MazeDataset, rng: &Rng, b: usize, i: usize) -> [f32; 3] 
 }
 
 /// Runs the filter over a block and returns its losses; when `grad` is given, adds the
-/// gradient of the weighted loss to it. `keep` keeps the particle clouds (for pictures).
+/// gradient of the weighted loss to it. `keep` keeps the particle clouds (for pictures). With
+/// `ws.gpu` set, the per-particle stage (motion, state encoder, cosine likelihood and their
+/// backward) runs on the GPU in f32 and everything else here, around it.
 #[allow(clippy::too_many_arguments)]
 pub fn run_block<F: Real>(
     net: &MazeNet,
@@ -217,9 +226,6 @@ pub fn run_block<F: Real>(
     if bk == 0 || t_len == 0 {
         return Err("a block needs at least one trajectory of at least one step".into());
     }
-    let want_grad = grad.is_some();
-    let rng = Rng::new(blk.seed).with_traj_offset(blk.traj0);
-    let bn = bk * n;
 
     // observation encodings of every (b, t), images ordered b-major
     let obs = &mut ws.obs;
@@ -241,6 +247,48 @@ pub fn run_block<F: Real>(
         }
     }
     net.encode_obs(p, obs);
+
+    let mut gpu = ws.gpu.take();
+    let out = run_filter(net, p, norm, cfg, blk, w, grad, keep, ws, gpu.as_mut());
+    ws.gpu = gpu;
+    out
+}
+
+/// `run_block` after the observation encoder, with the per-particle stage on `gpu` if given.
+#[allow(clippy::too_many_arguments)]
+fn run_filter<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+    w: &LossWeights,
+    grad: Option<&mut [F]>,
+    keep: bool,
+    ws: &mut Workspace<F>,
+    mut gpu: Option<&mut MazeGpu>,
+) -> Result<BlockOut, String> {
+    let data = blk.data;
+    let (bk, t_len, n) = (blk.trajs.len(), data.t_len, cfg.particles);
+    let want_grad = grad.is_some();
+    let rng = Rng::new(blk.seed).with_traj_offset(blk.traj0);
+    let bn = bk * n;
+    let obs = &mut ws.obs;
+    let gerr = |e: crate::gpu::GpuError| e.to_string();
+    // one step's observation encodings [B][ENC], for the GPU stage
+    let oenc_at = |e: &[F], t: usize| -> Vec<f32> {
+        (0..bk)
+            .flat_map(|b| {
+                let k = b * t_len + t;
+                e[k * ENC..(k + 1) * ENC].iter().map(|v| v.to64() as f32)
+            })
+            .collect()
+    };
+    let to32 = |v: &[F]| -> Vec<f32> { v.iter().map(|x| x.to64() as f32).collect() };
+    if let Some(g) = gpu.as_mut() {
+        g.setup(bk, n).map_err(gerr)?;
+        g.set_params(net, p, norm).map_err(gerr)?;
+    }
 
     let mut tape: Vec<Tape<F>> = Vec::with_capacity(t_len);
     ws.st.reserve(t_len * bn);
@@ -281,6 +329,9 @@ pub fn run_block<F: Real>(
                 &mut s.flag,
             );
             for (b, &tr) in blk.trajs.iter().enumerate() {
+                if gpu.is_some() {
+                    break;
+                }
                 let a = data.action(tr, t);
                 for i in 0..n {
                     let j = b * n + s.anc[b * n + i] as usize;
@@ -297,26 +348,54 @@ pub fn run_block<F: Real>(
                 }
             }
         }
+        if let Some(g) = gpu.as_mut() {
+            // motion (t >= 1), state encoder and cosine likelihood on the device
+            let x_prev = to32(if t == 0 { &s.x } else { &tape[t - 1].x });
+            let act: Vec<f32> = blk
+                .trajs
+                .iter()
+                .flat_map(|&tr| data.action(tr, t))
+                .collect();
+            let oenc = oenc_at(&obs.e, t);
+            let step = MazeStep {
+                x_prev: &x_prev,
+                anc: &s.anc,
+                act: &act,
+                oenc: &oenc,
+            };
+            g.propose_weigh(t, blk.seed, blk.traj0, &step, false)
+                .map_err(gerr)?;
+            let (x, logr) = (g.read_x().map_err(gerr)?, g.read_logr().map_err(gerr)?);
+            s.x.iter_mut().zip(&x).for_each(|(a, &v)| *a = F::f(v));
+            s.logr
+                .iter_mut()
+                .zip(&logr)
+                .for_each(|(a, &v)| *a = F::f(v));
+        }
         // state features and encodings, rows (t, b, i)
         let r0 = t * bn;
         for r in 0..bn {
             let xr = &s.x[r * 3..r * 3 + 3];
-            norm.features(xr, &mut ws.st.f[(r0 + r) * FEAT..(r0 + r + 1) * FEAT]);
+            if gpu.is_none() {
+                norm.features(xr, &mut ws.st.f[(r0 + r) * FEAT..(r0 + r + 1) * FEAT]);
+            }
             s.f4[r * 4] = xr[0];
             s.f4[r * 4 + 1] = xr[1];
             s.f4[r * 4 + 2] = xr[2].cos();
             s.f4[r * 4 + 3] = xr[2].sin();
         }
-        net.encode_states(p, &mut ws.st, r0, bn);
-        for b in 0..bk {
-            let o = &obs.e[(b * t_len + t) * ENC..(b * t_len + t + 1) * ENC];
-            let rows = &ws.st.s[(r0 + b * n) * ENC..(r0 + (b + 1) * n) * ENC];
-            cosine_loglik(
-                o,
-                rows,
-                &mut s.logr[b * n..(b + 1) * n],
-                &mut s.cos[b * n..(b + 1) * n],
-            );
+        if gpu.is_none() {
+            net.encode_states(p, &mut ws.st, r0, bn);
+            for b in 0..bk {
+                let o = &obs.e[(b * t_len + t) * ENC..(b * t_len + t + 1) * ENC];
+                let rows = &ws.st.s[(r0 + b * n) * ENC..(r0 + (b + 1) * n) * ENC];
+                cosine_loglik(
+                    o,
+                    rows,
+                    &mut s.logr[b * n..(b + 1) * n],
+                    &mut s.cos[b * n..(b + 1) * n],
+                );
+            }
         }
         normalise::run(
             n,
@@ -513,24 +592,44 @@ pub fn run_block<F: Real>(
             }
         }
         // cosine likelihood, then the encoders over the whole block
-        let mut gs = std::mem::take(&mut ws.gs);
-        crate::nn::ensure(&mut gs, t_len * bn * ENC);
-        for (t, s) in tape.iter().enumerate() {
-            let r0 = t * bn;
-            for b in 0..bk {
-                let k = b * t_len + t;
-                cosine_loglik_bwd(
-                    &obs.e[k * ENC..(k + 1) * ENC],
-                    &ws.st.s[(r0 + b * n) * ENC..(r0 + (b + 1) * n) * ENC],
-                    &s.cos[b * n..(b + 1) * n],
-                    &glogr[t][b * n..(b + 1) * n],
-                    &mut ge[k * ENC..(k + 1) * ENC],
-                    &mut gs[(r0 + b * n) * ENC..(r0 + (b + 1) * n) * ENC],
-                );
+        if let Some(g) = gpu.as_mut() {
+            g.begin_backward().map_err(gerr)?;
+            for (t, s) in tape.iter().enumerate() {
+                g.load_step(&to32(&s.x), &oenc_at(&obs.e, t))
+                    .map_err(gerr)?;
+                g.propose_weigh_bwd(&to32(&glogr[t])).map_err(gerr)?;
+                let go = g.read_go().map_err(gerr)?;
+                for b in 0..bk {
+                    let k = b * t_len + t;
+                    for (e, &v) in ge[k * ENC..(k + 1) * ENC].iter_mut().zip(&go[b * ENC..]) {
+                        *e += F::f(v);
+                    }
+                }
             }
+            let gg = g.read_grads(net).map_err(gerr)?;
+            for (a, &v) in gp.iter_mut().zip(&gg) {
+                *a += F::c(v);
+            }
+        } else {
+            let mut gs = std::mem::take(&mut ws.gs);
+            crate::nn::ensure(&mut gs, t_len * bn * ENC);
+            for (t, s) in tape.iter().enumerate() {
+                let r0 = t * bn;
+                for b in 0..bk {
+                    let k = b * t_len + t;
+                    cosine_loglik_bwd(
+                        &obs.e[k * ENC..(k + 1) * ENC],
+                        &ws.st.s[(r0 + b * n) * ENC..(r0 + (b + 1) * n) * ENC],
+                        &s.cos[b * n..(b + 1) * n],
+                        &glogr[t][b * n..(b + 1) * n],
+                        &mut ge[k * ENC..(k + 1) * ENC],
+                        &mut gs[(r0 + b * n) * ENC..(r0 + (b + 1) * n) * ENC],
+                    );
+                }
+            }
+            net.encode_states_bwd(p, &mut ws.st, &gs, gp);
+            ws.gs = gs;
         }
-        net.encode_states_bwd(p, &mut ws.st, &gs, gp);
-        ws.gs = gs;
         net.encode_obs_bwd(p, &mut ws.obs, &mut ge, gp);
     }
 
