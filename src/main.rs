@@ -230,7 +230,8 @@ struct ExpMazeArgs {
     /// Training epochs (passes over the training trajectories).
     #[arg(long)]
     epochs: Option<usize>,
-    /// Only the CPU path runs the maze DPF.
+    /// cpu, or gpu: the filter's per-particle stage (motion, state encoder, cosine
+    /// likelihood and their backward) on the GPU path, the rest on the CPU.
     #[arg(long, value_enum, default_value = "cpu")]
     backend: MazeBackend,
     /// Output folder; a sweep started again with the same folder resumes.
@@ -1207,16 +1208,16 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
 
 fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
     use sdpf::experiment::maze::{run_sweep, MazeConfig};
-    if matches!(a.backend, MazeBackend::Gpu) {
-        return Err(
-            "the maze DPF runs on the CPU path only (its GPU kernels are a separate issue); use --backend cpu"
-                .into(),
-        );
-    }
     let mut cfg = match a.preset.unwrap_or(MazePreset::Default) {
         MazePreset::Default => MazeConfig::reduced(),
         MazePreset::Paper => MazeConfig::paper(),
     };
+    if matches!(a.backend, MazeBackend::Gpu) {
+        // fail now, with the reason, rather than inside the first run
+        let adapter = sdpf::gpu::adapter_summary().map_err(|e| e.to_string())?;
+        println!("maze DPF: per-particle stage on {adapter}");
+        cfg.gpu = true;
+    }
     if let Some(v) = &a.maze {
         cfg.maze = v.clone();
     }
@@ -1256,7 +1257,7 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
     cfg.validate()?;
     let total = cfg.runs().len();
     println!(
-        "experiment maze: {} runs ({}, split {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} epochs, backend cpu; results in {}",
+        "experiment maze: {} runs ({}, split {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} epochs, backend {}; results in {}",
         total,
         cfg.data.as_ref().map_or(cfg.maze.clone(), |p| p.display().to_string()),
         cfg.split,
@@ -1265,6 +1266,7 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
         cfg.lambdas,
         cfg.particles,
         cfg.epochs,
+        if cfg.gpu { "gpu" } else { "cpu" },
         a.out.display()
     );
     let bar = indicatif::ProgressBar::new(total as u64);

@@ -493,6 +493,7 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
         alpha: 0.5,
         pl_block: 3,
         dropout: 0.2,
+        gpu: false,
     };
     let w = LossWeights {
         sup: 1.0,

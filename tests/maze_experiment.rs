@@ -143,3 +143,71 @@ fn bad_input_gets_a_clear_error() {
         stderr(&o)
     );
 }
+
+/// `--backend gpu` (the filter's per-particle stage on the GPU path) gives the CPU path's
+/// results: every run's curve, best epoch and test metrics, to f32 rounding (the runs here
+/// meet no resampling tie, which would make a run's noise differ from the CPU's).
+#[test]
+fn gpu_backend_gives_the_cpu_results() {
+    if let Err(e) = sdpf::gpu::adapter_summary() {
+        assert!(
+            !std::env::var("CI").is_ok_and(|v| v == "true"),
+            "CI=true but the GPU tests cannot run: {e}"
+        );
+        eprintln!("SKIPPED (no GPU adapter): {e}");
+        return;
+    }
+    let load = |out: &Path| -> MazeReport {
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap()
+    };
+    let (oc, og) = (tmp("cpu"), tmp("gpu"));
+    // one ratio and lambda, every method: the labelled and unlabelled losses all run
+    let base: Vec<&str> = TINY
+        .iter()
+        .copied()
+        .map(|a| match a {
+            "0.5,1" => "1",
+            "0.1,1" => "0.1",
+            a => a,
+        })
+        .collect();
+    let run = |out: &Path, backend: &str| {
+        let mut a = base.clone();
+        a.extend(["--backend", backend, "--out", out.to_str().unwrap()]);
+        let o = sdpf(&a);
+        assert!(o.status.success(), "{}", stderr(&o));
+        load(out)
+    };
+    let (rc, rg) = (run(&oc, "cpu"), run(&og, "gpu"));
+    assert!(rg.backend.starts_with("gpu"), "{}", rg.backend);
+    assert_eq!(rc.runs.len(), rg.runs.len());
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * b.abs().max(1.0);
+    let mut worst = 0f64;
+    for (c, g) in rc.runs.iter().zip(&rg.runs) {
+        assert_eq!(c.key, g.key);
+        assert_eq!(c.best_epoch, g.best_epoch, "{:?}", c.key);
+        for (pc, pg) in c.curve.iter().zip(&g.curve) {
+            for (a, b) in [
+                (pg.val.pos_rmse, pc.val.pos_rmse),
+                (pg.val.heading_rmse, pc.val.heading_rmse),
+                (pg.train_loss, pc.train_loss),
+            ] {
+                worst = worst.max((a - b).abs() / b.abs().max(1.0));
+                assert!(
+                    close(a, b),
+                    "{:?} epoch {}: gpu {a} cpu {b}",
+                    c.key,
+                    pc.epoch
+                );
+            }
+        }
+        for (a, b) in [
+            (g.test.pos_rmse, c.test.pos_rmse),
+            (g.test.heading_rmse, c.test.heading_rmse),
+        ] {
+            worst = worst.max((a - b).abs() / b.abs().max(1.0));
+            assert!(close(a, b), "{:?} test: gpu {a} cpu {b}", c.key);
+        }
+    }
+    eprintln!("largest relative difference of the GPU runs from the CPU runs: {worst:.2e}");
+}

@@ -38,6 +38,9 @@ pub struct MazeConfig {
     pub kappa: f64,
     pub alpha: f64,
     pub pl_block: usize,
+    /// The filter's per-particle stage on the GPU path (`DpfConfig::gpu`).
+    #[serde(default)]
+    pub gpu: bool,
 }
 
 impl MazeConfig {
@@ -63,6 +66,7 @@ impl MazeConfig {
             kappa: 0.5,
             alpha: 0.5,
             pl_block: 10,
+            gpu: false,
         }
     }
 
@@ -171,6 +175,7 @@ impl MazeConfig {
             alpha: self.alpha,
             pl_block: self.pl_block,
             dropout: self.dropout,
+            gpu: self.gpu,
         }
     }
 }
@@ -459,7 +464,11 @@ pub fn run_sweep(
     Ok(MazeReport {
         experiment: "maze".into(),
         config: cfg.clone(),
-        backend: "cpu".into(),
+        backend: if cfg.gpu {
+            crate::gpu::adapter_summary().map_or_else(|_| "gpu".into(), |a| format!("gpu ({a})"))
+        } else {
+            "cpu".into()
+        },
         version: env!("CARGO_PKG_VERSION").into(),
         wall_seconds: t0.elapsed().as_secs_f64(),
         runs,

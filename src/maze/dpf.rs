@@ -36,6 +36,10 @@ pub struct DpfConfig {
     pub pl_block: usize,
     /// Dropout rate on the observation encoder's flattened features while training.
     pub dropout: f64,
+    /// Run the per-particle stage on the GPU path (`gpu::maze`, through `Workspace::gpu`):
+    /// where the filter runs, not part of a model, so not saved with one.
+    #[serde(skip)]
+    pub gpu: bool,
 }
 
 impl Default for DpfConfig {
@@ -46,6 +50,7 @@ impl Default for DpfConfig {
             alpha: 0.5,
             pl_block: 10,
             dropout: 0.2,
+            gpu: false,
         }
     }
 }
@@ -140,6 +145,25 @@ impl<F: Real> WorkspacePool<F> {
         let r = f(&mut ws);
         self.0.lock().unwrap().push(ws);
         r
+    }
+
+    /// Runs `f` with a workspace whose GPU stage is there when `cfg.gpu` asks for it (made on
+    /// the default adapter the first time) and gone otherwise.
+    pub fn with_cfg<R>(
+        &self,
+        cfg: &DpfConfig,
+        f: impl FnOnce(&mut Workspace<F>) -> Result<R, String>,
+    ) -> Result<R, String> {
+        self.with(|ws| {
+            if !cfg.gpu {
+                ws.gpu = None;
+            } else if ws.gpu.is_none() {
+                let g = MazeGpu::new(&crate::gpu::GpuOptions::default())
+                    .map_err(|e| format!("the maze DPF's GPU stage: {e}"))?;
+                ws.gpu = Some(g);
+            }
+            f(ws)
+        })
     }
 }
 
@@ -751,6 +775,7 @@ mod tests {
             alpha: 0.5,
             pl_block: 2,
             dropout: 0.2,
+            gpu: false,
         };
         let w = LossWeights {
             sup: 1.0,
@@ -771,6 +796,7 @@ mod tests {
             alpha: 0.5,
             pl_block: 2,
             dropout: 0.0,
+            gpu: false,
         };
         let w = LossWeights {
             sup: 0.5,

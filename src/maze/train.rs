@@ -193,7 +193,9 @@ pub fn estimate(
                 dropout_seed: None,
             };
             let w = LossWeights::default();
-            POOL.with(|ws| run_block(net, p, norm, dpf, &blk, &w, None, false, ws).map(|o| o.xhat))
+            POOL.with_cfg(dpf, |ws| {
+                run_block(net, p, norm, dpf, &blk, &w, None, false, ws).map(|o| o.xhat)
+            })
         })
         .collect();
     let mut out = Vec::with_capacity(data.states.len());
@@ -343,7 +345,7 @@ pub fn train(
                         ),
                     };
                     let mut g = vec![0f32; net.n_params()];
-                    let o = POOL.with(|ws| {
+                    let o = POOL.with_cfg(&cfg.dpf, |ws| {
                         run_block(net, &pf, norm, &cfg.dpf, &blk, &w, Some(&mut g), false, ws)
                     })?;
                     Ok((o.loss, g))
