@@ -158,9 +158,24 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
         write(&rows, true)?;
     }
     if a.models.contains(&sdpf::bench::BenchModel::Maze) {
-        let m = sdpf::maze::bench::run(a.maze_trajectories, a.steps, a.maze_particles)?;
-        println!(
-            "maze DPF (CPU, {} threads): one training epoch of {} trajectories x {} steps x {} particles (DBPF: supervised + AE, batch {}) in {:.1} s: {:.0} images/s through the encoders and decoder, {:.3e} particle-steps/s (forward and backward); forward only {:.1} s; peak RSS {:.0} MB",
+        // one row per path asked for (auto: the GPU path where there is an adapter)
+        let mut paths: Vec<bool> = vec![];
+        for b in &a.backends {
+            let gpu = match b {
+                sdpf::backend::BackendChoice::Cpu => false,
+                sdpf::backend::BackendChoice::Gpu => true,
+                sdpf::backend::BackendChoice::Auto => sdpf::gpu::adapter_summary().is_ok(),
+            };
+            if !paths.contains(&gpu) {
+                paths.push(gpu);
+            }
+        }
+        let mut maze_rows = vec![];
+        for gpu in paths {
+            let m = sdpf::maze::bench::run(a.maze_trajectories, a.steps, a.maze_particles, gpu)?;
+            println!(
+            "maze DPF ({}, {} threads): one training epoch of {} trajectories x {} steps x {} particles (DBPF: supervised + AE, batch {}) in {:.1} s: {:.0} images/s through the encoders and decoder, {:.3e} particle-steps/s (forward and backward); forward only {:.1} s; peak RSS {:.0} MB",
+            m.backend,
             m.threads,
             m.trajectories,
             m.steps,
@@ -172,6 +187,8 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
             m.forward_s,
             m.peak_rss.unwrap_or(0) as f64 / 1e6
         );
+            maze_rows.push(m);
+        }
         let p = a.out.with_file_name(format!(
             "{}_maze.json",
             a.out
@@ -179,7 +196,7 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
                 .and_then(|s| s.to_str())
                 .unwrap_or("bench")
         ));
-        std::fs::write(&p, serde_json::to_string_pretty(&m).unwrap())
+        std::fs::write(&p, serde_json::to_string_pretty(&maze_rows).unwrap())
             .map_err(|e| format!("{}: {e}", p.display()))?;
         println!("wrote {}", p.display());
     }

@@ -253,6 +253,7 @@ fn parity_case(gpu: &mut MazeGpu, net: &MazeNet, p: &[f64], c: &Inputs, seed: u6
     let eg = gpu.read_enc().unwrap();
     let cg = gpu.read_cos().unwrap();
     let lg = gpu.read_logr().unwrap();
+    assert_eq!(gpu.read_x_logr().unwrap(), (xg.clone(), lg.clone()));
     let xc = cpu_move(c);
     report("maze motion x_t", c, pose_err(&xg, &xc));
     // the encoder on the GPU's own particles, so a heading that wrapped differently (by 2 pi,

@@ -211,3 +211,42 @@ fn gpu_backend_gives_the_cpu_results() {
     }
     eprintln!("largest relative difference of the GPU runs from the CPU runs: {worst:.2e}");
 }
+
+/// `sdpf bench --models maze` writes one row per path asked for (the GPU row where an adapter
+/// exists), each naming its path.
+#[test]
+fn bench_rows_for_both_paths() {
+    let out = tmp("bench");
+    let json = out.join("b.json");
+    let gpu = sdpf::gpu::adapter_summary().is_ok();
+    let backends = if gpu { "cpu,gpu" } else { "cpu" };
+    let o = sdpf(&[
+        "bench",
+        "--models",
+        "maze",
+        "--backends",
+        backends,
+        "--maze-trajectories",
+        "2",
+        "--steps",
+        "4",
+        "--maze-particles",
+        "5",
+        "--out",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rows: Vec<sdpf::maze::bench::MazeBenchRow> =
+        serde_json::from_str(&std::fs::read_to_string(out.join("b_maze.json")).unwrap()).unwrap();
+    assert_eq!(rows.len(), 1 + gpu as usize);
+    assert_eq!(rows[0].backend, "cpu");
+    if gpu {
+        assert!(rows[1].backend.starts_with("gpu ("), "{}", rows[1].backend);
+    }
+    for r in &rows {
+        assert!(
+            r.epoch_s > 0.0 && r.particle_steps_per_s.is_finite(),
+            "{r:?}"
+        );
+    }
+}

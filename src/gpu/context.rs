@@ -424,9 +424,23 @@ impl GpuContext {
         offset: u64,
         bytes: u64,
     ) -> Result<Vec<u8>, GpuError> {
-        let size = bytes.div_ceil(4) * 4;
+        Ok(self
+            .read_parts(what, &[(buf, offset, bytes)])?
+            .pop()
+            .unwrap_or_default())
+    }
+
+    /// `read` of several (buffer, offset, bytes) ranges with one submission and one wait (a
+    /// software adapter's wait costs about as much as a small kernel).
+    pub fn read_parts(
+        &self,
+        what: &str,
+        parts: &[(&wgpu::Buffer, u64, u64)],
+    ) -> Result<Vec<Vec<u8>>, GpuError> {
+        let sizes: Vec<u64> = parts.iter().map(|p| p.2.div_ceil(4) * 4).collect();
+        let size: u64 = sizes.iter().sum();
         if size == 0 {
-            return Ok(vec![]);
+            return Ok(parts.iter().map(|_| vec![]).collect());
         }
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
@@ -437,7 +451,13 @@ impl GpuContext {
         let mut enc = self
             .device
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
-        enc.copy_buffer_to_buffer(buf, offset, &staging, 0, size);
+        let mut at = 0;
+        for (&(buf, offset, _), &sz) in parts.iter().zip(&sizes) {
+            if sz > 0 {
+                enc.copy_buffer_to_buffer(buf, offset, &staging, at, sz);
+            }
+            at += sz;
+        }
         self.queue.submit([enc.finish()]);
         let (tx, rx) = std::sync::mpsc::channel();
         staging.map_async(wgpu::MapMode::Read, .., move |r| {
@@ -464,7 +484,12 @@ impl GpuContext {
                 what: what.into(),
                 msg: format!("{e:?}"),
             })?;
-        let out = view[..bytes as usize].to_vec();
+        let mut out = Vec::with_capacity(parts.len());
+        let mut at = 0usize;
+        for (p, &sz) in parts.iter().zip(&sizes) {
+            out.push(view[at..at + p.2 as usize].to_vec());
+            at += sz as usize;
+        }
         drop(view);
         staging.unmap();
         Ok(out)

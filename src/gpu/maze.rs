@@ -337,6 +337,24 @@ impl MazeGpu {
         Ok(bytemuck::cast_slice(&raw).to_vec())
     }
 
+    /// x_t [B][N][3] and log r [B][N] of the last propose_weigh, in one read-back.
+    pub fn read_x_logr(&mut self) -> Result<(Vec<f32>, Vec<f32>), GpuError> {
+        let s = self.bufs()?;
+        let bn = (s.b * s.n) as u64;
+        let (xb, lb) = (s.x.clone(), s.logr.clone());
+        self.be.flush()?;
+        let mut parts = self
+            .be
+            .ctx
+            .read_parts("maze x and log r", &[(&xb, 0, 12 * bn), (&lb, 0, 4 * bn)])?;
+        let l = parts.pop().unwrap();
+        let x = parts.pop().unwrap();
+        Ok((
+            bytemuck::cast_slice(&x).to_vec(),
+            bytemuck::cast_slice(&l).to_vec(),
+        ))
+    }
+
     /// x_t [B][N][3] of the last propose_weigh.
     pub fn read_x(&mut self) -> Result<Vec<f32>, GpuError> {
         let s = self.bufs()?;
@@ -453,12 +471,11 @@ impl MazeGpu {
         )?;
         self.be
             .dispatch(&k, "reduce_grads", p, &[&gpart, &grads], groups(rows * np))?;
-        let out = self.read("maze gradient", &grads, rows * np)?;
-        self.check_loop_limit()?;
-        Ok(out)
+        self.read("maze gradient", &grads, rows * np)
     }
 
-    /// dL/do [B][ENC] of the last propose_weigh_bwd.
+    /// dL/do [B][ENC] of the last propose_weigh_bwd (llvmpipe's loop limit is checked by
+    /// `read_grads`, for the whole backward).
     pub fn read_go(&mut self) -> Result<Vec<f32>, GpuError> {
         let s = self.bufs()?;
         let (src, ncr) = (s.goacc.clone(), s.ncr);
@@ -471,6 +488,7 @@ impl MazeGpu {
         let s = self.bufs()?;
         let (src, nchunks) = (s.gacc.clone(), s.b * s.ncr);
         let g = self.reduce(&src, nchunks, NSE)?;
+        self.check_loop_limit()?;
         let off = se_offset(net)?;
         let mut out = vec![0.0; net.n_params()];
         for (o, &v) in out[off..off + NSE].iter_mut().zip(&g) {

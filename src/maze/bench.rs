@@ -1,6 +1,6 @@
-//! The maze DPF's row of `sdpf bench`: one training epoch (forward and backward of the
-//! supervised and auto-encoder losses) on the CPU path, images and particle-steps per second,
-//! peak memory.
+//! The maze DPF's rows of `sdpf bench`: one training epoch (forward and backward of the
+//! supervised and auto-encoder losses), images and particle-steps per second, peak memory; on
+//! the CPU path, or with the filter's per-particle stage on the GPU path (`DpfConfig::gpu`).
 use super::dpf::DpfConfig;
 use super::model::{MazeNet, MazeNorm};
 use super::train::{self as mtrain, label_mask, MazeMethod, MazeTrainConfig};
@@ -9,6 +9,9 @@ use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct MazeBenchRow {
+    /// "cpu", or "gpu (adapter)": where the per-particle stage ran.
+    #[serde(default)]
+    pub backend: String,
     pub trajectories: usize,
     pub steps: usize,
     pub particles: usize,
@@ -26,8 +29,14 @@ pub struct MazeBenchRow {
     pub peak_rss: Option<u64>,
 }
 
-/// Time one epoch on `trajectories` simulated nav01 trajectories of `steps` steps.
-pub fn run(trajectories: usize, steps: usize, particles: usize) -> Result<MazeBenchRow, String> {
+/// Time one epoch on `trajectories` simulated nav01 trajectories of `steps` steps, with the
+/// per-particle stage on the GPU path when `gpu`.
+pub fn run(
+    trajectories: usize,
+    steps: usize,
+    particles: usize,
+    gpu: bool,
+) -> Result<MazeBenchRow, String> {
     if trajectories == 0 || steps == 0 || particles == 0 {
         return Err("the maze bench needs at least one trajectory, step and particle".into());
     }
@@ -43,6 +52,7 @@ pub fn run(trajectories: usize, steps: usize, particles: usize) -> Result<MazeBe
         batch,
         dpf: DpfConfig {
             particles,
+            gpu,
             ..DpfConfig::default()
         },
         block: batch.div_ceil(threads.max(1)),
@@ -72,7 +82,16 @@ pub fn run(trajectories: usize, steps: usize, particles: usize) -> Result<MazeBe
     let forward_s = t0.elapsed().as_secs_f64();
     // the epoch point's time includes the epoch-0 validation of one trajectory (negligible)
     let steps_all = (trajectories * steps) as f64;
+    let backend = if gpu {
+        format!(
+            "gpu ({})",
+            crate::gpu::adapter_summary().map_err(|e| e.to_string())?
+        )
+    } else {
+        "cpu".into()
+    };
     Ok(MazeBenchRow {
+        backend,
         trajectories,
         steps,
         particles,

@@ -389,7 +389,7 @@ fn run_filter<F: Real>(
             };
             g.propose_weigh(t, blk.seed, blk.traj0, &step, false)
                 .map_err(gerr)?;
-            let (x, logr) = (g.read_x().map_err(gerr)?, g.read_logr().map_err(gerr)?);
+            let (x, logr) = g.read_x_logr().map_err(gerr)?;
             s.x.iter_mut().zip(&x).for_each(|(a, &v)| *a = F::f(v));
             s.logr
                 .iter_mut()
