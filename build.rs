@@ -65,6 +65,10 @@ fn main() {
             {
                 continue;
             }
+            // the maze model's stages (gpu/maze.rs) include no model: one variant checks them
+            if stage.starts_with("maze_") && !known {
+                continue;
+            }
             let vname = format!("{vname}, {mname}");
             let resolve = |inc: &str| -> Option<String> {
                 match inc {
