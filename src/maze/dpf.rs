@@ -352,10 +352,9 @@ fn run_filter<F: Real>(
                 &mut s.lwt,
                 &mut s.flag,
             );
-            for (b, &tr) in blk.trajs.iter().enumerate() {
-                if gpu.is_some() {
-                    break;
-                }
+            // (on the GPU path the kernel moves the particles, below)
+            let cpu_trajs = if gpu.is_none() { blk.trajs } else { &[] };
+            for (b, &tr) in cpu_trajs.iter().enumerate() {
                 let a = data.action(tr, t);
                 for i in 0..n {
                     let j = b * n + s.anc[b * n + i] as usize;
