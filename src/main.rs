@@ -158,9 +158,24 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
         write(&rows, true)?;
     }
     if a.models.contains(&sdpf::bench::BenchModel::Maze) {
-        let m = sdpf::maze::bench::run(a.maze_trajectories, a.steps, a.maze_particles)?;
-        println!(
-            "maze DPF (CPU, {} threads): one training epoch of {} trajectories x {} steps x {} particles (DBPF: supervised + AE, batch {}) in {:.1} s: {:.0} images/s through the encoders and decoder, {:.3e} particle-steps/s (forward and backward); forward only {:.1} s; peak RSS {:.0} MB",
+        // one row per path asked for (auto: the GPU path where there is an adapter)
+        let mut paths: Vec<bool> = vec![];
+        for b in &a.backends {
+            let gpu = match b {
+                sdpf::backend::BackendChoice::Cpu => false,
+                sdpf::backend::BackendChoice::Gpu => true,
+                sdpf::backend::BackendChoice::Auto => sdpf::gpu::adapter_summary().is_ok(),
+            };
+            if !paths.contains(&gpu) {
+                paths.push(gpu);
+            }
+        }
+        let mut maze_rows = vec![];
+        for gpu in paths {
+            let m = sdpf::maze::bench::run(a.maze_trajectories, a.steps, a.maze_particles, gpu)?;
+            println!(
+            "maze DPF ({}, {} threads): one training epoch of {} trajectories x {} steps x {} particles (DBPF: supervised + AE, batch {}) in {:.1} s: {:.0} images/s through the encoders and decoder, {:.3e} particle-steps/s (forward and backward); forward only {:.1} s; peak RSS {:.0} MB",
+            m.backend,
             m.threads,
             m.trajectories,
             m.steps,
@@ -172,6 +187,8 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
             m.forward_s,
             m.peak_rss.unwrap_or(0) as f64 / 1e6
         );
+            maze_rows.push(m);
+        }
         let p = a.out.with_file_name(format!(
             "{}_maze.json",
             a.out
@@ -179,7 +196,7 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
                 .and_then(|s| s.to_str())
                 .unwrap_or("bench")
         ));
-        std::fs::write(&p, serde_json::to_string_pretty(&m).unwrap())
+        std::fs::write(&p, serde_json::to_string_pretty(&maze_rows).unwrap())
             .map_err(|e| format!("{}: {e}", p.display()))?;
         println!("wrote {}", p.display());
     }
@@ -230,7 +247,8 @@ struct ExpMazeArgs {
     /// Training epochs (passes over the training trajectories).
     #[arg(long)]
     epochs: Option<usize>,
-    /// Only the CPU path runs the maze DPF.
+    /// cpu, or gpu: the filter's per-particle stage (motion, state encoder, cosine
+    /// likelihood and their backward) on the GPU path, the rest on the CPU.
     #[arg(long, value_enum, default_value = "cpu")]
     backend: MazeBackend,
     /// Output folder; a sweep started again with the same folder resumes.
@@ -1217,16 +1235,16 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
 
 fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
     use sdpf::experiment::maze::{run_sweep, MazeConfig};
-    if matches!(a.backend, MazeBackend::Gpu) {
-        return Err(
-            "the maze DPF runs on the CPU path only (its GPU kernels are a separate issue); use --backend cpu"
-                .into(),
-        );
-    }
     let mut cfg = match a.preset.unwrap_or(MazePreset::Default) {
         MazePreset::Default => MazeConfig::reduced(),
         MazePreset::Paper => MazeConfig::paper(),
     };
+    if matches!(a.backend, MazeBackend::Gpu) {
+        // fail now, with the reason, rather than inside the first run
+        let adapter = sdpf::gpu::adapter_summary().map_err(|e| e.to_string())?;
+        println!("maze DPF: per-particle stage on {adapter}");
+        cfg.gpu = true;
+    }
     if let Some(v) = &a.maze {
         cfg.maze = v.clone();
     }
@@ -1266,7 +1284,7 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
     cfg.validate()?;
     let total = cfg.runs().len();
     println!(
-        "experiment maze: {} runs ({}, split {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} epochs, backend cpu; results in {}",
+        "experiment maze: {} runs ({}, split {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} epochs, backend {}; results in {}",
         total,
         cfg.data.as_ref().map_or(cfg.maze.clone(), |p| p.display().to_string()),
         cfg.split,
@@ -1275,6 +1293,7 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
         cfg.lambdas,
         cfg.particles,
         cfg.epochs,
+        if cfg.gpu { "gpu" } else { "cpu" },
         a.out.display()
     );
     let bar = indicatif::ProgressBar::new(total as u64);
