@@ -251,6 +251,12 @@ struct ExpMazeArgs {
     /// likelihood and their backward) on the GPU path, the rest on the CPU.
     #[arg(long, value_enum, default_value = "cpu")]
     backend: MazeBackend,
+    /// Train up to K consecutive unfinished runs side by side, one thread each; each run's
+    /// result is the same as alone. The maze kernels have no run axis: on the GPU path every
+    /// run dispatches its own per-particle stage (K runs overlap their CPU and GPU work, not
+    /// one dispatch for all K).
+    #[arg(long, value_name = "K", default_value_t = 1)]
+    batch_runs: usize,
     /// Output folder; a sweep started again with the same folder resumes.
     #[arg(long, default_value = "results/maze")]
     out: PathBuf,
@@ -1234,7 +1240,7 @@ fn cmd_experiment_linear(a: &ExpLinearArgs) -> Result<(), String> {
 }
 
 fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
-    use sdpf::experiment::maze::{run_sweep, MazeConfig};
+    use sdpf::experiment::maze::{run_sweep_with, MazeConfig};
     let mut cfg = match a.preset.unwrap_or(MazePreset::Default) {
         MazePreset::Default => MazeConfig::reduced(),
         MazePreset::Paper => MazeConfig::paper(),
@@ -1281,10 +1287,13 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
     if let Some(v) = a.epochs {
         cfg.epochs = v;
     }
+    if a.batch_runs == 0 {
+        return Err("--batch-runs must be at least 1, got 0".into());
+    }
     cfg.validate()?;
     let total = cfg.runs().len();
     println!(
-        "experiment maze: {} runs ({}, split {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} epochs, backend {}; results in {}",
+        "experiment maze: {} runs ({}, split {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} epochs, backend {}, up to {} runs side by side; results in {}",
         total,
         cfg.data.as_ref().map_or(cfg.maze.clone(), |p| p.display().to_string()),
         cfg.split,
@@ -1294,6 +1303,7 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
         cfg.particles,
         cfg.epochs,
         if cfg.gpu { "gpu" } else { "cpu" },
+        a.batch_runs,
         a.out.display()
     );
     let bar = indicatif::ProgressBar::new(total as u64);
@@ -1305,26 +1315,31 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
     );
     let mut reused = 0;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let rep = run_sweep(&cfg, &a.out, &mut |done, total, r, was_reused| {
-        reused += was_reused as usize;
-        let msg = format!(
-            "{} ratio {} lambda {:e} seed {}: test position RMSE {:.1}",
-            r.key.method.name(),
-            r.key.ratio,
-            r.key.lambda,
-            r.key.seed,
-            r.test.pos_rmse
-        );
-        if !tty {
-            eprintln!(
-                "[{done}/{total}] {} {msg} ({:.0} s)",
-                if was_reused { "reused" } else { "done" },
-                r.seconds
+    let rep = run_sweep_with(
+        &cfg,
+        &a.out,
+        a.batch_runs,
+        &mut |done, total, r, was_reused| {
+            reused += was_reused as usize;
+            let msg = format!(
+                "{} ratio {} lambda {:e} seed {}: test position RMSE {:.1}",
+                r.key.method.name(),
+                r.key.ratio,
+                r.key.lambda,
+                r.key.seed,
+                r.test.pos_rmse
             );
-        }
-        bar.set_position(done as u64);
-        bar.set_message(msg);
-    })?;
+            if !tty {
+                eprintln!(
+                    "[{done}/{total}] {} {msg} ({:.0} s)",
+                    if was_reused { "reused" } else { "done" },
+                    r.seconds
+                );
+            }
+            bar.set_position(done as u64);
+            bar.set_message(msg);
+        },
+    )?;
     bar.finish_and_clear();
     if reused > 0 {
         println!(

@@ -250,3 +250,90 @@ fn bench_rows_for_both_paths() {
         );
     }
 }
+
+/// TINY with one ratio and one lambda (every method: five runs), on `backend` with
+/// `--batch-runs k`, into `out`.
+fn sweep_runs(out: &Path, backend: &str, k: &str) -> MazeReport {
+    let mut a: Vec<&str> = TINY
+        .iter()
+        .copied()
+        .map(|a| match a {
+            "0.5,1" => "1",
+            "0.1,1" => "0.1",
+            a => a,
+        })
+        .collect();
+    a.extend([
+        "--backend",
+        backend,
+        "--batch-runs",
+        k,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let o = sdpf(&a);
+    assert!(o.status.success(), "{}", stderr(&o));
+    serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap()
+}
+
+/// Every run of `b` (trained beside others) is bit for bit the run of `a` (trained alone):
+/// curve, best epoch, test metrics, label count; and the saved models are the same files.
+fn same_runs(a: &MazeReport, b: &MazeReport, oa: &Path, ob: &Path) {
+    assert_eq!(a.runs.len(), 5);
+    assert_eq!(a.runs.len(), b.runs.len());
+    for (x, y) in a.runs.iter().zip(&b.runs) {
+        assert_eq!(x.key, y.key);
+        assert_eq!(
+            (x.best_epoch, x.labels, x.best_val, x.test, x.initial_val),
+            (y.best_epoch, y.labels, y.best_val, y.test, y.initial_val),
+            "{:?}",
+            x.key
+        );
+        assert_eq!(x.curve.len(), y.curve.len());
+        for (p, q) in x.curve.iter().zip(&y.curve) {
+            assert_eq!((p.train_loss, p.val), (q.train_loss, q.val), "{:?}", x.key);
+        }
+        let f = format!("{}.json", x.key.id());
+        assert_eq!(
+            std::fs::read(oa.join("models").join(&f)).unwrap(),
+            std::fs::read(ob.join("models").join(&f)).unwrap(),
+            "{f}"
+        );
+    }
+    assert_eq!(a.selected, b.selected);
+}
+
+/// `--batch-runs 3` (runs of three and two trained side by side) gives every run the result
+/// of `--batch-runs 1`, exactly, on the CPU path; 0 is a clear error.
+#[test]
+fn batch_runs_give_the_results_alone_cpu() {
+    let (o1, o3) = (tmp("k1cpu"), tmp("k3cpu"));
+    let (a, b) = (sweep_runs(&o1, "cpu", "1"), sweep_runs(&o3, "cpu", "3"));
+    same_runs(&a, &b, &o1, &o3);
+    let mut args: Vec<&str> = TINY.to_vec();
+    args.extend(["--batch-runs", "0", "--out", o1.to_str().unwrap()]);
+    let o = sdpf(&args);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("--batch-runs must be at least 1"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+/// As `batch_runs_give_the_results_alone_cpu`, on the GPU path.
+#[test]
+fn batch_runs_give_the_results_alone_gpu() {
+    if let Err(e) = sdpf::gpu::adapter_summary() {
+        assert!(
+            !std::env::var("CI").is_ok_and(|v| v == "true"),
+            "CI=true but the GPU tests cannot run: {e}"
+        );
+        eprintln!("SKIPPED (no GPU adapter): {e}");
+        return;
+    }
+    let (o1, o3) = (tmp("k1gpu"), tmp("k3gpu"));
+    let (a, b) = (sweep_runs(&o1, "gpu", "1"), sweep_runs(&o3, "gpu", "3"));
+    assert!(b.backend.starts_with("gpu"), "{}", b.backend);
+    same_runs(&a, &b, &o1, &o3);
+}

@@ -383,6 +383,23 @@ pub fn run_sweep(
     out: &Path,
     progress: &mut Progress,
 ) -> Result<MazeReport, String> {
+    run_sweep_with(cfg, out, 1, progress)
+}
+
+/// `run_sweep` training up to `batch_runs` consecutive unfinished runs side by side, one
+/// thread each (all runs share the data, the maze and the shapes). The kernels have no run
+/// axis: on the GPU path each run's blocks dispatch the per-particle stage for their own
+/// trajectories, on GPU contexts from the shared workspace pool. Every run's result is the
+/// one it gets alone: a run's arithmetic does not depend on what trains beside it.
+pub fn run_sweep_with(
+    cfg: &MazeConfig,
+    out: &Path,
+    batch_runs: usize,
+    progress: &mut Progress,
+) -> Result<MazeReport, String> {
+    if batch_runs == 0 {
+        return Err("--batch-runs must be at least 1, got 0".into());
+    }
     cfg.validate()?;
     let t0 = std::time::Instant::now();
     let (train, val, test) = load_data(cfg)?;
@@ -409,16 +426,7 @@ pub fn run_sweep(
     let keys = cfg.runs();
     let total = keys.len();
     let max_ratio = cfg.ratios.iter().copied().fold(0.0, f64::max);
-    let mut runs = Vec::with_capacity(total);
-    for (done, key) in keys.iter().enumerate() {
-        if let Some(r) = store
-            .load::<MazeRunResult>(&key.id())
-            .filter(|r| r.key == *key)
-        {
-            progress(done + 1, total, &r, true);
-            runs.push(r);
-            continue;
-        }
+    let train_one = |key: &MazeRunKey| -> Result<(MazeRunResult, Vec<f32>), String> {
         let start = std::time::Instant::now();
         let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
         let tc = cfg.train_config(key);
@@ -445,21 +453,62 @@ pub fn run_sweep(
             seconds: start.elapsed().as_secs_f64(),
             curve: res.curve,
         };
-        if key.ratio == max_ratio && key.seed == cfg.seeds[0] {
-            MazeModelFile {
-                model: MAZE_MODEL_KIND.into(),
-                net: net.clone(),
-                norm: norm.clone(),
-                dpf: dpf.clone(),
-                key: Some(*key),
-                params: res.params,
-            }
-            .save(&models.join(format!("{}.json", key.id())))?;
+        Ok((r, res.params))
+    };
+    let mut runs: Vec<Option<MazeRunResult>> = vec![None; total];
+    let mut done = 0;
+    let mut todo = Vec::new();
+    for (i, key) in keys.iter().enumerate() {
+        if let Some(r) = store
+            .load::<MazeRunResult>(&key.id())
+            .filter(|r| r.key == *key)
+        {
+            done += 1;
+            progress(done, total, &r, true);
+            runs[i] = Some(r);
+        } else {
+            todo.push(i);
         }
-        store.save(&key.id(), &r)?;
-        progress(done + 1, total, &r, false);
-        runs.push(r);
     }
+    for group in todo.chunks(batch_runs) {
+        let results: Vec<Result<(MazeRunResult, Vec<f32>), String>> = if group.len() == 1 {
+            vec![train_one(&keys[group[0]])]
+        } else {
+            std::thread::scope(|s| {
+                let hs: Vec<_> = group
+                    .iter()
+                    .map(|&i| {
+                        let (f, key) = (&train_one, &keys[i]);
+                        s.spawn(move || f(key))
+                    })
+                    .collect();
+                hs.into_iter()
+                    .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                    .collect()
+            })
+        };
+        // saved in key order, the runs before a failed one kept for resume
+        for (&i, res) in group.iter().zip(results) {
+            let (r, params) = res?;
+            let key = &keys[i];
+            if key.ratio == max_ratio && key.seed == cfg.seeds[0] {
+                MazeModelFile {
+                    model: MAZE_MODEL_KIND.into(),
+                    net: net.clone(),
+                    norm: norm.clone(),
+                    dpf: dpf.clone(),
+                    key: Some(*key),
+                    params,
+                }
+                .save(&models.join(format!("{}.json", key.id())))?;
+            }
+            store.save(&key.id(), &r)?;
+            done += 1;
+            progress(done, total, &r, false);
+            runs[i] = Some(r);
+        }
+    }
+    let runs: Vec<MazeRunResult> = runs.into_iter().flatten().collect();
     let selected = select(&runs);
     Ok(MazeReport {
         experiment: "maze".into(),
