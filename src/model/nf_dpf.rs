@@ -84,8 +84,7 @@ impl NfDpf {
             &spec.hidden,
             spec.growth,
         );
-        let flow_f = (!spec.bootstrap)
-            .then(|| {
+        let flow_f = (!spec.bootstrap).then(|| {
             Flow::new(
                 &mut layout,
                 "prop.flow",

@@ -762,12 +762,19 @@ mod tests {
             let mut y = [0.0; 2];
             let ld = flow.forward(&p, &x[2 * r..2 * r + 2], &[], &mut y, &mut cache);
             assert!((-SCALE_BOUND..=up).contains(&ld), "row {r}: log|det| {ld}");
-            assert!((ld - ldb[r]).abs() < 1e-12, "row {r}: {ld} vs blocked {}", ldb[r]);
+            assert!(
+                (ld - ldb[r]).abs() < 1e-12,
+                "row {r}: {ld} vs blocked {}",
+                ldb[r]
+            );
             lo = lo.min(ld);
             hi = hi.max(ld);
         }
         // both sides reached close to their bounds, so both were exercised
-        assert!(lo < -0.9 * SCALE_BOUND && hi > 0.9 * up, "range [{lo}, {hi}]");
+        assert!(
+            lo < -0.9 * SCALE_BOUND && hi > 0.9 * up,
+            "range [{lo}, {hi}]"
+        );
     }
 
     /// A coupling from a file written before the expansion bound existed keeps the symmetric
