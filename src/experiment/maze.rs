@@ -487,9 +487,17 @@ pub fn run_sweep_with(
                     .collect()
             })
         };
-        // saved in key order, the runs before a failed one kept for resume
+        // saved in key order; every finished run of the group is kept for resume before the
+        // first failure is returned
+        let mut failed = None;
         for (&i, res) in group.iter().zip(results) {
-            let (r, params) = res?;
+            let (r, params) = match res {
+                Ok(v) => v,
+                Err(e) => {
+                    failed.get_or_insert(e);
+                    continue;
+                }
+            };
             let key = &keys[i];
             if key.ratio == max_ratio && key.seed == cfg.seeds[0] {
                 MazeModelFile {
@@ -506,6 +514,9 @@ pub fn run_sweep_with(
             done += 1;
             progress(done, total, &r, false);
             runs[i] = Some(r);
+        }
+        if let Some(e) = failed {
+            return Err(e);
         }
     }
     let runs: Vec<MazeRunResult> = runs.into_iter().flatten().collect();
