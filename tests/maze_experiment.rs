@@ -1,5 +1,7 @@
 //! `sdpf experiment maze` end to end on a tiny problem: the files, resume, the model picture,
 //! and the clear errors for bad input.
+mod gpu_common;
+
 use sdpf::experiment::maze::MazeReport;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -149,12 +151,7 @@ fn bad_input_gets_a_clear_error() {
 /// meet no resampling tie, which would make a run's noise differ from the CPU's).
 #[test]
 fn gpu_backend_gives_the_cpu_results() {
-    if let Err(e) = sdpf::gpu::adapter_summary() {
-        assert!(
-            !std::env::var("CI").is_ok_and(|v| v == "true"),
-            "CI=true but the GPU tests cannot run: {e}"
-        );
-        eprintln!("SKIPPED (no GPU adapter): {e}");
+    if gpu_common::or_skip(sdpf::gpu::adapter_summary()).is_none() {
         return;
     }
     let load = |out: &Path| -> MazeReport {
@@ -324,12 +321,7 @@ fn batch_runs_give_the_results_alone_cpu() {
 /// As `batch_runs_give_the_results_alone_cpu`, on the GPU path.
 #[test]
 fn batch_runs_give_the_results_alone_gpu() {
-    if let Err(e) = sdpf::gpu::adapter_summary() {
-        assert!(
-            !std::env::var("CI").is_ok_and(|v| v == "true"),
-            "CI=true but the GPU tests cannot run: {e}"
-        );
-        eprintln!("SKIPPED (no GPU adapter): {e}");
+    if gpu_common::or_skip(sdpf::gpu::adapter_summary()).is_none() {
         return;
     }
     let (o1, o3) = (tmp("k1gpu"), tmp("k3gpu"));
