@@ -61,7 +61,8 @@ fn check(n: usize, b: usize, bootstrap: bool) {
         let j = bi * n + anc[g] as usize;
         let parent = &x_prev[j * d..(j + 1) * d];
         let y = &obs[(bi * t_len + t - 1) * m..(bi * t_len + t) * m];
-        rng.normals(STREAM_PROPOSAL, t as u32, bi as u32, i as u32, &mut raw);
+        // the blocked path's proposal noise (Box-Muller in AVX2 lanes where present)
+        rng.normals_fast(STREAM_PROPOSAL, t as u32, bi as u32, i as u32, &mut raw);
         for k in 0..d {
             eps[k] = raw[k] as f64;
         }

@@ -171,7 +171,8 @@ fn sum_in_order<F: Real>(partials: Vec<Vec<F>>, np: usize) -> Vec<F> {
 }
 
 /// Gathers particle g's inputs into row `r` of the block: its ancestor's state, its
-/// trajectory's observation y_t and its proposal noise.
+/// trajectory's observation y_t and its proposal noise's uniforms (`noise_rows` turns them into
+/// normals once the block is gathered).
 #[allow(clippy::too_many_arguments)]
 #[inline]
 fn gather<F: Real>(
@@ -184,14 +185,32 @@ fn gather<F: Real>(
     obs: &[F],
     x_prev: &[F],
     anc: &[u32],
-    raw: &mut [f32],
 ) {
     let Dims { n, d, m, t_len } = dims;
     let (b, i) = (g / n, g % n);
     let j = b * n + anc[g] as usize;
     blk.parent[r * d..(r + 1) * d].copy_from_slice(&x_prev[j * d..(j + 1) * d]);
     blk.y[r * m..(r + 1) * m].copy_from_slice(&obs[(b * t_len + t - 1) * m..(b * t_len + t) * m]);
-    noise(rng, t, b, i, raw, &mut blk.eps[r * d..(r + 1) * d]);
+    let w = d.next_multiple_of(4);
+    rng.uniforms(
+        STREAM_PROPOSAL,
+        t as u32,
+        b as u32,
+        i as u32,
+        &mut blk.unif[r * w..(r + 1) * w],
+    );
+}
+
+/// The block's proposal noise from its gathered uniforms: the normals `Rng::normals` draws for
+/// each particle's address (Box-Muller on the same pairs, in AVX2 lanes, equal to a few ulp).
+fn noise_rows<F: Real>(blk: &mut NfBlock<F>, rows: usize, d: usize) {
+    let w = d.next_multiple_of(4);
+    crate::rng::box_muller_slice(&mut blk.unif[..rows * w]);
+    for r in 0..rows {
+        for k in 0..d {
+            blk.eps[r * d + k] = F::f(blk.unif[r * w + k]);
+        }
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -221,11 +240,11 @@ fn run_nf<F: Real>(
                     with_thread_scratch(|blk: &mut NfBlock<F>| {
                         let rows = lc.len();
                         blk.prepare(rows, d, m);
-                        let mut raw = [0f32; crate::model::mlp::Mlp::MAX_WIDTH];
                         for r in 0..rows {
                             let g = bi * n + c * CHUNK + r;
-                            gather(blk, r, g, rng, t, dims, obs, x_prev, anc, &mut raw[..d]);
+                            gather(blk, r, g, rng, t, dims, obs, x_prev, anc);
                         }
+                        noise_rows(blk, rows, d);
                         nf.propose_weigh_block(p, rows, blk);
                         xc.copy_from_slice(&blk.x[..rows * d]);
                         lc.copy_from_slice(&blk.logr[..rows]);
@@ -269,7 +288,6 @@ fn bwd_nf<F: Real>(
                     gc.iter_mut().for_each(|v| *v = F::zero());
                     with_thread_scratch(|blk: &mut NfBlock<F>| {
                         blk.prepare(CHUNK, d, m);
-                        let mut raw = [0f32; crate::model::mlp::Mlp::MAX_WIDTH];
                         let mut rows_of = [0usize; CHUNK];
                         let count = gc.len() / d;
                         let mut k = 0;
@@ -279,18 +297,7 @@ fn bwd_nf<F: Real>(
                                 let g = first + k;
                                 let gx = &dx[g * d..(g + 1) * d];
                                 if contributes(lw[g], du[g], gx) {
-                                    gather(
-                                        blk,
-                                        rows,
-                                        g,
-                                        rng,
-                                        t,
-                                        dims,
-                                        obs,
-                                        x_prev,
-                                        anc,
-                                        &mut raw[..d],
-                                    );
+                                    gather(blk, rows, g, rng, t, dims, obs, x_prev, anc);
                                     blk.gx[rows * d..(rows + 1) * d].copy_from_slice(gx);
                                     blk.glogr[rows] = du[g];
                                     rows_of[rows] = k;
@@ -299,6 +306,7 @@ fn bwd_nf<F: Real>(
                                 k += 1;
                             }
                             if rows > 0 {
+                                noise_rows(blk, rows, d);
                                 nf.propose_weigh_bwd_block(p, rows, blk, &mut gp);
                                 for (r, &kk) in rows_of[..rows].iter().enumerate() {
                                     gc[kk * d..(kk + 1) * d]

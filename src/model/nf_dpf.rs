@@ -467,6 +467,9 @@ struct Fwd<F> {
 /// and `eps` (and for the backward `gx`, `glogr`); the block writes `x`, `logr` (and `gparent`).
 #[derive(Default)]
 pub struct NfBlock<F> {
+    /// The caller's scratch for the proposal noise: [rows][d rounded up to 4] uniforms, turned
+    /// into normals in place (`rng::box_muller_slice`) before they go to `eps`.
+    pub unif: Vec<f32>,
     pub parent: Vec<F>,
     pub y: Vec<F>,
     pub eps: Vec<F>,
@@ -548,6 +551,7 @@ impl<F: Real> NfBlock<F> {
         for v in [&mut self.inv_s, &mut self.glogs] {
             ensure(v, m);
         }
+        ensure(&mut self.unif, rows * d.next_multiple_of(4));
     }
 }
 

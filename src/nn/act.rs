@@ -74,19 +74,39 @@ pub fn exp_f32(x: f32) -> f32 {
     p * f32::from_bits(two_n)
 }
 
-/// tanh as `Real::tanh_fast` computes it ((e^2x - 1) / (e^2x + 1), a cubic near 0), with the
-/// vectorisable exp.
+/// tanh(x) = x P(x^2) / Q(x^2) on |x| <= TANH_CLAMP, where tanh rounds to +-1 in f32: a
+/// rational fit of degrees 10 / 8 in x minimising the largest absolute error (1.2e-9 in exact
+/// arithmetic, 2.2e-8 with these f32 coefficients; fitted with mpmath by linearised least
+/// squares and Lawson reweighting on 600 Chebyshev points of [0, 9]). Eleven multiply-adds and
+/// one division, against e^2x's range reduction and a polynomial: tanh was a fifth of the
+/// NF-DPF's CPU time. No cancellation near 0, so no small-argument branch.
+const TANH_CLAMP: f32 = 9.0;
+const TANH_P: [f32; 6] = [
+    1.0,
+    1.367_634_4e-1,
+    3.863_929_5e-3,
+    2.792_329_9e-5,
+    3.040_076e-8,
+    -1.208_294_06e-11,
+];
+const TANH_Q: [f32; 5] = [
+    1.0,
+    4.700_967_4e-1,
+    2.722_954_4e-2,
+    3.931_040_4e-4,
+    1.281_729e-6,
+];
+
+/// tanh by the rational fit above, evaluated in f64 (without fused multiply-adds the f32
+/// evaluation's rounding reaches 7 ulp of 1; this is the path of CPUs without AVX2, the AVX2
+/// lanes compute the fit in f32 with fused multiply-adds). NaN stays NaN.
 #[inline(always)]
 pub fn tanh_f32(x: f32) -> f32 {
-    let x = x.clamp(-15.0, 15.0);
-    let e = exp_f32(x + x);
-    let big = (e - 1.0) / (e + 1.0);
-    let small = x * (1.0 - x * x / 3.0);
-    if x.abs() < 0.0005 {
-        small
-    } else {
-        big
-    }
+    let x = f64::from(x.clamp(-TANH_CLAMP, TANH_CLAMP));
+    let s = x * x;
+    let p = TANH_P.iter().rev().fold(0.0, |a, &c| a * s + f64::from(c));
+    let q = TANH_Q.iter().rev().fold(0.0, |a, &c| a * s + f64::from(c));
+    (x * p / q) as f32
 }
 
 #[inline(always)]
@@ -97,11 +117,11 @@ fn map_generic(v: &mut [f32], f: impl Fn(f32) -> f32) {
 }
 
 /// AVX2 + FMA versions of exp_f32 and tanh_f32, 8 lanes at a time: the same range reduction
-/// and polynomial with fused multiply-adds, and tanh's division as a reciprocal estimate with
-/// one Newton step (relative error about 1e-7; vdivps was half of tanh's time).
+/// and polynomials with fused multiply-adds, and tanh's division as a reciprocal estimate with
+/// one Newton step (relative error about 1e-7).
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{LN2_HI, LN2_LO, LOG2E, ROUND};
+    use super::{LN2_HI, LN2_LO, LOG2E, ROUND, TANH_CLAMP, TANH_P, TANH_Q};
     use std::arch::x86_64::*;
 
     #[inline]
@@ -138,21 +158,25 @@ mod avx2 {
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     fn tanh8(x: __m256) -> __m256 {
+        // max(c, x) / min(c, x) return x when x is NaN, so NaN stays NaN
         let x = _mm256_min_ps(
-            _mm256_set1_ps(15.0),
-            _mm256_max_ps(_mm256_set1_ps(-15.0), x),
+            _mm256_set1_ps(TANH_CLAMP),
+            _mm256_max_ps(_mm256_set1_ps(-TANH_CLAMP), x),
         );
-        let e = exp8(_mm256_add_ps(x, x));
-        let one = _mm256_set1_ps(1.0);
-        let den = _mm256_add_ps(e, one);
-        let rc = _mm256_rcp_ps(den);
-        let rc = _mm256_mul_ps(rc, _mm256_fnmadd_ps(den, rc, _mm256_set1_ps(2.0)));
-        let big = _mm256_mul_ps(_mm256_sub_ps(e, one), rc);
-        let x2 = _mm256_mul_ps(x, x);
-        let small = _mm256_mul_ps(x, _mm256_fnmadd_ps(x2, _mm256_set1_ps(1.0 / 3.0), one));
-        let ax = _mm256_andnot_ps(_mm256_set1_ps(-0.0), x);
-        let is_small = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, _mm256_set1_ps(0.0005));
-        _mm256_blendv_ps(big, small, is_small)
+        let s = _mm256_mul_ps(x, x);
+        let mut p = _mm256_set1_ps(TANH_P[5]);
+        for &c in TANH_P[..5].iter().rev() {
+            p = _mm256_fmadd_ps(p, s, _mm256_set1_ps(c));
+        }
+        let mut q = _mm256_set1_ps(TANH_Q[4]);
+        for &c in TANH_Q[..4].iter().rev() {
+            q = _mm256_fmadd_ps(q, s, _mm256_set1_ps(c));
+        }
+        // 1 / q as a reciprocal estimate with one Newton step (vdivps costs as much as the
+        // rest of the lane's arithmetic)
+        let rc = _mm256_rcp_ps(q);
+        let rc = _mm256_mul_ps(rc, _mm256_fnmadd_ps(q, rc, _mm256_set1_ps(2.0)));
+        _mm256_mul_ps(_mm256_mul_ps(x, p), rc)
     }
 
     /// Applies `$f` to `$v` in lanes of 8; the tail goes through a padded lane so every
