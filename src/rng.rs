@@ -161,7 +161,7 @@ pub fn box_muller(u: [f32; 4]) -> [f32; 4] {
 /// where `box_muller` rounds 2 pi u first. The length must be even; every value must lie in
 /// (0, 1), as `u32_to_unit` gives.
 pub fn box_muller_slice(u: &mut [f32]) {
-    assert!(u.len() % 2 == 0, "box_muller_slice: odd length {}", u.len());
+    assert!(u.len().is_multiple_of(2), "box_muller_slice: odd length {}", u.len());
     #[cfg(target_arch = "x86_64")]
     if crate::nn::act::has_avx2() {
         // SAFETY: the CPU has AVX2 and FMA (checked above)
@@ -380,7 +380,7 @@ mod tests {
             }
         }
         u.extend([0.3, 0.6, 0.9, 0.4]);
-        assert!(u.len() % 16 != 0, "the padded tail must be exercised");
+        assert!(!u.len().is_multiple_of(16), "the padded tail must be exercised");
         let check = |name: &str, z: &[f32]| {
             let mut worst = 0f64;
             let mut worst_libm = 0f64;
