@@ -353,32 +353,28 @@ impl Coupling {
             return;
         }
         let (_, sb) = self.starts();
-        let it = x[..rows * d]
-            .chunks_exact_mut(d)
-            .zip(ld[..rows].iter_mut())
-            .zip(blk.out.chunks_exact(2 * nb))
-            .zip(blk.e.chunks_exact(nb))
-            .zip(blk.s.chunks_exact(nb))
-            .zip(
-                blk.in_b
-                    .chunks_exact_mut(nb)
-                    .zip(blk.out_b.chunks_exact_mut(nb)),
-            );
-        for (((((xr, ldr), out), e), s), (inb, outb)) in it {
-            let t = &out[nb..];
-            let lanes = xr
-                .iter_mut()
-                .skip(sb)
-                .step_by(2)
-                .zip(inb.iter_mut().zip(outb.iter_mut()));
-            for (k, (xi, (ib, ob))) in lanes.enumerate() {
-                let v = f(*xi, e[k], t[k]);
-                *ib = *xi;
-                *ob = v;
-                *xi = v;
+        // plain indices: the zipped skip/step_by iterators kept their state on the stack
+        for r in 0..rows {
+            let xr = &mut x[r * d..(r + 1) * d];
+            let t = &blk.out[r * 2 * nb + nb..(r + 1) * 2 * nb];
+            let e = &blk.e[r * nb..(r + 1) * nb];
+            let inb = &mut blk.in_b[r * nb..(r + 1) * nb];
+            let outb = &mut blk.out_b[r * nb..(r + 1) * nb];
+            for k in 0..nb {
+                let i = sb + 2 * k;
+                let xi = xr[i];
+                let v = f(xi, e[k], t[k]);
+                inb[k] = xi;
+                outb[k] = v;
+                xr[i] = v;
             }
-            for &sk in s {
-                *ldr += sign * sk;
+        }
+        // each row's log-det adds its s in the order k = 0, 1, ..; with rows outermost that
+        // was one chain of dependent adds per row, with k outermost the rows' adds overlap
+        let s = &blk.s[..rows * nb];
+        for k in 0..nb {
+            for (ldr, sr) in ld[..rows].iter_mut().zip(s.chunks_exact(nb)) {
+                *ldr += sign * sr[k];
             }
         }
     }
