@@ -132,6 +132,36 @@ impl Rng {
         }
     }
 
+    /// The uniforms `uniforms` gives (stream, step, traj, particles[r]) for every r, w of them
+    /// (a multiple of 4) in row r of `out` [rows][w]: one trajectory's particles, 8 at a time
+    /// in AVX2 lanes where present (bit for bit the scalar Philox).
+    pub fn uniforms_rows(
+        &self,
+        stream: u32,
+        step: u32,
+        traj: u32,
+        particles: &[u32],
+        w: usize,
+        out: &mut [f32],
+    ) {
+        assert!(
+            w.is_multiple_of(4) && out.len() >= particles.len() * w,
+            "uniforms_rows: {} rows of {w} need a multiple of 4 and {} values, got {}",
+            particles.len(),
+            particles.len() * w,
+            out.len()
+        );
+        #[cfg(target_arch = "x86_64")]
+        if crate::nn::act::has_avx2() {
+            let ctr = [stream, step, traj.wrapping_add(self.traj0)];
+            // SAFETY: the CPU has AVX2 (checked above); out holds rows x w values (asserted)
+            return unsafe { philox_avx2::rows(self.key, ctr, particles, w, out) };
+        }
+        for (r, &p) in particles.iter().enumerate() {
+            self.uniforms(stream, step, traj, p, &mut out[r * w..(r + 1) * w]);
+        }
+    }
+
     /// Fill `out` with uniforms in (0, 1) for an address.
     pub fn uniforms(&self, stream: u32, step: u32, traj: u32, particle: u32, out: &mut [f32]) {
         for (block, chunk) in out.chunks_mut(4).enumerate() {
@@ -161,7 +191,11 @@ pub fn box_muller(u: [f32; 4]) -> [f32; 4] {
 /// where `box_muller` rounds 2 pi u first. The length must be even; every value must lie in
 /// (0, 1), as `u32_to_unit` gives.
 pub fn box_muller_slice(u: &mut [f32]) {
-    assert!(u.len().is_multiple_of(2), "box_muller_slice: odd length {}", u.len());
+    assert!(
+        u.len().is_multiple_of(2),
+        "box_muller_slice: odd length {}",
+        u.len()
+    );
     #[cfg(target_arch = "x86_64")]
     if crate::nn::act::has_avx2() {
         // SAFETY: the CPU has AVX2 and FMA (checked above)
@@ -231,6 +265,84 @@ fn sincos_2pi(u: f32) -> (f32, f32) {
     let sin = if k & 2 != 0 { -sb } else { sb };
     let cos = if (k + 1) & 2 != 0 { -cb } else { cb };
     (cos, sin)
+}
+
+#[cfg(target_arch = "x86_64")]
+mod philox_avx2 {
+    use super::{M0, M1, W0, W1};
+    use std::arch::x86_64::*;
+
+    /// (hi, lo) of the 32 x 32 -> 64 products a_l * m per lane: mul_epu32 takes the even
+    /// lanes, the odd ones shifted down; the halves go back to their lanes by blends.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn mulhilo8(a: __m256i, m: __m256i) -> (__m256i, __m256i) {
+        let even = _mm256_mul_epu32(a, m);
+        let odd = _mm256_mul_epu32(_mm256_srli_epi64::<32>(a), m);
+        let lo = _mm256_blend_epi32::<0b1010_1010>(even, _mm256_slli_epi64::<32>(odd));
+        let hi = _mm256_blend_epi32::<0b1010_1010>(_mm256_srli_epi64::<32>(even), odd);
+        (hi, lo)
+    }
+
+    /// `u32_to_unit` per lane.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn unit8(x: __m256i) -> __m256 {
+        let v = _mm256_cvtepi32_ps(_mm256_srli_epi32::<9>(x));
+        _mm256_mul_ps(
+            _mm256_add_ps(v, _mm256_set1_ps(0.5)),
+            _mm256_set1_ps(1.0 / 8_388_608.0),
+        )
+    }
+
+    /// Philox4x32-10 of the counters [block << 4 | ctr[0], ctr[1], ctr[2], particle] for 8
+    /// particles at a time; see `Rng::uniforms_rows`.
+    #[target_feature(enable = "avx2")]
+    pub fn rows(key: [u32; 2], ctr: [u32; 3], particles: &[u32], w: usize, out: &mut [f32]) {
+        let (m0, m1) = (_mm256_set1_epi32(M0 as i32), _mm256_set1_epi32(M1 as i32));
+        for (c8, ps) in particles.chunks(8).enumerate() {
+            let mut lanes = [0u32; 8];
+            lanes[..ps.len()].copy_from_slice(ps);
+            // SAFETY: lanes holds 8 u32
+            let p = unsafe { _mm256_loadu_si256(lanes.as_ptr() as *const __m256i) };
+            for block in 0..w / 4 {
+                let mut c = [
+                    _mm256_set1_epi32((((block as u32) << 4) | ctr[0]) as i32),
+                    _mm256_set1_epi32(ctr[1] as i32),
+                    _mm256_set1_epi32(ctr[2] as i32),
+                    p,
+                ];
+                let mut k = key;
+                for r in 0..10 {
+                    if r > 0 {
+                        k[0] = k[0].wrapping_add(W0);
+                        k[1] = k[1].wrapping_add(W1);
+                    }
+                    let (hi0, lo0) = mulhilo8(c[0], m0);
+                    let (hi1, lo1) = mulhilo8(c[2], m1);
+                    let k0 = _mm256_set1_epi32(k[0] as i32);
+                    let k1 = _mm256_set1_epi32(k[1] as i32);
+                    c = [
+                        _mm256_xor_si256(_mm256_xor_si256(hi1, c[1]), k0),
+                        lo1,
+                        _mm256_xor_si256(_mm256_xor_si256(hi0, c[3]), k1),
+                        lo0,
+                    ];
+                }
+                let mut u = [[0f32; 8]; 4];
+                for (j, uj) in u.iter_mut().enumerate() {
+                    // SAFETY: uj holds 8 f32
+                    unsafe { _mm256_storeu_ps(uj.as_mut_ptr(), unit8(c[j])) };
+                }
+                for l in 0..ps.len() {
+                    let row = (c8 * 8 + l) * w + 4 * block;
+                    for (j, uj) in u.iter().enumerate() {
+                        out[row + j] = uj[l];
+                    }
+                }
+            }
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -380,7 +492,10 @@ mod tests {
             }
         }
         u.extend([0.3, 0.6, 0.9, 0.4]);
-        assert!(!u.len().is_multiple_of(16), "the padded tail must be exercised");
+        assert!(
+            !u.len().is_multiple_of(16),
+            "the padded tail must be exercised"
+        );
         let check = |name: &str, z: &[f32]| {
             let mut worst = 0f64;
             let mut worst_libm = 0f64;
@@ -420,5 +535,28 @@ mod tests {
         let mut shifted = u[6..1000].to_vec();
         box_muller_slice(&mut shifted);
         assert_eq!(shifted, z[6..1000].to_vec());
+    }
+
+    /// uniforms_rows against `uniforms` per particle: scattered particle indices, row counts
+    /// that end in partial groups of 8, a trajectory offset.
+    #[test]
+    fn uniforms_rows_match_uniforms() {
+        let rng = Rng::new(0x1234_5678_9abc_def0).with_traj_offset(5);
+        for rows in [1usize, 7, 8, 9, 17, 64] {
+            let ps: Vec<u32> = (0..rows as u32).map(|r| r * 37 % 1000 + r / 3).collect();
+            for w in [4usize, 12] {
+                let mut got = vec![f32::NAN; rows * w];
+                rng.uniforms_rows(STREAM_PROPOSAL, 9, 3, &ps, w, &mut got);
+                for (r, &p) in ps.iter().enumerate() {
+                    let mut want = vec![0f32; w];
+                    rng.uniforms(STREAM_PROPOSAL, 9, 3, p, &mut want);
+                    assert_eq!(
+                        &got[r * w..(r + 1) * w],
+                        &want[..],
+                        "rows {rows} w {w} row {r}"
+                    );
+                }
+            }
+        }
     }
 }

@@ -170,16 +170,15 @@ fn sum_in_order<F: Real>(partials: Vec<Vec<F>>, np: usize) -> Vec<F> {
     total
 }
 
-/// Gathers particle g's inputs into row `r` of the block: its ancestor's state, its
-/// trajectory's observation y_t and its proposal noise's uniforms (`noise_rows` turns them into
-/// normals once the block is gathered).
+/// Gathers particle g's inputs into row `r` of the block: its ancestor's state and its
+/// trajectory's observation y_t (`noise_rows` draws the proposal noise once the block is
+/// gathered).
 #[allow(clippy::too_many_arguments)]
 #[inline]
 fn gather<F: Real>(
     blk: &mut NfBlock<F>,
     r: usize,
     g: usize,
-    rng: &Rng,
     t: usize,
     dims: Dims,
     obs: &[F],
@@ -187,25 +186,26 @@ fn gather<F: Real>(
     anc: &[u32],
 ) {
     let Dims { n, d, m, t_len } = dims;
-    let (b, i) = (g / n, g % n);
+    let b = g / n;
     let j = b * n + anc[g] as usize;
     blk.parent[r * d..(r + 1) * d].copy_from_slice(&x_prev[j * d..(j + 1) * d]);
     blk.y[r * m..(r + 1) * m].copy_from_slice(&obs[(b * t_len + t - 1) * m..(b * t_len + t) * m]);
-    let w = d.next_multiple_of(4);
-    rng.uniforms(
-        STREAM_PROPOSAL,
-        t as u32,
-        b as u32,
-        i as u32,
-        &mut blk.unif[r * w..(r + 1) * w],
-    );
 }
 
-/// The block's proposal noise from its gathered uniforms: the normals `Rng::normals` draws for
-/// each particle's address (Box-Muller on the same pairs, in AVX2 lanes, equal to a few ulp).
-fn noise_rows<F: Real>(blk: &mut NfBlock<F>, rows: usize, d: usize) {
-    let w = d.next_multiple_of(4);
-    crate::rng::box_muller_slice(&mut blk.unif[..rows * w]);
+/// The block's proposal noise: for its particles `pids` of trajectory `b`, the normals
+/// `Rng::normals_fast` draws for each address (Philox and Box-Muller 8 particles at a time).
+fn noise_rows<F: Real>(
+    blk: &mut NfBlock<F>,
+    rng: &Rng,
+    t: usize,
+    b: usize,
+    pids: &[u32],
+    d: usize,
+) {
+    let (rows, w) = (pids.len(), d.next_multiple_of(4));
+    let u = &mut blk.unif[..rows * w];
+    rng.uniforms_rows(STREAM_PROPOSAL, t as u32, b as u32, pids, w, u);
+    crate::rng::box_muller_slice(u);
     for r in 0..rows {
         for k in 0..d {
             blk.eps[r * d + k] = F::f(blk.unif[r * w + k]);
@@ -240,11 +240,13 @@ fn run_nf<F: Real>(
                     with_thread_scratch(|blk: &mut NfBlock<F>| {
                         let rows = lc.len();
                         blk.prepare(rows, d, m);
+                        let mut pids = [0u32; CHUNK];
                         for r in 0..rows {
                             let g = bi * n + c * CHUNK + r;
-                            gather(blk, r, g, rng, t, dims, obs, x_prev, anc);
+                            gather(blk, r, g, t, dims, obs, x_prev, anc);
+                            pids[r] = (c * CHUNK + r) as u32;
                         }
-                        noise_rows(blk, rows, d);
+                        noise_rows(blk, rng, t, bi, &pids[..rows], d);
                         nf.propose_weigh_block(p, rows, blk);
                         xc.copy_from_slice(&blk.x[..rows * d]);
                         lc.copy_from_slice(&blk.logr[..rows]);
@@ -289,6 +291,7 @@ fn bwd_nf<F: Real>(
                     with_thread_scratch(|blk: &mut NfBlock<F>| {
                         blk.prepare(CHUNK, d, m);
                         let mut rows_of = [0usize; CHUNK];
+                        let mut pids = [0u32; CHUNK];
                         let count = gc.len() / d;
                         let mut k = 0;
                         while k < count {
@@ -297,7 +300,8 @@ fn bwd_nf<F: Real>(
                                 let g = first + k;
                                 let gx = &dx[g * d..(g + 1) * d];
                                 if contributes(lw[g], du[g], gx) {
-                                    gather(blk, rows, g, rng, t, dims, obs, x_prev, anc);
+                                    gather(blk, rows, g, t, dims, obs, x_prev, anc);
+                                    pids[rows] = (g % n) as u32;
                                     blk.gx[rows * d..(rows + 1) * d].copy_from_slice(gx);
                                     blk.glogr[rows] = du[g];
                                     rows_of[rows] = k;
@@ -306,7 +310,7 @@ fn bwd_nf<F: Real>(
                                 k += 1;
                             }
                             if rows > 0 {
-                                noise_rows(blk, rows, d);
+                                noise_rows(blk, rng, t, bi, &pids[..rows], d);
                                 nf.propose_weigh_bwd_block(p, rows, blk, &mut gp);
                                 for (r, &kk) in rows_of[..rows].iter().enumerate() {
                                     gc[kk * d..(kk + 1) * d]
