@@ -5,6 +5,11 @@
 // log-likelihood against the trajectory's observation encoding of this step (computed on the
 // CPU and uploaded): writes x_t, log r and the cosine, and the encoding itself where P.want = 1
 // (the parity tests).
+//
+// Run axis: R runs side by side, trajectories run-major (P.br per run; P.br = P.b for one
+// run). Run r reads its parameters from sp[r * MZ_NSP4 ..] and its Philox key and first
+// trajectory from runs[4r .. 4r + 3] (key0, key1, traj0, unused), so each run draws the noise
+// it draws alone (P.traj0 is 0: the offset is per run).
 #include "lib/philox.wgsl"
 #include "lib/maze.wgsl"
 
@@ -20,6 +25,8 @@
 @group(0) @binding(8) var<storage, read_write> cosv: array<f32>;
 // [B][N][ENC] the state encodings, written where P.want = 1
 @group(0) @binding(9) var<storage, read_write> senc: array<vec4<f32>>;
+// [R][4] each run's key0, key1, traj0
+@group(0) @binding(10) var<storage, read_write> runs: array<u32>;
 
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
@@ -29,15 +36,17 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     }
     let b = gi / P.n;
     let i = gi - b * P.n;
+    let r = run_of(b);
+    SPB = mz_base(r);
     var xo: vec3<f32>;
     if P.t == 0u {
         xo = vec3<f32>(x_prev[gi * 3u], x_prev[gi * 3u + 1u], x_prev[gi * 3u + 2u]);
     } else {
-        RNG_KEY = vec2<u32>(P.key0, P.key1);
+        RNG_KEY = vec2<u32>(runs[4u * r], runs[4u * r + 1u]);
         let j = b * P.n + anc[gi];
         let parent = vec3<f32>(x_prev[j * 3u], x_prev[j * 3u + 1u], x_prev[j * 3u + 2u]);
         let a = vec3<f32>(act[b * 3u], act[b * 3u + 1u], act[b * 3u + 2u]);
-        let z = rng_normal4(STREAM_PROPOSAL, 0u, P.t, b, i).xyz;
+        let z = rng_normal4(STREAM_PROPOSAL, 0u, P.t, b - r * P.br + runs[4u * r + 2u], i).xyz;
         xo = mz_move(parent, a, z);
     }
     x[gi * 3u] = xo.x;

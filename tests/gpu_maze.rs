@@ -545,3 +545,227 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
     // the workspace keeps its GPU stage for the next call
     assert!(wsg.gpu.is_some());
 }
+
+/// Everything one dispatch of the stage gives a run: x_t, log r, cosines, state encodings,
+/// dL/do after each of two backward calls, and the accumulated state-encoder gradient.
+#[derive(Debug, PartialEq)]
+struct RunOut {
+    x: Vec<f32>,
+    logr: Vec<f32>,
+    cos: Vec<f32>,
+    enc: Vec<f32>,
+    go1: Vec<f32>,
+    go2: Vec<f32>,
+    grads: Vec<f64>,
+}
+
+/// The run axis: R runs (their own parameters, normalisation, filter seed and first
+/// trajectory) in one dispatch against each run in a dispatch of its own, on NaN-poisoned
+/// buffers. The kernels do each run's arithmetic as alone (its block of `sp`, its key, its
+/// chunks summed in the same order), so every output and gradient is bit-identical.
+#[test]
+fn maze_stage_runs_match_single_runs() {
+    let Some(mut multi) = maze_gpu(poisoned()) else {
+        return;
+    };
+    let Some(mut single) = maze_gpu(poisoned()) else {
+        return;
+    };
+    let net = MazeNet::new();
+    // (R, B, N, t): awkward sizes, one large N, one step 0
+    let cases = [
+        (3, 1, 1, 3),
+        (3, 33, 1, 3),
+        (3, 1, 100, 3),
+        (3, 33, 100, 3),
+        (1, 33, 100, 3),
+        (3, 33, 100, 0),
+        (3, 1, 10_003, 2),
+    ];
+    for (k, &(nr, b, n, t)) in cases.iter().enumerate() {
+        let ps: Vec<Vec<f64>> = (0..nr).map(|r| params(&net, 40 + r as u64)).collect();
+        let norms: Vec<MazeNorm> = (0..nr)
+            .map(|r| MazeNorm {
+                pos_scale: 260.0 + 10.0 * r as f32,
+                ..norm()
+            })
+            .collect();
+        let seeds: Vec<u64> = (0..nr).map(|r| SEED + 1000 * r as u64).collect();
+        let traj0s: Vec<usize> = (0..nr).map(|r| 7 * r + k).collect();
+        let ins: Vec<Inputs> = (0..nr)
+            .map(|r| inputs(b, n, t, traj0s[r], 600 + 10 * k as u64 + r as u64))
+            .collect();
+        let gls: Vec<Vec<f32>> = ins
+            .iter()
+            .enumerate()
+            .map(|(r, c)| adjoints(c, 700 + r as u64))
+            .collect();
+        // each run alone
+        let mut alone = Vec::new();
+        for r in 0..nr {
+            let c = &ins[r];
+            single.setup(b, n).unwrap();
+            single.set_params(&net, &ps[r], &norms[r]).unwrap();
+            single
+                .propose_weigh(t, seeds[r], traj0s[r], &c.step(), true)
+                .unwrap();
+            let (x, logr) = single.read_x_logr().unwrap();
+            let (cos, enc) = (single.read_cos().unwrap(), single.read_enc().unwrap());
+            single.begin_backward().unwrap();
+            single.propose_weigh_bwd(&gls[r]).unwrap();
+            let go1 = single.read_go().unwrap();
+            let half: Vec<f32> = gls[r].iter().map(|v| 0.5 * v).collect();
+            single.propose_weigh_bwd(&half).unwrap();
+            let go2 = single.read_go().unwrap();
+            let grads = single.read_grads(&net).unwrap();
+            alone.push(RunOut {
+                x,
+                logr,
+                cos,
+                enc,
+                go1,
+                go2,
+                grads,
+            });
+        }
+        // all runs in one dispatch, rows run-major
+        let cat =
+            |f: &dyn Fn(&Inputs) -> Vec<f32>| -> Vec<f32> { ins.iter().flat_map(f).collect() };
+        let x_prev = cat(&|c| c.x_prev.clone());
+        let act = cat(&|c| c.act.clone());
+        let oenc = cat(&|c| c.oenc.clone());
+        let anc: Vec<u32> = ins.iter().flat_map(|c| c.anc.clone()).collect();
+        let gl: Vec<f32> = gls.concat();
+        let step = MazeStep {
+            x_prev: &x_prev,
+            anc: &anc,
+            act: &act,
+            oenc: &oenc,
+        };
+        multi.setup_runs(nr, b, n).unwrap();
+        assert_eq!(multi.runs(), Some(nr));
+        let pr: Vec<&[f64]> = ps.iter().map(|p| p.as_slice()).collect();
+        let nrefs: Vec<&MazeNorm> = norms.iter().collect();
+        multi.set_params_runs(&net, &pr, &nrefs).unwrap();
+        multi
+            .propose_weigh_runs(t, &seeds, &traj0s, &step, true)
+            .unwrap();
+        let (x, logr) = multi.read_x_logr().unwrap();
+        let (cos, enc) = (multi.read_cos().unwrap(), multi.read_enc().unwrap());
+        multi.begin_backward().unwrap();
+        multi.propose_weigh_bwd(&gl).unwrap();
+        let go1 = multi.read_go().unwrap();
+        let half: Vec<f32> = gl.iter().map(|v| 0.5 * v).collect();
+        multi.propose_weigh_bwd(&half).unwrap();
+        let go2 = multi.read_go().unwrap();
+        let grads = multi.read_grads_runs(&net).unwrap();
+        assert_eq!(grads.len(), nr);
+        let (bn, be) = (b * n, b * ENC);
+        for (r, want) in alone.iter().enumerate() {
+            let got = RunOut {
+                x: x[r * bn * 3..(r + 1) * bn * 3].to_vec(),
+                logr: logr[r * bn..(r + 1) * bn].to_vec(),
+                cos: cos[r * bn..(r + 1) * bn].to_vec(),
+                enc: enc[r * bn * ENC..(r + 1) * bn * ENC].to_vec(),
+                go1: go1[r * be..(r + 1) * be].to_vec(),
+                go2: go2[r * be..(r + 1) * be].to_vec(),
+                grads: grads[r].clone(),
+            };
+            assert!(want.grads.iter().any(|&v| v != 0.0));
+            assert!(
+                got == *want,
+                "R={nr} B={b} N={n} t={t}: run {r} differs from alone"
+            );
+        }
+        // runs differ from each other (their own parameters and noise reached the kernel)
+        if nr > 1 {
+            assert_ne!(alone[0].logr, alone[1].logr);
+        }
+        eprintln!(
+            "runs R={nr} B={b:<3} N={n:<6} t={t}: bit-identical to alone, chunks {:?}",
+            multi.chunks().unwrap()
+        );
+    }
+}
+
+/// A multi-run shape's bad input names what is wrong: the run count of each per-run argument,
+/// a run's parameter length, the one-run calls.
+#[test]
+fn maze_stage_runs_reject_bad_input() {
+    let Some(mut gpu) = maze_gpu(poisoned()) else {
+        return;
+    };
+    let net = MazeNet::new();
+    let p = params(&net, 9);
+    let nm = norm();
+    gpu.setup_runs(3, 2, 10).unwrap();
+    let e = gpu
+        .set_params_runs(&net, &[p.as_slice(), p.as_slice()], &[&nm, &nm, &nm])
+        .unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("the parameter vectors (one per run) holds 2 values, expected 3"),
+        "{e}"
+    );
+    let e = gpu
+        .set_params_runs(&net, &[p.as_slice(); 3], &[&nm])
+        .unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("normalisations (one per run) holds 1"),
+        "{e}"
+    );
+    let short = &p[..p.len() - 1];
+    let e = gpu
+        .set_params_runs(&net, &[p.as_slice(), short, p.as_slice()], &[&nm; 3])
+        .unwrap_err();
+    assert!(
+        e.to_string().contains(&format!(
+            "run 1's parameter vector holds {} values, expected {}",
+            p.len() - 1,
+            p.len()
+        )),
+        "{e}"
+    );
+    let e = gpu.set_params(&net, &p, &nm).unwrap_err();
+    assert!(e.to_string().contains("expected 3"), "{e}");
+    gpu.set_params_runs(&net, &[p.as_slice(); 3], &[&nm; 3])
+        .unwrap();
+    let c = inputs(6, 10, 1, 0, 800);
+    let e = gpu.propose_weigh(1, SEED, 0, &c.step(), false).unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("the filter seeds (one per run) holds 1 values, expected 3"),
+        "{e}"
+    );
+    let e = gpu
+        .propose_weigh_runs(1, &[1, 2, 3], &[0, 0], &c.step(), false)
+        .unwrap_err();
+    assert!(
+        e.to_string().contains("first trajectories (one per run)"),
+        "{e}"
+    );
+    let c2 = inputs(2, 10, 1, 0, 801);
+    let e = gpu
+        .propose_weigh_runs(1, &[1, 2, 3], &[0; 3], &c2.step(), false)
+        .unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("x_prev holds 60 values, expected 180"),
+        "{e}"
+    );
+    gpu.propose_weigh_runs(1, &[1, 2, 3], &[0; 3], &c.step(), false)
+        .unwrap();
+    gpu.begin_backward().unwrap();
+    gpu.propose_weigh_bwd(&vec![0.1; 60]).unwrap();
+    let e = gpu.read_grads(&net).unwrap_err();
+    assert!(e.to_string().contains("use read_grads_runs"), "{e}");
+    assert_eq!(gpu.read_grads_runs(&net).unwrap().len(), 3);
+    let e = gpu.setup_runs(0, 2, 10).unwrap_err();
+    assert!(e.to_string().contains("R = 0"), "{e}");
+    // each run's gradient slices are partitioned as alone, so three runs of 2^16 + 3
+    // particles (alone: a binding's worth of slices on lavapipe) are too many side by side
+    if let Err(e) = gpu.setup_runs(3, 1, (1 << 16) + 3) {
+        assert!(e.to_string().contains("use fewer runs side by side"), "{e}");
+    }
+}

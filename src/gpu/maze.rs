@@ -10,6 +10,14 @@
 //! compares them stage by stage. The draws are the CPU path's: Philox stream 2 at (step,
 //! trajectory + traj0, particle), the first three normals of block 0.
 //!
+//! Run axis (`setup_runs`): R runs of one shape side by side in every dispatch, trajectories
+//! run-major (trajectory b is run b / B's), as `GpuBackend::setup_runs` lays out Experiment 1:
+//! the parameter buffer holds [R][NSP] (each run's state encoder and normalisation), the run
+//! table [R][4] each run's Philox key and first trajectory, so a run draws the noise it draws
+//! alone; its backward chunks are partitioned as alone and `reduce_grads` sums each run's in
+//! the same order, so each run's outputs and gradient are bit for bit what it gets alone.
+//! One run is the plain `setup`.
+//!
 //! Dispatches go through a `GpuBackend` without a model (its uniform ring, encoder and
 //! read-backs); the gradient slices are reduced by reduce_grads_blocks and reduce_grads.
 use super::backend::GpuBackend;
@@ -19,11 +27,11 @@ use super::plan::{chunk_cap, gpart_len, traj_chunks};
 use super::{GpuError, GpuOptions};
 use crate::maze::model::{MazeNet, MazeNorm, ENC};
 use crate::real::Real;
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 
 /// Floats of the state encoder's parameters (one gradient slice), as lib/maze.wgsl's MZ_NSE.
 pub const NSE: usize = 11056;
-/// Floats of the parameter binding: the state encoder's parameters, then the normalisation.
+/// Floats of one run's parameter block: the state encoder's parameters, then the normalisation.
 const NSP: usize = NSE + 4;
 /// Offsets in floats of se.fc{0..3}.{w,b} in a slice, as lib/maze.wgsl's MZ_* (in vec4s there).
 const SE_OFFSETS: [(&str, usize); 8] = [
@@ -69,7 +77,20 @@ pub fn se_offset(net: &MazeNet) -> Result<usize, GpuError> {
     Ok(first)
 }
 
+/// The kernels' header for R runs: one run's parameters as a uniform at constant offsets
+/// (llvmpipe reads those once for all lanes), R > 1 runs' as storage [R][NSP]
+/// (preprocess::maze_params_decl).
+fn kernel_header(r: usize) -> &'static str {
+    if r == 1 {
+        "const MZ_ONE_RUN: bool = true;\n"
+    } else {
+        ""
+    }
+}
+
 struct Bufs {
+    /// Runs, trajectories per run, particles per trajectory.
+    r: usize,
     b: usize,
     n: usize,
     /// Chunks per trajectory and particles per chunk of the backward.
@@ -90,27 +111,31 @@ struct Bufs {
     gpart: wgpu::Buffer,
     grads: wgpu::Buffer,
     lcheck: wgpu::Buffer,
+    runs: wgpu::Buffer,
 }
 
-/// Inputs of one step of `MazeGpu::propose_weigh`.
+/// Inputs of one step of `MazeGpu::propose_weigh`, runs one after the other (R = 1 for
+/// `setup`): trajectory rows are [R x B], run-major.
 pub struct MazeStep<'a> {
-    /// x_{t-1} [B][N][3] (t >= 1), or x_0 itself (t = 0).
+    /// x_{t-1} [R x B][N][3] (t >= 1), or x_0 itself (t = 0).
     pub x_prev: &'a [f32],
-    /// Ancestors [B][N] (t >= 1; ignored at t = 0).
+    /// Ancestors [R x B][N] (t >= 1; ignored at t = 0), indices within the trajectory.
     pub anc: &'a [u32],
-    /// The step's odometry [B][3].
+    /// The step's odometry [R x B][3].
     pub act: &'a [f32],
-    /// The step's observation encodings [B][ENC].
+    /// The step's observation encodings [R x B][ENC].
     pub oenc: &'a [f32],
 }
 
-/// The maze stage's kernels and buffers for one shape (B trajectories of N particles).
+/// The maze stage's kernels and buffers for one shape (R runs of B trajectories of N
+/// particles).
 pub struct MazeGpu {
     be: GpuBackend,
     opts: GpuOptions,
-    fwd: Arc<Kernel>,
+    /// The forward of the current shape's parameter binding (`kernel_header`), set by setup.
+    fwd: Option<Arc<Kernel>>,
     /// Compiled on first use: a forward alone never needs it.
-    bwd: OnceLock<Arc<Kernel>>,
+    bwd: Option<Arc<Kernel>>,
     reduce_blocks: Arc<Kernel>,
     reduce: Arc<Kernel>,
     bufs: Option<Bufs>,
@@ -151,14 +176,13 @@ impl MazeGpu {
     pub fn new(opts: &GpuOptions) -> Result<MazeGpu, GpuError> {
         let be = GpuBackend::new(opts)?;
         let ctx = &be.ctx;
-        let fwd = ctx.kernel("maze_propose_weigh", "", "", 9)?;
         let reduce_blocks = ctx.kernel("reduce_grads_blocks", "", "", 2)?;
         let reduce = ctx.kernel("reduce_grads", "", "", 2)?;
         Ok(MazeGpu {
             be,
             opts: opts.clone(),
-            fwd,
-            bwd: OnceLock::new(),
+            fwd: None,
+            bwd: None,
             reduce_blocks,
             reduce,
             bufs: None,
@@ -174,18 +198,33 @@ impl MazeGpu {
         self.bufs.as_ref().map(|s| (s.ncr, s.chunk))
     }
 
-    /// Buffers for B trajectories of N particles (kept when the shape is unchanged).
+    /// Buffers for B trajectories of N particles (kept when the shape is unchanged): one run.
     pub fn setup(&mut self, b: usize, n: usize) -> Result<(), GpuError> {
-        if b == 0 || n == 0 {
+        self.setup_runs(1, b, n)
+    }
+
+    /// Buffers for R runs of B trajectories of N particles each (kept when the shape is
+    /// unchanged). Each run's backward chunks are partitioned as alone, so the runs' gradient
+    /// slices together must fit one binding.
+    pub fn setup_runs(&mut self, r: usize, b: usize, n: usize) -> Result<(), GpuError> {
+        if r == 0 || b == 0 || n == 0 {
             return Err(GpuError::Usage(format!(
-                "maze stage: needs at least one trajectory and one particle, got B = {b}, N = {n}"
+                "maze stage: needs at least one run, one trajectory and one particle, got \
+                 R = {r}, B = {b}, N = {n}"
             )));
         }
-        if self.bufs.as_ref().is_some_and(|s| s.b == b && s.n == n) {
+        if self
+            .bufs
+            .as_ref()
+            .is_some_and(|s| s.r == r && s.b == b && s.n == n)
+        {
             return Ok(());
         }
         self.bufs = None;
         let ctx = self.be.ctx.clone();
+        // one run keeps its block in a uniform (lib/maze_params), so the kernels differ
+        self.fwd = Some(ctx.kernel("maze_propose_weigh", kernel_header(r), "", 10)?);
+        self.bwd = None;
         let lim = ctx
             .limits
             .max_storage_buffer_binding_size
@@ -193,20 +232,33 @@ impl MazeGpu {
         let software = self.be.adapter_is_software() && !self.opts.hardware_shapes;
         let cap = chunk_cap(self.opts.max_chunk_len, software);
         let (ncr, chunk) = traj_chunks(b, n, NSE, cap, self.opts.max_chunks, lim);
-        let nchunks = b * ncr;
-        let bn = b * n;
+        let nchunks = r * b * ncr;
+        let need = 4 * (nchunks * NSE) as u64;
+        if need > lim {
+            return Err(GpuError::Usage(format!(
+                "maze stage: {r} runs' gradient slices ({nchunks} chunks of {NSE} floats, {need} \
+                 bytes) exceed the adapter's {lim}-byte binding; use fewer runs side by side"
+            )));
+        }
+        let bn = r * b * n;
+        let rb = r * b;
         let f = |n: usize| 4 * n as u64;
-        let gp = gpart_len(nchunks, 1, NSE).max(gpart_len(nchunks, b, ENC));
+        let gp = gpart_len(nchunks, r, NSE).max(gpart_len(nchunks, rb, ENC));
         let s = Bufs {
+            r,
             b,
             n,
             ncr,
             chunk,
-            sp: ctx.params_buffer(f(NSP))?,
-            oenc: ctx.storage("maze oenc", f(b * ENC))?,
+            sp: if r == 1 {
+                ctx.params_buffer(f(NSP))?
+            } else {
+                ctx.storage("maze params", f(r * NSP))?
+            },
+            oenc: ctx.storage("maze oenc", f(rb * ENC))?,
             x_prev: ctx.storage("maze x_prev", f(bn * 3))?,
             anc: ctx.storage("maze anc", f(bn))?,
-            act: ctx.storage("maze act", f(b * 3))?,
+            act: ctx.storage("maze act", f(rb * 3))?,
             x: ctx.storage("maze x", f(bn * 3))?,
             logr: ctx.storage("maze logr", f(bn))?,
             cos: ctx.storage("maze cos", f(bn))?,
@@ -215,8 +267,9 @@ impl MazeGpu {
             gacc: ctx.storage("maze gacc", f(nchunks * NSE))?,
             goacc: ctx.storage("maze goacc", f(nchunks * ENC))?,
             gpart: ctx.storage("maze gpart", f(gp))?,
-            grads: ctx.storage("maze grads", f(NSE.max(b * ENC)))?,
+            grads: ctx.storage("maze grads", f((r * NSE).max(rb * ENC)))?,
             lcheck: ctx.storage("maze lcheck", 4)?,
+            runs: ctx.storage("maze runs", f(4 * r))?,
         };
         if self.opts.fill_garbage {
             let nan = 0x7FC0_DEADu32;
@@ -225,13 +278,18 @@ impl MazeGpu {
             ]
             .iter()
             .map(|b| ((*b).clone(), nan))
-            .chain([(s.anc.clone(), 0xDEAD_BEEF)])
+            .chain([(s.anc.clone(), 0xDEAD_BEEF), (s.runs.clone(), 0xDEAD_BEEF)])
             .collect();
             self.be.fill_buffers(&list)?;
         }
         self.be.write_raw(&s.lcheck, &[0u8; 4])?;
         self.bufs = Some(s);
         Ok(())
+    }
+
+    /// Runs of the current shape (1 after `setup`).
+    pub fn runs(&self) -> Option<usize> {
+        self.bufs.as_ref().map(|s| s.r)
     }
 
     fn bufs(&self) -> Result<&Bufs, GpuError> {
@@ -241,31 +299,56 @@ impl MazeGpu {
     }
 
     /// Upload the state encoder's parameters (from the model's whole vector `p`) and the
-    /// feature normalisation.
+    /// feature normalisation of a one-run shape.
     pub fn set_params<F: Real>(
         &mut self,
         net: &MazeNet,
         p: &[F],
         norm: &MazeNorm,
     ) -> Result<(), GpuError> {
-        need_len("the parameter vector", p.len(), net.n_params())?;
+        self.set_params_runs(net, &[p], &[norm])
+    }
+
+    /// Upload each run's state-encoder parameters (from its whole vector `ps[r]`) and feature
+    /// normalisation `norms[r]` into the run's block.
+    pub fn set_params_runs<F: Real>(
+        &mut self,
+        net: &MazeNet,
+        ps: &[&[F]],
+        norms: &[&MazeNorm],
+    ) -> Result<(), GpuError> {
+        let nr = self.bufs()?.r;
+        need_len("the parameter vectors (one per run)", ps.len(), nr)?;
+        need_len("the normalisations (one per run)", norms.len(), nr)?;
         let off = se_offset(net)?;
-        let mut v: Vec<f32> = p[off..off + NSE].iter().map(|x| x.to64() as f32).collect();
-        v.extend([norm.pos_mean[0], norm.pos_mean[1], norm.pos_scale, 0.0]);
-        finite("the state encoder's parameters and normalisation", &v)?;
-        if norm.pos_scale <= 0.0 {
-            return Err(GpuError::Usage(format!(
-                "maze stage: the position scale must be positive, got {}",
-                norm.pos_scale
-            )));
+        let mut v: Vec<f32> = Vec::with_capacity(nr * NSP);
+        for (r, (p, norm)) in ps.iter().zip(norms).enumerate() {
+            need_len(
+                &format!("run {r}'s parameter vector"),
+                p.len(),
+                net.n_params(),
+            )?;
+            let v0 = v.len();
+            v.extend(p[off..off + NSE].iter().map(|x| x.to64() as f32));
+            v.extend([norm.pos_mean[0], norm.pos_mean[1], norm.pos_scale, 0.0]);
+            finite(
+                &format!("run {r}'s state encoder parameters and normalisation"),
+                &v[v0..],
+            )?;
+            if norm.pos_scale <= 0.0 {
+                return Err(GpuError::Usage(format!(
+                    "maze stage: run {r}'s position scale must be positive, got {}",
+                    norm.pos_scale
+                )));
+            }
         }
         let sp = self.bufs()?.sp.clone();
         self.be.write_raw(&sp, bytemuck::cast_slice(&v))
     }
 
-    /// Record step t's propose_weigh: x_t, log r and the cosines (and the state encodings when
-    /// `keep_enc`) from `inp`, with the filter's `seed` and the block's first trajectory
-    /// `traj0` in the whole problem (the CPU path's `Rng::with_traj_offset`).
+    /// Record step t's propose_weigh of a one-run shape: x_t, log r and the cosines (and the
+    /// state encodings when `keep_enc`) from `inp`, with the filter's `seed` and the block's
+    /// first trajectory `traj0` in the whole problem (the CPU path's `Rng::with_traj_offset`).
     pub fn propose_weigh(
         &mut self,
         t: usize,
@@ -274,22 +357,51 @@ impl MazeGpu {
         inp: &MazeStep,
         keep_enc: bool,
     ) -> Result<(), GpuError> {
+        self.propose_weigh_runs(t, &[seed], &[traj0], inp, keep_enc)
+    }
+
+    /// `propose_weigh` for every run in one dispatch: run r with filter seed `seeds[r]` and
+    /// first trajectory `traj0s[r]`, its rows of `inp` (run-major) as it would be alone.
+    pub fn propose_weigh_runs(
+        &mut self,
+        t: usize,
+        seeds: &[u64],
+        traj0s: &[usize],
+        inp: &MazeStep,
+        keep_enc: bool,
+    ) -> Result<(), GpuError> {
         let s = self.bufs()?;
-        let (b, n) = (s.b, s.n);
-        need_len("x_prev", inp.x_prev.len(), b * n * 3)?;
-        need_len("the actions", inp.act.len(), b * 3)?;
-        need_len("the observation encodings", inp.oenc.len(), b * ENC)?;
+        let (nr, b, n) = (s.r, s.b, s.n);
+        let rb = nr * b;
+        need_len("the filter seeds (one per run)", seeds.len(), nr)?;
+        need_len("the first trajectories (one per run)", traj0s.len(), nr)?;
+        need_len("x_prev", inp.x_prev.len(), rb * n * 3)?;
+        need_len("the actions", inp.act.len(), rb * 3)?;
+        need_len("the observation encodings", inp.oenc.len(), rb * ENC)?;
         finite("x_prev", inp.x_prev)?;
         finite("the actions", inp.act)?;
         finite("the observation encodings", inp.oenc)?;
         if t > 0 {
-            need_len("the ancestors", inp.anc.len(), b * n)?;
+            need_len("the ancestors", inp.anc.len(), rb * n)?;
             if let Some(i) = inp.anc.iter().position(|&a| a as usize >= n) {
                 return Err(GpuError::Usage(format!(
                     "maze stage: ancestor {i} is {}, not below N = {n}",
                     inp.anc[i]
                 )));
             }
+        }
+        let mut tab = Vec::with_capacity(4 * nr);
+        for (r, (&seed, &traj0)) in seeds.iter().zip(traj0s).enumerate() {
+            let t0 = u32::try_from(traj0)
+                .ok()
+                .filter(|&v| v.checked_add(b as u32).is_some())
+                .ok_or_else(|| {
+                    GpuError::Usage(format!(
+                        "maze stage: run {r}'s first trajectory {traj0} leaves no room for its \
+                         {b} trajectories in the 32-bit trajectory counter"
+                    ))
+                })?;
+            tab.extend([seed as u32, (seed >> 32) as u32, t0, 0]);
         }
         let bufs = [
             s.sp.clone(),
@@ -301,6 +413,7 @@ impl MazeGpu {
             s.logr.clone(),
             s.cos.clone(),
             s.senc.clone(),
+            s.runs.clone(),
         ];
         self.be
             .write_raw(&bufs[1], bytemuck::cast_slice(inp.oenc))?;
@@ -310,24 +423,24 @@ impl MazeGpu {
             self.be.write_raw(&bufs[3], bytemuck::cast_slice(inp.anc))?;
         }
         self.be.write_raw(&bufs[4], bytemuck::cast_slice(inp.act))?;
+        self.be.write_raw(&bufs[9], bytemuck::cast_slice(&tab))?;
+        // the keys and trajectory offsets are per run (the run table); P.traj0 stays 0
         let p = Params {
-            b: b as u32,
+            b: rb as u32,
             n: n as u32,
             t: t as u32,
-            key0: seed as u32,
-            key1: (seed >> 32) as u32,
-            traj0: traj0 as u32,
+            br: b as u32,
             want: keep_enc as u32,
             probe: 2,
             ..Default::default()
         };
-        let fwd = self.fwd.clone();
+        let fwd = self.fwd.clone().expect("setup compiles the forward");
         self.be.dispatch(
             &fwd,
             "maze_propose_weigh",
             p,
             &bufs.each_ref(),
-            groups(b * n),
+            groups(rb * n),
         )
     }
 
@@ -337,10 +450,10 @@ impl MazeGpu {
         Ok(bytemuck::cast_slice(&raw).to_vec())
     }
 
-    /// x_t [B][N][3] and log r [B][N] of the last propose_weigh, in one read-back.
+    /// x_t [R x B][N][3] and log r [R x B][N] of the last propose_weigh, in one read-back.
     pub fn read_x_logr(&mut self) -> Result<(Vec<f32>, Vec<f32>), GpuError> {
         let s = self.bufs()?;
-        let bn = (s.b * s.n) as u64;
+        let bn = (s.r * s.b * s.n) as u64;
         let (xb, lb) = (s.x.clone(), s.logr.clone());
         self.be.flush()?;
         let mut parts = self
@@ -355,40 +468,40 @@ impl MazeGpu {
         ))
     }
 
-    /// x_t [B][N][3] of the last propose_weigh.
+    /// x_t [R x B][N][3] of the last propose_weigh.
     pub fn read_x(&mut self) -> Result<Vec<f32>, GpuError> {
         let s = self.bufs()?;
-        let (buf, len) = (s.x.clone(), s.b * s.n * 3);
+        let (buf, len) = (s.x.clone(), s.r * s.b * s.n * 3);
         self.read("maze x", &buf, len)
     }
 
-    /// log r [B][N].
+    /// log r [R x B][N].
     pub fn read_logr(&mut self) -> Result<Vec<f32>, GpuError> {
         let s = self.bufs()?;
-        let (buf, len) = (s.logr.clone(), s.b * s.n);
+        let (buf, len) = (s.logr.clone(), s.r * s.b * s.n);
         self.read("maze log r", &buf, len)
     }
 
-    /// cos(e_o, e_s) [B][N].
+    /// cos(e_o, e_s) [R x B][N].
     pub fn read_cos(&mut self) -> Result<Vec<f32>, GpuError> {
         let s = self.bufs()?;
-        let (buf, len) = (s.cos.clone(), s.b * s.n);
+        let (buf, len) = (s.cos.clone(), s.r * s.b * s.n);
         self.read("maze cos", &buf, len)
     }
 
-    /// The state encodings [B][N][ENC] (written by a propose_weigh with `keep_enc`).
+    /// The state encodings [R x B][N][ENC] (written by a propose_weigh with `keep_enc`).
     pub fn read_enc(&mut self) -> Result<Vec<f32>, GpuError> {
         let s = self.bufs()?;
-        let (buf, len) = (s.senc.clone(), s.b * s.n * ENC);
+        let (buf, len) = (s.senc.clone(), s.r * s.b * s.n * ENC);
         self.read("maze state encodings", &buf, len)
     }
 
-    /// Upload step t's particles x_t [B][N][3] and observation encodings [B][ENC] for a
+    /// Upload step t's particles x_t [R x B][N][3] and observation encodings [R x B][ENC] for a
     /// backward of a step other than the last propose_weigh's (the host keeps the tape).
     pub fn load_step(&mut self, x: &[f32], oenc: &[f32]) -> Result<(), GpuError> {
         let s = self.bufs()?;
-        need_len("x_t", x.len(), s.b * s.n * 3)?;
-        need_len("the observation encodings", oenc.len(), s.b * ENC)?;
+        need_len("x_t", x.len(), s.r * s.b * s.n * 3)?;
+        need_len("the observation encodings", oenc.len(), s.r * s.b * ENC)?;
         finite("x_t", x)?;
         finite("the observation encodings", oenc)?;
         let (xb, ob) = (s.x.clone(), s.oenc.clone());
@@ -403,18 +516,20 @@ impl MazeGpu {
         Ok(())
     }
 
-    /// Record the backward of the last propose_weigh's log r from `glogr` = dL/dlog r [B][N]:
-    /// adds the state encoder's gradient into the slices and leaves this step's dL/do for
-    /// `read_go`.
+    /// Record the backward of the last propose_weigh's log r from `glogr` = dL/dlog r
+    /// [R x B][N]: adds each run's state-encoder gradient into its slices and leaves this
+    /// step's dL/do for `read_go`.
     pub fn propose_weigh_bwd(&mut self, glogr: &[f32]) -> Result<(), GpuError> {
         let s = self.bufs()?;
-        need_len("dL/dlog r", glogr.len(), s.b * s.n)?;
+        need_len("dL/dlog r", glogr.len(), s.r * s.b * s.n)?;
         finite("dL/dlog r", glogr)?;
-        let k = match self.bwd.get() {
+        let k = match &self.bwd {
             Some(k) => k.clone(),
             None => {
-                let k = self.be.ctx.kernel("maze_propose_weigh_bwd", "", "", 7)?;
-                self.bwd.get_or_init(|| k).clone()
+                let h = kernel_header(self.bufs()?.r);
+                let k = self.be.ctx.kernel("maze_propose_weigh_bwd", h, "", 7)?;
+                self.bwd = Some(k.clone());
+                k
             }
         };
         let s = self.bufs()?;
@@ -427,10 +542,11 @@ impl MazeGpu {
             s.goacc.clone(),
             s.lcheck.clone(),
         ];
-        let nchunks = s.b * s.ncr;
+        let nchunks = s.r * s.b * s.ncr;
         let p = Params {
-            b: s.b as u32,
+            b: (s.r * s.b) as u32,
             n: s.n as u32,
+            br: s.b as u32,
             nchunks: nchunks as u32,
             chunk: s.chunk as u32,
             ncr: s.ncr as u32,
@@ -451,7 +567,7 @@ impl MazeGpu {
     /// in chunk order into grads [nchunks / ncr][np] and read them.
     fn reduce(&mut self, src: &wgpu::Buffer, ncr: usize, np: usize) -> Result<Vec<f32>, GpuError> {
         let s = self.bufs()?;
-        let nchunks = s.b * s.ncr;
+        let nchunks = s.r * s.b * s.ncr;
         let rows = nchunks / ncr;
         let nblk = ncr.div_ceil(super::plan::REDUCE_BLOCK);
         let (gpart, grads) = (s.gpart.clone(), s.grads.clone());
@@ -474,7 +590,7 @@ impl MazeGpu {
         self.read("maze gradient", &grads, rows * np)
     }
 
-    /// dL/do [B][ENC] of the last propose_weigh_bwd (llvmpipe's loop limit is checked by
+    /// dL/do [R x B][ENC] of the last propose_weigh_bwd (llvmpipe's loop limit is checked by
     /// `read_grads`, for the whole backward).
     pub fn read_go(&mut self) -> Result<Vec<f32>, GpuError> {
         let s = self.bufs()?;
@@ -482,19 +598,36 @@ impl MazeGpu {
         self.reduce(&src, ncr, ENC)
     }
 
-    /// The state encoder's gradient accumulated since `begin_backward`, as a vector over all
-    /// of the model's parameters (zero outside the state encoder).
+    /// The state encoder's gradient accumulated since `begin_backward` of a one-run shape, as
+    /// a vector over all of the model's parameters (zero outside the state encoder).
     pub fn read_grads(&mut self, net: &MazeNet) -> Result<Vec<f64>, GpuError> {
+        let nr = self.bufs()?.r;
+        if nr != 1 {
+            return Err(GpuError::Usage(format!(
+                "maze stage: read_grads reads one run's gradient and the stage holds {nr} runs; \
+                 use read_grads_runs"
+            )));
+        }
+        Ok(self.read_grads_runs(net)?.pop().unwrap())
+    }
+
+    /// Each run's state-encoder gradient accumulated since `begin_backward` (its own chunks,
+    /// summed in the order it sums them alone), as vectors over all of the model's parameters.
+    pub fn read_grads_runs(&mut self, net: &MazeNet) -> Result<Vec<Vec<f64>>, GpuError> {
         let s = self.bufs()?;
-        let (src, nchunks) = (s.gacc.clone(), s.b * s.ncr);
-        let g = self.reduce(&src, nchunks, NSE)?;
+        let (src, per_run) = (s.gacc.clone(), s.b * s.ncr);
+        let g = self.reduce(&src, per_run, NSE)?;
         self.check_loop_limit()?;
         let off = se_offset(net)?;
-        let mut out = vec![0.0; net.n_params()];
-        for (o, &v) in out[off..off + NSE].iter_mut().zip(&g) {
-            *o = v as f64;
-        }
-        Ok(out)
+        Ok(g.chunks(NSE)
+            .map(|gr| {
+                let mut out = vec![0.0; net.n_params()];
+                for (o, &v) in out[off..off + NSE].iter_mut().zip(gr) {
+                    *o = v as f64;
+                }
+                out
+            })
+            .collect())
     }
 
     /// An error when llvmpipe's loop limit cut the backward short (its results would be wrong).
@@ -543,7 +676,7 @@ mod tests {
         assert_eq!(konst("MZ_NSE"), NSE);
         assert_eq!(4 * konst("MZ_NORM"), NSE);
         assert_eq!(konst("MZ_ENC"), ENC);
-        assert!(src.contains(&format!("array<vec4<f32>, {}>", NSP / 4)));
+        assert_eq!(4 * konst("MZ_NSP4"), NSP);
         // a layout the kernels were not written for is an error, not wrong numbers
         let mut other = net.clone();
         other.layout.entries.retain(|e| e.name != "se.fc2.b");
