@@ -252,9 +252,9 @@ struct ExpMazeArgs {
     #[arg(long, value_enum, default_value = "cpu")]
     backend: MazeBackend,
     /// Train up to K consecutive unfinished runs side by side, one thread each; each run's
-    /// result is the same as alone. The maze kernels have no run axis: on the GPU path every
-    /// run dispatches its own per-particle stage (K runs overlap their CPU and GPU work, not
-    /// one dispatch for all K).
+    /// result is the same as alone. On the GPU path every run dispatches its own per-particle
+    /// stage (K runs overlap their CPU and GPU work); the stage's run axis
+    /// (gpu::maze::MazeGpu::setup_runs) is not used here.
     #[arg(long, value_name = "K", default_value_t = 1)]
     batch_runs: usize,
     /// Output folder; a sweep started again with the same folder resumes.

@@ -387,9 +387,10 @@ pub fn run_sweep(
 }
 
 /// `run_sweep` training up to `batch_runs` consecutive unfinished runs side by side, one
-/// thread each (all runs share the data, the maze and the shapes). The kernels have no run
-/// axis: on the GPU path each run's blocks dispatch the per-particle stage for their own
-/// trajectories, on GPU contexts from the shared workspace pool. Every run's result is the
+/// thread each (all runs share the data, the maze and the shapes). On the GPU path each run's
+/// blocks dispatch the per-particle stage for their own trajectories, on one-run GPU contexts
+/// from the shared workspace pool (the stage's run axis, `MazeGpu::setup_runs`, is not used
+/// here). Every run's result is the
 /// one it gets alone: a run's arithmetic does not depend on what trains beside it.
 pub fn run_sweep_with(
     cfg: &MazeConfig,
