@@ -769,3 +769,113 @@ fn maze_stage_runs_reject_bad_input() {
         assert!(e.to_string().contains("use fewer runs side by side"), "{e}");
     }
 }
+
+/// Three runs' blocks through one `maze::group::MazeGroup` (one multi-run dispatch per step,
+/// each run on its own thread) against each block alone on its own one-run stage: losses,
+/// estimates and gradients bit-identical. Run 2 leaves after its first block, so the second
+/// block holds two runs.
+#[test]
+fn maze_group_blocks_match_blocks_alone() {
+    use sdpf::maze::dpf::{run_block, run_block_on, Block, DpfConfig, LossWeights, Stage};
+    use sdpf::maze::dpf::{BlockOut, Workspace};
+    use sdpf::maze::group::MazeGroup;
+    let Some(gpu) = maze_gpu(poisoned()) else {
+        return;
+    };
+    let maze = sdpf::maze::Maze::load("nav01").unwrap();
+    let data = sdpf::maze::simulate(&maze, 4, 6, 7, sdpf::maze::SimOptions::default());
+    let nm = MazeNorm::from_train(&data);
+    let net = MazeNet::new();
+    let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
+    let cfg = DpfConfig {
+        particles: 50,
+        kappa: 1.0,
+        alpha: 0.5,
+        pl_block: 3,
+        dropout: 0.2,
+        gpu: true,
+    };
+    let w = LossWeights {
+        sup: 1.0,
+        elbo: 0.5,
+        pl: 0.3,
+        ae: 0.1,
+    };
+    let ps: Vec<Vec<f32>> = (0..3)
+        .map(|r| params(&net, 20 + r).iter().map(|&v| v as f32).collect())
+        .collect();
+    let blocks: [&[usize]; 2] = [&[0, 2], &[1, 3]];
+    let blk = |r: usize, k: usize| Block {
+        data: &data,
+        trajs: blocks[k],
+        mask: Some(&mask),
+        b_all: 4,
+        n_lab_all: 14,
+        seed: 5 + 100 * r as u64,
+        traj0: 2 * k,
+        dropout_seed: Some(11 + r as u64),
+    };
+    let nblocks = |r: usize| if r == 2 { 1 } else { 2 };
+    let result = |o: BlockOut, g: Vec<f32>| (o.loss, o.xhat, g);
+    let mut ws = Workspace::default();
+    ws.gpu = Some(gpu);
+    let mut alone = Vec::new();
+    for (r, p) in ps.iter().enumerate() {
+        for k in 0..nblocks(r) {
+            let mut g = vec![0f32; p.len()];
+            let o = run_block(
+                &net,
+                p,
+                &nm,
+                &cfg,
+                &blk(r, k),
+                &w,
+                Some(&mut g),
+                false,
+                &mut ws,
+            )
+            .unwrap();
+            alone.push(result(o, g));
+        }
+    }
+    let group = MazeGroup::new(&net, 3, &poisoned());
+    let together: Vec<_> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..3)
+            .map(|r| {
+                let (group, ps, nm, cfg, w, net) = (&group, &ps, &nm, &cfg, &w, &net);
+                let blk = &blk;
+                s.spawn(move || {
+                    let mut m = group.member(r);
+                    let mut ws = Workspace::default();
+                    (0..nblocks(r))
+                        .map(|k| {
+                            let mut g = vec![0f32; ps[r].len()];
+                            let o = run_block_on(
+                                net,
+                                &ps[r],
+                                nm,
+                                cfg,
+                                &blk(r, k),
+                                w,
+                                Some(&mut g),
+                                false,
+                                &mut ws,
+                                Some(&mut m as &mut dyn Stage),
+                            )
+                            .unwrap();
+                            result(o, g)
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        hs.into_iter().flat_map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(together.len(), alone.len());
+    for (i, (a, b)) in together.iter().zip(&alone).enumerate() {
+        assert!(a.2.iter().any(|&v| v != 0.0));
+        assert!(a == b, "block {i}: the group's result differs from alone");
+    }
+    // one dispatch per step for all runs of a block: 3 runs in the first, 2 in the second
+    assert_eq!(group.dispatches(), (2 * data.t_len, 3));
+}

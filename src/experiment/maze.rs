@@ -2,7 +2,8 @@
 //! the five methods over labelled ratios, lambdas and seeds, with per-run files and resume
 //! (`experiment::store`), and the reference lines (the untrained filter, dead reckoning).
 use super::store::RunStore;
-use crate::maze::dpf::DpfConfig;
+use crate::maze::dpf::{DpfConfig, Stage};
+use crate::maze::group::{MazeGroup, Member};
 use crate::maze::model::{MazeNet, MazeNorm};
 use crate::maze::train::{
     self as mtrain, dead_reckoning, label_mask, metrics, MazeCurvePoint, MazeMethod, MazeMetrics,
@@ -427,35 +428,41 @@ pub fn run_sweep_with(
     let keys = cfg.runs();
     let total = keys.len();
     let max_ratio = cfg.ratios.iter().copied().fold(0.0, f64::max);
-    let train_one = |key: &MazeRunKey| -> Result<(MazeRunResult, Vec<f32>), String> {
-        let start = std::time::Instant::now();
-        let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
-        let tc = cfg.train_config(key);
-        let res = mtrain::train(
-            &net,
-            &norm,
-            &train,
-            &val,
-            &mask,
-            key.method,
-            &tc,
-            &mut |_| {},
-        )
-        .map_err(|e| format!("run {}: {e}", key.id()))?;
-        let test_m = mtrain::evaluate(&net, &res.params, &norm, &test, &dpf, block, EVAL_SEED)
-            .map_err(|e| format!("run {} (test): {e}", key.id()))?;
-        let r = MazeRunResult {
-            key: *key,
-            initial_val: res.curve[0].val,
-            best_val: res.best_val,
-            best_epoch: res.best_epoch,
-            test: test_m,
-            labels: mask.iter().filter(|&&m| m).count(),
-            seconds: start.elapsed().as_secs_f64(),
-            curve: res.curve,
+    // on the GPU path the runs of a group train through one multi-run stage
+    // (maze::group); the member leaves the group when its training ends, before the test
+    let train_one =
+        |key: &MazeRunKey, member: Option<Member>| -> Result<(MazeRunResult, Vec<f32>), String> {
+            let start = std::time::Instant::now();
+            let mut member = member;
+            let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
+            let tc = cfg.train_config(key);
+            let res = mtrain::train_on(
+                &net,
+                &norm,
+                &train,
+                &val,
+                &mask,
+                key.method,
+                &tc,
+                &mut |_| {},
+                member.as_mut().map(|m| m as &mut dyn Stage),
+            )
+            .map_err(|e| format!("run {}: {e}", key.id()))?;
+            drop(member);
+            let test_m = mtrain::evaluate(&net, &res.params, &norm, &test, &dpf, block, EVAL_SEED)
+                .map_err(|e| format!("run {} (test): {e}", key.id()))?;
+            let r = MazeRunResult {
+                key: *key,
+                initial_val: res.curve[0].val,
+                best_val: res.best_val,
+                best_epoch: res.best_epoch,
+                test: test_m,
+                labels: mask.iter().filter(|&&m| m).count(),
+                seconds: start.elapsed().as_secs_f64(),
+                curve: res.curve,
+            };
+            Ok((r, res.params))
         };
-        Ok((r, res.params))
-    };
     let mut runs: Vec<Option<MazeRunResult>> = vec![None; total];
     let mut done = 0;
     let mut todo = Vec::new();
@@ -473,14 +480,19 @@ pub fn run_sweep_with(
     }
     for group in todo.chunks(batch_runs) {
         let results: Vec<Result<(MazeRunResult, Vec<f32>), String>> = if group.len() == 1 {
-            vec![train_one(&keys[group[0]])]
+            vec![train_one(&keys[group[0]], None)]
         } else {
+            let shared = cfg
+                .gpu
+                .then(|| MazeGroup::new(&net, group.len(), &crate::gpu::GpuOptions::default()));
             std::thread::scope(|s| {
                 let hs: Vec<_> = group
                     .iter()
-                    .map(|&i| {
+                    .enumerate()
+                    .map(|(k, &i)| {
                         let (f, key) = (&train_one, &keys[i]);
-                        s.spawn(move || f(key))
+                        let member = shared.as_ref().map(|g| g.member(k));
+                        s.spawn(move || f(key, member))
                     })
                     .collect();
                 hs.into_iter()

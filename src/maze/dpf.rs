@@ -167,6 +167,76 @@ impl<F: Real> WorkspacePool<F> {
     }
 }
 
+/// The per-particle stage as the filter calls it, for one run: on the run's own `MazeGpu`, or
+/// as one member of a group whose runs share one multi-run dispatch (`maze::group`).
+pub trait Stage {
+    /// Shape B x N and the parameters (the model's whole vector) of the block that starts.
+    fn begin(
+        &mut self,
+        net: &MazeNet,
+        p: &[f32],
+        norm: &MazeNorm,
+        b: usize,
+        n: usize,
+    ) -> Result<(), String>;
+    /// Step t's propose_weigh: x_t [B][N][3] and log r [B][N].
+    fn forward(
+        &mut self,
+        t: usize,
+        seed: u64,
+        traj0: usize,
+        step: &MazeStep,
+    ) -> Result<(Vec<f32>, Vec<f32>), String>;
+    /// Clears the parameter gradient.
+    fn begin_backward(&mut self) -> Result<(), String>;
+    /// One step's backward from x_t, its observation encodings and dL/dlog r: dL/do [B][ENC].
+    fn backward_step(&mut self, x: &[f32], oenc: &[f32], glogr: &[f32])
+        -> Result<Vec<f32>, String>;
+    /// The state encoder's gradient since `begin_backward`, over all parameters.
+    fn grads(&mut self, net: &MazeNet) -> Result<Vec<f64>, String>;
+}
+
+impl Stage for MazeGpu {
+    fn begin(
+        &mut self,
+        net: &MazeNet,
+        p: &[f32],
+        norm: &MazeNorm,
+        b: usize,
+        n: usize,
+    ) -> Result<(), String> {
+        self.setup(b, n).map_err(|e| e.to_string())?;
+        self.set_params(net, p, norm).map_err(|e| e.to_string())
+    }
+    fn forward(
+        &mut self,
+        t: usize,
+        seed: u64,
+        traj0: usize,
+        step: &MazeStep,
+    ) -> Result<(Vec<f32>, Vec<f32>), String> {
+        self.propose_weigh(t, seed, traj0, step, false)
+            .map_err(|e| e.to_string())?;
+        self.read_x_logr().map_err(|e| e.to_string())
+    }
+    fn begin_backward(&mut self) -> Result<(), String> {
+        MazeGpu::begin_backward(self).map_err(|e| e.to_string())
+    }
+    fn backward_step(
+        &mut self,
+        x: &[f32],
+        oenc: &[f32],
+        glogr: &[f32],
+    ) -> Result<Vec<f32>, String> {
+        self.load_step(x, oenc).map_err(|e| e.to_string())?;
+        self.propose_weigh_bwd(glogr).map_err(|e| e.to_string())?;
+        self.read_go().map_err(|e| e.to_string())
+    }
+    fn grads(&mut self, net: &MazeNet) -> Result<Vec<f64>, String> {
+        self.read_grads(net).map_err(|e| e.to_string())
+    }
+}
+
 /// Per-step filter tape.
 struct Tape<F> {
     x: Vec<F>,
@@ -242,6 +312,38 @@ pub fn run_block<F: Real>(
     keep: bool,
     ws: &mut Workspace<F>,
 ) -> Result<BlockOut, String> {
+    let mut gpu = ws.gpu.take();
+    let out = run_block_on(
+        net,
+        p,
+        norm,
+        cfg,
+        blk,
+        w,
+        grad,
+        keep,
+        ws,
+        gpu.as_mut().map(|g| g as &mut dyn Stage),
+    );
+    ws.gpu = gpu;
+    out
+}
+
+/// `run_block` with the per-particle stage on `stage` when given (else on the CPU; `ws.gpu`
+/// is not used).
+#[allow(clippy::too_many_arguments)]
+pub fn run_block_on<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+    w: &LossWeights,
+    grad: Option<&mut [F]>,
+    keep: bool,
+    ws: &mut Workspace<F>,
+    stage: Option<&mut dyn Stage>,
+) -> Result<BlockOut, String> {
     let data = blk.data;
     let (bk, t_len, n) = (blk.trajs.len(), data.t_len, cfg.particles);
     if n == 0 {
@@ -271,11 +373,7 @@ pub fn run_block<F: Real>(
         }
     }
     net.encode_obs(p, obs);
-
-    let mut gpu = ws.gpu.take();
-    let out = run_filter(net, p, norm, cfg, blk, w, grad, keep, ws, gpu.as_mut());
-    ws.gpu = gpu;
-    out
+    run_filter(net, p, norm, cfg, blk, w, grad, keep, ws, stage)
 }
 
 /// `run_block` after the observation encoder, with the per-particle stage on `gpu` if given.
@@ -290,7 +388,7 @@ fn run_filter<F: Real>(
     grad: Option<&mut [F]>,
     keep: bool,
     ws: &mut Workspace<F>,
-    mut gpu: Option<&mut MazeGpu>,
+    mut gpu: Option<&mut dyn Stage>,
 ) -> Result<BlockOut, String> {
     let data = blk.data;
     let (bk, t_len, n) = (blk.trajs.len(), data.t_len, cfg.particles);
@@ -298,7 +396,6 @@ fn run_filter<F: Real>(
     let rng = Rng::new(blk.seed).with_traj_offset(blk.traj0);
     let bn = bk * n;
     let obs = &mut ws.obs;
-    let gerr = |e: crate::gpu::GpuError| e.to_string();
     // one step's observation encodings [B][ENC], for the GPU stage
     let oenc_at = |e: &[F], t: usize| -> Vec<f32> {
         (0..bk)
@@ -310,8 +407,7 @@ fn run_filter<F: Real>(
     };
     let to32 = |v: &[F]| -> Vec<f32> { v.iter().map(|x| x.to64() as f32).collect() };
     if let Some(g) = gpu.as_mut() {
-        g.setup(bk, n).map_err(gerr)?;
-        g.set_params(net, p, norm).map_err(gerr)?;
+        g.begin(net, &to32(p), norm, bk, n)?;
     }
 
     let mut tape: Vec<Tape<F>> = Vec::with_capacity(t_len);
@@ -386,9 +482,7 @@ fn run_filter<F: Real>(
                 act: &act,
                 oenc: &oenc,
             };
-            g.propose_weigh(t, blk.seed, blk.traj0, &step, false)
-                .map_err(gerr)?;
-            let (x, logr) = g.read_x_logr().map_err(gerr)?;
+            let (x, logr) = g.forward(t, blk.seed, blk.traj0, &step)?;
             s.x.iter_mut().zip(&x).for_each(|(a, &v)| *a = F::f(v));
             s.logr
                 .iter_mut()
@@ -616,12 +710,9 @@ fn run_filter<F: Real>(
         }
         // cosine likelihood, then the encoders over the whole block
         if let Some(g) = gpu.as_mut() {
-            g.begin_backward().map_err(gerr)?;
+            g.begin_backward()?;
             for (t, s) in tape.iter().enumerate() {
-                g.load_step(&to32(&s.x), &oenc_at(&obs.e, t))
-                    .map_err(gerr)?;
-                g.propose_weigh_bwd(&to32(&glogr[t])).map_err(gerr)?;
-                let go = g.read_go().map_err(gerr)?;
+                let go = g.backward_step(&to32(&s.x), &oenc_at(&obs.e, t), &to32(&glogr[t]))?;
                 for b in 0..bk {
                     let k = b * t_len + t;
                     for (e, &v) in ge[k * ENC..(k + 1) * ENC].iter_mut().zip(&go[b * ENC..]) {
@@ -629,7 +720,7 @@ fn run_filter<F: Real>(
                     }
                 }
             }
-            let gg = g.read_grads(net).map_err(gerr)?;
+            let gg = g.grads(net)?;
             for (a, &v) in gp.iter_mut().zip(&gg) {
                 *a += F::c(v);
             }

@@ -29,6 +29,7 @@ pub mod bench;
 pub mod cli;
 pub mod dpf;
 mod geometry;
+pub mod group;
 mod io;
 pub mod model;
 pub mod render;

@@ -1,7 +1,9 @@
 //! Training the maze DPF: the five methods, Adam over mini-batches of trajectories (blocks of
 //! each batch in parallel), validation after every epoch with the best parameters kept, and
 //! the evaluation metrics (position RMSE in maze units, heading RMSE in radians).
-use super::dpf::{run_block, Block, DpfConfig, LossParts, LossWeights, WorkspacePool};
+use super::dpf::{
+    run_block, run_block_on, Block, DpfConfig, LossParts, LossWeights, Stage, WorkspacePool,
+};
 use super::model::{MazeNet, MazeNorm};
 use super::sim::{motion_model, MazeDataset};
 use crate::train::Adam;
@@ -276,6 +278,25 @@ pub fn train(
     cfg: &MazeTrainConfig,
     on_epoch: &mut dyn FnMut(&MazeCurvePoint),
 ) -> Result<MazeTrainResult, String> {
+    train_on(net, norm, train, val, mask, method, cfg, on_epoch, None)
+}
+
+/// `train` with the training blocks' per-particle stage on `stage` when given (a member of
+/// a `maze::group::MazeGroup`: the blocks of a batch then run one after another on this
+/// thread, in the order the group's other runs make the same calls; the sums are the same
+/// as in parallel). Validation stays on the pool's workspaces.
+#[allow(clippy::too_many_arguments)]
+pub fn train_on(
+    net: &MazeNet,
+    norm: &MazeNorm,
+    train: &MazeDataset,
+    val: &MazeDataset,
+    mask: &[bool],
+    method: MazeMethod,
+    cfg: &MazeTrainConfig,
+    on_epoch: &mut dyn FnMut(&MazeCurvePoint),
+    mut stage: Option<&mut dyn Stage>,
+) -> Result<MazeTrainResult, String> {
     if cfg.dpf.particles == 0 {
         return Err("particle count must be at least 1, got 0".into());
     }
@@ -328,29 +349,53 @@ pub fn train(
                 })
                 .sum();
             let blocks: Vec<&[usize]> = batch.chunks(cfg.block.max(1)).collect();
-            let parts: Vec<Result<(LossParts, Vec<f32>), String>> = blocks
-                .par_iter()
-                .enumerate()
-                .map(|(k, trajs)| {
-                    let blk = Block {
-                        data: train,
-                        trajs,
-                        mask: Some(mask),
-                        b_all: batch.len(),
-                        n_lab_all: n_lab,
-                        seed: cfg.seed.wrapping_mul(1_000_003).wrapping_add(step),
-                        traj0: k * cfg.block.max(1),
-                        dropout_seed: Some(
-                            (cfg.seed << 32) ^ step.wrapping_mul(0x9e37_79b9) ^ k as u64,
-                        ),
-                    };
-                    let mut g = vec![0f32; net.n_params()];
-                    let o = POOL.with_cfg(&cfg.dpf, |ws| {
-                        run_block(net, &pf, norm, &cfg.dpf, &blk, &w, Some(&mut g), false, ws)
-                    })?;
-                    Ok((o.loss, g))
-                })
-                .collect();
+            let block_of = |k: usize| Block {
+                data: train,
+                trajs: blocks[k],
+                mask: Some(mask),
+                b_all: batch.len(),
+                n_lab_all: n_lab,
+                seed: cfg.seed.wrapping_mul(1_000_003).wrapping_add(step),
+                traj0: k * cfg.block.max(1),
+                dropout_seed: Some((cfg.seed << 32) ^ step.wrapping_mul(0x9e37_79b9) ^ k as u64),
+            };
+            let parts: Vec<Result<(LossParts, Vec<f32>), String>> = match stage.as_mut() {
+                Some(st) => blocks
+                    .iter()
+                    .enumerate()
+                    .map(|(k, _)| {
+                        let blk = block_of(k);
+                        let mut g = vec![0f32; net.n_params()];
+                        let o = POOL.with(|ws| {
+                            run_block_on(
+                                net,
+                                &pf,
+                                norm,
+                                &cfg.dpf,
+                                &blk,
+                                &w,
+                                Some(&mut g),
+                                false,
+                                ws,
+                                Some(&mut **st),
+                            )
+                        })?;
+                        Ok((o.loss, g))
+                    })
+                    .collect(),
+                None => blocks
+                    .par_iter()
+                    .enumerate()
+                    .map(|(k, _)| {
+                        let blk = block_of(k);
+                        let mut g = vec![0f32; net.n_params()];
+                        let o = POOL.with_cfg(&cfg.dpf, |ws| {
+                            run_block(net, &pf, norm, &cfg.dpf, &blk, &w, Some(&mut g), false, ws)
+                        })?;
+                        Ok((o.loss, g))
+                    })
+                    .collect(),
+            };
             let mut grad = vec![0f64; p.len()];
             let mut lp = LossParts::default();
             for r in parts {
