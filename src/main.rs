@@ -252,9 +252,10 @@ struct ExpMazeArgs {
     #[arg(long, value_enum, default_value = "cpu")]
     backend: MazeBackend,
     /// Train up to K consecutive unfinished runs side by side, one thread each; each run's
-    /// result is the same as alone. On the GPU path every run dispatches its own per-particle
-    /// stage (K runs overlap their CPU and GPU work); the stage's run axis
-    /// (gpu::maze::MazeGpu::setup_runs) is not used here.
+    /// result is the same as alone. On the GPU path the K runs step through training together:
+    /// one multi-run dispatch of the per-particle stage per filter step for all of them (the
+    /// image encoder and decoder and the CPU-side stages per run); a finished run drops out.
+    /// On lavapipe this is slower than K = 1 (BENCHMARKS.md, "Maze DPF").
     #[arg(long, value_name = "K", default_value_t = 1)]
     batch_runs: usize,
     /// Output folder; a sweep started again with the same folder resumes.

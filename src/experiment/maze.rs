@@ -388,10 +388,11 @@ pub fn run_sweep(
 }
 
 /// `run_sweep` training up to `batch_runs` consecutive unfinished runs side by side, one
-/// thread each (all runs share the data, the maze and the shapes). On the GPU path each run's
-/// blocks dispatch the per-particle stage for their own trajectories, on one-run GPU contexts
-/// from the shared workspace pool (the stage's run axis, `MazeGpu::setup_runs`, is not used
-/// here). Every run's result is the
+/// thread each (all runs share the data, the maze and the shapes). On the GPU path the group's
+/// training blocks share one multi-run stage (`maze::group::MazeGroup`): each filter step is
+/// one dispatch for every run still training, a run that finishes or fails leaves the group,
+/// and validation and test use the pool's one-run stages. On the CPU path each run trains on
+/// its own thread. Every run's result is the
 /// one it gets alone: a run's arithmetic does not depend on what trains beside it.
 pub fn run_sweep_with(
     cfg: &MazeConfig,
