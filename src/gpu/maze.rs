@@ -16,7 +16,9 @@
 //! table [R][4] each run's Philox key and first trajectory, so a run draws the noise it draws
 //! alone; its backward chunks are partitioned as alone and `reduce_grads` sums each run's in
 //! the same order, so each run's outputs and gradient are bit for bit what it gets alone.
-//! One run is the plain `setup`.
+//! One run is the plain `setup`, whose parameters stay a uniform (`kernel_header`: llvmpipe
+//! reads a uniform at a constant offset once for all lanes, storage once per lane).
+//! `maze::group` drives the run axis for runs trained side by side.
 //!
 //! Dispatches go through a `GpuBackend` without a model (its uniform ring, encoder and
 //! read-backs); the gradient slices are reduced by reduce_grads_blocks and reduce_grads.

@@ -10,8 +10,10 @@
 //! (docs/maze.md says why). Bootstrap proposal: particles move by the fixed motion model, so
 //! they do not depend on the parameters; the gradient flows through the log-weights only.
 //! The per-particle stage (motion, state encoder, cosine likelihood, their backward) can run
-//! on the GPU path instead (`Workspace::gpu`, `gpu::maze::MazeGpu`); `propose_particle` and
-//! the model's per-stage functions are its CPU twin.
+//! on the GPU path instead (a `Stage`: the workspace's own `gpu::maze::MazeGpu`,
+//! `Workspace::gpu`, or a member of a `maze::group::MazeGroup` sharing one multi-run
+//! dispatch, `run_block_on`); `propose_particle` and the model's per-stage functions are its
+//! CPU twin.
 use super::geometry::wrap_angle;
 use super::model::{cosine_loglik, cosine_loglik_bwd, MazeNet, MazeNorm, ObsCache, StateCache};
 use super::model::{DecCache, ENC, FEAT, IMG};
