@@ -879,3 +879,58 @@ fn maze_group_blocks_match_blocks_alone() {
     // one dispatch per step for all runs of a block: 3 runs in the first, 2 in the second
     assert_eq!(group.dispatches(), (2 * data.t_len, 3));
 }
+
+/// Runs of a group whose calls disagree (block shapes, call kinds) all get an error that
+/// names the disagreement, rather than a wrong dispatch or a wait forever.
+#[test]
+fn maze_group_rejects_runs_out_of_step() {
+    use sdpf::maze::dpf::Stage;
+    use sdpf::maze::group::MazeGroup;
+    if gpu_common::or_skip(sdpf::gpu::adapter_summary()).is_none() {
+        return;
+    }
+    let net = MazeNet::new();
+    let p: Vec<f32> = params(&net, 30).iter().map(|&v| v as f32).collect();
+    let nm = norm();
+    let group = MazeGroup::new(&net, 2, &poisoned());
+    let errs: Vec<String> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..2)
+            .map(|r| {
+                let (group, net, p, nm) = (&group, &net, &p, &nm);
+                s.spawn(move || {
+                    let mut m = group.member(r);
+                    m.begin(net, p, nm, 2 + r, 10).unwrap_err()
+                })
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for e in &errs {
+        assert!(
+            e.contains("need one block shape") && e.contains("B = 3"),
+            "{e}"
+        );
+    }
+    // members that left are not counted again: a new group
+    let group = MazeGroup::new(&net, 2, &poisoned());
+    let errs: Vec<String> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..2)
+            .map(|r| {
+                let (group, net, p, nm) = (&group, &net, &p, &nm);
+                s.spawn(move || {
+                    let mut m = group.member(r);
+                    m.begin(net, p, nm, 2, 10).unwrap();
+                    if r == 0 {
+                        m.begin_backward().unwrap_err()
+                    } else {
+                        m.grads(net).unwrap_err()
+                    }
+                })
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for e in &errs {
+        assert!(e.contains("out of step") && e.contains("grads"), "{e}");
+    }
+}

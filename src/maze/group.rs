@@ -115,12 +115,14 @@ impl MazeGroup {
         (st.forwards, st.widest)
     }
 
-    /// Member `id`'s handle (each id once, below the group's size).
+    /// Member `id`'s handle (each id once, below the group's size; a panic for an id that has
+    /// left).
     pub fn member(&self, id: usize) -> Member<'_> {
-        assert!(
-            id < self.st.lock().unwrap().active.len(),
-            "member {id} of a smaller group"
-        );
+        // (read under the lock, asserted after it: a panic holding it would poison it)
+        let active = self.st.lock().unwrap().active.get(id).copied();
+        assert!(active.is_some(), "member {id} of a smaller group");
+        // a member that left is not counted again: its calls would wait for ever
+        assert!(active == Some(true), "member {id} already left the group");
         Member { group: self, id }
     }
 
