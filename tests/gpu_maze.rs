@@ -461,6 +461,26 @@ fn maze_stage_rejects_bad_input() {
     assert!(gpu.setup(0, 5).is_err());
 }
 
+/// The whole-block tests' data: 4 simulated nav01 trajectories of 6 steps, their
+/// normalisation, the net, and a mask labelling two steps in three.
+fn block_fixture() -> (sdpf::maze::MazeDataset, MazeNorm, MazeNet, Vec<bool>) {
+    let maze = sdpf::maze::Maze::load("nav01").unwrap();
+    let data = sdpf::maze::simulate(&maze, 4, 6, 7, sdpf::maze::SimOptions::default());
+    let nm = MazeNorm::from_train(&data);
+    let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
+    (data, nm, MazeNet::new(), mask)
+}
+
+/// Every loss term on: supervised, ELBO, PL and auto-encoder.
+fn every_loss() -> sdpf::maze::dpf::LossWeights {
+    sdpf::maze::dpf::LossWeights {
+        sup: 1.0,
+        elbo: 0.5,
+        pl: 0.3,
+        ae: 0.1,
+    }
+}
+
 /// A whole block's losses and gradient (supervised, ELBO, PL and AE terms, soft resampling at
 /// every step, dropout) with the per-particle stage on the GPU against the CPU path, both in
 /// f32 on the same noise. Resampling on the CPU path from log-weights that differ by rounding
@@ -468,16 +488,12 @@ fn maze_stage_rejects_bad_input() {
 /// identical particle clouds check.
 #[test]
 fn maze_whole_loss_gradient_matches_the_cpu_path() {
-    use sdpf::maze::dpf::{run_block, Block, DpfConfig, LossWeights, Workspace};
+    use sdpf::maze::dpf::{run_block, Block, DpfConfig, Workspace};
     let Some(gpu) = maze_gpu(poisoned()) else {
         return;
     };
-    let maze = sdpf::maze::Maze::load("nav01").unwrap();
-    let data = sdpf::maze::simulate(&maze, 4, 6, 7, sdpf::maze::SimOptions::default());
-    let nm = MazeNorm::from_train(&data);
-    let net = MazeNet::new();
+    let (data, nm, net, mask) = block_fixture();
     let p: Vec<f32> = params(&net, 8).iter().map(|&v| v as f32).collect();
-    let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
     let blk = Block {
         data: &data,
         trajs: &[0, 2, 3],
@@ -496,12 +512,7 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
         dropout: 0.2,
         gpu: false,
     };
-    let w = LossWeights {
-        sup: 1.0,
-        elbo: 0.5,
-        pl: 0.3,
-        ae: 0.1,
-    };
+    let w = every_loss();
     let run = |ws: &mut Workspace<f32>| {
         let mut g = vec![0f32; p.len()];
         let out = run_block(&net, &p, &nm, &cfg, &blk, &w, Some(&mut g), true, ws).unwrap();
@@ -776,17 +787,13 @@ fn maze_stage_runs_reject_bad_input() {
 /// block holds two runs.
 #[test]
 fn maze_group_blocks_match_blocks_alone() {
-    use sdpf::maze::dpf::{run_block, run_block_on, Block, DpfConfig, LossWeights, Stage};
+    use sdpf::maze::dpf::{run_block, run_block_on, Block, DpfConfig, Stage};
     use sdpf::maze::dpf::{BlockOut, Workspace};
     use sdpf::maze::group::MazeGroup;
     let Some(gpu) = maze_gpu(poisoned()) else {
         return;
     };
-    let maze = sdpf::maze::Maze::load("nav01").unwrap();
-    let data = sdpf::maze::simulate(&maze, 4, 6, 7, sdpf::maze::SimOptions::default());
-    let nm = MazeNorm::from_train(&data);
-    let net = MazeNet::new();
-    let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
+    let (data, nm, net, mask) = block_fixture();
     let cfg = DpfConfig {
         particles: 50,
         kappa: 1.0,
@@ -795,12 +802,7 @@ fn maze_group_blocks_match_blocks_alone() {
         dropout: 0.2,
         gpu: true,
     };
-    let w = LossWeights {
-        sup: 1.0,
-        elbo: 0.5,
-        pl: 0.3,
-        ae: 0.1,
-    };
+    let w = every_loss();
     let ps: Vec<Vec<f32>> = (0..3)
         .map(|r| params(&net, 20 + r).iter().map(|&v| v as f32).collect())
         .collect();
