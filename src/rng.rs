@@ -6,6 +6,10 @@
 //! selects further groups of four numbers for the same address. `shaders/lib/philox.wgsl` is the
 //! WGSL twin and must stay bit-identical.
 
+// box_muller_slice reduces its arguments with the split ln 2 and round-to-integer constant
+// of nn::act's exp
+use crate::nn::act::{LN2_HI, LN2_LO, ROUND};
+
 const M0: u32 = 0xD251_1F53;
 const M1: u32 = 0xCD9E_8D57;
 const W0: u32 = 0x9E37_79B9;
@@ -209,9 +213,6 @@ pub fn box_muller_slice(u: &mut [f32]) {
     }
 }
 
-/// ln 2 split so that e * LN2_HI is exact for the exponents of f32 (Cody and Waite).
-const BM_LN2_HI: f32 = 0.693_145_75;
-const BM_LN2_LO: f32 = 1.428_606_8e-6;
 /// ln m = 2 s (1 + s^2 / 3 + s^4 / 5 + s^6 / 7 + s^8 / 9), s = (m - 1) / (m + 1), for m in
 /// [sqrt 1/2, sqrt 2): |s| <= 0.1716, the next term s^10 / 11 below 5e-9 relative.
 const BM_LN: [f32; 5] = [1.0, 1.0 / 3.0, 1.0 / 5.0, 1.0 / 7.0, 1.0 / 9.0];
@@ -231,8 +232,6 @@ const BM_COS: [f32; 5] = [
     9.192_602_6e-4,
     -2.520_204_2e-5,
 ];
-/// Adding and subtracting 1.5 x 2^23 rounds an f32 of magnitude < 2^22 to the nearest integer.
-const BM_ROUND: f32 = 12_582_912.0;
 
 /// ln x for a normal positive f32 (the scalar twin of the AVX2 lanes).
 #[inline]
@@ -247,7 +246,7 @@ fn ln_unit(x: f32) -> f32 {
     let s = (m - 1.0) / (m + 1.0);
     let s2 = s * s;
     let p = BM_LN.iter().rev().fold(0.0, |a, &c| a * s2 + c);
-    e * BM_LN2_HI + (2.0 * s * p + e * BM_LN2_LO)
+    e * LN2_HI + (2.0 * s * p + e * LN2_LO)
 }
 
 /// (cos 2 pi u, sin 2 pi u) for u in (0, 1): 4u = k + f with k the nearest integer (exact),
@@ -255,7 +254,7 @@ fn ln_unit(x: f32) -> f32 {
 #[inline]
 fn sincos_2pi(u: f32) -> (f32, f32) {
     let v = 4.0 * u;
-    let kf = (v + BM_ROUND) - BM_ROUND;
+    let kf = (v + ROUND) - ROUND;
     let f = v - kf;
     let f2 = f * f;
     let s = f * BM_SIN.iter().rev().fold(0.0, |a, &c| a * f2 + c);
@@ -347,7 +346,7 @@ mod philox_avx2 {
 
 #[cfg(target_arch = "x86_64")]
 mod bm_avx2 {
-    use super::{BM_COS, BM_LN, BM_LN2_HI, BM_LN2_LO, BM_ROUND, BM_SIN};
+    use super::{BM_COS, BM_LN, BM_SIN, LN2_HI, LN2_LO, ROUND};
     use std::arch::x86_64::*;
 
     /// The eight pairs (a[2k], a[2k+1]) of 16 uniforms, evens in `a`, odds in `b` (in the
@@ -383,8 +382,8 @@ mod bm_avx2 {
             p = _mm256_fmadd_ps(p, s2, _mm256_set1_ps(c));
         }
         let lm = _mm256_mul_ps(_mm256_add_ps(s, s), p);
-        let lo = _mm256_fmadd_ps(e, _mm256_set1_ps(BM_LN2_LO), lm);
-        _mm256_fmadd_ps(e, _mm256_set1_ps(BM_LN2_HI), lo)
+        let lo = _mm256_fmadd_ps(e, _mm256_set1_ps(LN2_LO), lm);
+        _mm256_fmadd_ps(e, _mm256_set1_ps(LN2_HI), lo)
     }
 
     /// (cos 2 pi u, sin 2 pi u), as `super::sincos_2pi`.
@@ -392,11 +391,11 @@ mod bm_avx2 {
     #[target_feature(enable = "avx2,fma")]
     fn sincos8(u: __m256) -> (__m256, __m256) {
         let v = _mm256_mul_ps(u, _mm256_set1_ps(4.0));
-        let shifted = _mm256_add_ps(v, _mm256_set1_ps(BM_ROUND));
-        let kf = _mm256_sub_ps(shifted, _mm256_set1_ps(BM_ROUND));
+        let shifted = _mm256_add_ps(v, _mm256_set1_ps(ROUND));
+        let kf = _mm256_sub_ps(shifted, _mm256_set1_ps(ROUND));
         let k = _mm256_sub_epi32(
             _mm256_castps_si256(shifted),
-            _mm256_castps_si256(_mm256_set1_ps(BM_ROUND)),
+            _mm256_castps_si256(_mm256_set1_ps(ROUND)),
         );
         let f = _mm256_sub_ps(v, kf);
         let f2 = _mm256_mul_ps(f, f);

@@ -43,11 +43,11 @@ impl Activation {
 
 const LOG2E: f32 = std::f32::consts::LOG2_E;
 // ln 2 split so that n * LN2_HI is exact for |n| < 2^9 (Cody and Waite's range reduction)
-const LN2_HI: f32 = 0.693_145_75;
-const LN2_LO: f32 = 1.428_606_8e-6;
+pub(crate) const LN2_HI: f32 = 0.693_145_75;
+pub(crate) const LN2_LO: f32 = 1.428_606_8e-6;
 /// Adding and subtracting 1.5 x 2^23 rounds an f32 of magnitude < 2^22 to the nearest integer
 /// (round() itself is a library call without SSE4.1).
-const ROUND: f32 = 12_582_912.0;
+pub(crate) const ROUND: f32 = 12_582_912.0;
 
 /// e^x for x in [-87, 88] (clamped there: callers pass bounded arguments). x = n ln 2 + r with
 /// |r| <= ln 2 / 2, e^r by its Taylor series to degree 7 (remainder below 6e-9 relative), times
