@@ -18,9 +18,9 @@ pub struct MlpCache<F> {
     pub act: Vec<F>,
 }
 
-/// Activations of one block evaluation: `acts[k]` holds layer k's input for every row
-/// ([rows][dims[k]]: the MLP input, then each hidden layer after tanh); `grads` the backward's
-/// buffers of the same shapes.
+/// Activations of one block evaluation: `acts[k]` holds layer k's input for every particle
+/// ([dims[k]][cols], a particle per column: the MLP input, then each hidden layer after tanh);
+/// `grads` the backward's buffers of the same shapes.
 #[derive(Clone, Debug, Default)]
 pub struct MlpBlock<F> {
     pub acts: Vec<Vec<F>>,
@@ -161,23 +161,24 @@ impl Mlp {
         }
     }
 
-    /// Sizes the block buffers for `rows` rows (grow-only); the caller then writes the input
-    /// rows into `blk.acts[0]`.
-    pub fn prepare_block<F: Real>(&self, rows: usize, blk: &mut MlpBlock<F>) {
+    /// Sizes the block buffers for blocks of `cols` columns (grow-only); the caller then
+    /// writes the input into `blk.acts[0]`.
+    pub fn prepare_block<F: Real>(&self, cols: usize, blk: &mut MlpBlock<F>) {
         let l = self.n_layers();
         blk.acts.resize_with(l, Vec::new);
         blk.grads.resize_with(l, Vec::new);
         for k in 0..l {
-            ensure(&mut blk.acts[k], rows * self.dims[k]);
-            ensure(&mut blk.grads[k], rows * self.dims[k]);
+            ensure(&mut blk.acts[k], cols * self.dims[k]);
+            ensure(&mut blk.grads[k], cols * self.dims[k]);
         }
     }
 
-    /// out [rows][n_out] = MLP(blk.acts[0]) for every row: one matrix product per layer.
+    /// out [n_out][cols] = MLP(blk.acts[0]) for every column (a particle per column, `cols` of
+    /// them): one matrix product per layer.
     pub fn forward_block<F: Real>(
         &self,
         p: &[F],
-        rows: usize,
+        cols: usize,
         blk: &mut MlpBlock<F>,
         out: &mut [F],
     ) {
@@ -186,22 +187,24 @@ impl Mlp {
             let layer = self.dense(k);
             let no = layer.n_out;
             if k + 1 == l {
-                layer.forward(p, rows, &blk.acts[k], layer.n_in, out, no);
+                layer.forward_t(p, cols, &blk.acts[k], cols, out, cols);
             } else {
                 let (lo, hi) = blk.acts.split_at_mut(k + 1);
-                let dst = &mut hi[0][..rows * no];
-                layer.forward(p, rows, &lo[k], layer.n_in, dst, no);
+                let dst = &mut hi[0][..no * cols];
+                layer.forward_t(p, cols, &lo[k], cols, dst, cols);
                 Activation::Tanh.forward(dst);
             }
         }
     }
 
-    /// Backward of `forward_block` from dL/dout [rows][n_out]: adds the parameter gradient
-    /// (reduced over the rows) to `gp` and writes dL/dinput [rows][n_in] to `g_in`.
+    /// Backward of `forward_block` from dL/dout [n_out][cols]: adds the parameter gradient
+    /// (reduced over the first `rows` columns) to `gp` and writes dL/dinput [n_in][cols] to
+    /// `g_in`.
     pub fn backward_block<F: Real>(
         &self,
         p: &[F],
         rows: usize,
+        cols: usize,
         blk: &mut MlpBlock<F>,
         g_out: &[F],
         gp: &mut [F],
@@ -215,35 +218,27 @@ impl Mlp {
             let gy: &[F] = if k + 1 == l {
                 g_out
             } else {
-                &ghi[0][..rows * no]
+                &ghi[0][..no * cols]
             };
-            if k == 0 {
-                layer.backward(
-                    p,
-                    rows,
-                    &blk.acts[0],
-                    ni,
-                    gy,
-                    no,
-                    gp,
-                    Some((g_in, ni)),
-                    false,
-                );
+            let (gx, act) = if k == 0 {
+                (&mut *g_in, None)
             } else {
-                let gx = &mut glo[k][..rows * ni];
-                layer.backward(
-                    p,
-                    rows,
-                    &blk.acts[k],
-                    ni,
-                    gy,
-                    no,
-                    gp,
-                    Some((&mut *gx, ni)),
-                    false,
-                );
-                Activation::Tanh.backward(&blk.acts[k][..rows * ni], gx);
-            }
+                // acts[k] is tanh's output: dX goes through it
+                (&mut glo[k][..ni * cols], Some(Activation::Tanh))
+            };
+            layer.backward_t(
+                p,
+                rows,
+                cols,
+                &blk.acts[k],
+                cols,
+                gy,
+                cols,
+                gp,
+                Some((gx, cols)),
+                false,
+                act,
+            );
         }
     }
 }

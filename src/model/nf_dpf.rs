@@ -3,6 +3,7 @@
 use super::gaussian::{diag_logpdf, diag_logpdf_bwd, matvec, matvec_bwd};
 use super::params::Layout;
 use super::realnvp::{Flow, FlowBlock, FlowCache};
+use crate::nn::dense::sum_cols;
 use crate::nn::{ensure, Dense};
 use crate::real::{Real, HALF_LOG_2PI};
 use rand::SeedableRng;
@@ -462,9 +463,13 @@ struct Fwd<F> {
     obs_parts: (Vec<F>, Vec<F>),
 }
 
-/// Buffers of one block evaluation of `propose_weigh` and its backward, [rows][..] each, kept
-/// across blocks (grow-only) so the hot loop allocates nothing. The caller fills `parent`, `y`
-/// and `eps` (and for the backward `gx`, `glogr`); the block writes `x`, `logr` (and `gparent`).
+/// Buffers of one block evaluation of `propose_weigh` and its backward, kept across blocks
+/// (grow-only) so the hot loop allocates nothing. The caller fills `parent`, `y` and `eps`
+/// (and for the backward `gx`, `glogr`), [rows][..] each; the block writes `x`, `logr` (and
+/// `gparent`). Inside, every state is stored a coordinate per row and a particle per column
+/// ([d][cols], cols = rows rounded up to 8, the padding columns zero on input): the
+/// per-particle arithmetic of the couplings and densities then runs along the SIMD lanes, as
+/// the matrix products do. The padding columns are computed but never enter a reduction.
 #[derive(Default)]
 pub struct NfBlock<F> {
     /// The caller's scratch for the proposal noise: [rows][d rounded up to 4] uniforms, turned
@@ -474,10 +479,18 @@ pub struct NfBlock<F> {
     pub y: Vec<F>,
     pub eps: Vec<F>,
     pub x: Vec<F>,
+    /// [cols] (the first rows are the block's)
     pub logr: Vec<F>,
-    pub gx: Vec<F>,
+    /// [cols] (the caller writes the first rows)
     pub glogr: Vec<F>,
+    pub gx: Vec<F>,
     pub gparent: Vec<F>,
+    // the inputs and outputs a particle per column
+    pt: Vec<F>,
+    yt: Vec<F>,
+    et: Vec<F>,
+    xt: Vec<F>,
+    gpt: Vec<F>,
     mu: Vec<F>,
     xdot: Vec<F>,
     z1: Vec<F>,
@@ -489,6 +502,8 @@ pub struct NfBlock<F> {
     ld_ti: Vec<F>,
     ld_g: Vec<F>,
     zeros: Vec<F>,
+    /// per-particle scratch [cols] (log-densities, reduction terms)
+    lp: Vec<F>,
     g: Vec<F>,
     gw: Vec<F>,
     gv: Vec<F>,
@@ -506,15 +521,30 @@ pub struct NfBlock<F> {
     cgi: FlowBlock<F>,
 }
 
+/// Columns of a block of `rows` particles: whole vectors of 8 lanes.
+fn cols_of(rows: usize) -> usize {
+    rows.next_multiple_of(8)
+}
+
 impl<F: Real> NfBlock<F> {
     /// Sizes every buffer for `rows` rows of a model with state d and observation m.
     pub fn prepare(&mut self, rows: usize, d: usize, m: usize) {
+        let cols = cols_of(rows);
         for v in [
             &mut self.parent,
             &mut self.eps,
             &mut self.x,
             &mut self.gx,
             &mut self.gparent,
+        ] {
+            ensure(v, rows * d);
+        }
+        ensure(&mut self.y, rows * m);
+        for v in [
+            &mut self.pt,
+            &mut self.et,
+            &mut self.xt,
+            &mut self.gpt,
             &mut self.mu,
             &mut self.xdot,
             &mut self.z1,
@@ -523,16 +553,16 @@ impl<F: Real> NfBlock<F> {
             &mut self.gw,
             &mut self.gmu,
         ] {
-            ensure(v, rows * d);
+            ensure(v, cols * d);
         }
         for v in [
-            &mut self.y,
+            &mut self.yt,
             &mut self.v,
             &mut self.muo,
             &mut self.gv,
             &mut self.gmuo,
         ] {
-            ensure(v, rows * m);
+            ensure(v, cols * m);
         }
         for v in [
             &mut self.logr,
@@ -542,8 +572,9 @@ impl<F: Real> NfBlock<F> {
             &mut self.ld_ti,
             &mut self.ld_g,
             &mut self.zeros,
+            &mut self.lp,
         ] {
-            ensure(v, rows);
+            ensure(v, cols);
         }
         for v in [&mut self.sig, &mut self.inv_sig, &mut self.glogsig] {
             ensure(v, d);
@@ -555,32 +586,63 @@ impl<F: Real> NfBlock<F> {
     }
 }
 
-/// Adds log N(x_r; mu_r, diag(1 / inv)^2) per row to `out` [rows] (`logs` = -log inv).
-fn logpdf_rows<F: Real>(
-    rows: usize,
+/// dst [w][cols] = src [rows][w] transposed, the padding columns zero.
+fn to_cols<F: Real>(src: &[F], rows: usize, w: usize, dst: &mut [F], cols: usize) {
+    for i in 0..w {
+        let row = &mut dst[i * cols..(i + 1) * cols];
+        for (r, v) in row[..rows].iter_mut().enumerate() {
+            *v = src[r * w + i];
+        }
+        row[rows..].iter_mut().for_each(|v| *v = F::zero());
+    }
+}
+
+/// dst [rows][w] = the first rows columns of src [w][cols], transposed.
+fn to_rows<F: Real>(src: &[F], rows: usize, w: usize, cols: usize, dst: &mut [F]) {
+    for r in 0..rows {
+        for i in 0..w {
+            dst[r * w + i] = src[i * cols + r];
+        }
+    }
+}
+
+/// Adds sign x log N(x_c; mu_c, diag(1 / inv)^2) per particle (column) to `out` [cols] for
+/// x, mu [k][cols] (`logs` = -log inv); `lp` [cols] is scratch. Each particle's terms are
+/// summed over i in order, as the per-particle code sums them.
+#[allow(clippy::too_many_arguments)]
+fn logpdf_cols<F: Real>(
+    cols: usize,
     k: usize,
     x: &[F],
     mu: &[F],
     logs: &[F],
     inv: &[F],
+    lp: &mut [F],
     out: &mut [F],
     sign: F,
 ) {
-    for r in 0..rows {
-        let mut lp = F::zero();
-        for i in 0..k {
-            let z = (x[r * k + i] - mu[r * k + i]) * inv[i];
-            lp -= F::c(0.5) * z * z + logs[i] + F::c(HALF_LOG_2PI);
+    let lp = &mut lp[..cols];
+    lp.iter_mut().for_each(|v| *v = F::zero());
+    for i in 0..k {
+        let q = i * cols..(i + 1) * cols;
+        let (ls, inv_i) = (logs[i], inv[i]);
+        for ((l, &xv), &mv) in lp.iter_mut().zip(&x[q.clone()]).zip(&mu[q]) {
+            let z = (xv - mv) * inv_i;
+            *l -= F::c(0.5) * z * z + ls + F::c(HALF_LOG_2PI);
         }
-        out[r] += sign * lp;
+    }
+    for (o, &l) in out[..cols].iter_mut().zip(&*lp) {
+        *o += sign * l;
     }
 }
 
-/// Backward of `logpdf_rows` with weight g_r per row: gx -= g z inv, gmu += g z inv (each
-/// written, or added with `add`), glogs += g (z^2 - 1) summed over the rows in order.
+/// Backward of `logpdf_cols` with weight g_c per particle: gx -= g z inv, gmu += g z inv (each
+/// written, or added with `add`) over the columns, and glogs += g (z^2 - 1) summed over the
+/// first `rows` particles (`sum_cols`); `tmp` [cols] is scratch.
 #[allow(clippy::too_many_arguments)]
-fn logpdf_rows_bwd<F: Real>(
+fn logpdf_cols_bwd<F: Real>(
     rows: usize,
+    cols: usize,
     k: usize,
     x: &[F],
     mu: &[F],
@@ -591,22 +653,27 @@ fn logpdf_rows_bwd<F: Real>(
     gmu: &mut [F],
     add: bool,
     glogs: &mut [F],
+    tmp: &mut [F],
 ) {
-    for r in 0..rows {
-        let gr = g[r] * scale;
-        for i in 0..k {
-            let q = r * k + i;
-            let z = (x[q] - mu[q]) * inv[i];
-            let a = gr * z * inv[i];
+    for i in 0..k {
+        let q = i * cols..(i + 1) * cols;
+        let inv_i = inv[i];
+        let (gxi, gmi) = (&mut gx[q.clone()], &mut gmu[q.clone()]);
+        let (xi, mi) = (&x[q.clone()], &mu[q]);
+        for c in 0..cols {
+            let gr = g[c] * scale;
+            let z = (xi[c] - mi[c]) * inv_i;
+            let a = gr * z * inv_i;
             if add {
-                gx[q] -= a;
-                gmu[q] += a;
+                gxi[c] -= a;
+                gmi[c] += a;
             } else {
-                gx[q] = -a;
-                gmu[q] = a;
+                gxi[c] = -a;
+                gmi[c] = a;
             }
-            glogs[i] += gr * (z * z - F::one());
+            tmp[c] = gr * (z * z - F::one());
         }
+        glogs[i] += sum_cols(&tmp[..rows]);
     }
 }
 
@@ -657,114 +724,6 @@ impl NfDpf {
         }
     }
 
-    /// log p(y | x) per row into blk.logr (added), for the states in `xs` (blk.x or blk.z1).
-    fn log_obs_block<F: Real>(&self, p: &[F], rows: usize, blk: &mut NfBlock<F>, use_z1: bool) {
-        let (d, m) = (self.spec.d, self.spec.m);
-        let xs = if use_z1 { &blk.z1 } else { &blk.x };
-        blk.v[..rows * m].copy_from_slice(&blk.y[..rows * m]);
-        self.flow_g
-            .inverse_block(p, rows, &mut blk.v, xs, &mut blk.ld_g, &mut blk.cgi);
-        self.obs_dense().forward(p, rows, xs, d, &mut blk.muo, m);
-        let logs = &p[self.off_logs..self.off_logs + m];
-        for r in 0..rows {
-            blk.logr[r] += blk.ld_g[r];
-        }
-        logpdf_rows(
-            rows,
-            m,
-            &blk.v,
-            &blk.muo,
-            logs,
-            &blk.inv_s,
-            &mut blk.logr,
-            F::one(),
-        );
-    }
-
-    /// Backward of `log_obs_block` with weight blk.glogr[r] per row: the parameter gradient
-    /// into `gp` and, with `want_gx`, dL/dx (through the mean and the flow's context) added to
-    /// blk.g.
-    fn log_obs_bwd_block<F: Real>(
-        &self,
-        p: &[F],
-        rows: usize,
-        blk: &mut NfBlock<F>,
-        use_z1: bool,
-        want_gx: bool,
-        gp: &mut [F],
-    ) {
-        let (d, m) = (self.spec.d, self.spec.m);
-        let xs = if use_z1 { &blk.z1 } else { &blk.x };
-        blk.glogs[..m].iter_mut().for_each(|v| *v = F::zero());
-        logpdf_rows_bwd(
-            rows,
-            m,
-            &blk.v,
-            &blk.muo,
-            &blk.inv_s,
-            &blk.glogr,
-            F::one(),
-            &mut blk.gv,
-            &mut blk.gmuo,
-            false,
-            &mut blk.glogs,
-        );
-        let gx = want_gx.then_some((&mut blk.g[..], d));
-        self.obs_dense()
-            .backward(p, rows, xs, d, &blk.gmuo, m, gp, gx, true);
-        let gc = want_gx.then_some(&mut blk.g[..]);
-        self.flow_g
-            .inverse_bwd_block(p, rows, &mut blk.cgi, &mut blk.gv, &blk.glogr, gp, gc);
-        for i in 0..m {
-            gp[self.off_logs + i] += blk.glogs[i];
-        }
-    }
-
-    /// log p(x | parent) = log N(T^-1(x); mu, sigma) + log|det J_{T^-1}| per row added to
-    /// blk.logr, for blk.x, with the dynamic mean already in blk.mu.
-    fn log_dyn_block<F: Real>(&self, p: &[F], rows: usize, blk: &mut NfBlock<F>) {
-        let d = self.spec.d;
-        let logsig = &p[self.off_logsig..self.off_logsig + d];
-        blk.w[..rows * d].copy_from_slice(&blk.x[..rows * d]);
-        self.flow_t
-            .inverse_block(p, rows, &mut blk.w, &[], &mut blk.ld_ti, &mut blk.cti);
-        for r in 0..rows {
-            blk.logr[r] += blk.ld_ti[r];
-        }
-        logpdf_rows(
-            rows,
-            d,
-            &blk.w,
-            &blk.mu,
-            logsig,
-            &blk.inv_sig,
-            &mut blk.logr,
-            F::one(),
-        );
-    }
-
-    /// Backward of `log_dyn_block` with weight blk.glogr[r] per row: dL/dmu into blk.gmu
-    /// (written), dL/dx into blk.gw (written), dL/dlog sigma added to blk.glogsig and the flow's
-    /// parameter gradient into `gp`.
-    fn log_dyn_bwd_block<F: Real>(&self, p: &[F], rows: usize, blk: &mut NfBlock<F>, gp: &mut [F]) {
-        let d = self.spec.d;
-        logpdf_rows_bwd(
-            rows,
-            d,
-            &blk.w,
-            &blk.mu,
-            &blk.inv_sig,
-            &blk.glogr,
-            F::one(),
-            &mut blk.gw,
-            &mut blk.gmu,
-            false,
-            &mut blk.glogsig,
-        );
-        self.flow_t
-            .inverse_bwd_block(p, rows, &mut blk.cti, &mut blk.gw, &blk.glogr, gp, None);
-    }
-
     /// The scale factors of a block evaluation (exp(+-log sigma), exp(-log s)).
     fn block_scales<F: Real>(&self, p: &[F], blk: &mut NfBlock<F>) {
         let (d, m) = (self.spec.d, self.spec.m);
@@ -778,6 +737,139 @@ impl NfDpf {
         }
     }
 
+    /// log p(y | x) per particle into blk.logr (added), for the states in blk.xt (or blk.z1).
+    fn log_obs_block<F: Real>(&self, p: &[F], cols: usize, blk: &mut NfBlock<F>, use_z1: bool) {
+        let m = self.spec.m;
+        let xs = if use_z1 { &blk.z1 } else { &blk.xt };
+        blk.v[..m * cols].copy_from_slice(&blk.yt[..m * cols]);
+        self.flow_g
+            .inverse_block(p, cols, &mut blk.v, xs, &mut blk.ld_g, &mut blk.cgi);
+        self.obs_dense()
+            .forward_t(p, cols, xs, cols, &mut blk.muo, cols);
+        for (l, &g) in blk.logr[..cols].iter_mut().zip(&blk.ld_g[..cols]) {
+            *l += g;
+        }
+        let logs = &p[self.off_logs..self.off_logs + m];
+        logpdf_cols(
+            cols,
+            m,
+            &blk.v,
+            &blk.muo,
+            logs,
+            &blk.inv_s,
+            &mut blk.lp,
+            &mut blk.logr,
+            F::one(),
+        );
+    }
+
+    /// Backward of `log_obs_block` with weight blk.glogr[c] per particle: the parameter
+    /// gradient into `gp` and, with `want_gx`, dL/dx (through the mean and the flow's context)
+    /// added to blk.g.
+    fn log_obs_bwd_block<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        blk: &mut NfBlock<F>,
+        use_z1: bool,
+        want_gx: bool,
+        gp: &mut [F],
+    ) {
+        let m = self.spec.m;
+        let cols = cols_of(rows);
+        let xs = if use_z1 { &blk.z1 } else { &blk.xt };
+        blk.glogs[..m].iter_mut().for_each(|v| *v = F::zero());
+        logpdf_cols_bwd(
+            rows,
+            cols,
+            m,
+            &blk.v,
+            &blk.muo,
+            &blk.inv_s,
+            &blk.glogr,
+            F::one(),
+            &mut blk.gv,
+            &mut blk.gmuo,
+            false,
+            &mut blk.glogs,
+            &mut blk.lp,
+        );
+        let gx = want_gx.then_some((&mut blk.g[..], cols));
+        self.obs_dense()
+            .backward_t(p, rows, cols, xs, cols, &blk.gmuo, cols, gp, gx, true, None);
+        let gc = want_gx.then_some(&mut blk.g[..]);
+        self.flow_g.inverse_bwd_block(
+            p,
+            rows,
+            cols,
+            &mut blk.cgi,
+            &mut blk.gv,
+            &blk.glogr,
+            gp,
+            gc,
+        );
+        for i in 0..m {
+            gp[self.off_logs + i] += blk.glogs[i];
+        }
+    }
+
+    /// log p(x | parent) = log N(T^-1(x); mu, sigma) + log|det J_{T^-1}| per particle added to
+    /// blk.logr, for blk.xt, with the dynamic mean already in blk.mu.
+    fn log_dyn_block<F: Real>(&self, p: &[F], cols: usize, blk: &mut NfBlock<F>) {
+        let d = self.spec.d;
+        let logsig = &p[self.off_logsig..self.off_logsig + d];
+        blk.w[..d * cols].copy_from_slice(&blk.xt[..d * cols]);
+        self.flow_t
+            .inverse_block(p, cols, &mut blk.w, &[], &mut blk.ld_ti, &mut blk.cti);
+        for (l, &g) in blk.logr[..cols].iter_mut().zip(&blk.ld_ti[..cols]) {
+            *l += g;
+        }
+        logpdf_cols(
+            cols,
+            d,
+            &blk.w,
+            &blk.mu,
+            logsig,
+            &blk.inv_sig,
+            &mut blk.lp,
+            &mut blk.logr,
+            F::one(),
+        );
+    }
+
+    /// Backward of `log_dyn_block` with weight blk.glogr[c] per particle: dL/dmu into blk.gmu
+    /// (written), dL/dx into blk.gw (written), dL/dlog sigma added to blk.glogsig and the flow's
+    /// parameter gradient into `gp`.
+    fn log_dyn_bwd_block<F: Real>(&self, p: &[F], rows: usize, blk: &mut NfBlock<F>, gp: &mut [F]) {
+        let d = self.spec.d;
+        let cols = cols_of(rows);
+        logpdf_cols_bwd(
+            rows,
+            cols,
+            d,
+            &blk.w,
+            &blk.mu,
+            &blk.inv_sig,
+            &blk.glogr,
+            F::one(),
+            &mut blk.gw,
+            &mut blk.gmu,
+            false,
+            &mut blk.glogsig,
+            &mut blk.lp,
+        );
+        self.flow_t.inverse_bwd_block(
+            p,
+            rows,
+            cols,
+            &mut blk.cti,
+            &mut blk.gw,
+            &blk.glogr,
+            gp,
+            None,
+        );
+    }
+
     /// The pseudo-likelihood's terms for a block (loss_pl): log p(y_r | x_r), plus
     /// log p(x_r | parent_r) when `with_dyn`, per row into blk.logr, for blk.x, blk.y and
     /// blk.parent.
@@ -789,14 +881,18 @@ impl NfDpf {
         with_dyn: bool,
     ) {
         let (d, m) = (self.spec.d, self.spec.m);
+        let cols = cols_of(rows);
         blk.prepare(rows, d, m);
         self.block_scales(p, blk);
-        blk.logr[..rows].iter_mut().for_each(|v| *v = F::zero());
-        self.log_obs_block(p, rows, blk, false);
+        to_cols(&blk.x, rows, d, &mut blk.xt, cols);
+        to_cols(&blk.y, rows, m, &mut blk.yt, cols);
+        blk.logr[..cols].iter_mut().for_each(|v| *v = F::zero());
+        self.log_obs_block(p, cols, blk, false);
         if with_dyn {
+            to_cols(&blk.parent, rows, d, &mut blk.pt, cols);
             self.dyn_dense()
-                .forward(p, rows, &blk.parent, d, &mut blk.mu, d);
-            self.log_dyn_block(p, rows, blk);
+                .forward_t(p, cols, &blk.pt, cols, &mut blk.mu, cols);
+            self.log_dyn_block(p, cols, blk);
         }
     }
 
@@ -812,6 +908,8 @@ impl NfDpf {
         gp: &mut [F],
     ) {
         let d = self.spec.d;
+        let cols = cols_of(rows);
+        blk.glogr[rows..cols].iter_mut().for_each(|v| *v = F::zero());
         self.log_obs_bwd_block(p, rows, blk, false, false, gp);
         if with_dyn {
             blk.glogsig[..d].iter_mut().for_each(|v| *v = F::zero());
@@ -820,7 +918,7 @@ impl NfDpf {
                 gp[self.off_logsig + i] += blk.glogsig[i];
             }
             self.dyn_dense()
-                .backward(p, rows, &blk.parent, d, &blk.gmu, d, gp, None, false);
+                .backward_t(p, rows, cols, &blk.pt, cols, &blk.gmu, cols, gp, None, false, None);
         }
     }
 
@@ -829,44 +927,55 @@ impl NfDpf {
     /// coupling MLP as one matrix product per layer over the block.
     pub fn propose_weigh_block<F: Real>(&self, p: &[F], rows: usize, blk: &mut NfBlock<F>) {
         let (d, m) = (self.spec.d, self.spec.m);
+        let cols = cols_of(rows);
         blk.prepare(rows, d, m);
-        let logsig = &p[self.off_logsig..self.off_logsig + d];
         self.block_scales(p, blk);
+        to_cols(&blk.parent, rows, d, &mut blk.pt, cols);
+        to_cols(&blk.y, rows, m, &mut blk.yt, cols);
+        to_cols(&blk.eps, rows, d, &mut blk.et, cols);
+        let logsig = &p[self.off_logsig..self.off_logsig + d];
         self.dyn_dense()
-            .forward(p, rows, &blk.parent, d, &mut blk.mu, d);
-        for r in 0..rows {
-            for i in 0..d {
-                let q = r * d + i;
-                blk.xdot[q] = blk.mu[q] + blk.sig[i] * blk.eps[q];
+            .forward_t(p, cols, &blk.pt, cols, &mut blk.mu, cols);
+        for i in 0..d {
+            let q = i * cols..(i + 1) * cols;
+            let sig = blk.sig[i];
+            for ((xd, &mu), &e) in blk.xdot[q.clone()]
+                .iter_mut()
+                .zip(&blk.mu[q.clone()])
+                .zip(&blk.et[q])
+            {
+                *xd = mu + sig * e;
             }
         }
-        blk.z1[..rows * d].copy_from_slice(&blk.xdot[..rows * d]);
+        blk.z1[..d * cols].copy_from_slice(&blk.xdot[..d * cols]);
         self.flow_t
-            .forward_block(p, rows, &mut blk.z1, &[], &mut blk.ld_t, &mut blk.ct);
-        blk.logr[..rows].iter_mut().for_each(|v| *v = F::zero());
+            .forward_block(p, cols, &mut blk.z1, &[], &mut blk.ld_t, &mut blk.ct);
+        blk.logr[..cols].iter_mut().for_each(|v| *v = F::zero());
         if let Some(ff) = &self.flow_f {
-            blk.x[..rows * d].copy_from_slice(&blk.z1[..rows * d]);
-            ff.forward_block(p, rows, &mut blk.x, &blk.y, &mut blk.ld_f, &mut blk.cf);
+            blk.xt[..d * cols].copy_from_slice(&blk.z1[..d * cols]);
+            ff.forward_block(p, cols, &mut blk.xt, &blk.yt, &mut blk.ld_f, &mut blk.cf);
             // log r = log p(x | parent) + log p(y | x) - (log q0(xdot) - ldT - ldF)
-            for r in 0..rows {
-                blk.logr[r] = blk.ld_t[r] + blk.ld_f[r];
+            for c in 0..cols {
+                blk.logr[c] = blk.ld_t[c] + blk.ld_f[c];
             }
-            logpdf_rows(
-                rows,
+            logpdf_cols(
+                cols,
                 d,
                 &blk.xdot,
                 &blk.mu,
                 logsig,
                 &blk.inv_sig,
+                &mut blk.lp,
                 &mut blk.logr,
                 -F::one(),
             );
-            self.log_dyn_block(p, rows, blk);
-            self.log_obs_block(p, rows, blk, false);
+            self.log_dyn_block(p, cols, blk);
+            self.log_obs_block(p, cols, blk, false);
         } else {
-            blk.x[..rows * d].copy_from_slice(&blk.z1[..rows * d]);
-            self.log_obs_block(p, rows, blk, true);
+            blk.xt[..d * cols].copy_from_slice(&blk.z1[..d * cols]);
+            self.log_obs_block(p, cols, blk, true);
         }
+        to_rows(&blk.xt, rows, d, cols, &mut blk.x);
     }
 
     /// Backward of `propose_weigh_block`: from blk.gx (dL/dx) and blk.glogr (dL/dlog r), writes
@@ -880,26 +989,37 @@ impl NfDpf {
         gp: &mut [F],
     ) {
         let (d, m) = (self.spec.d, self.spec.m);
+        let cols = cols_of(rows);
         self.propose_weigh_block(p, rows, blk);
         blk.glogsig[..d].iter_mut().for_each(|v| *v = F::zero());
         blk.glogs[..m].iter_mut().for_each(|v| *v = F::zero());
-        blk.zeros[..rows].iter_mut().for_each(|v| *v = F::zero());
-        blk.g[..rows * d].copy_from_slice(&blk.gx[..rows * d]);
+        blk.zeros[..cols].iter_mut().for_each(|v| *v = F::zero());
+        blk.glogr[rows..cols].iter_mut().for_each(|v| *v = F::zero());
+        to_cols(&blk.gx, rows, d, &mut blk.g, cols);
         let bootstrap = self.flow_f.is_none();
         self.log_obs_bwd_block(p, rows, blk, bootstrap, true, gp);
         let logsig_off = self.off_logsig;
         if let Some(ff) = &self.flow_f {
             self.log_dyn_bwd_block(p, rows, blk, gp);
-            for q in 0..rows * d {
-                blk.g[q] += blk.gw[q];
+            for (g, &w) in blk.g[..d * cols].iter_mut().zip(&blk.gw[..d * cols]) {
+                *g += w;
             }
             // -log q = -log q0(xdot) + ldT + ldF: the flows' log-dets carry dL/dlog r
-            ff.forward_bwd_block(p, rows, &mut blk.cf, &mut blk.g, &blk.glogr, gp, None);
-            self.flow_t
-                .forward_bwd_block(p, rows, &mut blk.ct, &mut blk.g, &blk.glogr, gp, None);
-            // blk.g = dL/dxdot from the flows; the base density adds with weight -dL/dlog r
-            logpdf_rows_bwd(
+            ff.forward_bwd_block(p, rows, cols, &mut blk.cf, &mut blk.g, &blk.glogr, gp, None);
+            self.flow_t.forward_bwd_block(
+                p,
                 rows,
+                cols,
+                &mut blk.ct,
+                &mut blk.g,
+                &blk.glogr,
+                gp,
+                None,
+            );
+            // blk.g = dL/dxdot from the flows; the base density adds with weight -dL/dlog r
+            logpdf_cols_bwd(
+                rows,
+                cols,
                 d,
                 &blk.xdot,
                 &blk.mu,
@@ -910,34 +1030,54 @@ impl NfDpf {
                 &mut blk.gmu,
                 true,
                 &mut blk.glogsig,
+                &mut blk.lp,
             );
         } else {
-            self.flow_t
-                .forward_bwd_block(p, rows, &mut blk.ct, &mut blk.g, &blk.zeros, gp, None);
-            blk.gmu[..rows * d].iter_mut().for_each(|v| *v = F::zero());
+            self.flow_t.forward_bwd_block(
+                p,
+                rows,
+                cols,
+                &mut blk.ct,
+                &mut blk.g,
+                &blk.zeros,
+                gp,
+                None,
+            );
+            blk.gmu[..d * cols].iter_mut().for_each(|v| *v = F::zero());
         }
         // xdot = mu + sigma * eps
-        for r in 0..rows {
-            for i in 0..d {
-                let q = r * d + i;
-                blk.gmu[q] += blk.g[q];
-                blk.glogsig[i] += blk.g[q] * blk.sig[i] * blk.eps[q];
+        for i in 0..d {
+            let q = i * cols..(i + 1) * cols;
+            let sig = blk.sig[i];
+            for (gm, &g) in blk.gmu[q.clone()].iter_mut().zip(&blk.g[q.clone()]) {
+                *gm += g;
             }
+            for ((t, &g), &e) in blk.lp[..cols]
+                .iter_mut()
+                .zip(&blk.g[q.clone()])
+                .zip(&blk.et[q])
+            {
+                *t = g * sig * e;
+            }
+            blk.glogsig[i] += sum_cols(&blk.lp[..rows]);
         }
         for i in 0..d {
             gp[logsig_off + i] += blk.glogsig[i];
         }
-        self.dyn_dense().backward(
+        self.dyn_dense().backward_t(
             p,
             rows,
-            &blk.parent,
-            d,
+            cols,
+            &blk.pt,
+            cols,
             &blk.gmu,
-            d,
+            cols,
             gp,
-            Some((&mut blk.gparent, d)),
+            Some((&mut blk.gpt, cols)),
             false,
+            None,
         );
+        to_rows(&blk.gpt, rows, d, cols, &mut blk.gparent);
     }
 }
 

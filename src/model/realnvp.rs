@@ -59,11 +59,12 @@ pub struct CouplingCache<F> {
     mlp: MlpCache<F>,
 }
 
-/// What one layer keeps for the backward of a block evaluation ([rows][..] each).
+/// What one layer keeps for the backward of a block evaluation ([..][cols] each: a particle
+/// per column, so the per-particle arithmetic runs along the SIMD lanes).
 #[derive(Clone, Debug, Default)]
 pub struct CouplingBlock<F> {
     mlp: MlpBlock<F>,
-    /// The MLP's outputs (raw s, then t) [rows][2 nb].
+    /// The MLP's outputs (raw s, then t) [2 nb][cols].
     out: Vec<F>,
     s: Vec<F>,
     th: Vec<F>,
@@ -271,41 +272,27 @@ impl Coupling {
         self.ia.len() + self.ctx
     }
 
-    /// First index of x_A and of x_B: the halves are every other index from there (usize::MAX
-    /// for an empty half, so that iterating from it yields nothing).
-    fn starts(&self) -> (usize, usize) {
-        let first = |v: &[usize]| v.first().copied().unwrap_or(usize::MAX);
-        (first(&self.ia), first(&self.ib))
-    }
-
-    /// (s, t) for a block: `keep` [rows][d] holds x_A (forward) or y_A, `c` [rows][ctx].
+    /// (s, t) for a block of `cols` particles stored one row per coordinate: `keep`
+    /// [d][cols] holds x_A (forward) or y_A, `c` [ctx][cols].
     fn st_block<F: Real>(
         &self,
         p: &[F],
-        rows: usize,
+        cols: usize,
         keep: &[F],
         c: &[F],
         blk: &mut CouplingBlock<F>,
     ) {
-        let (d, na, nb, nin, ctx) = (self.d, self.ia.len(), self.ib.len(), self.n_in(), self.ctx);
-        let (sa, _) = self.starts();
-        self.mlp.prepare_block(rows, &mut blk.mlp);
+        let (na, nb, nin, ctx) = (self.ia.len(), self.ib.len(), self.n_in(), self.ctx);
+        self.mlp.prepare_block(cols, &mut blk.mlp);
         if nin > 0 {
-            let inp = &mut blk.mlp.acts[0][..rows * nin];
-            for (r, (row, k)) in inp
-                .chunks_exact_mut(nin)
-                .zip(keep.chunks_exact(d))
-                .enumerate()
-            {
-                let (ra, rc) = row.split_at_mut(na);
-                for (dst, &v) in ra.iter_mut().zip(k.iter().skip(sa).step_by(2)) {
-                    *dst = v;
-                }
-                rc.copy_from_slice(&c[r * ctx..(r + 1) * ctx]);
+            let inp = &mut blk.mlp.acts[0][..nin * cols];
+            for (j, &i) in self.ia.iter().enumerate() {
+                inp[j * cols..(j + 1) * cols].copy_from_slice(&keep[i * cols..(i + 1) * cols]);
             }
+            inp[na * cols..].copy_from_slice(&c[..ctx * cols]);
         }
         for v in [&mut blk.out, &mut blk.g_out] {
-            ensure(v, rows * 2 * nb);
+            ensure(v, 2 * nb * cols);
         }
         for v in [
             &mut blk.s,
@@ -314,190 +301,179 @@ impl Coupling {
             &mut blk.in_b,
             &mut blk.out_b,
         ] {
-            ensure(v, rows * nb);
+            ensure(v, nb * cols);
         }
-        ensure(&mut blk.g_in, rows * nin);
+        ensure(&mut blk.g_in, nin * cols);
         self.mlp
-            .forward_block(p, rows, &mut blk.mlp, &mut blk.out[..rows * 2 * nb]);
+            .forward_block(p, cols, &mut blk.mlp, &mut blk.out[..2 * nb * cols]);
         if nb == 0 {
             return;
         }
         let (su, sd) = (F::c(self.up), F::c(SCALE_BOUND));
-        let th = &mut blk.th[..rows * nb];
-        for (t, o) in th.chunks_exact_mut(nb).zip(blk.out.chunks_exact(2 * nb)) {
-            for (t, &o) in t.iter_mut().zip(o) {
-                *t = o / side(o, su, sd);
-            }
+        let th = &mut blk.th[..nb * cols];
+        for (t, &o) in th.iter_mut().zip(&blk.out[..nb * cols]) {
+            *t = o / side(o, su, sd);
         }
         F::tanh_slice(th);
         // tanh keeps the sign of s_raw, so th picks the same side
-        for (s, &th) in blk.s[..rows * nb].iter_mut().zip(&*th) {
+        for (s, &th) in blk.s[..nb * cols].iter_mut().zip(&*th) {
             *s = th * side(th, su, sd);
         }
     }
 
-    /// The B half's update of a block: for every row and j, with x_i = x[r][ib[j]], records
-    /// x_i, writes v = f(x_i, e, t) back, records v, and adds `sign` s to the row's log-det.
+    /// The B half's update of a block: for every coordinate ib[k] and particle, with x_i its
+    /// value, records x_i, writes v = f(x_i, e, t) back, records v, and adds `sign` s to the
+    /// particle's log-det.
     #[inline(always)]
     fn apply_block<F: Real>(
         &self,
-        rows: usize,
+        cols: usize,
         x: &mut [F],
         ld: &mut [F],
         blk: &mut CouplingBlock<F>,
         sign: F,
         f: impl Fn(F, F, F) -> F,
     ) {
-        let (d, nb) = (self.d, self.ib.len());
-        if nb == 0 {
-            return;
-        }
-        let (_, sb) = self.starts();
-        // plain indices: the zipped skip/step_by iterators kept their state on the stack
-        for r in 0..rows {
-            let xr = &mut x[r * d..(r + 1) * d];
-            let t = &blk.out[r * 2 * nb + nb..(r + 1) * 2 * nb];
-            let e = &blk.e[r * nb..(r + 1) * nb];
-            let inb = &mut blk.in_b[r * nb..(r + 1) * nb];
-            let outb = &mut blk.out_b[r * nb..(r + 1) * nb];
-            for k in 0..nb {
-                let i = sb + 2 * k;
-                let xi = xr[i];
-                let v = f(xi, e[k], t[k]);
-                inb[k] = xi;
-                outb[k] = v;
-                xr[i] = v;
+        let nb = self.ib.len();
+        for (k, &i) in self.ib.iter().enumerate() {
+            let xr = &mut x[i * cols..(i + 1) * cols];
+            let t = &blk.out[(nb + k) * cols..(nb + k + 1) * cols];
+            let e = &blk.e[k * cols..(k + 1) * cols];
+            let inb = &mut blk.in_b[k * cols..(k + 1) * cols];
+            let outb = &mut blk.out_b[k * cols..(k + 1) * cols];
+            for c in 0..cols {
+                let xi = xr[c];
+                let v = f(xi, e[c], t[c]);
+                inb[c] = xi;
+                outb[c] = v;
+                xr[c] = v;
             }
         }
-        // each row's log-det adds its s in the order k = 0, 1, ..; with rows outermost that
-        // was one chain of dependent adds per row, with k outermost the rows' adds overlap
-        let s = &blk.s[..rows * nb];
-        for k in 0..nb {
-            for (ldr, sr) in ld[..rows].iter_mut().zip(s.chunks_exact(nb)) {
-                *ldr += sign * sr[k];
+        // each particle's log-det adds its s in the order k = 0, 1, ..
+        for sk in blk.s[..nb * cols].chunks_exact(cols) {
+            for (ldr, &v) in ld[..cols].iter_mut().zip(sk) {
+                *ldr += sign * v;
             }
         }
     }
 
-    /// `forward` for a block, in place on x [rows][d]; adds each row's log|det J| to `ld`.
+    /// `forward` for a block, in place on x [d][cols]; adds each particle's log|det J| to `ld`.
     pub fn forward_block<F: Real>(
         &self,
         p: &[F],
-        rows: usize,
+        cols: usize,
         x: &mut [F],
         c: &[F],
         ld: &mut [F],
         blk: &mut CouplingBlock<F>,
     ) {
-        self.st_block(p, rows, x, c, blk);
+        self.st_block(p, cols, x, c, blk);
         let nb = self.ib.len();
-        blk.e[..rows * nb].copy_from_slice(&blk.s[..rows * nb]);
-        F::exp_slice(&mut blk.e[..rows * nb]);
-        self.apply_block(rows, x, ld, blk, F::one(), |x, e, t| x * e + t);
+        blk.e[..nb * cols].copy_from_slice(&blk.s[..nb * cols]);
+        F::exp_slice(&mut blk.e[..nb * cols]);
+        self.apply_block(cols, x, ld, blk, F::one(), |x, e, t| x * e + t);
     }
 
-    /// `inverse` for a block, in place on y [rows][d]; adds each row's log|det J_{f^-1}| to `ld`.
+    /// `inverse` for a block, in place on y [d][cols]; adds each particle's log|det J_{f^-1}|
+    /// to `ld`.
     pub fn inverse_block<F: Real>(
         &self,
         p: &[F],
-        rows: usize,
+        cols: usize,
         y: &mut [F],
         c: &[F],
         ld: &mut [F],
         blk: &mut CouplingBlock<F>,
     ) {
-        self.st_block(p, rows, y, c, blk);
+        self.st_block(p, cols, y, c, blk);
         let nb = self.ib.len();
-        for (e, &s) in blk.e[..rows * nb].iter_mut().zip(&blk.s[..rows * nb]) {
+        for (e, &s) in blk.e[..nb * cols].iter_mut().zip(&blk.s[..nb * cols]) {
             *e = -s;
         }
-        F::exp_slice(&mut blk.e[..rows * nb]);
-        self.apply_block(rows, y, ld, blk, -F::one(), |y, e, t| (y - t) * e);
+        F::exp_slice(&mut blk.e[..nb * cols]);
+        self.apply_block(cols, y, ld, blk, -F::one(), |y, e, t| (y - t) * e);
     }
 
     /// MLP backward of a block from blk.g_out, adding the A-part input gradient into `g`
-    /// [rows][d] and the context gradient into `gc` [rows][ctx] when given.
+    /// [d][cols] and the context gradient into `gc` [ctx][cols] when given; the parameter
+    /// gradient is reduced over the first `rows` particles.
+    #[allow(clippy::too_many_arguments)]
     fn st_backward_block<F: Real>(
         &self,
         p: &[F],
         rows: usize,
+        cols: usize,
         blk: &mut CouplingBlock<F>,
         gp: &mut [F],
         g: &mut [F],
         gc: Option<&mut [F]>,
     ) {
-        let (d, na, nb, nin, ctx) = (self.d, self.ia.len(), self.ib.len(), self.n_in(), self.ctx);
+        let (na, nb, nin, ctx) = (self.ia.len(), self.ib.len(), self.n_in(), self.ctx);
         self.mlp.backward_block(
             p,
             rows,
+            cols,
             &mut blk.mlp,
-            &blk.g_out[..rows * 2 * nb],
+            &blk.g_out[..2 * nb * cols],
             gp,
-            &mut blk.g_in[..rows * nin],
+            &mut blk.g_in[..nin * cols],
         );
         if nin == 0 {
             return;
         }
-        let (sa, _) = self.starts();
-        let gin = &blk.g_in[..rows * nin];
-        for (gr, gi) in g[..rows * d].chunks_exact_mut(d).zip(gin.chunks_exact(nin)) {
-            for (gk, &v) in gr.iter_mut().skip(sa).step_by(2).zip(&gi[..na]) {
+        let gin = &blk.g_in[..nin * cols];
+        for (j, &i) in self.ia.iter().enumerate() {
+            for (gk, &v) in g[i * cols..(i + 1) * cols]
+                .iter_mut()
+                .zip(&gin[j * cols..(j + 1) * cols])
+            {
                 *gk += v;
             }
         }
         if let (Some(gc), true) = (gc, ctx > 0) {
-            for (gcr, gi) in gc[..rows * ctx]
-                .chunks_exact_mut(ctx)
-                .zip(gin.chunks_exact(nin))
-            {
-                for (a, &v) in gcr.iter_mut().zip(&gi[na..]) {
-                    *a += v;
-                }
+            for (a, &v) in gc[..ctx * cols].iter_mut().zip(&gin[na * cols..]) {
+                *a += v;
             }
         }
     }
 
-    /// The B half of a block backward: for every row and j, with g_i = g[r][ib[j]], sets
-    /// (dL/ds_raw, dL/dt) in blk.g_out from `f(g_i, e, in_b, out_b, dL/dlogdet) = (g_s, g_t,
-    /// new g_i)` and writes the new g_i back.
+    /// The B half of a block backward: for every coordinate ib[k] and particle, with g_i its
+    /// adjoint, sets (dL/ds_raw, dL/dt) in blk.g_out from `f(g_i, e, in_b, out_b,
+    /// dL/dlogdet) = (g_s, g_t, new g_i)` and writes the new g_i back.
     #[inline(always)]
     fn unapply_block<F: Real>(
         &self,
-        rows: usize,
+        cols: usize,
         g: &mut [F],
         gld: &[F],
         blk: &mut CouplingBlock<F>,
         f: impl Fn(F, F, F, F, F) -> (F, F, F),
     ) {
-        let (d, nb) = (self.d, self.ib.len());
-        if nb == 0 {
-            return;
-        }
-        let (_, sb) = self.starts();
-        let it = g[..rows * d]
-            .chunks_exact_mut(d)
-            .zip(gld[..rows].iter())
-            .zip(blk.g_out.chunks_exact_mut(2 * nb))
-            .zip(blk.e.chunks_exact(nb).zip(blk.th.chunks_exact(nb)))
-            .zip(blk.in_b.chunks_exact(nb).zip(blk.out_b.chunks_exact(nb)));
-        for ((((gr, &gl), go), (e, th)), (inb, outb)) in it {
-            let (gs_out, gt_out) = go.split_at_mut(nb);
-            for (k, gi) in gr.iter_mut().skip(sb).step_by(2).enumerate().take(nb) {
-                let (gs, gt, gnew) = f(*gi, e[k], inb[k], outb[k], gl);
-                gs_out[k] = gs * (F::one() - th[k] * th[k]);
-                gt_out[k] = gt;
-                *gi = gnew;
+        let nb = self.ib.len();
+        let (gs_out, gt_out) = blk.g_out[..2 * nb * cols].split_at_mut(nb * cols);
+        for (k, &i) in self.ib.iter().enumerate() {
+            let gr = &mut g[i * cols..(i + 1) * cols];
+            let q = k * cols..(k + 1) * cols;
+            let (e, th) = (&blk.e[q.clone()], &blk.th[q.clone()]);
+            let (inb, outb) = (&blk.in_b[q.clone()], &blk.out_b[q.clone()]);
+            let (gs, gt) = (&mut gs_out[q.clone()], &mut gt_out[q]);
+            for c in 0..cols {
+                let (vs, vt, gnew) = f(gr[c], e[c], inb[c], outb[c], gld[c]);
+                gs[c] = vs * (F::one() - th[c] * th[c]);
+                gt[c] = vt;
+                gr[c] = gnew;
             }
         }
     }
 
-    /// Backward of `forward_block`: `g` [rows][d] holds dL/dy and becomes dL/dx; `gld` [rows] is
-    /// dL/dlogdet per row.
+    /// Backward of `forward_block`: `g` [d][cols] holds dL/dy and becomes dL/dx; `gld` [cols]
+    /// is dL/dlogdet per particle.
     #[allow(clippy::too_many_arguments)]
     pub fn forward_bwd_block<F: Real>(
         &self,
         p: &[F],
         rows: usize,
+        cols: usize,
         blk: &mut CouplingBlock<F>,
         g: &mut [F],
         gld: &[F],
@@ -505,10 +481,10 @@ impl Coupling {
         gc: Option<&mut [F]>,
     ) {
         // y = x e^s + t: dL/ds = gy x e^s + dL/dlogdet, dL/dt = gy, dL/dx = gy e^s
-        self.unapply_block(rows, g, gld, blk, |gy, e, x, _, gl| {
+        self.unapply_block(cols, g, gld, blk, |gy, e, x, _, gl| {
             (gy * x * e + gl, gy, gy * e)
         });
-        self.st_backward_block(p, rows, blk, gp, g, gc);
+        self.st_backward_block(p, rows, cols, blk, gp, g, gc);
     }
 
     /// Backward of `inverse_block`: `g` holds dL/dx and becomes dL/dy.
@@ -517,6 +493,7 @@ impl Coupling {
         &self,
         p: &[F],
         rows: usize,
+        cols: usize,
         blk: &mut CouplingBlock<F>,
         g: &mut [F],
         gld: &[F],
@@ -525,10 +502,10 @@ impl Coupling {
     ) {
         // x = (y - t) e^-s, log-det -sum s: dL/ds = -gx x - dL/dlogdet, dL/dt = -gx e^-s,
         // dL/dy = gx e^-s
-        self.unapply_block(rows, g, gld, blk, |gx, e, _, x, gl| {
+        self.unapply_block(cols, g, gld, blk, |gx, e, _, x, gl| {
             (-gx * x - gl, -gx * e, gx * e)
         });
-        self.st_backward_block(p, rows, blk, gp, g, gc);
+        self.st_backward_block(p, rows, cols, blk, gp, g, gc);
     }
 }
 
@@ -654,20 +631,21 @@ impl Flow {
         }
     }
 
-    /// y = T(x; c) for a block, in place on x [rows][d]; `ld` [rows] receives log|det J_T|.
+    /// y = T(x; c) for a block of `cols` particles, in place on x [d][cols] (a particle per
+    /// column, c [ctx][cols]); `ld` [cols] receives log|det J_T|.
     pub fn forward_block<F: Real>(
         &self,
         p: &[F],
-        rows: usize,
+        cols: usize,
         x: &mut [F],
         c: &[F],
         ld: &mut [F],
         blk: &mut FlowBlock<F>,
     ) {
         blk.layers.resize_with(self.layers.len(), Default::default);
-        ld[..rows].iter_mut().for_each(|v| *v = F::zero());
+        ld[..cols].iter_mut().for_each(|v| *v = F::zero());
         for (l, lb) in self.layers.iter().zip(blk.layers.iter_mut()) {
-            l.forward_block(p, rows, x, c, ld, lb);
+            l.forward_block(p, cols, x, c, ld, lb);
         }
     }
 
@@ -675,25 +653,27 @@ impl Flow {
     pub fn inverse_block<F: Real>(
         &self,
         p: &[F],
-        rows: usize,
+        cols: usize,
         y: &mut [F],
         c: &[F],
         ld: &mut [F],
         blk: &mut FlowBlock<F>,
     ) {
         blk.layers.resize_with(self.layers.len(), Default::default);
-        ld[..rows].iter_mut().for_each(|v| *v = F::zero());
+        ld[..cols].iter_mut().for_each(|v| *v = F::zero());
         for (l, lb) in self.layers.iter().zip(blk.layers.iter_mut()).rev() {
-            l.inverse_block(p, rows, y, c, ld, lb);
+            l.inverse_block(p, cols, y, c, ld, lb);
         }
     }
 
-    /// Backward of `forward_block`: `g` holds dL/dy and becomes dL/dx; adds dL/dc to `gc`.
+    /// Backward of `forward_block`: `g` holds dL/dy and becomes dL/dx; adds dL/dc to `gc`;
+    /// the parameter gradient is reduced over the first `rows` particles.
     #[allow(clippy::too_many_arguments)]
     pub fn forward_bwd_block<F: Real>(
         &self,
         p: &[F],
         rows: usize,
+        cols: usize,
         blk: &mut FlowBlock<F>,
         g: &mut [F],
         gld: &[F],
@@ -701,7 +681,7 @@ impl Flow {
         mut gc: Option<&mut [F]>,
     ) {
         for (l, lb) in self.layers.iter().zip(blk.layers.iter_mut()).rev() {
-            l.forward_bwd_block(p, rows, lb, g, gld, gp, gc.as_deref_mut());
+            l.forward_bwd_block(p, rows, cols, lb, g, gld, gp, gc.as_deref_mut());
         }
     }
 
@@ -711,6 +691,7 @@ impl Flow {
         &self,
         p: &[F],
         rows: usize,
+        cols: usize,
         blk: &mut FlowBlock<F>,
         g: &mut [F],
         gld: &[F],
@@ -718,7 +699,7 @@ impl Flow {
         mut gc: Option<&mut [F]>,
     ) {
         for (l, lb) in self.layers.iter().zip(blk.layers.iter_mut()) {
-            l.inverse_bwd_block(p, rows, lb, g, gld, gp, gc.as_deref_mut());
+            l.inverse_bwd_block(p, rows, cols, lb, g, gld, gp, gc.as_deref_mut());
         }
     }
 }
@@ -750,7 +731,8 @@ mod tests {
         let x: Vec<f64> = (0..2 * rows).map(|_| rng.gen_range(-5.0..5.0)).collect();
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
         let mut cache = FlowCache::default();
-        let mut xb = x.clone();
+        // the block holds a particle per column: [coordinate][rows]
+        let mut xb: Vec<f64> = (0..2 * rows).map(|q| x[(q % rows) * 2 + q / rows]).collect();
         let mut ldb = vec![0.0; rows];
         let mut blk = FlowBlock::default();
         flow.forward_block(&p, rows, &mut xb, &[], &mut ldb, &mut blk);

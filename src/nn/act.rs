@@ -120,7 +120,7 @@ fn map_generic(v: &mut [f32], f: impl Fn(f32) -> f32) {
 /// and polynomials with fused multiply-adds, and tanh's division as a reciprocal estimate with
 /// one Newton step (relative error about 1e-7).
 #[cfg(target_arch = "x86_64")]
-mod avx2 {
+pub(crate) mod avx2 {
     use super::{LN2_HI, LN2_LO, LOG2E, ROUND, TANH_CLAMP, TANH_P, TANH_Q};
     use std::arch::x86_64::*;
 
@@ -155,9 +155,10 @@ mod avx2 {
         _mm256_mul_ps(p, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(bits)))
     }
 
+    /// tanh of 8 lanes (also a product's epilogue in nn::small).
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    fn tanh8(x: __m256) -> __m256 {
+    pub(crate) fn tanh8(x: __m256) -> __m256 {
         // max(c, x) / min(c, x) return x when x is NaN, so NaN stays NaN
         let x = _mm256_min_ps(
             _mm256_set1_ps(TANH_CLAMP),

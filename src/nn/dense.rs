@@ -1,5 +1,5 @@
 //! A dense (fully connected) layer over a block of rows.
-use super::{matmul, small, Strides};
+use super::{matmul, small, Activation, Strides};
 use crate::real::Real;
 use std::any::TypeId;
 
@@ -136,6 +136,165 @@ impl Dense {
                 Strides::rows(ni),
             );
         }
+    }
+}
+
+/// Sums of 8 interleaved partials, combined in a fixed order: a deterministic reduction over
+/// the columns that vectorises (a single running sum is one chain of dependent adds).
+#[inline]
+pub fn sum_cols<F: Real>(v: &[F]) -> F {
+    let mut part = [F::zero(); 8];
+    let mut chunks = v.chunks_exact(8);
+    for c in &mut chunks {
+        for (p, &x) in part.iter_mut().zip(c) {
+            *p += x;
+        }
+    }
+    for (p, &x) in part.iter_mut().zip(chunks.remainder()) {
+        *p += x;
+    }
+    ((part[0] + part[4]) + (part[1] + part[5])) + ((part[2] + part[6]) + (part[3] + part[7]))
+}
+
+/// The layer on blocks stored one row per unit (`[units][ld]`, a particle per column): the
+/// layout of the NF-DPF's blocked flows, where the particles fill the SIMD lanes.
+impl Dense {
+    /// y [n_out][ldy] = W x + b for x [n_in][ldx], over the first `cols` columns (a multiple
+    /// of 8 for the vector kernel; any count otherwise).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_t<F: Real>(
+        &self,
+        p: &[F],
+        cols: usize,
+        x: &[F],
+        ldx: usize,
+        y: &mut [F],
+        ldy: usize,
+    ) {
+        let (ni, no) = (self.n_in, self.n_out);
+        let b = &p[self.b..self.b + no];
+        let w = &p[self.w..self.w + no * ni];
+        if cols % 8 == 0 {
+            if let (Some(x32), Some(y32), Some(w32), Some(b32)) =
+                (as_f32(x), as_f32_mut(y), as_f32(w), as_f32(b))
+            {
+                let ws = small::Wsel {
+                    w: w32,
+                    os: ni,
+                    is: 1,
+                };
+                let epi = small::Epilogue::None;
+                if small::try_mm_t(no, ni, cols, x32, ldx, ws, Some(b32), y32, ldy, false, epi) {
+                    return;
+                }
+            }
+        }
+        for o in 0..no {
+            let yr = &mut y[o * ldy..o * ldy + cols];
+            yr.iter_mut().for_each(|v| *v = b[o]);
+            for i in 0..ni {
+                let wv = w[o * ni + i];
+                for (v, &xv) in yr.iter_mut().zip(&x[i * ldx..i * ldx + cols]) {
+                    *v += xv * wv;
+                }
+            }
+        }
+    }
+
+    /// Backward of `forward_t` over the first `rows` columns: gp[W] += dY X^T, gp[b] += the
+    /// row sums of dY (`sum_cols`), and, when given, dX = W^T dY over the first `cols`
+    /// columns (overwritten, or added to with `accumulate_gx`), then taken through
+    /// `input_act` (x holds that activation's outputs: dX becomes the adjoint of its inputs).
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward_t<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        cols: usize,
+        x: &[F],
+        ldx: usize,
+        gy: &[F],
+        ldgy: usize,
+        gp: &mut [F],
+        gx: Option<(&mut [F], usize)>,
+        accumulate_gx: bool,
+        input_act: Option<Activation>,
+    ) {
+        let (ni, no) = (self.n_in, self.n_out);
+        if rows == 0 {
+            return;
+        }
+        matmul(
+            no,
+            ni,
+            rows,
+            &mut gp[self.w..self.w + no * ni],
+            Strides::rows(ni),
+            true,
+            gy,
+            Strides::rows(ldgy),
+            x,
+            Strides::cols(ldx),
+        );
+        for o in 0..no {
+            gp[self.b + o] += sum_cols(&gy[o * ldgy..o * ldgy + rows]);
+        }
+        let Some((gx, ldgx)) = gx else { return };
+        let w = &p[self.w..self.w + no * ni];
+        let fused = matches!(input_act, Some(Activation::Tanh)) && !accumulate_gx;
+        if cols % 8 == 0 {
+            if let (Some(gy32), Some(gx32), Some(w32), Some(x32)) =
+                (as_f32(gy), as_f32_mut(gx), as_f32(w), as_f32(x))
+            {
+                let epi = if fused {
+                    small::Epilogue::TanhGrad(x32, ldx)
+                } else {
+                    small::Epilogue::None
+                };
+                // dX[i] = sum_o W[o][i] dY[o]: element (i, o) of the kernel's weights
+                let ws = small::Wsel {
+                    w: w32,
+                    os: 1,
+                    is: ni,
+                };
+                if small::try_mm_t(ni, no, cols, gy32, ldgy, ws, None, gx32, ldgx, accumulate_gx, epi)
+                {
+                    if !fused {
+                        through_t(input_act, ni, cols, x, ldx, gx, ldgx);
+                    }
+                    return;
+                }
+            }
+        }
+        for i in 0..ni {
+            let gr = &mut gx[i * ldgx..i * ldgx + cols];
+            if !accumulate_gx {
+                gr.iter_mut().for_each(|v| *v = F::zero());
+            }
+            for o in 0..no {
+                let wv = w[o * ni + i];
+                for (v, &g) in gr.iter_mut().zip(&gy[o * ldgy..o * ldgy + cols]) {
+                    *v += g * wv;
+                }
+            }
+        }
+        through_t(input_act, ni, cols, x, ldx, gx, ldgx);
+    }
+}
+
+/// g [n][ldg] *= act'(.) over `cols` columns, given the activation's outputs a [n][lda].
+fn through_t<F: Real>(
+    act: Option<Activation>,
+    n: usize,
+    cols: usize,
+    a: &[F],
+    lda: usize,
+    g: &mut [F],
+    ldg: usize,
+) {
+    let Some(act) = act else { return };
+    for i in 0..n {
+        act.backward(&a[i * lda..i * lda + cols], &mut g[i * ldg..i * ldg + cols]);
     }
 }
 

@@ -20,6 +20,16 @@ pub enum Right<'a> {
     W(&'a [f32]),
 }
 
+/// What a product does to each sum before storing it.
+#[derive(Clone, Copy, Debug)]
+pub enum Epilogue<'a> {
+    None,
+    /// y = tanh(sum) (`nn::act`'s tanh lanes).
+    Tanh,
+    /// y = sum (1 - a^2) given a (the adjoint through a tanh layer, a its outputs).
+    TanhGrad(&'a [f32], usize),
+}
+
 /// y (+)= bias + x . Wt for row-major x [rows][ldx] (first k columns), Wt [k][n] (`right`) and
 /// y [rows][ldy] (first n columns; with `accumulate` added to, else overwritten). Returns false
 /// (and touches nothing) where the kernel does not apply: no AVX2/FMA, or n or k above MAX.
@@ -196,6 +206,180 @@ unsafe fn tile<const NV: usize, const RR: usize>(a: &mut Args, r0: usize) {
             } else {
                 _mm256_maskstore_ps(yr.add(v * 8), mask, av);
             }
+        }
+    }
+}
+
+/// The weights of `try_mm_t`: element (o, i) at `o * os + i * is` (a dense layer's W [n][k]
+/// row-major is `os = k, is = 1`; its transpose `os = 1, is = n`).
+#[derive(Clone, Copy, Debug)]
+pub struct Wsel<'a> {
+    pub w: &'a [f32],
+    pub os: usize,
+    pub is: usize,
+}
+
+/// The column-major twin of `try_mm`, for blocks stored one row per unit (particles along the
+/// rows, in the SIMD lanes): y [n][ldy] (its first `cols` columns, `cols` a multiple of 8)
+/// (+)= bias[o] + sum_i w(o, i) x[i][..] over the inputs in order, then `epi` (TanhGrad reads
+/// a [n][lda]). A tile keeps 4 outputs x 24 columns in registers, broadcasts each weight once
+/// per tile and loads each input row's 24 columns once for the 4 outputs; no packing. Each
+/// value gets the same operations in the same order as in `try_mm`. Returns false (touching
+/// nothing) without AVX2/FMA.
+#[allow(clippy::too_many_arguments)]
+pub fn try_mm_t(
+    n: usize,
+    k: usize,
+    cols: usize,
+    x: &[f32],
+    ldx: usize,
+    w: Wsel,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ldy: usize,
+    accumulate: bool,
+    epi: Epilogue,
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !super::act::has_avx2() {
+            return false;
+        }
+        assert!(cols % 8 == 0, "small::try_mm_t: {cols} columns, not a multiple of 8");
+        if n == 0 || cols == 0 {
+            return true;
+        }
+        assert!(k == 0 || x.len() >= (k - 1) * ldx + cols, "small::try_mm_t: x too short");
+        assert!(y.len() >= (n - 1) * ldy + cols, "small::try_mm_t: y too short");
+        assert!(
+            k == 0 || w.w.len() > (n - 1) * w.os + (k - 1) * w.is,
+            "small::try_mm_t: weights too short"
+        );
+        assert!(bias.is_none_or(|b| b.len() >= n));
+        if let Epilogue::TanhGrad(t, lda) = epi {
+            assert!(t.len() >= (n - 1) * lda + cols, "small::try_mm_t: tanh outputs too short");
+        }
+        let a = ArgsT {
+            n,
+            k,
+            cols,
+            x,
+            ldx,
+            w,
+            bias,
+            y,
+            ldy,
+            accumulate,
+            epi,
+        };
+        // SAFETY: AVX2 and FMA are present (checked above); every access is within the
+        // lengths asserted above
+        unsafe { tiles_t(a) };
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (n, k, cols, x, ldx, w, bias, y, ldy, accumulate, epi);
+        false
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+struct ArgsT<'a> {
+    n: usize,
+    k: usize,
+    cols: usize,
+    x: &'a [f32],
+    ldx: usize,
+    w: Wsel<'a>,
+    bias: Option<&'a [f32]>,
+    y: &'a mut [f32],
+    ldy: usize,
+    accumulate: bool,
+    epi: Epilogue<'a>,
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tiles_t(mut a: ArgsT) {
+    let mut o = 0;
+    while o + 4 <= a.n {
+        cols_t::<4>(&mut a, o);
+        o += 4;
+    }
+    if o + 2 <= a.n {
+        cols_t::<2>(&mut a, o);
+        o += 2;
+    }
+    if o < a.n {
+        cols_t::<1>(&mut a, o);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn cols_t<const O: usize>(a: &mut ArgsT, o0: usize) {
+    let mut c = 0;
+    while c + 24 <= a.cols {
+        tile_t::<O, 3>(a, o0, c);
+        c += 24;
+    }
+    while c < a.cols {
+        tile_t::<O, 1>(a, o0, c);
+        c += 8;
+    }
+}
+
+/// Outputs o0 .. o0 + O, columns c0 .. c0 + 8 CV.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tile_t<const O: usize, const CV: usize>(a: &mut ArgsT, o0: usize, c0: usize) {
+    let xp = a.x.as_ptr();
+    let wp = a.w.w.as_ptr();
+    let yp = a.y.as_mut_ptr();
+    let mut acc = [[_mm256_setzero_ps(); CV]; O];
+    for (oo, row) in acc.iter_mut().enumerate() {
+        let yr = yp.add((o0 + oo) * a.ldy + c0);
+        let b = match a.bias {
+            Some(b) => _mm256_set1_ps(b[o0 + oo]),
+            None => _mm256_setzero_ps(),
+        };
+        for (v, av) in row.iter_mut().enumerate() {
+            *av = if a.accumulate {
+                _mm256_add_ps(_mm256_loadu_ps(yr.add(v * 8)), b)
+            } else {
+                b
+            };
+        }
+    }
+    for i in 0..a.k {
+        let mut xv = [_mm256_setzero_ps(); CV];
+        for (v, xvv) in xv.iter_mut().enumerate() {
+            *xvv = _mm256_loadu_ps(xp.add(i * a.ldx + c0 + v * 8));
+        }
+        for (oo, row) in acc.iter_mut().enumerate() {
+            let wb = _mm256_set1_ps(*wp.add((o0 + oo) * a.w.os + i * a.w.is));
+            for (av, &xvv) in row.iter_mut().zip(&xv) {
+                *av = _mm256_fmadd_ps(xvv, wb, *av);
+            }
+        }
+    }
+    for (oo, row) in acc.iter().enumerate() {
+        let yr = yp.add((o0 + oo) * a.ldy + c0);
+        for (v, &av) in row.iter().enumerate() {
+            let av = match a.epi {
+                Epilogue::None => av,
+                Epilogue::Tanh => super::act::avx2::tanh8(av),
+                Epilogue::TanhGrad(t, lda) => {
+                    let tv = _mm256_loadu_ps(t.as_ptr().add((o0 + oo) * lda + c0 + v * 8));
+                    // (1 - a a) rounded as Activation::backward rounds it
+                    let one = _mm256_set1_ps(1.0);
+                    _mm256_mul_ps(av, _mm256_sub_ps(one, _mm256_mul_ps(tv, tv)))
+                }
+            };
+            _mm256_storeu_ps(yr.add(v * 8), av);
         }
     }
 }
