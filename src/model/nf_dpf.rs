@@ -798,16 +798,8 @@ impl NfDpf {
         self.obs_dense()
             .backward_t(p, rows, cols, xs, cols, &blk.gmuo, cols, gp, gx, true, None);
         let gc = want_gx.then_some(&mut blk.g[..]);
-        self.flow_g.inverse_bwd_block(
-            p,
-            rows,
-            cols,
-            &mut blk.cgi,
-            &mut blk.gv,
-            &blk.glogr,
-            gp,
-            gc,
-        );
+        self.flow_g
+            .inverse_bwd_block(p, rows, cols, &mut blk.cgi, &mut blk.gv, &blk.glogr, gp, gc);
         for i in 0..m {
             gp[self.off_logs + i] += blk.glogs[i];
         }
@@ -909,7 +901,9 @@ impl NfDpf {
     ) {
         let d = self.spec.d;
         let cols = cols_of(rows);
-        blk.glogr[rows..cols].iter_mut().for_each(|v| *v = F::zero());
+        blk.glogr[rows..cols]
+            .iter_mut()
+            .for_each(|v| *v = F::zero());
         self.log_obs_bwd_block(p, rows, blk, false, false, gp);
         if with_dyn {
             blk.glogsig[..d].iter_mut().for_each(|v| *v = F::zero());
@@ -917,8 +911,9 @@ impl NfDpf {
             for i in 0..d {
                 gp[self.off_logsig + i] += blk.glogsig[i];
             }
-            self.dyn_dense()
-                .backward_t(p, rows, cols, &blk.pt, cols, &blk.gmu, cols, gp, None, false, None);
+            self.dyn_dense().backward_t(
+                p, rows, cols, &blk.pt, cols, &blk.gmu, cols, gp, None, false, None,
+            );
         }
     }
 
@@ -994,7 +989,9 @@ impl NfDpf {
         blk.glogsig[..d].iter_mut().for_each(|v| *v = F::zero());
         blk.glogs[..m].iter_mut().for_each(|v| *v = F::zero());
         blk.zeros[..cols].iter_mut().for_each(|v| *v = F::zero());
-        blk.glogr[rows..cols].iter_mut().for_each(|v| *v = F::zero());
+        blk.glogr[rows..cols]
+            .iter_mut()
+            .for_each(|v| *v = F::zero());
         to_cols(&blk.gx, rows, d, &mut blk.g, cols);
         let bootstrap = self.flow_f.is_none();
         self.log_obs_bwd_block(p, rows, blk, bootstrap, true, gp);

@@ -732,7 +732,9 @@ mod tests {
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
         let mut cache = FlowCache::default();
         // the block holds a particle per column: [coordinate][rows]
-        let mut xb: Vec<f64> = (0..2 * rows).map(|q| x[(q % rows) * 2 + q / rows]).collect();
+        let mut xb: Vec<f64> = (0..2 * rows)
+            .map(|q| x[(q % rows) * 2 + q / rows])
+            .collect();
         let mut ldb = vec![0.0; rows];
         let mut blk = FlowBlock::default();
         flow.forward_block(&p, rows, &mut xb, &[], &mut ldb, &mut blk);

@@ -174,7 +174,7 @@ impl Dense {
         let (ni, no) = (self.n_in, self.n_out);
         let b = &p[self.b..self.b + no];
         let w = &p[self.w..self.w + no * ni];
-        if cols % 8 == 0 {
+        if cols.is_multiple_of(8) {
             if let (Some(x32), Some(y32), Some(w32), Some(b32)) =
                 (as_f32(x), as_f32_mut(y), as_f32(w), as_f32(b))
             {
@@ -242,7 +242,7 @@ impl Dense {
         let Some((gx, ldgx)) = gx else { return };
         let w = &p[self.w..self.w + no * ni];
         let fused = matches!(input_act, Some(Activation::Tanh)) && !accumulate_gx;
-        if cols % 8 == 0 {
+        if cols.is_multiple_of(8) {
             if let (Some(gy32), Some(gx32), Some(w32), Some(x32)) =
                 (as_f32(gy), as_f32_mut(gx), as_f32(w), as_f32(x))
             {
@@ -257,8 +257,19 @@ impl Dense {
                     os: 1,
                     is: ni,
                 };
-                if small::try_mm_t(ni, no, cols, gy32, ldgy, ws, None, gx32, ldgx, accumulate_gx, epi)
-                {
+                if small::try_mm_t(
+                    ni,
+                    no,
+                    cols,
+                    gy32,
+                    ldgy,
+                    ws,
+                    None,
+                    gx32,
+                    ldgx,
+                    accumulate_gx,
+                    epi,
+                ) {
                     if !fused {
                         through_t(input_act, ni, cols, x, ldx, gx, ldgx);
                     }

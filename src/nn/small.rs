@@ -245,19 +245,31 @@ pub fn try_mm_t(
         if !super::act::has_avx2() {
             return false;
         }
-        assert!(cols % 8 == 0, "small::try_mm_t: {cols} columns, not a multiple of 8");
+        assert!(
+            cols.is_multiple_of(8),
+            "small::try_mm_t: {cols} columns, not a multiple of 8"
+        );
         if n == 0 || cols == 0 {
             return true;
         }
-        assert!(k == 0 || x.len() >= (k - 1) * ldx + cols, "small::try_mm_t: x too short");
-        assert!(y.len() >= (n - 1) * ldy + cols, "small::try_mm_t: y too short");
+        assert!(
+            k == 0 || x.len() >= (k - 1) * ldx + cols,
+            "small::try_mm_t: x too short"
+        );
+        assert!(
+            y.len() >= (n - 1) * ldy + cols,
+            "small::try_mm_t: y too short"
+        );
         assert!(
             k == 0 || w.w.len() > (n - 1) * w.os + (k - 1) * w.is,
             "small::try_mm_t: weights too short"
         );
         assert!(bias.is_none_or(|b| b.len() >= n));
         if let Epilogue::TanhGrad(t, lda) = epi {
-            assert!(t.len() >= (n - 1) * lda + cols, "small::try_mm_t: tanh outputs too short");
+            assert!(
+                t.len() >= (n - 1) * lda + cols,
+                "small::try_mm_t: tanh outputs too short"
+            );
         }
         let a = ArgsT {
             n,
