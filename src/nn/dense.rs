@@ -384,4 +384,72 @@ mod tests {
             }
         }
     }
+
+    /// The column-major layer against the row-major one, forward and backward, in f64 (the
+    /// generic loops) and f32 (the vector kernel), at column counts with tails; the bias
+    /// gradient's 8-way reduction against a plain sum.
+    #[test]
+    fn column_major_layer_matches_row_major() {
+        for &rows in &[1usize, 8, 63, 65] {
+            let cols = rows.next_multiple_of(8);
+            let (ni, no) = (7, 5);
+            let layer = Dense {
+                n_in: ni,
+                n_out: no,
+                w: 3,
+                b: 3 + ni * no,
+            };
+            let np = 3 + ni * no + no;
+            let p: Vec<f64> = (0..np).map(|i| ((i * 7919) % 17) as f64 / 8.0 - 1.0).collect();
+            let x: Vec<f64> = (0..rows * ni).map(|i| (i as f64 * 0.3).sin()).collect();
+            let g: Vec<f64> = (0..rows * no).map(|i| (i as f64 * 0.7).cos()).collect();
+            // [units][cols] copies, padding columns zero
+            let t = |v: &[f64], w: usize| -> Vec<f64> {
+                (0..w * cols)
+                    .map(|q| {
+                        let (i, c) = (q / cols, q % cols);
+                        if c < rows { v[c * w + i] } else { 0.0 }
+                    })
+                    .collect()
+            };
+            let (xt, gt) = (t(&x, ni), t(&g, no));
+            let mut y = vec![0.0; rows * no];
+            layer.forward(&p, rows, &x, ni, &mut y, no);
+            let mut gp = vec![0.0; np];
+            let mut gx = vec![0.0; rows * ni];
+            layer.backward(&p, rows, &x, ni, &g, no, &mut gp, Some((&mut gx, ni)), false);
+            let f32s = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
+            let (p32, xt32, gt32) = (f32s(&p), f32s(&xt), f32s(&gt));
+            // f64 (generic loops)
+            let mut yt = vec![0.0; no * cols];
+            layer.forward_t(&p, cols, &xt, cols, &mut yt, cols);
+            let mut gp_t = vec![0.0; np];
+            let mut gxt = vec![0.0; ni * cols];
+            layer.backward_t(&p, rows, cols, &xt, cols, &gt, cols, &mut gp_t, Some((&mut gxt, cols)), false, None);
+            // f32 (the vector kernel)
+            let mut yt32 = vec![0f32; no * cols];
+            layer.forward_t(&p32, cols, &xt32, cols, &mut yt32, cols);
+            let mut gp32 = vec![0f32; np];
+            let mut gxt32 = vec![0f32; ni * cols];
+            layer.backward_t(&p32, rows, cols, &xt32, cols, &gt32, cols, &mut gp32, Some((&mut gxt32, cols)), false, None);
+            for r in 0..rows {
+                for o in 0..no {
+                    let want = y[r * no + o];
+                    assert!((yt[o * cols + r] - want).abs() < 1e-12);
+                    assert!((yt32[o * cols + r] as f64 - want).abs() < 1e-5);
+                }
+                for i in 0..ni {
+                    let want = gx[r * ni + i];
+                    assert!((gxt[i * cols + r] - want).abs() < 1e-12);
+                    assert!((gxt32[i * cols + r] as f64 - want).abs() < 1e-5);
+                }
+            }
+            for k in 3..np {
+                assert!((gp_t[k] - gp[k]).abs() < 1e-12, "rows {rows} param {k}");
+                assert!((gp32[k] as f64 - gp[k]).abs() < 1e-4 * (1.0 + gp[k].abs()));
+            }
+        }
+        let v: Vec<f64> = (0..37).map(|i| (i as f64 * 0.9).sin()).collect();
+        assert!((sum_cols(&v) - v.iter().sum::<f64>()).abs() < 1e-13);
+    }
 }

@@ -485,4 +485,83 @@ mod tests {
         ));
         assert!(y.iter().all(|&v| v == 1.0));
     }
+
+    /// The column-major kernel against a plain f64 product at every output tail (the tiles of
+    /// 4, 2 and 1 outputs) and column tail (24 and 8), with and without bias and accumulation,
+    /// both weight layouts, strided rows, and the tanh-adjoint epilogue bit for bit against
+    /// the separate pass it replaces; columns beyond `cols` are never written.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn column_major_matches_plain_product() {
+        if !crate::nn::act::has_avx2() {
+            return;
+        }
+        for &(n, k, cols) in &[
+            (32, 5, 256),
+            (10, 32, 64),
+            (7, 15, 8),
+            (1, 3, 40),
+            (6, 1, 16),
+            (3, 0, 24),
+        ] {
+            let (ldx, ldy) = (cols + 5, cols + 3);
+            let x: Vec<f32> = (0..k.max(1) * ldx)
+                .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
+                .collect();
+            let w: Vec<f32> = (0..n * k)
+                .map(|i| ((i * 53 % 89) as f32 / 44.0) - 1.0)
+                .collect();
+            let b: Vec<f32> = (0..n).map(|i| i as f32 * 0.1 - 0.7).collect();
+            // row-major W [n][k], and its transpose stored [k][n]
+            let wt: Vec<f32> = (0..n * k).map(|q| w[(q % n) * k + q / n]).collect();
+            for (bias, acc, transposed) in [
+                (false, false, false),
+                (true, false, true),
+                (true, true, false),
+                (false, true, true),
+            ] {
+                let y0: Vec<f32> = (0..n * ldy).map(|i| (i % 7) as f32 - 3.0).collect();
+                let mut y = y0.clone();
+                let ws = if transposed {
+                    Wsel { w: &wt, os: 1, is: n }
+                } else {
+                    Wsel { w: &w, os: k, is: 1 }
+                };
+                let bs = bias.then_some(&b[..]);
+                assert!(try_mm_t(n, k, cols, &x, ldx, ws, bs, &mut y, ldy, acc, Epilogue::None));
+                for o in 0..n {
+                    for c in 0..ldy {
+                        let q = o * ldy + c;
+                        if c >= cols {
+                            assert_eq!(y[q], y0[q], "column {c} beyond cols written");
+                            continue;
+                        }
+                        let mut want = if acc { y0[q] as f64 } else { 0.0 };
+                        if bias {
+                            want += b[o] as f64;
+                        }
+                        for i in 0..k {
+                            want += w[o * k + i] as f64 * x[i * ldx + c] as f64;
+                        }
+                        assert!(
+                            (y[q] as f64 - want).abs() < 1e-5 * (1.0 + want.abs()),
+                            "{n}x{k}x{cols} bias {bias} acc {acc} ({o},{c}): {} vs {want}",
+                            y[q]
+                        );
+                    }
+                }
+                // the epilogue: the same values as the product followed by g *= 1 - a^2
+                let a: Vec<f32> = (0..n * ldy).map(|i| ((i * 29 % 67) as f32 / 34.0) - 1.0).collect();
+                let mut fused = y0.clone();
+                let epi = Epilogue::TanhGrad(&a, ldy);
+                assert!(try_mm_t(n, k, cols, &x, ldx, ws, bs, &mut fused, ldy, acc, epi));
+                for o in 0..n {
+                    for c in 0..cols {
+                        let q = o * ldy + c;
+                        assert_eq!(fused[q], y[q] * (1.0 - a[q] * a[q]), "epilogue ({o},{c})");
+                    }
+                }
+            }
+        }
+    }
 }
