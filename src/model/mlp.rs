@@ -199,7 +199,8 @@ impl Mlp {
 
     /// Backward of `forward_block` from dL/dout [n_out][cols]: adds the parameter gradient
     /// (reduced over the first `rows` columns) to `gp` and writes dL/dinput [n_in][cols] to
-    /// `g_in`.
+    /// `g_in` for the first `need_in` inputs (the others' adjoint is not computed).
+    #[allow(clippy::too_many_arguments)]
     pub fn backward_block<F: Real>(
         &self,
         p: &[F],
@@ -209,6 +210,7 @@ impl Mlp {
         g_out: &[F],
         gp: &mut [F],
         g_in: &mut [F],
+        need_in: usize,
     ) {
         let l = self.n_layers();
         for k in (0..l).rev() {
@@ -220,25 +222,16 @@ impl Mlp {
             } else {
                 &ghi[0][..no * cols]
             };
-            let (gx, act) = if k == 0 {
-                (&mut *g_in, None)
+            let x = &blk.acts[k];
+            layer.backward_t(p, rows, cols, x, cols, gy, cols, gp, None, false, None);
+            if k == 0 {
+                layer.input_grad_t(p, cols, gy, cols, g_in, cols, need_in, false, x, cols, None);
             } else {
                 // acts[k] is tanh's output: dX goes through it
-                (&mut glo[k][..ni * cols], Some(Activation::Tanh))
-            };
-            layer.backward_t(
-                p,
-                rows,
-                cols,
-                &blk.acts[k],
-                cols,
-                gy,
-                cols,
-                gp,
-                Some((gx, cols)),
-                false,
-                act,
-            );
+                let gx = &mut glo[k][..ni * cols];
+                let act = Some(Activation::Tanh);
+                layer.input_grad_t(p, cols, gy, cols, gx, cols, ni, false, x, cols, act);
+            }
         }
     }
 }

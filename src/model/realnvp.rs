@@ -409,6 +409,8 @@ impl Coupling {
         gc: Option<&mut [F]>,
     ) {
         let (na, nb, nin, ctx) = (self.ia.len(), self.ib.len(), self.n_in(), self.ctx);
+        // the context's adjoint only where someone reads it
+        let need = if gc.is_some() { nin } else { na };
         self.mlp.backward_block(
             p,
             rows,
@@ -417,6 +419,7 @@ impl Coupling {
             &blk.g_out[..2 * nb * cols],
             gp,
             &mut blk.g_in[..nin * cols],
+            need,
         );
         if nin == 0 {
             return;

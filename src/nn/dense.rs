@@ -239,7 +239,31 @@ impl Dense {
         for o in 0..no {
             gp[self.b + o] += sum_cols(&gy[o * ldgy..o * ldgy + rows]);
         }
-        let Some((gx, ldgx)) = gx else { return };
+        if let Some((gx, ldgx)) = gx {
+            self.input_grad_t(p, cols, gy, ldgy, gx, ldgx, ni, accumulate_gx, x, ldx, input_act);
+        }
+    }
+
+    /// dX = W^T dY for the first `n` inputs (of n_in) over `cols` columns, overwritten or
+    /// added to, then taken through `input_act` given its outputs x [n_in][ldx] (see
+    /// `backward_t`): the inputs whose adjoint nobody reads are skipped.
+    #[allow(clippy::too_many_arguments)]
+    pub fn input_grad_t<F: Real>(
+        &self,
+        p: &[F],
+        cols: usize,
+        gy: &[F],
+        ldgy: usize,
+        gx: &mut [F],
+        ldgx: usize,
+        n: usize,
+        accumulate_gx: bool,
+        x: &[F],
+        ldx: usize,
+        input_act: Option<Activation>,
+    ) {
+        let (ni, no) = (self.n_in, self.n_out);
+        assert!(n <= ni, "Dense::input_grad_t: {n} of {ni} inputs");
         let w = &p[self.w..self.w + no * ni];
         let fused = matches!(input_act, Some(Activation::Tanh)) && !accumulate_gx;
         if cols.is_multiple_of(8) {
@@ -258,7 +282,7 @@ impl Dense {
                     is: ni,
                 };
                 if small::try_mm_t(
-                    ni,
+                    n,
                     no,
                     cols,
                     gy32,
@@ -271,13 +295,13 @@ impl Dense {
                     epi,
                 ) {
                     if !fused {
-                        through_t(input_act, ni, cols, x, ldx, gx, ldgx);
+                        through_t(input_act, n, cols, x, ldx, gx, ldgx);
                     }
                     return;
                 }
             }
         }
-        for i in 0..ni {
+        for i in 0..n {
             let gr = &mut gx[i * ldgx..i * ldgx + cols];
             if !accumulate_gx {
                 gr.iter_mut().for_each(|v| *v = F::zero());
@@ -289,7 +313,7 @@ impl Dense {
                 }
             }
         }
-        through_t(input_act, ni, cols, x, ldx, gx, ldgx);
+        through_t(input_act, n, cols, x, ldx, gx, ldgx);
     }
 }
 
