@@ -224,23 +224,44 @@ impl Dense {
         if rows == 0 {
             return;
         }
-        matmul(
-            no,
-            ni,
-            rows,
-            &mut gp[self.w..self.w + no * ni],
-            Strides::rows(ni),
-            true,
-            gy,
-            Strides::rows(ldgy),
-            x,
-            Strides::cols(ldx),
-        );
+        let gw = &mut gp[self.w..self.w + no * ni];
+        let fast = match (as_f32(gy), as_f32(x), as_f32_mut(gw)) {
+            (Some(gy32), Some(x32), Some(gw32)) => {
+                small::try_dots(no, ni, rows, gy32, ldgy, x32, ldx, gw32, ni)
+            }
+            _ => false,
+        };
+        if !fast {
+            matmul(
+                no,
+                ni,
+                rows,
+                gw,
+                Strides::rows(ni),
+                true,
+                gy,
+                Strides::rows(ldgy),
+                x,
+                Strides::cols(ldx),
+            );
+        }
         for o in 0..no {
             gp[self.b + o] += sum_cols(&gy[o * ldgy..o * ldgy + rows]);
         }
         if let Some((gx, ldgx)) = gx {
-            self.input_grad_t(p, cols, gy, ldgy, gx, ldgx, ni, accumulate_gx, x, ldx, input_act);
+            self.input_grad_t(
+                p,
+                cols,
+                gy,
+                ldgy,
+                gx,
+                ldgx,
+                ni,
+                accumulate_gx,
+                x,
+                ldx,
+                input_act,
+            );
         }
     }
 
@@ -424,7 +445,9 @@ mod tests {
                 b: 3 + ni * no,
             };
             let np = 3 + ni * no + no;
-            let p: Vec<f64> = (0..np).map(|i| ((i * 7919) % 17) as f64 / 8.0 - 1.0).collect();
+            let p: Vec<f64> = (0..np)
+                .map(|i| ((i * 7919) % 17) as f64 / 8.0 - 1.0)
+                .collect();
             let x: Vec<f64> = (0..rows * ni).map(|i| (i as f64 * 0.3).sin()).collect();
             let g: Vec<f64> = (0..rows * no).map(|i| (i as f64 * 0.7).cos()).collect();
             // [units][cols] copies, padding columns zero
@@ -432,7 +455,11 @@ mod tests {
                 (0..w * cols)
                     .map(|q| {
                         let (i, c) = (q / cols, q % cols);
-                        if c < rows { v[c * w + i] } else { 0.0 }
+                        if c < rows {
+                            v[c * w + i]
+                        } else {
+                            0.0
+                        }
                     })
                     .collect()
             };
@@ -441,7 +468,17 @@ mod tests {
             layer.forward(&p, rows, &x, ni, &mut y, no);
             let mut gp = vec![0.0; np];
             let mut gx = vec![0.0; rows * ni];
-            layer.backward(&p, rows, &x, ni, &g, no, &mut gp, Some((&mut gx, ni)), false);
+            layer.backward(
+                &p,
+                rows,
+                &x,
+                ni,
+                &g,
+                no,
+                &mut gp,
+                Some((&mut gx, ni)),
+                false,
+            );
             let f32s = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
             let (p32, xt32, gt32) = (f32s(&p), f32s(&xt), f32s(&gt));
             // f64 (generic loops)
@@ -449,13 +486,37 @@ mod tests {
             layer.forward_t(&p, cols, &xt, cols, &mut yt, cols);
             let mut gp_t = vec![0.0; np];
             let mut gxt = vec![0.0; ni * cols];
-            layer.backward_t(&p, rows, cols, &xt, cols, &gt, cols, &mut gp_t, Some((&mut gxt, cols)), false, None);
+            layer.backward_t(
+                &p,
+                rows,
+                cols,
+                &xt,
+                cols,
+                &gt,
+                cols,
+                &mut gp_t,
+                Some((&mut gxt, cols)),
+                false,
+                None,
+            );
             // f32 (the vector kernel)
             let mut yt32 = vec![0f32; no * cols];
             layer.forward_t(&p32, cols, &xt32, cols, &mut yt32, cols);
             let mut gp32 = vec![0f32; np];
             let mut gxt32 = vec![0f32; ni * cols];
-            layer.backward_t(&p32, rows, cols, &xt32, cols, &gt32, cols, &mut gp32, Some((&mut gxt32, cols)), false, None);
+            layer.backward_t(
+                &p32,
+                rows,
+                cols,
+                &xt32,
+                cols,
+                &gt32,
+                cols,
+                &mut gp32,
+                Some((&mut gxt32, cols)),
+                false,
+                None,
+            );
             for r in 0..rows {
                 for o in 0..no {
                     let want = y[r * no + o];

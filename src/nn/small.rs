@@ -396,6 +396,164 @@ unsafe fn tile_t<const O: usize, const CV: usize>(a: &mut ArgsT, o0: usize, c0: 
     }
 }
 
+/// gw [n][ldw] += a . b^T over the first `rows` columns: gw[o][i] += sum_c a[o][c] b[i][c] for
+/// a [n][lda] and b [k][ldb] (a dense layer's weight gradient dY X^T on column-major blocks).
+/// A tile keeps 4 x 3 sums of 8 lanes each (lane l sums the columns c = l mod 8, the last
+/// vector masked to `rows`), then adds each tile sum's lanes in a fixed order: deterministic,
+/// and without a general GEMM's per-call set-up and packing, which cost as much as the
+/// arithmetic at these sizes. Returns false (touching nothing) without AVX2/FMA.
+#[allow(clippy::too_many_arguments)]
+pub fn try_dots(
+    n: usize,
+    k: usize,
+    rows: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+    gw: &mut [f32],
+    ldw: usize,
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !super::act::has_avx2() {
+            return false;
+        }
+        if n == 0 || k == 0 || rows == 0 {
+            return true;
+        }
+        assert!(
+            a.len() >= (n - 1) * lda + rows,
+            "small::try_dots: a too short"
+        );
+        assert!(
+            b.len() >= (k - 1) * ldb + rows,
+            "small::try_dots: b too short"
+        );
+        assert!(
+            gw.len() >= (n - 1) * ldw + k,
+            "small::try_dots: gw too short"
+        );
+        let d = DotArgs {
+            n,
+            k,
+            rows,
+            a,
+            lda,
+            b,
+            ldb,
+            gw,
+            ldw,
+        };
+        // SAFETY: AVX2 and FMA are present (checked above); every access is within the
+        // lengths asserted above (the last vector of a row is a masked load)
+        unsafe { dots(d) };
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (n, k, rows, a, lda, b, ldb, gw, ldw);
+        false
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+struct DotArgs<'a> {
+    n: usize,
+    k: usize,
+    rows: usize,
+    a: &'a [f32],
+    lda: usize,
+    b: &'a [f32],
+    ldb: usize,
+    gw: &'a mut [f32],
+    ldw: usize,
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dots(mut d: DotArgs) {
+    let mut o = 0;
+    while o + 4 <= d.n {
+        dots_row::<4>(&mut d, o);
+        o += 4;
+    }
+    if o + 2 <= d.n {
+        dots_row::<2>(&mut d, o);
+        o += 2;
+    }
+    if o < d.n {
+        dots_row::<1>(&mut d, o);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dots_row<const O: usize>(d: &mut DotArgs, o0: usize) {
+    let mut i = 0;
+    while i + 3 <= d.k {
+        dot_tile::<O, 3>(d, o0, i);
+        i += 3;
+    }
+    if i + 2 <= d.k {
+        dot_tile::<O, 2>(d, o0, i);
+        i += 2;
+    }
+    if i < d.k {
+        dot_tile::<O, 1>(d, o0, i);
+    }
+}
+
+/// Outputs o0 .. o0 + O, inputs i0 .. i0 + I.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dot_tile<const O: usize, const I: usize>(d: &mut DotArgs, o0: usize, i0: usize) {
+    let (ap, bp) = (d.a.as_ptr(), d.b.as_ptr());
+    let mut acc = [[_mm256_setzero_ps(); I]; O];
+    let full = d.rows / 8 * 8;
+    let mut c = 0;
+    while c < full {
+        let mut bv = [_mm256_setzero_ps(); I];
+        for (ii, v) in bv.iter_mut().enumerate() {
+            *v = _mm256_loadu_ps(bp.add((i0 + ii) * d.ldb + c));
+        }
+        for (oo, row) in acc.iter_mut().enumerate() {
+            let av = _mm256_loadu_ps(ap.add((o0 + oo) * d.lda + c));
+            for (s, &v) in row.iter_mut().zip(&bv) {
+                *s = _mm256_fmadd_ps(av, v, *s);
+            }
+        }
+        c += 8;
+    }
+    if c < d.rows {
+        let tail = d.rows - c;
+        let lanes: [i32; 8] = std::array::from_fn(|l| if l < tail { -1 } else { 0 });
+        let mask = _mm256_loadu_si256(lanes.as_ptr() as *const __m256i);
+        let mut bv = [_mm256_setzero_ps(); I];
+        for (ii, v) in bv.iter_mut().enumerate() {
+            *v = _mm256_maskload_ps(bp.add((i0 + ii) * d.ldb + c), mask);
+        }
+        for (oo, row) in acc.iter_mut().enumerate() {
+            let av = _mm256_maskload_ps(ap.add((o0 + oo) * d.lda + c), mask);
+            for (s, &v) in row.iter_mut().zip(&bv) {
+                *s = _mm256_fmadd_ps(av, v, *s);
+            }
+        }
+    }
+    for (oo, row) in acc.iter().enumerate() {
+        for (ii, &s) in row.iter().enumerate() {
+            // ((l0 + l4) + (l2 + l6)) + ((l1 + l5) + (l3 + l7)): a fixed order
+            let h = _mm_add_ps(_mm256_castps256_ps128(s), _mm256_extractf128_ps::<1>(s));
+            let h = _mm_add_ps(h, _mm_movehl_ps(h, h));
+            let h = _mm_add_ss(h, _mm_shuffle_ps::<1>(h, h));
+            let g = d.gw.as_mut_ptr().add((o0 + oo) * d.ldw + i0 + ii);
+            *g += _mm_cvtss_f32(h);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -523,12 +681,32 @@ mod tests {
                 let y0: Vec<f32> = (0..n * ldy).map(|i| (i % 7) as f32 - 3.0).collect();
                 let mut y = y0.clone();
                 let ws = if transposed {
-                    Wsel { w: &wt, os: 1, is: n }
+                    Wsel {
+                        w: &wt,
+                        os: 1,
+                        is: n,
+                    }
                 } else {
-                    Wsel { w: &w, os: k, is: 1 }
+                    Wsel {
+                        w: &w,
+                        os: k,
+                        is: 1,
+                    }
                 };
                 let bs = bias.then_some(&b[..]);
-                assert!(try_mm_t(n, k, cols, &x, ldx, ws, bs, &mut y, ldy, acc, Epilogue::None));
+                assert!(try_mm_t(
+                    n,
+                    k,
+                    cols,
+                    &x,
+                    ldx,
+                    ws,
+                    bs,
+                    &mut y,
+                    ldy,
+                    acc,
+                    Epilogue::None
+                ));
                 for o in 0..n {
                     for c in 0..ldy {
                         let q = o * ldy + c;
@@ -551,15 +729,76 @@ mod tests {
                     }
                 }
                 // the epilogue: the same values as the product followed by g *= 1 - a^2
-                let a: Vec<f32> = (0..n * ldy).map(|i| ((i * 29 % 67) as f32 / 34.0) - 1.0).collect();
+                let a: Vec<f32> = (0..n * ldy)
+                    .map(|i| ((i * 29 % 67) as f32 / 34.0) - 1.0)
+                    .collect();
                 let mut fused = y0.clone();
                 let epi = Epilogue::TanhGrad(&a, ldy);
-                assert!(try_mm_t(n, k, cols, &x, ldx, ws, bs, &mut fused, ldy, acc, epi));
+                assert!(try_mm_t(
+                    n, k, cols, &x, ldx, ws, bs, &mut fused, ldy, acc, epi
+                ));
                 for o in 0..n {
                     for c in 0..cols {
                         let q = o * ldy + c;
                         assert_eq!(fused[q], y[q] * (1.0 - a[q] * a[q]), "epilogue ({o},{c})");
                     }
+                }
+            }
+        }
+    }
+
+    /// The weight-gradient kernel against a plain f64 sum at every output and input tail
+    /// (tiles of 4, 2, 1 by 3, 2, 1) and column counts with a masked last vector; values past
+    /// `rows` (set to NaN here) never enter, and gw is added to.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn dots_match_plain_sums() {
+        if !crate::nn::act::has_avx2() {
+            return;
+        }
+        for &(n, k, rows) in &[
+            (32, 15, 256),
+            (10, 32, 63),
+            (7, 5, 1),
+            (3, 10, 65),
+            (1, 1, 9),
+        ] {
+            let (lda, ldb, ldw) = (rows + 8, rows + 3, k + 2);
+            let mut a: Vec<f32> = (0..n * lda)
+                .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
+                .collect();
+            let mut b: Vec<f32> = (0..k * ldb)
+                .map(|i| ((i * 53 % 89) as f32 / 44.0) - 1.0)
+                .collect();
+            for o in 0..n {
+                a[o * lda + rows..(o + 1) * lda]
+                    .iter_mut()
+                    .for_each(|v| *v = f32::NAN);
+            }
+            for i in 0..k {
+                b[i * ldb + rows..(i + 1) * ldb]
+                    .iter_mut()
+                    .for_each(|v| *v = f32::NAN);
+            }
+            let g0: Vec<f32> = (0..n * ldw).map(|i| (i % 5) as f32 - 2.0).collect();
+            let mut g = g0.clone();
+            assert!(try_dots(n, k, rows, &a, lda, &b, ldb, &mut g, ldw));
+            for o in 0..n {
+                for i in 0..ldw {
+                    let q = o * ldw + i;
+                    if i >= k {
+                        assert_eq!(g[q], g0[q], "column {i} beyond k written");
+                        continue;
+                    }
+                    let want = g0[q] as f64
+                        + (0..rows)
+                            .map(|c| a[o * lda + c] as f64 * b[i * ldb + c] as f64)
+                            .sum::<f64>();
+                    assert!(
+                        (g[q] as f64 - want).abs() < 1e-4 * (1.0 + want.abs()),
+                        "{n}x{k}x{rows} ({o},{i}): {} vs {want}",
+                        g[q]
+                    );
                 }
             }
         }
