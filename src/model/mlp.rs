@@ -191,8 +191,8 @@ impl Mlp {
             } else {
                 let (lo, hi) = blk.acts.split_at_mut(k + 1);
                 let dst = &mut hi[0][..no * cols];
-                layer.forward_t(p, cols, &lo[k], cols, dst, cols);
-                Activation::Tanh.forward(dst);
+                let act = Some(Activation::Tanh);
+                layer.forward_t_act(p, cols, &lo[k], cols, dst, cols, act);
             }
         }
     }

@@ -171,10 +171,26 @@ impl Dense {
         y: &mut [F],
         ldy: usize,
     ) {
+        self.forward_t_act(p, cols, x, ldx, y, ldy, None)
+    }
+
+    /// `forward_t`, then y = act(y) when given (tanh in the product's own pass where the
+    /// vector kernel applies: the same values as a separate pass).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_t_act<F: Real>(
+        &self,
+        p: &[F],
+        cols: usize,
+        x: &[F],
+        ldx: usize,
+        y: &mut [F],
+        ldy: usize,
+        act: Option<Activation>,
+    ) {
         let (ni, no) = (self.n_in, self.n_out);
         let b = &p[self.b..self.b + no];
         let w = &p[self.w..self.w + no * ni];
-        if cols.is_multiple_of(8) {
+        if cols.is_multiple_of(8) && matches!(act, None | Some(Activation::Tanh)) {
             if let (Some(x32), Some(y32), Some(w32), Some(b32)) =
                 (as_f32(x), as_f32_mut(y), as_f32(w), as_f32(b))
             {
@@ -183,7 +199,10 @@ impl Dense {
                     os: ni,
                     is: 1,
                 };
-                let epi = small::Epilogue::None;
+                let epi = match act {
+                    Some(Activation::Tanh) => small::Epilogue::Tanh,
+                    _ => small::Epilogue::None,
+                };
                 if small::try_mm_t(no, ni, cols, x32, ldx, ws, Some(b32), y32, ldy, false, epi) {
                     return;
                 }
@@ -197,6 +216,11 @@ impl Dense {
                 for (v, &xv) in yr.iter_mut().zip(&x[i * ldx..i * ldx + cols]) {
                     *v += xv * wv;
                 }
+            }
+        }
+        if let Some(a) = act {
+            for o in 0..no {
+                a.forward(&mut y[o * ldy..o * ldy + cols]);
             }
         }
     }
