@@ -646,8 +646,8 @@ mod tests {
 
     /// The column-major kernel against a plain f64 product at every output tail (the tiles of
     /// 4, 2 and 1 outputs) and column tail (24 and 8), with and without bias and accumulation,
-    /// both weight layouts, strided rows, and the tanh-adjoint epilogue bit for bit against
-    /// the separate pass it replaces; columns beyond `cols` are never written.
+    /// both weight layouts, strided rows, and the tanh and tanh-adjoint epilogues bit for bit
+    /// against the separate passes they replace; columns beyond `cols` are never written.
     #[test]
     #[cfg(target_arch = "x86_64")]
     fn column_major_matches_plain_product() {
@@ -741,6 +741,18 @@ mod tests {
                     for c in 0..cols {
                         let q = o * ldy + c;
                         assert_eq!(fused[q], y[q] * (1.0 - a[q] * a[q]), "epilogue ({o},{c})");
+                    }
+                }
+                // and tanh: the same values as the separate pass over the stored sums
+                let mut th = y0.clone();
+                let epi = Epilogue::Tanh;
+                assert!(try_mm_t(n, k, cols, &x, ldx, ws, bs, &mut th, ldy, acc, epi));
+                let mut want = y.clone();
+                crate::nn::act::tanh_slice_f32(&mut want);
+                for o in 0..n {
+                    for c in 0..cols {
+                        let q = o * ldy + c;
+                        assert_eq!(th[q], want[q], "tanh epilogue ({o},{c})");
                     }
                 }
             }
