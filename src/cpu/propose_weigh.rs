@@ -5,7 +5,7 @@
 //! MLP is a matrix product over the block, and the backward reduces each block's parameter
 //! gradient with matrix products (dW = dY^T X) instead of adding it particle by particle.
 //! The known model runs particle by particle (it has no parameters to reduce).
-use crate::model::nf_dpf::NfBlock;
+use crate::model::nf_dpf::{cols_of, NfBlock};
 use crate::model::{Model, NfDpf, Scratch};
 use crate::real::Real;
 use crate::rng::{Rng, STREAM_PROPOSAL};
@@ -170,30 +170,54 @@ fn sum_in_order<F: Real>(partials: Vec<Vec<F>>, np: usize) -> Vec<F> {
     total
 }
 
-/// Gathers particle g's inputs into row `r` of the block: its ancestor's state and its
-/// trajectory's observation y_t (`noise_rows` draws the proposal noise once the block is
-/// gathered).
-#[allow(clippy::too_many_arguments)]
+/// Gathers particle g's ancestor state into column `r` of the block (blk.pt: a particle per
+/// column, `cols` columns).
 #[inline]
 fn gather<F: Real>(
     blk: &mut NfBlock<F>,
     r: usize,
     g: usize,
-    t: usize,
+    cols: usize,
     dims: Dims,
-    obs: &[F],
     x_prev: &[F],
     anc: &[u32],
 ) {
-    let Dims { n, d, m, t_len } = dims;
-    let b = g / n;
-    let j = b * n + anc[g] as usize;
-    blk.parent[r * d..(r + 1) * d].copy_from_slice(&x_prev[j * d..(j + 1) * d]);
-    blk.y[r * m..(r + 1) * m].copy_from_slice(&obs[(b * t_len + t - 1) * m..(b * t_len + t) * m]);
+    let (n, d) = (dims.n, dims.d);
+    let j = (g / n) * n + anc[g] as usize;
+    for i in 0..d {
+        blk.pt[i * cols + r] = x_prev[j * d + i];
+    }
 }
 
-/// The block's proposal noise: for its particles `pids` of trajectory `b`, the normals
-/// `Rng::normals_fast` draws for each address (Philox and Box-Muller 8 particles at a time).
+/// The block's columns past its `rows` particles (zero), and y_t of its trajectory `b` in
+/// every particle's column (a block never straddles trajectories).
+#[allow(clippy::too_many_arguments)]
+fn fill_cols<F: Real>(
+    blk: &mut NfBlock<F>,
+    rows: usize,
+    cols: usize,
+    b: usize,
+    t: usize,
+    dims: Dims,
+    obs: &[F],
+) {
+    let Dims { d, m, t_len, .. } = dims;
+    for i in 0..d {
+        blk.pt[i * cols + rows..(i + 1) * cols]
+            .iter_mut()
+            .for_each(|v| *v = F::zero());
+    }
+    let y = &obs[(b * t_len + t - 1) * m..(b * t_len + t) * m];
+    for (i, &yi) in y.iter().enumerate() {
+        let row = &mut blk.yt[i * cols..(i + 1) * cols];
+        row[..rows].iter_mut().for_each(|v| *v = yi);
+        row[rows..].iter_mut().for_each(|v| *v = F::zero());
+    }
+}
+
+/// The block's proposal noise into blk.et (a particle per column, padding zero): for its
+/// particles `pids` of trajectory `b`, the normals `Rng::normals_fast` draws for each address
+/// (Philox and Box-Muller 8 particles at a time).
 fn noise_rows<F: Real>(
     blk: &mut NfBlock<F>,
     rng: &Rng,
@@ -203,13 +227,16 @@ fn noise_rows<F: Real>(
     d: usize,
 ) {
     let (rows, w) = (pids.len(), d.next_multiple_of(4));
+    let cols = cols_of(rows);
     let u = &mut blk.unif[..rows * w];
     rng.uniforms_rows(STREAM_PROPOSAL, t as u32, b as u32, pids, w, u);
     crate::rng::box_muller_slice(u);
-    for r in 0..rows {
-        for k in 0..d {
-            blk.eps[r * d + k] = F::f(blk.unif[r * w + k]);
+    for k in 0..d {
+        let row = &mut blk.et[k * cols..(k + 1) * cols];
+        for (r, v) in row[..rows].iter_mut().enumerate() {
+            *v = F::f(blk.unif[r * w + k]);
         }
+        row[rows..].iter_mut().for_each(|v| *v = F::zero());
     }
 }
 
@@ -239,16 +266,22 @@ fn run_nf<F: Real>(
                 .for_each(|(c, (xc, lc))| {
                     with_thread_scratch(|blk: &mut NfBlock<F>| {
                         let rows = lc.len();
+                        let cols = cols_of(rows);
                         blk.prepare(rows, d, m);
                         let mut pids = [0u32; CHUNK];
                         for r in 0..rows {
                             let g = bi * n + c * CHUNK + r;
-                            gather(blk, r, g, t, dims, obs, x_prev, anc);
+                            gather(blk, r, g, cols, dims, x_prev, anc);
                             pids[r] = (c * CHUNK + r) as u32;
                         }
+                        fill_cols(blk, rows, cols, bi, t, dims, obs);
                         noise_rows(blk, rng, t, bi, &pids[..rows], d);
-                        nf.propose_weigh_block(p, rows, blk);
-                        xc.copy_from_slice(&blk.x[..rows * d]);
+                        nf.propose_weigh_cols(p, rows, blk);
+                        for (r, xr) in xc.chunks_exact_mut(d).enumerate() {
+                            for (i, v) in xr.iter_mut().enumerate() {
+                                *v = blk.xt[i * cols + r];
+                            }
+                        }
                         lc.copy_from_slice(&blk.logr[..rows]);
                     })
                 })
@@ -295,26 +328,41 @@ fn bwd_nf<F: Real>(
                         let count = gc.len() / d;
                         let mut k = 0;
                         while k < count {
+                            // the block's active particles, then its column count
+                            let mut act = [0usize; CHUNK];
                             let mut rows = 0;
                             while k < count && rows < CHUNK {
                                 let g = first + k;
-                                let gx = &dx[g * d..(g + 1) * d];
-                                if contributes(lw[g], du[g], gx) {
-                                    gather(blk, rows, g, t, dims, obs, x_prev, anc);
-                                    pids[rows] = (g % n) as u32;
-                                    blk.gx[rows * d..(rows + 1) * d].copy_from_slice(gx);
-                                    blk.glogr[rows] = du[g];
+                                if contributes(lw[g], du[g], &dx[g * d..(g + 1) * d]) {
+                                    act[rows] = g;
                                     rows_of[rows] = k;
                                     rows += 1;
                                 }
                                 k += 1;
                             }
-                            if rows > 0 {
-                                noise_rows(blk, rng, t, bi, &pids[..rows], d);
-                                nf.propose_weigh_bwd_block(p, rows, blk, &mut gp);
-                                for (r, &kk) in rows_of[..rows].iter().enumerate() {
-                                    gc[kk * d..(kk + 1) * d]
-                                        .copy_from_slice(&blk.gparent[r * d..(r + 1) * d]);
+                            if rows == 0 {
+                                continue;
+                            }
+                            let cols = cols_of(rows);
+                            for (r, &g) in act[..rows].iter().enumerate() {
+                                gather(blk, r, g, cols, dims, x_prev, anc);
+                                pids[r] = (g % n) as u32;
+                                for i in 0..d {
+                                    blk.g[i * cols + r] = dx[g * d + i];
+                                }
+                                blk.glogr[r] = du[g];
+                            }
+                            for i in 0..d {
+                                blk.g[i * cols + rows..(i + 1) * cols]
+                                    .iter_mut()
+                                    .for_each(|v| *v = F::zero());
+                            }
+                            fill_cols(blk, rows, cols, bi, t, dims, obs);
+                            noise_rows(blk, rng, t, bi, &pids[..rows], d);
+                            nf.propose_weigh_bwd_cols(p, rows, blk, &mut gp);
+                            for (r, &kk) in rows_of[..rows].iter().enumerate() {
+                                for i in 0..d {
+                                    gc[kk * d + i] = blk.gpt[i * cols + r];
                                 }
                             }
                         }

@@ -485,12 +485,14 @@ pub struct NfBlock<F> {
     pub glogr: Vec<F>,
     pub gx: Vec<F>,
     pub gparent: Vec<F>,
-    // the inputs and outputs a particle per column
-    pt: Vec<F>,
-    yt: Vec<F>,
-    et: Vec<F>,
-    xt: Vec<F>,
-    gpt: Vec<F>,
+    /// The inputs and outputs a particle per column ([d or m][cols], `cols_of(rows)`), for
+    /// callers that gather straight into them (`propose_weigh_cols`): parent, y_t, noise,
+    /// x_t and dL/dparent.
+    pub pt: Vec<F>,
+    pub yt: Vec<F>,
+    pub et: Vec<F>,
+    pub xt: Vec<F>,
+    pub gpt: Vec<F>,
     mu: Vec<F>,
     xdot: Vec<F>,
     z1: Vec<F>,
@@ -504,7 +506,8 @@ pub struct NfBlock<F> {
     zeros: Vec<F>,
     /// per-particle scratch [cols] (log-densities, reduction terms)
     lp: Vec<F>,
-    g: Vec<F>,
+    /// dL/dx [d][cols] (the backward's input, then its working adjoint)
+    pub g: Vec<F>,
     gw: Vec<F>,
     gv: Vec<F>,
     gmu: Vec<F>,
@@ -522,7 +525,7 @@ pub struct NfBlock<F> {
 }
 
 /// Columns of a block of `rows` particles: whole vectors of 8 lanes.
-fn cols_of(rows: usize) -> usize {
+pub fn cols_of(rows: usize) -> usize {
     rows.next_multiple_of(8)
 }
 
@@ -924,10 +927,20 @@ impl NfDpf {
         let (d, m) = (self.spec.d, self.spec.m);
         let cols = cols_of(rows);
         blk.prepare(rows, d, m);
-        self.block_scales(p, blk);
         to_cols(&blk.parent, rows, d, &mut blk.pt, cols);
         to_cols(&blk.y, rows, m, &mut blk.yt, cols);
         to_cols(&blk.eps, rows, d, &mut blk.et, cols);
+        self.propose_weigh_cols(p, rows, blk);
+        to_rows(&blk.xt, rows, d, cols, &mut blk.x);
+    }
+
+    /// `propose_weigh_block` from and into the block's columns: after `blk.prepare(rows, ..)`
+    /// the caller has written blk.pt, blk.yt and blk.et ([d or m][cols_of(rows)], padding
+    /// columns zero); x_t is left in blk.xt, log r in blk.logr.
+    pub fn propose_weigh_cols<F: Real>(&self, p: &[F], rows: usize, blk: &mut NfBlock<F>) {
+        let d = self.spec.d;
+        let cols = cols_of(rows);
+        self.block_scales(p, blk);
         let logsig = &p[self.off_logsig..self.off_logsig + d];
         self.dyn_dense()
             .forward_t(p, cols, &blk.pt, cols, &mut blk.mu, cols);
@@ -970,7 +983,6 @@ impl NfDpf {
             blk.xt[..d * cols].copy_from_slice(&blk.z1[..d * cols]);
             self.log_obs_block(p, cols, blk, true);
         }
-        to_rows(&blk.xt, rows, d, cols, &mut blk.x);
     }
 
     /// Backward of `propose_weigh_block`: from blk.gx (dL/dx) and blk.glogr (dL/dlog r), writes
@@ -985,14 +997,36 @@ impl NfDpf {
     ) {
         let (d, m) = (self.spec.d, self.spec.m);
         let cols = cols_of(rows);
-        self.propose_weigh_block(p, rows, blk);
+        blk.prepare(rows, d, m);
+        to_cols(&blk.parent, rows, d, &mut blk.pt, cols);
+        to_cols(&blk.y, rows, m, &mut blk.yt, cols);
+        to_cols(&blk.eps, rows, d, &mut blk.et, cols);
+        to_cols(&blk.gx, rows, d, &mut blk.g, cols);
+        self.propose_weigh_bwd_cols(p, rows, blk, gp);
+        // the recomputed forward's x_t too, as propose_weigh_block leaves it
+        to_rows(&blk.xt, rows, d, cols, &mut blk.x);
+        to_rows(&blk.gpt, rows, d, cols, &mut blk.gparent);
+    }
+
+    /// `propose_weigh_bwd_block` from and into the block's columns: the caller has written
+    /// blk.pt, blk.yt, blk.et (as for `propose_weigh_cols`), blk.g (dL/dx) and blk.glogr;
+    /// dL/dparent is left in blk.gpt.
+    pub fn propose_weigh_bwd_cols<F: Real>(
+        &self,
+        p: &[F],
+        rows: usize,
+        blk: &mut NfBlock<F>,
+        gp: &mut [F],
+    ) {
+        let (d, m) = (self.spec.d, self.spec.m);
+        let cols = cols_of(rows);
+        self.propose_weigh_cols(p, rows, blk);
         blk.glogsig[..d].iter_mut().for_each(|v| *v = F::zero());
         blk.glogs[..m].iter_mut().for_each(|v| *v = F::zero());
         blk.zeros[..cols].iter_mut().for_each(|v| *v = F::zero());
         blk.glogr[rows..cols]
             .iter_mut()
             .for_each(|v| *v = F::zero());
-        to_cols(&blk.gx, rows, d, &mut blk.g, cols);
         let bootstrap = self.flow_f.is_none();
         self.log_obs_bwd_block(p, rows, blk, bootstrap, true, gp);
         let logsig_off = self.off_logsig;
@@ -1074,7 +1108,6 @@ impl NfDpf {
             false,
             None,
         );
-        to_rows(&blk.gpt, rows, d, cols, &mut blk.gparent);
     }
 }
 
