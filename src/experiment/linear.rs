@@ -77,7 +77,7 @@ impl LinearConfig {
 
     /// The default (`cargo run --release`): Experiment 1 at the paper's d = 10, all seven ratios,
     /// the three methods, 3 seeds and 3 lambdas (147 runs), sized for under 15 minutes on a
-    /// 2-core CPU (measured: 601 s on two free cores; EXPERIMENTS.md, "The default"). Reduced
+    /// 2-core CPU (measured: 435 s on two free cores; EXPERIMENTS.md, "The default"). Reduced
     /// from the paper preset in particles (32), iterations (85), mini-batches (8 of the 30
     /// training trajectories), seeds and lambdas; stabilised as in the d = 10 study (clip 10,
     /// initial A = 0.5 I, the flows' expansion bound) with a shorter warm-up that truncated

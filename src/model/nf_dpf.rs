@@ -685,7 +685,8 @@ impl NfDpf {
     /// and step: (forward, forward + backward). The forward evaluates T, F, T^-1 and G^-1 (the
     /// bootstrap DPF: T and G^-1) and the means A x + a and C x + c0; the backward recomputes the
     /// forward and then does two products per layer (dX = dY W, dW += dY^T X), so a
-    /// forward+backward costs four forwards.
+    /// forward+backward costs four forwards, less the proposal flow's first-layer adjoint of
+    /// its context y_t (nobody reads it, so it is not computed).
     pub fn matmul_flops(&self) -> (f64, f64) {
         let (d, m) = (self.spec.d as f64, self.spec.m as f64);
         let flow = |f: &Flow| -> f64 {
@@ -701,10 +702,16 @@ impl NfDpf {
                 .sum()
         };
         let mut fwd = flow(&self.flow_t) + flow(&self.flow_g) + 2.0 * d * d + 2.0 * m * d;
+        let mut skipped = 0.0;
         if let Some(ff) = &self.flow_f {
             fwd += flow(ff) + flow(&self.flow_t);
+            skipped = ff
+                .layers
+                .iter()
+                .map(|c| 2.0 * (c.ctx * c.mlp.dims.get(1).copied().unwrap_or(0)) as f64)
+                .sum();
         }
-        (fwd, 4.0 * fwd)
+        (fwd, 4.0 * fwd - skipped)
     }
 
     fn dyn_dense(&self) -> Dense {

@@ -1,10 +1,13 @@
 //! Neural-network layers over blocks of rows (particles, images): the arithmetic of the CPU
 //! path's learnt models as matrix products.
 //!
-//! A block is a row-major matrix with one row per particle (structure of arrays per layer):
-//! a dense layer maps X [rows x n_in] to Y = X W^T + b [rows x n_out] with one matrix product,
-//! and its backward reduces the parameter gradient over the block's rows with another
-//! (dW += dY^T X), written once per block instead of once per row. Weights live in the model's
+//! A block is a matrix with one row per particle (`Dense::forward`, `backward`: the maze
+//! model's layers), or one row per unit and one column per particle (`Dense::forward_t`,
+//! `backward_t`: the NF-DPF's flows, so the per-particle arithmetic around the products runs
+//! along the SIMD lanes too). A dense layer maps X [rows x n_in] to Y = X W^T + b [rows x n_out]
+//! (or Y = W X + b, column-major) with one matrix product, and its backward reduces the
+//! parameter gradient over the block's particles with another (dW += dY^T X, or dY X^T),
+//! written once per block instead of once per particle. Weights live in the model's
 //! flat parameter vector (`model::Layout`), W row-major [n_out][n_in] as the per-particle code
 //! and the GPU kernels read it. Nothing here allocates: callers own the buffers and reuse them.
 pub mod act;

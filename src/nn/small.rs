@@ -1,11 +1,16 @@
-//! The matrix product of narrow layers, Y [rows][n] = (Y +) (b +) X [rows][k] . Wt [k][n] for
-//! n, k <= 64, as AVX2 + FMA register tiles: a tile of R rows keeps R x ceil(n / 8) vector
-//! accumulators in registers, broadcasts one X value per row and input, and reuses each loaded
-//! row of Wt for all R rows. The coupling MLPs' layers (5, 10 or 15 inputs to 32 units, 32 units
-//! to 10 outputs) are too small for a general GEMM's packing to pay: `gemm` ran them at 13-26
-//! GFLOP/s per core, and the NF-DPF bench took about 7% less CPU time with this kernel for the
-//! forward and input-gradient products (BENCHMARKS.md). Sums run over the inputs in order,
-//! after the bias. f32 with AVX2 and FMA only; `try_mm` says when it does not apply.
+//! Matrix products of narrow layers (n, k <= 64 for the row-major kernel) as AVX2 + FMA
+//! register tiles, in two layouts:
+//! - `try_mm`, row-major blocks (a row per particle or image): Y [rows][n] = (Y +) (b +)
+//!   X [rows][k] . Wt [k][n]; a tile of R rows keeps R x ceil(n / 8) vector accumulators,
+//!   broadcasts one X value per row and input, and reuses each loaded row of Wt for all R rows
+//!   (the maze model's layers);
+//! - `try_mm_t` and `try_dots`, column-major blocks (a row per unit, a particle per column: the
+//!   NF-DPF's flows), with the particles in the SIMD lanes: Y [n][cols] = (Y +) (b +) W X and
+//!   the weight gradient dW += dY X^T.
+//! The coupling MLPs' layers (5, 10 or 15 inputs to 32 units, 32 units to 10 outputs) are too
+//! small for a general GEMM's per-call set-up and packing to pay (`gemm` ran them at 13-26
+//! GFLOP/s per core); these kernels pack nothing. Sums run over the inputs in order, after
+//! the bias. f32 with AVX2 and FMA only; each `try_` function says when it does not apply.
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
