@@ -587,6 +587,15 @@ impl<F: Real> NfBlock<F> {
         }
         ensure(&mut self.unif, rows * d.next_multiple_of(4));
     }
+
+    /// `prepare`, then the caller's rows of parent, y and eps into the block's columns.
+    fn load_rows(&mut self, rows: usize, d: usize, m: usize) {
+        let cols = cols_of(rows);
+        self.prepare(rows, d, m);
+        to_cols(&self.parent, rows, d, &mut self.pt, cols);
+        to_cols(&self.y, rows, m, &mut self.yt, cols);
+        to_cols(&self.eps, rows, d, &mut self.et, cols);
+    }
 }
 
 /// dst [w][cols] = src [rows][w] transposed, the padding columns zero.
@@ -931,12 +940,8 @@ impl NfDpf {
     /// and blk.eps. The same arithmetic as the per-particle code (summed in another order), each
     /// coupling MLP as one matrix product per layer over the block.
     pub fn propose_weigh_block<F: Real>(&self, p: &[F], rows: usize, blk: &mut NfBlock<F>) {
-        let (d, m) = (self.spec.d, self.spec.m);
-        let cols = cols_of(rows);
-        blk.prepare(rows, d, m);
-        to_cols(&blk.parent, rows, d, &mut blk.pt, cols);
-        to_cols(&blk.y, rows, m, &mut blk.yt, cols);
-        to_cols(&blk.eps, rows, d, &mut blk.et, cols);
+        let (d, cols) = (self.spec.d, cols_of(rows));
+        blk.load_rows(rows, d, self.spec.m);
         self.propose_weigh_cols(p, rows, blk);
         to_rows(&blk.xt, rows, d, cols, &mut blk.x);
     }
@@ -1002,12 +1007,8 @@ impl NfDpf {
         blk: &mut NfBlock<F>,
         gp: &mut [F],
     ) {
-        let (d, m) = (self.spec.d, self.spec.m);
-        let cols = cols_of(rows);
-        blk.prepare(rows, d, m);
-        to_cols(&blk.parent, rows, d, &mut blk.pt, cols);
-        to_cols(&blk.y, rows, m, &mut blk.yt, cols);
-        to_cols(&blk.eps, rows, d, &mut blk.et, cols);
+        let (d, cols) = (self.spec.d, cols_of(rows));
+        blk.load_rows(rows, d, self.spec.m);
         to_cols(&blk.gx, rows, d, &mut blk.g, cols);
         self.propose_weigh_bwd_cols(p, rows, blk, gp);
         // the recomputed forward's x_t too, as propose_weigh_block leaves it

@@ -382,25 +382,34 @@ fn through_t<F: Real>(
 mod tests {
     use super::*;
 
+    /// A 7 -> 5 layer at offset 3 of its parameter vector, the parameters, and `rows` rows of
+    /// inputs (`ldx` values each) and output adjoints.
+    #[allow(clippy::type_complexity)]
+    fn fixture(rows: usize, ldx: usize) -> (Dense, Vec<f64>, Vec<f64>, Vec<f64>) {
+        let (ni, no) = (7, 5);
+        let layer = Dense {
+            n_in: ni,
+            n_out: no,
+            w: 3,
+            b: 3 + ni * no,
+        };
+        let np = 3 + ni * no + no;
+        let p: Vec<f64> = (0..np)
+            .map(|i| ((i * 7919) % 17) as f64 / 8.0 - 1.0)
+            .collect();
+        let x: Vec<f64> = (0..rows * ldx).map(|i| (i as f64 * 0.3).sin()).collect();
+        let g: Vec<f64> = (0..rows * no).map(|i| (i as f64 * 0.7).cos()).collect();
+        (layer, p, x, g)
+    }
+
     /// The layer against per-row dot products, and its backward against central differences of
     /// L = sum(G . Y) at awkward row counts.
     #[test]
     fn dense_forward_and_backward() {
         for &rows in &[1usize, 63, 65] {
-            let (ni, no) = (7, 5);
-            let layer = Dense {
-                n_in: ni,
-                n_out: no,
-                w: 3,
-                b: 3 + ni * no,
-            };
-            let np = 3 + ni * no + no;
-            let p: Vec<f64> = (0..np)
-                .map(|i| ((i * 7919) % 17) as f64 / 8.0 - 1.0)
-                .collect();
-            let ldx = ni + 2;
-            let x: Vec<f64> = (0..rows * ldx).map(|i| (i as f64 * 0.3).sin()).collect();
-            let g: Vec<f64> = (0..rows * no).map(|i| (i as f64 * 0.7).cos()).collect();
+            let ldx = 7 + 2;
+            let (layer, p, x, g) = fixture(rows, ldx);
+            let (ni, no, np) = (layer.n_in, layer.n_out, p.len());
             let mut y = vec![0.0; rows * no];
             layer.forward(&p, rows, &x, ldx, &mut y, no);
             for r in 0..rows {
@@ -461,19 +470,8 @@ mod tests {
     fn column_major_layer_matches_row_major() {
         for &rows in &[1usize, 8, 63, 65] {
             let cols = rows.next_multiple_of(8);
-            let (ni, no) = (7, 5);
-            let layer = Dense {
-                n_in: ni,
-                n_out: no,
-                w: 3,
-                b: 3 + ni * no,
-            };
-            let np = 3 + ni * no + no;
-            let p: Vec<f64> = (0..np)
-                .map(|i| ((i * 7919) % 17) as f64 / 8.0 - 1.0)
-                .collect();
-            let x: Vec<f64> = (0..rows * ni).map(|i| (i as f64 * 0.3).sin()).collect();
-            let g: Vec<f64> = (0..rows * no).map(|i| (i as f64 * 0.7).cos()).collect();
+            let (layer, p, x, g) = fixture(rows, 7);
+            let (ni, no, np) = (layer.n_in, layer.n_out, p.len());
             // [units][cols] copies, padding columns zero
             let t = |v: &[f64], w: usize| -> Vec<f64> {
                 (0..w * cols)

@@ -7,6 +7,7 @@
 //! - `try_mm_t` and `try_dots`, column-major blocks (a row per unit, a particle per column: the
 //!   NF-DPF's flows), with the particles in the SIMD lanes: Y [n][cols] = (Y +) (b +) W X and
 //!   the weight gradient dW += dY X^T.
+//!
 //! The coupling MLPs' layers (5, 10 or 15 inputs to 32 units, 32 units to 10 outputs) are too
 //! small for a general GEMM's per-call set-up and packing to pay (`gemm` ran them at 13-26
 //! GFLOP/s per core); these kernels pack nothing. Sums run over the inputs in order, after
@@ -751,7 +752,9 @@ mod tests {
                 // and tanh: the same values as the separate pass over the stored sums
                 let mut th = y0.clone();
                 let epi = Epilogue::Tanh;
-                assert!(try_mm_t(n, k, cols, &x, ldx, ws, bs, &mut th, ldy, acc, epi));
+                assert!(try_mm_t(
+                    n, k, cols, &x, ldx, ws, bs, &mut th, ldy, acc, epi
+                ));
                 let mut want = y.clone();
                 crate::nn::act::tanh_slice_f32(&mut want);
                 for o in 0..n {
