@@ -882,6 +882,24 @@ fn maze_group_blocks_match_blocks_alone() {
     assert_eq!(group.dispatches(), (2 * data.t_len, 3));
 }
 
+/// Runs `f` for members 0 .. runs of `group`, each on a thread of its own (a group's calls
+/// are collective), and collects what they return in member order.
+fn on_each_member<T: Send>(
+    group: &sdpf::maze::group::MazeGroup,
+    runs: usize,
+    f: impl Fn(usize, &mut sdpf::maze::group::Member) -> T + Sync,
+) -> Vec<T> {
+    std::thread::scope(|s| {
+        let hs: Vec<_> = (0..runs)
+            .map(|r| {
+                let f = &f;
+                s.spawn(move || f(r, &mut group.member(r)))
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    })
+}
+
 /// Runs of a group whose calls disagree (block shapes, call kinds) all get an error that
 /// names the disagreement, rather than a wrong dispatch or a wait forever.
 #[test]
@@ -895,17 +913,8 @@ fn maze_group_rejects_runs_out_of_step() {
     let p: Vec<f32> = params(&net, 30).iter().map(|&v| v as f32).collect();
     let nm = norm();
     let group = MazeGroup::new(&net, 2, &poisoned());
-    let errs: Vec<String> = std::thread::scope(|s| {
-        let hs: Vec<_> = (0..2)
-            .map(|r| {
-                let (group, net, p, nm) = (&group, &net, &p, &nm);
-                s.spawn(move || {
-                    let mut m = group.member(r);
-                    m.begin(net, p, nm, 2 + r, 10).unwrap_err()
-                })
-            })
-            .collect();
-        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    let errs = on_each_member(&group, 2, |r, m| {
+        m.begin(&net, &p, &nm, 2 + r, 10).unwrap_err()
     });
     for e in &errs {
         assert!(
@@ -915,22 +924,13 @@ fn maze_group_rejects_runs_out_of_step() {
     }
     // members that left are not counted again: a new group
     let group = MazeGroup::new(&net, 2, &poisoned());
-    let errs: Vec<String> = std::thread::scope(|s| {
-        let hs: Vec<_> = (0..2)
-            .map(|r| {
-                let (group, net, p, nm) = (&group, &net, &p, &nm);
-                s.spawn(move || {
-                    let mut m = group.member(r);
-                    m.begin(net, p, nm, 2, 10).unwrap();
-                    if r == 0 {
-                        m.begin_backward().unwrap_err()
-                    } else {
-                        m.grads(net).unwrap_err()
-                    }
-                })
-            })
-            .collect();
-        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    let errs = on_each_member(&group, 2, |r, m| {
+        m.begin(&net, &p, &nm, 2, 10).unwrap();
+        if r == 0 {
+            m.begin_backward().unwrap_err()
+        } else {
+            m.grads(&net).unwrap_err()
+        }
     });
     for e in &errs {
         assert!(e.contains("out of step") && e.contains("grads"), "{e}");
