@@ -91,7 +91,10 @@ fn main() {
                     continue;
                 }
             };
-            let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), *caps);
+            // subgroup operations: the NF stand-in's backward sums its updates over subgroups
+            // (lib/gacc_sg.wgsl)
+            let caps = *caps | naga::valid::Capabilities::SUBGROUP;
+            let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps);
             if let Err(e) = v.validate(&module) {
                 errors.push(format!("{stage} [{vname}]:\n{}", e.emit_to_string(&full)));
             }

@@ -7,11 +7,16 @@
 // slice of gacc (lib/propose_bwd.wgsl).
 #include "lib/propose_bwd.wgsl"
 
-// One particle's backward (g: its index in the pass, r: its run).
-fn particle_bwd(g: u32, r: u32) {
+// One particle's backward (g: its index in the pass, r: its run; the model has no parameters,
+// so a particle that is not the thread's does nothing).
+fn particle_bwd(g: u32, r: u32, on: bool) {
+    if !on {
+        return;
+    }
     let b = g / P.n;
     let i = g % P.n;
     let pr = bwd_prologue(g, b);
+    du[g] = pr.dug;
     if pr.skip {
         var zero: V;
         px_store_gpar(g, zero);

@@ -8,16 +8,35 @@
 // minute each, and the draw's half recomputes only the proposal's forward.
 #include "lib/propose_bwd.wgsl"
 
-fn particle_bwd(g: u32, r: u32) {
+fn particle_bwd(g: u32, r: u32, on: bool) {
     let b = g / P.n;
     let pr = bwd_prologue(g, b);
+    // a skipped particle (or one not the thread's) runs on zeros: its terms are exact zeros;
+    // its dL/dparent is zero and the draw's half skips it on the same test
+    let run = on && !pr.skip;
+    var parent = load_parent(b * P.n + anc[g]);
+    var y = load_obs(b);
+    var xc = pr.xc;
     var gx = pr.gx;
-    // a skipped particle's dL/dparent is zero; the draw's half skips it on the same test
-    var gp: V;
-    if !pr.skip {
-        let parent = load_parent(b * P.n + anc[g]);
-        gp = model_bwd_dens(parent, load_obs(b), pr.xc, &gx, pr.dug);
+    var dug = pr.dug;
+    if !run {
+        var zero: V;
+        parent = zero;
+        y = zero;
+        xc = zero;
+        gx = zero;
+        dug = 0.0;
     }
-    px_store_dx(g, gx);
-    px_store_gpar(g, gp);
+    let gp = model_bwd_dens(parent, y, xc, &gx, dug);
+    if on {
+        du[g] = pr.dug;
+        if run {
+            px_store_dx(g, gx);
+            px_store_gpar(g, gp);
+        } else {
+            px_store_dx(g, pr.gx);
+            var zero: V;
+            px_store_gpar(g, zero);
+        }
+    }
 }

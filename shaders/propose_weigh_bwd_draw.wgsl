@@ -6,18 +6,29 @@
 // slice of gacc.
 #include "lib/propose_bwd.wgsl"
 
-fn particle_bwd(g: u32, r: u32) {
+fn particle_bwd(g: u32, r: u32, on: bool) {
     let b = g / P.n;
     let i = g % P.n;
-    let dug = du[g];
-    let gx = px_load_dx(g);
-    if skips(dug, gx, lw[g]) {
-        // the first half stored gpar = 0
-        return;
+    var dug = du[g];
+    var gx = px_load_dx(g);
+    // a skipped particle (or one not the thread's) runs on zeros, its terms exact zeros; a
+    // skipped particle's gpar is the first half's zero
+    let run = on && !skips(dug, gx, lw[g]);
+    var parent = load_parent(b * P.n + anc[g]);
+    var y = load_obs(b);
+    var eps = proposal_noise(b - r * P.br, i);
+    var gq = px_load_gpar(g);
+    if !run {
+        var zero: V;
+        parent = zero;
+        y = zero;
+        eps = zero;
+        gx = zero;
+        gq = zero;
+        dug = 0.0;
     }
-    let parent = load_parent(b * P.n + anc[g]);
-    let y = load_obs(b);
-    let eps = proposal_noise(b - r * P.br, i);
-    let gp = model_bwd_draw(parent, y, eps, gx, dug, px_load_gpar(g));
-    px_store_gpar(g, gp);
+    let gp = model_bwd_draw(parent, y, eps, gx, dug, gq);
+    if run {
+        px_store_gpar(g, gp);
+    }
 }

@@ -192,7 +192,8 @@ pub fn run(
                 Model::Nf(nf) => nf.init_params(0).iter().map(|&v| v as f64).collect(),
                 _ => vec![],
             };
-            // one small untimed run first: the GPU path compiles its pipelines on first use
+            // one small untimed run first: the GPU path compiles its pipelines on first use (the
+            // kernels that depend on N compile in each configuration's own warm-up, below)
             {
                 let data = simulate(&LinearSpec {
                     d,
@@ -304,6 +305,17 @@ pub fn run(
                     // a configuration that fails (a buffer over the adapter's binding limit,
                     // a numerical failure) is reported in its row; the matrix goes on
                     let mut measure = || -> Result<(), String> {
+                        // an untimed run at this N (one trajectory, two steps): the GPU path's
+                        // kernels depend on N (per-trajectory workgroup widths), and one
+                        // compiled on first use would otherwise be timed
+                        let warm = Problem {
+                            obs: &data.observations[..2 * d],
+                            b: 1,
+                            t: 2,
+                            ..pr.clone()
+                        };
+                        filter::loss_and_grad(bk.as_mut(), &warm, &spec)
+                            .map_err(|e| format!("{name} N={n} warm-up: {e}"))?;
                         reset_peak();
                         bk.set_keep_tape(false);
                         let gf = bk.max_trajectories(&full).clamp(1, b);

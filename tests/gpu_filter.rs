@@ -192,7 +192,14 @@ fn gpu_nf_forward_matches_cpu() {
 }
 
 fn grad_case(model: &Model, params: &[f64], label: &str) {
-    let Some(mut gpu) = gpu_common::backend() else {
+    grad_case_with(model, params, label, Default::default())
+}
+
+fn grad_case_with(model: &Model, params: &[f64], label: &str, opts: GpuOptions) {
+    let Some(mut gpu) = gpu_common::backend_with(GpuOptions {
+        fill_garbage: true,
+        ..opts
+    }) else {
         return;
     };
     let (d, t, b, n) = (model.d(), 12, 3, 100);
@@ -263,6 +270,30 @@ fn gpu_bootstrap_dpf_gradients_match_cpu() {
     let model = Model::Nf(NfDpf::new(spec));
     let params = nf_problem_params(&model, 3);
     grad_case(&model, &params, "bootstrap-dpf");
+}
+
+/// The backward's gradient updates summed over subgroups (lib/gacc_sg.wgsl: what hardware GPUs
+/// run) give the CPU's gradient too: a model with every flow and both kinds of hidden layer.
+#[test]
+fn gpu_nf_gradients_match_cpu_with_subgroup_sums() {
+    let mut spec = NfDpfSpec::new(4, 4);
+    spec.hidden = vec![8, 8];
+    let model = Model::Nf(NfDpf::new(spec));
+    let params = nf_problem_params(&model, 5);
+    let opts = GpuOptions {
+        subgroup_grads: Some(true),
+        ..Default::default()
+    };
+    if let Some(gpu) = gpu_common::backend_with(opts.clone()) {
+        if !gpu.context().has_subgroups() {
+            eprintln!(
+                "SKIPPED: {} has no subgroup operations",
+                gpu.context().summary()
+            );
+            return;
+        }
+    }
+    grad_case_with(&model, &params, "nf-dpf, subgroup sums", opts);
 }
 
 #[test]

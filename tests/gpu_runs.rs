@@ -115,16 +115,37 @@ fn solo(bk: &mut dyn Backend, runs: &Runs, sp: &[LossSpec]) -> Vec<Result<Out, F
 
 #[test]
 fn batched_loss_and_grad_equals_each_run_alone() {
+    batched_equals_alone(None, 602);
+}
+
+/// With the backward's gradient updates summed over subgroups (what hardware GPUs run) each
+/// run's chunks are padded to whole workgroups, and a run's gradient still holds its own
+/// particles' terms only.
+#[test]
+fn batched_runs_with_subgroup_sums_equal_each_run_alone() {
+    batched_equals_alone(Some(true), 640);
+}
+
+/// `sg`: GpuOptions::subgroup_grads; `ncr`: the chunks each run should get.
+fn batched_equals_alone(sg: Option<bool>, ncr: usize) {
     // chunks of several particles, as on a hardware GPU (a software adapter takes one particle
     // per chunk by default; this small model stays under llvmpipe's loop limit at two, and the
     // kernels would report it otherwise)
     let Some(mut gpu) = gpu_common::backend_with(GpuOptions {
         fill_garbage: true,
         max_chunk_len: Some(16),
+        subgroup_grads: sg,
         ..Default::default()
     }) else {
         return;
     };
+    if sg == Some(true) && !gpu.context().has_subgroups() {
+        eprintln!(
+            "SKIPPED: {} has no subgroup operations",
+            gpu.context().summary()
+        );
+        return;
+    }
     let model = common::nf_model(2, 2, false);
     // 3 x 401 particles per run: more than the 1024 chunks of one run, so chunks hold 2 particles
     // and the last chunk of each run holds 1 (a run's chunks must not reach into the next run)
@@ -136,7 +157,7 @@ fn batched_loss_and_grad_equals_each_run_alone() {
     let (nr, nc) = gpu.chunks().unwrap();
     assert_eq!(
         (nr, nc),
-        (4 * 602, 2),
+        (4 * ncr, 2),
         "chunk partition (chunks, per chunk)"
     );
     // the batch's lineage, for the CPU to replay run by run: a single floating-point tie in

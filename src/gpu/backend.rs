@@ -20,7 +20,7 @@
 use super::context::{GpuContext, Kernel};
 use super::dispatch::{groups, Params, Profiler, SLOT, SLOTS};
 use super::header::{model_header, shape_header, ShapeConsts, NF_IMPL};
-use super::plan::{chunk_cap, gpu_bytes, run_chunks, trajectory_workgroup};
+use super::plan::{chunk_cap, gpu_bytes, run_chunks, trajectory_workgroup, SG_CHUNK_ALIGN};
 use super::tape::{ShapeKey, Tape};
 use super::{GpuError, GpuOptions};
 use crate::filter::{
@@ -389,6 +389,24 @@ impl GpuBackend {
             && (par_words.div_ceil(4) * 16) as u64
                 <= self.ctx.limits.max_uniform_buffer_binding_size
             && std::env::var_os("SDPF_GPU_PAR_STORAGE").is_none();
+        // the backward's gradient updates summed over subgroups (lib/gacc_sg.wgsl): by
+        // default on hardware GPUs that have them
+        let sg_grads = np > 0
+            && match self.opts.subgroup_grads {
+                Some(true) if !self.ctx.has_subgroups() => {
+                    return Err(FilterError::Backend(format!(
+                        "subgroup gradient sums were asked for, but {} has no subgroup operations",
+                        self.ctx.summary()
+                    )))
+                }
+                Some(on) => on,
+                // SDPF_GPU_SG_GRADS=0/1 overrides the default (A/B timing)
+                None => match std::env::var("SDPF_GPU_SG_GRADS").as_deref() {
+                    Ok("1") => self.ctx.has_subgroups(),
+                    Ok("0") => false,
+                    _ => !self.adapter_is_software() && self.ctx.has_subgroups(),
+                },
+            };
         let consts = ShapeConsts {
             rwg,
             ppt,
@@ -396,6 +414,7 @@ impl GpuBackend {
             par_uniform,
             npv: par_words.div_ceil(4).max(1),
             nruns: nr,
+            sg_grads,
         };
         let header = shape_header(model_h, &gen, &consts);
         let shape = ShapeKey {
@@ -422,6 +441,11 @@ impl GpuBackend {
             self.opts.max_chunks,
             lim,
         );
+        let ncr = if sg_grads {
+            ncr.next_multiple_of(SG_CHUNK_ALIGN)
+        } else {
+            ncr
+        };
         let nchunks = nr * ncr;
         let mut prior_kind = None;
         let mut prior_vals: Vec<f32> = Vec::with_capacity(nr * 2 * d);

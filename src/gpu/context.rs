@@ -211,7 +211,8 @@ impl GpuContext {
         let limits = adapter.limits();
         // SHADER_INT64 only for Philox's wide multiply (one u64 product instead of four 16-bit
         // ones); SDPF_GPU_INT64=0 leaves it off, to time or test the fallback.
-        let mut want = wgpu::Features::TIMESTAMP_QUERY;
+        // SUBGROUP for the NF-DPF backward's subgroup sums (lib/gacc_sg.wgsl)
+        let mut want = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP;
         if std::env::var("SDPF_GPU_INT64").map_or(true, |v| v != "0") {
             want |= wgpu::Features::SHADER_INT64;
         }
@@ -245,6 +246,11 @@ impl GpuContext {
     /// Whether kernels may use u64 (the device was created with SHADER_INT64).
     pub fn has_int64(&self) -> bool {
         self.features.contains(wgpu::Features::SHADER_INT64)
+    }
+
+    /// Whether kernels may use subgroup operations (the device was created with SUBGROUP).
+    pub fn has_subgroups(&self) -> bool {
+        self.features.contains(wgpu::Features::SUBGROUP)
     }
 
     pub fn has_timestamps(&self) -> bool {

@@ -162,6 +162,8 @@ pub(super) struct ShapeConsts {
     pub npv: usize,
     /// Runs side by side.
     pub nruns: usize,
+    /// The backward's gradient updates summed over subgroups (lib/gacc_sg.wgsl).
+    pub sg_grads: bool,
 }
 
 /// The whole header of a setup: the model header (`model_header`'s string), the shape's
@@ -174,8 +176,9 @@ pub(super) fn shape_header(model: String, gen: &str, c: &ShapeConsts) -> String 
         c.ppt, c.rbp
     ));
     header.push_str(&format!(
-        "const PAR_UNIFORM: bool = {};\nconst NPV: u32 = {}u;\nconst NRUNS: u32 = {}u;\n",
-        c.par_uniform, c.npv, c.nruns
+        "const PAR_UNIFORM: bool = {};\nconst NPV: u32 = {}u;\nconst NRUNS: u32 = {}u;\n\
+         const SG_GRADS: bool = {};\n",
+        c.par_uniform, c.npv, c.nruns, c.sg_grads
     ));
     if !gen.is_empty() {
         header.push_str(super::preprocess::GEN_MARK);
@@ -197,9 +200,11 @@ mod tests {
             par_uniform: false,
             npv: 1,
             nruns: 3,
+            sg_grads: false,
         };
         let want = "H\nconst RWG: u32 = 8u;\nconst PPT: u32 = 4u;\nconst RBP: u32 = 128u;\n\
-                    const PAR_UNIFORM: bool = false;\nconst NPV: u32 = 1u;\nconst NRUNS: u32 = 3u;\n";
+                    const PAR_UNIFORM: bool = false;\nconst NPV: u32 = 1u;\nconst NRUNS: u32 = 3u;\n\
+                    const SG_GRADS: bool = false;\n";
         assert_eq!(shape_header("H\n".into(), "", &c), want);
         let gen = shape_header("H\n".into(), "fn g() {}\n", &c);
         assert_eq!(

@@ -77,6 +77,11 @@ pub struct GpuOptions {
     /// Target count of backward chunks per run (`None`: `SDPF_GPU_MAX_CHUNKS`, else 1024);
     /// with `max_chunk_len`, tests force long chunks.
     pub max_chunks: Option<usize>,
+    /// Sum the NF-DPF backward's parameter-gradient updates over subgroups before they reach
+    /// the gradient slices (lib/gacc_sg.wgsl). `None`: on hardware GPUs with subgroups, off on
+    /// software adapters, where the per-thread slices measured faster; `Some(true)` on an
+    /// adapter without subgroups is a setup error.
+    pub subgroup_grads: Option<bool>,
     /// Keep propose_weigh_bwd and resample_bwd separate for a model without parameters too.
     /// By default such a model runs them as one kernel (propose_resample_bwd.wgsl), which
     /// leaves dL/du and dL/dparent (Field::Du, Field::Gpar) unwritten; the stage tests set this

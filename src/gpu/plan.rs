@@ -197,6 +197,11 @@ pub(super) fn traj_chunks(
     (n.div_ceil(c), c)
 }
 
+/// With the backward's updates summed over subgroups (lib/gacc_sg.wgsl) each run's chunks
+/// are padded to a multiple of the backward's workgroup (64 threads, one chunk each), so that
+/// no subgroup holds chunks of two runs; the padding chunks hold no particles.
+pub const SG_CHUNK_ALIGN: usize = 64;
+
 /// Gradient chunk slices per block of reduce_grads_blocks (RGL in lib/common.wgsl): the f32
 /// reduction adds about REDUCE_BLOCK + chunks / REDUCE_BLOCK terms in sequence, not every chunk.
 pub const REDUCE_BLOCK: usize = 256;

@@ -24,8 +24,8 @@ pub fn split_header(header: &str) -> (&str, &str) {
 
 /// The includes generated from a model header, shared by the runtime and build.rs's
 /// validation: "model_header" and "model_gen" (the header's two parts, `split_header`),
-/// "model" (both, then `model_impl`), "lib/params", "lib/maze_params" and the "lib/pvec_*"
-/// accessors. `None` for
+/// "model" (both, then `model_impl`), "lib/params", "lib/maze_params", "lib/gacc_bwd" and the
+/// "lib/pvec_*" accessors. `None` for
 /// any other name (a file; "lib/mulwide" depends on the adapter).
 pub fn header_include(inc: &str, header: &str, model_impl: &str) -> Option<String> {
     match inc {
@@ -35,6 +35,15 @@ pub fn header_include(inc: &str, header: &str, model_impl: &str) -> Option<Strin
             "#include \"model_header\"\n#include \"model_gen\"\n#include \"{model_impl}\"\n"
         )),
         "lib/params" => Some(params_decl(header)),
+        // the backward's gradient updates: summed over subgroups where the header says so
+        "lib/gacc_bwd" => Some(
+            if header.contains("const SG_GRADS: bool = true;") {
+                "#include \"lib/gacc_sg.wgsl\"\n"
+            } else {
+                "#include \"lib/gacc_thread.wgsl\"\n"
+            }
+            .to_string(),
+        ),
         "lib/maze_params" => Some(maze_params_decl(header)),
         "lib/pvec_fwd" | "lib/pvec_bwd" | "lib/pvec_rbwd" | "lib/pvec_rtail" | "lib/pvec_fused" => {
             particle_vectors(header, inc)

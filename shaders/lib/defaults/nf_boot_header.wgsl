@@ -10,6 +10,7 @@ const RBP: u32 = 16u;
 const PAR_UNIFORM: bool = false;
 const NPV: u32 = 68u;
 const NRUNS: u32 = 2u;
+const SG_GRADS: bool = false;
 const NP: u32 = 135u;
 const HAS_PARAMS: bool = true;
 const NF_BOOTSTRAP: bool = true;

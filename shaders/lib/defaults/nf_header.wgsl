@@ -10,6 +10,7 @@ const RBP: u32 = 16u;
 const PAR_UNIFORM: bool = true;
 const NPV: u32 = 101u;
 const NRUNS: u32 = 2u;
+const SG_GRADS: bool = true;
 const NP: u32 = 201u;
 const HAS_PARAMS: bool = true;
 const NF_BOOTSTRAP: bool = false;
