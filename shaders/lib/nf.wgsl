@@ -1,7 +1,7 @@
 // The NF-DPF and the bootstrap DPF (src/model/nf_dpf.rs, realnvp.rs, mlp.rs) per particle:
 // RealNVP coupling flows whose tanh MLPs read their weights through the stage's `par`, and the
-// hand-written reverse mode. Parameter gradients go through the stage's `gadd(i, v)` into the
-// calling thread's own slice (deterministic: no two threads share a slot). The flows and their
+// hand-written reverse mode. Parameter gradients go through the stage's `gadd(i, v)` into a
+// slice no other thread (or subgroup, lib/gacc_sg.wgsl) writes: deterministic. The flows and their
 // backward passes (nfl_*) are straight-line code generated for the model's shapes
 // (src/gpu/nfgen.rs, the include "model_gen"); backward passes recompute the particle's
 // forward from the stored x_t, parent and noise (the tape keeps no activations), recording
