@@ -196,12 +196,16 @@ fn grad_case(model: &Model, params: &[f64], label: &str) {
 }
 
 fn grad_case_with(model: &Model, params: &[f64], label: &str, opts: GpuOptions) {
+    let sg = opts.subgroup_grads == Some(true);
     let Some(mut gpu) = gpu_common::backend_with(GpuOptions {
         fill_garbage: true,
         ..opts
     }) else {
         return;
     };
+    if sg && !gpu_common::has_subgroups_or_skip(&gpu) {
+        return;
+    }
     let (d, t, b, n) = (model.d(), 12, 3, 100);
     let data = simulate(&LinearSpec {
         d,
@@ -284,15 +288,6 @@ fn gpu_nf_gradients_match_cpu_with_subgroup_sums() {
         subgroup_grads: Some(true),
         ..Default::default()
     };
-    if let Some(gpu) = gpu_common::backend_with(opts.clone()) {
-        if !gpu.context().has_subgroups() {
-            eprintln!(
-                "SKIPPED: {} has no subgroup operations",
-                gpu.context().summary()
-            );
-            return;
-        }
-    }
     grad_case_with(&model, &params, "nf-dpf, subgroup sums", opts);
 }
 

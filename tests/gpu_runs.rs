@@ -139,11 +139,7 @@ fn batched_equals_alone(sg: Option<bool>, ncr: usize) {
     }) else {
         return;
     };
-    if sg == Some(true) && !gpu.context().has_subgroups() {
-        eprintln!(
-            "SKIPPED: {} has no subgroup operations",
-            gpu.context().summary()
-        );
+    if sg == Some(true) && !gpu_common::has_subgroups_or_skip(&gpu) {
         return;
     }
     let model = common::nf_model(2, 2, false);

@@ -24,6 +24,19 @@ pub fn or_skip<T>(made: Result<T, GpuError>) -> Option<T> {
     }
 }
 
+/// Whether `gpu` has subgroup operations (what GpuOptions::subgroup_grads needs); says the test
+/// skips when not.
+pub fn has_subgroups_or_skip(gpu: &GpuBackend) -> bool {
+    let has = gpu.context().has_subgroups();
+    if !has {
+        eprintln!(
+            "SKIPPED: {} has no subgroup operations",
+            gpu.context().summary()
+        );
+    }
+    has
+}
+
 pub fn backend() -> Option<GpuBackend> {
     backend_with(GpuOptions {
         fill_garbage: true,
