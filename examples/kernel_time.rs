@@ -225,8 +225,21 @@ fn main() {
         });
         // per-trajectory stages run one workgroup (of RWG threads) per trajectory, the rest 64
         // threads per group
+        // a `// kernel_time: particles_per_thread=K flops_per_particle=F` line (the kernels
+        // of examples/mlp_ceiling.rs) sets the dispatch and adds GFLOP/s to the report
+        let tag = |key: &str| -> Option<u32> {
+            let line = src.lines().find(|l| l.starts_with("// kernel_time:"))?;
+            let prefix = format!("{key}=");
+            line.split_whitespace()
+                .find_map(|w| w.strip_prefix(prefix.as_str()))?
+                .parse()
+                .ok()
+        };
+        let flops = tag("flops_per_particle");
         let groups = if let Some(g) = env("GROUPS").and_then(|v| v.parse::<u32>().ok()) {
             g
+        } else if let Some(ppt) = tag("particles_per_thread") {
+            bn.div_ceil(ppt).div_ceil(64)
         } else if src.contains("@workgroup_size(RWG)") {
             b
         } else if src.contains("var<storage, read_write> rbblk") {
@@ -261,10 +274,13 @@ fn main() {
             run(reps);
             best = best.min(t.elapsed().as_secs_f64());
         }
+        let ns = best * 1e9 / (bn as f64 * reps as f64);
+        let rate = flops.map_or(String::new(), |fl| {
+            format!("  {:6.1} GFLOP/s", fl as f64 / ns)
+        });
         println!(
-            "{:40} {:8.2} ns per particle",
-            f.rsplit('/').next().unwrap_or(f),
-            best * 1e9 / (bn as f64 * reps as f64)
+            "{:40} {ns:8.2} ns per particle{rate}",
+            f.rsplit('/').next().unwrap_or(f)
         );
     }
 }
