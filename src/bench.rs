@@ -139,8 +139,20 @@ pub fn read_status(key: &str) -> Option<u64> {
     Some(kb * 1024)
 }
 
-/// Reset the kernel's peak-RSS counter so each configuration reports its own peak.
+/// Reset the kernel's peak-RSS counter so each configuration reports its own peak. The reset
+/// sets the peak to the current RSS, so the memory glibc keeps from freed allocations of
+/// earlier configurations is first handed back.
 fn reset_peak() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        unsafe extern "C" {
+            fn malloc_trim(pad: usize) -> i32;
+        }
+        // SAFETY: glibc's malloc_trim only releases free heap memory
+        unsafe {
+            malloc_trim(0);
+        }
+    }
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
