@@ -14,6 +14,8 @@
 //! "compiled in" undercounts it. For the NF-DPF's backward use a small N (e.g. N=1000
 //! CHUNK=16): its gradient slices must fit one 128 MB binding.
 //! NO_FTZ=1 creates the device without flush-to-zero (sdpf::fpmode) to see what it buys.
+//! CHECKS=bounds,loops compiles with only the named run-time checks naga adds (bounds checks,
+//! loop bounding; CHECKS=none: neither), to see what they cost.
 use std::time::Instant;
 
 fn main() {
@@ -193,10 +195,21 @@ fn main() {
             immediate_size: 0,
         });
         let t_compile = Instant::now();
-        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+        let desc = wgpu::ShaderModuleDescriptor {
             label: None,
             source: wgpu::ShaderSource::Wgsl(src.as_str().into()),
-        });
+        };
+        // CHECKS=bounds,loops keeps only the named run-time checks naga adds (default: all)
+        let module = match env("CHECKS") {
+            None => device.create_shader_module(desc),
+            Some(keep) => {
+                let mut checks = wgpu::ShaderRuntimeChecks::checked();
+                checks.bounds_checks = keep.contains("bounds");
+                checks.force_loop_bounding = keep.contains("loops");
+                // SAFETY: timing only; these kernels index within their buffers
+                unsafe { device.create_shader_module_trusted(desc, checks) }
+            }
+        };
         let pipe = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: None,
             layout: Some(&pl),
