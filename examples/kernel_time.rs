@@ -47,7 +47,8 @@ fn main() {
         // u64 for Philox's wide products, as sdpf asks for it (lib/mulwide64.wgsl)
         pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             required_limits: limits,
-            required_features: adapter.features() & wgpu::Features::SHADER_INT64,
+            required_features: adapter.features()
+                & (wgpu::Features::SHADER_INT64 | wgpu::Features::SUBGROUP),
             ..Default::default()
         }))
         .expect("device")
