@@ -237,8 +237,6 @@ fn main() {
             layout: &bgl,
             entries: &be,
         });
-        // per-trajectory stages run one workgroup (of RWG threads) per trajectory, the rest 64
-        // threads per group
         // a `// kernel_time: particles_per_thread=K flops_per_particle=F` line (the kernels
         // of examples/mlp_ceiling.rs) sets the dispatch and adds GFLOP/s to the report
         let tag = |key: &str| -> Option<u32> {
@@ -250,6 +248,8 @@ fn main() {
                 .ok()
         };
         let flops = tag("flops_per_particle");
+        // per-trajectory stages run one workgroup (of RWG threads) per trajectory, the rest 64
+        // threads per group
         let groups = if let Some(g) = env("GROUPS").and_then(|v| v.parse::<u32>().ok()) {
             g
         } else if let Some(ppt) = tag("particles_per_thread") {

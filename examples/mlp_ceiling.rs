@@ -62,7 +62,6 @@ enum Grads {
 }
 
 struct Variant {
-    name: &'static str,
     weights: Weights,
     /// particles per thread (one per vector component)
     ppt: usize,
@@ -72,13 +71,43 @@ struct Variant {
     grads: Grads,
 }
 
+impl Variant {
+    /// The kernel's file name, e.g. `uniform_loop_8pt_tanh`, `fb_shuffle_8pt_subgroup`.
+    fn name(&self) -> String {
+        let weights = match self.weights {
+            Weights::Uniform => "uniform",
+            Weights::UniformVec4 => "uniform_vec4",
+            Weights::Storage => "storage",
+            Weights::Workgroup => "workgroup_vec4",
+            Weights::Shuffle => "shuffle",
+            Weights::Literal => "literal",
+        };
+        let mut n = match self.grads {
+            Grads::None if self.unrolled => format!("{weights}_unrolled"),
+            Grads::None => format!("{weights}_loop"),
+            _ => format!("fb_{weights}"),
+        };
+        if self.ppt > 1 {
+            n += &format!("_{}pt", self.ppt);
+        }
+        if self.tanh {
+            n += "_tanh";
+        }
+        match self.grads {
+            Grads::Thread => n += "_thread",
+            Grads::Subgroup => n += "_subgroup",
+            Grads::None => {}
+        }
+        n
+    }
+}
+
 fn main() {
     let dir = std::env::args()
         .nth(1)
         .unwrap_or_else(|| "mlp_ceiling".into());
     std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("{dir}: {e}"));
-    let v = |name, weights, ppt, unrolled, tanh, grads| Variant {
-        name,
+    let v = |weights, ppt, unrolled, tanh, grads| Variant {
         weights,
         ppt,
         unrolled,
@@ -88,70 +117,28 @@ fn main() {
     use Grads as G;
     use Weights as W;
     let variants = [
-        v("uniform_loop", W::Uniform, 1, false, false, G::None),
-        v("uniform_loop_tanh", W::Uniform, 1, false, true, G::None),
-        v(
-            "uniform_vec4_loop",
-            W::UniformVec4,
-            1,
-            false,
-            false,
-            G::None,
-        ),
-        v(
-            "uniform_vec4_unrolled",
-            W::UniformVec4,
-            1,
-            true,
-            false,
-            G::None,
-        ),
-        v("uniform_loop_2pt", W::Uniform, 2, false, false, G::None),
-        v("uniform_loop_4pt", W::Uniform, 4, false, false, G::None),
-        v("uniform_loop_8pt", W::Uniform, 8, false, false, G::None),
-        v("uniform_loop_16pt", W::Uniform, 16, false, false, G::None),
-        v("storage_loop", W::Storage, 1, false, false, G::None),
-        v(
-            "workgroup_vec4_loop",
-            W::Workgroup,
-            1,
-            false,
-            false,
-            G::None,
-        ),
-        v("shuffle_loop", W::Shuffle, 1, false, false, G::None),
-        v("shuffle_loop_4pt", W::Shuffle, 4, false, false, G::None),
-        v("shuffle_loop_8pt", W::Shuffle, 8, false, false, G::None),
-        v("shuffle_loop_8pt_tanh", W::Shuffle, 8, false, true, G::None),
-        v("literal_unrolled", W::Literal, 1, true, false, G::None),
-        v("fb_uniform_thread", W::Uniform, 1, false, false, G::Thread),
-        v(
-            "fb_uniform_8pt_thread",
-            W::Uniform,
-            8,
-            false,
-            false,
-            G::Thread,
-        ),
-        v(
-            "fb_shuffle_8pt_thread",
-            W::Shuffle,
-            8,
-            false,
-            false,
-            G::Thread,
-        ),
-        v(
-            "fb_shuffle_8pt_subgroup",
-            W::Shuffle,
-            8,
-            false,
-            false,
-            G::Subgroup,
-        ),
+        v(W::Uniform, 1, false, false, G::None),
+        v(W::Uniform, 1, false, true, G::None),
+        v(W::UniformVec4, 1, false, false, G::None),
+        v(W::UniformVec4, 1, true, false, G::None),
+        v(W::Uniform, 2, false, false, G::None),
+        v(W::Uniform, 4, false, false, G::None),
+        v(W::Uniform, 8, false, false, G::None),
+        v(W::Uniform, 16, false, false, G::None),
+        v(W::Storage, 1, false, false, G::None),
+        v(W::Workgroup, 1, false, false, G::None),
+        v(W::Shuffle, 1, false, false, G::None),
+        v(W::Shuffle, 4, false, false, G::None),
+        v(W::Shuffle, 8, false, false, G::None),
+        v(W::Shuffle, 8, false, true, G::None),
+        v(W::Literal, 1, true, false, G::None),
+        v(W::Uniform, 1, false, false, G::Thread),
+        v(W::Uniform, 8, false, false, G::Thread),
+        v(W::Shuffle, 8, false, false, G::Thread),
+        v(W::Shuffle, 8, false, false, G::Subgroup),
     ];
     for var in &variants {
-        let path = format!("{dir}/{}.wgsl", var.name);
+        let path = format!("{dir}/{}.wgsl", var.name());
         std::fs::write(&path, kernel(var)).unwrap_or_else(|e| panic!("{path}: {e}"));
         println!("{path}");
     }
