@@ -532,3 +532,204 @@ fn plan_text(r: &BenchRow) -> String {
         parts.join(", ")
     }
 }
+
+/// One shipped kernel compiled from a cold cache (`sdpf bench --compile`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CompileRow {
+    /// The model and kernel shapes it was compiled for.
+    pub model: String,
+    pub stage: String,
+    /// Lines of the expanded WGSL source.
+    pub lines: usize,
+    /// Pipeline creation (naga's translation and the driver's own front end).
+    pub create_s: f64,
+    /// The first dispatch, submitted and waited for alone: llvmpipe compiles the kernel to
+    /// machine code there, so on a software adapter this is the compile itself.
+    pub first_dispatch_s: f64,
+}
+
+/// Compiles every kernel the default models run (the known model with both proposals, the
+/// NF-DPF and the bootstrap DPF at dimension `d`, the maze DPF's stage) for the shapes this
+/// adapter runs by default, or with `hardware` for a hardware GPU's shapes with subgroup
+/// gradient sums (what the test suite also runs on lavapipe), timing each kernel's creation and
+/// first dispatch. For a cold measurement the caller turns the driver's shader cache off before
+/// the first GPU call (MESA_SHADER_CACHE_DISABLE=true on Mesa).
+pub fn kernel_compiles(
+    adapter: Option<String>,
+    d: usize,
+    hardware: bool,
+    progress: &mut dyn FnMut(&CompileRow),
+) -> Result<Vec<CompileRow>, String> {
+    use crate::gpu::{GpuBackend, GpuContext, GpuOptions};
+    let base = GpuOptions {
+        adapter,
+        ..Default::default()
+    };
+    let ctx = GpuContext::get(&base).map_err(|e| e.to_string())?;
+    ctx.set_time_first_dispatches(true);
+    let variants = if !hardware {
+        vec![("default shapes", base.clone())]
+    } else if ctx.has_subgroups() {
+        vec![(
+            "hardware shapes, subgroup sums",
+            GpuOptions {
+                hardware_shapes: true,
+                subgroup_grads: Some(true),
+                ..base.clone()
+            },
+        )]
+    } else {
+        return Err(format!(
+            "{} has no subgroup operations: a hardware GPU's NF-DPF backward cannot be compiled \
+             here",
+            ctx.summary()
+        ));
+    };
+    let mut rows = Vec::new();
+    let mut take = |model: String, rows: &mut Vec<CompileRow>| {
+        let seen = rows.len();
+        for f in ctx.first_dispatches().iter().skip(seen) {
+            let row = CompileRow {
+                model: model.clone(),
+                stage: f.stage.clone(),
+                lines: f.lines,
+                create_s: f.create_s,
+                first_dispatch_s: f.first_s,
+            };
+            progress(&row);
+            rows.push(row);
+        }
+    };
+    let data = simulate(&LinearSpec {
+        d,
+        t: 3,
+        trajectories: 2,
+        seed: 1,
+    });
+    let states = data.full_states().map_err(|e| e.to_string())?;
+    let mask = vec![true; 2 * 3];
+    for (vname, opts) in &variants {
+        let models = [
+            Model::Known(KnownLinear::paper(d, Proposal::Bootstrap)),
+            Model::Known(KnownLinear::paper(d, Proposal::Optimal)),
+            Model::Nf(NfDpf::new(NfDpfSpec::new(d, d))),
+            Model::Nf(NfDpf::new(NfDpfSpec {
+                bootstrap: true,
+                ..NfDpfSpec::new(d, d)
+            })),
+        ];
+        for model in &models {
+            // hardware shapes change the known model's propose_weigh and resample_bwd too
+            let params: Vec<f64> = match model {
+                Model::Nf(nf) => nf.init_params(1).iter().map(|&v| v as f64).collect(),
+                Model::Known(_) => vec![],
+            };
+            // every loss term, so the backward's kernels and loss_pl compile too
+            let spec = LossSpec {
+                labels: Some(crate::filter::Labels {
+                    states,
+                    mask: &mask,
+                }),
+                w_mse: 1.0,
+                w_elbo: 1.0,
+                w_pl: 1.0,
+            };
+            // one run, then two side by side (the run axis: its own kernels where the model
+            // has parameters)
+            for nr in [1, 2] {
+                let mut gpu = GpuBackend::new(opts).map_err(|e| e.to_string())?;
+                let runs = crate::filter::Runs {
+                    model,
+                    b: 2,
+                    t: 3,
+                    cfg: bench_filter(100),
+                    runs: (0..nr)
+                        .map(|r| crate::filter::Run {
+                            params: &params,
+                            obs: &data.observations,
+                            prior: Prior::standard_normal(d),
+                            seed: r as u64,
+                        })
+                        .collect(),
+                };
+                let specs = vec![spec.clone(); nr];
+                for r in filter::loss_and_grad_runs(&mut gpu, &runs, &specs)
+                    .map_err(|e| e.to_string())?
+                {
+                    r.map_err(|e| e.to_string())?;
+                }
+                take(
+                    format!("{}, {nr} run(s) ({vname})", model.name()),
+                    &mut rows,
+                );
+            }
+        }
+        for nr in [1, 2] {
+            maze_stage_once(opts, nr).map_err(|e| e.to_string())?;
+            take(format!("maze DPF, {nr} run(s) ({vname})"), &mut rows);
+        }
+    }
+    Ok(rows)
+}
+
+/// The maze DPF's GPU stage forward and backward once for `nr` runs, on small made-up inputs.
+fn maze_stage_once(opts: &crate::gpu::GpuOptions, nr: usize) -> Result<(), crate::gpu::GpuError> {
+    use crate::gpu::maze::{MazeGpu, MazeStep};
+    use crate::maze::model::{MazeNet, MazeNorm, ENC, IMG};
+    let (b, n) = (2, 100);
+    let rb = nr * b;
+    let net = MazeNet::new();
+    let p: Vec<f64> = net.init_params(1).iter().map(|&v| v as f64).collect();
+    let norm = MazeNorm {
+        pix_mean: vec![0.0; IMG],
+        chan_std: [1.0; 3],
+        pos_mean: [500.0, 250.0],
+        pos_scale: 250.0,
+        step_len: 30.0,
+    };
+    let mut gpu = MazeGpu::new(opts)?;
+    gpu.setup_runs(nr, b, n)?;
+    gpu.set_params_runs(&net, &vec![p.as_slice(); nr], &vec![&norm; nr])?;
+    let x_prev: Vec<f32> = (0..rb * n * 3).map(|i| (i % 97) as f32).collect();
+    let anc: Vec<u32> = (0..rb * n).map(|i| (i % n) as u32).collect();
+    let act: Vec<f32> = (0..rb).flat_map(|_| [10.0, 1.0, 0.1]).collect();
+    let step = MazeStep {
+        x_prev: &x_prev,
+        anc: &anc,
+        act: &act,
+        oenc: &vec![0.5; rb * ENC],
+    };
+    let seeds: Vec<u64> = (0..nr as u64).collect();
+    let traj0s = vec![0; nr];
+    gpu.propose_weigh_runs(1, &seeds, &traj0s, &step, true)?;
+    gpu.begin_backward()?;
+    gpu.propose_weigh_bwd(&vec![1.0; rb * n])?;
+    gpu.read_grads_runs(&net)?;
+    Ok(())
+}
+
+/// The compile table: one row per kernel, slowest first within each model.
+pub fn compile_table(rows: &[CompileRow]) -> String {
+    let mut s = String::from(
+        "| model | kernel | WGSL lines | create (s) | first dispatch (s) |\n|---|---|---|---|---|\n",
+    );
+    let mut models: Vec<&str> = vec![];
+    for r in rows {
+        if !models.contains(&r.model.as_str()) {
+            models.push(&r.model);
+        }
+    }
+    for m in models {
+        let mut rs: Vec<&CompileRow> = rows.iter().filter(|r| r.model == m).collect();
+        rs.sort_by(|a, b| b.first_dispatch_s.total_cmp(&a.first_dispatch_s));
+        for r in rs {
+            s.push_str(&format!(
+                "| {} | {} | {} | {:.2} | {:.2} |\n",
+                r.model, r.stage, r.lines, r.create_s, r.first_dispatch_s
+            ));
+        }
+    }
+    let total: f64 = rows.iter().map(|r| r.create_s + r.first_dispatch_s).sum();
+    s.push_str(&format!("\n{} kernels, {total:.1} s in all\n", rows.len()));
+    s
+}

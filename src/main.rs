@@ -87,9 +87,57 @@ struct BenchArgs {
     /// Particles of the maze row.
     #[arg(long, default_value_t = 100)]
     maze_particles: usize,
+    /// Instead of throughput: compile every kernel of the default models (at --dim) with the
+    /// driver's shader cache off and print each one's time (BENCHMARKS.md, "Kernel compile
+    /// times"); the JSON goes to <out>_compile.json.
+    #[arg(long)]
+    compile: bool,
+    /// With --compile: a hardware GPU's kernel shapes, with the NF-DPF backward's subgroup
+    /// sums (on lavapipe these compile for minutes).
+    #[arg(long, requires = "compile")]
+    hardware_shapes: bool,
+}
+
+fn cmd_bench_compile(a: &BenchArgs) -> Result<(), String> {
+    // before the first GPU call: Mesa reads it when the device is created. A cold cache is
+    // what a new user's machine and every fresh CI machine compile with.
+    std::env::set_var("MESA_SHADER_CACHE_DISABLE", "true");
+    let rows =
+        sdpf::bench::kernel_compiles(a.adapter.clone(), a.dim, a.hardware_shapes, &mut |r| {
+            eprintln!(
+                "{}: {} ({} lines) created in {:.2} s, first dispatch {:.2} s",
+                r.model, r.stage, r.lines, r.create_s, r.first_dispatch_s
+            )
+        })?;
+    println!(
+        "{}",
+        sdpf::gpu::adapter_summary_for(&sdpf::gpu::GpuOptions {
+            adapter: a.adapter.clone(),
+            ..Default::default()
+        })
+        .map_err(|e| e.to_string())?
+    );
+    print!("{}", sdpf::bench::compile_table(&rows));
+    ensure_parent(&a.out)?;
+    let p = a.out.with_file_name(format!(
+        "{}_compile.json",
+        a.out
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or("bench")
+    ));
+    let json = serde_json::json!({"dim": a.dim, "hardware_shapes": a.hardware_shapes,
+        "rows": rows, "version": env!("CARGO_PKG_VERSION")});
+    std::fs::write(&p, serde_json::to_string_pretty(&json).unwrap())
+        .map_err(|e| format!("{}: {e}", p.display()))?;
+    println!("wrote {}", p.display());
+    Ok(())
 }
 
 fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
+    if a.compile {
+        return cmd_bench_compile(a);
+    }
     if a.particles.contains(&0) || a.batches.contains(&0) || a.steps == 0 || a.dim == 0 {
         return Err("--particles, --batches, --steps and --dim must all be at least 1".into());
     }

@@ -389,6 +389,16 @@ impl GpuBackend {
             && (par_words.div_ceil(4) * 16) as u64
                 <= self.ctx.limits.max_uniform_buffer_binding_size
             && std::env::var_os("SDPF_GPU_PAR_STORAGE").is_none();
+        // One run's uniform holds exactly its parameters. Several runs' uniform is declared at
+        // 64 KiB (or the binding limit) whatever their count, so the kernels' text, and with it
+        // the driver's compile, is one for every run count that fits.
+        let npv_exact = par_words.div_ceil(4).max(1);
+        let npv = if nr > 1 && par_uniform {
+            let cap = self.ctx.limits.max_uniform_buffer_binding_size.min(65536) / 16;
+            npv_exact.max(cap as usize)
+        } else {
+            npv_exact
+        };
         // the backward's gradient updates summed over subgroups (lib/gacc_sg.wgsl): by
         // default on hardware GPUs that have them
         let sg_grads = np > 0
@@ -412,8 +422,8 @@ impl GpuBackend {
             ppt,
             rbp,
             par_uniform,
-            npv: par_words.div_ceil(4).max(1),
-            nruns: nr,
+            npv,
+            one_run: nr == 1,
             sg_grads,
         };
         let header = shape_header(model_h, &gen, &consts);
@@ -508,7 +518,9 @@ impl GpuBackend {
                 reduce_blocks: k("reduce_grads_blocks", 2)?,
                 reduce: k("reduce_grads", 2)?,
             };
-            let tape = self.alloc(&shape, d, m, np, nchunks, pvals.len(), prior_vals.len())?;
+            // a uniform binding is as long as its declared array (NPV vec4s)
+            let pbuf_len = if par_uniform { npv * 4 } else { pvals.len() };
+            let tape = self.alloc(&shape, d, m, np, nchunks, pbuf_len, prior_vals.len())?;
             self.st = Some(State {
                 shape: shape.clone(),
                 d,

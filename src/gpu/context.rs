@@ -1,6 +1,7 @@
 //! Adapter choice, device, pipeline cache and buffer helpers.
 use super::{GpuError, GpuOptions};
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 
 /// A compute pipeline with its explicit bind-group layout (binding 0 uniform, then storage).
@@ -9,6 +10,26 @@ pub struct Kernel {
     pub pipeline: wgpu::ComputePipeline,
     pub layout: wgpu::BindGroupLayout,
     pub n_storage: u32,
+    /// A short hash of the expanded source: tells distinct texts of one stage apart.
+    pub hash: u32,
+    /// Lines of the expanded source.
+    pub lines: usize,
+    /// Set by the first dispatch (which `GpuContext::time_first_dispatches` times).
+    pub dispatched: AtomicBool,
+}
+
+/// One kernel's first dispatch, timed on its own: on llvmpipe that is where the kernel is
+/// compiled to machine code (pipeline creation only translates it), so this is its compile cost
+/// plus one run.
+#[derive(Clone, Debug)]
+pub struct FirstDispatch {
+    pub stage: String,
+    pub hash: u32,
+    pub lines: usize,
+    /// Seconds from pipeline creation's start to its end.
+    pub create_s: f64,
+    /// Seconds of the first dispatch alone (submitted and waited for).
+    pub first_s: f64,
 }
 
 pub struct GpuContext {
@@ -19,6 +40,11 @@ pub struct GpuContext {
     pub limits: wgpu::Limits,
     pub features: wgpu::Features,
     kernels: Mutex<HashMap<String, Arc<Kernel>>>,
+    /// Time each kernel's first dispatch on its own (SDPF_GPU_TRACE, `sdpf bench --compile`).
+    time_first: AtomicBool,
+    /// Pipeline creation times by kernel hash, then the first dispatches timed so far.
+    created: Mutex<HashMap<u32, f64>>,
+    first_log: Mutex<Vec<FirstDispatch>>,
 }
 
 fn parse_backends(s: &str) -> wgpu::Backends {
@@ -172,12 +198,27 @@ pub fn info_for(opts: &GpuOptions) -> String {
     s
 }
 
-type ContextKey = (Option<String>, Option<String>);
+type ContextKey = (
+    Option<String>,
+    Option<String>,
+    Option<std::thread::ThreadId>,
+);
 static CONTEXTS: OnceLock<Mutex<HashMap<ContextKey, Arc<GpuContext>>>> = OnceLock::new();
+static DEVICE_PER_THREAD: AtomicBool = AtomicBool::new(false);
 
 impl GpuContext {
+    /// From now on each thread gets a device of its own (`get`). Lavapipe compiles a kernel
+    /// to machine code at its first dispatch, one kernel at a time per device, so threads that
+    /// share a device wait for each other's compiles; the test suites run their threads on
+    /// devices of their own so that two compiles use two cores. Every backend keeps to the
+    /// context it was made with, so this changes no result.
+    pub fn set_device_per_thread(on: bool) {
+        DEVICE_PER_THREAD.store(on, Ordering::Relaxed);
+    }
+
     /// The process-wide context for these adapter options (created once: device creation and
-    /// pipeline compilation are slow on software drivers).
+    /// pipeline compilation are slow on software drivers), or this thread's after
+    /// `set_device_per_thread(true)`.
     pub fn get(opts: &GpuOptions) -> Result<Arc<GpuContext>, GpuError> {
         if no_adapter_forced() {
             return Err(choose(opts).err().unwrap());
@@ -187,6 +228,9 @@ impl GpuContext {
                 .clone()
                 .or_else(|| std::env::var("WGPU_BACKEND").ok()),
             opts.adapter.clone(),
+            DEVICE_PER_THREAD
+                .load(Ordering::Relaxed)
+                .then(|| std::thread::current().id()),
         );
         let map = CONTEXTS.get_or_init(Default::default);
         let mut map = map.lock().unwrap();
@@ -236,7 +280,62 @@ impl GpuContext {
             limits,
             features,
             kernels: Mutex::new(HashMap::new()),
+            time_first: AtomicBool::new(std::env::var_os("SDPF_GPU_TRACE").is_some()),
+            created: Mutex::new(HashMap::new()),
+            first_log: Mutex::new(Vec::new()),
         })
+    }
+
+    /// Whether each kernel's first dispatch is submitted and timed on its own.
+    pub fn time_first_dispatches(&self) -> bool {
+        self.time_first.load(Ordering::Relaxed)
+    }
+
+    pub fn set_time_first_dispatches(&self, on: bool) {
+        self.time_first.store(on, Ordering::Relaxed);
+    }
+
+    /// Records a first dispatch timed by the caller; printed under SDPF_GPU_TRACE.
+    pub fn log_first_dispatch(&self, k: &Kernel, first_s: f64) {
+        let create_s = self
+            .created
+            .lock()
+            .unwrap()
+            .get(&k.hash)
+            .copied()
+            .unwrap_or(0.0);
+        if std::env::var("SDPF_GPU_TRACE").is_ok() {
+            eprintln!(
+                "[sdpf gpu] first dispatch of {} #{:08x} ({} lines) in {first_s:.2}s [{}]",
+                k.name,
+                k.hash,
+                k.lines,
+                std::thread::current().name().unwrap_or("?")
+            );
+        }
+        self.first_log.lock().unwrap().push(FirstDispatch {
+            stage: k.name.clone(),
+            hash: k.hash,
+            lines: k.lines,
+            create_s,
+            first_s,
+        });
+    }
+
+    /// The first dispatches timed so far (`time_first_dispatches`), in order.
+    pub fn first_dispatches(&self) -> Vec<FirstDispatch> {
+        self.first_log.lock().unwrap().clone()
+    }
+
+    /// Waits until the queue is idle.
+    pub fn wait_idle(&self) -> Result<(), GpuError> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map(|_| ())
+            .map_err(|e| GpuError::Readback {
+                what: "queue".into(),
+                msg: e.to_string(),
+            })
     }
 
     pub fn summary(&self) -> String {
@@ -370,10 +469,18 @@ impl GpuContext {
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(stage_err(e.to_string()));
         }
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        key.hash(&mut h);
+        let hash = h.finish() as u32;
+        let create_s = t0.elapsed().as_secs_f64();
+        self.created.lock().unwrap().insert(hash, create_s);
         if std::env::var("SDPF_GPU_TRACE").is_ok() {
+            // the thread's name is the test's under libtest
             eprintln!(
-                "[sdpf gpu] compiled {stage} in {:.2}s",
-                t0.elapsed().as_secs_f64()
+                "[sdpf gpu] created {stage} #{hash:08x} ({} lines) in {create_s:.2}s [{}]",
+                key.lines().count(),
+                std::thread::current().name().unwrap_or("?")
             );
         }
         let k = Arc::new(Kernel {
@@ -381,6 +488,9 @@ impl GpuContext {
             pipeline,
             layout,
             n_storage,
+            hash,
+            lines: key.lines().count(),
+            dispatched: AtomicBool::new(false),
         });
         self.kernels.lock().unwrap().insert(key, k.clone());
         Ok(k)

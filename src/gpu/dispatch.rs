@@ -170,6 +170,33 @@ impl GpuBackend {
             return Ok(());
         }
         debug_assert_eq!(bufs.len() as u32, k.n_storage, "{}", k.name);
+        // a kernel's first dispatch alone, timed: llvmpipe compiles it there
+        let timed = self.ctx.time_first_dispatches()
+            && !k
+                .dispatched
+                .swap(true, std::sync::atomic::Ordering::Relaxed);
+        if timed {
+            self.flush()?;
+            self.ctx.wait_idle()?;
+        }
+        let t0 = std::time::Instant::now();
+        self.record_dispatch(k, stage, p, bufs, n_groups)?;
+        if timed {
+            self.flush()?;
+            self.ctx.wait_idle()?;
+            self.ctx.log_first_dispatch(k, t0.elapsed().as_secs_f64());
+        }
+        Ok(())
+    }
+
+    fn record_dispatch(
+        &mut self,
+        k: &Kernel,
+        stage: &'static str,
+        p: Params,
+        bufs: &[&wgpu::Buffer],
+        n_groups: u32,
+    ) -> std::result::Result<(), GpuError> {
         let full = self
             .prof
             .as_ref()

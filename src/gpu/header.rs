@@ -161,7 +161,8 @@ pub(super) struct ShapeConsts {
     /// The parameter buffer's length in vec4s (at least 1).
     pub npv: usize,
     /// Runs side by side.
-    pub nruns: usize,
+    /// One run (`const ONE_RUN: bool`): its parameters' offsets are constants (lib/params).
+    pub one_run: bool,
     /// The backward's gradient updates summed over subgroups (lib/gacc_sg.wgsl).
     pub sg_grads: bool,
 }
@@ -176,9 +177,9 @@ pub(super) fn shape_header(model: String, gen: &str, c: &ShapeConsts) -> String 
         c.ppt, c.rbp
     ));
     header.push_str(&format!(
-        "const PAR_UNIFORM: bool = {};\nconst NPV: u32 = {}u;\nconst NRUNS: u32 = {}u;\n\
+        "const PAR_UNIFORM: bool = {};\nconst NPV: u32 = {}u;\nconst ONE_RUN: bool = {};\n\
          const SG_GRADS: bool = {};\n",
-        c.par_uniform, c.npv, c.nruns, c.sg_grads
+        c.par_uniform, c.npv, c.one_run, c.sg_grads
     ));
     if !gen.is_empty() {
         header.push_str(super::preprocess::GEN_MARK);
@@ -199,11 +200,11 @@ mod tests {
             rbp: 128,
             par_uniform: false,
             npv: 1,
-            nruns: 3,
+            one_run: false,
             sg_grads: false,
         };
         let want = "H\nconst RWG: u32 = 8u;\nconst PPT: u32 = 4u;\nconst RBP: u32 = 128u;\n\
-                    const PAR_UNIFORM: bool = false;\nconst NPV: u32 = 1u;\nconst NRUNS: u32 = 3u;\n\
+                    const PAR_UNIFORM: bool = false;\nconst NPV: u32 = 1u;\nconst ONE_RUN: bool = false;\n\
                     const SG_GRADS: bool = false;\n";
         assert_eq!(shape_header("H\n".into(), "", &c), want);
         let gen = shape_header("H\n".into(), "fn g() {}\n", &c);

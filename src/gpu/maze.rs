@@ -6,7 +6,7 @@
 //! The observation encoder and decoder stay on the CPU (per-image work): the caller uploads
 //! each step's observation encodings [B][ENC] and reads back dL/do for the encoder's backward.
 //! The CPU twin is the maze code itself (`maze::dpf::propose_particle`, `MazeNorm::features`,
-//! `MazeNet::encode_states`, `model::cosine_loglik` and their backwards); tests/gpu_maze.rs
+//! `MazeNet::encode_states`, `model::cosine_loglik` and their backwards); tests/gpu/maze.rs
 //! compares them stage by stage. The draws are the CPU path's: Philox stream 2 at (step,
 //! trajectory + traj0, particle), the first three normals of block 0.
 //!

@@ -22,7 +22,7 @@ pub mod shaders;
 pub mod tape;
 
 pub use backend::{trajectory_loop_bound, Field, GpuBackend, SOFTWARE_LOOP_LIMIT};
-pub use context::{adapter_summary, info, GpuContext};
+pub use context::{adapter_summary, adapter_summary_for, info, FirstDispatch, GpuContext};
 
 /// Errors of the GPU path; each says which stage or step and why.
 #[derive(Debug, thiserror::Error)]

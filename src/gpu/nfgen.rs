@@ -626,7 +626,7 @@ pub fn stand_in_header(bootstrap: bool) -> String {
          // src/gpu/nfgen.rs's test `stand_in_headers_are_current` (SDPF_BLESS=1 rewrites it).\n\
          const D: u32 = 3u;\nconst M: u32 = 2u;\nconst MAXV: u32 = 3u;\nconst DB: u32 = 1u;\n\
          const RWG: u32 = 256u;\nconst PPT: u32 = 4u;\nconst RBP: u32 = 16u;\n\
-         const PAR_UNIFORM: bool = {};\nconst NPV: u32 = {}u;\nconst NRUNS: u32 = 2u;\n\
+         const PAR_UNIFORM: bool = {};\nconst NPV: u32 = {}u;\nconst ONE_RUN: bool = false;\n\
          const SG_GRADS: bool = {};\n{}{}{}",
         // one stand-in binds the parameters as a uniform, the other as storage (lib/params);
         // one sums the backward's gradient updates over subgroups (lib/gacc_sg.wgsl)

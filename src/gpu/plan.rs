@@ -99,7 +99,7 @@ const SOFTWARE_PER: usize = 512;
 /// hardware GPU. Mesa 22's llvmpipe ends a kernel's loops after SOFTWARE_LOOP_LIMIT iterations
 /// in all per thread; the generated NF flows (gpu/nfgen.rs) loop over each coupling's hidden
 /// units, 512 iterations per particle at d = 10, width 32, so chunks of up to 127 particles fit
-/// there. Mesa 25's llvmpipe has no such limit (tests/gpu_filter.rs runs 1024-particle chunks);
+/// there. Mesa 25's llvmpipe has no such limit (tests/gpu/filter.rs runs 1024-particle chunks);
 /// longer chunks measured within the noise of 16 on lavapipe (BENCHMARKS.md). Kernels still
 /// check the limit (lib/common.wgsl, loop_budget_spent) and report a chunk cut short.
 pub const SOFTWARE_CHUNK_LEN: usize = 16;

@@ -61,7 +61,43 @@ pub fn expand(
     let mut seen = HashSet::new();
     let mut out = String::new();
     expand_into(name, src, resolve, &mut seen, &mut out, 0)?;
-    unroll(name, &out)
+    Ok(drop_unused_consts(&unroll(name, &out)?))
+}
+
+/// The source without its top-level one-line `const` declarations that nothing else names
+/// (repeated, for constants only other unused constants name). Every stage includes the whole
+/// model header, so without this a stage's text, and with it the driver's shader-cache key,
+/// would change with constants the stage never reads (RWG and RBP follow N on software
+/// adapters), and the same kernel would be compiled again for each.
+pub fn drop_unused_consts(src: &str) -> String {
+    let is_ident = |c: char| c.is_ascii_alphanumeric() || c == '_';
+    let decl = |line: &str| -> Option<String> {
+        let rest = line.strip_prefix("const ")?;
+        if !line.trim_end().ends_with(';') {
+            return None;
+        }
+        let name: String = rest.chars().take_while(|&c| is_ident(c)).collect();
+        (!name.is_empty()).then_some(name)
+    };
+    let mut lines: Vec<&str> = src.lines().collect();
+    loop {
+        let mut uses: HashMap<&str, usize> = HashMap::new();
+        for line in &lines {
+            for w in line.split(|c: char| !is_ident(c)).filter(|w| !w.is_empty()) {
+                *uses.entry(w).or_default() += 1;
+            }
+        }
+        let before = lines.len();
+        lines.retain(|l| decl(l).is_none_or(|n| uses.get(n.as_str()).copied().unwrap_or(0) > 1));
+        if lines.len() == before {
+            break;
+        }
+    }
+    let mut out = lines.join("\n");
+    if src.ends_with('\n') {
+        out.push('\n');
+    }
+    out
 }
 
 /// The `const NAME: u32 = <n>u;` declarations of a source.
@@ -248,14 +284,14 @@ pub fn mulwide_file(int64: bool) -> &'static str {
 /// says `const PAR_UNIFORM: bool = true;` they are a uniform array of NPV vec4s: llvmpipe loads
 /// a uniform at a constant offset once for all lanes, where a storage load is a loop over the
 /// lanes (and the generated flows read thousands of parameters at constant offsets); with one
-/// run (NRUNS = 1) the offset is that constant. Otherwise a storage array.
+/// run (`ONE_RUN`) the offset is that constant. Otherwise a storage array.
 pub fn params_decl(header: &str) -> String {
     let mut s =
         String::from("// Start of the current run's parameters.\nvar<private> PBASE: u32;\n");
     if header.contains("const PAR_UNIFORM: bool = true;") {
         s.push_str(
             "@group(0) @binding(1) var<uniform> pbuf: array<vec4<f32>, NPV>;\n\
-             fn par(i: u32) -> f32 {\n    if NRUNS == 1u {\n        return pbuf[i >> 2u][i & 3u];\n    }\n\
+             fn par(i: u32) -> f32 {\n    if ONE_RUN {\n        return pbuf[i >> 2u][i & 3u];\n    }\n\
              \x20   let k = PBASE + i;\n    return pbuf[k >> 2u][k & 3u];\n}\n",
         );
     } else {
@@ -356,6 +392,20 @@ pub fn particle_vectors(header: &str, which: &str) -> Option<String> {
 mod tests {
     use super::*;
 
+    #[test]
+    fn unused_consts_are_dropped_and_used_ones_kept() {
+        let src = "const A: u32 = 4u;\nconst B: u32 = A * 2u;\nconst C: u32 = 1u;\n\
+                   const D: u32 = 3u;\nfn f() -> u32 {\n    return C + D_X;\n}\n";
+        // B is unused, and with it A; C is used; D only appears inside another name
+        assert_eq!(
+            drop_unused_consts(src),
+            "const C: u32 = 1u;\nfn f() -> u32 {\n    return C + D_X;\n}\n"
+        );
+        // an indented const (inside a function) and a multi-line one are left alone
+        let keep = "fn g() {\n    const K: u32 = 1u;\n}\nconst M = array<u32, 2>(\n    1u, 2u);\n";
+        assert_eq!(drop_unused_consts(keep), keep);
+    }
+
     fn run(src: &str) -> Result<String, String> {
         expand("t", src, &|_| None)
     }
@@ -366,7 +416,8 @@ mod tests {
             "const D: u32 = 3u;\n#unroll k D\nx[{k}] = z{k/2}[{k%2}] + {k*4} + {k+1};\n#end\n";
         assert_eq!(
             run(src).unwrap(),
-            "const D: u32 = 3u;\nx[0] = z0[0] + 0 + 1;\nx[1] = z0[1] + 4 + 2;\nx[2] = z1[0] + 8 + 3;\n"
+            // (D, named only by the unrolled block, goes with it)
+            "x[0] = z0[0] + 0 + 1;\nx[1] = z0[1] + 4 + 2;\nx[2] = z1[0] + 8 + 3;\n"
         );
         let nested = "#unroll i 2\n#unroll j 2\na{i}{j} {\n#end\n#end\n";
         assert_eq!(run(nested).unwrap(), "a00 {\na01 {\na10 {\na11 {\n");

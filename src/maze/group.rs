@@ -9,7 +9,7 @@
 //! `Member`'s drop) stops counting at the next block; inside a block that has begun, its slot
 //! stays to the block's end with zero inputs (no adjoint), so the others' shape and device
 //! state do not change. Calls of different kinds or shapes in one round are an error for every
-//! member of it. Each run's numbers are those of its one-run dispatch (tests/gpu_maze.rs), so a
+//! member of it. Each run's numbers are those of its one-run dispatch (tests/gpu/maze.rs), so a
 //! run trains exactly as alone.
 use super::dpf::Stage;
 use super::model::{MazeNet, MazeNorm, ENC};

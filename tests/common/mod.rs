@@ -21,6 +21,18 @@ pub fn random_params(model: &Model, seed: u64, scale: f64) -> Vec<f64> {
     p
 }
 
+/// The small model with two hidden layers (d = m = 2, widths 4 and 4): every flow, and both
+/// kinds of hidden layer (from the input, and hidden to hidden) in the generated GPU code. The
+/// GPU tests that need two hidden layers share it, so lavapipe compiles its kernels once (their
+/// compile time grows with the parameter count; the subgroup-sum variant took about 4 minutes
+/// at d = m = 4 and widths 8, 8).
+pub fn two_layer_model(bootstrap: bool) -> Model {
+    let mut spec = NfDpfSpec::new(2, 2);
+    spec.hidden = vec![4, 4];
+    spec.bootstrap = bootstrap;
+    Model::Nf(NfDpf::new(spec))
+}
+
 pub fn nf_model(d: usize, m: usize, bootstrap: bool) -> Model {
     let mut spec = NfDpfSpec::new(d, m);
     spec.hidden = vec![6];

@@ -5,12 +5,22 @@ use sdpf::gpu::{GpuBackend, GpuError, GpuOptions};
 /// A GPU backend whose buffers start as garbage. Without an adapter: None after saying so, or a
 /// failure when CI=true (a CI run must not pass silently without its GPU tests).
 pub fn backend_with(opts: GpuOptions) -> Option<GpuBackend> {
+    per_thread_devices();
     or_skip(GpuBackend::new(&opts))
+}
+
+/// Each test thread on a device of its own: lavapipe compiles one kernel at a time per device,
+/// and the suite's time is nearly all kernel compiles, so two test threads sharing a device
+/// would compile on one core.
+pub fn per_thread_devices() {
+    sdpf::gpu::GpuContext::set_device_per_thread(true);
 }
 
 /// What a GPU constructor gave, or None after saying why the tests skip (a failure when
 /// CI=true, or for any error other than a missing adapter).
 pub fn or_skip<T>(made: Result<T, GpuError>) -> Option<T> {
+    // (the next backends a test makes get its thread's own device: see per_thread_devices)
+    per_thread_devices();
     match made {
         Ok(b) => Some(b),
         Err(e @ GpuError::NoAdapter(_)) => {

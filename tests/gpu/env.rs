@@ -1,10 +1,15 @@
 //! Without any adapter (SDPF_NO_ADAPTER=1 simulates that) creating the GPU backend fails with a
-//! clear error. Its own test binary, because it sets a process-wide variable.
+//! clear error. The test runs alone in a child process (`run_alone`): the variable is
+//! process-wide.
 use sdpf::gpu::{GpuBackend, GpuError, GpuOptions};
 
 #[test]
 fn gpu_no_adapter_gives_clear_error() {
-    std::env::set_var("SDPF_NO_ADAPTER", "1");
+    const ME: &str = "env::gpu_no_adapter_gives_clear_error";
+    if !crate::alone(ME) {
+        return crate::run_alone(ME, &[("SDPF_NO_ADAPTER", "1")]);
+    }
+    assert_eq!(std::env::var("SDPF_NO_ADAPTER").as_deref(), Ok("1"));
     let err = GpuBackend::new(&GpuOptions::default())
         .err()
         .expect("must fail");

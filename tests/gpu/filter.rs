@@ -1,9 +1,8 @@
 //! Whole-filter agreement between the GPU backend and CpuBackend::<f32>: same seed, same noise,
 //! so the same log Zhat, estimates and ancestors (except at floating-point ties), and the same
 //! gradients of every loss.
-#[path = "common/mod.rs"]
-mod common;
-mod gpu_common;
+use crate::common;
+use crate::gpu_common;
 
 use sdpf::cpu::CpuBackend;
 use sdpf::data::linear::{simulate, LinearSpec};
@@ -257,21 +256,18 @@ fn grad_case_with(model: &Model, params: &[f64], label: &str, opts: GpuOptions) 
 
 #[test]
 fn gpu_nf_gradients_match_cpu() {
-    // d = 10 with width-32 MLPs compiles for minutes on lavapipe; the gradient is checked at a
-    // smaller width (the d = 10 forward is compared above)
-    let mut spec = NfDpfSpec::new(6, 6);
-    spec.hidden = vec![12];
-    let model = Model::Nf(NfDpf::new(spec));
+    // every loss at a small width (the default d = 10 model's gradient: below). The shape of
+    // tests/gpu/runs.rs and train.rs (d = m = 2, one hidden layer of 6), so the suite compiles
+    // its kernels once; odd D and D != M are the stage tests' (3, 2)
+    let model = common::nf_model(2, 2, false);
     let params = nf_problem_params(&model, 2);
     grad_case(&model, &params, "nf-dpf");
 }
 
 #[test]
 fn gpu_bootstrap_dpf_gradients_match_cpu() {
-    let mut spec = NfDpfSpec::new(5, 5);
-    spec.bootstrap = true;
-    spec.hidden = vec![8, 8];
-    let model = Model::Nf(NfDpf::new(spec));
+    // two hidden layers (the one-layer bootstrap DPF is tests/gpu/runs.rs's)
+    let model = common::two_layer_model(true);
     let params = nf_problem_params(&model, 3);
     grad_case(&model, &params, "bootstrap-dpf");
 }
@@ -280,9 +276,7 @@ fn gpu_bootstrap_dpf_gradients_match_cpu() {
 /// run) give the CPU's gradient too: a model with every flow and both kinds of hidden layer.
 #[test]
 fn gpu_nf_gradients_match_cpu_with_subgroup_sums() {
-    let mut spec = NfDpfSpec::new(4, 4);
-    spec.hidden = vec![8, 8];
-    let model = Model::Nf(NfDpf::new(spec));
+    let model = common::two_layer_model(false);
     let params = nf_problem_params(&model, 5);
     let opts = GpuOptions {
         subgroup_grads: Some(true),

@@ -1,6 +1,6 @@
 //! Philox4x32-10 in WGSL against src/rng.rs: raw words bit for bit, uniforms exactly, normals
 //! within 1e-5 (sin/cos/log differ by ULPs between drivers).
-mod gpu_common;
+use crate::gpu_common;
 use sdpf::rng::{box_muller, philox4x32_10, u32_to_unit, Rng};
 
 #[test]

@@ -1,9 +1,8 @@
 //! The forward filter alone keeps no tape (`Backend::set_keep_tape(false)` inside
 //! `filter::forward`): the same estimates as a taped forward, a few steps of memory instead of
 //! T + 1, and a clear error from a backward pass that would need the tape.
-#[path = "common/mod.rs"]
-mod common;
-mod gpu_common;
+use crate::common;
+use crate::gpu_common;
 use common::*;
 use rand::Rng;
 use sdpf::cpu::CpuBackend;

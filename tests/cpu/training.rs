@@ -1,5 +1,5 @@
 //! Short training runs lower the validation RMSE.
-mod common;
+use crate::common;
 use sdpf::cpu::CpuBackend;
 use sdpf::train::Method;
 

@@ -6,7 +6,7 @@ fn hex(s: &str) -> u32 {
 
 #[test]
 fn philox_known_answers() {
-    let text = include_str!("data/philox4x32_10_kat.txt");
+    let text = include_str!("../data/philox4x32_10_kat.txt");
     let mut n = 0;
     for line in text
         .lines()

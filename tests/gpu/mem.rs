@@ -3,7 +3,7 @@
 //! pass doing so (161 / 591 / 986 MB at passes 0 / 10 / 20, examples/gpu_mem.rs) while Mesa 25
 //! stays flat. After the first passes (kernels compiled, buffers and pools at their sizes),
 //! further passes must not keep growing it.
-mod gpu_common;
+use crate::gpu_common;
 
 use sdpf::data::linear::{simulate, LinearSpec};
 use sdpf::filter::{forward, loss_and_grad, FilterConfig, LossSpec, Prior, Problem};
@@ -19,6 +19,11 @@ const GROWTH_MB: f64 = 48.0;
 
 #[test]
 fn gpu_resident_memory_stays_flat_over_many_passes() {
+    // alone in a child process: the other tests' allocations would move this one's RSS
+    const ME: &str = "mem::gpu_resident_memory_stays_flat_over_many_passes";
+    if !crate::alone(ME) {
+        return crate::run_alone(ME, &[]);
+    }
     let Some(mut gpu) = gpu_common::backend() else {
         return;
     };

@@ -1,7 +1,7 @@
 //! A short SDPF-ELBO training run on the GPU backend lowers the validation RMSE as the CPU run
 //! does (same data, initialisation, noise and settings).
-mod common;
-mod gpu_common;
+use crate::common;
+use crate::gpu_common;
 use sdpf::cpu::CpuBackend;
 use sdpf::train::Method;
 
@@ -36,8 +36,9 @@ fn gpu_truncated_backward_matches_cpu() {
     let Some(mut gpu) = gpu_common::backend() else {
         return;
     };
+    // the shape of the other small NF-DPF tests (common::nf_model(2, 2, false)): one compile
     let mut spec = NfDpfSpec::new(2, 2);
-    spec.hidden = vec![8];
+    spec.hidden = vec![6];
     common::with_labelled_problem(spec, |_, pr, loss| {
         let mut cpu = CpuBackend::<f64>::new();
         let grad = |bk: &mut dyn Backend, k: usize| {

@@ -1,8 +1,7 @@
 //! Smoke test of the GL backend (llvmpipe through EGL): the filter forward runs and agrees with
 //! the CPU. If GL cannot run a stage, the error names the stage and says why.
-#[path = "common/mod.rs"]
-mod common;
-mod gpu_common;
+use crate::common;
+use crate::gpu_common;
 
 use sdpf::cpu::CpuBackend;
 use sdpf::data::linear::{simulate, LinearSpec};

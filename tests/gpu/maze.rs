@@ -4,9 +4,8 @@
 //! motion (x_t), the state encodings, the cosines and log r, then the backward's state-encoder
 //! gradient and dL/do. Sizes N = 1, 100, 2^17 + 3 and B = 1, 33; every output and scratch
 //! buffer starts as NaNs. Both paths draw the motion noise from the same Philox addresses.
-#[path = "common/mod.rs"]
-mod common;
-mod gpu_common;
+use crate::common;
+use crate::gpu_common;
 
 use gpu_common::{max_rel, max_rel_elem, rel_norm};
 use rand::Rng as _;
@@ -18,11 +17,12 @@ use sdpf::maze::model::{ENC, FEAT, IMG};
 use sdpf::real::Real;
 use sdpf::rng::Rng;
 
-/// Relative tolerance of the other stages' parity tests (tests/gpu_stages.rs).
+/// Relative tolerance of the other stages' parity tests (tests/gpu/stages.rs).
 const TOL: f64 = 1e-4;
 const SEED: u64 = 77;
 
 fn maze_gpu(opts: GpuOptions) -> Option<MazeGpu> {
+    gpu_common::per_thread_devices();
     gpu_common::or_skip(MazeGpu::new(&opts))
 }
 

@@ -1,5 +1,5 @@
 //! Finite-difference checks (f64) of every backward: the model parts and whole-filter losses.
-mod common;
+use crate::common;
 use common::*;
 use rand::Rng;
 use sdpf::cpu::CpuBackend;

@@ -1,6 +1,6 @@
 //! `sdpf experiment maze` end to end on a tiny problem: the files, resume, the model picture,
 //! and the clear errors for bad input.
-mod gpu_common;
+use crate::gpu_common;
 
 use sdpf::experiment::maze::MazeReport;
 use std::path::{Path, PathBuf};

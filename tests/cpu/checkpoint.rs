@@ -1,5 +1,5 @@
 //! Gradient checkpointing: the same gradients as the full tape, with less tape memory.
-mod common;
+use crate::common;
 use common::*;
 use rand::Rng;
 use sdpf::cpu::CpuBackend;

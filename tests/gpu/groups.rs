@@ -1,9 +1,8 @@
 //! Trajectory groups: a problem run a few trajectories per pass (to fit device buffers or a
 //! memory budget) gives the losses, estimates and gradients of the whole problem, with the
 //! same noise.
-#[path = "common/mod.rs"]
-mod common;
-mod gpu_common;
+use crate::common;
+use crate::gpu_common;
 
 use common::*;
 use rand::Rng;

@@ -1,9 +1,9 @@
 //! The run axis: R independent runs filtered and differentiated side by side on the GPU path
 //! give each run what it gets alone (on the GPU path, and on the CPU path up to the parity
-//! tolerance of tests/gpu_filter.rs); a numerical failure of one run leaves the others as alone;
+//! tolerance of tests/gpu/filter.rs); a numerical failure of one run leaves the others as alone;
 //! batched training equals training each run alone.
-mod common;
-mod gpu_common;
+use crate::common;
+use crate::gpu_common;
 use sdpf::cpu::CpuBackend;
 use sdpf::data::linear::{simulate, LinearSpec};
 use sdpf::filter::{
@@ -142,7 +142,13 @@ fn batched_equals_alone(sg: Option<bool>, ncr: usize) {
     if sg == Some(true) && !gpu_common::has_subgroups_or_skip(&gpu) {
         return;
     }
-    let model = common::nf_model(2, 2, false);
+    // with subgroup sums the model of tests/gpu/filter.rs's subgroup test (every flow, both
+    // kinds of hidden layer), whose one-run kernels the suite then compiles once
+    let model = if sg == Some(true) {
+        common::two_layer_model(false)
+    } else {
+        common::nf_model(2, 2, false)
+    };
     // 3 x 401 particles per run: more than the 1024 chunks of one run, so chunks hold 2 particles
     // and the last chunk of each run holds 1 (a run's chunks must not reach into the next run)
     let (b, t, n) = (3, 12, 401);
@@ -157,7 +163,7 @@ fn batched_equals_alone(sg: Option<bool>, ncr: usize) {
         "chunk partition (chunks, per chunk)"
     );
     // the batch's lineage, for the CPU to replay run by run: a single floating-point tie in
-    // resampling makes a free-running trajectory diverge (see tests/gpu_filter.rs)
+    // resampling makes a free-running trajectory diverge (see tests/gpu/filter.rs)
     let bb = 4 * b;
     let flags = gpu.read_u32(Field::Flags).unwrap();
     let anc: Vec<Vec<u32>> = (1..=t)

@@ -1,9 +1,8 @@
 //! Per-stage parity of the WGSL kernels with their CPU twins (src/cpu/*.rs) on random inputs
 //! at awkward sizes: N = 1, N = 1000 (not a multiple of any workgroup) with B = 1 and B = 64,
 //! and N = 2^17 + 3 with B = 1. Device buffers start as garbage (NaN / 0xDEADBEEF).
-#[path = "common/mod.rs"]
-mod common;
-mod gpu_common;
+use crate::common;
+use crate::gpu_common;
 
 use gpu_common::{max_rel, max_rel_elem};
 use rand::SeedableRng;

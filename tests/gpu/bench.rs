@@ -1,10 +1,9 @@
 //! Throughput of the GPU path vs the CPU path in the same run (particle-steps per second,
 //! forward and forward+backward), with per-stage GPU timings from timestamp queries.
-//! `cargo test --release --test gpu_bench -- --ignored --nocapture`; SDPF_BENCH_N="100,1000"
+//! `cargo test --release --test gpu bench:: -- --ignored --nocapture`; SDPF_BENCH_N="100,1000"
 //! picks the particle counts.
-#[path = "common/mod.rs"]
-mod common;
-mod gpu_common;
+use crate::common;
+use crate::gpu_common;
 
 use sdpf::cpu::CpuBackend;
 use sdpf::data::linear::{simulate, LinearSpec};
