@@ -206,6 +206,41 @@ type ContextKey = (
 static CONTEXTS: OnceLock<Mutex<HashMap<ContextKey, Arc<GpuContext>>>> = OnceLock::new();
 static DEVICE_PER_THREAD: AtomicBool = AtomicBool::new(false);
 
+/// Kernels (by source hash) whose first dispatch is under way on some device.
+static COMPILING: OnceLock<(Mutex<std::collections::HashSet<u32>>, std::sync::Condvar)> =
+    OnceLock::new();
+
+/// The turn to run a kernel's first dispatch while devices are per thread (`CompileTurn::take`).
+pub(super) struct CompileTurn(u32);
+
+impl CompileTurn {
+    /// Waits while another device runs the first dispatch of the same kernel text: llvmpipe
+    /// compiles there, and once it has, Mesa's disk cache gives this device the machine code
+    /// instead of a second compile of the same kernel on the other core.
+    pub(super) fn take(hash: u32) -> CompileTurn {
+        let (m, cv) = COMPILING.get_or_init(Default::default);
+        let mut busy = m.lock().unwrap();
+        while busy.contains(&hash) {
+            busy = cv.wait(busy).unwrap();
+        }
+        busy.insert(hash);
+        CompileTurn(hash)
+    }
+}
+
+impl Drop for CompileTurn {
+    fn drop(&mut self) {
+        let (m, cv) = COMPILING.get_or_init(Default::default);
+        m.lock().unwrap().remove(&self.0);
+        cv.notify_all();
+    }
+}
+
+/// Whether `GpuContext::set_device_per_thread(true)` was called.
+pub(super) fn device_per_thread() -> bool {
+    DEVICE_PER_THREAD.load(Ordering::Relaxed)
+}
+
 impl GpuContext {
     /// From now on each thread gets a device of its own (`get`). Lavapipe compiles a kernel
     /// to machine code at its first dispatch, one kernel at a time per device, so threads that

@@ -170,22 +170,29 @@ impl GpuBackend {
             return Ok(());
         }
         debug_assert_eq!(bufs.len() as u32, k.n_storage, "{}", k.name);
-        // a kernel's first dispatch alone, timed: llvmpipe compiles it there
-        let timed = self.ctx.time_first_dispatches()
-            && !k
-                .dispatched
-                .swap(true, std::sync::atomic::Ordering::Relaxed);
-        if timed {
+        // A kernel's first dispatch runs alone where it is timed, or where devices are per
+        // thread (one compile of a text at a time): llvmpipe compiles the kernel there.
+        let first = !k
+            .dispatched
+            .swap(true, std::sync::atomic::Ordering::Relaxed);
+        let timed = first && self.ctx.time_first_dispatches();
+        let turn = (first && super::context::device_per_thread())
+            .then(|| super::context::CompileTurn::take(k.hash));
+        let alone = timed || turn.is_some();
+        if alone {
             self.flush()?;
             self.ctx.wait_idle()?;
         }
         let t0 = std::time::Instant::now();
         self.record_dispatch(k, stage, p, bufs, n_groups)?;
-        if timed {
+        if alone {
             self.flush()?;
             self.ctx.wait_idle()?;
+        }
+        if timed {
             self.ctx.log_first_dispatch(k, t0.elapsed().as_secs_f64());
         }
+        drop(turn);
         Ok(())
     }
 

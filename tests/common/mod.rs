@@ -87,8 +87,9 @@ pub fn tiny_training_run(
         seed: 3,
     });
     let parts = data.split(&[3, 1, 1]);
+    // the shape of nf_model(2, 2, false), whose GPU kernels the other tests compile too
     let mut spec = NfDpfSpec::new(d, d);
-    spec.hidden = vec![8];
+    spec.hidden = vec![6];
     let nf = NfDpf::new(spec);
     let p0: Vec<f64> = nf.init_params(1).iter().map(|&v| v as f64).collect();
     let model = Model::Nf(nf);
