@@ -7,6 +7,15 @@ mod common;
 #[path = "../gpu_common/mod.rs"]
 mod gpu_common;
 
+/// The maze stage's run axis, first in the binary's order: its multi-run kernels are the
+/// suite's slowest to compile on lavapipe (about 4 minutes), so one test thread starts on them
+/// while the other runs the rest, and later tests of those kernels find them compiled.
+mod axis {
+    #[test]
+    fn maze_stage_runs_match_single_runs() {
+        crate::maze::maze_stage_runs_match_single_runs()
+    }
+}
 mod bench;
 mod env;
 mod filter;

@@ -573,9 +573,9 @@ struct RunOut {
 /// The run axis: R runs (their own parameters, normalisation, filter seed and first
 /// trajectory) in one dispatch against each run in a dispatch of its own, on NaN-poisoned
 /// buffers. The kernels do each run's arithmetic as alone (its block of `sp`, its key, its
-/// chunks summed in the same order), so every output and gradient is bit-identical.
-#[test]
-fn maze_stage_runs_match_single_runs() {
+/// chunks summed in the same order), so every output and gradient is bit-identical. (The test
+/// is `axis::maze_stage_runs_match_single_runs`, main.rs.)
+pub fn maze_stage_runs_match_single_runs() {
     let Some(mut multi) = maze_gpu(poisoned()) else {
         return;
     };

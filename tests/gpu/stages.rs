@@ -567,8 +567,14 @@ fn gpu_stage_parity_known_model() {
         return;
     };
     known_model_cases(gpu);
-    let wide =
-        gpu_common::backend_with(known_options(true, true)).expect("the adapter found above");
+}
+
+/// As above at a hardware GPU's shapes (a test of its own, so the two run on both test threads).
+#[test]
+fn gpu_stage_parity_known_model_hardware_shapes() {
+    let Some(wide) = gpu_common::backend_with(known_options(true, true)) else {
+        return;
+    };
     known_model_cases(wide);
 }
 
