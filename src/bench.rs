@@ -608,6 +608,16 @@ pub fn kernel_compiles(
     });
     let states = data.full_states().map_err(|e| e.to_string())?;
     let mask = vec![true; 2 * 3];
+    // every loss term, so the backward's kernels and loss_pl compile too
+    let spec = LossSpec {
+        labels: Some(crate::filter::Labels {
+            states,
+            mask: &mask,
+        }),
+        w_mse: 1.0,
+        w_elbo: 1.0,
+        w_pl: 1.0,
+    };
     for (vname, opts) in &variants {
         let models = [
             Model::Known(KnownLinear::paper(d, Proposal::Bootstrap)),
@@ -619,20 +629,9 @@ pub fn kernel_compiles(
             })),
         ];
         for model in &models {
-            // hardware shapes change the known model's propose_weigh and resample_bwd too
             let params: Vec<f64> = match model {
                 Model::Nf(nf) => nf.init_params(1).iter().map(|&v| v as f64).collect(),
                 Model::Known(_) => vec![],
-            };
-            // every loss term, so the backward's kernels and loss_pl compile too
-            let spec = LossSpec {
-                labels: Some(crate::filter::Labels {
-                    states,
-                    mask: &mask,
-                }),
-                w_mse: 1.0,
-                w_elbo: 1.0,
-                w_pl: 1.0,
             };
             // one run, then two side by side (the run axis: its own kernels where the model
             // has parameters)

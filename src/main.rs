@@ -98,6 +98,14 @@ struct BenchArgs {
     hardware_shapes: bool,
 }
 
+/// `<out's stem>_<what>.json` beside `out`: the bench's other tables.
+fn beside(out: &std::path::Path, what: &str) -> PathBuf {
+    out.with_file_name(format!(
+        "{}_{what}.json",
+        out.file_stem().and_then(|s| s.to_str()).unwrap_or("bench")
+    ))
+}
+
 fn cmd_bench_compile(a: &BenchArgs) -> Result<(), String> {
     // before the first GPU call: Mesa reads it when the device is created. A cold cache is
     // what a new user's machine and every fresh CI machine compile with.
@@ -119,13 +127,7 @@ fn cmd_bench_compile(a: &BenchArgs) -> Result<(), String> {
     );
     print!("{}", sdpf::bench::compile_table(&rows));
     ensure_parent(&a.out)?;
-    let p = a.out.with_file_name(format!(
-        "{}_compile.json",
-        a.out
-            .file_stem()
-            .and_then(|s| s.to_str())
-            .unwrap_or("bench")
-    ));
+    let p = beside(&a.out, "compile");
     let json = serde_json::json!({"dim": a.dim, "hardware_shapes": a.hardware_shapes,
         "rows": rows, "version": env!("CARGO_PKG_VERSION")});
     std::fs::write(&p, serde_json::to_string_pretty(&json).unwrap())
@@ -237,13 +239,7 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
         );
             maze_rows.push(m);
         }
-        let p = a.out.with_file_name(format!(
-            "{}_maze.json",
-            a.out
-                .file_stem()
-                .and_then(|s| s.to_str())
-                .unwrap_or("bench")
-        ));
+        let p = beside(&a.out, "maze");
         std::fs::write(&p, serde_json::to_string_pretty(&maze_rows).unwrap())
             .map_err(|e| format!("{}: {e}", p.display()))?;
         println!("wrote {}", p.display());

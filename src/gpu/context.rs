@@ -14,6 +14,8 @@ pub struct Kernel {
     pub hash: u32,
     /// Lines of the expanded source.
     pub lines: usize,
+    /// Seconds its pipeline creation took.
+    pub create_s: f64,
     /// Set by the first dispatch (which `GpuContext::time_first_dispatches` times).
     pub dispatched: AtomicBool,
 }
@@ -42,8 +44,7 @@ pub struct GpuContext {
     kernels: Mutex<HashMap<String, Arc<Kernel>>>,
     /// Time each kernel's first dispatch on its own (SDPF_GPU_TRACE, `sdpf bench --compile`).
     time_first: AtomicBool,
-    /// Pipeline creation times by kernel hash, then the first dispatches timed so far.
-    created: Mutex<HashMap<u32, f64>>,
+    /// The first dispatches timed so far.
     first_log: Mutex<Vec<FirstDispatch>>,
 }
 
@@ -316,7 +317,6 @@ impl GpuContext {
             features,
             kernels: Mutex::new(HashMap::new()),
             time_first: AtomicBool::new(std::env::var_os("SDPF_GPU_TRACE").is_some()),
-            created: Mutex::new(HashMap::new()),
             first_log: Mutex::new(Vec::new()),
         })
     }
@@ -332,13 +332,6 @@ impl GpuContext {
 
     /// Records a first dispatch timed by the caller; printed under SDPF_GPU_TRACE.
     pub fn log_first_dispatch(&self, k: &Kernel, first_s: f64) {
-        let create_s = self
-            .created
-            .lock()
-            .unwrap()
-            .get(&k.hash)
-            .copied()
-            .unwrap_or(0.0);
         if std::env::var("SDPF_GPU_TRACE").is_ok() {
             eprintln!(
                 "[sdpf gpu] first dispatch of {} #{:08x} ({} lines) in {first_s:.2}s [{}]",
@@ -352,7 +345,7 @@ impl GpuContext {
             stage: k.name.clone(),
             hash: k.hash,
             lines: k.lines,
-            create_s,
+            create_s: k.create_s,
             first_s,
         });
     }
@@ -509,12 +502,12 @@ impl GpuContext {
         key.hash(&mut h);
         let hash = h.finish() as u32;
         let create_s = t0.elapsed().as_secs_f64();
-        self.created.lock().unwrap().insert(hash, create_s);
+        let lines = key.lines().count();
         if std::env::var("SDPF_GPU_TRACE").is_ok() {
             // the thread's name is the test's under libtest
             eprintln!(
                 "[sdpf gpu] created {stage} #{hash:08x} ({} lines) in {create_s:.2}s [{}]",
-                key.lines().count(),
+                lines,
                 std::thread::current().name().unwrap_or("?")
             );
         }
@@ -524,7 +517,8 @@ impl GpuContext {
             layout,
             n_storage,
             hash,
-            lines: key.lines().count(),
+            lines,
+            create_s,
             dispatched: AtomicBool::new(false),
         });
         self.kernels.lock().unwrap().insert(key, k.clone());

@@ -115,16 +115,21 @@ impl GpuBackend {
         }
     }
 
+    /// The encoder recording the pending work, or a new one.
+    fn take_encoder(&mut self) -> wgpu::CommandEncoder {
+        self.enc.take().unwrap_or_else(|| {
+            self.ctx
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
+        })
+    }
+
     /// Submit everything recorded so far.
     pub(super) fn flush(&mut self) -> std::result::Result<(), GpuError> {
         if self.enc.is_none() && self.slots_used == 0 {
             return Ok(());
         }
-        let mut enc = self.enc.take().unwrap_or_else(|| {
-            self.ctx
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
-        });
+        let mut enc = self.take_encoder();
         if self.slots_used > 0 {
             self.ctx
                 .queue
@@ -245,11 +250,7 @@ impl GpuBackend {
                 "stage {stage}: {n_groups} workgroups exceed {maxd} x {maxd}"
             )));
         }
-        let mut enc = self.enc.take().unwrap_or_else(|| {
-            self.ctx
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
-        });
+        let mut enc = self.take_encoder();
         {
             let tw = self.prof.as_mut().map(|pr| {
                 let i = pr.pending.len() as u32;
@@ -273,11 +274,7 @@ impl GpuBackend {
     }
 
     pub(super) fn clear(&mut self, buf: &wgpu::Buffer, offset: u64, size: Option<u64>) {
-        let mut enc = self.enc.take().unwrap_or_else(|| {
-            self.ctx
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
-        });
+        let mut enc = self.take_encoder();
         enc.clear_buffer(buf, offset, size);
         self.enc = Some(enc);
     }

@@ -1,6 +1,7 @@
-//! The GPU path's tests, in one binary (one link of wgpu, one device and kernel cache for all):
-//! every stage against its CPU twin, whole filters, gradients, the run axis, trajectory groups,
-//! the maze stage, training, `sdpf experiment maze` on both paths, the GL backend. The GPU tests run on the adapter the options choose
+//! The GPU path's tests, in one binary (one link of wgpu; a device per test thread,
+//! `gpu_common::per_thread_devices`): every stage against its CPU twin, whole filters,
+//! gradients, the run axis, trajectory groups, the maze stage, training, `sdpf experiment maze`
+//! on both paths, the GL backend. The GPU tests run on the adapter the options choose
 //! (lavapipe in CI); without one they skip loudly, or fail where CI=true.
 #[path = "../common/mod.rs"]
 mod common;

@@ -19,8 +19,6 @@ pub fn per_thread_devices() {
 /// What a GPU constructor gave, or None after saying why the tests skip (a failure when
 /// CI=true, or for any error other than a missing adapter).
 pub fn or_skip<T>(made: Result<T, GpuError>) -> Option<T> {
-    // (the next backends a test makes get its thread's own device: see per_thread_devices)
-    per_thread_devices();
     match made {
         Ok(b) => Some(b),
         Err(e @ GpuError::NoAdapter(_)) => {
