@@ -6,10 +6,10 @@
 // CPU and uploaded): writes x_t, log r and the cosine, and the encoding itself where P.want = 1
 // (the parity tests).
 //
-// Run axis: R runs side by side, trajectories run-major (P.br per run; P.br = P.b for one
-// run). Run r reads its parameters from sp[r * MZ_NSP4 ..] and its Philox key and first
-// trajectory from runs[4r .. 4r + 3] (key0, key1, traj0, unused), so each run draws the noise
-// it draws alone (P.traj0 is 0: the offset is per run).
+// Run axis: R runs, trajectories run-major (P.br per run). One dispatch per run, P.run0, with
+// that run's parameters bound as `sp` (lib/maze.wgsl), covers its P.br trajectories; its Philox
+// key and first trajectory are runs[4 run0 .. 4 run0 + 3] (key0, key1, traj0, unused), so each
+// run draws the noise it draws alone (P.traj0 is 0: the offset is per run).
 #include "lib/philox.wgsl"
 #include "lib/maze.wgsl"
 
@@ -30,14 +30,14 @@
 
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
-    let gi = flat_wg(wid, nwg) * 64u + li;
-    if gi >= P.b * P.n {
+    let per_run = P.br * P.n;
+    let gi = P.run0 * per_run + flat_wg(wid, nwg) * 64u + li;
+    if gi >= (P.run0 + 1u) * per_run {
         return;
     }
     let b = gi / P.n;
     let i = gi - b * P.n;
-    let r = run_of(b);
-    SPB = mz_base(r);
+    let r = P.run0;
     var xo: vec3<f32>;
     if P.t == 0u {
         xo = vec3<f32>(x_prev[gi * 3u], x_prev[gi * 3u + 1u], x_prev[gi * 3u + 2u]);

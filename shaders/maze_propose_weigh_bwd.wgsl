@@ -7,8 +7,9 @@
 // gradient into its chunk's slice of `gacc` ([chunk][MZ_NSE], accumulated over the steps; the
 // host clears it) and writes its particles' sum of dL/do into `goacc` ([chunk][ENC], this
 // step's). reduce_grads_blocks and reduce_grads sum the slices in a fixed order. Run axis:
-// trajectories run-major (P.br per run), so run r owns chunks [r * P.br * P.ncr, (r + 1) *
-// P.br * P.ncr), partitioned as alone, and reads its parameters at sp[r * MZ_NSP4 ..].
+// trajectories run-major (P.br per run); one dispatch per run, P.run0, with that run's
+// parameters bound as `sp`, covers its chunks [run0 * P.br * P.ncr, (run0 + 1) * P.br * P.ncr),
+// partitioned as alone.
 #include "lib/maze.wgsl"
 
 @group(0) @binding(2) var<storage, read_write> oenc: array<vec4<f32>>;
@@ -23,13 +24,13 @@
 
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
-    let g = flat_wg(wid, nwg) * 64u + li;
-    if g >= P.nchunks {
+    let per_run = P.br * P.ncr;
+    let g = P.run0 * per_run + flat_wg(wid, nwg) * 64u + li;
+    if g >= (P.run0 + 1u) * per_run {
         return;
     }
     let b = g / P.ncr;
     let i0 = (g - b * P.ncr) * P.chunk;
-    SPB = mz_base(run_of(b));
     let i1 = min(i0 + P.chunk, P.n);
     GBASE = g * MZ_NSE;
     var oo = 0.0;
@@ -73,7 +74,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
 #unroll r 4
 #unroll q 16
             gadd4(MZ_W3 + (o * 4u + {r}u) * 16u + {q}u, gs[{r}] * h.h2[{q}]);
-            g2[{q}] += gs[{r}] * sp[SPB + MZ_W3 + (o * 4u + {r}u) * 16u + {q}u];
+            g2[{q}] += gs[{r}] * sp[MZ_W3 + (o * 4u + {r}u) * 16u + {q}u];
 #end
 #end
         }
@@ -87,7 +88,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
 #unroll r 4
 #unroll q 8
             gadd4(MZ_W2 + (o * 4u + {r}u) * 8u + {q}u, gy[{r}] * h.h1[{q}]);
-            g1[{q}] += gy[{r}] * sp[SPB + MZ_W2 + (o * 4u + {r}u) * 8u + {q}u];
+            g1[{q}] += gy[{r}] * sp[MZ_W2 + (o * 4u + {r}u) * 8u + {q}u];
 #end
 #end
         }
@@ -101,7 +102,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
 #unroll r 4
 #unroll q 4
             gadd4(MZ_W1 + (o * 4u + {r}u) * 4u + {q}u, gy[{r}] * h.h0[{q}]);
-            g0[{q}] += gy[{r}] * sp[SPB + MZ_W1 + (o * 4u + {r}u) * 4u + {q}u];
+            g0[{q}] += gy[{r}] * sp[MZ_W1 + (o * 4u + {r}u) * 4u + {q}u];
 #end
 #end
         }

@@ -628,7 +628,11 @@ pub fn kernel_compiles(
                 ..NfDpfSpec::new(d, d)
             })),
         ];
+        let only = std::env::var("SDPF_COMPILE_ONLY").unwrap_or_default();
         for model in &models {
+            if !only.is_empty() && !model.name().contains(only.as_str()) {
+                continue;
+            }
             let params: Vec<f64> = match model {
                 Model::Nf(nf) => nf.init_params(1).iter().map(|&v| v as f64).collect(),
                 Model::Known(_) => vec![],
@@ -664,6 +668,9 @@ pub fn kernel_compiles(
             }
         }
         for nr in [1, 2] {
+            if !only.is_empty() && !"maze".contains(only.as_str()) {
+                continue;
+            }
             maze_stage_once(opts, nr).map_err(|e| e.to_string())?;
             take(format!("maze DPF, {nr} run(s) ({vname})"), &mut rows);
         }

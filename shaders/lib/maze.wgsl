@@ -2,14 +2,14 @@
 // the state features, the state encoder e_s (dense 4 -> 16 -> 32 -> 64 -> 128, ReLU after the
 // hidden layers) and the cosine log-likelihood against one observation encoding.
 //
-// Binding 1, `sp` (lib/maze_params, gpu/preprocess.rs): the runs' parameter blocks of
-// MZ_NSP4 vec4s, run r's from mz_base(r) (SPB, which each thread sets from its trajectory's run
-// before calling anything here): e_s's parameters in MazeNet's layout order (se.fc0.w,
-// se.fc0.b, ..., se.fc3.b; weights row-major [out][in]), then the feature normalisation
-// (pos_mean x, y, pos_scale, 0). Every row and vector starts at a multiple of 4 floats, so the
-// kernels read them as vec4s. One run's block is a uniform read at constant offsets (llvmpipe
-// loads it once for all lanes); R blocks (44 KB each) are a storage array [R][MZ_NSP4].
-// gpu/maze.rs checks these offsets against MazeNet's layout.
+// Binding 1, `sp`: the dispatch's run's parameter block of MZ_NSP4 vec4s, e_s's parameters in
+// MazeNet's layout order (se.fc0.w, se.fc0.b, ..., se.fc3.b; weights row-major [out][in]), then
+// the feature normalisation (pos_mean x, y, pos_scale, 0). Every row and vector starts at a
+// multiple of 4 floats, so the kernels read them as vec4s. It is a uniform read at constant
+// offsets, which llvmpipe loads once for all lanes; several runs' blocks (44 KB each) do not
+// fit one uniform binding, so gpu/maze.rs dispatches once per run with that run's block bound
+// (a storage array indexed by run compiled for minutes on llvmpipe, every load a loop over the
+// lanes). gpu/maze.rs checks these offsets against MazeNet's layout.
 #include "lib/common.wgsl"
 
 const MZ_ENC: u32 = 128u;
@@ -29,8 +29,7 @@ const MZ_NSE: u32 = 11056u;
 const MZ_NORM: u32 = 2764u;
 // vec4s of one run's block
 const MZ_NSP4: u32 = 2765u;
-#include "lib/maze_params"
-var<private> SPB: u32;
+@group(0) @binding(1) var<uniform> sp: array<vec4<f32>, MZ_NSP4>;
 
 // Epsilons of model.rs: under the norms' square roots and in the likelihood's denominator
 // (1e-8 + 1 rounds to 1 in f32, as on the CPU path in f32).
@@ -60,7 +59,7 @@ fn mz_move(p: vec3<f32>, a: vec3<f32>, z: vec3<f32>) -> vec3<f32> {
 
 // model.rs MazeNorm::features.
 fn mz_features(x: vec3<f32>) -> vec4<f32> {
-    let nm = sp[SPB + MZ_NORM];
+    let nm = sp[MZ_NORM];
     return vec4<f32>((x.x - nm.x) / nm.z, (x.y - nm.y) / nm.z, cos(x.z), sin(x.z));
 }
 
@@ -78,16 +77,16 @@ fn mz_encode(f: vec4<f32>, a: ptr<function, MzAct>) {
     for (var o = 0u; o < 4u; o++) {
         var v: vec4<f32>;
 #unroll r 4
-        v[{r}] = sp[SPB + MZ_B0 + o][{r}] + dot(sp[SPB + MZ_W0 + o * 4u + {r}u], f);
+        v[{r}] = sp[MZ_B0 + o][{r}] + dot(sp[MZ_W0 + o * 4u + {r}u], f);
 #end
         (*a).h0[o] = max(v, vec4<f32>(0.0));
     }
     for (var o = 0u; o < 8u; o++) {
         var v: vec4<f32>;
 #unroll r 4
-        v[{r}] = sp[SPB + MZ_B1 + o][{r}];
+        v[{r}] = sp[MZ_B1 + o][{r}];
 #unroll q 4
-        v[{r}] += dot(sp[SPB + MZ_W1 + (o * 4u + {r}u) * 4u + {q}u], (*a).h0[{q}]);
+        v[{r}] += dot(sp[MZ_W1 + (o * 4u + {r}u) * 4u + {q}u], (*a).h0[{q}]);
 #end
 #end
         (*a).h1[o] = max(v, vec4<f32>(0.0));
@@ -95,9 +94,9 @@ fn mz_encode(f: vec4<f32>, a: ptr<function, MzAct>) {
     for (var o = 0u; o < 16u; o++) {
         var v: vec4<f32>;
 #unroll r 4
-        v[{r}] = sp[SPB + MZ_B2 + o][{r}];
+        v[{r}] = sp[MZ_B2 + o][{r}];
 #unroll q 8
-        v[{r}] += dot(sp[SPB + MZ_W2 + (o * 4u + {r}u) * 8u + {q}u], (*a).h1[{q}]);
+        v[{r}] += dot(sp[MZ_W2 + (o * 4u + {r}u) * 8u + {q}u], (*a).h1[{q}]);
 #end
 #end
         (*a).h2[o] = max(v, vec4<f32>(0.0));
@@ -105,9 +104,9 @@ fn mz_encode(f: vec4<f32>, a: ptr<function, MzAct>) {
     for (var o = 0u; o < 32u; o++) {
         var v: vec4<f32>;
 #unroll r 4
-        v[{r}] = sp[SPB + MZ_B3 + o][{r}];
+        v[{r}] = sp[MZ_B3 + o][{r}];
 #unroll q 16
-        v[{r}] += dot(sp[SPB + MZ_W3 + (o * 4u + {r}u) * 16u + {q}u], (*a).h2[{q}]);
+        v[{r}] += dot(sp[MZ_W3 + (o * 4u + {r}u) * 16u + {q}u], (*a).h2[{q}]);
 #end
 #end
         (*a).s[o] = v;

@@ -41,7 +41,9 @@ pub(super) struct Params {
     pub(super) traj0: u32,
     /// 2: the iteration count of loop_budget_spent (lib/common.wgsl).
     pub(super) probe: u32,
-    pub(super) pad2: u32,
+    /// The run a per-run dispatch covers (the maze stage: one dispatch per run, its parameter
+    /// block bound as a uniform).
+    pub(super) run0: u32,
     pub(super) pad3: u32,
 }
 
@@ -171,6 +173,20 @@ impl GpuBackend {
         bufs: &[&wgpu::Buffer],
         n_groups: u32,
     ) -> std::result::Result<(), GpuError> {
+        let whole: Vec<wgpu::BufferBinding> =
+            bufs.iter().map(|b| b.as_entire_buffer_binding()).collect();
+        self.dispatch_bound(k, stage, p, &whole, n_groups)
+    }
+
+    /// `dispatch` with each binding after 0 a range of its buffer.
+    pub(super) fn dispatch_bound(
+        &mut self,
+        k: &Kernel,
+        stage: &'static str,
+        p: Params,
+        bufs: &[wgpu::BufferBinding],
+        n_groups: u32,
+    ) -> std::result::Result<(), GpuError> {
         if n_groups == 0 {
             return Ok(());
         }
@@ -206,7 +222,7 @@ impl GpuBackend {
         k: &Kernel,
         stage: &'static str,
         p: Params,
-        bufs: &[&wgpu::Buffer],
+        bufs: &[wgpu::BufferBinding],
         n_groups: u32,
     ) -> std::result::Result<(), GpuError> {
         let full = self
@@ -231,7 +247,7 @@ impl GpuBackend {
         for (i, b) in bufs.iter().enumerate() {
             entries.push(wgpu::BindGroupEntry {
                 binding: i as u32 + 1,
-                resource: b.as_entire_binding(),
+                resource: wgpu::BindingResource::Buffer(b.clone()),
             });
         }
         let bg = self

@@ -10,14 +10,17 @@
 //! compares them stage by stage. The draws are the CPU path's: Philox stream 2 at (step,
 //! trajectory + traj0, particle), the first three normals of block 0.
 //!
-//! Run axis (`setup_runs`): R runs of one shape side by side in every dispatch, trajectories
-//! run-major (trajectory b is run b / B's), as `GpuBackend::setup_runs` lays out Experiment 1:
-//! the parameter buffer holds [R][NSP] (each run's state encoder and normalisation), the run
-//! table [R][4] each run's Philox key and first trajectory, so a run draws the noise it draws
-//! alone; its backward chunks are partitioned as alone and `reduce_grads` sums each run's in
-//! the same order, so each run's outputs and gradient are bit for bit what it gets alone.
-//! One run is the plain `setup`, whose parameters stay a uniform (`kernel_header`: llvmpipe
-//! reads a uniform at a constant offset once for all lanes, storage once per lane).
+//! Run axis (`setup_runs`): R runs of one shape in shared buffers, trajectories run-major
+//! (trajectory b is run b / B's), as `GpuBackend::setup_runs` lays out Experiment 1: the
+//! parameter buffer holds R blocks (each run's state encoder and normalisation, `sp_stride`
+//! bytes apart), the run table [R][4] each run's Philox key and first trajectory, so a run
+//! draws the noise it draws alone; its backward chunks are partitioned as alone and
+//! `reduce_grads` sums each run's in the same order, so each run's outputs and gradient are bit
+//! for bit what it gets alone. Each stage is one dispatch per run, recorded together, with the
+//! run's block bound as a uniform (P.run0 says which run): llvmpipe reads a uniform at constant
+//! offsets once for all lanes, and two 44 KB blocks do not fit one uniform binding, while the
+//! same reads from storage indexed by run made the backward's compile 4x longer (278 s against
+//! 69 s on Mesa 25.0.7, `sdpf bench --compile`). One text per stage for any run count.
 //! `maze::group` drives the run axis for runs trained side by side.
 //!
 //! Dispatches go through a `GpuBackend` without a model (its uniform ring, encoder and
@@ -79,15 +82,17 @@ pub fn se_offset(net: &MazeNet) -> Result<usize, GpuError> {
     Ok(first)
 }
 
-/// The kernels' header for R runs: one run's parameters as a uniform at constant offsets
-/// (llvmpipe reads those once for all lanes), R > 1 runs' as storage [R][NSP]
-/// (preprocess::maze_params_decl).
-fn kernel_header(r: usize) -> &'static str {
-    if r == 1 {
-        "const MZ_ONE_RUN: bool = true;\n"
-    } else {
-        ""
-    }
+/// The bindings of run r's dispatch: its parameter block (binding 1), then the other buffers
+/// whole.
+fn run_bindings(bufs: &[wgpu::Buffer], r: usize, stride: u64) -> Vec<wgpu::BufferBinding<'_>> {
+    let mut v: Vec<wgpu::BufferBinding> =
+        bufs.iter().map(|b| b.as_entire_buffer_binding()).collect();
+    v[0] = wgpu::BufferBinding {
+        buffer: &bufs[0],
+        offset: r as u64 * stride,
+        size: wgpu::BufferSize::new(4 * NSP as u64),
+    };
+    v
 }
 
 struct Bufs {
@@ -98,7 +103,9 @@ struct Bufs {
     /// Chunks per trajectory and particles per chunk of the backward.
     ncr: usize,
     chunk: usize,
+    /// R parameter blocks of NSP floats, `sp_stride` bytes apart (the uniform offset alignment).
     sp: wgpu::Buffer,
+    sp_stride: u64,
     oenc: wgpu::Buffer,
     x_prev: wgpu::Buffer,
     anc: wgpu::Buffer,
@@ -134,7 +141,7 @@ pub struct MazeStep<'a> {
 pub struct MazeGpu {
     be: GpuBackend,
     opts: GpuOptions,
-    /// The forward of the current shape's parameter binding (`kernel_header`), set by setup.
+    /// The forward, compiled by setup.
     fwd: Option<Arc<Kernel>>,
     /// Compiled on first use: a forward alone never needs it.
     bwd: Option<Arc<Kernel>>,
@@ -224,9 +231,9 @@ impl MazeGpu {
         }
         self.bufs = None;
         let ctx = self.be.ctx.clone();
-        // one run keeps its block in a uniform (lib/maze_params), so the kernels differ
-        self.fwd = Some(ctx.kernel("maze_propose_weigh", kernel_header(r), "", 10)?);
-        self.bwd = None;
+        if self.fwd.is_none() {
+            self.fwd = Some(ctx.kernel("maze_propose_weigh", "", "", 10)?);
+        }
         let lim = ctx
             .limits
             .max_storage_buffer_binding_size
@@ -246,17 +253,16 @@ impl MazeGpu {
         let rb = r * b;
         let f = |n: usize| 4 * n as u64;
         let gp = gpart_len(nchunks, r, NSE).max(gpart_len(nchunks, rb, ENC));
+        let align = u64::from(ctx.limits.min_uniform_buffer_offset_alignment).max(16);
+        let sp_stride = f(NSP).div_ceil(align) * align;
         let s = Bufs {
             r,
             b,
             n,
             ncr,
             chunk,
-            sp: if r == 1 {
-                ctx.params_buffer(f(NSP))?
-            } else {
-                ctx.storage("maze params", f(r * NSP))?
-            },
+            sp: ctx.params_buffer(r as u64 * sp_stride)?,
+            sp_stride,
             oenc: ctx.storage("maze oenc", f(rb * ENC))?,
             x_prev: ctx.storage("maze x_prev", f(bn * 3))?,
             anc: ctx.storage("maze anc", f(bn))?,
@@ -323,8 +329,10 @@ impl MazeGpu {
         need_len("the parameter vectors (one per run)", ps.len(), nr)?;
         need_len("the normalisations (one per run)", norms.len(), nr)?;
         let off = se_offset(net)?;
-        let mut v: Vec<f32> = Vec::with_capacity(nr * NSP);
+        let stride = self.bufs()?.sp_stride as usize / 4;
+        let mut v: Vec<f32> = Vec::with_capacity(nr * stride);
         for (r, (p, norm)) in ps.iter().zip(norms).enumerate() {
+            v.resize(r * stride, 0.0);
             need_len(
                 &format!("run {r}'s parameter vector"),
                 p.len(),
@@ -362,7 +370,7 @@ impl MazeGpu {
         self.propose_weigh_runs(t, &[seed], &[traj0], inp, keep_enc)
     }
 
-    /// `propose_weigh` for every run in one dispatch: run r with filter seed `seeds[r]` and
+    /// `propose_weigh` for every run (a dispatch each): run r with filter seed `seeds[r]` and
     /// first trajectory `traj0s[r]`, its rows of `inp` (run-major) as it would be alone.
     pub fn propose_weigh_runs(
         &mut self,
@@ -405,6 +413,7 @@ impl MazeGpu {
                 })?;
             tab.extend([seed as u32, (seed >> 32) as u32, t0, 0]);
         }
+        let stride = s.sp_stride;
         let bufs = [
             s.sp.clone(),
             s.oenc.clone(),
@@ -427,23 +436,23 @@ impl MazeGpu {
         self.be.write_raw(&bufs[4], bytemuck::cast_slice(inp.act))?;
         self.be.write_raw(&bufs[9], bytemuck::cast_slice(&tab))?;
         // the keys and trajectory offsets are per run (the run table); P.traj0 stays 0
-        let p = Params {
-            b: rb as u32,
-            n: n as u32,
-            t: t as u32,
-            br: b as u32,
-            want: keep_enc as u32,
-            probe: 2,
-            ..Default::default()
-        };
         let fwd = self.fwd.clone().expect("setup compiles the forward");
-        self.be.dispatch(
-            &fwd,
-            "maze_propose_weigh",
-            p,
-            &bufs.each_ref(),
-            groups(rb * n),
-        )
+        for r in 0..nr {
+            let p = Params {
+                b: rb as u32,
+                n: n as u32,
+                t: t as u32,
+                br: b as u32,
+                want: keep_enc as u32,
+                probe: 2,
+                run0: r as u32,
+                ..Default::default()
+            };
+            let bound = run_bindings(&bufs, r, stride);
+            self.be
+                .dispatch_bound(&fwd, "maze_propose_weigh", p, &bound, groups(b * n))?;
+        }
+        Ok(())
     }
 
     fn read(&mut self, what: &str, buf: &wgpu::Buffer, len: usize) -> Result<Vec<f32>, GpuError> {
@@ -528,8 +537,7 @@ impl MazeGpu {
         let k = match &self.bwd {
             Some(k) => k.clone(),
             None => {
-                let h = kernel_header(self.bufs()?.r);
-                let k = self.be.ctx.kernel("maze_propose_weigh_bwd", h, "", 7)?;
+                let k = self.be.ctx.kernel("maze_propose_weigh_bwd", "", "", 7)?;
                 self.bwd = Some(k.clone());
                 k
             }
@@ -544,25 +552,29 @@ impl MazeGpu {
             s.goacc.clone(),
             s.lcheck.clone(),
         ];
-        let nchunks = s.r * s.b * s.ncr;
+        let (nr, stride) = (s.r, s.sp_stride);
         let p = Params {
             b: (s.r * s.b) as u32,
             n: s.n as u32,
             br: s.b as u32,
-            nchunks: nchunks as u32,
+            nchunks: (s.r * s.b * s.ncr) as u32,
             chunk: s.chunk as u32,
             ncr: s.ncr as u32,
             probe: 2,
             ..Default::default()
         };
+        let per_run = s.b * s.ncr;
         self.be.write_raw(&bufs[3], bytemuck::cast_slice(glogr))?;
-        self.be.dispatch(
-            &k,
-            "maze_propose_weigh_bwd",
-            p,
-            &bufs.each_ref(),
-            groups(nchunks),
-        )
+        for r in 0..nr {
+            let bound = run_bindings(&bufs, r, stride);
+            let p = Params {
+                run0: r as u32,
+                ..p
+            };
+            self.be
+                .dispatch_bound(&k, "maze_propose_weigh_bwd", p, &bound, groups(per_run))?;
+        }
+        Ok(())
     }
 
     /// Sum the chunk slices of `src` (`np` floats each, `ncr` consecutive chunks per output row)

@@ -612,8 +612,9 @@ fn stubs(f: usize) -> String {
     )
 }
 
-/// The build-time stand-in header of lib/defaults/ for a small NF-DPF (d = 3, m = 2, two
-/// coupling layers of width 4): build.rs validates every stage against it.
+/// The stand-in header of lib/defaults/ for a small NF-DPF (d = 3, m = 2, two
+/// coupling layers of width 4): gpu::shaders's test `every_stage_validates` checks every stage
+/// against it.
 pub fn stand_in_header(bootstrap: bool) -> String {
     use crate::model::nf_dpf::NfDpfSpec;
     let mut spec = NfDpfSpec::new(3, 2);
@@ -622,7 +623,7 @@ pub fn stand_in_header(bootstrap: bool) -> String {
     let nf = NfDpf::new(spec);
     let g = grad_layout(&nf);
     format!(
-        "// Stand-in for the generated model header (build-time validation only), written by\n\
+        "// Stand-in for the generated model header (validation only), written by\n\
          // src/gpu/nfgen.rs's test `stand_in_headers_are_current` (SDPF_BLESS=1 rewrites it).\n\
          const D: u32 = 3u;\nconst M: u32 = 2u;\nconst MAXV: u32 = 3u;\nconst DB: u32 = 1u;\n\
          const RWG: u32 = 256u;\nconst PPT: u32 = 4u;\nconst RBP: u32 = 16u;\n\
@@ -643,8 +644,8 @@ pub fn stand_in_header(bootstrap: bool) -> String {
 mod tests {
     use super::*;
 
-    /// build.rs validates the stages against lib/defaults/nf*_header.wgsl: they must be what
-    /// this generator writes, or a WGSL error in generated code would pass the build.
+    /// `every_stage_validates` checks the stages against lib/defaults/nf*_header.wgsl: they must
+    /// be what this generator writes, or a WGSL error in generated code would pass it.
     #[test]
     fn stand_in_headers_are_current() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders/lib/defaults");
@@ -657,8 +658,7 @@ mod tests {
             let got = std::fs::read_to_string(&path).unwrap();
             assert!(
                 got == want,
-                "{} is stale: run SDPF_STAND_INS_STALE=1 SDPF_BLESS=1 cargo test --lib \
-                 stand_in_headers, then build without SDPF_STAND_INS_STALE",
+                "{} is stale: run SDPF_BLESS=1 cargo test --release --lib stand_in_headers",
                 path.display()
             );
         }

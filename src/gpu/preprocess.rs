@@ -1,4 +1,4 @@
-//! The tiny WGSL preprocessor shared by build.rs (validation) and the runtime (pipelines):
+//! The tiny WGSL preprocessor of the runtime (pipelines) and the stages' validation test:
 //! a line `#include "name"` is replaced by the text the resolver returns for `name`, each name
 //! at most once per expansion (so shared libraries can include each other freely).
 //!
@@ -22,9 +22,9 @@ pub fn split_header(header: &str) -> (&str, &str) {
     }
 }
 
-/// The includes generated from a model header, shared by the runtime and build.rs's
-/// validation: "model_header" and "model_gen" (the header's two parts, `split_header`),
-/// "model" (both, then `model_impl`), "lib/params", "lib/maze_params", "lib/gacc_bwd" and the
+/// The includes generated from a model header, shared by the runtime and the validation
+/// test: "model_header" and "model_gen" (the header's two parts, `split_header`),
+/// "model" (both, then `model_impl`), "lib/params", "lib/gacc_bwd" and the
 /// "lib/pvec_*" accessors. `None` for
 /// any other name (a file; "lib/mulwide" depends on the adapter).
 pub fn header_include(inc: &str, header: &str, model_impl: &str) -> Option<String> {
@@ -44,7 +44,6 @@ pub fn header_include(inc: &str, header: &str, model_impl: &str) -> Option<Strin
             }
             .to_string(),
         ),
-        "lib/maze_params" => Some(maze_params_decl(header)),
         "lib/pvec_fwd" | "lib/pvec_bwd" | "lib/pvec_rbwd" | "lib/pvec_rtail" | "lib/pvec_fused" => {
             particle_vectors(header, inc)
         }
@@ -301,23 +300,6 @@ pub fn params_decl(header: &str) -> String {
         );
     }
     s
-}
-
-/// The "lib/maze_params" include (lib/maze.wgsl): binding 1, `sp`, the maze runs' parameter
-/// blocks, and `mz_base(r)`, where run r's block starts. Where the header says
-/// `const MZ_ONE_RUN: bool = true;` one run's block is a uniform read at constant offsets
-/// (llvmpipe loads those once for all lanes, as in `params_decl`; measured twice as fast as
-/// storage in maze_propose_weigh there); otherwise storage [R][MZ_NSP4] indexed by run.
-pub fn maze_params_decl(header: &str) -> String {
-    if header.contains("const MZ_ONE_RUN: bool = true;") {
-        "@group(0) @binding(1) var<uniform> sp: array<vec4<f32>, MZ_NSP4>;\n\
-         fn mz_base(r: u32) -> u32 {\n    return 0u;\n}\n"
-            .into()
-    } else {
-        "@group(0) @binding(1) var<storage, read_write> sp: array<vec4<f32>>;\n\
-         fn mz_base(r: u32) -> u32 {\n    return r * MZ_NSP4;\n}\n"
-            .into()
-    }
 }
 
 /// The particle-vector accessors, generated for the header's D: the "lib/pvec_fwd" include

@@ -1,4 +1,4 @@
-// Stand-in for the generated model header (build-time validation only).
+// Stand-in for the generated model header (validation only).
 const D: u32 = 4u;
 const M: u32 = 3u;
 const DB: u32 = 1u;

@@ -1,4 +1,4 @@
-// Stand-in for the generated model header (build-time validation only), written by
+// Stand-in for the generated model header (validation only), written by
 // src/gpu/nfgen.rs's test `stand_in_headers_are_current` (SDPF_BLESS=1 rewrites it).
 const D: u32 = 3u;
 const M: u32 = 2u;
