@@ -1,7 +1,9 @@
 //! Times the maze model's per-particle stage (gpu::maze::MazeGpu) on the default adapter: R
-//! runs of B trajectories x N particles as one multi-run dispatch (`setup_runs`) against R
-//! one-run dispatches, forward (propose_weigh and the read-back of x_t, log r) and backward
-//! (propose_weigh_bwd, dL/do and the gradient read-back), best of REPS after a warm-up.
+//! runs of B trajectories x N particles on the run axis (`setup_runs`: a dispatch per run, one
+//! submission and one read-back for all) against R one-run stages each with its own
+//! submission and read-backs, forward (propose_weigh and the read-back of x_t, log r) and
+//! backward (propose_weigh_bwd, dL/do and the gradient read-back), best of REPS after a
+//! warm-up.
 //!
 //!   WGPU_BACKEND=vulkan cargo run --release --example maze_stage_time -- R B N REPS
 use sdpf::gpu::maze::{MazeGpu, MazeStep};
@@ -77,5 +79,5 @@ fn main() {
         }
         s
     });
-    println!("R={r} B={b} N={n}: one {r}-run dispatch fwd {mf:.3} s bwd {mb:.3} s; {r} one-run dispatches fwd {sf:.3} s bwd {sb:.3} s");
+    println!("R={r} B={b} N={n}: the {r}-run stage fwd {mf:.3} s bwd {mb:.3} s; {r} one-run stages fwd {sf:.3} s bwd {sb:.3} s");
 }

@@ -554,10 +554,12 @@ pub struct CompileRow {
 /// gradient sums (what the test suite also runs on lavapipe), timing each kernel's creation and
 /// first dispatch. For a cold measurement the caller turns the driver's shader cache off before
 /// the first GPU call (MESA_SHADER_CACHE_DISABLE=true on Mesa).
+/// `only`: just the models whose name contains it.
 pub fn kernel_compiles(
     adapter: Option<String>,
     d: usize,
     hardware: bool,
+    only: Option<&str>,
     progress: &mut dyn FnMut(&CompileRow),
 ) -> Result<Vec<CompileRow>, String> {
     use crate::gpu::{GpuBackend, GpuContext, GpuOptions};
@@ -628,9 +630,9 @@ pub fn kernel_compiles(
                 ..NfDpfSpec::new(d, d)
             })),
         ];
-        let only = std::env::var("SDPF_COMPILE_ONLY").unwrap_or_default();
+        let wanted = |name: &str| only.is_none_or(|o| name.contains(o));
         for model in &models {
-            if !only.is_empty() && !model.name().contains(only.as_str()) {
+            if !wanted(&model.name()) {
                 continue;
             }
             let params: Vec<f64> = match model {
@@ -668,7 +670,7 @@ pub fn kernel_compiles(
             }
         }
         for nr in [1, 2] {
-            if !only.is_empty() && !"maze".contains(only.as_str()) {
+            if !wanted("maze DPF") {
                 continue;
             }
             maze_stage_once(opts, nr).map_err(|e| e.to_string())?;

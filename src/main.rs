@@ -96,6 +96,10 @@ struct BenchArgs {
     /// sums (on lavapipe these compile for minutes).
     #[arg(long, requires = "compile")]
     hardware_shapes: bool,
+    /// With --compile: only the models whose name contains this text (e.g. maze, nf-dpf,
+    /// known-linear).
+    #[arg(long, requires = "compile")]
+    compile_only: Option<String>,
 }
 
 /// `<out's stem>_<what>.json` beside `out`: the bench's other tables.
@@ -110,13 +114,18 @@ fn cmd_bench_compile(a: &BenchArgs) -> Result<(), String> {
     // before the first GPU call: Mesa reads it when the device is created. A cold cache is
     // what a new user's machine and every fresh CI machine compile with.
     std::env::set_var("MESA_SHADER_CACHE_DISABLE", "true");
-    let rows =
-        sdpf::bench::kernel_compiles(a.adapter.clone(), a.dim, a.hardware_shapes, &mut |r| {
+    let rows = sdpf::bench::kernel_compiles(
+        a.adapter.clone(),
+        a.dim,
+        a.hardware_shapes,
+        a.compile_only.as_deref(),
+        &mut |r| {
             eprintln!(
                 "{}: {} ({} lines) created in {:.2} s, first dispatch {:.2} s",
                 r.model, r.stage, r.lines, r.create_s, r.first_dispatch_s
             )
-        })?;
+        },
+    )?;
     println!(
         "{}",
         sdpf::gpu::adapter_summary_for(&sdpf::gpu::GpuOptions {
@@ -325,7 +334,7 @@ enum MazeBackend {
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum Preset {
-    /// Reduced: d = 10, seven ratios, three seeds, three lambdas, 147 runs; under 15 minutes
+    /// Reduced: d = 10, seven ratios, three seeds, five lambdas, 231 runs; under 15 minutes
     /// on 2 free cores (EXPERIMENTS.md, "The default").
     Default,
     /// The paper's full setting: d = 10, 5, 2; seven ratios; lambda 1e3..1e-6; 20 seeds.
@@ -489,15 +498,17 @@ struct TrainArgs {
     ratio: f64,
     #[arg(long, default_value_t = 1.0)]
     lambda: f64,
-    #[arg(long, default_value_t = 200)]
+    // The defaults are the d = 10 study's (EXPERIMENTS.md, "Training at d = 10 with every step
+    // labelled", row 15: 1.06 times the Kalman filter's RMSE with every step labelled).
+    #[arg(long, default_value_t = 300)]
     iterations: usize,
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 64)]
     particles: usize,
     /// Adam learning rate.
-    #[arg(long, default_value_t = 0.001)]
+    #[arg(long, default_value_t = 0.005)]
     lr: f64,
     /// Trajectories per mini-batch (0: all training trajectories).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 8)]
     batch: usize,
     /// Scale each gradient down to at most this Euclidean norm (0: never). The gradient through
     /// the particle filter has rare spikes 1e3-1e8 times its usual norm (EXPERIMENTS.md).

@@ -76,18 +76,20 @@ impl LinearConfig {
     }
 
     /// The default (`cargo run --release`): Experiment 1 at the paper's d = 10, all seven ratios,
-    /// the three methods, 3 seeds and 3 lambdas (147 runs), sized for under 15 minutes on a
-    /// 2-core CPU (measured: 435 s on two free cores; EXPERIMENTS.md, "The default"). Reduced
-    /// from the paper preset in particles (32), iterations (85), mini-batches (8 of the 30
-    /// training trajectories), seeds and lambdas; stabilised as in the d = 10 study (clip 10,
-    /// initial A = 0.5 I, the flows' expansion bound) with a shorter warm-up that truncated
+    /// the three methods, 3 seeds and 5 lambdas (231 runs), sized for under 15 minutes on a
+    /// 2-core CPU (EXPERIMENTS.md, "The default"). The lambdas {1e3, 10, 1, 1e-1, 1e-6} were
+    /// chosen from a sweep over {1e3, 1e2, 10, 1, 1e-1, 1e-2, 1e-6}: each (method, ratio)'s
+    /// choice there is inside this grid or at the paper's bounds 1e3 and 1e-6. Reduced from the
+    /// paper preset in particles (32), iterations (85), mini-batches (8 of the 30 training
+    /// trajectories), seeds and lambdas; stabilised as in the d = 10 study (clip 10, initial
+    /// A = 0.5 I, the flows' expansion bound) with a shorter warm-up that truncated
     /// backpropagation through time (10 steps) makes safe with every step labelled. It runs
     /// without a numerical-failure recovery.
     pub fn reduced() -> Self {
         LinearConfig {
             dims: vec![10],
             seeds: vec![0, 1, 2],
-            lambdas: vec![1.0, 1e-2, 1e-4],
+            lambdas: vec![1e3, 10.0, 1.0, 1e-1, 1e-6],
             particles: 32,
             iterations: 85,
             lr: 5e-3,
