@@ -300,6 +300,10 @@ struct ExpMazeArgs {
     /// Training epochs (passes over the training trajectories).
     #[arg(long)]
     epochs: Option<usize>,
+    /// Particles of the test evaluation (default: --particles), e.g. 1000 to evaluate filters
+    /// trained with 100 as the field does.
+    #[arg(long)]
+    test_particles: Option<usize>,
     /// cpu, or gpu: the filter's per-particle stage (motion, state encoder, cosine
     /// likelihood and their backward) on the GPU path, the rest on the CPU.
     #[arg(long, value_enum, default_value = "cpu")]
@@ -1342,6 +1346,9 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
     }
     if let Some(v) = a.epochs {
         cfg.epochs = v;
+    }
+    if a.test_particles.is_some() {
+        cfg.test_particles = a.test_particles;
     }
     if a.batch_runs == 0 {
         return Err("--batch-runs must be at least 1, got 0".into());

@@ -42,6 +42,10 @@ pub struct MazeConfig {
     /// The filter's per-particle stage on the GPU path (`DpfConfig::gpu`).
     #[serde(default)]
     pub gpu: bool,
+    /// Particles of the test evaluation (the untrained filter's and each trained run's), when
+    /// not `particles`: the field evaluates a filter trained with few particles with many.
+    #[serde(default)]
+    pub test_particles: Option<usize>,
 }
 
 impl MazeConfig {
@@ -68,6 +72,7 @@ impl MazeConfig {
             alpha: 0.5,
             pl_block: 10,
             gpu: false,
+            test_particles: None,
         }
     }
 
@@ -89,6 +94,9 @@ impl MazeConfig {
     pub fn validate(&self) -> Result<(), String> {
         if self.particles == 0 {
             return Err("particle count must be at least 1, got 0".into());
+        }
+        if self.test_particles == Some(0) {
+            return Err("--test-particles must be at least 1, got 0".into());
         }
         if let Some(r) = self.ratios.iter().find(|&&r| !(r > 0.0 && r <= 1.0)) {
             return Err(format!("labelled ratios must lie in (0, 1], got {r}"));
@@ -144,13 +152,18 @@ impl MazeConfig {
 
     /// The settings a run's result depends on besides its key.
     fn fingerprint(&self) -> serde_json::Value {
-        serde_json::json!({
+        let mut f = serde_json::json!({
             "maze": self.maze, "data": self.data, "split": self.split, "steps": self.steps,
             "data_seed": self.data_seed, "particles": self.particles, "epochs": self.epochs,
             "batch": self.batch, "lr": self.lr, "ae_weight": self.ae_weight,
             "dropout": self.dropout, "kappa": self.kappa, "alpha": self.alpha,
             "pl_block": self.pl_block,
-        })
+        });
+        // only where set, so stores written without it still resume
+        if let Some(n) = self.test_particles {
+            f["test_particles"] = n.into();
+        }
+        f
     }
 
     fn train_config(&self, key: &MazeRunKey) -> MazeTrainConfig {
@@ -166,6 +179,14 @@ impl MazeConfig {
                 .batch
                 .div_ceil(rayon::current_num_threads().max(1))
                 .max(1),
+        }
+    }
+
+    /// The filter of the test evaluation: `dpf()` with `test_particles` where set.
+    pub fn test_dpf(&self) -> DpfConfig {
+        DpfConfig {
+            particles: self.test_particles.unwrap_or(self.particles),
+            ..self.dpf()
         }
     }
 
@@ -209,6 +230,9 @@ pub struct MazeRunResult {
     pub best_val: MazeMetrics,
     pub best_epoch: usize,
     pub test: MazeMetrics,
+    /// Test position RMSE over trajectories at each step.
+    #[serde(default)]
+    pub test_pos_by_step: Vec<f64>,
     pub labels: usize,
     pub seconds: f64,
     pub curve: Vec<MazeCurvePoint>,
@@ -224,6 +248,13 @@ pub struct MazeSelected {
     pub val_by_lambda: Vec<(f64, f64)>,
     pub test_pos_rmse: Vec<f64>,
     pub test_heading_rmse: Vec<f64>,
+    /// Over steps t >= T / 2, and at the last step.
+    #[serde(default)]
+    pub test_pos_rmse_late: Vec<f64>,
+    #[serde(default)]
+    pub test_pos_rmse_last: Vec<f64>,
+    #[serde(default)]
+    pub test_heading_rmse_last: Vec<f64>,
     pub seeds: Vec<u64>,
 }
 
@@ -242,6 +273,9 @@ pub struct MazeReport {
     /// Dead reckoning from the true start pose with the noisy odometry.
     pub dead_reckoning_test: MazeMetrics,
     pub dead_reckoning_val: MazeMetrics,
+    /// Dead reckoning's test position RMSE at each step.
+    #[serde(default)]
+    pub dead_reckoning_test_by_step: Vec<f64>,
 }
 
 /// Choose lambda per (method, ratio) by the mean best validation position RMSE over seeds
@@ -298,6 +332,9 @@ pub fn select(runs: &[MazeRunResult]) -> Vec<MazeSelected> {
                 val_by_lambda,
                 test_pos_rmse: at.iter().map(|r| r.test.pos_rmse).collect(),
                 test_heading_rmse: at.iter().map(|r| r.test.heading_rmse).collect(),
+                test_pos_rmse_late: at.iter().map(|r| r.test.pos_rmse_late).collect(),
+                test_pos_rmse_last: at.iter().map(|r| r.test.pos_rmse_last).collect(),
+                test_heading_rmse_last: at.iter().map(|r| r.test.heading_rmse_last).collect(),
                 seeds: at.iter().map(|r| r.key.seed).collect(),
             }
         })
@@ -415,7 +452,7 @@ pub fn run_sweep_with(
     std::fs::create_dir_all(&models).map_err(|e| format!("{}: {e}", models.display()))?;
     let norm = MazeNorm::from_train(&train);
     let net = MazeNet::new();
-    let dpf = cfg.dpf();
+    let dpf = cfg.test_dpf();
     let block = cfg
         .batch
         .div_ceil(rayon::current_num_threads().max(1))
@@ -450,14 +487,16 @@ pub fn run_sweep_with(
             )
             .map_err(|e| format!("run {}: {e}", key.id()))?;
             drop(member);
-            let test_m = mtrain::evaluate(&net, &res.params, &norm, &test, &dpf, block, EVAL_SEED)
-                .map_err(|e| format!("run {} (test): {e}", key.id()))?;
+            let (test_m, by_step) =
+                mtrain::evaluate_by_step(&net, &res.params, &norm, &test, &dpf, block, EVAL_SEED)
+                    .map_err(|e| format!("run {} (test): {e}", key.id()))?;
             let r = MazeRunResult {
                 key: *key,
                 initial_val: res.curve[0].val,
                 best_val: res.best_val,
                 best_epoch: res.best_epoch,
                 test: test_m,
+                test_pos_by_step: by_step,
                 labels: mask.iter().filter(|&&m| m).count(),
                 seconds: start.elapsed().as_secs_f64(),
                 curve: res.curve,
@@ -550,6 +589,7 @@ pub fn run_sweep_with(
         untrained_test: untrained,
         dead_reckoning_test: metrics(&dead_reckoning(&test), &test),
         dead_reckoning_val: metrics(&dead_reckoning(&val), &val),
+        dead_reckoning_test_by_step: mtrain::pos_rmse_by_step(&dead_reckoning(&test), &test),
     })
 }
 
@@ -580,12 +620,18 @@ mod tests {
             ..MazeConfig::reduced()
         };
         assert!(bad.validate().unwrap_err().contains("particle count"));
+        let bad = MazeConfig {
+            test_particles: Some(0),
+            ..MazeConfig::reduced()
+        };
+        assert!(bad.validate().unwrap_err().contains("--test-particles"));
     }
 
     fn run(method: MazeMethod, lambda: f64, seed: u64, val: f64, test: f64) -> MazeRunResult {
         let m = |p| MazeMetrics {
             pos_rmse: p,
             heading_rmse: 1.0,
+            ..Default::default()
         };
         MazeRunResult {
             key: MazeRunKey {
@@ -598,6 +644,7 @@ mod tests {
             best_val: m(val),
             best_epoch: 1,
             test: m(test),
+            test_pos_by_step: vec![],
             labels: 1,
             seconds: 0.0,
             curve: vec![MazeCurvePoint {

@@ -129,28 +129,71 @@ impl Default for MazeTrainConfig {
     }
 }
 
-/// Position RMSE (Euclidean, maze units) and heading RMSE (wrapped, radians) over all steps.
+/// Position RMSE (Euclidean, maze units) and heading RMSE (wrapped, radians) over all steps,
+/// over the second half of the steps (t >= T / 2, where a filter that localises has converged
+/// and dead reckoning has drifted) and at the last step.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct MazeMetrics {
     pub pos_rmse: f64,
     pub heading_rmse: f64,
+    #[serde(default)]
+    pub pos_rmse_late: f64,
+    #[serde(default)]
+    pub pos_rmse_last: f64,
+    #[serde(default)]
+    pub heading_rmse_last: f64,
+}
+
+/// Squared position and wrapped heading errors of one estimate.
+fn sq_errors(e: &[f64; 3], s: &[f32; 3]) -> (f64, f64) {
+    let p = (e[0] - s[0] as f64).powi(2) + (e[1] - s[1] as f64).powi(2);
+    let d = e[2] - s[2] as f64;
+    let d = (d + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    (p, d * d)
 }
 
 /// Metrics of estimates [traj][t] against the data set's states.
 pub fn metrics(xhat: &[[f64; 3]], data: &MazeDataset) -> MazeMetrics {
     assert_eq!(xhat.len(), data.states.len());
+    let t_len = data.t_len.max(1);
     let (mut p, mut h) = (0.0, 0.0);
-    for (e, s) in xhat.iter().zip(&data.states) {
-        p += (e[0] - s[0] as f64).powi(2) + (e[1] - s[1] as f64).powi(2);
-        let d = e[2] - s[2] as f64;
-        let d = (d + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
-        h += d * d;
+    let (mut pl, mut nl) = (0.0, 0usize);
+    let (mut plast, mut hlast) = (0.0, 0.0);
+    for (k, (e, s)) in xhat.iter().zip(&data.states).enumerate() {
+        let (ep, eh) = sq_errors(e, s);
+        p += ep;
+        h += eh;
+        let t = k % t_len;
+        if t >= t_len / 2 {
+            pl += ep;
+            nl += 1;
+        }
+        if t == t_len - 1 {
+            plast += ep;
+            hlast += eh;
+        }
     }
     let n = xhat.len().max(1) as f64;
+    let nt = (xhat.len() / t_len).max(1) as f64;
     MazeMetrics {
         pos_rmse: (p / n).sqrt(),
         heading_rmse: (h / n).sqrt(),
+        pos_rmse_late: (pl / nl.max(1) as f64).sqrt(),
+        pos_rmse_last: (plast / nt).sqrt(),
+        heading_rmse_last: (hlast / nt).sqrt(),
     }
+}
+
+/// The position RMSE over trajectories at each step t (the per-step error curve).
+pub fn pos_rmse_by_step(xhat: &[[f64; 3]], data: &MazeDataset) -> Vec<f64> {
+    assert_eq!(xhat.len(), data.states.len());
+    let t_len = data.t_len.max(1);
+    let mut acc = vec![0.0; t_len];
+    for (k, (e, s)) in xhat.iter().zip(&data.states).enumerate() {
+        acc[k % t_len] += sq_errors(e, s).0;
+    }
+    let nt = (xhat.len() / t_len).max(1) as f64;
+    acc.iter().map(|v| (v / nt).sqrt()).collect()
 }
 
 /// Dead reckoning: the motion model's mean from the true start pose with the noisy odometry.
@@ -205,6 +248,20 @@ pub fn estimate(
         out.extend(r?);
     }
     Ok(out)
+}
+
+/// Metrics of the filter on a data set and its per-step position RMSE (`pos_rmse_by_step`).
+pub fn evaluate_by_step(
+    net: &MazeNet,
+    p: &[f32],
+    norm: &MazeNorm,
+    data: &MazeDataset,
+    dpf: &DpfConfig,
+    block: usize,
+    seed: u64,
+) -> Result<(MazeMetrics, Vec<f64>), String> {
+    let xhat = estimate(net, p, norm, data, dpf, block, seed)?;
+    Ok((metrics(&xhat, data), pos_rmse_by_step(&xhat, data)))
 }
 
 /// Metrics of the filter on a data set.
@@ -504,6 +561,40 @@ mod tests {
         d.actions = d.actions_true.clone();
         let m = metrics(&dead_reckoning(&d), &d);
         assert!(m.pos_rmse < 1e-2 && m.heading_rmse < 1e-4, "{m:?}");
+    }
+
+    /// The all-steps, late-steps and last-step errors and the per-step curve of estimates
+    /// whose position error is t at step t (and heading error 0.1 at the last step only).
+    #[test]
+    fn metrics_over_steps() {
+        let maze = Maze::load("nav01").unwrap();
+        let d = simulate(&maze, 3, 10, 3, SimOptions::default());
+        let xhat: Vec<[f64; 3]> = d
+            .states
+            .iter()
+            .enumerate()
+            .map(|(k, s)| {
+                let t = k % d.t_len;
+                let h = if t == d.t_len - 1 { 0.1 } else { 0.0 };
+                [s[0] as f64 + t as f64, s[1] as f64, s[2] as f64 + h]
+            })
+            .collect();
+        let m = metrics(&xhat, &d);
+        let rms = |ts: std::ops::Range<usize>| {
+            let n = ts.len() as f64;
+            (ts.map(|t| (t * t) as f64).sum::<f64>() / n).sqrt()
+        };
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-3 * b.max(1.0);
+        assert!(close(m.pos_rmse, rms(0..10)), "{m:?}");
+        assert!(close(m.pos_rmse_late, rms(5..10)), "{m:?}");
+        assert!(close(m.pos_rmse_last, 9.0), "{m:?}");
+        assert!(close(m.heading_rmse_last, 0.1), "{m:?}");
+        assert!(close(m.heading_rmse, (0.01f64 / 10.0).sqrt()), "{m:?}");
+        let by = pos_rmse_by_step(&xhat, &d);
+        assert_eq!(by.len(), 10);
+        for (t, v) in by.iter().enumerate() {
+            assert!(close(*v, t as f64), "step {t}: {v}");
+        }
     }
 
     /// A few epochs of supervised training on a small set lower the validation error.

@@ -187,6 +187,69 @@ fn figures(rep: &MazeReport, out: &Path) -> Result<(Vec<PathBuf>, Vec<String>), 
     };
     notes_all.extend(notes.into_iter().map(|n| format!("Fig. 2b: {n}")));
     paths.extend(draw_both(&fig, out, "fig2b")?);
+
+    // Figure 2c: test position RMSE per step at the largest ratio, and dead reckoning's
+    let rmax = rs.last().copied().unwrap_or(f64::NAN);
+    let mut lines = Vec::new();
+    let mut notes = Vec::new();
+    for m in methods(rep) {
+        let Some(sel) = selected(rep, m, rmax) else {
+            continue;
+        };
+        let curves: Vec<&Vec<f64>> = rep
+            .runs
+            .iter()
+            .filter(|r| r.key.method == m && r.key.ratio == rmax && r.key.lambda == sel.lambda)
+            .map(|r| &r.test_pos_by_step)
+            .filter(|c| !c.is_empty())
+            .collect();
+        let t_len = curves.iter().map(|c| c.len()).min().unwrap_or(0);
+        let pts = (0..t_len)
+            .map(|t| (t as f64, curves.iter().map(|c| c[t]).collect()))
+            .collect::<Vec<_>>();
+        let (segs, skipped) = segments(pts);
+        if skipped > 0 {
+            notes.push(format!(
+                "{}: {skipped} non-finite value(s) skipped",
+                m.name()
+            ));
+        }
+        lines.push(Line {
+            style: style(m),
+            label: label(m, sel),
+            segments: segs,
+        });
+    }
+    if !rep.dead_reckoning_test_by_step.is_empty() {
+        let pts = rep
+            .dead_reckoning_test_by_step
+            .iter()
+            .enumerate()
+            .map(|(t, &v)| (t as f64, vec![v]))
+            .collect();
+        lines.push(Line {
+            style: MazeMethod::ALL.len(),
+            label: "dead reckoning (true start, noisy odometry)".into(),
+            segments: segments(pts).0,
+        });
+    }
+    let fig = Figure {
+        title: format!(
+            "Fig. 2c: test position RMSE per step ({} labelled)",
+            fmt_ratio(rmax)
+        ),
+        x_label: "time step",
+        y_label: "test position RMSE over trajectories (maze units)",
+        x_log: false,
+        x_percent: false,
+        markers: false,
+        lines,
+        hlines: vec![],
+        band_note: band_note(seeds, "Lines"),
+        notes: notes.clone(),
+    };
+    notes_all.extend(notes.into_iter().map(|n| format!("Fig. 2c: {n}")));
+    paths.extend(draw_both(&fig, out, "fig2c")?);
     Ok((paths, notes_all))
 }
 
@@ -227,6 +290,44 @@ fn table(rep: &MazeReport, heading: bool) -> (Vec<String>, Vec<Vec<String>>) {
             row
         })
         .collect();
+    (header, rows)
+}
+
+/// (header, rows) of the test position RMSE over all steps, over steps t >= T / 2 and at the
+/// last step, and the heading at the last step, per method at the largest ratio, with dead
+/// reckoning's.
+fn steps_table(rep: &MazeReport) -> (Vec<String>, Vec<Vec<String>>) {
+    let rmax = ratios(rep).last().copied().unwrap_or(f64::NAN);
+    let header = [
+        "method",
+        "position, all steps",
+        "position, steps T/2..",
+        "position, last step",
+        "heading, last step (rad)",
+    ]
+    .map(String::from)
+    .to_vec();
+    let mut rows: Vec<Vec<String>> = methods(rep)
+        .into_iter()
+        .filter_map(|m| {
+            let s = selected(rep, m, rmax)?;
+            Some(vec![
+                label(m, s),
+                cell(&s.test_pos_rmse),
+                cell(&s.test_pos_rmse_late),
+                cell(&s.test_pos_rmse_last),
+                cell(&s.test_heading_rmse_last),
+            ])
+        })
+        .collect();
+    let d = &rep.dead_reckoning_test;
+    rows.push(vec![
+        "dead reckoning".into(),
+        format!("{:.1}", d.pos_rmse),
+        format!("{:.1}", d.pos_rmse_late),
+        format!("{:.1}", d.pos_rmse_last),
+        format!("{:.3}", d.heading_rmse_last),
+    ]);
     (header, rows)
 }
 
@@ -293,6 +394,14 @@ fn summary_md(rep: &MazeReport, notes: &[String]) -> String {
     md_table(&mut s, table(rep, false));
     let _ = writeln!(s, "## Test heading RMSE (radians)\n");
     md_table(&mut s, table(rep, true));
+    let rmax = ratios(rep).last().copied().unwrap_or(f64::NAN);
+    let _ = writeln!(
+        s,
+        "## Over the steps at {} labelled (test, {} particles)\n",
+        fmt_ratio(rmax),
+        c.test_particles.unwrap_or(c.particles)
+    );
+    md_table(&mut s, steps_table(rep));
     let _ = writeln!(s, "## Reference lines\n");
     for l in references(rep) {
         let _ = writeln!(s, "- {l}");
@@ -334,7 +443,7 @@ fn summary_md(rep: &MazeReport, notes: &[String]) -> String {
     }
     let _ = writeln!(
         s,
-        "\nFigures: [fig2a.png](fig2a.png) ([svg](fig2a.svg)), [fig2b.png](fig2b.png) ([svg](fig2b.svg)).\n"
+        "\nFigures: [fig2a.png](fig2a.png) ([svg](fig2a.svg)), [fig2b.png](fig2b.png) ([svg](fig2b.svg)), [fig2c.png](fig2c.png) ([svg](fig2c.svg)).\n"
     );
     s
 }
@@ -364,7 +473,7 @@ fn curves_csv(rep: &MazeReport) -> String {
     s
 }
 
-/// Write `results.json`, `curves.csv`, `summary.md`, `fig2a` and `fig2b` (SVG and PNG) into
+/// Write `results.json`, `curves.csv`, `summary.md`, `fig2a`, `fig2b` and `fig2c` (SVG and PNG) into
 /// `out_dir`; returns the paths written.
 pub fn write_report(rep: &MazeReport, out_dir: &Path) -> Result<Vec<PathBuf>, String> {
     std::fs::create_dir_all(out_dir).map_err(|e| format!("creating {}: {e}", out_dir.display()))?;

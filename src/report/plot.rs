@@ -14,13 +14,14 @@ const LEGEND_W: u32 = 380;
 const FONT: &str = "sans-serif";
 
 /// Colours per line style (a method's index in its experiment's fixed order): blue, orange,
-/// green, red, purple; reference lines are black and grey.
-const COLORS: [RGBColor; 5] = [
+/// green, red, purple, then dark grey (a reference curve); reference lines are black and grey.
+const COLORS: [RGBColor; 6] = [
     RGBColor(31, 119, 180),
     RGBColor(230, 115, 0),
     RGBColor(44, 160, 44),
     RGBColor(214, 39, 40),
     RGBColor(148, 103, 189),
+    RGBColor(70, 70, 70),
 ];
 /// Colours of the dashed reference lines, in order.
 const REF_COLORS: [RGBColor; 3] = [BLACK, RGBColor(120, 120, 120), RGBColor(150, 90, 40)];

@@ -61,15 +61,48 @@ fn tiny_sweep_files_resume_and_model_picture() {
     assert_eq!(rep.untrained_test.len(), 1);
     for r in &rep.runs {
         assert!(r.test.pos_rmse.is_finite() && r.curve.len() == 2, "{r:?}");
+        // the per-step curve (12 steps) and the late and last-step errors
+        assert_eq!(r.test_pos_by_step.len(), 12);
+        assert!(r.test.pos_rmse_late.is_finite() && r.test.pos_rmse_last.is_finite());
     }
-    for f in ["summary.md", "curves.csv", "fig2a.svg", "fig2b.svg"] {
+    assert_eq!(rep.dead_reckoning_test_by_step.len(), 12);
+    for f in [
+        "summary.md",
+        "curves.csv",
+        "fig2a.svg",
+        "fig2b.svg",
+        "fig2c.svg",
+    ] {
         assert!(out.join(f).exists(), "{f}");
     }
-    for f in ["fig2a.png", "fig2b.png"] {
+    for f in ["fig2a.png", "fig2b.png", "fig2c.png"] {
         assert_eq!(&std::fs::read(out.join(f)).unwrap()[1..4], b"PNG");
     }
     let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
     assert!(summary.contains("SDBPF-PL-vanilla") && summary.contains("Dead reckoning"));
+    assert!(summary.contains("position, last step"), "{summary}");
+
+    // --test-particles: the same training (validation), a test evaluation with more particles
+    let out16 = tmp("sweep-test16");
+    let mut a: Vec<&str> = TINY.to_vec();
+    a.extend(["--test-particles", "64", "--out", out16.to_str().unwrap()]);
+    let o = sdpf(&a);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rep16: MazeReport =
+        serde_json::from_str(&std::fs::read_to_string(out16.join("results.json")).unwrap())
+            .unwrap();
+    assert_eq!(rep16.config.test_particles, Some(64));
+    let mut differ = 0;
+    for (r, r16) in rep.runs.iter().zip(&rep16.runs) {
+        assert_eq!(r.key, r16.key);
+        assert_eq!(r.best_val, r16.best_val, "{:?}", r.key);
+        differ += (r.test != r16.test) as usize;
+    }
+    assert_eq!(
+        differ,
+        rep.runs.len(),
+        "every test evaluation used 64 particles"
+    );
 
     // a second start reuses every run
     let o = sweep(&out);
