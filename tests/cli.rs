@@ -771,7 +771,7 @@ fn train_config_file_and_print_config() {
     assert_eq!(t["method"].as_str(), Some("sdpf-pl"));
     assert_eq!(t["bootstrap"].as_bool(), Some(true));
     assert_eq!(t["val-every"].as_integer(), Some(3));
-    assert_eq!(t["particles"].as_integer(), Some(100), "defaults included");
+    assert_eq!(t["particles"].as_integer(), Some(64), "defaults included");
     assert!(!t.contains_key("print-config") && !t.contains_key("config"));
     // the printed file reads back to the same settings
     let again = write("again.toml", &stdout);
