@@ -229,7 +229,7 @@ fn figures(rep: &MazeReport, out: &Path) -> Result<(Vec<PathBuf>, Vec<String>), 
             .collect();
         lines.push(Line {
             style: MazeMethod::ALL.len(),
-            label: "dead reckoning (true start, noisy odometry)".into(),
+            label: "dead reckoning (true start)".into(),
             segments: segments(pts).0,
         });
     }
