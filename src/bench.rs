@@ -669,12 +669,11 @@ pub fn kernel_compiles(
                 );
             }
         }
-        for nr in [1, 2] {
-            if !wanted("maze DPF") {
-                continue;
+        if wanted("maze DPF") {
+            for nr in [1, 2] {
+                maze_stage_once(opts, nr).map_err(|e| e.to_string())?;
+                take(format!("maze DPF, {nr} run(s) ({vname})"), &mut rows);
             }
-            maze_stage_once(opts, nr).map_err(|e| e.to_string())?;
-            take(format!("maze DPF, {nr} run(s) ({vname})"), &mut rows);
         }
     }
     Ok(rows)

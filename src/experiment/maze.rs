@@ -487,9 +487,12 @@ pub fn run_sweep_with(
             )
             .map_err(|e| format!("run {}: {e}", key.id()))?;
             drop(member);
-            let (test_m, by_step) =
-                mtrain::evaluate_by_step(&net, &res.params, &norm, &test, &dpf, block, EVAL_SEED)
-                    .map_err(|e| format!("run {} (test): {e}", key.id()))?;
+            let xhat = mtrain::estimate(&net, &res.params, &norm, &test, &dpf, block, EVAL_SEED)
+                .map_err(|e| format!("run {} (test): {e}", key.id()))?;
+            let (test_m, by_step) = (
+                metrics(&xhat, &test),
+                mtrain::pos_rmse_by_step(&xhat, &test),
+            );
             let r = MazeRunResult {
                 key: *key,
                 initial_val: res.curve[0].val,

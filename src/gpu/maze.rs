@@ -437,16 +437,18 @@ impl MazeGpu {
         self.be.write_raw(&bufs[9], bytemuck::cast_slice(&tab))?;
         // the keys and trajectory offsets are per run (the run table); P.traj0 stays 0
         let fwd = self.fwd.clone().expect("setup compiles the forward");
+        let p = Params {
+            n: n as u32,
+            t: t as u32,
+            br: b as u32,
+            want: keep_enc as u32,
+            probe: 2,
+            ..Default::default()
+        };
         for r in 0..nr {
             let p = Params {
-                b: rb as u32,
-                n: n as u32,
-                t: t as u32,
-                br: b as u32,
-                want: keep_enc as u32,
-                probe: 2,
                 run0: r as u32,
-                ..Default::default()
+                ..p
             };
             let bound = run_bindings(&bufs, r, stride);
             self.be
@@ -554,10 +556,8 @@ impl MazeGpu {
         ];
         let (nr, stride) = (s.r, s.sp_stride);
         let p = Params {
-            b: (s.r * s.b) as u32,
             n: s.n as u32,
             br: s.b as u32,
-            nchunks: (s.r * s.b * s.ncr) as u32,
             chunk: s.chunk as u32,
             ncr: s.ncr as u32,
             probe: 2,

@@ -250,20 +250,6 @@ pub fn estimate(
     Ok(out)
 }
 
-/// Metrics of the filter on a data set and its per-step position RMSE (`pos_rmse_by_step`).
-pub fn evaluate_by_step(
-    net: &MazeNet,
-    p: &[f32],
-    norm: &MazeNorm,
-    data: &MazeDataset,
-    dpf: &DpfConfig,
-    block: usize,
-    seed: u64,
-) -> Result<(MazeMetrics, Vec<f64>), String> {
-    let xhat = estimate(net, p, norm, data, dpf, block, seed)?;
-    Ok((metrics(&xhat, data), pos_rmse_by_step(&xhat, data)))
-}
-
 /// Metrics of the filter on a data set.
 pub fn evaluate(
     net: &MazeNet,

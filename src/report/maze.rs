@@ -74,6 +74,27 @@ fn segments(points: Vec<(f64, Vec<f64>)>) -> (Vec<Vec<Pt>>, usize) {
     (segs, skipped)
 }
 
+/// A method's line through per-x values over seeds; a note where non-finite values were skipped.
+fn method_line(
+    m: MazeMethod,
+    label: String,
+    pts: Vec<(f64, Vec<f64>)>,
+    notes: &mut Vec<String>,
+) -> Line {
+    let (segments, skipped) = segments(pts);
+    if skipped > 0 {
+        notes.push(format!(
+            "{}: {skipped} non-finite value(s) skipped",
+            m.name()
+        ));
+    }
+    Line {
+        style: style(m),
+        label,
+        segments,
+    }
+}
+
 fn band_note(seeds: usize, what: &str) -> String {
     if seeds <= 1 {
         format!("{what}: one seed (no band).")
@@ -109,18 +130,7 @@ fn figures(rep: &MazeReport, out: &Path) -> Result<(Vec<PathBuf>, Vec<String>), 
             .into_iter()
             .map(|(e, v)| (e as f64, v))
             .collect::<Vec<_>>();
-        let (segs, skipped) = segments(pts);
-        if skipped > 0 {
-            notes.push(format!(
-                "{}: {skipped} non-finite value(s) skipped",
-                m.name()
-            ));
-        }
-        lines.push(Line {
-            style: style(m),
-            label: label(m, sel),
-            segments: segs,
-        });
+        lines.push(method_line(m, label(m, sel), pts, &mut notes));
     }
     let fig = Figure {
         title: format!(
@@ -151,18 +161,7 @@ fn figures(rep: &MazeReport, out: &Path) -> Result<(Vec<PathBuf>, Vec<String>), 
             .iter()
             .filter_map(|&r| selected(rep, m, r).map(|s| (r * 100.0, s.test_pos_rmse.clone())))
             .collect();
-        let (segs, skipped) = segments(pts);
-        if skipped > 0 {
-            notes.push(format!(
-                "{}: {skipped} non-finite value(s) skipped",
-                m.name()
-            ));
-        }
-        lines.push(Line {
-            style: style(m),
-            label: m.name().into(),
-            segments: segs,
-        });
+        lines.push(method_line(m, m.name().into(), pts, &mut notes));
     }
     let mut hlines = Vec::new();
     let un: Vec<f64> = rep.untrained_test.iter().map(|u| u.1.pos_rmse).collect();
@@ -207,18 +206,7 @@ fn figures(rep: &MazeReport, out: &Path) -> Result<(Vec<PathBuf>, Vec<String>), 
         let pts = (0..t_len)
             .map(|t| (t as f64, curves.iter().map(|c| c[t]).collect()))
             .collect::<Vec<_>>();
-        let (segs, skipped) = segments(pts);
-        if skipped > 0 {
-            notes.push(format!(
-                "{}: {skipped} non-finite value(s) skipped",
-                m.name()
-            ));
-        }
-        lines.push(Line {
-            style: style(m),
-            label: label(m, sel),
-            segments: segs,
-        });
+        lines.push(method_line(m, label(m, sel), pts, &mut notes));
     }
     if !rep.dead_reckoning_test_by_step.is_empty() {
         let pts = rep
