@@ -304,6 +304,32 @@ struct ExpMazeArgs {
     /// trained with 100 as the field does.
     #[arg(long)]
     test_particles: Option<usize>,
+    /// Adam learning rate.
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Weight of the auto-encoder loss (methods with AE).
+    #[arg(long)]
+    ae_weight: Option<f64>,
+    /// Dropout rate on the image encoder's flattened features while training.
+    #[arg(long)]
+    dropout: Option<f64>,
+    /// Train on random subsequences of L steps (drawn anew each epoch) started around the
+    /// true pose; 0: whole trajectories from global localisation.
+    #[arg(long, value_name = "L")]
+    window: Option<usize>,
+    /// Standard deviations x,y,heading of a subsequence's initial particles.
+    #[arg(long, value_delimiter = ',', value_name = "SX,SY,SH")]
+    window_init_std: Option<Vec<f32>>,
+    /// Adam steps of measurement-model pretraining on (image, pose) pairs first.
+    #[arg(long, value_name = "STEPS")]
+    pretrain_steps: Option<usize>,
+    /// Supervise with the negative log of a Gaussian mixture over the particles (standard
+    /// deviations position,heading) instead of the MSE of the estimate.
+    #[arg(long, value_delimiter = ',', value_name = "SP,SH")]
+    nll_std: Option<Vec<f64>>,
+    /// Cosine decay of the learning rate to this value over the training.
+    #[arg(long)]
+    lr_min: Option<f64>,
     /// cpu, or gpu: the filter's per-particle stage (motion, state encoder, cosine
     /// likelihood and their backward) on the GPU path, the rest on the CPU.
     #[arg(long, value_enum, default_value = "cpu")]
@@ -1350,6 +1376,42 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
     if a.test_particles.is_some() {
         cfg.test_particles = a.test_particles;
     }
+    if let Some(v) = a.lr {
+        cfg.lr = v;
+    }
+    if let Some(v) = a.ae_weight {
+        cfg.ae_weight = v;
+    }
+    if let Some(v) = a.dropout {
+        cfg.dropout = v;
+    }
+    if let Some(v) = a.window {
+        cfg.recipe.window = v;
+    }
+    if let Some(v) = &a.window_init_std {
+        let [x, y, h] = v[..] else {
+            return Err(format!(
+                "--window-init-std takes three values (x,y,heading), got {}",
+                v.len()
+            ));
+        };
+        cfg.recipe.window_init_std = [x, y, h];
+    }
+    if let Some(v) = a.pretrain_steps {
+        cfg.recipe.pretrain_steps = v;
+    }
+    if let Some(v) = &a.nll_std {
+        let [sp, sh] = v[..] else {
+            return Err(format!(
+                "--nll-std takes two values (position,heading), got {}",
+                v.len()
+            ));
+        };
+        cfg.recipe.nll_std = Some([sp, sh]);
+    }
+    if a.lr_min.is_some() {
+        cfg.recipe.lr_min = a.lr_min;
+    }
     if a.batch_runs == 0 {
         return Err("--batch-runs must be at least 1, got 0".into());
     }
@@ -1368,6 +1430,13 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
         if cfg.gpu { "gpu" } else { "cpu" },
         a.batch_runs,
         a.out.display()
+    );
+    println!(
+        "training: Adam {}, auto-encoder weight {}, dropout {}, {}",
+        cfg.lr,
+        cfg.ae_weight,
+        cfg.dropout,
+        cfg.recipe.describe()
     );
     let bar = indicatif::ProgressBar::new(total as u64);
     bar.set_style(

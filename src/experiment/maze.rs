@@ -7,7 +7,7 @@ use crate::maze::group::{MazeGroup, Member};
 use crate::maze::model::{MazeNet, MazeNorm};
 use crate::maze::train::{
     self as mtrain, dead_reckoning, label_mask, metrics, MazeCurvePoint, MazeMethod, MazeMetrics,
-    MazeTrainConfig, EVAL_SEED,
+    MazeRecipe, MazeTrainConfig, EVAL_SEED,
 };
 use crate::maze::{simulate, Maze, MazeDataset, SimOptions};
 use serde::{Deserialize, Serialize};
@@ -46,6 +46,10 @@ pub struct MazeConfig {
     /// not `particles`: the field evaluates a filter trained with few particles with many.
     #[serde(default)]
     pub test_particles: Option<usize>,
+    /// Training choices beyond the paper's recipe (subsequences, pretraining, the mixture
+    /// NLL, learning-rate decay).
+    #[serde(default)]
+    pub recipe: MazeRecipe,
 }
 
 impl MazeConfig {
@@ -73,6 +77,7 @@ impl MazeConfig {
             pl_block: 10,
             gpu: false,
             test_particles: None,
+            recipe: MazeRecipe::default(),
         }
     }
 
@@ -110,6 +115,26 @@ impl MazeConfig {
         if let Some(l) = self.lambdas.iter().find(|&&l| !(l.is_finite() && l >= 0.0)) {
             return Err(format!("lambdas must be finite and non-negative, got {l}"));
         }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err(format!("learning rate must be positive, got {}", self.lr));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(format!("dropout must lie in [0, 1), got {}", self.dropout));
+        }
+        if !(self.ae_weight >= 0.0 && self.ae_weight.is_finite()) {
+            return Err(format!(
+                "auto-encoder weight must be non-negative, got {}",
+                self.ae_weight
+            ));
+        }
+        if let Some(m) = self.recipe.lr_min {
+            if !(m >= 0.0 && m <= self.lr) {
+                return Err(format!(
+                    "--lr-min must lie in [0, lr = {}], got {m}",
+                    self.lr
+                ));
+            }
+        }
         if self.epochs == 0 || self.batch == 0 {
             return Err("epochs and batch must be at least 1".into());
         }
@@ -121,6 +146,25 @@ impl MazeConfig {
         }
         if self.data.is_none() && self.steps == 0 {
             return Err("trajectories need at least one step".into());
+        }
+        if self.data.is_none() && self.recipe.window > self.steps {
+            return Err(format!(
+                "subsequence length {} exceeds the trajectories' {} steps",
+                self.recipe.window, self.steps
+            ));
+        }
+        if let Some([a, b]) = self.recipe.nll_std {
+            if !(a > 0.0 && b > 0.0 && a.is_finite() && b.is_finite()) {
+                return Err(format!(
+                    "mixture NLL standard deviations must be positive, got {a}, {b}"
+                ));
+            }
+        }
+        if self.recipe.window_init_std.iter().any(|v| !(*v >= 0.0)) {
+            return Err(format!(
+                "subsequence start standard deviations must be non-negative, got {:?}",
+                self.recipe.window_init_std
+            ));
         }
         Ok(())
     }
@@ -163,6 +207,9 @@ impl MazeConfig {
         if let Some(n) = self.test_particles {
             f["test_particles"] = n.into();
         }
+        if !self.recipe.is_default() {
+            f["recipe"] = serde_json::to_value(&self.recipe).expect("recipe serialises");
+        }
         f
     }
 
@@ -179,6 +226,7 @@ impl MazeConfig {
                 .batch
                 .div_ceil(rayon::current_num_threads().max(1))
                 .max(1),
+            recipe: self.recipe.clone(),
         }
     }
 

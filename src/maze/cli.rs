@@ -176,6 +176,7 @@ fn render_model(
         seed: crate::maze::train::EVAL_SEED,
         traj0: k,
         dropout_seed: None,
+        init_std: None,
     };
     let mut ws = Workspace::<f32>::default();
     let out = run_block(

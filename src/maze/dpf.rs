@@ -64,6 +64,11 @@ pub struct LossWeights {
     pub elbo: f64,
     pub pl: f64,
     pub ae: f64,
+    /// The supervised term as the negative log of a Gaussian mixture over the particles at
+    /// the true pose, with these (position, heading) standard deviations; `None`: the squared
+    /// error of the estimate (the paper's).
+    #[serde(default)]
+    pub nll_std: Option<[f64; 2]>,
 }
 
 /// Loss values (each already divided by its whole-batch normaliser; a block's share sums).
@@ -105,6 +110,10 @@ pub struct Block<'a> {
     pub traj0: usize,
     /// Seed of the dropout masks; `None`: no dropout (evaluation).
     pub dropout_seed: Option<u64>,
+    /// Initial particles around each trajectory's true first pose with these standard
+    /// deviations (x, y, heading), for training on subsequences; `None`: uniform over the
+    /// free space (global localisation).
+    pub init_std: Option<[f32; 3]>,
 }
 
 /// What a block's filter produced.
@@ -116,6 +125,8 @@ pub struct BlockOut {
     /// Particles per step [t][b][i] and their normalised log-weights, when kept.
     pub particles: Vec<Vec<[f32; 3]>>,
     pub log_weights: Vec<Vec<f32>>,
+    /// Effective sample size 1 / sum w^2 of the normalised weights per (trajectory, step).
+    pub ess: Vec<f64>,
 }
 
 /// Reusable buffers of a block.
@@ -429,9 +440,20 @@ fn run_filter<F: Real>(
             flag: vec![0; bk],
         };
         if t == 0 {
-            for b in 0..bk {
+            for (b, &tr) in blk.trajs.iter().enumerate() {
                 for i in 0..n {
-                    let x0 = init_particle(data, &rng, b, i);
+                    let x0 = match blk.init_std {
+                        Some(sd) => {
+                            let (s0, mut z) = (data.state(tr, 0), [0f32; 3]);
+                            rng.normals(STREAM_PRIOR, 1, b as u32, i as u32, &mut z);
+                            [
+                                s0[0] + sd[0] * z[0],
+                                s0[1] + sd[1] * z[1],
+                                wrap_angle(s0[2] + sd[2] * z[2]),
+                            ]
+                        }
+                        None => init_particle(data, &rng, b, i),
+                    };
                     for k in 0..3 {
                         s.x[(b * n + i) * 3 + k] = F::f(x0[k]);
                     }
@@ -542,6 +564,13 @@ fn run_filter<F: Real>(
     let unit = norm.step_len as f64;
     let mut dxh4 = vec![vec![F::zero(); bk * 4]; t_len];
     out.xhat = vec![[0.0; 3]; bk * t_len];
+    out.ess = vec![0.0; bk * t_len];
+    // dL/du of the mixture NLL per step (u: the unnormalised log-weights)
+    let mut dnll = if want_grad && w.nll_std.is_some() {
+        vec![vec![F::zero(); bn]; t_len]
+    } else {
+        vec![]
+    };
     let mut sup = 0.0;
     for (b, &tr) in blk.trajs.iter().enumerate() {
         for t in 0..t_len {
@@ -549,8 +578,36 @@ fn run_filter<F: Real>(
             let (c, sn) = (h[2].to64(), h[3].to64());
             let om = sn.atan2(c);
             out.xhat[b * t_len + t] = [h[0].to64(), h[1].to64(), om];
+            let lw = &tape[t].lw[b * n..(b + 1) * n];
+            out.ess[b * t_len + t] = 1.0 / lw.iter().map(|v| (2.0 * v.to64()).exp()).sum::<f64>();
             let labelled = blk.mask.is_some_and(|m| m[tr * t_len + t]);
-            if labelled && blk.n_lab_all > 0 {
+            if let (true, true, Some([sp, sh])) = (labelled, blk.n_lab_all > 0, w.nll_std) {
+                // -log sum_i W_i N(x*; x_i, diag(sp^2, sp^2, sh^2)), heading difference wrapped
+                let st = data.state(tr, t);
+                let x = &tape[t].x[b * n * 3..(b + 1) * n * 3];
+                let c0 = -(2.0 * std::f64::consts::PI * sp * sp).ln()
+                    - 0.5 * (2.0 * std::f64::consts::PI * sh * sh).ln();
+                let a: Vec<f64> = (0..n)
+                    .map(|i| {
+                        let dx = x[i * 3].to64() - st[0] as f64;
+                        let dy = x[i * 3 + 1].to64() - st[1] as f64;
+                        let dh = wrap64(x[i * 3 + 2].to64() - st[2] as f64);
+                        lw[i].to64() + c0
+                            - 0.5 * ((dx * dx + dy * dy) / (sp * sp) + dh * dh / (sh * sh))
+                    })
+                    .collect();
+                let m = a.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let lse = m + a.iter().map(|v| (v - m).exp()).sum::<f64>().ln();
+                sup += -lse / blk.n_lab_all as f64;
+                if want_grad && w.sup != 0.0 {
+                    // d/du_i of -logsumexp(u + log N) + logsumexp(u) = W_i - gamma_i
+                    let k = w.sup / blk.n_lab_all as f64;
+                    let g = &mut dnll[t][b * n..(b + 1) * n];
+                    for i in 0..n {
+                        g[i] = F::c(k * (lw[i].to64().exp() - (a[i] - lse).exp()));
+                    }
+                }
+            } else if labelled && blk.n_lab_all > 0 {
                 let st = data.state(tr, t);
                 let e = [
                     (h[0].to64() - st[0] as f64) / unit,
@@ -690,6 +747,11 @@ fn run_filter<F: Real>(
             normalise::bwd(
                 n, 4, &s.lw, &s.f4, &dxh4[t], &dlogz, &mut dx4, &dlw, &mut du,
             );
+            if let Some(g) = dnll.get(t) {
+                for (a, &v) in du.iter_mut().zip(g) {
+                    *a += v;
+                }
+            }
             for (g, &v) in glogr[t].iter_mut().zip(&du) {
                 *g += v;
             }
@@ -796,6 +858,7 @@ mod tests {
         w: &LossWeights,
         p: &[f64],
         grad: bool,
+        init_std: Option<[f32; 3]>,
     ) -> (f64, Vec<f64>) {
         let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
         let blk = Block {
@@ -807,6 +870,7 @@ mod tests {
             seed: 5,
             traj0: 0,
             dropout_seed: Some(11),
+            init_std,
         };
         let mut g = vec![0.0; p.len()];
         let mut ws = Workspace::default();
@@ -826,10 +890,14 @@ mod tests {
     }
 
     fn check(cfg: &DpfConfig, w: &LossWeights) {
+        check_with(cfg, w, None)
+    }
+
+    fn check_with(cfg: &DpfConfig, w: &LossWeights, init: Option<[f32; 3]>) {
         let (net, norm, data, p) = tiny();
-        let (l0, g) = loss_grad(&net, &norm, &data, cfg, w, &p, true);
+        let (l0, g) = loss_grad(&net, &norm, &data, cfg, w, &p, true, init);
         assert!(l0.is_finite());
-        let (l1, _) = loss_grad(&net, &norm, &data, cfg, w, &p, false);
+        let (l1, _) = loss_grad(&net, &norm, &data, cfg, w, &p, false, init);
         assert_eq!(
             l0, l1,
             "the loss does not depend on whether the gradient is taken"
@@ -842,8 +910,8 @@ mod tests {
                 let (mut a, mut b) = (p.clone(), p.clone());
                 a[k] += h;
                 b[k] -= h;
-                let la = loss_grad(&net, &norm, &data, cfg, w, &a, false).0;
-                let lb = loss_grad(&net, &norm, &data, cfg, w, &b, false).0;
+                let la = loss_grad(&net, &norm, &data, cfg, w, &a, false, init).0;
+                let lb = loss_grad(&net, &norm, &data, cfg, w, &b, false, init).0;
                 let fd = (la - lb) / (2.0 * h);
                 let tol = 1e-5 * (1.0 + fd.abs().max(g[k].abs()));
                 assert!(
@@ -874,6 +942,7 @@ mod tests {
             elbo: 0.5,
             pl: 0.0,
             ae: 0.3,
+            nll_std: None,
         };
         check(&cfg, &w);
     }
@@ -895,7 +964,30 @@ mod tests {
             elbo: 0.0,
             pl: 1.0,
             ae: 0.0,
+            nll_std: None,
         };
         check(&cfg, &w);
+    }
+
+    /// The mixture NLL as the supervised term (its gradient through the log-weights and soft
+    /// resampling), particles started around the true pose as on subsequences.
+    #[test]
+    fn mixture_nll_gradient_matches_finite_differences() {
+        let cfg = DpfConfig {
+            particles: 6,
+            kappa: 1.0,
+            alpha: 0.5,
+            pl_block: 2,
+            dropout: 0.2,
+            gpu: false,
+        };
+        let w = LossWeights {
+            sup: 1.0,
+            elbo: 0.2,
+            pl: 0.0,
+            ae: 0.0,
+            nll_std: Some([40.0, 0.5]),
+        };
+        check_with(&cfg, &w, Some([30.0, 30.0, 0.4]));
     }
 }

@@ -32,6 +32,7 @@ mod geometry;
 pub mod group;
 mod io;
 pub mod model;
+pub mod pretrain;
 pub mod render;
 mod rng;
 mod sim;

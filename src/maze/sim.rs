@@ -134,6 +134,34 @@ impl MazeDataset {
         }
     }
 
+    /// Steps `starts[i] .. starts[i] + len` of every trajectory i as a data set of
+    /// `len`-step trajectories (random subsequences for training).
+    pub fn windows(&self, starts: &[usize], len: usize) -> MazeDataset {
+        assert_eq!(starts.len(), self.n_traj);
+        assert!(len >= 1 && starts.iter().all(|&s| s + len <= self.t_len));
+        let ks = || {
+            starts
+                .iter()
+                .enumerate()
+                .flat_map(move |(i, &s)| (0..len).map(move |t| i * self.t_len + s + t))
+        };
+        let img = |v: &[u8], n: usize| -> Vec<u8> {
+            ks().flat_map(|k| v[k * n..(k + 1) * n].iter().copied()).collect()
+        };
+        MazeDataset {
+            maze: self.maze.clone(),
+            n_traj: self.n_traj,
+            t_len: len,
+            seed: self.seed,
+            options: self.options,
+            states: ks().map(|k| self.states[k]).collect(),
+            actions: ks().map(|k| self.actions[k]).collect(),
+            actions_true: ks().map(|k| self.actions_true[k]).collect(),
+            images: img(&self.images, NOISY_LEN),
+            images_clean: self.images_clean.as_ref().map(|v| img(v, CLEAN_LEN)),
+        }
+    }
+
     /// Consecutive train/validation/test split in the paper's 900:100:1000
     /// proportions (exact for 2000 trajectories).
     pub fn split(&self) -> (MazeDataset, MazeDataset, MazeDataset) {

@@ -93,6 +93,7 @@ impl MazeMethod {
                 0.0
             },
             ae: if self.uses_ae() { ae } else { 0.0 },
+            nll_std: None,
         }
     }
 }
@@ -112,6 +113,76 @@ pub struct MazeTrainConfig {
     /// Trajectories per parallel block (memory: about 10 MB per trajectory of 100 steps and
     /// 100 particles while training).
     pub block: usize,
+    /// How the filter is trained beyond the paper's recipe (all off by default).
+    #[serde(default)]
+    pub recipe: MazeRecipe,
+}
+
+/// Training choices beyond the paper's recipe (full trajectories, the MSE of the estimate, a
+/// constant learning rate); the default is the paper's.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MazeRecipe {
+    /// Train on a random subsequence of this many steps of every trajectory, drawn anew each
+    /// epoch, its particles started around the true pose of its first step (`window_init_std`);
+    /// 0: whole trajectories from global localisation.
+    pub window: usize,
+    /// Standard deviations (x, y, heading) of the initial particles of a subsequence.
+    pub window_init_std: [f32; 3],
+    /// Adam steps of measurement-model pretraining on (image, pose) pairs before the
+    /// end-to-end training (`maze::pretrain`); 0: none.
+    pub pretrain_steps: usize,
+    /// Supervised loss: the negative log of a Gaussian mixture over the particles with these
+    /// standard deviations (position, heading) instead of the MSE of the estimate.
+    pub nll_std: Option<[f64; 2]>,
+    /// Cosine decay of the learning rate from `lr` to this over the training; `None`: constant.
+    pub lr_min: Option<f64>,
+}
+
+impl Default for MazeRecipe {
+    fn default() -> Self {
+        MazeRecipe {
+            window: 0,
+            window_init_std: [30.0, 30.0, 0.3],
+            pretrain_steps: 0,
+            nll_std: None,
+            lr_min: None,
+        }
+    }
+}
+
+impl MazeRecipe {
+    pub fn is_default(&self) -> bool {
+        *self == MazeRecipe::default()
+    }
+    /// One line naming the choices that differ from the paper's recipe.
+    pub fn describe(&self) -> String {
+        let mut v = Vec::new();
+        if self.window > 0 {
+            let s = self.window_init_std;
+            v.push(format!(
+                "{}-step subsequences (start std {} {} {})",
+                self.window, s[0], s[1], s[2]
+            ));
+        }
+        if self.pretrain_steps > 0 {
+            v.push(format!(
+                "{} measurement-model pretraining steps",
+                self.pretrain_steps
+            ));
+        }
+        if let Some([a, b]) = self.nll_std {
+            v.push(format!("mixture NLL supervision (std {a}, {b})"));
+        }
+        if let Some(m) = self.lr_min {
+            v.push(format!("cosine learning-rate decay to {m}"));
+        }
+        if v.is_empty() {
+            "the paper's recipe".into()
+        } else {
+            v.join(", ")
+        }
+    }
 }
 
 impl Default for MazeTrainConfig {
@@ -125,6 +196,7 @@ impl Default for MazeTrainConfig {
             seed: 0,
             dpf: DpfConfig::default(),
             block: 4,
+            recipe: MazeRecipe::default(),
         }
     }
 }
@@ -236,6 +308,7 @@ pub fn estimate(
                 seed,
                 traj0: trajs[0],
                 dropout_seed: None,
+                init_std: None,
             };
             let w = LossWeights::default();
             POOL.with_cfg(dpf, |ws| {
@@ -356,12 +429,32 @@ pub fn train_on(
     if !mask.iter().any(|&m| m) {
         return Err("the training set has no labelled step".into());
     }
+    let rc = &cfg.recipe;
+    if rc.window > train.t_len {
+        return Err(format!(
+            "subsequence length {} exceeds the training trajectories' {} steps",
+            rc.window, train.t_len
+        ));
+    }
     let start = std::time::Instant::now();
-    let w = method.weights(cfg.lambda, cfg.ae_weight);
-    let p32 = net.init_params(cfg.seed);
+    let mut w = method.weights(cfg.lambda, cfg.ae_weight);
+    w.nll_std = rc.nll_std;
+    let mut p32 = net.init_params(cfg.seed);
+    if rc.pretrain_steps > 0 {
+        super::pretrain::pretrain(
+            net,
+            &mut p32,
+            norm,
+            train,
+            rc.pretrain_steps,
+            cfg.lr,
+            cfg.seed,
+        )?;
+    }
     let mut p: Vec<f64> = p32.iter().map(|&v| v as f64).collect();
     let mut pf = p32;
     let mut adam = Adam::new(p.len(), cfg.lr);
+    let total_steps = (cfg.epochs * train.n_traj.div_ceil(cfg.batch.max(1))).max(1) as f64;
     let eval = |pf: &[f32]| evaluate(net, pf, norm, val, &cfg.dpf, cfg.block, EVAL_SEED);
     let v0 = eval(&pf)?;
     let mut best = (0usize, v0, pf.clone());
@@ -376,9 +469,32 @@ pub fn train_on(
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0bad_5eed);
     let mut last = LossParts::default();
     let mut step = 0u64;
-    let t_len = train.t_len;
+    let windowed = rc.window > 0 && rc.window < train.t_len;
     for epoch in 1..=cfg.epochs {
         order.shuffle(&mut rng);
+        // this epoch's subsequences (and their labels), or the whole trajectories
+        let owned = windowed.then(|| {
+            use rand::Rng;
+            let starts: Vec<usize> = (0..train.n_traj)
+                .map(|_| rng.gen_range(0..=train.t_len - rc.window))
+                .collect();
+            let m: Vec<bool> = starts
+                .iter()
+                .enumerate()
+                .flat_map(|(i, &s)| {
+                    mask[i * train.t_len + s..i * train.t_len + s + rc.window]
+                        .iter()
+                        .copied()
+                })
+                .collect();
+            (train.windows(&starts, rc.window), m)
+        });
+        let (data, mask): (&MazeDataset, &[bool]) = match &owned {
+            Some((d, m)) => (d, m),
+            None => (train, mask),
+        };
+        let t_len = data.t_len;
+        let init_std = windowed.then_some(rc.window_init_std);
         let (mut sum, mut cnt) = (0.0, 0usize);
         for batch in order.chunks(cfg.batch.max(1)) {
             step += 1;
@@ -392,8 +508,12 @@ pub fn train_on(
                 })
                 .sum();
             let blocks: Vec<&[usize]> = batch.chunks(cfg.block.max(1)).collect();
+            if let Some(lo) = rc.lr_min {
+                let f = (step - 1) as f64 / total_steps;
+                adam.lr = lo + 0.5 * (cfg.lr - lo) * (1.0 + (std::f64::consts::PI * f).cos());
+            }
             let block_of = |k: usize| Block {
-                data: train,
+                data,
                 trajs: blocks[k],
                 mask: Some(mask),
                 b_all: batch.len(),
@@ -401,6 +521,7 @@ pub fn train_on(
                 seed: cfg.seed.wrapping_mul(1_000_003).wrapping_add(step),
                 traj0: k * cfg.block.max(1),
                 dropout_seed: Some((cfg.seed << 32) ^ step.wrapping_mul(0x9e37_79b9) ^ k as u64),
+                init_std,
             };
             let parts: Vec<Result<(LossParts, Vec<f32>), String>> = match stage.as_mut() {
                 Some(st) => blocks

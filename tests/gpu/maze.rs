@@ -478,6 +478,7 @@ fn every_loss() -> sdpf::maze::dpf::LossWeights {
         elbo: 0.5,
         pl: 0.3,
         ae: 0.1,
+        nll_std: None,
     }
 }
 
@@ -503,6 +504,7 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
         seed: 5,
         traj0: 1,
         dropout_seed: Some(11),
+        init_std: None,
     };
     let cfg = DpfConfig {
         particles: 100,
@@ -816,6 +818,7 @@ fn maze_group_blocks_match_blocks_alone() {
         seed: 5 + 100 * r as u64,
         traj0: 2 * k,
         dropout_seed: Some(11 + r as u64),
+        init_std: None,
     };
     let nblocks = |r: usize| if r == 2 { 1 } else { 2 };
     let result = |o: BlockOut, g: Vec<f32>| (o.loss, o.xhat, g);
