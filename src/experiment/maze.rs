@@ -281,6 +281,10 @@ pub struct MazeRunResult {
     /// Test position RMSE over trajectories at each step.
     #[serde(default)]
     pub test_pos_by_step: Vec<f64>,
+    /// Mean over test trajectories of the weights' effective sample size at each step (how
+    /// sharply the likelihood tells the particles apart: N for uniform weights, 1 for one).
+    #[serde(default)]
+    pub test_ess_by_step: Vec<f64>,
     pub labels: usize,
     pub seconds: f64,
     pub curve: Vec<MazeCurvePoint>,
@@ -516,13 +520,18 @@ pub fn run_sweep_with(
     let max_ratio = cfg.ratios.iter().copied().fold(0.0, f64::max);
     // on the GPU path the runs of a group train through one multi-run stage
     // (maze::group); the member leaves the group when its training ends, before the test
-    let train_one =
-        |key: &MazeRunKey, member: Option<Member>| -> Result<(MazeRunResult, Vec<f32>), String> {
-            let start = std::time::Instant::now();
-            let mut member = member;
-            let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
-            let tc = cfg.train_config(key);
-            let res = mtrain::train_on(
+    let train_one = |key: &MazeRunKey,
+                     member: Option<Member>|
+     -> Result<(MazeRunResult, Vec<f32>), String> {
+        let start = std::time::Instant::now();
+        let mut member = member;
+        let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
+        let tc = cfg.train_config(key);
+        // one line per epoch, for following a long run (`tail -f`)
+        let log_path = out.join("runs").join(format!("{}.epochs.log", key.id()));
+        let mut log =
+            std::fs::File::create(&log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
+        let res = mtrain::train_on(
                 &net,
                 &norm,
                 &train,
@@ -530,30 +539,45 @@ pub fn run_sweep_with(
                 &mask,
                 key.method,
                 &tc,
-                &mut |_| {},
+                &mut |pt| {
+                    use std::io::Write;
+                    // the log is for watching only: a failed write loses nothing
+                    let _ = writeln!(
+                        log,
+                        "epoch {:>4}  train loss {:>10.4}  val position RMSE {:>7.2} (last step {:>7.2})  heading {:.3}  {:>7.1} s",
+                        pt.epoch,
+                        pt.train_loss,
+                        pt.val.pos_rmse,
+                        pt.val.pos_rmse_last,
+                        pt.val.heading_rmse,
+                        pt.seconds
+                    );
+                },
                 member.as_mut().map(|m| m as &mut dyn Stage),
             )
             .map_err(|e| format!("run {}: {e}", key.id()))?;
-            drop(member);
-            let xhat = mtrain::estimate(&net, &res.params, &norm, &test, &dpf, block, EVAL_SEED)
+        drop(member);
+        let (xhat, ess) =
+            mtrain::estimate_with_ess(&net, &res.params, &norm, &test, &dpf, block, EVAL_SEED)
                 .map_err(|e| format!("run {} (test): {e}", key.id()))?;
-            let (test_m, by_step) = (
-                metrics(&xhat, &test),
-                mtrain::pos_rmse_by_step(&xhat, &test),
-            );
-            let r = MazeRunResult {
-                key: *key,
-                initial_val: res.curve[0].val,
-                best_val: res.best_val,
-                best_epoch: res.best_epoch,
-                test: test_m,
-                test_pos_by_step: by_step,
-                labels: mask.iter().filter(|&&m| m).count(),
-                seconds: start.elapsed().as_secs_f64(),
-                curve: res.curve,
-            };
-            Ok((r, res.params))
+        let (test_m, by_step) = (
+            metrics(&xhat, &test),
+            mtrain::pos_rmse_by_step(&xhat, &test),
+        );
+        let r = MazeRunResult {
+            key: *key,
+            initial_val: res.curve[0].val,
+            best_val: res.best_val,
+            best_epoch: res.best_epoch,
+            test: test_m,
+            test_pos_by_step: by_step,
+            test_ess_by_step: mtrain::mean_by_step(&ess, test.t_len),
+            labels: mask.iter().filter(|&&m| m).count(),
+            seconds: start.elapsed().as_secs_f64(),
+            curve: res.curve,
         };
+        Ok((r, res.params))
+    };
     let mut runs: Vec<Option<MazeRunResult>> = vec![None; total];
     let mut done = 0;
     let mut todo = Vec::new();
@@ -696,6 +720,7 @@ mod tests {
             best_epoch: 1,
             test: m(test),
             test_pos_by_step: vec![],
+            test_ess_by_step: vec![],
             labels: 1,
             seconds: 0.0,
             curve: vec![MazeCurvePoint {

@@ -90,7 +90,10 @@ pub fn pair_loss<F: Real>(
             &mut w.cos[j * rows..(j + 1) * rows],
         );
         cosine_loglik(o, &w.st.s[..rows * ENC], lr, c);
-        let m = lr.iter().map(|v| v.to64()).fold(f64::NEG_INFINITY, f64::max);
+        let m = lr
+            .iter()
+            .map(|v| v.to64())
+            .fold(f64::NEG_INFINITY, f64::max);
         let z: f64 = lr.iter().map(|v| (v.to64() - m).exp()).sum();
         loss += -(lr[j].to64() - m - z.ln());
         for v in lr.iter_mut() {
@@ -152,7 +155,9 @@ pub fn pretrain(
         let mut g = vec![0f32; p.len()];
         let l = pair_loss(net, p, norm, &b, &mut w, Some(&mut g));
         if !l.is_finite() {
-            return Err(format!("measurement-model pretraining step {s}: loss is {l}"));
+            return Err(format!(
+                "measurement-model pretraining step {s}: loss is {l}"
+            ));
         }
         if let Some(k) = g.iter().position(|v| !v.is_finite()) {
             return Err(format!(

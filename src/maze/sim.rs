@@ -146,7 +146,8 @@ impl MazeDataset {
                 .flat_map(move |(i, &s)| (0..len).map(move |t| i * self.t_len + s + t))
         };
         let img = |v: &[u8], n: usize| -> Vec<u8> {
-            ks().flat_map(|k| v[k * n..(k + 1) * n].iter().copied()).collect()
+            ks().flat_map(|k| v[k * n..(k + 1) * n].iter().copied())
+                .collect()
         };
         MazeDataset {
             maze: self.maze.clone(),

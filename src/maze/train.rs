@@ -294,9 +294,22 @@ pub fn estimate(
     block: usize,
     seed: u64,
 ) -> Result<Vec<[f64; 3]>, String> {
+    Ok(estimate_with_ess(net, p, norm, data, dpf, block, seed)?.0)
+}
+
+/// `estimate` and the effective sample size of the weights per (trajectory, step).
+pub fn estimate_with_ess(
+    net: &MazeNet,
+    p: &[f32],
+    norm: &MazeNorm,
+    data: &MazeDataset,
+    dpf: &DpfConfig,
+    block: usize,
+    seed: u64,
+) -> Result<(Vec<[f64; 3]>, Vec<f64>), String> {
     let block = block.max(1);
     let idx: Vec<usize> = (0..data.n_traj).collect();
-    let parts: Vec<Result<Vec<[f64; 3]>, String>> = idx
+    let parts: Vec<Result<(Vec<[f64; 3]>, Vec<f64>), String>> = idx
         .par_chunks(block)
         .map(|trajs| {
             let blk = Block {
@@ -312,15 +325,29 @@ pub fn estimate(
             };
             let w = LossWeights::default();
             POOL.with_cfg(dpf, |ws| {
-                run_block(net, p, norm, dpf, &blk, &w, None, false, ws).map(|o| o.xhat)
+                run_block(net, p, norm, dpf, &blk, &w, None, false, ws).map(|o| (o.xhat, o.ess))
             })
         })
         .collect();
     let mut out = Vec::with_capacity(data.states.len());
+    let mut ess = Vec::with_capacity(data.states.len());
     for r in parts {
-        out.extend(r?);
+        let (x, e) = r?;
+        out.extend(x);
+        ess.extend(e);
     }
-    Ok(out)
+    Ok((out, ess))
+}
+
+/// The mean over trajectories at each step of per-(trajectory, step) values.
+pub fn mean_by_step(v: &[f64], t_len: usize) -> Vec<f64> {
+    let t_len = t_len.max(1);
+    let mut acc = vec![0.0; t_len];
+    for (k, x) in v.iter().enumerate() {
+        acc[k % t_len] += x;
+    }
+    let nt = (v.len() / t_len).max(1) as f64;
+    acc.iter().map(|a| a / nt).collect()
 }
 
 /// Metrics of the filter on a data set.
@@ -736,5 +763,76 @@ mod tests {
         .unwrap();
         let (first, best) = (r.curve[0].val.pos_rmse, r.best_val.pos_rmse);
         assert!(best < 0.9 * first, "validation RMSE {first} -> {best}");
+    }
+
+    /// The same with every recipe option on: 12-step subsequences, pretraining, the mixture
+    /// NLL and a decaying learning rate (validation runs on whole trajectories).
+    #[test]
+    fn training_with_the_recipe_lowers_the_validation_error() {
+        let maze = Maze::load("nav01").unwrap();
+        let d = simulate(&maze, 40, 60, 5, SimOptions::default());
+        let (tr, va, _) = d.split_with([30, 10, 0]);
+        let norm = MazeNorm::from_train(&tr);
+        let net = MazeNet::new();
+        let cfg = MazeTrainConfig {
+            epochs: 4,
+            batch: 2,
+            lr: 1e-3,
+            dpf: DpfConfig {
+                particles: 20,
+                ..DpfConfig::default()
+            },
+            recipe: MazeRecipe {
+                window: 12,
+                pretrain_steps: 30,
+                nll_std: Some([40.0, 0.5]),
+                lr_min: Some(1e-4),
+                ..MazeRecipe::default()
+            },
+            ..MazeTrainConfig::default()
+        };
+        let mask = label_mask(30, 60, 1.0, 0).unwrap();
+        let r = train(
+            &net,
+            &norm,
+            &tr,
+            &va,
+            &mask,
+            MazeMethod::Dbpf,
+            &cfg,
+            &mut |_| {},
+        )
+        .unwrap();
+        let (first, best) = (r.curve[0].val.pos_rmse, r.best_val.pos_rmse);
+        assert!(best < 0.9 * first, "validation RMSE {first} -> {best}");
+        let mut long = cfg.clone();
+        long.recipe.window = 61;
+        let e = train(
+            &net,
+            &norm,
+            &tr,
+            &va,
+            &mask,
+            MazeMethod::Dbpf,
+            &long,
+            &mut |_| {},
+        );
+        assert!(e.unwrap_err().contains("subsequence length 61"));
+    }
+
+    /// Subsequences hold the steps they name, images and labels included.
+    #[test]
+    fn windows_take_the_named_steps() {
+        let maze = Maze::load("nav01").unwrap();
+        let d = simulate(&maze, 3, 10, 3, SimOptions::default());
+        let w = d.windows(&[0, 4, 7], 3);
+        assert_eq!((w.n_traj, w.t_len), (3, 3));
+        for (i, s) in [0usize, 4, 7].into_iter().enumerate() {
+            for t in 0..3 {
+                assert_eq!(w.state(i, t), d.state(i, s + t));
+                assert_eq!(w.action(i, t), d.action(i, s + t));
+                assert_eq!(w.image(i, t), d.image(i, s + t));
+            }
+        }
     }
 }

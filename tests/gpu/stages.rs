@@ -175,18 +175,29 @@ fn resample_case(gpu: &mut GpuBackend, c: &Case, seed: u64, shift: f32) {
     let diff: Vec<usize> = (0..b * n).filter(|&i| ag[i] != ac[i]).collect();
     // a differing ancestor must be a floating-point tie: every CDF boundary between the two
     // choices lies within rounding of the position (exact CDF in f64; the CPU's sequential f32
-    // CDF drifts by ~1e-5 at N = 2^17)
+    // CDF drifts by ~1e-5 at N = 2^17, so at that size tens of thousands of ancestors differ:
+    // the mixture weights and their running sums are computed once per trajectory, not per
+    // differing ancestor)
+    let mut per_traj: Vec<Option<(Vec<f64>, Vec<f64>)>> = vec![None; b];
     for &i in &diff {
         let (bi, k) = (i / n, i % n);
-        let q: Vec<f64> = lw[bi * n..(bi + 1) * n]
-            .iter()
-            .map(|&l| 0.6 * (l as f64).exp() + 0.4 / n as f64)
-            .collect();
-        let tot: f64 = q.iter().sum();
+        let (q, prefix) = per_traj[bi].get_or_insert_with(|| {
+            let q: Vec<f64> = lw[bi * n..(bi + 1) * n]
+                .iter()
+                .map(|&l| 0.6 * (l as f64).exp() + 0.4 / n as f64)
+                .collect();
+            // prefix[j] = q[0] + ... + q[j - 1], summed in order (the same as q[..j].sum())
+            let mut prefix = vec![0.0f64; n + 1];
+            for j in 0..n {
+                prefix[j + 1] = prefix[j] + q[j];
+            }
+            (q, prefix)
+        });
+        let tot = prefix[n];
         let u0 = Rng::new(77).uniform(sdpf::rng::STREAM_RESAMPLE, 1, bi as u32, 0) as f64;
         let pos = (k as f64 + u0) / n as f64;
         let (lo, hi) = (ag[i].min(ac[i]) as usize, ag[i].max(ac[i]) as usize);
-        let mut c: f64 = q[..lo].iter().sum::<f64>() / tot;
+        let mut c: f64 = prefix[lo] / tot;
         for qj in &q[lo..hi] {
             c += qj / tot;
             assert!(
