@@ -330,6 +330,9 @@ struct ExpMazeArgs {
     /// Cosine decay of the learning rate to this value over the training.
     #[arg(long)]
     lr_min: Option<f64>,
+    /// Scale of the measurement log-likelihood (a temperature on the weights; 1: Wen et al.'s).
+    #[arg(long)]
+    loglik_scale: Option<f64>,
     /// cpu, or gpu: the filter's per-particle stage (motion, state encoder, cosine
     /// likelihood and their backward) on the GPU path, the rest on the CPU.
     #[arg(long, value_enum, default_value = "cpu")]
@@ -1412,6 +1415,9 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
     if a.lr_min.is_some() {
         cfg.recipe.lr_min = a.lr_min;
     }
+    if let Some(v) = a.loglik_scale {
+        cfg.loglik_scale = v;
+    }
     if a.batch_runs == 0 {
         return Err("--batch-runs must be at least 1, got 0".into());
     }
@@ -1432,10 +1438,11 @@ fn cmd_experiment_maze(a: &ExpMazeArgs) -> Result<(), String> {
         a.out.display()
     );
     println!(
-        "training: Adam {}, auto-encoder weight {}, dropout {}, {}",
+        "training: Adam {}, auto-encoder weight {}, dropout {}, log-likelihood scale {}, {}",
         cfg.lr,
         cfg.ae_weight,
         cfg.dropout,
+        cfg.loglik_scale,
         cfg.recipe.describe()
     );
     let bar = indicatif::ProgressBar::new(total as u64);

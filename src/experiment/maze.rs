@@ -50,6 +50,13 @@ pub struct MazeConfig {
     /// NLL, learning-rate decay).
     #[serde(default)]
     pub recipe: MazeRecipe,
+    /// Scale of the measurement log-likelihood (`DpfConfig::loglik_scale`).
+    #[serde(default = "one")]
+    pub loglik_scale: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl MazeConfig {
@@ -78,6 +85,7 @@ impl MazeConfig {
             gpu: false,
             test_particles: None,
             recipe: MazeRecipe::default(),
+            loglik_scale: 1.0,
         }
     }
 
@@ -114,6 +122,12 @@ impl MazeConfig {
         }
         if let Some(l) = self.lambdas.iter().find(|&&l| !(l.is_finite() && l >= 0.0)) {
             return Err(format!("lambdas must be finite and non-negative, got {l}"));
+        }
+        if !(self.loglik_scale > 0.0 && self.loglik_scale.is_finite()) {
+            return Err(format!(
+                "--loglik-scale must be positive, got {}",
+                self.loglik_scale
+            ));
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return Err(format!("learning rate must be positive, got {}", self.lr));
@@ -207,6 +221,9 @@ impl MazeConfig {
         if let Some(n) = self.test_particles {
             f["test_particles"] = n.into();
         }
+        if self.loglik_scale != 1.0 {
+            f["loglik_scale"] = self.loglik_scale.into();
+        }
         if !self.recipe.is_default() {
             f["recipe"] = serde_json::to_value(&self.recipe).expect("recipe serialises");
         }
@@ -246,6 +263,7 @@ impl MazeConfig {
             pl_block: self.pl_block,
             dropout: self.dropout,
             gpu: self.gpu,
+            loglik_scale: self.loglik_scale,
         }
     }
 }

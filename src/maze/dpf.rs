@@ -42,6 +42,14 @@ pub struct DpfConfig {
     /// where the filter runs, not part of a model, so not saved with one.
     #[serde(skip)]
     pub gpu: bool,
+    /// The measurement log-likelihood is this times the cosine score -ln(1e-8 + 1 - cos): a
+    /// temperature on how sharply the weights tell particles apart (1: Wen et al.'s).
+    #[serde(default = "one")]
+    pub loglik_scale: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl Default for DpfConfig {
@@ -53,6 +61,7 @@ impl Default for DpfConfig {
             pl_block: 10,
             dropout: 0.2,
             gpu: false,
+            loglik_scale: 1.0,
         }
     }
 }
@@ -538,6 +547,10 @@ fn run_filter<F: Real>(
                 );
             }
         }
+        if cfg.loglik_scale != 1.0 {
+            let k = F::c(cfg.loglik_scale);
+            s.logr.iter_mut().for_each(|v| *v = *v * k);
+        }
         normalise::run(
             n,
             4,
@@ -773,6 +786,10 @@ fn run_filter<F: Real>(
             }
         }
         // cosine likelihood, then the encoders over the whole block
+        if cfg.loglik_scale != 1.0 {
+            let k = F::c(cfg.loglik_scale);
+            glogr.iter_mut().flatten().for_each(|v| *v = *v * k);
+        }
         if let Some(g) = gpu.as_mut() {
             g.begin_backward()?;
             for (t, s) in tape.iter().enumerate() {
@@ -936,6 +953,7 @@ mod tests {
             pl_block: 2,
             dropout: 0.2,
             gpu: false,
+            loglik_scale: 1.0,
         };
         let w = LossWeights {
             sup: 1.0,
@@ -958,6 +976,7 @@ mod tests {
             pl_block: 2,
             dropout: 0.0,
             gpu: false,
+            loglik_scale: 1.0,
         };
         let w = LossWeights {
             sup: 0.5,
@@ -967,6 +986,14 @@ mod tests {
             nll_std: None,
         };
         check(&cfg, &w);
+        // the scale multiplies log r in the PL's score too
+        check(
+            &DpfConfig {
+                loglik_scale: 2.5,
+                ..cfg
+            },
+            &w,
+        );
     }
 
     /// The mixture NLL as the supervised term (its gradient through the log-weights and soft
@@ -980,6 +1007,7 @@ mod tests {
             pl_block: 2,
             dropout: 0.2,
             gpu: false,
+            loglik_scale: 1.0,
         };
         let w = LossWeights {
             sup: 1.0,
@@ -989,5 +1017,11 @@ mod tests {
             nll_std: Some([40.0, 0.5]),
         };
         check_with(&cfg, &w, Some([30.0, 30.0, 0.4]));
+        // with a sharper likelihood (the scale multiplies log r in the weights)
+        let sharp = DpfConfig {
+            loglik_scale: 2.5,
+            ..cfg
+        };
+        check_with(&sharp, &w, Some([30.0, 30.0, 0.4]));
     }
 }

@@ -57,6 +57,7 @@ pub fn pair_loss<F: Real>(
     net: &MazeNet,
     p: &[F],
     norm: &MazeNorm,
+    scale: f64,
     batch: &PairBatch,
     w: &mut PairWork<F>,
     grad: Option<&mut [F]>,
@@ -90,6 +91,7 @@ pub fn pair_loss<F: Real>(
             &mut w.cos[j * rows..(j + 1) * rows],
         );
         cosine_loglik(o, &w.st.s[..rows * ENC], lr, c);
+        lr.iter_mut().for_each(|v| *v = F::c(v.to64() * scale));
         let m = lr
             .iter()
             .map(|v| v.to64())
@@ -111,10 +113,10 @@ pub fn pair_loss<F: Real>(
     w.gsr.resize(rows * ENC, F::zero());
     let inv = 1.0 / k as f64;
     for j in 0..k {
-        // dL/dlogr_jr = (softmax_jr - [r == j]) / K
+        // dL/dlogr_jr = scale (softmax_jr - [r == j]) / K
         let g = &mut w.logr[j * rows..(j + 1) * rows];
         for (r, v) in g.iter_mut().enumerate() {
-            *v = F::c((v.to64() - if r == j { 1.0 } else { 0.0 }) * inv);
+            *v = F::c((v.to64() - if r == j { 1.0 } else { 0.0 }) * inv * scale);
         }
         cosine_loglik_bwd(
             &w.obs.e[j * ENC..(j + 1) * ENC],
@@ -134,12 +136,14 @@ pub fn pair_loss<F: Real>(
 }
 
 /// `steps` Adam steps of the pretraining loss on `data` (learning rate `lr`), from `p`.
+/// `scale` multiplies the scores as `DpfConfig::loglik_scale` does in the filter.
 /// Returns the mean loss of the first and the last tenth of the steps.
 pub fn pretrain(
     net: &MazeNet,
     p: &mut [f32],
     norm: &MazeNorm,
     data: &MazeDataset,
+    scale: f64,
     steps: usize,
     lr: f64,
     seed: u64,
@@ -153,7 +157,7 @@ pub fn pretrain(
     for s in 0..steps {
         let b = sample_batch(data, PRETRAIN_BATCH, &mut rng);
         let mut g = vec![0f32; p.len()];
-        let l = pair_loss(net, p, norm, &b, &mut w, Some(&mut g));
+        let l = pair_loss(net, p, norm, scale, &b, &mut w, Some(&mut g));
         if !l.is_finite() {
             return Err(format!(
                 "measurement-model pretraining step {s}: loss is {l}"
@@ -198,16 +202,16 @@ mod tests {
         let b = sample_batch(&d, 5, &mut rng);
         let mut w = PairWork::<f64>::default();
         let mut g = vec![0f64; p.len()];
-        pair_loss(&net, &p, &norm, &b, &mut w, Some(&mut g));
+        pair_loss(&net, &p, &norm, 1.7, &b, &mut w, Some(&mut g));
         let n = p.len();
         let mut checked = 0;
         for k in (0..n).step_by(n / 97 + 1) {
             let h = 1e-5;
             let mut q = p.clone();
             q[k] += h;
-            let lp = pair_loss(&net, &q, &norm, &b, &mut w, None);
+            let lp = pair_loss(&net, &q, &norm, 1.7, &b, &mut w, None);
             q[k] -= 2.0 * h;
-            let lm = pair_loss(&net, &q, &norm, &b, &mut w, None);
+            let lm = pair_loss(&net, &q, &norm, 1.7, &b, &mut w, None);
             let fd = (lp - lm) / (2.0 * h);
             if fd.abs().max(g[k].abs()) > 1e-7 {
                 checked += 1;
@@ -231,7 +235,7 @@ mod tests {
         let norm = MazeNorm::from_train(&d);
         let net = MazeNet::new();
         let mut p = net.init_params(2);
-        let (first, last) = pretrain(&net, &mut p, &norm, &d, 60, 1e-3, 4).unwrap();
+        let (first, last) = pretrain(&net, &mut p, &norm, &d, 1.0, 60, 1e-3, 4).unwrap();
         assert!(last < first - 0.3, "loss {first} -> {last}");
     }
 }

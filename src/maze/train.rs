@@ -473,6 +473,7 @@ pub fn train_on(
             &mut p32,
             norm,
             train,
+            cfg.dpf.loglik_scale,
             rc.pretrain_steps,
             cfg.lr,
             cfg.seed,

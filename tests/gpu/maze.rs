@@ -513,6 +513,7 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
         pl_block: 3,
         dropout: 0.2,
         gpu: false,
+        loglik_scale: 1.0,
     };
     let w = every_loss();
     let run = |ws: &mut Workspace<f32>| {
@@ -803,6 +804,7 @@ fn maze_group_blocks_match_blocks_alone() {
         pl_block: 3,
         dropout: 0.2,
         gpu: true,
+        loglik_scale: 1.0,
     };
     let w = every_loss();
     let ps: Vec<Vec<f32>> = (0..3)
