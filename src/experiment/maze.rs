@@ -174,7 +174,12 @@ impl MazeConfig {
                 ));
             }
         }
-        if self.recipe.window_init_std.iter().any(|v| !(*v >= 0.0)) {
+        if self
+            .recipe
+            .window_init_std
+            .iter()
+            .any(|v| v.is_nan() || *v < 0.0)
+        {
             return Err(format!(
                 "subsequence start standard deviations must be non-negative, got {:?}",
                 self.recipe.window_init_std

@@ -549,7 +549,7 @@ fn run_filter<F: Real>(
         }
         if cfg.loglik_scale != 1.0 {
             let k = F::c(cfg.loglik_scale);
-            s.logr.iter_mut().for_each(|v| *v = *v * k);
+            s.logr.iter_mut().for_each(|v| *v *= k);
         }
         normalise::run(
             n,
@@ -788,7 +788,7 @@ fn run_filter<F: Real>(
         // cosine likelihood, then the encoders over the whole block
         if cfg.loglik_scale != 1.0 {
             let k = F::c(cfg.loglik_scale);
-            glogr.iter_mut().flatten().for_each(|v| *v = *v * k);
+            glogr.iter_mut().flatten().for_each(|v| *v *= k);
         }
         if let Some(g) = gpu.as_mut() {
             g.begin_backward()?;

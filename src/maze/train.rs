@@ -297,6 +297,9 @@ pub fn estimate(
     Ok(estimate_with_ess(net, p, norm, data, dpf, block, seed)?.0)
 }
 
+/// Estimates and effective sample sizes, per (trajectory, step).
+type EstimateEss = (Vec<[f64; 3]>, Vec<f64>);
+
 /// `estimate` and the effective sample size of the weights per (trajectory, step).
 pub fn estimate_with_ess(
     net: &MazeNet,
@@ -306,10 +309,10 @@ pub fn estimate_with_ess(
     dpf: &DpfConfig,
     block: usize,
     seed: u64,
-) -> Result<(Vec<[f64; 3]>, Vec<f64>), String> {
+) -> Result<EstimateEss, String> {
     let block = block.max(1);
     let idx: Vec<usize> = (0..data.n_traj).collect();
-    let parts: Vec<Result<(Vec<[f64; 3]>, Vec<f64>), String>> = idx
+    let parts: Vec<Result<EstimateEss, String>> = idx
         .par_chunks(block)
         .map(|trajs| {
             let blk = Block {
