@@ -358,7 +358,8 @@ fn summary_md(rep: &MazeReport, notes: &[String]) -> String {
     let _ = writeln!(
         s,
         "Backend `{}`, version {}, {} runs, {} seeds, wall time {:.1} s. Maze {}, {:?} train/val/test \
-         trajectories of {} steps, {} particles, {} epochs, batch {}, Adam lr {}, AE weight {}.\n",
+         trajectories of {} steps, {} particles ({} at test), {} epochs, batch {}, Adam lr {}, AE \
+         weight {}, dropout {}, log-likelihood scale {}; {}.\n",
         rep.backend,
         rep.version,
         rep.runs.len(),
@@ -368,10 +369,14 @@ fn summary_md(rep: &MazeReport, notes: &[String]) -> String {
         c.split,
         c.steps,
         c.particles,
+        c.test_particles.unwrap_or(c.particles),
         c.epochs,
         c.batch,
         c.lr,
-        c.ae_weight
+        c.ae_weight,
+        c.dropout,
+        c.loglik_scale,
+        c.recipe.describe()
     );
     let _ = writeln!(
         s,
