@@ -1,5 +1,6 @@
 //! Pretraining the measurement model on (image, pose) pairs before end-to-end training (as
-//! Jonschkowski et al. 2018 train theirs): each image of a batch of K random steps is scored
+//! Jonschkowski et al. 2018 train theirs): each image of a batch of K random labelled steps
+//! is scored
 //! by the cosine likelihood against 2K poses, the K true poses of the batch and the same K
 //! positions with random headings, and the loss is the cross-entropy of its own pose under
 //! the softmax over the 2K scores. That is the filter's weighting step with the batch's poses
@@ -21,13 +22,20 @@ pub struct PairBatch {
     pub poses: Vec<[f32; 3]>,
 }
 
-/// A batch of `k` random steps of `data`: their images, their true poses, then the same
-/// positions with headings drawn uniformly.
-pub fn sample_batch(data: &MazeDataset, k: usize, rng: &mut impl Rng) -> PairBatch {
+/// A batch of `k` steps drawn uniformly from the steps `mask` marks (over i * t_len + t, at
+/// least one): their images, their true poses, then the same positions with headings drawn
+/// uniformly. Steps are drawn uniformly from all and redrawn until labelled (so with every
+/// step labelled the draws do not depend on the mask; 1000 tries per step at 0.1% labels).
+pub fn sample_batch(data: &MazeDataset, mask: &[bool], k: usize, rng: &mut impl Rng) -> PairBatch {
     let mut images = Vec::with_capacity(k * IMG);
     let mut poses = Vec::with_capacity(2 * k);
     for _ in 0..k {
-        let (i, t) = (rng.gen_range(0..data.n_traj), rng.gen_range(0..data.t_len));
+        let (i, t) = loop {
+            let (i, t) = (rng.gen_range(0..data.n_traj), rng.gen_range(0..data.t_len));
+            if mask[data.index(i, t)] {
+                break (i, t);
+            }
+        };
         images.extend_from_slice(data.image(i, t));
         poses.push(data.state(i, t));
     }
@@ -135,7 +143,8 @@ pub fn pair_loss<F: Real>(
     loss
 }
 
-/// `steps` Adam steps of the pretraining loss on `data` (learning rate `lr`), from `p`.
+/// `steps` Adam steps of the pretraining loss on the labelled steps of `data` (`mask` over
+/// i * t_len + t: only poses the training may see), learning rate `lr`, from `p`.
 /// `scale` multiplies the scores as `DpfConfig::loglik_scale` does in the filter.
 /// Returns the mean loss of the first and the last tenth of the steps.
 pub fn pretrain(
@@ -143,11 +152,16 @@ pub fn pretrain(
     p: &mut [f32],
     norm: &MazeNorm,
     data: &MazeDataset,
+    mask: &[bool],
     scale: f64,
     steps: usize,
     lr: f64,
     seed: u64,
 ) -> Result<(f64, f64), String> {
+    assert_eq!(mask.len(), data.n_traj * data.t_len, "label mask shape");
+    if !mask.iter().any(|&m| m) {
+        return Err("measurement-model pretraining needs at least one labelled step".into());
+    }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x9e7a_a1a5);
     let mut p64: Vec<f64> = p.iter().map(|&v| v as f64).collect();
     let mut adam = Adam::new(p.len(), lr);
@@ -155,7 +169,7 @@ pub fn pretrain(
     let tenth = (steps / 10).max(1);
     let (mut first, mut last) = (0.0, 0.0);
     for s in 0..steps {
-        let b = sample_batch(data, PRETRAIN_BATCH, &mut rng);
+        let b = sample_batch(data, mask, PRETRAIN_BATCH, &mut rng);
         let mut g = vec![0f32; p.len()];
         let l = pair_loss(net, p, norm, scale, &b, &mut w, Some(&mut g));
         if !l.is_finite() {
@@ -199,7 +213,7 @@ mod tests {
         let net = MazeNet::new();
         let p: Vec<f64> = net.init_params(3).iter().map(|&v| v as f64).collect();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let b = sample_batch(&d, 5, &mut rng);
+        let b = sample_batch(&d, &[true; 12], 5, &mut rng);
         let mut w = PairWork::<f64>::default();
         let mut g = vec![0f64; p.len()];
         pair_loss(&net, &p, &norm, 1.7, &b, &mut w, Some(&mut g));
@@ -235,7 +249,27 @@ mod tests {
         let norm = MazeNorm::from_train(&d);
         let net = MazeNet::new();
         let mut p = net.init_params(2);
-        let (first, last) = pretrain(&net, &mut p, &norm, &d, 1.0, 60, 1e-3, 4).unwrap();
+        let (first, last) =
+            pretrain(&net, &mut p, &norm, &d, &[true; 160], 1.0, 60, 1e-3, 4).unwrap();
         assert!(last < first - 0.3, "loss {first} -> {last}");
+    }
+
+    /// Pretraining sees the poses of labelled steps only: every drawn pose is one of them.
+    #[test]
+    fn batches_draw_labelled_steps_only() {
+        let maze = Maze::load("nav01").unwrap();
+        let d = simulate(&maze, 3, 10, 5, SimOptions::default());
+        let steps = [4usize, 17, 29];
+        let mask: Vec<bool> = (0..30).map(|k| steps.contains(&k)).collect();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let b = sample_batch(&d, &mask, 40, &mut rng);
+        for s in &b.poses[..40] {
+            assert!(steps.iter().any(|&k| d.states[k] == *s), "{s:?}");
+        }
+        let norm = MazeNorm::from_train(&d);
+        let net = MazeNet::new();
+        let mut p = net.init_params(1);
+        let e = pretrain(&net, &mut p, &norm, &d, &[false; 30], 1.0, 5, 1e-3, 1);
+        assert!(e.unwrap_err().contains("labelled step"));
     }
 }

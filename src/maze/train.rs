@@ -476,6 +476,7 @@ pub fn train_on(
             &mut p32,
             norm,
             train,
+            mask,
             cfg.dpf.loglik_scale,
             rc.pretrain_steps,
             cfg.lr,
