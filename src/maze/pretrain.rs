@@ -1,7 +1,6 @@
 //! Pretraining the measurement model on (image, pose) pairs before end-to-end training (as
 //! Jonschkowski et al. 2018 train theirs): each image of a batch of K random labelled steps
-//! is scored
-//! by the cosine likelihood against 2K poses, the K true poses of the batch and the same K
+//! is scored by the cosine likelihood against 2K poses, the K true poses of the batch and the same K
 //! positions with random headings, and the loss is the cross-entropy of its own pose under
 //! the softmax over the 2K scores. That is the filter's weighting step with the batch's poses
 //! as particles, so it teaches the encoders to tell the right pose from nearby wrong ones
