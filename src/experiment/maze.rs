@@ -51,12 +51,8 @@ pub struct MazeConfig {
     #[serde(default)]
     pub recipe: MazeRecipe,
     /// Scale of the measurement log-likelihood (`DpfConfig::loglik_scale`).
-    #[serde(default = "one")]
+    #[serde(default = "crate::maze::dpf::one")]
     pub loglik_scale: f64,
-}
-
-fn one() -> f64 {
-    1.0
 }
 
 impl MazeConfig {
@@ -160,30 +156,6 @@ impl MazeConfig {
         }
         if self.data.is_none() && self.steps == 0 {
             return Err("trajectories need at least one step".into());
-        }
-        if self.data.is_none() && self.recipe.window > self.steps {
-            return Err(format!(
-                "subsequence length {} exceeds the trajectories' {} steps",
-                self.recipe.window, self.steps
-            ));
-        }
-        if let Some([a, b]) = self.recipe.nll_std {
-            if !(a > 0.0 && b > 0.0 && a.is_finite() && b.is_finite()) {
-                return Err(format!(
-                    "mixture NLL standard deviations must be positive, got {a}, {b}"
-                ));
-            }
-        }
-        if self
-            .recipe
-            .window_init_std
-            .iter()
-            .any(|v| v.is_nan() || *v < 0.0)
-        {
-            return Err(format!(
-                "subsequence start standard deviations must be non-negative, got {:?}",
-                self.recipe.window_init_std
-            ));
         }
         Ok(())
     }
@@ -522,6 +494,8 @@ pub fn run_sweep_with(
     for &r in &cfg.ratios {
         label_mask(train.n_traj, train.t_len, r, 0)?;
     }
+    // the recipe against the data now, not in the first run after the untrained evaluation
+    cfg.recipe.check(train.t_len)?;
     let store = RunStore::new(out, cfg.fingerprint())?;
     let models = out.join("models");
     std::fs::create_dir_all(&models).map_err(|e| format!("{}: {e}", models.display()))?;
@@ -543,18 +517,17 @@ pub fn run_sweep_with(
     let max_ratio = cfg.ratios.iter().copied().fold(0.0, f64::max);
     // on the GPU path the runs of a group train through one multi-run stage
     // (maze::group); the member leaves the group when its training ends, before the test
-    let train_one = |key: &MazeRunKey,
-                     member: Option<Member>|
-     -> Result<(MazeRunResult, Vec<f32>), String> {
-        let start = std::time::Instant::now();
-        let mut member = member;
-        let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
-        let tc = cfg.train_config(key);
-        // one line per epoch, for following a long run (`tail -f`)
-        let log_path = out.join("runs").join(format!("{}.epochs.log", key.id()));
-        let mut log =
-            std::fs::File::create(&log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
-        let res = mtrain::train_on(
+    let train_one =
+        |key: &MazeRunKey, member: Option<Member>| -> Result<(MazeRunResult, Vec<f32>), String> {
+            let start = std::time::Instant::now();
+            let mut member = member;
+            let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
+            let tc = cfg.train_config(key);
+            // one line per epoch, for following a long run (`tail -f`)
+            let log_path = out.join("runs").join(format!("{}.epochs.log", key.id()));
+            let mut log = std::fs::File::create(&log_path)
+                .map_err(|e| format!("{}: {e}", log_path.display()))?;
+            let res = mtrain::train_on(
                 &net,
                 &norm,
                 &train,
@@ -567,7 +540,8 @@ pub fn run_sweep_with(
                     // the log is for watching only: a failed write loses nothing
                     let _ = writeln!(
                         log,
-                        "epoch {:>4}  train loss {:>10.4}  val position RMSE {:>7.2} (last step {:>7.2})  heading {:.3}  {:>7.1} s",
+                        "epoch {:>4}  train loss {:>10.4}  val position RMSE {:>7.2} \
+                         (last step {:>7.2})  heading {:.3}  {:>7.1} s",
                         pt.epoch,
                         pt.train_loss,
                         pt.val.pos_rmse,
@@ -579,28 +553,28 @@ pub fn run_sweep_with(
                 member.as_mut().map(|m| m as &mut dyn Stage),
             )
             .map_err(|e| format!("run {}: {e}", key.id()))?;
-        drop(member);
-        let (xhat, ess) =
-            mtrain::estimate_with_ess(&net, &res.params, &norm, &test, &dpf, block, EVAL_SEED)
-                .map_err(|e| format!("run {} (test): {e}", key.id()))?;
-        let (test_m, by_step) = (
-            metrics(&xhat, &test),
-            mtrain::pos_rmse_by_step(&xhat, &test),
-        );
-        let r = MazeRunResult {
-            key: *key,
-            initial_val: res.curve[0].val,
-            best_val: res.best_val,
-            best_epoch: res.best_epoch,
-            test: test_m,
-            test_pos_by_step: by_step,
-            test_ess_by_step: mtrain::mean_by_step(&ess, test.t_len),
-            labels: mask.iter().filter(|&&m| m).count(),
-            seconds: start.elapsed().as_secs_f64(),
-            curve: res.curve,
+            drop(member);
+            let (xhat, ess) =
+                mtrain::estimate_with_ess(&net, &res.params, &norm, &test, &dpf, block, EVAL_SEED)
+                    .map_err(|e| format!("run {} (test): {e}", key.id()))?;
+            let (test_m, by_step) = (
+                metrics(&xhat, &test),
+                mtrain::pos_rmse_by_step(&xhat, &test),
+            );
+            let r = MazeRunResult {
+                key: *key,
+                initial_val: res.curve[0].val,
+                best_val: res.best_val,
+                best_epoch: res.best_epoch,
+                test: test_m,
+                test_pos_by_step: by_step,
+                test_ess_by_step: mtrain::mean_by_step(&ess, test.t_len),
+                labels: mask.iter().filter(|&&m| m).count(),
+                seconds: start.elapsed().as_secs_f64(),
+                curve: res.curve,
+            };
+            Ok((r, res.params))
         };
-        Ok((r, res.params))
-    };
     let mut runs: Vec<Option<MazeRunResult>> = vec![None; total];
     let mut done = 0;
     let mut todo = Vec::new();

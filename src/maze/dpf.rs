@@ -48,7 +48,8 @@ pub struct DpfConfig {
     pub loglik_scale: f64,
 }
 
-fn one() -> f64 {
+/// The serde default of a scale.
+pub(crate) fn one() -> f64 {
     1.0
 }
 
@@ -585,6 +586,8 @@ fn run_filter<F: Real>(
         vec![]
     };
     let mut sup = 0.0;
+    // the mixture NLL's log terms per particle, reused over the labelled steps
+    let mut a = Vec::with_capacity(if w.nll_std.is_some() { n } else { 0 });
     for (b, &tr) in blk.trajs.iter().enumerate() {
         for t in 0..t_len {
             let h = &tape[t].xh4[b * 4..b * 4 + 4];
@@ -600,15 +603,14 @@ fn run_filter<F: Real>(
                 let x = &tape[t].x[b * n * 3..(b + 1) * n * 3];
                 let c0 = -(2.0 * std::f64::consts::PI * sp * sp).ln()
                     - 0.5 * (2.0 * std::f64::consts::PI * sh * sh).ln();
-                let a: Vec<f64> = (0..n)
-                    .map(|i| {
-                        let dx = x[i * 3].to64() - st[0] as f64;
-                        let dy = x[i * 3 + 1].to64() - st[1] as f64;
-                        let dh = wrap64(x[i * 3 + 2].to64() - st[2] as f64);
-                        lw[i].to64() + c0
-                            - 0.5 * ((dx * dx + dy * dy) / (sp * sp) + dh * dh / (sh * sh))
-                    })
-                    .collect();
+                a.clear();
+                a.extend((0..n).map(|i| {
+                    let dx = x[i * 3].to64() - st[0] as f64;
+                    let dy = x[i * 3 + 1].to64() - st[1] as f64;
+                    let dh = wrap64(x[i * 3 + 2].to64() - st[2] as f64);
+                    lw[i].to64() + c0
+                        - 0.5 * ((dx * dx + dy * dy) / (sp * sp) + dh * dh / (sh * sh))
+                }));
                 let m = a.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
                 let lse = m + a.iter().map(|v| (v - m).exp()).sum::<f64>().ln();
                 sup += -lse / blk.n_lab_all as f64;
@@ -943,10 +945,10 @@ mod tests {
         assert!(checked > 60);
     }
 
-    /// Supervised + ELBO + AE through soft resampling at every step: the exact gradient.
-    #[test]
-    fn whole_loss_gradient_matches_finite_differences() {
-        let cfg = DpfConfig {
+    /// Six particles, resampling at every step, dropout 0.2: the finite-difference tests'
+    /// filter.
+    fn six_particles() -> DpfConfig {
+        DpfConfig {
             particles: 6,
             kappa: 1.0,
             alpha: 0.5,
@@ -954,7 +956,13 @@ mod tests {
             dropout: 0.2,
             gpu: false,
             loglik_scale: 1.0,
-        };
+        }
+    }
+
+    /// Supervised + ELBO + AE through soft resampling at every step: the exact gradient.
+    #[test]
+    fn whole_loss_gradient_matches_finite_differences() {
+        let cfg = six_particles();
         let w = LossWeights {
             sup: 1.0,
             elbo: 0.5,
@@ -1000,15 +1008,7 @@ mod tests {
     /// resampling), particles started around the true pose as on subsequences.
     #[test]
     fn mixture_nll_gradient_matches_finite_differences() {
-        let cfg = DpfConfig {
-            particles: 6,
-            kappa: 1.0,
-            alpha: 0.5,
-            pl_block: 2,
-            dropout: 0.2,
-            gpu: false,
-            loglik_scale: 1.0,
-        };
+        let cfg = six_particles();
         let w = LossWeights {
             sup: 1.0,
             elbo: 0.2,

@@ -167,9 +167,10 @@ pub fn pretrain(
     let mut w = PairWork::<f32>::default();
     let tenth = (steps / 10).max(1);
     let (mut first, mut last) = (0.0, 0.0);
+    let (mut g, mut g64) = (vec![0f32; p.len()], vec![0f64; p.len()]);
     for s in 0..steps {
         let b = sample_batch(data, mask, PRETRAIN_BATCH, &mut rng);
-        let mut g = vec![0f32; p.len()];
+        g.fill(0.0);
         let l = pair_loss(net, p, norm, scale, &b, &mut w, Some(&mut g));
         if !l.is_finite() {
             return Err(format!(
@@ -182,7 +183,9 @@ pub fn pretrain(
                 net.layout.name_of(k)
             ));
         }
-        let g64: Vec<f64> = g.iter().map(|&v| v as f64).collect();
+        for (a, &v) in g64.iter_mut().zip(&g) {
+            *a = v as f64;
+        }
         adam.step(&mut p64, &g64);
         for (a, &v) in p.iter_mut().zip(&p64) {
             *a = v as f32;
@@ -191,7 +194,7 @@ pub fn pretrain(
             first += l / tenth as f64;
         }
         if s + tenth >= steps {
-            last += l / tenth.min(steps) as f64;
+            last += l / tenth as f64;
         }
     }
     Ok((first, last))

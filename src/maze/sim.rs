@@ -134,17 +134,27 @@ impl MazeDataset {
         }
     }
 
+    /// The flat indices (i * t_len + t) of steps `starts[i] .. starts[i] + len` of every
+    /// trajectory i, in order: the steps of `windows`, for indexing per-step arrays such as a
+    /// label mask the same way.
+    pub fn window_steps<'a>(
+        &self,
+        starts: &'a [usize],
+        len: usize,
+    ) -> impl Iterator<Item = usize> + 'a {
+        let t_len = self.t_len;
+        starts
+            .iter()
+            .enumerate()
+            .flat_map(move |(i, &s)| (0..len).map(move |t| i * t_len + s + t))
+    }
+
     /// Steps `starts[i] .. starts[i] + len` of every trajectory i as a data set of
     /// `len`-step trajectories (random subsequences for training).
     pub fn windows(&self, starts: &[usize], len: usize) -> MazeDataset {
         assert_eq!(starts.len(), self.n_traj);
         assert!(len >= 1 && starts.iter().all(|&s| s + len <= self.t_len));
-        let ks = || {
-            starts
-                .iter()
-                .enumerate()
-                .flat_map(move |(i, &s)| (0..len).map(move |t| i * self.t_len + s + t))
-        };
+        let ks = || self.window_steps(starts, len);
         let img = |v: &[u8], n: usize| -> Vec<u8> {
             ks().flat_map(|k| v[k * n..(k + 1) * n].iter().copied())
                 .collect()

@@ -155,6 +155,29 @@ impl MazeRecipe {
     pub fn is_default(&self) -> bool {
         *self == MazeRecipe::default()
     }
+    /// An error naming the bad setting, for training trajectories of `t_len` steps.
+    pub fn check(&self, t_len: usize) -> Result<(), String> {
+        if self.window > t_len {
+            return Err(format!(
+                "subsequence length {} exceeds the training trajectories' {t_len} steps",
+                self.window
+            ));
+        }
+        if let Some([a, b]) = self.nll_std {
+            if !(a > 0.0 && b > 0.0 && a.is_finite() && b.is_finite()) {
+                return Err(format!(
+                    "mixture NLL standard deviations must be positive, got {a}, {b}"
+                ));
+            }
+        }
+        if self.window_init_std.iter().any(|v| v.is_nan() || *v < 0.0) {
+            return Err(format!(
+                "subsequence start standard deviations must be non-negative, got {:?}",
+                self.window_init_std
+            ));
+        }
+        Ok(())
+    }
     /// One line naming the choices that differ from the paper's recipe.
     pub fn describe(&self) -> String {
         let mut v = Vec::new();
@@ -259,13 +282,15 @@ pub fn metrics(xhat: &[[f64; 3]], data: &MazeDataset) -> MazeMetrics {
 /// The position RMSE over trajectories at each step t (the per-step error curve).
 pub fn pos_rmse_by_step(xhat: &[[f64; 3]], data: &MazeDataset) -> Vec<f64> {
     assert_eq!(xhat.len(), data.states.len());
-    let t_len = data.t_len.max(1);
-    let mut acc = vec![0.0; t_len];
-    for (k, (e, s)) in xhat.iter().zip(&data.states).enumerate() {
-        acc[k % t_len] += sq_errors(e, s).0;
-    }
-    let nt = (xhat.len() / t_len).max(1) as f64;
-    acc.iter().map(|v| (v / nt).sqrt()).collect()
+    let sq: Vec<f64> = xhat
+        .iter()
+        .zip(&data.states)
+        .map(|(e, s)| sq_errors(e, s).0)
+        .collect();
+    mean_by_step(&sq, data.t_len)
+        .iter()
+        .map(|v| v.sqrt())
+        .collect()
 }
 
 /// Dead reckoning: the motion model's mean from the true start pose with the noisy odometry.
@@ -460,12 +485,7 @@ pub fn train_on(
         return Err("the training set has no labelled step".into());
     }
     let rc = &cfg.recipe;
-    if rc.window > train.t_len {
-        return Err(format!(
-            "subsequence length {} exceeds the training trajectories' {} steps",
-            rc.window, train.t_len
-        ));
-    }
+    rc.check(train.t_len)?;
     let start = std::time::Instant::now();
     let mut w = method.weights(cfg.lambda, cfg.ae_weight);
     w.nll_std = rc.nll_std;
@@ -510,14 +530,9 @@ pub fn train_on(
             let starts: Vec<usize> = (0..train.n_traj)
                 .map(|_| rng.gen_range(0..=train.t_len - rc.window))
                 .collect();
-            let m: Vec<bool> = starts
-                .iter()
-                .enumerate()
-                .flat_map(|(i, &s)| {
-                    mask[i * train.t_len + s..i * train.t_len + s + rc.window]
-                        .iter()
-                        .copied()
-                })
+            let m: Vec<bool> = train
+                .window_steps(&starts, rc.window)
+                .map(|k| mask[k])
                 .collect();
             (train.windows(&starts, rc.window), m)
         });
@@ -739,34 +754,7 @@ mod tests {
     /// A few epochs of supervised training on a small set lower the validation error.
     #[test]
     fn training_lowers_the_validation_error() {
-        let maze = Maze::load("nav01").unwrap();
-        let d = simulate(&maze, 40, 60, 5, SimOptions::default());
-        let (tr, va, _) = d.split_with([30, 10, 0]);
-        let norm = MazeNorm::from_train(&tr);
-        let net = MazeNet::new();
-        let cfg = MazeTrainConfig {
-            epochs: 4,
-            batch: 2,
-            lr: 1e-3,
-            dpf: DpfConfig {
-                particles: 20,
-                ..DpfConfig::default()
-            },
-            ..MazeTrainConfig::default()
-        };
-        let mask = label_mask(30, 60, 1.0, 0).unwrap();
-        let r = train(
-            &net,
-            &norm,
-            &tr,
-            &va,
-            &mask,
-            MazeMethod::Dbpf,
-            &cfg,
-            &mut |_| {},
-        )
-        .unwrap();
-        let (first, best) = (r.curve[0].val.pos_rmse, r.best_val.pos_rmse);
+        let (first, best) = train_small(MazeRecipe::default()).unwrap();
         assert!(best < 0.9 * first, "validation RMSE {first} -> {best}");
     }
 
@@ -774,6 +762,25 @@ mod tests {
     /// NLL and a decaying learning rate (validation runs on whole trajectories).
     #[test]
     fn training_with_the_recipe_lowers_the_validation_error() {
+        let recipe = MazeRecipe {
+            window: 12,
+            pretrain_steps: 30,
+            nll_std: Some([40.0, 0.5]),
+            lr_min: Some(1e-4),
+            ..MazeRecipe::default()
+        };
+        let (first, best) = train_small(recipe.clone()).unwrap();
+        assert!(best < 0.9 * first, "validation RMSE {first} -> {best}");
+        let e = train_small(MazeRecipe {
+            window: 61,
+            ..recipe
+        });
+        assert!(e.unwrap_err().contains("subsequence length 61"));
+    }
+
+    /// DBPF for 4 epochs on 30 trajectories of 60 steps, 20 particles, every step labelled:
+    /// the validation position RMSE before training and at the best epoch.
+    fn train_small(recipe: MazeRecipe) -> Result<(f64, f64), String> {
         let maze = Maze::load("nav01").unwrap();
         let d = simulate(&maze, 40, 60, 5, SimOptions::default());
         let (tr, va, _) = d.split_with([30, 10, 0]);
@@ -787,13 +794,7 @@ mod tests {
                 particles: 20,
                 ..DpfConfig::default()
             },
-            recipe: MazeRecipe {
-                window: 12,
-                pretrain_steps: 30,
-                nll_std: Some([40.0, 0.5]),
-                lr_min: Some(1e-4),
-                ..MazeRecipe::default()
-            },
+            recipe,
             ..MazeTrainConfig::default()
         };
         let mask = label_mask(30, 60, 1.0, 0).unwrap();
@@ -806,23 +807,8 @@ mod tests {
             MazeMethod::Dbpf,
             &cfg,
             &mut |_| {},
-        )
-        .unwrap();
-        let (first, best) = (r.curve[0].val.pos_rmse, r.best_val.pos_rmse);
-        assert!(best < 0.9 * first, "validation RMSE {first} -> {best}");
-        let mut long = cfg.clone();
-        long.recipe.window = 61;
-        let e = train(
-            &net,
-            &norm,
-            &tr,
-            &va,
-            &mask,
-            MazeMethod::Dbpf,
-            &long,
-            &mut |_| {},
-        );
-        assert!(e.unwrap_err().contains("subsequence length 61"));
+        )?;
+        Ok((r.curve[0].val.pos_rmse, r.best_val.pos_rmse))
     }
 
     /// Subsequences hold the steps they name, images and labels included.

@@ -178,14 +178,18 @@ fn resample_case(gpu: &mut GpuBackend, c: &Case, seed: u64, shift: f32) {
     // CDF drifts by ~1e-5 at N = 2^17, so at that size tens of thousands of ancestors differ:
     // the mixture weights and their running sums are computed once per trajectory, not per
     // differing ancestor)
+    // the soft-resampling mixture weights of trajectory bi (alpha 0.6), in f64
+    let mixture = |bi: usize| -> Vec<f64> {
+        lw[bi * n..(bi + 1) * n]
+            .iter()
+            .map(|&l| 0.6 * (l as f64).exp() + 0.4 / n as f64)
+            .collect()
+    };
     let mut per_traj: Vec<Option<(Vec<f64>, Vec<f64>)>> = vec![None; b];
     for &i in &diff {
         let (bi, k) = (i / n, i % n);
         let (q, prefix) = per_traj[bi].get_or_insert_with(|| {
-            let q: Vec<f64> = lw[bi * n..(bi + 1) * n]
-                .iter()
-                .map(|&l| 0.6 * (l as f64).exp() + 0.4 / n as f64)
-                .collect();
+            let q = mixture(bi);
             // prefix[j] = q[0] + ... + q[j - 1], summed in order (the same as q[..j].sum())
             let mut prefix = vec![0.0f64; n + 1];
             for j in 0..n {
@@ -213,15 +217,11 @@ fn resample_case(gpu: &mut GpuBackend, c: &Case, seed: u64, shift: f32) {
     // ties
     let mut exact = vec![0u32; b * n];
     for bi in 0..b {
-        let l = &lw[bi * n..(bi + 1) * n];
         if fc[bi] == 0 {
             (0..n).for_each(|i| exact[bi * n + i] = i as u32);
             continue;
         }
-        let q: Vec<f64> = l
-            .iter()
-            .map(|&v| 0.6 * (v as f64).exp() + 0.4 / n as f64)
-            .collect();
+        let q = mixture(bi);
         let tot: f64 = q.iter().sum();
         let u0 = Rng::new(77).uniform(sdpf::rng::STREAM_RESAMPLE, 1, bi as u32, 0) as f64;
         let (mut j, mut c) = (0usize, q[0] / tot);
