@@ -232,20 +232,10 @@ fn cmd_bench(a: &BenchArgs) -> Result<(), String> {
         let mut maze_rows = vec![];
         for gpu in paths {
             let m = sdpf::maze::bench::run(a.maze_trajectories, a.steps, a.maze_particles, gpu)?;
-            println!(
-            "maze DPF ({}, {} threads): one training epoch of {} trajectories x {} steps x {} particles (DBPF: supervised + AE, batch {}) in {:.1} s: {:.0} images/s through the encoders and decoder, {:.3e} particle-steps/s (forward and backward); forward only {:.1} s; peak RSS {:.0} MB",
-            m.backend,
-            m.threads,
-            m.trajectories,
-            m.steps,
-            m.particles,
-            m.batch,
-            m.epoch_s,
-            m.images_per_s,
-            m.particle_steps_per_s,
-            m.forward_s,
-            m.peak_rss.unwrap_or(0) as f64 / 1e6
-        );
+            println!("{}", sdpf::maze::bench::summary(&m));
+            if !m.parts.is_empty() {
+                print!("{}", sdpf::maze::bench::parts_table(&m));
+            }
             maze_rows.push(m);
         }
         let p = beside(&a.out, "maze");

@@ -3,6 +3,7 @@
 //! the CPU path, or with the filter's per-particle stage on the GPU path (`DpfConfig::gpu`).
 use super::dpf::DpfConfig;
 use super::model::{MazeNet, MazeNorm};
+use super::prof::{self, PartRow};
 use super::train::{self as mtrain, label_mask, MazeMethod, MazeTrainConfig};
 use super::{simulate, Maze, SimOptions};
 use serde::{Deserialize, Serialize};
@@ -27,6 +28,9 @@ pub struct MazeBenchRow {
     pub forward_s: f64,
     /// Peak resident memory of the process (bytes), where known.
     pub peak_rss: Option<u64>,
+    /// The epoch's thread-seconds and operations per layer and stage (`maze::prof`).
+    #[serde(default)]
+    pub parts: Vec<PartRow>,
 }
 
 /// Time one epoch on `trajectories` simulated nav01 trajectories of `steps` steps, with the
@@ -61,7 +65,8 @@ pub fn run(
     let mask = label_mask(trajectories, steps, 1.0, 0)?;
     let _ = std::fs::write("/proc/self/clear_refs", "5");
     let mut epoch_s = 0.0;
-    mtrain::train(
+    prof::set(true);
+    let trained = mtrain::train(
         &net,
         &norm,
         &train,
@@ -74,7 +79,10 @@ pub fn run(
                 epoch_s = p.seconds;
             }
         },
-    )?;
+    );
+    let parts = prof::rows();
+    prof::set(false);
+    trained?;
     let peak_rss = crate::bench::read_status("VmHWM:");
     let p = net.init_params(0);
     let t0 = std::time::Instant::now();
@@ -102,5 +110,59 @@ pub fn run(
         particle_steps_per_s: steps_all * particles as f64 / epoch_s,
         forward_s,
         peak_rss,
+        parts,
     })
+}
+
+/// The one-line summary of a row.
+pub fn summary(m: &MazeBenchRow) -> String {
+    format!(
+        "maze DPF ({}, {} threads): one training epoch of {} trajectories x {} steps x {} particles (DBPF: supervised + AE, batch {}) in {:.1} s: {:.0} images/s through the encoders and decoder, {:.3e} particle-steps/s (forward and backward); forward only {:.1} s; peak RSS {:.0} MB",
+        m.backend,
+        m.threads,
+        m.trajectories,
+        m.steps,
+        m.particles,
+        m.batch,
+        m.epoch_s,
+        m.images_per_s,
+        m.particle_steps_per_s,
+        m.forward_s,
+        m.peak_rss.unwrap_or(0) as f64 / 1e6
+    )
+}
+
+/// A row's time per layer and stage as a Markdown table: thread-seconds, share of the epoch's
+/// thread-seconds (threads x wall time), operations and the rate of one thread; the rest
+/// (batching, the training loop, threads waiting for each other) last.
+pub fn parts_table(m: &MazeBenchRow) -> String {
+    let all = m.epoch_s * m.threads as f64;
+    let mut s = String::from(
+        "| part | thread-s | share | GFLOP | GFLOP/s per thread |\n|---|---|---|---|---|\n",
+    );
+    let mut timed = 0.0;
+    for r in &m.parts {
+        timed += r.seconds;
+        let (g, rate) = if r.gflop > 0.0 {
+            (format!("{:.2}", r.gflop), format!("{:.1}", r.gflop_per_s))
+        } else {
+            ("".into(), "".into())
+        };
+        s += &format!(
+            "| {} | {:.3} | {:.1}% | {g} | {rate} |\n",
+            r.part,
+            r.seconds,
+            100.0 * r.seconds / all
+        );
+    }
+    let flop: f64 = m.parts.iter().map(|r| r.gflop).sum();
+    s += &format!(
+        "| rest | {:.3} | {:.1}% | | |\n| epoch | {:.3} | 100% | {flop:.1} | {:.1} (both threads: {:.1}) |\n",
+        all - timed,
+        100.0 * (all - timed) / all,
+        all,
+        flop / all,
+        flop / m.epoch_s
+    );
+    s
 }

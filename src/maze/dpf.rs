@@ -15,8 +15,9 @@
 //! dispatch, `run_block_on`); `propose_particle` and the model's per-stage functions are its
 //! CPU twin.
 use super::geometry::wrap_angle;
-use super::model::{cosine_loglik, cosine_loglik_bwd, MazeNet, MazeNorm, ObsCache, StateCache};
-use super::model::{DecCache, ENC, FEAT, IMG};
+use super::model::{CosHead, DecCache, MazeNet, MazeNorm, ObsCache, StateCache};
+use super::model::{ENC, FEAT, IMG};
+use super::prof::{self, Dir, Part};
 use super::sim::{motion_model, MazeDataset, MOTION_NOISE_STD};
 use crate::cpu::{normalise, resample};
 use crate::gpu::maze::{MazeGpu, MazeStep};
@@ -145,7 +146,12 @@ pub struct Workspace<F> {
     obs: ObsCache<F>,
     st: StateCache<F>,
     dec: DecCache<F>,
-    gs: Vec<F>,
+    head: CosHead<F>,
+    /// Observation index per group of N rows (t, b), and the cosines and dL/dlog r of all
+    /// rows, for the fused head's backward.
+    groups: Vec<usize>,
+    cos: Vec<F>,
+    glogr: Vec<F>,
     /// The per-particle stage (motion, state encoder, cosine likelihood and their backward)
     /// on the GPU path when set; the CPU runs the rest of the filter around it.
     pub gpu: Option<MazeGpu>,
@@ -377,6 +383,7 @@ pub fn run_block_on<F: Real>(
     }
 
     // observation encodings of every (b, t), images ordered b-major
+    let t0 = prof::start();
     let obs = &mut ws.obs;
     obs.n = bk * t_len;
     crate::nn::ensure(&mut obs.x, obs.n * IMG);
@@ -395,6 +402,7 @@ pub fn run_block_on<F: Real>(
                 .extend((0..obs.n * 576).map(|_| r.gen::<f64>() >= cfg.dropout));
         }
     }
+    prof::stop(Part::Filter(Dir::Fwd), 0, t0);
     net.encode_obs(p, obs);
     run_filter(net, p, norm, cfg, blk, w, grad, keep, ws, stage)
 }
@@ -434,9 +442,17 @@ fn run_filter<F: Real>(
     }
 
     let mut tape: Vec<Tape<F>> = Vec::with_capacity(t_len);
-    ws.st.reserve(t_len * bn);
+    if gpu.is_none() {
+        ws.st.reserve_fused(t_len * bn);
+        net.cos_prepare(p, &obs.e, bk * t_len, &mut ws.head);
+        // groups in row order (t, b): observation b * t_len + t
+        ws.groups.clear();
+        ws.groups
+            .extend((0..t_len).flat_map(|t| (0..bk).map(move |b| b * t_len + t)));
+    }
     let lw0 = -F::c(n as f64).ln();
     for t in 0..t_len {
+        let t0 = prof::start();
         let mut s = Tape {
             x: vec![F::zero(); bn * 3],
             f4: vec![F::zero(); bn * 4],
@@ -501,6 +517,7 @@ fn run_filter<F: Real>(
                 }
             }
         }
+        prof::stop(Part::Filter(Dir::Fwd), 0, t0);
         if let Some(g) = gpu.as_mut() {
             // motion (t >= 1), state encoder and cosine likelihood on the device
             let x_prev = to32(if t == 0 { &s.x } else { &tape[t - 1].x });
@@ -524,30 +541,27 @@ fn run_filter<F: Real>(
                 .for_each(|(a, &v)| *a = F::f(v));
         }
         // state features and encodings, rows (t, b, i)
+        let t0 = prof::start();
         let r0 = t * bn;
         for r in 0..bn {
             let xr = &s.x[r * 3..r * 3 + 3];
-            if gpu.is_none() {
-                norm.features(xr, &mut ws.st.f[(r0 + r) * FEAT..(r0 + r + 1) * FEAT]);
-            }
             s.f4[r * 4] = xr[0];
             s.f4[r * 4 + 1] = xr[1];
             s.f4[r * 4 + 2] = xr[2].cos();
             s.f4[r * 4 + 3] = xr[2].sin();
-        }
-        if gpu.is_none() {
-            net.encode_states(p, &mut ws.st, r0, bn);
-            for b in 0..bk {
-                let o = &obs.e[(b * t_len + t) * ENC..(b * t_len + t + 1) * ENC];
-                let rows = &ws.st.s[(r0 + b * n) * ENC..(r0 + (b + 1) * n) * ENC];
-                cosine_loglik(
-                    o,
-                    rows,
-                    &mut s.logr[b * n..(b + 1) * n],
-                    &mut s.cos[b * n..(b + 1) * n],
-                );
+            if gpu.is_none() {
+                // the state features share the estimate's cos and sin
+                let f = &mut ws.st.f[(r0 + r) * FEAT..(r0 + r + 1) * FEAT];
+                norm.features_with(xr, s.f4[r * 4 + 2], s.f4[r * 4 + 3], f);
             }
         }
+        prof::stop(Part::Filter(Dir::Fwd), 0, t0);
+        if gpu.is_none() {
+            let groups = &ws.groups[t * bk..(t + 1) * bk];
+            let (logr, cos) = (&mut s.logr, &mut s.cos);
+            net.encode_states_cos(p, &mut ws.st, &ws.head, r0, n, groups, logr, cos);
+        }
+        let t0 = prof::start();
         if cfg.loglik_scale != 1.0 {
             let k = F::c(cfg.loglik_scale);
             s.logr.iter_mut().for_each(|v| *v *= k);
@@ -570,7 +584,9 @@ fn run_filter<F: Real>(
             ));
         }
         tape.push(s);
+        prof::stop(Part::Filter(Dir::Fwd), 0, t0);
     }
+    let t0 = prof::start();
 
     let mut out = BlockOut::default();
     let bt_all = (blk.b_all * t_len) as f64;
@@ -717,6 +733,8 @@ fn run_filter<F: Real>(
         pl *= pl_scale;
     }
 
+    prof::stop(Part::Filter(Dir::Fwd), 0, t0);
+
     // auto-encoder loss on every image of the block
     let mut ae = 0.0;
     let ae_count = blk.b_all * t_len * IMG;
@@ -750,6 +768,7 @@ fn run_filter<F: Real>(
             );
         }
         // backward through time over the weights: normalise, then soft resampling
+        let t0 = prof::start();
         let mut dlw = vec![F::zero(); bn];
         let mut dlw_prev = vec![F::zero(); bn];
         let mut du = vec![F::zero(); bn];
@@ -792,6 +811,7 @@ fn run_filter<F: Real>(
             let k = F::c(cfg.loglik_scale);
             glogr.iter_mut().flatten().for_each(|v| *v *= k);
         }
+        prof::stop(Part::Filter(Dir::Bwd), 0, t0);
         if let Some(g) = gpu.as_mut() {
             g.begin_backward()?;
             for (t, s) in tape.iter().enumerate() {
@@ -808,24 +828,14 @@ fn run_filter<F: Real>(
                 *a += F::c(v);
             }
         } else {
-            let mut gs = std::mem::take(&mut ws.gs);
-            crate::nn::ensure(&mut gs, t_len * bn * ENC);
-            for (t, s) in tape.iter().enumerate() {
-                let r0 = t * bn;
-                for b in 0..bk {
-                    let k = b * t_len + t;
-                    cosine_loglik_bwd(
-                        &obs.e[k * ENC..(k + 1) * ENC],
-                        &ws.st.s[(r0 + b * n) * ENC..(r0 + (b + 1) * n) * ENC],
-                        &s.cos[b * n..(b + 1) * n],
-                        &glogr[t][b * n..(b + 1) * n],
-                        &mut ge[k * ENC..(k + 1) * ENC],
-                        &mut gs[(r0 + b * n) * ENC..(r0 + (b + 1) * n) * ENC],
-                    );
-                }
-            }
-            net.encode_states_bwd(p, &mut ws.st, &gs, gp);
-            ws.gs = gs;
+            ws.cos.clear();
+            ws.cos
+                .extend(tape.iter().flat_map(|s| s.cos.iter().copied()));
+            ws.glogr.clear();
+            ws.glogr.extend(glogr.iter().flatten().copied());
+            let (st, hd, e) = (&mut ws.st, &mut ws.head, &ws.obs.e);
+            let (groups, cos, gl) = (&ws.groups, &ws.cos, &ws.glogr);
+            net.encode_states_cos_bwd(p, st, hd, e, n, groups, cos, gl, &mut ge, gp);
         }
         net.encode_obs_bwd(p, &mut ws.obs, &mut ge, gp);
     }

@@ -33,6 +33,7 @@ pub mod group;
 mod io;
 pub mod model;
 pub mod pretrain;
+pub mod prof;
 pub mod render;
 mod rng;
 mod sim;

@@ -6,10 +6,11 @@
 //! All layers run over whole blocks through `crate::nn` (matrix products via `gemm`): the
 //! observation encoder and decoder over a batch of images, the state encoder over all particles
 //! of a block of trajectories and steps.
+use super::prof::{self, mm, Dir, Part};
 use super::sim::MazeDataset;
 use crate::model::Layout;
 use crate::nn::conv::{dropout_backward, dropout_forward, Conv, ConvT, Grid};
-use crate::nn::{ensure, Activation, Dense};
+use crate::nn::{ensure, matmul, Activation, Dense, Strides};
 use crate::real::Real;
 use rand::{Rng as _, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -102,11 +103,17 @@ impl MazeNorm {
 
     /// The state features of a pose.
     pub fn features<F: Real>(&self, x: &[F], out: &mut [F]) {
+        self.features_with(x, x[2].cos(), x[2].sin(), out)
+    }
+
+    /// The state features of a pose whose heading's cosine and sine are known.
+    #[inline]
+    pub fn features_with<F: Real>(&self, x: &[F], cos: F, sin: F, out: &mut [F]) {
         let s = F::f(self.pos_scale);
         out[0] = (x[0] - F::f(self.pos_mean[0])) / s;
         out[1] = (x[1] - F::f(self.pos_mean[1])) / s;
-        out[2] = x[2].cos();
-        out[3] = x[2].sin();
+        out[2] = cos;
+        out[3] = sin;
     }
 }
 
@@ -262,9 +269,46 @@ pub struct StateCache<F> {
     /// Features [rows][FEAT].
     pub f: Vec<F>,
     h: [Vec<F>; 3],
-    /// Encodings [rows][ENC] (linear output).
+    /// Encodings [rows][ENC] (linear output; the unfused path only).
     pub s: Vec<F>,
     g: [Vec<F>; 3],
+    /// The fused head (`encode_states_cos`): G h [rows][H] of the last hidden layer and the
+    /// norms |s| per row.
+    gh: Vec<F>,
+    ns: Vec<F>,
+    /// Backward scratch of the fused head: bs_i h_i [rows][H].
+    hs: Vec<F>,
+}
+
+/// Width of the state encoder's last hidden layer.
+const H: usize = 64;
+
+/// The state encoder's output layer s = W h + b folded into the cosine likelihood, so that
+/// no particle's 128-wide encoding is formed: with u = W^T o, G = W^T W and v = W^T b,
+/// o . s = u . h + o . b and |s|^2 = h . (G h) + 2 v . h + |b|^2, which costs one 64 x 64
+/// product per particle instead of a 64 x 128 one, and its backward one 64 x 64 product
+/// (the weight gradient through the norm is -W (sum_i bs_i h_i h_i^T) - b (sum_i bs_i h_i)^T)
+/// instead of two 64 x 128 ones. The same function as `encode_states` + `cosine_loglik` up to
+/// rounding (the GPU stage and the pretraining use that form).
+#[derive(Clone, Debug, Default)]
+pub struct CosHead<F> {
+    /// Observations the head was prepared for.
+    pub n_obs: usize,
+    gram: Vec<F>,
+    v: Vec<F>,
+    bb: F,
+    /// Per observation: u [n_obs][H], o . b, |o|.
+    u: Vec<F>,
+    ob: Vec<F>,
+    no: Vec<F>,
+    /// Backward sums per observation: sum_i a_i h_i [n_obs][H], sum_i a_i, sum_i gc_i cos_i / |o|^2.
+    m: Vec<F>,
+    asum: Vec<F>,
+    bo: Vec<F>,
+    /// P = sum_i bs_i h_i h_i^T [H][H], r = sum_i bs_i h_i, sum_i bs_i, and W P scratch.
+    pm: Vec<F>,
+    r: Vec<F>,
+    wp: Vec<F>,
 }
 
 /// The decoder's activations for a block of images.
@@ -289,10 +333,13 @@ impl MazeNet {
             let mut y = std::mem::take(&mut c.a[k]);
             ensure(&mut y, n * l.out_len());
             let x: &[F] = if k == 0 { &c.x } else { &c.a[k - 1] };
+            let t0 = prof::start();
             l.forward(p, n, x, &mut y, &mut c.cols);
             Activation::Relu.forward(&mut y[..n * l.out_len()]);
+            prof::stop(Part::Conv(k, Dir::Fwd), l.flop(n), t0);
             c.a[k] = y;
         }
+        let t0 = prof::start();
         ensure(&mut c.drop, n * FLAT);
         c.drop[..n * FLAT].copy_from_slice(&c.a[2][..n * FLAT]);
         if !c.mask.is_empty() {
@@ -302,6 +349,7 @@ impl MazeNet {
         ensure(&mut c.e, n * ENC);
         self.enc_fc.forward(p, n, &c.drop, FLAT, &mut c.e, ENC);
         Activation::Relu.forward(&mut c.e[..n * ENC]);
+        prof::stop(Part::EncFc(Dir::Fwd), mm(n, FLAT, ENC), t0);
     }
 
     /// gp += dL/dparams of the observation encoder, from `ge` = dL/de [n][ENC] (clobbered).
@@ -313,6 +361,7 @@ impl MazeNet {
         gp: &mut [F],
     ) {
         let n = c.n;
+        let t0 = prof::start();
         Activation::Relu.backward(&c.e[..n * ENC], &mut ge[..n * ENC]);
         ensure(&mut c.gdrop, n * FLAT);
         self.enc_fc.backward(
@@ -331,8 +380,10 @@ impl MazeNet {
         }
         ensure(&mut c.g[2], n * FLAT);
         c.g[2][..n * FLAT].copy_from_slice(&c.gdrop[..n * FLAT]);
+        prof::stop(Part::EncFc(Dir::Bwd), 2 * mm(n, FLAT, ENC), t0);
         for k in (0..3).rev() {
             let l = &self.conv[k];
+            let t0 = prof::start();
             Activation::Relu.backward(&c.a[k][..n * l.out_len()], &mut c.g[k][..n * l.out_len()]);
             let (lo, hi) = c.g.split_at_mut(k);
             let gy = &hi[0];
@@ -344,31 +395,44 @@ impl MazeNet {
                 Some(&mut lo[k - 1][..])
             };
             l.backward(p, n, x, gy, gp, gx, &mut c.cols, &mut c.dcols);
+            prof::stop(
+                Part::Conv(k, Dir::Bwd),
+                l.flop(n) * (1 + (k > 0) as u64),
+                t0,
+            );
         }
+    }
+
+    /// The hidden layers of e_s over rows r0 .. r0 + rows of `c.f` (`c.h[2]` holds the last).
+    fn encode_hidden<F: Real>(&self, p: &[F], c: &mut StateCache<F>, r0: usize, rows: usize) {
+        let relu =
+            |y: &mut [F], w: usize| Activation::Relu.forward(&mut y[r0 * w..(r0 + rows) * w]);
+        let [h0, h1, h2] = &mut c.h;
+        let se = &self.se;
+        let part = |k: usize| Part::Se(k, Dir::Fwd);
+        let flop = |k: usize| mm(rows, se[k].n_in, se[k].n_out);
+        let t0 = prof::start();
+        se[0].forward(p, rows, &c.f[r0 * FEAT..], FEAT, &mut h0[r0 * 16..], 16);
+        relu(h0, 16);
+        prof::stop(part(0), flop(0), t0);
+        let t0 = prof::start();
+        se[1].forward(p, rows, &h0[r0 * 16..], 16, &mut h1[r0 * 32..], 32);
+        relu(h1, 32);
+        prof::stop(part(1), flop(1), t0);
+        let t0 = prof::start();
+        se[2].forward(p, rows, &h1[r0 * 32..], 32, &mut h2[r0 * H..], H);
+        relu(h2, H);
+        prof::stop(part(2), flop(2), t0);
     }
 
     /// Encode the features in rows r0 .. r0 + rows of `c.f` into `c.s` (the cache holds
     /// `c.rows` rows in all; call `StateCache::reserve` first).
     pub fn encode_states<F: Real>(&self, p: &[F], c: &mut StateCache<F>, r0: usize, rows: usize) {
-        let widths = [16usize, 32, 64];
-        let relu =
-            |y: &mut [F], w: usize| Activation::Relu.forward(&mut y[r0 * w..(r0 + rows) * w]);
-        let [h0, h1, h2] = &mut c.h;
-        let se = &self.se;
-        se[0].forward(p, rows, &c.f[r0 * FEAT..], FEAT, &mut h0[r0 * 16..], 16);
-        relu(h0, 16);
-        se[1].forward(p, rows, &h0[r0 * 16..], 16, &mut h1[r0 * 32..], 32);
-        relu(h1, 32);
-        se[2].forward(p, rows, &h1[r0 * 32..], 32, &mut h2[r0 * 64..], 64);
-        relu(h2, 64);
-        se[3].forward(
-            p,
-            rows,
-            &h2[r0 * widths[2]..],
-            64,
-            &mut c.s[r0 * ENC..],
-            ENC,
-        );
+        self.encode_hidden(p, c, r0, rows);
+        let t0 = prof::start();
+        let h2 = &c.h[2][r0 * H..];
+        self.se[3].forward(p, rows, h2, H, &mut c.s[r0 * ENC..], ENC);
+        prof::stop(Part::Se(3, Dir::Fwd), mm(rows, H, ENC), t0);
     }
 
     /// gp += dL/dparams of the state encoder over all `c.rows` rows, from `gs` [rows][ENC].
@@ -380,16 +444,33 @@ impl MazeNet {
         gp: &mut [F],
     ) {
         let rows = c.rows;
-        let widths = [16usize, 32, 64];
-        for k in (0..4).rev() {
+        let t0 = prof::start();
+        ensure(&mut c.g[2], rows * H);
+        let l = &self.se[3];
+        let gx = Some((&mut c.g[2][..], H));
+        l.backward(p, rows, &c.h[2], H, gs, ENC, gp, gx, false);
+        prof::stop(Part::Se(3, Dir::Bwd), 2 * mm(rows, H, ENC), t0);
+        self.hidden_bwd(p, c, gp);
+    }
+
+    /// gp += dL/dparams of the hidden layers of e_s over all `c.rows` rows, from `c.g[2]` =
+    /// dL/dh2 (the last hidden layer's ReLU output).
+    fn hidden_bwd<F: Real>(&self, p: &[F], c: &mut StateCache<F>, gp: &mut [F]) {
+        let rows = c.rows;
+        let widths = [16usize, 32, H];
+        for k in (0..3).rev() {
             let l = &self.se[k];
+            let t0 = prof::start();
+            if k == 2 {
+                Activation::Relu.backward(&c.h[2][..rows * H], &mut c.g[2][..rows * H]);
+            }
             let (x, ldx): (&[F], usize) = if k == 0 {
                 (&c.f, FEAT)
             } else {
                 (&c.h[k - 1], widths[k - 1])
             };
-            let (lo, hi) = c.g.split_at_mut(k.min(3));
-            let gy: &[F] = if k == 3 { gs } else { &hi[0] };
+            let (lo, hi) = c.g.split_at_mut(k);
+            let gy: &[F] = &hi[0];
             let gx = if k == 0 {
                 None
             } else {
@@ -401,17 +482,283 @@ impl MazeNet {
                 let w = widths[k - 1];
                 Activation::Relu.backward(&c.h[k - 1][..rows * w], &mut c.g[k - 1][..rows * w]);
             }
+            let flop = mm(rows, l.n_in, l.n_out) * (1 + (k > 0) as u64);
+            prof::stop(Part::Se(k, Dir::Bwd), flop, t0);
         }
+    }
+
+    /// Prepare the fused head (`CosHead`) for the parameters `p` and the observation encodings
+    /// `e` [n_obs][ENC].
+    pub fn cos_prepare<F: Real>(&self, p: &[F], e: &[F], n_obs: usize, hd: &mut CosHead<F>) {
+        let t0 = prof::start();
+        let l = &self.se[3];
+        let w = &p[l.w..l.w + ENC * H];
+        let b = &p[l.b..l.b + ENC];
+        hd.n_obs = n_obs;
+        // G, v and |b|^2 summed in f64: small, and the norms subtract nothing, so exact sums
+        // keep |s|^2 to a few ulps
+        ensure(&mut hd.gram, H * H);
+        ensure(&mut hd.v, H);
+        for i in 0..H {
+            for j in 0..=i {
+                let g: f64 = (0..ENC)
+                    .map(|k| w[k * H + i].to64() * w[k * H + j].to64())
+                    .sum();
+                hd.gram[i * H + j] = F::c(g);
+                hd.gram[j * H + i] = F::c(g);
+            }
+            let v: f64 = (0..ENC).map(|k| w[k * H + i].to64() * b[k].to64()).sum();
+            hd.v[i] = F::c(v);
+        }
+        hd.bb = F::c(b.iter().map(|x| x.to64() * x.to64()).sum::<f64>());
+        ensure(&mut hd.u, n_obs * H);
+        matmul(
+            n_obs,
+            H,
+            ENC,
+            &mut hd.u,
+            Strides::rows(H),
+            false,
+            e,
+            Strides::rows(ENC),
+            w,
+            Strides::rows(H),
+        );
+        hd.ob.clear();
+        hd.no.clear();
+        for o in e[..n_obs * ENC].chunks(ENC) {
+            hd.ob.push(dot(o, b));
+            hd.no.push((dot(o, o) + F::c(NORM_EPS)).sqrt());
+        }
+        prof::stop(Part::Head(Dir::Fwd), mm(n_obs, ENC, H), t0);
+    }
+
+    /// The state encoder and the cosine log-likelihoods of rows r0 .. r0 + rows of `c.f`
+    /// through the fused head: the rows are groups of `n`, group j scored against observation
+    /// `obs[j]` of `hd`; `logr` and `cos` [rows]. Call `StateCache::reserve_fused` first.
+    #[allow(clippy::too_many_arguments)]
+    pub fn encode_states_cos<F: Real>(
+        &self,
+        p: &[F],
+        c: &mut StateCache<F>,
+        hd: &CosHead<F>,
+        r0: usize,
+        n: usize,
+        obs: &[usize],
+        logr: &mut [F],
+        cos: &mut [F],
+    ) {
+        let rows = n * obs.len();
+        self.encode_hidden(p, c, r0, rows);
+        let t0 = prof::start();
+        let h2 = &c.h[2][r0 * H..(r0 + rows) * H];
+        let gh = &mut c.gh[r0 * H..(r0 + rows) * H];
+        // G is symmetric: row-major G is also the [k][n] operand G^T
+        matmul(
+            rows,
+            H,
+            H,
+            gh,
+            Strides::rows(H),
+            false,
+            h2,
+            Strides::rows(H),
+            &hd.gram,
+            Strides::rows(H),
+        );
+        let two_v: Vec<F> = hd.v.iter().map(|&v| v + v).collect();
+        for (j, &k) in obs.iter().enumerate() {
+            let u = &hd.u[k * H..(k + 1) * H];
+            for i in j * n..(j + 1) * n {
+                let h = &h2[i * H..(i + 1) * H];
+                let d = dot(u, h) + hd.ob[k];
+                let q = dot_sum(h, &gh[i * H..(i + 1) * H], &two_v) + hd.bb;
+                let ns = (q.max(F::zero()) + F::c(NORM_EPS)).sqrt();
+                c.ns[r0 + i] = ns;
+                // rounding can put |cos| a few ulps above 1
+                let cs = (d / (hd.no[k] * ns)).min(F::one()).max(-F::one());
+                cos[i] = cs;
+                logr[i] = -(F::c(LIK_EPS) + F::one() - cs).ln();
+            }
+        }
+        prof::stop(
+            Part::Head(Dir::Fwd),
+            mm(rows, H, H) + 4 * (rows * H) as u64,
+            t0,
+        );
+    }
+
+    /// The backward of `encode_states_cos` over all `c.rows` rows (groups of `n` rows in
+    /// order, group j against observation `obs[j]`) from `glogr` [rows] and the forward's
+    /// `cos` [rows]: gp += dL/dparams of e_s, `go` [n_obs][ENC] += dL/do, for the observation
+    /// encodings `e` the head was prepared for.
+    #[allow(clippy::too_many_arguments)]
+    pub fn encode_states_cos_bwd<F: Real>(
+        &self,
+        p: &[F],
+        c: &mut StateCache<F>,
+        hd: &mut CosHead<F>,
+        e: &[F],
+        n: usize,
+        obs: &[usize],
+        cos: &[F],
+        glogr: &[F],
+        go: &mut [F],
+        gp: &mut [F],
+    ) {
+        let rows = c.rows;
+        assert_eq!(rows, n * obs.len(), "fused head: rows vs groups");
+        let t0 = prof::start();
+        let n_obs = hd.n_obs;
+        ensure(&mut c.g[2], rows * H);
+        ensure(&mut c.hs, rows * H);
+        hd.m.clear();
+        hd.m.resize(n_obs * H, F::zero());
+        hd.asum.clear();
+        hd.asum.resize(n_obs, F::zero());
+        hd.bo.clear();
+        hd.bo.resize(n_obs, F::zero());
+        hd.r.clear();
+        hd.r.resize(H, F::zero());
+        let mut bsum = F::zero();
+        let (h2, gh2, hs) = (&c.h[2], &mut c.g[2], &mut c.hs);
+        for (j, &k) in obs.iter().enumerate() {
+            let u = &hd.u[k * H..(k + 1) * H];
+            let no = hd.no[k];
+            let m = &mut hd.m[k * H..(k + 1) * H];
+            for i in j * n..(j + 1) * n {
+                let row = i * H..(i + 1) * H;
+                let (g, hsi) = (&mut gh2[row.clone()], &mut hs[row.clone()]);
+                if glogr[i] == F::zero() {
+                    g.iter_mut().for_each(|v| *v = F::zero());
+                    hsi.iter_mut().for_each(|v| *v = F::zero());
+                    continue;
+                }
+                let (h, ghi) = (&h2[row.clone()], &c.gh[row]);
+                let (ns, cs) = (c.ns[i], cos[i]);
+                // dlogr/dcos = 1 / (eps + 1 - cos); a = dL/d(o . s), -bs / 2 = dL/d|s|^2
+                let gc = glogr[i] / (F::c(LIK_EPS) + F::one() - cs);
+                let a = gc / (no * ns);
+                let bs = gc * cs / (ns * ns);
+                hd.bo[k] += gc * cs / (no * no);
+                hd.asum[k] += a;
+                bsum += bs;
+                // fixed-length views: the loop runs without bounds checks, in SIMD lanes
+                fn arr<F>(v: &[F]) -> &[F; H] {
+                    v.try_into().unwrap()
+                }
+                let (u, h, ghi, v) = (arr(u), arr(h), arr(ghi), arr(&hd.v));
+                let g: &mut [F; H] = g.try_into().unwrap();
+                let hsi: &mut [F; H] = hsi.try_into().unwrap();
+                let m: &mut [F; H] = (&mut m[..]).try_into().unwrap();
+                let r: &mut [F; H] = (&mut hd.r[..]).try_into().unwrap();
+                for q in 0..H {
+                    g[q] = a * u[q] - bs * (ghi[q] + v[q]);
+                    hsi[q] = bs * h[q];
+                    m[q] += a * h[q];
+                    r[q] += hsi[q];
+                }
+            }
+        }
+        // P = sum_i bs_i h_i h_i^T
+        ensure(&mut hd.pm, H * H);
+        matmul(
+            H,
+            H,
+            rows,
+            &mut hd.pm,
+            Strides::rows(H),
+            false,
+            hs,
+            Strides::cols(H),
+            h2,
+            Strides::rows(H),
+        );
+        let l = &self.se[3];
+        let w = &p[l.w..l.w + ENC * H];
+        let b = &p[l.b..l.b + ENC];
+        ensure(&mut hd.wp, ENC * H);
+        matmul(
+            ENC,
+            H,
+            H,
+            &mut hd.wp,
+            Strides::rows(H),
+            false,
+            w,
+            Strides::rows(H),
+            &hd.pm,
+            Strides::rows(H),
+        );
+        // dW = sum_k o_k m_k^T - W P - b r^T
+        let gw = &mut gp[l.w..l.w + ENC * H];
+        matmul(
+            ENC,
+            H,
+            n_obs,
+            gw,
+            Strides::rows(H),
+            true,
+            e,
+            Strides::cols(ENC),
+            &hd.m,
+            Strides::rows(H),
+        );
+        for kk in 0..ENC {
+            for q in 0..H {
+                gw[kk * H + q] -= hd.wp[kk * H + q] + b[kk] * hd.r[q];
+            }
+        }
+        // db = sum_k A_k o_k - W r - b sum_i bs_i
+        let gb = &mut gp[l.b..l.b + ENC];
+        for kk in 0..ENC {
+            gb[kk] -= dot(&w[kk * H..(kk + 1) * H], &hd.r) + b[kk] * bsum;
+        }
+        for k in 0..n_obs {
+            let a = hd.asum[k];
+            for (g, &o) in gb.iter_mut().zip(&e[k * ENC..(k + 1) * ENC]) {
+                *g += a * o;
+            }
+        }
+        // do_k = W m_k + b A_k - bo_k o_k
+        matmul(
+            n_obs,
+            ENC,
+            H,
+            go,
+            Strides::rows(ENC),
+            true,
+            &hd.m,
+            Strides::rows(H),
+            w,
+            Strides::cols(H),
+        );
+        for k in 0..n_obs {
+            let (a, bo) = (hd.asum[k], hd.bo[k]);
+            let gok = &mut go[k * ENC..(k + 1) * ENC];
+            for kk in 0..ENC {
+                gok[kk] += b[kk] * a - bo * e[k * ENC + kk];
+            }
+        }
+        prof::stop(
+            Part::Head(Dir::Bwd),
+            mm(rows, H, H) + 8 * (rows * H) as u64,
+            t0,
+        );
+        self.hidden_bwd(p, c, gp);
     }
 
     /// Decode `n` encodings [n][ENC] into `c.out`.
     pub fn decode<F: Real>(&self, p: &[F], n: usize, e: &[F], c: &mut DecCache<F>) {
         c.n = n;
+        let t0 = prof::start();
         ensure(&mut c.h, n * FLAT);
         self.dec_fc.forward(p, n, e, ENC, &mut c.h, FLAT);
         Activation::Relu.forward(&mut c.h[..n * FLAT]);
+        prof::stop(Part::DecFc(Dir::Fwd), mm(n, ENC, FLAT), t0);
         for k in 0..3 {
             let l = &self.deconv[k];
+            let t0 = prof::start();
             let mut y = if k < 2 {
                 std::mem::take(&mut c.d[k])
             } else {
@@ -426,6 +773,7 @@ impl MazeNet {
             } else {
                 c.out = y;
             }
+            prof::stop(Part::Deconv(k, Dir::Fwd), l.flop(n), t0);
         }
     }
 
@@ -458,11 +806,15 @@ impl MazeNet {
         }
         if w != 0.0 {
             let [l0, l1, l2] = &self.deconv;
+            let part = |k: usize| Part::Deconv(k, Dir::Bwd);
             let mut dc = std::mem::take(&mut c.cols);
+            let t0 = prof::start();
             ensure(&mut c.g[1], n * l2.in_len());
             l2.backward(p, n, &c.d[1], &c.gout, gp, Some(&mut c.g[1][..]), &mut dc);
             let m = n * l2.in_len();
             Activation::Relu.backward(&c.d[1][..m], &mut c.g[1][..m]);
+            prof::stop(part(2), 2 * l2.flop(n), t0);
+            let t0 = prof::start();
             ensure(&mut c.g[0], n * l1.in_len());
             {
                 let (g0, g1) = c.g.split_at_mut(1);
@@ -470,14 +822,19 @@ impl MazeNet {
             }
             let m = n * l1.in_len();
             Activation::Relu.backward(&c.d[0][..m], &mut c.g[0][..m]);
+            prof::stop(part(1), 2 * l1.flop(n), t0);
+            let t0 = prof::start();
             ensure(&mut c.g[2], n * FLAT);
             {
                 let (lo, hi) = c.g.split_at_mut(2);
                 l0.backward(p, n, &c.h, &lo[0], gp, Some(&mut hi[0][..]), &mut dc);
             }
             Activation::Relu.backward(&c.h[..n * FLAT], &mut c.g[2][..n * FLAT]);
+            prof::stop(part(0), 2 * l0.flop(n), t0);
+            let t0 = prof::start();
             self.dec_fc
                 .backward(p, n, e, ENC, &c.g[2], FLAT, gp, Some((ge, ENC)), true);
+            prof::stop(Part::DecFc(Dir::Bwd), 2 * mm(n, ENC, FLAT), t0);
             c.cols = dc;
         }
         sum / count as f64
@@ -487,12 +844,23 @@ impl MazeNet {
 impl<F: Real> StateCache<F> {
     /// Room for `rows` rows.
     pub fn reserve(&mut self, rows: usize) {
+        self.reserve_hidden(rows);
+        ensure(&mut self.s, rows * ENC);
+    }
+
+    /// Room for `rows` rows of the fused head (`encode_states_cos`): no encodings.
+    pub fn reserve_fused(&mut self, rows: usize) {
+        self.reserve_hidden(rows);
+        ensure(&mut self.gh, rows * H);
+        ensure(&mut self.ns, rows);
+    }
+
+    fn reserve_hidden(&mut self, rows: usize) {
         self.rows = rows;
         ensure(&mut self.f, rows * FEAT);
         for (k, w) in [16usize, 32, 64].iter().enumerate() {
             ensure(&mut self.h[k], rows * w);
         }
-        ensure(&mut self.s, rows * ENC);
     }
 }
 
@@ -537,6 +905,23 @@ pub fn cosine_loglik_bwd<F: Real>(
             go[k] += a * si[k] - bo * o[k];
         }
     }
+}
+
+/// sum_k a_k (b_k + c_k), in four partial sums as `dot`.
+#[inline]
+fn dot_sum<F: Real>(a: &[F], b: &[F], c: &[F]) -> F {
+    let mut acc = [F::zero(); 4];
+    let n = a.len() / 4 * 4;
+    for k in (0..n).step_by(4) {
+        for j in 0..4 {
+            acc[j] += a[k + j] * (b[k + j] + c[k + j]);
+        }
+    }
+    let mut s = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+    for k in n..a.len() {
+        s += a[k] * (b[k] + c[k]);
+    }
+    s
 }
 
 #[inline]
@@ -673,6 +1058,87 @@ mod tests {
             &|o| loss(&p, o),
             "cos/o",
         );
+    }
+
+    /// The fused head against the unfused state encoder + cosine likelihood (values and
+    /// backward, f64), and its gradient against finite differences.
+    #[test]
+    fn fused_head_matches_the_unfused_path_and_finite_differences() {
+        let net = MazeNet::new();
+        let p = params(&net);
+        let (n, n_obs) = (5, 3);
+        let obs = [2usize, 0, 2, 1];
+        let rows = n * obs.len();
+        let f: Vec<f64> = (0..rows * FEAT).map(|i| (i as f64 * 0.53).sin()).collect();
+        let e0: Vec<f64> = (0..n_obs * ENC)
+            .map(|i| (i as f64 * 0.21).cos().abs())
+            .collect();
+        let g: Vec<f64> = (0..rows)
+            .map(|i| if i == 7 { 0.0 } else { 1.0 + i as f64 * 0.1 })
+            .collect();
+        let fused = |p: &[f64], e: &[f64]| {
+            let mut c = StateCache::default();
+            c.reserve_fused(rows);
+            c.f[..rows * FEAT].copy_from_slice(&f);
+            let mut hd = CosHead::default();
+            net.cos_prepare(p, e, n_obs, &mut hd);
+            let (mut logr, mut cos) = (vec![0.0; rows], vec![0.0; rows]);
+            // two calls, as the filter makes one per step
+            net.encode_states_cos(p, &mut c, &hd, 0, n, &obs[..1], &mut logr, &mut cos);
+            let (l1, c1) = (&mut logr[n..], &mut cos[n..]);
+            net.encode_states_cos(p, &mut c, &hd, n, n, &obs[1..], l1, c1);
+            (c, hd, logr, cos)
+        };
+        let (mut c, mut hd, logr, cos) = fused(&p, &e0);
+        let mut gp = vec![0.0; p.len()];
+        let mut go = vec![0.0; n_obs * ENC];
+        net.encode_states_cos_bwd(
+            &p, &mut c, &mut hd, &e0, n, &obs, &cos, &g, &mut go, &mut gp,
+        );
+
+        let mut u = StateCache::default();
+        u.reserve(rows);
+        u.f[..rows * FEAT].copy_from_slice(&f);
+        net.encode_states(&p, &mut u, 0, rows);
+        let (mut logr_u, mut cos_u) = (vec![0.0; rows], vec![0.0; rows]);
+        let mut gs = vec![0.0; rows * ENC];
+        let mut go_u = vec![0.0; n_obs * ENC];
+        for (j, &k) in obs.iter().enumerate() {
+            let (r, o) = (j * n..(j + 1) * n, &e0[k * ENC..(k + 1) * ENC]);
+            let sr = &u.s[r.start * ENC..r.end * ENC];
+            cosine_loglik(o, sr, &mut logr_u[r.clone()], &mut cos_u[r.clone()]);
+            let go_k = &mut go_u[k * ENC..(k + 1) * ENC];
+            let gsr = &mut gs[r.start * ENC..r.end * ENC];
+            cosine_loglik_bwd(o, sr, &cos_u[r.clone()], &g[r], go_k, gsr);
+        }
+        let mut gp_u = vec![0.0; p.len()];
+        net.encode_states_bwd(&p, &mut u, &gs, &mut gp_u);
+        let close = |a: &[f64], b: &[f64], what: &str| {
+            for (i, (x, y)) in a.iter().zip(b).enumerate() {
+                assert!(
+                    (x - y).abs() < 1e-9 * (1.0 + y.abs()),
+                    "{what}[{i}]: {x} vs {y}"
+                );
+            }
+        };
+        close(&logr, &logr_u, "logr");
+        close(&cos, &cos_u, "cos");
+        close(&gp, &gp_u, "dL/dparams");
+        close(&go, &go_u, "dL/do");
+
+        let loss = |p: &[f64], e: &[f64]| {
+            let (_, _, logr, _) = fused(p, e);
+            logr.iter().zip(&g).map(|(a, b)| a * b).sum::<f64>()
+        };
+        fd_check(
+            &p,
+            &sample_idx(&net, "se."),
+            &gp,
+            &|p| loss(p, &e0),
+            "fused e_s",
+        );
+        let idx: Vec<usize> = (0..n_obs * ENC).step_by(11).collect();
+        fd_check(&e0, &idx, &go, &|e| loss(&p, e), "fused o");
     }
 
     #[test]

@@ -626,7 +626,7 @@ pub fn train_on(
             if !lp.total.is_finite() {
                 return Err(format!("epoch {epoch}: non-finite loss {lp:?}"));
             }
-            adam.step(&mut p, &grad);
+            super::prof::timed(super::prof::Part::Adam, 0, || adam.step(&mut p, &grad));
             for (a, &v) in pf.iter_mut().zip(&p) {
                 *a = v as f32;
             }

@@ -35,20 +35,62 @@ impl Grid {
         (self.h / 2) * (self.w / 2) * c
     }
 
-    /// The big pixel under tap (ky, kx) of small pixel (oy, ox), if inside the grid.
+    /// The big-grid columns 2 ox - 1 .. 2 ox + 1 under kernel row `ky` of small pixel
+    /// (oy, ox): the big row, or `None` when it is padding, and the first column with the
+    /// number of taps to skip on the left (1 at ox = 0) and taken (3, or 2 at the right edge).
     #[inline]
-    fn tap(&self, oy: usize, ox: usize, ky: usize, kx: usize) -> Option<usize> {
+    fn taps_row(&self, oy: usize, ox: usize, ky: usize) -> Option<(usize, usize, usize)> {
         let y = (2 * oy + ky) as isize - 1;
-        let x = (2 * ox + kx) as isize - 1;
-        if y < 0 || x < 0 || y >= self.h as isize || x >= self.w as isize {
-            None
-        } else {
-            Some(y as usize * self.w + x as usize)
+        if y < 0 || y >= self.h as isize {
+            return None;
         }
+        let skip = (ox == 0) as usize;
+        let x0 = 2 * ox + skip - 1;
+        let take = (3 - skip).min(self.w - x0);
+        Some((y as usize * self.w + x0, skip, take))
     }
 
     /// cols [n_img * hs * ws][9 c] from big images [n_img][h][w][c] (zero outside).
     pub fn im2col<F: Real>(&self, n_img: usize, c: usize, big: &[F], cols: &mut [F]) {
+        match c {
+            // RGB: a kernel row is 9 values, a fixed-size copy instead of a memcpy call
+            3 => self.im2col_c::<F, 3>(n_img, big, cols),
+            _ => self.im2col_any(n_img, c, big, cols),
+        }
+    }
+
+    /// `im2col` for C channels known at compile time.
+    fn im2col_c<F: Real, const C: usize>(&self, n_img: usize, big: &[F], cols: &mut [F]) {
+        let (hs, ws) = self.small();
+        let row = 9 * C;
+        for img in 0..n_img {
+            let src = &big[img * self.big_len(C)..(img + 1) * self.big_len(C)];
+            for oy in 0..hs {
+                for ox in 0..ws {
+                    let r = (img * hs + oy) * ws + ox;
+                    let dst = &mut cols[r * row..(r + 1) * row];
+                    for (ky, d) in dst.chunks_exact_mut(3 * C).enumerate() {
+                        match self.taps_row(oy, ox, ky) {
+                            Some((p, 0, 3)) => {
+                                let s: &[F] = &src[p * C..(p + 3) * C];
+                                for (d, &v) in d.iter_mut().zip(s) {
+                                    *d = v;
+                                }
+                            }
+                            Some((p, skip, take)) => {
+                                d.iter_mut().for_each(|v| *v = F::zero());
+                                let (a, b) = (skip * C, (skip + take) * C);
+                                d[a..b].copy_from_slice(&src[p * C..(p + take) * C]);
+                            }
+                            None => d.iter_mut().for_each(|v| *v = F::zero()),
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    fn im2col_any<F: Real>(&self, n_img: usize, c: usize, big: &[F], cols: &mut [F]) {
         let (hs, ws) = self.small();
         let row = 9 * c;
         for img in 0..n_img {
@@ -57,13 +99,16 @@ impl Grid {
                 for ox in 0..ws {
                     let r = (img * hs + oy) * ws + ox;
                     let dst = &mut cols[r * row..(r + 1) * row];
-                    for ky in 0..3 {
-                        for kx in 0..3 {
-                            let d = &mut dst[(ky * 3 + kx) * c..(ky * 3 + kx + 1) * c];
-                            match self.tap(oy, ox, ky, kx) {
-                                Some(p) => d.copy_from_slice(&src[p * c..(p + 1) * c]),
-                                None => d.iter_mut().for_each(|v| *v = F::zero()),
+                    // the three taps of a kernel row are adjacent pixels in both layouts
+                    for (ky, d) in dst.chunks_exact_mut(3 * c).enumerate() {
+                        match self.taps_row(oy, ox, ky) {
+                            Some((p, skip, take)) => {
+                                d[..skip * c].iter_mut().for_each(|v| *v = F::zero());
+                                let (a, b) = (skip * c, (skip + take) * c);
+                                d[a..b].copy_from_slice(&src[p * c..(p + take) * c]);
+                                d[b..].iter_mut().for_each(|v| *v = F::zero());
                             }
+                            None => d.iter_mut().for_each(|v| *v = F::zero()),
                         }
                     }
                 }
@@ -71,8 +116,48 @@ impl Grid {
         }
     }
 
-    /// big [n_img][h][w][c] += the scatter of cols (the adjoint of `im2col`).
+    /// big [n_img][h][w][c] += the scatter of cols (the adjoint of `im2col`), adding in the
+    /// order (image, small pixel, tap).
     pub fn col2im_add<F: Real>(&self, n_img: usize, c: usize, cols: &[F], big: &mut [F]) {
+        match c {
+            3 => self.col2im_add_c::<F, 3>(n_img, cols, big),
+            _ => self.col2im_add_any(n_img, c, cols, big),
+        }
+    }
+
+    /// `col2im_add` for C channels known at compile time.
+    fn col2im_add_c<F: Real, const C: usize>(&self, n_img: usize, cols: &[F], big: &mut [F]) {
+        let (hs, ws) = self.small();
+        let row = 9 * C;
+        for img in 0..n_img {
+            let dst = &mut big[img * self.big_len(C)..(img + 1) * self.big_len(C)];
+            for oy in 0..hs {
+                for ox in 0..ws {
+                    let r = (img * hs + oy) * ws + ox;
+                    let src = &cols[r * row..(r + 1) * row];
+                    for (ky, s) in src.chunks_exact(3 * C).enumerate() {
+                        match self.taps_row(oy, ox, ky) {
+                            Some((p, 0, 3)) => {
+                                let d: &mut [F] = &mut dst[p * C..(p + 3) * C];
+                                for (d, &v) in d.iter_mut().zip(s) {
+                                    *d += v;
+                                }
+                            }
+                            Some((p, skip, take)) => {
+                                let s = &s[skip * C..(skip + take) * C];
+                                for (d, &v) in dst[p * C..(p + take) * C].iter_mut().zip(s) {
+                                    *d += v;
+                                }
+                            }
+                            None => {}
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    fn col2im_add_any<F: Real>(&self, n_img: usize, c: usize, cols: &[F], big: &mut [F]) {
         let (hs, ws) = self.small();
         let row = 9 * c;
         for img in 0..n_img {
@@ -81,13 +166,11 @@ impl Grid {
                 for ox in 0..ws {
                     let r = (img * hs + oy) * ws + ox;
                     let src = &cols[r * row..(r + 1) * row];
-                    for ky in 0..3 {
-                        for kx in 0..3 {
-                            if let Some(p) = self.tap(oy, ox, ky, kx) {
-                                let s = &src[(ky * 3 + kx) * c..(ky * 3 + kx + 1) * c];
-                                for (d, &v) in dst[p * c..(p + 1) * c].iter_mut().zip(s) {
-                                    *d += v;
-                                }
+                    for (ky, s) in src.chunks_exact(3 * c).enumerate() {
+                        if let Some((p, skip, take)) = self.taps_row(oy, ox, ky) {
+                            let s = &s[skip * c..(skip + take) * c];
+                            for (d, &v) in dst[p * c..(p + take) * c].iter_mut().zip(s) {
+                                *d += v;
                             }
                         }
                     }
@@ -128,6 +211,11 @@ impl Conv {
     }
     fn rows(&self, n_img: usize) -> usize {
         n_img * self.grid.small_len(1)
+    }
+
+    /// Operations of the forward product over `n_img` images (a multiply-add counts 2).
+    pub fn flop(&self, n_img: usize) -> u64 {
+        2 * (self.rows(n_img) * 9 * self.c_in * self.c_out) as u64
     }
 
     /// y [n_img][out_len] = conv(x [n_img][in_len]); `cols` is scratch.
@@ -203,6 +291,11 @@ impl ConvT {
     }
     pub fn out_len(&self) -> usize {
         self.grid.big_len(self.c_out)
+    }
+
+    /// Operations of the forward product over `n_img` images (a multiply-add counts 2).
+    pub fn flop(&self, n_img: usize) -> u64 {
+        2 * (n_img * self.grid.small_len(1) * 9 * self.c_in * self.c_out) as u64
     }
 
     /// y [n_img][out_len] = convT(x [n_img][in_len]); `cols` is scratch.
@@ -378,6 +471,59 @@ mod tests {
                 "input {k}: {fd} vs {}",
                 gx[k]
             );
+        }
+    }
+
+    /// The big pixel under tap (ky, kx) of small pixel (oy, ox), if inside the grid.
+    fn tap(g: &Grid, oy: usize, ox: usize, ky: usize, kx: usize) -> Option<usize> {
+        let y = (2 * oy + ky) as isize - 1;
+        let x = (2 * ox + kx) as isize - 1;
+        if y < 0 || x < 0 || y >= g.h as isize || x >= g.w as isize {
+            None
+        } else {
+            Some(y as usize * g.w + x as usize)
+        }
+    }
+
+    /// im2col and col2im_add against tap-by-tap loops, bit for bit (the scatter adds in the
+    /// same order), on grids with and without clipped edges.
+    #[test]
+    fn im2col_and_col2im_match_tap_by_tap() {
+        for &(h, w, c, n_img) in &[(2, 2, 1, 1), (4, 6, 3, 2), (24, 24, 3, 1), (6, 2, 2, 1)] {
+            let g = Grid { h, w };
+            let (hs, ws) = g.small();
+            let big: Vec<f32> = (0..n_img * g.big_len(c))
+                .map(|i| 1.0 + (i as f32 * 0.37).sin())
+                .collect();
+            let rows = n_img * hs * ws;
+            let mut cols = vec![f32::NAN; rows * 9 * c];
+            g.im2col(n_img, c, &big, &mut cols);
+            let mut want = vec![0f32; rows * 9 * c];
+            let src: Vec<f32> = (0..rows * 9 * c).map(|i| (i as f32 * 0.11).cos()).collect();
+            let mut back = vec![0.5f32; n_img * g.big_len(c)];
+            let mut back_want = back.clone();
+            g.col2im_add(n_img, c, &src, &mut back);
+            for img in 0..n_img {
+                for oy in 0..hs {
+                    for ox in 0..ws {
+                        let r = (img * hs + oy) * ws + ox;
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let o = r * 9 * c + (ky * 3 + kx) * c;
+                                if let Some(px) = tap(&g, oy, ox, ky, kx) {
+                                    let b0 = img * g.big_len(c) + px * c;
+                                    want[o..o + c].copy_from_slice(&big[b0..b0 + c]);
+                                    for ch in 0..c {
+                                        back_want[b0 + ch] += src[o + ch];
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            assert_eq!(cols, want, "im2col {h}x{w}x{c}");
+            assert_eq!(back, back_want, "col2im {h}x{w}x{c}");
         }
     }
 
