@@ -50,16 +50,7 @@ pub trait Real:
         v.iter_mut().for_each(|x| *x = x.exp());
     }
 }
-impl Real for f32 {
-    #[inline]
-    fn tanh_slice(v: &mut [Self]) {
-        crate::nn::act::tanh_slice_f32(v)
-    }
-    #[inline]
-    fn exp_slice(v: &mut [Self]) {
-        crate::nn::act::exp_slice_f32(v)
-    }
-}
+// f32's vectorised buffer functions are in nn::act, with its impl of Real
 impl Real for f64 {}
 
 /// log(2 pi) / 2.

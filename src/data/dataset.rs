@@ -2,7 +2,6 @@
 //! where unlabelled), `observations` [traj][t][m], optional `actions` [traj][t][k]. Shapes and
 //! values are checked on load; errors name the file, field and index.
 use serde_json::{json, Value};
-use std::path::Path;
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
@@ -219,37 +218,6 @@ impl Dataset {
         Value::Object(obj)
     }
 
-    /// Write as JSON, or as CSV or NumPy `.npz` by the extension (`data::formats`), through a
-    /// temporary file renamed into place.
-    pub fn save(&self, path: &Path) -> Result<(), DatasetError> {
-        let bytes = match extension(path).as_deref() {
-            Some("csv") => super::formats::to_csv(self).into_bytes(),
-            Some("npz") => super::formats::to_npz(self),
-            _ => serde_json::to_vec(&self.to_json()).expect("serialisable"),
-        };
-        super::estimates::write_atomic(path, &bytes).map_err(|msg| DatasetError::Bad {
-            file: path.display().to_string(),
-            msg,
-        })
-    }
-
-    /// Read a data set: CSV (`.csv`), NumPy (`.npz`, or `.npy` observations alone) by the
-    /// extension (`data::formats`), else JSON.
-    pub fn load(path: &Path) -> Result<Dataset, DatasetError> {
-        match extension(path).as_deref() {
-            Some("csv") => return super::formats::load_csv(path),
-            Some("npz") => return super::formats::load_npz(path),
-            Some("npy") => return super::formats::load_npy(path),
-            _ => {}
-        }
-        let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| DatasetError::Io {
-            file: file.clone(),
-            source: e,
-        })?;
-        Self::from_json_str(&text, &file)
-    }
-
     pub fn from_json_str(text: &str, file: &str) -> Result<Dataset, DatasetError> {
         let bad = |msg: String| DatasetError::Bad {
             file: file.to_string(),
@@ -312,12 +280,6 @@ impl Dataset {
         ds.validate(file)?;
         Ok(ds)
     }
-}
-
-fn extension(path: &Path) -> Option<String> {
-    path.extension()
-        .and_then(|e| e.to_str())
-        .map(|e| e.to_ascii_lowercase())
 }
 
 type Parsed = (Vec<f32>, usize, usize, usize, Vec<bool>);

@@ -6,6 +6,9 @@
 //! and `a_1..a_k` actions; rows in any order, every (traj, t) once. State columns without any
 //! label still give the state dimension.
 //!
+//! `Dataset::load` and `Dataset::save` (here) choose the format by the extension: CSV, NumPy or
+//! JSON (`data::dataset`).
+//!
 //! NumPy: `.npz` with `observations` [B, T, m], optional `states` [B, T, d] (a step whose values
 //! are all NaN is unlabelled) and `actions` [B, T, k]; a lone `.npy` holds the observations.
 use super::dataset::{Dataset, DatasetError};
@@ -560,4 +563,43 @@ pub fn to_npz(ds: &Dataset) -> Vec<u8> {
         put("actions", n_actions(ds), &f64s(a));
     }
     z.finish().unwrap().into_inner()
+}
+
+impl Dataset {
+    /// Write as JSON, or as CSV or NumPy `.npz` by the extension (`data::formats`), through a
+    /// temporary file renamed into place.
+    pub fn save(&self, path: &Path) -> Result<(), DatasetError> {
+        let bytes = match extension(path).as_deref() {
+            Some("csv") => to_csv(self).into_bytes(),
+            Some("npz") => to_npz(self),
+            _ => serde_json::to_vec(&self.to_json()).expect("serialisable"),
+        };
+        super::estimates::write_atomic(path, &bytes).map_err(|msg| DatasetError::Bad {
+            file: path.display().to_string(),
+            msg,
+        })
+    }
+
+    /// Read a data set: CSV (`.csv`), NumPy (`.npz`, or `.npy` observations alone) by the
+    /// extension (`data::formats`), else JSON.
+    pub fn load(path: &Path) -> Result<Dataset, DatasetError> {
+        match extension(path).as_deref() {
+            Some("csv") => return load_csv(path),
+            Some("npz") => return load_npz(path),
+            Some("npy") => return load_npy(path),
+            _ => {}
+        }
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| DatasetError::Io {
+            file: file.clone(),
+            source: e,
+        })?;
+        Self::from_json_str(&text, &file)
+    }
+}
+
+fn extension(path: &Path) -> Option<String> {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase())
 }

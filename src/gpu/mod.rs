@@ -6,10 +6,12 @@
 //!
 //! The driver, by concern: `backend` (GpuBackend, its setup and the `Backend` impl), `header`
 //! (the generated WGSL header and the gradient layout), `plan` (workgroups, loop limits,
-//! backward chunks, device memory), `tape` (the tape's buffers), `dispatch` (recording and
-//! submitting dispatches), `context` (adapter, device, kernel compilation), `nfgen` (the
+//! backward chunks, device memory), `tape` (the tape's buffers), `alloc` (allocating them),
+//! `dispatch` (a dispatch's parameters and the profiler), `record` (recording and submitting
+//! dispatches), `context` (adapter, device, kernel compilation), `nfgen` (the
 //! NF-DPF's generated flows), `preprocess` and `shaders` (the WGSL sources). `maze` holds the
 //! maze model's per-particle stage (`maze::MazeGpu`), which runs beside the `Backend` stages.
+mod alloc;
 pub mod backend;
 pub mod context;
 mod dispatch;
@@ -18,6 +20,7 @@ pub mod maze;
 pub mod nfgen;
 pub mod plan;
 pub mod preprocess;
+mod record;
 pub mod shaders;
 pub mod tape;
 

@@ -230,6 +230,18 @@ pub fn tanh_slice_f32(v: &mut [f32]) {
     map_generic(v, tanh_f32)
 }
 
+/// f32's buffer functions are the vectorised ones above.
+impl Real for f32 {
+    #[inline]
+    fn tanh_slice(v: &mut [Self]) {
+        tanh_slice_f32(v)
+    }
+    #[inline]
+    fn exp_slice(v: &mut [Self]) {
+        exp_slice_f32(v)
+    }
+}
+
 /// v = e^v, vectorised; arguments must lie in [-87, 88].
 pub fn exp_slice_f32(v: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
