@@ -2,7 +2,7 @@
 //! path where an adapter exists), known linear-Gaussian model and NF-DPF, d = 10, T = 100.
 //! `sdpf bench` runs the full matrix with particle-steps per second and memory.
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use sdpf::backend::{self, BackendArgs, BackendChoice};
+use sdpf::backend::{self, BackendChoice, BackendOptions};
 use sdpf::data::linear::{simulate, LinearSpec};
 use sdpf::filter::{forward, loss_and_grad, FilterConfig, LossSpec, Prior, Problem};
 use sdpf::model::{KnownLinear, Model, NfDpf, NfDpfSpec, Proposal};
@@ -29,7 +29,7 @@ fn bench(c: &mut Criterion) {
     group.sample_size(10);
     for choice in [BackendChoice::Cpu, BackendChoice::Gpu] {
         let Ok(mut bk) = backend::make(
-            &BackendArgs {
+            &BackendOptions {
                 backend: choice,
                 ..Default::default()
             },

@@ -1,10 +1,9 @@
-//! Backend selection for the commands: `--backend auto|gpu|cpu`.
+//! Backend selection for the commands: `--backend auto|gpu|cpu` (`BackendChoice`), resolved
+//! once into the CPU or the GPU path (`resolve`) and built (`build`, `make_for`).
 use crate::cpu::CpuBackend;
 use crate::filter::Backend;
 
-#[derive(
-    Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum BackendChoice {
     /// The GPU path when an adapter exists, else the CPU path (with a message).
     Auto,
@@ -12,31 +11,69 @@ pub enum BackendChoice {
     Cpu,
 }
 
+impl BackendChoice {
+    /// `Auto` as the GPU path where there is an adapter, else the CPU path (the maze DPF's
+    /// per-particle stage, `sdpf bench`'s maze rows); `Gpu` and `Cpu` as they are.
+    pub fn or_any_adapter(self) -> BackendChoice {
+        match self {
+            BackendChoice::Auto if crate::gpu::adapter_summary().is_ok() => BackendChoice::Gpu,
+            BackendChoice::Auto => BackendChoice::Cpu,
+            c => c,
+        }
+    }
+
+    /// Whether this is the GPU path (`Auto` is not, until resolved).
+    pub fn is_gpu(self) -> bool {
+        self == BackendChoice::Gpu
+    }
+
+    /// "cpu", "gpu" or "auto".
+    pub fn name(self) -> &'static str {
+        match self {
+            BackendChoice::Auto => "auto",
+            BackendChoice::Gpu => "gpu",
+            BackendChoice::Cpu => "cpu",
+        }
+    }
+}
+
+/// A `BackendChoice` kept as the boolean `gpu` in files (the maze sweep's configuration):
+/// `true` for the GPU path, `false` for the CPU path.
+pub mod gpu_flag {
+    use super::BackendChoice;
+    pub fn serialize<S: serde::Serializer>(c: &BackendChoice, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_bool(c.is_gpu())
+    }
+    pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<BackendChoice, D::Error> {
+        let gpu = <bool as serde::Deserialize>::deserialize(d)?;
+        Ok(if gpu {
+            BackendChoice::Gpu
+        } else {
+            BackendChoice::Cpu
+        })
+    }
+}
+
 /// Options shared by every command that filters or trains.
-#[derive(Clone, Debug, clap::Args)]
-pub struct BackendArgs {
+#[derive(Clone, Debug)]
+pub struct BackendOptions {
     /// Which path runs the filter.
-    #[arg(long, value_enum, default_value = "auto")]
     pub backend: BackendChoice,
     /// Pick the adapter whose name contains this text (GPU path).
-    #[arg(long)]
     pub adapter: Option<String>,
     /// Gradient checkpointing: keep every K-th step of the tape and recompute the rest in the
     /// backward pass (0: keep all).
-    #[arg(long, default_value_t = 0)]
     pub checkpoint_every: usize,
     /// Keep the filter's memory under this many GB: the CPU path chooses checkpoint intervals,
     /// the GPU path runs the trajectories in groups that fit.
-    #[arg(long)]
     pub tape_memory_gb: Option<f64>,
     /// Per-stage device timing on the GPU path (timestamp queries); set by `sdpf bench`.
-    #[arg(skip)]
     pub profile: bool,
 }
 
-impl Default for BackendArgs {
+impl Default for BackendOptions {
     fn default() -> Self {
-        BackendArgs {
+        BackendOptions {
             backend: BackendChoice::Auto,
             adapter: None,
             checkpoint_every: 0,
@@ -47,11 +84,11 @@ impl Default for BackendArgs {
 }
 
 /// Build the backend; `quiet` suppresses the one-line message naming it.
-fn make_cpu(args: &BackendArgs) -> Box<dyn Backend> {
+fn make_cpu(args: &BackendOptions) -> Box<dyn Backend> {
     Box::new(cpu_backend(args))
 }
 
-fn cpu_backend(args: &BackendArgs) -> CpuBackend<f32> {
+fn cpu_backend(args: &BackendOptions) -> CpuBackend<f32> {
     let mut bk = CpuBackend::<f32>::new().with_checkpoint_every(args.checkpoint_every);
     if let Some(gb) = args.tape_memory_gb {
         bk = bk.with_memory_budget((gb * 1e9) as usize);
@@ -62,7 +99,7 @@ fn cpu_backend(args: &BackendArgs) -> CpuBackend<f32> {
 /// The CPU path for one of several runs at once, each on its own thread: its stages run on the
 /// calling thread and the pool it is in (`CpuBackend::inline_stages`; the caller runs it inside
 /// a `fpmode::flushing_pool`).
-pub fn make_cpu_inline(args: &BackendArgs) -> Box<dyn Backend> {
+pub fn make_cpu_inline(args: &BackendOptions) -> Box<dyn Backend> {
     Box::new(cpu_backend(args).inline_stages())
 }
 
@@ -97,25 +134,50 @@ pub fn software_takes_gpu(w: &Workload) -> bool {
 
 /// Build the backend; `quiet` suppresses the one-line message naming it. `auto` on a software
 /// adapter takes the CPU path (the workload is not known here; `make_for` decides by it).
-pub fn make(args: &BackendArgs, quiet: bool) -> Result<Box<dyn Backend>, String> {
+pub fn make(args: &BackendOptions, quiet: bool) -> Result<Box<dyn Backend>, String> {
     make_for(args, quiet, None)
 }
 
 /// As `make`, with `auto` on a software adapter decided by the workload (software_takes_gpu).
 pub fn make_for(
-    args: &BackendArgs,
+    args: &BackendOptions,
     quiet: bool,
     work: Option<Workload>,
 ) -> Result<Box<dyn Backend>, String> {
-    match args.backend {
+    let (path, announce) = choose(args, quiet, work);
+    build(args, path, quiet || !announce)
+}
+
+/// The path `make_for` takes: `Cpu` or `Gpu` (`Auto` resolved by the adapters there are, the
+/// workload and checkpointing), with the notes on why unless `quiet`.
+pub fn resolve(args: &BackendOptions, quiet: bool, work: Option<Workload>) -> BackendChoice {
+    choose(args, quiet, work).0
+}
+
+/// The backend of a resolved path (`resolve`); `quiet` suppresses the line naming the adapter.
+pub fn build(
+    args: &BackendOptions,
+    path: BackendChoice,
+    quiet: bool,
+) -> Result<Box<dyn Backend>, String> {
+    match path {
         BackendChoice::Cpu => Ok(make_cpu(args)),
-        BackendChoice::Gpu => make_gpu(args, quiet),
+        _ => make_gpu(args, quiet),
+    }
+}
+
+/// The resolved path, and whether building it should name the adapter (not after the note on a
+/// software adapter, which names it).
+fn choose(args: &BackendOptions, quiet: bool, work: Option<Workload>) -> (BackendChoice, bool) {
+    match args.backend {
+        BackendChoice::Cpu => (BackendChoice::Cpu, true),
+        BackendChoice::Gpu => (BackendChoice::Gpu, true),
         BackendChoice::Auto => {
             if args.checkpoint_every > 1 {
                 if !quiet {
                     eprintln!("note: gradient checkpointing is implemented on the CPU path only; using it");
                 }
-                return Ok(make_cpu(args));
+                return (BackendChoice::Cpu, true);
             }
             match gpu_context(args) {
                 Ok(ctx) if ctx.info.device_type == wgpu::DeviceType::Cpu => {
@@ -123,19 +185,19 @@ pub fn make_for(
                         if !quiet {
                             eprintln!("note: the only adapter is a software one ({}); it runs the known model faster than the CPU path at this size (BENCHMARKS.md), using it (--backend cpu forces the CPU path)", ctx.summary());
                         }
-                        return make_gpu(args, true);
+                        return (BackendChoice::Gpu, false);
                     }
                     if !quiet {
                         eprintln!("note: the only adapter is a software one ({}); the CPU path is faster there for this model and size, using it (--backend gpu forces the adapter)", ctx.summary());
                     }
-                    Ok(make_cpu(args))
+                    (BackendChoice::Cpu, true)
                 }
-                Ok(_) => make_gpu(args, quiet),
+                Ok(_) => (BackendChoice::Gpu, true),
                 Err(e) => {
                     if !quiet {
                         eprintln!("note: no GPU path ({e}); using the CPU path");
                     }
-                    Ok(make_cpu(args))
+                    (BackendChoice::Cpu, true)
                 }
             }
         }
@@ -144,11 +206,11 @@ pub fn make_for(
 
 /// Whether the GPU path's adapter is a software one (lavapipe, llvmpipe): there the kernels run
 /// on the CPU and batching runs side by side does not pay (EXPERIMENTS.md).
-pub fn software_adapter(args: &BackendArgs) -> bool {
+pub fn software_adapter(args: &BackendOptions) -> bool {
     gpu_context(args).is_ok_and(|c| c.info.device_type == wgpu::DeviceType::Cpu)
 }
 
-fn gpu_options(args: &BackendArgs) -> crate::gpu::GpuOptions {
+fn gpu_options(args: &BackendOptions) -> crate::gpu::GpuOptions {
     crate::gpu::GpuOptions {
         adapter: args.adapter.clone(),
         profile: args.profile,
@@ -158,12 +220,12 @@ fn gpu_options(args: &BackendArgs) -> crate::gpu::GpuOptions {
 }
 
 fn gpu_context(
-    args: &BackendArgs,
+    args: &BackendOptions,
 ) -> Result<std::sync::Arc<crate::gpu::context::GpuContext>, String> {
     crate::gpu::context::GpuContext::get(&gpu_options(args)).map_err(|e| e.to_string())
 }
 
-fn make_gpu(args: &BackendArgs, quiet: bool) -> Result<Box<dyn Backend>, String> {
+fn make_gpu(args: &BackendOptions, quiet: bool) -> Result<Box<dyn Backend>, String> {
     if args.checkpoint_every > 1 {
         return Err(
             "gradient checkpointing (--checkpoint-every) is implemented on the CPU path only: use --backend cpu, or --tape-memory-gb to bound the GPU path's memory by running trajectories in groups".into(),

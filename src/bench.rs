@@ -1,13 +1,13 @@
 //! `sdpf bench`: particle-steps per second of the forward filter and of forward+backward of the
 //! ELBO, over backends, models, particle counts and batch sizes, with peak memory.
-use crate::backend::{self, BackendArgs, BackendChoice};
+use crate::backend::{self, BackendChoice, BackendOptions};
 use crate::data::linear::{simulate, LinearSpec};
 use crate::filter::{self, FilterConfig, LossSpec, Prior, Problem};
 use crate::model::{KnownLinear, Model, NfDpf, NfDpfSpec, Proposal};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum BenchModel {
     /// The known linear-Gaussian model with the bootstrap proposal.
     Known,
@@ -168,7 +168,7 @@ pub fn run(
         // checkpoints and the GPU path runs the trajectories in groups
         let cpu_auto = choice == BackendChoice::Cpu && cfg.checkpoint_every <= 1;
         let gpu_auto = choice == BackendChoice::Gpu;
-        let args = BackendArgs {
+        let args = BackendOptions {
             backend: choice,
             adapter: adapter.clone(),
             checkpoint_every: cfg.checkpoint_every,

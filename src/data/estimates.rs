@@ -45,6 +45,16 @@ impl Format {
     }
 }
 
+/// Create `p`'s parent folder where it is missing.
+pub fn ensure_parent(p: &Path) -> Result<(), String> {
+    if let Some(dir) = p.parent() {
+        if !dir.as_os_str().is_empty() {
+            std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        }
+    }
+    Ok(())
+}
+
 /// Write `bytes` to `path` through a temporary file in the same folder renamed into place, so
 /// that a failure leaves no partial file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {

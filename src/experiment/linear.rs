@@ -3,7 +3,7 @@
 //! at once under `<out>/runs/`, so an interrupted sweep resumes without redoing any.
 use super::store::RunStore;
 use super::types::{select, RunKey, RunResult, SweepReport};
-use crate::backend::{self, BackendArgs};
+use crate::backend::{self, BackendChoice, BackendOptions};
 use crate::data::kalman;
 use crate::data::linear::{simulate, LinearSpec};
 use crate::filter::{rmse, FilterConfig, Prior};
@@ -346,6 +346,39 @@ pub fn run_batch(
 /// EXPERIMENTS.md, "Batched runs on the GPU path".
 pub const GPU_BATCH_RUNS: usize = 16;
 
+/// How a sweep trains its runs on a backend: runs side by side and runs at once.
+#[derive(Clone, Debug)]
+pub struct Batching {
+    /// Runs of one dimension trained side by side (`SweepOptions::batch_runs`).
+    pub batch_runs: usize,
+    /// Runs at once, each on its own thread (`SweepOptions::workers`).
+    pub workers: usize,
+    /// The backend's name.
+    pub backend: String,
+}
+
+/// The batching of a sweep on `be` (made here, naming its adapter): `batch_runs` where given,
+/// else GPU_BATCH_RUNS on a hardware GPU and 1 on a software adapter (measured slower batched)
+/// or the CPU path; on the CPU path one run per core at a time.
+pub fn choose_batching(be: &BackendOptions, batch_runs: Option<usize>) -> Result<Batching, String> {
+    let bk = backend::make(be, false)?;
+    let k = match batch_runs {
+        Some(k) => k,
+        None if bk.has_run_axis() && !backend::software_adapter(be) => GPU_BATCH_RUNS,
+        None => 1,
+    };
+    let workers = if !bk.has_run_axis() && k == 1 {
+        rayon::current_num_threads()
+    } else {
+        1
+    };
+    Ok(Batching {
+        batch_runs: k,
+        workers,
+        backend: bk.name(),
+    })
+}
+
 /// Progress of a sweep: (runs done, runs total, the run just finished or reused).
 pub type Progress<'a> = dyn FnMut(usize, usize, &RunResult, bool) + 'a;
 
@@ -353,7 +386,7 @@ pub type Progress<'a> = dyn FnMut(usize, usize, &RunResult, bool) + 'a;
 pub fn run_sweep(
     cfg: &LinearConfig,
     out: &Path,
-    be: &BackendArgs,
+    be: &BackendOptions,
     progress: &mut Progress,
 ) -> Result<SweepReport, String> {
     run_sweep_batched(cfg, out, be, 1, progress)
@@ -418,7 +451,7 @@ pub struct SweepOutcome {
 pub fn run_sweep_batched(
     cfg: &LinearConfig,
     out: &Path,
-    be: &BackendArgs,
+    be: &BackendOptions,
     batch_runs: usize,
     progress: &mut Progress,
 ) -> Result<SweepReport, String> {
@@ -438,7 +471,7 @@ pub fn run_sweep_batched(
 pub fn run_sweep_with(
     cfg: &LinearConfig,
     out: &Path,
-    be: &BackendArgs,
+    be: &BackendOptions,
     opts: SweepOptions,
     progress: &mut Progress,
 ) -> Result<SweepOutcome, String> {
@@ -463,10 +496,11 @@ pub fn run_sweep_with(
         .collect();
     let total = keys.len();
     let t0 = std::time::Instant::now();
+    let path = backend::resolve(be, true, None);
     let (mut bk, backend_name) = if opts.report_only {
         (None, "none (report only)".to_string())
     } else {
-        let bk = backend::make(be, true)?;
+        let bk = backend::build(be, path, true)?;
         let name = bk.name();
         (Some(bk), name)
     };
@@ -511,7 +545,7 @@ pub fn run_sweep_with(
         && pending.len() > 1
         && bk.as_ref().is_some_and(|b| !b.has_run_axis());
     if parallel {
-        let on_cpu = backend_name.starts_with("cpu");
+        let on_cpu = path == BackendChoice::Cpu;
         let next = AtomicUsize::new(0);
         let stop = AtomicBool::new(false);
         let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<RunResult, String>)>();
@@ -525,7 +559,7 @@ pub fn run_sweep_with(
                         let mut wbk = if on_cpu {
                             backend::make_cpu_inline(be)
                         } else {
-                            match backend::make(be, true) {
+                            match backend::build(be, path, true) {
                                 Ok(b) => b,
                                 Err(e) => {
                                     let _ = tx.send((usize::MAX, Err(e)));

@@ -2,6 +2,7 @@
 //! the five methods over labelled ratios, lambdas and seeds, with per-run files and resume
 //! (`experiment::store`), and the reference lines (the untrained filter, dead reckoning).
 use super::store::RunStore;
+use crate::backend::BackendChoice;
 use crate::maze::dpf::{DpfConfig, Stage};
 use crate::maze::group::{MazeGroup, Member};
 use crate::maze::model::{MazeNet, MazeNorm};
@@ -39,9 +40,10 @@ pub struct MazeConfig {
     pub kappa: f64,
     pub alpha: f64,
     pub pl_block: usize,
-    /// The filter's per-particle stage on the GPU path (`DpfConfig::gpu`).
-    #[serde(default)]
-    pub gpu: bool,
+    /// Where the filter's per-particle stage runs: `Cpu`, or `Gpu` (`DpfConfig::gpu`); kept as
+    /// `gpu: true/false` in files.
+    #[serde(default = "cpu", rename = "gpu", with = "crate::backend::gpu_flag")]
+    pub backend: BackendChoice,
     /// Particles of the test evaluation (the untrained filter's and each trained run's), when
     /// not `particles`: the field evaluates a filter trained with few particles with many.
     #[serde(default)]
@@ -53,6 +55,11 @@ pub struct MazeConfig {
     /// Scale of the measurement log-likelihood (`DpfConfig::loglik_scale`).
     #[serde(default = "crate::maze::dpf::one")]
     pub loglik_scale: f64,
+}
+
+/// The serde default of `MazeConfig::backend`.
+fn cpu() -> BackendChoice {
+    BackendChoice::Cpu
 }
 
 impl MazeConfig {
@@ -78,7 +85,7 @@ impl MazeConfig {
             kappa: 0.5,
             alpha: 0.5,
             pl_block: 10,
-            gpu: false,
+            backend: BackendChoice::Cpu,
             test_particles: None,
             recipe: MazeRecipe::default(),
             loglik_scale: 1.0,
@@ -239,7 +246,7 @@ impl MazeConfig {
             alpha: self.alpha,
             pl_block: self.pl_block,
             dropout: self.dropout,
-            gpu: self.gpu,
+            gpu: self.backend.is_gpu(),
             loglik_scale: self.loglik_scale,
         }
     }
@@ -595,7 +602,8 @@ pub fn run_sweep_with(
             vec![train_one(&keys[group[0]], None)]
         } else {
             let shared = cfg
-                .gpu
+                .backend
+                .is_gpu()
                 .then(|| MazeGroup::new(&net, group.len(), &crate::gpu::GpuOptions::default()));
             std::thread::scope(|s| {
                 let hs: Vec<_> = group
@@ -649,7 +657,7 @@ pub fn run_sweep_with(
     Ok(MazeReport {
         experiment: "maze".into(),
         config: cfg.clone(),
-        backend: if cfg.gpu {
+        backend: if cfg.backend.is_gpu() {
             crate::gpu::adapter_summary().map_or_else(|_| "gpu".into(), |a| format!("gpu ({a})"))
         } else {
             "cpu".into()

@@ -277,7 +277,10 @@ impl GpuBackend {
 
     /// Most particles per backward chunk (`plan::chunk_cap`).
     fn chunk_cap(&self) -> usize {
-        chunk_cap(self.opts.max_chunk_len, self.adapter_is_software())
+        chunk_cap(
+            self.opts.max_chunk_len.or(self.opts.tuning.max_chunk_len),
+            self.adapter_is_software(),
+        )
     }
 
     /// Whether the adapter runs on the CPU (lavapipe, llvmpipe).
@@ -363,6 +366,7 @@ impl GpuBackend {
         let rwg = trajectory_workgroup(
             &self.ctx.info,
             self.opts.trajectory_workgroup,
+            self.opts.tuning.trajectory_workgroup,
             cfg.n,
             cfg.alpha,
         )?;
@@ -371,10 +375,10 @@ impl GpuBackend {
         let np = gl.len;
         let software = self.adapter_is_software() && !self.opts.hardware_shapes;
         // SDPF_GPU_PPT overrides (tuning)
-        let ppt = std::env::var("SDPF_GPU_PPT")
-            .ok()
-            .and_then(|v| v.parse::<usize>().ok())
-            .filter(|&v| v >= 1)
+        let ppt = self
+            .opts
+            .tuning
+            .propose_ppt
             .unwrap_or_else(|| propose_ppt(software, np));
         let rbp = resample_bwd_block(software, cfg.n);
         if np > 0 {
@@ -388,7 +392,7 @@ impl GpuBackend {
         let par_uniform = np > 0
             && (par_words.div_ceil(4) * 16) as u64
                 <= self.ctx.limits.max_uniform_buffer_binding_size
-            && std::env::var_os("SDPF_GPU_PAR_STORAGE").is_none();
+            && !self.opts.tuning.params_in_storage;
         // One run's uniform holds exactly its parameters. Several runs' uniform is declared at
         // 64 KiB (or the binding limit) whatever their count, so the kernels' text, and with it
         // the driver's compile, is one for every run count that fits.
@@ -411,10 +415,9 @@ impl GpuBackend {
                 }
                 Some(on) => on,
                 // SDPF_GPU_SG_GRADS=0/1 overrides the default (A/B timing)
-                None => match std::env::var("SDPF_GPU_SG_GRADS").as_deref() {
-                    Ok("1") => self.ctx.has_subgroups(),
-                    Ok("0") => false,
-                    _ => !self.adapter_is_software() && self.ctx.has_subgroups(),
+                None => match self.opts.tuning.subgroup_grads {
+                    Some(on) => on && self.ctx.has_subgroups(),
+                    None => !self.adapter_is_software() && self.ctx.has_subgroups(),
                 },
             };
         let consts = ShapeConsts {

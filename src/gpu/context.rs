@@ -44,6 +44,10 @@ pub struct GpuContext {
     kernels: Mutex<HashMap<String, Arc<Kernel>>>,
     /// Time each kernel's first dispatch on its own (SDPF_GPU_TRACE, `sdpf bench --compile`).
     time_first: AtomicBool,
+    /// `GpuTuning::trace`: print kernel creations and first dispatches.
+    trace: bool,
+    /// `GpuTuning::dump`: write each expanded kernel source into this folder.
+    dump: Option<String>,
     /// The first dispatches timed so far.
     first_log: Mutex<Vec<FirstDispatch>>,
 }
@@ -56,16 +60,12 @@ fn backend_order(opts: &GpuOptions) -> Vec<wgpu::Backends> {
     let explicit = opts
         .backend
         .clone()
-        .or_else(|| std::env::var("WGPU_BACKEND").ok())
+        .or_else(|| opts.tuning.wgpu_backend.clone())
         .filter(|s| !s.trim().is_empty());
     match explicit {
         Some(s) => vec![parse_backends(&s)],
         None => vec![wgpu::Backends::VULKAN, wgpu::Backends::GL],
     }
-}
-
-fn no_adapter_forced() -> bool {
-    std::env::var("SDPF_NO_ADAPTER").is_ok_and(|v| v == "1")
 }
 
 fn instance(backends: wgpu::Backends) -> wgpu::Instance {
@@ -75,7 +75,7 @@ fn instance(backends: wgpu::Backends) -> wgpu::Instance {
 }
 
 fn all_adapters(opts: &GpuOptions) -> Vec<(wgpu::Backends, Vec<wgpu::Adapter>)> {
-    if no_adapter_forced() {
+    if opts.tuning.no_adapter {
         return vec![];
     }
     backend_order(opts)
@@ -95,7 +95,7 @@ fn device_rank(t: wgpu::DeviceType) -> u32 {
 }
 
 fn choose(opts: &GpuOptions) -> Result<wgpu::Adapter, GpuError> {
-    if no_adapter_forced() {
+    if opts.tuning.no_adapter {
         return Err(GpuError::NoAdapter(
             "SDPF_NO_ADAPTER=1 is set (simulating a machine without any adapter); use the CPU \
              backend (--backend cpu)"
@@ -164,7 +164,7 @@ pub fn info() -> String {
 
 pub fn info_for(opts: &GpuOptions) -> String {
     let mut s = String::new();
-    if no_adapter_forced() {
+    if opts.tuning.no_adapter {
         s.push_str("SDPF_NO_ADAPTER=1: adapters are hidden\n");
     }
     for (b, adapters) in all_adapters(opts) {
@@ -256,13 +256,13 @@ impl GpuContext {
     /// pipeline compilation are slow on software drivers), or this thread's after
     /// `set_device_per_thread(true)`.
     pub fn get(opts: &GpuOptions) -> Result<Arc<GpuContext>, GpuError> {
-        if no_adapter_forced() {
+        if opts.tuning.no_adapter {
             return Err(choose(opts).err().unwrap());
         }
         let key = (
             opts.backend
                 .clone()
-                .or_else(|| std::env::var("WGPU_BACKEND").ok()),
+                .or_else(|| opts.tuning.wgpu_backend.clone()),
             opts.adapter.clone(),
             DEVICE_PER_THREAD
                 .load(Ordering::Relaxed)
@@ -293,7 +293,7 @@ impl GpuContext {
         // ones); SDPF_GPU_INT64=0 leaves it off, to time or test the fallback.
         // SUBGROUP for the NF-DPF backward's subgroup sums (lib/gacc_sg.wgsl)
         let mut want = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP;
-        if std::env::var("SDPF_GPU_INT64").map_or(true, |v| v != "0") {
+        if opts.tuning.int64 {
             want |= wgpu::Features::SHADER_INT64;
         }
         let features = adapter.features() & want;
@@ -316,7 +316,9 @@ impl GpuContext {
             limits,
             features,
             kernels: Mutex::new(HashMap::new()),
-            time_first: AtomicBool::new(std::env::var_os("SDPF_GPU_TRACE").is_some()),
+            time_first: AtomicBool::new(opts.tuning.trace),
+            trace: opts.tuning.trace,
+            dump: opts.tuning.dump.clone(),
             first_log: Mutex::new(Vec::new()),
         })
     }
@@ -332,7 +334,7 @@ impl GpuContext {
 
     /// Records a first dispatch timed by the caller; printed under SDPF_GPU_TRACE.
     pub fn log_first_dispatch(&self, k: &Kernel, first_s: f64) {
-        if std::env::var("SDPF_GPU_TRACE").is_ok() {
+        if self.trace {
             eprintln!(
                 "[sdpf gpu] first dispatch of {} #{:08x} ({} lines) in {first_s:.2}s [{}]",
                 k.name,
@@ -416,7 +418,7 @@ impl GpuContext {
             ));
         }
         let src = super::shaders::expand(stage, header, model_impl, int64).map_err(stage_err)?;
-        if let Ok(dir) = std::env::var("SDPF_GPU_DUMP") {
+        if let Some(dir) = &self.dump {
             // the expanded source, for reading and profiling a kernel outside sdpf
             let _ = std::fs::write(format!("{dir}/{stage}.wgsl"), &src);
         }
@@ -503,7 +505,7 @@ impl GpuContext {
         let hash = h.finish() as u32;
         let create_s = t0.elapsed().as_secs_f64();
         let lines = key.lines().count();
-        if std::env::var("SDPF_GPU_TRACE").is_ok() {
+        if self.trace {
             // the thread's name is the test's under libtest
             eprintln!(
                 "[sdpf gpu] created {stage} #{hash:08x} ({} lines) in {create_s:.2}s [{}]",

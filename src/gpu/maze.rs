@@ -239,7 +239,10 @@ impl MazeGpu {
             .max_storage_buffer_binding_size
             .min(ctx.limits.max_buffer_size);
         let software = self.be.adapter_is_software() && !self.opts.hardware_shapes;
-        let cap = chunk_cap(self.opts.max_chunk_len, software);
+        let cap = chunk_cap(
+            self.opts.max_chunk_len.or(self.opts.tuning.max_chunk_len),
+            software,
+        );
         let (ncr, chunk) = traj_chunks(b, n, NSE, cap, self.opts.max_chunks, lim);
         let nchunks = r * b * ncr;
         let need = 4 * (nchunks * NSE) as u64;

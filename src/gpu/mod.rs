@@ -9,7 +9,8 @@
 //! backward chunks, device memory), `tape` (the tape's buffers), `alloc` (allocating them),
 //! `dispatch` (a dispatch's parameters and the profiler), `record` (recording and submitting
 //! dispatches), `context` (adapter, device, kernel compilation), `nfgen` (the
-//! NF-DPF's generated flows), `preprocess` and `shaders` (the WGSL sources). `maze` holds the
+//! NF-DPF's generated flows), `preprocess` and `shaders` (the WGSL sources), `tuning` (the
+//! environment's variables). `maze` holds the
 //! maze model's per-particle stage (`maze::MazeGpu`), which runs beside the `Backend` stages.
 mod alloc;
 pub mod backend;
@@ -23,9 +24,11 @@ pub mod preprocess;
 mod record;
 pub mod shaders;
 pub mod tape;
+pub mod tuning;
 
 pub use backend::{trajectory_loop_bound, Field, GpuBackend, SOFTWARE_LOOP_LIMIT};
 pub use context::{adapter_summary, adapter_summary_for, info, FirstDispatch, GpuContext};
+pub use tuning::GpuTuning;
 
 /// Errors of the GPU path; each says which stage or step and why.
 #[derive(Debug, thiserror::Error)]
@@ -90,4 +93,6 @@ pub struct GpuOptions {
     /// leaves dL/du and dL/dparent (Field::Du, Field::Gpar) unwritten; the stage tests set this
     /// to read them.
     pub separate_backward: bool,
+    /// The environment's overrides (`GpuTuning::env` by default).
+    pub tuning: GpuTuning,
 }

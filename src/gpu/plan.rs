@@ -22,21 +22,17 @@ const GROW_CHUNK_LEN: usize = 1024;
 /// a power of two). Hardware GPUs want many threads per workgroup. A software adapter runs a
 /// whole workgroup on one core as SIMD-8 groups that switch at every barrier, so there a small
 /// workgroup does the same work with fewer switches, as long as each thread's loops stay under
-/// llvmpipe's loop limit (SOFTWARE_LOOP_LIMIT). GpuOptions or `SDPF_GPU_RWG` override (tuning,
+/// llvmpipe's loop limit (SOFTWARE_LOOP_LIMIT). GpuOptions or `SDPF_GPU_RWG` (`env`) override (tuning,
 /// tests); values that are not a power of two up to 256 are ignored.
 pub(super) fn trajectory_workgroup(
     info: &wgpu::AdapterInfo,
     opt: Option<u32>,
+    env: Option<u32>,
     n: usize,
     alpha: f64,
 ) -> std::result::Result<u32, GpuError> {
     let valid = |v: &u32| v.is_power_of_two() && *v <= 256;
-    let forced = opt.filter(valid).or_else(|| {
-        std::env::var("SDPF_GPU_RWG")
-            .ok()
-            .and_then(|v| v.parse::<u32>().ok())
-            .filter(valid)
-    });
+    let forced = opt.filter(valid).or(env.filter(valid));
     if info.device_type != wgpu::DeviceType::Cpu {
         return Ok(forced.unwrap_or(256));
     }
@@ -116,33 +112,21 @@ fn grad_chunks_max(bn: usize, np: usize, cap: usize, max: Option<usize>) -> (usi
         return (bn, 1);
     }
     let max_chunks = max
-        .or_else(|| {
-            std::env::var("SDPF_GPU_MAX_CHUNKS")
-                .ok()
-                .and_then(|v| v.parse::<usize>().ok())
-        })
+        .or(super::GpuTuning::env().max_chunks)
         .unwrap_or(MAX_CHUNKS)
         .max(1);
     let c = bn.div_ceil(bn.min(max_chunks)).min(cap.max(1));
     (bn.div_ceil(c), c)
 }
 
-/// Most particles per backward chunk (GpuOptions::max_chunk_len, else SDPF_GPU_CHUNK_LEN,
-/// else SOFTWARE_CHUNK_LEN on a software adapter, MAX_CHUNK_LEN on a hardware GPU).
+/// Most particles per backward chunk (GpuOptions::max_chunk_len, else SDPF_GPU_CHUNK_LEN: the
+/// caller passes their first, else SOFTWARE_CHUNK_LEN on a software adapter, MAX_CHUNK_LEN on a hardware GPU).
 pub(super) fn chunk_cap(max_chunk_len: Option<usize>, software: bool) -> usize {
-    max_chunk_len
-        .or_else(|| {
-            // tuning override
-            std::env::var("SDPF_GPU_CHUNK_LEN")
-                .ok()
-                .and_then(|v| v.parse::<usize>().ok())
-                .filter(|&v| v >= 1)
-        })
-        .unwrap_or(if software {
-            SOFTWARE_CHUNK_LEN
-        } else {
-            MAX_CHUNK_LEN
-        })
+    max_chunk_len.unwrap_or(if software {
+        SOFTWARE_CHUNK_LEN
+    } else {
+        MAX_CHUNK_LEN
+    })
 }
 
 /// The backward chunks of one run of `bn_r` particles (chunks per run, particles per chunk) for

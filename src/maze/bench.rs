@@ -5,6 +5,7 @@ use super::dpf::DpfConfig;
 use super::model::{MazeNet, MazeNorm};
 use super::train::{self as mtrain, label_mask, MazeMethod, MazeTrainConfig};
 use super::{simulate, Maze, SimOptions};
+use crate::backend::BackendChoice;
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -30,13 +31,15 @@ pub struct MazeBenchRow {
 }
 
 /// Time one epoch on `trajectories` simulated nav01 trajectories of `steps` steps, with the
-/// per-particle stage on the GPU path when `gpu`.
+/// per-particle stage on the GPU path when `backend` is `Gpu` (`Auto`: where there is an
+/// adapter, `BackendChoice::or_any_adapter`).
 pub fn run(
     trajectories: usize,
     steps: usize,
     particles: usize,
-    gpu: bool,
+    backend: BackendChoice,
 ) -> Result<MazeBenchRow, String> {
+    let gpu = backend.or_any_adapter().is_gpu();
     if trajectories == 0 || steps == 0 || particles == 0 {
         return Err("the maze bench needs at least one trajectory, step and particle".into());
     }

@@ -26,11 +26,11 @@
 //!   scale), clamped and stored as u8, row-major HWC.
 
 pub mod bench;
-pub mod cli;
 pub mod dpf;
 mod geometry;
 pub mod group;
 mod io;
+pub mod jobs;
 pub mod model;
 pub mod pretrain;
 pub mod render;

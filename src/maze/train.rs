@@ -13,19 +13,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// The five methods of the paper's Experiment 2.
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    PartialEq,
-    Eq,
-    Hash,
-    PartialOrd,
-    Ord,
-    Serialize,
-    Deserialize,
-    clap::ValueEnum,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 pub enum MazeMethod {
     /// Supervised + auto-encoder.
     Dbpf,

@@ -3,7 +3,7 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use sdpf::maze::cli::{run_render, run_simulate, RenderMazeArgs, SimulateMazeArgs};
+use sdpf::maze::jobs::{run_render, run_simulate, RenderMaze, SimulateMaze};
 use sdpf::maze::*;
 use std::path::PathBuf;
 
@@ -476,7 +476,7 @@ fn views_carry_pose_information() {
 fn cli_simulate_and_render_write_files() {
     let dir = tmp_dir("cli");
     let out = dir.join("small.bin");
-    run_simulate(&SimulateMazeArgs {
+    run_simulate(&SimulateMaze {
         maze: "nav01".into(),
         trajectories: 3,
         steps: 20,
@@ -489,7 +489,7 @@ fn cli_simulate_and_render_write_files() {
     .unwrap();
     let ds = MazeDataset::load(&out).unwrap();
     assert_eq!((ds.n_traj, ds.t_len), (3, 20));
-    let args = RenderMazeArgs {
+    let args = RenderMaze {
         maze: "nav01".into(),
         seed: 0,
         steps: 100,
@@ -506,7 +506,7 @@ fn cli_simulate_and_render_write_files() {
         let b = std::fs::read(dir.join("png").join(f)).unwrap();
         assert_eq!(&b[1..4], b"PNG");
     }
-    let bad = RenderMazeArgs {
+    let bad = RenderMaze {
         trajectory: 3,
         ..args
     };

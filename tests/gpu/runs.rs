@@ -399,7 +399,7 @@ fn sweep_dir(name: &str) -> std::path::PathBuf {
 
 #[test]
 fn batched_sweep_equals_one_run_at_a_time_and_resumes() {
-    use sdpf::backend::{BackendArgs, BackendChoice};
+    use sdpf::backend::{BackendChoice, BackendOptions};
     use sdpf::experiment::linear::{run_sweep_batched, LinearConfig};
     if gpu_common::backend().is_none() {
         return;
@@ -421,7 +421,7 @@ fn batched_sweep_equals_one_run_at_a_time_and_resumes() {
         warmup: 0,
         ..LinearConfig::paper()
     };
-    let be = BackendArgs {
+    let be = BackendOptions {
         backend: BackendChoice::Gpu,
         ..Default::default()
     };

@@ -1,4 +1,4 @@
-//! CLI pieces: `sdpf simulate maze` and `sdpf render maze`.
+//! The jobs of `sdpf simulate maze` and `sdpf render maze`: their settings and runs.
 
 use super::render::{render_strip, render_topdown, render_view, write_png, CLEAN_SIZE};
 use super::sim::{simulate, MazeDataset, SimOptions};
@@ -7,73 +7,55 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 /// `sdpf simulate maze`: generate a data set and write it to a file.
-#[derive(clap::Args, Debug, Clone)]
-pub struct SimulateMazeArgs {
+#[derive(Debug, Clone)]
+pub struct SimulateMaze {
     /// Maze name (nav01, nav02, nav03).
-    #[arg(long, default_value = "nav01")]
     pub maze: String,
     /// Number of trajectories (the paper uses 2000 = 900 + 100 + 1000).
-    #[arg(long, default_value_t = 2000)]
     pub trajectories: usize,
     /// Steps per trajectory.
-    #[arg(long, default_value_t = 100)]
     pub steps: usize,
     /// Random seed; the same seed gives byte-identical data.
-    #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Output file.
-    #[arg(long)]
     pub out: PathBuf,
     /// Std of the multiplicative odometry noise N(1, sigma^2).
-    #[arg(long, default_value_t = 0.1)]
     pub odometry_noise: f32,
     /// Std of the additive pixel noise (0..255 scale).
-    #[arg(long, default_value_t = 20.0)]
     pub pixel_noise: f32,
     /// Also store the clean 32x32 views.
-    #[arg(long)]
     pub keep_clean: bool,
 }
 
 /// `sdpf render maze`: top-down map with a trajectory and a strip of views.
-#[derive(clap::Args, Debug, Clone)]
-pub struct RenderMazeArgs {
+#[derive(Debug, Clone)]
+pub struct RenderMaze {
     /// Maze name, used when simulating (ignored with --data).
-    #[arg(long, default_value = "nav01")]
     pub maze: String,
     /// Seed of the simulated trajectory (ignored with --data).
-    #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Steps of the simulated trajectory (ignored with --data).
-    #[arg(long, default_value_t = 100)]
     pub steps: usize,
     /// Render a trajectory from this data file instead of simulating one.
-    #[arg(long)]
     pub data: Option<PathBuf>,
     /// Trajectory index within --data.
-    #[arg(long, default_value_t = 0)]
     pub trajectory: usize,
     /// Output directory (created if missing).
-    #[arg(long)]
     pub out_dir: PathBuf,
     /// Show every n-th step in the view strip.
-    #[arg(long, default_value_t = 5)]
     pub every: usize,
     /// Upscaling factor of the views.
-    #[arg(long, default_value_t = 4)]
     pub scale: usize,
     /// A trained maze DPF (`models/*.json` of `sdpf experiment maze`): also filter the
     /// trajectory and draw `<maze>_filter.png` with the estimate and the particle clouds.
-    #[arg(long)]
     pub model: Option<PathBuf>,
     /// Steps whose particle clouds are drawn (default: 0 and three more spread over the
     /// trajectory).
-    #[arg(long, value_delimiter = ',')]
     pub clouds: Option<Vec<usize>>,
 }
 
 /// Run `sdpf simulate maze`.
-pub fn run_simulate(args: &SimulateMazeArgs) -> Result<(), String> {
+pub fn run_simulate(args: &SimulateMaze) -> Result<(), String> {
     let maze = Maze::load(&args.maze).map_err(|e| e.to_string())?;
     let opts = SimOptions {
         odometry_noise: args.odometry_noise,
@@ -100,7 +82,7 @@ pub fn run_simulate(args: &SimulateMazeArgs) -> Result<(), String> {
 
 /// Run `sdpf render maze`: writes `<maze>_topdown.png` and `<maze>_views.png`
 /// into `out_dir`.
-pub fn run_render(args: &RenderMazeArgs) -> Result<(), String> {
+pub fn run_render(args: &RenderMaze) -> Result<(), String> {
     let (ds, k) = match &args.data {
         Some(path) => {
             let ds = MazeDataset::load(path).map_err(|e| e.to_string())?;
@@ -157,7 +139,7 @@ pub fn run_render(args: &RenderMazeArgs) -> Result<(), String> {
 
 /// Filter trajectory `k` of `ds` with a trained model and draw it from above.
 fn render_model(
-    args: &RenderMazeArgs,
+    args: &RenderMaze,
     model: &std::path::Path,
     ds: &MazeDataset,
     k: usize,

@@ -1,0 +1,251 @@
+//! `sdpf experiment linear` and `sdpf experiment maze`: the sweep's settings from the flags,
+//! its progress and report.
+use crate::args::{self, ExpLinearArgs, ExpMazeArgs, MazeBackend, Preset};
+
+pub fn linear(a: &ExpLinearArgs) -> Result<(), String> {
+    use sdpf::experiment::linear::{
+        choose_batching, run_sweep_with, Batching, LinearConfig, SweepOptions,
+    };
+    let preset = a.preset.unwrap_or(Preset::Default);
+    let cfg = args::linear_config(a);
+    cfg.validate()?;
+    if matches!(preset, Preset::Default) && cfg == LinearConfig::reduced() && !a.report_only {
+        let (r, p) = (LinearConfig::reduced(), LinearConfig::paper());
+        println!(
+            "the default: Experiment 1 at d = 10, reduced from the paper preset to under 15 \
+             minutes on 2 free cores ({} of {} seeds, {} of {} lambdas, N = {} of {}, {} of up to \
+             {} iterations on mini-batches of {} trajectories; EXPERIMENTS.md, \"The default\")",
+            r.seeds.len(),
+            p.seeds.len(),
+            r.lambdas.len(),
+            p.lambdas.len(),
+            r.particles,
+            p.particles,
+            r.iterations,
+            p.iterations,
+            r.batch
+        );
+    }
+    let total = match a.shard {
+        Some(sh) => (0..cfg.runs().len()).filter(|&i| sh.owns(i)).count(),
+        None => cfg.runs().len(),
+    };
+    let (batch_runs, workers) = if a.report_only {
+        println!(
+            "experiment linear: report over the finished runs of {} in {}",
+            total,
+            a.out.display()
+        );
+        (1, 1)
+    } else {
+        let be = (&a.backend).into();
+        let Batching {
+            batch_runs: k,
+            workers,
+            backend,
+        } = choose_batching(&be, a.batch_runs)?;
+        let slice = a
+            .shard
+            .map(|sh| format!(" (shard {}/{})", sh.k, sh.n))
+            .unwrap_or_default();
+        let side = if workers > 1 {
+            format!("{workers} runs at once, one thread each")
+        } else {
+            format!("up to {k} runs side by side")
+        };
+        println!(
+            "experiment linear: {}{slice} runs (dims {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} iterations, mini-batch {}, clip {}, warm-up {}, truncated backpropagation {}, backend {}, {side}; results in {}",
+            total,
+            cfg.dims,
+            cfg.ratios,
+            cfg.seeds.len(),
+            cfg.lambdas,
+            cfg.particles,
+            cfg.iterations,
+            if cfg.batch == 0 { "all".to_string() } else { cfg.batch.to_string() },
+            cfg.clip,
+            cfg.warmup,
+            if cfg.bptt == 0 { "off".to_string() } else { format!("every {} steps", cfg.bptt) },
+            backend,
+            a.out.display()
+        );
+        (k, workers)
+    };
+    let bar = indicatif::ProgressBar::new(total as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} runs, {elapsed} (left {eta}) {msg}",
+        )
+        .unwrap(),
+    );
+    let mut reused = 0;
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let opts = SweepOptions {
+        batch_runs,
+        workers,
+        shard: a.shard,
+        report_only: a.report_only,
+    };
+    let outcome = run_sweep_with(
+        &cfg,
+        &a.out,
+        &(&a.backend).into(),
+        opts,
+        &mut |done, total, r, was_reused| {
+            reused += was_reused as usize;
+            if !tty {
+                // no progress bar without a terminal: one line per run for logs
+                eprintln!(
+                    "[{done}/{total}] {} {} ratio {} lambda {:e} seed {}: test RMSE {:.4}",
+                    if was_reused { "reused" } else { "done" },
+                    r.key.method.name(),
+                    r.key.ratio,
+                    r.key.lambda,
+                    r.key.seed,
+                    r.test_rmse
+                );
+            }
+            bar.set_position(done as u64);
+            bar.set_message(format!(
+                "{} ratio {} lambda {:e} seed {}: test RMSE {:.4}",
+                r.key.method.name(),
+                r.key.ratio,
+                r.key.lambda,
+                r.key.seed,
+                r.test_rmse
+            ));
+        },
+    )?;
+    bar.finish_and_clear();
+    let rep = outcome.report;
+    if let Some(sh) = a.shard {
+        println!(
+            "shard {}/{}: {} runs done in {} ({reused} were already there, {:.1} s); merge all \
+             shards with `sdpf experiment linear --report-only --out {}` and the sweep's flags",
+            sh.k,
+            sh.n,
+            rep.runs.len(),
+            a.out.display(),
+            rep.wall_seconds,
+            a.out.display()
+        );
+        return Ok(());
+    }
+    if a.report_only {
+        if outcome.missing > 0 {
+            println!(
+                "report over {} of {} runs: {} not finished yet",
+                rep.runs.len(),
+                outcome.total,
+                outcome.missing
+            );
+        }
+    } else if reused > 0 {
+        println!(
+            "resumed: {reused} of {total} runs were already done in {}",
+            a.out.display()
+        );
+    }
+    let files = sdpf::report::write_report(&rep, &a.out)?;
+    println!("{}", sdpf::report::terminal_table(&rep));
+    println!(
+        "wall time {:.1} s; wrote {}",
+        rep.wall_seconds,
+        files
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(())
+}
+
+pub fn maze(a: &ExpMazeArgs) -> Result<(), String> {
+    use sdpf::experiment::maze::run_sweep_with;
+    if a.backend == MazeBackend::Gpu {
+        // fail now, with the reason, rather than inside the first run
+        let adapter = sdpf::gpu::adapter_summary().map_err(|e| e.to_string())?;
+        println!("maze DPF: per-particle stage on {adapter}");
+    }
+    let cfg = args::maze_config(a)?;
+    if a.batch_runs == 0 {
+        return Err("--batch-runs must be at least 1, got 0".into());
+    }
+    cfg.validate()?;
+    let total = cfg.runs().len();
+    println!(
+        "experiment maze: {} runs ({}, split {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} epochs, backend {}, up to {} runs side by side; results in {}",
+        total,
+        cfg.data.as_ref().map_or(cfg.maze.clone(), |p| p.display().to_string()),
+        cfg.split,
+        cfg.ratios,
+        cfg.seeds.len(),
+        cfg.lambdas,
+        cfg.particles,
+        cfg.epochs,
+        cfg.backend.name(),
+        a.batch_runs,
+        a.out.display()
+    );
+    println!(
+        "training: Adam {}, auto-encoder weight {}, dropout {}, log-likelihood scale {}, {}",
+        cfg.lr,
+        cfg.ae_weight,
+        cfg.dropout,
+        cfg.loglik_scale,
+        cfg.recipe.describe()
+    );
+    let bar = indicatif::ProgressBar::new(total as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} runs, {elapsed} (left {eta}) {msg}",
+        )
+        .unwrap(),
+    );
+    let mut reused = 0;
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let rep = run_sweep_with(
+        &cfg,
+        &a.out,
+        a.batch_runs,
+        &mut |done, total, r, was_reused| {
+            reused += was_reused as usize;
+            let msg = format!(
+                "{} ratio {} lambda {:e} seed {}: test position RMSE {:.1}",
+                r.key.method.name(),
+                r.key.ratio,
+                r.key.lambda,
+                r.key.seed,
+                r.test.pos_rmse
+            );
+            if !tty {
+                eprintln!(
+                    "[{done}/{total}] {} {msg} ({:.0} s)",
+                    if was_reused { "reused" } else { "done" },
+                    r.seconds
+                );
+            }
+            bar.set_position(done as u64);
+            bar.set_message(msg);
+        },
+    )?;
+    bar.finish_and_clear();
+    if reused > 0 {
+        println!(
+            "resumed: {reused} of {total} runs were already done in {}",
+            a.out.display()
+        );
+    }
+    let files = sdpf::report::maze::write_report(&rep, &a.out)?;
+    println!("{}", sdpf::report::maze::terminal_table(&rep));
+    println!(
+        "wall time {:.1} s; wrote {}",
+        rep.wall_seconds,
+        files
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(())
+}
