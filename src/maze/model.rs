@@ -259,7 +259,6 @@ pub struct ObsCache<F> {
     cols: Vec<F>,
     dcols: Vec<F>,
     g: [Vec<F>; 3],
-    gdrop: Vec<F>,
 }
 
 /// What the state encoder's backward needs, for a block of rows.
@@ -282,6 +281,13 @@ pub struct StateCache<F> {
 
 /// Width of the state encoder's last hidden layer.
 const H: usize = 64;
+
+/// Rows per chunk of the state encoder's backward.
+const HEAD_CHUNK: usize = 2048;
+
+/// Images per chunk of the encoder and decoder: their activations and im2col buffers (under
+/// 1 MB a layer) stay in a core's cache between a layer and the next.
+const IMG_CHUNK: usize = 32;
 
 /// The state encoder's output layer s = W h + b folded into the cosine likelihood, so that
 /// no particle's 128-wide encoding is formed: with u = W^T o, G = W^T W and v = W^T b,
@@ -330,26 +336,40 @@ impl MazeNet {
     pub fn encode_obs<F: Real>(&self, p: &[F], c: &mut ObsCache<F>) {
         let n = c.n;
         for (k, l) in self.conv.iter().enumerate() {
-            let mut y = std::mem::take(&mut c.a[k]);
-            ensure(&mut y, n * l.out_len());
-            let x: &[F] = if k == 0 { &c.x } else { &c.a[k - 1] };
-            let t0 = prof::start();
-            l.forward(p, n, x, &mut y, &mut c.cols);
-            Activation::Relu.forward(&mut y[..n * l.out_len()]);
-            prof::stop(Part::Conv(k, Dir::Fwd), l.flop(n), t0);
-            c.a[k] = y;
+            ensure(&mut c.a[k], n * l.out_len());
         }
-        let t0 = prof::start();
         ensure(&mut c.drop, n * FLAT);
-        c.drop[..n * FLAT].copy_from_slice(&c.a[2][..n * FLAT]);
+        ensure(&mut c.e, n * ENC);
         if !c.mask.is_empty() {
             assert_eq!(c.mask.len(), n * FLAT, "dropout mask shape");
-            dropout_forward(&mut c.drop[..n * FLAT], &c.mask, c.rate);
         }
-        ensure(&mut c.e, n * ENC);
-        self.enc_fc.forward(p, n, &c.drop, FLAT, &mut c.e, ENC);
-        Activation::Relu.forward(&mut c.e[..n * ENC]);
-        prof::stop(Part::EncFc(Dir::Fwd), mm(n, FLAT, ENC), t0);
+        // a chunk of images through every layer before the next chunk (cache-sized buffers)
+        for i0 in (0..n).step_by(IMG_CHUNK) {
+            let m = IMG_CHUNK.min(n - i0);
+            for (k, l) in self.conv.iter().enumerate() {
+                let (lo, hi) = c.a.split_at_mut(k);
+                let x: &[F] = if k == 0 {
+                    &c.x[i0 * l.in_len()..]
+                } else {
+                    &lo[k - 1][i0 * l.in_len()..]
+                };
+                let y = &mut hi[0][i0 * l.out_len()..(i0 + m) * l.out_len()];
+                let t0 = prof::start();
+                l.forward(p, m, x, y, &mut c.cols);
+                Activation::Relu.forward(y);
+                prof::stop(Part::Conv(k, Dir::Fwd), l.flop(m), t0);
+            }
+            let t0 = prof::start();
+            let r = i0 * FLAT..(i0 + m) * FLAT;
+            c.drop[r.clone()].copy_from_slice(&c.a[2][r.clone()]);
+            if !c.mask.is_empty() {
+                dropout_forward(&mut c.drop[r.clone()], &c.mask[r.clone()], c.rate);
+            }
+            let e = &mut c.e[i0 * ENC..(i0 + m) * ENC];
+            self.enc_fc.forward(p, m, &c.drop[r], FLAT, e, ENC);
+            Activation::Relu.forward(e);
+            prof::stop(Part::EncFc(Dir::Fwd), mm(m, FLAT, ENC), t0);
+        }
     }
 
     /// gp += dL/dparams of the observation encoder, from `ge` = dL/de [n][ENC] (clobbered).
@@ -361,45 +381,40 @@ impl MazeNet {
         gp: &mut [F],
     ) {
         let n = c.n;
-        let t0 = prof::start();
-        Activation::Relu.backward(&c.e[..n * ENC], &mut ge[..n * ENC]);
-        ensure(&mut c.gdrop, n * FLAT);
-        self.enc_fc.backward(
-            p,
-            n,
-            &c.drop,
-            FLAT,
-            ge,
-            ENC,
-            gp,
-            Some((&mut c.gdrop[..], FLAT)),
-            false,
-        );
-        if !c.mask.is_empty() {
-            dropout_backward(&mut c.gdrop[..n * FLAT], &c.mask, c.rate);
-        }
-        ensure(&mut c.g[2], n * FLAT);
-        c.g[2][..n * FLAT].copy_from_slice(&c.gdrop[..n * FLAT]);
-        prof::stop(Part::EncFc(Dir::Bwd), 2 * mm(n, FLAT, ENC), t0);
-        for k in (0..3).rev() {
-            let l = &self.conv[k];
+        for i0 in (0..n).step_by(IMG_CHUNK) {
+            let m = IMG_CHUNK.min(n - i0);
             let t0 = prof::start();
-            Activation::Relu.backward(&c.a[k][..n * l.out_len()], &mut c.g[k][..n * l.out_len()]);
-            let (lo, hi) = c.g.split_at_mut(k);
-            let gy = &hi[0];
-            let x: &[F] = if k == 0 { &c.x } else { &c.a[k - 1] };
-            let gx = if k == 0 {
-                None
-            } else {
-                ensure(&mut lo[k - 1], n * l.in_len());
-                Some(&mut lo[k - 1][..])
-            };
-            l.backward(p, n, x, gy, gp, gx, &mut c.cols, &mut c.dcols);
-            prof::stop(
-                Part::Conv(k, Dir::Bwd),
-                l.flop(n) * (1 + (k > 0) as u64),
-                t0,
-            );
+            let (er, fr) = (i0 * ENC..(i0 + m) * ENC, i0 * FLAT..(i0 + m) * FLAT);
+            let ge = &mut ge[er.clone()];
+            Activation::Relu.backward(&c.e[er], ge);
+            // dL/d(conv output) of the chunk, through the dense layer and the dropout
+            ensure(&mut c.g[2], m * FLAT);
+            let gx = Some((&mut c.g[2][..], FLAT));
+            self.enc_fc
+                .backward(p, m, &c.drop[fr.clone()], FLAT, ge, ENC, gp, gx, false);
+            if !c.mask.is_empty() {
+                dropout_backward(&mut c.g[2][..m * FLAT], &c.mask[fr], c.rate);
+            }
+            prof::stop(Part::EncFc(Dir::Bwd), 2 * mm(m, FLAT, ENC), t0);
+            for k in (0..3).rev() {
+                let l = &self.conv[k];
+                let t0 = prof::start();
+                let out = i0 * l.out_len()..(i0 + m) * l.out_len();
+                Activation::Relu.backward(&c.a[k][out], &mut c.g[k][..m * l.out_len()]);
+                let (lo, hi) = c.g.split_at_mut(k);
+                let gy = &hi[0];
+                let x: &[F] = if k == 0 { &c.x } else { &c.a[k - 1] };
+                let x = &x[i0 * l.in_len()..(i0 + m) * l.in_len()];
+                let gx = if k == 0 {
+                    None
+                } else {
+                    ensure(&mut lo[k - 1], m * l.in_len());
+                    Some(&mut lo[k - 1][..])
+                };
+                l.backward(p, m, x, gy, gp, gx, &mut c.cols, &mut c.dcols);
+                let flop = l.flop(m) * (1 + (k > 0) as u64);
+                prof::stop(Part::Conv(k, Dir::Bwd), flop, t0);
+            }
         }
     }
 
@@ -450,24 +465,33 @@ impl MazeNet {
         let gx = Some((&mut c.g[2][..], H));
         l.backward(p, rows, &c.h[2], H, gs, ENC, gp, gx, false);
         prof::stop(Part::Se(3, Dir::Bwd), 2 * mm(rows, H, ENC), t0);
-        self.hidden_bwd(p, c, gp);
+        self.hidden_bwd(p, c, 0, rows, gp);
     }
 
-    /// gp += dL/dparams of the hidden layers of e_s over all `c.rows` rows, from `c.g[2]` =
-    /// dL/dh2 (the last hidden layer's ReLU output).
-    fn hidden_bwd<F: Real>(&self, p: &[F], c: &mut StateCache<F>, gp: &mut [F]) {
-        let rows = c.rows;
+    /// gp += dL/dparams of the hidden layers of e_s over rows r0 .. r0 + rows, from `c.g[2]`
+    /// = dL/dh2 of those rows (the last hidden layer's ReLU output; the `c.g` buffers hold
+    /// the range's rows only).
+    fn hidden_bwd<F: Real>(
+        &self,
+        p: &[F],
+        c: &mut StateCache<F>,
+        r0: usize,
+        rows: usize,
+        gp: &mut [F],
+    ) {
         let widths = [16usize, 32, H];
         for k in (0..3).rev() {
             let l = &self.se[k];
             let t0 = prof::start();
             if k == 2 {
-                Activation::Relu.backward(&c.h[2][..rows * H], &mut c.g[2][..rows * H]);
+                let h2 = &c.h[2][r0 * H..(r0 + rows) * H];
+                Activation::Relu.backward(h2, &mut c.g[2][..rows * H]);
             }
             let (x, ldx): (&[F], usize) = if k == 0 {
-                (&c.f, FEAT)
+                (&c.f[r0 * FEAT..(r0 + rows) * FEAT], FEAT)
             } else {
-                (&c.h[k - 1], widths[k - 1])
+                let w = widths[k - 1];
+                (&c.h[k - 1][r0 * w..(r0 + rows) * w], w)
             };
             let (lo, hi) = c.g.split_at_mut(k);
             let gy: &[F] = &hi[0];
@@ -480,7 +504,8 @@ impl MazeNet {
             l.backward(p, rows, x, ldx, gy, l.n_out, gp, gx, false);
             if k > 0 {
                 let w = widths[k - 1];
-                Activation::Relu.backward(&c.h[k - 1][..rows * w], &mut c.g[k - 1][..rows * w]);
+                let h = &c.h[k - 1][r0 * w..(r0 + rows) * w];
+                Activation::Relu.backward(h, &mut c.g[k - 1][..rows * w]);
             }
             let flop = mm(rows, l.n_in, l.n_out) * (1 + (k > 0) as u64);
             prof::stop(Part::Se(k, Dir::Bwd), flop, t0);
@@ -608,10 +633,7 @@ impl MazeNet {
     ) {
         let rows = c.rows;
         assert_eq!(rows, n * obs.len(), "fused head: rows vs groups");
-        let t0 = prof::start();
         let n_obs = hd.n_obs;
-        ensure(&mut c.g[2], rows * H);
-        ensure(&mut c.hs, rows * H);
         hd.m.clear();
         hd.m.resize(n_obs * H, F::zero());
         hd.asum.clear();
@@ -621,59 +643,73 @@ impl MazeNet {
         hd.r.clear();
         hd.r.resize(H, F::zero());
         let mut bsum = F::zero();
-        let (h2, gh2, hs) = (&c.h[2], &mut c.g[2], &mut c.hs);
-        for (j, &k) in obs.iter().enumerate() {
-            let u = &hd.u[k * H..(k + 1) * H];
-            let no = hd.no[k];
-            let m = &mut hd.m[k * H..(k + 1) * H];
-            for i in j * n..(j + 1) * n {
-                let row = i * H..(i + 1) * H;
-                let (g, hsi) = (&mut gh2[row.clone()], &mut hs[row.clone()]);
-                if glogr[i] == F::zero() {
-                    g.iter_mut().for_each(|v| *v = F::zero());
-                    hsi.iter_mut().for_each(|v| *v = F::zero());
-                    continue;
-                }
-                let (h, ghi) = (&h2[row.clone()], &c.gh[row]);
-                let (ns, cs) = (c.ns[i], cos[i]);
-                // dlogr/dcos = 1 / (eps + 1 - cos); a = dL/d(o . s), -bs / 2 = dL/d|s|^2
-                let gc = glogr[i] / (F::c(LIK_EPS) + F::one() - cs);
-                let a = gc / (no * ns);
-                let bs = gc * cs / (ns * ns);
-                hd.bo[k] += gc * cs / (no * no);
-                hd.asum[k] += a;
-                bsum += bs;
-                // fixed-length views: the loop runs without bounds checks, in SIMD lanes
-                fn arr<F>(v: &[F]) -> &[F; H] {
-                    v.try_into().unwrap()
-                }
-                let (u, h, ghi, v) = (arr(u), arr(h), arr(ghi), arr(&hd.v));
-                let g: &mut [F; H] = g.try_into().unwrap();
-                let hsi: &mut [F; H] = hsi.try_into().unwrap();
-                let m: &mut [F; H] = (&mut m[..]).try_into().unwrap();
-                let r: &mut [F; H] = (&mut hd.r[..]).try_into().unwrap();
-                for q in 0..H {
-                    g[q] = a * u[q] - bs * (ghi[q] + v[q]);
-                    hsi[q] = bs * h[q];
-                    m[q] += a * h[q];
-                    r[q] += hsi[q];
+        hd.pm.clear();
+        hd.pm.resize(H * H, F::zero());
+        // a chunk of groups at a time, through the head and the hidden layers, so the rows'
+        // gradients stay in cache
+        let per = (HEAD_CHUNK / n).max(1);
+        ensure(&mut c.g[2], (per * n).min(rows) * H);
+        ensure(&mut c.hs, (per * n).min(rows) * H);
+        for j0 in (0..obs.len()).step_by(per) {
+            let t0 = prof::start();
+            let j1 = (j0 + per).min(obs.len());
+            let (r0, cr) = (j0 * n, (j1 - j0) * n);
+            let (h2, gh2, hs) = (&c.h[2], &mut c.g[2], &mut c.hs);
+            for (j, &k) in obs.iter().enumerate().take(j1).skip(j0) {
+                let u = &hd.u[k * H..(k + 1) * H];
+                let no = hd.no[k];
+                let m = &mut hd.m[k * H..(k + 1) * H];
+                for i in j * n..(j + 1) * n {
+                    let (row, crow) = (i * H..(i + 1) * H, (i - r0) * H..(i - r0 + 1) * H);
+                    let (g, hsi) = (&mut gh2[crow.clone()], &mut hs[crow]);
+                    if glogr[i] == F::zero() {
+                        g.iter_mut().for_each(|v| *v = F::zero());
+                        hsi.iter_mut().for_each(|v| *v = F::zero());
+                        continue;
+                    }
+                    let (h, ghi) = (&h2[row.clone()], &c.gh[row]);
+                    let (ns, cs) = (c.ns[i], cos[i]);
+                    // dlogr/dcos = 1 / (eps + 1 - cos); a = dL/d(o . s), -bs / 2 = dL/d|s|^2
+                    let gc = glogr[i] / (F::c(LIK_EPS) + F::one() - cs);
+                    let a = gc / (no * ns);
+                    let bs = gc * cs / (ns * ns);
+                    hd.bo[k] += gc * cs / (no * no);
+                    hd.asum[k] += a;
+                    bsum += bs;
+                    // fixed-length views: the loop runs without bounds checks, in SIMD lanes
+                    fn arr<F>(v: &[F]) -> &[F; H] {
+                        v.try_into().unwrap()
+                    }
+                    let (u, h, ghi, v) = (arr(u), arr(h), arr(ghi), arr(&hd.v));
+                    let g: &mut [F; H] = g.try_into().unwrap();
+                    let hsi: &mut [F; H] = hsi.try_into().unwrap();
+                    let m: &mut [F; H] = (&mut m[..]).try_into().unwrap();
+                    let r: &mut [F; H] = (&mut hd.r[..]).try_into().unwrap();
+                    for q in 0..H {
+                        g[q] = a * u[q] - bs * (ghi[q] + v[q]);
+                        hsi[q] = bs * h[q];
+                        m[q] += a * h[q];
+                        r[q] += hsi[q];
+                    }
                 }
             }
+            // P += sum_i bs_i h_i h_i^T over the chunk
+            matmul(
+                H,
+                H,
+                cr,
+                &mut hd.pm,
+                Strides::rows(H),
+                true,
+                hs,
+                Strides::cols(H),
+                &h2[r0 * H..(r0 + cr) * H],
+                Strides::rows(H),
+            );
+            prof::stop(Part::Head(Dir::Bwd), mm(cr, H, H) + 8 * (cr * H) as u64, t0);
+            self.hidden_bwd(p, c, r0, cr, gp);
         }
-        // P = sum_i bs_i h_i h_i^T
-        ensure(&mut hd.pm, H * H);
-        matmul(
-            H,
-            H,
-            rows,
-            &mut hd.pm,
-            Strides::rows(H),
-            false,
-            hs,
-            Strides::cols(H),
-            h2,
-            Strides::rows(H),
-        );
+        let t0 = prof::start();
         let l = &self.se[3];
         let w = &p[l.w..l.w + ENC * H];
         let b = &p[l.b..l.b + ENC];
@@ -740,12 +776,7 @@ impl MazeNet {
                 gok[kk] += b[kk] * a - bo * e[k * ENC + kk];
             }
         }
-        prof::stop(
-            Part::Head(Dir::Bwd),
-            mm(rows, H, H) + 8 * (rows * H) as u64,
-            t0,
-        );
-        self.hidden_bwd(p, c, gp);
+        prof::stop(Part::Head(Dir::Bwd), 0, t0);
     }
 
     /// Decode `n` encodings [n][ENC] into `c.out`.
@@ -794,16 +825,53 @@ impl MazeNet {
         gp: &mut [F],
         ge: &mut [F],
     ) -> f64 {
+        // images are independent here: a chunk at a time, forward and backward, so the
+        // decoder's activations stay in cache
+        let mut sum = 0.0;
+        for i0 in (0..n).step_by(IMG_CHUNK) {
+            let m = IMG_CHUNK.min(n - i0);
+            let ge = if w != 0.0 {
+                &mut ge[i0 * ENC..(i0 + m) * ENC]
+            } else {
+                &mut []
+            };
+            let (e, x) = (&e[i0 * ENC..(i0 + m) * ENC], &x[i0 * IMG..(i0 + m) * IMG]);
+            sum += self.ae_loss_chunk(p, m, e, x, count, w, c, gp, ge);
+        }
+        sum
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn ae_loss_chunk<F: Real>(
+        &self,
+        p: &[F],
+        n: usize,
+        e: &[F],
+        x: &[F],
+        count: usize,
+        w: f64,
+        c: &mut DecCache<F>,
+        gp: &mut [F],
+        ge: &mut [F],
+    ) -> f64 {
         self.decode(p, n, e, c);
         let len = n * IMG;
         ensure(&mut c.gout, len);
-        let mut sum = 0f64;
         let k = F::c(2.0 * w / count as f64);
-        for i in 0..len {
-            let r = c.out[i] - x[i];
-            sum += (r * r).to64();
-            c.gout[i] = k * r;
+        // eight partial sums: the loop vectorises
+        let mut acc = [0f64; 8];
+        for ((o, xv), g) in c.out[..len]
+            .chunks(8)
+            .zip(x[..len].chunks(8))
+            .zip(c.gout[..len].chunks_mut(8))
+        {
+            for j in 0..o.len() {
+                let r = o[j] - xv[j];
+                acc[j] += (r * r).to64();
+                g[j] = k * r;
+            }
         }
+        let sum: f64 = acc.iter().sum();
         if w != 0.0 {
             let [l0, l1, l2] = &self.deconv;
             let part = |k: usize| Part::Deconv(k, Dir::Bwd);
