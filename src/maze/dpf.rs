@@ -398,8 +398,10 @@ pub fn run_block_on<F: Real>(
     if let Some(seed) = blk.dropout_seed {
         if cfg.dropout > 0.0 {
             let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            // a value dropped when a 32-bit draw is below rate x 2^32 (one draw, not two)
+            let drop_below = (cfg.dropout * 4294967296.0).min(4294967295.0) as u32;
             obs.mask
-                .extend((0..obs.n * 576).map(|_| r.gen::<f64>() >= cfg.dropout));
+                .extend((0..obs.n * 576).map(|_| r.gen::<u32>() >= drop_below));
         }
     }
     prof::stop(Part::Filter(Dir::Fwd), 0, t0);
