@@ -592,20 +592,23 @@ impl MazeNet {
             Strides::rows(H),
         );
         let two_v: Vec<F> = hd.v.iter().map(|&v| v + v).collect();
-        for (j, &k) in obs.iter().enumerate() {
-            let u = &hd.u[k * H..(k + 1) * H];
-            for i in j * n..(j + 1) * n {
-                let h = &h2[i * H..(i + 1) * H];
-                let d = dot(u, h) + hd.ob[k];
-                let q = dot_sum(h, &gh[i * H..(i + 1) * H], &two_v) + hd.bb;
-                let ns = (q.max(F::zero()) + F::c(NORM_EPS)).sqrt();
-                c.ns[r0 + i] = ns;
-                // rounding can put |cos| a few ulps above 1
-                let cs = (d / (hd.no[k] * ns)).min(F::one()).max(-F::one());
-                cos[i] = cs;
-                logr[i] = -(F::c(LIK_EPS) + F::one() - cs).ln();
+        let ns_out = &mut c.ns[r0..r0 + rows];
+        with_avx2(|| {
+            for (j, &k) in obs.iter().enumerate() {
+                let u = &hd.u[k * H..(k + 1) * H];
+                for i in j * n..(j + 1) * n {
+                    let h = &h2[i * H..(i + 1) * H];
+                    let d = dot(u, h) + hd.ob[k];
+                    let q = dot_sum(h, &gh[i * H..(i + 1) * H], &two_v) + hd.bb;
+                    let ns = (q.max(F::zero()) + F::c(NORM_EPS)).sqrt();
+                    ns_out[i] = ns;
+                    // rounding can put |cos| a few ulps above 1
+                    let cs = (d / (hd.no[k] * ns)).min(F::one()).max(-F::one());
+                    cos[i] = cs;
+                    logr[i] = -(F::c(LIK_EPS) + F::one() - cs).ln();
+                }
             }
-        }
+        });
         prof::stop(
             Part::Head(Dir::Fwd),
             mm(rows, H, H) + 4 * (rows * H) as u64,
@@ -655,44 +658,46 @@ impl MazeNet {
             let j1 = (j0 + per).min(obs.len());
             let (r0, cr) = (j0 * n, (j1 - j0) * n);
             let (h2, gh2, hs) = (&c.h[2], &mut c.g[2], &mut c.hs);
-            for (j, &k) in obs.iter().enumerate().take(j1).skip(j0) {
-                let u = &hd.u[k * H..(k + 1) * H];
-                let no = hd.no[k];
-                let m = &mut hd.m[k * H..(k + 1) * H];
-                for i in j * n..(j + 1) * n {
-                    let (row, crow) = (i * H..(i + 1) * H, (i - r0) * H..(i - r0 + 1) * H);
-                    let (g, hsi) = (&mut gh2[crow.clone()], &mut hs[crow]);
-                    if glogr[i] == F::zero() {
-                        g.iter_mut().for_each(|v| *v = F::zero());
-                        hsi.iter_mut().for_each(|v| *v = F::zero());
-                        continue;
-                    }
-                    let (h, ghi) = (&h2[row.clone()], &c.gh[row]);
-                    let (ns, cs) = (c.ns[i], cos[i]);
-                    // dlogr/dcos = 1 / (eps + 1 - cos); a = dL/d(o . s), -bs / 2 = dL/d|s|^2
-                    let gc = glogr[i] / (F::c(LIK_EPS) + F::one() - cs);
-                    let a = gc / (no * ns);
-                    let bs = gc * cs / (ns * ns);
-                    hd.bo[k] += gc * cs / (no * no);
-                    hd.asum[k] += a;
-                    bsum += bs;
-                    // fixed-length views: the loop runs without bounds checks, in SIMD lanes
-                    fn arr<F>(v: &[F]) -> &[F; H] {
-                        v.try_into().unwrap()
-                    }
-                    let (u, h, ghi, v) = (arr(u), arr(h), arr(ghi), arr(&hd.v));
-                    let g: &mut [F; H] = g.try_into().unwrap();
-                    let hsi: &mut [F; H] = hsi.try_into().unwrap();
-                    let m: &mut [F; H] = (&mut m[..]).try_into().unwrap();
-                    let r: &mut [F; H] = (&mut hd.r[..]).try_into().unwrap();
-                    for q in 0..H {
-                        g[q] = a * u[q] - bs * (ghi[q] + v[q]);
-                        hsi[q] = bs * h[q];
-                        m[q] += a * h[q];
-                        r[q] += hsi[q];
+            with_avx2(|| {
+                for (j, &k) in obs.iter().enumerate().take(j1).skip(j0) {
+                    let u = &hd.u[k * H..(k + 1) * H];
+                    let no = hd.no[k];
+                    let m = &mut hd.m[k * H..(k + 1) * H];
+                    for i in j * n..(j + 1) * n {
+                        let (row, crow) = (i * H..(i + 1) * H, (i - r0) * H..(i - r0 + 1) * H);
+                        let (g, hsi) = (&mut gh2[crow.clone()], &mut hs[crow]);
+                        if glogr[i] == F::zero() {
+                            g.iter_mut().for_each(|v| *v = F::zero());
+                            hsi.iter_mut().for_each(|v| *v = F::zero());
+                            continue;
+                        }
+                        let (h, ghi) = (&h2[row.clone()], &c.gh[row]);
+                        let (ns, cs) = (c.ns[i], cos[i]);
+                        // dlogr/dcos = 1 / (eps + 1 - cos); a = dL/d(o . s), -bs / 2 = dL/d|s|^2
+                        let gc = glogr[i] / (F::c(LIK_EPS) + F::one() - cs);
+                        let a = gc / (no * ns);
+                        let bs = gc * cs / (ns * ns);
+                        hd.bo[k] += gc * cs / (no * no);
+                        hd.asum[k] += a;
+                        bsum += bs;
+                        // fixed-length views: the loop runs without bounds checks, in SIMD lanes
+                        fn arr<F>(v: &[F]) -> &[F; H] {
+                            v.try_into().unwrap()
+                        }
+                        let (u, h, ghi, v) = (arr(u), arr(h), arr(ghi), arr(&hd.v));
+                        let g: &mut [F; H] = g.try_into().unwrap();
+                        let hsi: &mut [F; H] = hsi.try_into().unwrap();
+                        let m: &mut [F; H] = (&mut m[..]).try_into().unwrap();
+                        let r: &mut [F; H] = (&mut hd.r[..]).try_into().unwrap();
+                        for q in 0..H {
+                            g[q] = a * u[q] - bs * (ghi[q] + v[q]);
+                            hsi[q] = bs * h[q];
+                            m[q] += a * h[q];
+                            r[q] += hsi[q];
+                        }
                     }
                 }
-            }
+            });
             // P += sum_i bs_i h_i h_i^T over the chunk
             matmul(
                 H,
@@ -973,6 +978,23 @@ pub fn cosine_loglik_bwd<F: Real>(
             go[k] += a * si[k] - bo * o[k];
         }
     }
+}
+
+/// Runs `f` compiled for AVX2 where the CPU has it: the fused head's per-row loops are plain
+/// Rust that LLVM vectorises 8 lanes wide there (4 with the baseline SSE2). The same
+/// operations in the same order either way, so the same results.
+#[inline(always)]
+fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    if crate::nn::act::has_avx2() {
+        #[target_feature(enable = "avx2,fma")]
+        fn run<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        // SAFETY: the CPU has AVX2 and FMA (checked above)
+        return unsafe { run(f) };
+    }
+    f()
 }
 
 /// sum_k a_k (b_k + c_k), in four partial sums as `dot`.
