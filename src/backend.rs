@@ -27,6 +27,23 @@ impl BackendChoice {
         self == BackendChoice::Gpu
     }
 
+    /// What this resolved path (`Cpu` or `Gpu`, as `resolve` returns) offers a sweep's
+    /// scheduling; `Auto` reads as the GPU path.
+    pub fn capabilities(self, args: &BackendOptions) -> Capabilities {
+        match self {
+            BackendChoice::Cpu => Capabilities {
+                run_axis: false,
+                software_adapter: false,
+                inline_stages: true,
+            },
+            _ => Capabilities {
+                run_axis: true,
+                software_adapter: software_adapter(args),
+                inline_stages: false,
+            },
+        }
+    }
+
     /// "cpu", "gpu" or "auto".
     pub fn name(self) -> &'static str {
         match self {
@@ -35,6 +52,19 @@ impl BackendChoice {
             BackendChoice::Cpu => "cpu",
         }
     }
+}
+
+/// What a resolved path offers the scheduling of a sweep's runs (`experiment::sweep`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Capabilities {
+    /// Several runs train in one batched pass (`Backend::has_run_axis`: the GPU path).
+    pub run_axis: bool,
+    /// The GPU path's adapter is a software one (lavapipe, llvmpipe): its kernels run on the
+    /// CPU and batching runs side by side does not pay (EXPERIMENTS.md).
+    pub software_adapter: bool,
+    /// A backend computes its stages on the thread that calls it (`make_cpu_inline`, the CPU
+    /// path): runs on separate threads each take a core.
+    pub inline_stages: bool,
 }
 
 /// A `BackendChoice` kept as the boolean `gpu` in files (the maze sweep's configuration):

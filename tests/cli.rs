@@ -426,8 +426,8 @@ fn readme_your_own_data_commands_run() {
     let e = sdpf::data::estimates::Estimates::load(&dir.join("estimates.csv")).unwrap();
     assert_eq!((e.n_traj, e.t, e.d), (10, 20, 2));
     // the model's provenance: version, settings of the config, the data file and its hash
-    let mf = sdpf::train::ModelFile::load(&dir.join("model.json")).unwrap();
-    assert_eq!(mf.format, sdpf::train::MODEL_FORMAT);
+    let mf = sdpf::experiment::model_file::ModelFile::load(&dir.join("model.json")).unwrap();
+    assert_eq!(mf.format, sdpf::experiment::model_file::MODEL_FORMAT);
     let p = mf.provenance.expect("provenance");
     assert_eq!(p.sdpf_version, env!("CARGO_PKG_VERSION"));
     assert!(p.command.iter().any(|w| w == "run.toml"), "{:?}", p.command);
@@ -591,7 +591,7 @@ fn partially_labelled_file_trains_and_filters_into_files() {
     );
     assert!(stdout.contains(", 3 labels,"), "{stdout}");
     assert!(stdout.contains("no test set"), "{stdout}");
-    let mf = sdpf::train::ModelFile::load(&model).unwrap();
+    let mf = sdpf::experiment::model_file::ModelFile::load(&model).unwrap();
     let p = mf.provenance.unwrap();
     assert_eq!(p.data[1].role, "valid");
     assert_eq!(p.data[1].sha256, sha256_hex(&valid));
@@ -674,8 +674,8 @@ fn model_files_of_other_versions_or_dimensions_are_refused() {
     let nf = NfDpf::new(NfDpfSpec::new(2, 2));
     let params: Vec<f64> = nf.init_params(0).iter().map(|&v| v as f64).collect();
     let model = Model::Nf(nf);
-    let mf = sdpf::train::ModelFile {
-        format: sdpf::train::MODEL_FORMAT,
+    let mf = sdpf::experiment::model_file::ModelFile {
+        format: sdpf::experiment::model_file::MODEL_FORMAT,
         layout: model.layout(),
         model,
         params,
@@ -748,7 +748,7 @@ fn model_files_of_other_versions_or_dimensions_are_refused() {
     v.as_object_mut().unwrap().remove("format");
     let old = write("m1.json", &v.to_string());
     assert_eq!(
-        sdpf::train::ModelFile::load(std::path::Path::new(&old))
+        sdpf::experiment::model_file::ModelFile::load(std::path::Path::new(&old))
             .unwrap()
             .format,
         1

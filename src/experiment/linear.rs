@@ -1,7 +1,8 @@
 //! Experiment 1 of the paper: DPF, SDPF-ELBO and SDPF-PL on the linear-Gaussian model over
 //! labelled ratios, lambda chosen on validation, repeated over seeds. Each finished run is saved
 //! at once under `<out>/runs/`, so an interrupted sweep resumes without redoing any.
-use super::store::RunStore;
+use super::sweep;
+pub use super::sweep::{Shard, SweepOptions};
 use super::types::{select, RunKey, RunResult, SweepReport};
 use crate::backend::{self, BackendChoice, BackendOptions};
 use crate::data::kalman;
@@ -11,7 +12,6 @@ use crate::model::{KnownLinear, Model, NfDpf, NfDpfSpec, Proposal};
 use crate::train::{self, Method, TrainConfig, TrainRun};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct LinearConfig {
@@ -205,11 +205,6 @@ pub fn seed_data(cfg: &LinearConfig, dim: usize, seed: u64) -> SeedData {
     }
 }
 
-/// A finished run saved by an earlier (possibly interrupted) sweep with the same settings.
-fn load_done(store: &RunStore, key: &RunKey) -> Option<RunResult> {
-    store.load::<RunResult>(&key.id()).filter(|r| r.key == *key)
-}
-
 /// Train one run and measure it on the test split.
 pub fn run_one(
     cfg: &LinearConfig,
@@ -357,17 +352,20 @@ pub struct Batching {
     pub backend: String,
 }
 
-/// The batching of a sweep on `be` (made here, naming its adapter): `batch_runs` where given,
-/// else GPU_BATCH_RUNS on a hardware GPU and 1 on a software adapter (measured slower batched)
-/// or the CPU path; on the CPU path one run per core at a time.
+/// The batching of a sweep on `be` (its path resolved and built here, naming its adapter),
+/// from the path's capabilities: `batch_runs` where given, else GPU_BATCH_RUNS with a run axis
+/// on a hardware adapter and 1 on a software adapter (measured slower batched) or the CPU
+/// path; where stages run inline (the CPU path) one run per core at a time.
 pub fn choose_batching(be: &BackendOptions, batch_runs: Option<usize>) -> Result<Batching, String> {
-    let bk = backend::make(be, false)?;
+    let path = backend::resolve(be, false, None);
+    let bk = backend::build(be, path, false)?;
+    let caps = path.capabilities(be);
     let k = match batch_runs {
         Some(k) => k,
-        None if bk.has_run_axis() && !backend::software_adapter(be) => GPU_BATCH_RUNS,
+        None if caps.run_axis && !caps.software_adapter => GPU_BATCH_RUNS,
         None => 1,
     };
-    let workers = if !bk.has_run_axis() && k == 1 {
+    let workers = if caps.inline_stages && !caps.run_axis && k == 1 {
         rayon::current_num_threads()
     } else {
         1
@@ -379,8 +377,8 @@ pub fn choose_batching(be: &BackendOptions, batch_runs: Option<usize>) -> Result
     })
 }
 
-/// Progress of a sweep: (runs done, runs total, the run just finished or reused).
-pub type Progress<'a> = dyn FnMut(usize, usize, &RunResult, bool) + 'a;
+/// Progress of a sweep: (runs done, runs total, the run just finished or reused, reused).
+pub type Progress<'a> = sweep::Progress<'a, RunResult>;
 
 /// Run (or resume) the sweep, saving each run as it finishes; returns the report.
 pub fn run_sweep(
@@ -392,58 +390,8 @@ pub fn run_sweep(
     run_sweep_batched(cfg, out, be, 1, progress)
 }
 
-/// One of `n` disjoint slices of a sweep's runs (1-based `k`): run i of `LinearConfig::runs`
-/// belongs to slice i mod n + 1, so every slice gets a share of each dimension and method.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Shard {
-    pub k: usize,
-    pub n: usize,
-}
-
-impl Shard {
-    /// "K/N" with 1 <= K <= N.
-    pub fn parse(s: &str) -> Result<Shard, String> {
-        let bad = || format!("--shard: expected K/N with 1 <= K <= N (e.g. 3/8), got {s:?}");
-        let (k, n) = s.split_once('/').ok_or_else(bad)?;
-        let (k, n): (usize, usize) = (
-            k.trim().parse().map_err(|_| bad())?,
-            n.trim().parse().map_err(|_| bad())?,
-        );
-        if k == 0 || k > n {
-            return Err(bad());
-        }
-        Ok(Shard { k, n })
-    }
-
-    pub fn owns(&self, run_index: usize) -> bool {
-        run_index % self.n == self.k - 1
-    }
-}
-
-/// How a sweep runs: runs side by side, which slice of the runs, or no training at all.
-#[derive(Clone, Copy, Debug)]
-pub struct SweepOptions {
-    /// Up to this many unfinished runs of one dimension trained side by side (`run_batch`).
-    pub batch_runs: usize,
-    /// On a backend without a run axis (the CPU path) with `batch_runs` 1: train this many runs
-    /// at once, each on its own backend in its own thread; on the CPU path each worker computes
-    /// on that one thread (`CpuBackend::inline_stages`). A run's result does not depend on it.
-    /// Small runs (d = 10, N = 32, 8 trajectories) leave the cores idle between the stages of
-    /// one run and pay a hand-off to the pool per stage; one run per core avoids both.
-    pub workers: usize,
-    /// Train only this slice's runs (the others are not touched).
-    pub shard: Option<Shard>,
-    /// Train nothing: report over the finished runs present in the folder.
-    pub report_only: bool,
-}
-
-/// The report of a sweep and how many of its runs it covers (fewer than all for a shard or a
-/// report over a folder with runs missing).
-pub struct SweepOutcome {
-    pub report: SweepReport,
-    pub total: usize,
-    pub missing: usize,
-}
+/// The report of a sweep and how many of its runs it covers.
+pub type SweepOutcome = sweep::SweepOutcome<SweepReport>;
 
 /// `run_sweep` training up to `batch_runs` unfinished runs of one dimension side by side
 /// (`run_batch`); finished runs are saved at once, so a resumed sweep rebuilds its batches from
@@ -455,19 +403,126 @@ pub fn run_sweep_batched(
     batch_runs: usize,
     progress: &mut Progress,
 ) -> Result<SweepReport, String> {
-    let opts = SweepOptions {
-        batch_runs,
-        workers: 1,
-        shard: None,
-        report_only: false,
-    };
+    let opts = SweepOptions::batched(batch_runs);
     Ok(run_sweep_with(cfg, out, be, opts, progress)?.report)
 }
 
-/// The sweep with its options: a shard trains its slice of the runs into `out`'s layout (runs
-/// of other slices or earlier sweeps in the folder are reused as usual); `report_only` trains
-/// nothing and reports over the finished runs present, so shards run anywhere merge into one
-/// report. The report covers the runs present (of the slice, for a shard).
+/// Experiment 1 as a sweep (`sweep::Experiment`): its configuration, the resolved path and
+/// each (dim, seed)'s data.
+struct LinearSweep<'a> {
+    cfg: &'a LinearConfig,
+    be: &'a BackendOptions,
+    path: BackendChoice,
+    caps: backend::Capabilities,
+    seed_sets: Vec<((usize, u64), SeedData)>,
+}
+
+impl LinearSweep<'_> {
+    fn seed_data_of(&self, key: &RunKey) -> &SeedData {
+        &self
+            .seed_sets
+            .iter()
+            .find(|(k, _)| *k == (key.dim, key.seed))
+            .unwrap()
+            .1
+    }
+}
+
+impl sweep::Experiment for LinearSweep<'_> {
+    type Key = RunKey;
+    type Run = RunResult;
+    type Trainer = Box<dyn crate::filter::Backend>;
+
+    fn runs(&self) -> Vec<RunKey> {
+        self.cfg.runs()
+    }
+
+    fn id(&self, key: &RunKey) -> String {
+        key.id()
+    }
+
+    fn key_of<'r>(&self, run: &'r RunResult) -> &'r RunKey {
+        &run.key
+    }
+
+    fn fingerprint(&self) -> serde_json::Value {
+        self.cfg.run_fingerprint()
+    }
+
+    fn trainer(&self) -> Result<Self::Trainer, String> {
+        backend::build(self.be, self.path, true)
+    }
+
+    fn trainer_name(&self, bk: &Self::Trainer) -> String {
+        bk.name()
+    }
+
+    fn prepare(&mut self, keys: &[RunKey]) -> Result<(), String> {
+        for key in keys {
+            let sk = (key.dim, key.seed);
+            if !self.seed_sets.iter().any(|(k, _)| *k == sk) {
+                self.seed_sets
+                    .push((sk, seed_data(self.cfg, key.dim, key.seed)));
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs of one dimension train side by side.
+    fn together(&self, a: &RunKey, b: &RunKey) -> bool {
+        a.dim == b.dim
+    }
+
+    fn train_group(
+        &self,
+        bk: &mut Self::Trainer,
+        keys: &[RunKey],
+    ) -> Result<Vec<Result<RunResult, String>>, String> {
+        let sds: Vec<&SeedData> = keys.iter().map(|k| self.seed_data_of(k)).collect();
+        run_batch(self.cfg, keys, &sds, bk.as_mut())
+    }
+
+    /// Without a run axis (the CPU path) each run may train on a backend of its own.
+    fn workers_allowed(&self) -> bool {
+        !self.caps.run_axis
+    }
+
+    fn worker(
+        &self,
+        work: &mut sweep::WorkerLoop<RunKey, RunResult>,
+    ) -> Result<(), String> {
+        let mut go = || {
+            let mut wbk = if self.caps.inline_stages {
+                backend::make_cpu_inline(self.be)
+            } else {
+                backend::build(self.be, self.path, true)?
+            };
+            work(&mut |key: &RunKey| {
+                run_batch(
+                    self.cfg,
+                    std::slice::from_ref(key),
+                    &[self.seed_data_of(key)],
+                    wbk.as_mut(),
+                )
+                .and_then(|mut v| v.pop().unwrap())
+            });
+            Ok(())
+        };
+        // where stages run inline each worker computes its runs on one thread of its own
+        // (flushing denormals), with no per-stage hand-off to a shared pool
+        if self.caps.inline_stages {
+            crate::fpmode::flushing_pool(1, "sdpf-run").install(go)
+        } else {
+            go()
+        }
+    }
+}
+
+/// The sweep with its options (`sweep::run`): a shard trains its slice of the runs into
+/// `out`'s layout (runs of other slices or earlier sweeps in the folder are reused as usual);
+/// `report_only` trains nothing and reports over the finished runs present, so shards run
+/// anywhere merge into one report. The report covers the runs present (of the slice, for a
+/// shard).
 pub fn run_sweep_with(
     cfg: &LinearConfig,
     out: &Path,
@@ -476,184 +531,36 @@ pub fn run_sweep_with(
     progress: &mut Progress,
 ) -> Result<SweepOutcome, String> {
     cfg.validate()?;
-    let batch_runs = opts.batch_runs;
-    if batch_runs == 0 {
-        return Err("--batch-runs must be at least 1, got 0".into());
-    }
-    if opts.report_only && !out.join("runs").is_dir() {
-        return Err(format!(
-            "--report-only: {} holds no runs/ folder (nothing to report)",
-            out.display()
-        ));
-    }
-    let store = RunStore::new(out, cfg.run_fingerprint())?;
-    let all_keys = cfg.runs();
-    let keys: Vec<RunKey> = all_keys
-        .iter()
-        .enumerate()
-        .filter(|(i, _)| opts.shard.is_none_or(|s| s.owns(*i)))
-        .map(|(_, k)| k.clone())
-        .collect();
-    let total = keys.len();
     let t0 = std::time::Instant::now();
     let path = backend::resolve(be, true, None);
-    let (mut bk, backend_name) = if opts.report_only {
-        (None, "none (report only)".to_string())
-    } else {
-        let bk = backend::build(be, path, true)?;
-        let name = bk.name();
-        (Some(bk), name)
+    let mut exp = LinearSweep {
+        cfg,
+        be,
+        path,
+        caps: path.capabilities(be),
+        seed_sets: Vec::new(),
     };
-    let mut kalman_rows = Vec::new();
-    let mut seed_sets: Vec<((usize, u64), SeedData)> = Vec::new();
-    for key in &keys {
-        let sk = (key.dim, key.seed);
-        if !seed_sets.iter().any(|(k, _)| *k == sk) {
-            let sd = seed_data(cfg, key.dim, key.seed);
-            kalman_rows.push((key.dim, key.seed, sd.kalman_test_rmse));
-            seed_sets.push((sk, sd));
-        }
-    }
-    let sd_of = |key: &RunKey| {
-        &seed_sets
-            .iter()
-            .find(|(k, _)| *k == (key.dim, key.seed))
-            .unwrap()
-            .1
-    };
-    let mut results: Vec<Option<RunResult>> = vec![None; total];
-    let mut done = 0;
-    let mut pending: Vec<usize> = Vec::new();
-    for (i, key) in keys.iter().enumerate() {
-        if let Some(r) = load_done(&store, key) {
-            done += 1;
-            progress(done, total, &r, true);
-            results[i] = Some(r);
-        } else if !opts.report_only {
-            pending.push(i);
-        }
-    }
-    if opts.report_only && done == 0 {
-        return Err(format!(
-            "--report-only: none of the sweep's {total} runs is finished in {} (same flags as \
-             the sweep that wrote them?)",
-            out.display()
-        ));
-    }
-    let parallel = opts.workers > 1
-        && batch_runs == 1
-        && pending.len() > 1
-        && bk.as_ref().is_some_and(|b| !b.has_run_axis());
-    if parallel {
-        let on_cpu = path == BackendChoice::Cpu;
-        let next = AtomicUsize::new(0);
-        let stop = AtomicBool::new(false);
-        let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<RunResult, String>)>();
-        let mut first_err: Option<String> = None;
-        std::thread::scope(|sc| {
-            for _ in 0..opts.workers.min(pending.len()) {
-                let tx = tx.clone();
-                let (next, stop, pending, keys, sd_of) = (&next, &stop, &pending, &keys, &sd_of);
-                sc.spawn(move || {
-                    let work = || {
-                        let mut wbk = if on_cpu {
-                            backend::make_cpu_inline(be)
-                        } else {
-                            match backend::build(be, path, true) {
-                                Ok(b) => b,
-                                Err(e) => {
-                                    let _ = tx.send((usize::MAX, Err(e)));
-                                    return;
-                                }
-                            }
-                        };
-                        while !stop.load(Ordering::Relaxed) {
-                            let j = next.fetch_add(1, Ordering::Relaxed);
-                            let Some(&i) = pending.get(j) else { break };
-                            let key = std::slice::from_ref(&keys[i]);
-                            let r = run_batch(cfg, key, &[sd_of(&keys[i])], wbk.as_mut())
-                                .and_then(|mut v| v.pop().unwrap());
-                            if tx.send((i, r)).is_err() {
-                                break;
-                            }
-                        }
-                    };
-                    // on the CPU path each worker computes its runs on one thread of its own
-                    // (flushing denormals), with no per-stage hand-off to a shared pool
-                    if on_cpu {
-                        crate::fpmode::flushing_pool(1, "sdpf-run").install(work)
-                    } else {
-                        work()
-                    }
-                });
-            }
-            drop(tx);
-            for (i, r) in rx {
-                // saved before any error is reported, so a rerun resumes after it
-                match r.and_then(|r| store.save(&r.key.id(), &r).map(|_| r)) {
-                    Ok(r) => {
-                        done += 1;
-                        progress(done, total, &r, false);
-                        results[i] = Some(r);
-                    }
-                    Err(e) => {
-                        stop.store(true, Ordering::Relaxed);
-                        first_err.get_or_insert(e);
-                    }
-                }
-            }
-        });
-        if let Some(e) = first_err {
-            return Err(e);
-        }
-        pending = vec![];
-    }
-    // consecutive unfinished runs of one dimension, up to batch_runs at a time
-    let mut batches: Vec<Vec<usize>> = Vec::new();
-    for i in pending {
-        match batches.last_mut() {
-            Some(b) if b.len() < batch_runs && keys[b[0]].dim == keys[i].dim => b.push(i),
-            _ => batches.push(vec![i]),
-        }
-    }
-    for batch in batches {
-        let bkeys: Vec<RunKey> = batch.iter().map(|&i| keys[i].clone()).collect();
-        let sds: Vec<&SeedData> = bkeys.iter().map(sd_of).collect();
-        let mut first_err = None;
-        let bk = bk.as_mut().expect("a backend whenever runs are pending");
-        for (&i, r) in batch.iter().zip(run_batch(cfg, &bkeys, &sds, bk.as_mut())?) {
-            match r {
-                Ok(r) => {
-                    // saved before any error is reported, so a rerun resumes after it
-                    store.save(&r.key.id(), &r)?;
-                    done += 1;
-                    progress(done, total, &r, false);
-                    results[i] = Some(r);
-                }
-                Err(e) => {
-                    first_err.get_or_insert(e);
-                }
-            }
-        }
-        if let Some(e) = first_err {
-            return Err(e);
-        }
-    }
-    let missing = results.iter().filter(|r| r.is_none()).count();
-    let results: Vec<RunResult> = results.into_iter().flatten().collect();
-    let selected = select(&results);
+    let swept = sweep::run(&mut exp, out, opts, progress)?;
+    let kalman_rows = exp
+        .seed_sets
+        .iter()
+        .map(|((dim, seed), sd)| (*dim, *seed, sd.kalman_test_rmse))
+        .collect();
+    let selected = select(&swept.runs);
     Ok(SweepOutcome {
         report: SweepReport {
             experiment: "linear".into(),
             config: serde_json::to_value(cfg).unwrap(),
-            backend: backend_name,
+            backend: swept
+                .trainer
+                .unwrap_or_else(|| "none (report only)".to_string()),
             version: env!("CARGO_PKG_VERSION").into(),
             wall_seconds: t0.elapsed().as_secs_f64(),
-            runs: results,
+            runs: swept.runs,
             selected,
             kalman_test_rmse: kalman_rows,
         },
-        total,
-        missing,
+        total: swept.total,
+        missing: swept.missing,
     })
 }

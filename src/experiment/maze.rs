@@ -1,8 +1,11 @@
 //! Experiment 2 (paper section 5.2): robot localisation in a maze from images and odometry,
-//! the five methods over labelled ratios, lambdas and seeds, with per-run files and resume
-//! (`experiment::store`), and the reference lines (the untrained filter, dead reckoning).
-use super::store::RunStore;
-use crate::backend::BackendChoice;
+//! the five methods over labelled ratios, lambdas and seeds as a sweep (`experiment::sweep`:
+//! per-run files, resume, shards, report only), and the reference lines (the untrained filter,
+//! dead reckoning).
+use super::model_file::{DataRecord, MazeModelFile, Provenance};
+use super::sweep::{self, SweepOptions, SweepOutcome};
+pub use super::types::MazeRunKey;
+use crate::backend::{BackendChoice, BackendOptions};
 use crate::maze::dpf::{DpfConfig, Stage};
 use crate::maze::group::{MazeGroup, Member};
 use crate::maze::model::{MazeNet, MazeNorm};
@@ -252,27 +255,6 @@ impl MazeConfig {
     }
 }
 
-#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
-pub struct MazeRunKey {
-    pub method: MazeMethod,
-    pub ratio: f64,
-    /// 0 for the methods without an unsupervised term.
-    pub lambda: f64,
-    pub seed: u64,
-}
-
-impl MazeRunKey {
-    pub fn id(&self) -> String {
-        format!(
-            "{}-r{:e}-l{:e}-s{}",
-            self.method.key(),
-            self.ratio,
-            self.lambda,
-            self.seed
-        )
-    }
-}
-
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct MazeRunResult {
     pub key: MazeRunKey,
@@ -335,12 +317,6 @@ pub struct MazeReport {
 /// Choose lambda per (method, ratio) by the mean best validation position RMSE over seeds
 /// (non-finite values count as worst).
 pub fn select(runs: &[MazeRunResult]) -> Vec<MazeSelected> {
-    let mut groups: Vec<(MazeMethod, f64)> = Vec::new();
-    for r in runs {
-        if !groups.contains(&(r.key.method, r.key.ratio)) {
-            groups.push((r.key.method, r.key.ratio));
-        }
-    }
     let mean = |v: &[f64]| {
         if v.iter().any(|x| !x.is_finite()) {
             f64::INFINITY
@@ -348,51 +324,31 @@ pub fn select(runs: &[MazeRunResult]) -> Vec<MazeSelected> {
             v.iter().sum::<f64>() / v.len().max(1) as f64
         }
     };
-    groups
-        .into_iter()
-        .map(|(method, ratio)| {
-            let g: Vec<&MazeRunResult> = runs
-                .iter()
-                .filter(|r| r.key.method == method && r.key.ratio == ratio)
-                .collect();
-            let mut lambdas: Vec<f64> = Vec::new();
-            for r in &g {
-                if !lambdas.contains(&r.key.lambda) {
-                    lambdas.push(r.key.lambda);
-                }
-            }
-            let val_by_lambda: Vec<(f64, f64)> = lambdas
-                .iter()
-                .map(|&l| {
-                    let v: Vec<f64> = g
-                        .iter()
-                        .filter(|r| r.key.lambda == l)
-                        .map(|r| r.best_val.pos_rmse)
-                        .collect();
-                    (l, mean(&v))
-                })
-                .collect();
-            let lambda = val_by_lambda
-                .iter()
-                .min_by(|a, b| a.1.total_cmp(&b.1))
-                .map_or(0.0, |x| x.0);
-            let mut at: Vec<&&MazeRunResult> =
-                g.iter().filter(|r| r.key.lambda == lambda).collect();
-            at.sort_by_key(|r| r.key.seed);
-            MazeSelected {
-                method,
-                ratio,
-                lambda,
-                val_by_lambda,
-                test_pos_rmse: at.iter().map(|r| r.test.pos_rmse).collect(),
-                test_heading_rmse: at.iter().map(|r| r.test.heading_rmse).collect(),
-                test_pos_rmse_late: at.iter().map(|r| r.test.pos_rmse_late).collect(),
-                test_pos_rmse_last: at.iter().map(|r| r.test.pos_rmse_last).collect(),
-                test_heading_rmse_last: at.iter().map(|r| r.test.heading_rmse_last).collect(),
-                seeds: at.iter().map(|r| r.key.seed).collect(),
-            }
-        })
-        .collect()
+    sweep::select_lambda(
+        runs,
+        |r| (r.key.method, r.key.ratio),
+        |r| r.key.lambda,
+        |r| r.key.seed,
+        |r| r.best_val.pos_rmse,
+        mean,
+    )
+    .into_iter()
+    .map(|c| {
+        let ((method, ratio), at) = (c.group, &c.chosen);
+        MazeSelected {
+            method,
+            ratio,
+            lambda: c.lambda,
+            test_pos_rmse: at.iter().map(|r| r.test.pos_rmse).collect(),
+            test_heading_rmse: at.iter().map(|r| r.test.heading_rmse).collect(),
+            test_pos_rmse_late: at.iter().map(|r| r.test.pos_rmse_late).collect(),
+            test_pos_rmse_last: at.iter().map(|r| r.test.pos_rmse_last).collect(),
+            test_heading_rmse_last: at.iter().map(|r| r.test.heading_rmse_last).collect(),
+            seeds: at.iter().map(|r| r.key.seed).collect(),
+            val_by_lambda: c.val_by_lambda,
+        }
+    })
+    .collect()
 }
 
 /// The train, validation and test splits of a configuration.
@@ -415,58 +371,8 @@ pub fn load_data(cfg: &MazeConfig) -> Result<(MazeDataset, MazeDataset, MazeData
     Ok(parts)
 }
 
-/// A trained maze DPF as `sdpf render maze --model` reads it.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct MazeModelFile {
-    /// Always "maze-dpf".
-    pub model: String,
-    pub net: MazeNet,
-    pub norm: MazeNorm,
-    pub dpf: DpfConfig,
-    pub key: Option<MazeRunKey>,
-    pub params: Vec<f32>,
-}
-
-pub const MAZE_MODEL_KIND: &str = "maze-dpf";
-
-impl MazeModelFile {
-    pub fn save(&self, path: &Path) -> Result<(), String> {
-        let s = serde_json::to_string(self).map_err(|e| e.to_string())?;
-        std::fs::write(path, s).map_err(|e| format!("{}: {e}", path.display()))
-    }
-
-    /// Reads a model file; a file of another model (for example an Experiment 1 model from
-    /// `sdpf train`) is an error that says so.
-    pub fn load(path: &Path) -> Result<MazeModelFile, String> {
-        let s = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let v: serde_json::Value = serde_json::from_str(&s)
-            .map_err(|e| format!("{}: not a JSON model file: {e}", path.display()))?;
-        match v.get("model").and_then(|m| m.as_str()) {
-            Some(MAZE_MODEL_KIND) => {}
-            other => {
-                return Err(format!(
-                    "{}: not a maze DPF model file (its \"model\" field is {}; expected \"{MAZE_MODEL_KIND}\")",
-                    path.display(),
-                    other.map_or("missing".to_string(), |m| format!("\"{m}\""))
-                ))
-            }
-        }
-        let f: MazeModelFile =
-            serde_json::from_value(v).map_err(|e| format!("{}: {e}", path.display()))?;
-        if f.params.len() != f.net.n_params() || f.net != MazeNet::new() {
-            return Err(format!(
-                "{}: the model holds {} parameters for another architecture (expected {})",
-                path.display(),
-                f.params.len(),
-                MazeNet::new().n_params()
-            ));
-        }
-        Ok(f)
-    }
-}
-
 /// Progress of a sweep: (runs done, runs total, the run just finished or reused, reused).
-pub type Progress<'a> = dyn FnMut(usize, usize, &MazeRunResult, bool) + 'a;
+pub type Progress<'a> = sweep::Progress<'a, MazeRunResult>;
 
 /// Run (or resume) the sweep in `out`, saving each run as it finishes, and the trained model
 /// of every run at the largest ratio and first seed to `out/models/ID.json`.
@@ -483,15 +389,27 @@ pub fn run_sweep(
 /// training blocks share one multi-run stage (`maze::group::MazeGroup`): each filter step is
 /// one dispatch for every run still training, a run that finishes or fails leaves the group,
 /// and validation and test use the pool's one-run stages. On the CPU path each run trains on
-/// its own thread. Every run's result is the
-/// one it gets alone: a run's arithmetic does not depend on what trains beside it.
+/// its own thread. Every run's result is the one it gets alone: a run's arithmetic does not
+/// depend on what trains beside it.
 pub fn run_sweep_with(
     cfg: &MazeConfig,
     out: &Path,
     batch_runs: usize,
     progress: &mut Progress,
 ) -> Result<MazeReport, String> {
-    if batch_runs == 0 {
+    Ok(run_sweep_opts(cfg, out, SweepOptions::batched(batch_runs), progress)?.report)
+}
+
+/// The sweep with its options (`sweep::run`; `workers` is not used: runs side by side are
+/// `batch_runs`): a shard trains its slice of the runs, `report_only` trains nothing and
+/// reports over the finished runs present.
+pub fn run_sweep_opts(
+    cfg: &MazeConfig,
+    out: &Path,
+    opts: SweepOptions,
+    progress: &mut Progress,
+) -> Result<SweepOutcome<MazeReport>, String> {
+    if opts.batch_runs == 0 {
         return Err("--batch-runs must be at least 1, got 0".into());
     }
     cfg.validate()?;
@@ -503,174 +421,253 @@ pub fn run_sweep_with(
     }
     // the recipe against the data now, not in the first run after the untrained evaluation
     cfg.recipe.check(train.t_len)?;
-    let store = RunStore::new(out, cfg.fingerprint())?;
-    let models = out.join("models");
-    std::fs::create_dir_all(&models).map_err(|e| format!("{}: {e}", models.display()))?;
     let norm = MazeNorm::from_train(&train);
-    let net = MazeNet::new();
-    let dpf = cfg.test_dpf();
-    let block = cfg
-        .batch
-        .div_ceil(rayon::current_num_threads().max(1))
-        .max(1);
-    let mut untrained = Vec::new();
-    for &seed in &cfg.seeds {
-        let p = net.init_params(seed);
-        let m = mtrain::evaluate(&net, &p, &norm, &test, &dpf, block, EVAL_SEED)?;
-        untrained.push((seed, m));
-    }
-    let keys = cfg.runs();
-    let total = keys.len();
-    let max_ratio = cfg.ratios.iter().copied().fold(0.0, f64::max);
-    // on the GPU path the runs of a group train through one multi-run stage
-    // (maze::group); the member leaves the group when its training ends, before the test
-    let train_one =
-        |key: &MazeRunKey, member: Option<Member>| -> Result<(MazeRunResult, Vec<f32>), String> {
-            let start = std::time::Instant::now();
-            let mut member = member;
-            let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
-            let tc = cfg.train_config(key);
-            // one line per epoch, for following a long run (`tail -f`)
-            let log_path = out.join("runs").join(format!("{}.epochs.log", key.id()));
-            let mut log = std::fs::File::create(&log_path)
-                .map_err(|e| format!("{}: {e}", log_path.display()))?;
-            let res = mtrain::train_on(
-                &net,
-                &norm,
-                &train,
-                &val,
-                &mask,
-                key.method,
-                &tc,
-                &mut |pt| {
-                    use std::io::Write;
-                    // the log is for watching only: a failed write loses nothing
-                    let _ = writeln!(
-                        log,
-                        "epoch {:>4}  train loss {:>10.4}  val position RMSE {:>7.2} \
-                         (last step {:>7.2})  heading {:.3}  {:>7.1} s",
-                        pt.epoch,
-                        pt.train_loss,
-                        pt.val.pos_rmse,
-                        pt.val.pos_rmse_last,
-                        pt.val.heading_rmse,
-                        pt.seconds
-                    );
-                },
-                member.as_mut().map(|m| m as &mut dyn Stage),
-            )
-            .map_err(|e| format!("run {}: {e}", key.id()))?;
-            drop(member);
-            let (xhat, ess) =
-                mtrain::estimate_with_ess(&net, &res.params, &norm, &test, &dpf, block, EVAL_SEED)
-                    .map_err(|e| format!("run {} (test): {e}", key.id()))?;
-            let (test_m, by_step) = (
-                metrics(&xhat, &test),
-                mtrain::pos_rmse_by_step(&xhat, &test),
-            );
-            let r = MazeRunResult {
-                key: *key,
-                initial_val: res.curve[0].val,
-                best_val: res.best_val,
-                best_epoch: res.best_epoch,
-                test: test_m,
-                test_pos_by_step: by_step,
-                test_ess_by_step: mtrain::mean_by_step(&ess, test.t_len),
-                labels: mask.iter().filter(|&&m| m).count(),
-                seconds: start.elapsed().as_secs_f64(),
-                curve: res.curve,
-            };
-            Ok((r, res.params))
+    let mut exp = MazeSweep {
+        cfg,
+        out,
+        models: out.join("models"),
+        norm,
+        net: MazeNet::new(),
+        dpf: cfg.test_dpf(),
+        block: cfg
+            .batch
+            .div_ceil(rayon::current_num_threads().max(1))
+            .max(1),
+        run_axis: cfg
+            .backend
+            .capabilities(&BackendOptions::default())
+            .run_axis,
+        untrained: Vec::new(),
+        train,
+        val,
+        test,
+    };
+    let swept = sweep::run(&mut exp, out, opts, progress)?;
+    let selected = select(&swept.runs);
+    let (val, test) = (&exp.val, &exp.test);
+    Ok(SweepOutcome {
+        report: MazeReport {
+            experiment: "maze".into(),
+            config: cfg.clone(),
+            backend: swept
+                .trainer
+                .unwrap_or_else(|| "none (report only)".to_string()),
+            version: env!("CARGO_PKG_VERSION").into(),
+            wall_seconds: t0.elapsed().as_secs_f64(),
+            runs: swept.runs,
+            selected,
+            untrained_test: exp.untrained,
+            dead_reckoning_test: metrics(&dead_reckoning(test), test),
+            dead_reckoning_val: metrics(&dead_reckoning(val), val),
+            dead_reckoning_test_by_step: mtrain::pos_rmse_by_step(&dead_reckoning(test), test),
+        },
+        total: swept.total,
+        missing: swept.missing,
+    })
+}
+
+/// Experiment 2 as a sweep (`sweep::Experiment`): its configuration, the data and network
+/// every run shares, and the untrained filter's test metrics.
+struct MazeSweep<'a> {
+    cfg: &'a MazeConfig,
+    out: &'a Path,
+    models: PathBuf,
+    train: MazeDataset,
+    val: MazeDataset,
+    test: MazeDataset,
+    norm: MazeNorm,
+    net: MazeNet,
+    /// The filter of the test evaluation.
+    dpf: DpfConfig,
+    block: usize,
+    /// The per-particle stage trains several runs in one pass (the GPU path): a group of
+    /// runs side by side shares a multi-run stage (`MazeGroup`).
+    run_axis: bool,
+    untrained: Vec<(u64, MazeMetrics)>,
+}
+
+impl MazeSweep<'_> {
+    /// Train one run (through `member`, its place in a group's multi-run stage, where given)
+    /// and measure it on the test split; the member leaves the group when its training ends,
+    /// before the test. The model of a run at the largest ratio and first seed is saved.
+    fn train_one(&self, key: &MazeRunKey, member: Option<Member>) -> Result<MazeRunResult, String> {
+        let (cfg, net, norm, train, test) =
+            (self.cfg, &self.net, &self.norm, &self.train, &self.test);
+        let start = std::time::Instant::now();
+        let mut member = member;
+        let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
+        let tc = cfg.train_config(key);
+        // one line per epoch, for following a long run (`tail -f`)
+        let log_path = self
+            .out
+            .join("runs")
+            .join(format!("{}.epochs.log", key.id()));
+        let mut log =
+            std::fs::File::create(&log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
+        let res = mtrain::train_on(
+            net,
+            norm,
+            train,
+            &self.val,
+            &mask,
+            key.method,
+            &tc,
+            &mut |pt| {
+                use std::io::Write;
+                // the log is for watching only: a failed write loses nothing
+                let _ = writeln!(
+                    log,
+                    "epoch {:>4}  train loss {:>10.4}  val position RMSE {:>7.2} \
+                     (last step {:>7.2})  heading {:.3}  {:>7.1} s",
+                    pt.epoch,
+                    pt.train_loss,
+                    pt.val.pos_rmse,
+                    pt.val.pos_rmse_last,
+                    pt.val.heading_rmse,
+                    pt.seconds
+                );
+            },
+            member.as_mut().map(|m| m as &mut dyn Stage),
+        )
+        .map_err(|e| format!("run {}: {e}", key.id()))?;
+        drop(member);
+        let (xhat, ess) = mtrain::estimate_with_ess(
+            net,
+            &res.params,
+            norm,
+            test,
+            &self.dpf,
+            self.block,
+            EVAL_SEED,
+        )
+        .map_err(|e| format!("run {} (test): {e}", key.id()))?;
+        let (test_m, by_step) = (metrics(&xhat, test), mtrain::pos_rmse_by_step(&xhat, test));
+        let r = MazeRunResult {
+            key: *key,
+            initial_val: res.curve[0].val,
+            best_val: res.best_val,
+            best_epoch: res.best_epoch,
+            test: test_m,
+            test_pos_by_step: by_step,
+            test_ess_by_step: mtrain::mean_by_step(&ess, test.t_len),
+            labels: mask.iter().filter(|&&m| m).count(),
+            seconds: start.elapsed().as_secs_f64(),
+            curve: res.curve,
         };
-    let mut runs: Vec<Option<MazeRunResult>> = vec![None; total];
-    let mut done = 0;
-    let mut todo = Vec::new();
-    for (i, key) in keys.iter().enumerate() {
-        if let Some(r) = store
-            .load::<MazeRunResult>(&key.id())
-            .filter(|r| r.key == *key)
-        {
-            done += 1;
-            progress(done, total, &r, true);
-            runs[i] = Some(r);
-        } else {
-            todo.push(i);
+        let max_ratio = cfg.ratios.iter().copied().fold(0.0, f64::max);
+        if key.ratio == max_ratio && key.seed == cfg.seeds[0] {
+            self.model_file(&r, res.params)?
+                .save(&self.models.join(format!("{}.json", key.id())))?;
         }
+        Ok(r)
     }
-    for group in todo.chunks(batch_runs) {
-        let results: Vec<Result<(MazeRunResult, Vec<f32>), String>> = if group.len() == 1 {
-            vec![train_one(&keys[group[0]], None)]
-        } else {
-            let shared = cfg
-                .backend
-                .is_gpu()
-                .then(|| MazeGroup::new(&net, group.len(), &crate::gpu::GpuOptions::default()));
-            std::thread::scope(|s| {
-                let hs: Vec<_> = group
-                    .iter()
-                    .enumerate()
-                    .map(|(k, &i)| {
-                        let (f, key) = (&train_one, &keys[i]);
-                        let member = shared.as_ref().map(|g| g.member(k));
-                        s.spawn(move || f(key, member))
-                    })
-                    .collect();
-                hs.into_iter()
-                    .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-                    .collect()
-            })
+
+    /// The model file of a trained run, with its provenance: the settings the run depends on
+    /// and its key, the data file (where not simulated), the metrics.
+    fn model_file(&self, r: &MazeRunResult, params: Vec<f32>) -> Result<MazeModelFile, String> {
+        let cfg = self.cfg;
+        let mut settings = cfg.fingerprint();
+        settings["run"] = serde_json::to_value(r.key).map_err(|e| e.to_string())?;
+        let data = match &cfg.data {
+            Some(p) => vec![DataRecord::of_file(
+                "train",
+                p,
+                self.train.n_traj,
+                self.train.t_len,
+                r.labels,
+            )?],
+            None => vec![],
         };
-        // saved in key order; every finished run of the group is kept for resume before the
-        // first failure is returned
-        let mut failed = None;
-        for (&i, res) in group.iter().zip(results) {
-            let (r, params) = match res {
-                Ok(v) => v,
-                Err(e) => {
-                    failed.get_or_insert(e);
-                    continue;
-                }
-            };
-            let key = &keys[i];
-            if key.ratio == max_ratio && key.seed == cfg.seeds[0] {
-                MazeModelFile {
-                    model: MAZE_MODEL_KIND.into(),
-                    net: net.clone(),
-                    norm: norm.clone(),
-                    dpf: dpf.clone(),
-                    key: Some(*key),
-                    params,
-                }
-                .save(&models.join(format!("{}.json", key.id())))?;
-            }
-            store.save(&key.id(), &r)?;
-            done += 1;
-            progress(done, total, &r, false);
-            runs[i] = Some(r);
-        }
-        if let Some(e) = failed {
-            return Err(e);
-        }
+        let metrics = serde_json::json!({
+            "best_val": r.best_val, "best_epoch": r.best_epoch, "test": r.test,
+            "labels": r.labels,
+        });
+        Ok(MazeModelFile::new(
+            self.net.clone(),
+            self.norm.clone(),
+            self.dpf.clone(),
+            Some(r.key),
+            params,
+            Provenance::new(vec![], settings, data, metrics),
+        ))
     }
-    let runs: Vec<MazeRunResult> = runs.into_iter().flatten().collect();
-    let selected = select(&runs);
-    Ok(MazeReport {
-        experiment: "maze".into(),
-        config: cfg.clone(),
-        backend: if cfg.backend.is_gpu() {
+}
+
+impl sweep::Experiment for MazeSweep<'_> {
+    type Key = MazeRunKey;
+    type Run = MazeRunResult;
+    /// Each group makes its own stage (`MazeGroup`, on the GPU path).
+    type Trainer = ();
+
+    fn runs(&self) -> Vec<MazeRunKey> {
+        self.cfg.runs()
+    }
+
+    fn id(&self, key: &MazeRunKey) -> String {
+        key.id()
+    }
+
+    fn key_of<'r>(&self, run: &'r MazeRunResult) -> &'r MazeRunKey {
+        &run.key
+    }
+
+    fn fingerprint(&self) -> serde_json::Value {
+        self.cfg.fingerprint()
+    }
+
+    fn trainer(&self) -> Result<(), String> {
+        Ok(())
+    }
+
+    fn trainer_name(&self, _: &()) -> String {
+        if self.cfg.backend.is_gpu() {
             crate::gpu::adapter_summary().map_or_else(|_| "gpu".into(), |a| format!("gpu ({a})"))
         } else {
             "cpu".into()
-        },
-        version: env!("CARGO_PKG_VERSION").into(),
-        wall_seconds: t0.elapsed().as_secs_f64(),
-        runs,
-        selected,
-        untrained_test: untrained,
-        dead_reckoning_test: metrics(&dead_reckoning(&test), &test),
-        dead_reckoning_val: metrics(&dead_reckoning(&val), &val),
-        dead_reckoning_test_by_step: mtrain::pos_rmse_by_step(&dead_reckoning(&test), &test),
-    })
+        }
+    }
+
+    /// The models folder and the untrained filter (each seed's initialisation) on the test
+    /// split.
+    fn prepare(&mut self, _keys: &[MazeRunKey]) -> Result<(), String> {
+        let models = &self.models;
+        std::fs::create_dir_all(models).map_err(|e| format!("{}: {e}", models.display()))?;
+        for &seed in &self.cfg.seeds {
+            let p = self.net.init_params(seed);
+            let m = mtrain::evaluate(
+                &self.net, &p, &self.norm, &self.test, &self.dpf, self.block, EVAL_SEED,
+            )?;
+            self.untrained.push((seed, m));
+        }
+        Ok(())
+    }
+
+    /// One thread per run; with a run axis the group's training shares one multi-run stage.
+    fn train_group(
+        &self,
+        _: &mut (),
+        keys: &[MazeRunKey],
+    ) -> Result<Vec<Result<MazeRunResult, String>>, String> {
+        if let [key] = keys {
+            return Ok(vec![self.train_one(key, None)]);
+        }
+        let shared = self
+            .run_axis
+            .then(|| MazeGroup::new(&self.net, keys.len(), &crate::gpu::GpuOptions::default()));
+        Ok(std::thread::scope(|s| {
+            let hs: Vec<_> = keys
+                .iter()
+                .enumerate()
+                .map(|(k, key)| {
+                    let member = shared.as_ref().map(|g| g.member(k));
+                    s.spawn(move || self.train_one(key, member))
+                })
+                .collect();
+            hs.into_iter()
+                .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                .collect()
+        }))
+    }
 }
 
 #[cfg(test)]

@@ -1,4 +1,6 @@
-//! The records a sweep writes (`results.json`) and the summary the report draws from.
+//! The keys of the experiments' runs, and the records the linear sweep writes
+//! (`results.json`) and the summary its report draws from.
+use crate::maze::train::MazeMethod;
 use crate::train::{CurvePoint, Method};
 use serde::{Deserialize, Serialize};
 
@@ -20,6 +22,29 @@ impl RunKey {
             "d{}-{}-r{:e}-l{:e}-s{}",
             self.dim,
             self.method.name().to_lowercase(),
+            self.ratio,
+            self.lambda,
+            self.seed
+        )
+    }
+}
+
+/// One training run of the maze sweep.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+pub struct MazeRunKey {
+    pub method: MazeMethod,
+    pub ratio: f64,
+    /// 0 for the methods without an unsupervised term.
+    pub lambda: f64,
+    pub seed: u64,
+}
+
+impl MazeRunKey {
+    /// A file-name-safe id, unique within a sweep.
+    pub fn id(&self) -> String {
+        format!(
+            "{}-r{:e}-l{:e}-s{}",
+            self.method.key(),
             self.ratio,
             self.lambda,
             self.seed
@@ -87,57 +112,32 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
 
 /// Choose lambda per (dim, method, ratio) by the mean validation RMSE over seeds.
 pub fn select(runs: &[RunResult]) -> Vec<Selected> {
-    let mut groups: Vec<(usize, Method, f64)> = Vec::new();
-    for r in runs {
-        let g = (r.key.dim, r.key.method, r.key.ratio);
-        if !groups.contains(&g) {
-            groups.push(g);
-        }
-    }
-    let mut out = Vec::new();
-    for (dim, method, ratio) in groups {
-        let in_group: Vec<&RunResult> = runs
-            .iter()
-            .filter(|r| r.key.dim == dim && r.key.method == method && r.key.ratio == ratio)
-            .collect();
-        let mut lambdas: Vec<f64> = Vec::new();
-        for r in &in_group {
-            if !lambdas.contains(&r.key.lambda) {
-                lambdas.push(r.key.lambda);
-            }
-        }
-        let val_by_lambda: Vec<(f64, f64)> = lambdas
-            .iter()
-            .map(|&l| {
-                let v: Vec<f64> = in_group
-                    .iter()
-                    .filter(|r| r.key.lambda == l)
-                    .map(|r| r.best_val_rmse)
-                    .collect();
-                (l, mean_std(&v).0)
-            })
-            .collect();
-        let &(lambda, _) = val_by_lambda
-            .iter()
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-            .unwrap();
-        let mut chosen: Vec<&&RunResult> =
-            in_group.iter().filter(|r| r.key.lambda == lambda).collect();
-        chosen.sort_by_key(|r| r.key.seed);
-        let test_rmse: Vec<f64> = chosen.iter().map(|r| r.test_rmse).collect();
+    let mut out: Vec<Selected> = super::sweep::select_lambda(
+        runs,
+        |r| (r.key.dim, r.key.method, r.key.ratio),
+        |r| r.key.lambda,
+        |r| r.key.seed,
+        |r| r.best_val_rmse,
+        |v| mean_std(v).0,
+    )
+    .into_iter()
+    .map(|c| {
+        let (dim, method, ratio) = c.group;
+        let test_rmse: Vec<f64> = c.chosen.iter().map(|r| r.test_rmse).collect();
         let (mean, std) = mean_std(&test_rmse);
-        out.push(Selected {
+        Selected {
             dim,
             method,
             ratio,
-            lambda,
-            val_by_lambda,
-            seeds: chosen.iter().map(|r| r.key.seed).collect(),
+            lambda: c.lambda,
+            val_by_lambda: c.val_by_lambda,
+            seeds: c.chosen.iter().map(|r| r.key.seed).collect(),
             test_rmse,
             mean,
             std,
-        });
-    }
+        }
+    })
+    .collect();
     out.sort_by(|a, b| {
         (a.dim, a.method as u8, a.ratio)
             .partial_cmp(&(b.dim, b.method as u8, b.ratio))

@@ -145,7 +145,7 @@ fn render_model(
     k: usize,
     traj: &[[f32; 3]],
 ) -> Result<PathBuf, String> {
-    use crate::experiment::maze::MazeModelFile;
+    use crate::experiment::model_file::MazeModelFile;
     use crate::maze::dpf::{run_block, Block, LossWeights, Workspace};
     let m = MazeModelFile::load(model)?;
     let one = [k];

@@ -1,10 +1,10 @@
 //! The pieces of `sdpf train` beyond the training loop: the settings of a `--config` file as
 //! flags (`config_flags`, `setting_value`), the 3:1:1 split (`split`), the initial particles
-//! (`initial_prior`), and the records written (`result_json`, `model_file` with provenance).
-use super::{DataRecord, ModelFile, Provenance, TrainConfig, TrainResult, ValMetric, MODEL_FORMAT};
+//! (`initial_prior`), the result file (`result_json`) and what a run measured (`Outcome`, which
+//! the model file's provenance records: `experiment::model_file`).
+use super::{TrainConfig, TrainResult, ValMetric};
 use crate::data::Dataset;
 use crate::filter::Prior;
-use crate::model::Model;
 
 /// The `--key=value` flags of a `--config` TOML table (a `true` switch as `--key`, `false`
 /// left out), in the table's order; `keys` are the flags a key may name (`_` reads as `-`).
@@ -119,34 +119,5 @@ pub fn result_json(cfg: &TrainConfig, dataset: &str, o: &Outcome) -> serde_json:
         "initial_val_rmse": res.initial_val_rmse, "best_val_rmse": res.best_val_rmse, "best_iter": res.best_iter,
         "test_rmse": o.test_rmse, "labels": res.labels, "val_metric": o.metric, "curve": res.curve, "recoveries": res.recoveries, "clipped": res.clipped,
         "version": env!("CARGO_PKG_VERSION"),
-    })
-}
-
-/// The trained model with its provenance: this version and command line, the settings, the
-/// data files (`DataRecord`) and the metrics.
-pub fn model_file(
-    model: &Model,
-    settings: &toml::Table,
-    data: Vec<DataRecord>,
-    o: &Outcome,
-) -> Result<ModelFile, String> {
-    let res = o.res;
-    Ok(ModelFile {
-        format: MODEL_FORMAT,
-        layout: model.layout(),
-        model: model.clone(),
-        params: res.best_params.clone(),
-        provenance: Some(Provenance {
-            sdpf_version: env!("CARGO_PKG_VERSION").into(),
-            command: std::env::args().collect(),
-            settings: serde_json::to_value(settings).map_err(|e| e.to_string())?,
-            data,
-            metrics: serde_json::json!({
-                "val_metric": o.metric, "initial_val": res.initial_val_rmse,
-                "best_val": res.best_val_rmse, "best_iter": res.best_iter,
-                "test_rmse": o.test_rmse, "labels": res.labels,
-                "iterations_run": res.iterations_run,
-            }),
-        }),
     })
 }

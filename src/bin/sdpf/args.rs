@@ -248,6 +248,15 @@ pub struct ExpMazeArgs {
     /// Output folder; a sweep started again with the same folder resumes.
     #[arg(long, default_value = "results/maze")]
     pub out: PathBuf,
+    /// Train only the K-th of N disjoint slices of the runs (run i belongs to slice
+    /// i mod N + 1) into --out, e.g. one slice per Slurm array task; then merge with
+    /// --report-only. A shard writes runs/ (and models/) only, no report.
+    #[arg(long, value_name = "K/N", value_parser = sdpf::experiment::sweep::Shard::parse)]
+    pub shard: Option<sdpf::experiment::sweep::Shard>,
+    /// Train nothing: write the report (results.json, summary.md, figures) over the finished
+    /// runs in --out, e.g. after the shards of a sweep have run. Give the sweep's own flags.
+    #[arg(long, conflicts_with = "shard")]
+    pub report_only: bool,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -330,8 +339,8 @@ pub struct ExpLinearArgs {
     /// Train only the K-th of N disjoint slices of the runs (run i belongs to slice
     /// i mod N + 1) into --out, e.g. one slice per Slurm array task; then merge with
     /// --report-only. A shard writes runs/ only, no report.
-    #[arg(long, value_name = "K/N", value_parser = sdpf::experiment::linear::Shard::parse)]
-    pub shard: Option<sdpf::experiment::linear::Shard>,
+    #[arg(long, value_name = "K/N", value_parser = sdpf::experiment::sweep::Shard::parse)]
+    pub shard: Option<sdpf::experiment::sweep::Shard>,
     /// Train nothing: write the report (results.json, summary.md, figures) over the finished
     /// runs in --out, e.g. after the shards of a sweep have run. Give the sweep's own flags.
     #[arg(long, conflicts_with = "shard")]

@@ -1,6 +1,7 @@
 //! `sdpf experiment linear` and `sdpf experiment maze`: the sweep's settings from the flags,
 //! its progress and report.
 use crate::args::{self, ExpLinearArgs, ExpMazeArgs, MazeBackend, Preset};
+use sdpf::experiment::sweep::Shard;
 
 pub fn linear(a: &ExpLinearArgs) -> Result<(), String> {
     use sdpf::experiment::linear::{
@@ -26,10 +27,7 @@ pub fn linear(a: &ExpLinearArgs) -> Result<(), String> {
             r.batch
         );
     }
-    let total = match a.shard {
-        Some(sh) => (0..cfg.runs().len()).filter(|&i| sh.owns(i)).count(),
-        None => cfg.runs().len(),
-    };
+    let total = shard_total(cfg.runs().len(), a.shard);
     let (batch_runs, workers) = if a.report_only {
         println!(
             "experiment linear: report over the finished runs of {} in {}",
@@ -71,13 +69,7 @@ pub fn linear(a: &ExpLinearArgs) -> Result<(), String> {
         );
         (k, workers)
     };
-    let bar = indicatif::ProgressBar::new(total as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} runs, {elapsed} (left {eta}) {msg}",
-        )
-        .unwrap(),
-    );
+    let bar = progress_bar(total);
     let mut reused = 0;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let opts = SweepOptions {
@@ -118,51 +110,27 @@ pub fn linear(a: &ExpLinearArgs) -> Result<(), String> {
     )?;
     bar.finish_and_clear();
     let rep = outcome.report;
-    if let Some(sh) = a.shard {
-        println!(
-            "shard {}/{}: {} runs done in {} ({reused} were already there, {:.1} s); merge all \
-             shards with `sdpf experiment linear --report-only --out {}` and the sweep's flags",
-            sh.k,
-            sh.n,
-            rep.runs.len(),
-            a.out.display(),
-            rep.wall_seconds,
-            a.out.display()
-        );
+    if after_sweep(
+        "linear",
+        a.shard,
+        a.report_only,
+        (rep.runs.len(), outcome.total, outcome.missing),
+        reused,
+        &a.out,
+        rep.wall_seconds,
+    ) {
         return Ok(());
-    }
-    if a.report_only {
-        if outcome.missing > 0 {
-            println!(
-                "report over {} of {} runs: {} not finished yet",
-                rep.runs.len(),
-                outcome.total,
-                outcome.missing
-            );
-        }
-    } else if reused > 0 {
-        println!(
-            "resumed: {reused} of {total} runs were already done in {}",
-            a.out.display()
-        );
     }
     let files = sdpf::report::write_report(&rep, &a.out)?;
     println!("{}", sdpf::report::terminal_table(&rep));
-    println!(
-        "wall time {:.1} s; wrote {}",
-        rep.wall_seconds,
-        files
-            .iter()
-            .map(|f| f.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
+    print_wrote(rep.wall_seconds, &files);
     Ok(())
 }
 
 pub fn maze(a: &ExpMazeArgs) -> Result<(), String> {
-    use sdpf::experiment::maze::run_sweep_with;
-    if a.backend == MazeBackend::Gpu {
+    use sdpf::experiment::maze::run_sweep_opts;
+    use sdpf::experiment::sweep::SweepOptions;
+    if a.backend == MazeBackend::Gpu && !a.report_only {
         // fail now, with the reason, rather than inside the first run
         let adapter = sdpf::gpu::adapter_summary().map_err(|e| e.to_string())?;
         println!("maze DPF: per-particle stage on {adapter}");
@@ -172,29 +140,96 @@ pub fn maze(a: &ExpMazeArgs) -> Result<(), String> {
         return Err("--batch-runs must be at least 1, got 0".into());
     }
     cfg.validate()?;
-    let total = cfg.runs().len();
-    println!(
-        "experiment maze: {} runs ({}, split {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} epochs, backend {}, up to {} runs side by side; results in {}",
-        total,
-        cfg.data.as_ref().map_or(cfg.maze.clone(), |p| p.display().to_string()),
-        cfg.split,
-        cfg.ratios,
-        cfg.seeds.len(),
-        cfg.lambdas,
-        cfg.particles,
-        cfg.epochs,
-        cfg.backend.name(),
-        a.batch_runs,
-        a.out.display()
-    );
-    println!(
-        "training: Adam {}, auto-encoder weight {}, dropout {}, log-likelihood scale {}, {}",
-        cfg.lr,
-        cfg.ae_weight,
-        cfg.dropout,
-        cfg.loglik_scale,
-        cfg.recipe.describe()
-    );
+    let total = shard_total(cfg.runs().len(), a.shard);
+    if a.report_only {
+        println!(
+            "experiment maze: report over the finished runs of {} in {}",
+            total,
+            a.out.display()
+        );
+    } else {
+        let slice = a
+            .shard
+            .map(|sh| format!(" (shard {}/{})", sh.k, sh.n))
+            .unwrap_or_default();
+        println!(
+            "experiment maze: {}{slice} runs ({}, split {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} epochs, backend {}, up to {} runs side by side; results in {}",
+            total,
+            cfg.data.as_ref().map_or(cfg.maze.clone(), |p| p.display().to_string()),
+            cfg.split,
+            cfg.ratios,
+            cfg.seeds.len(),
+            cfg.lambdas,
+            cfg.particles,
+            cfg.epochs,
+            cfg.backend.name(),
+            a.batch_runs,
+            a.out.display()
+        );
+        println!(
+            "training: Adam {}, auto-encoder weight {}, dropout {}, log-likelihood scale {}, {}",
+            cfg.lr,
+            cfg.ae_weight,
+            cfg.dropout,
+            cfg.loglik_scale,
+            cfg.recipe.describe()
+        );
+    }
+    let bar = progress_bar(total);
+    let mut reused = 0;
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let opts = SweepOptions {
+        batch_runs: a.batch_runs,
+        workers: 1,
+        shard: a.shard,
+        report_only: a.report_only,
+    };
+    let outcome = run_sweep_opts(&cfg, &a.out, opts, &mut |done, total, r, was_reused| {
+        reused += was_reused as usize;
+        let msg = format!(
+            "{} ratio {} lambda {:e} seed {}: test position RMSE {:.1}",
+            r.key.method.name(),
+            r.key.ratio,
+            r.key.lambda,
+            r.key.seed,
+            r.test.pos_rmse
+        );
+        if !tty {
+            eprintln!(
+                "[{done}/{total}] {} {msg} ({:.0} s)",
+                if was_reused { "reused" } else { "done" },
+                r.seconds
+            );
+        }
+        bar.set_position(done as u64);
+        bar.set_message(msg);
+    })?;
+    bar.finish_and_clear();
+    let rep = outcome.report;
+    if after_sweep(
+        "maze",
+        a.shard,
+        a.report_only,
+        (rep.runs.len(), outcome.total, outcome.missing),
+        reused,
+        &a.out,
+        rep.wall_seconds,
+    ) {
+        return Ok(());
+    }
+    let files = sdpf::report::maze::write_report(&rep, &a.out)?;
+    println!("{}", sdpf::report::maze::terminal_table(&rep));
+    print_wrote(rep.wall_seconds, &files);
+    Ok(())
+}
+
+/// The runs of a slice of `all` runs (all of them without a shard).
+fn shard_total(all: usize, shard: Option<Shard>) -> usize {
+    Shard::select(shard, (0..all).collect()).len()
+}
+
+/// The progress bar of a sweep of `total` runs.
+fn progress_bar(total: usize) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(total as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template(
@@ -202,50 +237,55 @@ pub fn maze(a: &ExpMazeArgs) -> Result<(), String> {
         )
         .unwrap(),
     );
-    let mut reused = 0;
-    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let rep = run_sweep_with(
-        &cfg,
-        &a.out,
-        a.batch_runs,
-        &mut |done, total, r, was_reused| {
-            reused += was_reused as usize;
-            let msg = format!(
-                "{} ratio {} lambda {:e} seed {}: test position RMSE {:.1}",
-                r.key.method.name(),
-                r.key.ratio,
-                r.key.lambda,
-                r.key.seed,
-                r.test.pos_rmse
-            );
-            if !tty {
-                eprintln!(
-                    "[{done}/{total}] {} {msg} ({:.0} s)",
-                    if was_reused { "reused" } else { "done" },
-                    r.seconds
-                );
-            }
-            bar.set_position(done as u64);
-            bar.set_message(msg);
-        },
-    )?;
-    bar.finish_and_clear();
-    if reused > 0 {
+    bar
+}
+
+/// The lines after a sweep: a shard's (then true: a shard writes no report), a report's over
+/// missing runs, or a resumed sweep's. `runs` is (runs present, runs total, runs missing).
+fn after_sweep(
+    experiment: &str,
+    shard: Option<Shard>,
+    report_only: bool,
+    (present, total, missing): (usize, usize, usize),
+    reused: usize,
+    out: &std::path::Path,
+    wall_seconds: f64,
+) -> bool {
+    if let Some(sh) = shard {
+        println!(
+            "shard {}/{}: {} runs done in {} ({reused} were already there, {:.1} s); merge all \
+             shards with `sdpf experiment {experiment} --report-only --out {}` and the sweep's flags",
+            sh.k,
+            sh.n,
+            present,
+            out.display(),
+            wall_seconds,
+            out.display()
+        );
+        return true;
+    }
+    if report_only {
+        if missing > 0 {
+            println!("report over {present} of {total} runs: {missing} not finished yet");
+        }
+    } else if reused > 0 {
         println!(
             "resumed: {reused} of {total} runs were already done in {}",
-            a.out.display()
+            out.display()
         );
     }
-    let files = sdpf::report::maze::write_report(&rep, &a.out)?;
-    println!("{}", sdpf::report::maze::terminal_table(&rep));
+    false
+}
+
+/// The last line of a sweep: its wall time and the files of its report.
+fn print_wrote(wall_seconds: f64, files: &[std::path::PathBuf]) {
     println!(
         "wall time {:.1} s; wrote {}",
-        rep.wall_seconds,
+        wall_seconds,
         files
             .iter()
             .map(|f| f.display().to_string())
             .collect::<Vec<_>>()
             .join(", ")
     );
-    Ok(())
 }

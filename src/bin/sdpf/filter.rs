@@ -5,9 +5,10 @@ use sdpf::data::estimates::ensure_parent;
 use sdpf::data::kalman;
 use sdpf::data::linear::{self, LinearSpec};
 use sdpf::data::Dataset;
+use sdpf::experiment::model_file::ModelFile;
 use sdpf::filter::{self, FilterConfig, Prior, Problem};
 use sdpf::model::{KnownLinear, Model, Proposal};
-use sdpf::train::{self, ModelFile};
+use sdpf::train;
 
 pub fn load_data(path: &std::path::Path) -> Result<Dataset, String> {
     Dataset::load(path).map_err(|e| e.to_string())

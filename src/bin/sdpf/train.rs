@@ -5,6 +5,7 @@ use clap::{CommandFactory, FromArgMatches, Parser};
 use sdpf::backend;
 use sdpf::data::estimates::ensure_parent;
 use sdpf::data::linear::{self, LinearSpec};
+use sdpf::experiment::model_file::{DataRecord, ModelFile};
 use sdpf::filter::{FilterConfig, Prior};
 use sdpf::model::{Model, NfDpf, NfDpfSpec};
 use sdpf::train::{self, job, TrainConfig};
@@ -235,12 +236,12 @@ pub fn run(a: &TrainArgs, settings: &toml::Table) -> Result<(), String> {
         ensure_parent(mp)?;
         let mut data_records = vec![];
         if let Some(p) = &a.data {
-            data_records.push(train::DataRecord::of("train", p, &data)?);
+            data_records.push(DataRecord::of("train", p, &data)?);
         }
         if let Some(p) = &a.valid {
-            data_records.push(train::DataRecord::of("valid", p, va)?);
+            data_records.push(DataRecord::of("valid", p, va)?);
         }
-        let mf = job::model_file(&model, settings, data_records, &outcome)?;
+        let mf = ModelFile::trained(&model, settings, data_records, &outcome)?;
         mf.save(mp)?;
         println!("wrote {}", mp.display());
     }
