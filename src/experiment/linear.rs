@@ -487,10 +487,7 @@ impl sweep::Experiment for LinearSweep<'_> {
         !self.caps.run_axis
     }
 
-    fn worker(
-        &self,
-        work: &mut sweep::WorkerLoop<RunKey, RunResult>,
-    ) -> Result<(), String> {
+    fn worker(&self, work: &mut sweep::WorkerLoop<RunKey, RunResult>) -> Result<(), String> {
         let mut go = || {
             let mut wbk = if self.caps.inline_stages {
                 backend::make_cpu_inline(self.be)

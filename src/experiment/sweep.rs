@@ -130,10 +130,7 @@ pub trait Experiment: Sync {
     }
     /// One worker thread: make its trainer and call `work` with the training of one run on
     /// it (an error making the trainer is returned).
-    fn worker(
-        &self,
-        work: &mut WorkerLoop<Self::Key, Self::Run>,
-    ) -> Result<(), String> {
+    fn worker(&self, work: &mut WorkerLoop<Self::Key, Self::Run>) -> Result<(), String> {
         let _ = work;
         Err("this experiment trains no runs on worker threads".into())
     }
@@ -363,4 +360,49 @@ pub fn select_lambda<'a, R, G: PartialEq + Clone>(
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_split_the_runs_into_disjoint_slices() {
+        let all: Vec<usize> = (0..7).collect();
+        let parts: Vec<Vec<usize>> = (1..=3)
+            .map(|k| Shard::select(Some(Shard { k, n: 3 }), all.clone()))
+            .collect();
+        assert_eq!(parts, vec![vec![0, 3, 6], vec![1, 4], vec![2, 5]]);
+        assert_eq!(Shard::select(None, all.clone()), all);
+        assert_eq!(Shard::parse("2/5"), Ok(Shard { k: 2, n: 5 }));
+        for bad in ["0/3", "4/3", "3", "a/b"] {
+            assert!(Shard::parse(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn lambda_by_the_smallest_mean_validation_score_per_group() {
+        // (group, lambda, seed, validation score)
+        let runs = [
+            (0, 1.0, 1, 3.0),
+            (0, 1.0, 0, 1.0),
+            (0, 0.1, 0, 1.0),
+            (0, 0.1, 1, 2.0),
+            (1, 0.0, 0, 5.0),
+        ];
+        let c = select_lambda(
+            &runs,
+            |r| r.0,
+            |r| r.1,
+            |r| r.2,
+            |r| r.3,
+            |v| v.iter().sum::<f64>() / v.len() as f64,
+        );
+        assert_eq!(c.len(), 2);
+        assert_eq!((c[0].group, c[0].lambda), (0, 0.1));
+        assert_eq!(c[0].val_by_lambda, vec![(1.0, 2.0), (0.1, 1.5)]);
+        let seeds: Vec<u64> = c[0].chosen.iter().map(|r| r.2).collect();
+        assert_eq!(seeds, vec![0, 1]);
+        assert_eq!((c[1].group, c[1].lambda, c[1].chosen.len()), (1, 0.0, 1));
+    }
 }

@@ -214,3 +214,86 @@ fn runs_at_once_give_the_results_of_runs_one_at_a_time() {
         assert_eq!(a.best_val_rmse, b.best_val_rmse, "{:?}", a.key);
     }
 }
+
+/// The maze sweep on the shared engine: two shards and a report over them give the report of
+/// the whole sweep; a second start reuses every run; its model files carry format 2
+/// provenance, and a model file without (format 1) still loads.
+#[test]
+fn maze_shards_merge_and_models_carry_provenance() {
+    use sdpf::experiment::maze::MazeReport;
+    use sdpf::experiment::model_file::{MazeModelFile, MODEL_FORMAT};
+    let maze = |out: &Path, extra: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_sdpf"))
+            .args([
+                "experiment",
+                "maze",
+                "--split",
+                "6,3,3",
+                "--steps",
+                "12",
+                "--ratios",
+                "1",
+                "--methods",
+                "dbpf",
+                "--epochs",
+                "1",
+                "--seeds",
+                "3",
+                "--out",
+            ])
+            .arg(out)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).to_string()
+    };
+    let load = |out: &Path| -> MazeReport {
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap()
+    };
+    let (full, parts) = (tmp("maze-full"), tmp("maze-shards"));
+    maze(&full, &[]);
+    assert!(maze(&full, &[]).contains("resumed: 3 of 3"));
+    for k in ["1/2", "2/2"] {
+        let s = maze(&parts, &["--shard", k]);
+        assert!(s.contains(&format!("shard {k}")), "{s}");
+        assert!(
+            !parts.join("results.json").exists(),
+            "a shard writes no report"
+        );
+    }
+    maze(&parts, &["--report-only"]);
+    let (a, b) = (load(&full), load(&parts));
+    assert_eq!(b.backend, "none (report only)");
+    assert_eq!(a.runs.len(), 3);
+    for (x, y) in a.runs.iter().zip(&b.runs) {
+        assert_eq!((x.key, x.best_val, x.test), (y.key, y.best_val, y.test));
+    }
+    assert_eq!(a.selected, b.selected);
+
+    let model = full.join("models").join("dbpf-r1e0-l0e0-s0.json");
+    let m = MazeModelFile::load(&model).unwrap();
+    assert_eq!(m.format, MODEL_FORMAT);
+    let p = m.provenance.as_ref().unwrap();
+    assert_eq!(p.settings["run"]["seed"], 0);
+    assert_eq!(p.metrics["labels"], a.runs[0].labels);
+    // the same model as a format-1 file: no format, no provenance
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&model).unwrap()).unwrap();
+    let o = v.as_object_mut().unwrap();
+    o.remove("format");
+    o.remove("provenance");
+    let old = full.join("old_model.json");
+    std::fs::write(&old, serde_json::to_string(&v).unwrap()).unwrap();
+    let m1 = MazeModelFile::load(&old).unwrap();
+    assert_eq!((m1.format, m1.provenance.is_none()), (1, true));
+    assert_eq!(m1.params, m.params);
+    // a newer format is refused with its version
+    v["format"] = (MODEL_FORMAT + 1).into();
+    std::fs::write(&old, serde_json::to_string(&v).unwrap()).unwrap();
+    let e = MazeModelFile::load(&old).unwrap_err();
+    assert!(e.contains("newer"), "{e}");
+    for d in [full, parts] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}
