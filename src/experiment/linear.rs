@@ -1,6 +1,7 @@
 //! Experiment 1 of the paper: DPF, SDPF-ELBO and SDPF-PL on the linear-Gaussian model over
 //! labelled ratios, lambda chosen on validation, repeated over seeds. Each finished run is saved
-//! at once under `<out>/runs/`, so an interrupted sweep resumes without redoing any.
+//! at once under `<out>/runs/` (the engine: `experiment::sweep`), so an interrupted sweep resumes
+//! without redoing any.
 use super::sweep;
 pub use super::sweep::{Shard, SweepOptions};
 use super::types::{select, RunKey, RunResult, SweepReport};
