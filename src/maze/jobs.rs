@@ -46,12 +46,21 @@ pub struct RenderMaze {
     pub every: usize,
     /// Upscaling factor of the views.
     pub scale: usize,
-    /// A trained maze DPF (`models/*.json` of `sdpf experiment maze`): also filter the
+    /// A trained maze DPF (from a `models/*.json` of `sdpf experiment maze`): also filter the
     /// trajectory and draw `<maze>_filter.png` with the estimate and the particle clouds.
-    pub model: Option<PathBuf>,
+    pub model: Option<TrainedMaze>,
     /// Steps whose particle clouds are drawn (default: 0 and three more spread over the
     /// trajectory).
     pub clouds: Option<Vec<usize>>,
+}
+
+/// A trained maze DPF: what filtering with it needs.
+#[derive(Debug, Clone)]
+pub struct TrainedMaze {
+    pub net: super::model::MazeNet,
+    pub params: Vec<f32>,
+    pub norm: super::model::MazeNorm,
+    pub dpf: super::dpf::DpfConfig,
 }
 
 /// Run `sdpf simulate maze`.
@@ -130,8 +139,8 @@ pub fn run_render(args: &RenderMaze) -> Result<(), String> {
     let strip = args.out_dir.join(format!("{name}_views.png"));
     write_png(&strip, w, h, &px).map_err(|e| e.to_string())?;
     println!("wrote {} and {}", top.display(), strip.display());
-    if let Some(mp) = &args.model {
-        let f = render_model(args, mp, &ds, k, &traj)?;
+    if let Some(m) = &args.model {
+        let f = render_model(args, m, &ds, k, &traj)?;
         println!("wrote {}", f.display());
     }
     Ok(())
@@ -140,14 +149,12 @@ pub fn run_render(args: &RenderMaze) -> Result<(), String> {
 /// Filter trajectory `k` of `ds` with a trained model and draw it from above.
 fn render_model(
     args: &RenderMaze,
-    model: &std::path::Path,
+    m: &TrainedMaze,
     ds: &MazeDataset,
     k: usize,
     traj: &[[f32; 3]],
 ) -> Result<PathBuf, String> {
-    use crate::experiment::model_file::MazeModelFile;
     use crate::maze::dpf::{run_block, Block, LossWeights, Workspace};
-    let m = MazeModelFile::load(model)?;
     let one = [k];
     let blk = Block {
         data: ds,

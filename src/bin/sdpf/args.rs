@@ -624,9 +624,23 @@ impl From<&SimulateMazeArgs> for sdpf::maze::jobs::SimulateMaze {
     }
 }
 
-impl From<&RenderMazeArgs> for sdpf::maze::jobs::RenderMaze {
-    fn from(a: &RenderMazeArgs) -> Self {
-        sdpf::maze::jobs::RenderMaze {
+impl RenderMazeArgs {
+    /// The render job, with the model file (if any) loaded.
+    pub fn job(&self) -> Result<sdpf::maze::jobs::RenderMaze, String> {
+        let a = self;
+        let model = match &a.model {
+            Some(path) => {
+                let m = sdpf::experiment::model_file::MazeModelFile::load(path)?;
+                Some(sdpf::maze::jobs::TrainedMaze {
+                    net: m.net,
+                    params: m.params,
+                    norm: m.norm,
+                    dpf: m.dpf,
+                })
+            }
+            None => None,
+        };
+        Ok(sdpf::maze::jobs::RenderMaze {
             maze: a.maze.clone(),
             seed: a.seed,
             steps: a.steps,
@@ -635,9 +649,9 @@ impl From<&RenderMazeArgs> for sdpf::maze::jobs::RenderMaze {
             out_dir: a.out_dir.clone(),
             every: a.every,
             scale: a.scale,
-            model: a.model.clone(),
+            model,
             clouds: a.clouds.clone(),
-        }
+        })
     }
 }
 

@@ -52,7 +52,9 @@ fn main() -> ExitCode {
         Some(Cmd::Train(_)) => train::command_line(std::env::args_os().collect())
             .and_then(|(a, settings)| train::run(&a, &settings)),
         Some(Cmd::Simulate(SimCmd::Maze(a))) => sdpf::maze::jobs::run_simulate(&a.into()),
-        Some(Cmd::Render(RenderCmd::Maze(a))) => sdpf::maze::jobs::run_render(&a.into()),
+        Some(Cmd::Render(RenderCmd::Maze(a))) => {
+            a.job().and_then(|j| sdpf::maze::jobs::run_render(&j))
+        }
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,
