@@ -302,6 +302,8 @@ pub struct CosHead<F> {
     pub n_obs: usize,
     gram: Vec<F>,
     v: Vec<F>,
+    /// 2 v, for |s|^2 = h . (G h + 2 v) + |b|^2.
+    v2: Vec<F>,
     bb: F,
     /// Per observation: u [n_obs][H], o . b, |o|.
     u: Vec<F>,
@@ -535,6 +537,8 @@ impl MazeNet {
             let v: f64 = (0..ENC).map(|k| w[k * H + i].to64() * b[k].to64()).sum();
             hd.v[i] = F::c(v);
         }
+        hd.v2.clear();
+        hd.v2.extend(hd.v.iter().map(|&v| v + v));
         hd.bb = F::c(b.iter().map(|x| x.to64() * x.to64()).sum::<f64>());
         ensure(&mut hd.u, n_obs * H);
         matmul(
@@ -591,7 +595,6 @@ impl MazeNet {
             &hd.gram,
             Strides::rows(H),
         );
-        let two_v: Vec<F> = hd.v.iter().map(|&v| v + v).collect();
         let ns_out = &mut c.ns[r0..r0 + rows];
         with_avx2(|| {
             for (j, &k) in obs.iter().enumerate() {
@@ -599,7 +602,7 @@ impl MazeNet {
                 for i in j * n..(j + 1) * n {
                     let h = &h2[i * H..(i + 1) * H];
                     let d = dot(u, h) + hd.ob[k];
-                    let q = dot_sum(h, &gh[i * H..(i + 1) * H], &two_v) + hd.bb;
+                    let q = dot_sum(h, &gh[i * H..(i + 1) * H], &hd.v2) + hd.bb;
                     let ns = (q.max(F::zero()) + F::c(NORM_EPS)).sqrt();
                     ns_out[i] = ns;
                     // rounding can put |cos| a few ulps above 1
@@ -681,10 +684,7 @@ impl MazeNet {
                         hd.asum[k] += a;
                         bsum += bs;
                         // fixed-length views: the loop runs without bounds checks, in SIMD lanes
-                        fn arr<F>(v: &[F]) -> &[F; H] {
-                            v.try_into().unwrap()
-                        }
-                        let (u, h, ghi, v) = (arr(u), arr(h), arr(ghi), arr(&hd.v));
+                        let (u, h, ghi, v) = (row64(u), row64(h), row64(ghi), row64(&hd.v));
                         let g: &mut [F; H] = g.try_into().unwrap();
                         let hsi: &mut [F; H] = hsi.try_into().unwrap();
                         let m: &mut [F; H] = (&mut m[..]).try_into().unwrap();
@@ -978,6 +978,12 @@ pub fn cosine_loglik_bwd<F: Real>(
             go[k] += a * si[k] - bo * o[k];
         }
     }
+}
+
+/// A row of the state encoder's last hidden layer as a fixed-length array.
+#[inline]
+fn row64<F>(v: &[F]) -> &[F; H] {
+    v.try_into().unwrap()
 }
 
 /// Runs `f` compiled for AVX2 where the CPU has it: the fused head's per-row loops are plain
