@@ -17,8 +17,8 @@ pub enum Part {
     EncFc(Dir),
     /// State encoder layer k (0..4).
     Se(usize, Dir),
-    /// The cosine likelihood of every particle (norms and dot products).
-    Cosine(Dir),
+    /// The state encoder's last layer fused with the cosine likelihood (`model::CosHead`).
+    Head(Dir),
     /// The decoder's dense layer 128 -> 576.
     DecFc(Dir),
     /// Decoder transposed convolution k (0..3).
@@ -28,8 +28,6 @@ pub enum Part {
     Filter(Dir),
     /// The Adam update.
     Adam,
-    /// The state encoder's last layer fused with the cosine likelihood (`model::CosHead`).
-    Head(Dir),
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -38,7 +36,7 @@ pub enum Dir {
     Bwd,
 }
 
-const N: usize = 31;
+const N: usize = 29;
 
 impl Part {
     fn index(self) -> usize {
@@ -47,12 +45,11 @@ impl Part {
             Part::Conv(k, x) => 2 * k + d(x),
             Part::EncFc(x) => 6 + d(x),
             Part::Se(k, x) => 8 + 2 * k + d(x),
-            Part::Cosine(x) => 16 + d(x),
+            Part::Head(x) => 16 + d(x),
             Part::DecFc(x) => 18 + d(x),
             Part::Deconv(k, x) => 20 + 2 * k + d(x),
             Part::Filter(x) => 26 + d(x),
             Part::Adam => 28,
-            Part::Head(x) => 29 + d(x),
         }
     }
 
@@ -62,7 +59,6 @@ impl Part {
             v.extend((0..3).map(|k| Part::Conv(k, x)));
             v.push(Part::EncFc(x));
             v.extend((0..4).map(|k| Part::Se(k, x)));
-            v.push(Part::Cosine(x));
             v.push(Part::Head(x));
             v.push(Part::DecFc(x));
             v.extend((0..3).map(|k| Part::Deconv(k, x)));
@@ -78,7 +74,6 @@ impl Part {
             Part::Conv(k, x) => format!("enc.conv{k} {}", d(x)),
             Part::EncFc(x) => format!("enc.fc {}", d(x)),
             Part::Se(k, x) => format!("se.fc{k} {}", d(x)),
-            Part::Cosine(x) => format!("cosine {}", d(x)),
             Part::DecFc(x) => format!("dec.fc {}", d(x)),
             Part::Deconv(k, x) => format!("dec.deconv{k} {}", d(x)),
             Part::Filter(x) => format!("filter {}", d(x)),
