@@ -53,44 +53,15 @@ impl Grid {
     /// cols [n_img * hs * ws][9 c] from big images [n_img][h][w][c] (zero outside).
     pub fn im2col<F: Real>(&self, n_img: usize, c: usize, big: &[F], cols: &mut [F]) {
         match c {
-            // RGB: a kernel row is 9 values, a fixed-size copy instead of a memcpy call
-            3 => self.im2col_c::<F, 3>(n_img, big, cols),
-            _ => self.im2col_any(n_img, c, big, cols),
+            // RGB with c a constant in the inlined body: a kernel row is a fixed-size copy of
+            // 9 values instead of a memcpy call
+            3 => self.im2col_with(n_img, 3, big, cols),
+            _ => self.im2col_with(n_img, c, big, cols),
         }
     }
 
-    /// `im2col` for C channels known at compile time.
-    fn im2col_c<F: Real, const C: usize>(&self, n_img: usize, big: &[F], cols: &mut [F]) {
-        let (hs, ws) = self.small();
-        let row = 9 * C;
-        for img in 0..n_img {
-            let src = &big[img * self.big_len(C)..(img + 1) * self.big_len(C)];
-            for oy in 0..hs {
-                for ox in 0..ws {
-                    let r = (img * hs + oy) * ws + ox;
-                    let dst = &mut cols[r * row..(r + 1) * row];
-                    for (ky, d) in dst.chunks_exact_mut(3 * C).enumerate() {
-                        match self.taps_row(oy, ox, ky) {
-                            Some((p, 0, 3)) => {
-                                let s: &[F] = &src[p * C..(p + 3) * C];
-                                for (d, &v) in d.iter_mut().zip(s) {
-                                    *d = v;
-                                }
-                            }
-                            Some((p, skip, take)) => {
-                                d.iter_mut().for_each(|v| *v = F::zero());
-                                let (a, b) = (skip * C, (skip + take) * C);
-                                d[a..b].copy_from_slice(&src[p * C..(p + take) * C]);
-                            }
-                            None => d.iter_mut().for_each(|v| *v = F::zero()),
-                        }
-                    }
-                }
-            }
-        }
-    }
-
-    fn im2col_any<F: Real>(&self, n_img: usize, c: usize, big: &[F], cols: &mut [F]) {
+    #[inline(always)]
+    fn im2col_with<F: Real>(&self, n_img: usize, c: usize, big: &[F], cols: &mut [F]) {
         let (hs, ws) = self.small();
         let row = 9 * c;
         for img in 0..n_img {
@@ -102,11 +73,15 @@ impl Grid {
                     // the three taps of a kernel row are adjacent pixels in both layouts
                     for (ky, d) in dst.chunks_exact_mut(3 * c).enumerate() {
                         match self.taps_row(oy, ox, ky) {
+                            Some((p, 0, 3)) => {
+                                for (d, &v) in d.iter_mut().zip(&src[p * c..(p + 3) * c]) {
+                                    *d = v;
+                                }
+                            }
                             Some((p, skip, take)) => {
-                                d[..skip * c].iter_mut().for_each(|v| *v = F::zero());
+                                d.iter_mut().for_each(|v| *v = F::zero());
                                 let (a, b) = (skip * c, (skip + take) * c);
                                 d[a..b].copy_from_slice(&src[p * c..(p + take) * c]);
-                                d[b..].iter_mut().for_each(|v| *v = F::zero());
                             }
                             None => d.iter_mut().for_each(|v| *v = F::zero()),
                         }
@@ -120,44 +95,13 @@ impl Grid {
     /// order (image, small pixel, tap).
     pub fn col2im_add<F: Real>(&self, n_img: usize, c: usize, cols: &[F], big: &mut [F]) {
         match c {
-            3 => self.col2im_add_c::<F, 3>(n_img, cols, big),
-            _ => self.col2im_add_any(n_img, c, cols, big),
+            3 => self.col2im_add_with(n_img, 3, cols, big),
+            _ => self.col2im_add_with(n_img, c, cols, big),
         }
     }
 
-    /// `col2im_add` for C channels known at compile time.
-    fn col2im_add_c<F: Real, const C: usize>(&self, n_img: usize, cols: &[F], big: &mut [F]) {
-        let (hs, ws) = self.small();
-        let row = 9 * C;
-        for img in 0..n_img {
-            let dst = &mut big[img * self.big_len(C)..(img + 1) * self.big_len(C)];
-            for oy in 0..hs {
-                for ox in 0..ws {
-                    let r = (img * hs + oy) * ws + ox;
-                    let src = &cols[r * row..(r + 1) * row];
-                    for (ky, s) in src.chunks_exact(3 * C).enumerate() {
-                        match self.taps_row(oy, ox, ky) {
-                            Some((p, 0, 3)) => {
-                                let d: &mut [F] = &mut dst[p * C..(p + 3) * C];
-                                for (d, &v) in d.iter_mut().zip(s) {
-                                    *d += v;
-                                }
-                            }
-                            Some((p, skip, take)) => {
-                                let s = &s[skip * C..(skip + take) * C];
-                                for (d, &v) in dst[p * C..(p + take) * C].iter_mut().zip(s) {
-                                    *d += v;
-                                }
-                            }
-                            None => {}
-                        }
-                    }
-                }
-            }
-        }
-    }
-
-    fn col2im_add_any<F: Real>(&self, n_img: usize, c: usize, cols: &[F], big: &mut [F]) {
+    #[inline(always)]
+    fn col2im_add_with<F: Real>(&self, n_img: usize, c: usize, cols: &[F], big: &mut [F]) {
         let (hs, ws) = self.small();
         let row = 9 * c;
         for img in 0..n_img {
