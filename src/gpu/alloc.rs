@@ -231,18 +231,27 @@ impl GpuBackend {
 
     /// Overwrite a tape buffer (tests inject random stage inputs this way).
     pub fn write_f32(&mut self, f: Field, data: &[f32]) -> std::result::Result<(), GpuError> {
-        let (buf, len) = self.field(f)?;
-        if data.len() != len {
-            return Err(GpuError::Usage(format!(
-                "{f:?} holds {len} values, got {}",
-                data.len()
-            )));
-        }
-        let buf = buf.clone();
-        self.write_raw(&buf, bytemuck::cast_slice(data))
+        self.write_field(f, data)
     }
 
     pub fn write_u32(&mut self, f: Field, data: &[u32]) -> std::result::Result<(), GpuError> {
+        self.write_field(f, data)
+    }
+
+    pub fn read_f32(&mut self, f: Field) -> std::result::Result<Vec<f32>, GpuError> {
+        self.read_field(f)
+    }
+
+    pub fn read_u32(&mut self, f: Field) -> std::result::Result<Vec<u32>, GpuError> {
+        self.read_field(f)
+    }
+
+    /// A tape buffer of 4-byte values, overwritten with `data` (its length checked).
+    fn write_field<T: bytemuck::Pod>(
+        &mut self,
+        f: Field,
+        data: &[T],
+    ) -> std::result::Result<(), GpuError> {
         let (buf, len) = self.field(f)?;
         if data.len() != len {
             return Err(GpuError::Usage(format!(
@@ -254,14 +263,8 @@ impl GpuBackend {
         self.write_raw(&buf, bytemuck::cast_slice(data))
     }
 
-    pub fn read_f32(&mut self, f: Field) -> std::result::Result<Vec<f32>, GpuError> {
-        let (buf, len) = self.field(f)?;
-        let buf = buf.clone();
-        let raw = self.read_raw(&format!("{f:?}"), &buf, 0, 4 * len as u64)?;
-        Ok(bytemuck::cast_slice(&raw).to_vec())
-    }
-
-    pub fn read_u32(&mut self, f: Field) -> std::result::Result<Vec<u32>, GpuError> {
+    /// A tape buffer of 4-byte values, read back.
+    fn read_field<T: bytemuck::Pod>(&mut self, f: Field) -> std::result::Result<Vec<T>, GpuError> {
         let (buf, len) = self.field(f)?;
         let buf = buf.clone();
         let raw = self.read_raw(&format!("{f:?}"), &buf, 0, 4 * len as u64)?;
