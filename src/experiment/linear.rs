@@ -549,9 +549,7 @@ pub fn run_sweep_with(
         report: SweepReport {
             experiment: "linear".into(),
             config: serde_json::to_value(cfg).unwrap(),
-            backend: swept
-                .trainer
-                .unwrap_or_else(|| "none (report only)".to_string()),
+            backend: swept.backend,
             version: env!("CARGO_PKG_VERSION").into(),
             wall_seconds: t0.elapsed().as_secs_f64(),
             runs: swept.runs,

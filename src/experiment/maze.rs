@@ -449,9 +449,7 @@ pub fn run_sweep_opts(
         report: MazeReport {
             experiment: "maze".into(),
             config: cfg.clone(),
-            backend: swept
-                .trainer
-                .unwrap_or_else(|| "none (report only)".to_string()),
+            backend: swept.backend,
             version: env!("CARGO_PKG_VERSION").into(),
             wall_seconds: t0.elapsed().as_secs_f64(),
             runs: swept.runs,

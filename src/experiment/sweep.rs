@@ -145,8 +145,9 @@ pub struct Swept<R> {
     pub missing: usize,
     /// Runs found finished in the store.
     pub reused: usize,
-    /// The trainer's name (`Experiment::trainer_name`); `None` for a report only.
-    pub trainer: Option<String>,
+    /// What trained the runs, for the report: the trainer's name (`Experiment::trainer_name`),
+    /// or "none (report only)".
+    pub backend: String,
 }
 
 /// Run (or resume) the sweep of `exp` in `out`: each finished run is stored at once, so a
@@ -281,7 +282,7 @@ pub fn run<E: Experiment>(
         total,
         missing,
         reused,
-        trainer: trainer_name,
+        backend: trainer_name.unwrap_or_else(|| "none (report only)".to_string()),
     })
 }
 
