@@ -640,17 +640,16 @@ impl MazeNet {
         let rows = c.rows;
         assert_eq!(rows, n * obs.len(), "fused head: rows vs groups");
         let n_obs = hd.n_obs;
-        hd.m.clear();
-        hd.m.resize(n_obs * H, F::zero());
-        hd.asum.clear();
-        hd.asum.resize(n_obs, F::zero());
-        hd.bo.clear();
-        hd.bo.resize(n_obs, F::zero());
-        hd.r.clear();
-        hd.r.resize(H, F::zero());
+        let zeroed = |v: &mut Vec<F>, len: usize| {
+            v.clear();
+            v.resize(len, F::zero());
+        };
+        zeroed(&mut hd.m, n_obs * H);
+        zeroed(&mut hd.asum, n_obs);
+        zeroed(&mut hd.bo, n_obs);
+        zeroed(&mut hd.r, H);
+        zeroed(&mut hd.pm, H * H);
         let mut bsum = F::zero();
-        hd.pm.clear();
-        hd.pm.resize(H * H, F::zero());
         // a chunk of groups at a time, through the head and the hidden layers, so the rows'
         // gradients stay in cache
         let per = (HEAD_CHUNK / n).max(1);
