@@ -95,19 +95,54 @@ impl MazeConfig {
         }
     }
 
-    /// Minutes on a 2-core CPU: 150 training trajectories of 100 steps, 50 particles, two
-    /// ratios, one seed, one lambda, 8 epochs.
+    /// Under 20 minutes on a 2-core CPU, with the study's recipe (EXPERIMENTS.md, "What makes
+    /// the maze filter localise"): 600 / 50 / 200 trajectories of 100 steps, 50 training and
+    /// 1000 test particles, two ratios, one seed, one lambda, 8 epochs of batches of 4, 2000
+    /// measurement-model pretraining steps, log-likelihood scale 3, cosine decay to 1e-5.
     pub fn reduced() -> Self {
         MazeConfig {
-            split: [150, 20, 100],
+            split: [600, 50, 200],
             ratios: vec![0.01, 1.0],
             seeds: vec![0],
             lambdas: vec![0.1],
             particles: 50,
             epochs: 8,
             batch: 4,
+            test_particles: Some(1000),
+            recipe: MazeRecipe {
+                pretrain_steps: 2000,
+                lr_min: Some(1e-5),
+                ..MazeRecipe::default()
+            },
+            loglik_scale: 3.0,
             ..Self::paper()
         }
+    }
+
+    /// What the reduced default gives up against the paper preset, in words.
+    pub fn reduction(&self) -> String {
+        let p = Self::paper();
+        format!(
+            "{} of {} training trajectories ({} validation, {} test), {} of {} ratios, {} of {} \
+             seeds, {} of {} lambdas, N = {} of {} in training ({} at test), {} of {} epochs on \
+             batches of {}",
+            self.split[0],
+            p.split[0],
+            self.split[1],
+            self.split[2],
+            self.ratios.len(),
+            p.ratios.len(),
+            self.seeds.len(),
+            p.seeds.len(),
+            self.lambdas.len(),
+            p.lambdas.len(),
+            self.particles,
+            p.particles,
+            self.test_particles.unwrap_or(self.particles),
+            self.epochs,
+            p.epochs,
+            self.batch
+        )
     }
 
     pub fn validate(&self) -> Result<(), String> {

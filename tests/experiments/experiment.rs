@@ -239,6 +239,9 @@ fn maze_shards_merge_and_models_carry_provenance() {
                 "1",
                 "--seeds",
                 "3",
+                // the default's 2000 pretraining steps would dominate a test of the sweep
+                "--pretrain-steps",
+                "0",
                 "--out",
             ])
             .arg(out)

@@ -28,6 +28,9 @@ const TINY: &[&str] = &[
     "8",
     "--epochs",
     "1",
+    // the default's 2000 pretraining steps would dominate a test of the sweep
+    "--pretrain-steps",
+    "0",
 ];
 
 fn sdpf(args: &[&str]) -> Output {

@@ -128,7 +128,7 @@ pub fn linear(a: &ExpLinearArgs) -> Result<(), String> {
 }
 
 pub fn maze(a: &ExpMazeArgs) -> Result<(), String> {
-    use sdpf::experiment::maze::run_sweep_opts;
+    use sdpf::experiment::maze::{run_sweep_opts, MazeConfig};
     use sdpf::experiment::sweep::SweepOptions;
     if a.backend == MazeBackend::Gpu && !a.report_only {
         // fail now, with the reason, rather than inside the first run
@@ -136,6 +136,13 @@ pub fn maze(a: &ExpMazeArgs) -> Result<(), String> {
         println!("maze DPF: per-particle stage on {adapter}");
     }
     let cfg = args::maze_config(a)?;
+    if cfg == MazeConfig::reduced() && !a.report_only {
+        println!(
+            "the default: Experiment 2 on nav01, reduced from the paper preset to under 20 \
+             minutes on 2 free cores: {} (EXPERIMENTS.md, \"The reduced default\")",
+            cfg.reduction()
+        );
+    }
     if a.batch_runs == 0 {
         return Err("--batch-runs must be at least 1, got 0".into());
     }
