@@ -31,10 +31,10 @@ impl Activation {
                 }
             }
             Activation::Relu => {
+                // a select with an unconditional store vectorises; a conditional store is a
+                // branch per value
                 for (gi, &ai) in g.iter_mut().zip(a) {
-                    if ai <= F::zero() {
-                        *gi = F::zero();
-                    }
+                    *gi = if ai <= F::zero() { F::zero() } else { *gi };
                 }
             }
         }
