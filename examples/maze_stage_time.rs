@@ -8,11 +8,12 @@
 //!   WGPU_BACKEND=vulkan cargo run --release --example maze_stage_time -- R B N REPS
 use sdpf::gpu::maze::{MazeGpu, MazeStep};
 use sdpf::gpu::GpuOptions;
+use sdpf::maze::dpf::{pos_norm, SeSlice};
 use sdpf::maze::model::{MazeNet, MazeNorm, ENC, IMG};
 use std::time::Instant;
 
 /// (forward, backward) seconds of one step of `r` runs on `g` (set up for them).
-fn step(g: &mut MazeGpu, net: &MazeNet, r: usize, b: usize, n: usize) -> (f64, f64) {
+fn step(g: &mut MazeGpu, r: usize, b: usize, n: usize) -> (f64, f64) {
     let x: Vec<f32> = (0..r * b * n * 3).map(|i| (i % 97) as f32 * 3.0).collect();
     let anc: Vec<u32> = (0..r * b * n).map(|i| (i % n) as u32).collect();
     let act = vec![10.0f32; r * b * 3];
@@ -34,7 +35,7 @@ fn step(g: &mut MazeGpu, net: &MazeNet, r: usize, b: usize, n: usize) -> (f64, f
     g.begin_backward().unwrap();
     g.propose_weigh_bwd(&gl).unwrap();
     g.read_go().unwrap();
-    g.read_grads_runs(net).unwrap();
+    g.read_grads_runs().unwrap();
     (tf, t0.elapsed().as_secs_f64())
 }
 
@@ -58,23 +59,25 @@ fn main() {
     let mut multi = MazeGpu::new(&GpuOptions::default()).unwrap();
     let mut single = MazeGpu::new(&GpuOptions::default()).unwrap();
     eprintln!("adapter: {}", multi.adapter());
-    multi.setup_runs(r, b, n).unwrap();
+    let se = SeSlice::of(&net).unwrap();
+    let sp = se.params(&p).unwrap();
+    multi.setup_runs(&se.layout, r, b, n).unwrap();
     multi
-        .set_params_runs(&net, &vec![p.as_slice(); r], &vec![&norm; r])
+        .set_params_runs(&vec![sp; r], &vec![pos_norm(&norm); r])
         .unwrap();
-    single.setup(b, n).unwrap();
-    single.set_params(&net, &p, &norm).unwrap();
+    single.setup(&se.layout, b, n).unwrap();
+    single.set_params(sp, pos_norm(&norm)).unwrap();
     let best = |f: &mut dyn FnMut() -> (f64, f64)| {
         f();
         (0..reps.max(1))
             .map(|_| f())
             .fold((f64::MAX, f64::MAX), |a, v| (a.0.min(v.0), a.1.min(v.1)))
     };
-    let (mf, mb) = best(&mut || step(&mut multi, &net, r, b, n));
+    let (mf, mb) = best(&mut || step(&mut multi, r, b, n));
     let (sf, sb) = best(&mut || {
         let mut s = (0.0, 0.0);
         for _ in 0..r {
-            let v = step(&mut single, &net, 1, b, n);
+            let v = step(&mut single, 1, b, n);
             s = (s.0 + v.0, s.1 + v.1);
         }
         s

@@ -57,7 +57,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     var oo = 0.0;
     var os = 0.0;
     var ss = 0.0;
-#unroll q 32
+#unroll q MZ_ENC4
     {
         let o = oenc[b * MZ_ENC4 + {q}u];
         oo += dot(o, o);
@@ -69,7 +69,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     cosv[gi] = c;
     logr[gi] = -log(MZ_LIK_EPS + 1.0 - c);
     if P.want == 1u {
-#unroll q 32
+#unroll q MZ_ENC4
         senc[gi * MZ_ENC4 + {q}u] = h.s[{q}];
 #end
     }

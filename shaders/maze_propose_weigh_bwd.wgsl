@@ -34,11 +34,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let i1 = min(i0 + P.chunk, P.n);
     GBASE = g * MZ_NSE;
     var oo = 0.0;
-#unroll q 32
+#unroll q MZ_ENC4
     oo += dot(oenc[b * MZ_ENC4 + {q}u], oenc[b * MZ_ENC4 + {q}u]);
 #end
     let no = sqrt(oo + MZ_NORM_EPS);
-    var go: array<vec4<f32>, 32>;
+    var go: array<vec4<f32>, MZ_ENC4>;
     for (var i = i0; i < i1; i++) {
         let gi = b * P.n + i;
         let gl = glogr[gi];
@@ -52,7 +52,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         mz_encode(f, &h);
         var os = 0.0;
         var ss = 0.0;
-#unroll q 32
+#unroll q MZ_ENC4
         os += dot(oenc[b * MZ_ENC4 + {q}u], h.s[{q}]);
         ss += dot(h.s[{q}], h.s[{q}]);
 #end
@@ -64,53 +64,53 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         let cbs = gc * c / (ns * ns);
         let cbo = gc * c / (no * no);
         // output layer: dL/ds, then its weight rows, bias and dL/dh2
-        var g2: array<vec4<f32>, 16>;
-        for (var o = 0u; o < 32u; o++) {
+        var g2: array<vec4<f32>, MZ_O2>;
+        for (var o = 0u; o < MZ_O3; o++) {
             let ov = oenc[b * MZ_ENC4 + o];
             let sv = h.s[o];
             let gs = ca * ov - cbs * sv;
             go[o] += ca * sv - cbo * ov;
             gadd4(MZ_B3 + o, gs);
 #unroll r 4
-#unroll q 16
-            gadd4(MZ_W3 + (o * 4u + {r}u) * 16u + {q}u, gs[{r}] * h.h2[{q}]);
-            g2[{q}] += gs[{r}] * sp[MZ_W3 + (o * 4u + {r}u) * 16u + {q}u];
+#unroll q MZ_O2
+            gadd4(MZ_W3 + (o * 4u + {r}u) * MZ_O2 + {q}u, gs[{r}] * h.h2[{q}]);
+            g2[{q}] += gs[{r}] * sp[MZ_W3 + (o * 4u + {r}u) * MZ_O2 + {q}u];
 #end
 #end
         }
-#unroll q 16
+#unroll q MZ_O2
         g2[{q}] = select(vec4<f32>(0.0), g2[{q}], h.h2[{q}] > vec4<f32>(0.0));
 #end
-        var g1: array<vec4<f32>, 8>;
-        for (var o = 0u; o < 16u; o++) {
+        var g1: array<vec4<f32>, MZ_O1>;
+        for (var o = 0u; o < MZ_O2; o++) {
             let gy = g2[o];
             gadd4(MZ_B2 + o, gy);
 #unroll r 4
-#unroll q 8
-            gadd4(MZ_W2 + (o * 4u + {r}u) * 8u + {q}u, gy[{r}] * h.h1[{q}]);
-            g1[{q}] += gy[{r}] * sp[MZ_W2 + (o * 4u + {r}u) * 8u + {q}u];
+#unroll q MZ_O1
+            gadd4(MZ_W2 + (o * 4u + {r}u) * MZ_O1 + {q}u, gy[{r}] * h.h1[{q}]);
+            g1[{q}] += gy[{r}] * sp[MZ_W2 + (o * 4u + {r}u) * MZ_O1 + {q}u];
 #end
 #end
         }
-#unroll q 8
+#unroll q MZ_O1
         g1[{q}] = select(vec4<f32>(0.0), g1[{q}], h.h1[{q}] > vec4<f32>(0.0));
 #end
-        var g0: array<vec4<f32>, 4>;
-        for (var o = 0u; o < 8u; o++) {
+        var g0: array<vec4<f32>, MZ_O0>;
+        for (var o = 0u; o < MZ_O1; o++) {
             let gy = g1[o];
             gadd4(MZ_B1 + o, gy);
 #unroll r 4
-#unroll q 4
-            gadd4(MZ_W1 + (o * 4u + {r}u) * 4u + {q}u, gy[{r}] * h.h0[{q}]);
-            g0[{q}] += gy[{r}] * sp[MZ_W1 + (o * 4u + {r}u) * 4u + {q}u];
+#unroll q MZ_O0
+            gadd4(MZ_W1 + (o * 4u + {r}u) * MZ_O0 + {q}u, gy[{r}] * h.h0[{q}]);
+            g0[{q}] += gy[{r}] * sp[MZ_W1 + (o * 4u + {r}u) * MZ_O0 + {q}u];
 #end
 #end
         }
-#unroll q 4
+#unroll q MZ_O0
         g0[{q}] = select(vec4<f32>(0.0), g0[{q}], h.h0[{q}] > vec4<f32>(0.0));
 #end
         // first layer: the features are no parameters' functions, so only its gradient
-        for (var o = 0u; o < 4u; o++) {
+        for (var o = 0u; o < MZ_O0; o++) {
             let gy = g0[o];
             gadd4(MZ_B0 + o, gy);
 #unroll r 4
@@ -118,7 +118,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
 #end
         }
     }
-#unroll q 32
+#unroll q MZ_ENC4
     goacc[g * MZ_ENC4 + {q}u] = go[{q}];
 #end
     if loop_budget_spent() {

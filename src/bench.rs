@@ -682,6 +682,8 @@ pub fn kernel_compiles(
 /// The maze DPF's GPU stage forward and backward once for `nr` runs, on small made-up inputs.
 fn maze_stage_once(opts: &crate::gpu::GpuOptions, nr: usize) -> Result<(), crate::gpu::GpuError> {
     use crate::gpu::maze::{MazeGpu, MazeStep};
+    use crate::gpu::GpuError;
+    use crate::maze::dpf::{pos_norm, SeSlice};
     use crate::maze::model::{MazeNet, MazeNorm, ENC, IMG};
     let (b, n) = (2, 100);
     let rb = nr * b;
@@ -694,9 +696,11 @@ fn maze_stage_once(opts: &crate::gpu::GpuOptions, nr: usize) -> Result<(), crate
         pos_scale: 250.0,
         step_len: 30.0,
     };
+    let se = SeSlice::of(&net).map_err(GpuError::Usage)?;
     let mut gpu = MazeGpu::new(opts)?;
-    gpu.setup_runs(nr, b, n)?;
-    gpu.set_params_runs(&net, &vec![p.as_slice(); nr], &vec![&norm; nr])?;
+    gpu.setup_runs(&se.layout, nr, b, n)?;
+    let sp = se.params(&p).map_err(GpuError::Usage)?;
+    gpu.set_params_runs(&vec![sp; nr], &vec![pos_norm(&norm); nr])?;
     let x_prev: Vec<f32> = (0..rb * n * 3).map(|i| (i % 97) as f32).collect();
     let anc: Vec<u32> = (0..rb * n).map(|i| (i % n) as u32).collect();
     let act: Vec<f32> = (0..rb).flat_map(|_| [10.0, 1.0, 0.1]).collect();
@@ -711,7 +715,7 @@ fn maze_stage_once(opts: &crate::gpu::GpuOptions, nr: usize) -> Result<(), crate
     gpu.propose_weigh_runs(1, &seeds, &traj0s, &step, true)?;
     gpu.begin_backward()?;
     gpu.propose_weigh_bwd(&vec![1.0; rb * n])?;
-    gpu.read_grads_runs(&net)?;
+    gpu.read_grads_runs()?;
     Ok(())
 }
 

@@ -1,34 +1,23 @@
 // The maze model's per-particle code (src/maze/model.rs, dpf.rs): the odometry motion model,
-// the state features, the state encoder e_s (dense 4 -> 16 -> 32 -> 64 -> 128, ReLU after the
-// hidden layers) and the cosine log-likelihood against one observation encoding.
+// the state features, the state encoder e_s (four dense layers, ReLU after the hidden ones) and
+// the cosine log-likelihood against one observation encoding.
 //
-// Binding 1, `sp`: the dispatch's run's parameter block of MZ_NSP4 vec4s, e_s's parameters in
-// MazeNet's layout order (se.fc0.w, se.fc0.b, ..., se.fc3.b; weights row-major [out][in]), then
-// the feature normalisation (pos_mean x, y, pos_scale, 0). Every row and vector starts at a
-// multiple of 4 floats, so the kernels read them as vec4s. It is a uniform read at constant
-// offsets, which llvmpipe loads once for all lanes; several runs' blocks (44 KB each) do not
-// fit one uniform binding, so gpu/maze.rs dispatches once per run with that run's block bound
-// (a storage array indexed by run compiled for minutes on llvmpipe, every load a loop over the
-// lanes). gpu/maze.rs checks these offsets against MazeNet's layout.
+// The layer widths and parameter offsets come from the generated header ("model_header",
+// gpu/maze.rs MazeLayout::header): MZ_ENC (floats) and MZ_ENC4 the encodings' width, MZ_O{k}
+// layer k's outputs, MZ_W{k} / MZ_B{k} its weights' and bias's offsets, MZ_NSE the parameter
+// slice's floats, MZ_NORM the normalisation's offset, MZ_NSP4 a run's block (all but MZ_ENC
+// and MZ_NSE in vec4s). This file keeps what does not depend on the layout.
+//
+// Binding 1, `sp`: the dispatch's run's parameter block of MZ_NSP4 vec4s, e_s's parameters
+// layer by layer (weights row-major [out][in], then the bias), then the feature normalisation
+// (pos_mean x, y, pos_scale, 0). Every row and vector starts at a multiple of 4 floats, so the
+// kernels read them as vec4s. It is a uniform read at constant offsets, which llvmpipe loads
+// once for all lanes; several runs' blocks (44 KB each) do not fit one uniform binding, so
+// gpu/maze.rs dispatches once per run with that run's block bound (a storage array indexed by
+// run compiled for minutes on llvmpipe, every load a loop over the lanes).
 #include "lib/common.wgsl"
+#include "model_header"
 
-const MZ_ENC: u32 = 128u;
-const MZ_ENC4: u32 = 32u;
-// offsets in vec4s of the layers' weights and biases
-const MZ_W0: u32 = 0u;
-const MZ_B0: u32 = 16u;
-const MZ_W1: u32 = 20u;
-const MZ_B1: u32 = 148u;
-const MZ_W2: u32 = 156u;
-const MZ_B2: u32 = 668u;
-const MZ_W3: u32 = 684u;
-const MZ_B3: u32 = 2732u;
-// e_s's parameter count (floats): a gradient slice's length
-const MZ_NSE: u32 = 11056u;
-// the normalisation constants' vec4
-const MZ_NORM: u32 = 2764u;
-// vec4s of one run's block
-const MZ_NSP4: u32 = 2765u;
 @group(0) @binding(1) var<uniform> sp: array<vec4<f32>, MZ_NSP4>;
 
 // Epsilons of model.rs: under the norms' square roots and in the likelihood's denominator
@@ -65,48 +54,48 @@ fn mz_features(x: vec3<f32>) -> vec4<f32> {
 
 // The state encoder's activations of one particle (after the ReLUs) and its encoding.
 struct MzAct {
-    h0: array<vec4<f32>, 4>,
-    h1: array<vec4<f32>, 8>,
-    h2: array<vec4<f32>, 16>,
-    s: array<vec4<f32>, 32>,
+    h0: array<vec4<f32>, MZ_O0>,
+    h1: array<vec4<f32>, MZ_O1>,
+    h2: array<vec4<f32>, MZ_O2>,
+    s: array<vec4<f32>, MZ_O3>,
 }
 
 // Each layer loops over groups of four outputs; the inputs' dot products are unrolled (a
 // loop's iterations count against llvmpipe's per-kernel budget, lib/common.wgsl).
 fn mz_encode(f: vec4<f32>, a: ptr<function, MzAct>) {
-    for (var o = 0u; o < 4u; o++) {
+    for (var o = 0u; o < MZ_O0; o++) {
         var v: vec4<f32>;
 #unroll r 4
         v[{r}] = sp[MZ_B0 + o][{r}] + dot(sp[MZ_W0 + o * 4u + {r}u], f);
 #end
         (*a).h0[o] = max(v, vec4<f32>(0.0));
     }
-    for (var o = 0u; o < 8u; o++) {
+    for (var o = 0u; o < MZ_O1; o++) {
         var v: vec4<f32>;
 #unroll r 4
         v[{r}] = sp[MZ_B1 + o][{r}];
-#unroll q 4
-        v[{r}] += dot(sp[MZ_W1 + (o * 4u + {r}u) * 4u + {q}u], (*a).h0[{q}]);
+#unroll q MZ_O0
+        v[{r}] += dot(sp[MZ_W1 + (o * 4u + {r}u) * MZ_O0 + {q}u], (*a).h0[{q}]);
 #end
 #end
         (*a).h1[o] = max(v, vec4<f32>(0.0));
     }
-    for (var o = 0u; o < 16u; o++) {
+    for (var o = 0u; o < MZ_O2; o++) {
         var v: vec4<f32>;
 #unroll r 4
         v[{r}] = sp[MZ_B2 + o][{r}];
-#unroll q 8
-        v[{r}] += dot(sp[MZ_W2 + (o * 4u + {r}u) * 8u + {q}u], (*a).h1[{q}]);
+#unroll q MZ_O1
+        v[{r}] += dot(sp[MZ_W2 + (o * 4u + {r}u) * MZ_O1 + {q}u], (*a).h1[{q}]);
 #end
 #end
         (*a).h2[o] = max(v, vec4<f32>(0.0));
     }
-    for (var o = 0u; o < 32u; o++) {
+    for (var o = 0u; o < MZ_O3; o++) {
         var v: vec4<f32>;
 #unroll r 4
         v[{r}] = sp[MZ_B3 + o][{r}];
-#unroll q 16
-        v[{r}] += dot(sp[MZ_W3 + (o * 4u + {r}u) * 16u + {q}u], (*a).h2[{q}]);
+#unroll q MZ_O2
+        v[{r}] += dot(sp[MZ_W3 + (o * 4u + {r}u) * MZ_O2 + {q}u], (*a).h2[{q}]);
 #end
 #end
         (*a).s[o] = v;

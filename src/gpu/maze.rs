@@ -3,12 +3,19 @@
 //! the cosine log-likelihood, shaders/maze_propose_weigh.wgsl) and its backward from dL/dlog r
 //! (the state encoder's parameter gradient and dL/do, shaders/maze_propose_weigh_bwd.wgsl).
 //!
+//! The stage knows the model only as plain data: a `MazeLayout` (the state encoder's layer
+//! widths and the encodings' width), the state encoder's parameter slice and each run's
+//! `PosNorm`; it returns that slice's gradient. `MazeLayout::header` generates the kernels'
+//! widths and offsets as a WGSL header (the "model_header" include of lib/maze.wgsl), so the
+//! kernels are compiled for the layout `setup` is given. The caller (src/maze/dpf.rs) checks its
+//! model's parameter layout against the description and scatters the gradient back.
+//!
 //! The observation encoder and decoder stay on the CPU (per-image work): the caller uploads
-//! each step's observation encodings [B][ENC] and reads back dL/do for the encoder's backward.
-//! The CPU twin is the maze code itself (`maze::dpf::propose_particle`, `MazeNorm::features`,
-//! `MazeNet::encode_states`, `model::cosine_loglik` and their backwards); tests/gpu/maze.rs
-//! compares them stage by stage. The draws are the CPU path's: Philox stream 2 at (step,
-//! trajectory + traj0, particle), the first three normals of block 0.
+//! each step's observation encodings [B][enc] and reads back dL/do for the encoder's backward.
+//! The CPU twin is the maze code itself (src/maze/dpf.rs `propose_particle`, model.rs
+//! `MazeNorm::features`, `MazeNet::encode_states`, `cosine_loglik` and their backwards);
+//! tests/gpu/maze.rs compares them stage by stage. The draws are the CPU path's: Philox
+//! stream 2 at (step, trajectory + traj0, particle), the first three normals of block 0.
 //!
 //! Run axis (`setup_runs`): R runs of one shape in shared buffers, trajectories run-major
 //! (trajectory b is run b / B's), as `GpuBackend::setup_runs` lays out Experiment 1: the
@@ -21,7 +28,7 @@
 //! offsets once for all lanes, and two 44 KB blocks do not fit one uniform binding, while the
 //! same reads from storage indexed by run made the backward's compile 4x longer (278 s against
 //! 69 s on Mesa 25.0.7, `sdpf bench --compile`). One text per stage for any run count.
-//! `maze::group` drives the run axis for runs trained side by side.
+//! src/maze/group.rs drives the run axis for runs trained side by side.
 //!
 //! Dispatches go through a `GpuBackend` without a model (its uniform ring, encoder and
 //! read-backs); the gradient slices are reduced by reduce_grads_blocks and reduce_grads.
@@ -30,72 +37,118 @@ use super::context::Kernel;
 use super::dispatch::{groups, Params};
 use super::plan::{chunk_cap, gpart_len, traj_chunks};
 use super::{GpuError, GpuOptions};
-use crate::maze::model::{MazeNet, MazeNorm, ENC};
 use crate::real::Real;
 use std::sync::Arc;
 
-/// Floats of the state encoder's parameters (one gradient slice), as lib/maze.wgsl's MZ_NSE.
-pub const NSE: usize = 11056;
-/// Floats of one run's parameter block: the state encoder's parameters, then the normalisation.
-const NSP: usize = NSE + 4;
-/// Offsets in floats of se.fc{0..3}.{w,b} in a slice, as lib/maze.wgsl's MZ_* (in vec4s there).
-const SE_OFFSETS: [(&str, usize); 8] = [
-    ("se.fc0.w", 0),
-    ("se.fc0.b", 64),
-    ("se.fc1.w", 80),
-    ("se.fc1.b", 592),
-    ("se.fc2.w", 624),
-    ("se.fc2.b", 2672),
-    ("se.fc3.w", 2736),
-    ("se.fc3.b", 10928),
-];
+/// Layers of the state encoder the kernels are written for (lib/maze.wgsl's mz_encode).
+pub const LAYERS: usize = 4;
 
-/// Where the state encoder's parameters start in the model's vector; an error unless its
-/// layout is the one the kernels are written for (contiguous, in SE_OFFSETS' order).
-pub fn se_offset(net: &MazeNet) -> Result<usize, GpuError> {
-    let first = net
-        .layout
-        .get("se.fc0.w")
-        .ok_or_else(|| GpuError::Usage("the maze model has no se.fc0.w".into()))?
-        .offset;
-    let mut end = 0;
-    for (name, off) in SE_OFFSETS {
-        let e = net.layout.get(name).ok_or_else(|| {
-            GpuError::Usage(format!(
-                "the maze model has no {name} (lib/maze.wgsl needs it)"
-            ))
-        })?;
-        if e.offset != first + off {
-            return Err(GpuError::Usage(format!(
-                "{name} is {} floats after se.fc0.w in the maze model, and lib/maze.wgsl \
-                 expects {off}",
-                e.offset as i64 - first as i64
-            )));
-        }
-        end = off + e.len();
-    }
-    if end != NSE {
-        return Err(GpuError::Usage(format!(
-            "the state encoder has {end} parameters, and lib/maze.wgsl expects {NSE}"
-        )));
-    }
-    Ok(first)
+/// The state encoder as the kernels address it: dense layers widths[0] -> widths[1] -> ... ->
+/// widths[LAYERS], ReLU after the hidden ones, their parameters one slice of floats, layer by
+/// layer each weight matrix ([out][in], row-major) then its bias; the encodings it compares
+/// with are `enc` wide. `header` turns it into the kernels' constants.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MazeLayout {
+    pub widths: [usize; LAYERS + 1],
+    pub enc: usize,
 }
 
-/// The bindings of run r's dispatch: its parameter block (binding 1), then the other buffers
-/// whole.
-fn run_bindings(bufs: &[wgpu::Buffer], r: usize, stride: u64) -> Vec<wgpu::BufferBinding<'_>> {
+impl MazeLayout {
+    /// An error unless the kernels can run it: the input is the four features (one vec4), the
+    /// output is `enc` wide (the cosine's other side), and every width is a positive multiple
+    /// of 4, so each weight row and bias starts at a vec4.
+    pub fn check(&self) -> Result<(), GpuError> {
+        let bad = |why: String| {
+            Err(GpuError::Usage(format!(
+                "maze stage layout {self:?}: {why}"
+            )))
+        };
+        if self.widths[0] != 4 {
+            return bad("the input must be the 4 state features".into());
+        }
+        if self.widths[LAYERS] != self.enc {
+            return bad(format!(
+                "the output must be as wide as the observation encodings ({})",
+                self.enc
+            ));
+        }
+        if let Some(w) = self.widths.iter().find(|&&w| w == 0 || w % 4 != 0) {
+            return bad(format!("width {w} is not a positive multiple of 4"));
+        }
+        Ok(())
+    }
+
+    /// Offsets in floats of each layer's (weights, bias) in the slice.
+    pub fn offsets(&self) -> [(usize, usize); LAYERS] {
+        let mut at = 0;
+        std::array::from_fn(|k| {
+            let (i, o) = (self.widths[k], self.widths[k + 1]);
+            let w = at;
+            at += o * i + o;
+            (w, w + o * i)
+        })
+    }
+
+    /// Floats of the slice (one gradient slice).
+    pub fn nse(&self) -> usize {
+        let (_, b) = self.offsets()[LAYERS - 1];
+        b + self.widths[LAYERS]
+    }
+
+    /// Floats of one run's parameter block: the slice, then the normalisation's vec4.
+    fn nsp(&self) -> usize {
+        self.nse() + 4
+    }
+
+    /// The kernels' constants (the "model_header" include of lib/maze.wgsl), in vec4s unless
+    /// the name says floats: MZ_ENC (floats) and MZ_ENC4, MZ_O{k} each layer's outputs,
+    /// MZ_W{k} / MZ_B{k} its weights' and bias's offsets, MZ_NSE the slice's floats, MZ_NORM
+    /// the normalisation's offset and MZ_NSP4 a run's block.
+    pub fn header(&self) -> String {
+        let mut h = String::new();
+        let mut c = |name: &str, v: usize| h.push_str(&format!("const {name}: u32 = {v}u;\n"));
+        c("MZ_ENC", self.enc);
+        c("MZ_ENC4", self.enc / 4);
+        for (k, (w, b)) in self.offsets().into_iter().enumerate() {
+            c(&format!("MZ_O{k}"), self.widths[k + 1] / 4);
+            c(&format!("MZ_W{k}"), w / 4);
+            c(&format!("MZ_B{k}"), b / 4);
+        }
+        c("MZ_NSE", self.nse());
+        c("MZ_NORM", self.nse() / 4);
+        c("MZ_NSP4", self.nsp() / 4);
+        h
+    }
+}
+
+/// The feature normalisation of one run: positions become (x - mean) / scale.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PosNorm {
+    pub mean: [f32; 2],
+    pub scale: f32,
+}
+
+/// The bindings of run r's dispatch: its parameter block of `nsp` floats (binding 1), then the
+/// other buffers whole.
+fn run_bindings(
+    bufs: &[wgpu::Buffer],
+    r: usize,
+    stride: u64,
+    nsp: usize,
+) -> Vec<wgpu::BufferBinding<'_>> {
     let mut v: Vec<wgpu::BufferBinding> =
         bufs.iter().map(|b| b.as_entire_buffer_binding()).collect();
     v[0] = wgpu::BufferBinding {
         buffer: &bufs[0],
         offset: r as u64 * stride,
-        size: wgpu::BufferSize::new(4 * NSP as u64),
+        size: wgpu::BufferSize::new(4 * nsp as u64),
     };
     v
 }
 
 struct Bufs {
+    /// The state encoder's layout.
+    lay: MazeLayout,
     /// Runs, trajectories per run, particles per trajectory.
     r: usize,
     b: usize,
@@ -103,7 +156,8 @@ struct Bufs {
     /// Chunks per trajectory and particles per chunk of the backward.
     ncr: usize,
     chunk: usize,
-    /// R parameter blocks of NSP floats, `sp_stride` bytes apart (the uniform offset alignment).
+    /// R parameter blocks of `lay.nsp()` floats, `sp_stride` bytes apart (the uniform offset
+    /// alignment).
     sp: wgpu::Buffer,
     sp_stride: u64,
     oenc: wgpu::Buffer,
@@ -132,15 +186,17 @@ pub struct MazeStep<'a> {
     pub anc: &'a [u32],
     /// The step's odometry [R x B][3].
     pub act: &'a [f32],
-    /// The step's observation encodings [R x B][ENC].
+    /// The step's observation encodings [R x B][enc].
     pub oenc: &'a [f32],
 }
 
-/// The maze stage's kernels and buffers for one shape (R runs of B trajectories of N
-/// particles).
+/// The maze stage's kernels and buffers for one shape (a state encoder's layout, R runs of B
+/// trajectories of N particles).
 pub struct MazeGpu {
     be: GpuBackend,
     opts: GpuOptions,
+    /// The layout `fwd` and `bwd` are compiled for.
+    lay: Option<MazeLayout>,
     /// The forward, compiled by setup.
     fwd: Option<Arc<Kernel>>,
     /// Compiled on first use: a forward alone never needs it.
@@ -190,6 +246,7 @@ impl MazeGpu {
         Ok(MazeGpu {
             be,
             opts: opts.clone(),
+            lay: None,
             fwd: None,
             bwd: None,
             reduce_blocks,
@@ -207,32 +264,55 @@ impl MazeGpu {
         self.bufs.as_ref().map(|s| (s.ncr, s.chunk))
     }
 
-    /// Buffers for B trajectories of N particles (kept when the shape is unchanged): one run.
-    pub fn setup(&mut self, b: usize, n: usize) -> Result<(), GpuError> {
-        self.setup_runs(1, b, n)
+    /// Buffers for B trajectories of N particles of a state encoder laid out as `lay` (kept
+    /// when the shape is unchanged): one run.
+    pub fn setup(&mut self, lay: &MazeLayout, b: usize, n: usize) -> Result<(), GpuError> {
+        self.setup_runs(lay, 1, b, n)
     }
 
-    /// Buffers for R runs of B trajectories of N particles each (kept when the shape is
-    /// unchanged). Each run's backward chunks are partitioned as alone, so the runs' gradient
-    /// slices together must fit one binding.
-    pub fn setup_runs(&mut self, r: usize, b: usize, n: usize) -> Result<(), GpuError> {
+    /// Buffers for R runs of B trajectories of N particles each of a state encoder laid out as
+    /// `lay` (kept when the shape is unchanged; the kernels compiled again for another layout).
+    /// Each run's backward chunks are partitioned as alone, so the runs' gradient slices
+    /// together must fit one binding.
+    pub fn setup_runs(
+        &mut self,
+        lay: &MazeLayout,
+        r: usize,
+        b: usize,
+        n: usize,
+    ) -> Result<(), GpuError> {
         if r == 0 || b == 0 || n == 0 {
             return Err(GpuError::Usage(format!(
                 "maze stage: needs at least one run, one trajectory and one particle, got \
                  R = {r}, B = {b}, N = {n}"
             )));
         }
+        lay.check()?;
         if self
             .bufs
             .as_ref()
-            .is_some_and(|s| s.r == r && s.b == b && s.n == n)
+            .is_some_and(|s| s.lay == *lay && s.r == r && s.b == b && s.n == n)
         {
             return Ok(());
         }
         self.bufs = None;
+        if self.lay != Some(*lay) {
+            (self.fwd, self.bwd) = (None, None);
+            self.lay = Some(*lay);
+        }
         let ctx = self.be.ctx.clone();
+        let (nse, enc) = (lay.nse(), lay.enc);
+        // a run's block is bound as a uniform (lib/maze.wgsl)
+        let ulim = u64::from(ctx.limits.max_uniform_buffer_binding_size);
+        if 4 * lay.nsp() as u64 > ulim {
+            return Err(GpuError::Usage(format!(
+                "maze stage: a run's {} parameters exceed the adapter's {ulim}-byte uniform \
+                 binding",
+                lay.nsp()
+            )));
+        }
         if self.fwd.is_none() {
-            self.fwd = Some(ctx.kernel("maze_propose_weigh", "", "", 10)?);
+            self.fwd = Some(ctx.kernel("maze_propose_weigh", &lay.header(), "", 10)?);
         }
         let lim = ctx
             .limits
@@ -243,22 +323,23 @@ impl MazeGpu {
             self.opts.max_chunk_len.or(self.opts.tuning.max_chunk_len),
             software,
         );
-        let (ncr, chunk) = traj_chunks(b, n, NSE, cap, self.opts.max_chunks, lim);
+        let (ncr, chunk) = traj_chunks(b, n, nse, cap, self.opts.max_chunks, lim);
         let nchunks = r * b * ncr;
-        let need = 4 * (nchunks * NSE) as u64;
+        let need = 4 * (nchunks * nse) as u64;
         if need > lim {
             return Err(GpuError::Usage(format!(
-                "maze stage: {r} runs' gradient slices ({nchunks} chunks of {NSE} floats, {need} \
+                "maze stage: {r} runs' gradient slices ({nchunks} chunks of {nse} floats, {need} \
                  bytes) exceed the adapter's {lim}-byte binding; use fewer runs side by side"
             )));
         }
         let bn = r * b * n;
         let rb = r * b;
         let f = |n: usize| 4 * n as u64;
-        let gp = gpart_len(nchunks, r, NSE).max(gpart_len(nchunks, rb, ENC));
+        let gp = gpart_len(nchunks, r, nse).max(gpart_len(nchunks, rb, enc));
         let align = u64::from(ctx.limits.min_uniform_buffer_offset_alignment).max(16);
-        let sp_stride = f(NSP).div_ceil(align) * align;
+        let sp_stride = f(lay.nsp()).div_ceil(align) * align;
         let s = Bufs {
+            lay: *lay,
             r,
             b,
             n,
@@ -266,19 +347,19 @@ impl MazeGpu {
             chunk,
             sp: ctx.params_buffer(r as u64 * sp_stride)?,
             sp_stride,
-            oenc: ctx.storage("maze oenc", f(rb * ENC))?,
+            oenc: ctx.storage("maze oenc", f(rb * enc))?,
             x_prev: ctx.storage("maze x_prev", f(bn * 3))?,
             anc: ctx.storage("maze anc", f(bn))?,
             act: ctx.storage("maze act", f(rb * 3))?,
             x: ctx.storage("maze x", f(bn * 3))?,
             logr: ctx.storage("maze logr", f(bn))?,
             cos: ctx.storage("maze cos", f(bn))?,
-            senc: ctx.storage("maze senc", f(bn * ENC))?,
+            senc: ctx.storage("maze senc", f(bn * enc))?,
             glogr: ctx.storage("maze glogr", f(bn))?,
-            gacc: ctx.storage("maze gacc", f(nchunks * NSE))?,
-            goacc: ctx.storage("maze goacc", f(nchunks * ENC))?,
+            gacc: ctx.storage("maze gacc", f(nchunks * nse))?,
+            goacc: ctx.storage("maze goacc", f(nchunks * enc))?,
             gpart: ctx.storage("maze gpart", f(gp))?,
-            grads: ctx.storage("maze grads", f((r * NSE).max(rb * ENC)))?,
+            grads: ctx.storage("maze grads", f((r * nse).max(rb * enc)))?,
             lcheck: ctx.storage("maze lcheck", 4)?,
             runs: ctx.storage("maze runs", f(4 * r))?,
         };
@@ -309,49 +390,39 @@ impl MazeGpu {
             .ok_or_else(|| GpuError::Usage("maze stage: setup() first".into()))
     }
 
-    /// Upload the state encoder's parameters (from the model's whole vector `p`) and the
+    /// Upload the state encoder's parameters `se` (the slice `MazeLayout` describes) and the
     /// feature normalisation of a one-run shape.
-    pub fn set_params<F: Real>(
-        &mut self,
-        net: &MazeNet,
-        p: &[F],
-        norm: &MazeNorm,
-    ) -> Result<(), GpuError> {
-        self.set_params_runs(net, &[p], &[norm])
+    pub fn set_params<F: Real>(&mut self, se: &[F], norm: PosNorm) -> Result<(), GpuError> {
+        self.set_params_runs(&[se], &[norm])
     }
 
-    /// Upload each run's state-encoder parameters (from its whole vector `ps[r]`) and feature
-    /// normalisation `norms[r]` into the run's block.
+    /// Upload each run's state-encoder parameters `ses[r]` and feature normalisation
+    /// `norms[r]` into the run's block.
     pub fn set_params_runs<F: Real>(
         &mut self,
-        net: &MazeNet,
-        ps: &[&[F]],
-        norms: &[&MazeNorm],
+        ses: &[&[F]],
+        norms: &[PosNorm],
     ) -> Result<(), GpuError> {
-        let nr = self.bufs()?.r;
-        need_len("the parameter vectors (one per run)", ps.len(), nr)?;
+        let s = self.bufs()?;
+        let (nr, nse) = (s.r, s.lay.nse());
+        need_len("the parameter slices (one per run)", ses.len(), nr)?;
         need_len("the normalisations (one per run)", norms.len(), nr)?;
-        let off = se_offset(net)?;
-        let stride = self.bufs()?.sp_stride as usize / 4;
+        let stride = s.sp_stride as usize / 4;
         let mut v: Vec<f32> = Vec::with_capacity(nr * stride);
-        for (r, (p, norm)) in ps.iter().zip(norms).enumerate() {
+        for (r, (se, norm)) in ses.iter().zip(norms).enumerate() {
             v.resize(r * stride, 0.0);
-            need_len(
-                &format!("run {r}'s parameter vector"),
-                p.len(),
-                net.n_params(),
-            )?;
+            need_len(&format!("run {r}'s parameter slice"), se.len(), nse)?;
             let v0 = v.len();
-            v.extend(p[off..off + NSE].iter().map(|x| x.to64() as f32));
-            v.extend([norm.pos_mean[0], norm.pos_mean[1], norm.pos_scale, 0.0]);
+            v.extend(se.iter().map(|x| x.to64() as f32));
+            v.extend([norm.mean[0], norm.mean[1], norm.scale, 0.0]);
             finite(
                 &format!("run {r}'s state encoder parameters and normalisation"),
                 &v[v0..],
             )?;
-            if norm.pos_scale <= 0.0 {
+            if norm.scale <= 0.0 {
                 return Err(GpuError::Usage(format!(
                     "maze stage: run {r}'s position scale must be positive, got {}",
-                    norm.pos_scale
+                    norm.scale
                 )));
             }
         }
@@ -390,7 +461,7 @@ impl MazeGpu {
         need_len("the first trajectories (one per run)", traj0s.len(), nr)?;
         need_len("x_prev", inp.x_prev.len(), rb * n * 3)?;
         need_len("the actions", inp.act.len(), rb * 3)?;
-        need_len("the observation encodings", inp.oenc.len(), rb * ENC)?;
+        need_len("the observation encodings", inp.oenc.len(), rb * s.lay.enc)?;
         finite("x_prev", inp.x_prev)?;
         finite("the actions", inp.act)?;
         finite("the observation encodings", inp.oenc)?;
@@ -416,7 +487,7 @@ impl MazeGpu {
                 })?;
             tab.extend([seed as u32, (seed >> 32) as u32, t0, 0]);
         }
-        let stride = s.sp_stride;
+        let (stride, nsp) = (s.sp_stride, s.lay.nsp());
         let bufs = [
             s.sp.clone(),
             s.oenc.clone(),
@@ -453,7 +524,7 @@ impl MazeGpu {
                 run0: r as u32,
                 ..p
             };
-            let bound = run_bindings(&bufs, r, stride);
+            let bound = run_bindings(&bufs, r, stride, nsp);
             self.be
                 .dispatch_bound(&fwd, "maze_propose_weigh", p, &bound, groups(b * n))?;
         }
@@ -505,19 +576,23 @@ impl MazeGpu {
         self.read("maze cos", &buf, len)
     }
 
-    /// The state encodings [R x B][N][ENC] (written by a propose_weigh with `keep_enc`).
+    /// The state encodings [R x B][N][enc] (written by a propose_weigh with `keep_enc`).
     pub fn read_enc(&mut self) -> Result<Vec<f32>, GpuError> {
         let s = self.bufs()?;
-        let (buf, len) = (s.senc.clone(), s.r * s.b * s.n * ENC);
+        let (buf, len) = (s.senc.clone(), s.r * s.b * s.n * s.lay.enc);
         self.read("maze state encodings", &buf, len)
     }
 
-    /// Upload step t's particles x_t [R x B][N][3] and observation encodings [R x B][ENC] for a
+    /// Upload step t's particles x_t [R x B][N][3] and observation encodings [R x B][enc] for a
     /// backward of a step other than the last propose_weigh's (the host keeps the tape).
     pub fn load_step(&mut self, x: &[f32], oenc: &[f32]) -> Result<(), GpuError> {
         let s = self.bufs()?;
         need_len("x_t", x.len(), s.r * s.b * s.n * 3)?;
-        need_len("the observation encodings", oenc.len(), s.r * s.b * ENC)?;
+        need_len(
+            "the observation encodings",
+            oenc.len(),
+            s.r * s.b * s.lay.enc,
+        )?;
         finite("x_t", x)?;
         finite("the observation encodings", oenc)?;
         let (xb, ob) = (s.x.clone(), s.oenc.clone());
@@ -539,10 +614,14 @@ impl MazeGpu {
         let s = self.bufs()?;
         need_len("dL/dlog r", glogr.len(), s.r * s.b * s.n)?;
         finite("dL/dlog r", glogr)?;
+        let header = s.lay.header();
         let k = match &self.bwd {
             Some(k) => k.clone(),
             None => {
-                let k = self.be.ctx.kernel("maze_propose_weigh_bwd", "", "", 7)?;
+                let k = self
+                    .be
+                    .ctx
+                    .kernel("maze_propose_weigh_bwd", &header, "", 7)?;
                 self.bwd = Some(k.clone());
                 k
             }
@@ -557,7 +636,7 @@ impl MazeGpu {
             s.goacc.clone(),
             s.lcheck.clone(),
         ];
-        let (nr, stride) = (s.r, s.sp_stride);
+        let (nr, stride, nsp) = (s.r, s.sp_stride, s.lay.nsp());
         let p = Params {
             n: s.n as u32,
             br: s.b as u32,
@@ -569,7 +648,7 @@ impl MazeGpu {
         let per_run = s.b * s.ncr;
         self.be.write_raw(&bufs[3], bytemuck::cast_slice(glogr))?;
         for r in 0..nr {
-            let bound = run_bindings(&bufs, r, stride);
+            let bound = run_bindings(&bufs, r, stride, nsp);
             let p = Params {
                 run0: r as u32,
                 ..p
@@ -607,17 +686,17 @@ impl MazeGpu {
         self.read("maze gradient", &grads, rows * np)
     }
 
-    /// dL/do [R x B][ENC] of the last propose_weigh_bwd (llvmpipe's loop limit is checked by
+    /// dL/do [R x B][enc] of the last propose_weigh_bwd (llvmpipe's loop limit is checked by
     /// `read_grads`, for the whole backward).
     pub fn read_go(&mut self) -> Result<Vec<f32>, GpuError> {
         let s = self.bufs()?;
-        let (src, ncr) = (s.goacc.clone(), s.ncr);
-        self.reduce(&src, ncr, ENC)
+        let (src, ncr, enc) = (s.goacc.clone(), s.ncr, s.lay.enc);
+        self.reduce(&src, ncr, enc)
     }
 
-    /// The state encoder's gradient accumulated since `begin_backward` of a one-run shape, as
-    /// a vector over all of the model's parameters (zero outside the state encoder).
-    pub fn read_grads(&mut self, net: &MazeNet) -> Result<Vec<f64>, GpuError> {
+    /// The state encoder's gradient (the parameter slice's) accumulated since
+    /// `begin_backward` of a one-run shape.
+    pub fn read_grads(&mut self) -> Result<Vec<f32>, GpuError> {
         let nr = self.bufs()?.r;
         if nr != 1 {
             return Err(GpuError::Usage(format!(
@@ -625,26 +704,17 @@ impl MazeGpu {
                  use read_grads_runs"
             )));
         }
-        Ok(self.read_grads_runs(net)?.pop().unwrap())
+        Ok(self.read_grads_runs()?.pop().unwrap())
     }
 
-    /// Each run's state-encoder gradient accumulated since `begin_backward` (its own chunks,
-    /// summed in the order it sums them alone), as vectors over all of the model's parameters.
-    pub fn read_grads_runs(&mut self, net: &MazeNet) -> Result<Vec<Vec<f64>>, GpuError> {
+    /// Each run's state-encoder gradient (of its parameter slice) accumulated since
+    /// `begin_backward`: its own chunks, summed in the order it sums them alone.
+    pub fn read_grads_runs(&mut self) -> Result<Vec<Vec<f32>>, GpuError> {
         let s = self.bufs()?;
-        let (src, per_run) = (s.gacc.clone(), s.b * s.ncr);
-        let g = self.reduce(&src, per_run, NSE)?;
+        let (src, per_run, nse) = (s.gacc.clone(), s.b * s.ncr, s.lay.nse());
+        let g = self.reduce(&src, per_run, nse)?;
         self.check_loop_limit()?;
-        let off = se_offset(net)?;
-        Ok(g.chunks(NSE)
-            .map(|gr| {
-                let mut out = vec![0.0; net.n_params()];
-                for (o, &v) in out[off..off + NSE].iter_mut().zip(gr) {
-                    *o = v as f64;
-                }
-                out
-            })
-            .collect())
+        Ok(g.chunks(nse).map(<[f32]>::to_vec).collect())
     }
 
     /// An error when llvmpipe's loop limit cut the backward short (its results would be wrong).
@@ -669,34 +739,79 @@ impl MazeGpu {
 mod tests {
     use super::*;
 
-    /// lib/maze.wgsl's offsets (in vec4s) and sizes are the model's layout and this file's.
+    /// The state encoder of the maze DPF (src/maze/dpf.rs checks its model against it).
+    const REFERENCE: MazeLayout = MazeLayout {
+        widths: [4, 16, 32, 64, 128],
+        enc: 128,
+    };
+
+    /// The header's constant `name` (a u32).
+    fn konst(header: &str, name: &str) -> usize {
+        let pre = format!("const {name}: u32 = ");
+        let line = header.lines().find_map(|l| l.strip_prefix(&pre));
+        let line = line.unwrap_or_else(|| panic!("no {name} in the header"));
+        line.trim_end_matches(';')
+            .trim_end_matches('u')
+            .parse()
+            .unwrap()
+    }
+
+    /// The slice holds each layer's weights [out][in] then its bias, layer after layer.
     #[test]
-    fn kernel_constants_match_the_model_layout() {
-        let net = MazeNet::new();
-        let off = se_offset(&net).unwrap();
-        assert_eq!(off, net.layout.get("se.fc0.w").unwrap().offset);
-        let src = super::super::shaders::source("lib/maze.wgsl").unwrap();
-        let konst = |name: &str| -> usize {
-            let pre = format!("const {name}: u32 = ");
-            let line = src.lines().find_map(|l| l.strip_prefix(&pre)).unwrap();
-            line.trim_end_matches(';')
-                .trim_end_matches('u')
-                .parse()
-                .unwrap()
+    fn layout_offsets_are_contiguous_layers() {
+        assert_eq!(
+            REFERENCE.offsets(),
+            [(0, 64), (80, 592), (624, 2672), (2736, 10928)]
+        );
+        assert_eq!(REFERENCE.nse(), 11056);
+        let other = MazeLayout {
+            widths: [4, 8, 12, 4, 20],
+            enc: 20,
         };
-        let names = [
-            "MZ_W0", "MZ_B0", "MZ_W1", "MZ_B1", "MZ_W2", "MZ_B2", "MZ_W3", "MZ_B3",
-        ];
-        for ((entry, floats), name) in SE_OFFSETS.iter().zip(names) {
-            assert_eq!(4 * konst(name), *floats, "{entry} / {name}");
+        assert_eq!(
+            other.offsets(),
+            [(0, 32), (40, 136), (148, 196), (200, 280)]
+        );
+        assert_eq!(other.nse(), 300);
+    }
+
+    /// The generated header's offsets (in vec4s), widths and sizes are the description's.
+    #[test]
+    fn header_constants_are_the_layout() {
+        for lay in [
+            REFERENCE,
+            MazeLayout {
+                widths: [4, 8, 12, 4, 20],
+                enc: 20,
+            },
+        ] {
+            lay.check().unwrap();
+            let h = lay.header();
+            for (k, (w, b)) in lay.offsets().into_iter().enumerate() {
+                assert_eq!(4 * konst(&h, &format!("MZ_W{k}")), w, "{lay:?} layer {k}");
+                assert_eq!(4 * konst(&h, &format!("MZ_B{k}")), b, "{lay:?} layer {k}");
+                assert_eq!(4 * konst(&h, &format!("MZ_O{k}")), lay.widths[k + 1]);
+            }
+            assert_eq!(konst(&h, "MZ_NSE"), lay.nse());
+            assert_eq!(4 * konst(&h, "MZ_NORM"), lay.nse());
+            assert_eq!(4 * konst(&h, "MZ_NSP4"), lay.nse() + 4);
+            assert_eq!(konst(&h, "MZ_ENC"), lay.enc);
+            assert_eq!(4 * konst(&h, "MZ_ENC4"), lay.enc);
         }
-        assert_eq!(konst("MZ_NSE"), NSE);
-        assert_eq!(4 * konst("MZ_NORM"), NSE);
-        assert_eq!(konst("MZ_ENC"), ENC);
-        assert_eq!(4 * konst("MZ_NSP4"), NSP);
-        // a layout the kernels were not written for is an error, not wrong numbers
-        let mut other = net.clone();
-        other.layout.entries.retain(|e| e.name != "se.fc2.b");
-        assert!(se_offset(&other).is_err());
+    }
+
+    /// A layout the kernels cannot address is an error, not wrong numbers.
+    #[test]
+    fn layouts_the_kernels_cannot_run_are_errors() {
+        let bad = [
+            ([3, 16, 32, 64, 128], 128),
+            ([4, 16, 32, 64, 128], 64),
+            ([4, 18, 32, 64, 128], 128),
+            ([4, 16, 0, 64, 128], 128),
+        ];
+        for (widths, enc) in bad {
+            let lay = MazeLayout { widths, enc };
+            assert!(lay.check().is_err(), "{lay:?}");
+        }
     }
 }

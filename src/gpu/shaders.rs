@@ -34,19 +34,33 @@ mod tests {
 
     /// Every stage, expanded against each stand-in model header of lib/defaults (the known
     /// model; the NF-DPF with its parameters in a uniform and subgroup-summed gradients; the
-    /// bootstrap NF-DPF with storage parameters and per-thread slices) and both Philox wide
+    /// bootstrap NF-DPF with storage parameters and per-thread slices; the maze stages against
+    /// the maze DPF's state encoder header and one of other widths) and both Philox wide
     /// multiplies, parses and validates: a WGSL error fails here, naming the stage and
     /// variant, rather than in a user's run.
     #[test]
     fn every_stage_validates() {
+        let stand_in = |f: &str| source(f).expect("stand-in header").to_string();
         let variants = [
-            ("known", "lib/defaults/known_header.wgsl", "lib/known.wgsl"),
-            ("nf", "lib/defaults/nf_header.wgsl", "lib/nf.wgsl"),
+            (
+                "known",
+                stand_in("lib/defaults/known_header.wgsl"),
+                "lib/known.wgsl",
+            ),
+            ("nf", stand_in("lib/defaults/nf_header.wgsl"), "lib/nf.wgsl"),
             (
                 "nf-bootstrap",
-                "lib/defaults/nf_boot_header.wgsl",
+                stand_in("lib/defaults/nf_boot_header.wgsl"),
                 "lib/nf.wgsl",
             ),
+        ];
+        let maze = |widths: [usize; 5]| super::super::maze::MazeLayout {
+            widths,
+            enc: widths[4],
+        };
+        let maze_variants = [
+            ("maze", maze([4, 16, 32, 64, 128]).header(), ""),
+            ("maze-other", maze([4, 8, 12, 4, 20]).header(), ""),
         ];
         let mulwide = [
             ("u16", false, naga::valid::Capabilities::empty()),
@@ -56,9 +70,14 @@ mod tests {
         let mut checked = 0;
         for (file, _) in SOURCES.iter().filter(|(k, _)| !k.starts_with("lib/")) {
             let stage = file.trim_end_matches(".wgsl");
-            for ((vname, header, imp), (mname, int64, caps)) in variants
-                .iter()
-                .flat_map(|v| mulwide.iter().map(move |m| (v, m)))
+            // the maze model's stages (gpu/maze.rs) include its header, not a model's
+            let vs = if stage.starts_with("maze_") {
+                &maze_variants[..]
+            } else {
+                &variants[..]
+            };
+            for ((vname, header, imp), (mname, int64, caps)) in
+                vs.iter().flat_map(|v| mulwide.iter().map(move |m| (v, m)))
             {
                 // each model's backward stages (gpu/backend.rs): the fused one and the
                 // one-kernel propose_weigh_bwd for the known model, the two halves for the NF-DPF
@@ -68,11 +87,6 @@ mod tests {
                 if (only_known.contains(&stage) && !known) || (only_nf.contains(&stage) && known) {
                     continue;
                 }
-                // the maze model's stages (gpu/maze.rs) include no model: one variant checks them
-                if stage.starts_with("maze_") && !known {
-                    continue;
-                }
-                let header = source(header).expect("stand-in header");
                 let full = match expand(stage, header, imp, *int64) {
                     Ok(s) => s,
                     Err(e) => {

@@ -20,7 +20,7 @@ use super::model::{ENC, FEAT, IMG};
 use super::prof::{self, Dir, Part};
 use super::sim::{motion_model, MazeDataset, MOTION_NOISE_STD};
 use crate::cpu::{normalise, resample};
-use crate::gpu::maze::{MazeGpu, MazeStep};
+use crate::gpu::maze::{MazeGpu, MazeLayout, MazeStep, PosNorm};
 use crate::real::Real;
 use crate::rng::{Rng, STREAM_PRIOR, STREAM_PROPOSAL};
 use rand::{Rng as _, SeedableRng};
@@ -196,6 +196,100 @@ impl<F: Real> WorkspacePool<F> {
     }
 }
 
+/// The state encoder's slice of a model's parameter vector as the GPU stage takes it: the
+/// layout description it is handed (`gpu::maze::MazeLayout`) and where the slice starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SeSlice {
+    pub layout: MazeLayout,
+    pub offset: usize,
+    /// The model's parameter count.
+    n_params: usize,
+}
+
+impl SeSlice {
+    /// `net`'s state encoder; an error unless its entries se.fc0.w .. se.fc3.b are one slice
+    /// laid out as the description says (contiguous, in that order, weights [out][in]), so the
+    /// kernels' offsets address the model's parameters.
+    pub fn of(net: &MazeNet) -> Result<SeSlice, String> {
+        let widths = std::array::from_fn(|k| {
+            if k == 0 {
+                net.se[0].n_in
+            } else {
+                net.se[k - 1].n_out
+            }
+        });
+        let layout = MazeLayout { widths, enc: ENC };
+        let first = net
+            .layout
+            .get("se.fc0.w")
+            .ok_or("the maze model has no se.fc0.w")?
+            .offset;
+        for (k, (w, b)) in layout.offsets().into_iter().enumerate() {
+            let (i, o) = (widths[k], widths[k + 1]);
+            for (name, off, shape) in [
+                (format!("se.fc{k}.w"), w, vec![o, i]),
+                (format!("se.fc{k}.b"), b, vec![o]),
+            ] {
+                let e = net.layout.get(&name).ok_or_else(|| {
+                    format!("the maze model has no {name} (the GPU stage's layout needs it)")
+                })?;
+                if e.offset != first + off {
+                    return Err(format!(
+                        "{name} is {} floats after se.fc0.w in the maze model, and the GPU \
+                         stage's layout puts it at {off}",
+                        e.offset as i64 - first as i64
+                    ));
+                }
+                if e.shape != shape {
+                    return Err(format!(
+                        "{name} has shape {:?} in the maze model, and the GPU stage's layout \
+                         {shape:?}",
+                        e.shape
+                    ));
+                }
+            }
+        }
+        Ok(SeSlice {
+            layout,
+            offset: first,
+            n_params: net.n_params(),
+        })
+    }
+
+    /// The state encoder's parameters in the model's whole vector `p`.
+    pub fn params<'a, F>(&self, p: &'a [F]) -> Result<&'a [F], String> {
+        if p.len() != self.n_params {
+            return Err(format!(
+                "the maze model's parameter vector holds {} values, expected {}",
+                p.len(),
+                self.n_params
+            ));
+        }
+        Ok(&p[self.offset..self.offset + self.layout.nse()])
+    }
+
+    /// The state encoder's gradient `g` as one over all the model's parameters (zero outside
+    /// the state encoder).
+    pub fn scatter(&self, g: &[f32]) -> Vec<f64> {
+        let mut out = vec![0.0; self.n_params];
+        for (o, &v) in out[self.offset..self.offset + self.layout.nse()]
+            .iter_mut()
+            .zip(g)
+        {
+            *o = v as f64;
+        }
+        out
+    }
+}
+
+/// The GPU stage's feature normalisation of `norm`.
+pub fn pos_norm(norm: &MazeNorm) -> PosNorm {
+    PosNorm {
+        mean: norm.pos_mean,
+        scale: norm.pos_scale,
+    }
+}
+
 /// The per-particle stage as the filter calls it, for one run: on the run's own `MazeGpu`, or
 /// as one member of a group whose runs share one multi-run dispatch (`maze::group`).
 pub trait Stage {
@@ -234,8 +328,10 @@ impl Stage for MazeGpu {
         b: usize,
         n: usize,
     ) -> Result<(), String> {
-        self.setup(b, n).map_err(|e| e.to_string())?;
-        self.set_params(net, p, norm).map_err(|e| e.to_string())
+        let se = SeSlice::of(net)?;
+        self.setup(&se.layout, b, n).map_err(|e| e.to_string())?;
+        self.set_params(se.params(p)?, pos_norm(norm))
+            .map_err(|e| e.to_string())
     }
     fn forward(
         &mut self,
@@ -262,7 +358,9 @@ impl Stage for MazeGpu {
         self.read_go().map_err(|e| e.to_string())
     }
     fn grads(&mut self, net: &MazeNet) -> Result<Vec<f64>, String> {
-        self.read_grads(net).map_err(|e| e.to_string())
+        let se = SeSlice::of(net)?;
+        let g = self.read_grads().map_err(|e| e.to_string())?;
+        Ok(se.scatter(&g))
     }
 }
 
@@ -1035,5 +1133,63 @@ mod tests {
             ..cfg
         };
         check_with(&sharp, &w, Some([30.0, 30.0, 0.4]));
+    }
+
+    /// The description the GPU stage is handed is the model's state encoder: the kernels
+    /// accept it, its offsets are the model's se.fc{k}.{w,b}, the slice and the gradient's
+    /// scatter are those entries; a model laid out otherwise is an error, not wrong numbers.
+    #[test]
+    fn gpu_layout_is_the_models_state_encoder() {
+        let net = MazeNet::new();
+        let se = SeSlice::of(&net).unwrap();
+        se.layout.check().unwrap();
+        assert_eq!(se.layout.widths, [FEAT, 16, 32, 64, ENC]);
+        assert_eq!(se.layout.enc, ENC);
+        for (k, (w, b)) in se.layout.offsets().into_iter().enumerate() {
+            assert_eq!(se.offset + w, net.se[k].w, "se.fc{k}.w");
+            assert_eq!(se.offset + b, net.se[k].b, "se.fc{k}.b");
+        }
+        let entries = net
+            .layout
+            .entries
+            .iter()
+            .filter(|e| e.name.starts_with("se."));
+        assert_eq!(se.layout.nse(), entries.map(|e| e.len()).sum::<usize>());
+        let p: Vec<f32> = (0..net.n_params()).map(|i| i as f32).collect();
+        let slice = se.params(&p).unwrap();
+        let g = se.scatter(slice);
+        for (i, &v) in g.iter().enumerate() {
+            let inside = net.layout.name_of(i).starts_with("se.");
+            assert_eq!(
+                v,
+                if inside { i as f64 } else { 0.0 },
+                "{}",
+                net.layout.name_of(i)
+            );
+        }
+        assert!(se.params(&p[1..]).is_err());
+
+        let mut missing = net.clone();
+        missing.layout.entries.retain(|e| e.name != "se.fc2.b");
+        let e = SeSlice::of(&missing).unwrap_err();
+        assert!(e.contains("no se.fc2.b"), "{e}");
+        let mut moved = net.clone();
+        let fc1 = moved
+            .layout
+            .entries
+            .iter_mut()
+            .find(|e| e.name == "se.fc1.w");
+        fc1.unwrap().offset += 4;
+        let e = SeSlice::of(&moved).unwrap_err();
+        assert!(e.contains("se.fc1.w is 84 floats after se.fc0.w"), "{e}");
+        let mut transposed = net.clone();
+        let fc2 = transposed
+            .layout
+            .entries
+            .iter_mut()
+            .find(|e| e.name == "se.fc2.w");
+        fc2.unwrap().shape = vec![32, 64];
+        let e = SeSlice::of(&transposed).unwrap_err();
+        assert!(e.contains("se.fc2.w has shape [32, 64]"), "{e}");
     }
 }

@@ -11,9 +11,9 @@
 //! state do not change. Calls of different kinds or shapes in one round are an error for every
 //! member of it. Each run's numbers are those of its one-run dispatch (tests/gpu/maze.rs), so a
 //! run trains exactly as alone.
-use super::dpf::Stage;
+use super::dpf::{pos_norm, SeSlice, Stage};
 use super::model::{MazeNet, MazeNorm, ENC};
-use crate::gpu::maze::{MazeGpu, MazeStep};
+use crate::gpu::maze::{MazeGpu, MazeStep, PosNorm};
 use crate::gpu::GpuOptions;
 use std::sync::{Condvar, Mutex};
 
@@ -219,22 +219,23 @@ impl MazeGroup {
         let mut resp: Vec<Option<Resp>> = Vec::with_capacity(nr);
         match &reqs[0].1 {
             Req::Begin { .. } => {
-                gpu.setup_runs(nr, b, n).map_err(e)?;
-                let ps: Vec<&[f32]> = reqs
+                let se = SeSlice::of(&self.net)?;
+                gpu.setup_runs(&se.layout, nr, b, n).map_err(e)?;
+                let ses = reqs
                     .iter()
                     .map(|(_, r)| match r {
-                        Req::Begin { p, .. } => p.as_slice(),
+                        Req::Begin { p, .. } => se.params(p.as_slice()),
+                        _ => unreachable!(),
+                    })
+                    .collect::<Result<Vec<&[f32]>, String>>()?;
+                let norms: Vec<PosNorm> = reqs
+                    .iter()
+                    .map(|(_, r)| match r {
+                        Req::Begin { norm, .. } => pos_norm(norm),
                         _ => unreachable!(),
                     })
                     .collect();
-                let norms: Vec<&MazeNorm> = reqs
-                    .iter()
-                    .map(|(_, r)| match r {
-                        Req::Begin { norm, .. } => norm,
-                        _ => unreachable!(),
-                    })
-                    .collect();
-                gpu.set_params_runs(&self.net, &ps, &norms).map_err(e)?;
+                gpu.set_params_runs(&ses, &norms).map_err(e)?;
                 resp.extend(reqs.iter().map(|_| Some(Resp::Unit)));
             }
             Req::Forward { t, .. } => {
@@ -328,10 +329,11 @@ impl MazeGroup {
                 }
             }
             Req::Grads => {
-                let g = gpu.read_grads_runs(&self.net).map_err(e)?;
+                let se = SeSlice::of(&self.net)?;
+                let g = gpu.read_grads_runs().map_err(e)?;
                 for (k, r) in by_slot.iter().enumerate() {
                     if r.is_some() {
-                        resp.push(Some(Resp::Grads(g[k].clone())));
+                        resp.push(Some(Resp::Grads(se.scatter(&g[k]))));
                     }
                 }
             }

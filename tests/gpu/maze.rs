@@ -11,7 +11,7 @@ use gpu_common::{max_rel, max_rel_elem, rel_norm};
 use rand::Rng as _;
 use sdpf::gpu::maze::{MazeGpu, MazeStep};
 use sdpf::gpu::GpuOptions;
-use sdpf::maze::dpf::propose_particle;
+use sdpf::maze::dpf::{pos_norm, propose_particle, SeSlice};
 use sdpf::maze::model::{cosine_loglik, cosine_loglik_bwd, MazeNet, MazeNorm, StateCache};
 use sdpf::maze::model::{ENC, FEAT, IMG};
 use sdpf::real::Real;
@@ -31,6 +31,11 @@ fn poisoned() -> GpuOptions {
         fill_garbage: true,
         ..Default::default()
     }
+}
+
+/// The maze model's state encoder as the GPU stage takes it.
+fn se(net: &MazeNet) -> SeSlice {
+    SeSlice::of(net).unwrap()
 }
 
 fn norm() -> MazeNorm {
@@ -245,8 +250,10 @@ fn adjoints(c: &Inputs, seed: u64) -> Vec<f32> {
 }
 
 fn parity_case(gpu: &mut MazeGpu, net: &MazeNet, p: &[f64], c: &Inputs, seed: u64) {
-    gpu.setup(c.b, c.n).unwrap();
-    gpu.set_params(net, p, &norm()).unwrap();
+    let se = se(net);
+    gpu.setup(&se.layout, c.b, c.n).unwrap();
+    gpu.set_params(se.params(p).unwrap(), pos_norm(&norm()))
+        .unwrap();
     gpu.propose_weigh(c.t, SEED, c.traj0, &c.step(), true)
         .unwrap();
     let xg = gpu.read_x().unwrap();
@@ -279,7 +286,9 @@ fn parity_case(gpu: &mut MazeGpu, net: &MazeNet, p: &[f64], c: &Inputs, seed: u6
     let half: Vec<f32> = gl.iter().map(|v| 0.5 * v).collect();
     gpu.propose_weigh_bwd(&half).unwrap();
     let go2 = gpu.read_go().unwrap();
-    let gg = gpu.read_grads(net).unwrap();
+    let gs = gpu.read_grads().unwrap();
+    assert_eq!(gs.len(), se.layout.nse());
+    let gg = se.scatter(&gs);
     let (gp32, go32) = cpu_bwd(net, &pf, c, &mut w32, &gl);
     let (gp64, go64) = cpu_bwd(net, p, c, &mut w64, &gl);
     let gg1: Vec<f64> = gg.iter().map(|v| v / 1.5).collect();
@@ -294,12 +303,6 @@ fn parity_case(gpu: &mut MazeGpu, net: &MazeNet, p: &[f64], c: &Inputs, seed: u6
     );
     let go2x: Vec<f32> = go2.iter().map(|v| 2.0 * v).collect();
     report("maze bwd dL/do, step 2", c, max_rel(&go2x, &go1, 1e-6));
-    // nothing outside the state encoder
-    let off = sdpf::gpu::maze::se_offset(net).unwrap();
-    assert!(gg[..off]
-        .iter()
-        .chain(&gg[off + sdpf::gpu::maze::NSE..])
-        .all(|&v| v == 0.0));
     eprintln!("{:>24} chunks {:?}", "", gpu.chunks().unwrap());
 }
 
@@ -359,9 +362,11 @@ fn maze_backward_matches_finite_differences() {
     let p = params(&net, 5);
     let c = inputs(2, 400, 1, 0, 400);
     let gl = adjoints(&c, 401);
-    gpu.setup(c.b, c.n).unwrap();
+    let se = se(&net);
+    gpu.setup(&se.layout, c.b, c.n).unwrap();
     let loss = |gpu: &mut MazeGpu, p: &[f64], oenc: &[f32]| -> f64 {
-        gpu.set_params(&net, p, &norm()).unwrap();
+        gpu.set_params(se.params(p).unwrap(), pos_norm(&norm()))
+            .unwrap();
         let step = MazeStep { oenc, ..c.step() };
         gpu.propose_weigh(c.t, SEED, 0, &step, false).unwrap();
         let lr = gpu.read_logr().unwrap();
@@ -373,7 +378,7 @@ fn maze_backward_matches_finite_differences() {
     gpu.begin_backward().unwrap();
     gpu.propose_weigh_bwd(&gl).unwrap();
     let go = gpu.read_go().unwrap();
-    let gp = gpu.read_grads(&net).unwrap();
+    let gp = se.scatter(&gpu.read_grads().unwrap());
     let loss64 = |p: &[f64], oenc: &[f32]| -> f64 {
         let c2 = Inputs {
             oenc: oenc.to_vec(),
@@ -442,8 +447,10 @@ fn maze_stage_rejects_bad_input() {
     let net = MazeNet::new();
     let p = params(&net, 6);
     let mut c = inputs(2, 10, 1, 0, 500);
-    gpu.setup(c.b, c.n).unwrap();
-    gpu.set_params(&net, &p, &norm()).unwrap();
+    let se = se(&net);
+    gpu.setup(&se.layout, c.b, c.n).unwrap();
+    let sp = se.params(&p).unwrap();
+    gpu.set_params(sp, pos_norm(&norm())).unwrap();
     c.oenc[7] = f32::NAN;
     let e = gpu.propose_weigh(1, SEED, 0, &c.step(), false).unwrap_err();
     assert!(e.to_string().contains("observation encodings[7]"), "{e}");
@@ -451,14 +458,20 @@ fn maze_stage_rejects_bad_input() {
     c.anc[3] = 10;
     let e = gpu.propose_weigh(1, SEED, 0, &c.step(), false).unwrap_err();
     assert!(e.to_string().contains("ancestor 3"), "{e}");
-    let mut bad = p.clone();
-    let off = sdpf::gpu::maze::se_offset(&net).unwrap();
-    bad[off + 5] = f64::INFINITY;
-    let e = gpu.set_params(&net, &bad, &norm()).unwrap_err();
+    let mut bad = sp.to_vec();
+    bad[5] = f64::INFINITY;
+    let e = gpu.set_params(&bad, pos_norm(&norm())).unwrap_err();
     assert!(e.to_string().contains("not a finite number"), "{e}");
     let e = gpu.propose_weigh_bwd(&[0.0; 3]).unwrap_err();
     assert!(e.to_string().contains("expected 20"), "{e}");
-    assert!(gpu.setup(0, 5).is_err());
+    assert!(gpu.setup(&se.layout, 0, 5).is_err());
+    // a layout the kernels cannot address
+    let odd = sdpf::gpu::maze::MazeLayout {
+        widths: [4, 16, 30, 64, 128],
+        ..se.layout
+    };
+    let e = gpu.setup(&odd, 2, 10).unwrap_err();
+    assert!(e.to_string().contains("width 30"), "{e}");
 }
 
 /// The whole-block tests' data: 4 simulated nav01 trajectories of 6 steps, their
@@ -570,7 +583,7 @@ struct RunOut {
     enc: Vec<f32>,
     go1: Vec<f32>,
     go2: Vec<f32>,
-    grads: Vec<f64>,
+    grads: Vec<f32>,
 }
 
 /// The run axis: R runs (their own parameters, normalisation, filter seed and first
@@ -586,6 +599,7 @@ pub fn maze_stage_runs_match_single_runs() {
         return;
     };
     let net = MazeNet::new();
+    let se = se(&net);
     // (R, B, N, t): awkward sizes, one large N, one step 0
     let cases = [
         (3, 1, 1, 3),
@@ -618,8 +632,10 @@ pub fn maze_stage_runs_match_single_runs() {
         let mut alone = Vec::new();
         for r in 0..nr {
             let c = &ins[r];
-            single.setup(b, n).unwrap();
-            single.set_params(&net, &ps[r], &norms[r]).unwrap();
+            single.setup(&se.layout, b, n).unwrap();
+            single
+                .set_params(se.params(&ps[r]).unwrap(), pos_norm(&norms[r]))
+                .unwrap();
             single
                 .propose_weigh(t, seeds[r], traj0s[r], &c.step(), true)
                 .unwrap();
@@ -631,7 +647,7 @@ pub fn maze_stage_runs_match_single_runs() {
             let half: Vec<f32> = gls[r].iter().map(|v| 0.5 * v).collect();
             single.propose_weigh_bwd(&half).unwrap();
             let go2 = single.read_go().unwrap();
-            let grads = single.read_grads(&net).unwrap();
+            let grads = single.read_grads().unwrap();
             alone.push(RunOut {
                 x,
                 logr,
@@ -656,11 +672,11 @@ pub fn maze_stage_runs_match_single_runs() {
             act: &act,
             oenc: &oenc,
         };
-        multi.setup_runs(nr, b, n).unwrap();
+        multi.setup_runs(&se.layout, nr, b, n).unwrap();
         assert_eq!(multi.runs(), Some(nr));
-        let pr: Vec<&[f64]> = ps.iter().map(|p| p.as_slice()).collect();
-        let nrefs: Vec<&MazeNorm> = norms.iter().collect();
-        multi.set_params_runs(&net, &pr, &nrefs).unwrap();
+        let pr: Vec<&[f64]> = ps.iter().map(|p| se.params(p).unwrap()).collect();
+        let pn: Vec<_> = norms.iter().map(pos_norm).collect();
+        multi.set_params_runs(&pr, &pn).unwrap();
         multi
             .propose_weigh_runs(t, &seeds, &traj0s, &step, true)
             .unwrap();
@@ -672,7 +688,7 @@ pub fn maze_stage_runs_match_single_runs() {
         let half: Vec<f32> = gl.iter().map(|v| 0.5 * v).collect();
         multi.propose_weigh_bwd(&half).unwrap();
         let go2 = multi.read_go().unwrap();
-        let grads = multi.read_grads_runs(&net).unwrap();
+        let grads = multi.read_grads_runs().unwrap();
         assert_eq!(grads.len(), nr);
         let (bn, be) = (b * n, b * ENC);
         for (r, want) in alone.iter().enumerate() {
@@ -710,41 +726,36 @@ fn maze_stage_runs_reject_bad_input() {
         return;
     };
     let net = MazeNet::new();
+    let se = se(&net);
     let p = params(&net, 9);
-    let nm = norm();
-    gpu.setup_runs(3, 2, 10).unwrap();
-    let e = gpu
-        .set_params_runs(&net, &[p.as_slice(), p.as_slice()], &[&nm, &nm, &nm])
-        .unwrap_err();
+    let sp = se.params(&p).unwrap();
+    let nm = pos_norm(&norm());
+    gpu.setup_runs(&se.layout, 3, 2, 10).unwrap();
+    let e = gpu.set_params_runs(&[sp, sp], &[nm; 3]).unwrap_err();
     assert!(
         e.to_string()
-            .contains("the parameter vectors (one per run) holds 2 values, expected 3"),
+            .contains("the parameter slices (one per run) holds 2 values, expected 3"),
         "{e}"
     );
-    let e = gpu
-        .set_params_runs(&net, &[p.as_slice(); 3], &[&nm])
-        .unwrap_err();
+    let e = gpu.set_params_runs(&[sp; 3], &[nm]).unwrap_err();
     assert!(
         e.to_string()
             .contains("normalisations (one per run) holds 1"),
         "{e}"
     );
-    let short = &p[..p.len() - 1];
-    let e = gpu
-        .set_params_runs(&net, &[p.as_slice(), short, p.as_slice()], &[&nm; 3])
-        .unwrap_err();
+    let short = &sp[..sp.len() - 1];
+    let e = gpu.set_params_runs(&[sp, short, sp], &[nm; 3]).unwrap_err();
     assert!(
         e.to_string().contains(&format!(
-            "run 1's parameter vector holds {} values, expected {}",
-            p.len() - 1,
-            p.len()
+            "run 1's parameter slice holds {} values, expected {}",
+            sp.len() - 1,
+            sp.len()
         )),
         "{e}"
     );
-    let e = gpu.set_params(&net, &p, &nm).unwrap_err();
+    let e = gpu.set_params(sp, nm).unwrap_err();
     assert!(e.to_string().contains("expected 3"), "{e}");
-    gpu.set_params_runs(&net, &[p.as_slice(); 3], &[&nm; 3])
-        .unwrap();
+    gpu.set_params_runs(&[sp; 3], &[nm; 3]).unwrap();
     let c = inputs(6, 10, 1, 0, 800);
     let e = gpu.propose_weigh(1, SEED, 0, &c.step(), false).unwrap_err();
     assert!(
@@ -772,14 +783,14 @@ fn maze_stage_runs_reject_bad_input() {
         .unwrap();
     gpu.begin_backward().unwrap();
     gpu.propose_weigh_bwd(&vec![0.1; 60]).unwrap();
-    let e = gpu.read_grads(&net).unwrap_err();
+    let e = gpu.read_grads().unwrap_err();
     assert!(e.to_string().contains("use read_grads_runs"), "{e}");
-    assert_eq!(gpu.read_grads_runs(&net).unwrap().len(), 3);
-    let e = gpu.setup_runs(0, 2, 10).unwrap_err();
+    assert_eq!(gpu.read_grads_runs().unwrap().len(), 3);
+    let e = gpu.setup_runs(&se.layout, 0, 2, 10).unwrap_err();
     assert!(e.to_string().contains("R = 0"), "{e}");
     // each run's gradient slices are partitioned as alone, so three runs of 2^16 + 3
     // particles (alone: a binding's worth of slices on lavapipe) are too many side by side
-    if let Err(e) = gpu.setup_runs(3, 1, (1 << 16) + 3) {
+    if let Err(e) = gpu.setup_runs(&se.layout, 3, 1, (1 << 16) + 3) {
         assert!(e.to_string().contains("use fewer runs side by side"), "{e}");
     }
 }
