@@ -303,7 +303,7 @@ impl MazeGpu {
         let ctx = self.be.ctx.clone();
         let (nse, enc) = (lay.nse(), lay.enc);
         // a run's block is bound as a uniform (lib/maze.wgsl)
-        let ulim = u64::from(ctx.limits.max_uniform_buffer_binding_size);
+        let ulim = ctx.limits.max_uniform_buffer_binding_size;
         if 4 * lay.nsp() as u64 > ulim {
             return Err(GpuError::Usage(format!(
                 "maze stage: a run's {} parameters exceed the adapter's {ulim}-byte uniform \

@@ -271,6 +271,7 @@ impl SeSlice {
     /// The state encoder's gradient `g` as one over all the model's parameters (zero outside
     /// the state encoder).
     pub fn scatter(&self, g: &[f32]) -> Vec<f64> {
+        debug_assert_eq!(g.len(), self.layout.nse(), "one state encoder's gradient");
         let mut out = vec![0.0; self.n_params];
         for (o, &v) in out[self.offset..self.offset + self.layout.nse()]
             .iter_mut()
