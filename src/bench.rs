@@ -637,7 +637,7 @@ pub fn kernel_compiles(
             }
             let params: Vec<f64> = match model {
                 Model::Nf(nf) => nf.init_params(1).iter().map(|&v| v as f64).collect(),
-                Model::Known(_) => vec![],
+                Model::Known(_) | Model::Custom(_) => vec![],
             };
             // one run, then two side by side (the run axis: its own kernels where the model
             // has parameters)

@@ -7,7 +7,7 @@ pub mod propose_weigh;
 pub mod resample;
 
 use crate::filter::{Backend, FilterConfig, FilterError, ForwardOut, Prior, Problem, Result};
-use crate::model::Model;
+use crate::model::{CustomStage, Model};
 use crate::real::Real;
 use crate::rng::Rng;
 use propose_weigh::Dims;
@@ -120,6 +120,13 @@ pub struct CpuBackend<F: Real> {
     n: usize,
     d: usize,
     m: usize,
+    /// Width of the estimate (`Model::est_dim`).
+    fd: usize,
+    /// A custom model's stage for the current pass (`model::custom`), its features scratch
+    /// [B][N][fd] and its RNG step offset.
+    custom: Option<Box<dyn CustomStage<F>>>,
+    feat: Vec<F>,
+    step_off: usize,
     cfg: FilterConfig,
     prior: Option<Prior>,
     rng: Rng,
@@ -224,6 +231,10 @@ impl<F: Real> CpuBackend<F> {
             n: 0,
             d: 0,
             m: 0,
+            fd: 0,
+            custom: None,
+            feat: vec![],
+            step_off: 0,
             cfg: FilterConfig::default(),
             prior: None,
             rng: Rng::new(0),
@@ -410,7 +421,7 @@ impl<F: Real> CpuBackend<F> {
         let cur = cur[0].as_mut().unwrap();
         resample::run(
             &self.rng,
-            t,
+            t - self.step_off,
             self.n,
             self.cfg.kappa,
             self.cfg.alpha,
@@ -437,11 +448,16 @@ impl<F: Real> CpuBackend<F> {
         }
     }
 
-    fn stage_propose(&mut self, t: usize) {
+    fn stage_propose(&mut self, t: usize) -> Result<()> {
         let dims = self.dims();
         let (prev, cur) = self.slots.split_at_mut(t);
         let prev = prev[t - 1].as_ref().expect("previous step present");
         let cur = cur[0].as_mut().expect("resample(t) first");
+        if let Some(st) = self.custom.as_mut() {
+            return st
+                .propose_weigh(&self.rng, t, &prev.x, &cur.anc, &mut cur.x, &mut self.logr)
+                .map_err(|e| FilterError::Backend(format!("step {t}: {e}")));
+        }
         propose_weigh::run(
             self.model.as_ref().unwrap(),
             &self.p,
@@ -454,26 +470,37 @@ impl<F: Real> CpuBackend<F> {
             &mut cur.x,
             &mut self.logr,
         );
+        Ok(())
     }
 
     fn stage_normalise(&mut self, t: usize) {
-        let (b, d) = (self.b, self.d);
+        let (b, fd) = (self.b, self.fd);
         let cur = self.slots[t].as_mut().expect("resample(t) first");
+        // the estimate is the weighted mean of the particles, or of a custom model's features
+        let f = match self.custom.as_ref() {
+            Some(st) => {
+                st.features(&cur.x, &mut self.feat);
+                &self.feat[..]
+            }
+            None => &cur.x[..],
+        };
         normalise::run(
             self.n,
-            d,
+            fd,
             &self.lwt,
             &self.logr,
-            &cur.x,
+            f,
             &mut cur.lw,
             &mut self.logz[(t - 1) * b..t * b],
-            &mut self.xhat[(t - 1) * b * d..t * b * d],
+            &mut self.xhat[(t - 1) * b * fd..t * b * fd],
         );
     }
 
     fn step_forward(&mut self, t: usize) {
         self.stage_resample(t);
-        self.stage_propose(t);
+        // a recomputed step repeats a proposal that ran before, so it cannot fail now
+        self.stage_propose(t)
+            .expect("a recomputed step's proposal ran before");
         self.stage_normalise(t);
     }
 
@@ -512,6 +539,14 @@ impl<F: Real> CpuBackend<F> {
         self.alloc_slot(0);
         let (n, d) = (self.n, self.d);
         let slot = self.slots[0].as_mut().unwrap();
+        if let Some(st) = self.custom.as_ref() {
+            for (k, x) in slot.x.chunks_mut(d).enumerate() {
+                st.init(&self.rng, k / n, k % n, x);
+            }
+            let v = -F::c(n as f64).ln();
+            slot.lw.iter_mut().for_each(|w| *w = v);
+            return Ok(());
+        }
         init_particles::run(
             self.prior.as_ref().unwrap(),
             &self.rng,
@@ -529,8 +564,7 @@ impl<F: Real> CpuBackend<F> {
     }
 
     fn propose_weigh_impl(&mut self, t: usize) -> Result<()> {
-        self.stage_propose(t);
-        Ok(())
+        self.stage_propose(t)
     }
 
     fn normalise_impl(&mut self, t: usize) -> Result<()> {
@@ -721,6 +755,7 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.n = pr.cfg.n;
         self.d = pr.model.d();
         self.m = pr.model.m();
+        self.fd = pr.model.est_dim();
         self.cfg = pr.cfg.clone();
         self.prior = Some(pr.prior.clone());
         self.rng = Rng::new(pr.cfg.seed).with_traj_offset(self.traj0);
@@ -788,7 +823,17 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.flag = vec![0; t * self.b];
         refill(&mut self.logr, bn, F::zero());
         self.logz = vec![F::zero(); t * self.b];
-        self.xhat = vec![F::zero(); t * self.b * self.d];
+        self.xhat = vec![F::zero(); t * self.b * self.fd];
+        self.custom = None;
+        self.step_off = 0;
+        if let Model::Custom(c) = pr.model {
+            let mut st = c.stage::<F>();
+            st.setup(&self.p, &self.obs, self.b, t, self.n)
+                .map_err(FilterError::Input)?;
+            self.custom = Some(st);
+            self.step_off = c.0.step_offset();
+            refill(&mut self.feat, bn * self.fd, F::zero());
+        }
         Ok(())
     }
 
@@ -820,7 +865,7 @@ impl<F: Real> Backend for CpuBackend<F> {
 
     fn read_forward(&mut self) -> Result<ForwardOut> {
         // tape is step-major; the interface is trajectory-major
-        let (b, t, d) = (self.b, self.t_len, self.d);
+        let (b, t, d) = (self.b, self.t_len, self.fd);
         let mut xhat = vec![0.0; b * t * d];
         let mut logz = vec![0.0; b * t];
         for s in 0..t {
@@ -840,6 +885,12 @@ impl<F: Real> Backend for CpuBackend<F> {
 
     fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()> {
         crate::filter::need_tape(self.taped, "a backward pass")?;
+        if self.custom.is_some() {
+            return Err(FilterError::Backend(format!(
+                "the {} model has no backward pass through the driver",
+                self.model().name()
+            )));
+        }
         let (b, t, d, bn) = (self.b, self.t_len, self.d, self.bn());
         self.dxhat = vec![F::zero(); t * b * d];
         self.dlogz = vec![F::zero(); t * b];

@@ -322,6 +322,8 @@ impl<'a> Runs<'a> {
 
 #[derive(Clone, Debug, Default)]
 pub struct ForwardOut {
+    /// Estimates [B][T][Model::est_dim()]: the weighted mean of the particles, or of a custom
+    /// model's features.
     pub xhat: Vec<f64>,
     pub logz: Vec<f64>,
     pub resampled: usize,
@@ -507,7 +509,7 @@ fn forward_pass<B: Backend + ?Sized>(bk: &mut B, p: &Problem) -> Result<ForwardO
 
 /// The first (step, trajectory) whose log Zhat or estimate is not finite, as an error.
 pub fn check_forward(out: &ForwardOut, p: &Problem) -> Result<()> {
-    let d = p.model.d();
+    let d = p.model.est_dim();
     for t in 0..p.t {
         for b in 0..p.b {
             let lz = out.logz[b * p.t + t];
@@ -774,7 +776,7 @@ fn forward_runs_pass<B: Backend + ?Sized>(
         bk.normalise(t)?;
     }
     let out = bk.read_forward()?;
-    let d = runs.model.d();
+    let d = runs.model.est_dim();
     Ok((0..runs.runs.len())
         .map(|r| {
             let o = run_slice(&out, r, runs.b, runs.t, d);

@@ -356,6 +356,12 @@ impl GpuBackend {
         cfg: &FilterConfig,
         runs: &[Run],
     ) -> Result<()> {
+        if let Model::Custom(c) = model {
+            return Err(FilterError::Input(format!(
+                "the GPU path has no stages for the {} model; use the CPU path",
+                c.0.name()
+            )));
+        }
         let (d, m) = (model.d(), model.m());
         let nr = runs.len();
         let b = nr * br;

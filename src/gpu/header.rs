@@ -76,6 +76,7 @@ pub(super) fn model_header(
             }
             (h, "lib/known.wgsl", Vec::new(), String::new())
         }
+        Model::Custom(_) => unreachable!("GpuBackend::setup refuses custom models"),
         Model::Nf(nf) => {
             h.push_str(&super::nfgen::nf_header(nf, grad));
             (

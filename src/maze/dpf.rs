@@ -962,6 +962,74 @@ fn run_filter<F: Real>(
     Ok(out)
 }
 
+/// A block's estimates (x, y, omega) and effective sample sizes per (trajectory, step), no
+/// dropout, through the filter driver and the CPU backend (`filter_model::MazeFilter`).
+pub fn forward_driver<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+) -> Result<(Vec<[f64; 3]>, Vec<f64>), String> {
+    use super::filter_model::{MazeFilter, OBS_LEN};
+    use crate::filter::{FilterConfig, Prior, Problem};
+    let data = blk.data;
+    let (bk, t_len, n) = (blk.trajs.len(), data.t_len, cfg.particles);
+    let mut obs = Vec::with_capacity(bk * t_len * OBS_LEN);
+    for &tr in blk.trajs {
+        for t in 0..t_len {
+            obs.extend(data.image(tr, t).iter().map(|&v| v as f32));
+            obs.extend(data.action(tr, t));
+        }
+    }
+    let model = MazeFilter {
+        net: net.clone(),
+        norm: norm.clone(),
+        maze: data.maze.clone(),
+        clearance: data.options.clearance,
+        loglik_scale: cfg.loglik_scale,
+    }
+    .into_model();
+    let params: Vec<f64> = p.iter().map(|v| v.to64()).collect();
+    let pi = std::f64::consts::PI;
+    let prob = Problem {
+        model: &model,
+        params: &params,
+        obs: &obs,
+        b: bk,
+        t: t_len,
+        cfg: FilterConfig {
+            n,
+            kappa: cfg.kappa,
+            alpha: cfg.alpha,
+            seed: blk.seed,
+            pl_block: cfg.pl_block,
+        },
+        // the box the start particles are drawn in; the model keeps those in the free space
+        prior: Prior::Uniform {
+            lo: vec![0.0, 0.0, -pi],
+            hi: vec![data.maze.width as f64, data.maze.height as f64, pi],
+        },
+    };
+    let mut be = crate::cpu::CpuBackend::<F>::new().inline_stages();
+    use crate::filter::Backend;
+    be.set_traj_offset(blk.traj0);
+    let steps: Vec<usize> = (0..t_len).collect();
+    let (out, clouds) =
+        crate::filter::forward_with_clouds(&mut be, &prob, &steps).map_err(|e| e.to_string())?;
+    let mut xhat = Vec::with_capacity(bk * t_len);
+    let mut ess = Vec::with_capacity(bk * t_len);
+    for b in 0..bk {
+        for t in 0..t_len {
+            let h = &out.xhat[(b * t_len + t) * 4..];
+            xhat.push([h[0], h[1], h[3].atan2(h[2])]);
+            let lw = &clouds.log_weights[(t * bk + b) * n..(t * bk + b + 1) * n];
+            ess.push(1.0 / lw.iter().map(|v| (2.0 * v).exp()).sum::<f64>());
+        }
+    }
+    Ok((xhat, ess))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1192,5 +1260,49 @@ mod tests {
         fc2.unwrap().shape = vec![32, 64];
         let e = SeSlice::of(&transposed).unwrap_err();
         assert!(e.contains("se.fc2.w has shape [32, 64]"), "{e}");
+    }
+
+    /// The driver's forward over the maze model gives the estimates and effective sample
+    /// sizes of `run_block` bit for bit (f32 and f64, a block at a trajectory offset, with
+    /// resampling firing).
+    #[test]
+    fn driver_forward_matches_run_block() {
+        let (net, norm, data, p) = tiny();
+        for &(kappa, scale) in &[(0.5, 1.0), (0.99, 30.0)] {
+            let cfg = DpfConfig {
+                particles: 7,
+                kappa,
+                loglik_scale: scale,
+                dropout: 0.0,
+                ..Default::default()
+            };
+            let trajs = [2usize, 0];
+            let blk = Block {
+                data: &data,
+                trajs: &trajs,
+                mask: None,
+                b_all: 3,
+                n_lab_all: 0,
+                seed: 11,
+                traj0: 1,
+                dropout_seed: None,
+                init_std: None,
+            };
+            let w = LossWeights::default();
+            let p32: Vec<f32> = p.iter().map(|&v| v as f32).collect();
+            let mut ws = Workspace::<f32>::default();
+            let o = run_block(&net, &p32, &norm, &cfg, &blk, &w, None, false, &mut ws).unwrap();
+            let (x, e) = forward_driver(&net, &p32, &norm, &cfg, &blk).unwrap();
+            assert_eq!(o.xhat, x, "f32 estimates, kappa {kappa}");
+            assert_eq!(o.ess, e, "f32 ESS, kappa {kappa}");
+            if kappa > 0.9 {
+                assert!(e.iter().any(|&v| v < kappa * 7.0), "resampling fires");
+            }
+            let mut ws = Workspace::<f64>::default();
+            let o = run_block(&net, &p, &norm, &cfg, &blk, &w, None, false, &mut ws).unwrap();
+            let (x, e) = forward_driver(&net, &p, &norm, &cfg, &blk).unwrap();
+            assert_eq!(o.xhat, x, "f64 estimates, kappa {kappa}");
+            assert_eq!(o.ess, e, "f64 ESS, kappa {kappa}");
+        }
     }
 }

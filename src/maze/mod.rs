@@ -27,6 +27,7 @@
 
 pub mod bench;
 pub mod dpf;
+pub mod filter_model;
 mod geometry;
 pub mod group;
 mod io;

@@ -1,5 +1,6 @@
 //! Models: parameter layout, Gaussian, RealNVP, the NF-DPF, the bootstrap DPF, the known
 //! linear-Gaussian model.
+pub mod custom;
 pub mod gaussian;
 pub mod known_linear;
 pub mod mlp;
@@ -8,6 +9,7 @@ pub mod params;
 pub mod realnvp;
 
 use crate::real::Real;
+pub use custom::{CustomModel, CustomRef, CustomStage};
 pub use known_linear::{KnownLinear, Proposal};
 pub use nf_dpf::{NfDpf, NfDpfSpec, NfScratch};
 pub use params::Layout;
@@ -21,6 +23,9 @@ pub enum Model {
     /// NF-DPF, or the learnable bootstrap DPF when `spec.bootstrap`.
     Nf(NfDpf),
     Known(KnownLinear),
+    /// An application's model (`custom`), on the CPU path; not saved in model files.
+    #[serde(skip)]
+    Custom(CustomRef),
 }
 
 pub type Scratch<F> = NfScratch<F>;
@@ -30,24 +35,35 @@ impl Model {
         match self {
             Model::Nf(m) => m.spec.d,
             Model::Known(k) => k.d,
+            Model::Custom(c) => c.0.d(),
+        }
+    }
+    /// Width of the estimate: d, or a custom model's features.
+    pub fn est_dim(&self) -> usize {
+        match self {
+            Model::Custom(c) => c.0.feat_dim(),
+            _ => self.d(),
         }
     }
     pub fn m(&self) -> usize {
         match self {
             Model::Nf(m) => m.spec.m,
             Model::Known(k) => k.m,
+            Model::Custom(c) => c.0.m(),
         }
     }
     pub fn n_params(&self) -> usize {
         match self {
             Model::Nf(m) => m.layout.len,
             Model::Known(_) => 0,
+            Model::Custom(c) => c.0.layout().len,
         }
     }
     pub fn layout(&self) -> Layout {
         match self {
             Model::Nf(m) => m.layout.clone(),
             Model::Known(_) => Layout::default(),
+            Model::Custom(c) => c.0.layout(),
         }
     }
     pub fn name(&self) -> String {
@@ -55,6 +71,7 @@ impl Model {
             Model::Nf(m) if m.spec.bootstrap => "bootstrap-dpf".into(),
             Model::Nf(_) => "nf-dpf".into(),
             Model::Known(k) => format!("known-linear/{:?}", k.proposal).to_lowercase(),
+            Model::Custom(c) => c.0.name(),
         }
     }
 
@@ -71,6 +88,7 @@ impl Model {
         match self {
             Model::Nf(m) => m.propose_weigh(p, parent, y, eps, x, s),
             Model::Known(k) => k.propose_weigh(parent, y, eps, x),
+            Model::Custom(_) => unreachable!("custom models run through their stage"),
         }
     }
 
@@ -93,6 +111,7 @@ impl Model {
         match self {
             Model::Nf(m) => m.propose_weigh_bwd(p, parent, y, eps, gx, glogr, s, gparent, gp),
             Model::Known(k) => k.propose_weigh_bwd(parent, y, x, gx, glogr, gparent),
+            Model::Custom(_) => unreachable!("custom models run through their stage"),
         }
     }
 
@@ -100,6 +119,7 @@ impl Model {
         match self {
             Model::Nf(m) => m.log_dyn(p, parent, x, s),
             Model::Known(k) => k.log_dyn(parent, x),
+            Model::Custom(_) => unreachable!("custom models run through their stage"),
         }
     }
 
@@ -121,6 +141,7 @@ impl Model {
         match self {
             Model::Nf(m) => m.log_obs(p, x, y, s),
             Model::Known(k) => k.log_obs(x, y),
+            Model::Custom(_) => unreachable!("custom models run through their stage"),
         }
     }
 
