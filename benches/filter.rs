@@ -70,6 +70,7 @@ fn bench(c: &mut Criterion) {
                     w_mse: 0.0,
                     w_elbo: 1.0,
                     w_pl: 0.0,
+                    batch: None,
                 };
                 let id = format!("{choice:?}/{name}/forward+backward");
                 group.bench_with_input(BenchmarkId::new(id, n), &n, |bch, _| {

@@ -56,6 +56,7 @@ fn main() {
         w_mse: 0.0,
         w_elbo: 1.0,
         w_pl: 0.0,
+        batch: None,
     };
     let mut cpu = CpuBackend::<f32>::new();
     let (lc, gc, _) = loss_and_grad(&mut cpu, &p, &spec).unwrap();

@@ -301,6 +301,7 @@ pub fn run(
                         w_mse: 0.0,
                         w_elbo: 1.0,
                         w_pl: 0.0,
+                        batch: None,
                     };
                     let name = bk.name();
                     let err = |e: filter::FilterError| format!("{name} N={n} B={b}: {e}");
@@ -619,6 +620,7 @@ pub fn kernel_compiles(
         w_mse: 1.0,
         w_elbo: 1.0,
         w_pl: 1.0,
+        batch: None,
     };
     for (vname, opts) in &variants {
         let models = [

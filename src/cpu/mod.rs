@@ -126,7 +126,10 @@ pub struct CpuBackend<F: Real> {
     /// [B][N][fd] and its RNG step offset.
     custom: Option<Box<dyn CustomStage<F>>>,
     feat: Vec<F>,
+    dfeat: Vec<F>,
     step_off: usize,
+    /// Whether the custom stage's deferred backward has run for this pass.
+    finished: bool,
     cfg: FilterConfig,
     prior: Option<Prior>,
     rng: Rng,
@@ -138,6 +141,8 @@ pub struct CpuBackend<F: Real> {
     memory_budget: Option<usize>,
     /// Index of this pass's first trajectory in the whole problem (RNG addresses).
     traj0: usize,
+    /// Added to every pass's trajectory offset (`with_traj_base`).
+    traj_base: usize,
     /// At most this many trajectories per pass (the driver groups the rest).
     max_traj: usize,
     /// Whether the next setups keep the tape for a backward pass (`Backend::set_keep_tape`),
@@ -234,13 +239,16 @@ impl<F: Real> CpuBackend<F> {
             fd: 0,
             custom: None,
             feat: vec![],
+            dfeat: vec![],
             step_off: 0,
+            finished: false,
             cfg: FilterConfig::default(),
             prior: None,
             rng: Rng::new(0),
             checkpoint_every: 0,
             memory_budget: None,
             traj0: 0,
+            traj_base: 0,
             max_traj: usize::MAX,
             keep_tape: true,
             grad_window: 0,
@@ -289,6 +297,18 @@ impl<F: Real> CpuBackend<F> {
         } else {
             fp_pool().install(|| f(self))
         }
+    }
+
+    /// Number the trajectories of every pass from `k` in the RNG addresses: a problem that is
+    /// one block of a larger batch draws the noise the block draws there.
+    pub fn with_traj_base(mut self, k: usize) -> Self {
+        self.traj_base = k;
+        self
+    }
+
+    /// A custom model's own loss term of the last backward pass (`CustomStage::model_loss`).
+    pub fn custom_model_loss(&self) -> f64 {
+        self.custom.as_ref().map_or(0.0, |s| s.model_loss())
     }
 
     /// Gradient checkpointing: keep every k-th step (0 or 1: keep all).
@@ -578,6 +598,24 @@ impl<F: Real> CpuBackend<F> {
     fn normalise_bwd_impl(&mut self, t: usize) -> Result<()> {
         self.materialise(t - 1);
         self.materialise(t);
+        if let Some(st) = self.custom.as_ref() {
+            // through the features; a custom model's particles carry no gradient (bootstrap)
+            let (b, fd) = (self.b, self.fd);
+            let slot = self.slots[t].as_ref().unwrap();
+            st.features(&slot.x, &mut self.feat);
+            normalise::bwd(
+                self.n,
+                fd,
+                &slot.lw,
+                &self.feat,
+                &self.dxhat[(t - 1) * b * fd..t * b * fd],
+                &self.dlogz[(t - 1) * b..t * b],
+                &mut self.dfeat,
+                &self.dlw,
+                &mut self.du,
+            );
+            return check_finite(&self.du, self.n, 1, t, "dL/dlog-weight");
+        }
         let (b, d) = (self.b, self.d);
         let slot = self.slots[t].as_ref().unwrap();
         normalise::bwd(
@@ -597,6 +635,11 @@ impl<F: Real> CpuBackend<F> {
 
     fn propose_weigh_bwd_impl(&mut self, t: usize) -> Result<()> {
         self.materialise(t);
+        if let Some(st) = self.custom.as_mut() {
+            return st
+                .propose_weigh_bwd(t, &self.du)
+                .map_err(|e| FilterError::Backend(format!("step {t}: {e}")));
+        }
         let dims = self.dims();
         let prev = self.slots[t - 1].as_ref().unwrap();
         let cur = self.slots[t].as_ref().unwrap();
@@ -673,6 +716,19 @@ impl<F: Real> CpuBackend<F> {
 
     fn loss_pl_impl(&mut self, coef: f64) -> Result<f64> {
         let (t_len, block) = (self.t_len, self.cfg.pl_block);
+        if self.custom.is_some() {
+            // the whole tape at once: the model walks its own blocks
+            for t in 0..=t_len {
+                self.materialise(t);
+            }
+            let xs: Vec<&[F]> = self.slots.iter().map(|s| &s.as_ref().unwrap().x[..]).collect();
+            let lws: Vec<&[F]> = self.slots.iter().map(|s| &s.as_ref().unwrap().lw[..]).collect();
+            let ancs: Vec<&[u32]> = self.slots.iter().map(|s| &s.as_ref().unwrap().anc[..]).collect();
+            let st = self.custom.as_mut().unwrap();
+            return st
+                .loss_pl(coef, block, &xs, &lws, &ancs)
+                .map_err(FilterError::Backend);
+        }
         let nb = loss_pl::n_blocks(t_len, block);
         // one segment of blocks at a time, so checkpointed tapes recompute only what they drop
         // one block at a time in every mode, so the summation order (and the result) does not
@@ -758,7 +814,7 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.fd = pr.model.est_dim();
         self.cfg = pr.cfg.clone();
         self.prior = Some(pr.prior.clone());
-        self.rng = Rng::new(pr.cfg.seed).with_traj_offset(self.traj0);
+        self.rng = Rng::new(pr.cfg.seed).with_traj_offset(self.traj_base + self.traj0);
         let t = self.t_len;
         self.bn()
             .checked_mul(self.d + 2)
@@ -885,22 +941,20 @@ impl<F: Real> Backend for CpuBackend<F> {
 
     fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()> {
         crate::filter::need_tape(self.taped, "a backward pass")?;
-        if self.custom.is_some() {
-            return Err(FilterError::Backend(format!(
-                "the {} model has no backward pass through the driver",
-                self.model().name()
-            )));
-        }
-        let (b, t, d, bn) = (self.b, self.t_len, self.d, self.bn());
-        self.dxhat = vec![F::zero(); t * b * d];
+        let (b, t, d, bn, fd) = (self.b, self.t_len, self.d, self.bn(), self.fd);
+        self.dxhat = vec![F::zero(); t * b * fd];
         self.dlogz = vec![F::zero(); t * b];
         for s in 0..t {
             for bi in 0..b {
                 self.dlogz[s * b + bi] = F::c(dlogz[bi * t + s]);
-                for k in 0..d {
-                    self.dxhat[(s * b + bi) * d + k] = F::c(dxhat[(bi * t + s) * d + k]);
+                for k in 0..fd {
+                    self.dxhat[(s * b + bi) * fd + k] = F::c(dxhat[(bi * t + s) * fd + k]);
                 }
             }
+        }
+        self.finished = false;
+        if self.custom.is_some() {
+            refill(&mut self.dfeat, bn * fd, F::zero());
         }
         // zeroed in place: the last pass's memory, without fresh pages (see `spare`)
         let z = F::zero();
@@ -932,6 +986,10 @@ impl<F: Real> Backend for CpuBackend<F> {
     }
 
     fn read_grads(&mut self) -> Result<Vec<f64>> {
+        if let (Some(st), false) = (self.custom.as_mut(), self.finished) {
+            st.finish(&mut self.grad).map_err(FilterError::Backend)?;
+            self.finished = true;
+        }
         Ok(self.grad.iter().map(|v| v.to64()).collect())
     }
 

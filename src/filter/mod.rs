@@ -359,6 +359,16 @@ pub struct LossSpec<'a> {
     pub w_mse: f64,
     pub w_elbo: f64,
     pub w_pl: f64,
+    /// The problem is a share of a larger batch: the MSE and ELBO divide by the batch's
+    /// counts, so the shares of the batch's problems sum to its losses and gradient.
+    pub batch: Option<BatchShare>,
+}
+
+/// A batch's trajectories and labelled steps in all (`LossSpec::batch`).
+#[derive(Clone, Copy, Debug)]
+pub struct BatchShare {
+    pub b_all: usize,
+    pub n_lab: usize,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -580,10 +590,15 @@ pub fn loss_and_grad<B: Backend + ?Sized>(
     p.validate()?;
     check_labels(p, loss)?;
     bk.set_keep_tape(true);
-    let n_lab = loss
-        .labels
-        .as_ref()
-        .map_or(0, |l| l.mask.iter().filter(|&&m| m).count());
+    let n_lab = loss.batch.map_or_else(
+        || {
+            loss.labels
+                .as_ref()
+                .map_or(0, |l| l.mask.iter().filter(|&&m| m).count())
+        },
+        |s| s.n_lab,
+    );
+    let b_all = loss.batch.map_or(p.b, |s| s.b_all);
     let gs = bk.max_trajectories(p).clamp(1, p.b);
     let mut lv = LossValues::default();
     let mut grad = vec![0.0; p.model.n_params()];
@@ -591,7 +606,8 @@ pub fn loss_and_grad<B: Backend + ?Sized>(
     for g0 in (0..p.b).step_by(gs) {
         let sub = group(p, g0, gs);
         bk.set_traj_offset(g0);
-        let r = group_loss_and_grad(bk, &sub, p.b, g0, loss, n_lab).map_err(|e| shift_traj(e, g0));
+        let r =
+            group_loss_and_grad(bk, &sub, b_all, g0, loss, n_lab).map_err(|e| shift_traj(e, g0));
         bk.set_traj_offset(0);
         let (part, g, out) = r?;
         lv.mse += part.mse;
@@ -646,8 +662,8 @@ fn group_loss_and_grad<B: Backend + ?Sized>(
     n_lab: usize,
 ) -> Result<(LossValues, Vec<f64>, ForwardOut)> {
     let out = forward_pass(bk, sub)?;
-    let (d, t) = (sub.model.d(), sub.t);
-    let mut dxhat = vec![0.0; sub.b * t * d];
+    let (fd, t) = (sub.model.est_dim(), sub.t);
+    let mut dxhat = vec![0.0; sub.b * t * fd];
     let mut dlogz = vec![0.0; sub.b * t];
     let mut lv = seeds(&out, sub, loss, g0, b_all, n_lab, &mut dxhat, &mut dlogz);
     bk.begin_backward(&dxhat, &dlogz)?;
@@ -657,9 +673,14 @@ fn group_loss_and_grad<B: Backend + ?Sized>(
         bk.resample_bwd(s)?;
     }
     if loss.w_pl != 0.0 {
-        // the backend normalises its PL by its own B x T
-        let share = sub.b as f64 / b_all as f64;
-        lv.pl = share * bk.loss_pl(loss.w_pl * share)?;
+        if let Model::Custom(_) = sub.model {
+            // a custom model normalises its PL by its own batch
+            lv.pl = bk.loss_pl(loss.w_pl)?;
+        } else {
+            // the backend normalises its PL by its own B x T
+            let share = sub.b as f64 / b_all as f64;
+            lv.pl = share * bk.loss_pl(loss.w_pl * share)?;
+        }
     }
     let g = bk.read_grads()?;
     Ok((lv, g, out))
@@ -702,7 +723,21 @@ fn seeds(
             states: &lab.states[g0 * t * d..(g0 + p.b) * t * d],
             mask: &lab.mask[g0 * t..(g0 + p.b) * t],
         };
-        lv.mse = mse_part(&out.xhat, &part, d, loss.w_mse, n_lab, dxhat);
+        lv.mse = match p.model {
+            Model::Custom(c) => {
+                let fd = c.0.feat_dim();
+                let mut l = 0.0;
+                if n_lab > 0 {
+                    for (k, _) in part.mask.iter().enumerate().filter(|(_, &m)| m) {
+                        let (f, s) = (k * fd..(k + 1) * fd, k * d..(k + 1) * d);
+                        let (x, st) = (&out.xhat[f.clone()], &part.states[s]);
+                        l += c.0.sup_term(x, st, loss.w_mse, n_lab, &mut dxhat[f]);
+                    }
+                }
+                l
+            }
+            _ => mse_part(&out.xhat, &part, d, loss.w_mse, n_lab, dxhat),
+        };
     }
     let bt = (b_all * t) as f64;
     lv.elbo = -out.logz.iter().sum::<f64>() / bt;

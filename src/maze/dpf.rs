@@ -962,6 +962,86 @@ fn run_filter<F: Real>(
     Ok(out)
 }
 
+/// The block as a problem of the filter driver (`filter_model::MazeFilter`): observations
+/// (raw image, odometry) [B][T][1731], the maze's start box as the prior, the block's labels.
+struct DriverBlock {
+    model: crate::model::Model,
+    params: Vec<f64>,
+    obs: Vec<f32>,
+    states: Vec<f32>,
+    mask: Vec<bool>,
+    cfg: crate::filter::FilterConfig,
+    prior: crate::filter::Prior,
+}
+
+impl DriverBlock {
+    fn new<F: Real>(
+        net: &MazeNet,
+        p: &[F],
+        norm: &MazeNorm,
+        cfg: &DpfConfig,
+        blk: &Block,
+        w: &LossWeights,
+    ) -> DriverBlock {
+        use super::filter_model::{MazeFilter, OBS_LEN};
+        let data = blk.data;
+        let (bk, t_len) = (blk.trajs.len(), data.t_len);
+        let mut obs = Vec::with_capacity(bk * t_len * OBS_LEN);
+        let (mut states, mut mask) = (vec![], vec![]);
+        for &tr in blk.trajs {
+            for t in 0..t_len {
+                obs.extend(data.image(tr, t).iter().map(|&v| v as f32));
+                obs.extend(data.action(tr, t));
+                states.extend(data.state(tr, t));
+                mask.push(blk.mask.is_some_and(|m| m[tr * t_len + t]));
+            }
+        }
+        let model = MazeFilter {
+            net: net.clone(),
+            norm: norm.clone(),
+            maze: data.maze.clone(),
+            clearance: data.options.clearance,
+            loglik_scale: cfg.loglik_scale,
+            dropout: (cfg.dropout, blk.dropout_seed),
+            b_all: blk.b_all,
+            ae_weight: w.ae,
+        }
+        .into_model();
+        let pi = std::f64::consts::PI;
+        DriverBlock {
+            model,
+            params: p.iter().map(|v| v.to64()).collect(),
+            obs,
+            states,
+            mask,
+            cfg: crate::filter::FilterConfig {
+                n: cfg.particles,
+                kappa: cfg.kappa,
+                alpha: cfg.alpha,
+                seed: blk.seed,
+                pl_block: cfg.pl_block,
+            },
+            // the box the start particles are drawn in; the model keeps those in the free space
+            prior: crate::filter::Prior::Uniform {
+                lo: vec![0.0, 0.0, -pi],
+                hi: vec![data.maze.width as f64, data.maze.height as f64, pi],
+            },
+        }
+    }
+
+    fn problem(&self, b: usize, t: usize) -> crate::filter::Problem<'_> {
+        crate::filter::Problem {
+            model: &self.model,
+            params: &self.params,
+            obs: &self.obs,
+            b,
+            t,
+            cfg: self.cfg.clone(),
+            prior: self.prior.clone(),
+        }
+    }
+}
+
 /// A block's estimates (x, y, omega) and effective sample sizes per (trajectory, step), no
 /// dropout, through the filter driver and the CPU backend (`filter_model::MazeFilter`).
 pub fn forward_driver<F: Real>(
@@ -971,52 +1051,18 @@ pub fn forward_driver<F: Real>(
     cfg: &DpfConfig,
     blk: &Block,
 ) -> Result<(Vec<[f64; 3]>, Vec<f64>), String> {
-    use super::filter_model::{MazeFilter, OBS_LEN};
-    use crate::filter::{FilterConfig, Prior, Problem};
-    let data = blk.data;
-    let (bk, t_len, n) = (blk.trajs.len(), data.t_len, cfg.particles);
-    let mut obs = Vec::with_capacity(bk * t_len * OBS_LEN);
-    for &tr in blk.trajs {
-        for t in 0..t_len {
-            obs.extend(data.image(tr, t).iter().map(|&v| v as f32));
-            obs.extend(data.action(tr, t));
-        }
-    }
-    let model = MazeFilter {
-        net: net.clone(),
-        norm: norm.clone(),
-        maze: data.maze.clone(),
-        clearance: data.options.clearance,
-        loglik_scale: cfg.loglik_scale,
-    }
-    .into_model();
-    let params: Vec<f64> = p.iter().map(|v| v.to64()).collect();
-    let pi = std::f64::consts::PI;
-    let prob = Problem {
-        model: &model,
-        params: &params,
-        obs: &obs,
-        b: bk,
-        t: t_len,
-        cfg: FilterConfig {
-            n,
-            kappa: cfg.kappa,
-            alpha: cfg.alpha,
-            seed: blk.seed,
-            pl_block: cfg.pl_block,
-        },
-        // the box the start particles are drawn in; the model keeps those in the free space
-        prior: Prior::Uniform {
-            lo: vec![0.0, 0.0, -pi],
-            hi: vec![data.maze.width as f64, data.maze.height as f64, pi],
-        },
+    let (bk, t_len, n) = (blk.trajs.len(), blk.data.t_len, cfg.particles);
+    let eval = Block {
+        dropout_seed: None,
+        ..*blk
     };
-    let mut be = crate::cpu::CpuBackend::<F>::new().inline_stages();
-    use crate::filter::Backend;
-    be.set_traj_offset(blk.traj0);
+    let db = DriverBlock::new(net, p, norm, cfg, &eval, &LossWeights::default());
+    let mut be = crate::cpu::CpuBackend::<F>::new()
+        .inline_stages()
+        .with_traj_base(blk.traj0);
     let steps: Vec<usize> = (0..t_len).collect();
-    let (out, clouds) =
-        crate::filter::forward_with_clouds(&mut be, &prob, &steps).map_err(|e| e.to_string())?;
+    let (out, clouds) = crate::filter::forward_with_clouds(&mut be, &db.problem(bk, t_len), &steps)
+        .map_err(|e| e.to_string())?;
     let mut xhat = Vec::with_capacity(bk * t_len);
     let mut ess = Vec::with_capacity(bk * t_len);
     for b in 0..bk {
@@ -1028,6 +1074,58 @@ pub fn forward_driver<F: Real>(
         }
     }
     Ok((xhat, ess))
+}
+
+/// A block's losses and the gradient of the weighted loss, through the filter driver and the
+/// CPU backend (`filter_model::MazeFilter`); the supervised loss is the MSE of the estimate.
+pub fn loss_grad_driver<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+    w: &LossWeights,
+) -> Result<(LossParts, Vec<F>), String> {
+    use crate::filter::{BatchShare, Labels, LossSpec};
+    if w.nll_std.is_some() {
+        return Err("the mixture NLL does not run through the driver".into());
+    }
+    let (bk, t_len) = (blk.trajs.len(), blk.data.t_len);
+    let db = DriverBlock::new(net, p, norm, cfg, blk, w);
+    let spec = LossSpec {
+        labels: Some(Labels {
+            states: &db.states,
+            mask: &db.mask,
+        }),
+        w_mse: w.sup,
+        w_elbo: w.elbo,
+        w_pl: w.pl,
+        batch: Some(BatchShare {
+            b_all: blk.b_all,
+            n_lab: blk.n_lab_all,
+        }),
+    };
+    let mut be = crate::cpu::CpuBackend::<F>::new()
+        .inline_stages()
+        .with_traj_base(blk.traj0);
+    let (lv, g, out) = crate::filter::loss_and_grad(&mut be, &db.problem(bk, t_len), &spec)
+        .map_err(|e| e.to_string())?;
+    // the ELBO summed step by step, as `run_block` does
+    let bt_all = (blk.b_all * t_len) as f64;
+    let elbo = -(0..t_len)
+        .map(|t| (0..bk).map(|b| out.logz[b * t_len + t]).sum::<f64>())
+        .sum::<f64>()
+        / bt_all;
+    let pl = if w.pl != 0.0 { lv.pl } else { 0.0 };
+    let ae = be.custom_model_loss();
+    let loss = LossParts {
+        sup: lv.mse,
+        elbo,
+        pl,
+        ae,
+        total: w.sup * lv.mse + w.elbo * elbo + w.pl * pl + w.ae * ae,
+    };
+    Ok((loss, g.iter().map(|&v| F::c(v)).collect()))
 }
 
 #[cfg(test)]
@@ -1303,6 +1401,58 @@ mod tests {
             let (x, e) = forward_driver(&net, &p, &norm, &cfg, &blk).unwrap();
             assert_eq!(o.xhat, x, "f64 estimates, kappa {kappa}");
             assert_eq!(o.ess, e, "f64 ESS, kappa {kappa}");
+        }
+    }
+
+    /// The driver's loss and gradient over the maze model are `run_block`'s bit for bit (f32
+    /// and f64; supervised, ELBO, PL and auto-encoder terms; dropout; resampling firing; a block
+    /// of a larger batch at a trajectory offset).
+    #[test]
+    fn driver_loss_and_gradient_match_run_block() {
+        let (net, norm, data, p) = tiny();
+        let trajs = [2usize, 0];
+        let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
+        let n_lab = trajs
+            .iter()
+            .map(|&i| mask[i * data.t_len..(i + 1) * data.t_len].iter().filter(|&&m| m).count())
+            .sum::<usize>()
+            + 3;
+        let blk = Block {
+            data: &data,
+            trajs: &trajs,
+            mask: Some(&mask),
+            b_all: 3,
+            n_lab_all: n_lab,
+            seed: 5,
+            traj0: 1,
+            dropout_seed: Some(77),
+            init_std: None,
+        };
+        let mut cfg = six_particles();
+        cfg.kappa = 0.99;
+        cfg.loglik_scale = 20.0;
+        let weights = [
+            LossWeights { sup: 1.0, ..Default::default() },
+            LossWeights { sup: 1.0, elbo: 0.3, ae: 0.1, ..Default::default() },
+            LossWeights { sup: 1.0, pl: 0.5, ae: 0.1, ..Default::default() },
+        ];
+        for w in &weights {
+            let p32: Vec<f32> = p.iter().map(|&v| v as f32).collect();
+            let mut g = vec![0f32; p.len()];
+            let mut ws = Workspace::<f32>::default();
+            let o = run_block(&net, &p32, &norm, &cfg, &blk, w, Some(&mut g), false, &mut ws)
+                .unwrap();
+            let (l, gd) = loss_grad_driver(&net, &p32, &norm, &cfg, &blk, w).unwrap();
+            assert_eq!(o.loss, l, "f32 losses, {w:?}");
+            assert!(g == gd, "f32 gradients, {w:?}");
+            assert!(g.iter().any(|&v| v != 0.0));
+            let mut g = vec![0f64; p.len()];
+            let mut ws = Workspace::<f64>::default();
+            let o = run_block(&net, &p, &norm, &cfg, &blk, w, Some(&mut g), false, &mut ws)
+                .unwrap();
+            let (l, gd) = loss_grad_driver(&net, &p, &norm, &cfg, &blk, w).unwrap();
+            assert_eq!(o.loss, l, "f64 losses, {w:?}");
+            assert!(g == gd, "f64 gradients, {w:?}");
         }
     }
 }

@@ -14,7 +14,8 @@
 //! does, so both give the same numbers bit for bit.
 use super::dpf::propose_particle;
 use super::geometry::{wrap_angle, Maze};
-use super::model::{CosHead, MazeNet, MazeNorm, ObsCache, StateCache, FEAT, IMG};
+use super::model::{CosHead, DecCache, MazeNet, MazeNorm, ObsCache, StateCache, ENC, FEAT, IMG};
+use super::sim::{motion_model, MOTION_NOISE_STD};
 use crate::model::{CustomModel, CustomStage, Layout};
 use crate::real::Real;
 use crate::rng::{Rng, STREAM_PRIOR};
@@ -33,6 +34,20 @@ pub struct MazeFilter {
     pub clearance: f32,
     /// `DpfConfig::loglik_scale`.
     pub loglik_scale: f64,
+    /// Dropout on the observation encoder's features: the rate, and the seed of the masks
+    /// (`None`: no dropout, as in evaluation).
+    pub dropout: (f64, Option<u64>),
+    /// Trajectories of the whole batch this pass is a block of (the PL's and the auto-encoder's
+    /// normalisers).
+    pub b_all: usize,
+    /// Weight of the auto-encoder loss (0: not computed).
+    pub ae_weight: f64,
+}
+
+/// An angle difference wrapped to [-pi, pi), in f64.
+fn wrap64(a: f64) -> f64 {
+    use std::f64::consts::PI;
+    (a + PI).rem_euclid(2.0 * PI) - PI
 }
 
 impl MazeFilter {
@@ -60,6 +75,26 @@ impl CustomModel for MazeFilter {
     fn step_offset(&self) -> usize {
         1
     }
+    /// The paper's MSE of the estimate: position in step lengths, heading wrapped.
+    fn sup_term(&self, f: &[f64], st: &[f32], w: f64, n_lab: usize, df: &mut [f64]) -> f64 {
+        let unit = self.norm.step_len as f64;
+        let (c, sn) = (f[2], f[3]);
+        let om = sn.atan2(c);
+        let e = [
+            (f[0] - st[0] as f64) / unit,
+            (f[1] - st[1] as f64) / unit,
+            wrap64(om - st[2] as f64),
+        ];
+        if w != 0.0 {
+            let k = 2.0 * w / n_lab as f64;
+            let r2 = (c * c + sn * sn).max(1e-30);
+            df[0] += k * e[0] / unit;
+            df[1] += k * e[1] / unit;
+            df[2] += k * e[2] * (-sn / r2);
+            df[3] += k * e[2] * (c / r2);
+        }
+        (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / n_lab as f64
+    }
     fn stage_f32(&self) -> Box<dyn CustomStage<f32>> {
         Box::new(Stage::<f32>::new(self))
     }
@@ -76,6 +111,9 @@ struct Stage<F> {
     maze: Maze,
     clearance: f32,
     scale: f64,
+    dropout: (f64, Option<u64>),
+    b_all: usize,
+    ae_weight: f64,
     p: Vec<F>,
     obs: ObsCache<F>,
     st: StateCache<F>,
@@ -84,8 +122,14 @@ struct Stage<F> {
     groups: Vec<usize>,
     /// Odometry per (trajectory, step).
     act: Vec<[f32; 3]>,
-    /// Cosines of every row.
+    /// Cosines, scaled log r and dL/dlog r of every row, and the PL's dL/dlog r (empty
+    /// without PL).
     cos: Vec<F>,
+    logr: Vec<F>,
+    du: Vec<F>,
+    pl: Vec<F>,
+    dec: DecCache<F>,
+    ae: f64,
     b: usize,
     t_len: usize,
     n: usize,
@@ -99,6 +143,9 @@ impl<F: Real> Stage<F> {
             maze: m.maze.clone(),
             clearance: m.clearance,
             scale: m.loglik_scale,
+            dropout: m.dropout,
+            b_all: m.b_all,
+            ae_weight: m.ae_weight,
             p: vec![],
             obs: ObsCache::default(),
             st: StateCache::default(),
@@ -106,6 +153,11 @@ impl<F: Real> Stage<F> {
             groups: vec![],
             act: vec![],
             cos: vec![],
+            logr: vec![],
+            du: vec![],
+            pl: vec![],
+            dec: DecCache::default(),
+            ae: 0.0,
             b: 0,
             t_len: 0,
             n: 0,
@@ -143,14 +195,28 @@ impl<F: Real> CustomStage<F> for Stage<F> {
                 .push([a[0].to64() as f32, a[1].to64() as f32, a[2].to64() as f32]);
         }
         o.mask.clear();
+        o.rate = self.dropout.0;
+        if let (Some(seed), true) = (self.dropout.1, self.dropout.0 > 0.0) {
+            use rand::{Rng as _, SeedableRng};
+            let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            // a value dropped when a 32-bit draw is below rate x 2^32 (one draw, not two)
+            let drop_below = (self.dropout.0 * 4294967296.0).min(4294967295.0) as u32;
+            o.mask
+                .extend((0..o.n * 576).map(|_| r.gen::<u32>() >= drop_below));
+        }
         self.net.encode_obs(p, o);
         self.st.reserve_fused(t_len * b * n);
         self.net.cos_prepare(p, &o.e, b * t_len, &mut self.head);
         self.groups.clear();
         self.groups
             .extend((0..t_len).flat_map(|t| (0..b).map(move |bi| bi * t_len + t)));
-        self.cos.clear();
-        self.cos.resize(t_len * b * n, F::zero());
+        let rows = t_len * b * n;
+        for v in [&mut self.cos, &mut self.logr, &mut self.du] {
+            v.clear();
+            v.resize(rows, F::zero());
+        }
+        self.pl.clear();
+        self.ae = 0.0;
         Ok(())
     }
 
@@ -220,7 +286,117 @@ impl<F: Real> CustomStage<F> for Stage<F> {
             let k = F::c(self.scale);
             logr.iter_mut().for_each(|v| *v *= k);
         }
+        self.logr[r0..r0 + bn].copy_from_slice(logr);
         Ok(())
+    }
+
+    fn propose_weigh_bwd(&mut self, t: usize, du: &[F]) -> Result<(), String> {
+        let bn = self.b * self.n;
+        self.du[(t - 1) * bn..t * bn].copy_from_slice(du);
+        Ok(())
+    }
+
+    fn loss_pl(
+        &mut self,
+        coef: f64,
+        block: usize,
+        x: &[&[F]],
+        lw: &[&[F]],
+        anc: &[&[u32]],
+    ) -> Result<f64, String> {
+        // the driver's step s + 1 is the maze's step s
+        let (b, n, t_len) = (self.b, self.n, self.t_len);
+        let bn = b * n;
+        let pl_scale = -1.0 / (self.b_all * t_len) as f64;
+        self.pl.clear();
+        self.pl.resize(t_len * bn, F::zero());
+        let lb = block.max(1);
+        let inv_var = MOTION_NOISE_STD.map(|s| 1.0 / (s as f64 * s as f64));
+        let log_norm: f64 = MOTION_NOISE_STD
+            .iter()
+            .map(|&s| -(s as f64).ln() - crate::real::HALF_LOG_2PI)
+            .sum();
+        let mut lineage = vec![0usize; lb];
+        let mut pl = 0.0;
+        for bi in 0..b {
+            for s0 in (0..t_len).step_by(lb) {
+                let te = (s0 + lb).min(t_len) - 1;
+                for i in 0..n {
+                    let wte = lw[te + 1][bi * n + i].to64().exp();
+                    if wte == 0.0 {
+                        continue;
+                    }
+                    let mut j = i;
+                    for s in (s0..=te).rev() {
+                        lineage[s - s0] = j;
+                        if s > s0 {
+                            j = anc[s + 1][bi * n + j] as usize;
+                        }
+                    }
+                    let mut score = 0.0;
+                    for s in s0..=te {
+                        let jj = bi * n + lineage[s - s0];
+                        score += self.logr[s * bn + jj].to64();
+                        self.pl[s * bn + jj] += F::c(coef * pl_scale * wte);
+                        if s > s0 {
+                            let jp = bi * n + lineage[s - 1 - s0];
+                            let (xp, xc) = (&x[s][jp * 3..jp * 3 + 3], &x[s + 1][jj * 3..jj * 3 + 3]);
+                            let f = motion_model(
+                                [
+                                    xp[0].to64() as f32,
+                                    xp[1].to64() as f32,
+                                    xp[2].to64() as f32,
+                                ],
+                                self.act[bi * t_len + s],
+                            );
+                            let r = [
+                                xc[0].to64() - f[0] as f64,
+                                xc[1].to64() - f[1] as f64,
+                                wrap64(xc[2].to64() - f[2] as f64),
+                            ];
+                            score += log_norm
+                                - 0.5
+                                    * (r[0] * r[0] * inv_var[0]
+                                        + r[1] * r[1] * inv_var[1]
+                                        + r[2] * r[2] * inv_var[2]);
+                        }
+                    }
+                    pl += wte * score;
+                }
+            }
+        }
+        Ok(pl * pl_scale)
+    }
+
+    fn finish(&mut self, gp: &mut [F]) -> Result<(), String> {
+        let (b, t_len) = (self.b, self.t_len);
+        // dL/dlog r: the PL's part, then the backward's, as `maze::dpf` sums them
+        let mut gl = std::mem::take(&mut self.du);
+        if !self.pl.is_empty() {
+            for (g, &v) in gl.iter_mut().zip(&self.pl) {
+                *g = v + *g;
+            }
+        }
+        if self.scale != 1.0 {
+            let k = F::c(self.scale);
+            gl.iter_mut().for_each(|v| *v *= k);
+        }
+        let mut ge = vec![F::zero(); b * t_len * ENC];
+        let (net, p) = (&self.net, &self.p);
+        if self.ae_weight != 0.0 {
+            let o = &self.obs;
+            let count = self.b_all * t_len * IMG;
+            self.ae = net.ae_loss(p, o.n, &o.e, &o.x, count, self.ae_weight, &mut self.dec, gp, &mut ge);
+        }
+        let (st, hd, e) = (&mut self.st, &mut self.head, &self.obs.e);
+        net.encode_states_cos_bwd(p, st, hd, e, self.n, &self.groups, &self.cos, &gl, &mut ge, gp);
+        net.encode_obs_bwd(p, &mut self.obs, &mut ge, gp);
+        self.du = gl;
+        Ok(())
+    }
+
+    fn model_loss(&self) -> f64 {
+        self.ae
     }
 
     fn features(&self, x: &[F], f: &mut [F]) {

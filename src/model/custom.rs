@@ -26,6 +26,11 @@ pub trait CustomModel: Send + Sync + std::fmt::Debug {
     fn step_offset(&self) -> usize {
         0
     }
+    /// The supervised term of one labelled step: its share of the loss (already divided by
+    /// `n_lab`, the labels in the whole batch) and `w` x its gradient with respect to the
+    /// estimate's features, added into `dfeat`.
+    fn sup_term(&self, feat: &[f64], state: &[f32], w: f64, n_lab: usize, dfeat: &mut [f64])
+        -> f64;
     fn stage_f32(&self) -> Box<dyn CustomStage<f32>>;
     fn stage_f64(&self) -> Box<dyn CustomStage<f64>>;
 }
@@ -51,6 +56,29 @@ pub trait CustomStage<F: Real>: Send {
     ) -> Result<(), String>;
     /// The estimate's features of the particles `x` [rows][d] into `f` [rows][feat_dim].
     fn features(&self, x: &[F], f: &mut [F]);
+
+    // The backward pass. Custom models are bootstrap filters: the particles do not depend on
+    // the parameters, so the gradient flows through the log-weights alone.
+    /// Step t's dL/dlog r [B][N]; the parameters' part may wait for `finish`.
+    fn propose_weigh_bwd(&mut self, t: usize, du: &[F]) -> Result<(), String>;
+    /// The pseudo-likelihood over the pass from the tape (per step 0..=T: particles, log W,
+    /// ancestors), normalised by the model's own batch size, with `coef` x its dL/dlog r kept
+    /// for `finish`.
+    fn loss_pl(
+        &mut self,
+        coef: f64,
+        block: usize,
+        x: &[&[F]],
+        lw: &[&[F]],
+        anc: &[&[u32]],
+    ) -> Result<f64, String>;
+    /// Adds the pass's parameter gradient to `grad`.
+    fn finish(&mut self, grad: &mut [F]) -> Result<(), String>;
+    /// The model's own loss term of the pass (the maze's auto-encoder loss), unweighted; 0
+    /// when none.
+    fn model_loss(&self) -> f64 {
+        0.0
+    }
 }
 
 /// A custom model inside `Model`: shared, compared by identity, never serialised.

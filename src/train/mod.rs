@@ -662,6 +662,7 @@ pub fn train_runs(
                     w_mse: 1.0,
                     w_elbo: st[r].w_elbo,
                     w_pl: st[r].w_pl,
+                    batch: None,
                 })
                 .collect();
             filter::loss_and_grad_runs(bk, &rr, &specs)?

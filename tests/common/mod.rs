@@ -182,6 +182,7 @@ pub fn with_labelled_problem(
         w_mse: 1.0,
         w_elbo: 0.5,
         w_pl: 0.0,
+        batch: None,
     };
     f(&model, &pr, &loss);
 }

@@ -36,6 +36,7 @@ fn grads(bk: &mut CpuBackend<f32>, t: usize, w: (f64, f64, f64)) -> (Vec<f64>, f
         w_mse: w.0,
         w_elbo: w.1,
         w_pl: w.2,
+        batch: None,
     };
     let (lv, g, _) = loss_and_grad(bk, &pr, &spec).unwrap();
     (g, lv.total)

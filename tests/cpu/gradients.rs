@@ -193,6 +193,7 @@ fn check_filter(kappa: f64, alpha: f64, w: (f64, f64, f64), bootstrap: bool) -> 
         w_mse: w.0,
         w_elbo: w.1,
         w_pl: w.2,
+        batch: None,
     };
     let run = |p: &[f64]| {
         let pr = Problem {

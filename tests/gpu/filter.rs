@@ -236,6 +236,7 @@ fn grad_case_with(model: &Model, params: &[f64], label: &str, opts: GpuOptions) 
             w_mse: w[0],
             w_elbo: w[1],
             w_pl: w[2],
+            batch: None,
         };
         let mut cpu = CpuBackend::<f32>::new();
         let (lc, gc, _) = loss_and_grad(&mut cpu, &p, &spec).unwrap();
@@ -401,6 +402,7 @@ fn gpu_nf_default_width_gradient_and_loop_limit() {
         w_mse: 0.0,
         w_elbo: 1.0,
         w_pl: 0.0,
+        batch: None,
     };
     let (_, gc, _) = loss_and_grad(&mut CpuBackend::<f32>::new(), &p, &spec).unwrap();
     let (_, gg, _) = loss_and_grad(&mut gpu, &p, &spec).unwrap();

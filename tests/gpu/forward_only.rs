@@ -39,6 +39,7 @@ fn elbo() -> LossSpec<'static> {
         w_mse: 0.0,
         w_elbo: 1.0,
         w_pl: 0.0,
+        batch: None,
     }
 }
 

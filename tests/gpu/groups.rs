@@ -64,6 +64,7 @@ impl Case {
             w_mse: 1.0,
             w_elbo: 0.3,
             w_pl: 0.2,
+            batch: None,
         }
     }
 }

@@ -101,6 +101,7 @@ fn specs(rd: &[RunData]) -> Vec<LossSpec<'_>> {
             w_mse: r.w[0],
             w_elbo: r.w[1],
             w_pl: r.w[2],
+            batch: None,
         })
         .collect()
 }
