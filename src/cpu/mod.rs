@@ -306,9 +306,10 @@ impl<F: Real> CpuBackend<F> {
         self
     }
 
-    /// A custom model's own loss term of the last backward pass (`CustomStage::model_loss`).
-    pub fn custom_model_loss(&self) -> f64 {
-        self.custom.as_ref().map_or(0.0, |s| s.model_loss())
+    /// A custom model's own loss terms of the last backward pass
+    /// (`CustomStage::model_losses`).
+    pub fn custom_model_losses(&self) -> Vec<f64> {
+        self.custom.as_ref().map_or(vec![], |s| s.model_losses())
     }
 
     /// Gradient checkpointing: keep every k-th step (0 or 1: keep all).
@@ -636,8 +637,9 @@ impl<F: Real> CpuBackend<F> {
     fn propose_weigh_bwd_impl(&mut self, t: usize) -> Result<()> {
         self.materialise(t);
         if let Some(st) = self.custom.as_mut() {
+            let cur = self.slots[t].as_ref().unwrap();
             return st
-                .propose_weigh_bwd(t, &self.du)
+                .propose_weigh_bwd(t, &cur.x, &cur.lw, &mut self.du)
                 .map_err(|e| FilterError::Backend(format!("step {t}: {e}")));
         }
         let dims = self.dims();

@@ -1005,6 +1005,16 @@ impl DriverBlock {
             dropout: (cfg.dropout, blk.dropout_seed),
             b_all: blk.b_all,
             ae_weight: w.ae,
+            nll: w.nll_std.map(|std| super::filter_model::Nll {
+                std,
+                w: w.sup,
+                n_lab: blk.n_lab_all,
+                labels: mask
+                    .iter()
+                    .zip(states.chunks(3))
+                    .map(|(&m, s)| m.then(|| [s[0], s[1], s[2]]))
+                    .collect(),
+            }),
         }
         .into_model();
         let pi = std::f64::consts::PI;
@@ -1087,17 +1097,16 @@ pub fn loss_grad_driver<F: Real>(
     w: &LossWeights,
 ) -> Result<(LossParts, Vec<F>), String> {
     use crate::filter::{BatchShare, Labels, LossSpec};
-    if w.nll_std.is_some() {
-        return Err("the mixture NLL does not run through the driver".into());
-    }
     let (bk, t_len) = (blk.trajs.len(), blk.data.t_len);
     let db = DriverBlock::new(net, p, norm, cfg, blk, w);
+    // the mixture NLL is the model's own term; the MSE the driver's
+    let mse = w.nll_std.is_none();
     let spec = LossSpec {
-        labels: Some(Labels {
+        labels: mse.then(|| Labels {
             states: &db.states,
             mask: &db.mask,
         }),
-        w_mse: w.sup,
+        w_mse: if mse { w.sup } else { 0.0 },
         w_elbo: w.elbo,
         w_pl: w.pl,
         batch: Some(BatchShare {
@@ -1117,13 +1126,14 @@ pub fn loss_grad_driver<F: Real>(
         .sum::<f64>()
         / bt_all;
     let pl = if w.pl != 0.0 { lv.pl } else { 0.0 };
-    let ae = be.custom_model_loss();
+    let own = be.custom_model_losses();
+    let (sup, ae) = (if mse { lv.mse } else { own[0] }, own[1]);
     let loss = LossParts {
-        sup: lv.mse,
+        sup,
         elbo,
         pl,
         ae,
-        total: w.sup * lv.mse + w.elbo * elbo + w.pl * pl + w.ae * ae,
+        total: w.sup * sup + w.elbo * elbo + w.pl * pl + w.ae * ae,
     };
     Ok((loss, g.iter().map(|&v| F::c(v)).collect()))
 }
@@ -1435,6 +1445,12 @@ mod tests {
             LossWeights { sup: 1.0, ..Default::default() },
             LossWeights { sup: 1.0, elbo: 0.3, ae: 0.1, ..Default::default() },
             LossWeights { sup: 1.0, pl: 0.5, ae: 0.1, ..Default::default() },
+            LossWeights {
+                sup: 1.0,
+                elbo: 0.2,
+                nll_std: Some([30.0, 0.4]),
+                ..Default::default()
+            },
         ];
         for w in &weights {
             let p32: Vec<f32> = p.iter().map(|&v| v as f32).collect();

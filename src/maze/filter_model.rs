@@ -42,6 +42,21 @@ pub struct MazeFilter {
     pub b_all: usize,
     /// Weight of the auto-encoder loss (0: not computed).
     pub ae_weight: f64,
+    /// The supervised loss as the particles' Gaussian-mixture NLL at the true poses instead of
+    /// the estimate's MSE (`LossWeights::nll_std`).
+    pub nll: Option<Nll>,
+}
+
+/// The mixture NLL's settings and the block's labels.
+#[derive(Clone, Debug)]
+pub struct Nll {
+    /// Standard deviations (position, heading).
+    pub std: [f64; 2],
+    /// The supervised term's weight and the labelled steps of the whole batch.
+    pub w: f64,
+    pub n_lab: usize,
+    /// The true pose of each labelled (trajectory, step) of the block, [B][T].
+    pub labels: Vec<Option<[f32; 3]>>,
 }
 
 /// An angle difference wrapped to [-pi, pi), in f64.
@@ -114,6 +129,9 @@ struct Stage<F> {
     dropout: (f64, Option<u64>),
     b_all: usize,
     ae_weight: f64,
+    nll: Option<Nll>,
+    /// The NLL's value per (trajectory, step) of the last backward pass.
+    nll_val: Vec<f64>,
     p: Vec<F>,
     obs: ObsCache<F>,
     st: StateCache<F>,
@@ -146,6 +164,8 @@ impl<F: Real> Stage<F> {
             dropout: m.dropout,
             b_all: m.b_all,
             ae_weight: m.ae_weight,
+            nll: m.nll.clone(),
+            nll_val: vec![],
             p: vec![],
             obs: ObsCache::default(),
             st: StateCache::default(),
@@ -217,6 +237,8 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         }
         self.pl.clear();
         self.ae = 0.0;
+        self.nll_val.clear();
+        self.nll_val.resize(b * t_len, 0.0);
         Ok(())
     }
 
@@ -290,9 +312,49 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         Ok(())
     }
 
-    fn propose_weigh_bwd(&mut self, t: usize, du: &[F]) -> Result<(), String> {
-        let bn = self.b * self.n;
-        self.du[(t - 1) * bn..t * bn].copy_from_slice(du);
+    fn propose_weigh_bwd(
+        &mut self,
+        t: usize,
+        x: &[F],
+        lw: &[F],
+        du: &mut [F],
+    ) -> Result<(), String> {
+        let (n, bn, s) = (self.n, self.b * self.n, t - 1);
+        if let Some(nl) = &self.nll {
+            // -log sum_i W_i N(x*; x_i, diag(sp^2, sp^2, sh^2)), heading difference wrapped;
+            // d/du_i of it is W_i - gamma_i
+            let [sp, sh] = nl.std;
+            let c0 = -(2.0 * std::f64::consts::PI * sp * sp).ln()
+                - 0.5 * (2.0 * std::f64::consts::PI * sh * sh).ln();
+            for b in 0..self.b {
+                let Some(st) = nl.labels[b * self.t_len + s] else {
+                    continue;
+                };
+                if nl.n_lab == 0 {
+                    continue;
+                }
+                let (xb, lwb) = (&x[b * n * 3..(b + 1) * n * 3], &lw[b * n..(b + 1) * n]);
+                let a: Vec<f64> = (0..n)
+                    .map(|i| {
+                        let dx = xb[i * 3].to64() - st[0] as f64;
+                        let dy = xb[i * 3 + 1].to64() - st[1] as f64;
+                        let dh = wrap64(xb[i * 3 + 2].to64() - st[2] as f64);
+                        lwb[i].to64() + c0
+                            - 0.5 * ((dx * dx + dy * dy) / (sp * sp) + dh * dh / (sh * sh))
+                    })
+                    .collect();
+                let m = a.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let lse = m + a.iter().map(|v| (v - m).exp()).sum::<f64>().ln();
+                self.nll_val[b * self.t_len + s] = -lse / nl.n_lab as f64;
+                if nl.w != 0.0 {
+                    let k = nl.w / nl.n_lab as f64;
+                    for i in 0..n {
+                        du[b * n + i] += F::c(k * (lwb[i].to64().exp() - (a[i] - lse).exp()));
+                    }
+                }
+            }
+        }
+        self.du[s * bn..(s + 1) * bn].copy_from_slice(du);
         Ok(())
     }
 
@@ -395,8 +457,10 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         Ok(())
     }
 
-    fn model_loss(&self) -> f64 {
-        self.ae
+    fn model_losses(&self) -> Vec<f64> {
+        // the NLL summed trajectory by trajectory, step by step, as `maze::dpf` does
+        let nll = self.nll_val.iter().fold(0.0, |a, &v| if v != 0.0 { a + v } else { a });
+        vec![nll, self.ae]
     }
 
     fn features(&self, x: &[F], f: &mut [F]) {

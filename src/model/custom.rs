@@ -59,8 +59,11 @@ pub trait CustomStage<F: Real>: Send {
 
     // The backward pass. Custom models are bootstrap filters: the particles do not depend on
     // the parameters, so the gradient flows through the log-weights alone.
-    /// Step t's dL/dlog r [B][N]; the parameters' part may wait for `finish`.
-    fn propose_weigh_bwd(&mut self, t: usize, du: &[F]) -> Result<(), String>;
+    /// Step t's dL/dlog r [B][N] (`du`, which the model may add its own per-particle terms of
+    /// step t to, given the step's particles `x` and log W `lw`); the parameters' part may
+    /// wait for `finish`.
+    fn propose_weigh_bwd(&mut self, t: usize, x: &[F], lw: &[F], du: &mut [F])
+        -> Result<(), String>;
     /// The pseudo-likelihood over the pass from the tape (per step 0..=T: particles, log W,
     /// ancestors), normalised by the model's own batch size, with `coef` x its dL/dlog r kept
     /// for `finish`.
@@ -74,10 +77,10 @@ pub trait CustomStage<F: Real>: Send {
     ) -> Result<f64, String>;
     /// Adds the pass's parameter gradient to `grad`.
     fn finish(&mut self, grad: &mut [F]) -> Result<(), String>;
-    /// The model's own loss term of the pass (the maze's auto-encoder loss), unweighted; 0
-    /// when none.
-    fn model_loss(&self) -> f64 {
-        0.0
+    /// The model's own loss terms of the last backward pass, unweighted (the maze's: its
+    /// particle-mixture NLL and its auto-encoder loss); empty when none.
+    fn model_losses(&self) -> Vec<f64> {
+        vec![]
     }
 }
 
