@@ -500,7 +500,7 @@ impl<F: Real> CpuBackend<F> {
         // the estimate is the weighted mean of the particles, or of a custom model's features
         let f = match self.custom.as_ref() {
             Some(st) => {
-                st.features(&cur.x, &mut self.feat);
+                st.features(t, &cur.x, &mut self.feat);
                 &self.feat[..]
             }
             None => &cur.x[..],
@@ -603,7 +603,7 @@ impl<F: Real> CpuBackend<F> {
             // through the features; a custom model's particles carry no gradient (bootstrap)
             let (b, fd) = (self.b, self.fd);
             let slot = self.slots[t].as_ref().unwrap();
-            st.features(&slot.x, &mut self.feat);
+            st.features(t, &slot.x, &mut self.feat);
             normalise::bwd(
                 self.n,
                 fd,
@@ -723,9 +723,21 @@ impl<F: Real> CpuBackend<F> {
             for t in 0..=t_len {
                 self.materialise(t);
             }
-            let xs: Vec<&[F]> = self.slots.iter().map(|s| &s.as_ref().unwrap().x[..]).collect();
-            let lws: Vec<&[F]> = self.slots.iter().map(|s| &s.as_ref().unwrap().lw[..]).collect();
-            let ancs: Vec<&[u32]> = self.slots.iter().map(|s| &s.as_ref().unwrap().anc[..]).collect();
+            let xs: Vec<&[F]> = self
+                .slots
+                .iter()
+                .map(|s| &s.as_ref().unwrap().x[..])
+                .collect();
+            let lws: Vec<&[F]> = self
+                .slots
+                .iter()
+                .map(|s| &s.as_ref().unwrap().lw[..])
+                .collect();
+            let ancs: Vec<&[u32]> = self
+                .slots
+                .iter()
+                .map(|s| &s.as_ref().unwrap().anc[..])
+                .collect();
             let st = self.custom.as_mut().unwrap();
             return st
                 .loss_pl(coef, block, &xs, &lws, &ancs)

@@ -472,6 +472,25 @@ pub fn run_block_on<F: Real>(
     ws: &mut Workspace<F>,
     stage: Option<&mut dyn Stage>,
 ) -> Result<BlockOut, String> {
+    run_block_with(net, p, norm, cfg, blk, w, grad, keep, ws, stage, false)
+}
+
+/// `run_block_on`; `reference`: the CPU path through this module's own filter loop instead
+/// of the driver (the tests' reference).
+#[allow(clippy::too_many_arguments)]
+fn run_block_with<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+    w: &LossWeights,
+    grad: Option<&mut [F]>,
+    keep: bool,
+    ws: &mut Workspace<F>,
+    stage: Option<&mut dyn Stage>,
+    reference: bool,
+) -> Result<BlockOut, String> {
     let data = blk.data;
     let (bk, t_len, n) = (blk.trajs.len(), data.t_len, cfg.particles);
     if n == 0 {
@@ -479,6 +498,9 @@ pub fn run_block_on<F: Real>(
     }
     if bk == 0 || t_len == 0 {
         return Err("a block needs at least one trajectory of at least one step".into());
+    }
+    if stage.is_none() && !reference {
+        return run_block_driver(net, p, norm, cfg, blk, w, grad, keep);
     }
 
     // observation encodings of every (b, t), images ordered b-major
@@ -962,6 +984,34 @@ fn run_filter<F: Real>(
     Ok(out)
 }
 
+/// Runs `f` with a CPU backend for a block whose trajectories start at `traj0` in the random
+/// streams: backends are kept between blocks, so their tapes are not allocated and faulted in
+/// again at every gradient step.
+fn with_backend<F: Real, R>(
+    traj0: usize,
+    f: impl FnOnce(&mut crate::cpu::CpuBackend<F>) -> R,
+) -> R {
+    use crate::cpu::CpuBackend;
+    type Pool = std::sync::Mutex<Vec<Box<dyn std::any::Any + Send>>>;
+    static POOL: std::sync::OnceLock<Pool> = std::sync::OnceLock::new();
+    let pool = POOL.get_or_init(Pool::default);
+    let taken = {
+        let mut p = pool.lock().unwrap();
+        let k = p.iter().position(|b| b.is::<CpuBackend<F>>());
+        k.map(|k| p.swap_remove(k).downcast::<CpuBackend<F>>().unwrap())
+    };
+    let mut be = match taken {
+        Some(b) => Box::new(b.with_traj_base(traj0)),
+        None => Box::new(CpuBackend::<F>::new().inline_stages().with_traj_base(traj0)),
+    };
+    let r = f(&mut be);
+    let mut p = pool.lock().unwrap();
+    if p.len() < 16 {
+        p.push(be);
+    }
+    r
+}
+
 /// The block as a problem of the filter driver (`filter_model::MazeFilter`): observations
 /// (raw image, odometry) [B][T][1731], the maze's start box as the prior, the block's labels.
 struct DriverBlock {
@@ -1015,6 +1065,9 @@ impl DriverBlock {
                     .map(|(&m, s)| m.then(|| [s[0], s[1], s[2]]))
                     .collect(),
             }),
+            start: blk
+                .init_std
+                .map(|sd| (sd, blk.trajs.iter().map(|&tr| data.state(tr, 0)).collect())),
         }
         .into_model();
         let pi = std::f64::consts::PI;
@@ -1052,6 +1105,54 @@ impl DriverBlock {
     }
 }
 
+/// `run_block` on the CPU path: through the filter driver and the CPU backend.
+#[allow(clippy::too_many_arguments)]
+fn run_block_driver<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+    w: &LossWeights,
+    grad: Option<&mut [F]>,
+    keep: bool,
+) -> Result<BlockOut, String> {
+    let mut out = BlockOut::default();
+    let want_grad = grad.is_some();
+    if want_grad || *w != LossWeights::default() {
+        let (loss, g) = loss_grad_driver(net, p, norm, cfg, blk, w)?;
+        out.loss = loss;
+        if let Some(gp) = grad {
+            for (a, v) in gp.iter_mut().zip(g) {
+                *a += v;
+            }
+        }
+    }
+    if !want_grad || keep {
+        let (xhat, ess, clouds) = forward_driver_clouds(net, p, norm, cfg, blk, keep)?;
+        (out.xhat, out.ess) = (xhat, ess);
+        if let Some(c) = clouds {
+            let (bn, n) = (c.b * c.n, c.n);
+            for s in 0..c.steps.len() {
+                out.particles.push(
+                    c.particles[s * bn * 3..(s + 1) * bn * 3]
+                        .chunks(3)
+                        .map(|v| [v[0] as f32, v[1] as f32, v[2] as f32])
+                        .collect(),
+                );
+                out.log_weights.push(
+                    c.log_weights[s * bn..(s + 1) * bn]
+                        .iter()
+                        .map(|&v| v as f32)
+                        .collect(),
+                );
+            }
+            let _ = n;
+        }
+    }
+    Ok(out)
+}
+
 /// A block's estimates (x, y, omega) and effective sample sizes per (trajectory, step), no
 /// dropout, through the filter driver and the CPU backend (`filter_model::MazeFilter`).
 pub fn forward_driver<F: Real>(
@@ -1061,18 +1162,32 @@ pub fn forward_driver<F: Real>(
     cfg: &DpfConfig,
     blk: &Block,
 ) -> Result<(Vec<[f64; 3]>, Vec<f64>), String> {
+    let (x, e, _) = forward_driver_clouds(net, p, norm, cfg, blk, false)?;
+    Ok((x, e))
+}
+
+/// Estimates, ESS and the particle clouds of every step (`keep`) [T][B][N].
+type DriverForward = (Vec<[f64; 3]>, Vec<f64>, Option<crate::filter::Clouds>);
+
+fn forward_driver_clouds<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+    keep: bool,
+) -> Result<DriverForward, String> {
     let (bk, t_len, n) = (blk.trajs.len(), blk.data.t_len, cfg.particles);
     let eval = Block {
         dropout_seed: None,
         ..*blk
     };
     let db = DriverBlock::new(net, p, norm, cfg, &eval, &LossWeights::default());
-    let mut be = crate::cpu::CpuBackend::<F>::new()
-        .inline_stages()
-        .with_traj_base(blk.traj0);
     let steps: Vec<usize> = (0..t_len).collect();
-    let (out, clouds) = crate::filter::forward_with_clouds(&mut be, &db.problem(bk, t_len), &steps)
-        .map_err(|e| e.to_string())?;
+    let (out, clouds) = with_backend(blk.traj0, |be: &mut crate::cpu::CpuBackend<F>| {
+        crate::filter::forward_with_clouds(be, &db.problem(bk, t_len), &steps)
+    })
+    .map_err(|e| e.to_string())?;
     let mut xhat = Vec::with_capacity(bk * t_len);
     let mut ess = Vec::with_capacity(bk * t_len);
     for b in 0..bk {
@@ -1083,7 +1198,7 @@ pub fn forward_driver<F: Real>(
             ess.push(1.0 / lw.iter().map(|v| (2.0 * v).exp()).sum::<f64>());
         }
     }
-    Ok((xhat, ess))
+    Ok((xhat, ess, keep.then_some(clouds)))
 }
 
 /// A block's losses and the gradient of the weighted loss, through the filter driver and the
@@ -1114,11 +1229,11 @@ pub fn loss_grad_driver<F: Real>(
             n_lab: blk.n_lab_all,
         }),
     };
-    let mut be = crate::cpu::CpuBackend::<F>::new()
-        .inline_stages()
-        .with_traj_base(blk.traj0);
-    let (lv, g, out) = crate::filter::loss_and_grad(&mut be, &db.problem(bk, t_len), &spec)
-        .map_err(|e| e.to_string())?;
+    let (r, own) = with_backend(blk.traj0, |be: &mut crate::cpu::CpuBackend<F>| {
+        let r = crate::filter::loss_and_grad(be, &db.problem(bk, t_len), &spec);
+        (r, be.custom_model_losses())
+    });
+    let (lv, g, out) = r.map_err(|e| e.to_string())?;
     // the ELBO summed step by step, as `run_block` does
     let bt_all = (blk.b_all * t_len) as f64;
     let elbo = -(0..t_len)
@@ -1126,7 +1241,6 @@ pub fn loss_grad_driver<F: Real>(
         .sum::<f64>()
         / bt_all;
     let pl = if w.pl != 0.0 { lv.pl } else { 0.0 };
-    let own = be.custom_model_losses();
     let (sup, ae) = (if mse { lv.mse } else { own[0] }, own[1]);
     let loss = LossParts {
         sup,
@@ -1370,6 +1484,21 @@ mod tests {
         assert!(e.contains("se.fc2.w has shape [32, 64]"), "{e}");
     }
 
+    /// The block through this module's own filter loop.
+    #[allow(clippy::too_many_arguments)]
+    fn reference<F: Real>(
+        net: &MazeNet,
+        p: &[F],
+        norm: &MazeNorm,
+        cfg: &DpfConfig,
+        blk: &Block,
+        w: &LossWeights,
+        grad: Option<&mut [F]>,
+        ws: &mut Workspace<F>,
+    ) -> BlockOut {
+        run_block_with(net, p, norm, cfg, blk, w, grad, false, ws, None, true).unwrap()
+    }
+
     /// The driver's forward over the maze model gives the estimates and effective sample
     /// sizes of `run_block` bit for bit (f32 and f64, a block at a trajectory offset, with
     /// resampling firing).
@@ -1399,7 +1528,7 @@ mod tests {
             let w = LossWeights::default();
             let p32: Vec<f32> = p.iter().map(|&v| v as f32).collect();
             let mut ws = Workspace::<f32>::default();
-            let o = run_block(&net, &p32, &norm, &cfg, &blk, &w, None, false, &mut ws).unwrap();
+            let o = reference(&net, &p32, &norm, &cfg, &blk, &w, None, &mut ws);
             let (x, e) = forward_driver(&net, &p32, &norm, &cfg, &blk).unwrap();
             assert_eq!(o.xhat, x, "f32 estimates, kappa {kappa}");
             assert_eq!(o.ess, e, "f32 ESS, kappa {kappa}");
@@ -1407,7 +1536,7 @@ mod tests {
                 assert!(e.iter().any(|&v| v < kappa * 7.0), "resampling fires");
             }
             let mut ws = Workspace::<f64>::default();
-            let o = run_block(&net, &p, &norm, &cfg, &blk, &w, None, false, &mut ws).unwrap();
+            let o = reference(&net, &p, &norm, &cfg, &blk, &w, None, &mut ws);
             let (x, e) = forward_driver(&net, &p, &norm, &cfg, &blk).unwrap();
             assert_eq!(o.xhat, x, "f64 estimates, kappa {kappa}");
             assert_eq!(o.ess, e, "f64 ESS, kappa {kappa}");
@@ -1424,7 +1553,12 @@ mod tests {
         let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
         let n_lab = trajs
             .iter()
-            .map(|&i| mask[i * data.t_len..(i + 1) * data.t_len].iter().filter(|&&m| m).count())
+            .map(|&i| {
+                mask[i * data.t_len..(i + 1) * data.t_len]
+                    .iter()
+                    .filter(|&&m| m)
+                    .count()
+            })
             .sum::<usize>()
             + 3;
         let blk = Block {
@@ -1442,9 +1576,22 @@ mod tests {
         cfg.kappa = 0.99;
         cfg.loglik_scale = 20.0;
         let weights = [
-            LossWeights { sup: 1.0, ..Default::default() },
-            LossWeights { sup: 1.0, elbo: 0.3, ae: 0.1, ..Default::default() },
-            LossWeights { sup: 1.0, pl: 0.5, ae: 0.1, ..Default::default() },
+            LossWeights {
+                sup: 1.0,
+                ..Default::default()
+            },
+            LossWeights {
+                sup: 1.0,
+                elbo: 0.3,
+                ae: 0.1,
+                ..Default::default()
+            },
+            LossWeights {
+                sup: 1.0,
+                pl: 0.5,
+                ae: 0.1,
+                ..Default::default()
+            },
             LossWeights {
                 sup: 1.0,
                 elbo: 0.2,
@@ -1452,20 +1599,23 @@ mod tests {
                 ..Default::default()
             },
         ];
-        for w in &weights {
+        let windowed = Block {
+            init_std: Some([30.0, 30.0, 0.3]),
+            ..blk
+        };
+        for (w, blk) in weights.iter().flat_map(|w| [(w, &blk), (w, &windowed)]) {
+            let blk = *blk;
             let p32: Vec<f32> = p.iter().map(|&v| v as f32).collect();
             let mut g = vec![0f32; p.len()];
             let mut ws = Workspace::<f32>::default();
-            let o = run_block(&net, &p32, &norm, &cfg, &blk, w, Some(&mut g), false, &mut ws)
-                .unwrap();
+            let o = reference(&net, &p32, &norm, &cfg, &blk, w, Some(&mut g), &mut ws);
             let (l, gd) = loss_grad_driver(&net, &p32, &norm, &cfg, &blk, w).unwrap();
             assert_eq!(o.loss, l, "f32 losses, {w:?}");
             assert!(g == gd, "f32 gradients, {w:?}");
             assert!(g.iter().any(|&v| v != 0.0));
             let mut g = vec![0f64; p.len()];
             let mut ws = Workspace::<f64>::default();
-            let o = run_block(&net, &p, &norm, &cfg, &blk, w, Some(&mut g), false, &mut ws)
-                .unwrap();
+            let o = reference(&net, &p, &norm, &cfg, &blk, w, Some(&mut g), &mut ws);
             let (l, gd) = loss_grad_driver(&net, &p, &norm, &cfg, &blk, w).unwrap();
             assert_eq!(o.loss, l, "f64 losses, {w:?}");
             assert!(g == gd, "f64 gradients, {w:?}");

@@ -45,6 +45,10 @@ pub struct MazeFilter {
     /// The supervised loss as the particles' Gaussian-mixture NLL at the true poses instead of
     /// the estimate's MSE (`LossWeights::nll_std`).
     pub nll: Option<Nll>,
+    /// Start particles around each trajectory's true first pose [B] with these standard
+    /// deviations (x, y, heading), for training on subsequences; `None`: uniform over the free
+    /// space (global localisation).
+    pub start: Option<([f32; 3], Vec<[f32; 3]>)>,
 }
 
 /// The mixture NLL's settings and the block's labels.
@@ -120,7 +124,7 @@ impl CustomModel for MazeFilter {
 
 /// One pass: the encodings of every observation, the fused head prepared for them, and the
 /// state encoder's activations of every step's particles.
-struct Stage<F> {
+struct Stage<F: Real> {
     net: MazeNet,
     norm: MazeNorm,
     maze: Maze,
@@ -130,6 +134,7 @@ struct Stage<F> {
     b_all: usize,
     ae_weight: f64,
     nll: Option<Nll>,
+    start: Option<([f32; 3], Vec<[f32; 3]>)>,
     /// The NLL's value per (trajectory, step) of the last backward pass.
     nll_val: Vec<f64>,
     p: Vec<F>,
@@ -146,6 +151,8 @@ struct Stage<F> {
     logr: Vec<F>,
     du: Vec<F>,
     pl: Vec<F>,
+    /// cos and sin of every row's heading.
+    cs: Vec<F>,
     dec: DecCache<F>,
     ae: f64,
     b: usize,
@@ -153,8 +160,63 @@ struct Stage<F> {
     n: usize,
 }
 
+/// A stage's large buffers, kept between passes so that they are not allocated and faulted
+/// in again at every block (one block's state-encoder activations are some 20 MB).
+#[derive(Default)]
+struct Bufs<F> {
+    obs: ObsCache<F>,
+    st: StateCache<F>,
+    head: CosHead<F>,
+    dec: DecCache<F>,
+    groups: Vec<usize>,
+    cos: Vec<F>,
+    logr: Vec<F>,
+    du: Vec<F>,
+    pl: Vec<F>,
+    cs: Vec<F>,
+}
+
+type Pool = std::sync::Mutex<Vec<Box<dyn std::any::Any + Send>>>;
+
+fn pool() -> &'static Pool {
+    static POOL: std::sync::OnceLock<Pool> = std::sync::OnceLock::new();
+    POOL.get_or_init(Pool::default)
+}
+
+/// Buffers of scalar F from the pool (new ones when none is free).
+fn take_bufs<F: Real>() -> Bufs<F> {
+    let mut p = pool().lock().unwrap();
+    match p.iter().position(|b| b.is::<Bufs<F>>()) {
+        Some(k) => *p.swap_remove(k).downcast::<Bufs<F>>().unwrap(),
+        None => Bufs::default(),
+    }
+}
+
+impl<F: Real> Drop for Stage<F> {
+    fn drop(&mut self) {
+        let b = Bufs {
+            obs: std::mem::take(&mut self.obs),
+            st: std::mem::take(&mut self.st),
+            head: std::mem::take(&mut self.head),
+            dec: std::mem::take(&mut self.dec),
+            groups: std::mem::take(&mut self.groups),
+            cos: std::mem::take(&mut self.cos),
+            logr: std::mem::take(&mut self.logr),
+            du: std::mem::take(&mut self.du),
+            pl: std::mem::take(&mut self.pl),
+            cs: std::mem::take(&mut self.cs),
+        };
+        let mut p = pool().lock().unwrap();
+        // as many as blocks run at once, in practice; a bound keeps a burst from pinning memory
+        if p.len() < 16 {
+            p.push(Box::new(b));
+        }
+    }
+}
+
 impl<F: Real> Stage<F> {
     fn new(m: &MazeFilter) -> Self {
+        let b = take_bufs::<F>();
         Stage {
             net: m.net.clone(),
             norm: m.norm.clone(),
@@ -165,18 +227,20 @@ impl<F: Real> Stage<F> {
             b_all: m.b_all,
             ae_weight: m.ae_weight,
             nll: m.nll.clone(),
+            start: m.start.clone(),
             nll_val: vec![],
             p: vec![],
-            obs: ObsCache::default(),
-            st: StateCache::default(),
-            head: CosHead::default(),
-            groups: vec![],
+            obs: b.obs,
+            st: b.st,
+            head: b.head,
+            groups: b.groups,
             act: vec![],
-            cos: vec![],
-            logr: vec![],
-            du: vec![],
-            pl: vec![],
-            dec: DecCache::default(),
+            cos: b.cos,
+            logr: b.logr,
+            du: b.du,
+            pl: b.pl,
+            cs: b.cs,
+            dec: b.dec,
             ae: 0.0,
             b: 0,
             t_len: 0,
@@ -206,10 +270,13 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         o.n = b * t_len;
         crate::nn::ensure(&mut o.x, o.n * IMG);
         self.act.clear();
+        let nm = &self.norm;
         for (k, y) in obs.chunks(OBS_LEN).enumerate() {
-            // the pixel values are integers, so this is `MazeNorm::image` of the u8 image
-            let img: Vec<u8> = y[..IMG].iter().map(|v| v.to64() as u8).collect();
-            self.norm.image(&img, &mut o.x[k * IMG..(k + 1) * IMG]);
+            // `MazeNorm::image` of the u8 image: the values are its integers
+            let out = &mut o.x[k * IMG..(k + 1) * IMG];
+            for (i, (o, v)) in out.iter_mut().zip(&y[..IMG]).enumerate() {
+                *o = F::f((v.to64() as f32 - nm.pix_mean[i]) / nm.chan_std[i % 3]);
+            }
             let a = &y[IMG..];
             self.act
                 .push([a[0].to64() as f32, a[1].to64() as f32, a[2].to64() as f32]);
@@ -235,6 +302,8 @@ impl<F: Real> CustomStage<F> for Stage<F> {
             v.clear();
             v.resize(rows, F::zero());
         }
+        self.cs.clear();
+        self.cs.resize(rows * 2, F::zero());
         self.pl.clear();
         self.ae = 0.0;
         self.nll_val.clear();
@@ -243,6 +312,19 @@ impl<F: Real> CustomStage<F> for Stage<F> {
     }
 
     fn init(&self, rng: &Rng, b: usize, i: usize, x: &mut [F]) {
+        if let Some((sd, starts)) = &self.start {
+            let (s0, mut z) = (starts[b], [0f32; 3]);
+            rng.normals(STREAM_PRIOR, 1, b as u32, i as u32, &mut z);
+            let x0 = [
+                s0[0] + sd[0] * z[0],
+                s0[1] + sd[1] * z[1],
+                wrap_angle(s0[2] + sd[2] * z[2]),
+            ];
+            for k in 0..3 {
+                x[k] = F::f(x0[k]);
+            }
+            return;
+        }
         let m = &self.maze;
         let mut x0 = [m.width / 2.0, m.height / 2.0, 0.0];
         // rejection on addressable draws, so a particle's start does not depend on the others
@@ -297,8 +379,10 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         let r0 = s * bn;
         for r in 0..bn {
             let xr = &x[r * 3..r * 3 + 3];
+            let (c, sn) = (xr[2].cos(), xr[2].sin());
+            (self.cs[(r0 + r) * 2], self.cs[(r0 + r) * 2 + 1]) = (c, sn);
             let f = &mut self.st.f[(r0 + r) * FEAT..(r0 + r + 1) * FEAT];
-            self.norm.features_with(xr, xr[2].cos(), xr[2].sin(), f);
+            self.norm.features_with(xr, c, sn, f);
         }
         let groups = &self.groups[s * b..(s + 1) * b];
         let cos = &mut self.cos[r0..r0 + bn];
@@ -402,7 +486,8 @@ impl<F: Real> CustomStage<F> for Stage<F> {
                         self.pl[s * bn + jj] += F::c(coef * pl_scale * wte);
                         if s > s0 {
                             let jp = bi * n + lineage[s - 1 - s0];
-                            let (xp, xc) = (&x[s][jp * 3..jp * 3 + 3], &x[s + 1][jj * 3..jj * 3 + 3]);
+                            let (xp, xc) =
+                                (&x[s][jp * 3..jp * 3 + 3], &x[s + 1][jj * 3..jj * 3 + 3]);
                             let f = motion_model(
                                 [
                                     xp[0].to64() as f32,
@@ -448,10 +533,31 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         if self.ae_weight != 0.0 {
             let o = &self.obs;
             let count = self.b_all * t_len * IMG;
-            self.ae = net.ae_loss(p, o.n, &o.e, &o.x, count, self.ae_weight, &mut self.dec, gp, &mut ge);
+            self.ae = net.ae_loss(
+                p,
+                o.n,
+                &o.e,
+                &o.x,
+                count,
+                self.ae_weight,
+                &mut self.dec,
+                gp,
+                &mut ge,
+            );
         }
         let (st, hd, e) = (&mut self.st, &mut self.head, &self.obs.e);
-        net.encode_states_cos_bwd(p, st, hd, e, self.n, &self.groups, &self.cos, &gl, &mut ge, gp);
+        net.encode_states_cos_bwd(
+            p,
+            st,
+            hd,
+            e,
+            self.n,
+            &self.groups,
+            &self.cos,
+            &gl,
+            &mut ge,
+            gp,
+        );
         net.encode_obs_bwd(p, &mut self.obs, &mut ge, gp);
         self.du = gl;
         Ok(())
@@ -459,16 +565,22 @@ impl<F: Real> CustomStage<F> for Stage<F> {
 
     fn model_losses(&self) -> Vec<f64> {
         // the NLL summed trajectory by trajectory, step by step, as `maze::dpf` does
-        let nll = self.nll_val.iter().fold(0.0, |a, &v| if v != 0.0 { a + v } else { a });
+        let nll = self
+            .nll_val
+            .iter()
+            .fold(0.0, |a, &v| if v != 0.0 { a + v } else { a });
         vec![nll, self.ae]
     }
 
-    fn features(&self, x: &[F], f: &mut [F]) {
-        for (xr, fr) in x.chunks(3).zip(f.chunks_mut(4)) {
+    fn features(&self, t: usize, x: &[F], f: &mut [F]) {
+        // (x, y) and the cosine and sine the proposal computed for the state features
+        let bn = self.b * self.n;
+        let cs = &self.cs[(t - 1) * bn * 2..t * bn * 2];
+        for ((xr, fr), c) in x.chunks(3).zip(f.chunks_mut(4)).zip(cs.chunks(2)) {
             fr[0] = xr[0];
             fr[1] = xr[1];
-            fr[2] = xr[2].cos();
-            fr[3] = xr[2].sin();
+            fr[2] = c[0];
+            fr[3] = c[1];
         }
     }
 }

@@ -54,16 +54,22 @@ pub trait CustomStage<F: Real>: Send {
         x: &mut [F],
         logr: &mut [F],
     ) -> Result<(), String>;
-    /// The estimate's features of the particles `x` [rows][d] into `f` [rows][feat_dim].
-    fn features(&self, x: &[F], f: &mut [F]);
+    /// The estimate's features of step t's particles `x` [B][N][d] into `f` [B][N][feat_dim]
+    /// (a model may keep them from its proposal).
+    fn features(&self, t: usize, x: &[F], f: &mut [F]);
 
     // The backward pass. Custom models are bootstrap filters: the particles do not depend on
     // the parameters, so the gradient flows through the log-weights alone.
     /// Step t's dL/dlog r [B][N] (`du`, which the model may add its own per-particle terms of
     /// step t to, given the step's particles `x` and log W `lw`); the parameters' part may
     /// wait for `finish`.
-    fn propose_weigh_bwd(&mut self, t: usize, x: &[F], lw: &[F], du: &mut [F])
-        -> Result<(), String>;
+    fn propose_weigh_bwd(
+        &mut self,
+        t: usize,
+        x: &[F],
+        lw: &[F],
+        du: &mut [F],
+    ) -> Result<(), String>;
     /// The pseudo-likelihood over the pass from the tape (per step 0..=T: particles, log W,
     /// ancestors), normalised by the model's own batch size, with `coef` x its dL/dlog r kept
     /// for `finish`.
