@@ -440,11 +440,18 @@ impl<F: Real> CpuBackend<F> {
         let (prev, cur) = self.slots.split_at_mut(t);
         let prev = prev[t - 1].as_ref().expect("previous step present");
         let cur = cur[0].as_mut().unwrap();
+        // a model that weighs its first observation at the start particles resamples only
+        // after it (`CustomModel::step_offset`)
+        let kappa = if t <= self.step_off {
+            0.0
+        } else {
+            self.cfg.kappa
+        };
         resample::run(
             &self.rng,
             t - self.step_off,
             self.n,
-            self.cfg.kappa,
+            kappa,
             self.cfg.alpha,
             &prev.lw,
             &mut cur.anc,

@@ -1118,39 +1118,60 @@ fn run_block_driver<F: Real>(
     keep: bool,
 ) -> Result<BlockOut, String> {
     let mut out = BlockOut::default();
-    let want_grad = grad.is_some();
-    if want_grad || *w != LossWeights::default() {
-        let (loss, g) = loss_grad_driver(net, p, norm, cfg, blk, w)?;
-        out.loss = loss;
+    let clouds = if grad.is_some() || *w != LossWeights::default() {
+        let (loss, g, xhat, ess, clouds) = loss_grad_driver_keep(net, p, norm, cfg, blk, w, keep)?;
+        (out.loss, out.xhat, out.ess) = (loss, xhat, ess);
         if let Some(gp) = grad {
             for (a, v) in gp.iter_mut().zip(g) {
                 *a += v;
             }
         }
-    }
-    if !want_grad || keep {
+        clouds
+    } else {
         let (xhat, ess, clouds) = forward_driver_clouds(net, p, norm, cfg, blk, keep)?;
         (out.xhat, out.ess) = (xhat, ess);
-        if let Some(c) = clouds {
-            let (bn, n) = (c.b * c.n, c.n);
-            for s in 0..c.steps.len() {
-                out.particles.push(
-                    c.particles[s * bn * 3..(s + 1) * bn * 3]
-                        .chunks(3)
-                        .map(|v| [v[0] as f32, v[1] as f32, v[2] as f32])
-                        .collect(),
-                );
-                out.log_weights.push(
-                    c.log_weights[s * bn..(s + 1) * bn]
-                        .iter()
-                        .map(|&v| v as f32)
-                        .collect(),
-                );
-            }
-            let _ = n;
+        clouds
+    };
+    if let Some(c) = clouds {
+        let bn = c.b * c.n;
+        for s in 0..c.steps.len() {
+            out.particles.push(
+                c.particles[s * bn * 3..(s + 1) * bn * 3]
+                    .chunks(3)
+                    .map(|v| [v[0] as f32, v[1] as f32, v[2] as f32])
+                    .collect(),
+            );
+            out.log_weights.push(
+                c.log_weights[s * bn..(s + 1) * bn]
+                    .iter()
+                    .map(|&v| v as f32)
+                    .collect(),
+            );
         }
     }
     Ok(out)
+}
+
+/// Poses (x, y, omega) from the estimates' features and the effective sample size
+/// 1 / sum W^2 per (trajectory, step), trajectory-major.
+fn estimates(
+    out: &crate::filter::ForwardOut,
+    c: &crate::filter::Clouds,
+    bk: usize,
+    t_len: usize,
+) -> (Vec<[f64; 3]>, Vec<f64>) {
+    let n = c.n;
+    let mut xhat = Vec::with_capacity(bk * t_len);
+    let mut ess = Vec::with_capacity(bk * t_len);
+    for b in 0..bk {
+        for t in 0..t_len {
+            let h = &out.xhat[(b * t_len + t) * 4..];
+            xhat.push([h[0], h[1], h[3].atan2(h[2])]);
+            let lw = &c.log_weights[(t * bk + b) * n..(t * bk + b + 1) * n];
+            ess.push(1.0 / lw.iter().map(|v| (2.0 * v).exp()).sum::<f64>());
+        }
+    }
+    (xhat, ess)
 }
 
 /// A block's estimates (x, y, omega) and effective sample sizes per (trajectory, step), no
@@ -1177,7 +1198,7 @@ fn forward_driver_clouds<F: Real>(
     blk: &Block,
     keep: bool,
 ) -> Result<DriverForward, String> {
-    let (bk, t_len, n) = (blk.trajs.len(), blk.data.t_len, cfg.particles);
+    let (bk, t_len) = (blk.trajs.len(), blk.data.t_len);
     let eval = Block {
         dropout_seed: None,
         ..*blk
@@ -1188,16 +1209,7 @@ fn forward_driver_clouds<F: Real>(
         crate::filter::forward_with_clouds(be, &db.problem(bk, t_len), &steps)
     })
     .map_err(|e| e.to_string())?;
-    let mut xhat = Vec::with_capacity(bk * t_len);
-    let mut ess = Vec::with_capacity(bk * t_len);
-    for b in 0..bk {
-        for t in 0..t_len {
-            let h = &out.xhat[(b * t_len + t) * 4..];
-            xhat.push([h[0], h[1], h[3].atan2(h[2])]);
-            let lw = &clouds.log_weights[(t * bk + b) * n..(t * bk + b + 1) * n];
-            ess.push(1.0 / lw.iter().map(|v| (2.0 * v).exp()).sum::<f64>());
-        }
-    }
+    let (xhat, ess) = estimates(&out, &clouds, bk, t_len);
     Ok((xhat, ess, keep.then_some(clouds)))
 }
 
@@ -1211,6 +1223,28 @@ pub fn loss_grad_driver<F: Real>(
     blk: &Block,
     w: &LossWeights,
 ) -> Result<(LossParts, Vec<F>), String> {
+    let (l, g, ..) = loss_grad_driver_keep(net, p, norm, cfg, blk, w, false)?;
+    Ok((l, g))
+}
+
+/// `loss_grad_driver`, and the pass's particle clouds of every step when `keep`.
+type DriverGrad<F> = (
+    LossParts,
+    Vec<F>,
+    Vec<[f64; 3]>,
+    Vec<f64>,
+    Option<crate::filter::Clouds>,
+);
+
+fn loss_grad_driver_keep<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+    w: &LossWeights,
+    keep: bool,
+) -> Result<DriverGrad<F>, String> {
     use crate::filter::{BatchShare, Labels, LossSpec};
     let (bk, t_len) = (blk.trajs.len(), blk.data.t_len);
     let db = DriverBlock::new(net, p, norm, cfg, blk, w);
@@ -1229,9 +1263,27 @@ pub fn loss_grad_driver<F: Real>(
             n_lab: blk.n_lab_all,
         }),
     };
-    let (r, own) = with_backend(blk.traj0, |be: &mut crate::cpu::CpuBackend<F>| {
+    let n = cfg.particles;
+    let (r, own, clouds) = with_backend(blk.traj0, |be: &mut crate::cpu::CpuBackend<F>| {
+        use crate::filter::Backend;
         let r = crate::filter::loss_and_grad(be, &db.problem(bk, t_len), &spec);
-        (r, be.custom_model_losses())
+        // the whole tape is still there (no checkpointing): the pass's own clouds
+        let clouds = r.is_ok().then(|| {
+            let mut c = crate::filter::Clouds {
+                steps: (0..t_len).collect(),
+                b: bk,
+                n,
+                d: 3,
+                ..Default::default()
+            };
+            for t in 1..=t_len {
+                let (x, lw) = be.read_particles(t).expect("the tape holds every step");
+                c.particles.extend(x);
+                c.log_weights.extend(lw);
+            }
+            c
+        });
+        (r, be.custom_model_losses(), clouds)
     });
     let (lv, g, out) = r.map_err(|e| e.to_string())?;
     // the ELBO summed step by step, as `run_block` does
@@ -1249,7 +1301,10 @@ pub fn loss_grad_driver<F: Real>(
         ae,
         total: w.sup * sup + w.elbo * elbo + w.pl * pl + w.ae * ae,
     };
-    Ok((loss, g.iter().map(|&v| F::c(v)).collect()))
+    let c = clouds.expect("a finished pass");
+    let (xhat, ess) = estimates(&out, &c, bk, t_len);
+    let g = g.iter().map(|&v| F::c(v)).collect();
+    Ok((loss, g, xhat, ess, keep.then_some(c)))
 }
 
 #[cfg(test)]
@@ -1505,7 +1560,7 @@ mod tests {
     #[test]
     fn driver_forward_matches_run_block() {
         let (net, norm, data, p) = tiny();
-        for &(kappa, scale) in &[(0.5, 1.0), (0.99, 30.0)] {
+        for &(kappa, scale) in &[(0.5, 1.0), (0.99, 30.0), (1.0, 3.0)] {
             let cfg = DpfConfig {
                 particles: 7,
                 kappa,
@@ -1532,7 +1587,7 @@ mod tests {
             let (x, e) = forward_driver(&net, &p32, &norm, &cfg, &blk).unwrap();
             assert_eq!(o.xhat, x, "f32 estimates, kappa {kappa}");
             assert_eq!(o.ess, e, "f32 ESS, kappa {kappa}");
-            if kappa > 0.9 {
+            if (0.9..1.0).contains(&kappa) {
                 assert!(e.iter().any(|&v| v < kappa * 7.0), "resampling fires");
             }
             let mut ws = Workspace::<f64>::default();
