@@ -301,6 +301,7 @@ pub fn run(
                         w_mse: 0.0,
                         w_elbo: 1.0,
                         w_pl: 0.0,
+                        batch: None,
                     };
                     let name = bk.name();
                     let err = |e: filter::FilterError| format!("{name} N={n} B={b}: {e}");
@@ -619,6 +620,7 @@ pub fn kernel_compiles(
         w_mse: 1.0,
         w_elbo: 1.0,
         w_pl: 1.0,
+        batch: None,
     };
     for (vname, opts) in &variants {
         let models = [
@@ -637,7 +639,7 @@ pub fn kernel_compiles(
             }
             let params: Vec<f64> = match model {
                 Model::Nf(nf) => nf.init_params(1).iter().map(|&v| v as f64).collect(),
-                Model::Known(_) => vec![],
+                Model::Known(_) | Model::Custom(_) => vec![],
             };
             // one run, then two side by side (the run axis: its own kernels where the model
             // has parameters)

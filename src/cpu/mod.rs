@@ -7,7 +7,7 @@ pub mod propose_weigh;
 pub mod resample;
 
 use crate::filter::{Backend, FilterConfig, FilterError, ForwardOut, Prior, Problem, Result};
-use crate::model::Model;
+use crate::model::{CustomStage, Model};
 use crate::real::Real;
 use crate::rng::Rng;
 use propose_weigh::Dims;
@@ -120,6 +120,16 @@ pub struct CpuBackend<F: Real> {
     n: usize,
     d: usize,
     m: usize,
+    /// Width of the estimate (`Model::est_dim`).
+    fd: usize,
+    /// A custom model's stage for the current pass (`model::custom`), its features scratch
+    /// [B][N][fd] and its RNG step offset.
+    custom: Option<Box<dyn CustomStage<F>>>,
+    feat: Vec<F>,
+    dfeat: Vec<F>,
+    step_off: usize,
+    /// Whether the custom stage's deferred backward has run for this pass.
+    finished: bool,
     cfg: FilterConfig,
     prior: Option<Prior>,
     rng: Rng,
@@ -131,6 +141,8 @@ pub struct CpuBackend<F: Real> {
     memory_budget: Option<usize>,
     /// Index of this pass's first trajectory in the whole problem (RNG addresses).
     traj0: usize,
+    /// Added to every pass's trajectory offset (`with_traj_base`).
+    traj_base: usize,
     /// At most this many trajectories per pass (the driver groups the rest).
     max_traj: usize,
     /// Whether the next setups keep the tape for a backward pass (`Backend::set_keep_tape`),
@@ -224,12 +236,19 @@ impl<F: Real> CpuBackend<F> {
             n: 0,
             d: 0,
             m: 0,
+            fd: 0,
+            custom: None,
+            feat: vec![],
+            dfeat: vec![],
+            step_off: 0,
+            finished: false,
             cfg: FilterConfig::default(),
             prior: None,
             rng: Rng::new(0),
             checkpoint_every: 0,
             memory_budget: None,
             traj0: 0,
+            traj_base: 0,
             max_traj: usize::MAX,
             keep_tape: true,
             grad_window: 0,
@@ -278,6 +297,19 @@ impl<F: Real> CpuBackend<F> {
         } else {
             fp_pool().install(|| f(self))
         }
+    }
+
+    /// Number the trajectories of every pass from `k` in the RNG addresses: a problem that is
+    /// one block of a larger batch draws the noise the block draws there.
+    pub fn with_traj_base(mut self, k: usize) -> Self {
+        self.traj_base = k;
+        self
+    }
+
+    /// A custom model's own loss terms of the last backward pass
+    /// (`CustomStage::model_losses`).
+    pub fn custom_model_losses(&self) -> Vec<f64> {
+        self.custom.as_ref().map_or(vec![], |s| s.model_losses())
     }
 
     /// Gradient checkpointing: keep every k-th step (0 or 1: keep all).
@@ -408,11 +440,18 @@ impl<F: Real> CpuBackend<F> {
         let (prev, cur) = self.slots.split_at_mut(t);
         let prev = prev[t - 1].as_ref().expect("previous step present");
         let cur = cur[0].as_mut().unwrap();
+        // a model that weighs its first observation at the start particles resamples only
+        // after it (`CustomModel::step_offset`)
+        let kappa = if t <= self.step_off {
+            0.0
+        } else {
+            self.cfg.kappa
+        };
         resample::run(
             &self.rng,
-            t,
+            t - self.step_off,
             self.n,
-            self.cfg.kappa,
+            kappa,
             self.cfg.alpha,
             &prev.lw,
             &mut cur.anc,
@@ -437,11 +476,16 @@ impl<F: Real> CpuBackend<F> {
         }
     }
 
-    fn stage_propose(&mut self, t: usize) {
+    fn stage_propose(&mut self, t: usize) -> Result<()> {
         let dims = self.dims();
         let (prev, cur) = self.slots.split_at_mut(t);
         let prev = prev[t - 1].as_ref().expect("previous step present");
         let cur = cur[0].as_mut().expect("resample(t) first");
+        if let Some(st) = self.custom.as_mut() {
+            return st
+                .propose_weigh(&self.rng, t, &prev.x, &cur.anc, &mut cur.x, &mut self.logr)
+                .map_err(|e| FilterError::Backend(format!("step {t}: {e}")));
+        }
         propose_weigh::run(
             self.model.as_ref().unwrap(),
             &self.p,
@@ -454,26 +498,37 @@ impl<F: Real> CpuBackend<F> {
             &mut cur.x,
             &mut self.logr,
         );
+        Ok(())
     }
 
     fn stage_normalise(&mut self, t: usize) {
-        let (b, d) = (self.b, self.d);
+        let (b, fd) = (self.b, self.fd);
         let cur = self.slots[t].as_mut().expect("resample(t) first");
+        // the estimate is the weighted mean of the particles, or of a custom model's features
+        let f = match self.custom.as_ref() {
+            Some(st) => {
+                st.features(t, &cur.x, &mut self.feat);
+                &self.feat[..]
+            }
+            None => &cur.x[..],
+        };
         normalise::run(
             self.n,
-            d,
+            fd,
             &self.lwt,
             &self.logr,
-            &cur.x,
+            f,
             &mut cur.lw,
             &mut self.logz[(t - 1) * b..t * b],
-            &mut self.xhat[(t - 1) * b * d..t * b * d],
+            &mut self.xhat[(t - 1) * b * fd..t * b * fd],
         );
     }
 
     fn step_forward(&mut self, t: usize) {
         self.stage_resample(t);
-        self.stage_propose(t);
+        // a recomputed step repeats a proposal that ran before, so it cannot fail now
+        self.stage_propose(t)
+            .expect("a recomputed step's proposal ran before");
         self.stage_normalise(t);
     }
 
@@ -512,6 +567,14 @@ impl<F: Real> CpuBackend<F> {
         self.alloc_slot(0);
         let (n, d) = (self.n, self.d);
         let slot = self.slots[0].as_mut().unwrap();
+        if let Some(st) = self.custom.as_ref() {
+            for (k, x) in slot.x.chunks_mut(d).enumerate() {
+                st.init(&self.rng, k / n, k % n, x);
+            }
+            let v = -F::c(n as f64).ln();
+            slot.lw.iter_mut().for_each(|w| *w = v);
+            return Ok(());
+        }
         init_particles::run(
             self.prior.as_ref().unwrap(),
             &self.rng,
@@ -529,8 +592,7 @@ impl<F: Real> CpuBackend<F> {
     }
 
     fn propose_weigh_impl(&mut self, t: usize) -> Result<()> {
-        self.stage_propose(t);
-        Ok(())
+        self.stage_propose(t)
     }
 
     fn normalise_impl(&mut self, t: usize) -> Result<()> {
@@ -544,6 +606,24 @@ impl<F: Real> CpuBackend<F> {
     fn normalise_bwd_impl(&mut self, t: usize) -> Result<()> {
         self.materialise(t - 1);
         self.materialise(t);
+        if let Some(st) = self.custom.as_ref() {
+            // through the features; a custom model's particles carry no gradient (bootstrap)
+            let (b, fd) = (self.b, self.fd);
+            let slot = self.slots[t].as_ref().unwrap();
+            st.features(t, &slot.x, &mut self.feat);
+            normalise::bwd(
+                self.n,
+                fd,
+                &slot.lw,
+                &self.feat,
+                &self.dxhat[(t - 1) * b * fd..t * b * fd],
+                &self.dlogz[(t - 1) * b..t * b],
+                &mut self.dfeat,
+                &self.dlw,
+                &mut self.du,
+            );
+            return check_finite(&self.du, self.n, 1, t, "dL/dlog-weight");
+        }
         let (b, d) = (self.b, self.d);
         let slot = self.slots[t].as_ref().unwrap();
         normalise::bwd(
@@ -563,6 +643,12 @@ impl<F: Real> CpuBackend<F> {
 
     fn propose_weigh_bwd_impl(&mut self, t: usize) -> Result<()> {
         self.materialise(t);
+        if let Some(st) = self.custom.as_mut() {
+            let cur = self.slots[t].as_ref().unwrap();
+            return st
+                .propose_weigh_bwd(t, &cur.x, &cur.lw, &mut self.du)
+                .map_err(|e| FilterError::Backend(format!("step {t}: {e}")));
+        }
         let dims = self.dims();
         let prev = self.slots[t - 1].as_ref().unwrap();
         let cur = self.slots[t].as_ref().unwrap();
@@ -639,6 +725,31 @@ impl<F: Real> CpuBackend<F> {
 
     fn loss_pl_impl(&mut self, coef: f64) -> Result<f64> {
         let (t_len, block) = (self.t_len, self.cfg.pl_block);
+        if self.custom.is_some() {
+            // the whole tape at once: the model walks its own blocks
+            for t in 0..=t_len {
+                self.materialise(t);
+            }
+            let xs: Vec<&[F]> = self
+                .slots
+                .iter()
+                .map(|s| &s.as_ref().unwrap().x[..])
+                .collect();
+            let lws: Vec<&[F]> = self
+                .slots
+                .iter()
+                .map(|s| &s.as_ref().unwrap().lw[..])
+                .collect();
+            let ancs: Vec<&[u32]> = self
+                .slots
+                .iter()
+                .map(|s| &s.as_ref().unwrap().anc[..])
+                .collect();
+            let st = self.custom.as_mut().unwrap();
+            return st
+                .loss_pl(coef, block, &xs, &lws, &ancs)
+                .map_err(FilterError::Backend);
+        }
         let nb = loss_pl::n_blocks(t_len, block);
         // one segment of blocks at a time, so checkpointed tapes recompute only what they drop
         // one block at a time in every mode, so the summation order (and the result) does not
@@ -721,9 +832,10 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.n = pr.cfg.n;
         self.d = pr.model.d();
         self.m = pr.model.m();
+        self.fd = pr.model.est_dim();
         self.cfg = pr.cfg.clone();
         self.prior = Some(pr.prior.clone());
-        self.rng = Rng::new(pr.cfg.seed).with_traj_offset(self.traj0);
+        self.rng = Rng::new(pr.cfg.seed).with_traj_offset(self.traj_base + self.traj0);
         let t = self.t_len;
         self.bn()
             .checked_mul(self.d + 2)
@@ -788,7 +900,17 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.flag = vec![0; t * self.b];
         refill(&mut self.logr, bn, F::zero());
         self.logz = vec![F::zero(); t * self.b];
-        self.xhat = vec![F::zero(); t * self.b * self.d];
+        self.xhat = vec![F::zero(); t * self.b * self.fd];
+        self.custom = None;
+        self.step_off = 0;
+        if let Model::Custom(c) = pr.model {
+            let mut st = c.stage::<F>();
+            st.setup(&self.p, &self.obs, self.b, t, self.n)
+                .map_err(FilterError::Input)?;
+            self.custom = Some(st);
+            self.step_off = c.0.step_offset();
+            refill(&mut self.feat, bn * self.fd, F::zero());
+        }
         Ok(())
     }
 
@@ -820,7 +942,7 @@ impl<F: Real> Backend for CpuBackend<F> {
 
     fn read_forward(&mut self) -> Result<ForwardOut> {
         // tape is step-major; the interface is trajectory-major
-        let (b, t, d) = (self.b, self.t_len, self.d);
+        let (b, t, d) = (self.b, self.t_len, self.fd);
         let mut xhat = vec![0.0; b * t * d];
         let mut logz = vec![0.0; b * t];
         for s in 0..t {
@@ -840,16 +962,20 @@ impl<F: Real> Backend for CpuBackend<F> {
 
     fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()> {
         crate::filter::need_tape(self.taped, "a backward pass")?;
-        let (b, t, d, bn) = (self.b, self.t_len, self.d, self.bn());
-        self.dxhat = vec![F::zero(); t * b * d];
+        let (b, t, d, bn, fd) = (self.b, self.t_len, self.d, self.bn(), self.fd);
+        self.dxhat = vec![F::zero(); t * b * fd];
         self.dlogz = vec![F::zero(); t * b];
         for s in 0..t {
             for bi in 0..b {
                 self.dlogz[s * b + bi] = F::c(dlogz[bi * t + s]);
-                for k in 0..d {
-                    self.dxhat[(s * b + bi) * d + k] = F::c(dxhat[(bi * t + s) * d + k]);
+                for k in 0..fd {
+                    self.dxhat[(s * b + bi) * fd + k] = F::c(dxhat[(bi * t + s) * fd + k]);
                 }
             }
+        }
+        self.finished = false;
+        if self.custom.is_some() {
+            refill(&mut self.dfeat, bn * fd, F::zero());
         }
         // zeroed in place: the last pass's memory, without fresh pages (see `spare`)
         let z = F::zero();
@@ -881,6 +1007,10 @@ impl<F: Real> Backend for CpuBackend<F> {
     }
 
     fn read_grads(&mut self) -> Result<Vec<f64>> {
+        if let (Some(st), false) = (self.custom.as_mut(), self.finished) {
+            st.finish(&mut self.grad).map_err(FilterError::Backend)?;
+            self.finished = true;
+        }
         Ok(self.grad.iter().map(|v| v.to64()).collect())
     }
 

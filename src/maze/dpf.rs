@@ -472,6 +472,25 @@ pub fn run_block_on<F: Real>(
     ws: &mut Workspace<F>,
     stage: Option<&mut dyn Stage>,
 ) -> Result<BlockOut, String> {
+    run_block_with(net, p, norm, cfg, blk, w, grad, keep, ws, stage, false)
+}
+
+/// `run_block_on`; `reference`: the CPU path through this module's own filter loop instead
+/// of the driver (the tests' reference).
+#[allow(clippy::too_many_arguments)]
+fn run_block_with<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+    w: &LossWeights,
+    grad: Option<&mut [F]>,
+    keep: bool,
+    ws: &mut Workspace<F>,
+    stage: Option<&mut dyn Stage>,
+    reference: bool,
+) -> Result<BlockOut, String> {
     let data = blk.data;
     let (bk, t_len, n) = (blk.trajs.len(), data.t_len, cfg.particles);
     if n == 0 {
@@ -479,6 +498,9 @@ pub fn run_block_on<F: Real>(
     }
     if bk == 0 || t_len == 0 {
         return Err("a block needs at least one trajectory of at least one step".into());
+    }
+    if stage.is_none() && !reference {
+        return run_block_driver(net, p, norm, cfg, blk, w, grad, keep);
     }
 
     // observation encodings of every (b, t), images ordered b-major
@@ -962,6 +984,329 @@ fn run_filter<F: Real>(
     Ok(out)
 }
 
+/// Runs `f` with a CPU backend for a block whose trajectories start at `traj0` in the random
+/// streams: backends are kept between blocks, so their tapes are not allocated and faulted in
+/// again at every gradient step.
+fn with_backend<F: Real, R>(
+    traj0: usize,
+    f: impl FnOnce(&mut crate::cpu::CpuBackend<F>) -> R,
+) -> R {
+    use crate::cpu::CpuBackend;
+    type Pool = std::sync::Mutex<Vec<Box<dyn std::any::Any + Send>>>;
+    static POOL: std::sync::OnceLock<Pool> = std::sync::OnceLock::new();
+    let pool = POOL.get_or_init(Pool::default);
+    let taken = {
+        let mut p = pool.lock().unwrap();
+        let k = p.iter().position(|b| b.is::<CpuBackend<F>>());
+        k.map(|k| p.swap_remove(k).downcast::<CpuBackend<F>>().unwrap())
+    };
+    let mut be = match taken {
+        Some(b) => Box::new(b.with_traj_base(traj0)),
+        None => Box::new(CpuBackend::<F>::new().inline_stages().with_traj_base(traj0)),
+    };
+    let r = f(&mut be);
+    let mut p = pool.lock().unwrap();
+    if p.len() < 16 {
+        p.push(be);
+    }
+    r
+}
+
+/// The block as a problem of the filter driver (`filter_model::MazeFilter`): observations
+/// (raw image, odometry) [B][T][1731], the maze's start box as the prior, the block's labels.
+struct DriverBlock {
+    model: crate::model::Model,
+    params: Vec<f64>,
+    obs: Vec<f32>,
+    states: Vec<f32>,
+    mask: Vec<bool>,
+    cfg: crate::filter::FilterConfig,
+    prior: crate::filter::Prior,
+}
+
+impl DriverBlock {
+    fn new<F: Real>(
+        net: &MazeNet,
+        p: &[F],
+        norm: &MazeNorm,
+        cfg: &DpfConfig,
+        blk: &Block,
+        w: &LossWeights,
+    ) -> DriverBlock {
+        use super::filter_model::{MazeFilter, OBS_LEN};
+        let data = blk.data;
+        let (bk, t_len) = (blk.trajs.len(), data.t_len);
+        let mut obs = Vec::with_capacity(bk * t_len * OBS_LEN);
+        let (mut states, mut mask) = (vec![], vec![]);
+        for &tr in blk.trajs {
+            for t in 0..t_len {
+                obs.extend(data.image(tr, t).iter().map(|&v| v as f32));
+                obs.extend(data.action(tr, t));
+                states.extend(data.state(tr, t));
+                mask.push(blk.mask.is_some_and(|m| m[tr * t_len + t]));
+            }
+        }
+        let model = MazeFilter {
+            net: net.clone(),
+            norm: norm.clone(),
+            maze: data.maze.clone(),
+            clearance: data.options.clearance,
+            loglik_scale: cfg.loglik_scale,
+            dropout: (cfg.dropout, blk.dropout_seed),
+            b_all: blk.b_all,
+            ae_weight: w.ae,
+            nll: w.nll_std.map(|std| super::filter_model::Nll {
+                std,
+                w: w.sup,
+                n_lab: blk.n_lab_all,
+                labels: mask
+                    .iter()
+                    .zip(states.chunks(3))
+                    .map(|(&m, s)| m.then(|| [s[0], s[1], s[2]]))
+                    .collect(),
+            }),
+            start: blk
+                .init_std
+                .map(|sd| (sd, blk.trajs.iter().map(|&tr| data.state(tr, 0)).collect())),
+        }
+        .into_model();
+        let pi = std::f64::consts::PI;
+        DriverBlock {
+            model,
+            params: p.iter().map(|v| v.to64()).collect(),
+            obs,
+            states,
+            mask,
+            cfg: crate::filter::FilterConfig {
+                n: cfg.particles,
+                kappa: cfg.kappa,
+                alpha: cfg.alpha,
+                seed: blk.seed,
+                pl_block: cfg.pl_block,
+            },
+            // the box the start particles are drawn in; the model keeps those in the free space
+            prior: crate::filter::Prior::Uniform {
+                lo: vec![0.0, 0.0, -pi],
+                hi: vec![data.maze.width as f64, data.maze.height as f64, pi],
+            },
+        }
+    }
+
+    fn problem(&self, b: usize, t: usize) -> crate::filter::Problem<'_> {
+        crate::filter::Problem {
+            model: &self.model,
+            params: &self.params,
+            obs: &self.obs,
+            b,
+            t,
+            cfg: self.cfg.clone(),
+            prior: self.prior.clone(),
+        }
+    }
+}
+
+/// `run_block` on the CPU path: through the filter driver and the CPU backend.
+#[allow(clippy::too_many_arguments)]
+fn run_block_driver<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+    w: &LossWeights,
+    grad: Option<&mut [F]>,
+    keep: bool,
+) -> Result<BlockOut, String> {
+    let mut out = BlockOut::default();
+    let clouds = if grad.is_some() || *w != LossWeights::default() {
+        let (loss, g, xhat, ess, clouds) = loss_grad_driver_keep(net, p, norm, cfg, blk, w, keep)?;
+        (out.loss, out.xhat, out.ess) = (loss, xhat, ess);
+        if let Some(gp) = grad {
+            for (a, v) in gp.iter_mut().zip(g) {
+                *a += v;
+            }
+        }
+        clouds
+    } else {
+        let (xhat, ess, clouds) = forward_driver_clouds(net, p, norm, cfg, blk, keep)?;
+        (out.xhat, out.ess) = (xhat, ess);
+        clouds
+    };
+    if let Some(c) = clouds {
+        let bn = c.b * c.n;
+        for s in 0..c.steps.len() {
+            out.particles.push(
+                c.particles[s * bn * 3..(s + 1) * bn * 3]
+                    .chunks(3)
+                    .map(|v| [v[0] as f32, v[1] as f32, v[2] as f32])
+                    .collect(),
+            );
+            out.log_weights.push(
+                c.log_weights[s * bn..(s + 1) * bn]
+                    .iter()
+                    .map(|&v| v as f32)
+                    .collect(),
+            );
+        }
+    }
+    Ok(out)
+}
+
+/// Poses (x, y, omega) from the estimates' features and the effective sample size
+/// 1 / sum W^2 per (trajectory, step), trajectory-major.
+fn estimates(
+    out: &crate::filter::ForwardOut,
+    c: &crate::filter::Clouds,
+    bk: usize,
+    t_len: usize,
+) -> (Vec<[f64; 3]>, Vec<f64>) {
+    let n = c.n;
+    let mut xhat = Vec::with_capacity(bk * t_len);
+    let mut ess = Vec::with_capacity(bk * t_len);
+    for b in 0..bk {
+        for t in 0..t_len {
+            let h = &out.xhat[(b * t_len + t) * 4..];
+            xhat.push([h[0], h[1], h[3].atan2(h[2])]);
+            let lw = &c.log_weights[(t * bk + b) * n..(t * bk + b + 1) * n];
+            ess.push(1.0 / lw.iter().map(|v| (2.0 * v).exp()).sum::<f64>());
+        }
+    }
+    (xhat, ess)
+}
+
+/// A block's estimates (x, y, omega) and effective sample sizes per (trajectory, step), no
+/// dropout, through the filter driver and the CPU backend (`filter_model::MazeFilter`).
+pub fn forward_driver<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+) -> Result<(Vec<[f64; 3]>, Vec<f64>), String> {
+    let (x, e, _) = forward_driver_clouds(net, p, norm, cfg, blk, false)?;
+    Ok((x, e))
+}
+
+/// Estimates, ESS and the particle clouds of every step (`keep`) [T][B][N].
+type DriverForward = (Vec<[f64; 3]>, Vec<f64>, Option<crate::filter::Clouds>);
+
+fn forward_driver_clouds<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+    keep: bool,
+) -> Result<DriverForward, String> {
+    let (bk, t_len) = (blk.trajs.len(), blk.data.t_len);
+    let eval = Block {
+        dropout_seed: None,
+        ..*blk
+    };
+    let db = DriverBlock::new(net, p, norm, cfg, &eval, &LossWeights::default());
+    let steps: Vec<usize> = (0..t_len).collect();
+    let (out, clouds) = with_backend(blk.traj0, |be: &mut crate::cpu::CpuBackend<F>| {
+        crate::filter::forward_with_clouds(be, &db.problem(bk, t_len), &steps)
+    })
+    .map_err(|e| e.to_string())?;
+    let (xhat, ess) = estimates(&out, &clouds, bk, t_len);
+    Ok((xhat, ess, keep.then_some(clouds)))
+}
+
+/// A block's losses and the gradient of the weighted loss, through the filter driver and the
+/// CPU backend (`filter_model::MazeFilter`); the supervised loss is the MSE of the estimate.
+pub fn loss_grad_driver<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+    w: &LossWeights,
+) -> Result<(LossParts, Vec<F>), String> {
+    let (l, g, ..) = loss_grad_driver_keep(net, p, norm, cfg, blk, w, false)?;
+    Ok((l, g))
+}
+
+/// `loss_grad_driver`, and the pass's particle clouds of every step when `keep`.
+type DriverGrad<F> = (
+    LossParts,
+    Vec<F>,
+    Vec<[f64; 3]>,
+    Vec<f64>,
+    Option<crate::filter::Clouds>,
+);
+
+fn loss_grad_driver_keep<F: Real>(
+    net: &MazeNet,
+    p: &[F],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blk: &Block,
+    w: &LossWeights,
+    keep: bool,
+) -> Result<DriverGrad<F>, String> {
+    use crate::filter::{BatchShare, Labels, LossSpec};
+    let (bk, t_len) = (blk.trajs.len(), blk.data.t_len);
+    let db = DriverBlock::new(net, p, norm, cfg, blk, w);
+    // the mixture NLL is the model's own term; the MSE the driver's
+    let mse = w.nll_std.is_none();
+    let spec = LossSpec {
+        labels: mse.then(|| Labels {
+            states: &db.states,
+            mask: &db.mask,
+        }),
+        w_mse: if mse { w.sup } else { 0.0 },
+        w_elbo: w.elbo,
+        w_pl: w.pl,
+        batch: Some(BatchShare {
+            b_all: blk.b_all,
+            n_lab: blk.n_lab_all,
+        }),
+    };
+    let n = cfg.particles;
+    let (r, own, clouds) = with_backend(blk.traj0, |be: &mut crate::cpu::CpuBackend<F>| {
+        use crate::filter::Backend;
+        let r = crate::filter::loss_and_grad(be, &db.problem(bk, t_len), &spec);
+        // the whole tape is still there (no checkpointing): the pass's own clouds
+        let clouds = r.is_ok().then(|| {
+            let mut c = crate::filter::Clouds {
+                steps: (0..t_len).collect(),
+                b: bk,
+                n,
+                d: 3,
+                ..Default::default()
+            };
+            for t in 1..=t_len {
+                let (x, lw) = be.read_particles(t).expect("the tape holds every step");
+                c.particles.extend(x);
+                c.log_weights.extend(lw);
+            }
+            c
+        });
+        (r, be.custom_model_losses(), clouds)
+    });
+    let (lv, g, out) = r.map_err(|e| e.to_string())?;
+    // the ELBO summed step by step, as `run_block` does
+    let bt_all = (blk.b_all * t_len) as f64;
+    let elbo = -(0..t_len)
+        .map(|t| (0..bk).map(|b| out.logz[b * t_len + t]).sum::<f64>())
+        .sum::<f64>()
+        / bt_all;
+    let pl = if w.pl != 0.0 { lv.pl } else { 0.0 };
+    let (sup, ae) = (if mse { lv.mse } else { own[0] }, own[1]);
+    let loss = LossParts {
+        sup,
+        elbo,
+        pl,
+        ae,
+        total: w.sup * sup + w.elbo * elbo + w.pl * pl + w.ae * ae,
+    };
+    let c = clouds.expect("a finished pass");
+    let (xhat, ess) = estimates(&out, &c, bk, t_len);
+    let g = g.iter().map(|&v| F::c(v)).collect();
+    Ok((loss, g, xhat, ess, keep.then_some(c)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1192,5 +1537,143 @@ mod tests {
         fc2.unwrap().shape = vec![32, 64];
         let e = SeSlice::of(&transposed).unwrap_err();
         assert!(e.contains("se.fc2.w has shape [32, 64]"), "{e}");
+    }
+
+    /// The block through this module's own filter loop.
+    #[allow(clippy::too_many_arguments)]
+    fn reference<F: Real>(
+        net: &MazeNet,
+        p: &[F],
+        norm: &MazeNorm,
+        cfg: &DpfConfig,
+        blk: &Block,
+        w: &LossWeights,
+        grad: Option<&mut [F]>,
+        ws: &mut Workspace<F>,
+    ) -> BlockOut {
+        run_block_with(net, p, norm, cfg, blk, w, grad, false, ws, None, true).unwrap()
+    }
+
+    /// The driver's forward over the maze model gives the estimates and effective sample
+    /// sizes of `run_block` bit for bit (f32 and f64, a block at a trajectory offset, with
+    /// resampling firing).
+    #[test]
+    fn driver_forward_matches_run_block() {
+        let (net, norm, data, p) = tiny();
+        for &(kappa, scale) in &[(0.5, 1.0), (0.99, 30.0), (1.0, 3.0)] {
+            let cfg = DpfConfig {
+                particles: 7,
+                kappa,
+                loglik_scale: scale,
+                dropout: 0.0,
+                ..Default::default()
+            };
+            let trajs = [2usize, 0];
+            let blk = Block {
+                data: &data,
+                trajs: &trajs,
+                mask: None,
+                b_all: 3,
+                n_lab_all: 0,
+                seed: 11,
+                traj0: 1,
+                dropout_seed: None,
+                init_std: None,
+            };
+            let w = LossWeights::default();
+            let p32: Vec<f32> = p.iter().map(|&v| v as f32).collect();
+            let mut ws = Workspace::<f32>::default();
+            let o = reference(&net, &p32, &norm, &cfg, &blk, &w, None, &mut ws);
+            let (x, e) = forward_driver(&net, &p32, &norm, &cfg, &blk).unwrap();
+            assert_eq!(o.xhat, x, "f32 estimates, kappa {kappa}");
+            assert_eq!(o.ess, e, "f32 ESS, kappa {kappa}");
+            if (0.9..1.0).contains(&kappa) {
+                assert!(e.iter().any(|&v| v < kappa * 7.0), "resampling fires");
+            }
+            let mut ws = Workspace::<f64>::default();
+            let o = reference(&net, &p, &norm, &cfg, &blk, &w, None, &mut ws);
+            let (x, e) = forward_driver(&net, &p, &norm, &cfg, &blk).unwrap();
+            assert_eq!(o.xhat, x, "f64 estimates, kappa {kappa}");
+            assert_eq!(o.ess, e, "f64 ESS, kappa {kappa}");
+        }
+    }
+
+    /// The driver's loss and gradient over the maze model are `run_block`'s bit for bit (f32
+    /// and f64; supervised, ELBO, PL and auto-encoder terms; dropout; resampling firing; a block
+    /// of a larger batch at a trajectory offset).
+    #[test]
+    fn driver_loss_and_gradient_match_run_block() {
+        let (net, norm, data, p) = tiny();
+        let trajs = [2usize, 0];
+        let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
+        let n_lab = trajs
+            .iter()
+            .map(|&i| {
+                mask[i * data.t_len..(i + 1) * data.t_len]
+                    .iter()
+                    .filter(|&&m| m)
+                    .count()
+            })
+            .sum::<usize>()
+            + 3;
+        let blk = Block {
+            data: &data,
+            trajs: &trajs,
+            mask: Some(&mask),
+            b_all: 3,
+            n_lab_all: n_lab,
+            seed: 5,
+            traj0: 1,
+            dropout_seed: Some(77),
+            init_std: None,
+        };
+        let mut cfg = six_particles();
+        cfg.kappa = 0.99;
+        cfg.loglik_scale = 20.0;
+        let weights = [
+            LossWeights {
+                sup: 1.0,
+                ..Default::default()
+            },
+            LossWeights {
+                sup: 1.0,
+                elbo: 0.3,
+                ae: 0.1,
+                ..Default::default()
+            },
+            LossWeights {
+                sup: 1.0,
+                pl: 0.5,
+                ae: 0.1,
+                ..Default::default()
+            },
+            LossWeights {
+                sup: 1.0,
+                elbo: 0.2,
+                nll_std: Some([30.0, 0.4]),
+                ..Default::default()
+            },
+        ];
+        let windowed = Block {
+            init_std: Some([30.0, 30.0, 0.3]),
+            ..blk
+        };
+        for (w, blk) in weights.iter().flat_map(|w| [(w, &blk), (w, &windowed)]) {
+            let blk = *blk;
+            let p32: Vec<f32> = p.iter().map(|&v| v as f32).collect();
+            let mut g = vec![0f32; p.len()];
+            let mut ws = Workspace::<f32>::default();
+            let o = reference(&net, &p32, &norm, &cfg, &blk, w, Some(&mut g), &mut ws);
+            let (l, gd) = loss_grad_driver(&net, &p32, &norm, &cfg, &blk, w).unwrap();
+            assert_eq!(o.loss, l, "f32 losses, {w:?}");
+            assert!(g == gd, "f32 gradients, {w:?}");
+            assert!(g.iter().any(|&v| v != 0.0));
+            let mut g = vec![0f64; p.len()];
+            let mut ws = Workspace::<f64>::default();
+            let o = reference(&net, &p, &norm, &cfg, &blk, w, Some(&mut g), &mut ws);
+            let (l, gd) = loss_grad_driver(&net, &p, &norm, &cfg, &blk, w).unwrap();
+            assert_eq!(o.loss, l, "f64 losses, {w:?}");
+            assert!(g == gd, "f64 gradients, {w:?}");
+        }
     }
 }

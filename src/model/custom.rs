@@ -1,0 +1,115 @@
+//! Models defined outside this layer (an application's, such as the maze DPF of `sdpf::maze`),
+//! run by the filter driver through the CPU path's stages: the driver and the backend keep the
+//! tape, resampling, normalisation and the estimate; the model supplies the initial particles,
+//! the proposal with its log-weights and the estimate's features, as a stage per pass.
+//!
+//! The CPU path is generic over the scalar (f32 for runs, f64 for gradient checks), so a model
+//! hands out one stage per scalar (`stage_f32`, `stage_f64`) rather than one generic method,
+//! which a trait object cannot have.
+use super::params::Layout;
+use crate::real::Real;
+use crate::rng::Rng;
+use std::sync::Arc;
+
+/// An application's model.
+pub trait CustomModel: Send + Sync + std::fmt::Debug {
+    fn name(&self) -> String;
+    /// State and observation widths: a problem's observations are [B][T][m].
+    fn d(&self) -> usize;
+    fn m(&self) -> usize;
+    fn layout(&self) -> Layout;
+    /// Width of the features whose weighted mean is the estimate (`d` when the estimate is the
+    /// particles' own mean; the maze's is (x, y, cos, sin) of a pose).
+    fn feat_dim(&self) -> usize;
+    /// The driver's step t >= 1 draws its resampling noise at address t - `step_offset()`: a
+    /// model that numbers its steps from its first observation, as its data does, says 1.
+    fn step_offset(&self) -> usize {
+        0
+    }
+    /// The supervised term of one labelled step: its share of the loss (already divided by
+    /// `n_lab`, the labels in the whole batch) and `w` x its gradient with respect to the
+    /// estimate's features, added into `dfeat`.
+    fn sup_term(&self, feat: &[f64], state: &[f32], w: f64, n_lab: usize, dfeat: &mut [f64])
+        -> f64;
+    fn stage_f32(&self) -> Box<dyn CustomStage<f32>>;
+    fn stage_f64(&self) -> Box<dyn CustomStage<f64>>;
+}
+
+/// One pass of a custom model over B trajectories of T steps with N particles each.
+pub trait CustomStage<F: Real>: Send {
+    /// The pass's parameters and observations [B][T][m] (trajectory-major).
+    fn setup(&mut self, p: &[F], obs: &[F], b: usize, t_len: usize, n: usize)
+        -> Result<(), String>;
+    /// x_0 of particle i of trajectory b (the RNG numbers trajectories from the pass's
+    /// offset).
+    fn init(&self, rng: &Rng, b: usize, i: usize, x: &mut [F]);
+    /// Step t >= 1: x_t [B][N][d] from the ancestors `anc` [B][N] into x_{t-1}, and log r [B][N].
+    #[allow(clippy::too_many_arguments)]
+    fn propose_weigh(
+        &mut self,
+        rng: &Rng,
+        t: usize,
+        x_prev: &[F],
+        anc: &[u32],
+        x: &mut [F],
+        logr: &mut [F],
+    ) -> Result<(), String>;
+    /// The estimate's features of step t's particles `x` [B][N][d] into `f` [B][N][feat_dim]
+    /// (a model may keep them from its proposal).
+    fn features(&self, t: usize, x: &[F], f: &mut [F]);
+
+    // The backward pass. Custom models are bootstrap filters: the particles do not depend on
+    // the parameters, so the gradient flows through the log-weights alone.
+    /// Step t's dL/dlog r [B][N] (`du`, which the model may add its own per-particle terms of
+    /// step t to, given the step's particles `x` and log W `lw`); the parameters' part may
+    /// wait for `finish`.
+    fn propose_weigh_bwd(
+        &mut self,
+        t: usize,
+        x: &[F],
+        lw: &[F],
+        du: &mut [F],
+    ) -> Result<(), String>;
+    /// The pseudo-likelihood over the pass from the tape (per step 0..=T: particles, log W,
+    /// ancestors), normalised by the model's own batch size, with `coef` x its dL/dlog r kept
+    /// for `finish`.
+    fn loss_pl(
+        &mut self,
+        coef: f64,
+        block: usize,
+        x: &[&[F]],
+        lw: &[&[F]],
+        anc: &[&[u32]],
+    ) -> Result<f64, String>;
+    /// Adds the pass's parameter gradient to `grad`.
+    fn finish(&mut self, grad: &mut [F]) -> Result<(), String>;
+    /// The model's own loss terms of the last backward pass, unweighted (the maze's: its
+    /// particle-mixture NLL and its auto-encoder loss); empty when none.
+    fn model_losses(&self) -> Vec<f64> {
+        vec![]
+    }
+}
+
+/// A custom model inside `Model`: shared, compared by identity, never serialised.
+#[derive(Clone, Debug)]
+pub struct CustomRef(pub Arc<dyn CustomModel>);
+
+impl PartialEq for CustomRef {
+    fn eq(&self, o: &Self) -> bool {
+        Arc::ptr_eq(&self.0, &o.0)
+    }
+}
+
+impl CustomRef {
+    /// The model's stage for the scalar F (f32 or f64).
+    pub fn stage<F: Real + 'static>(&self) -> Box<dyn CustomStage<F>> {
+        use std::any::{Any, TypeId};
+        let s: Box<dyn Any> = if TypeId::of::<F>() == TypeId::of::<f32>() {
+            Box::new(self.0.stage_f32())
+        } else {
+            Box::new(self.0.stage_f64())
+        };
+        *s.downcast::<Box<dyn CustomStage<F>>>()
+            .unwrap_or_else(|_| panic!("custom models run in f32 or f64"))
+    }
+}
