@@ -3,17 +3,17 @@
 //! trajectories, with the supervised, ELBO, pseudo-likelihood and auto-encoder losses and their
 //! exact gradient.
 //!
-//! It reuses the CPU path's stage functions (`cpu::resample` for the ESS test and soft
-//! systematic resampling, `cpu::normalise` for the weights and estimate, both with their
-//! backward) but not the `Model` enum: the measurement model here encodes one image per
-//! (trajectory, step) and every particle of a step through matrix products over the whole block
-//! (docs/maze.md says why). Bootstrap proposal: particles move by the fixed motion model, so
-//! they do not depend on the parameters; the gradient flows through the log-weights only.
-//! The per-particle stage (motion, state encoder, cosine likelihood, their backward) can run
-//! on the GPU path instead (a `Stage`: the workspace's own `gpu::maze::MazeGpu`,
+//! On the CPU path a block is a problem of the filter driver (`filter::loss_and_grad`,
+//! `filter::forward_with_clouds` on `cpu::CpuBackend`) whose model is
+//! `filter_model::MazeFilter` (`run_block_driver`). Bootstrap proposal: particles move by the
+//! fixed motion model, so they do not depend on the parameters; the gradient flows through the
+//! log-weights only. With the per-particle stage (motion, state encoder, cosine likelihood,
+//! their backward) on the GPU path (a `Stage`: the workspace's own `gpu::maze::MazeGpu`,
 //! `Workspace::gpu`, or a member of a `maze::group::MazeGroup` sharing one multi-run
-//! dispatch, `run_block_on`); `propose_particle` and the model's per-stage functions are its
-//! CPU twin.
+//! dispatch, `run_block_on`), the block runs through this module's own filter loop
+//! (`run_filter`, over `cpu::resample` and `cpu::normalise`), whose CPU branch is the
+//! reference the driver path is tested against bit for bit; `propose_particle` and the
+//! model's per-stage functions are the GPU stage's CPU twin.
 use super::geometry::wrap_angle;
 use super::model::{CosHead, DecCache, MazeNet, MazeNorm, ObsCache, StateCache};
 use super::model::{ENC, FEAT, IMG};
