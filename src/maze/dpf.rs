@@ -1676,4 +1676,83 @@ mod tests {
             assert!(g == gd, "f64 gradients, {w:?}");
         }
     }
+
+    /// The driver path's losses and gradient against values recorded from this module's own
+    /// loop (f64; the sums' blocking may differ between CPUs, hence the tolerance), so the
+    /// reference survives the loop.
+    #[test]
+    fn driver_matches_recorded_results() {
+        let (net, norm, data, p) = tiny();
+        let trajs = [2usize, 0];
+        let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
+        let blk = Block {
+            data: &data,
+            trajs: &trajs,
+            mask: Some(&mask),
+            b_all: 3,
+            n_lab_all: 10,
+            seed: 5,
+            traj0: 1,
+            dropout_seed: Some(77),
+            init_std: None,
+        };
+        let mut cfg = six_particles();
+        cfg.kappa = 0.99;
+        cfg.loglik_scale = 20.0;
+        let w = LossWeights {
+            sup: 1.0,
+            elbo: 0.3,
+            pl: 0.5,
+            ae: 0.1,
+            nll_std: None,
+        };
+        let (l, g) = loss_grad_driver(&net, &p, &norm, &cfg, &blk, &w).unwrap();
+        // while this module's own loop exists: the recorded values are its values too
+        let mut gr = vec![0f64; p.len()];
+        let o = reference(
+            &net,
+            &p,
+            &norm,
+            &cfg,
+            &blk,
+            &w,
+            Some(&mut gr),
+            &mut Workspace::default(),
+        );
+        assert!(
+            o.loss == l && gr == g,
+            "the driver path is the loop's, bit for bit"
+        );
+        let norm2 = g.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let weighted: f64 = g
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v * ((i % 97) as f64 - 48.0))
+            .sum();
+        let want = RECORDED;
+        for (name, got, want) in [
+            ("sup", l.sup, want[0]),
+            ("elbo", l.elbo, want[1]),
+            ("pl", l.pl, want[2]),
+            ("ae", l.ae, want[3]),
+            ("|g|", norm2, want[4]),
+            ("g.w", weighted, want[5]),
+        ] {
+            let err = (got - want).abs() / want.abs().max(1e-300);
+            assert!(
+                err < 1e-9,
+                "{name}: {got:e} against the recorded {want:e} (rel {err:.1e})"
+            );
+        }
+    }
+
+    /// Recorded from `reference` (this module's own loop) for `driver_matches_recorded_results`.
+    const RECORDED: [f64; 6] = [
+        257.67919204359504,
+        -0.6008175959854274,
+        1.7584443704723869,
+        0.9102054151834159,
+        426.92819811296494,
+        -32501.02249220819,
+    ];
 }
