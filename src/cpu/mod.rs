@@ -554,6 +554,23 @@ impl<F: Real> CpuBackend<F> {
     }
 }
 
+/// Per step of the tape: particles, log W and ancestors (empty where checkpointing dropped
+/// the step).
+type TapeViews<'a, F> = (Vec<&'a [F]>, Vec<&'a [F]>, Vec<&'a [u32]>);
+
+fn tape_views<F>(slots: &[Option<Slot<F>>]) -> TapeViews<'_, F> {
+    let x = slots
+        .iter()
+        .map(|s| s.as_ref().map_or(&[][..], |s| &s.x[..]));
+    let lw = slots
+        .iter()
+        .map(|s| s.as_ref().map_or(&[][..], |s| &s.lw[..]));
+    let anc = slots
+        .iter()
+        .map(|s| s.as_ref().map_or(&[][..], |s| &s.anc[..]));
+    (x.collect(), lw.collect(), anc.collect())
+}
+
 /// The CPU path's thread pool: rayon's default size, threads flushing denormals (crate::fpmode).
 /// The stages run inside it, so the caller's own floating-point mode is left alone.
 fn fp_pool() -> &'static rayon::ThreadPool {
@@ -606,34 +623,26 @@ impl<F: Real> CpuBackend<F> {
     fn normalise_bwd_impl(&mut self, t: usize) -> Result<()> {
         self.materialise(t - 1);
         self.materialise(t);
-        if let Some(st) = self.custom.as_ref() {
-            // through the features; a custom model's particles carry no gradient (bootstrap)
-            let (b, fd) = (self.b, self.fd);
-            let slot = self.slots[t].as_ref().unwrap();
-            st.features(t, &slot.x, &mut self.feat);
-            normalise::bwd(
-                self.n,
-                fd,
-                &slot.lw,
-                &self.feat,
-                &self.dxhat[(t - 1) * b * fd..t * b * fd],
-                &self.dlogz[(t - 1) * b..t * b],
-                &mut self.dfeat,
-                &self.dlw,
-                &mut self.du,
-            );
-            return check_finite(&self.du, self.n, 1, t, "dL/dlog-weight");
-        }
-        let (b, d) = (self.b, self.d);
+        // a custom model's estimate is over its features, and its particles carry no gradient
+        // (bootstrap): dL/dfeatures goes to scratch
+        let (b, fd, custom) = (self.b, self.fd, self.custom.is_some());
         let slot = self.slots[t].as_ref().unwrap();
+        if let Some(st) = self.custom.as_ref() {
+            st.features(t, &slot.x, &mut self.feat);
+        }
+        let (f, df) = if custom {
+            (&self.feat[..], &mut self.dfeat)
+        } else {
+            (&slot.x[..], &mut self.dx)
+        };
         normalise::bwd(
             self.n,
-            d,
+            fd,
             &slot.lw,
-            &slot.x,
-            &self.dxhat[(t - 1) * b * d..t * b * d],
+            f,
+            &self.dxhat[(t - 1) * b * fd..t * b * fd],
             &self.dlogz[(t - 1) * b..t * b],
-            &mut self.dx,
+            df,
             &self.dlw,
             &mut self.du,
         );
@@ -730,21 +739,7 @@ impl<F: Real> CpuBackend<F> {
             for t in 0..=t_len {
                 self.materialise(t);
             }
-            let xs: Vec<&[F]> = self
-                .slots
-                .iter()
-                .map(|s| &s.as_ref().unwrap().x[..])
-                .collect();
-            let lws: Vec<&[F]> = self
-                .slots
-                .iter()
-                .map(|s| &s.as_ref().unwrap().lw[..])
-                .collect();
-            let ancs: Vec<&[u32]> = self
-                .slots
-                .iter()
-                .map(|s| &s.as_ref().unwrap().anc[..])
-                .collect();
+            let (xs, lws, ancs) = tape_views(&self.slots);
             let st = self.custom.as_mut().unwrap();
             return st
                 .loss_pl(coef, block, &xs, &lws, &ancs)
@@ -763,22 +758,7 @@ impl<F: Real> CpuBackend<F> {
             for t in lo..=hi {
                 self.materialise(t);
             }
-            let empty: &[F] = &[];
-            let xs: Vec<&[F]> = self
-                .slots
-                .iter()
-                .map(|s| s.as_ref().map_or(empty, |s| &s.x[..]))
-                .collect();
-            let lws: Vec<&[F]> = self
-                .slots
-                .iter()
-                .map(|s| s.as_ref().map_or(empty, |s| &s.lw[..]))
-                .collect();
-            let ancs: Vec<&[u32]> = self
-                .slots
-                .iter()
-                .map(|s| s.as_ref().map_or(&[][..], |s| &s.anc[..]))
-                .collect();
+            let (xs, lws, ancs) = tape_views(&self.slots);
             let inp = loss_pl::PlInputs {
                 model: self.model.as_ref().unwrap(),
                 p: &self.p,

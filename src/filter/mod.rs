@@ -551,11 +551,13 @@ pub fn check_forward(out: &ForwardOut, p: &Problem) -> Result<()> {
 /// MSE over the labelled (b, t), and its gradient with respect to the estimates.
 pub fn mse_loss(xhat: &[f64], labels: &Labels, d: usize, scale: f64, dxhat: &mut [f64]) -> f64 {
     let n_lab = labels.mask.iter().filter(|&&m| m).count();
-    mse_part(xhat, labels, d, scale, n_lab, dxhat)
+    mse_part(xhat, labels, d, scale, n_lab, dxhat, None)
 }
 
 /// The labelled squared errors of some trajectories over `n_lab` labels in all, and their
 /// gradient (scaled by `scale`).
+/// A custom model's estimates are its features and its supervised term its own
+/// (`CustomModel::sup_term`, already divided by `n_lab`).
 fn mse_part(
     xhat: &[f64],
     labels: &Labels,
@@ -563,19 +565,33 @@ fn mse_part(
     scale: f64,
     n_lab: usize,
     dxhat: &mut [f64],
+    custom: Option<&crate::model::CustomRef>,
 ) -> f64 {
     if n_lab == 0 {
         return 0.0;
     }
+    let fd = custom.map_or(d, |c| c.0.feat_dim());
     let mut l = 0.0;
     for (k, _) in labels.mask.iter().enumerate().filter(|(_, &m)| m) {
-        for j in 0..d {
-            let e = xhat[k * d + j] - labels.states[k * d + j] as f64;
-            l += e * e;
-            dxhat[k * d + j] += scale * 2.0 * e / n_lab as f64;
+        let (f, st) = (k * fd..(k + 1) * fd, &labels.states[k * d..(k + 1) * d]);
+        match custom {
+            Some(c) => {
+                l +=
+                    c.0.sup_term(&xhat[f.clone()], st, scale, n_lab, &mut dxhat[f])
+            }
+            None => {
+                for j in 0..d {
+                    let e = xhat[k * d + j] - st[j] as f64;
+                    l += e * e;
+                    dxhat[k * d + j] += scale * 2.0 * e / n_lab as f64;
+                }
+            }
         }
     }
-    l / n_lab as f64
+    match custom {
+        Some(_) => l,
+        None => l / n_lab as f64,
+    }
 }
 
 /// Forward, losses and the gradient of the weighted loss with respect to the parameters.
@@ -723,21 +739,11 @@ fn seeds(
             states: &lab.states[g0 * t * d..(g0 + p.b) * t * d],
             mask: &lab.mask[g0 * t..(g0 + p.b) * t],
         };
-        lv.mse = match p.model {
-            Model::Custom(c) => {
-                let fd = c.0.feat_dim();
-                let mut l = 0.0;
-                if n_lab > 0 {
-                    for (k, _) in part.mask.iter().enumerate().filter(|(_, &m)| m) {
-                        let (f, s) = (k * fd..(k + 1) * fd, k * d..(k + 1) * d);
-                        let (x, st) = (&out.xhat[f.clone()], &part.states[s]);
-                        l += c.0.sup_term(x, st, loss.w_mse, n_lab, &mut dxhat[f]);
-                    }
-                }
-                l
-            }
-            _ => mse_part(&out.xhat, &part, d, loss.w_mse, n_lab, dxhat),
+        let custom = match p.model {
+            Model::Custom(c) => Some(c),
+            _ => None,
         };
+        lv.mse = mse_part(&out.xhat, &part, d, loss.w_mse, n_lab, dxhat, custom);
     }
     let bt = (b_all * t) as f64;
     lv.elbo = -out.logz.iter().sum::<f64>() / bt;
