@@ -14,7 +14,7 @@
 //! (`run_filter`, over `cpu::resample` and `cpu::normalise`), whose CPU branch is the
 //! reference the driver path is tested against bit for bit; `propose_particle` and the
 //! model's per-stage functions are the GPU stage's CPU twin.
-use super::geometry::wrap_angle;
+use super::geometry::{wrap_angle, Maze};
 use super::model::{CosHead, DecCache, MazeNet, MazeNorm, ObsCache, StateCache};
 use super::model::{ENC, FEAT, IMG};
 use super::prof::{self, Dir, Part};
@@ -380,7 +380,7 @@ struct Tape<F> {
 }
 
 /// An angle difference wrapped to [-pi, pi), in f64.
-fn wrap64(a: f64) -> f64 {
+pub(super) fn wrap64(a: f64) -> f64 {
     use std::f64::consts::PI;
     (a + PI).rem_euclid(2.0 * PI) - PI
 }
@@ -406,14 +406,13 @@ pub fn propose_particle(
     ]
 }
 
-/// Uniform over the maze's free space (the simulator's clearance), uniform heading, by
+/// Uniform over the maze's free space (`clearance` from the walls), uniform heading, by
 /// rejection on addressable draws (so a particle's start does not depend on the others).
-fn init_particle(data: &MazeDataset, rng: &Rng, b: usize, i: usize) -> [f32; 3] {
-    let m = &data.maze;
+pub(super) fn start_free(m: &Maze, clearance: f32, rng: &Rng, b: usize, i: usize) -> [f32; 3] {
     for attempt in 0..10_000u32 {
         let u = rng.uniform4(STREAM_PRIOR, attempt, 0, b as u32, i as u32);
         let p = [u[0] * m.width, u[1] * m.height];
-        if m.is_free(p, data.options.clearance) {
+        if m.is_free(p, clearance) {
             return [
                 p[0],
                 p[1],
@@ -422,6 +421,148 @@ fn init_particle(data: &MazeDataset, rng: &Rng, b: usize, i: usize) -> [f32; 3] 
         }
     }
     [m.width / 2.0, m.height / 2.0, 0.0]
+}
+
+/// Around the trajectory's true first pose `s0` with standard deviations `sd`, heading
+/// wrapped (training on subsequences).
+pub(super) fn start_around(s0: [f32; 3], sd: [f32; 3], rng: &Rng, b: usize, i: usize) -> [f32; 3] {
+    let mut z = [0f32; 3];
+    rng.normals(STREAM_PRIOR, 1, b as u32, i as u32, &mut z);
+    [
+        s0[0] + sd[0] * z[0],
+        s0[1] + sd[1] * z[1],
+        wrap_angle(s0[2] + sd[2] * z[2]),
+    ]
+}
+
+/// The dropout mask of `n` values from `seed`: a value dropped when a 32-bit draw is below
+/// rate x 2^32 (one draw, not two).
+pub(super) fn dropout_mask(rate: f64, seed: u64, n: usize, mask: &mut Vec<bool>) {
+    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let drop_below = (rate * 4294967296.0).min(4294967295.0) as u32;
+    mask.extend((0..n).map(|_| r.gen::<u32>() >= drop_below));
+}
+
+/// The estimate's error against the true pose: position in step lengths `unit`, heading
+/// wrapped, from the features h = (x, y, cos, sin).
+pub(super) fn pose_error(h: [f64; 4], st: [f32; 3], unit: f64) -> [f64; 3] {
+    let om = h[3].atan2(h[2]);
+    [
+        (h[0] - st[0] as f64) / unit,
+        (h[1] - st[1] as f64) / unit,
+        wrap64(om - st[2] as f64),
+    ]
+}
+
+/// k x d|e|^2 / dh of `pose_error` (k = 2 w / labels).
+pub(super) fn pose_error_grad(h: [f64; 4], e: [f64; 3], unit: f64, k: f64) -> [f64; 4] {
+    let (c, sn) = (h[2], h[3]);
+    let r2 = (c * c + sn * sn).max(1e-30);
+    [
+        k * e[0] / unit,
+        k * e[1] / unit,
+        k * e[2] * (-sn / r2),
+        k * e[2] * (c / r2),
+    ]
+}
+
+/// The log terms a_i = log W_i + log N(x*; x_i, diag(sp^2, sp^2, sh^2)) (heading difference
+/// wrapped) of one trajectory's particles `x` [N][3] with log W `lw`, into `a`, and their
+/// logsumexp: the mixture NLL is -lse, and d/du_i of it W_i - exp(a_i - lse).
+pub(super) fn mixture_lse<F: Real>(
+    x: &[F],
+    lw: &[F],
+    st: [f32; 3],
+    [sp, sh]: [f64; 2],
+    a: &mut Vec<f64>,
+) -> f64 {
+    let c0 = -(2.0 * std::f64::consts::PI * sp * sp).ln()
+        - 0.5 * (2.0 * std::f64::consts::PI * sh * sh).ln();
+    a.clear();
+    a.extend((0..lw.len()).map(|i| {
+        let dx = x[i * 3].to64() - st[0] as f64;
+        let dy = x[i * 3 + 1].to64() - st[1] as f64;
+        let dh = wrap64(x[i * 3 + 2].to64() - st[2] as f64);
+        lw[i].to64() + c0 - 0.5 * ((dx * dx + dy * dy) / (sp * sp) + dh * dh / (sh * sh))
+    }));
+    let m = a.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    m + a.iter().map(|v| (v - m).exp()).sum::<f64>().ln()
+}
+
+/// The pseudo-likelihood's sum over trajectories and blocks of `block` steps: each block's
+/// lineages traced back from its last step, weighted by their final weight W, scored by log r
+/// and the motion model's density (heading wrapped). Per maze step s: particles `x[s]`
+/// [B][N][3], log W `lw[s]`, ancestors `anc[s]`, log r `logr[s]`; `act(b, s)` the odometry.
+/// `grad(s, row, W)` sees every lineage member (its dL/dlog r is the scale x W).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn lineage_pl<F: Real>(
+    b: usize,
+    n: usize,
+    block: usize,
+    x: &[&[F]],
+    lw: &[&[F]],
+    anc: &[&[u32]],
+    logr: &[&[F]],
+    act: &dyn Fn(usize, usize) -> [f32; 3],
+    grad: &mut dyn FnMut(usize, usize, f64),
+) -> f64 {
+    let t_len = x.len();
+    let lb = block.max(1);
+    let inv_var = MOTION_NOISE_STD.map(|s| 1.0 / (s as f64 * s as f64));
+    let log_norm: f64 = MOTION_NOISE_STD
+        .iter()
+        .map(|&s| -(s as f64).ln() - crate::real::HALF_LOG_2PI)
+        .sum();
+    let mut lineage = vec![0usize; lb];
+    let mut pl = 0.0;
+    for bi in 0..b {
+        for s0 in (0..t_len).step_by(lb) {
+            let te = (s0 + lb).min(t_len) - 1;
+            for i in 0..n {
+                let wte = lw[te][bi * n + i].to64().exp();
+                if wte == 0.0 {
+                    continue;
+                }
+                let mut j = i;
+                for s in (s0..=te).rev() {
+                    lineage[s - s0] = j;
+                    if s > s0 {
+                        j = anc[s][bi * n + j] as usize;
+                    }
+                }
+                let mut score = 0.0;
+                for s in s0..=te {
+                    let jj = bi * n + lineage[s - s0];
+                    score += logr[s][jj].to64();
+                    grad(s, jj, wte);
+                    if s > s0 {
+                        let jp = bi * n + lineage[s - 1 - s0];
+                        let (xp, xc) = (&x[s - 1][jp * 3..jp * 3 + 3], &x[s][jj * 3..jj * 3 + 3]);
+                        let f = motion_model(
+                            [
+                                xp[0].to64() as f32,
+                                xp[1].to64() as f32,
+                                xp[2].to64() as f32,
+                            ],
+                            act(bi, s),
+                        );
+                        let r = [
+                            xc[0].to64() - f[0] as f64,
+                            xc[1].to64() - f[1] as f64,
+                            wrap64(xc[2].to64() - f[2] as f64),
+                        ];
+                        score += log_norm
+                            - 0.5
+                                * (r[0] * r[0] * inv_var[0]
+                                    + r[1] * r[1] * inv_var[1]
+                                    + r[2] * r[2] * inv_var[2]);
+                    }
+                }
+                pl += wte * score;
+            }
+        }
+    }
+    pl
 }
 
 /// Runs the filter over a block and returns its losses; when `grad` is given, adds the
@@ -516,14 +657,8 @@ fn run_block_with<F: Real>(
     }
     obs.mask.clear();
     obs.rate = cfg.dropout;
-    if let Some(seed) = blk.dropout_seed {
-        if cfg.dropout > 0.0 {
-            let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-            // a value dropped when a 32-bit draw is below rate x 2^32 (one draw, not two)
-            let drop_below = (cfg.dropout * 4294967296.0).min(4294967295.0) as u32;
-            obs.mask
-                .extend((0..obs.n * 576).map(|_| r.gen::<u32>() >= drop_below));
-        }
+    if let (Some(seed), true) = (blk.dropout_seed, cfg.dropout > 0.0) {
+        dropout_mask(cfg.dropout, seed, obs.n * 576, &mut obs.mask);
     }
     prof::stop(Part::Filter(Dir::Fwd), 0, t0);
     net.encode_obs(p, obs);
@@ -592,16 +727,8 @@ fn run_filter<F: Real>(
             for (b, &tr) in blk.trajs.iter().enumerate() {
                 for i in 0..n {
                     let x0 = match blk.init_std {
-                        Some(sd) => {
-                            let (s0, mut z) = (data.state(tr, 0), [0f32; 3]);
-                            rng.normals(STREAM_PRIOR, 1, b as u32, i as u32, &mut z);
-                            [
-                                s0[0] + sd[0] * z[0],
-                                s0[1] + sd[1] * z[1],
-                                wrap_angle(s0[2] + sd[2] * z[2]),
-                            ]
-                        }
-                        None => init_particle(data, &rng, b, i),
+                        Some(sd) => start_around(data.state(tr, 0), sd, &rng, b, i),
+                        None => start_free(&data.maze, data.options.clearance, &rng, b, i),
                     };
                     for k in 0..3 {
                         s.x[(b * n + i) * 3 + k] = F::f(x0[k]);
@@ -736,22 +863,9 @@ fn run_filter<F: Real>(
             let lw = &tape[t].lw[b * n..(b + 1) * n];
             out.ess[b * t_len + t] = 1.0 / lw.iter().map(|v| (2.0 * v.to64()).exp()).sum::<f64>();
             let labelled = blk.mask.is_some_and(|m| m[tr * t_len + t]);
-            if let (true, true, Some([sp, sh])) = (labelled, blk.n_lab_all > 0, w.nll_std) {
-                // -log sum_i W_i N(x*; x_i, diag(sp^2, sp^2, sh^2)), heading difference wrapped
-                let st = data.state(tr, t);
+            if let (true, true, Some(std)) = (labelled, blk.n_lab_all > 0, w.nll_std) {
                 let x = &tape[t].x[b * n * 3..(b + 1) * n * 3];
-                let c0 = -(2.0 * std::f64::consts::PI * sp * sp).ln()
-                    - 0.5 * (2.0 * std::f64::consts::PI * sh * sh).ln();
-                a.clear();
-                a.extend((0..n).map(|i| {
-                    let dx = x[i * 3].to64() - st[0] as f64;
-                    let dy = x[i * 3 + 1].to64() - st[1] as f64;
-                    let dh = wrap64(x[i * 3 + 2].to64() - st[2] as f64);
-                    lw[i].to64() + c0
-                        - 0.5 * ((dx * dx + dy * dy) / (sp * sp) + dh * dh / (sh * sh))
-                }));
-                let m = a.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let lse = m + a.iter().map(|v| (v - m).exp()).sum::<f64>().ln();
+                let lse = mixture_lse(x, lw, data.state(tr, t), std, &mut a);
                 sup += -lse / blk.n_lab_all as f64;
                 if want_grad && w.sup != 0.0 {
                     // d/du_i of -logsumexp(u + log N) + logsumexp(u) = W_i - gamma_i
@@ -762,21 +876,15 @@ fn run_filter<F: Real>(
                     }
                 }
             } else if labelled && blk.n_lab_all > 0 {
-                let st = data.state(tr, t);
-                let e = [
-                    (h[0].to64() - st[0] as f64) / unit,
-                    (h[1].to64() - st[1] as f64) / unit,
-                    wrap64(om - st[2] as f64),
-                ];
+                let h = [h[0].to64(), h[1].to64(), c, sn];
+                let e = pose_error(h, data.state(tr, t), unit);
                 sup += (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / blk.n_lab_all as f64;
                 if want_grad && w.sup != 0.0 {
                     let k = 2.0 * w.sup / blk.n_lab_all as f64;
-                    let r2 = (c * c + sn * sn).max(1e-30);
                     let g = &mut dxh4[t][b * 4..b * 4 + 4];
-                    g[0] = F::c(k * e[0] / unit);
-                    g[1] = F::c(k * e[1] / unit);
-                    g[2] = F::c(k * e[2] * (-sn / r2));
-                    g[3] = F::c(k * e[2] * (c / r2));
+                    for (g, v) in g.iter_mut().zip(pose_error_grad(h, e, unit, k)) {
+                        *g = F::c(v);
+                    }
                 }
             }
         }
@@ -796,63 +904,16 @@ fn run_filter<F: Real>(
     let mut pl = 0.0;
     let pl_scale = -1.0 / bt_all;
     if w.pl != 0.0 {
-        let lb = cfg.pl_block.max(1);
-        let inv_var = MOTION_NOISE_STD.map(|s| 1.0 / (s as f64 * s as f64));
-        let log_norm: f64 = MOTION_NOISE_STD
-            .iter()
-            .map(|&s| -(s as f64).ln() - crate::real::HALF_LOG_2PI)
-            .sum();
-        let mut lineage = vec![0usize; lb];
-        for (b, &tr) in blk.trajs.iter().enumerate() {
-            for s0 in (0..t_len).step_by(lb) {
-                let te = (s0 + lb).min(t_len) - 1;
-                for i in 0..n {
-                    let wte = tape[te].lw[b * n + i].to64().exp();
-                    if wte == 0.0 {
-                        continue;
-                    }
-                    let mut j = i;
-                    for s in (s0..=te).rev() {
-                        lineage[s - s0] = j;
-                        if s > s0 {
-                            j = tape[s].anc[b * n + j] as usize;
-                        }
-                    }
-                    let mut score = 0.0;
-                    for s in s0..=te {
-                        let jj = b * n + lineage[s - s0];
-                        score += tape[s].logr[jj].to64();
-                        if want_grad {
-                            glogr[s][jj] += F::c(w.pl * pl_scale * wte);
-                        }
-                        if s > s0 {
-                            let jp = b * n + lineage[s - 1 - s0];
-                            let xp = &tape[s - 1].x[jp * 3..jp * 3 + 3];
-                            let xc = &tape[s].x[jj * 3..jj * 3 + 3];
-                            let f = motion_model(
-                                [
-                                    xp[0].to64() as f32,
-                                    xp[1].to64() as f32,
-                                    xp[2].to64() as f32,
-                                ],
-                                data.action(tr, s),
-                            );
-                            let r = [
-                                xc[0].to64() - f[0] as f64,
-                                xc[1].to64() - f[1] as f64,
-                                wrap64(xc[2].to64() - f[2] as f64),
-                            ];
-                            score += log_norm
-                                - 0.5
-                                    * (r[0] * r[0] * inv_var[0]
-                                        + r[1] * r[1] * inv_var[1]
-                                        + r[2] * r[2] * inv_var[2]);
-                        }
-                    }
-                    pl += wte * score;
-                }
+        let v = |f: fn(&Tape<F>) -> &[F]| tape.iter().map(f).collect::<Vec<&[F]>>();
+        let (x, lw, logr) = (v(|s| &s.x), v(|s| &s.lw), v(|s| &s.logr));
+        let anc: Vec<&[u32]> = tape.iter().map(|s| &s.anc[..]).collect();
+        let act = |b: usize, s: usize| data.action(blk.trajs[b], s);
+        let mut grad = |s: usize, jj: usize, wte: f64| {
+            if want_grad {
+                glogr[s][jj] += F::c(w.pl * pl_scale * wte);
             }
-        }
+        };
+        pl = lineage_pl(bk, n, cfg.pl_block, &x, &lw, &anc, &logr, &act, &mut grad);
         pl *= pl_scale;
     }
 

@@ -12,13 +12,15 @@
 //! step 1 that is the identity proposal (with kappa < 1 nothing resamples uniform weights), and
 //! the model numbers its draws from its first observation (`step_offset` 1), as `maze::dpf`
 //! does, so both give the same numbers bit for bit.
-use super::dpf::propose_particle;
-use super::geometry::{wrap_angle, Maze};
+use super::dpf::{
+    dropout_mask, lineage_pl, mixture_lse, pose_error, pose_error_grad, propose_particle,
+    start_around, start_free,
+};
+use super::geometry::Maze;
 use super::model::{CosHead, DecCache, MazeNet, MazeNorm, ObsCache, StateCache, ENC, FEAT, IMG};
-use super::sim::{motion_model, MOTION_NOISE_STD};
 use crate::model::{CustomModel, CustomStage, Layout};
 use crate::real::Real;
-use crate::rng::{Rng, STREAM_PRIOR};
+use crate::rng::Rng;
 use std::sync::Arc;
 
 /// Values per observation: the image, then the odometry.
@@ -63,12 +65,6 @@ pub struct Nll {
     pub labels: Vec<Option<[f32; 3]>>,
 }
 
-/// An angle difference wrapped to [-pi, pi), in f64.
-fn wrap64(a: f64) -> f64 {
-    use std::f64::consts::PI;
-    (a + PI).rem_euclid(2.0 * PI) - PI
-}
-
 impl MazeFilter {
     pub fn into_model(self) -> crate::model::Model {
         crate::model::Model::Custom(crate::model::CustomRef(Arc::new(self)))
@@ -97,20 +93,13 @@ impl CustomModel for MazeFilter {
     /// The paper's MSE of the estimate: position in step lengths, heading wrapped.
     fn sup_term(&self, f: &[f64], st: &[f32], w: f64, n_lab: usize, df: &mut [f64]) -> f64 {
         let unit = self.norm.step_len as f64;
-        let (c, sn) = (f[2], f[3]);
-        let om = sn.atan2(c);
-        let e = [
-            (f[0] - st[0] as f64) / unit,
-            (f[1] - st[1] as f64) / unit,
-            wrap64(om - st[2] as f64),
-        ];
+        let h = [f[0], f[1], f[2], f[3]];
+        let e = pose_error(h, [st[0], st[1], st[2]], unit);
         if w != 0.0 {
             let k = 2.0 * w / n_lab as f64;
-            let r2 = (c * c + sn * sn).max(1e-30);
-            df[0] += k * e[0] / unit;
-            df[1] += k * e[1] / unit;
-            df[2] += k * e[2] * (-sn / r2);
-            df[3] += k * e[2] * (c / r2);
+            for (d, v) in df.iter_mut().zip(pose_error_grad(h, e, unit, k)) {
+                *d += v;
+            }
         }
         (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / n_lab as f64
     }
@@ -284,12 +273,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         o.mask.clear();
         o.rate = self.dropout.0;
         if let (Some(seed), true) = (self.dropout.1, self.dropout.0 > 0.0) {
-            use rand::{Rng as _, SeedableRng};
-            let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-            // a value dropped when a 32-bit draw is below rate x 2^32 (one draw, not two)
-            let drop_below = (self.dropout.0 * 4294967296.0).min(4294967295.0) as u32;
-            o.mask
-                .extend((0..o.n * 576).map(|_| r.gen::<u32>() >= drop_below));
+            dropout_mask(self.dropout.0, seed, o.n * 576, &mut o.mask);
         }
         self.net.encode_obs(p, o);
         self.st.reserve_fused(t_len * b * n);
@@ -312,34 +296,10 @@ impl<F: Real> CustomStage<F> for Stage<F> {
     }
 
     fn init(&self, rng: &Rng, b: usize, i: usize, x: &mut [F]) {
-        if let Some((sd, starts)) = &self.start {
-            let (s0, mut z) = (starts[b], [0f32; 3]);
-            rng.normals(STREAM_PRIOR, 1, b as u32, i as u32, &mut z);
-            let x0 = [
-                s0[0] + sd[0] * z[0],
-                s0[1] + sd[1] * z[1],
-                wrap_angle(s0[2] + sd[2] * z[2]),
-            ];
-            for k in 0..3 {
-                x[k] = F::f(x0[k]);
-            }
-            return;
-        }
-        let m = &self.maze;
-        let mut x0 = [m.width / 2.0, m.height / 2.0, 0.0];
-        // rejection on addressable draws, so a particle's start does not depend on the others
-        for attempt in 0..10_000u32 {
-            let u = rng.uniform4(STREAM_PRIOR, attempt, 0, b as u32, i as u32);
-            let q = [u[0] * m.width, u[1] * m.height];
-            if m.is_free(q, self.clearance) {
-                x0 = [
-                    q[0],
-                    q[1],
-                    wrap_angle((u[2] * 2.0 - 1.0) * std::f32::consts::PI),
-                ];
-                break;
-            }
-        }
+        let x0 = match &self.start {
+            Some((sd, starts)) => start_around(starts[b], *sd, rng, b, i),
+            None => start_free(&self.maze, self.clearance, rng, b, i),
+        };
         for k in 0..3 {
             x[k] = F::f(x0[k]);
         }
@@ -405,11 +365,8 @@ impl<F: Real> CustomStage<F> for Stage<F> {
     ) -> Result<(), String> {
         let (n, bn, s) = (self.n, self.b * self.n, t - 1);
         if let Some(nl) = &self.nll {
-            // -log sum_i W_i N(x*; x_i, diag(sp^2, sp^2, sh^2)), heading difference wrapped;
-            // d/du_i of it is W_i - gamma_i
-            let [sp, sh] = nl.std;
-            let c0 = -(2.0 * std::f64::consts::PI * sp * sp).ln()
-                - 0.5 * (2.0 * std::f64::consts::PI * sh * sh).ln();
+            // the mixture NLL at the step's labelled poses; d/du_i of it is W_i - gamma_i
+            let mut a = Vec::with_capacity(n);
             for b in 0..self.b {
                 let Some(st) = nl.labels[b * self.t_len + s] else {
                     continue;
@@ -418,17 +375,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
                     continue;
                 }
                 let (xb, lwb) = (&x[b * n * 3..(b + 1) * n * 3], &lw[b * n..(b + 1) * n]);
-                let a: Vec<f64> = (0..n)
-                    .map(|i| {
-                        let dx = xb[i * 3].to64() - st[0] as f64;
-                        let dy = xb[i * 3 + 1].to64() - st[1] as f64;
-                        let dh = wrap64(xb[i * 3 + 2].to64() - st[2] as f64);
-                        lwb[i].to64() + c0
-                            - 0.5 * ((dx * dx + dy * dy) / (sp * sp) + dh * dh / (sh * sh))
-                    })
-                    .collect();
-                let m = a.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let lse = m + a.iter().map(|v| (v - m).exp()).sum::<f64>().ln();
+                let lse = mixture_lse(xb, lwb, st, nl.std, &mut a);
                 self.nll_val[b * self.t_len + s] = -lse / nl.n_lab as f64;
                 if nl.w != 0.0 {
                     let k = nl.w / nl.n_lab as f64;
@@ -454,64 +401,25 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         let (b, n, t_len) = (self.b, self.n, self.t_len);
         let bn = b * n;
         let pl_scale = -1.0 / (self.b_all * t_len) as f64;
-        self.pl.clear();
-        self.pl.resize(t_len * bn, F::zero());
-        let lb = block.max(1);
-        let inv_var = MOTION_NOISE_STD.map(|s| 1.0 / (s as f64 * s as f64));
-        let log_norm: f64 = MOTION_NOISE_STD
-            .iter()
-            .map(|&s| -(s as f64).ln() - crate::real::HALF_LOG_2PI)
-            .sum();
-        let mut lineage = vec![0usize; lb];
-        let mut pl = 0.0;
-        for bi in 0..b {
-            for s0 in (0..t_len).step_by(lb) {
-                let te = (s0 + lb).min(t_len) - 1;
-                for i in 0..n {
-                    let wte = lw[te + 1][bi * n + i].to64().exp();
-                    if wte == 0.0 {
-                        continue;
-                    }
-                    let mut j = i;
-                    for s in (s0..=te).rev() {
-                        lineage[s - s0] = j;
-                        if s > s0 {
-                            j = anc[s + 1][bi * n + j] as usize;
-                        }
-                    }
-                    let mut score = 0.0;
-                    for s in s0..=te {
-                        let jj = bi * n + lineage[s - s0];
-                        score += self.logr[s * bn + jj].to64();
-                        self.pl[s * bn + jj] += F::c(coef * pl_scale * wte);
-                        if s > s0 {
-                            let jp = bi * n + lineage[s - 1 - s0];
-                            let (xp, xc) =
-                                (&x[s][jp * 3..jp * 3 + 3], &x[s + 1][jj * 3..jj * 3 + 3]);
-                            let f = motion_model(
-                                [
-                                    xp[0].to64() as f32,
-                                    xp[1].to64() as f32,
-                                    xp[2].to64() as f32,
-                                ],
-                                self.act[bi * t_len + s],
-                            );
-                            let r = [
-                                xc[0].to64() - f[0] as f64,
-                                xc[1].to64() - f[1] as f64,
-                                wrap64(xc[2].to64() - f[2] as f64),
-                            ];
-                            score += log_norm
-                                - 0.5
-                                    * (r[0] * r[0] * inv_var[0]
-                                        + r[1] * r[1] * inv_var[1]
-                                        + r[2] * r[2] * inv_var[2]);
-                        }
-                    }
-                    pl += wte * score;
-                }
-            }
-        }
+        let mut g = std::mem::take(&mut self.pl);
+        g.clear();
+        g.resize(t_len * bn, F::zero());
+        let logr: Vec<&[F]> = self.logr.chunks(bn).collect();
+        let act = |bi: usize, s: usize| self.act[bi * t_len + s];
+        let mut grad =
+            |s: usize, jj: usize, wte: f64| g[s * bn + jj] += F::c(coef * pl_scale * wte);
+        let pl = lineage_pl(
+            b,
+            n,
+            block,
+            &x[1..],
+            &lw[1..],
+            &anc[1..],
+            &logr,
+            &act,
+            &mut grad,
+        );
+        self.pl = g;
         Ok(pl * pl_scale)
     }
 
