@@ -1052,24 +1052,13 @@ fn with_backend<F: Real, R>(
     traj0: usize,
     f: impl FnOnce(&mut crate::cpu::CpuBackend<F>) -> R,
 ) -> R {
+    use super::filter_model::{give_pooled, take_pooled};
     use crate::cpu::CpuBackend;
-    type Pool = std::sync::Mutex<Vec<Box<dyn std::any::Any + Send>>>;
-    static POOL: std::sync::OnceLock<Pool> = std::sync::OnceLock::new();
-    let pool = POOL.get_or_init(Pool::default);
-    let taken = {
-        let mut p = pool.lock().unwrap();
-        let k = p.iter().position(|b| b.is::<CpuBackend<F>>());
-        k.map(|k| p.swap_remove(k).downcast::<CpuBackend<F>>().unwrap())
-    };
-    let mut be = match taken {
-        Some(b) => Box::new(b.with_traj_base(traj0)),
-        None => Box::new(CpuBackend::<F>::new().inline_stages().with_traj_base(traj0)),
-    };
+    let mut be = take_pooled::<CpuBackend<F>>()
+        .unwrap_or_else(|| CpuBackend::<F>::new().inline_stages())
+        .with_traj_base(traj0);
     let r = f(&mut be);
-    let mut p = pool.lock().unwrap();
-    if p.len() < 16 {
-        p.push(be);
-    }
+    give_pooled(be);
     r
 }
 

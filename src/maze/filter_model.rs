@@ -172,12 +172,20 @@ fn pool() -> &'static Pool {
     POOL.get_or_init(Pool::default)
 }
 
-/// Buffers of scalar F from the pool (new ones when none is free).
-fn take_bufs<F: Real>() -> Bufs<F> {
+/// A value of type T kept by `give_pooled` (`None` when none is free): the blocks' large
+/// buffers and backends are reused rather than allocated and faulted in again per block.
+pub(super) fn take_pooled<T: Send + 'static>() -> Option<T> {
     let mut p = pool().lock().unwrap();
-    match p.iter().position(|b| b.is::<Bufs<F>>()) {
-        Some(k) => *p.swap_remove(k).downcast::<Bufs<F>>().unwrap(),
-        None => Bufs::default(),
+    let k = p.iter().position(|b| b.is::<T>())?;
+    Some(*p.swap_remove(k).downcast::<T>().unwrap())
+}
+
+/// Keeps `v` for a later `take_pooled`.
+pub(super) fn give_pooled<T: Send + 'static>(v: T) {
+    let mut p = pool().lock().unwrap();
+    // as many as blocks run at once, in practice; a bound keeps a burst from pinning memory
+    if p.len() < 32 {
+        p.push(Box::new(v));
     }
 }
 
@@ -195,17 +203,13 @@ impl<F: Real> Drop for Stage<F> {
             pl: std::mem::take(&mut self.pl),
             cs: std::mem::take(&mut self.cs),
         };
-        let mut p = pool().lock().unwrap();
-        // as many as blocks run at once, in practice; a bound keeps a burst from pinning memory
-        if p.len() < 16 {
-            p.push(Box::new(b));
-        }
+        give_pooled(b);
     }
 }
 
 impl<F: Real> Stage<F> {
     fn new(m: &MazeFilter) -> Self {
-        let b = take_bufs::<F>();
+        let b = take_pooled::<Bufs<F>>().unwrap_or_default();
         Stage {
             net: m.net.clone(),
             norm: m.norm.clone(),
