@@ -8,7 +8,7 @@
 //!   WGPU_BACKEND=vulkan cargo run --release --example maze_stage_time -- R B N REPS
 use sdpf::gpu::maze::{MazeGpu, MazeStep};
 use sdpf::gpu::GpuOptions;
-use sdpf::maze::dpf::{pos_norm, SeSlice};
+use sdpf::maze::filter_model::{pos_norm, SeSlice};
 use sdpf::maze::model::{MazeNet, MazeNorm, ENC, IMG};
 use std::time::Instant;
 

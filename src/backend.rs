@@ -267,3 +267,32 @@ fn make_gpu(args: &BackendOptions, quiet: bool) -> Result<Box<dyn Backend>, Stri
     }
     Ok(Box::new(bk))
 }
+
+/// The CPU path in the scalar F for one pass per thread (`CpuBackend::inline_stages`): the maze
+/// DPF's blocks, f32 in runs and f64 in gradient checks.
+pub fn cpu_inline<F: crate::real::Real>() -> Box<dyn Backend + Send> {
+    Box::new(CpuBackend::<F>::new().inline_stages())
+}
+
+/// A custom model's per-particle stage on the GPU path (`gpu::maze::MazeGpu`, one run), on the
+/// adapter the options choose.
+pub fn device_stage(args: &BackendOptions) -> Result<crate::model::SharedStage, String> {
+    let g = crate::gpu::maze::MazeGpu::new(&gpu_options(args))
+        .map_err(|e| format!("the maze DPF's GPU stage: {e}"))?;
+    Ok(crate::model::device::shared(Box::new(g)))
+}
+
+/// The stages of `k` runs trained side by side on their own threads, sharing one multi-run
+/// dispatch (`gpu::maze_group`): run i uses the i-th, and leaves the group when it drops its
+/// last handle. The device is opened at the first block.
+pub fn device_stage_group(k: usize, args: &BackendOptions) -> Vec<crate::model::SharedStage> {
+    let group = crate::gpu::maze_group::MazeGroup::new(k, &gpu_options(args));
+    (0..k)
+        .map(|i| crate::model::device::shared(Box::new(group.member(i))))
+        .collect()
+}
+
+/// The GPU path's adapter in one line, or why there is none.
+pub fn gpu_adapter_summary(args: &BackendOptions) -> Result<String, String> {
+    crate::gpu::adapter_summary_for(&gpu_options(args)).map_err(|e| e.to_string())
+}

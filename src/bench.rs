@@ -685,7 +685,7 @@ pub fn kernel_compiles(
 fn maze_stage_once(opts: &crate::gpu::GpuOptions, nr: usize) -> Result<(), crate::gpu::GpuError> {
     use crate::gpu::maze::{MazeGpu, MazeStep};
     use crate::gpu::GpuError;
-    use crate::maze::dpf::{pos_norm, SeSlice};
+    use crate::maze::filter_model::{pos_norm, SeSlice};
     use crate::maze::model::{MazeNet, MazeNorm, ENC, IMG};
     let (b, n) = (2, 100);
     let rb = nr * b;

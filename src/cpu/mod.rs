@@ -141,7 +141,7 @@ pub struct CpuBackend<F: Real> {
     memory_budget: Option<usize>,
     /// Index of this pass's first trajectory in the whole problem (RNG addresses).
     traj0: usize,
-    /// Added to every pass's trajectory offset (`with_traj_base`).
+    /// Added to every pass's trajectory offset (`set_traj_base`).
     traj_base: usize,
     /// At most this many trajectories per pass (the driver groups the rest).
     max_traj: usize,
@@ -297,19 +297,6 @@ impl<F: Real> CpuBackend<F> {
         } else {
             fp_pool().install(|| f(self))
         }
-    }
-
-    /// Number the trajectories of every pass from `k` in the RNG addresses: a problem that is
-    /// one block of a larger batch draws the noise the block draws there.
-    pub fn with_traj_base(mut self, k: usize) -> Self {
-        self.traj_base = k;
-        self
-    }
-
-    /// A custom model's own loss terms of the last backward pass
-    /// (`CustomStage::model_losses`).
-    pub fn custom_model_losses(&self) -> Vec<f64> {
-        self.custom.as_ref().map_or(vec![], |s| s.model_losses())
     }
 
     /// Gradient checkpointing: keep every k-th step (0 or 1: keep all).
@@ -996,6 +983,15 @@ impl<F: Real> Backend for CpuBackend<F> {
 
     fn set_traj_offset(&mut self, traj0: usize) {
         self.traj0 = traj0;
+    }
+
+    fn set_traj_base(&mut self, k: usize) -> Result<()> {
+        self.traj_base = k;
+        Ok(())
+    }
+
+    fn model_losses(&self) -> Vec<f64> {
+        self.custom.as_ref().map_or(vec![], |s| s.model_losses())
     }
 
     /// Within a memory budget: the largest group whose pass fits it (the forward alone: two

@@ -6,14 +6,14 @@ use super::model_file::{DataRecord, MazeModelFile, Provenance};
 use super::sweep::{self, SweepOptions, SweepOutcome};
 pub use super::types::MazeRunKey;
 use crate::backend::{BackendChoice, BackendOptions};
-use crate::maze::dpf::{DpfConfig, Stage};
-use crate::maze::group::{MazeGroup, Member};
+use crate::maze::dpf::DpfConfig;
 use crate::maze::model::{MazeNet, MazeNorm};
 use crate::maze::train::{
     self as mtrain, dead_reckoning, label_mask, metrics, MazeCurvePoint, MazeMethod, MazeMetrics,
     MazeRecipe, MazeTrainConfig, EVAL_SEED,
 };
 use crate::maze::{simulate, Maze, MazeDataset, SimOptions};
+use crate::model::SharedStage;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -421,7 +421,7 @@ pub fn run_sweep(
 
 /// `run_sweep` training up to `batch_runs` consecutive unfinished runs side by side, one
 /// thread each (all runs share the data, the maze and the shapes). On the GPU path the group's
-/// training blocks share one multi-run stage (`maze::group::MazeGroup`): each filter step is
+/// training blocks share one multi-run stage (`backend::device_stage_group`): each filter step is
 /// one dispatch for every run still training, a run that finishes or fails leaves the group,
 /// and validation and test use the pool's one-run stages. On the CPU path each run trains on
 /// its own thread. Every run's result is the one it gets alone: a run's arithmetic does not
@@ -514,7 +514,7 @@ struct MazeSweep<'a> {
     dpf: DpfConfig,
     block: usize,
     /// The per-particle stage trains several runs in one pass (the GPU path): a group of
-    /// runs side by side shares a multi-run stage (`MazeGroup`).
+    /// runs side by side shares a multi-run stage (`backend::device_stage_group`).
     run_axis: bool,
     untrained: Vec<(u64, MazeMetrics)>,
 }
@@ -523,11 +523,14 @@ impl MazeSweep<'_> {
     /// Train one run (through `member`, its place in a group's multi-run stage, where given)
     /// and measure it on the test split; the member leaves the group when its training ends,
     /// before the test. The model of a run at the largest ratio and first seed is saved.
-    fn train_one(&self, key: &MazeRunKey, member: Option<Member>) -> Result<MazeRunResult, String> {
+    fn train_one(
+        &self,
+        key: &MazeRunKey,
+        member: Option<SharedStage>,
+    ) -> Result<MazeRunResult, String> {
         let (cfg, net, norm, train, test) =
             (self.cfg, &self.net, &self.norm, &self.train, &self.test);
         let start = std::time::Instant::now();
-        let mut member = member;
         let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
         let tc = cfg.train_config(key);
         // one line per epoch, for following a long run (`tail -f`)
@@ -560,7 +563,7 @@ impl MazeSweep<'_> {
                     pt.seconds
                 );
             },
-            member.as_mut().map(|m| m as &mut dyn Stage),
+            member.clone(),
         )
         .map_err(|e| format!("run {}: {e}", key.id()))?;
         drop(member);
@@ -654,7 +657,8 @@ impl sweep::Experiment for MazeSweep<'_> {
 
     fn trainer_name(&self, _: &()) -> String {
         if self.cfg.backend.is_gpu() {
-            crate::gpu::adapter_summary().map_or_else(|_| "gpu".into(), |a| format!("gpu ({a})"))
+            crate::backend::gpu_adapter_summary(&BackendOptions::default())
+                .map_or_else(|_| "gpu".into(), |a| format!("gpu ({a})"))
         } else {
             "cpu".into()
         }
@@ -684,17 +688,20 @@ impl sweep::Experiment for MazeSweep<'_> {
         if let [key] = keys {
             return Ok(vec![self.train_one(key, None)]);
         }
-        let shared = self
-            .run_axis
-            .then(|| MazeGroup::new(&self.net, keys.len(), &crate::gpu::GpuOptions::default()));
+        let mut members = if self.run_axis {
+            let opts = BackendOptions::default();
+            crate::backend::device_stage_group(keys.len(), &opts)
+                .into_iter()
+                .map(Some)
+                .collect()
+        } else {
+            vec![None; keys.len()]
+        };
         Ok(std::thread::scope(|s| {
             let hs: Vec<_> = keys
                 .iter()
-                .enumerate()
-                .map(|(k, key)| {
-                    let member = shared.as_ref().map(|g| g.member(k));
-                    s.spawn(move || self.train_one(key, member))
-                })
+                .zip(members.drain(..))
+                .map(|(key, member)| s.spawn(move || self.train_one(key, member)))
                 .collect();
             hs.into_iter()
                 .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))

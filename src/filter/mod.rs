@@ -230,6 +230,24 @@ pub trait Backend {
     /// Number this pass's trajectories from `traj0` in the RNG addresses, so a problem run in
     /// groups of trajectories draws the same noise as run whole.
     fn set_traj_offset(&mut self, traj0: usize);
+    /// Number the trajectories of every pass from `k` on top of the pass's own offset: a
+    /// problem that is one block of a larger batch draws the noise the block draws there. A
+    /// backend without it refuses k > 0.
+    fn set_traj_base(&mut self, k: usize) -> Result<()> {
+        if k == 0 {
+            Ok(())
+        } else {
+            Err(FilterError::Backend(format!(
+                "{} cannot number trajectories from {k}",
+                self.name()
+            )))
+        }
+    }
+    /// A custom model's own loss terms of the last backward pass (`CustomStage::model_losses`);
+    /// empty for the built-in models.
+    fn model_losses(&self) -> Vec<f64> {
+        vec![]
+    }
     /// The most trajectories of `p` one pass can hold (device buffer limits, memory budget);
     /// the driver runs larger problems in groups.
     fn max_trajectories(&mut self, _p: &Problem) -> usize {

@@ -7,8 +7,9 @@
 //! widths and the encodings' width), the state encoder's parameter slice and each run's
 //! `PosNorm`; it returns that slice's gradient. `MazeLayout::header` generates the kernels'
 //! widths and offsets as a WGSL header (the "model_header" include of lib/maze.wgsl), so the
-//! kernels are compiled for the layout `setup` is given. The caller (src/maze/dpf.rs) checks its
-//! model's parameter layout against the description and scatters the gradient back.
+//! kernels are compiled for the layout `setup` is given. The caller (the maze model's CPU stage,
+//! through `model::DeviceStage`) checks its model's parameter layout against the description
+//! and scatters the gradient back.
 //!
 //! The observation encoder and decoder stay on the CPU (per-image work): the caller uploads
 //! each step's observation encodings [B][enc] and reads back dL/do for the encoder's backward.
@@ -28,7 +29,8 @@
 //! offsets once for all lanes, and two 44 KB blocks do not fit one uniform binding, while the
 //! same reads from storage indexed by run made the backward's compile 4x longer (278 s against
 //! 69 s on Mesa 25.0.7, `sdpf bench --compile`). One text per stage for any run count.
-//! src/maze/group.rs drives the run axis for runs trained side by side.
+//! `maze_group::MazeGroup` drives the run axis for runs trained side by side on their own
+//! threads.
 //!
 //! Dispatches go through a `GpuBackend` without a model (its uniform ring, encoder and
 //! read-backs); the gradient slices are reduced by reduce_grads_blocks and reduce_grads.
@@ -40,66 +42,9 @@ use super::{GpuError, GpuOptions};
 use crate::real::Real;
 use std::sync::Arc;
 
-/// Layers of the state encoder the kernels are written for (lib/maze.wgsl's mz_encode).
-pub const LAYERS: usize = 4;
-
-/// The state encoder as the kernels address it: dense layers widths[0] -> widths[1] -> ... ->
-/// widths[LAYERS], ReLU after the hidden ones, their parameters one slice of floats, layer by
-/// layer each weight matrix ([out][in], row-major) then its bias; the encodings it compares
-/// with are `enc` wide. `header` turns it into the kernels' constants.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct MazeLayout {
-    pub widths: [usize; LAYERS + 1],
-    pub enc: usize,
-}
+pub use crate::model::device::{MazeLayout, MazeStep, PosNorm, LAYERS};
 
 impl MazeLayout {
-    /// An error unless the kernels can run it: the input is the four features (one vec4), the
-    /// output is `enc` wide (the cosine's other side), and every width is a positive multiple
-    /// of 4, so each weight row and bias starts at a vec4.
-    pub fn check(&self) -> Result<(), GpuError> {
-        let bad = |why: String| {
-            Err(GpuError::Usage(format!(
-                "maze stage layout {self:?}: {why}"
-            )))
-        };
-        if self.widths[0] != 4 {
-            return bad("the input must be the 4 state features".into());
-        }
-        if self.widths[LAYERS] != self.enc {
-            return bad(format!(
-                "the output must be as wide as the observation encodings ({})",
-                self.enc
-            ));
-        }
-        if let Some(w) = self.widths.iter().find(|&&w| w == 0 || w % 4 != 0) {
-            return bad(format!("width {w} is not a positive multiple of 4"));
-        }
-        Ok(())
-    }
-
-    /// Offsets in floats of each layer's (weights, bias) in the slice.
-    pub fn offsets(&self) -> [(usize, usize); LAYERS] {
-        let mut at = 0;
-        std::array::from_fn(|k| {
-            let (i, o) = (self.widths[k], self.widths[k + 1]);
-            let w = at;
-            at += o * i + o;
-            (w, w + o * i)
-        })
-    }
-
-    /// Floats of the slice (one gradient slice).
-    pub fn nse(&self) -> usize {
-        let (_, b) = self.offsets()[LAYERS - 1];
-        b + self.widths[LAYERS]
-    }
-
-    /// Floats of one run's parameter block: the slice, then the normalisation's vec4.
-    fn nsp(&self) -> usize {
-        self.nse() + 4
-    }
-
     /// The kernels' constants (the "model_header" include of lib/maze.wgsl), in vec4s unless
     /// the name says floats: MZ_ENC (floats) and MZ_ENC4, MZ_O{k} each layer's outputs,
     /// MZ_W{k} / MZ_B{k} its weights' and bias's offsets, MZ_NSE the slice's floats, MZ_NORM
@@ -119,13 +64,6 @@ impl MazeLayout {
         c("MZ_NSP4", self.nsp() / 4);
         h
     }
-}
-
-/// The feature normalisation of one run: positions become (x - mean) / scale.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct PosNorm {
-    pub mean: [f32; 2],
-    pub scale: f32,
 }
 
 /// The bindings of run r's dispatch: its parameter block of `nsp` floats (binding 1), then the
@@ -177,19 +115,6 @@ struct Bufs {
     runs: wgpu::Buffer,
 }
 
-/// Inputs of one step of `MazeGpu::propose_weigh`, runs one after the other (R = 1 for
-/// `setup`): trajectory rows are [R x B], run-major.
-pub struct MazeStep<'a> {
-    /// x_{t-1} [R x B][N][3] (t >= 1), or x_0 itself (t = 0).
-    pub x_prev: &'a [f32],
-    /// Ancestors [R x B][N] (t >= 1; ignored at t = 0), indices within the trajectory.
-    pub anc: &'a [u32],
-    /// The step's odometry [R x B][3].
-    pub act: &'a [f32],
-    /// The step's observation encodings [R x B][enc].
-    pub oenc: &'a [f32],
-}
-
 /// The maze stage's kernels and buffers for one shape (a state encoder's layout, R runs of B
 /// trajectories of N particles).
 pub struct MazeGpu {
@@ -204,6 +129,51 @@ pub struct MazeGpu {
     reduce_blocks: Arc<Kernel>,
     reduce: Arc<Kernel>,
     bufs: Option<Bufs>,
+}
+
+/// The stage of one run (R = 1), as the maze model's CPU stage calls it.
+impl crate::model::DeviceStage for MazeGpu {
+    fn adapter(&self) -> String {
+        MazeGpu::adapter(self)
+    }
+    fn begin(
+        &mut self,
+        lay: &MazeLayout,
+        se: &[f32],
+        norm: PosNorm,
+        b: usize,
+        n: usize,
+    ) -> Result<(), String> {
+        self.setup(lay, b, n).map_err(|e| e.to_string())?;
+        self.set_params(se, norm).map_err(|e| e.to_string())
+    }
+    fn forward(
+        &mut self,
+        t: usize,
+        seed: u64,
+        traj0: usize,
+        step: &MazeStep,
+    ) -> Result<(Vec<f32>, Vec<f32>), String> {
+        self.propose_weigh(t, seed, traj0, step, false)
+            .map_err(|e| e.to_string())?;
+        self.read_x_logr().map_err(|e| e.to_string())
+    }
+    fn begin_backward(&mut self) -> Result<(), String> {
+        MazeGpu::begin_backward(self).map_err(|e| e.to_string())
+    }
+    fn backward_step(
+        &mut self,
+        x: &[f32],
+        oenc: &[f32],
+        glogr: &[f32],
+    ) -> Result<Vec<f32>, String> {
+        self.load_step(x, oenc).map_err(|e| e.to_string())?;
+        self.propose_weigh_bwd(glogr).map_err(|e| e.to_string())?;
+        self.read_go().map_err(|e| e.to_string())
+    }
+    fn grads(&mut self) -> Result<Vec<f32>, String> {
+        self.read_grads().map_err(|e| e.to_string())
+    }
 }
 
 impl std::fmt::Debug for MazeGpu {
@@ -287,7 +257,7 @@ impl MazeGpu {
                  R = {r}, B = {b}, N = {n}"
             )));
         }
-        lay.check()?;
+        lay.check().map_err(GpuError::Usage)?;
         if self
             .bufs
             .as_ref()

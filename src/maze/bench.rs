@@ -96,7 +96,7 @@ pub fn run(
     let backend = if gpu {
         format!(
             "gpu ({})",
-            crate::gpu::adapter_summary().map_err(|e| e.to_string())?
+            crate::backend::gpu_adapter_summary(&crate::backend::BackendOptions::default())?
         )
     } else {
         "cpu".into()

@@ -8,20 +8,29 @@
 //! so the f64 path sees the same numbers) and the odometry (3 values); the stage's setup
 //! encodes every image of the pass (the observation-encoding hook).
 //!
+//! The GPU path: with a device stage (`device`, a `model::DeviceStage` the driver built), the
+//! proposal, the state encoder, the cosine likelihood and their backward run there in f32; the
+//! observation encoder, the auto-encoder and everything of the filter around the stage stay
+//! here.
+//!
 //! Step numbering: the maze weighs its first image at the start particles. As the driver's
 //! step 1 that is the identity proposal (with kappa < 1 nothing resamples uniform weights), and
 //! the model numbers its draws from its first observation (`step_offset` 1), as `maze::dpf`
 //! does, so both give the same numbers bit for bit.
-use super::dpf::{
-    dropout_mask, lineage_pl, mixture_lse, pose_error, pose_error_grad, propose_particle,
-    start_around, start_free,
-};
-use super::geometry::Maze;
+use super::geometry::{wrap_angle, Maze};
 use super::model::{CosHead, DecCache, MazeNet, MazeNorm, ObsCache, StateCache, ENC, FEAT, IMG};
+use super::sim::{motion_model, MOTION_NOISE_STD};
+use crate::model::device::{DeviceStage, MazeLayout, MazeStep, PosNorm};
 use crate::model::{CustomModel, CustomStage, Layout};
 use crate::real::Real;
-use crate::rng::Rng;
-use std::sync::Arc;
+use crate::rng::{Rng, STREAM_PRIOR, STREAM_PROPOSAL};
+use rand::{Rng as _, SeedableRng};
+use std::sync::{Arc, Mutex, Weak};
+
+/// A device stage as the model holds it: the caller of the pass keeps it alive, so a backend
+/// that keeps the model after the pass does not keep the stage (a group's member leaves when
+/// its run drops it).
+pub type DeviceRef = Weak<Mutex<Box<dyn DeviceStage>>>;
 
 /// Values per observation: the image, then the odometry.
 pub const OBS_LEN: usize = IMG + 3;
@@ -51,6 +60,8 @@ pub struct MazeFilter {
     /// deviations (x, y, heading), for training on subsequences; `None`: uniform over the free
     /// space (global localisation).
     pub start: Option<([f32; 3], Vec<[f32; 3]>)>,
+    /// The per-particle stage on the GPU path (`None`: on the CPU).
+    pub device: Option<DeviceRef>,
 }
 
 /// The mixture NLL's settings and the block's labels.
@@ -124,6 +135,10 @@ struct Stage<F: Real> {
     ae_weight: f64,
     nll: Option<Nll>,
     start: Option<([f32; 3], Vec<[f32; 3]>)>,
+    device: Option<DeviceRef>,
+    /// With a device stage: the particles of every step, rows (step, trajectory, particle),
+    /// for its backward.
+    xs: Vec<F>,
     /// The NLL's value per (trajectory, step) of the last backward pass.
     nll_val: Vec<f64>,
     p: Vec<F>,
@@ -221,6 +236,8 @@ impl<F: Real> Stage<F> {
             ae_weight: m.ae_weight,
             nll: m.nll.clone(),
             start: m.start.clone(),
+            device: m.device.clone(),
+            xs: vec![],
             nll_val: vec![],
             p: vec![],
             obs: b.obs,
@@ -239,6 +256,111 @@ impl<F: Real> Stage<F> {
             t_len: 0,
             n: 0,
         }
+    }
+}
+
+fn to32<F: Real>(v: &[F]) -> Vec<f32> {
+    v.iter().map(|x| x.to64() as f32).collect()
+}
+
+impl<F: Real> Stage<F> {
+    /// `f` on the device stage, locked for the call.
+    fn on_device<R>(
+        &self,
+        f: impl FnOnce(&mut dyn DeviceStage) -> Result<R, String>,
+    ) -> Result<R, String> {
+        let d = self.device.as_ref().expect("a pass with a device stage");
+        let d = d
+            .upgrade()
+            .ok_or("the maze DPF's GPU stage was dropped before its pass ended")?;
+        let mut g = d
+            .lock()
+            .map_err(|_| "the maze DPF's GPU stage was poisoned by a panic".to_string())?;
+        f(g.as_mut())
+    }
+
+    /// Step s's observation encodings [B][ENC] in f32.
+    fn oenc_at(&self, s: usize) -> Vec<f32> {
+        let (e, t_len) = (&self.obs.e, self.t_len);
+        (0..self.b)
+            .flat_map(|b| {
+                let k = b * t_len + s;
+                e[k * ENC..(k + 1) * ENC].iter().map(|v| v.to64() as f32)
+            })
+            .collect()
+    }
+
+    /// `propose_weigh` of the maze's step s on the device stage.
+    fn propose_weigh_device(
+        &mut self,
+        rng: &Rng,
+        s: usize,
+        x_prev: &[F],
+        anc: &[u32],
+        x: &mut [F],
+        logr: &mut [F],
+    ) -> Result<(), String> {
+        let bn = self.b * self.n;
+        let x_prev = to32(x_prev);
+        let act: Vec<f32> = (0..self.b)
+            .flat_map(|b| self.act[b * self.t_len + s])
+            .collect();
+        let oenc = self.oenc_at(s);
+        let step = MazeStep {
+            x_prev: &x_prev,
+            anc,
+            act: &act,
+            oenc: &oenc,
+        };
+        // the filter's key and trajectory offset, as the CPU proposal draws them
+        let seed = rng.key[0] as u64 | (rng.key[1] as u64) << 32;
+        let traj0 = rng.traj0 as usize;
+        let (xg, lg) = self.on_device(|d| d.forward(s, seed, traj0, &step))?;
+        x.iter_mut().zip(&xg).for_each(|(a, &v)| *a = F::f(v));
+        logr.iter_mut().zip(&lg).for_each(|(a, &v)| *a = F::f(v));
+        let r0 = s * bn;
+        for r in 0..bn {
+            let h = x[r * 3 + 2];
+            (self.cs[(r0 + r) * 2], self.cs[(r0 + r) * 2 + 1]) = (h.cos(), h.sin());
+        }
+        self.xs[r0 * 3..(r0 + bn) * 3].copy_from_slice(x);
+        if self.scale != 1.0 {
+            let k = F::c(self.scale);
+            logr.iter_mut().for_each(|v| *v *= k);
+        }
+        self.logr[r0..r0 + bn].copy_from_slice(logr);
+        Ok(())
+    }
+
+    /// The device stage's backward over every step from dL/dlog r `gl` (rows (step, trajectory,
+    /// particle)): dL/do into `ge` [B][T][ENC], the state encoder's gradient into `gp`.
+    fn finish_device(&mut self, gl: &[F], ge: &mut [F], gp: &mut [F]) -> Result<(), String> {
+        let (b, t_len, bn) = (self.b, self.t_len, self.b * self.n);
+        let se = SeSlice::of(&self.net)?;
+        let steps: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = (0..t_len)
+            .map(|s| {
+                let x = to32(&self.xs[s * bn * 3..(s + 1) * bn * 3]);
+                (x, self.oenc_at(s), to32(&gl[s * bn..(s + 1) * bn]))
+            })
+            .collect();
+        let g = self.on_device(|d| {
+            d.begin_backward()?;
+            for (s, (x, oenc, glogr)) in steps.iter().enumerate() {
+                let go = d.backward_step(x, oenc, glogr)?;
+                for bi in 0..b {
+                    let k = bi * t_len + s;
+                    let row = &mut ge[k * ENC..(k + 1) * ENC];
+                    for (e, &v) in row.iter_mut().zip(&go[bi * ENC..]) {
+                        *e += F::f(v);
+                    }
+                }
+            }
+            d.grads()
+        })?;
+        for (a, &v) in gp.iter_mut().zip(&se.scatter(&g)) {
+            *a += F::c(v);
+        }
+        Ok(())
     }
 }
 
@@ -280,12 +402,22 @@ impl<F: Real> CustomStage<F> for Stage<F> {
             dropout_mask(self.dropout.0, seed, o.n * 576, &mut o.mask);
         }
         self.net.encode_obs(p, o);
-        self.st.reserve_fused(t_len * b * n);
-        self.net.cos_prepare(p, &o.e, b * t_len, &mut self.head);
-        self.groups.clear();
-        self.groups
-            .extend((0..t_len).flat_map(|t| (0..b).map(move |bi| bi * t_len + t)));
         let rows = t_len * b * n;
+        if self.device.is_some() {
+            let se = SeSlice::of(&self.net)?;
+            let p32 = to32(p);
+            let norm = pos_norm(&self.norm);
+            let sp = se.params(&p32)?;
+            self.on_device(|d| d.begin(&se.layout, sp, norm, b, n))?;
+            self.xs.clear();
+            self.xs.resize(rows * 3, F::zero());
+        } else {
+            self.st.reserve_fused(rows);
+            self.net.cos_prepare(p, &o.e, b * t_len, &mut self.head);
+            self.groups.clear();
+            self.groups
+                .extend((0..t_len).flat_map(|t| (0..b).map(move |bi| bi * t_len + t)));
+        }
         for v in [&mut self.cos, &mut self.logr, &mut self.du] {
             v.clear();
             v.resize(rows, F::zero());
@@ -320,6 +452,9 @@ impl<F: Real> CustomStage<F> for Stage<F> {
     ) -> Result<(), String> {
         let (b, n, s) = (self.b, self.n, t - 1);
         let bn = b * n;
+        if self.device.is_some() {
+            return self.propose_weigh_device(rng, s, x_prev, anc, x, logr);
+        }
         for bi in 0..b {
             for i in 0..n {
                 let r = bi * n + i;
@@ -457,6 +592,13 @@ impl<F: Real> CustomStage<F> for Stage<F> {
                 &mut ge,
             );
         }
+        if self.device.is_some() {
+            self.finish_device(&gl, &mut ge, gp)?;
+            let (net, p) = (&self.net, &self.p);
+            net.encode_obs_bwd(p, &mut self.obs, &mut ge, gp);
+            self.du = gl;
+            return Ok(());
+        }
         let (st, hd, e) = (&mut self.st, &mut self.head, &self.obs.e);
         net.encode_states_cos_bwd(
             p,
@@ -495,4 +637,285 @@ impl<F: Real> CustomStage<F> for Stage<F> {
             fr[3] = c[1];
         }
     }
+}
+
+/// The state encoder's slice of a model's parameter vector as the GPU stage takes it: the
+/// layout description it is handed (`gpu::maze::MazeLayout`) and where the slice starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SeSlice {
+    pub layout: MazeLayout,
+    pub offset: usize,
+    /// The model's parameter count.
+    n_params: usize,
+}
+
+impl SeSlice {
+    /// `net`'s state encoder; an error unless its entries se.fc0.w .. se.fc3.b are one slice
+    /// laid out as the description says (contiguous, in that order, weights [out][in]), so the
+    /// kernels' offsets address the model's parameters.
+    pub fn of(net: &MazeNet) -> Result<SeSlice, String> {
+        let widths = std::array::from_fn(|k| {
+            if k == 0 {
+                net.se[0].n_in
+            } else {
+                net.se[k - 1].n_out
+            }
+        });
+        let layout = MazeLayout { widths, enc: ENC };
+        let first = net
+            .layout
+            .get("se.fc0.w")
+            .ok_or("the maze model has no se.fc0.w")?
+            .offset;
+        for (k, (w, b)) in layout.offsets().into_iter().enumerate() {
+            let (i, o) = (widths[k], widths[k + 1]);
+            for (name, off, shape) in [
+                (format!("se.fc{k}.w"), w, vec![o, i]),
+                (format!("se.fc{k}.b"), b, vec![o]),
+            ] {
+                let e = net.layout.get(&name).ok_or_else(|| {
+                    format!("the maze model has no {name} (the GPU stage's layout needs it)")
+                })?;
+                if e.offset != first + off {
+                    return Err(format!(
+                        "{name} is {} floats after se.fc0.w in the maze model, and the GPU \
+                         stage's layout puts it at {off}",
+                        e.offset as i64 - first as i64
+                    ));
+                }
+                if e.shape != shape {
+                    return Err(format!(
+                        "{name} has shape {:?} in the maze model, and the GPU stage's layout \
+                         {shape:?}",
+                        e.shape
+                    ));
+                }
+            }
+        }
+        Ok(SeSlice {
+            layout,
+            offset: first,
+            n_params: net.n_params(),
+        })
+    }
+
+    /// The state encoder's parameters in the model's whole vector `p`.
+    pub fn params<'a, F>(&self, p: &'a [F]) -> Result<&'a [F], String> {
+        if p.len() != self.n_params {
+            return Err(format!(
+                "the maze model's parameter vector holds {} values, expected {}",
+                p.len(),
+                self.n_params
+            ));
+        }
+        Ok(&p[self.offset..self.offset + self.layout.nse()])
+    }
+
+    /// The state encoder's gradient `g` as one over all the model's parameters (zero outside
+    /// the state encoder).
+    pub fn scatter(&self, g: &[f32]) -> Vec<f64> {
+        debug_assert_eq!(g.len(), self.layout.nse(), "one state encoder's gradient");
+        let mut out = vec![0.0; self.n_params];
+        for (o, &v) in out[self.offset..self.offset + self.layout.nse()]
+            .iter_mut()
+            .zip(g)
+        {
+            *o = v as f64;
+        }
+        out
+    }
+}
+
+/// The GPU stage's feature normalisation of `norm`.
+pub fn pos_norm(norm: &MazeNorm) -> PosNorm {
+    PosNorm {
+        mean: norm.pos_mean,
+        scale: norm.pos_scale,
+    }
+}
+
+/// An angle difference wrapped to [-pi, pi), in f64.
+pub(super) fn wrap64(a: f64) -> f64 {
+    use std::f64::consts::PI;
+    (a + PI).rem_euclid(2.0 * PI) - PI
+}
+
+/// The bootstrap proposal of particle (b, i) at step t >= 1 from its ancestor's pose: the
+/// motion model with the step's odometry plus noise from Philox stream `STREAM_PROPOSAL` at
+/// (t, b, i), heading wrapped (the GPU twin is shaders/lib/maze.wgsl's mz_move).
+pub fn propose_particle(
+    rng: &Rng,
+    t: usize,
+    b: usize,
+    i: usize,
+    parent: [f32; 3],
+    action: [f32; 3],
+) -> [f32; 3] {
+    let mut z = [0f32; 3];
+    let mv = motion_model(parent, action);
+    rng.normals(STREAM_PROPOSAL, t as u32, b as u32, i as u32, &mut z);
+    [
+        mv[0] + MOTION_NOISE_STD[0] * z[0],
+        mv[1] + MOTION_NOISE_STD[1] * z[1],
+        wrap_angle(mv[2] + MOTION_NOISE_STD[2] * z[2]),
+    ]
+}
+
+/// Uniform over the maze's free space (`clearance` from the walls), uniform heading, by
+/// rejection on addressable draws (so a particle's start does not depend on the others).
+pub(super) fn start_free(m: &Maze, clearance: f32, rng: &Rng, b: usize, i: usize) -> [f32; 3] {
+    for attempt in 0..10_000u32 {
+        let u = rng.uniform4(STREAM_PRIOR, attempt, 0, b as u32, i as u32);
+        let p = [u[0] * m.width, u[1] * m.height];
+        if m.is_free(p, clearance) {
+            return [
+                p[0],
+                p[1],
+                wrap_angle((u[2] * 2.0 - 1.0) * std::f32::consts::PI),
+            ];
+        }
+    }
+    [m.width / 2.0, m.height / 2.0, 0.0]
+}
+
+/// Around the trajectory's true first pose `s0` with standard deviations `sd`, heading
+/// wrapped (training on subsequences).
+pub(super) fn start_around(s0: [f32; 3], sd: [f32; 3], rng: &Rng, b: usize, i: usize) -> [f32; 3] {
+    let mut z = [0f32; 3];
+    rng.normals(STREAM_PRIOR, 1, b as u32, i as u32, &mut z);
+    [
+        s0[0] + sd[0] * z[0],
+        s0[1] + sd[1] * z[1],
+        wrap_angle(s0[2] + sd[2] * z[2]),
+    ]
+}
+
+/// The dropout mask of `n` values from `seed`: a value dropped when a 32-bit draw is below
+/// rate x 2^32 (one draw, not two).
+pub(super) fn dropout_mask(rate: f64, seed: u64, n: usize, mask: &mut Vec<bool>) {
+    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let drop_below = (rate * 4294967296.0).min(4294967295.0) as u32;
+    mask.extend((0..n).map(|_| r.gen::<u32>() >= drop_below));
+}
+
+/// The estimate's error against the true pose: position in step lengths `unit`, heading
+/// wrapped, from the features h = (x, y, cos, sin).
+pub(super) fn pose_error(h: [f64; 4], st: [f32; 3], unit: f64) -> [f64; 3] {
+    let om = h[3].atan2(h[2]);
+    [
+        (h[0] - st[0] as f64) / unit,
+        (h[1] - st[1] as f64) / unit,
+        wrap64(om - st[2] as f64),
+    ]
+}
+
+/// k x d|e|^2 / dh of `pose_error` (k = 2 w / labels).
+pub(super) fn pose_error_grad(h: [f64; 4], e: [f64; 3], unit: f64, k: f64) -> [f64; 4] {
+    let (c, sn) = (h[2], h[3]);
+    let r2 = (c * c + sn * sn).max(1e-30);
+    [
+        k * e[0] / unit,
+        k * e[1] / unit,
+        k * e[2] * (-sn / r2),
+        k * e[2] * (c / r2),
+    ]
+}
+
+/// The log terms a_i = log W_i + log N(x*; x_i, diag(sp^2, sp^2, sh^2)) (heading difference
+/// wrapped) of one trajectory's particles `x` [N][3] with log W `lw`, into `a`, and their
+/// logsumexp: the mixture NLL is -lse, and d/du_i of it W_i - exp(a_i - lse).
+pub(super) fn mixture_lse<F: Real>(
+    x: &[F],
+    lw: &[F],
+    st: [f32; 3],
+    [sp, sh]: [f64; 2],
+    a: &mut Vec<f64>,
+) -> f64 {
+    let c0 = -(2.0 * std::f64::consts::PI * sp * sp).ln()
+        - 0.5 * (2.0 * std::f64::consts::PI * sh * sh).ln();
+    a.clear();
+    a.extend((0..lw.len()).map(|i| {
+        let dx = x[i * 3].to64() - st[0] as f64;
+        let dy = x[i * 3 + 1].to64() - st[1] as f64;
+        let dh = wrap64(x[i * 3 + 2].to64() - st[2] as f64);
+        lw[i].to64() + c0 - 0.5 * ((dx * dx + dy * dy) / (sp * sp) + dh * dh / (sh * sh))
+    }));
+    let m = a.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    m + a.iter().map(|v| (v - m).exp()).sum::<f64>().ln()
+}
+
+/// The pseudo-likelihood's sum over trajectories and blocks of `block` steps: each block's
+/// lineages traced back from its last step, weighted by their final weight W, scored by log r
+/// and the motion model's density (heading wrapped). Per maze step s: particles `x[s]`
+/// [B][N][3], log W `lw[s]`, ancestors `anc[s]`, log r `logr[s]`; `act(b, s)` the odometry.
+/// `grad(s, row, W)` sees every lineage member (its dL/dlog r is the scale x W).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn lineage_pl<F: Real>(
+    b: usize,
+    n: usize,
+    block: usize,
+    x: &[&[F]],
+    lw: &[&[F]],
+    anc: &[&[u32]],
+    logr: &[&[F]],
+    act: &dyn Fn(usize, usize) -> [f32; 3],
+    grad: &mut dyn FnMut(usize, usize, f64),
+) -> f64 {
+    let t_len = x.len();
+    let lb = block.max(1);
+    let inv_var = MOTION_NOISE_STD.map(|s| 1.0 / (s as f64 * s as f64));
+    let log_norm: f64 = MOTION_NOISE_STD
+        .iter()
+        .map(|&s| -(s as f64).ln() - crate::real::HALF_LOG_2PI)
+        .sum();
+    let mut lineage = vec![0usize; lb];
+    let mut pl = 0.0;
+    for bi in 0..b {
+        for s0 in (0..t_len).step_by(lb) {
+            let te = (s0 + lb).min(t_len) - 1;
+            for i in 0..n {
+                let wte = lw[te][bi * n + i].to64().exp();
+                if wte == 0.0 {
+                    continue;
+                }
+                let mut j = i;
+                for s in (s0..=te).rev() {
+                    lineage[s - s0] = j;
+                    if s > s0 {
+                        j = anc[s][bi * n + j] as usize;
+                    }
+                }
+                let mut score = 0.0;
+                for s in s0..=te {
+                    let jj = bi * n + lineage[s - s0];
+                    score += logr[s][jj].to64();
+                    grad(s, jj, wte);
+                    if s > s0 {
+                        let jp = bi * n + lineage[s - 1 - s0];
+                        let (xp, xc) = (&x[s - 1][jp * 3..jp * 3 + 3], &x[s][jj * 3..jj * 3 + 3]);
+                        let f = motion_model(
+                            [
+                                xp[0].to64() as f32,
+                                xp[1].to64() as f32,
+                                xp[2].to64() as f32,
+                            ],
+                            act(bi, s),
+                        );
+                        let r = [
+                            xc[0].to64() - f[0] as f64,
+                            xc[1].to64() - f[1] as f64,
+                            wrap64(xc[2].to64() - f[2] as f64),
+                        ];
+                        score += log_norm
+                            - 0.5
+                                * (r[0] * r[0] * inv_var[0]
+                                    + r[1] * r[1] * inv_var[1]
+                                    + r[2] * r[2] * inv_var[2]);
+                    }
+                }
+                pl += wte * score;
+            }
+        }
+    }
+    pl
 }

@@ -29,7 +29,6 @@ pub mod bench;
 pub mod dpf;
 pub mod filter_model;
 mod geometry;
-pub mod group;
 mod io;
 pub mod jobs;
 pub mod model;

@@ -2,7 +2,7 @@
 //! each batch in parallel), validation after every epoch with the best parameters kept, and
 //! the evaluation metrics (position RMSE in maze units, heading RMSE in radians).
 use super::dpf::{
-    run_block, run_block_on, Block, DpfConfig, LossParts, LossWeights, Stage, WorkspacePool,
+    run_block, run_block_on, Block, DpfConfig, LossParts, LossWeights, WorkspacePool,
 };
 use super::model::{MazeNet, MazeNorm};
 use super::sim::{motion_model, MazeDataset};
@@ -441,7 +441,7 @@ pub fn train(
 }
 
 /// `train` with the training blocks' per-particle stage on `stage` when given (a member of
-/// a `maze::group::MazeGroup`: the blocks of a batch then run one after another on this
+/// a group of runs sharing one multi-run dispatch, `backend::device_stage_group`: the blocks of a batch then run one after another on this
 /// thread, in the order the group's other runs make the same calls; the sums are the same
 /// as in parallel). Validation stays on the pool's workspaces.
 #[allow(clippy::too_many_arguments)]
@@ -454,7 +454,7 @@ pub fn train_on(
     method: MazeMethod,
     cfg: &MazeTrainConfig,
     on_epoch: &mut dyn FnMut(&MazeCurvePoint),
-    mut stage: Option<&mut dyn Stage>,
+    stage: Option<crate::model::SharedStage>,
 ) -> Result<MazeTrainResult, String> {
     if cfg.dpf.particles == 0 {
         return Err("particle count must be at least 1, got 0".into());
@@ -558,27 +558,16 @@ pub fn train_on(
                 dropout_seed: Some((cfg.seed << 32) ^ step.wrapping_mul(0x9e37_79b9) ^ k as u64),
                 init_std,
             };
-            let parts: Vec<Result<(LossParts, Vec<f32>), String>> = match stage.as_mut() {
+            let parts: Vec<Result<(LossParts, Vec<f32>), String>> = match &stage {
                 Some(st) => blocks
                     .iter()
                     .enumerate()
                     .map(|(k, _)| {
                         let blk = block_of(k);
                         let mut g = vec![0f32; net.n_params()];
-                        let o = POOL.with(|ws| {
-                            run_block_on(
-                                net,
-                                &pf,
-                                norm,
-                                &cfg.dpf,
-                                &blk,
-                                &w,
-                                Some(&mut g),
-                                false,
-                                ws,
-                                Some(&mut **st),
-                            )
-                        })?;
+                        let (dpf, st) = (&cfg.dpf, Some(st.clone()));
+                        let o =
+                            run_block_on(net, &pf, norm, dpf, &blk, &w, Some(&mut g), false, st)?;
                         Ok((o.loss, g))
                     })
                     .collect(),

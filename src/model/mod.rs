@@ -1,6 +1,7 @@
 //! Models: parameter layout, Gaussian, RealNVP, the NF-DPF, the bootstrap DPF, the known
 //! linear-Gaussian model.
 pub mod custom;
+pub mod device;
 pub mod gaussian;
 pub mod known_linear;
 pub mod mlp;
@@ -10,6 +11,7 @@ pub mod realnvp;
 
 use crate::real::Real;
 pub use custom::{CustomModel, CustomRef, CustomStage};
+pub use device::{DeviceStage, SharedStage};
 pub use known_linear::{KnownLinear, Proposal};
 pub use nf_dpf::{NfDpf, NfDpfSpec, NfScratch};
 pub use params::Layout;

@@ -1,5 +1,5 @@
 //! The maze model's per-particle stage on the GPU path (sdpf::gpu::maze, shaders/maze_*.wgsl)
-//! against its CPU twin, the maze code itself (maze::dpf::propose_particle, MazeNorm::features,
+//! against its CPU twin, the maze code itself (maze::filter_model::propose_particle, MazeNorm::features,
 //! MazeNet::encode_states, model::cosine_loglik and their backwards), stage by stage: the
 //! motion (x_t), the state encodings, the cosines and log r, then the backward's state-encoder
 //! gradient and dL/do. Sizes N = 1, 100, 2^17 + 3 and B = 1, 33; every output and scratch
@@ -11,9 +11,10 @@ use gpu_common::{max_rel, max_rel_elem, rel_norm};
 use rand::Rng as _;
 use sdpf::gpu::maze::{MazeGpu, MazeStep};
 use sdpf::gpu::GpuOptions;
-use sdpf::maze::dpf::{pos_norm, propose_particle, SeSlice};
+use sdpf::maze::filter_model::{pos_norm, propose_particle, SeSlice};
 use sdpf::maze::model::{cosine_loglik, cosine_loglik_bwd, MazeNet, MazeNorm, StateCache};
 use sdpf::maze::model::{ENC, FEAT, IMG};
+use sdpf::model::device::shared;
 use sdpf::real::Real;
 use sdpf::rng::Rng;
 
@@ -536,7 +537,7 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
     };
     let (oc, gc) = run(&mut Workspace::default());
     let mut wsg = Workspace::default();
-    wsg.gpu = Some(gpu);
+    wsg.gpu = Some(shared(Box::new(gpu)));
     let (og, gg) = run(&mut wsg);
     // the same ancestors: particles agree to rounding at every step
     let mut xerr = 0f64;
@@ -795,15 +796,15 @@ fn maze_stage_runs_reject_bad_input() {
     }
 }
 
-/// Three runs' blocks through one `maze::group::MazeGroup` (one multi-run dispatch per step,
+/// Three runs' blocks through one `gpu::maze_group::MazeGroup` (one multi-run dispatch per step,
 /// each run on its own thread) against each block alone on its own one-run stage: losses,
 /// estimates and gradients bit-identical. Run 2 leaves after its first block, so the second
 /// block holds two runs.
 #[test]
 fn maze_group_blocks_match_blocks_alone() {
-    use sdpf::maze::dpf::{run_block, run_block_on, Block, DpfConfig, Stage};
+    use sdpf::gpu::maze_group::MazeGroup;
+    use sdpf::maze::dpf::{run_block, run_block_on, Block, DpfConfig};
     use sdpf::maze::dpf::{BlockOut, Workspace};
-    use sdpf::maze::group::MazeGroup;
     let Some(gpu) = maze_gpu(poisoned()) else {
         return;
     };
@@ -836,7 +837,7 @@ fn maze_group_blocks_match_blocks_alone() {
     let nblocks = |r: usize| if r == 2 { 1 } else { 2 };
     let result = |o: BlockOut, g: Vec<f32>| (o.loss, o.xhat, g);
     let mut ws = Workspace::default();
-    ws.gpu = Some(gpu);
+    ws.gpu = Some(shared(Box::new(gpu)));
     let mut alone = Vec::new();
     for (r, p) in ps.iter().enumerate() {
         for k in 0..nblocks(r) {
@@ -856,15 +857,14 @@ fn maze_group_blocks_match_blocks_alone() {
             alone.push(result(o, g));
         }
     }
-    let group = MazeGroup::new(&net, 3, &poisoned());
+    let group = MazeGroup::new(3, &poisoned());
     let together: Vec<_> = std::thread::scope(|s| {
         let hs: Vec<_> = (0..3)
             .map(|r| {
                 let (group, ps, nm, cfg, w, net) = (&group, &ps, &nm, &cfg, &w, &net);
                 let blk = &blk;
                 s.spawn(move || {
-                    let mut m = group.member(r);
-                    let mut ws = Workspace::default();
+                    let m = shared(Box::new(group.member(r)));
                     (0..nblocks(r))
                         .map(|k| {
                             let mut g = vec![0f32; ps[r].len()];
@@ -877,8 +877,7 @@ fn maze_group_blocks_match_blocks_alone() {
                                 w,
                                 Some(&mut g),
                                 false,
-                                &mut ws,
-                                Some(&mut m as &mut dyn Stage),
+                                Some(m.clone()),
                             )
                             .unwrap();
                             result(o, g)
@@ -901,9 +900,9 @@ fn maze_group_blocks_match_blocks_alone() {
 /// Runs `f` for members 0 .. runs of `group`, each on a thread of its own (a group's calls
 /// are collective), and collects what they return in member order.
 fn on_each_member<T: Send>(
-    group: &sdpf::maze::group::MazeGroup,
+    group: &std::sync::Arc<sdpf::gpu::maze_group::MazeGroup>,
     runs: usize,
-    f: impl Fn(usize, &mut sdpf::maze::group::Member) -> T + Sync,
+    f: impl Fn(usize, &mut sdpf::gpu::maze_group::Member) -> T + Sync,
 ) -> Vec<T> {
     std::thread::scope(|s| {
         let hs: Vec<_> = (0..runs)
@@ -920,17 +919,19 @@ fn on_each_member<T: Send>(
 /// names the disagreement, rather than a wrong dispatch or a wait forever.
 #[test]
 fn maze_group_rejects_runs_out_of_step() {
-    use sdpf::maze::dpf::Stage;
-    use sdpf::maze::group::MazeGroup;
+    use sdpf::gpu::maze_group::MazeGroup;
+    use sdpf::model::DeviceStage;
     if gpu_common::or_skip(sdpf::gpu::adapter_summary()).is_none() {
         return;
     }
     let net = MazeNet::new();
     let p: Vec<f32> = params(&net, 30).iter().map(|&v| v as f32).collect();
     let nm = norm();
-    let group = MazeGroup::new(&net, 2, &poisoned());
+    let (se, nm) = (se(&net), pos_norm(&nm));
+    let sp = se.params(&p).unwrap();
+    let group = MazeGroup::new(2, &poisoned());
     let errs = on_each_member(&group, 2, |r, m| {
-        m.begin(&net, &p, &nm, 2 + r, 10).unwrap_err()
+        m.begin(&se.layout, sp, nm, 2 + r, 10).unwrap_err()
     });
     for e in &errs {
         assert!(
@@ -939,13 +940,13 @@ fn maze_group_rejects_runs_out_of_step() {
         );
     }
     // members that left are not counted again: a new group
-    let group = MazeGroup::new(&net, 2, &poisoned());
+    let group = MazeGroup::new(2, &poisoned());
     let errs = on_each_member(&group, 2, |r, m| {
-        m.begin(&net, &p, &nm, 2, 10).unwrap();
+        m.begin(&se.layout, sp, nm, 2, 10).unwrap();
         if r == 0 {
             m.begin_backward().unwrap_err()
         } else {
-            m.grads(&net).unwrap_err()
+            m.grads().unwrap_err()
         }
     });
     for e in &errs {

@@ -1,6 +1,6 @@
-//! Runs of the maze DPF that share one multi-run dispatch of the per-particle stage (the run
-//! axis of `gpu::maze::MazeGpu`, `setup_runs`): `MazeGroup` holds the stage, each run trains on
-//! its own thread through a `Member` (a `dpf::Stage`), and every stage call is collective: it
+//! Runs of a maze DPF that share one multi-run dispatch of the per-particle stage (the run
+//! axis of `MazeGpu`, `setup_runs`): `MazeGroup` holds the stage, each run trains on its own
+//! thread through a `Member` (a `model::DeviceStage`), and every stage call is collective: it
 //! waits until every active member has made the same call, and the last to arrive dispatches
 //! the stage once for all of them (run slots in member order) and hands each its rows.
 //!
@@ -11,19 +11,19 @@
 //! state do not change. Calls of different kinds or shapes in one round are an error for every
 //! member of it. Each run's numbers are those of its one-run dispatch (tests/gpu/maze.rs), so a
 //! run trains exactly as alone.
-use super::dpf::{pos_norm, SeSlice, Stage};
-use super::model::{MazeNet, MazeNorm, ENC};
-use crate::gpu::maze::{MazeGpu, MazeStep, PosNorm};
-use crate::gpu::GpuOptions;
-use std::sync::{Condvar, Mutex};
+use super::maze::{MazeGpu, MazeLayout, MazeStep, PosNorm};
+use super::{GpuError, GpuOptions};
+use crate::model::DeviceStage;
+use std::sync::{Arc, Condvar, Mutex};
 
 #[derive(Debug)]
 enum Req {
     Begin {
         b: usize,
         n: usize,
-        p: Vec<f32>,
-        norm: MazeNorm,
+        lay: MazeLayout,
+        se: Vec<f32>,
+        norm: PosNorm,
     },
     Forward {
         t: usize,
@@ -59,7 +59,7 @@ enum Resp {
     Unit,
     XLogr(Vec<f32>, Vec<f32>),
     Go(Vec<f32>),
-    Grads(Vec<f64>),
+    Grads(Vec<f32>),
 }
 
 struct State {
@@ -70,6 +70,8 @@ struct State {
     /// The members with a slot in the current block (in slot order), and its shape (B, N).
     slots: Vec<usize>,
     shape: (usize, usize),
+    /// The block's observation-encoding width.
+    enc: usize,
     /// Forward dispatches so far and the most runs one of them held.
     forwards: usize,
     widest: usize,
@@ -77,23 +79,21 @@ struct State {
 
 /// The shared stage of `k` runs (see the module's comment).
 pub struct MazeGroup {
-    net: MazeNet,
     opts: GpuOptions,
     st: Mutex<State>,
     cv: Condvar,
 }
 
 /// Run `id`'s handle on a group; leaving the group when dropped.
-pub struct Member<'a> {
-    group: &'a MazeGroup,
+pub struct Member {
+    group: Arc<MazeGroup>,
     id: usize,
 }
 
 impl MazeGroup {
     /// A group of `k` members; the device stage is made at the first block, on `opts`' adapter.
-    pub fn new(net: &MazeNet, k: usize, opts: &GpuOptions) -> MazeGroup {
-        MazeGroup {
-            net: net.clone(),
+    pub fn new(k: usize, opts: &GpuOptions) -> Arc<MazeGroup> {
+        Arc::new(MazeGroup {
             opts: opts.clone(),
             st: Mutex::new(State {
                 gpu: None,
@@ -102,11 +102,12 @@ impl MazeGroup {
                 resps: (0..k).map(|_| None).collect(),
                 slots: vec![],
                 shape: (0, 0),
+                enc: 0,
                 forwards: 0,
                 widest: 0,
             }),
             cv: Condvar::new(),
-        }
+        })
     }
 
     /// (forward dispatches so far, the most runs one of them held).
@@ -117,13 +118,16 @@ impl MazeGroup {
 
     /// Member `id`'s handle (each id once, below the group's size; a panic for an id that has
     /// left).
-    pub fn member(&self, id: usize) -> Member<'_> {
+    pub fn member(self: &Arc<Self>, id: usize) -> Member {
         // (read under the lock, asserted after it: a panic holding it would poison it)
         let active = self.st.lock().unwrap().active.get(id).copied();
         assert!(active.is_some(), "member {id} of a smaller group");
         // a member that left is not counted again: its calls would wait for ever
         assert!(active == Some(true), "member {id} already left the group");
-        Member { group: self, id }
+        Member {
+            group: self.clone(),
+            id,
+        }
     }
 
     fn call(&self, id: usize, req: Req) -> Result<Resp, String> {
@@ -185,10 +189,16 @@ impl MazeGroup {
                 MazeGpu::new(&self.opts).map_err(|e| format!("the maze DPF's GPU stage: {e}"))?;
             st.gpu = Some(g);
         }
-        if let Req::Begin { b, n, .. } = &reqs[0].1 {
+        if let Req::Begin { b, n, lay, .. } = &reqs[0].1 {
             let (b, n) = (*b, *n);
             for (i, r) in reqs {
-                if let Req::Begin { b: bi, n: ni, .. } = r {
+                if let Req::Begin {
+                    b: bi,
+                    n: ni,
+                    lay: li,
+                    ..
+                } = r
+                {
                     if (*bi, *ni) != (b, n) {
                         return Err(format!(
                             "runs side by side need one block shape: run {} has B = {b}, N = \
@@ -196,12 +206,20 @@ impl MazeGroup {
                             reqs[0].0
                         ));
                     }
+                    if li != lay {
+                        return Err(format!(
+                            "runs side by side need one state-encoder layout: run {} has \
+                             {lay:?} and run {i} {li:?}",
+                            reqs[0].0
+                        ));
+                    }
                 }
             }
             st.slots = reqs.iter().map(|(i, _)| *i).collect();
             st.shape = (b, n);
+            st.enc = lay.enc;
         }
-        let (b, n) = st.shape;
+        let ((b, n), enc) = (st.shape, st.enc);
         let nr = st.slots.len();
         // each slot's request; a member that left inside the block keeps its slot (None)
         let by_slot: Vec<Option<&Req>> = st
@@ -215,26 +233,18 @@ impl MazeGroup {
             ));
         }
         let gpu = st.gpu.as_mut().unwrap();
-        let e = |e: crate::gpu::GpuError| e.to_string();
+        let e = |e: GpuError| e.to_string();
         let mut resp: Vec<Option<Resp>> = Vec::with_capacity(nr);
         match &reqs[0].1 {
-            Req::Begin { .. } => {
-                let se = SeSlice::of(&self.net)?;
-                gpu.setup_runs(&se.layout, nr, b, n).map_err(e)?;
-                let ses = reqs
-                    .iter()
-                    .map(|(_, r)| match r {
-                        Req::Begin { p, .. } => se.params(p.as_slice()),
-                        _ => unreachable!(),
-                    })
-                    .collect::<Result<Vec<&[f32]>, String>>()?;
-                let norms: Vec<PosNorm> = reqs
-                    .iter()
-                    .map(|(_, r)| match r {
-                        Req::Begin { norm, .. } => pos_norm(norm),
-                        _ => unreachable!(),
-                    })
-                    .collect();
+            Req::Begin { lay, .. } => {
+                gpu.setup_runs(lay, nr, b, n).map_err(e)?;
+                let (mut ses, mut norms) = (vec![], vec![]);
+                for (_, r) in reqs {
+                    if let Req::Begin { se, norm, .. } = r {
+                        ses.push(se.as_slice());
+                        norms.push(*norm);
+                    }
+                }
                 gpu.set_params_runs(&ses, &norms).map_err(e)?;
                 resp.extend(reqs.iter().map(|_| Some(Resp::Unit)));
             }
@@ -270,7 +280,7 @@ impl MazeGroup {
                             x_prev.extend(std::iter::repeat_n(0.0, bn * 3));
                             anc.extend(std::iter::repeat_n(0, bn));
                             act.extend(std::iter::repeat_n(0.0, b * 3));
-                            oenc.extend(std::iter::repeat_n(0.0, b * ENC));
+                            oenc.extend(std::iter::repeat_n(0.0, b * enc));
                             seeds.push(0);
                             traj0s.push(0);
                         }
@@ -313,7 +323,7 @@ impl MazeGroup {
                         _ => {
                             // no adjoint: the slot adds nothing to its (unread) gradient
                             xs.extend(std::iter::repeat_n(0.0, bn * 3));
-                            os.extend(std::iter::repeat_n(0.0, b * ENC));
+                            os.extend(std::iter::repeat_n(0.0, b * enc));
                             gs.extend(std::iter::repeat_n(0.0, bn));
                         }
                     }
@@ -321,7 +331,7 @@ impl MazeGroup {
                 gpu.load_step(&xs, &os).map_err(e)?;
                 gpu.propose_weigh_bwd(&gs).map_err(e)?;
                 let go = gpu.read_go().map_err(e)?;
-                let be = b * ENC;
+                let be = b * enc;
                 for (k, r) in by_slot.iter().enumerate() {
                     if r.is_some() {
                         resp.push(Some(Resp::Go(go[k * be..(k + 1) * be].to_vec())));
@@ -329,11 +339,10 @@ impl MazeGroup {
                 }
             }
             Req::Grads => {
-                let se = SeSlice::of(&self.net)?;
-                let g = gpu.read_grads_runs().map_err(e)?;
+                let mut g = gpu.read_grads_runs().map_err(e)?;
                 for (k, r) in by_slot.iter().enumerate() {
                     if r.is_some() {
-                        resp.push(Some(Resp::Grads(se.scatter(&g[k]))));
+                        resp.push(Some(Resp::Grads(std::mem::take(&mut g[k]))));
                     }
                 }
             }
@@ -343,30 +352,37 @@ impl MazeGroup {
     }
 }
 
-impl Drop for Member<'_> {
+impl Drop for Member {
     fn drop(&mut self) {
         self.group.leave(self.id);
     }
 }
 
 fn wrong(what: &str) -> String {
-    format!("maze group: a {what} call got another call's answer")
+    format!("maze stage group: a {what} call got another call's answer")
 }
 
-impl Stage for Member<'_> {
+impl DeviceStage for Member {
+    fn adapter(&self) -> String {
+        let st = self.group.st.lock().unwrap();
+        st.gpu
+            .as_ref()
+            .map_or_else(|| "not started".into(), |g| g.adapter())
+    }
     fn begin(
         &mut self,
-        _net: &MazeNet,
-        p: &[f32],
-        norm: &MazeNorm,
+        lay: &MazeLayout,
+        se: &[f32],
+        norm: PosNorm,
         b: usize,
         n: usize,
     ) -> Result<(), String> {
         let req = Req::Begin {
             b,
             n,
-            p: p.to_vec(),
-            norm: norm.clone(),
+            lay: *lay,
+            se: se.to_vec(),
+            norm,
         };
         match self.group.call(self.id, req)? {
             Resp::Unit => Ok(()),
@@ -416,7 +432,7 @@ impl Stage for Member<'_> {
             _ => Err(wrong("backward_step")),
         }
     }
-    fn grads(&mut self, _net: &MazeNet) -> Result<Vec<f64>, String> {
+    fn grads(&mut self) -> Result<Vec<f32>, String> {
         match self.group.call(self.id, Req::Grads)? {
             Resp::Grads(g) => Ok(g),
             _ => Err(wrong("grads")),
