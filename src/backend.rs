@@ -115,11 +115,11 @@ impl Default for BackendOptions {
 
 /// Build the backend; `quiet` suppresses the one-line message naming it.
 fn make_cpu(args: &BackendOptions) -> Box<dyn Backend> {
-    Box::new(cpu_backend(args))
+    Box::new(cpu_backend::<f32>(args))
 }
 
-fn cpu_backend(args: &BackendOptions) -> CpuBackend<f32> {
-    let mut bk = CpuBackend::<f32>::new().with_checkpoint_every(args.checkpoint_every);
+fn cpu_backend<F: crate::real::Real>(args: &BackendOptions) -> CpuBackend<F> {
+    let mut bk = CpuBackend::<F>::new().with_checkpoint_every(args.checkpoint_every);
     if let Some(gb) = args.tape_memory_gb {
         bk = bk.with_memory_budget((gb * 1e9) as usize);
     }
@@ -130,7 +130,7 @@ fn cpu_backend(args: &BackendOptions) -> CpuBackend<f32> {
 /// calling thread and the pool it is in (`CpuBackend::inline_stages`; the caller runs it inside
 /// a `fpmode::flushing_pool`).
 pub fn make_cpu_inline(args: &BackendOptions) -> Box<dyn Backend> {
-    Box::new(cpu_backend(args).inline_stages())
+    Box::new(cpu_backend::<f32>(args).inline_stages())
 }
 
 /// What a command will run, for `--backend auto` on a software adapter.
@@ -268,10 +268,11 @@ fn make_gpu(args: &BackendOptions, quiet: bool) -> Result<Box<dyn Backend>, Stri
     Ok(Box::new(bk))
 }
 
-/// The CPU path in the scalar F for one pass per thread (`CpuBackend::inline_stages`): the maze
-/// DPF's blocks, f32 in runs and f64 in gradient checks.
-pub fn cpu_inline<F: crate::real::Real>() -> Box<dyn Backend + Send> {
-    Box::new(CpuBackend::<F>::new().inline_stages())
+/// The CPU path in the scalar F for one pass per thread (`CpuBackend::inline_stages`), with the
+/// options' checkpointing and memory budget: the maze DPF's blocks, f32 in runs and f64 in
+/// gradient checks.
+pub fn cpu_inline<F: crate::real::Real>(args: &BackendOptions) -> Box<dyn Backend + Send> {
+    Box::new(cpu_backend::<F>(args).inline_stages())
 }
 
 /// A custom model's per-particle stage on the GPU path (`gpu::maze::MazeGpu`, one run), on the

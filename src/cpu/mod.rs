@@ -872,7 +872,7 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.step_off = 0;
         if let Model::Custom(c) = pr.model {
             let mut st = c.stage::<F>();
-            st.setup(&self.p, &self.obs, self.b, t, self.n)
+            st.setup(&self.p, &self.obs, self.traj0, self.b, t, self.n)
                 .map_err(FilterError::Input)?;
             self.custom = Some(st);
             self.step_off = c.0.step_offset();

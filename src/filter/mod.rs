@@ -396,6 +396,10 @@ pub struct LossValues {
     /// NaN when not computed (w_pl = 0).
     pub pl: f64,
     pub total: f64,
+    /// A custom model's own loss terms, unweighted and summed over the passes
+    /// (`CustomStage::model_losses`; not in `total`); empty for the built-in models.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub model: Vec<f64>,
 }
 
 /// Run the forward filter and check for numerical failure. Problems with more trajectories
@@ -647,6 +651,10 @@ pub fn loss_and_grad<B: Backend + ?Sized>(
         lv.mse += part.mse;
         lv.elbo += part.elbo;
         lv.pl += part.pl;
+        lv.model.resize(part.model.len().max(lv.model.len()), 0.0);
+        for (a, v) in lv.model.iter_mut().zip(&part.model) {
+            *a += v;
+        }
         for (a, v) in grad.iter_mut().zip(g) {
             *a += v;
         }
@@ -717,6 +725,7 @@ fn group_loss_and_grad<B: Backend + ?Sized>(
         }
     }
     let g = bk.read_grads()?;
+    lv.model = bk.model_losses();
     Ok((lv, g, out))
 }
 

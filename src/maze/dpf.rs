@@ -277,7 +277,11 @@ fn with_backend<F: Real, R>(
 ) -> Result<R, String> {
     use super::filter_model::{give_pooled, take_pooled};
     let mut be = take_pooled::<PooledBackend<F>>().unwrap_or_else(|| {
-        PooledBackend(crate::backend::cpu_inline::<F>(), std::marker::PhantomData)
+        let opts = crate::backend::BackendOptions::default();
+        PooledBackend(
+            crate::backend::cpu_inline::<F>(&opts),
+            std::marker::PhantomData,
+        )
     });
     be.0.set_traj_base(traj0).map_err(|e| e.to_string())?;
     let r = f(be.0.as_mut());
@@ -367,6 +371,26 @@ impl DriverBlock {
         }
     }
 
+    /// The driver's loss specification of the block's weights: the mixture NLL is the model's
+    /// own term, the MSE the driver's.
+    fn spec(&self, blk: &Block, w: &LossWeights) -> crate::filter::LossSpec<'_> {
+        use crate::filter::{BatchShare, Labels, LossSpec};
+        let mse = w.nll_std.is_none();
+        LossSpec {
+            labels: mse.then(|| Labels {
+                states: &self.states,
+                mask: &self.mask,
+            }),
+            w_mse: if mse { w.sup } else { 0.0 },
+            w_elbo: w.elbo,
+            w_pl: w.pl,
+            batch: Some(BatchShare {
+                b_all: blk.b_all,
+                n_lab: blk.n_lab_all,
+            }),
+        }
+    }
+
     fn problem(&self, b: usize, t: usize) -> crate::filter::Problem<'_> {
         crate::filter::Problem {
             model: &self.model,
@@ -377,6 +401,33 @@ impl DriverBlock {
             cfg: self.cfg.clone(),
             prior: self.prior.clone(),
         }
+    }
+}
+
+/// The block's loss parts from the driver's values: the supervised term is the driver's MSE or
+/// the model's mixture NLL, the auto-encoder loss the model's.
+fn loss_parts(
+    lv: &crate::filter::LossValues,
+    out: &crate::filter::ForwardOut,
+    blk: &Block,
+    w: &LossWeights,
+) -> LossParts {
+    let (bk, t_len) = (blk.trajs.len(), blk.data.t_len);
+    // the ELBO summed step by step, then over trajectories
+    let bt_all = (blk.b_all * t_len) as f64;
+    let elbo = -(0..t_len)
+        .map(|t| (0..bk).map(|b| out.logz[b * t_len + t]).sum::<f64>())
+        .sum::<f64>()
+        / bt_all;
+    let pl = if w.pl != 0.0 { lv.pl } else { 0.0 };
+    let own = |k: usize| lv.model.get(k).copied().unwrap_or(0.0);
+    let (sup, ae) = (if w.nll_std.is_none() { lv.mse } else { own(0) }, own(1));
+    LossParts {
+        sup,
+        elbo,
+        pl,
+        ae,
+        total: w.sup * sup + w.elbo * elbo + w.pl * pl + w.ae * ae,
     }
 }
 
@@ -475,26 +526,11 @@ fn loss_grad_driver_keep<F: Real>(
     keep: bool,
     stage: Option<SharedStage>,
 ) -> Result<DriverGrad<F>, String> {
-    use crate::filter::{BatchShare, Labels, LossSpec};
     let (bk, t_len) = (blk.trajs.len(), blk.data.t_len);
     let db = DriverBlock::new(net, p, norm, cfg, blk, w, stage);
-    // the mixture NLL is the model's own term; the MSE the driver's
-    let mse = w.nll_std.is_none();
-    let spec = LossSpec {
-        labels: mse.then(|| Labels {
-            states: &db.states,
-            mask: &db.mask,
-        }),
-        w_mse: if mse { w.sup } else { 0.0 },
-        w_elbo: w.elbo,
-        w_pl: w.pl,
-        batch: Some(BatchShare {
-            b_all: blk.b_all,
-            n_lab: blk.n_lab_all,
-        }),
-    };
+    let spec = db.spec(blk, w);
     let n = cfg.particles;
-    let (r, own, clouds) = with_backend::<F, _>(blk.traj0, |be| {
+    let (r, clouds) = with_backend::<F, _>(blk.traj0, |be| {
         let r = crate::filter::loss_and_grad(be, &db.problem(bk, t_len), &spec);
         // the whole tape is still there (no checkpointing): the pass's own clouds
         let clouds = r.is_ok().then(|| {
@@ -512,24 +548,10 @@ fn loss_grad_driver_keep<F: Real>(
             }
             c
         });
-        (r, be.model_losses(), clouds)
+        (r, clouds)
     })?;
     let (lv, g, out) = r.map_err(|e| e.to_string())?;
-    // the ELBO summed step by step, as `run_block` does
-    let bt_all = (blk.b_all * t_len) as f64;
-    let elbo = -(0..t_len)
-        .map(|t| (0..bk).map(|b| out.logz[b * t_len + t]).sum::<f64>())
-        .sum::<f64>()
-        / bt_all;
-    let pl = if w.pl != 0.0 { lv.pl } else { 0.0 };
-    let (sup, ae) = (if mse { lv.mse } else { own[0] }, own[1]);
-    let loss = LossParts {
-        sup,
-        elbo,
-        pl,
-        ae,
-        total: w.sup * sup + w.elbo * elbo + w.pl * pl + w.ae * ae,
-    };
+    let loss = loss_parts(&lv, &out, blk, w);
     let c = clouds.expect("a finished pass");
     let (xhat, ess) = estimates(&out, &c, bk, t_len);
     let g = g.iter().map(|&v| F::c(v)).collect();
@@ -771,6 +793,97 @@ mod tests {
         fc2.unwrap().shape = vec![32, 64];
         let e = SeSlice::of(&transposed).unwrap_err();
         assert!(e.contains("se.fc2.w has shape [32, 64]"), "{e}");
+    }
+
+    /// The driver's checkpointing and trajectory groups run the maze model as any other: a
+    /// block's losses and gradient with every 4th step kept (the rest recomputed in the
+    /// backward pass), and with a memory budget so small that each pass holds one trajectory
+    /// (and checkpoints within it), equal those of one pass over the whole tape (f64; to
+    /// 1e-12, for the groups' gradient summed in another order). Every loss term, dropout,
+    /// windows, the mixture NLL, resampling firing.
+    #[test]
+    fn checkpointing_and_trajectory_groups_give_the_whole_pass_results() {
+        use crate::backend::{cpu_inline, BackendOptions};
+        let (net, norm, data, p) = tiny();
+        let trajs = [2usize, 0, 1];
+        let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
+        let blk = Block {
+            data: &data,
+            trajs: &trajs,
+            mask: Some(&mask),
+            b_all: 4,
+            n_lab_all: 12,
+            seed: 5,
+            traj0: 1,
+            dropout_seed: Some(77),
+            init_std: None,
+        };
+        let windowed = Block {
+            init_std: Some([30.0, 30.0, 0.3]),
+            ..blk
+        };
+        let mut cfg = six_particles();
+        cfg.kappa = 0.99;
+        cfg.loglik_scale = 20.0;
+        let weights = [
+            LossWeights {
+                sup: 1.0,
+                elbo: 0.3,
+                pl: 0.5,
+                ae: 0.1,
+                nll_std: None,
+            },
+            LossWeights {
+                sup: 1.0,
+                elbo: 0.2,
+                pl: 0.4,
+                ae: 0.1,
+                nll_std: Some([30.0, 0.4]),
+            },
+        ];
+        let run = |opts: &BackendOptions, blk: &Block, w: &LossWeights| {
+            let mut be = cpu_inline::<f64>(opts);
+            be.set_traj_base(blk.traj0).unwrap();
+            let db = DriverBlock::new(&net, &p, &norm, &cfg, blk, w, None);
+            let pr = db.problem(blk.trajs.len(), data.t_len);
+            let (lv, g, out) =
+                crate::filter::loss_and_grad(be.as_mut(), &pr, &db.spec(blk, w)).unwrap();
+            (loss_parts(&lv, &out, blk, w), g)
+        };
+        let checkpointed = BackendOptions {
+            checkpoint_every: 3,
+            ..Default::default()
+        };
+        let grouped = BackendOptions {
+            tape_memory_gb: Some(1e-9),
+            ..Default::default()
+        };
+        for (w, blk) in weights.iter().flat_map(|w| [(w, &blk), (w, &windowed)]) {
+            let (l0, g0) = run(&BackendOptions::default(), blk, w);
+            assert!(l0.pl != 0.0 && l0.ae != 0.0 && l0.sup != 0.0, "{l0:?}");
+            let gmax = g0.iter().fold(0f64, |a, v| a.max(v.abs()));
+            for (name, opts) in [("checkpointed", &checkpointed), ("grouped", &grouped)] {
+                let (l, g) = run(opts, blk, w);
+                for (part, a, b) in [
+                    ("sup", l.sup, l0.sup),
+                    ("elbo", l.elbo, l0.elbo),
+                    ("pl", l.pl, l0.pl),
+                    ("ae", l.ae, l0.ae),
+                ] {
+                    let err = (a - b).abs() / b.abs().max(1e-300);
+                    assert!(err < 1e-12, "{name} {part}: {a:e} vs {b:e}, {w:?}");
+                }
+                let err = g
+                    .iter()
+                    .zip(&g0)
+                    .fold(0f64, |a, (x, y)| a.max((x - y).abs()))
+                    / gmax;
+                assert!(
+                    err < 1e-12,
+                    "{name} gradient: max err {err:.2e} of |g|, {w:?}"
+                );
+            }
+        }
     }
 
     /// The block's losses and gradient (f64) on the configurations of `recorded_cases`, and

@@ -159,6 +159,8 @@ struct Stage<F: Real> {
     cs: Vec<F>,
     dec: DecCache<F>,
     ae: f64,
+    /// The pass's first trajectory in the problem, its trajectories, steps and particles.
+    b0: usize,
     b: usize,
     t_len: usize,
     n: usize,
@@ -252,6 +254,7 @@ impl<F: Real> Stage<F> {
             cs: b.cs,
             dec: b.dec,
             ae: 0.0,
+            b0: 0,
             b: 0,
             t_len: 0,
             n: 0,
@@ -369,6 +372,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         &mut self,
         p: &[F],
         obs: &[F],
+        b0: usize,
         b: usize,
         t_len: usize,
         n: usize,
@@ -379,7 +383,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
                 obs.len()
             ));
         }
-        (self.b, self.t_len, self.n) = (b, t_len, n);
+        (self.b0, self.b, self.t_len, self.n) = (b0, b, t_len, n);
         self.p = p.to_vec();
         let o = &mut self.obs;
         o.n = b * t_len;
@@ -399,7 +403,14 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         o.mask.clear();
         o.rate = self.dropout.0;
         if let (Some(seed), true) = (self.dropout.1, self.dropout.0 > 0.0) {
-            dropout_mask(self.dropout.0, seed, o.n * 576, &mut o.mask);
+            // the masks of this pass's images in the problem's sequence of them
+            dropout_mask(
+                self.dropout.0,
+                seed,
+                b0 * t_len * 576,
+                o.n * 576,
+                &mut o.mask,
+            );
         }
         self.net.encode_obs(p, o);
         let rows = t_len * b * n;
@@ -433,7 +444,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
 
     fn init(&self, rng: &Rng, b: usize, i: usize, x: &mut [F]) {
         let x0 = match &self.start {
-            Some((sd, starts)) => start_around(starts[b], *sd, rng, b, i),
+            Some((sd, starts)) => start_around(starts[self.b0 + b], *sd, rng, b, i),
             None => start_free(&self.maze, self.clearance, rng, b, i),
         };
         for k in 0..3 {
@@ -507,7 +518,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
             // the mixture NLL at the step's labelled poses; d/du_i of it is W_i - gamma_i
             let mut a = Vec::with_capacity(n);
             for b in 0..self.b {
-                let Some(st) = nl.labels[b * self.t_len + s] else {
+                let Some(st) = nl.labels[(self.b0 + b) * self.t_len + s] else {
                     continue;
                 };
                 if nl.n_lab == 0 {
@@ -792,8 +803,10 @@ pub(super) fn start_around(s0: [f32; 3], sd: [f32; 3], rng: &Rng, b: usize, i: u
 
 /// The dropout mask of `n` values from `seed`: a value dropped when a 32-bit draw is below
 /// rate x 2^32 (one draw, not two).
-pub(super) fn dropout_mask(rate: f64, seed: u64, n: usize, mask: &mut Vec<bool>) {
+pub(super) fn dropout_mask(rate: f64, seed: u64, skip: usize, n: usize, mask: &mut Vec<bool>) {
     let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    // one 32-bit word per mask entry
+    r.set_word_pos(skip as u128);
     let drop_below = (rate * 4294967296.0).min(4294967295.0) as u32;
     mask.extend((0..n).map(|_| r.gen::<u32>() >= drop_below));
 }

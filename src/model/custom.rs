@@ -37,9 +37,18 @@ pub trait CustomModel: Send + Sync + std::fmt::Debug {
 
 /// One pass of a custom model over B trajectories of T steps with N particles each.
 pub trait CustomStage<F: Real>: Send {
-    /// The pass's parameters and observations [B][T][m] (trajectory-major).
-    fn setup(&mut self, p: &[F], obs: &[F], b: usize, t_len: usize, n: usize)
-        -> Result<(), String>;
+    /// The pass's parameters and observations [B][T][m] (trajectory-major); the pass's
+    /// trajectories are b0 .. b0 + B of the problem (the driver runs a problem too large for
+    /// one pass in groups of trajectories).
+    fn setup(
+        &mut self,
+        p: &[F],
+        obs: &[F],
+        b0: usize,
+        b: usize,
+        t_len: usize,
+        n: usize,
+    ) -> Result<(), String>;
     /// x_0 of particle i of trajectory b (the RNG numbers trajectories from the pass's
     /// offset).
     fn init(&self, rng: &Rng, b: usize, i: usize, x: &mut [F]);
