@@ -795,24 +795,27 @@ mod tests {
         assert!(e.contains("se.fc2.w has shape [32, 64]"), "{e}");
     }
 
-    /// The driver's checkpointing and trajectory groups run the maze model as any other: a
-    /// block's losses and gradient with every 4th step kept (the rest recomputed in the
-    /// backward pass), and with a memory budget so small that each pass holds one trajectory
-    /// (and checkpoints within it), equal those of one pass over the whole tape (f64; to
-    /// 1e-12, for the groups' gradient summed in another order). Every loss term, dropout,
-    /// windows, the mixture NLL, resampling firing.
-    #[test]
-    fn checkpointing_and_trajectory_groups_give_the_whole_pass_results() {
-        use crate::backend::{cpu_inline, BackendOptions};
-        let (net, norm, data, p) = tiny();
-        let trajs = [2usize, 0, 1];
-        let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
+    /// Labels at two steps in three of `data`.
+    fn label_mask(data: &MazeDataset) -> Vec<bool> {
+        (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect()
+    }
+
+    /// The driver tests' block: `trajs` of a batch of `b_all` trajectories with `n_lab`
+    /// labels, at stream offset 1, with dropout; its twin starting around the first poses (as
+    /// training on subsequences does); six particles, resampling firing, a sharp likelihood.
+    fn driver_fixture<'a>(
+        data: &'a MazeDataset,
+        trajs: &'a [usize],
+        mask: &'a [bool],
+        b_all: usize,
+        n_lab: usize,
+    ) -> (Block<'a>, Block<'a>, DpfConfig) {
         let blk = Block {
-            data: &data,
-            trajs: &trajs,
-            mask: Some(&mask),
-            b_all: 4,
-            n_lab_all: 12,
+            data,
+            trajs,
+            mask: Some(mask),
+            b_all,
+            n_lab_all: n_lab,
             seed: 5,
             traj0: 1,
             dropout_seed: Some(77),
@@ -825,7 +828,13 @@ mod tests {
         let mut cfg = six_particles();
         cfg.kappa = 0.99;
         cfg.loglik_scale = 20.0;
-        let weights = [
+        (blk, windowed, cfg)
+    }
+
+    /// Every loss term; the supervised term alone; with ELBO and AE; with PL and AE; the
+    /// mixture NLL with ELBO.
+    fn loss_cases() -> [LossWeights; 5] {
+        [
             LossWeights {
                 sup: 1.0,
                 elbo: 0.3,
@@ -835,12 +844,49 @@ mod tests {
             },
             LossWeights {
                 sup: 1.0,
-                elbo: 0.2,
-                pl: 0.4,
-                ae: 0.1,
-                nll_std: Some([30.0, 0.4]),
+                ..Default::default()
             },
-        ];
+            LossWeights {
+                sup: 1.0,
+                elbo: 0.3,
+                ae: 0.1,
+                ..Default::default()
+            },
+            LossWeights {
+                sup: 1.0,
+                pl: 0.5,
+                ae: 0.1,
+                ..Default::default()
+            },
+            LossWeights {
+                sup: 1.0,
+                elbo: 0.2,
+                nll_std: Some([30.0, 0.4]),
+                ..Default::default()
+            },
+        ]
+    }
+
+    /// The driver's checkpointing and trajectory groups run the maze model as any other: a
+    /// block's losses and gradient with every 4th step kept (the rest recomputed in the
+    /// backward pass), and with a memory budget so small that each pass holds one trajectory
+    /// (and checkpoints within it), equal those of one pass over the whole tape (f64; to
+    /// 1e-12, for the groups' gradient summed in another order). Every loss term, dropout,
+    /// windows, the mixture NLL, resampling firing.
+    #[test]
+    fn checkpointing_and_trajectory_groups_give_the_whole_pass_results() {
+        use crate::backend::{cpu_inline, BackendOptions};
+        let (net, norm, data, p) = tiny();
+        let trajs = [2usize, 0, 1];
+        let mask = label_mask(&data);
+        let (blk, windowed, cfg) = driver_fixture(&data, &trajs, &mask, 4, 12);
+        let cases = loss_cases();
+        let nll = LossWeights {
+            pl: 0.4,
+            ae: 0.1,
+            ..cases[4]
+        };
+        let weights = [cases[0], nll];
         let run = |opts: &BackendOptions, blk: &Block, w: &LossWeights| {
             let mut be = cpu_inline::<f64>(opts);
             be.set_traj_base(blk.traj0).unwrap();
@@ -896,57 +942,9 @@ mod tests {
     fn driver_matches_recorded_results() {
         let (net, norm, data, p) = tiny();
         let trajs = [2usize, 0];
-        let mask: Vec<bool> = (0..data.n_traj * data.t_len).map(|k| k % 3 != 1).collect();
-        let blk = Block {
-            data: &data,
-            trajs: &trajs,
-            mask: Some(&mask),
-            b_all: 3,
-            n_lab_all: 10,
-            seed: 5,
-            traj0: 1,
-            dropout_seed: Some(77),
-            init_std: None,
-        };
-        let mut cfg = six_particles();
-        cfg.kappa = 0.99;
-        cfg.loglik_scale = 20.0;
-        let weights = [
-            LossWeights {
-                sup: 1.0,
-                elbo: 0.3,
-                pl: 0.5,
-                ae: 0.1,
-                nll_std: None,
-            },
-            LossWeights {
-                sup: 1.0,
-                ..Default::default()
-            },
-            LossWeights {
-                sup: 1.0,
-                elbo: 0.3,
-                ae: 0.1,
-                ..Default::default()
-            },
-            LossWeights {
-                sup: 1.0,
-                pl: 0.5,
-                ae: 0.1,
-                ..Default::default()
-            },
-            LossWeights {
-                sup: 1.0,
-                elbo: 0.2,
-                nll_std: Some([30.0, 0.4]),
-                ..Default::default()
-            },
-        ];
-        // subsequence starts around the first pose, as training on windows does
-        let windowed = Block {
-            init_std: Some([30.0, 30.0, 0.3]),
-            ..blk
-        };
+        let mask = label_mask(&data);
+        let (blk, windowed, cfg) = driver_fixture(&data, &trajs, &mask, 3, 10);
+        let weights = loss_cases();
         let close = |what: String, got: f64, want: f64| {
             let err = (got - want).abs() / want.abs().max(1e-300);
             assert!(
