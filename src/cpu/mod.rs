@@ -793,7 +793,11 @@ impl<F: Real> Backend for CpuBackend<F> {
     fn setup(&mut self, pr: &Problem) -> Result<()> {
         self.model = Some(pr.model.clone());
         self.p = pr.params.iter().map(|&v| F::c(v)).collect();
-        self.obs = pr.obs.iter().map(|&v| F::f(v)).collect();
+        self.obs.clear();
+        if !matches!(pr.model, Model::Custom(_)) {
+            // a custom model's stage takes the problem's observations as they are
+            self.obs.extend(pr.obs.iter().map(|&v| F::f(v)));
+        }
         self.b = pr.b;
         self.t_len = pr.t;
         self.n = pr.cfg.n;
@@ -872,7 +876,7 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.step_off = 0;
         if let Model::Custom(c) = pr.model {
             let mut st = c.stage::<F>();
-            st.setup(&self.p, &self.obs, self.traj0, self.b, t, self.n)
+            st.setup(&self.p, pr.obs, self.traj0, self.b, t, self.n)
                 .map_err(FilterError::Input)?;
             self.custom = Some(st);
             self.step_off = c.0.step_offset();

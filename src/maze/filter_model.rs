@@ -371,7 +371,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
     fn setup(
         &mut self,
         p: &[F],
-        obs: &[F],
+        obs: &[f32],
         b0: usize,
         b: usize,
         t_len: usize,
@@ -393,12 +393,11 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         for (k, y) in obs.chunks(OBS_LEN).enumerate() {
             // `MazeNorm::image` of the u8 image: the values are its integers
             let out = &mut o.x[k * IMG..(k + 1) * IMG];
-            for (i, (o, v)) in out.iter_mut().zip(&y[..IMG]).enumerate() {
-                *o = F::f((v.to64() as f32 - nm.pix_mean[i]) / nm.chan_std[i % 3]);
+            for (i, (o, &v)) in out.iter_mut().zip(&y[..IMG]).enumerate() {
+                *o = F::f((v - nm.pix_mean[i]) / nm.chan_std[i % 3]);
             }
             let a = &y[IMG..];
-            self.act
-                .push([a[0].to64() as f32, a[1].to64() as f32, a[2].to64() as f32]);
+            self.act.push([a[0], a[1], a[2]]);
         }
         o.mask.clear();
         o.rate = self.dropout.0;

@@ -43,7 +43,7 @@ pub trait CustomStage<F: Real>: Send {
     fn setup(
         &mut self,
         p: &[F],
-        obs: &[F],
+        obs: &[f32],
         b0: usize,
         b: usize,
         t_len: usize,
