@@ -15,8 +15,8 @@
 //!
 //! Step numbering: the maze weighs its first image at the start particles. As the driver's
 //! step 1 that is the identity proposal (with kappa < 1 nothing resamples uniform weights), and
-//! the model numbers its draws from its first observation (`step_offset` 1), as `maze::dpf`
-//! does, so both give the same numbers bit for bit.
+//! the model numbers its draws from its first observation (`step_offset` 1), as its data
+//! numbers the steps (the GPU stage draws at the same addresses).
 use super::geometry::{wrap_angle, Maze};
 use super::model::{CosHead, DecCache, MazeNet, MazeNorm, ObsCache, StateCache, ENC, FEAT, IMG};
 use super::sim::{motion_model, MOTION_NOISE_STD};
@@ -574,7 +574,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
 
     fn finish(&mut self, gp: &mut [F]) -> Result<(), String> {
         let (b, t_len) = (self.b, self.t_len);
-        // dL/dlog r: the PL's part, then the backward's, as `maze::dpf` sums them
+        // dL/dlog r: the PL's part, then the backward's (the order the recorded test values were summed in)
         let mut gl = std::mem::take(&mut self.du);
         if !self.pl.is_empty() {
             for (g, &v) in gl.iter_mut().zip(&self.pl) {
@@ -628,7 +628,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
     }
 
     fn model_losses(&self) -> Vec<f64> {
-        // the NLL summed trajectory by trajectory, step by step, as `maze::dpf` does
+        // the NLL summed trajectory by trajectory, step by step (the order the recorded test values were summed in)
         let nll = self
             .nll_val
             .iter()
