@@ -133,9 +133,6 @@ pub struct MazeGpu {
 
 /// The stage of one run (R = 1), as the maze model's CPU stage calls it.
 impl crate::model::DeviceStage for MazeGpu {
-    fn adapter(&self) -> String {
-        MazeGpu::adapter(self)
-    }
     fn begin(
         &mut self,
         lay: &MazeLayout,

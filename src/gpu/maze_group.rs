@@ -363,12 +363,6 @@ fn wrong(what: &str) -> String {
 }
 
 impl DeviceStage for Member {
-    fn adapter(&self) -> String {
-        let st = self.group.st.lock().unwrap();
-        st.gpu
-            .as_ref()
-            .map_or_else(|| "not started".into(), |g| g.adapter())
-    }
     fn begin(
         &mut self,
         lay: &MazeLayout,

@@ -90,8 +90,6 @@ pub struct MazeStep<'a> {
 /// The stage of one run as its filter calls it: its block begins, each step's forward, then
 /// the backward step by step and the accumulated gradient.
 pub trait DeviceStage: Send {
-    /// The adapter it runs on.
-    fn adapter(&self) -> String;
     /// Shape B x N, the state encoder's layout and parameter slice, and the normalisation of
     /// the block that starts.
     fn begin(
