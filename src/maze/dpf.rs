@@ -136,32 +136,18 @@ pub struct BlockOut {
 /// What a block keeps between calls: the per-particle stage on the GPU path when set (the CPU
 /// runs the rest of the filter around it). The CPU path's buffers and backends are pooled
 /// (`filter_model::{take,give}_pooled`).
-pub struct Workspace<F> {
+#[derive(Default)]
+pub struct Workspace {
     pub gpu: Option<SharedStage>,
-    _f: std::marker::PhantomData<F>,
-}
-
-impl<F> Default for Workspace<F> {
-    fn default() -> Self {
-        Workspace {
-            gpu: None,
-            _f: std::marker::PhantomData,
-        }
-    }
 }
 
 /// Workspaces kept between calls (one per concurrent block), so a GPU stage is made once.
-pub struct WorkspacePool<F>(std::sync::Mutex<Vec<Workspace<F>>>);
+#[derive(Default)]
+pub struct WorkspacePool(std::sync::Mutex<Vec<Workspace>>);
 
-impl<F: Real> Default for WorkspacePool<F> {
-    fn default() -> Self {
-        WorkspacePool(std::sync::Mutex::new(Vec::new()))
-    }
-}
-
-impl<F: Real> WorkspacePool<F> {
+impl WorkspacePool {
     /// Runs `f` with a workspace from the pool (a new one when all are in use).
-    pub fn with<R>(&self, f: impl FnOnce(&mut Workspace<F>) -> R) -> R {
+    pub fn with<R>(&self, f: impl FnOnce(&mut Workspace) -> R) -> R {
         let mut ws = self.0.lock().unwrap().pop().unwrap_or_default();
         let r = f(&mut ws);
         self.0.lock().unwrap().push(ws);
@@ -173,7 +159,7 @@ impl<F: Real> WorkspacePool<F> {
     pub fn with_cfg<R>(
         &self,
         cfg: &DpfConfig,
-        f: impl FnOnce(&mut Workspace<F>) -> Result<R, String>,
+        f: impl FnOnce(&mut Workspace) -> Result<R, String>,
     ) -> Result<R, String> {
         self.with(|ws| {
             if !cfg.gpu {
@@ -201,7 +187,7 @@ pub fn run_block<F: Real>(
     w: &LossWeights,
     grad: Option<&mut [F]>,
     keep: bool,
-    ws: &mut Workspace<F>,
+    ws: &mut Workspace,
 ) -> Result<BlockOut, String> {
     run_block_on(net, p, norm, cfg, blk, w, grad, keep, ws.gpu.clone())
 }

@@ -167,7 +167,7 @@ fn render_model(
         dropout_seed: None,
         init_std: None,
     };
-    let mut ws = Workspace::<f32>::default();
+    let mut ws = Workspace::default();
     let out = run_block(
         &m.net,
         &m.params,

@@ -383,8 +383,7 @@ pub fn evaluate(
 }
 
 /// The workspaces of the f32 blocks (evaluation and training).
-static POOL: std::sync::LazyLock<WorkspacePool<f32>> =
-    std::sync::LazyLock::new(WorkspacePool::default);
+static POOL: std::sync::LazyLock<WorkspacePool> = std::sync::LazyLock::new(WorkspacePool::default);
 
 /// Seed of the validation and test filter noise (the same for every run, so runs compare).
 pub const EVAL_SEED: u64 = 0x5eed_e7a1;

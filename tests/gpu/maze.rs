@@ -530,14 +530,15 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
         loglik_scale: 1.0,
     };
     let w = every_loss();
-    let run = |ws: &mut Workspace<f32>| {
+    let run = |ws: &mut Workspace| {
         let mut g = vec![0f32; p.len()];
         let out = run_block(&net, &p, &nm, &cfg, &blk, &w, Some(&mut g), true, ws).unwrap();
         (out, g)
     };
     let (oc, gc) = run(&mut Workspace::default());
-    let mut wsg = Workspace::default();
-    wsg.gpu = Some(shared(Box::new(gpu)));
+    let mut wsg = Workspace {
+        gpu: Some(shared(Box::new(gpu))),
+    };
     let (og, gg) = run(&mut wsg);
     // the same ancestors: particles agree to rounding at every step
     let mut xerr = 0f64;
@@ -836,8 +837,9 @@ fn maze_group_blocks_match_blocks_alone() {
     };
     let nblocks = |r: usize| if r == 2 { 1 } else { 2 };
     let result = |o: BlockOut, g: Vec<f32>| (o.loss, o.xhat, g);
-    let mut ws = Workspace::default();
-    ws.gpu = Some(shared(Box::new(gpu)));
+    let mut ws = Workspace {
+        gpu: Some(shared(Box::new(gpu))),
+    };
     let mut alone = Vec::new();
     for (r, p) in ps.iter().enumerate() {
         for k in 0..nblocks(r) {
