@@ -876,7 +876,14 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.step_off = 0;
         if let Model::Custom(c) = pr.model {
             let mut st = c.stage::<F>();
-            st.setup(&self.p, pr.obs, self.traj0, self.b, t, self.n)
+            let pass = crate::model::Pass {
+                b0: self.traj0,
+                b: self.b,
+                t_len: t,
+                n: self.n,
+                taped: self.taped,
+            };
+            st.setup(&self.p, pr.obs, pass)
                 .map_err(FilterError::Input)?;
             self.custom = Some(st);
             self.step_off = c.0.step_offset();

@@ -159,8 +159,10 @@ struct Stage<F: Real> {
     cs: Vec<F>,
     dec: DecCache<F>,
     ae: f64,
-    /// The pass's first trajectory in the problem, its trajectories, steps and particles.
+    /// The pass's first trajectory in the problem, its trajectories, steps and particles, and
+    /// whether a backward pass follows (without: one step's rows, reused).
     b0: usize,
+    taped: bool,
     b: usize,
     t_len: usize,
     n: usize,
@@ -255,6 +257,7 @@ impl<F: Real> Stage<F> {
             dec: b.dec,
             ae: 0.0,
             b0: 0,
+            taped: true,
             b: 0,
             t_len: 0,
             n: 0,
@@ -280,6 +283,15 @@ impl<F: Real> Stage<F> {
             .lock()
             .map_err(|_| "the maze DPF's GPU stage was poisoned by a panic".to_string())?;
         f(g.as_mut())
+    }
+
+    /// The first of step s's rows in the per-row buffers (0 in a forward-only pass).
+    fn row0(&self, s: usize) -> usize {
+        if self.taped {
+            s * self.b * self.n
+        } else {
+            0
+        }
     }
 
     /// Step s's observation encodings [B][ENC] in f32.
@@ -321,12 +333,14 @@ impl<F: Real> Stage<F> {
         let (xg, lg) = self.on_device(|d| d.forward(s, seed, traj0, &step))?;
         x.iter_mut().zip(&xg).for_each(|(a, &v)| *a = F::f(v));
         logr.iter_mut().zip(&lg).for_each(|(a, &v)| *a = F::f(v));
-        let r0 = s * bn;
+        let r0 = self.row0(s);
         for r in 0..bn {
             let h = x[r * 3 + 2];
             (self.cs[(r0 + r) * 2], self.cs[(r0 + r) * 2 + 1]) = (h.cos(), h.sin());
         }
-        self.xs[r0 * 3..(r0 + bn) * 3].copy_from_slice(x);
+        if self.taped {
+            self.xs[r0 * 3..(r0 + bn) * 3].copy_from_slice(x);
+        }
         if self.scale != 1.0 {
             let k = F::c(self.scale);
             logr.iter_mut().for_each(|v| *v *= k);
@@ -368,22 +382,21 @@ impl<F: Real> Stage<F> {
 }
 
 impl<F: Real> CustomStage<F> for Stage<F> {
-    fn setup(
-        &mut self,
-        p: &[F],
-        obs: &[f32],
-        b0: usize,
-        b: usize,
-        t_len: usize,
-        n: usize,
-    ) -> Result<(), String> {
+    fn setup(&mut self, p: &[F], obs: &[f32], pass: crate::model::Pass) -> Result<(), String> {
+        let crate::model::Pass {
+            b0,
+            b,
+            t_len,
+            n,
+            taped,
+        } = pass;
         if obs.len() != b * t_len * OBS_LEN {
             return Err(format!(
                 "maze observations hold {} values, expected {b} x {t_len} x {OBS_LEN}",
                 obs.len()
             ));
         }
-        (self.b0, self.b, self.t_len, self.n) = (b0, b, t_len, n);
+        (self.b0, self.b, self.t_len, self.n, self.taped) = (b0, b, t_len, n, taped);
         self.p = p.to_vec();
         let o = &mut self.obs;
         o.n = b * t_len;
@@ -412,7 +425,8 @@ impl<F: Real> CustomStage<F> for Stage<F> {
             );
         }
         self.net.encode_obs(p, o);
-        let rows = t_len * b * n;
+        // a forward-only pass keeps one step's rows
+        let rows = if taped { t_len * b * n } else { b * n };
         if self.device.is_some() {
             let se = SeSlice::of(&self.net)?;
             let p32 = to32(p);
@@ -485,7 +499,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
                 }
             }
         }
-        let r0 = s * bn;
+        let r0 = self.row0(s);
         for r in 0..bn {
             let xr = &x[r * 3..r * 3 + 3];
             let (c, sn) = (xr[2].cos(), xr[2].sin());
@@ -639,7 +653,8 @@ impl<F: Real> CustomStage<F> for Stage<F> {
     fn features(&self, t: usize, x: &[F], f: &mut [F]) {
         // (x, y) and the cosine and sine the proposal computed for the state features
         let bn = self.b * self.n;
-        let cs = &self.cs[(t - 1) * bn * 2..t * bn * 2];
+        let r0 = self.row0(t - 1);
+        let cs = &self.cs[r0 * 2..(r0 + bn) * 2];
         for ((xr, fr), c) in x.chunks(3).zip(f.chunks_mut(4)).zip(cs.chunks(2)) {
             fr[0] = xr[0];
             fr[1] = xr[1];

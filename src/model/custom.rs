@@ -35,20 +35,23 @@ pub trait CustomModel: Send + Sync + std::fmt::Debug {
     fn stage_f64(&self) -> Box<dyn CustomStage<f64>>;
 }
 
+/// The shape of one pass of a custom model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Pass {
+    /// The pass's trajectories are b0 .. b0 + b of the problem (the driver runs a problem too
+    /// large for one pass in groups of trajectories).
+    pub b0: usize,
+    pub b: usize,
+    pub t_len: usize,
+    pub n: usize,
+    /// Whether a backward pass follows; without one a stage may keep one step's work only.
+    pub taped: bool,
+}
+
 /// One pass of a custom model over B trajectories of T steps with N particles each.
 pub trait CustomStage<F: Real>: Send {
-    /// The pass's parameters and observations [B][T][m] (trajectory-major); the pass's
-    /// trajectories are b0 .. b0 + B of the problem (the driver runs a problem too large for
-    /// one pass in groups of trajectories).
-    fn setup(
-        &mut self,
-        p: &[F],
-        obs: &[f32],
-        b0: usize,
-        b: usize,
-        t_len: usize,
-        n: usize,
-    ) -> Result<(), String>;
+    /// The pass's parameters and observations [B][T][m] (trajectory-major).
+    fn setup(&mut self, p: &[F], obs: &[f32], pass: Pass) -> Result<(), String>;
     /// x_0 of particle i of trajectory b (the RNG numbers trajectories from the pass's
     /// offset).
     fn init(&self, rng: &Rng, b: usize, i: usize, x: &mut [F]);
