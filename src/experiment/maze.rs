@@ -679,6 +679,19 @@ impl sweep::Experiment for MazeSweep<'_> {
         Ok(())
     }
 
+    /// On the CPU path runs may train on threads of their own, a run at a time each.
+    fn workers_allowed(&self) -> bool {
+        !self.run_axis
+    }
+
+    fn worker(
+        &self,
+        work: &mut sweep::WorkerLoop<MazeRunKey, MazeRunResult>,
+    ) -> Result<(), String> {
+        work(&mut |key: &MazeRunKey| self.train_one(key, None));
+        Ok(())
+    }
+
     /// One thread per run; with a run axis the group's training shares one multi-run stage.
     fn train_group(
         &self,

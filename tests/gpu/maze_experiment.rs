@@ -287,6 +287,17 @@ fn bench_rows_for_both_paths() {
 /// TINY with one ratio and one lambda (every method: five runs), on `backend` with
 /// `--batch-runs k`, into `out`.
 fn sweep_runs(out: &Path, backend: &str, k: &str) -> MazeReport {
+    sweep_runs_with(out, backend, Some(k), None).0
+}
+
+/// The sweep of `sweep_runs` with `--batch-runs k` where given (else the default), on `threads`
+/// threads where given; its report and its standard output.
+fn sweep_runs_with(
+    out: &Path,
+    backend: &str,
+    k: Option<&str>,
+    threads: Option<&str>,
+) -> (MazeReport, String) {
     let mut a: Vec<&str> = TINY
         .iter()
         .copied()
@@ -296,17 +307,20 @@ fn sweep_runs(out: &Path, backend: &str, k: &str) -> MazeReport {
             a => a,
         })
         .collect();
-    a.extend([
-        "--backend",
-        backend,
-        "--batch-runs",
-        k,
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    let o = sdpf(&a);
+    a.extend(["--backend", backend, "--out", out.to_str().unwrap()]);
+    if let Some(k) = k {
+        a.extend(["--batch-runs", k]);
+    }
+    let mut c = Command::new(env!("CARGO_BIN_EXE_sdpf"));
+    c.args(&a);
+    if let Some(t) = threads {
+        c.env("RAYON_NUM_THREADS", t);
+    }
+    let o = c.output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
-    serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap()
+    let rep = std::fs::read_to_string(out.join("results.json")).unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout).to_string();
+    (serde_json::from_str(&rep).unwrap(), stdout)
 }
 
 /// Every run of `b` (trained beside others) is bit for bit the run of `a` (trained alone):
@@ -352,6 +366,20 @@ fn batch_runs_give_the_results_alone_cpu() {
         "{}",
         stderr(&o)
     );
+}
+
+/// The CPU path's default trains one run per core at once, each on a thread of its own (here
+/// three): every run's result and model file are those of runs trained one at a time.
+#[test]
+fn runs_at_once_give_the_results_alone_cpu() {
+    let (o1, ow) = (tmp("w1cpu"), tmp("w3cpu"));
+    let a = sweep_runs(&o1, "cpu", "1");
+    let (b, stdout) = sweep_runs_with(&ow, "cpu", None, Some("3"));
+    assert!(
+        stdout.contains("3 runs at once, one thread each"),
+        "{stdout}"
+    );
+    same_runs(&a, &b, &o1, &ow);
 }
 
 /// As `batch_runs_give_the_results_alone_cpu`, on the GPU path.

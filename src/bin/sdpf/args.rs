@@ -242,9 +242,11 @@ pub struct ExpMazeArgs {
     /// result is the same as alone. On the GPU path the K runs step through training together:
     /// one multi-run dispatch of the per-particle stage per filter step for all of them (the
     /// image encoder and decoder and the CPU-side stages per run); a finished run drops out.
-    /// On lavapipe this is slower than K = 1 (BENCHMARKS.md, "Maze DPF").
-    #[arg(long, value_name = "K", default_value_t = 1)]
-    pub batch_runs: usize,
+    /// On lavapipe this is slower than K = 1 (BENCHMARKS.md, "Maze DPF"). Default: on the CPU
+    /// path one run per core at once, each on a thread of its own (the next run starts as one
+    /// finishes); on the GPU path 1.
+    #[arg(long, value_name = "K")]
+    pub batch_runs: Option<usize>,
     /// Output folder; a sweep started again with the same folder resumes.
     #[arg(long, default_value = "results/maze")]
     pub out: PathBuf,

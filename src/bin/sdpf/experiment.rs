@@ -143,10 +143,17 @@ pub fn maze(a: &ExpMazeArgs) -> Result<(), String> {
             cfg.reduction()
         );
     }
-    if a.batch_runs == 0 {
+    if a.batch_runs == Some(0) {
         return Err("--batch-runs must be at least 1, got 0".into());
     }
     cfg.validate()?;
+    // on the CPU path runs train at once on threads of their own (a run's pretraining is
+    // single-threaded); on the GPU path side by side only when asked
+    let (batch_runs, workers) = match a.batch_runs {
+        Some(k) => (k, 1),
+        None if a.backend == MazeBackend::Cpu => (1, rayon::current_num_threads()),
+        None => (1, 1),
+    };
     let total = shard_total(cfg.runs().len(), a.shard);
     if a.report_only {
         println!(
@@ -159,8 +166,13 @@ pub fn maze(a: &ExpMazeArgs) -> Result<(), String> {
             .shard
             .map(|sh| format!(" (shard {}/{})", sh.k, sh.n))
             .unwrap_or_default();
+        let side = if workers > 1 {
+            format!("{workers} runs at once, one thread each")
+        } else {
+            format!("up to {batch_runs} runs side by side")
+        };
         println!(
-            "experiment maze: {}{slice} runs ({}, split {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} epochs, backend {}, up to {} runs side by side; results in {}",
+            "experiment maze: {}{slice} runs ({}, split {:?}, ratios {:?}, {} seeds, lambdas {:?}), N = {}, {} epochs, backend {}, {side}; results in {}",
             total,
             cfg.data.as_ref().map_or(cfg.maze.clone(), |p| p.display().to_string()),
             cfg.split,
@@ -170,7 +182,6 @@ pub fn maze(a: &ExpMazeArgs) -> Result<(), String> {
             cfg.particles,
             cfg.epochs,
             cfg.backend.name(),
-            a.batch_runs,
             a.out.display()
         );
         println!(
@@ -186,8 +197,8 @@ pub fn maze(a: &ExpMazeArgs) -> Result<(), String> {
     let mut reused = 0;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let opts = SweepOptions {
-        batch_runs: a.batch_runs,
-        workers: 1,
+        batch_runs,
+        workers,
         shard: a.shard,
         report_only: a.report_only,
     };
