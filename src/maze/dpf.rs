@@ -175,29 +175,13 @@ impl WorkspacePool {
 
 /// Runs the filter over a block and returns its losses; when `grad` is given, adds the
 /// gradient of the weighted loss to it. `keep` keeps the particle clouds (for pictures). With
-/// `ws.gpu` set, the per-particle stage (motion, state encoder, cosine likelihood and their
-/// backward) runs on the GPU in f32 and everything else on the CPU, around it.
+/// `stage` (a workspace's, or a run's member of a group sharing one multi-run dispatch,
+/// `backend::device_stage_group`), the per-particle stage (motion, state encoder, cosine
+/// likelihood and their backward) runs on the GPU in f32 and everything else on the CPU,
+/// around it: through the filter driver (`filter::loss_and_grad`,
+/// `filter::forward_with_clouds`) on the CPU backend, the model `filter_model::MazeFilter`.
 #[allow(clippy::too_many_arguments)]
 pub fn run_block<F: Real>(
-    net: &MazeNet,
-    p: &[F],
-    norm: &MazeNorm,
-    cfg: &DpfConfig,
-    blk: &Block,
-    w: &LossWeights,
-    grad: Option<&mut [F]>,
-    keep: bool,
-    ws: &mut Workspace,
-) -> Result<BlockOut, String> {
-    run_block_on(net, p, norm, cfg, blk, w, grad, keep, ws.gpu.clone())
-}
-
-/// `run_block` with the per-particle stage on `stage` when given (the workspace's, or a run's
-/// member of a group sharing one multi-run dispatch, `backend::device_stage_group`), else on
-/// the CPU: through the filter driver (`filter::loss_and_grad`, `filter::forward_with_clouds`)
-/// on the CPU backend, the model `filter_model::MazeFilter`.
-#[allow(clippy::too_many_arguments)]
-pub fn run_block_on<F: Real>(
     net: &MazeNet,
     p: &[F],
     norm: &MazeNorm,
@@ -439,20 +423,8 @@ fn estimates(
     (xhat, ess)
 }
 
-/// A block's estimates (x, y, omega) and effective sample sizes per (trajectory, step), no
-/// dropout, through the filter driver and the CPU backend (`filter_model::MazeFilter`).
-pub fn forward_driver<F: Real>(
-    net: &MazeNet,
-    p: &[F],
-    norm: &MazeNorm,
-    cfg: &DpfConfig,
-    blk: &Block,
-) -> Result<(Vec<[f64; 3]>, Vec<f64>), String> {
-    let (x, e, _) = forward_driver_clouds(net, p, norm, cfg, blk, false, None)?;
-    Ok((x, e))
-}
-
-/// Estimates, ESS and the particle clouds of every step (`keep`) [T][B][N].
+/// A block's estimates (x, y, omega), ESS per (trajectory, step), no dropout, and the
+/// particle clouds of every step (`keep`) [T][B][N].
 type DriverForward = (Vec<[f64; 3]>, Vec<f64>, Option<crate::filter::Clouds>);
 
 fn forward_driver_clouds<F: Real>(
@@ -479,21 +451,8 @@ fn forward_driver_clouds<F: Real>(
     Ok((xhat, ess, keep.then_some(clouds)))
 }
 
-/// A block's losses and the gradient of the weighted loss, through the filter driver and the
-/// CPU backend (`filter_model::MazeFilter`); the supervised loss is the MSE of the estimate.
-pub fn loss_grad_driver<F: Real>(
-    net: &MazeNet,
-    p: &[F],
-    norm: &MazeNorm,
-    cfg: &DpfConfig,
-    blk: &Block,
-    w: &LossWeights,
-) -> Result<(LossParts, Vec<F>), String> {
-    let (l, g, ..) = loss_grad_driver_keep(net, p, norm, cfg, blk, w, false, None)?;
-    Ok((l, g))
-}
-
-/// `loss_grad_driver`, and the pass's particle clouds of every step when `keep`.
+/// A block's losses, the gradient of the weighted loss, estimates, ESS and the pass's particle
+/// clouds of every step when `keep`.
 type DriverGrad<F> = (
     LossParts,
     Vec<F>,
@@ -587,7 +546,6 @@ mod tests {
             init_std,
         };
         let mut g = vec![0.0; p.len()];
-        let mut ws = Workspace::default();
         let out = run_block(
             net,
             p,
@@ -597,7 +555,7 @@ mod tests {
             w,
             if grad { Some(&mut g) } else { None },
             false,
-            &mut ws,
+            None,
         )
         .unwrap();
         (out.loss.total, g)
@@ -940,7 +898,10 @@ mod tests {
         };
         let cases = weights.iter().flat_map(|w| [(w, &blk), (w, &windowed)]);
         for (k, (w, blk)) in cases.enumerate() {
-            let (l, g) = loss_grad_driver(&net, &p, &norm, &cfg, blk, w).unwrap();
+            let mut g = vec![0f64; p.len()];
+            let l = run_block(&net, &p, &norm, &cfg, blk, w, Some(&mut g), false, None)
+                .unwrap()
+                .loss;
             let norm2 = g.iter().map(|v| v * v).sum::<f64>().sqrt();
             let weighted: f64 = g
                 .iter()
@@ -968,7 +929,9 @@ mod tests {
                 dropout_seed: None,
                 ..blk
             };
-            let (x, e) = forward_driver(&net, &p, &norm, &cfg, &blk).unwrap();
+            let none = LossWeights::default();
+            let o = run_block(&net, &p, &norm, &cfg, &blk, &none, None, false, None).unwrap();
+            let (x, e) = (o.xhat, o.ess);
             let xs: f64 = x
                 .iter()
                 .enumerate()

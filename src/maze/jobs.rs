@@ -154,7 +154,7 @@ fn render_model(
     k: usize,
     traj: &[[f32; 3]],
 ) -> Result<PathBuf, String> {
-    use crate::maze::dpf::{run_block, Block, LossWeights, Workspace};
+    use crate::maze::dpf::{run_block, Block, LossWeights};
     let one = [k];
     let blk = Block {
         data: ds,
@@ -167,7 +167,6 @@ fn render_model(
         dropout_seed: None,
         init_std: None,
     };
-    let mut ws = Workspace::default();
     let out = run_block(
         &m.net,
         &m.params,
@@ -177,7 +176,7 @@ fn render_model(
         &LossWeights::default(),
         None,
         true,
-        &mut ws,
+        None,
     )?;
     let t_len = ds.t_len;
     let steps = match &args.clouds {

@@ -1,9 +1,7 @@
 //! Training the maze DPF: the five methods, Adam over mini-batches of trajectories (blocks of
 //! each batch in parallel), validation after every epoch with the best parameters kept, and
 //! the evaluation metrics (position RMSE in maze units, heading RMSE in radians).
-use super::dpf::{
-    run_block, run_block_on, Block, DpfConfig, LossParts, LossWeights, WorkspacePool,
-};
+use super::dpf::{run_block, Block, DpfConfig, LossParts, LossWeights, WorkspacePool};
 use super::model::{MazeNet, MazeNorm};
 use super::sim::{motion_model, MazeDataset};
 use crate::train::Adam;
@@ -341,7 +339,8 @@ pub fn estimate_with_ess(
             };
             let w = LossWeights::default();
             POOL.with_cfg(dpf, |ws| {
-                run_block(net, p, norm, dpf, &blk, &w, None, false, ws).map(|o| (o.xhat, o.ess))
+                let st = ws.gpu.clone();
+                run_block(net, p, norm, dpf, &blk, &w, None, false, st).map(|o| (o.xhat, o.ess))
             })
         })
         .collect();
@@ -565,8 +564,7 @@ pub fn train_on(
                         let blk = block_of(k);
                         let mut g = vec![0f32; net.n_params()];
                         let (dpf, st) = (&cfg.dpf, Some(st.clone()));
-                        let o =
-                            run_block_on(net, &pf, norm, dpf, &blk, &w, Some(&mut g), false, st)?;
+                        let o = run_block(net, &pf, norm, dpf, &blk, &w, Some(&mut g), false, st)?;
                         Ok((o.loss, g))
                     })
                     .collect(),
@@ -577,7 +575,8 @@ pub fn train_on(
                         let blk = block_of(k);
                         let mut g = vec![0f32; net.n_params()];
                         let o = POOL.with_cfg(&cfg.dpf, |ws| {
-                            run_block(net, &pf, norm, &cfg.dpf, &blk, &w, Some(&mut g), false, ws)
+                            let st = ws.gpu.clone();
+                            run_block(net, &pf, norm, &cfg.dpf, &blk, &w, Some(&mut g), false, st)
                         })?;
                         Ok((o.loss, g))
                     })

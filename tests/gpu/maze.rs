@@ -532,7 +532,8 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
     let w = every_loss();
     let run = |ws: &mut Workspace| {
         let mut g = vec![0f32; p.len()];
-        let out = run_block(&net, &p, &nm, &cfg, &blk, &w, Some(&mut g), true, ws).unwrap();
+        let st = ws.gpu.clone();
+        let out = run_block(&net, &p, &nm, &cfg, &blk, &w, Some(&mut g), true, st).unwrap();
         (out, g)
     };
     let (oc, gc) = run(&mut Workspace::default());
@@ -804,7 +805,7 @@ fn maze_stage_runs_reject_bad_input() {
 #[test]
 fn maze_group_blocks_match_blocks_alone() {
     use sdpf::gpu::maze_group::MazeGroup;
-    use sdpf::maze::dpf::{run_block, run_block_on, Block, DpfConfig};
+    use sdpf::maze::dpf::{run_block, Block, DpfConfig};
     use sdpf::maze::dpf::{BlockOut, Workspace};
     let Some(gpu) = maze_gpu(poisoned()) else {
         return;
@@ -837,7 +838,7 @@ fn maze_group_blocks_match_blocks_alone() {
     };
     let nblocks = |r: usize| if r == 2 { 1 } else { 2 };
     let result = |o: BlockOut, g: Vec<f32>| (o.loss, o.xhat, g);
-    let mut ws = Workspace {
+    let ws = Workspace {
         gpu: Some(shared(Box::new(gpu))),
     };
     let mut alone = Vec::new();
@@ -853,7 +854,7 @@ fn maze_group_blocks_match_blocks_alone() {
                 &w,
                 Some(&mut g),
                 false,
-                &mut ws,
+                ws.gpu.clone(),
             )
             .unwrap();
             alone.push(result(o, g));
@@ -870,7 +871,7 @@ fn maze_group_blocks_match_blocks_alone() {
                     (0..nblocks(r))
                         .map(|k| {
                             let mut g = vec![0f32; ps[r].len()];
-                            let o = run_block_on(
+                            let o = run_block(
                                 net,
                                 &ps[r],
                                 nm,
