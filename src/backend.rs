@@ -62,7 +62,7 @@ pub struct Capabilities {
     /// The GPU path's adapter is a software one (lavapipe, llvmpipe): its kernels run on the
     /// CPU and batching runs side by side does not pay (EXPERIMENTS.md).
     pub software_adapter: bool,
-    /// A backend computes its stages on the thread that calls it (`make_cpu_inline`, the CPU
+    /// A backend computes its stages on the thread that calls it (`cpu_inline`, the CPU
     /// path): runs on separate threads each take a core.
     pub inline_stages: bool,
 }
@@ -124,13 +124,6 @@ fn cpu_backend<F: crate::real::Real>(args: &BackendOptions) -> CpuBackend<F> {
         bk = bk.with_memory_budget((gb * 1e9) as usize);
     }
     bk
-}
-
-/// The CPU path for one of several runs at once, each on its own thread: its stages run on the
-/// calling thread and the pool it is in (`CpuBackend::inline_stages`; the caller runs it inside
-/// a `fpmode::flushing_pool`).
-pub fn make_cpu_inline(args: &BackendOptions) -> Box<dyn Backend> {
-    Box::new(cpu_backend::<f32>(args).inline_stages())
 }
 
 /// What a command will run, for `--backend auto` on a software adapter.
@@ -268,9 +261,10 @@ fn make_gpu(args: &BackendOptions, quiet: bool) -> Result<Box<dyn Backend>, Stri
     Ok(Box::new(bk))
 }
 
-/// The CPU path in the scalar F for one pass per thread (`CpuBackend::inline_stages`), with the
-/// options' checkpointing and memory budget: the maze DPF's blocks, f32 in runs and f64 in
-/// gradient checks.
+/// The CPU path in the scalar F, its stages on the calling thread and the pool it is in
+/// (`CpuBackend::inline_stages`), with the options' checkpointing and memory budget: for one of
+/// several runs at once, each on its own thread (the caller runs it inside a
+/// `fpmode::flushing_pool`), and the maze DPF's blocks (f32 in runs, f64 in gradient checks).
 pub fn cpu_inline<F: crate::real::Real>(args: &BackendOptions) -> Box<dyn Backend + Send> {
     Box::new(cpu_backend::<F>(args).inline_stages())
 }

@@ -491,7 +491,7 @@ impl sweep::Experiment for LinearSweep<'_> {
     fn worker(&self, work: &mut sweep::WorkerLoop<RunKey, RunResult>) -> Result<(), String> {
         let mut go = || {
             let mut wbk = if self.caps.inline_stages {
-                backend::make_cpu_inline(self.be)
+                backend::cpu_inline::<f32>(self.be)
             } else {
                 backend::build(self.be, self.path, true)?
             };
