@@ -114,10 +114,10 @@ impl CustomModel for MazeFilter {
         }
         (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / n_lab as f64
     }
-    fn stage_f32(&self) -> Box<dyn CustomStage<f32>> {
+    fn stage_f32(self: Arc<Self>) -> Box<dyn CustomStage<f32>> {
         Box::new(Stage::<f32>::new(self))
     }
-    fn stage_f64(&self) -> Box<dyn CustomStage<f64>> {
+    fn stage_f64(self: Arc<Self>) -> Box<dyn CustomStage<f64>> {
         Box::new(Stage::<f64>::new(self))
     }
 }
@@ -125,19 +125,11 @@ impl CustomModel for MazeFilter {
 /// One pass: the encodings of every observation, the fused head prepared for them, and the
 /// state encoder's activations of every step's particles.
 struct Stage<F: Real> {
-    net: MazeNet,
-    norm: MazeNorm,
-    maze: Maze,
-    clearance: f32,
-    scale: f64,
-    dropout: (f64, Option<u64>),
-    b_all: usize,
-    ae_weight: f64,
-    nll: Option<Nll>,
-    start: Option<([f32; 3], Vec<[f32; 3]>)>,
-    device: Option<DeviceRef>,
-    /// With a device stage: the particles of every step, rows (step, trajectory, particle),
-    /// for its backward.
+    /// The model whose pass this is (its network, settings and labels).
+    m: Arc<MazeFilter>,
+    /// With a device stage: the state encoder's slice of the parameters, and the particles of
+    /// every step, rows (step, trajectory, particle), for its backward.
+    se: Option<SeSlice>,
     xs: Vec<F>,
     /// The NLL's value per (trajectory, step) of the last backward pass.
     nll_val: Vec<f64>,
@@ -227,20 +219,11 @@ impl<F: Real> Drop for Stage<F> {
 }
 
 impl<F: Real> Stage<F> {
-    fn new(m: &MazeFilter) -> Self {
+    fn new(m: Arc<MazeFilter>) -> Self {
         let b = take_pooled::<Bufs<F>>().unwrap_or_default();
         Stage {
-            net: m.net.clone(),
-            norm: m.norm.clone(),
-            maze: m.maze.clone(),
-            clearance: m.clearance,
-            scale: m.loglik_scale,
-            dropout: m.dropout,
-            b_all: m.b_all,
-            ae_weight: m.ae_weight,
-            nll: m.nll.clone(),
-            start: m.start.clone(),
-            device: m.device.clone(),
+            m,
+            se: None,
             xs: vec![],
             nll_val: vec![],
             p: vec![],
@@ -275,7 +258,7 @@ impl<F: Real> Stage<F> {
         &self,
         f: impl FnOnce(&mut dyn DeviceStage) -> Result<R, String>,
     ) -> Result<R, String> {
-        let d = self.device.as_ref().expect("a pass with a device stage");
+        let d = self.m.device.as_ref().expect("a pass with a device stage");
         let d = d
             .upgrade()
             .ok_or("the maze DPF's GPU stage was dropped before its pass ended")?;
@@ -341,19 +324,24 @@ impl<F: Real> Stage<F> {
         if self.taped {
             self.xs[r0 * 3..(r0 + bn) * 3].copy_from_slice(x);
         }
-        if self.scale != 1.0 {
-            let k = F::c(self.scale);
+        self.scale_and_keep(r0, logr);
+        Ok(())
+    }
+
+    /// log r times the log-likelihood scale, kept at rows r0.. for the PL.
+    fn scale_and_keep(&mut self, r0: usize, logr: &mut [F]) {
+        if self.m.loglik_scale != 1.0 {
+            let k = F::c(self.m.loglik_scale);
             logr.iter_mut().for_each(|v| *v *= k);
         }
-        self.logr[r0..r0 + bn].copy_from_slice(logr);
-        Ok(())
+        self.logr[r0..r0 + logr.len()].copy_from_slice(logr);
     }
 
     /// The device stage's backward over every step from dL/dlog r `gl` (rows (step, trajectory,
     /// particle)): dL/do into `ge` [B][T][ENC], the state encoder's gradient into `gp`.
     fn finish_device(&mut self, gl: &[F], ge: &mut [F], gp: &mut [F]) -> Result<(), String> {
         let (b, t_len, bn) = (self.b, self.t_len, self.b * self.n);
-        let se = SeSlice::of(&self.net)?;
+        let se = self.se.expect("setup found the state encoder's slice");
         let steps: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = (0..t_len)
             .map(|s| {
                 let x = to32(&self.xs[s * bn * 3..(s + 1) * bn * 3]);
@@ -402,7 +390,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         o.n = b * t_len;
         crate::nn::ensure(&mut o.x, o.n * IMG);
         self.act.clear();
-        let nm = &self.norm;
+        let nm = &self.m.norm;
         for (k, y) in obs.chunks(OBS_LEN).enumerate() {
             // `MazeNorm::image` of the u8 image: the values are its integers
             let out = &mut o.x[k * IMG..(k + 1) * IMG];
@@ -413,31 +401,32 @@ impl<F: Real> CustomStage<F> for Stage<F> {
             self.act.push([a[0], a[1], a[2]]);
         }
         o.mask.clear();
-        o.rate = self.dropout.0;
-        if let (Some(seed), true) = (self.dropout.1, self.dropout.0 > 0.0) {
+        o.rate = self.m.dropout.0;
+        if let (Some(seed), true) = (self.m.dropout.1, self.m.dropout.0 > 0.0) {
             // the masks of this pass's images in the problem's sequence of them
             dropout_mask(
-                self.dropout.0,
+                self.m.dropout.0,
                 seed,
                 b0 * t_len * 576,
                 o.n * 576,
                 &mut o.mask,
             );
         }
-        self.net.encode_obs(p, o);
+        self.m.net.encode_obs(p, o);
         // a forward-only pass keeps one step's rows
         let rows = if taped { t_len * b * n } else { b * n };
-        if self.device.is_some() {
-            let se = SeSlice::of(&self.net)?;
+        if self.m.device.is_some() {
+            let se = SeSlice::of(&self.m.net)?;
             let p32 = to32(p);
-            let norm = pos_norm(&self.norm);
+            let norm = pos_norm(&self.m.norm);
             let sp = se.params(&p32)?;
             self.on_device(|d| d.begin(&se.layout, sp, norm, b, n))?;
+            self.se = Some(se);
             self.xs.clear();
             self.xs.resize(rows * 3, F::zero());
         } else {
             self.st.reserve_fused(rows);
-            self.net.cos_prepare(p, &o.e, b * t_len, &mut self.head);
+            self.m.net.cos_prepare(p, &o.e, b * t_len, &mut self.head);
             self.groups.clear();
             self.groups
                 .extend((0..t_len).flat_map(|t| (0..b).map(move |bi| bi * t_len + t)));
@@ -456,9 +445,9 @@ impl<F: Real> CustomStage<F> for Stage<F> {
     }
 
     fn init(&self, rng: &Rng, b: usize, i: usize, x: &mut [F]) {
-        let x0 = match &self.start {
+        let x0 = match &self.m.start {
             Some((sd, starts)) => start_around(starts[self.b0 + b], *sd, rng, b, i),
-            None => start_free(&self.maze, self.clearance, rng, b, i),
+            None => start_free(&self.m.maze, self.m.clearance, rng, b, i),
         };
         for k in 0..3 {
             x[k] = F::f(x0[k]);
@@ -476,7 +465,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
     ) -> Result<(), String> {
         let (b, n, s) = (self.b, self.n, t - 1);
         let bn = b * n;
-        if self.device.is_some() {
+        if self.m.device.is_some() {
             return self.propose_weigh_device(rng, s, x_prev, anc, x, logr);
         }
         for bi in 0..b {
@@ -505,17 +494,13 @@ impl<F: Real> CustomStage<F> for Stage<F> {
             let (c, sn) = (xr[2].cos(), xr[2].sin());
             (self.cs[(r0 + r) * 2], self.cs[(r0 + r) * 2 + 1]) = (c, sn);
             let f = &mut self.st.f[(r0 + r) * FEAT..(r0 + r + 1) * FEAT];
-            self.norm.features_with(xr, c, sn, f);
+            self.m.norm.features_with(xr, c, sn, f);
         }
         let groups = &self.groups[s * b..(s + 1) * b];
         let cos = &mut self.cos[r0..r0 + bn];
-        let (net, p) = (&self.net, &self.p);
+        let (net, p) = (&self.m.net, &self.p);
         net.encode_states_cos(p, &mut self.st, &self.head, r0, n, groups, logr, cos);
-        if self.scale != 1.0 {
-            let k = F::c(self.scale);
-            logr.iter_mut().for_each(|v| *v *= k);
-        }
-        self.logr[r0..r0 + bn].copy_from_slice(logr);
+        self.scale_and_keep(r0, logr);
         Ok(())
     }
 
@@ -527,7 +512,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         du: &mut [F],
     ) -> Result<(), String> {
         let (n, bn, s) = (self.n, self.b * self.n, t - 1);
-        if let Some(nl) = &self.nll {
+        if let Some(nl) = &self.m.nll {
             // the mixture NLL at the step's labelled poses; d/du_i of it is W_i - gamma_i
             let mut a = Vec::with_capacity(n);
             for b in 0..self.b {
@@ -563,7 +548,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         // the driver's step s + 1 is the maze's step s
         let (b, n, t_len) = (self.b, self.n, self.t_len);
         let bn = b * n;
-        let pl_scale = -1.0 / (self.b_all * t_len) as f64;
+        let pl_scale = -1.0 / (self.m.b_all * t_len) as f64;
         let mut g = std::mem::take(&mut self.pl);
         g.clear();
         g.resize(t_len * bn, F::zero());
@@ -588,65 +573,60 @@ impl<F: Real> CustomStage<F> for Stage<F> {
 
     fn finish(&mut self, gp: &mut [F]) -> Result<(), String> {
         let (b, t_len) = (self.b, self.t_len);
-        // dL/dlog r: the PL's part, then the backward's (the order the recorded test values were summed in)
+        // dL/dlog r: the PL's part, then the backward's (the recorded values' summation order)
         let mut gl = std::mem::take(&mut self.du);
         if !self.pl.is_empty() {
             for (g, &v) in gl.iter_mut().zip(&self.pl) {
                 *g = v + *g;
             }
         }
-        if self.scale != 1.0 {
-            let k = F::c(self.scale);
+        if self.m.loglik_scale != 1.0 {
+            let k = F::c(self.m.loglik_scale);
             gl.iter_mut().for_each(|v| *v *= k);
         }
         let mut ge = vec![F::zero(); b * t_len * ENC];
-        let (net, p) = (&self.net, &self.p);
-        if self.ae_weight != 0.0 {
+        let (net, p) = (&self.m.net, &self.p);
+        if self.m.ae_weight != 0.0 {
             let o = &self.obs;
-            let count = self.b_all * t_len * IMG;
+            let count = self.m.b_all * t_len * IMG;
             self.ae = net.ae_loss(
                 p,
                 o.n,
                 &o.e,
                 &o.x,
                 count,
-                self.ae_weight,
+                self.m.ae_weight,
                 &mut self.dec,
                 gp,
                 &mut ge,
             );
         }
-        if self.device.is_some() {
+        if self.m.device.is_some() {
             self.finish_device(&gl, &mut ge, gp)?;
-            let (net, p) = (&self.net, &self.p);
-            net.encode_obs_bwd(p, &mut self.obs, &mut ge, gp);
-            self.du = gl;
-            return Ok(());
+        } else {
+            let (st, hd, e) = (&mut self.st, &mut self.head, &self.obs.e);
+            net.encode_states_cos_bwd(
+                p,
+                st,
+                hd,
+                e,
+                self.n,
+                &self.groups,
+                &self.cos,
+                &gl,
+                &mut ge,
+                gp,
+            );
         }
-        let (st, hd, e) = (&mut self.st, &mut self.head, &self.obs.e);
-        net.encode_states_cos_bwd(
-            p,
-            st,
-            hd,
-            e,
-            self.n,
-            &self.groups,
-            &self.cos,
-            &gl,
-            &mut ge,
-            gp,
-        );
+        let (net, p) = (&self.m.net, &self.p);
         net.encode_obs_bwd(p, &mut self.obs, &mut ge, gp);
         self.du = gl;
         Ok(())
     }
 
     fn model_losses(&self) -> Vec<f64> {
-        // the NLL summed trajectory by trajectory, step by step (the order the recorded test values were summed in)
-        let nll = self
-            .nll_val
-            .iter()
-            .fold(0.0, |a, &v| if v != 0.0 { a + v } else { a });
+        // the NLL summed trajectory by trajectory, step by step (unlabelled steps hold 0)
+        let nll = self.nll_val.iter().fold(0.0, |a, &v| a + v);
         vec![nll, self.ae]
     }
 

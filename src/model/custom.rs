@@ -31,8 +31,8 @@ pub trait CustomModel: Send + Sync + std::fmt::Debug {
     /// estimate's features, added into `dfeat`.
     fn sup_term(&self, feat: &[f64], state: &[f32], w: f64, n_lab: usize, dfeat: &mut [f64])
         -> f64;
-    fn stage_f32(&self) -> Box<dyn CustomStage<f32>>;
-    fn stage_f64(&self) -> Box<dyn CustomStage<f64>>;
+    fn stage_f32(self: Arc<Self>) -> Box<dyn CustomStage<f32>>;
+    fn stage_f64(self: Arc<Self>) -> Box<dyn CustomStage<f64>>;
 }
 
 /// The shape of one pass of a custom model.
@@ -117,9 +117,9 @@ impl CustomRef {
     pub fn stage<F: Real + 'static>(&self) -> Box<dyn CustomStage<F>> {
         use std::any::{Any, TypeId};
         let s: Box<dyn Any> = if TypeId::of::<F>() == TypeId::of::<f32>() {
-            Box::new(self.0.stage_f32())
+            Box::new(self.0.clone().stage_f32())
         } else {
-            Box::new(self.0.stage_f64())
+            Box::new(self.0.clone().stage_f64())
         };
         *s.downcast::<Box<dyn CustomStage<F>>>()
             .unwrap_or_else(|_| panic!("custom models run in f32 or f64"))
