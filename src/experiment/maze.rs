@@ -701,7 +701,7 @@ impl sweep::Experiment for MazeSweep<'_> {
         if let [key] = keys {
             return Ok(vec![self.train_one(key, None)]);
         }
-        let mut members = if self.run_axis {
+        let members: Vec<Option<SharedStage>> = if self.run_axis {
             let opts = BackendOptions::default();
             crate::backend::device_stage_group(keys.len(), &opts)
                 .into_iter()
@@ -713,7 +713,7 @@ impl sweep::Experiment for MazeSweep<'_> {
         Ok(std::thread::scope(|s| {
             let hs: Vec<_> = keys
                 .iter()
-                .zip(members.drain(..))
+                .zip(members)
                 .map(|(key, member)| s.spawn(move || self.train_one(key, member)))
                 .collect();
             hs.into_iter()
