@@ -269,22 +269,18 @@ pub fn cpu_inline<F: crate::real::Real>(args: &BackendOptions) -> Box<dyn Backen
     Box::new(cpu_backend::<F>(args).inline_stages())
 }
 
-/// A custom model's per-particle stage on the GPU path (`gpu::maze::MazeGpu`, one run), on the
-/// adapter the options choose.
+/// `cpu_inline` with a run axis (`CpuBackend::with_run_axis`): R runs of a custom model in
+/// one pass, so that a device stage the runs share is called once per step for all of them.
+pub fn cpu_inline_runs<F: crate::real::Real>(args: &BackendOptions) -> Box<dyn Backend + Send> {
+    Box::new(cpu_backend::<F>(args).inline_stages().with_run_axis())
+}
+
+/// A custom model's per-particle stage on the GPU path (`gpu::maze::MazeGpu`: one run, or R
+/// runs side by side through a run-axis CPU backend), on the adapter the options choose.
 pub fn device_stage(args: &BackendOptions) -> Result<crate::model::SharedStage, String> {
     let g = crate::gpu::maze::MazeGpu::new(&gpu_options(args))
         .map_err(|e| format!("the maze DPF's GPU stage: {e}"))?;
     Ok(crate::model::device::shared(Box::new(g)))
-}
-
-/// The stages of `k` runs trained side by side on their own threads, sharing one multi-run
-/// dispatch (`gpu::maze_group`): run i uses the i-th, and leaves the group when it drops its
-/// last handle. The device is opened at the first block.
-pub fn device_stage_group(k: usize, args: &BackendOptions) -> Vec<crate::model::SharedStage> {
-    let group = crate::gpu::maze_group::MazeGroup::new(k, &gpu_options(args));
-    (0..k)
-        .map(|i| crate::model::device::shared(Box::new(group.member(i))))
-        .collect()
 }
 
 /// The GPU path's adapter in one line, or why there is none.

@@ -656,6 +656,7 @@ pub fn kernel_compiles(
                             obs: &data.observations,
                             prior: Prior::standard_normal(d),
                             seed: r as u64,
+                            model: None,
                         })
                         .collect(),
                 };

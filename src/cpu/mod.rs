@@ -6,8 +6,8 @@ pub mod normalise;
 pub mod propose_weigh;
 pub mod resample;
 
-use crate::filter::{Backend, FilterConfig, FilterError, ForwardOut, Prior, Problem, Result};
-use crate::model::{CustomStage, Model};
+use crate::filter::{Backend, FilterConfig, FilterError, ForwardOut, Prior, Problem, Result, Runs};
+use crate::model::{CustomRef, CustomStage, Model};
 use crate::real::Real;
 use crate::rng::Rng;
 use propose_weigh::Dims;
@@ -133,6 +133,11 @@ pub struct CpuBackend<F: Real> {
     cfg: FilterConfig,
     prior: Option<Prior>,
     rng: Rng,
+    /// Runs side by side (`setup_runs`; 1 after `setup`), B = runs x B_r, and each run's RNG.
+    runs: usize,
+    rngs: Vec<Rng>,
+    /// Whether `setup_runs` is offered (`with_run_axis`).
+    run_axis: bool,
     /// Keep every k-th step in the forward (0: every step); the backward recomputes the others
     /// from the kept step and the RNG.
     checkpoint_every: usize,
@@ -238,6 +243,9 @@ impl<F: Real> CpuBackend<F> {
             m: 0,
             fd: 0,
             custom: None,
+            runs: 1,
+            rngs: vec![],
+            run_axis: false,
             feat: vec![],
             dfeat: vec![],
             step_off: 0,
@@ -300,6 +308,14 @@ impl<F: Real> CpuBackend<F> {
     }
 
     /// Gradient checkpointing: keep every k-th step (0 or 1: keep all).
+    /// Offer a run axis (`Backend::setup_runs`) for custom models: R runs' trajectories in one
+    /// pass, each run drawing its own filter seed's noise as alone, and one custom stage for
+    /// all of them (so what the runs share, a device stage, is called once per step).
+    pub fn with_run_axis(mut self) -> Self {
+        self.run_axis = true;
+        self
+    }
+
     pub fn with_checkpoint_every(mut self, k: usize) -> Self {
         self.checkpoint_every = k;
         self
@@ -434,17 +450,23 @@ impl<F: Real> CpuBackend<F> {
         } else {
             self.cfg.kappa
         };
-        resample::run(
-            &self.rng,
-            t - self.step_off,
-            self.n,
-            kappa,
-            self.cfg.alpha,
-            &prev.lw,
-            &mut cur.anc,
-            &mut self.lwt,
-            &mut self.flag[(t - 1) * self.b..t * self.b],
-        );
+        // each run with its own key, its trajectories numbered as alone
+        let (br, n) = (self.b / self.runs, self.n);
+        for (r, rng) in self.rngs.iter().enumerate() {
+            let (lo, hi) = (r * br * n, (r + 1) * br * n);
+            let f0 = (t - 1) * self.b + r * br;
+            resample::run(
+                rng,
+                t - self.step_off,
+                n,
+                kappa,
+                self.cfg.alpha,
+                &prev.lw[lo..hi],
+                &mut cur.anc[lo..hi],
+                &mut self.lwt[lo..hi],
+                &mut self.flag[f0..f0 + br],
+            );
+        }
         if let Some((rf, ra)) = &self.replay {
             let flags = &mut self.flag[(t - 1) * self.b..t * self.b];
             let (rf, ra) = (&rf[(t - 1) * self.b..t * self.b], &ra[t - 1]);
@@ -470,7 +492,7 @@ impl<F: Real> CpuBackend<F> {
         let cur = cur[0].as_mut().expect("resample(t) first");
         if let Some(st) = self.custom.as_mut() {
             return st
-                .propose_weigh(&self.rng, t, &prev.x, &cur.anc, &mut cur.x, &mut self.logr)
+                .propose_weigh(&self.rngs, t, &prev.x, &cur.anc, &mut cur.x, &mut self.logr)
                 .map_err(|e| FilterError::Backend(format!("step {t}: {e}")));
         }
         propose_weigh::run(
@@ -573,7 +595,7 @@ impl<F: Real> CpuBackend<F> {
         let slot = self.slots[0].as_mut().unwrap();
         if let Some(st) = self.custom.as_ref() {
             for (k, x) in slot.x.chunks_mut(d).enumerate() {
-                st.init(&self.rng, k / n, k % n, x);
+                st.init(&self.rngs, k / n, k % n, x);
             }
             let v = -F::c(n as f64).ln();
             slot.lw.iter_mut().for_each(|w| *w = v);
@@ -719,8 +741,15 @@ impl<F: Real> CpuBackend<F> {
         Ok(())
     }
 
-    fn loss_pl_impl(&mut self, coef: f64) -> Result<f64> {
+    fn loss_pl_impl(&mut self, coefs: &[f64]) -> Result<Vec<f64>> {
         let (t_len, block) = (self.t_len, self.cfg.pl_block);
+        if coefs.len() != self.runs {
+            return Err(FilterError::Input(format!(
+                "{} PL coefficients for {} runs",
+                coefs.len(),
+                self.runs
+            )));
+        }
         if self.custom.is_some() {
             // the whole tape at once: the model walks its own blocks
             for t in 0..=t_len {
@@ -729,9 +758,10 @@ impl<F: Real> CpuBackend<F> {
             let (xs, lws, ancs) = tape_views(&self.slots);
             let st = self.custom.as_mut().unwrap();
             return st
-                .loss_pl(coef, block, &xs, &lws, &ancs)
+                .loss_pl(coefs, block, &xs, &lws, &ancs)
                 .map_err(FilterError::Backend);
         }
+        let coef = coefs[0];
         let nb = loss_pl::n_blocks(t_len, block);
         // one segment of blocks at a time, so checkpointed tapes recompute only what they drop
         // one block at a time in every mode, so the summation order (and the result) does not
@@ -775,22 +805,19 @@ impl<F: Real> CpuBackend<F> {
             }
             k0 = k1;
         }
-        Ok(total)
+        Ok(vec![total])
     }
 }
 
-impl<F: Real> Backend for CpuBackend<F> {
-    fn name(&self) -> String {
-        let threads = if self.inline {
-            rayon::current_num_threads()
-        } else {
-            fp_pool().current_num_threads()
-        };
-        let unit = if threads == 1 { "thread" } else { "threads" };
-        format!("cpu ({threads} {unit}, {})", std::any::type_name::<F>())
-    }
-
-    fn setup(&mut self, pr: &Problem) -> Result<()> {
+impl<F: Real> CpuBackend<F> {
+    /// A pass of `pr` (B = R x B_r for R runs, `rngs` one per run) with the custom stage `st`
+    /// for a custom model.
+    fn setup_pass(
+        &mut self,
+        pr: &Problem,
+        rngs: Vec<Rng>,
+        custom: Option<Box<dyn CustomStage<F>>>,
+    ) -> Result<()> {
         self.model = Some(pr.model.clone());
         self.p = pr.params.iter().map(|&v| F::c(v)).collect();
         self.obs.clear();
@@ -806,7 +833,9 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.fd = pr.model.est_dim();
         self.cfg = pr.cfg.clone();
         self.prior = Some(pr.prior.clone());
-        self.rng = Rng::new(pr.cfg.seed).with_traj_offset(self.traj_base + self.traj0);
+        self.rng = rngs[0];
+        self.runs = rngs.len();
+        self.rngs = rngs;
         let t = self.t_len;
         self.bn()
             .checked_mul(self.d + 2)
@@ -874,11 +903,11 @@ impl<F: Real> Backend for CpuBackend<F> {
         self.xhat = vec![F::zero(); t * self.b * self.fd];
         self.custom = None;
         self.step_off = 0;
-        if let Model::Custom(c) = pr.model {
-            let mut st = c.stage::<F>();
+        if let (Model::Custom(c), Some(mut st)) = (pr.model, custom) {
             let pass = crate::model::Pass {
                 b0: self.traj0,
                 b: self.b,
+                runs: self.runs,
                 t_len: t,
                 n: self.n,
                 taped: self.taped,
@@ -890,6 +919,79 @@ impl<F: Real> Backend for CpuBackend<F> {
             refill(&mut self.feat, bn * self.fd, F::zero());
         }
         Ok(())
+    }
+}
+
+impl<F: Real> Backend for CpuBackend<F> {
+    fn name(&self) -> String {
+        let threads = if self.inline {
+            rayon::current_num_threads()
+        } else {
+            fp_pool().current_num_threads()
+        };
+        let unit = if threads == 1 { "thread" } else { "threads" };
+        format!("cpu ({threads} {unit}, {})", std::any::type_name::<F>())
+    }
+
+    fn setup(&mut self, pr: &Problem) -> Result<()> {
+        let st = match pr.model {
+            Model::Custom(c) => Some(c.stage::<F>()),
+            _ => None,
+        };
+        let rng = Rng::new(pr.cfg.seed).with_traj_offset(self.traj_base + self.traj0);
+        self.setup_pass(pr, vec![rng], st)
+    }
+
+    fn has_run_axis(&self) -> bool {
+        self.run_axis
+    }
+
+    fn setup_runs(&mut self, runs: &Runs) -> Result<()> {
+        if !self.run_axis {
+            return Err(FilterError::Backend(format!(
+                "{} has no run axis: train the runs one after another",
+                self.name()
+            )));
+        }
+        runs.validate()?;
+        let Model::Custom(c) = runs.model else {
+            return Err(FilterError::Input(format!(
+                "the CPU path's run axis runs custom models, got {}; train the runs one after \
+                 another",
+                runs.model.name()
+            )));
+        };
+        if self.replay.is_some() {
+            return Err(FilterError::Input(
+                "replayed resampling follows one run; set up the runs one at a time".into(),
+            ));
+        }
+        let nr = runs.runs.len();
+        let refs: Vec<CustomRef> = (0..nr)
+            .map(|r| match runs.problem(r).model {
+                Model::Custom(m) => m.clone(),
+                _ => unreachable!("Runs::validate: a run's own model is custom"),
+            })
+            .collect();
+        let st = c.stage_runs::<F>(&refs).map_err(FilterError::Input)?;
+        let params: Vec<f64> = runs.runs.iter().flat_map(|r| r.params.to_vec()).collect();
+        let obs: Vec<f32> = runs.runs.iter().flat_map(|r| r.obs.to_vec()).collect();
+        let off = self.traj_base + self.traj0;
+        let rngs = runs
+            .runs
+            .iter()
+            .map(|r| Rng::new(r.seed).with_traj_offset(off))
+            .collect();
+        let pr = Problem {
+            model: runs.model,
+            params: &params,
+            obs: &obs,
+            b: nr * runs.b,
+            t: runs.t,
+            cfg: runs.cfg.clone(),
+            prior: runs.runs[0].prior.clone(),
+        };
+        self.setup_pass(&pr, rngs, Some(st))
     }
 
     fn init_particles(&mut self) -> Result<()> {
@@ -963,7 +1065,7 @@ impl<F: Real> Backend for CpuBackend<F> {
         refill(&mut self.dlw, bn, z);
         refill(&mut self.dlw_prev, bn, z);
         refill(&mut self.du, bn, z);
-        self.grad = vec![F::zero(); self.model().n_params()];
+        self.grad = vec![F::zero(); self.runs * self.model().n_params()];
         Ok(())
     }
 
@@ -980,8 +1082,12 @@ impl<F: Real> Backend for CpuBackend<F> {
     }
 
     fn loss_pl(&mut self, coef: f64) -> Result<f64> {
+        Ok(self.loss_pl_runs(&[coef])?[0])
+    }
+
+    fn loss_pl_runs(&mut self, coefs: &[f64]) -> Result<Vec<f64>> {
         crate::filter::need_tape(self.taped, "the PL loss")?;
-        self.on_pool(|s| s.loss_pl_impl(coef))
+        self.on_pool(|s| s.loss_pl_impl(coefs))
     }
 
     fn read_grads(&mut self) -> Result<Vec<f64>> {
@@ -1001,7 +1107,7 @@ impl<F: Real> Backend for CpuBackend<F> {
         Ok(())
     }
 
-    fn model_losses(&self) -> Vec<f64> {
+    fn model_losses_runs(&self) -> Vec<Vec<f64>> {
         self.custom.as_ref().map_or(vec![], |s| s.model_losses())
     }
 

@@ -419,12 +419,12 @@ pub fn run_sweep(
     run_sweep_with(cfg, out, 1, progress)
 }
 
-/// `run_sweep` training up to `batch_runs` consecutive unfinished runs side by side, one
-/// thread each (all runs share the data, the maze and the shapes). On the GPU path the group's
-/// training blocks share one multi-run stage (`backend::device_stage_group`): each filter step is
-/// one dispatch for every run still training, a run that finishes or fails leaves the group,
-/// and validation and test use the pool's one-run stages. On the CPU path each run trains on
-/// its own thread. Every run's result is the one it gets alone: a run's arithmetic does not
+/// `run_sweep` training up to `batch_runs` consecutive unfinished runs side by side (all runs
+/// share the data, the maze and the shapes). On the GPU path the group trains in lock step
+/// (`maze::train::train_runs`): each training block is one pass of the driver's run axis over
+/// the runs still training, one call of the device stage per filter step for all of them, and
+/// validation and test use the pool's one-run stages. On the CPU path each run trains on its
+/// own thread. Every run's result is the one it gets alone: a run's arithmetic does not
 /// depend on what trains beside it.
 pub fn run_sweep_with(
     cfg: &MazeConfig,
@@ -514,33 +514,46 @@ struct MazeSweep<'a> {
     dpf: DpfConfig,
     block: usize,
     /// The per-particle stage trains several runs in one pass (the GPU path): a group of
-    /// runs side by side shares a multi-run stage (`backend::device_stage_group`).
+    /// runs side by side trains in lock step on one stage (`train_together`).
     run_axis: bool,
     untrained: Vec<(u64, MazeMetrics)>,
 }
 
+/// A run's settings for training, and its epoch log (one line per epoch, for following a long
+/// run with `tail -f`).
+struct RunPlan {
+    mask: Vec<bool>,
+    tc: MazeTrainConfig,
+    log: std::fs::File,
+    start: std::time::Instant,
+}
+
+/// One epoch's line of a run's log.
+fn log_epoch(log: &mut std::fs::File, pt: &MazeCurvePoint) {
+    {
+        use std::io::Write;
+        // the log is for watching only: a failed write loses nothing
+        let _ = writeln!(
+            log,
+            "epoch {:>4}  train loss {:>10.4}  val position RMSE {:>7.2} \
+             (last step {:>7.2})  heading {:.3}  {:>7.1} s",
+            pt.epoch,
+            pt.train_loss,
+            pt.val.pos_rmse,
+            pt.val.pos_rmse_last,
+            pt.val.heading_rmse,
+            pt.seconds
+        );
+    }
+}
+
 impl MazeSweep<'_> {
-    /// Train one run (through `member`, its place in a group's multi-run stage, where given)
-    /// and measure it on the test split; the member leaves the group when its training ends,
-    /// before the test. The model of a run at the largest ratio and first seed is saved.
-    fn train_one(
-        &self,
-        key: &MazeRunKey,
-        member: Option<SharedStage>,
-    ) -> Result<MazeRunResult, String> {
-        let (cfg, net, norm, train, test) =
-            (self.cfg, &self.net, &self.norm, &self.train, &self.test);
-        let start = std::time::Instant::now();
-        let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
-        let tc = cfg.train_config(key);
-        // one line per epoch, for following a long run (`tail -f`)
-        let log_path = self
-            .out
-            .join("runs")
-            .join(format!("{}.epochs.log", key.id()));
-        let mut log =
-            std::fs::File::create(&log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
-        let res = mtrain::train_on(
+    /// Train one run and measure it on the test split.
+    fn train_one(&self, key: &MazeRunKey) -> Result<MazeRunResult, String> {
+        let mut plan = self.plan(key)?;
+        let (net, norm, train) = (&self.net, &self.norm, &self.train);
+        let (mask, tc) = (plan.mask.clone(), plan.tc.clone());
+        let res = mtrain::train(
             net,
             norm,
             train,
@@ -548,25 +561,110 @@ impl MazeSweep<'_> {
             &mask,
             key.method,
             &tc,
-            &mut |pt| {
-                use std::io::Write;
-                // the log is for watching only: a failed write loses nothing
-                let _ = writeln!(
-                    log,
-                    "epoch {:>4}  train loss {:>10.4}  val position RMSE {:>7.2} \
-                     (last step {:>7.2})  heading {:.3}  {:>7.1} s",
-                    pt.epoch,
-                    pt.train_loss,
-                    pt.val.pos_rmse,
-                    pt.val.pos_rmse_last,
-                    pt.val.heading_rmse,
-                    pt.seconds
-                );
-            },
-            member.clone(),
+            &mut |pt| log_epoch(&mut plan.log, pt),
         )
         .map_err(|e| format!("run {}: {e}", key.id()))?;
-        drop(member);
+        self.test_run(key, &plan, res)
+    }
+
+    /// Train runs in lock step through the driver's run axis, their per-particle stage on
+    /// `stage` (the GPU path's, called once per step for all of them), then test each.
+    fn train_together(
+        &self,
+        keys: &[MazeRunKey],
+        stage: SharedStage,
+    ) -> Vec<Result<MazeRunResult, String>> {
+        let plans: Vec<Result<RunPlan, String>> = keys.iter().map(|k| self.plan(k)).collect();
+        // the runs whose setup failed keep their error; the others train together
+        let ok: Vec<usize> = (0..keys.len()).filter(|&i| plans[i].is_ok()).collect();
+        let mut plans: Vec<Option<Result<RunPlan, String>>> = plans.into_iter().map(Some).collect();
+        let live: Vec<RunPlan> = ok
+            .iter()
+            .map(|&i| plans[i].take().unwrap().unwrap())
+            .collect();
+        let specs: Vec<mtrain::MazeRunSpec> = ok
+            .iter()
+            .zip(&live)
+            .map(|(&i, p)| mtrain::MazeRunSpec {
+                mask: &p.mask,
+                method: keys[i].method,
+                cfg: p.tc.clone(),
+            })
+            .collect();
+        // each run's log written as its epochs end (a failed clone only loses the lines)
+        let mut logs: Vec<Option<std::fs::File>> =
+            live.iter().map(|p| p.log.try_clone().ok()).collect();
+        let res = mtrain::train_runs(
+            &self.net,
+            &self.norm,
+            &self.train,
+            &self.val,
+            &specs,
+            &mut |j, pt| {
+                if let Some(l) = logs[j].as_mut() {
+                    log_epoch(l, pt)
+                }
+            },
+            Some(stage),
+        );
+        drop(specs);
+        // the tests side by side, each on the pool's workspaces
+        let tested: Vec<Result<MazeRunResult, String>> = std::thread::scope(|s| {
+            let hs: Vec<_> = ok
+                .iter()
+                .zip(live.iter().zip(res))
+                .map(|(&i, (plan, r))| {
+                    let key = &keys[i];
+                    s.spawn(move || {
+                        let r = r.map_err(|e| format!("run {}: {e}", key.id()))?;
+                        self.test_run(key, plan, r)
+                    })
+                })
+                .collect();
+            hs.into_iter()
+                .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                .collect()
+        });
+        let mut tested = tested.into_iter();
+        plans
+            .into_iter()
+            .map(|p| match p {
+                Some(Err(e)) => Err(e),
+                _ => tested.next().expect("one result per run that trained"),
+            })
+            .collect()
+    }
+
+    /// A run's label mask, training settings and epoch log.
+    fn plan(&self, key: &MazeRunKey) -> Result<RunPlan, String> {
+        let train = &self.train;
+        let start = std::time::Instant::now();
+        let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
+        let tc = self.cfg.train_config(key);
+        let log_path = self
+            .out
+            .join("runs")
+            .join(format!("{}.epochs.log", key.id()));
+        let log =
+            std::fs::File::create(&log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
+        Ok(RunPlan {
+            mask,
+            tc,
+            log,
+            start,
+        })
+    }
+
+    /// A trained run measured on the test split; the model of a run at the largest ratio and
+    /// first seed is saved.
+    fn test_run(
+        &self,
+        key: &MazeRunKey,
+        plan: &RunPlan,
+        res: mtrain::MazeTrainResult,
+    ) -> Result<MazeRunResult, String> {
+        let (cfg, net, norm, test) = (self.cfg, &self.net, &self.norm, &self.test);
+        let (mask, start) = (&plan.mask, plan.start);
         let (xhat, ess) = mtrain::estimate_with_ess(
             net,
             &res.params,
@@ -632,7 +730,7 @@ impl MazeSweep<'_> {
 impl sweep::Experiment for MazeSweep<'_> {
     type Key = MazeRunKey;
     type Run = MazeRunResult;
-    /// Each group makes its own stage (`MazeGroup`, on the GPU path).
+    /// Each group makes its own stage (on the GPU path).
     type Trainer = ();
 
     fn runs(&self) -> Vec<MazeRunKey> {
@@ -688,33 +786,28 @@ impl sweep::Experiment for MazeSweep<'_> {
         &self,
         work: &mut sweep::WorkerLoop<MazeRunKey, MazeRunResult>,
     ) -> Result<(), String> {
-        work(&mut |key: &MazeRunKey| self.train_one(key, None));
+        work(&mut |key: &MazeRunKey| self.train_one(key));
         Ok(())
     }
 
-    /// One thread per run; with a run axis the group's training shares one multi-run stage.
+    /// With a run axis the group trains in lock step on one stage; otherwise one thread per
+    /// run.
     fn train_group(
         &self,
         _: &mut (),
         keys: &[MazeRunKey],
     ) -> Result<Vec<Result<MazeRunResult, String>>, String> {
         if let [key] = keys {
-            return Ok(vec![self.train_one(key, None)]);
+            return Ok(vec![self.train_one(key)]);
         }
-        let members: Vec<Option<SharedStage>> = if self.run_axis {
-            let opts = BackendOptions::default();
-            crate::backend::device_stage_group(keys.len(), &opts)
-                .into_iter()
-                .map(Some)
-                .collect()
-        } else {
-            vec![None; keys.len()]
-        };
+        if self.run_axis {
+            let stage = crate::backend::device_stage(&BackendOptions::default())?;
+            return Ok(self.train_together(keys, stage));
+        }
         Ok(std::thread::scope(|s| {
             let hs: Vec<_> = keys
                 .iter()
-                .zip(members)
-                .map(|(key, member)| s.spawn(move || self.train_one(key, member)))
+                .map(|key| s.spawn(move || self.train_one(key)))
                 .collect();
             hs.into_iter()
                 .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))

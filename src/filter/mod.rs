@@ -246,6 +246,14 @@ pub trait Backend {
     /// A custom model's own loss terms of the last backward pass (`CustomStage::model_losses`);
     /// empty for the built-in models.
     fn model_losses(&self) -> Vec<f64> {
+        self.model_losses_runs()
+            .into_iter()
+            .next()
+            .unwrap_or_default()
+    }
+    /// `model_losses` of each run of the last pass (after `setup_runs`); empty for the
+    /// built-in models.
+    fn model_losses_runs(&self) -> Vec<Vec<f64>> {
         vec![]
     }
     /// The most trajectories of `p` one pass can hold (device buffer limits, memory budget);
@@ -284,13 +292,16 @@ pub trait Backend {
     fn reset_stage_times(&mut self) {}
 }
 
-/// One run of a batch: its own parameters, observations [B_r][T][m], prior and filter seed.
+/// One run of a batch: its own parameters, observations [B_r][T][m], prior and filter seed,
+/// and, for a custom model that holds a run's own data (labels, masks), its own model of the
+/// batch's shape (`None`: the batch's model).
 #[derive(Clone, Debug)]
 pub struct Run<'a> {
     pub params: &'a [f64],
     pub obs: &'a [f32],
     pub prior: Prior,
     pub seed: u64,
+    pub model: Option<&'a Model>,
 }
 
 /// R independent runs of one model shape, filtered side by side: every run has B_r = `b`
@@ -310,7 +321,7 @@ impl<'a> Runs<'a> {
     pub fn problem(&self, r: usize) -> Problem<'a> {
         let run = &self.runs[r];
         Problem {
-            model: self.model,
+            model: run.model.unwrap_or(self.model),
             params: run.params,
             obs: run.obs,
             b: self.b,
@@ -330,6 +341,20 @@ impl<'a> Runs<'a> {
             ));
         }
         for r in 0..self.runs.len() {
+            if let Some(m) = self.runs[r].model {
+                let same = m.d() == self.model.d()
+                    && m.m() == self.model.m()
+                    && m.n_params() == self.model.n_params()
+                    && m.est_dim() == self.model.est_dim();
+                if !matches!((m, self.model), (Model::Custom(_), Model::Custom(_))) || !same {
+                    return Err(FilterError::Input(format!(
+                        "run {r}: a run's own model must be a custom model of the batch's \
+                         shape, got {} for {}",
+                        m.name(),
+                        self.model.name()
+                    )));
+                }
+            }
             self.problem(r)
                 .validate()
                 .map_err(|e| FilterError::Input(format!("run {r}: {e}")))?;
@@ -628,15 +653,7 @@ pub fn loss_and_grad<B: Backend + ?Sized>(
     p.validate()?;
     check_labels(p, loss)?;
     bk.set_keep_tape(true);
-    let n_lab = loss.batch.map_or_else(
-        || {
-            loss.labels
-                .as_ref()
-                .map_or(0, |l| l.mask.iter().filter(|&&m| m).count())
-        },
-        |s| s.n_lab,
-    );
-    let b_all = loss.batch.map_or(p.b, |s| s.b_all);
+    let (b_all, n_lab) = normalisers(p, loss);
     let gs = bk.max_trajectories(p).clamp(1, p.b);
     let mut lv = LossValues::default();
     let mut grad = vec![0.0; p.model.n_params()];
@@ -739,11 +756,22 @@ fn adjoint_seeds(
     dlogz: &mut [f64],
 ) -> Result<LossValues> {
     check_labels(p, loss)?;
-    let n_lab = loss
-        .labels
-        .as_ref()
-        .map_or(0, |l| l.mask.iter().filter(|&&m| m).count());
-    Ok(seeds(out, p, loss, 0, p.b, n_lab, dxhat, dlogz))
+    let (b_all, n_lab) = normalisers(p, loss);
+    Ok(seeds(out, p, loss, 0, b_all, n_lab, dxhat, dlogz))
+}
+
+/// The losses' normalisers: the trajectories and labels of the whole batch the problem is part
+/// of (`LossSpec::batch`), or the problem's own.
+fn normalisers(p: &Problem, loss: &LossSpec) -> (usize, usize) {
+    let n_lab = loss.batch.map_or_else(
+        || {
+            loss.labels
+                .as_ref()
+                .map_or(0, |l| l.mask.iter().filter(|&&m| m).count())
+        },
+        |s| s.n_lab,
+    );
+    (loss.batch.map_or(p.b, |s| s.b_all), n_lab)
 }
 
 /// MSE and ELBO parts and adjoint seeds of trajectories g0 .. g0 + p.b of a problem of `b_all`
@@ -881,7 +909,8 @@ pub fn loss_and_grad_runs<B: Backend + ?Sized>(
     runs.validate()?;
     bk.set_keep_tape(true);
     let fw = forward_runs_pass(bk, runs)?;
-    let (b, t, d) = (runs.b, runs.t, runs.model.d());
+    // the estimate's width: the particles' or a custom model's features
+    let (b, t, d) = (runs.b, runs.t, runs.model.est_dim());
     let mut dxhat = vec![0.0; nr * b * t * d];
     let mut dlogz = vec![0.0; nr * b * t];
     let mut lvs: Vec<Result<LossValues>> = Vec::with_capacity(nr);
@@ -904,8 +933,20 @@ pub fn loss_and_grad_runs<B: Backend + ?Sized>(
         bk.propose_weigh_bwd(s)?;
         bk.resample_bwd(s)?;
     }
+    // a custom model normalises its PL by its own batch; the backend normalises the built-in
+    // models' by the pass's B x T, which is run r's share of its batch (as in `loss_and_grad`)
+    let custom = matches!(runs.model, Model::Custom(_));
+    let share: Vec<f64> = (0..nr)
+        .map(|r| match (custom, losses[r].batch) {
+            (false, Some(s)) => b as f64 / s.b_all as f64,
+            _ => 1.0,
+        })
+        .collect();
     let coefs: Vec<f64> = (0..nr)
-        .map(|r| if lvs[r].is_ok() { losses[r].w_pl } else { 0.0 })
+        .map(|r| match lvs[r] {
+            Ok(_) => losses[r].w_pl * share[r],
+            Err(_) => 0.0,
+        })
         .collect();
     // PL walks every lineage again: only when some run asks for it (as in `loss_and_grad`)
     let pls = if coefs.iter().any(|&c| c != 0.0) {
@@ -914,6 +955,7 @@ pub fn loss_and_grad_runs<B: Backend + ?Sized>(
         vec![f64::NAN; nr]
     };
     let g = bk.read_grads()?;
+    let own = bk.model_losses_runs();
     let np = runs.model.n_params();
     Ok(fw
         .into_iter()
@@ -922,7 +964,8 @@ pub fn loss_and_grad_runs<B: Backend + ?Sized>(
         .map(|(r, (f, lv))| {
             let (o, mut lv) = (f?, lv?);
             let loss = &losses[r];
-            lv.pl = pls[r];
+            lv.pl = share[r] * pls[r];
+            lv.model = own.get(r).cloned().unwrap_or_default();
             set_total(&mut lv, loss);
             let gr = g[r * np..(r + 1) * np].to_vec();
             check_grads(&gr, &runs.problem(r))?;

@@ -619,6 +619,7 @@ impl Backend for GpuBackend {
             obs: p.obs,
             prior: p.prior.clone(),
             seed: p.cfg.seed,
+            model: None,
         };
         self.setup_impl(p.model, p.b, p.t, &p.cfg, std::slice::from_ref(&run))
     }

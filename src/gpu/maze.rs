@@ -29,8 +29,7 @@
 //! offsets once for all lanes, and two 44 KB blocks do not fit one uniform binding, while the
 //! same reads from storage indexed by run made the backward's compile 4x longer (278 s against
 //! 69 s on Mesa 25.0.7, `sdpf bench --compile`). One text per stage for any run count.
-//! `maze_group::MazeGroup` drives the run axis for runs trained side by side on their own
-//! threads.
+//! The maze model's run-axis pass (`maze::dpf::run_blocks`) calls it for runs side by side.
 //!
 //! Dispatches go through a `GpuBackend` without a model (its uniform ring, encoder and
 //! read-backs); the gradient slices are reduced by reduce_grads_blocks and reduce_grads.
@@ -131,27 +130,29 @@ pub struct MazeGpu {
     bufs: Option<Bufs>,
 }
 
-/// The stage of one run (R = 1), as the maze model's CPU stage calls it.
+/// The stage of R runs side by side, as the maze model's CPU stage calls it.
 impl crate::model::DeviceStage for MazeGpu {
     fn begin(
         &mut self,
         lay: &MazeLayout,
-        se: &[f32],
-        norm: PosNorm,
+        ses: &[&[f32]],
+        norms: &[PosNorm],
         b: usize,
         n: usize,
     ) -> Result<(), String> {
-        self.setup(lay, b, n).map_err(|e| e.to_string())?;
-        self.set_params(se, norm).map_err(|e| e.to_string())
+        self.setup_runs(lay, ses.len(), b, n)
+            .map_err(|e| e.to_string())?;
+        self.set_params_runs(ses, norms).map_err(|e| e.to_string())
     }
     fn forward(
         &mut self,
         t: usize,
-        seed: u64,
+        seeds: &[u64],
         traj0: usize,
         step: &MazeStep,
     ) -> Result<(Vec<f32>, Vec<f32>), String> {
-        self.propose_weigh(t, seed, traj0, step, false)
+        let traj0s = vec![traj0; seeds.len()];
+        self.propose_weigh_runs(t, seeds, &traj0s, step, false)
             .map_err(|e| e.to_string())?;
         self.read_x_logr().map_err(|e| e.to_string())
     }
@@ -168,8 +169,8 @@ impl crate::model::DeviceStage for MazeGpu {
         self.propose_weigh_bwd(glogr).map_err(|e| e.to_string())?;
         self.read_go().map_err(|e| e.to_string())
     }
-    fn grads(&mut self) -> Result<Vec<f32>, String> {
-        self.read_grads().map_err(|e| e.to_string())
+    fn grads(&mut self) -> Result<Vec<Vec<f32>>, String> {
+        self.read_grads_runs().map_err(|e| e.to_string())
     }
 }
 

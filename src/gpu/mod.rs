@@ -18,7 +18,6 @@ pub mod context;
 mod dispatch;
 pub mod header;
 pub mod maze;
-pub mod maze_group;
 pub mod nfgen;
 pub mod plan;
 pub mod preprocess;

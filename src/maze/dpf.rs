@@ -8,9 +8,9 @@
 //! Bootstrap proposal: particles move by the fixed motion model, so they do not depend on the
 //! parameters; the gradient flows through the log-weights only. On the GPU path the model's
 //! per-particle stage (motion, state encoder, cosine likelihood and their backward) runs on a
-//! `model::DeviceStage` the driver builds (`backend::device_stage`, or a member of
-//! `backend::device_stage_group` whose runs share one multi-run dispatch), the tape,
-//! resampling, normalisation and losses on the CPU. `propose_particle` and the model's
+//! `model::DeviceStage` the driver builds (`backend::device_stage`; `run_blocks` passes R runs'
+//! blocks through it at once, the driver's run axis), the tape, resampling, normalisation and
+//! losses on the CPU. `propose_particle` and the model's
 //! per-stage functions are the GPU stage's CPU twin.
 use super::model::{MazeNet, MazeNorm};
 use super::sim::MazeDataset;
@@ -175,8 +175,7 @@ impl WorkspacePool {
 
 /// Runs the filter over a block and returns its losses; when `grad` is given, adds the
 /// gradient of the weighted loss to it. `keep` keeps the particle clouds (for pictures). With
-/// `stage` (a workspace's, or a run's member of a group sharing one multi-run dispatch,
-/// `backend::device_stage_group`), the per-particle stage (motion, state encoder, cosine
+/// `stage` (a workspace's), the per-particle stage (motion, state encoder, cosine
 /// likelihood and their backward) runs on the GPU in f32 and everything else on the CPU,
 /// around it: through the filter driver (`filter::loss_and_grad`,
 /// `filter::forward_with_clouds`) on the CPU backend, the model `filter_model::MazeFilter`.
@@ -233,6 +232,108 @@ pub fn run_block<F: Real>(
         }
     }
     Ok(out)
+}
+
+/// Gradient passes of R runs' blocks side by side: one block per run, every block of one shape
+/// (trajectories, steps, first trajectory in the batch) with the run's parameters `ps[r]`,
+/// block `blks[r]` and weights `ws[r]`, in one pass of the driver's run axis
+/// (`filter::loss_and_grad_runs`), so that the device stage the runs share (`stage`) is called
+/// once per step for all of them. Each run's losses and gradient are those of `run_block`
+/// alone; a run whose filter fails numerically gets its own error.
+#[allow(clippy::type_complexity)]
+pub fn run_blocks<F: Real>(
+    net: &MazeNet,
+    ps: &[&[F]],
+    norm: &MazeNorm,
+    cfg: &DpfConfig,
+    blks: &[Block],
+    ws: &[LossWeights],
+    stage: Option<SharedStage>,
+) -> Result<Vec<Result<(LossParts, Vec<F>), String>>, String> {
+    let nr = blks.len();
+    if nr == 0 || ps.len() != nr || ws.len() != nr {
+        return Err(format!(
+            "runs side by side need one parameter vector, block and weighting each: got {}, {nr} \
+             and {}",
+            ps.len(),
+            ws.len()
+        ));
+    }
+    let (bk, t_len, n) = (blks[0].trajs.len(), blks[0].data.t_len, cfg.particles);
+    if n == 0 {
+        return Err("particle count must be at least 1, got 0".into());
+    }
+    if bk == 0 || t_len == 0 {
+        return Err("a block needs at least one trajectory of at least one step".into());
+    }
+    if let Some(r) = blks
+        .iter()
+        .position(|b| (b.trajs.len(), b.data.t_len, b.traj0) != (bk, t_len, blks[0].traj0))
+    {
+        return Err(format!(
+            "runs side by side need one block shape: run 0 has {bk} trajectories of {t_len} \
+             steps from {}, run {r} {} of {} from {}",
+            blks[0].traj0,
+            blks[r].trajs.len(),
+            blks[r].data.t_len,
+            blks[r].traj0
+        ));
+    }
+    let dbs: Vec<DriverBlock> = (0..nr)
+        .map(|r| DriverBlock::new(net, ps[r], norm, cfg, &blks[r], &ws[r], stage.clone()))
+        .collect();
+    let specs: Vec<_> = (0..nr).map(|r| dbs[r].spec(&blks[r], &ws[r])).collect();
+    let runs = crate::filter::Runs {
+        model: &dbs[0].model,
+        b: bk,
+        t: t_len,
+        cfg: dbs[0].cfg.clone(),
+        runs: dbs
+            .iter()
+            .map(|db| crate::filter::Run {
+                params: &db.params,
+                obs: &db.obs,
+                prior: db.prior.clone(),
+                seed: db.cfg.seed,
+                model: Some(&db.model),
+            })
+            .collect(),
+    };
+    let res = with_runs_backend::<F, _>(blks[0].traj0, |be| {
+        crate::filter::loss_and_grad_runs(be, &runs, &specs)
+    })?
+    .map_err(|e| e.to_string())?;
+    Ok(res
+        .into_iter()
+        .enumerate()
+        .map(|(r, x)| {
+            let (lv, g, out) = x.map_err(|e| e.to_string())?;
+            let loss = loss_parts(&lv, &out, &blks[r], &ws[r]);
+            Ok((loss, g.iter().map(|&v| F::c(v)).collect()))
+        })
+        .collect())
+}
+
+/// A CPU backend with a run axis in the scalar F, kept between batches.
+struct PooledRunsBackend<F>(Box<dyn Backend + Send>, std::marker::PhantomData<F>);
+
+/// `with_backend` for `run_blocks`.
+fn with_runs_backend<F: Real, R>(
+    traj0: usize,
+    f: impl FnOnce(&mut dyn Backend) -> R,
+) -> Result<R, String> {
+    use super::filter_model::{give_pooled, take_pooled};
+    let mut be = take_pooled::<PooledRunsBackend<F>>().unwrap_or_else(|| {
+        let opts = crate::backend::BackendOptions::default();
+        PooledRunsBackend(
+            crate::backend::cpu_inline_runs::<F>(&opts),
+            std::marker::PhantomData,
+        )
+    });
+    be.0.set_traj_base(traj0).map_err(|e| e.to_string())?;
+    let r = f(be.0.as_mut());
+    give_pooled(be);
+    Ok(r)
 }
 
 /// A CPU backend in the scalar F, kept between blocks (`filter_model::{take,give}_pooled`).
@@ -874,6 +975,104 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Runs side by side (`run_blocks`, the driver's run axis): each run's losses and gradient
+    /// are those of its block alone, bit for bit, in f64 and f32, with per-run parameters,
+    /// seeds, dropout, weights (PL in some runs only, the NLL in one) and starts.
+    #[test]
+    fn runs_side_by_side_give_the_results_alone() {
+        let (net, norm, data, p) = tiny();
+        let trajs = [2usize, 0];
+        let mask = label_mask(&data);
+        let (blk, windowed, cfg) = driver_fixture(&data, &trajs, &mask, 3, 10);
+        let cases = loss_cases();
+        let p2: Vec<f64> = p
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v + 0.003 * ((i as f64) * 0.11).cos())
+            .collect();
+        let other = Block {
+            seed: 9,
+            dropout_seed: Some(78),
+            ..blk
+        };
+        let other_w = Block {
+            seed: 10,
+            dropout_seed: None,
+            ..windowed
+        };
+        type Set<'a> = (Vec<&'a [f64]>, Vec<Block<'a>>, Vec<LossWeights>);
+        let sets: [Set; 2] = [
+            (
+                vec![&p, &p2, &p],
+                vec![blk, other, blk],
+                vec![cases[0], cases[1], cases[4]],
+            ),
+            (
+                vec![&p2, &p],
+                vec![windowed, other_w],
+                vec![cases[2], cases[3]],
+            ),
+        ];
+        for (ps, blks, ws) in &sets {
+            let got = run_blocks(&net, ps, &norm, &cfg, blks, ws, None).unwrap();
+            let p32: Vec<Vec<f32>> = ps
+                .iter()
+                .map(|p| p.iter().map(|&v| v as f32).collect())
+                .collect();
+            let p32r: Vec<&[f32]> = p32.iter().map(|v| &v[..]).collect();
+            let got32 = run_blocks(&net, &p32r, &norm, &cfg, blks, ws, None).unwrap();
+            for r in 0..blks.len() {
+                let mut g = vec![0f64; p.len()];
+                let l = run_block(
+                    &net,
+                    ps[r],
+                    &norm,
+                    &cfg,
+                    &blks[r],
+                    &ws[r],
+                    Some(&mut g),
+                    false,
+                    None,
+                )
+                .unwrap()
+                .loss;
+                let (lr, gr) = got[r].as_ref().unwrap();
+                assert_eq!(format!("{lr:?}"), format!("{l:?}"), "run {r}, {:?}", ws[r]);
+                assert!(gr == &g, "run {r}: gradient differs, {:?}", ws[r]);
+                let mut g = vec![0f32; p.len()];
+                let l = run_block(
+                    &net,
+                    &p32[r],
+                    &norm,
+                    &cfg,
+                    &blks[r],
+                    &ws[r],
+                    Some(&mut g),
+                    false,
+                    None,
+                )
+                .unwrap()
+                .loss;
+                let (lr, gr) = got32[r].as_ref().unwrap();
+                assert_eq!(
+                    format!("{lr:?}"),
+                    format!("{l:?}"),
+                    "f32 run {r}, {:?}",
+                    ws[r]
+                );
+                assert!(gr == &g, "f32 run {r}: gradient differs, {:?}", ws[r]);
+            }
+        }
+        // one shape for all: another block length is an error, not a wrong pass
+        let short = [2usize];
+        let odd = Block {
+            trajs: &short,
+            ..blk
+        };
+        let e = run_blocks(&net, &[&p, &p], &norm, &cfg, &[blk, odd], &cases[..2], None);
+        assert!(e.unwrap_err().contains("one block shape"));
     }
 
     /// The block's losses and gradient (f64) on the configurations of `recorded_cases`, and

@@ -21,7 +21,7 @@ use super::geometry::{wrap_angle, Maze};
 use super::model::{CosHead, DecCache, MazeNet, MazeNorm, ObsCache, StateCache, ENC, FEAT, IMG};
 use super::sim::{motion_model, MOTION_NOISE_STD};
 use crate::model::device::{DeviceStage, MazeLayout, MazeStep, PosNorm};
-use crate::model::{CustomModel, CustomStage, Layout};
+use crate::model::{CustomModel, CustomRef, CustomStage, Layout};
 use crate::real::Real;
 use crate::rng::{Rng, STREAM_PRIOR, STREAM_PROPOSAL};
 use rand::{Rng as _, SeedableRng};
@@ -115,11 +115,36 @@ impl CustomModel for MazeFilter {
         (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / n_lab as f64
     }
     fn stage_f32(self: Arc<Self>) -> Box<dyn CustomStage<f32>> {
-        Box::new(Stage::<f32>::new(self))
+        Box::new(RunsStage::<f32>::new(vec![self]))
     }
     fn stage_f64(self: Arc<Self>) -> Box<dyn CustomStage<f64>> {
-        Box::new(Stage::<f64>::new(self))
+        Box::new(RunsStage::<f64>::new(vec![self]))
     }
+    fn stage_runs_f32(&self, runs: &[CustomRef]) -> Result<Box<dyn CustomStage<f32>>, String> {
+        Ok(Box::new(RunsStage::<f32>::new(of_runs(runs)?)))
+    }
+    fn stage_runs_f64(&self, runs: &[CustomRef]) -> Result<Box<dyn CustomStage<f64>>, String> {
+        Ok(Box::new(RunsStage::<f64>::new(of_runs(runs)?)))
+    }
+}
+
+/// The runs' maze models, which must share one device stage (or have none).
+fn of_runs(runs: &[CustomRef]) -> Result<Vec<Arc<MazeFilter>>, String> {
+    let ms = runs
+        .iter()
+        .enumerate()
+        .map(|(r, c)| {
+            c.downcast::<MazeFilter>()
+                .ok_or_else(|| format!("run {r}: {} is not a maze DPF", c.0.name()))
+        })
+        .collect::<Result<Vec<_>, String>>()?;
+    let dev = |m: &MazeFilter| m.device.as_ref().map(Weak::as_ptr);
+    if let Some(r) = ms.iter().position(|m| dev(m) != dev(&ms[0])) {
+        return Err(format!(
+            "run {r} of the maze DPF's runs has another device stage than run 0"
+        ));
+    }
+    Ok(ms)
 }
 
 /// One pass: the encodings of every observation, the fused head prepared for them, and the
@@ -127,9 +152,8 @@ impl CustomModel for MazeFilter {
 struct Stage<F: Real> {
     /// The model whose pass this is (its network, settings and labels).
     m: Arc<MazeFilter>,
-    /// With a device stage: the state encoder's slice of the parameters, and the particles of
-    /// every step, rows (step, trajectory, particle), for its backward.
-    se: Option<SeSlice>,
+    /// With a device stage: the particles of every step, rows (step, trajectory, particle),
+    /// for its backward.
     xs: Vec<F>,
     /// The NLL's value per (trajectory, step) of the last backward pass.
     nll_val: Vec<f64>,
@@ -223,7 +247,6 @@ impl<F: Real> Stage<F> {
         let b = take_pooled::<Bufs<F>>().unwrap_or_default();
         Stage {
             m,
-            se: None,
             xs: vec![],
             nll_val: vec![],
             p: vec![],
@@ -253,21 +276,6 @@ fn to32<F: Real>(v: &[F]) -> Vec<f32> {
 }
 
 impl<F: Real> Stage<F> {
-    /// `f` on the device stage, locked for the call.
-    fn on_device<R>(
-        &self,
-        f: impl FnOnce(&mut dyn DeviceStage) -> Result<R, String>,
-    ) -> Result<R, String> {
-        let d = self.m.device.as_ref().expect("a pass with a device stage");
-        let d = d
-            .upgrade()
-            .ok_or("the maze DPF's GPU stage was dropped before its pass ended")?;
-        let mut g = d
-            .lock()
-            .map_err(|_| "the maze DPF's GPU stage was poisoned by a panic".to_string())?;
-        f(g.as_mut())
-    }
-
     /// The first of step s's rows in the per-row buffers (0 in a forward-only pass).
     fn row0(&self, s: usize) -> usize {
         if self.taped {
@@ -288,34 +296,16 @@ impl<F: Real> Stage<F> {
             .collect()
     }
 
-    /// `propose_weigh` of the maze's step s on the device stage.
-    fn propose_weigh_device(
-        &mut self,
-        rng: &Rng,
-        s: usize,
-        x_prev: &[F],
-        anc: &[u32],
-        x: &mut [F],
-        logr: &mut [F],
-    ) -> Result<(), String> {
+    /// Step s's odometry [B][3].
+    fn act_at(&self, s: usize) -> impl Iterator<Item = f32> + '_ {
+        (0..self.b).flat_map(move |b| self.act[b * self.t_len + s])
+    }
+
+    /// Takes the device stage's x_t and log r of step s (this run's rows).
+    fn device_outputs(&mut self, s: usize, xg: &[f32], lg: &[f32], x: &mut [F], logr: &mut [F]) {
         let bn = self.b * self.n;
-        let x_prev = to32(x_prev);
-        let act: Vec<f32> = (0..self.b)
-            .flat_map(|b| self.act[b * self.t_len + s])
-            .collect();
-        let oenc = self.oenc_at(s);
-        let step = MazeStep {
-            x_prev: &x_prev,
-            anc,
-            act: &act,
-            oenc: &oenc,
-        };
-        // the filter's key and trajectory offset, as the CPU proposal draws them
-        let seed = rng.key[0] as u64 | (rng.key[1] as u64) << 32;
-        let traj0 = rng.traj0 as usize;
-        let (xg, lg) = self.on_device(|d| d.forward(s, seed, traj0, &step))?;
-        x.iter_mut().zip(&xg).for_each(|(a, &v)| *a = F::f(v));
-        logr.iter_mut().zip(&lg).for_each(|(a, &v)| *a = F::f(v));
+        x.iter_mut().zip(xg).for_each(|(a, &v)| *a = F::f(v));
+        logr.iter_mut().zip(lg).for_each(|(a, &v)| *a = F::f(v));
         let r0 = self.row0(s);
         for r in 0..bn {
             let h = x[r * 3 + 2];
@@ -325,7 +315,6 @@ impl<F: Real> Stage<F> {
             self.xs[r0 * 3..(r0 + bn) * 3].copy_from_slice(x);
         }
         self.scale_and_keep(r0, logr);
-        Ok(())
     }
 
     /// log r times the log-likelihood scale, kept at rows r0.. for the PL.
@@ -337,46 +326,42 @@ impl<F: Real> Stage<F> {
         self.logr[r0..r0 + logr.len()].copy_from_slice(logr);
     }
 
-    /// The device stage's backward over every step from dL/dlog r `gl` (rows (step, trajectory,
-    /// particle)): dL/do into `ge` [B][T][ENC], the state encoder's gradient into `gp`.
-    fn finish_device(&mut self, gl: &[F], ge: &mut [F], gp: &mut [F]) -> Result<(), String> {
-        let (b, t_len, bn) = (self.b, self.t_len, self.b * self.n);
-        let se = self.se.expect("setup found the state encoder's slice");
-        let steps: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = (0..t_len)
-            .map(|s| {
-                let x = to32(&self.xs[s * bn * 3..(s + 1) * bn * 3]);
-                (x, self.oenc_at(s), to32(&gl[s * bn..(s + 1) * bn]))
-            })
-            .collect();
-        let g = self.on_device(|d| {
-            d.begin_backward()?;
-            for (s, (x, oenc, glogr)) in steps.iter().enumerate() {
-                let go = d.backward_step(x, oenc, glogr)?;
-                for bi in 0..b {
-                    let k = bi * t_len + s;
-                    let row = &mut ge[k * ENC..(k + 1) * ENC];
-                    for (e, &v) in row.iter_mut().zip(&go[bi * ENC..]) {
-                        *e += F::f(v);
-                    }
-                }
+    /// The device stage's inputs of the backward of step s: x_s, the encodings and dL/dlog r.
+    fn backward_inputs(&self, gl: &[F], s: usize) -> [Vec<f32>; 3] {
+        let bn = self.b * self.n;
+        let x = to32(&self.xs[s * bn * 3..(s + 1) * bn * 3]);
+        [x, self.oenc_at(s), to32(&gl[s * bn..(s + 1) * bn])]
+    }
+
+    /// Adds step s's dL/do [B][ENC] from the device stage into `ge` [B][T][ENC].
+    fn add_go(&self, s: usize, go: &[f32], ge: &mut [F]) {
+        for bi in 0..self.b {
+            let k = bi * self.t_len + s;
+            let row = &mut ge[k * ENC..(k + 1) * ENC];
+            for (e, &v) in row.iter_mut().zip(&go[bi * ENC..]) {
+                *e += F::f(v);
             }
-            d.grads()
-        })?;
-        for (a, &v) in gp.iter_mut().zip(&se.scatter(&g)) {
-            *a += F::c(v);
         }
-        Ok(())
     }
 }
 
-impl<F: Real> CustomStage<F> for Stage<F> {
-    fn setup(&mut self, p: &[F], obs: &[f32], pass: crate::model::Pass) -> Result<(), String> {
+/// One run's pass; the device stage, shared by the runs, is called by `RunsStage`.
+impl<F: Real> Stage<F> {
+    /// The pass's setup but the device stage's: the state encoder's slice and the position
+    /// normalisation for it when the pass runs on one.
+    fn setup(
+        &mut self,
+        p: &[F],
+        obs: &[f32],
+        pass: crate::model::Pass,
+    ) -> Result<Option<(SeSlice, PosNorm)>, String> {
         let crate::model::Pass {
             b0,
             b,
             t_len,
             n,
             taped,
+            ..
         } = pass;
         if obs.len() != b * t_len * OBS_LEN {
             return Err(format!(
@@ -415,13 +400,10 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         self.m.net.encode_obs(p, o);
         // a forward-only pass keeps one step's rows
         let rows = if taped { t_len * b * n } else { b * n };
+        let mut dev = None;
         if self.m.device.is_some() {
             let se = SeSlice::of(&self.m.net)?;
-            let p32 = to32(p);
-            let norm = pos_norm(&self.m.norm);
-            let sp = se.params(&p32)?;
-            self.on_device(|d| d.begin(&se.layout, sp, norm, b, n))?;
-            self.se = Some(se);
+            dev = Some((se, pos_norm(&self.m.norm)));
             self.xs.clear();
             self.xs.resize(rows * 3, F::zero());
         } else {
@@ -441,7 +423,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         self.ae = 0.0;
         self.nll_val.clear();
         self.nll_val.resize(b * t_len, 0.0);
-        Ok(())
+        Ok(dev)
     }
 
     fn init(&self, rng: &Rng, b: usize, i: usize, x: &mut [F]) {
@@ -465,9 +447,6 @@ impl<F: Real> CustomStage<F> for Stage<F> {
     ) -> Result<(), String> {
         let (b, n, s) = (self.b, self.n, t - 1);
         let bn = b * n;
-        if self.m.device.is_some() {
-            return self.propose_weigh_device(rng, s, x_prev, anc, x, logr);
-        }
         for bi in 0..b {
             for i in 0..n {
                 let r = bi * n + i;
@@ -537,14 +516,7 @@ impl<F: Real> CustomStage<F> for Stage<F> {
         Ok(())
     }
 
-    fn loss_pl(
-        &mut self,
-        coef: f64,
-        block: usize,
-        x: &[&[F]],
-        lw: &[&[F]],
-        anc: &[&[u32]],
-    ) -> Result<f64, String> {
+    fn loss_pl(&mut self, coef: f64, block: usize, x: &[&[F]], lw: &[&[F]], anc: &[&[u32]]) -> f64 {
         // the driver's step s + 1 is the maze's step s
         let (b, n, t_len) = (self.b, self.n, self.t_len);
         let bn = b * n;
@@ -568,10 +540,12 @@ impl<F: Real> CustomStage<F> for Stage<F> {
             &mut grad,
         );
         self.pl = g;
-        Ok(pl * pl_scale)
+        pl * pl_scale
     }
 
-    fn finish(&mut self, gp: &mut [F]) -> Result<(), String> {
+    /// The backward's first part: dL/dlog r of every row and the auto-encoder's gradient
+    /// (into `gp` and the returned dL/do [B][T][ENC]).
+    fn finish_begin(&mut self, gp: &mut [F]) -> (Vec<F>, Vec<F>) {
         let (b, t_len) = (self.b, self.t_len);
         // dL/dlog r: the PL's part, then the backward's (the recorded values' summation order)
         let mut gl = std::mem::take(&mut self.du);
@@ -601,27 +575,23 @@ impl<F: Real> CustomStage<F> for Stage<F> {
                 &mut ge,
             );
         }
-        if self.m.device.is_some() {
-            self.finish_device(&gl, &mut ge, gp)?;
-        } else {
+        (gl, ge)
+    }
+
+    /// The state encoder's and the cosine's backward on the CPU.
+    fn finish_host(&mut self, gl: &[F], ge: &mut [F], gp: &mut [F]) {
+        let (net, p) = (&self.m.net, &self.p);
+        {
             let (st, hd, e) = (&mut self.st, &mut self.head, &self.obs.e);
-            net.encode_states_cos_bwd(
-                p,
-                st,
-                hd,
-                e,
-                self.n,
-                &self.groups,
-                &self.cos,
-                &gl,
-                &mut ge,
-                gp,
-            );
+            net.encode_states_cos_bwd(p, st, hd, e, self.n, &self.groups, &self.cos, gl, ge, gp);
         }
+    }
+
+    /// The observation encoder's backward, after the state encoder's.
+    fn finish_end(&mut self, gl: Vec<F>, mut ge: Vec<F>, gp: &mut [F]) {
         let (net, p) = (&self.m.net, &self.p);
         net.encode_obs_bwd(p, &mut self.obs, &mut ge, gp);
         self.du = gl;
-        Ok(())
     }
 
     fn model_losses(&self) -> Vec<f64> {
@@ -641,6 +611,281 @@ impl<F: Real> CustomStage<F> for Stage<F> {
             fr[2] = c[0];
             fr[3] = c[1];
         }
+    }
+}
+
+/// The pass of R runs side by side (R = 1 alone), trajectories run-major: each run's host work
+/// is its own `Stage`'s, and the device stage the runs share (when they have one) is called
+/// once per step for all of them, each run's rows as it would be alone.
+struct RunsStage<F: Real> {
+    runs: Vec<Stage<F>>,
+    /// Parameters per run, trajectories per run, particles, steps.
+    np: usize,
+    br: usize,
+    n: usize,
+    t_len: usize,
+    /// The state encoder's slice (for the gradient's scatter), with a device stage.
+    se: Option<SeSlice>,
+}
+
+impl<F: Real> RunsStage<F> {
+    fn new(ms: Vec<Arc<MazeFilter>>) -> Self {
+        RunsStage {
+            np: ms[0].net.n_params(),
+            runs: ms.into_iter().map(Stage::new).collect(),
+            br: 0,
+            n: 0,
+            t_len: 0,
+            se: None,
+        }
+    }
+
+    /// `f` on the runs' device stage, locked for the call.
+    fn on_device<R>(
+        &self,
+        f: impl FnOnce(&mut dyn DeviceStage) -> Result<R, String>,
+    ) -> Result<R, String> {
+        let d = self.runs[0].m.device.as_ref();
+        let d = d.expect("a pass with a device stage");
+        let d = d
+            .upgrade()
+            .ok_or("the maze DPF's GPU stage was dropped before its pass ended")?;
+        let mut g = d
+            .lock()
+            .map_err(|_| "the maze DPF's GPU stage was poisoned by a panic".to_string())?;
+        f(g.as_mut())
+    }
+
+    /// Rows of run r in a [R x B_r][N][w] buffer.
+    fn rows(&self, r: usize, w: usize) -> std::ops::Range<usize> {
+        let k = self.br * self.n * w;
+        r * k..(r + 1) * k
+    }
+
+    /// Step s's proposal and weights of every run on the device stage.
+    fn propose_weigh_device(
+        &mut self,
+        rngs: &[Rng],
+        s: usize,
+        x_prev: &[F],
+        anc: &[u32],
+        x: &mut [F],
+        logr: &mut [F],
+    ) -> Result<(), String> {
+        let x_prev = to32(x_prev);
+        let act: Vec<f32> = self.runs.iter().flat_map(|st| st.act_at(s)).collect();
+        let oenc: Vec<f32> = self.runs.iter().flat_map(|st| st.oenc_at(s)).collect();
+        let step = MazeStep {
+            x_prev: &x_prev,
+            anc,
+            act: &act,
+            oenc: &oenc,
+        };
+        // each run's filter key and the trajectory offset, as the CPU proposal draws them
+        let seeds: Vec<u64> = rngs
+            .iter()
+            .map(|g| g.key[0] as u64 | (g.key[1] as u64) << 32)
+            .collect();
+        let traj0 = rngs[0].traj0 as usize;
+        let (xg, lg) = self.on_device(|d| d.forward(s, &seeds, traj0, &step))?;
+        for r in 0..self.runs.len() {
+            let (r3, r1) = (self.rows(r, 3), self.rows(r, 1));
+            let (xr, lr) = (&mut x[r3.clone()], &mut logr[r1.clone()]);
+            self.runs[r].device_outputs(s, &xg[r3], &lg[r1], xr, lr);
+        }
+        Ok(())
+    }
+
+    /// The device stage's backward over every step of every run from dL/dlog r `gls[r]`:
+    /// dL/do into `ges[r]`, the state encoder's gradient into run r's part of `gp`.
+    fn finish_device(
+        &self,
+        gls: &[Vec<F>],
+        ges: &mut [Vec<F>],
+        gp: &mut [F],
+    ) -> Result<(), String> {
+        let se = self.se.expect("setup found the state encoder's slice");
+        let ins: Vec<Vec<[Vec<f32>; 3]>> = (0..self.t_len)
+            .map(|s| {
+                let st = self.runs.iter().zip(gls);
+                st.map(|(st, gl)| st.backward_inputs(gl, s)).collect()
+            })
+            .collect();
+        let cat = |v: &[[Vec<f32>; 3]], k: usize| -> Vec<f32> {
+            v.iter().flat_map(|a| a[k].iter().copied()).collect()
+        };
+        let ge_len = self.br * ENC;
+        let g = self.on_device(|d| {
+            d.begin_backward()?;
+            for (s, step) in ins.iter().enumerate() {
+                let go = d.backward_step(&cat(step, 0), &cat(step, 1), &cat(step, 2))?;
+                for (r, ge) in ges.iter_mut().enumerate() {
+                    self.runs[r].add_go(s, &go[r * ge_len..(r + 1) * ge_len], ge);
+                }
+            }
+            d.grads()
+        })?;
+        if g.len() != self.runs.len() {
+            return Err(format!(
+                "the device stage returned {} gradients for {} runs",
+                g.len(),
+                self.runs.len()
+            ));
+        }
+        for (r, gr) in g.iter().enumerate() {
+            let gp = &mut gp[r * self.np..(r + 1) * self.np];
+            for (a, &v) in gp.iter_mut().zip(&se.scatter(gr)) {
+                *a += F::c(v);
+            }
+        }
+        Ok(())
+    }
+}
+
+impl<F: Real> CustomStage<F> for RunsStage<F> {
+    fn setup(&mut self, p: &[F], obs: &[f32], pass: crate::model::Pass) -> Result<(), String> {
+        let nr = self.runs.len();
+        if pass.runs != nr || !pass.b.is_multiple_of(nr) || p.len() != nr * self.np {
+            return Err(format!(
+                "maze pass of {} runs, {} trajectories and {} parameters for a stage of {nr} \
+                 runs of {} parameters",
+                pass.runs,
+                pass.b,
+                p.len(),
+                self.np
+            ));
+        }
+        let (br, t_len) = (pass.b / nr, pass.t_len);
+        (self.br, self.n, self.t_len) = (br, pass.n, t_len);
+        let one = crate::model::Pass {
+            b: br,
+            runs: 1,
+            ..pass
+        };
+        let per_obs = br * t_len * OBS_LEN;
+        if obs.len() != nr * per_obs {
+            return Err(format!(
+                "maze observations hold {} values, expected {} x {t_len} x {OBS_LEN}",
+                obs.len(),
+                pass.b
+            ));
+        }
+        let mut devs = Vec::with_capacity(nr);
+        for (r, st) in self.runs.iter_mut().enumerate() {
+            let pr = &p[r * self.np..(r + 1) * self.np];
+            let d = st.setup(pr, &obs[r * per_obs..(r + 1) * per_obs], one);
+            devs.push(d.map_err(|e| if nr > 1 { format!("run {r}: {e}") } else { e })?);
+        }
+        if let Some(Some((se, _))) = devs.first() {
+            let se = *se;
+            let p32: Vec<Vec<f32>> = self.runs.iter().map(|st| to32(&st.p)).collect();
+            let sps = p32
+                .iter()
+                .map(|p| se.params(p))
+                .collect::<Result<Vec<&[f32]>, String>>()?;
+            let norms: Vec<PosNorm> = devs.iter().flatten().map(|d| d.1).collect();
+            self.on_device(|d| d.begin(&se.layout, &sps, &norms, br, pass.n))?;
+            self.se = Some(se);
+        }
+        Ok(())
+    }
+
+    fn init(&self, rngs: &[Rng], b: usize, i: usize, x: &mut [F]) {
+        let r = b / self.br;
+        self.runs[r].init(&rngs[r], b % self.br, i, x);
+    }
+
+    fn propose_weigh(
+        &mut self,
+        rngs: &[Rng],
+        t: usize,
+        x_prev: &[F],
+        anc: &[u32],
+        x: &mut [F],
+        logr: &mut [F],
+    ) -> Result<(), String> {
+        if self.se.is_some() {
+            return self.propose_weigh_device(rngs, t - 1, x_prev, anc, x, logr);
+        }
+        for r in 0..self.runs.len() {
+            let (r3, r1) = (self.rows(r, 3), self.rows(r, 1));
+            let (xr, lr) = (&mut x[r3.clone()], &mut logr[r1.clone()]);
+            self.runs[r].propose_weigh(&rngs[r], t, &x_prev[r3], &anc[r1], xr, lr)?;
+        }
+        Ok(())
+    }
+
+    fn features(&self, t: usize, x: &[F], f: &mut [F]) {
+        for (r, st) in self.runs.iter().enumerate() {
+            st.features(t, &x[self.rows(r, 3)], &mut f[self.rows(r, 4)]);
+        }
+    }
+
+    fn propose_weigh_bwd(
+        &mut self,
+        t: usize,
+        x: &[F],
+        lw: &[F],
+        du: &mut [F],
+    ) -> Result<(), String> {
+        for r in 0..self.runs.len() {
+            let (r3, r1) = (self.rows(r, 3), self.rows(r, 1));
+            self.runs[r].propose_weigh_bwd(t, &x[r3], &lw[r1.clone()], &mut du[r1])?;
+        }
+        Ok(())
+    }
+
+    fn loss_pl(
+        &mut self,
+        coefs: &[f64],
+        block: usize,
+        x: &[&[F]],
+        lw: &[&[F]],
+        anc: &[&[u32]],
+    ) -> Result<Vec<f64>, String> {
+        let mut out = Vec::with_capacity(self.runs.len());
+        for (r, &coef) in coefs.iter().enumerate() {
+            if coef == 0.0 {
+                out.push(f64::NAN);
+                continue;
+            }
+            let (r3, r1) = (self.rows(r, 3), self.rows(r, 1));
+            // a step the tape holds no such values of (step 0's ancestors) stays empty
+            fn cut<'a, T>(v: &[&'a [T]], rg: &std::ops::Range<usize>) -> Vec<&'a [T]> {
+                v.iter()
+                    .map(|s| if s.is_empty() { *s } else { &s[rg.clone()] })
+                    .collect()
+            }
+            let (xr, lwr, ar) = (cut(x, &r3), cut(lw, &r1), cut(anc, &r1));
+            out.push(self.runs[r].loss_pl(coef, block, &xr, &lwr, &ar));
+        }
+        Ok(out)
+    }
+
+    fn finish(&mut self, gp: &mut [F]) -> Result<(), String> {
+        let np = self.np;
+        let (mut gls, mut ges) = (vec![], vec![]);
+        for (r, st) in self.runs.iter_mut().enumerate() {
+            let (gl, ge) = st.finish_begin(&mut gp[r * np..(r + 1) * np]);
+            gls.push(gl);
+            ges.push(ge);
+        }
+        if self.se.is_some() {
+            self.finish_device(&gls, &mut ges, gp)?;
+        } else {
+            for (r, st) in self.runs.iter_mut().enumerate() {
+                st.finish_host(&gls[r], &mut ges[r], &mut gp[r * np..(r + 1) * np]);
+            }
+        }
+        let it = self.runs.iter_mut().zip(gls.into_iter().zip(ges));
+        for (r, (st, (gl, ge))) in it.enumerate() {
+            st.finish_end(gl, ge, &mut gp[r * np..(r + 1) * np]);
+        }
+        Ok(())
+    }
+
+    fn model_losses(&self) -> Vec<Vec<f64>> {
+        self.runs.iter().map(Stage::model_losses).collect()
     }
 }
 

@@ -1,7 +1,7 @@
 //! Training the maze DPF: the five methods, Adam over mini-batches of trajectories (blocks of
 //! each batch in parallel), validation after every epoch with the best parameters kept, and
 //! the evaluation metrics (position RMSE in maze units, heading RMSE in radians).
-use super::dpf::{run_block, Block, DpfConfig, LossParts, LossWeights, WorkspacePool};
+use super::dpf::{run_block, run_blocks, Block, DpfConfig, LossParts, LossWeights, WorkspacePool};
 use super::model::{MazeNet, MazeNorm};
 use super::sim::{motion_model, MazeDataset};
 use crate::train::Adam;
@@ -435,119 +435,285 @@ pub fn train(
     cfg: &MazeTrainConfig,
     on_epoch: &mut dyn FnMut(&MazeCurvePoint),
 ) -> Result<MazeTrainResult, String> {
-    train_on(net, norm, train, val, mask, method, cfg, on_epoch, None)
+    let mut tr = Trainer::new(net, norm, train, val, mask, method, cfg)?;
+    on_epoch(&tr.curve[0]);
+    for _ in 0..cfg.epochs {
+        tr.begin_epoch();
+        for bi in 0..tr.batches() {
+            let parts: Vec<_> = tr
+                .blocks(bi)
+                .par_iter()
+                .map(|blk| {
+                    let mut g = vec![0f32; net.n_params()];
+                    let o = POOL.with_cfg(&cfg.dpf, |ws| {
+                        let (pf, w, st) = (&tr.pf, &tr.w, ws.gpu.clone());
+                        run_block(net, pf, norm, &cfg.dpf, blk, w, Some(&mut g), false, st)
+                    })?;
+                    Ok((o.loss, g))
+                })
+                .collect();
+            tr.apply(parts)?;
+        }
+        on_epoch(&tr.end_epoch()?);
+    }
+    Ok(tr.finish())
 }
 
-/// `train` with the training blocks' per-particle stage on `stage` when given (a member of
-/// a group of runs sharing one multi-run dispatch, `backend::device_stage_group`: the blocks of a batch then run one after another on this
-/// thread, in the order the group's other runs make the same calls; the sums are the same
-/// as in parallel). Validation stays on the pool's workspaces.
-#[allow(clippy::too_many_arguments)]
-pub fn train_on(
+/// A block's losses and gradient, or why there are none.
+type BlockGrad = Result<(LossParts, Vec<f32>), String>;
+
+/// One run of `train_runs`: its label mask, method and settings.
+pub struct MazeRunSpec<'a> {
+    pub mask: &'a [bool],
+    pub method: MazeMethod,
+    pub cfg: MazeTrainConfig,
+}
+
+/// Trains R runs on one data set in lock step, each as `train` would alone: each training
+/// block is one pass of the driver's run axis over the runs' blocks (`dpf::run_blocks`), so a
+/// device stage (`stage`, the GPU path's) is called once per step for all of them. The runs
+/// share the schedule (epochs, batch, block, filter settings) and differ in their masks,
+/// methods, weights and seeds. `on_epoch(r, point)` sees run r's validation points. A run that
+/// fails stops with its error; the others go on.
+pub fn train_runs(
     net: &MazeNet,
     norm: &MazeNorm,
     train: &MazeDataset,
     val: &MazeDataset,
-    mask: &[bool],
-    method: MazeMethod,
-    cfg: &MazeTrainConfig,
-    on_epoch: &mut dyn FnMut(&MazeCurvePoint),
+    runs: &[MazeRunSpec],
+    on_epoch: &mut dyn FnMut(usize, &MazeCurvePoint),
     stage: Option<crate::model::SharedStage>,
-) -> Result<MazeTrainResult, String> {
-    if cfg.dpf.particles == 0 {
-        return Err("particle count must be at least 1, got 0".into());
+) -> Vec<Result<MazeTrainResult, String>> {
+    let Some(c0) = runs.first().map(|r| &r.cfg) else {
+        return vec![];
+    };
+    let sched = |c: &MazeTrainConfig| (c.epochs, c.batch.max(1), c.block.max(1), c.dpf.clone());
+    if let Some(r) = runs.iter().position(|r| sched(&r.cfg) != sched(c0)) {
+        let e = format!(
+            "runs in lock step need one schedule (epochs, batch, block, filter settings): run \
+             {r}'s differs from run 0's"
+        );
+        return runs.iter().map(|_| Err(e.clone())).collect();
     }
-    if train.n_traj == 0 || val.n_traj == 0 {
-        return Err("training and validation sets need at least one trajectory each".into());
+    // the runs' pretraining (one thread each) and first validation side by side
+    let mut ts: Vec<Result<Trainer, String>> = std::thread::scope(|s| {
+        let hs: Vec<_> = runs
+            .iter()
+            .map(|r| s.spawn(move || Trainer::new(net, norm, train, val, r.mask, r.method, &r.cfg)))
+            .collect();
+        hs.into_iter()
+            .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    });
+    for (r, t) in ts.iter().enumerate() {
+        if let Ok(t) = t {
+            on_epoch(r, &t.curve[0]);
+        }
     }
-    if mask.len() != train.n_traj * train.t_len {
-        return Err(format!(
-            "label mask holds {} entries, the training set has {} steps",
-            mask.len(),
-            train.n_traj * train.t_len
-        ));
+    for _ in 0..c0.epochs {
+        ts.iter_mut().flatten().for_each(Trainer::begin_epoch);
+        let Some(nb) = ts.iter().flatten().next().map(Trainer::batches) else {
+            break;
+        };
+        for bi in 0..nb {
+            let alive: Vec<usize> = (0..ts.len()).filter(|&r| ts[r].is_ok()).collect();
+            let mut parts: Vec<Vec<BlockGrad>> = vec![vec![]; alive.len()];
+            {
+                let tr = |r: usize| ts[r].as_ref().unwrap();
+                let plans: Vec<Vec<Block>> = alive.iter().map(|&r| tr(r).blocks(bi)).collect();
+                let ps: Vec<&[f32]> = alive.iter().map(|&r| &tr(r).pf[..]).collect();
+                let ws: Vec<LossWeights> = alive.iter().map(|&r| tr(r).w).collect();
+                for k in 0..plans[0].len() {
+                    let blks: Vec<Block> = plans.iter().map(|p| p[k]).collect();
+                    match run_blocks(net, &ps, norm, &c0.dpf, &blks, &ws, stage.clone()) {
+                        Ok(res) => {
+                            for (j, x) in res.into_iter().enumerate() {
+                                parts[j].push(x);
+                            }
+                        }
+                        Err(e) => parts.iter_mut().for_each(|p| p.push(Err(e.clone()))),
+                    }
+                }
+            }
+            for (&r, p) in alive.iter().zip(parts) {
+                if let Err(e) = ts[r].as_mut().unwrap().apply(p) {
+                    ts[r] = Err(e);
+                }
+            }
+        }
+        for (r, t) in ts.iter_mut().enumerate() {
+            if let Ok(tr) = t {
+                match tr.end_epoch() {
+                    Ok(pt) => on_epoch(r, &pt),
+                    Err(e) => *t = Err(e),
+                }
+            }
+        }
     }
-    if !mask.iter().any(|&m| m) {
-        return Err("the training set has no labelled step".into());
-    }
-    let rc = &cfg.recipe;
-    rc.check(train.t_len)?;
-    let start = std::time::Instant::now();
-    let mut w = method.weights(cfg.lambda, cfg.ae_weight);
-    w.nll_std = rc.nll_std;
-    let mut p32 = net.init_params(cfg.seed);
-    if rc.pretrain_steps > 0 {
-        super::pretrain::pretrain(
+    ts.into_iter().map(|t| t.map(Trainer::finish)).collect()
+}
+
+/// One run's training state between its steps (`train` alone, `train_runs` in lock step).
+struct Trainer<'a> {
+    net: &'a MazeNet,
+    norm: &'a MazeNorm,
+    train: &'a MazeDataset,
+    val: &'a MazeDataset,
+    mask: &'a [bool],
+    cfg: &'a MazeTrainConfig,
+    w: LossWeights,
+    start: std::time::Instant,
+    p: Vec<f64>,
+    pf: Vec<f32>,
+    adam: Adam,
+    total_steps: f64,
+    best: (usize, MazeMetrics, Vec<f32>),
+    curve: Vec<MazeCurvePoint>,
+    order: Vec<usize>,
+    rng: rand_chacha::ChaCha8Rng,
+    last: LossParts,
+    step: u64,
+    epoch: usize,
+    /// This epoch's subsequences and their labels (windowed training).
+    owned: Option<(MazeDataset, Vec<bool>)>,
+    sum: f64,
+    cnt: usize,
+}
+
+impl<'a> Trainer<'a> {
+    /// Checks the inputs, pretrains and validates the starting point (the curve's epoch 0).
+    fn new(
+        net: &'a MazeNet,
+        norm: &'a MazeNorm,
+        train: &'a MazeDataset,
+        val: &'a MazeDataset,
+        mask: &'a [bool],
+        method: MazeMethod,
+        cfg: &'a MazeTrainConfig,
+    ) -> Result<Self, String> {
+        if cfg.dpf.particles == 0 {
+            return Err("particle count must be at least 1, got 0".into());
+        }
+        if train.n_traj == 0 || val.n_traj == 0 {
+            return Err("training and validation sets need at least one trajectory each".into());
+        }
+        if mask.len() != train.n_traj * train.t_len {
+            return Err(format!(
+                "label mask holds {} entries, the training set has {} steps",
+                mask.len(),
+                train.n_traj * train.t_len
+            ));
+        }
+        if !mask.iter().any(|&m| m) {
+            return Err("the training set has no labelled step".into());
+        }
+        let rc = &cfg.recipe;
+        rc.check(train.t_len)?;
+        let start = std::time::Instant::now();
+        let mut w = method.weights(cfg.lambda, cfg.ae_weight);
+        w.nll_std = rc.nll_std;
+        let mut p32 = net.init_params(cfg.seed);
+        if rc.pretrain_steps > 0 {
+            super::pretrain::pretrain(
+                net,
+                &mut p32,
+                norm,
+                train,
+                mask,
+                cfg.dpf.loglik_scale,
+                rc.pretrain_steps,
+                cfg.lr,
+                cfg.seed,
+            )?;
+        }
+        let p: Vec<f64> = p32.iter().map(|&v| v as f64).collect();
+        let adam = Adam::new(p.len(), cfg.lr);
+        let total_steps = (cfg.epochs * train.n_traj.div_ceil(cfg.batch.max(1))).max(1) as f64;
+        let v0 = evaluate(net, &p32, norm, val, &cfg.dpf, cfg.block, EVAL_SEED)?;
+        let curve = vec![MazeCurvePoint {
+            epoch: 0,
+            train_loss: 0.0,
+            val: v0,
+            seconds: start.elapsed().as_secs_f64(),
+        }];
+        Ok(Trainer {
             net,
-            &mut p32,
             norm,
             train,
+            val,
             mask,
-            cfg.dpf.loglik_scale,
-            rc.pretrain_steps,
-            cfg.lr,
-            cfg.seed,
-        )?;
+            cfg,
+            w,
+            start,
+            p,
+            best: (0, v0, p32.clone()),
+            pf: p32,
+            adam,
+            total_steps,
+            curve,
+            order: (0..train.n_traj).collect(),
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0bad_5eed),
+            last: LossParts::default(),
+            step: 0,
+            epoch: 0,
+            owned: None,
+            sum: 0.0,
+            cnt: 0,
+        })
     }
-    let mut p: Vec<f64> = p32.iter().map(|&v| v as f64).collect();
-    let mut pf = p32;
-    let mut adam = Adam::new(p.len(), cfg.lr);
-    let total_steps = (cfg.epochs * train.n_traj.div_ceil(cfg.batch.max(1))).max(1) as f64;
-    let eval = |pf: &[f32]| evaluate(net, pf, norm, val, &cfg.dpf, cfg.block, EVAL_SEED);
-    let v0 = eval(&pf)?;
-    let mut best = (0usize, v0, pf.clone());
-    let mut curve = vec![MazeCurvePoint {
-        epoch: 0,
-        train_loss: 0.0,
-        val: v0,
-        seconds: start.elapsed().as_secs_f64(),
-    }];
-    on_epoch(&curve[0]);
-    let mut order: Vec<usize> = (0..train.n_traj).collect();
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0bad_5eed);
-    let mut last = LossParts::default();
-    let mut step = 0u64;
-    let windowed = rc.window > 0 && rc.window < train.t_len;
-    for epoch in 1..=cfg.epochs {
-        order.shuffle(&mut rng);
-        // this epoch's subsequences (and their labels), or the whole trajectories
-        let owned = windowed.then(|| {
+
+    /// The next epoch's order and, with windows, its subsequences.
+    fn begin_epoch(&mut self) {
+        self.epoch += 1;
+        self.order.shuffle(&mut self.rng);
+        let (train, rc) = (self.train, &self.cfg.recipe);
+        let windowed = rc.window > 0 && rc.window < train.t_len;
+        self.owned = windowed.then(|| {
             use rand::Rng;
             let starts: Vec<usize> = (0..train.n_traj)
-                .map(|_| rng.gen_range(0..=train.t_len - rc.window))
+                .map(|_| self.rng.gen_range(0..=train.t_len - rc.window))
                 .collect();
             let m: Vec<bool> = train
                 .window_steps(&starts, rc.window)
-                .map(|k| mask[k])
+                .map(|k| self.mask[k])
                 .collect();
             (train.windows(&starts, rc.window), m)
         });
-        let (data, mask): (&MazeDataset, &[bool]) = match &owned {
+        (self.sum, self.cnt) = (0.0, 0);
+    }
+
+    /// Mini-batches per epoch.
+    fn batches(&self) -> usize {
+        self.train.n_traj.div_ceil(self.cfg.batch.max(1))
+    }
+
+    /// The blocks of this epoch's batch `bi`, for the next gradient step.
+    fn blocks(&self, bi: usize) -> Vec<Block<'_>> {
+        let cfg = self.cfg;
+        let (data, mask): (&MazeDataset, &[bool]) = match &self.owned {
             Some((d, m)) => (d, m),
-            None => (train, mask),
+            None => (self.train, self.mask),
         };
         let t_len = data.t_len;
-        let init_std = windowed.then_some(rc.window_init_std);
-        let (mut sum, mut cnt) = (0.0, 0usize);
-        for batch in order.chunks(cfg.batch.max(1)) {
-            step += 1;
-            let n_lab: usize = batch
-                .iter()
-                .map(|&i| {
-                    mask[i * t_len..(i + 1) * t_len]
-                        .iter()
-                        .filter(|&&m| m)
-                        .count()
-                })
-                .sum();
-            let blocks: Vec<&[usize]> = batch.chunks(cfg.block.max(1)).collect();
-            if let Some(lo) = rc.lr_min {
-                let f = (step - 1) as f64 / total_steps;
-                adam.lr = lo + 0.5 * (cfg.lr - lo) * (1.0 + (std::f64::consts::PI * f).cos());
-            }
-            let block_of = |k: usize| Block {
+        let init_std = self.owned.is_some().then_some(cfg.recipe.window_init_std);
+        let bs = cfg.batch.max(1);
+        let batch = &self.order[bi * bs..((bi + 1) * bs).min(self.order.len())];
+        let n_lab: usize = batch
+            .iter()
+            .map(|&i| {
+                mask[i * t_len..(i + 1) * t_len]
+                    .iter()
+                    .filter(|&&m| m)
+                    .count()
+            })
+            .sum();
+        let step = self.step + 1;
+        batch
+            .chunks(cfg.block.max(1))
+            .enumerate()
+            .map(|(k, trajs)| Block {
                 data,
-                trajs: blocks[k],
+                trajs,
                 mask: Some(mask),
                 b_all: batch.len(),
                 n_lab_all: n_lab,
@@ -555,80 +721,76 @@ pub fn train_on(
                 traj0: k * cfg.block.max(1),
                 dropout_seed: Some((cfg.seed << 32) ^ step.wrapping_mul(0x9e37_79b9) ^ k as u64),
                 init_std,
-            };
-            let parts: Vec<Result<(LossParts, Vec<f32>), String>> = match &stage {
-                Some(st) => blocks
-                    .iter()
-                    .enumerate()
-                    .map(|(k, _)| {
-                        let blk = block_of(k);
-                        let mut g = vec![0f32; net.n_params()];
-                        let (dpf, st) = (&cfg.dpf, Some(st.clone()));
-                        let o = run_block(net, &pf, norm, dpf, &blk, &w, Some(&mut g), false, st)?;
-                        Ok((o.loss, g))
-                    })
-                    .collect(),
-                None => blocks
-                    .par_iter()
-                    .enumerate()
-                    .map(|(k, _)| {
-                        let blk = block_of(k);
-                        let mut g = vec![0f32; net.n_params()];
-                        let o = POOL.with_cfg(&cfg.dpf, |ws| {
-                            let st = ws.gpu.clone();
-                            run_block(net, &pf, norm, &cfg.dpf, &blk, &w, Some(&mut g), false, st)
-                        })?;
-                        Ok((o.loss, g))
-                    })
-                    .collect(),
-            };
-            let mut grad = vec![0f64; p.len()];
-            let mut lp = LossParts::default();
-            for r in parts {
-                let (l, g) = r.map_err(|e| format!("epoch {epoch}: {e}"))?;
-                lp.add(&l);
-                for (a, v) in grad.iter_mut().zip(g) {
-                    *a += v as f64;
-                }
-            }
-            if let Some(k) = grad.iter().position(|v| !v.is_finite()) {
-                return Err(format!(
-                    "epoch {epoch}: non-finite gradient of {} (loss {:?})",
-                    net.layout.name_of(k),
-                    lp
-                ));
-            }
-            if !lp.total.is_finite() {
-                return Err(format!("epoch {epoch}: non-finite loss {lp:?}"));
-            }
-            super::prof::timed(super::prof::Part::Adam, 0, || adam.step(&mut p, &grad));
-            for (a, &v) in pf.iter_mut().zip(&p) {
-                *a = v as f32;
-            }
-            sum += lp.total;
-            cnt += 1;
-            last = lp;
+            })
+            .collect()
+    }
+
+    /// The gradient step from the blocks' losses and gradients.
+    fn apply(&mut self, parts: Vec<BlockGrad>) -> Result<(), String> {
+        let epoch = self.epoch;
+        self.step += 1;
+        if let Some(lo) = self.cfg.recipe.lr_min {
+            let (f, lr) = ((self.step - 1) as f64 / self.total_steps, self.cfg.lr);
+            self.adam.lr = lo + 0.5 * (lr - lo) * (1.0 + (std::f64::consts::PI * f).cos());
         }
-        let v = eval(&pf)?;
+        let mut grad = vec![0f64; self.p.len()];
+        let mut lp = LossParts::default();
+        for r in parts {
+            let (l, g) = r.map_err(|e| format!("epoch {epoch}: {e}"))?;
+            lp.add(&l);
+            for (a, v) in grad.iter_mut().zip(g) {
+                *a += v as f64;
+            }
+        }
+        if let Some(k) = grad.iter().position(|v| !v.is_finite()) {
+            return Err(format!(
+                "epoch {epoch}: non-finite gradient of {} (loss {:?})",
+                self.net.layout.name_of(k),
+                lp
+            ));
+        }
+        if !lp.total.is_finite() {
+            return Err(format!("epoch {epoch}: non-finite loss {lp:?}"));
+        }
+        let (adam, p) = (&mut self.adam, &mut self.p);
+        super::prof::timed(super::prof::Part::Adam, 0, || adam.step(p, &grad));
+        for (a, &v) in self.pf.iter_mut().zip(&self.p) {
+            *a = v as f32;
+        }
+        self.sum += lp.total;
+        self.cnt += 1;
+        self.last = lp;
+        Ok(())
+    }
+
+    /// Validation at the epoch's end; the best parameters so far kept.
+    fn end_epoch(&mut self) -> Result<MazeCurvePoint, String> {
+        let cfg = self.cfg;
+        let v = evaluate(
+            self.net, &self.pf, self.norm, self.val, &cfg.dpf, cfg.block, EVAL_SEED,
+        )?;
         let pt = MazeCurvePoint {
-            epoch,
-            train_loss: sum / cnt.max(1) as f64,
+            epoch: self.epoch,
+            train_loss: self.sum / self.cnt.max(1) as f64,
             val: v,
-            seconds: start.elapsed().as_secs_f64(),
+            seconds: self.start.elapsed().as_secs_f64(),
         };
-        on_epoch(&pt);
-        curve.push(pt);
-        if v.pos_rmse < best.1.pos_rmse {
-            best = (epoch, v, pf.clone());
+        self.curve.push(pt.clone());
+        if v.pos_rmse < self.best.1.pos_rmse {
+            self.best = (self.epoch, v, self.pf.clone());
+        }
+        Ok(pt)
+    }
+
+    fn finish(self) -> MazeTrainResult {
+        MazeTrainResult {
+            params: self.best.2,
+            best_epoch: self.best.0,
+            best_val: self.best.1,
+            curve: self.curve,
+            last_loss: self.last,
         }
     }
-    Ok(MazeTrainResult {
-        params: best.2,
-        best_epoch: best.0,
-        best_val: best.1,
-        curve,
-        last_loss: last,
-    })
 }
 
 #[cfg(test)]

@@ -6,13 +6,19 @@
 //! The CPU path is generic over the scalar (f32 for runs, f64 for gradient checks), so a model
 //! hands out one stage per scalar (`stage_f32`, `stage_f64`) rather than one generic method,
 //! which a trait object cannot have.
+//!
+//! The run axis: R runs of one model shape filtered side by side (`filter::Runs`, each run's
+//! own model holding its own data) go through one stage (`stage_runs_f32` / `_f64`) over
+//! R x B trajectories, run-major, so that what the runs share (a device stage) is called once
+//! per step for all of them. A stage sees the runs' RNGs (one per run) and per-run parameters,
+//! PL weights, gradients and model losses; one run alone is R = 1.
 use super::params::Layout;
 use crate::real::Real;
 use crate::rng::Rng;
 use std::sync::Arc;
 
 /// An application's model.
-pub trait CustomModel: Send + Sync + std::fmt::Debug {
+pub trait CustomModel: std::any::Any + Send + Sync + std::fmt::Debug {
     fn name(&self) -> String;
     /// State and observation widths: a problem's observations are [B][T][m].
     fn d(&self) -> usize;
@@ -33,6 +39,14 @@ pub trait CustomModel: Send + Sync + std::fmt::Debug {
         -> f64;
     fn stage_f32(self: Arc<Self>) -> Box<dyn CustomStage<f32>>;
     fn stage_f64(self: Arc<Self>) -> Box<dyn CustomStage<f64>>;
+    /// One stage for the runs whose models are `runs` (this model's kind, one per run, in run
+    /// order), or an error for a model without a run axis.
+    fn stage_runs_f32(&self, _runs: &[CustomRef]) -> Result<Box<dyn CustomStage<f32>>, String> {
+        Err(format!("{} has no run axis", self.name()))
+    }
+    fn stage_runs_f64(&self, _runs: &[CustomRef]) -> Result<Box<dyn CustomStage<f64>>, String> {
+        Err(format!("{} has no run axis", self.name()))
+    }
 }
 
 /// The shape of one pass of a custom model.
@@ -41,25 +55,28 @@ pub struct Pass {
     /// The pass's trajectories are b0 .. b0 + b of the problem (the driver runs a problem too
     /// large for one pass in groups of trajectories).
     pub b0: usize,
+    /// Trajectories of the pass: `runs` x B_r, run-major.
     pub b: usize,
+    pub runs: usize,
     pub t_len: usize,
     pub n: usize,
     /// Whether a backward pass follows; without one a stage may keep one step's work only.
     pub taped: bool,
 }
 
-/// One pass of a custom model over B trajectories of T steps with N particles each.
+/// One pass of a custom model over B trajectories of T steps with N particles each (B = R x
+/// B_r for R runs side by side, run-major; `rngs` holds each run's RNG, which numbers the run's
+/// trajectories from 0 and the pass's offset).
 pub trait CustomStage<F: Real>: Send {
-    /// The pass's parameters and observations [B][T][m] (trajectory-major).
+    /// The pass's parameters [R][P] and observations [B][T][m] (trajectory-major).
     fn setup(&mut self, p: &[F], obs: &[f32], pass: Pass) -> Result<(), String>;
-    /// x_0 of particle i of trajectory b (the RNG numbers trajectories from the pass's
-    /// offset).
-    fn init(&self, rng: &Rng, b: usize, i: usize, x: &mut [F]);
+    /// x_0 of particle i of trajectory b.
+    fn init(&self, rngs: &[Rng], b: usize, i: usize, x: &mut [F]);
     /// Step t >= 1: x_t [B][N][d] from the ancestors `anc` [B][N] into x_{t-1}, and log r [B][N].
     #[allow(clippy::too_many_arguments)]
     fn propose_weigh(
         &mut self,
-        rng: &Rng,
+        rngs: &[Rng],
         t: usize,
         x_prev: &[F],
         anc: &[u32],
@@ -82,22 +99,22 @@ pub trait CustomStage<F: Real>: Send {
         lw: &[F],
         du: &mut [F],
     ) -> Result<(), String>;
-    /// The pseudo-likelihood over the pass from the tape (per step 0..=T: particles, log W,
-    /// ancestors), normalised by the model's own batch size, with `coef` x its dL/dlog r kept
-    /// for `finish`.
+    /// Each run's pseudo-likelihood over the pass from the tape (per step 0..=T: particles,
+    /// log W, ancestors), normalised by the model's own batch size, with `coefs[r]` x its
+    /// dL/dlog r kept for `finish`; NaN for a run whose coefficient is 0 (not computed).
     fn loss_pl(
         &mut self,
-        coef: f64,
+        coefs: &[f64],
         block: usize,
         x: &[&[F]],
         lw: &[&[F]],
         anc: &[&[u32]],
-    ) -> Result<f64, String>;
-    /// Adds the pass's parameter gradient to `grad`.
+    ) -> Result<Vec<f64>, String>;
+    /// Adds the pass's parameter gradient [R][P] to `grad`.
     fn finish(&mut self, grad: &mut [F]) -> Result<(), String>;
-    /// The model's own loss terms of the last backward pass, unweighted (the maze's: its
+    /// Each run's own loss terms of the last backward pass, unweighted (the maze's: its
     /// particle-mixture NLL and its auto-encoder loss); empty when none.
-    fn model_losses(&self) -> Vec<f64> {
+    fn model_losses(&self) -> Vec<Vec<f64>> {
         vec![]
     }
 }
@@ -123,5 +140,27 @@ impl CustomRef {
         };
         *s.downcast::<Box<dyn CustomStage<F>>>()
             .unwrap_or_else(|_| panic!("custom models run in f32 or f64"))
+    }
+
+    /// One stage in the scalar F for the runs whose models are `runs` (this one's kind).
+    pub fn stage_runs<F: Real + 'static>(
+        &self,
+        runs: &[CustomRef],
+    ) -> Result<Box<dyn CustomStage<F>>, String> {
+        use std::any::{Any, TypeId};
+        let s: Box<dyn Any> = if TypeId::of::<F>() == TypeId::of::<f32>() {
+            Box::new(self.0.stage_runs_f32(runs)?)
+        } else {
+            Box::new(self.0.stage_runs_f64(runs)?)
+        };
+        Ok(*s
+            .downcast::<Box<dyn CustomStage<F>>>()
+            .unwrap_or_else(|_| panic!("custom models run in f32 or f64")))
+    }
+
+    /// The model as its own type, for a model's `stage_runs_*` to read the other runs' models.
+    pub fn downcast<T: CustomModel>(&self) -> Option<Arc<T>> {
+        let a: Arc<dyn std::any::Any + Send + Sync> = self.0.clone();
+        a.downcast::<T>().ok()
     }
 }

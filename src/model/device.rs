@@ -6,8 +6,8 @@
 //! The stage knows the model only as plain data: a `MazeLayout` (the state encoder's layer
 //! widths and the encodings' width), the state encoder's parameter slice and a `PosNorm`; it
 //! returns that slice's gradient. The model gets a stage from the driver
-//! (`backend::device_stage`, or `backend::device_stage_group` for runs trained side by side on
-//! their own threads that share one multi-run dispatch), so it names no kernel.
+//! (`backend::device_stage`), so it names no kernel; runs side by side (a run-axis pass of the
+//! CPU backend, `filter::loss_and_grad_runs`) call it once per step for all of them.
 use std::sync::{Arc, Mutex};
 
 /// Layers of the state encoder the kernels are written for.
@@ -87,35 +87,38 @@ pub struct MazeStep<'a> {
     pub oenc: &'a [f32],
 }
 
-/// The stage of one run as its filter calls it: its block begins, each step's forward, then
-/// the backward step by step and the accumulated gradient.
+/// The stage of R runs side by side (R = 1 alone) as their filter pass calls it: the block
+/// begins, each step's forward, then the backward step by step and each run's accumulated
+/// gradient. Rows are [R x B], run-major; each run's numbers are those it gets alone.
 pub trait DeviceStage: Send {
-    /// Shape B x N, the state encoder's layout and parameter slice, and the normalisation of
-    /// the block that starts.
+    /// Shape R x B x N (R = `ses.len()`), the state encoder's layout, and each run's parameter
+    /// slice and normalisation, for the block that starts.
     fn begin(
         &mut self,
         lay: &MazeLayout,
-        se: &[f32],
-        norm: PosNorm,
+        ses: &[&[f32]],
+        norms: &[PosNorm],
         b: usize,
         n: usize,
     ) -> Result<(), String>;
-    /// Step t's proposal (t >= 1: the motion model from the ancestors, with the noise of the
-    /// filter seed's stream at trajectory `traj0 + b`) and weights: x_t [B][N][3], log r [B][N].
+    /// Step t's proposal (t >= 1: the motion model from the ancestors, with the noise of run
+    /// r's filter seed `seeds[r]` at trajectory `traj0 + b`) and weights: x_t [R x B][N][3],
+    /// log r [R x B][N].
     fn forward(
         &mut self,
         t: usize,
-        seed: u64,
+        seeds: &[u64],
         traj0: usize,
         step: &MazeStep,
     ) -> Result<(Vec<f32>, Vec<f32>), String>;
-    /// Clears the parameter gradient.
+    /// Clears the parameter gradients.
     fn begin_backward(&mut self) -> Result<(), String>;
-    /// One step's backward from x_t, its observation encodings and dL/dlog r: dL/do [B][enc].
+    /// One step's backward from x_t, its observation encodings and dL/dlog r: dL/do
+    /// [R x B][enc].
     fn backward_step(&mut self, x: &[f32], oenc: &[f32], glogr: &[f32])
         -> Result<Vec<f32>, String>;
-    /// The state encoder slice's gradient since `begin_backward`.
-    fn grads(&mut self) -> Result<Vec<f32>, String>;
+    /// Each run's state encoder slice gradient since `begin_backward`.
+    fn grads(&mut self) -> Result<Vec<Vec<f32>>, String>;
 }
 
 /// A stage shared by the passes that use it in turn (a model's stage per pass holds a handle).

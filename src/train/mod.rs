@@ -389,6 +389,7 @@ pub fn evaluate_runs(
                 obs: &ds.observations,
                 prior: prior.clone(),
                 seed,
+                model: None,
             })
             .collect(),
     };
@@ -648,6 +649,7 @@ pub fn train_runs(
                             .seed
                             .wrapping_mul(1_000_003)
                             .wrapping_add(it as u64),
+                        model: None,
                     })
                     .collect(),
             };

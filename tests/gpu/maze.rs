@@ -798,16 +798,17 @@ fn maze_stage_runs_reject_bad_input() {
     }
 }
 
-/// Three runs' blocks through one `gpu::maze_group::MazeGroup` (one multi-run dispatch per step,
-/// each run on its own thread) against each block alone on its own one-run stage: losses,
-/// estimates and gradients bit-identical. Run 2 leaves after its first block, so the second
-/// block holds two runs.
+/// Three runs' blocks side by side through one device stage (`maze::dpf::run_blocks`, the
+/// driver's run axis: one multi-run call of the stage per step) against each block alone on
+/// a one-run stage: losses and gradients bit-identical. The second block holds two runs (as
+/// when a run of a group has failed).
 #[test]
-fn maze_group_blocks_match_blocks_alone() {
-    use sdpf::gpu::maze_group::MazeGroup;
-    use sdpf::maze::dpf::{run_block, Block, DpfConfig};
-    use sdpf::maze::dpf::{BlockOut, Workspace};
+fn maze_runs_side_by_side_match_blocks_alone() {
+    use sdpf::maze::dpf::{run_block, run_blocks, Block, DpfConfig};
     let Some(gpu) = maze_gpu(poisoned()) else {
+        return;
+    };
+    let Some(gpu2) = maze_gpu(poisoned()) else {
         return;
     };
     let (data, nm, net, mask) = block_fixture();
@@ -836,123 +837,49 @@ fn maze_group_blocks_match_blocks_alone() {
         dropout_seed: Some(11 + r as u64),
         init_std: None,
     };
-    let nblocks = |r: usize| if r == 2 { 1 } else { 2 };
-    let result = |o: BlockOut, g: Vec<f32>| (o.loss, o.xhat, g);
-    let ws = Workspace {
-        gpu: Some(shared(Box::new(gpu))),
-    };
-    let mut alone = Vec::new();
-    for (r, p) in ps.iter().enumerate() {
-        for k in 0..nblocks(r) {
-            let mut g = vec![0f32; p.len()];
+    let runs_of = |k: usize| if k == 0 { 3 } else { 2 };
+    let alone_stage = shared(Box::new(gpu));
+    let together_stage = shared(Box::new(gpu2));
+    for k in 0..2 {
+        let nr = runs_of(k);
+        let blks: Vec<Block> = (0..nr).map(|r| blk(r, k)).collect();
+        let pr: Vec<&[f32]> = ps[..nr].iter().map(|p| &p[..]).collect();
+        let ws = vec![w; nr];
+        let together = run_blocks(
+            &net,
+            &pr,
+            &nm,
+            &cfg,
+            &blks,
+            &ws,
+            Some(together_stage.clone()),
+        )
+        .unwrap();
+        for r in 0..nr {
+            let mut g = vec![0f32; ps[r].len()];
             let o = run_block(
                 &net,
-                p,
+                &ps[r],
                 &nm,
                 &cfg,
-                &blk(r, k),
+                &blks[r],
                 &w,
                 Some(&mut g),
                 false,
-                ws.gpu.clone(),
+                Some(alone_stage.clone()),
             )
             .unwrap();
-            alone.push(result(o, g));
+            let (l, gt) = together[r].as_ref().unwrap();
+            assert!(gt.iter().any(|&v| v != 0.0));
+            assert_eq!(
+                format!("{l:?}"),
+                format!("{:?}", o.loss),
+                "block {k} run {r}"
+            );
+            assert!(
+                gt == &g,
+                "block {k} run {r}: the gradient side by side differs from alone"
+            );
         }
-    }
-    let group = MazeGroup::new(3, &poisoned());
-    let together: Vec<_> = std::thread::scope(|s| {
-        let hs: Vec<_> = (0..3)
-            .map(|r| {
-                let (group, ps, nm, cfg, w, net) = (&group, &ps, &nm, &cfg, &w, &net);
-                let blk = &blk;
-                s.spawn(move || {
-                    let m = shared(Box::new(group.member(r)));
-                    (0..nblocks(r))
-                        .map(|k| {
-                            let mut g = vec![0f32; ps[r].len()];
-                            let o = run_block(
-                                net,
-                                &ps[r],
-                                nm,
-                                cfg,
-                                &blk(r, k),
-                                w,
-                                Some(&mut g),
-                                false,
-                                Some(m.clone()),
-                            )
-                            .unwrap();
-                            result(o, g)
-                        })
-                        .collect::<Vec<_>>()
-                })
-            })
-            .collect();
-        hs.into_iter().flat_map(|h| h.join().unwrap()).collect()
-    });
-    assert_eq!(together.len(), alone.len());
-    for (i, (a, b)) in together.iter().zip(&alone).enumerate() {
-        assert!(a.2.iter().any(|&v| v != 0.0));
-        assert!(a == b, "block {i}: the group's result differs from alone");
-    }
-    // one dispatch per step for all runs of a block: 3 runs in the first, 2 in the second
-    assert_eq!(group.dispatches(), (2 * data.t_len, 3));
-}
-
-/// Runs `f` for members 0 .. runs of `group`, each on a thread of its own (a group's calls
-/// are collective), and collects what they return in member order.
-fn on_each_member<T: Send>(
-    group: &std::sync::Arc<sdpf::gpu::maze_group::MazeGroup>,
-    runs: usize,
-    f: impl Fn(usize, &mut sdpf::gpu::maze_group::Member) -> T + Sync,
-) -> Vec<T> {
-    std::thread::scope(|s| {
-        let hs: Vec<_> = (0..runs)
-            .map(|r| {
-                let f = &f;
-                s.spawn(move || f(r, &mut group.member(r)))
-            })
-            .collect();
-        hs.into_iter().map(|h| h.join().unwrap()).collect()
-    })
-}
-
-/// Runs of a group whose calls disagree (block shapes, call kinds) all get an error that
-/// names the disagreement, rather than a wrong dispatch or a wait forever.
-#[test]
-fn maze_group_rejects_runs_out_of_step() {
-    use sdpf::gpu::maze_group::MazeGroup;
-    use sdpf::model::DeviceStage;
-    if gpu_common::or_skip(sdpf::gpu::adapter_summary()).is_none() {
-        return;
-    }
-    let net = MazeNet::new();
-    let p: Vec<f32> = params(&net, 30).iter().map(|&v| v as f32).collect();
-    let nm = norm();
-    let (se, nm) = (se(&net), pos_norm(&nm));
-    let sp = se.params(&p).unwrap();
-    let group = MazeGroup::new(2, &poisoned());
-    let errs = on_each_member(&group, 2, |r, m| {
-        m.begin(&se.layout, sp, nm, 2 + r, 10).unwrap_err()
-    });
-    for e in &errs {
-        assert!(
-            e.contains("need one block shape") && e.contains("B = 3"),
-            "{e}"
-        );
-    }
-    // members that left are not counted again: a new group
-    let group = MazeGroup::new(2, &poisoned());
-    let errs = on_each_member(&group, 2, |r, m| {
-        m.begin(&se.layout, sp, nm, 2, 10).unwrap();
-        if r == 0 {
-            m.begin_backward().unwrap_err()
-        } else {
-            m.grads().unwrap_err()
-        }
-    });
-    for e in &errs {
-        assert!(e.contains("out of step") && e.contains("grads"), "{e}");
     }
 }

@@ -86,6 +86,7 @@ fn runs_of<'a>(model: &'a Model, rd: &'a [RunData], b: usize, t: usize, n: usize
                 obs: &r.obs,
                 prior: r.prior.clone(),
                 seed: r.seed,
+                model: None,
             })
             .collect(),
     }
