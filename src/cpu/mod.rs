@@ -934,6 +934,8 @@ impl<F: Real> Backend for CpuBackend<F> {
     }
 
     fn setup(&mut self, pr: &Problem) -> Result<()> {
+        // the last pass's stage first: its buffers go back to the model's pool for this one
+        self.custom = None;
         let st = match pr.model {
             Model::Custom(c) => Some(c.stage::<F>()),
             _ => None,
@@ -973,6 +975,7 @@ impl<F: Real> Backend for CpuBackend<F> {
                 _ => unreachable!("Runs::validate: a run's own model is custom"),
             })
             .collect();
+        self.custom = None;
         let st = c.stage_runs::<F>(&refs).map_err(FilterError::Input)?;
         let params: Vec<f64> = runs.runs.iter().flat_map(|r| r.params.to_vec()).collect();
         let obs: Vec<f32> = runs.runs.iter().flat_map(|r| r.obs.to_vec()).collect();
