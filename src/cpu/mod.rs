@@ -533,21 +533,21 @@ impl<F: Real> CpuBackend<F> {
         );
     }
 
-    fn step_forward(&mut self, t: usize) {
+    /// A recomputed step: a custom model's proposal may still fail there (a device error).
+    fn step_forward(&mut self, t: usize) -> Result<()> {
         self.stage_resample(t);
-        // a recomputed step repeats a proposal that ran before, so it cannot fail now
-        self.stage_propose(t)
-            .expect("a recomputed step's proposal ran before");
+        self.stage_propose(t)?;
         self.stage_normalise(t);
+        Ok(())
     }
 
     /// Make step t present, recomputing from the nearest kept step below it (the same stages
     /// and RNG addresses give the same numbers). Short gaps keep every recomputed step; gaps
     /// longer than the inner interval keep only its multiples (second-level checkpoints), which
     /// later calls refine.
-    fn materialise(&mut self, t: usize) {
+    fn materialise(&mut self, t: usize) -> Result<()> {
         if self.slots[t].is_some() {
-            return;
+            return Ok(());
         }
         let mut s = t;
         while self.slots[s].is_none() {
@@ -555,11 +555,12 @@ impl<F: Real> CpuBackend<F> {
         }
         let keep_every = segment_keep_every(t - s, self.k2);
         for u in s + 1..=t {
-            self.step_forward(u);
+            self.step_forward(u)?;
             if u - 1 > s && !(u - 1).is_multiple_of(keep_every) {
                 self.drop_slot(u - 1);
             }
         }
+        Ok(())
     }
 }
 
@@ -630,8 +631,8 @@ impl<F: Real> CpuBackend<F> {
     }
 
     fn normalise_bwd_impl(&mut self, t: usize) -> Result<()> {
-        self.materialise(t - 1);
-        self.materialise(t);
+        self.materialise(t - 1)?;
+        self.materialise(t)?;
         // a custom model's estimate is over its features, and its particles carry no gradient
         // (bootstrap): dL/dfeatures goes to scratch
         let (b, fd, custom) = (self.b, self.fd, self.custom.is_some());
@@ -660,7 +661,7 @@ impl<F: Real> CpuBackend<F> {
     }
 
     fn propose_weigh_bwd_impl(&mut self, t: usize) -> Result<()> {
-        self.materialise(t);
+        self.materialise(t)?;
         if let Some(st) = self.custom.as_mut() {
             let cur = self.slots[t].as_ref().unwrap();
             return st
@@ -753,7 +754,7 @@ impl<F: Real> CpuBackend<F> {
         if self.custom.is_some() {
             // the whole tape at once: the model walks its own blocks
             for t in 0..=t_len {
-                self.materialise(t);
+                self.materialise(t)?;
             }
             let (xs, lws, ancs) = tape_views(&self.slots);
             let st = self.custom.as_mut().unwrap();
@@ -773,7 +774,7 @@ impl<F: Real> CpuBackend<F> {
             let k1 = (k0 + per_seg).min(nb);
             let (lo, hi) = (k0 * block, (k1 * block).min(t_len));
             for t in lo..=hi {
-                self.materialise(t);
+                self.materialise(t)?;
             }
             let (xs, lws, ancs) = tape_views(&self.slots);
             let inp = loss_pl::PlInputs {
