@@ -307,15 +307,16 @@ impl<F: Real> CpuBackend<F> {
         }
     }
 
-    /// Gradient checkpointing: keep every k-th step (0 or 1: keep all).
     /// Offer a run axis (`Backend::setup_runs`) for custom models: R runs' trajectories in one
     /// pass, each run drawing its own filter seed's noise as alone, and one custom stage for
-    /// all of them (so what the runs share, a device stage, is called once per step).
+    /// all of them (so what the runs share, a device stage, is called once per step). Runs of
+    /// a built-in model are then an error: the batched drivers ask `has_run_axis` first.
     pub fn with_run_axis(mut self) -> Self {
         self.run_axis = true;
         self
     }
 
+    /// Gradient checkpointing: keep every k-th step (0 or 1: keep all).
     pub fn with_checkpoint_every(mut self, k: usize) -> Self {
         self.checkpoint_every = k;
         self

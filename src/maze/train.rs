@@ -525,13 +525,24 @@ pub fn train_runs(
                 let ws: Vec<LossWeights> = alive.iter().map(|&r| tr(r).w).collect();
                 for k in 0..plans[0].len() {
                     let blks: Vec<Block> = plans.iter().map(|p| p[k]).collect();
-                    match run_blocks(net, &ps, norm, &c0.dpf, &blks, &ws, stage.clone()) {
+                    let dpf = &c0.dpf;
+                    match run_blocks(net, &ps, norm, dpf, &blks, &ws, stage.clone()) {
                         Ok(res) => {
                             for (j, x) in res.into_iter().enumerate() {
                                 parts[j].push(x);
                             }
                         }
-                        Err(e) => parts.iter_mut().for_each(|p| p.push(Err(e.clone()))),
+                        // an error of the whole pass (a backward's numerical failure): each
+                        // run's block again alone (the same numbers), so only the runs that
+                        // fail stop
+                        Err(_) if blks.len() > 1 => {
+                            for (j, p) in parts.iter_mut().enumerate() {
+                                let (pj, bj, wj) = (&ps[j..=j], &blks[j..=j], &ws[j..=j]);
+                                let one = run_blocks(net, pj, norm, dpf, bj, wj, stage.clone());
+                                p.push(one.and_then(|mut v| v.pop().expect("one run")));
+                            }
+                        }
+                        Err(e) => parts[0].push(Err(e)),
                     }
                 }
             }
@@ -946,6 +957,107 @@ mod tests {
             &mut |_| {},
         )?;
         Ok((r.curve[0].val.pos_rmse, r.best_val.pos_rmse))
+    }
+
+    /// Runs in lock step (`train_runs`, the driver's run axis on the CPU path) train as each
+    /// does alone, bit for bit, over windows, PL and the mixture NLL; a run whose training
+    /// fails (a learning rate that blows the parameters up) stops with its error and the others
+    /// go on unchanged.
+    #[test]
+    fn runs_in_lock_step_train_as_alone() {
+        let maze = Maze::load("nav01").unwrap();
+        let d = simulate(&maze, 10, 16, 5, SimOptions::default());
+        let (tr, va, _) = d.split_with([6, 4, 0]);
+        let norm = MazeNorm::from_train(&tr);
+        let net = MazeNet::new();
+        let base = MazeTrainConfig {
+            epochs: 2,
+            batch: 4,
+            block: 2,
+            lr: 1e-3,
+            lambda: 0.1,
+            dpf: DpfConfig {
+                particles: 8,
+                ..DpfConfig::default()
+            },
+            recipe: MazeRecipe {
+                window: 10,
+                lr_min: Some(1e-4),
+                ..MazeRecipe::default()
+            },
+            ..MazeTrainConfig::default()
+        };
+        let nll = MazeRecipe {
+            nll_std: Some([20.0, 0.5]),
+            ..base.recipe.clone()
+        };
+        let masks = [
+            label_mask(6, 16, 0.5, 1).unwrap(),
+            label_mask(6, 16, 1.0, 2).unwrap(),
+            label_mask(6, 16, 0.5, 3).unwrap(),
+        ];
+        let specs = vec![
+            MazeRunSpec {
+                mask: &masks[0],
+                method: MazeMethod::SdbpfPl,
+                cfg: MazeTrainConfig {
+                    seed: 1,
+                    ..base.clone()
+                },
+            },
+            MazeRunSpec {
+                mask: &masks[1],
+                method: MazeMethod::Dbpf,
+                cfg: MazeTrainConfig {
+                    seed: 2,
+                    lr: 1e12,
+                    ..base.clone()
+                },
+            },
+            MazeRunSpec {
+                mask: &masks[2],
+                method: MazeMethod::SdbpfElbo,
+                cfg: MazeTrainConfig {
+                    seed: 3,
+                    recipe: nll,
+                    ..base.clone()
+                },
+            },
+        ];
+        let mut seen = vec![0usize; 3];
+        let got = train_runs(
+            &net,
+            &norm,
+            &tr,
+            &va,
+            &specs,
+            &mut |r, _| seen[r] += 1,
+            None,
+        );
+        for (r, s) in specs.iter().enumerate() {
+            let alone = train(&net, &norm, &tr, &va, s.mask, s.method, &s.cfg, &mut |_| {});
+            match (&got[r], alone) {
+                (Ok(a), Ok(b)) => {
+                    assert!(
+                        a.params == b.params,
+                        "run {r}: parameters differ from alone"
+                    );
+                    assert_eq!(a.best_epoch, b.best_epoch, "run {r}");
+                    let vals = |c: &[MazeCurvePoint]| c.iter().map(|p| p.val).collect::<Vec<_>>();
+                    assert_eq!(vals(&a.curve), vals(&b.curve), "run {r}");
+                    assert_eq!(format!("{:?}", a.last_loss), format!("{:?}", b.last_loss));
+                    assert_eq!(seen[r], 3, "run {r}: epochs 0, 1, 2 seen");
+                }
+                (Err(a), Err(b)) => assert_eq!(a, &b, "run {r}"),
+                (a, b) => panic!("run {r}: side by side {a:?}, alone {b:?}"),
+            }
+        }
+        assert!(got[0].is_ok() && got[2].is_ok());
+        assert!(
+            got[1].is_err(),
+            "the blown-up run fails: {:?}",
+            got[1].as_ref().map(|r| r.best_val)
+        );
     }
 
     /// Subsequences hold the steps they name, images and labels included.
