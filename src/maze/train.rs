@@ -1024,7 +1024,7 @@ mod tests {
                 },
             },
         ];
-        let mut seen = vec![0usize; 3];
+        let mut seen = [0usize; 3];
         let got = train_runs(
             &net,
             &norm,
