@@ -238,10 +238,11 @@ pub struct ExpMazeArgs {
     /// likelihood and their backward) on the GPU path, the rest on the CPU.
     #[arg(long, value_enum, default_value = "cpu")]
     pub backend: MazeBackend,
-    /// Train up to K consecutive unfinished runs side by side, one thread each; each run's
-    /// result is the same as alone. On the GPU path the K runs step through training together:
-    /// one multi-run dispatch of the per-particle stage per filter step for all of them (the
-    /// image encoder and decoder and the CPU-side stages per run); a finished run drops out.
+    /// Train up to K consecutive unfinished runs side by side; each run's result is the same as
+    /// alone. On the CPU path one thread each; on the GPU path the K runs train in lock step
+    /// through the filter driver's run axis: one multi-run call of the per-particle stage per
+    /// filter step for all of them (the image encoder and decoder and the CPU-side stages per
+    /// run); a run that fails drops out.
     /// On lavapipe this is slower than K = 1 (BENCHMARKS.md, "Maze DPF"). Default: on the CPU
     /// path one run per core at once, each on a thread of its own (the next run starts as one
     /// finishes); on the GPU path 1.
