@@ -47,6 +47,10 @@ pub struct MazeConfig {
     /// `gpu: true/false` in files.
     #[serde(default = "cpu", rename = "gpu", with = "crate::backend::gpu_flag")]
     pub backend: BackendChoice,
+    /// The GPU path's adapter: the first whose name contains this (`None`: the default one).
+    /// Where the filter runs, not what it computes, so not part of the fingerprint.
+    #[serde(skip)]
+    pub adapter: Option<String>,
     /// Particles of the test evaluation (the untrained filter's and each trained run's), when
     /// not `particles`: the field evaluates a filter trained with few particles with many.
     #[serde(default)]
@@ -89,6 +93,7 @@ impl MazeConfig {
             alpha: 0.5,
             pl_block: 10,
             backend: BackendChoice::Cpu,
+            adapter: None,
             test_particles: None,
             recipe: MazeRecipe::default(),
             loglik_scale: 1.0,
@@ -285,6 +290,7 @@ impl MazeConfig {
             pl_block: self.pl_block,
             dropout: self.dropout,
             gpu: self.backend.is_gpu(),
+            adapter: self.adapter.clone(),
             loglik_scale: self.loglik_scale,
         }
     }
@@ -635,6 +641,14 @@ impl MazeSweep<'_> {
             .collect()
     }
 
+    /// The options the GPU path's stages are made with (the adapter asked for).
+    fn device_options(&self) -> BackendOptions {
+        BackendOptions {
+            adapter: self.cfg.adapter.clone(),
+            ..Default::default()
+        }
+    }
+
     /// A run's label mask, training settings and epoch log.
     fn plan(&self, key: &MazeRunKey) -> Result<RunPlan, String> {
         let train = &self.train;
@@ -755,7 +769,7 @@ impl sweep::Experiment for MazeSweep<'_> {
 
     fn trainer_name(&self, _: &()) -> String {
         if self.cfg.backend.is_gpu() {
-            crate::backend::gpu_adapter_summary(&BackendOptions::default())
+            crate::backend::gpu_adapter_summary(&self.device_options())
                 .map_or_else(|_| "gpu".into(), |a| format!("gpu ({a})"))
         } else {
             "cpu".into()
@@ -801,7 +815,7 @@ impl sweep::Experiment for MazeSweep<'_> {
             return Ok(vec![self.train_one(key)]);
         }
         if self.run_axis {
-            let stage = crate::backend::device_stage(&BackendOptions::default())?;
+            let stage = crate::backend::device_stage(&self.device_options())?;
             return Ok(self.train_together(keys, stage));
         }
         Ok(std::thread::scope(|s| {

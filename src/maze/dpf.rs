@@ -36,6 +36,9 @@ pub struct DpfConfig {
     /// where the filter runs, not part of a model, so not saved with one.
     #[serde(skip)]
     pub gpu: bool,
+    /// The GPU path's adapter: the first whose name contains this (`None`: the default one).
+    #[serde(skip)]
+    pub adapter: Option<String>,
     /// The measurement log-likelihood is this times the cosine score -ln(1e-8 + 1 - cos): a
     /// temperature on how sharply the weights tell particles apart (1: Wen et al.'s).
     #[serde(default = "one")]
@@ -56,6 +59,7 @@ impl Default for DpfConfig {
             pl_block: 10,
             dropout: 0.2,
             gpu: false,
+            adapter: None,
             loglik_scale: 1.0,
         }
     }
@@ -139,6 +143,8 @@ pub struct BlockOut {
 #[derive(Default)]
 pub struct Workspace {
     pub gpu: Option<SharedStage>,
+    /// The adapter asked for when `gpu` was made (`DpfConfig::adapter`).
+    pub adapter: Option<String>,
 }
 
 /// Workspaces kept between calls (one per concurrent block), so a GPU stage is made once.
@@ -164,9 +170,13 @@ impl WorkspacePool {
         self.with(|ws| {
             if !cfg.gpu {
                 ws.gpu = None;
-            } else if ws.gpu.is_none() {
-                let opts = crate::backend::BackendOptions::default();
+            } else if ws.gpu.is_none() || ws.adapter != cfg.adapter {
+                let opts = crate::backend::BackendOptions {
+                    adapter: cfg.adapter.clone(),
+                    ..Default::default()
+                };
                 ws.gpu = Some(crate::backend::device_stage(&opts)?);
+                ws.adapter = cfg.adapter.clone();
             }
             f(ws)
         })
@@ -709,6 +719,7 @@ mod tests {
             pl_block: 2,
             dropout: 0.2,
             gpu: false,
+            adapter: None,
             loglik_scale: 1.0,
         }
     }
@@ -738,6 +749,7 @@ mod tests {
             pl_block: 2,
             dropout: 0.0,
             gpu: false,
+            adapter: None,
             loglik_scale: 1.0,
         };
         let w = LossWeights {

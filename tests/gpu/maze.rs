@@ -527,6 +527,7 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
         pl_block: 3,
         dropout: 0.2,
         gpu: false,
+        adapter: None,
         loglik_scale: 1.0,
     };
     let w = every_loss();
@@ -539,6 +540,7 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
     let (oc, gc) = run(&mut Workspace::default());
     let mut wsg = Workspace {
         gpu: Some(shared(Box::new(gpu))),
+        adapter: None,
     };
     let (og, gg) = run(&mut wsg);
     // the same ancestors: particles agree to rounding at every step
@@ -819,6 +821,7 @@ fn maze_runs_side_by_side_match_blocks_alone() {
         pl_block: 3,
         dropout: 0.2,
         gpu: true,
+        adapter: None,
         loglik_scale: 1.0,
     };
     let w = every_loss();

@@ -156,6 +156,15 @@ fn bad_input_gets_a_clear_error() {
     assert!(run(&["--ratios", "1.5"]).contains("(0, 1]"));
     assert!(run(&["--particles", "0"]).contains("particle count"));
     assert!(run(&["--ratios", "0.001"]).contains("labels no step"));
+    // an adapter is the GPU path's: named when none matches, refused on the CPU path
+    assert!(run(&["--adapter", "cpu-path"]).contains("give it with --backend gpu"));
+    if gpu_common::or_skip(sdpf::gpu::adapter_summary()).is_some() {
+        let e = run(&["--backend", "gpu", "--adapter", "no-such-adapter"]);
+        assert!(
+            e.contains("matching adapter name \"no-such-adapter\""),
+            "{e}"
+        );
+    }
     // a maze data file of the wrong shape
     let bad = out.join("bad.bin");
     std::fs::write(&bad, b"SDPFMAZE\x01\x00\x00\x00garbage").unwrap();

@@ -238,6 +238,9 @@ pub struct ExpMazeArgs {
     /// likelihood and their backward) on the GPU path, the rest on the CPU.
     #[arg(long, value_enum, default_value = "cpu")]
     pub backend: MazeBackend,
+    /// With --backend gpu: the adapter whose name contains this text.
+    #[arg(long)]
+    pub adapter: Option<String>,
     /// Train up to K consecutive unfinished runs side by side; each run's result is the same as
     /// alone. On the CPU path one thread each; on the GPU path the K runs train in lock step
     /// through the filter driver's run axis: one multi-run call of the per-particle stage per
@@ -716,6 +719,7 @@ pub fn maze_config(a: &ExpMazeArgs) -> Result<sdpf::experiment::maze::MazeConfig
         MazePreset::Paper => MazeConfig::paper(),
     };
     cfg.backend = a.backend.into();
+    cfg.adapter = a.adapter.clone();
     set(&mut cfg.maze, a.maze.clone());
     set(&mut cfg.data, a.data.clone().map(Some));
     let split = exactly(&a.split, |n| {

@@ -130,13 +130,23 @@ pub fn linear(a: &ExpLinearArgs) -> Result<(), String> {
 pub fn maze(a: &ExpMazeArgs) -> Result<(), String> {
     use sdpf::experiment::maze::{run_sweep_opts, MazeConfig};
     use sdpf::experiment::sweep::SweepOptions;
+    let cfg = args::maze_config(a)?;
     if a.backend == MazeBackend::Gpu && !a.report_only {
         // fail now, with the reason, rather than inside the first run
-        let adapter = sdpf::gpu::adapter_summary().map_err(|e| e.to_string())?;
+        let opts = sdpf::backend::BackendOptions {
+            adapter: a.adapter.clone(),
+            ..Default::default()
+        };
+        let adapter = sdpf::backend::gpu_adapter_summary(&opts)?;
         println!("maze DPF: per-particle stage on {adapter}");
+    } else if a.adapter.is_some() {
+        return Err("--adapter picks the GPU path's adapter: give it with --backend gpu".into());
     }
-    let cfg = args::maze_config(a)?;
-    if cfg == MazeConfig::reduced() && !a.report_only {
+    let on_default = MazeConfig {
+        adapter: None,
+        ..cfg.clone()
+    };
+    if on_default == MazeConfig::reduced() && !a.report_only {
         println!(
             "the default: Experiment 2 on nav01, reduced from the paper preset to under 20 \
              minutes on 2 free cores: {} (EXPERIMENTS.md, \"The reduced default\")",
