@@ -525,12 +525,10 @@ struct MazeSweep<'a> {
     untrained: Vec<(u64, MazeMetrics)>,
 }
 
-/// A run's settings for training, and its epoch log (one line per epoch, for following a long
-/// run with `tail -f`).
+/// A run's settings for training.
 struct RunPlan {
     mask: Vec<bool>,
     tc: MazeTrainConfig,
-    log: std::fs::File,
     start: std::time::Instant,
 }
 
@@ -556,18 +554,17 @@ fn log_epoch(log: &mut std::fs::File, pt: &MazeCurvePoint) {
 impl MazeSweep<'_> {
     /// Train one run and measure it on the test split.
     fn train_one(&self, key: &MazeRunKey) -> Result<MazeRunResult, String> {
-        let mut plan = self.plan(key)?;
+        let (plan, mut log) = self.plan(key)?;
         let (net, norm, train) = (&self.net, &self.norm, &self.train);
-        let (mask, tc) = (plan.mask.clone(), plan.tc.clone());
         let res = mtrain::train(
             net,
             norm,
             train,
             &self.val,
-            &mask,
+            &plan.mask,
             key.method,
-            &tc,
-            &mut |pt| log_epoch(&mut plan.log, pt),
+            &plan.tc,
+            &mut |pt| log_epoch(&mut log, pt),
         )
         .map_err(|e| format!("run {}: {e}", key.id()))?;
         self.test_run(key, &plan, res)
@@ -580,14 +577,19 @@ impl MazeSweep<'_> {
         keys: &[MazeRunKey],
         stage: SharedStage,
     ) -> Vec<Result<MazeRunResult, String>> {
-        let plans: Vec<Result<RunPlan, String>> = keys.iter().map(|k| self.plan(k)).collect();
         // the runs whose setup failed keep their error; the others train together
-        let ok: Vec<usize> = (0..keys.len()).filter(|&i| plans[i].is_ok()).collect();
-        let mut plans: Vec<Option<Result<RunPlan, String>>> = plans.into_iter().map(Some).collect();
-        let live: Vec<RunPlan> = ok
-            .iter()
-            .map(|&i| plans[i].take().unwrap().unwrap())
-            .collect();
+        let (mut live, mut logs, mut failed) = (vec![], vec![], vec![]);
+        for k in keys {
+            match self.plan(k) {
+                Ok((p, l)) => {
+                    live.push(p);
+                    logs.push(l);
+                    failed.push(None);
+                }
+                Err(e) => failed.push(Some(e)),
+            }
+        }
+        let ok: Vec<usize> = (0..keys.len()).filter(|&i| failed[i].is_none()).collect();
         let specs: Vec<mtrain::MazeRunSpec> = ok
             .iter()
             .zip(&live)
@@ -597,20 +599,13 @@ impl MazeSweep<'_> {
                 cfg: p.tc.clone(),
             })
             .collect();
-        // each run's log written as its epochs end (a failed clone only loses the lines)
-        let mut logs: Vec<Option<std::fs::File>> =
-            live.iter().map(|p| p.log.try_clone().ok()).collect();
         let res = mtrain::train_runs(
             &self.net,
             &self.norm,
             &self.train,
             &self.val,
             &specs,
-            &mut |j, pt| {
-                if let Some(l) = logs[j].as_mut() {
-                    log_epoch(l, pt)
-                }
-            },
+            &mut |j, pt| log_epoch(&mut logs[j], pt),
             Some(stage),
         );
         drop(specs);
@@ -632,11 +627,11 @@ impl MazeSweep<'_> {
                 .collect()
         });
         let mut tested = tested.into_iter();
-        plans
+        failed
             .into_iter()
-            .map(|p| match p {
-                Some(Err(e)) => Err(e),
-                _ => tested.next().expect("one result per run that trained"),
+            .map(|e| match e {
+                Some(e) => Err(e),
+                None => tested.next().expect("one result per run that trained"),
             })
             .collect()
     }
@@ -649,8 +644,9 @@ impl MazeSweep<'_> {
         }
     }
 
-    /// A run's label mask, training settings and epoch log.
-    fn plan(&self, key: &MazeRunKey) -> Result<RunPlan, String> {
+    /// A run's label mask and training settings, and its epoch log (one line per epoch, for
+    /// following a long run with `tail -f`).
+    fn plan(&self, key: &MazeRunKey) -> Result<(RunPlan, std::fs::File), String> {
         let train = &self.train;
         let start = std::time::Instant::now();
         let mask = label_mask(train.n_traj, train.t_len, key.ratio, key.seed)?;
@@ -661,12 +657,7 @@ impl MazeSweep<'_> {
             .join(format!("{}.epochs.log", key.id()));
         let log =
             std::fs::File::create(&log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
-        Ok(RunPlan {
-            mask,
-            tc,
-            log,
-            start,
-        })
+        Ok((RunPlan { mask, tc, start }, log))
     }
 
     /// A trained run measured on the test split; the model of a run at the largest ratio and

@@ -309,7 +309,7 @@ pub fn run_blocks<F: Real>(
             })
             .collect(),
     };
-    let res = with_runs_backend::<F, _>(blks[0].traj0, |be| {
+    let res = with_backend::<F, _>(blks[0].traj0, |be| {
         crate::filter::loss_and_grad_runs(be, &runs, &specs)
     })?
     .map_err(|e| e.to_string())?;
@@ -324,34 +324,13 @@ pub fn run_blocks<F: Real>(
         .collect())
 }
 
-/// A CPU backend with a run axis in the scalar F, kept between batches.
-struct PooledRunsBackend<F>(Box<dyn Backend + Send>, std::marker::PhantomData<F>);
-
-/// `with_backend` for `run_blocks`.
-fn with_runs_backend<F: Real, R>(
-    traj0: usize,
-    f: impl FnOnce(&mut dyn Backend) -> R,
-) -> Result<R, String> {
-    use super::filter_model::{give_pooled, take_pooled};
-    let mut be = take_pooled::<PooledRunsBackend<F>>().unwrap_or_else(|| {
-        let opts = crate::backend::BackendOptions::default();
-        PooledRunsBackend(
-            crate::backend::cpu_inline_runs::<F>(&opts),
-            std::marker::PhantomData,
-        )
-    });
-    be.0.set_traj_base(traj0).map_err(|e| e.to_string())?;
-    let r = f(be.0.as_mut());
-    give_pooled(be);
-    Ok(r)
-}
-
 /// A CPU backend in the scalar F, kept between blocks (`filter_model::{take,give}_pooled`).
 struct PooledBackend<F>(Box<dyn Backend + Send>, std::marker::PhantomData<F>);
 
 /// Runs `f` with a CPU backend for a block whose trajectories start at `traj0` in the random
 /// streams: backends are kept between blocks, so their tapes are not allocated and faulted in
-/// again at every gradient step.
+/// again at every gradient step. The backend has a run axis (for `run_blocks`), which the
+/// one-problem drivers of `run_block` do not use.
 fn with_backend<F: Real, R>(
     traj0: usize,
     f: impl FnOnce(&mut dyn Backend) -> R,
@@ -360,7 +339,7 @@ fn with_backend<F: Real, R>(
     let mut be = take_pooled::<PooledBackend<F>>().unwrap_or_else(|| {
         let opts = crate::backend::BackendOptions::default();
         PooledBackend(
-            crate::backend::cpu_inline::<F>(&opts),
+            crate::backend::cpu_inline_runs::<F>(&opts),
             std::marker::PhantomData,
         )
     });

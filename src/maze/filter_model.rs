@@ -347,14 +347,8 @@ impl<F: Real> Stage<F> {
 
 /// One run's pass; the device stage, shared by the runs, is called by `RunsStage`.
 impl<F: Real> Stage<F> {
-    /// The pass's setup but the device stage's: the state encoder's slice and the position
-    /// normalisation for it when the pass runs on one.
-    fn setup(
-        &mut self,
-        p: &[F],
-        obs: &[f32],
-        pass: crate::model::Pass,
-    ) -> Result<Option<(SeSlice, PosNorm)>, String> {
+    /// The pass's setup but the device stage's (`RunsStage::setup` begins that).
+    fn setup(&mut self, p: &[F], obs: &[f32], pass: crate::model::Pass) -> Result<(), String> {
         let crate::model::Pass {
             b0,
             b,
@@ -400,10 +394,7 @@ impl<F: Real> Stage<F> {
         self.m.net.encode_obs(p, o);
         // a forward-only pass keeps one step's rows
         let rows = if taped { t_len * b * n } else { b * n };
-        let mut dev = None;
         if self.m.device.is_some() {
-            let se = SeSlice::of(&self.m.net)?;
-            dev = Some((se, pos_norm(&self.m.norm)));
             self.xs.clear();
             self.xs.resize(rows * 3, F::zero());
         } else {
@@ -423,7 +414,7 @@ impl<F: Real> Stage<F> {
         self.ae = 0.0;
         self.nll_val.clear();
         self.nll_val.resize(b * t_len, 0.0);
-        Ok(dev)
+        Ok(())
     }
 
     fn init(&self, rng: &Rng, b: usize, i: usize, x: &mut [F]) {
@@ -770,20 +761,20 @@ impl<F: Real> CustomStage<F> for RunsStage<F> {
                 pass.b
             ));
         }
-        let mut devs = Vec::with_capacity(nr);
         for (r, st) in self.runs.iter_mut().enumerate() {
             let pr = &p[r * self.np..(r + 1) * self.np];
             let d = st.setup(pr, &obs[r * per_obs..(r + 1) * per_obs], one);
-            devs.push(d.map_err(|e| if nr > 1 { format!("run {r}: {e}") } else { e })?);
+            d.map_err(|e| if nr > 1 { format!("run {r}: {e}") } else { e })?;
         }
-        if let Some(Some((se, _))) = devs.first() {
-            let se = *se;
-            let p32: Vec<Vec<f32>> = self.runs.iter().map(|st| to32(&st.p)).collect();
+        // the runs share the network and (`of_runs`) the device stage, or have none
+        if self.runs[0].m.device.is_some() {
+            let se = SeSlice::of(&self.runs[0].m.net)?;
+            let p32: Vec<Vec<f32>> = p.chunks(self.np).map(to32).collect();
             let sps = p32
                 .iter()
                 .map(|p| se.params(p))
                 .collect::<Result<Vec<&[f32]>, String>>()?;
-            let norms: Vec<PosNorm> = devs.iter().flatten().map(|d| d.1).collect();
+            let norms: Vec<PosNorm> = self.runs.iter().map(|st| pos_norm(&st.m.norm)).collect();
             self.on_device(|d| d.begin(&se.layout, &sps, &norms, br, pass.n))?;
             self.se = Some(se);
         }
