@@ -732,18 +732,22 @@ fn group_loss_and_grad<B: Backend + ?Sized>(
         bk.resample_bwd(s)?;
     }
     if loss.w_pl != 0.0 {
-        if let Model::Custom(_) = sub.model {
-            // a custom model normalises its PL by its own batch
-            lv.pl = bk.loss_pl(loss.w_pl)?;
-        } else {
-            // the backend normalises its PL by its own B x T
-            let share = sub.b as f64 / b_all as f64;
-            lv.pl = share * bk.loss_pl(loss.w_pl * share)?;
-        }
+        let share = pl_share(sub.model, sub.b, b_all);
+        lv.pl = share * bk.loss_pl(loss.w_pl * share)?;
     }
     let g = bk.read_grads()?;
     lv.model = bk.model_losses();
     Ok((lv, g, out))
+}
+
+/// The factor that makes a pass's PL of `b` trajectories its share of a batch of `b_all`: the
+/// backend normalises the built-in models' PL by the pass's B x T; a custom model normalises
+/// its own by its batch (1).
+fn pl_share(model: &Model, b: usize, b_all: usize) -> f64 {
+    match model {
+        Model::Custom(_) => 1.0,
+        _ => b as f64 / b_all as f64,
+    }
 }
 
 /// The MSE and ELBO values of one run and their adjoint seeds dL/dxhat, dL/dlog Zhat (added into
@@ -933,13 +937,11 @@ pub fn loss_and_grad_runs<B: Backend + ?Sized>(
         bk.propose_weigh_bwd(s)?;
         bk.resample_bwd(s)?;
     }
-    // a custom model normalises its PL by its own batch; the backend normalises the built-in
-    // models' by the pass's B x T, which is run r's share of its batch (as in `loss_and_grad`)
-    let custom = matches!(runs.model, Model::Custom(_));
+    // each run's PL as its share of its batch (as in `loss_and_grad`)
     let share: Vec<f64> = (0..nr)
-        .map(|r| match (custom, losses[r].batch) {
-            (false, Some(s)) => b as f64 / s.b_all as f64,
-            _ => 1.0,
+        .map(|r| {
+            let p = runs.problem(r);
+            pl_share(p.model, b, normalisers(&p, &losses[r]).0)
         })
         .collect();
     let coefs: Vec<f64> = (0..nr)
