@@ -33,15 +33,18 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let i0 = (g - b * P.ncr) * P.chunk;
     let i1 = min(i0 + P.chunk, P.n);
     GBASE = g * MZ_NSE;
+    // on the GPU path's tape every step's rows are in one buffer, step P.s0 of P.b
+    // trajectories (P.b and P.s0 are 0 for one step's rows)
+    let ob = (P.s0 * P.b + b) * MZ_ENC4;
     var oo = 0.0;
 #unroll q MZ_ENC4
-    oo += dot(oenc[b * MZ_ENC4 + {q}u], oenc[b * MZ_ENC4 + {q}u]);
+    oo += dot(oenc[ob + {q}u], oenc[ob + {q}u]);
 #end
     let no = sqrt(oo + MZ_NORM_EPS);
     var go: array<vec4<f32>, MZ_ENC4>;
     for (var i = i0; i < i1; i++) {
         let gi = b * P.n + i;
-        let gl = glogr[gi];
+        let gl = glogr[P.s0 * P.b * P.n + gi];
         // no adjoint, no gradient (the CPU twin writes zero rows)
         if gl == 0.0 {
             continue;
@@ -53,7 +56,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         var os = 0.0;
         var ss = 0.0;
 #unroll q MZ_ENC4
-        os += dot(oenc[b * MZ_ENC4 + {q}u], h.s[{q}]);
+        os += dot(oenc[ob + {q}u], h.s[{q}]);
         ss += dot(h.s[{q}], h.s[{q}]);
 #end
         let ns = sqrt(ss + MZ_NORM_EPS);
@@ -66,7 +69,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         // output layer: dL/ds, then its weight rows, bias and dL/dh2
         var g2: array<vec4<f32>, MZ_O2>;
         for (var o = 0u; o < MZ_O3; o++) {
-            let ov = oenc[b * MZ_ENC4 + o];
+            let ov = oenc[ob + o];
             let sv = h.s[o];
             let gs = ca * ov - cbs * sv;
             go[o] += ca * sv - cbo * ov;
@@ -119,7 +122,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         }
     }
 #unroll q MZ_ENC4
-    goacc[g * MZ_ENC4 + {q}u] = go[{q}];
+    goacc[(P.s0 * P.nchunks + g) * MZ_ENC4 + {q}u] = go[{q}];
 #end
     if loop_budget_spent() {
         atomicOr(&lcheck[0], 2u);

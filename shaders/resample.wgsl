@@ -65,7 +65,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     // the run's own key and trajectory index: the same draw as the run alone
     let r = run_of(b);
     RNG_KEY = vec2<u32>(runs[4u * r], runs[4u * r + 1u]);
-    let u0 = rng_uniform4(STREAM_RESAMPLE, 0u, P.t, b - r * P.br, 0u).x;
+    // (a custom model that numbers its steps from its first observation draws at t - 1)
+    let u0 = rng_uniform4(STREAM_RESAMPLE, 0u, P.t - P.step_off, b - r * P.br, 0u).x;
     let nf = f32(n);
     // first j with cdf[j] > pos: a binary search for the thread's first position, then a walk
     // (the positions are sorted and the CDF is monotone, so both find the same j)

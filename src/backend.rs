@@ -275,12 +275,17 @@ pub fn cpu_inline_runs<F: crate::real::Real>(args: &BackendOptions) -> Box<dyn B
     Box::new(cpu_backend::<F>(args).inline_stages().with_run_axis())
 }
 
-/// A custom model's per-particle stage on the GPU path (`gpu::maze::MazeGpu`: one run, or R
-/// runs side by side through a run-axis CPU backend), on the adapter the options choose.
-pub fn device_stage(args: &BackendOptions) -> Result<crate::model::SharedStage, String> {
-    let g = crate::gpu::maze::MazeGpu::new(&gpu_options(args))
-        .map_err(|e| format!("the maze DPF's GPU stage: {e}"))?;
-    Ok(crate::model::device::shared(Box::new(g)))
+/// A backend shared by the passes that use it in turn (the maze DPF's blocks on the GPU path).
+pub type SharedBackend = std::sync::Arc<std::sync::Mutex<Box<dyn Backend + Send>>>;
+
+/// The GPU path on the adapter the options choose, for passes that take it in turn (the maze
+/// DPF's blocks: its model's stages and tape on the device, R runs side by side on its run
+/// axis).
+pub fn gpu_shared(args: &BackendOptions) -> Result<SharedBackend, String> {
+    let g = crate::gpu::GpuBackend::new(&gpu_options(args))
+        .map_err(|e| format!("the GPU path: {e}"))?;
+    let b: Box<dyn Backend + Send> = Box::new(g);
+    Ok(std::sync::Arc::new(std::sync::Mutex::new(b)))
 }
 
 /// The GPU path's adapter in one line, or why there is none.

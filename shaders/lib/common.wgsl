@@ -6,7 +6,7 @@ struct Params {
     s0: u32, te: u32, lin: u32, want: u32,
     kappa_n: f32, alpha: f32, log_inv_n: f32, coef: f32,
     prior_kind: u32, count: u32, br: u32, ncr: u32,
-    traj0: u32, probe: u32, run0: u32, pad3: u32,
+    traj0: u32, probe: u32, run0: u32, step_off: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;

@@ -913,6 +913,7 @@ impl<F: Real> CpuBackend<F> {
                 t_len: t,
                 n: self.n,
                 taped: self.taped,
+                on_device: false,
             };
             st.setup(&self.p, pr.obs, pass)
                 .map_err(FilterError::Input)?;

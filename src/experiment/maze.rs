@@ -13,7 +13,7 @@ use crate::maze::train::{
     MazeRecipe, MazeTrainConfig, EVAL_SEED,
 };
 use crate::maze::{simulate, Maze, MazeDataset, SimOptions};
-use crate::model::SharedStage;
+use crate::backend::SharedBackend;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -575,7 +575,7 @@ impl MazeSweep<'_> {
     fn train_together(
         &self,
         keys: &[MazeRunKey],
-        stage: SharedStage,
+        stage: SharedBackend,
     ) -> Vec<Result<MazeRunResult, String>> {
         // the runs whose setup failed keep their error; the others train together
         let (mut live, mut logs, mut failed) = (vec![], vec![], vec![]);
@@ -806,7 +806,7 @@ impl sweep::Experiment for MazeSweep<'_> {
             return Ok(vec![self.train_one(key)]);
         }
         if self.run_axis {
-            let stage = crate::backend::device_stage(&self.device_options())?;
+            let stage = crate::backend::gpu_shared(&self.device_options())?;
             return Ok(self.train_together(keys, stage));
         }
         Ok(std::thread::scope(|s| {

@@ -41,9 +41,11 @@ const FUSED_BWD_STORAGE: u32 = 15;
 
 /// The compiled stage kernels of one shape (`ShapeKey`).
 pub(super) struct Kernels {
-    init: Arc<Kernel>,
+    /// The model's init_particles and propose_weigh (a custom model's are its own,
+    /// gpu::maze_tape).
+    init: Option<Arc<Kernel>>,
     resample: Arc<Kernel>,
-    propose: Arc<Kernel>,
+    propose: Option<Arc<Kernel>>,
     normalise: Arc<Kernel>,
     normalise_bwd: Arc<Kernel>,
     /// Compiled on first use (`lazy_kernel`): a forward alone never needs them. The known
@@ -76,10 +78,10 @@ pub(super) struct State {
     nchunks: usize,
     chunk: usize,
     /// Trajectories per run.
-    br: usize,
+    pub(super) br: usize,
     /// Filter keys of the runs (loss_pl rewrites the run table with its coefficients).
-    seeds: Vec<u64>,
-    cfg: FilterConfig,
+    pub(super) seeds: Vec<u64>,
+    pub(super) cfg: FilterConfig,
     pub(super) base: Params,
     pub(super) tape: Tape,
     k: Kernels,
@@ -92,17 +94,21 @@ pub type ProbeOut = ([u32; 4], [f32; 4]);
 
 pub struct GpuBackend {
     pub(super) ctx: Arc<GpuContext>,
-    opts: GpuOptions,
+    pub(super) opts: GpuOptions,
     pub(super) st: Option<State>,
+    /// A custom model's stage and device buffers (gpu::maze_tape).
+    pub(super) custom: Option<super::maze_tape::CustomPass>,
     pub(super) enc: Option<wgpu::CommandEncoder>,
     pub(super) ring: Vec<u8>,
     pub(super) slots_used: usize,
     pub(super) ubuf: wgpu::Buffer,
     pub(super) prof: Option<Profiler>,
     /// Index of this pass's first trajectory in the whole problem (RNG addresses).
-    traj0: usize,
+    pub(super) traj0: usize,
+    /// `Backend::set_traj_base`: added to every pass's trajectory numbering.
+    pub(super) traj_base: usize,
     /// Whether the next setups keep the tape (`Backend::set_keep_tape`).
-    keep_tape: bool,
+    pub(super) keep_tape: bool,
     /// `Backend::set_grad_window` (0: the whole chain).
     grad_window: usize,
 }
@@ -122,12 +128,14 @@ impl GpuBackend {
             ctx,
             opts: opts.clone(),
             st: None,
+            custom: None,
             enc: None,
             ring: vec![0u8; SLOT * SLOTS],
             slots_used: 0,
             ubuf,
             prof,
             traj0: 0,
+            traj_base: 0,
             keep_tape: true,
             grad_window: 0,
         })
@@ -156,7 +164,7 @@ impl GpuBackend {
         Ok(cell.get_or_init(|| k).clone())
     }
 
-    fn st(&self) -> Result<&State> {
+    pub(super) fn st(&self) -> Result<&State> {
         self.st
             .as_ref()
             .ok_or_else(|| FilterError::Backend("GPU backend: setup() first".into()))
@@ -245,7 +253,7 @@ impl GpuBackend {
     /// An error when a kernel found llvmpipe's loop limit had cut it short (its results would
     /// be wrong); the flag is cleared. Only software adapters have the limit, so a hardware
     /// GPU skips the readback.
-    fn check_loop_limit(&mut self) -> Result<()> {
+    pub(super) fn check_loop_limit(&mut self) -> Result<()> {
         if !self.adapter_is_software() {
             return Ok(());
         }
@@ -273,6 +281,12 @@ impl GpuBackend {
             self.ctx.info.name,
             stages.join(", ")
         )))
+    }
+
+    /// The gradient reductions (reduce_grads_blocks, reduce_grads) of the current shape.
+    pub(super) fn reduce_kernels(&self) -> Result<(Arc<Kernel>, Arc<Kernel>)> {
+        let st = self.st()?;
+        Ok((st.k.reduce_blocks.clone(), st.k.reduce.clone()))
     }
 
     /// Most particles per backward chunk (`plan::chunk_cap`).
@@ -357,11 +371,9 @@ impl GpuBackend {
         runs: &[Run],
     ) -> Result<()> {
         if let Model::Custom(c) = model {
-            return Err(FilterError::Input(format!(
-                "the GPU path has no stages for the {} model; use the CPU path",
-                c.0.name()
-            )));
+            return self.setup_custom(c, model, br, t_len, cfg, runs);
         }
+        self.custom = None;
         let (d, m) = (model.d(), model.m());
         let nr = runs.len();
         let b = nr * br;
@@ -504,9 +516,9 @@ impl GpuBackend {
             self.st = None;
             let k = |name: &str, ns: u32| self.ctx.kernel(name, &header, model_impl, ns);
             let kernels = Kernels {
-                init: k("init_particles", 4)?,
+                init: Some(k("init_particles", 4)?),
                 resample: k("resample", 6)?,
-                propose: k("propose_weigh", 10)?,
+                propose: Some(k("propose_weigh", 10)?),
                 normalise: k("normalise", 4)?,
                 normalise_bwd: k("normalise_bwd", 5)?,
                 propose_bwd: Default::default(),
@@ -569,7 +581,7 @@ impl GpuBackend {
             prior_kind: prior_kind.unwrap_or(0),
             br: br as u32,
             ncr: ncr as u32,
-            traj0: self.traj0 as u32,
+            traj0: (self.traj_base + self.traj0) as u32,
             probe: 2,
             ..Default::default()
         };
@@ -582,6 +594,126 @@ impl GpuBackend {
         let obs: Vec<f32> = runs.iter().flat_map(|r| r.obs.iter().copied()).collect();
         self.write_raw(&ob, bytemuck::cast_slice(&obs))?;
         self.write_raw(&prb, bytemuck::cast_slice(&prior_vals))?;
+        let lc = self.st.as_ref().unwrap().tape.lcheck.clone();
+        self.write_raw(&lc, &[0u8; 4])?;
+        self.write_run_table(&vec![0.0; nr])?;
+        Ok(())
+    }
+
+    /// The generic stages' part of a custom model's setup (`setup_custom`): the tape with the
+    /// estimate's `fd` features as D (propose's partials one per particle), the kernels of the
+    /// stages that know no model, the run table and the dispatch parameters.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn setup_generic_custom(
+        &mut self,
+        model_h: &str,
+        fd: usize,
+        nr: usize,
+        br: usize,
+        t_len: usize,
+        cfg: &FilterConfig,
+        runs: &[Run],
+        c: &crate::model::CustomRef,
+    ) -> Result<()> {
+        let b = nr * br;
+        let rwg = trajectory_workgroup(
+            &self.ctx.info,
+            self.opts.trajectory_workgroup,
+            self.opts.tuning.trajectory_workgroup,
+            cfg.n,
+            cfg.alpha,
+        )?;
+        let software = self.adapter_is_software() && !self.opts.hardware_shapes;
+        let rbp = resample_bwd_block(software, cfg.n);
+        let consts = ShapeConsts {
+            rwg,
+            ppt: 1,
+            rbp,
+            par_uniform: false,
+            npv: 1,
+            one_run: nr == 1,
+            sg_grads: false,
+        };
+        let header = shape_header(model_h.to_string(), "", &consts);
+        let shape = ShapeKey {
+            r: nr,
+            b,
+            n: cfg.n,
+            t: t_len,
+            header: header.clone(),
+            model_impl: "",
+            ppt: 1,
+            rbp,
+            taped: self.keep_tape,
+        };
+        let reuse = self.st.as_ref().is_some_and(|s| s.shape == shape);
+        if !reuse {
+            self.st = None;
+            let k = |name: &str, ns: u32| self.ctx.kernel(name, &header, "", ns);
+            let kernels = Kernels {
+                init: None,
+                resample: k("resample", 6)?,
+                propose: None,
+                normalise: k("normalise", 4)?,
+                normalise_bwd: k("normalise_bwd", 5)?,
+                propose_bwd: Default::default(),
+                propose_bwd_dens: Default::default(),
+                propose_bwd_draw: Default::default(),
+                resample_bwd_sum: k("resample_bwd_sum", 2)?,
+                resample_bwd: k("resample_bwd", 11)?,
+                resample_bwd_tail: k("resample_bwd_tail", 6)?,
+                fused_bwd: None,
+                loss_pl: Default::default(),
+                reduce_blocks: k("reduce_grads_blocks", 2)?,
+                reduce: k("reduce_grads", 2)?,
+            };
+            let tape = self.alloc(&shape, fd, 1, 0, nr, 1, 1)?;
+            self.st = Some(State {
+                shape: shape.clone(),
+                d: fd,
+                np: 0,
+                gslot: vec![],
+                nchunks: nr,
+                chunk: 0,
+                br,
+                seeds: vec![],
+                cfg: cfg.clone(),
+                base: Params::default(),
+                tape,
+                k: kernels,
+                pending_bwd: None,
+            });
+            self.touch_tape()?;
+        }
+        let step_off = c.0.step_offset();
+        let traj0 = self.traj_base + self.traj0;
+        let st = self.st.as_mut().unwrap();
+        st.cfg = cfg.clone();
+        st.br = br;
+        st.seeds = runs.iter().map(|r| r.seed).collect();
+        st.base = Params {
+            b: b as u32,
+            n: cfg.n as u32,
+            d: fd as u32,
+            m: 1,
+            t: 0,
+            t_len: t_len as u32,
+            key0: cfg.seed as u32,
+            key1: (cfg.seed >> 32) as u32,
+            nchunks: nr as u32,
+            always: (cfg.kappa >= 1.0) as u32,
+            kappa_n: (cfg.kappa * cfg.n as f64) as f32,
+            alpha: cfg.alpha as f32,
+            log_inv_n: -(cfg.n as f32).ln(),
+            br: br as u32,
+            traj0: traj0 as u32,
+            probe: 2,
+            step_off: step_off as u32,
+            ..Default::default()
+        };
+        if self.opts.fill_garbage {
+            self.fill_garbage()?;
+        }
         let lc = self.st.as_ref().unwrap().tape.lcheck.clone();
         self.write_raw(&lc, &[0u8; 4])?;
         self.write_run_table(&vec![0.0; nr])?;
@@ -634,8 +766,11 @@ impl Backend for GpuBackend {
     }
 
     fn init_particles(&mut self) -> Result<()> {
+        if self.custom.is_some() {
+            return self.custom_init();
+        }
         let st = self.st()?;
-        let k = st.k.init.clone();
+        let k = st.k.init.clone().expect("a built-in model's init kernel");
         let bufs = [
             st.tape.prior.clone(),
             st.tape.xs(0).clone(),
@@ -650,6 +785,7 @@ impl Backend for GpuBackend {
 
     fn resample(&mut self, t: usize) -> Result<()> {
         let st = self.st()?;
+        let step_off = st.base.step_off as usize;
         let k = st.k.resample.clone();
         let tp = &st.tape;
         let bufs = [
@@ -661,14 +797,22 @@ impl Backend for GpuBackend {
             tp.runs.clone(),
         ];
         let b = st.shape.b as u32;
-        let p = self.params(t);
+        let mut p = self.params(t);
+        if t <= step_off {
+            // a model that weighs its first observation at the start particles resamples only
+            // after it (`CustomModel::step_offset`), as on the CPU
+            (p.always, p.kappa_n) = (0, 0.0);
+        }
         self.dispatch(&k, "resample", p, &bufs.each_ref(), b)?;
         Ok(())
     }
 
     fn propose_weigh(&mut self, t: usize) -> Result<()> {
+        if self.custom.is_some() {
+            return self.custom_propose(t);
+        }
         let st = self.st()?;
-        let k = st.k.propose.clone();
+        let k = st.k.propose.clone().expect("a built-in model's propose kernel");
         let tp = &st.tape;
         let bufs = [
             tp.pbuf.clone(),
@@ -731,6 +875,32 @@ impl Backend for GpuBackend {
         })
     }
 
+    fn read_particles(&mut self, t: usize) -> Result<(Vec<f64>, Vec<f64>)> {
+        let st = self.st()?;
+        if t == 0 || t > st.shape.t {
+            return Err(FilterError::Input(format!(
+                "particles of step {t}: the pass has steps 1..={}",
+                st.shape.t
+            )));
+        }
+        // a custom model's states are 3 wide in the tape's rows of its features' width
+        let d = if self.custom.is_some() { 3 } else { st.d };
+        let bn = st.shape.b * st.shape.n;
+        let (xb, lb) = (st.tape.xs(t).clone(), st.tape.lws(t).clone());
+        self.flush()?;
+        let parts = self.ctx.read_parts(
+            "particles and log W",
+            &[(&xb, 0, 4 * (bn * d) as u64), (&lb, 0, 4 * bn as u64)],
+        )?;
+        let f = |r: &[u8]| -> Vec<f64> {
+            bytemuck::cast_slice::<u8, f32>(r)
+                .iter()
+                .map(|&v| v as f64)
+                .collect()
+        };
+        Ok((f(&parts[0]), f(&parts[1])))
+    }
+
     fn begin_backward(&mut self, dxhat: &[f64], dlogz: &[f64]) -> Result<()> {
         crate::filter::need_tape(self.st()?.shape.taped, "a backward pass")?;
         let (b, t, d) = {
@@ -754,6 +924,9 @@ impl Backend for GpuBackend {
         self.clear(&dx, 0, None);
         self.clear(&dlw, 0, None);
         self.clear(&gacc, 0, None);
+        if self.custom.is_some() {
+            self.custom_begin_backward()?;
+        }
         Ok(())
     }
 
@@ -775,6 +948,9 @@ impl Backend for GpuBackend {
     }
 
     fn propose_weigh_bwd(&mut self, t: usize) -> Result<()> {
+        if self.custom.is_some() {
+            return self.custom_propose_bwd(t);
+        }
         if let Some(st) = self.st.as_mut().filter(|s| s.k.fused_bwd.is_some()) {
             // done inside resample_bwd(t), which comes next (propose_resample_bwd.wgsl)
             st.pending_bwd = Some(t);
@@ -857,6 +1033,9 @@ impl Backend for GpuBackend {
     }
 
     fn loss_pl_runs(&mut self, coefs: &[f64]) -> Result<Vec<f64>> {
+        if self.custom.is_some() {
+            return self.custom_loss_pl(coefs);
+        }
         crate::filter::need_tape(self.st()?.shape.taped, "the PL loss")?;
         let k = self.lazy_kernel("loss_pl")?;
         let st = self.st()?;
@@ -922,6 +1101,15 @@ impl Backend for GpuBackend {
         self.traj0 = traj0;
     }
 
+    fn set_traj_base(&mut self, k: usize) -> Result<()> {
+        self.traj_base = k;
+        Ok(())
+    }
+
+    fn model_losses_runs(&self) -> Vec<Vec<f64>> {
+        self.custom_model_losses()
+    }
+
     fn set_keep_tape(&mut self, keep: bool) {
         self.keep_tape = keep;
     }
@@ -934,10 +1122,16 @@ impl Backend for GpuBackend {
     fn max_trajectories(&mut self, p: &Problem) -> usize {
         let limits = self.ctx.device.limits();
         let cap = self.chunk_cap();
-        let (n, d, np) = (p.cfg.n, p.model.d(), grad_layout(p.model).len);
+        // a custom model's tape holds its features' width, its parameters' gradient is the
+        // model's own (the maze's state encoder slices, of the tape's order of size), and its
+        // observations stay on the host but for a few values per step (gpu::maze_tape)
+        let (n, d, m, np) = match p.model {
+            Model::Custom(c) => (p.cfg.n, c.0.feat_dim(), 4, 0),
+            _ => (p.cfg.n, p.model.d(), p.model.m(), grad_layout(p.model).len),
+        };
         let taped = self.keep_tape;
         let fits = |bg: usize| {
-            let (bind, total) = gpu_bytes(bg, n, d, p.model.m(), p.t, np, cap, taped);
+            let (bind, total) = gpu_bytes(bg, n, d, m, p.t, np, cap, taped);
             bind <= limits.max_storage_buffer_binding_size
                 && bind <= limits.max_buffer_size
                 && self.opts.memory_budget.is_none_or(|m| total <= m as u64)
@@ -956,6 +1150,9 @@ impl Backend for GpuBackend {
     }
 
     fn read_grads(&mut self) -> Result<Vec<f64>> {
+        if self.custom.is_some() {
+            return self.custom_read_grads();
+        }
         let st = self.st()?;
         let np = st.np;
         if np == 0 {

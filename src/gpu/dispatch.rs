@@ -41,7 +41,8 @@ pub(super) struct Params {
     /// The run a per-run dispatch covers (the maze stage: one dispatch per run, its parameter
     /// block bound as a uniform).
     pub(super) run0: u32,
-    pub(super) pad3: u32,
+    /// A custom model's `step_offset`: step t draws its resampling noise at t - step_off.
+    pub(super) step_off: u32,
 }
 
 /// Uniform slots are 256 bytes apart (the largest offset alignment wgpu allows an adapter).

@@ -18,6 +18,7 @@ pub mod context;
 mod dispatch;
 pub mod header;
 pub mod maze;
+mod maze_tape;
 pub mod nfgen;
 pub mod plan;
 pub mod preprocess;

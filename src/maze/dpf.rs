@@ -15,7 +15,7 @@
 use super::model::{MazeNet, MazeNorm};
 use super::sim::MazeDataset;
 use crate::filter::Backend;
-use crate::model::SharedStage;
+use crate::backend::SharedBackend;
 use crate::real::Real;
 use serde::{Deserialize, Serialize};
 
@@ -142,7 +142,7 @@ pub struct BlockOut {
 /// (`filter_model::{take,give}_pooled`).
 #[derive(Default)]
 pub struct Workspace {
-    pub gpu: Option<SharedStage>,
+    pub gpu: Option<SharedBackend>,
     /// The adapter asked for when `gpu` was made (`DpfConfig::adapter`).
     pub adapter: Option<String>,
 }
@@ -175,7 +175,7 @@ impl WorkspacePool {
                     adapter: cfg.adapter.clone(),
                     ..Default::default()
                 };
-                ws.gpu = Some(crate::backend::device_stage(&opts)?);
+                ws.gpu = Some(crate::backend::gpu_shared(&opts)?);
                 ws.adapter = cfg.adapter.clone();
             }
             f(ws)
@@ -199,7 +199,7 @@ pub fn run_block<F: Real>(
     w: &LossWeights,
     grad: Option<&mut [F]>,
     keep: bool,
-    stage: Option<SharedStage>,
+    stage: Option<SharedBackend>,
 ) -> Result<BlockOut, String> {
     let (bk, t_len, n) = (blk.trajs.len(), blk.data.t_len, cfg.particles);
     if n == 0 {
@@ -258,7 +258,7 @@ pub fn run_blocks<F: Real>(
     cfg: &DpfConfig,
     blks: &[Block],
     ws: &[LossWeights],
-    stage: Option<SharedStage>,
+    stage: Option<SharedBackend>,
 ) -> Result<Vec<Result<(LossParts, Vec<F>), String>>, String> {
     let nr = blks.len();
     if nr == 0 || ps.len() != nr || ws.len() != nr {
@@ -290,7 +290,7 @@ pub fn run_blocks<F: Real>(
         ));
     }
     let dbs: Vec<DriverBlock> = (0..nr)
-        .map(|r| DriverBlock::new(net, ps[r], norm, cfg, &blks[r], &ws[r], stage.clone()))
+        .map(|r| DriverBlock::new(net, ps[r], norm, cfg, &blks[r], &ws[r]))
         .collect();
     let specs: Vec<_> = (0..nr).map(|r| dbs[r].spec(&blks[r], &ws[r])).collect();
     let runs = crate::filter::Runs {
@@ -309,7 +309,7 @@ pub fn run_blocks<F: Real>(
             })
             .collect(),
     };
-    let res = with_backend::<F, _>(blks[0].traj0, |be| {
+    let res = with_backend::<F, _>(blks[0].traj0, stage.as_ref(), |be| {
         crate::filter::loss_and_grad_runs(be, &runs, &specs)
     })?
     .map_err(|e| e.to_string())?;
@@ -327,15 +327,23 @@ pub fn run_blocks<F: Real>(
 /// A CPU backend in the scalar F, kept between blocks (`filter_model::{take,give}_pooled`).
 struct PooledBackend<F>(Box<dyn Backend + Send>, std::marker::PhantomData<F>);
 
-/// Runs `f` with a CPU backend for a block whose trajectories start at `traj0` in the random
-/// streams: backends are kept between blocks, so their tapes are not allocated and faulted in
-/// again at every gradient step. The backend has a run axis (for `run_blocks`), which the
-/// one-problem drivers of `run_block` do not use.
+/// Runs `f` with the GPU path's backend `gpu` when given, else a CPU backend, for a block
+/// whose trajectories start at `traj0` in the random streams. CPU backends are kept between
+/// blocks, so their tapes are not allocated and faulted in again at every gradient step; they
+/// have a run axis (for `run_blocks`), which the one-problem drivers of `run_block` do not use.
 fn with_backend<F: Real, R>(
     traj0: usize,
+    gpu: Option<&SharedBackend>,
     f: impl FnOnce(&mut dyn Backend) -> R,
 ) -> Result<R, String> {
     use super::filter_model::{give_pooled, take_pooled};
+    if let Some(g) = gpu {
+        let mut be = g
+            .lock()
+            .map_err(|_| "the GPU path's backend was poisoned by a panic".to_string())?;
+        be.set_traj_base(traj0).map_err(|e| e.to_string())?;
+        return Ok(f(be.as_mut()));
+    }
     let mut be = take_pooled::<PooledBackend<F>>().unwrap_or_else(|| {
         let opts = crate::backend::BackendOptions::default();
         PooledBackend(
@@ -369,7 +377,6 @@ impl DriverBlock {
         cfg: &DpfConfig,
         blk: &Block,
         w: &LossWeights,
-        device: Option<SharedStage>,
     ) -> DriverBlock {
         use super::filter_model::{MazeFilter, OBS_LEN};
         let data = blk.data;
@@ -406,7 +413,7 @@ impl DriverBlock {
             start: blk
                 .init_std
                 .map(|sd| (sd, blk.trajs.iter().map(|&tr| data.state(tr, 0)).collect())),
-            device: device.as_ref().map(std::sync::Arc::downgrade),
+            device: None,
         }
         .into_model();
         let pi = std::f64::consts::PI;
@@ -524,16 +531,16 @@ fn forward_driver_clouds<F: Real>(
     cfg: &DpfConfig,
     blk: &Block,
     keep: bool,
-    stage: Option<SharedStage>,
+    stage: Option<SharedBackend>,
 ) -> Result<DriverForward, String> {
     let (bk, t_len) = (blk.trajs.len(), blk.data.t_len);
     let eval = Block {
         dropout_seed: None,
         ..*blk
     };
-    let db = DriverBlock::new(net, p, norm, cfg, &eval, &LossWeights::default(), stage);
+    let db = DriverBlock::new(net, p, norm, cfg, &eval, &LossWeights::default());
     let steps: Vec<usize> = (0..t_len).collect();
-    let (out, clouds) = with_backend::<F, _>(blk.traj0, |be| {
+    let (out, clouds) = with_backend::<F, _>(blk.traj0, stage.as_ref(), |be| {
         crate::filter::forward_with_clouds(be, &db.problem(bk, t_len), &steps)
     })?
     .map_err(|e| e.to_string())?;
@@ -559,13 +566,13 @@ fn loss_grad_driver_keep<F: Real>(
     blk: &Block,
     w: &LossWeights,
     keep: bool,
-    stage: Option<SharedStage>,
+    stage: Option<SharedBackend>,
 ) -> Result<DriverGrad<F>, String> {
     let (bk, t_len) = (blk.trajs.len(), blk.data.t_len);
-    let db = DriverBlock::new(net, p, norm, cfg, blk, w, stage);
+    let db = DriverBlock::new(net, p, norm, cfg, blk, w);
     let spec = db.spec(blk, w);
     let n = cfg.particles;
-    let (r, clouds) = with_backend::<F, _>(blk.traj0, |be| {
+    let (r, clouds) = with_backend::<F, _>(blk.traj0, stage.as_ref(), |be| {
         let r = crate::filter::loss_and_grad(be, &db.problem(bk, t_len), &spec);
         // the whole tape is still there (no checkpointing): the pass's own clouds
         let clouds = r.is_ok().then(|| {

@@ -20,7 +20,7 @@
 use super::geometry::{wrap_angle, Maze};
 use super::model::{CosHead, DecCache, MazeNet, MazeNorm, ObsCache, StateCache, ENC, FEAT, IMG};
 use super::sim::{motion_model, MOTION_NOISE_STD};
-use crate::model::device::{DeviceStage, MazeLayout, MazeStep, PosNorm};
+use crate::model::device::{DeviceInputs, DeviceStage, MazeLayout, MazeStep, PosNorm};
 use crate::model::{CustomModel, CustomRef, CustomStage, Layout};
 use crate::real::Real;
 use crate::rng::{Rng, STREAM_PRIOR, STREAM_PROPOSAL};
@@ -175,6 +175,10 @@ struct Stage<F: Real> {
     cs: Vec<F>,
     dec: DecCache<F>,
     ae: f64,
+    /// On the GPU path's tape: dL/dlog r and dL/do between `finish_device` and
+    /// `finish_device_end`.
+    gl_dev: Vec<F>,
+    ge_dev: Vec<F>,
     /// The pass's first trajectory in the problem, its trajectories, steps and particles, and
     /// whether a backward pass follows (without: one step's rows, reused).
     b0: usize,
@@ -262,6 +266,8 @@ impl<F: Real> Stage<F> {
             cs: b.cs,
             dec: b.dec,
             ae: 0.0,
+            gl_dev: vec![],
+            ge_dev: vec![],
             b0: 0,
             taped: true,
             b: 0,
@@ -394,7 +400,9 @@ impl<F: Real> Stage<F> {
         self.m.net.encode_obs(p, o);
         // a forward-only pass keeps one step's rows
         let rows = if taped { t_len * b * n } else { b * n };
-        if self.m.device.is_some() {
+        if pass.on_device {
+            // the device keeps the particles and the state encoder's work
+        } else if self.m.device.is_some() {
             self.xs.clear();
             self.xs.resize(rows * 3, F::zero());
         } else {
@@ -617,6 +625,8 @@ struct RunsStage<F: Real> {
     t_len: usize,
     /// The state encoder's slice (for the gradient's scatter), with a device stage.
     se: Option<SeSlice>,
+    /// The same on the GPU path's tape (`device_inputs`).
+    dev_se: Option<SeSlice>,
 }
 
 impl<F: Real> RunsStage<F> {
@@ -628,6 +638,7 @@ impl<F: Real> RunsStage<F> {
             n: 0,
             t_len: 0,
             se: None,
+            dev_se: None,
         }
     }
 
@@ -689,7 +700,7 @@ impl<F: Real> RunsStage<F> {
 
     /// The device stage's backward over every step of every run from dL/dlog r `gls[r]`:
     /// dL/do into `ges[r]`, the state encoder's gradient into run r's part of `gp`.
-    fn finish_device(
+    fn finish_on_stage(
         &self,
         gls: &[Vec<F>],
         ges: &mut [Vec<F>],
@@ -766,8 +777,9 @@ impl<F: Real> CustomStage<F> for RunsStage<F> {
             let d = st.setup(pr, &obs[r * per_obs..(r + 1) * per_obs], one);
             d.map_err(|e| if nr > 1 { format!("run {r}: {e}") } else { e })?;
         }
+        self.se = None;
         // the runs share the network and (`of_runs`) the device stage, or have none
-        if self.runs[0].m.device.is_some() {
+        if self.runs[0].m.device.is_some() && !pass.on_device {
             let se = SeSlice::of(&self.runs[0].m.net)?;
             let p32: Vec<Vec<f32>> = p.chunks(self.np).map(to32).collect();
             let sps = p32
@@ -862,7 +874,7 @@ impl<F: Real> CustomStage<F> for RunsStage<F> {
             ges.push(ge);
         }
         if self.se.is_some() {
-            self.finish_device(&gls, &mut ges, gp)?;
+            self.finish_on_stage(&gls, &mut ges, gp)?;
         } else {
             for (r, st) in self.runs.iter_mut().enumerate() {
                 st.finish_host(&gls[r], &mut ges[r], &mut gp[r * np..(r + 1) * np]);
@@ -877,6 +889,121 @@ impl<F: Real> CustomStage<F> for RunsStage<F> {
 
     fn model_losses(&self) -> Vec<Vec<f64>> {
         self.runs.iter().map(Stage::model_losses).collect()
+    }
+
+    fn device_inputs(&mut self) -> Result<DeviceInputs, String> {
+        let se = SeSlice::of(&self.runs[0].m.net)?;
+        let slices = self
+            .runs
+            .iter()
+            .map(|st| se.params(&st.p).map(to32))
+            .collect::<Result<Vec<_>, String>>()?;
+        let rb = self.runs.len() * self.br;
+        let (mut act, mut oenc) = (
+            Vec::with_capacity(self.t_len * rb * 3),
+            Vec::with_capacity(self.t_len * rb * ENC),
+        );
+        for s in 0..self.t_len {
+            for st in &self.runs {
+                act.extend(st.act_at(s));
+                oenc.extend(st.oenc_at(s));
+            }
+        }
+        self.se = None;
+        self.dev_se = Some(se);
+        Ok(DeviceInputs {
+            layout: se.layout,
+            slices,
+            norms: self.runs.iter().map(|st| pos_norm(&st.m.norm)).collect(),
+            loglik_scale: self.runs.iter().map(|st| st.m.loglik_scale as f32).collect(),
+            act,
+            oenc,
+        })
+    }
+
+    fn host_bwd_at(&self, t: usize) -> bool {
+        // the mixture NLL's terms on a step with a label in some run's block
+        self.runs.iter().any(|st| {
+            st.m.nll.as_ref().is_some_and(|nl| {
+                (0..st.b).any(|b| nl.labels[(st.b0 + b) * st.t_len + t - 1].is_some())
+            })
+        })
+    }
+
+    fn set_logr(&mut self, logr: &[F]) -> Result<(), String> {
+        let (bn, rb) = (self.br * self.n, self.runs.len() * self.br * self.n);
+        if logr.len() != self.t_len * rb {
+            return Err(format!(
+                "maze log r holds {} values, expected {} x {rb}",
+                logr.len(),
+                self.t_len
+            ));
+        }
+        for (r, st) in self.runs.iter_mut().enumerate() {
+            for s in 0..st.t_len {
+                let src = &logr[s * rb + r * bn..s * rb + (r + 1) * bn];
+                st.logr[s * bn..(s + 1) * bn].copy_from_slice(src);
+            }
+        }
+        Ok(())
+    }
+
+    fn finish_device(&mut self, du: &[F], gp: &mut [F]) -> Result<Vec<F>, String> {
+        let (bn, np, nr) = (self.br * self.n, self.np, self.runs.len());
+        let rb = nr * bn;
+        if du.len() != self.t_len * rb {
+            return Err(format!(
+                "maze dL/dlog r holds {} values, expected {} x {rb}",
+                du.len(),
+                self.t_len
+            ));
+        }
+        let mut gl = vec![F::zero(); du.len()];
+        for (r, st) in self.runs.iter_mut().enumerate() {
+            for s in 0..st.t_len {
+                let src = &du[s * rb + r * bn..s * rb + (r + 1) * bn];
+                st.du[s * bn..(s + 1) * bn].copy_from_slice(src);
+            }
+            let (g, e) = st.finish_begin(&mut gp[r * np..(r + 1) * np]);
+            for s in 0..st.t_len {
+                gl[s * rb + r * bn..s * rb + (r + 1) * bn].copy_from_slice(&g[s * bn..(s + 1) * bn]);
+            }
+            (st.gl_dev, st.ge_dev) = (g, e);
+        }
+        Ok(gl)
+    }
+
+    fn finish_device_end(
+        &mut self,
+        slices: &[Vec<f32>],
+        go: &[f32],
+        gp: &mut [F],
+    ) -> Result<(), String> {
+        let (np, nr, br) = (self.np, self.runs.len(), self.br);
+        let se = self.dev_se.ok_or("finish_device_end without device_inputs")?;
+        if slices.len() != nr || go.len() != self.t_len * nr * br * ENC {
+            return Err(format!(
+                "the device's backward returned {} gradients and {} values of dL/do for {nr} \
+                 runs of {br} trajectories of {} steps",
+                slices.len(),
+                go.len(),
+                self.t_len
+            ));
+        }
+        for (r, st) in self.runs.iter_mut().enumerate() {
+            let mut ge = std::mem::take(&mut st.ge_dev);
+            for s in 0..st.t_len {
+                let o = (s * nr + r) * br * ENC;
+                st.add_go(s, &go[o..o + br * ENC], &mut ge);
+            }
+            let gp = &mut gp[r * np..(r + 1) * np];
+            for (a, &v) in gp.iter_mut().zip(&se.scatter(&slices[r])) {
+                *a += F::c(v);
+            }
+            let gl = std::mem::take(&mut st.gl_dev);
+            st.finish_end(gl, ge, gp);
+        }
+        Ok(())
     }
 }
 

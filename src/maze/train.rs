@@ -482,7 +482,7 @@ pub fn train_runs(
     val: &MazeDataset,
     runs: &[MazeRunSpec],
     on_epoch: &mut dyn FnMut(usize, &MazeCurvePoint),
-    stage: Option<crate::model::SharedStage>,
+    stage: Option<crate::backend::SharedBackend>,
 ) -> Vec<Result<MazeTrainResult, String>> {
     let Some(c0) = runs.first().map(|r| &r.cfg) else {
         return vec![];

@@ -62,6 +62,9 @@ pub struct Pass {
     pub n: usize,
     /// Whether a backward pass follows; without one a stage may keep one step's work only.
     pub taped: bool,
+    /// The GPU path runs the pass's proposal, weights and their backward on the device with
+    /// the tape (`CustomStage::device_inputs`): the stage keeps only its host work.
+    pub on_device: bool,
 }
 
 /// One pass of a custom model over B trajectories of T steps with N particles each (B = R x
@@ -116,6 +119,42 @@ pub trait CustomStage<F: Real>: Send {
     /// particle-mixture NLL and its auto-encoder loss); empty when none.
     fn model_losses(&self) -> Vec<Vec<f64>> {
         vec![]
+    }
+
+    // The GPU path (a pass set up with `Pass::on_device`): the device holds the tape and runs
+    // the proposal, the weights and their backward from what `device_inputs` returns; the
+    // stage keeps its host work (the observation encodings, per-particle backward terms, the
+    // PL, the parameters' host part of the gradient).
+    /// What the device needs for the pass just set up, or an error for a model without a
+    /// device form.
+    fn device_inputs(&mut self) -> Result<super::device::DeviceInputs, String> {
+        Err("this model has no stages on the GPU path".into())
+    }
+    /// Whether step t's `propose_weigh_bwd` adds terms (the GPU path then reads the step's
+    /// particles, log W and dL/dlog r back for it and writes dL/dlog r again).
+    fn host_bwd_at(&self, _t: usize) -> bool {
+        true
+    }
+    /// The device's log r (scaled, as the proposal weighs) of every step [T][B][N], before
+    /// `loss_pl` on the GPU path.
+    fn set_logr(&mut self, _logr: &[F]) -> Result<(), String> {
+        Err("this model has no stages on the GPU path".into())
+    }
+    /// The backward's host part on the GPU path, from dL/dlog r of every step [T][B][N] as the
+    /// device's sweep left it: adds the host's part of the gradient to `grad` [R][P] and
+    /// returns dL/dlog r for the device's backward of the weights [T][B][N].
+    fn finish_device(&mut self, _du: &[F], _grad: &mut [F]) -> Result<Vec<F>, String> {
+        Err("this model has no stages on the GPU path".into())
+    }
+    /// The rest of the backward from the device's: each run's parameter-slice gradient and
+    /// dL/d(observation encoding) [T][B][enc], added into `grad` [R][P].
+    fn finish_device_end(
+        &mut self,
+        _slices: &[Vec<f32>],
+        _go: &[f32],
+        _grad: &mut [F],
+    ) -> Result<(), String> {
+        Err("this model has no stages on the GPU path".into())
     }
 }
 

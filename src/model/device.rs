@@ -74,6 +74,22 @@ pub struct PosNorm {
     pub scale: f32,
 }
 
+/// What a custom model's pass hands the GPU path (`CustomStage::device_inputs`) to run its
+/// proposal and weights on the device with the tape: the state encoder's layout, each run's
+/// parameter slice, normalisation and log-likelihood scale, and every step's odometry and
+/// observation encodings, step-major (trajectory rows [R x B], run-major).
+#[derive(Clone, Debug)]
+pub struct DeviceInputs {
+    pub layout: MazeLayout,
+    pub slices: Vec<Vec<f32>>,
+    pub norms: Vec<PosNorm>,
+    pub loglik_scale: Vec<f32>,
+    /// [T][R x B][3].
+    pub act: Vec<f32>,
+    /// [T][R x B][enc].
+    pub oenc: Vec<f32>,
+}
+
 /// Inputs of one step of the stage, runs one after the other (R = 1 for a one-run stage):
 /// trajectory rows are [R x B], run-major.
 pub struct MazeStep<'a> {

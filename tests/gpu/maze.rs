@@ -14,7 +14,6 @@ use sdpf::gpu::GpuOptions;
 use sdpf::maze::filter_model::{pos_norm, propose_particle, SeSlice};
 use sdpf::maze::model::{cosine_loglik, cosine_loglik_bwd, MazeNet, MazeNorm, StateCache};
 use sdpf::maze::model::{ENC, FEAT, IMG};
-use sdpf::model::device::shared;
 use sdpf::real::Real;
 use sdpf::rng::Rng;
 
@@ -25,6 +24,14 @@ const SEED: u64 = 77;
 fn maze_gpu(opts: GpuOptions) -> Option<MazeGpu> {
     gpu_common::per_thread_devices();
     gpu_common::or_skip(MazeGpu::new(&opts))
+}
+
+/// The GPU path's backend, shared as the maze's blocks take it (`maze::dpf::Workspace`).
+fn shared_gpu(opts: GpuOptions) -> Option<sdpf::backend::SharedBackend> {
+    gpu_common::per_thread_devices();
+    let b = gpu_common::or_skip(sdpf::gpu::GpuBackend::new(&opts))?;
+    let b: Box<dyn sdpf::filter::Backend + Send> = Box::new(b);
+    Some(std::sync::Arc::new(std::sync::Mutex::new(b)))
 }
 
 fn poisoned() -> GpuOptions {
@@ -504,7 +511,7 @@ fn every_loss() -> sdpf::maze::dpf::LossWeights {
 #[test]
 fn maze_whole_loss_gradient_matches_the_cpu_path() {
     use sdpf::maze::dpf::{run_block, Block, DpfConfig, Workspace};
-    let Some(gpu) = maze_gpu(poisoned()) else {
+    let Some(gpu) = shared_gpu(poisoned()) else {
         return;
     };
     let (data, nm, net, mask) = block_fixture();
@@ -539,7 +546,7 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
     };
     let (oc, gc) = run(&mut Workspace::default());
     let mut wsg = Workspace {
-        gpu: Some(shared(Box::new(gpu))),
+        gpu: Some(gpu),
         adapter: None,
     };
     let (og, gg) = run(&mut wsg);
@@ -807,12 +814,10 @@ fn maze_stage_runs_reject_bad_input() {
 #[test]
 fn maze_runs_side_by_side_match_blocks_alone() {
     use sdpf::maze::dpf::{run_block, run_blocks, Block, DpfConfig};
-    let Some(gpu) = maze_gpu(poisoned()) else {
+    let Some(alone_stage) = shared_gpu(poisoned()) else {
         return;
     };
-    let Some(gpu2) = maze_gpu(poisoned()) else {
-        return;
-    };
+    let together_stage = shared_gpu(poisoned()).unwrap();
     let (data, nm, net, mask) = block_fixture();
     let cfg = DpfConfig {
         particles: 50,
@@ -841,8 +846,6 @@ fn maze_runs_side_by_side_match_blocks_alone() {
         init_std: None,
     };
     let runs_of = |k: usize| if k == 0 { 3 } else { 2 };
-    let alone_stage = shared(Box::new(gpu));
-    let together_stage = shared(Box::new(gpu2));
     for k in 0..2 {
         let nr = runs_of(k);
         let blks: Vec<Block> = (0..nr).map(|r| blk(r, k)).collect();
