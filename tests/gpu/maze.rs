@@ -889,3 +889,4 @@ fn maze_runs_side_by_side_match_blocks_alone() {
         }
     }
 }
+

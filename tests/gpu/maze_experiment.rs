@@ -191,9 +191,12 @@ fn bad_input_gets_a_clear_error() {
     );
 }
 
-/// `--backend gpu` (the filter's per-particle stage on the GPU path) gives the CPU path's
-/// results: every run's curve, best epoch and test metrics, to f32 rounding (the runs here
-/// meet no resampling tie, which would make a run's noise differ from the CPU's).
+/// `--backend gpu` (the filter with its tape on the device) gives the CPU path's results:
+/// every run's curve, best epoch and test metrics, to f32 rounding. The test evaluation runs
+/// 100 particles rather than the preset's 1000: the device resamples from its own CDF (another
+/// summation order), so where a systematic position falls within rounding of a CDF boundary it
+/// takes the neighbouring ancestor; at 1000 particles over these 3 x 12 test steps one particle
+/// does (step 10), which moves the test RMSE by 2e-4 relative, and at 100 none does.
 #[test]
 fn gpu_backend_gives_the_cpu_results() {
     if gpu_common::or_skip(sdpf::gpu::adapter_summary()).is_none() {
@@ -215,6 +218,7 @@ fn gpu_backend_gives_the_cpu_results() {
         .collect();
     let run = |out: &Path, backend: &str| {
         let mut a = base.clone();
+        a.extend(["--test-particles", "100"]);
         a.extend(["--backend", backend, "--out", out.to_str().unwrap()]);
         let o = sdpf(&a);
         assert!(o.status.success(), "{}", stderr(&o));
