@@ -503,86 +503,102 @@ fn every_loss() -> sdpf::maze::dpf::LossWeights {
     }
 }
 
-/// A whole block's losses and gradient (supervised, ELBO, PL and AE terms, soft resampling at
-/// every step, dropout) with the per-particle stage on the GPU against the CPU path, both in
-/// f32 on the same noise. Resampling on the CPU path from log-weights that differ by rounding
-/// may pick another ancestor at a floating-point tie; at these sizes none does, which the
-/// identical particle clouds check.
+/// A whole block's losses and gradient on the GPU path (the filter's tape, resampling,
+/// normalisation, the proposal, the weights and their backward on the device; the images'
+/// encoder, the auto-encoder and the mixture NLL's terms on the host) against the CPU path,
+/// both in f32 on the same noise. Two cases: every loss term (supervised MSE, ELBO, PL,
+/// auto-encoder) with soft resampling at every step and dropout; and the mixture NLL on the
+/// labelled steps (the host's per-particle terms of the backward), ELBO and PL with the
+/// log-likelihood scaled by 3, starts around the true first poses and resampling by ESS.
+/// Resampling on the device from log-weights that differ by rounding may pick another
+/// ancestor at a floating-point tie; at these sizes none does, which the particle clouds check.
 #[test]
 fn maze_whole_loss_gradient_matches_the_cpu_path() {
-    use sdpf::maze::dpf::{run_block, Block, DpfConfig, Workspace};
+    use sdpf::maze::dpf::{run_block, Block, DpfConfig, LossWeights, Workspace};
     let Some(gpu) = shared_gpu(poisoned()) else {
         return;
     };
     let (data, nm, net, mask) = block_fixture();
     let p: Vec<f32> = params(&net, 8).iter().map(|&v| v as f32).collect();
-    let blk = Block {
-        data: &data,
-        trajs: &[0, 2, 3],
-        mask: Some(&mask),
-        b_all: 4,
-        n_lab_all: 14,
-        seed: 5,
-        traj0: 1,
-        dropout_seed: Some(11),
-        init_std: None,
+    let nll = LossWeights {
+        sup: 1.0,
+        elbo: 0.5,
+        pl: 0.3,
+        ae: 0.0,
+        nll_std: Some([20.0, 0.5]),
     };
-    let cfg = DpfConfig {
-        particles: 100,
-        kappa: 1.0,
-        alpha: 0.5,
-        pl_block: 3,
-        dropout: 0.2,
-        gpu: false,
-        adapter: None,
-        loglik_scale: 1.0,
-    };
-    let w = every_loss();
-    let run = |ws: &mut Workspace| {
-        let mut g = vec![0f32; p.len()];
-        let st = ws.gpu.clone();
-        let out = run_block(&net, &p, &nm, &cfg, &blk, &w, Some(&mut g), true, st).unwrap();
-        (out, g)
-    };
-    let (oc, gc) = run(&mut Workspace::default());
-    let mut wsg = Workspace {
-        gpu: Some(gpu),
-        adapter: None,
-    };
-    let (og, gg) = run(&mut wsg);
-    // the same ancestors: particles agree to rounding at every step
-    let mut xerr = 0f64;
-    for (a, b) in og.particles.iter().zip(&oc.particles) {
-        let fa: Vec<f32> = a.iter().flatten().copied().collect();
-        let fb: Vec<f32> = b.iter().flatten().copied().collect();
-        xerr = xerr.max(pose_err(&fa, &fb));
-    }
-    eprintln!("particles: max err {xerr:.2e}");
-    assert!(xerr <= TOL, "particle clouds differ: {xerr:.3e}");
-    let parts = [
-        ("sup", og.loss.sup, oc.loss.sup),
-        ("elbo", og.loss.elbo, oc.loss.elbo),
-        ("pl", og.loss.pl, oc.loss.pl),
-        ("ae", og.loss.ae, oc.loss.ae),
-        ("total", og.loss.total, oc.loss.total),
+    let cases = [
+        ("every loss", every_loss(), 1.0, 1.0, None),
+        ("mixture NLL", nll, 0.5, 3.0, Some([30.0, 30.0, 0.3])),
     ];
-    for (name, a, b) in parts {
-        let err = (a - b).abs() / b.abs().max(1.0);
-        eprintln!("loss {name}: gpu {a:.7e} cpu {b:.7e} rel err {err:.2e}");
-        assert!(err <= TOL, "loss {name}: {a} vs {b}");
+    for (case, w, kappa, scale, init_std) in cases {
+        let blk = Block {
+            data: &data,
+            trajs: &[0, 2, 3],
+            mask: Some(&mask),
+            b_all: 4,
+            n_lab_all: 14,
+            seed: 5,
+            traj0: 1,
+            dropout_seed: Some(11),
+            init_std,
+        };
+        let cfg = DpfConfig {
+            particles: 100,
+            kappa,
+            alpha: 0.5,
+            pl_block: 3,
+            dropout: 0.2,
+            gpu: false,
+            adapter: None,
+            loglik_scale: scale,
+        };
+        let run = |ws: &mut Workspace| {
+            let mut g = vec![0f32; p.len()];
+            let st = ws.gpu.clone();
+            let out = run_block(&net, &p, &nm, &cfg, &blk, &w, Some(&mut g), true, st).unwrap();
+            (out, g)
+        };
+        let (oc, gc) = run(&mut Workspace::default());
+        let mut wsg = Workspace {
+            gpu: Some(gpu.clone()),
+            adapter: None,
+        };
+        let (og, gg) = run(&mut wsg);
+        eprintln!("{case}:");
+        // the same ancestors: particles agree to rounding at every step
+        let mut xerr = 0f64;
+        for (a, b) in og.particles.iter().zip(&oc.particles) {
+            let fa: Vec<f32> = a.iter().flatten().copied().collect();
+            let fb: Vec<f32> = b.iter().flatten().copied().collect();
+            xerr = xerr.max(pose_err(&fa, &fb));
+        }
+        eprintln!("particles: max err {xerr:.2e}");
+        assert!(xerr <= TOL, "{case}: particle clouds differ: {xerr:.3e}");
+        let parts = [
+            ("sup", og.loss.sup, oc.loss.sup),
+            ("elbo", og.loss.elbo, oc.loss.elbo),
+            ("pl", og.loss.pl, oc.loss.pl),
+            ("ae", og.loss.ae, oc.loss.ae),
+            ("total", og.loss.total, oc.loss.total),
+        ];
+        for (name, a, b) in parts {
+            let err = (a - b).abs() / b.abs().max(1.0);
+            eprintln!("loss {name}: gpu {a:.7e} cpu {b:.7e} rel err {err:.2e}");
+            assert!(err <= TOL, "{case}: loss {name}: {a} vs {b}");
+        }
+        assert!(oc.loss.sup != 0.0 && oc.loss.pl != 0.0, "{case}: {:?}", oc.loss);
+        let g64 = |v: &[f32]| -> Vec<f64> { v.iter().map(|&x| x as f64).collect() };
+        let err = rel_norm(&g64(&gg), &g64(&gc));
+        eprintln!("whole gradient: rel err {err:.2e}");
+        assert!(err <= TOL, "{case}: whole gradient rel err {err:.3e}");
+        for e in &net.layout.entries {
+            let r = e.offset..e.offset + e.len();
+            let err = rel_norm(&g64(&gg[r.clone()]), &g64(&gc[r]));
+            eprintln!("{:>14}: rel err {err:.2e}", e.name);
+            assert!(err <= TOL, "{case}: {}: rel err {err:.3e}", e.name);
+        }
     }
-    let g64 = |v: &[f32]| -> Vec<f64> { v.iter().map(|&x| x as f64).collect() };
-    let err = rel_norm(&g64(&gg), &g64(&gc));
-    eprintln!("whole gradient: rel err {err:.2e}");
-    assert!(err <= TOL, "whole gradient rel err {err:.3e}");
-    for e in &net.layout.entries {
-        let r = e.offset..e.offset + e.len();
-        let err = rel_norm(&g64(&gg[r.clone()]), &g64(&gc[r]));
-        eprintln!("{:>14}: rel err {err:.2e}", e.name);
-        assert!(err <= TOL, "{}: rel err {err:.3e}", e.name);
-    }
-    // the workspace keeps its GPU stage for the next call
-    assert!(wsg.gpu.is_some());
 }
 
 /// Everything one dispatch of the stage gives a run: x_t, log r, cosines, state encodings,
