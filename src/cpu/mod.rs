@@ -309,7 +309,7 @@ impl<F: Real> CpuBackend<F> {
 
     /// Offer a run axis (`Backend::setup_runs`) for custom models: R runs' trajectories in one
     /// pass, each run drawing its own filter seed's noise as alone, and one custom stage for
-    /// all of them (so what the runs share, a device stage, is called once per step). Runs of
+    /// all of them (`maze::dpf::run_blocks` on the CPU path). Runs of
     /// a built-in model are then an error: the batched drivers ask `has_run_axis` first.
     pub fn with_run_axis(mut self) -> Self {
         self.run_axis = true;

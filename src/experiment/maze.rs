@@ -5,6 +5,7 @@
 use super::model_file::{DataRecord, MazeModelFile, Provenance};
 use super::sweep::{self, SweepOptions, SweepOutcome};
 pub use super::types::MazeRunKey;
+use crate::backend::SharedBackend;
 use crate::backend::{BackendChoice, BackendOptions};
 use crate::maze::dpf::DpfConfig;
 use crate::maze::model::{MazeNet, MazeNorm};
@@ -13,7 +14,6 @@ use crate::maze::train::{
     MazeRecipe, MazeTrainConfig, EVAL_SEED,
 };
 use crate::maze::{simulate, Maze, MazeDataset, SimOptions};
-use crate::backend::SharedBackend;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -43,7 +43,7 @@ pub struct MazeConfig {
     pub kappa: f64,
     pub alpha: f64,
     pub pl_block: usize,
-    /// Where the filter's per-particle stage runs: `Cpu`, or `Gpu` (`DpfConfig::gpu`); kept as
+    /// Where the filter runs: `Cpu`, or `Gpu` (`DpfConfig::gpu`); kept as
     /// `gpu: true/false` in files.
     #[serde(default = "cpu", rename = "gpu", with = "crate::backend::gpu_flag")]
     pub backend: BackendChoice,
@@ -428,8 +428,8 @@ pub fn run_sweep(
 /// `run_sweep` training up to `batch_runs` consecutive unfinished runs side by side (all runs
 /// share the data, the maze and the shapes). On the GPU path the group trains in lock step
 /// (`maze::train::train_runs`): each training block is one pass of the driver's run axis over
-/// the runs still training, one call of the device stage per filter step for all of them, and
-/// validation and test use the pool's one-run stages. On the CPU path each run trains on its
+/// the runs still training, its kernels dispatched once per filter step for all of them, and
+/// validation and test use the pool's one-run backends. On the CPU path each run trains on its
 /// own thread. Every run's result is the one it gets alone: a run's arithmetic does not
 /// depend on what trains beside it.
 pub fn run_sweep_with(
@@ -519,8 +519,8 @@ struct MazeSweep<'a> {
     /// The filter of the test evaluation.
     dpf: DpfConfig,
     block: usize,
-    /// The per-particle stage trains several runs in one pass (the GPU path): a group of
-    /// runs side by side trains in lock step on one stage (`train_together`).
+    /// The path trains several runs in one pass (the GPU path): a group of runs side by side
+    /// trains in lock step on one backend (`train_together`).
     run_axis: bool,
     untrained: Vec<(u64, MazeMetrics)>,
 }
@@ -570,8 +570,8 @@ impl MazeSweep<'_> {
         self.test_run(key, &plan, res)
     }
 
-    /// Train runs in lock step through the driver's run axis, their per-particle stage on
-    /// `stage` (the GPU path's, called once per step for all of them), then test each.
+    /// Train runs in lock step through the driver's run axis on `stage` (the GPU path's
+    /// backend, its kernels dispatched once per step for all of them), then test each.
     fn train_together(
         &self,
         keys: &[MazeRunKey],

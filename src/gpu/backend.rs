@@ -812,7 +812,10 @@ impl Backend for GpuBackend {
             return self.custom_propose(t);
         }
         let st = self.st()?;
-        let k = st.k.propose.clone().expect("a built-in model's propose kernel");
+        let k =
+            st.k.propose
+                .clone()
+                .expect("a built-in model's propose kernel");
         let tp = &st.tape;
         let bufs = [
             tp.pbuf.clone(),

@@ -1,35 +1,34 @@
-//! The maze model's per-particle stage on the GPU path (`MazeGpu`): propose_weigh (the odometry
-//! motion model with the bootstrap proposal's noise, the state features, the state encoder and
-//! the cosine log-likelihood, shaders/maze_propose_weigh.wgsl) and its backward from dL/dlog r
-//! (the state encoder's parameter gradient and dL/do, shaders/maze_propose_weigh_bwd.wgsl).
+//! The maze model's kernels one step at a time (`MazeGpu`), for their stage-by-stage tests
+//! against the CPU twin and `sdpf bench`'s maze stage rows: propose_weigh (the odometry motion
+//! model with the bootstrap proposal's noise, the state features, the state encoder and the
+//! cosine log-likelihood, shaders/maze_propose_weigh.wgsl, the same arithmetic as the tape's
+//! maze_tape_propose.wgsl, with the cosines and state encodings written for the tests) and its
+//! backward from dL/dlog r (the state encoder's parameter gradient and dL/do,
+//! shaders/maze_propose_weigh_bwd.wgsl, the kernel the tape's pass runs, gpu::maze_tape). The
+//! filter's passes run on `GpuBackend` with the tape on the device (gpu::maze_tape).
 //!
-//! The stage knows the model only as plain data: a `MazeLayout` (the state encoder's layer
+//! The kernels know the model only as plain data: a `MazeLayout` (the state encoder's layer
 //! widths and the encodings' width), the state encoder's parameter slice and each run's
-//! `PosNorm`; it returns that slice's gradient. `MazeLayout::header` generates the kernels'
-//! widths and offsets as a WGSL header (the "model_header" include of lib/maze.wgsl), so the
-//! kernels are compiled for the layout `setup` is given. The caller (the maze model's CPU stage,
-//! through `model::DeviceStage`) checks its model's parameter layout against the description
-//! and scatters the gradient back.
+//! `PosNorm`. `MazeLayout::header` generates the kernels' widths and offsets as a WGSL header
+//! (the "model_header" include of lib/maze.wgsl), so the kernels are compiled for the layout
+//! `setup` is given.
 //!
-//! The observation encoder and decoder stay on the CPU (per-image work): the caller uploads
-//! each step's observation encodings [B][enc] and reads back dL/do for the encoder's backward.
-//! The CPU twin is the maze code itself (src/maze/dpf.rs `propose_particle`, model.rs
+//! The caller uploads each step's observation encodings [B][enc] and reads back dL/do. The CPU
+//! twin is the maze code itself (src/maze/filter_model.rs `propose_particle`, model.rs
 //! `MazeNorm::features`, `MazeNet::encode_states`, `cosine_loglik` and their backwards);
 //! tests/gpu/maze.rs compares them stage by stage. The draws are the CPU path's: Philox
 //! stream 2 at (step, trajectory + traj0, particle), the first three normals of block 0.
 //!
 //! Run axis (`setup_runs`): R runs of one shape in shared buffers, trajectories run-major
-//! (trajectory b is run b / B's), as `GpuBackend::setup_runs` lays out Experiment 1: the
-//! parameter buffer holds R blocks (each run's state encoder and normalisation, `sp_stride`
-//! bytes apart), the run table [R][4] each run's Philox key and first trajectory, so a run
-//! draws the noise it draws alone; its backward chunks are partitioned as alone and
-//! `reduce_grads` sums each run's in the same order, so each run's outputs and gradient are bit
-//! for bit what it gets alone. Each stage is one dispatch per run, recorded together, with the
-//! run's block bound as a uniform (P.run0 says which run): llvmpipe reads a uniform at constant
-//! offsets once for all lanes, and two 44 KB blocks do not fit one uniform binding, while the
-//! same reads from storage indexed by run made the backward's compile 4x longer (278 s against
-//! 69 s on Mesa 25.0.7, `sdpf bench --compile`). One text per stage for any run count.
-//! The maze model's run-axis pass (`maze::dpf::run_blocks`) calls it for runs side by side.
+//! (trajectory b is run b / B's): the parameter buffer holds R blocks (each run's state
+//! encoder and normalisation, `sp_stride` bytes apart), the run table [R][4] each run's Philox
+//! key and first trajectory, so a run draws the noise it draws alone; its backward chunks are
+//! partitioned as alone and `reduce_grads` sums each run's in the same order, so each run's
+//! outputs and gradient are bit for bit what it gets alone. Each stage is one dispatch per
+//! run, recorded together, with the run's block bound as a uniform (P.run0 says which run):
+//! llvmpipe reads a uniform at constant offsets once for all lanes, and two 44 KB blocks do not
+//! fit one uniform binding, while the same reads from storage indexed by run made the
+//! backward's compile 4x longer (278 s against 69 s on Mesa 25.0.7, `sdpf bench --compile`).
 //!
 //! Dispatches go through a `GpuBackend` without a model (its uniform ring, encoder and
 //! read-backs); the gradient slices are reduced by reduce_grads_blocks and reduce_grads.
@@ -41,7 +40,20 @@ use super::{GpuError, GpuOptions};
 use crate::real::Real;
 use std::sync::Arc;
 
-pub use crate::model::device::{MazeLayout, MazeStep, PosNorm, LAYERS};
+pub use crate::model::device::{MazeLayout, PosNorm, LAYERS};
+
+/// Inputs of one step of the stage, runs one after the other (R = 1 for a one-run stage):
+/// trajectory rows are [R x B], run-major.
+pub struct MazeStep<'a> {
+    /// x_{t-1} [R x B][N][3] (t >= 1), or x_0 itself (t = 0).
+    pub x_prev: &'a [f32],
+    /// Ancestors [R x B][N] (t >= 1; ignored at t = 0), indices within the trajectory.
+    pub anc: &'a [u32],
+    /// The step's odometry [R x B][3].
+    pub act: &'a [f32],
+    /// The step's observation encodings [R x B][enc].
+    pub oenc: &'a [f32],
+}
 
 impl MazeLayout {
     /// The kernels' constants (the "model_header" include of lib/maze.wgsl), in vec4s unless
@@ -128,50 +140,6 @@ pub struct MazeGpu {
     reduce_blocks: Arc<Kernel>,
     reduce: Arc<Kernel>,
     bufs: Option<Bufs>,
-}
-
-/// The stage of R runs side by side, as the maze model's CPU stage calls it.
-impl crate::model::DeviceStage for MazeGpu {
-    fn begin(
-        &mut self,
-        lay: &MazeLayout,
-        ses: &[&[f32]],
-        norms: &[PosNorm],
-        b: usize,
-        n: usize,
-    ) -> Result<(), String> {
-        self.setup_runs(lay, ses.len(), b, n)
-            .map_err(|e| e.to_string())?;
-        self.set_params_runs(ses, norms).map_err(|e| e.to_string())
-    }
-    fn forward(
-        &mut self,
-        t: usize,
-        seeds: &[u64],
-        traj0: usize,
-        step: &MazeStep,
-    ) -> Result<(Vec<f32>, Vec<f32>), String> {
-        let traj0s = vec![traj0; seeds.len()];
-        self.propose_weigh_runs(t, seeds, &traj0s, step, false)
-            .map_err(|e| e.to_string())?;
-        self.read_x_logr().map_err(|e| e.to_string())
-    }
-    fn begin_backward(&mut self) -> Result<(), String> {
-        MazeGpu::begin_backward(self).map_err(|e| e.to_string())
-    }
-    fn backward_step(
-        &mut self,
-        x: &[f32],
-        oenc: &[f32],
-        glogr: &[f32],
-    ) -> Result<Vec<f32>, String> {
-        self.load_step(x, oenc).map_err(|e| e.to_string())?;
-        self.propose_weigh_bwd(glogr).map_err(|e| e.to_string())?;
-        self.read_go().map_err(|e| e.to_string())
-    }
-    fn grads(&mut self) -> Result<Vec<Vec<f32>>, String> {
-        self.read_grads_runs().map_err(|e| e.to_string())
-    }
 }
 
 impl std::fmt::Debug for MazeGpu {

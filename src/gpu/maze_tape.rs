@@ -200,7 +200,11 @@ impl GpuBackend {
         let mut v: Vec<f32> = Vec::with_capacity(nr * stride);
         for r in 0..nr {
             v.resize(r * stride, 0.0);
-            want(&format!("run {r}'s parameter slice"), di.slices[r].len(), nse)?;
+            want(
+                &format!("run {r}'s parameter slice"),
+                di.slices[r].len(),
+                nse,
+            )?;
             let nm = di.norms[r];
             if nm.scale <= 0.0 {
                 return Err(input(format!(
@@ -374,13 +378,7 @@ impl GpuBackend {
                 run0: r as u32,
                 ..p
             };
-            self.dispatch_bound(
-                &m.kprop,
-                "maze_tape_propose",
-                p,
-                &bound,
-                groups(m.br * m.n),
-            )?;
+            self.dispatch_bound(&m.kprop, "maze_tape_propose", p, &bound, groups(m.br * m.n))?;
         }
         Ok(())
     }
@@ -426,9 +424,11 @@ impl GpuBackend {
             .propose_weigh_bwd(t, x, l, &mut g)
             .map_err(|e| backend(format!("step {t}: {e}")))?;
         self.write_raw(&du, bytemuck::cast_slice(&g))?;
-        self.ctx
-            .queue
-            .write_buffer(&m.du_all, 4 * ((t - 1) * bn) as u64, bytemuck::cast_slice(&g));
+        self.ctx.queue.write_buffer(
+            &m.du_all,
+            4 * ((t - 1) * bn) as u64,
+            bytemuck::cast_slice(&g),
+        );
         Ok(())
     }
 

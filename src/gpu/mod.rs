@@ -10,8 +10,10 @@
 //! `dispatch` (a dispatch's parameters and the profiler), `record` (recording and submitting
 //! dispatches), `context` (adapter, device, kernel compilation), `nfgen` (the
 //! NF-DPF's generated flows), `preprocess` and `shaders` (the WGSL sources), `tuning` (the
-//! environment's variables). `maze` holds the
-//! maze model's per-particle stage (`maze::MazeGpu`), which runs beside the `Backend` stages.
+//! environment's variables). `maze_tape` runs a custom model's pass (the maze DPF) on the
+//! tape with its own kernels beside the generic stages; `maze` holds those kernels' layout
+//! header and `maze::MazeGpu`, the maze kernels one step at a time for their stage-by-stage
+//! tests and `sdpf bench`'s maze stage rows.
 mod alloc;
 pub mod backend;
 pub mod context;

@@ -4,18 +4,17 @@
 //! exact gradient.
 //!
 //! A block is a problem of the filter driver (`filter::loss_and_grad`,
-//! `filter::forward_with_clouds` on the CPU backend) whose model is `filter_model::MazeFilter`.
-//! Bootstrap proposal: particles move by the fixed motion model, so they do not depend on the
-//! parameters; the gradient flows through the log-weights only. On the GPU path the model's
-//! per-particle stage (motion, state encoder, cosine likelihood and their backward) runs on a
-//! `model::DeviceStage` the driver builds (`backend::device_stage`; `run_blocks` passes R runs'
-//! blocks through it at once, the driver's run axis), the tape, resampling, normalisation and
-//! losses on the CPU. `propose_particle` and the model's
-//! per-stage functions are the GPU stage's CPU twin.
+//! `filter::forward_with_clouds`) whose model is `filter_model::MazeFilter`, on the CPU
+//! backend or, on the GPU path, on a `GpuBackend` (`Workspace::gpu`) that keeps the tape,
+//! resampling, normalisation, the proposal and the weights on the device (`gpu::maze_tape`);
+//! `run_blocks` passes R runs' blocks through the driver's run axis at once. Bootstrap
+//! proposal: particles move by the fixed motion model, so they do not depend on the
+//! parameters; the gradient flows through the log-weights only. `propose_particle` and the
+//! model's per-stage functions are the GPU kernels' CPU twin.
 use super::model::{MazeNet, MazeNorm};
 use super::sim::MazeDataset;
-use crate::filter::Backend;
 use crate::backend::SharedBackend;
+use crate::filter::Backend;
 use crate::real::Real;
 use serde::{Deserialize, Serialize};
 
@@ -32,8 +31,8 @@ pub struct DpfConfig {
     pub pl_block: usize,
     /// Dropout rate on the observation encoder's flattened features while training.
     pub dropout: f64,
-    /// Run the per-particle stage on the GPU path (`gpu::maze`, through `Workspace::gpu`):
-    /// where the filter runs, not part of a model, so not saved with one.
+    /// Run the filter on the GPU path (a `GpuBackend` in `Workspace::gpu`): where the filter
+    /// runs, not part of a model, so not saved with one.
     #[serde(skip)]
     pub gpu: bool,
     /// The GPU path's adapter: the first whose name contains this (`None`: the default one).
@@ -137,8 +136,8 @@ pub struct BlockOut {
     pub ess: Vec<f64>,
 }
 
-/// What a block keeps between calls: the per-particle stage on the GPU path when set (the CPU
-/// runs the rest of the filter around it). The CPU path's buffers and backends are pooled
+/// What a block keeps between calls: the GPU path's backend when set (its tape and kernels
+/// kept for the next block of the shape). The CPU path's buffers and backends are pooled
 /// (`filter_model::{take,give}_pooled`).
 #[derive(Default)]
 pub struct Workspace {
@@ -147,7 +146,7 @@ pub struct Workspace {
     pub adapter: Option<String>,
 }
 
-/// Workspaces kept between calls (one per concurrent block), so a GPU stage is made once.
+/// Workspaces kept between calls (one per concurrent block), so a GPU backend is made once.
 #[derive(Default)]
 pub struct WorkspacePool(std::sync::Mutex<Vec<Workspace>>);
 
@@ -160,8 +159,8 @@ impl WorkspacePool {
         r
     }
 
-    /// Runs `f` with a workspace whose GPU stage is there when `cfg.gpu` asks for it (made on
-    /// the default adapter the first time) and gone otherwise.
+    /// Runs `f` with a workspace whose GPU backend is there when `cfg.gpu` asks for it (made
+    /// on the adapter `cfg.adapter` names the first time) and gone otherwise.
     pub fn with_cfg<R>(
         &self,
         cfg: &DpfConfig,
@@ -185,10 +184,9 @@ impl WorkspacePool {
 
 /// Runs the filter over a block and returns its losses; when `grad` is given, adds the
 /// gradient of the weighted loss to it. `keep` keeps the particle clouds (for pictures). With
-/// `stage` (a workspace's), the per-particle stage (motion, state encoder, cosine
-/// likelihood and their backward) runs on the GPU in f32 and everything else on the CPU,
-/// around it: through the filter driver (`filter::loss_and_grad`,
-/// `filter::forward_with_clouds`) on the CPU backend, the model `filter_model::MazeFilter`.
+/// `stage` (a workspace's GPU backend) the filter runs on the GPU path in f32, otherwise on a
+/// pooled CPU backend in F: through the filter driver (`filter::loss_and_grad`,
+/// `filter::forward_with_clouds`), the model `filter_model::MazeFilter`.
 #[allow(clippy::too_many_arguments)]
 pub fn run_block<F: Real>(
     net: &MazeNet,
@@ -247,9 +245,9 @@ pub fn run_block<F: Real>(
 /// Gradient passes of R runs' blocks side by side: one block per run, every block of one shape
 /// (trajectories, steps, first trajectory in the batch) with the run's parameters `ps[r]`,
 /// block `blks[r]` and weights `ws[r]`, in one pass of the driver's run axis
-/// (`filter::loss_and_grad_runs`), so that the device stage the runs share (`stage`) is called
-/// once per step for all of them. Each run's losses and gradient are those of `run_block`
-/// alone; a run whose filter fails numerically gets its own error.
+/// (`filter::loss_and_grad_runs`) on `stage` (the GPU path's backend, its kernels dispatched
+/// once per step for all runs) or a CPU backend. Each run's losses and gradient are those of
+/// `run_block` alone; a run whose filter fails numerically gets its own error.
 #[allow(clippy::type_complexity)]
 pub fn run_blocks<F: Real>(
     net: &MazeNet,
@@ -413,7 +411,6 @@ impl DriverBlock {
             start: blk
                 .init_std
                 .map(|sd| (sd, blk.trajs.iter().map(|&tr| data.state(tr, 0)).collect())),
-            device: None,
         }
         .into_model();
         let pi = std::f64::consts::PI;
@@ -933,7 +930,7 @@ mod tests {
         let run = |opts: &BackendOptions, blk: &Block, w: &LossWeights| {
             let mut be = cpu_inline::<f64>(opts);
             be.set_traj_base(blk.traj0).unwrap();
-            let db = DriverBlock::new(&net, &p, &norm, &cfg, blk, w, None);
+            let db = DriverBlock::new(&net, &p, &norm, &cfg, blk, w);
             let pr = db.problem(blk.trajs.len(), data.t_len);
             let (lv, g, out) =
                 crate::filter::loss_and_grad(be.as_mut(), &pr, &db.spec(blk, w)).unwrap();

@@ -8,10 +8,12 @@
 //! so the f64 path sees the same numbers) and the odometry (3 values); the stage's setup
 //! encodes every image of the pass (the observation-encoding hook).
 //!
-//! The GPU path: with a device stage (`device`, a `model::DeviceStage` the driver built), the
-//! proposal, the state encoder, the cosine likelihood and their backward run there in f32; the
-//! observation encoder, the auto-encoder and everything of the filter around the stage stay
-//! here.
+//! The GPU path (`gpu::maze_tape`, a pass set up `on_device`): the tape, resampling,
+//! normalisation, the proposal, the state encoder, the cosine likelihood and their backward run
+//! on the device in f32 from what `device_inputs` hands it (each run's state-encoder slice and
+//! normalisation, every step's odometry and observation encodings); the observation encoder,
+//! the auto-encoder, the mixture NLL's per-particle terms, the PL and the gradient's host part
+//! stay here.
 //!
 //! Step numbering: the maze weighs its first image at the start particles. As the driver's
 //! step 1 that is the identity proposal (with kappa < 1 nothing resamples uniform weights), and
@@ -20,17 +22,12 @@
 use super::geometry::{wrap_angle, Maze};
 use super::model::{CosHead, DecCache, MazeNet, MazeNorm, ObsCache, StateCache, ENC, FEAT, IMG};
 use super::sim::{motion_model, MOTION_NOISE_STD};
-use crate::model::device::{DeviceInputs, DeviceStage, MazeLayout, MazeStep, PosNorm};
+use crate::model::device::{DeviceInputs, MazeLayout, PosNorm};
 use crate::model::{CustomModel, CustomRef, CustomStage, Layout};
 use crate::real::Real;
 use crate::rng::{Rng, STREAM_PRIOR, STREAM_PROPOSAL};
 use rand::{Rng as _, SeedableRng};
-use std::sync::{Arc, Mutex, Weak};
-
-/// A device stage as the model holds it: the caller of the pass keeps it alive, so a backend
-/// that keeps the model after the pass does not keep the stage (a group's member leaves when
-/// its run drops it).
-pub type DeviceRef = Weak<Mutex<Box<dyn DeviceStage>>>;
+use std::sync::Arc;
 
 /// Values per observation: the image, then the odometry.
 pub const OBS_LEN: usize = IMG + 3;
@@ -60,8 +57,6 @@ pub struct MazeFilter {
     /// deviations (x, y, heading), for training on subsequences; `None`: uniform over the free
     /// space (global localisation).
     pub start: Option<([f32; 3], Vec<[f32; 3]>)>,
-    /// The per-particle stage on the GPU path (`None`: on the CPU).
-    pub device: Option<DeviceRef>,
 }
 
 /// The mixture NLL's settings and the block's labels.
@@ -128,7 +123,7 @@ impl CustomModel for MazeFilter {
     }
 }
 
-/// The runs' maze models, which must share one device stage (or have none).
+/// The runs' maze models.
 fn of_runs(runs: &[CustomRef]) -> Result<Vec<Arc<MazeFilter>>, String> {
     let ms = runs
         .iter()
@@ -138,12 +133,6 @@ fn of_runs(runs: &[CustomRef]) -> Result<Vec<Arc<MazeFilter>>, String> {
                 .ok_or_else(|| format!("run {r}: {} is not a maze DPF", c.0.name()))
         })
         .collect::<Result<Vec<_>, String>>()?;
-    let dev = |m: &MazeFilter| m.device.as_ref().map(Weak::as_ptr);
-    if let Some(r) = ms.iter().position(|m| dev(m) != dev(&ms[0])) {
-        return Err(format!(
-            "run {r} of the maze DPF's runs has another device stage than run 0"
-        ));
-    }
     Ok(ms)
 }
 
@@ -152,9 +141,6 @@ fn of_runs(runs: &[CustomRef]) -> Result<Vec<Arc<MazeFilter>>, String> {
 struct Stage<F: Real> {
     /// The model whose pass this is (its network, settings and labels).
     m: Arc<MazeFilter>,
-    /// With a device stage: the particles of every step, rows (step, trajectory, particle),
-    /// for its backward.
-    xs: Vec<F>,
     /// The NLL's value per (trajectory, step) of the last backward pass.
     nll_val: Vec<f64>,
     p: Vec<F>,
@@ -251,7 +237,6 @@ impl<F: Real> Stage<F> {
         let b = take_pooled::<Bufs<F>>().unwrap_or_default();
         Stage {
             m,
-            xs: vec![],
             nll_val: vec![],
             p: vec![],
             obs: b.obs,
@@ -307,22 +292,6 @@ impl<F: Real> Stage<F> {
         (0..self.b).flat_map(move |b| self.act[b * self.t_len + s])
     }
 
-    /// Takes the device stage's x_t and log r of step s (this run's rows).
-    fn device_outputs(&mut self, s: usize, xg: &[f32], lg: &[f32], x: &mut [F], logr: &mut [F]) {
-        let bn = self.b * self.n;
-        x.iter_mut().zip(xg).for_each(|(a, &v)| *a = F::f(v));
-        logr.iter_mut().zip(lg).for_each(|(a, &v)| *a = F::f(v));
-        let r0 = self.row0(s);
-        for r in 0..bn {
-            let h = x[r * 3 + 2];
-            (self.cs[(r0 + r) * 2], self.cs[(r0 + r) * 2 + 1]) = (h.cos(), h.sin());
-        }
-        if self.taped {
-            self.xs[r0 * 3..(r0 + bn) * 3].copy_from_slice(x);
-        }
-        self.scale_and_keep(r0, logr);
-    }
-
     /// log r times the log-likelihood scale, kept at rows r0.. for the PL.
     fn scale_and_keep(&mut self, r0: usize, logr: &mut [F]) {
         if self.m.loglik_scale != 1.0 {
@@ -332,14 +301,7 @@ impl<F: Real> Stage<F> {
         self.logr[r0..r0 + logr.len()].copy_from_slice(logr);
     }
 
-    /// The device stage's inputs of the backward of step s: x_s, the encodings and dL/dlog r.
-    fn backward_inputs(&self, gl: &[F], s: usize) -> [Vec<f32>; 3] {
-        let bn = self.b * self.n;
-        let x = to32(&self.xs[s * bn * 3..(s + 1) * bn * 3]);
-        [x, self.oenc_at(s), to32(&gl[s * bn..(s + 1) * bn])]
-    }
-
-    /// Adds step s's dL/do [B][ENC] from the device stage into `ge` [B][T][ENC].
+    /// Adds step s's dL/do [B][ENC] from the device's backward into `ge` [B][T][ENC].
     fn add_go(&self, s: usize, go: &[f32], ge: &mut [F]) {
         for bi in 0..self.b {
             let k = bi * self.t_len + s;
@@ -351,9 +313,9 @@ impl<F: Real> Stage<F> {
     }
 }
 
-/// One run's pass; the device stage, shared by the runs, is called by `RunsStage`.
+/// One run's pass; `RunsStage` holds the runs' passes.
 impl<F: Real> Stage<F> {
-    /// The pass's setup but the device stage's (`RunsStage::setup` begins that).
+    /// The pass's setup.
     fn setup(&mut self, p: &[F], obs: &[f32], pass: crate::model::Pass) -> Result<(), String> {
         let crate::model::Pass {
             b0,
@@ -400,12 +362,8 @@ impl<F: Real> Stage<F> {
         self.m.net.encode_obs(p, o);
         // a forward-only pass keeps one step's rows
         let rows = if taped { t_len * b * n } else { b * n };
-        if pass.on_device {
-            // the device keeps the particles and the state encoder's work
-        } else if self.m.device.is_some() {
-            self.xs.clear();
-            self.xs.resize(rows * 3, F::zero());
-        } else {
+        if !pass.on_device {
+            // (on the device the particles and the state encoder's work stay there)
             self.st.reserve_fused(rows);
             self.m.net.cos_prepare(p, &o.e, b * t_len, &mut self.head);
             self.groups.clear();
@@ -613,9 +571,9 @@ impl<F: Real> Stage<F> {
     }
 }
 
-/// The pass of R runs side by side (R = 1 alone), trajectories run-major: each run's host work
-/// is its own `Stage`'s, and the device stage the runs share (when they have one) is called
-/// once per step for all of them, each run's rows as it would be alone.
+/// The pass of R runs side by side (R = 1 alone), trajectories run-major: each run's work is
+/// its own `Stage`'s, each run's rows as it would be alone; on the GPU path the device runs
+/// all runs' proposals and weights together from `device_inputs`.
 struct RunsStage<F: Real> {
     runs: Vec<Stage<F>>,
     /// Parameters per run, trajectories per run, particles, steps.
@@ -623,9 +581,7 @@ struct RunsStage<F: Real> {
     br: usize,
     n: usize,
     t_len: usize,
-    /// The state encoder's slice (for the gradient's scatter), with a device stage.
-    se: Option<SeSlice>,
-    /// The same on the GPU path's tape (`device_inputs`).
+    /// On the GPU path: the state encoder's slice (for the gradient's scatter).
     dev_se: Option<SeSlice>,
 }
 
@@ -637,110 +593,14 @@ impl<F: Real> RunsStage<F> {
             br: 0,
             n: 0,
             t_len: 0,
-            se: None,
             dev_se: None,
         }
-    }
-
-    /// `f` on the runs' device stage, locked for the call.
-    fn on_device<R>(
-        &self,
-        f: impl FnOnce(&mut dyn DeviceStage) -> Result<R, String>,
-    ) -> Result<R, String> {
-        let d = self.runs[0].m.device.as_ref();
-        let d = d.expect("a pass with a device stage");
-        let d = d
-            .upgrade()
-            .ok_or("the maze DPF's GPU stage was dropped before its pass ended")?;
-        let mut g = d
-            .lock()
-            .map_err(|_| "the maze DPF's GPU stage was poisoned by a panic".to_string())?;
-        f(g.as_mut())
     }
 
     /// Rows of run r in a [R x B_r][N][w] buffer.
     fn rows(&self, r: usize, w: usize) -> std::ops::Range<usize> {
         let k = self.br * self.n * w;
         r * k..(r + 1) * k
-    }
-
-    /// Step s's proposal and weights of every run on the device stage.
-    fn propose_weigh_device(
-        &mut self,
-        rngs: &[Rng],
-        s: usize,
-        x_prev: &[F],
-        anc: &[u32],
-        x: &mut [F],
-        logr: &mut [F],
-    ) -> Result<(), String> {
-        let x_prev = to32(x_prev);
-        let act: Vec<f32> = self.runs.iter().flat_map(|st| st.act_at(s)).collect();
-        let oenc: Vec<f32> = self.runs.iter().flat_map(|st| st.oenc_at(s)).collect();
-        let step = MazeStep {
-            x_prev: &x_prev,
-            anc,
-            act: &act,
-            oenc: &oenc,
-        };
-        // each run's filter key and the trajectory offset, as the CPU proposal draws them
-        let seeds: Vec<u64> = rngs
-            .iter()
-            .map(|g| g.key[0] as u64 | (g.key[1] as u64) << 32)
-            .collect();
-        let traj0 = rngs[0].traj0 as usize;
-        let (xg, lg) = self.on_device(|d| d.forward(s, &seeds, traj0, &step))?;
-        for r in 0..self.runs.len() {
-            let (r3, r1) = (self.rows(r, 3), self.rows(r, 1));
-            let (xr, lr) = (&mut x[r3.clone()], &mut logr[r1.clone()]);
-            self.runs[r].device_outputs(s, &xg[r3], &lg[r1], xr, lr);
-        }
-        Ok(())
-    }
-
-    /// The device stage's backward over every step of every run from dL/dlog r `gls[r]`:
-    /// dL/do into `ges[r]`, the state encoder's gradient into run r's part of `gp`.
-    fn finish_on_stage(
-        &self,
-        gls: &[Vec<F>],
-        ges: &mut [Vec<F>],
-        gp: &mut [F],
-    ) -> Result<(), String> {
-        let se = self.se.expect("setup found the state encoder's slice");
-        let ins: Vec<Vec<[Vec<f32>; 3]>> = (0..self.t_len)
-            .map(|s| {
-                let st = self.runs.iter().zip(gls);
-                st.map(|(st, gl)| st.backward_inputs(gl, s)).collect()
-            })
-            .collect();
-        let cat = |v: &[[Vec<f32>; 3]], k: usize| -> Vec<f32> {
-            v.iter().flat_map(|a| a[k].iter().copied()).collect()
-        };
-        let ge_len = self.br * ENC;
-        let g = self.on_device(|d| {
-            d.begin_backward()?;
-            for (s, step) in ins.iter().enumerate() {
-                let go = d.backward_step(&cat(step, 0), &cat(step, 1), &cat(step, 2))?;
-                for (r, ge) in ges.iter_mut().enumerate() {
-                    self.runs[r].add_go(s, &go[r * ge_len..(r + 1) * ge_len], ge);
-                }
-            }
-            d.grads()
-        })?;
-        if g.len() != self.runs.len() {
-            return Err(format!(
-                "the device stage returned {} gradients for {} runs",
-                g.len(),
-                self.runs.len()
-            ));
-        }
-        for (r, gr) in g.iter().enumerate() {
-            let gp = &mut gp[r * self.np..(r + 1) * self.np];
-            for (a, &v) in gp.iter_mut().zip(&se.scatter(gr)) {
-                *a += F::c(v);
-            }
-        }
-        Ok(())
     }
 }
 
@@ -777,19 +637,7 @@ impl<F: Real> CustomStage<F> for RunsStage<F> {
             let d = st.setup(pr, &obs[r * per_obs..(r + 1) * per_obs], one);
             d.map_err(|e| if nr > 1 { format!("run {r}: {e}") } else { e })?;
         }
-        self.se = None;
-        // the runs share the network and (`of_runs`) the device stage, or have none
-        if self.runs[0].m.device.is_some() && !pass.on_device {
-            let se = SeSlice::of(&self.runs[0].m.net)?;
-            let p32: Vec<Vec<f32>> = p.chunks(self.np).map(to32).collect();
-            let sps = p32
-                .iter()
-                .map(|p| se.params(p))
-                .collect::<Result<Vec<&[f32]>, String>>()?;
-            let norms: Vec<PosNorm> = self.runs.iter().map(|st| pos_norm(&st.m.norm)).collect();
-            self.on_device(|d| d.begin(&se.layout, &sps, &norms, br, pass.n))?;
-            self.se = Some(se);
-        }
+        self.dev_se = None;
         Ok(())
     }
 
@@ -807,9 +655,6 @@ impl<F: Real> CustomStage<F> for RunsStage<F> {
         x: &mut [F],
         logr: &mut [F],
     ) -> Result<(), String> {
-        if self.se.is_some() {
-            return self.propose_weigh_device(rngs, t - 1, x_prev, anc, x, logr);
-        }
         for r in 0..self.runs.len() {
             let (r3, r1) = (self.rows(r, 3), self.rows(r, 1));
             let (xr, lr) = (&mut x[r3.clone()], &mut logr[r1.clone()]);
@@ -873,12 +718,8 @@ impl<F: Real> CustomStage<F> for RunsStage<F> {
             gls.push(gl);
             ges.push(ge);
         }
-        if self.se.is_some() {
-            self.finish_on_stage(&gls, &mut ges, gp)?;
-        } else {
-            for (r, st) in self.runs.iter_mut().enumerate() {
-                st.finish_host(&gls[r], &mut ges[r], &mut gp[r * np..(r + 1) * np]);
-            }
+        for (r, st) in self.runs.iter_mut().enumerate() {
+            st.finish_host(&gls[r], &mut ges[r], &mut gp[r * np..(r + 1) * np]);
         }
         let it = self.runs.iter_mut().zip(gls.into_iter().zip(ges));
         for (r, (st, (gl, ge))) in it.enumerate() {
@@ -909,13 +750,16 @@ impl<F: Real> CustomStage<F> for RunsStage<F> {
                 oenc.extend(st.oenc_at(s));
             }
         }
-        self.se = None;
         self.dev_se = Some(se);
         Ok(DeviceInputs {
             layout: se.layout,
             slices,
             norms: self.runs.iter().map(|st| pos_norm(&st.m.norm)).collect(),
-            loglik_scale: self.runs.iter().map(|st| st.m.loglik_scale as f32).collect(),
+            loglik_scale: self
+                .runs
+                .iter()
+                .map(|st| st.m.loglik_scale as f32)
+                .collect(),
             act,
             oenc,
         })
@@ -966,7 +810,8 @@ impl<F: Real> CustomStage<F> for RunsStage<F> {
             }
             let (g, e) = st.finish_begin(&mut gp[r * np..(r + 1) * np]);
             for s in 0..st.t_len {
-                gl[s * rb + r * bn..s * rb + (r + 1) * bn].copy_from_slice(&g[s * bn..(s + 1) * bn]);
+                gl[s * rb + r * bn..s * rb + (r + 1) * bn]
+                    .copy_from_slice(&g[s * bn..(s + 1) * bn]);
             }
             (st.gl_dev, st.ge_dev) = (g, e);
         }
@@ -980,7 +825,9 @@ impl<F: Real> CustomStage<F> for RunsStage<F> {
         gp: &mut [F],
     ) -> Result<(), String> {
         let (np, nr, br) = (self.np, self.runs.len(), self.br);
-        let se = self.dev_se.ok_or("finish_device_end without device_inputs")?;
+        let se = self
+            .dev_se
+            .ok_or("finish_device_end without device_inputs")?;
         if slices.len() != nr || go.len() != self.t_len * nr * br * ENC {
             return Err(format!(
                 "the device's backward returned {} gradients and {} values of dL/do for {nr} \

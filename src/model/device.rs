@@ -1,14 +1,7 @@
-//! A custom model's per-particle stage on a device (the GPU path's `gpu::maze::MazeGpu`), as
-//! the model's CPU stage calls it: the bootstrap proposal with the odometry motion model, the
-//! state features, a dense state encoder and the cosine log-likelihood against each step's
-//! observation encodings, and their backward from dL/dlog r.
-//!
-//! The stage knows the model only as plain data: a `MazeLayout` (the state encoder's layer
-//! widths and the encodings' width), the state encoder's parameter slice and a `PosNorm`; it
-//! returns that slice's gradient. The model gets a stage from the driver
-//! (`backend::device_stage`), so it names no kernel; runs side by side (a run-axis pass of the
-//! CPU backend, `filter::loss_and_grad_runs`) call it once per step for all of them.
-use std::sync::{Arc, Mutex};
+//! A custom model's stages on the GPU path as plain data (`gpu::maze_tape`): the maze DPF's
+//! state encoder (`MazeLayout`: its layer widths and the encodings' width), each run's feature
+//! normalisation (`PosNorm`), and what a pass hands the device (`DeviceInputs`). The kernels
+//! know the model only through these, so `gpu` names no application.
 
 /// Layers of the state encoder the kernels are written for.
 pub const LAYERS: usize = 4;
@@ -88,59 +81,4 @@ pub struct DeviceInputs {
     pub act: Vec<f32>,
     /// [T][R x B][enc].
     pub oenc: Vec<f32>,
-}
-
-/// Inputs of one step of the stage, runs one after the other (R = 1 for a one-run stage):
-/// trajectory rows are [R x B], run-major.
-pub struct MazeStep<'a> {
-    /// x_{t-1} [R x B][N][3] (t >= 1), or x_0 itself (t = 0).
-    pub x_prev: &'a [f32],
-    /// Ancestors [R x B][N] (t >= 1; ignored at t = 0), indices within the trajectory.
-    pub anc: &'a [u32],
-    /// The step's odometry [R x B][3].
-    pub act: &'a [f32],
-    /// The step's observation encodings [R x B][enc].
-    pub oenc: &'a [f32],
-}
-
-/// The stage of R runs side by side (R = 1 alone) as their filter pass calls it: the block
-/// begins, each step's forward, then the backward step by step and each run's accumulated
-/// gradient. Rows are [R x B], run-major; each run's numbers are those it gets alone.
-pub trait DeviceStage: Send {
-    /// Shape R x B x N (R = `ses.len()`), the state encoder's layout, and each run's parameter
-    /// slice and normalisation, for the block that starts.
-    fn begin(
-        &mut self,
-        lay: &MazeLayout,
-        ses: &[&[f32]],
-        norms: &[PosNorm],
-        b: usize,
-        n: usize,
-    ) -> Result<(), String>;
-    /// Step t's proposal (t >= 1: the motion model from the ancestors, with the noise of run
-    /// r's filter seed `seeds[r]` at trajectory `traj0 + b`) and weights: x_t [R x B][N][3],
-    /// log r [R x B][N].
-    fn forward(
-        &mut self,
-        t: usize,
-        seeds: &[u64],
-        traj0: usize,
-        step: &MazeStep,
-    ) -> Result<(Vec<f32>, Vec<f32>), String>;
-    /// Clears the parameter gradients.
-    fn begin_backward(&mut self) -> Result<(), String>;
-    /// One step's backward from x_t, its observation encodings and dL/dlog r: dL/do
-    /// [R x B][enc].
-    fn backward_step(&mut self, x: &[f32], oenc: &[f32], glogr: &[f32])
-        -> Result<Vec<f32>, String>;
-    /// Each run's state encoder slice gradient since `begin_backward`.
-    fn grads(&mut self) -> Result<Vec<Vec<f32>>, String>;
-}
-
-/// A stage shared by the passes that use it in turn (a model's stage per pass holds a handle).
-pub type SharedStage = Arc<Mutex<Box<dyn DeviceStage>>>;
-
-/// `s` as a shared stage.
-pub fn shared(s: Box<dyn DeviceStage>) -> SharedStage {
-    Arc::new(Mutex::new(s))
 }

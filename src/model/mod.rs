@@ -11,7 +11,6 @@ pub mod realnvp;
 
 use crate::real::Real;
 pub use custom::{CustomModel, CustomRef, CustomStage, Pass};
-pub use device::{DeviceStage, SharedStage};
 pub use known_linear::{KnownLinear, Proposal};
 pub use nf_dpf::{NfDpf, NfDpfSpec, NfScratch};
 pub use params::Layout;

@@ -587,7 +587,11 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
             eprintln!("loss {name}: gpu {a:.7e} cpu {b:.7e} rel err {err:.2e}");
             assert!(err <= TOL, "{case}: loss {name}: {a} vs {b}");
         }
-        assert!(oc.loss.sup != 0.0 && oc.loss.pl != 0.0, "{case}: {:?}", oc.loss);
+        assert!(
+            oc.loss.sup != 0.0 && oc.loss.pl != 0.0,
+            "{case}: {:?}",
+            oc.loss
+        );
         let g64 = |v: &[f32]| -> Vec<f64> { v.iter().map(|&x| x as f64).collect() };
         let err = rel_norm(&g64(&gg), &g64(&gc));
         eprintln!("whole gradient: rel err {err:.2e}");
@@ -905,4 +909,3 @@ fn maze_runs_side_by_side_match_blocks_alone() {
         }
     }
 }
-
