@@ -3,15 +3,19 @@
 // is the maze's step s = t - 1 (it weighs its first image at the start particles, so step 1
 // keeps the ancestor). At s >= 1 the particle moves from its ancestor by the odometry motion
 // model and the bootstrap proposal's noise (Philox stream 2 at (s, trajectory, particle), as
-// maze_propose_weigh.wgsl and the CPU path draw it). Then the state features, the state
+// the CPU path draws it). Then the state features, the state
 // encoder and the scaled cosine log-likelihood against the trajectory's observation encoding
 // of step s: writes x_t, u = log W~ + log r into log W_t (normalise turns it into log W), log r
-// of every step where P.want = 1 (the PL reads it back), and normalise's partial of the
-// particle, (u, 1, features) with the features of the estimate (x, y, cos, sin), D = 4.
+// of every step where bit 0 of P.want is set (the PL reads it back), and normalise's partial
+// of the particle, (u, 1, features) with the features of the estimate (x, y, cos, sin), D = 4.
+// Where bit 1 of P.want is set it also writes the cosines and the state encodings (the
+// stage-by-stage tests, gpu/maze.rs MazeGpu, which binds one step's rows: P.b = 0 there, so
+// the per-step buffers are indexed by trajectory alone).
 //
 // Run axis: one dispatch per run, P.run0, with that run's parameters bound as `sp`
 // (lib/maze.wgsl; its normalisation's fourth value is the log-likelihood scale); its key is
-// runs[4 run0], runs[4 run0 + 1] (GpuBackend's run table), its trajectories numbered as alone.
+// runs[4 run0], runs[4 run0 + 1] and its first trajectory runs[4 run0 + 3] on top of P.traj0
+// (GpuBackend's run table holds 0 there), its trajectories numbered as alone.
 #include "lib/philox.wgsl"
 #include "lib/maze.wgsl"
 
@@ -30,6 +34,9 @@
 // [T][B][N] scaled log r
 @group(0) @binding(10) var<storage, read_write> logr: array<f32>;
 @group(0) @binding(11) var<storage, read_write> runs: array<u32>;
+// [B][N] the cosines and [B][N][ENC] the state encodings (bit 1 of P.want)
+@group(0) @binding(12) var<storage, read_write> cosv: array<f32>;
+@group(0) @binding(13) var<storage, read_write> senc: array<vec4<f32>>;
 
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
@@ -48,7 +55,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         RNG_KEY = vec2<u32>(runs[4u * r], runs[4u * r + 1u]);
         let ab = (s * P.b + b) * 3u;
         let a = vec3<f32>(act[ab], act[ab + 1u], act[ab + 2u]);
-        let z = rng_normal4(STREAM_PROPOSAL, 0u, s, b - r * P.br, i).xyz;
+        let z = rng_normal4(STREAM_PROPOSAL, 0u, s, b - r * P.br + runs[4u * r + 3u], i).xyz;
         xo = mz_move(xo, a, z);
     }
     x[gi * 3u] = xo.x;
@@ -70,8 +77,14 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
 #end
     let c = os / (sqrt(oo + MZ_NORM_EPS) * sqrt(ss + MZ_NORM_EPS));
     let lr = sp[MZ_NORM].w * -log(MZ_LIK_EPS + 1.0 - c);
-    if P.want == 1u {
+    if (P.want & 1u) != 0u {
         logr[s * P.b * P.n + gi] = lr;
+    }
+    if (P.want & 2u) != 0u {
+        cosv[gi] = c;
+#unroll q MZ_ENC4
+        senc[gi * MZ_ENC4 + {q}u] = h.s[{q}];
+#end
     }
     let u = lwt[gi] + lr;
     lw[gi] = u;

@@ -97,7 +97,7 @@ pub struct GpuBackend {
     pub(super) opts: GpuOptions,
     pub(super) st: Option<State>,
     /// A custom model's stage and device buffers (gpu::maze_tape).
-    pub(super) custom: Option<super::maze_tape::CustomPass>,
+    pub(super) custom: Option<super::custom::CustomPass>,
     pub(super) enc: Option<wgpu::CommandEncoder>,
     pub(super) ring: Vec<u8>,
     pub(super) slots_used: usize,

@@ -1,11 +1,11 @@
 //! The maze model's kernels one step at a time (`MazeGpu`), for their stage-by-stage tests
 //! against the CPU twin and `sdpf bench`'s maze stage rows: propose_weigh (the odometry motion
 //! model with the bootstrap proposal's noise, the state features, the state encoder and the
-//! cosine log-likelihood, shaders/maze_propose_weigh.wgsl, the same arithmetic as the tape's
-//! maze_tape_propose.wgsl, with the cosines and state encodings written for the tests) and its
-//! backward from dL/dlog r (the state encoder's parameter gradient and dL/do,
-//! shaders/maze_propose_weigh_bwd.wgsl, the kernel the tape's pass runs, gpu::maze_tape). The
-//! filter's passes run on `GpuBackend` with the tape on the device (gpu::maze_tape).
+//! cosine log-likelihood, shaders/maze_tape_propose.wgsl on one step's buffers, with the
+//! cosines and state encodings written for the tests) and its backward from dL/dlog r (the
+//! state encoder's parameter gradient and dL/do, shaders/maze_propose_weigh_bwd.wgsl). They are
+//! the kernels the filter's passes run on `GpuBackend` with the tape on the device
+//! (gpu::maze_tape).
 //!
 //! The kernels know the model only as plain data: a `MazeLayout` (the state encoder's layer
 //! widths and the encodings' width), the state encoder's parameter slice and each run's
@@ -79,7 +79,7 @@ impl MazeLayout {
 
 /// The bindings of run r's dispatch: its parameter block of `nsp` floats (binding 1), then the
 /// other buffers whole.
-fn run_bindings(
+pub(super) fn run_bindings(
     bufs: &[wgpu::Buffer],
     r: usize,
     stride: u64,
@@ -115,6 +115,10 @@ struct Bufs {
     act: wgpu::Buffer,
     x: wgpu::Buffer,
     logr: wgpu::Buffer,
+    /// The tape kernel's log W (u), its log W~ (zeros) and normalise's partials.
+    lw: wgpu::Buffer,
+    lwt: wgpu::Buffer,
+    npart: wgpu::Buffer,
     cos: wgpu::Buffer,
     senc: wgpu::Buffer,
     glogr: wgpu::Buffer,
@@ -248,7 +252,7 @@ impl MazeGpu {
             )));
         }
         if self.fwd.is_none() {
-            self.fwd = Some(ctx.kernel("maze_propose_weigh", &lay.header(), "", 10)?);
+            self.fwd = Some(ctx.kernel("maze_tape_propose", &lay.header(), "", 13)?);
         }
         let lim = ctx
             .limits
@@ -289,6 +293,9 @@ impl MazeGpu {
             act: ctx.storage("maze act", f(rb * 3))?,
             x: ctx.storage("maze x", f(bn * 3))?,
             logr: ctx.storage("maze logr", f(bn))?,
+            lw: ctx.storage("maze log W", f(bn))?,
+            lwt: ctx.storage("maze log W~", f(bn))?,
+            npart: ctx.storage("maze normalise partials", f(bn * 6))?,
             cos: ctx.storage("maze cos", f(bn))?,
             senc: ctx.storage("maze senc", f(bn * enc))?,
             glogr: ctx.storage("maze glogr", f(bn))?,
@@ -311,6 +318,7 @@ impl MazeGpu {
             self.be.fill_buffers(&list)?;
         }
         self.be.write_raw(&s.lcheck, &[0u8; 4])?;
+        self.be.clear(&s.lwt, 0, None);
         self.bufs = Some(s);
         Ok(())
     }
@@ -350,7 +358,8 @@ impl MazeGpu {
             need_len(&format!("run {r}'s parameter slice"), se.len(), nse)?;
             let v0 = v.len();
             v.extend(se.iter().map(|x| x.to64() as f32));
-            v.extend([norm.mean[0], norm.mean[1], norm.scale, 0.0]);
+            // the log-likelihood unscaled
+            v.extend([norm.mean[0], norm.mean[1], norm.scale, 1.0]);
             finite(
                 &format!("run {r}'s state encoder parameters and normalisation"),
                 &v[v0..],
@@ -421,9 +430,11 @@ impl MazeGpu {
                          {b} trajectories in the 32-bit trajectory counter"
                     ))
                 })?;
-            tab.extend([seed as u32, (seed >> 32) as u32, t0, 0]);
+            tab.extend([seed as u32, (seed >> 32) as u32, 0, t0]);
         }
         let (stride, nsp) = (s.sp_stride, s.lay.nsp());
+        // the tape's kernel (maze_tape_propose.wgsl) on one step's rows: P.b = 0 indexes the
+        // per-step buffers by trajectory alone; log W~ is zero, so log W holds log r
         let bufs = [
             s.sp.clone(),
             s.oenc.clone(),
@@ -431,10 +442,13 @@ impl MazeGpu {
             s.anc.clone(),
             s.act.clone(),
             s.x.clone(),
+            s.lw.clone(),
+            s.lwt.clone(),
+            s.npart.clone(),
             s.logr.clone(),
+            s.runs.clone(),
             s.cos.clone(),
             s.senc.clone(),
-            s.runs.clone(),
         ];
         self.be
             .write_raw(&bufs[1], bytemuck::cast_slice(inp.oenc))?;
@@ -442,16 +456,20 @@ impl MazeGpu {
             .write_raw(&bufs[2], bytemuck::cast_slice(inp.x_prev))?;
         if t > 0 {
             self.be.write_raw(&bufs[3], bytemuck::cast_slice(inp.anc))?;
+        } else {
+            // step 0 keeps each particle: its own ancestor
+            let own: Vec<u32> = (0..rb * n).map(|g| (g % n) as u32).collect();
+            self.be.write_raw(&bufs[3], bytemuck::cast_slice(&own))?;
         }
         self.be.write_raw(&bufs[4], bytemuck::cast_slice(inp.act))?;
-        self.be.write_raw(&bufs[9], bytemuck::cast_slice(&tab))?;
+        self.be.write_raw(&bufs[10], bytemuck::cast_slice(&tab))?;
         // the keys and trajectory offsets are per run (the run table); P.traj0 stays 0
         let fwd = self.fwd.clone().expect("setup compiles the forward");
         let p = Params {
             n: n as u32,
-            t: t as u32,
+            t: t as u32 + 1,
             br: b as u32,
-            want: keep_enc as u32,
+            want: 1 | (keep_enc as u32) << 1,
             probe: 2,
             ..Default::default()
         };
@@ -462,7 +480,7 @@ impl MazeGpu {
             };
             let bound = run_bindings(&bufs, r, stride, nsp);
             self.be
-                .dispatch_bound(&fwd, "maze_propose_weigh", p, &bound, groups(b * n))?;
+                .dispatch_bound(&fwd, "maze_tape_propose", p, &bound, groups(b * n))?;
         }
         Ok(())
     }

@@ -16,8 +16,9 @@
 //! The CPU twin is the same model on the CPU backend (`CpuBackend` with the model's host
 //! stages); tests/gpu/maze.rs compares the two passes' losses and gradients.
 use super::backend::GpuBackend;
-use super::context::Kernel;
+use super::custom::{CustomPass, MazeBufs};
 use super::dispatch::{groups, Params};
+use super::maze::run_bindings;
 use super::plan::{chunk_cap, gpart_len, traj_chunks};
 use super::GpuError;
 use crate::filter::{FilterError, Result, Run};
@@ -35,69 +36,12 @@ pub(super) fn custom_header(fd: usize) -> String {
     )
 }
 
-/// The model's stage and device buffers of a custom pass.
-pub(super) struct CustomPass {
-    pub(super) stage: Box<dyn CustomStage<f32>>,
-    bufs: Arc<MazeBufs>,
-    /// Parameters per run.
-    np: usize,
-    /// The gradient of the last backward, once read ([R][P]).
-    grads: Option<Vec<f64>>,
-}
-
-/// The device buffers and kernels of a custom pass's shape (kept between passes of one shape).
-pub(super) struct MazeBufs {
-    lay: MazeLayout,
-    r: usize,
-    br: usize,
-    n: usize,
-    t: usize,
-    taped: bool,
-    /// Chunks per trajectory and particles per chunk of the weights' backward.
-    ncr: usize,
-    chunk: usize,
-    /// R parameter blocks of `lay.nsp()` floats, `sp_stride` bytes apart.
-    sp: wgpu::Buffer,
-    sp_stride: u64,
-    oenc: wgpu::Buffer,
-    act: wgpu::Buffer,
-    /// [T][B][N] scaled log r, dL/dlog r as the sweep leaves it, and the weights' dL/dlog r.
-    logr: wgpu::Buffer,
-    du_all: wgpu::Buffer,
-    glogr: wgpu::Buffer,
-    gacc: wgpu::Buffer,
-    goacc: wgpu::Buffer,
-    gpart: wgpu::Buffer,
-    grads: wgpu::Buffer,
-    kprop: Arc<Kernel>,
-    kdu: Arc<Kernel>,
-    /// Compiled on first use: a forward alone never needs it.
-    kbwd: std::sync::OnceLock<Arc<Kernel>>,
-}
-
 fn input(e: impl std::fmt::Display) -> FilterError {
     FilterError::Input(e.to_string())
 }
 
 fn backend(e: impl std::fmt::Display) -> FilterError {
     FilterError::Backend(e.to_string())
-}
-
-/// The bindings of run r's dispatch: its parameter block (binding 1), then the others whole.
-fn run_bindings(
-    bufs: &[wgpu::Buffer],
-    r: usize,
-    stride: u64,
-    nsp: usize,
-) -> Vec<wgpu::BufferBinding<'_>> {
-    let mut v: Vec<wgpu::BufferBinding> =
-        bufs.iter().map(|b| b.as_entire_buffer_binding()).collect();
-    v[0] = wgpu::BufferBinding {
-        buffer: &bufs[0],
-        offset: r as u64 * stride,
-        size: wgpu::BufferSize::new(4 * nsp as u64),
-    };
-    v
 }
 
 impl GpuBackend {
@@ -306,7 +250,11 @@ impl GpuBackend {
             goacc: ctx.storage("maze goacc", bw(t * nchunks * enc))?,
             gpart: ctx.storage("maze gpart", bw(gp))?,
             grads: ctx.storage("maze grads", bw((r * nse).max(rows * enc)))?,
-            kprop: ctx.kernel("maze_tape_propose", &header, "", 11)?,
+            unused: [
+                ctx.storage("maze cos (unused)", 16)?,
+                ctx.storage("maze senc (unused)", 16)?,
+            ],
+            kprop: ctx.kernel("maze_tape_propose", &header, "", 13)?,
             kdu: ctx.kernel("maze_tape_du", "", "", 6)?,
             kbwd: Default::default(),
         })
@@ -367,6 +315,9 @@ impl GpuBackend {
             tp.npart.clone(),
             m.logr.clone(),
             tp.runs.clone(),
+            // the stage-by-stage tests' outputs, never written here
+            m.unused[0].clone(),
+            m.unused[1].clone(),
         ];
         let p = Params {
             want: m.taped as u32,

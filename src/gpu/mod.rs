@@ -17,6 +17,7 @@
 mod alloc;
 pub mod backend;
 pub mod context;
+mod custom;
 mod dispatch;
 pub mod header;
 pub mod maze;
