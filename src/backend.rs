@@ -13,7 +13,7 @@ pub enum BackendChoice {
 
 impl BackendChoice {
     /// `Auto` as the GPU path where there is an adapter, else the CPU path (the maze DPF's
-    /// per-particle stage, `sdpf bench`'s maze rows); `Gpu` and `Cpu` as they are.
+    /// filter, `sdpf bench`'s maze rows); `Gpu` and `Cpu` as they are.
     pub fn or_any_adapter(self) -> BackendChoice {
         match self {
             BackendChoice::Auto if crate::gpu::adapter_summary().is_ok() => BackendChoice::Gpu,

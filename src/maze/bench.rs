@@ -1,6 +1,6 @@
 //! The maze DPF's rows of `sdpf bench`: one training epoch (forward and backward of the
 //! supervised and auto-encoder losses), images and particle-steps per second, peak memory; on
-//! the CPU path, or with the filter's per-particle stage on the GPU path (`DpfConfig::gpu`).
+//! the CPU path, or on the GPU path with the filter's tape on the device (`DpfConfig::gpu`).
 use super::dpf::DpfConfig;
 use super::model::{MazeNet, MazeNorm};
 use super::prof::{self, PartRow};
@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct MazeBenchRow {
-    /// "cpu", or "gpu (adapter)": where the per-particle stage ran.
+    /// "cpu", or "gpu (adapter)": where the filter ran.
     #[serde(default)]
     pub backend: String,
     pub trajectories: usize,
@@ -35,7 +35,7 @@ pub struct MazeBenchRow {
 }
 
 /// Time one epoch on `trajectories` simulated nav01 trajectories of `steps` steps, with the
-/// per-particle stage on the GPU path when `backend` is `Gpu` (`Auto`: where there is an
+/// filter on the GPU path when `backend` is `Gpu` (`Auto`: where there is an
 /// adapter, `BackendChoice::or_any_adapter`).
 pub fn run(
     trajectories: usize,

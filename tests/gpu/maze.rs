@@ -1,9 +1,11 @@
-//! The maze model's per-particle stage on the GPU path (sdpf::gpu::maze, shaders/maze_*.wgsl)
+//! The maze model's kernels on the GPU path (sdpf::gpu::maze, shaders/maze_*.wgsl)
 //! against its CPU twin, the maze code itself (maze::filter_model::propose_particle, MazeNorm::features,
 //! MazeNet::encode_states, model::cosine_loglik and their backwards), stage by stage: the
 //! motion (x_t), the state encodings, the cosines and log r, then the backward's state-encoder
-//! gradient and dL/do. Sizes N = 1, 100, 2^17 + 3 and B = 1, 33; every output and scratch
-//! buffer starts as NaNs. Both paths draw the motion noise from the same Philox addresses.
+//! gradient and dL/do (through `MazeGpu`, the kernels on one step's rows). Sizes N = 1, 100,
+//! 2^17 + 3 and B = 1, 33; every output and scratch buffer starts as NaNs. Both paths draw the
+//! motion noise from the same Philox addresses. Then whole blocks on the GPU path's tape
+//! against the CPU path's.
 use crate::common;
 use crate::gpu_common;
 

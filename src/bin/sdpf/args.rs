@@ -234,8 +234,9 @@ pub struct ExpMazeArgs {
     /// Scale of the measurement log-likelihood (a temperature on the weights; 1: Wen et al.'s).
     #[arg(long)]
     pub loglik_scale: Option<f64>,
-    /// cpu, or gpu: the filter's per-particle stage (motion, state encoder, cosine
-    /// likelihood and their backward) on the GPU path, the rest on the CPU.
+    /// cpu, or gpu: the filter on the GPU path with its tape on the device (resampling,
+    /// normalisation, motion, state encoder, cosine likelihood and their backward as kernels;
+    /// the image encoder and decoder and the PL on the CPU).
     #[arg(long, value_enum, default_value = "cpu")]
     pub backend: MazeBackend,
     /// With --backend gpu: the adapter whose name contains this text.
@@ -243,9 +244,8 @@ pub struct ExpMazeArgs {
     pub adapter: Option<String>,
     /// Train up to K consecutive unfinished runs side by side; each run's result is the same as
     /// alone. On the CPU path one thread each; on the GPU path the K runs train in lock step
-    /// through the filter driver's run axis: one multi-run call of the per-particle stage per
-    /// filter step for all of them (the image encoder and decoder and the CPU-side stages per
-    /// run); a run that fails drops out.
+    /// through the filter driver's run axis: each maze kernel dispatched once per filter step
+    /// for all of them (the image encoder and decoder per run); a run that fails drops out.
     /// On lavapipe this is slower than K = 1 (BENCHMARKS.md, "Maze DPF"). Default: on the CPU
     /// path one run per core at once, each on a thread of its own (the next run starts as one
     /// finishes); on the GPU path 1.

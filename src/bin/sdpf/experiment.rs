@@ -138,7 +138,7 @@ pub fn maze(a: &ExpMazeArgs) -> Result<(), String> {
             ..Default::default()
         };
         let adapter = sdpf::backend::gpu_adapter_summary(&opts)?;
-        println!("maze DPF: per-particle stage on {adapter}");
+        println!("maze DPF: the filter on {adapter}");
     } else if a.adapter.is_some() {
         return Err("--adapter picks the GPU path's adapter: give it with --backend gpu".into());
     }
