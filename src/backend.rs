@@ -85,7 +85,7 @@ pub mod gpu_flag {
 }
 
 /// Options shared by every command that filters or trains.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct BackendOptions {
     /// Which path runs the filter.
     pub backend: BackendChoice,
@@ -282,6 +282,11 @@ pub type SharedBackend = std::sync::Arc<std::sync::Mutex<Box<dyn Backend + Send>
 /// DPF's blocks: its model's stages and tape on the device, R runs side by side on its run
 /// axis).
 pub fn gpu_shared(args: &BackendOptions) -> Result<SharedBackend, String> {
+    if args.checkpoint_every > 1 {
+        return Err(
+            "gradient checkpointing (--checkpoint-every) is implemented on the CPU path only: use --backend cpu, or --tape-memory-gb to bound the GPU path's memory by running trajectories in groups".into(),
+        );
+    }
     let g = crate::gpu::GpuBackend::new(&gpu_options(args))
         .map_err(|e| format!("the GPU path: {e}"))?;
     let b: Box<dyn Backend + Send> = Box::new(g);

@@ -51,6 +51,13 @@ pub struct MazeConfig {
     /// Where the filter runs, not what it computes, so not part of the fingerprint.
     #[serde(skip)]
     pub adapter: Option<String>,
+    /// The CPU path's gradient checkpointing (keep every K-th step of the tape; 0: all) and
+    /// either path's memory bound on a block's filter: how the filter runs, not what it
+    /// computes (the same values), so not part of the fingerprint.
+    #[serde(skip)]
+    pub checkpoint_every: usize,
+    #[serde(skip)]
+    pub tape_memory_gb: Option<f64>,
     /// Particles of the test evaluation (the untrained filter's and each trained run's), when
     /// not `particles`: the field evaluates a filter trained with few particles with many.
     #[serde(default)]
@@ -94,6 +101,8 @@ impl MazeConfig {
             pl_block: 10,
             backend: BackendChoice::Cpu,
             adapter: None,
+            checkpoint_every: 0,
+            tape_memory_gb: None,
             test_particles: None,
             recipe: MazeRecipe::default(),
             loglik_scale: 1.0,
@@ -289,8 +298,13 @@ impl MazeConfig {
             alpha: self.alpha,
             pl_block: self.pl_block,
             dropout: self.dropout,
-            gpu: self.backend.is_gpu(),
-            adapter: self.adapter.clone(),
+            backend: BackendOptions {
+                backend: self.backend,
+                adapter: self.adapter.clone(),
+                checkpoint_every: self.checkpoint_every,
+                tape_memory_gb: self.tape_memory_gb,
+                profile: false,
+            },
             loglik_scale: self.loglik_scale,
         }
     }
@@ -636,12 +650,9 @@ impl MazeSweep<'_> {
             .collect()
     }
 
-    /// The options the GPU path's stages are made with (the adapter asked for).
+    /// The options the GPU path's backends are made with.
     fn device_options(&self) -> BackendOptions {
-        BackendOptions {
-            adapter: self.cfg.adapter.clone(),
-            ..Default::default()
-        }
+        self.cfg.dpf().backend
     }
 
     /// A run's label mask and training settings, and its epoch log (one line per epoch, for

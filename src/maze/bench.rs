@@ -59,7 +59,14 @@ pub fn run(
         batch,
         dpf: DpfConfig {
             particles,
-            gpu,
+            backend: crate::backend::BackendOptions {
+                backend: if gpu {
+                    BackendChoice::Gpu
+                } else {
+                    BackendChoice::Cpu
+                },
+                ..Default::default()
+            },
             ..DpfConfig::default()
         },
         block: batch.div_ceil(threads.max(1)),

@@ -31,13 +31,12 @@ pub struct DpfConfig {
     pub pl_block: usize,
     /// Dropout rate on the observation encoder's flattened features while training.
     pub dropout: f64,
-    /// Run the filter on the GPU path (a `GpuBackend` in `Workspace::gpu`): where the filter
-    /// runs, not part of a model, so not saved with one.
+    /// Where the filter runs: on the GPU path (a `GpuBackend` in `Workspace::gpu`, on
+    /// `backend.adapter`, its memory bounded by `backend.tape_memory_gb`) where
+    /// `backend.backend` is `Gpu`, else on the CPU path (with `backend.checkpoint_every` and
+    /// `backend.tape_memory_gb`). Not part of a model, so not saved with one.
     #[serde(skip)]
-    pub gpu: bool,
-    /// The GPU path's adapter: the first whose name contains this (`None`: the default one).
-    #[serde(skip)]
-    pub adapter: Option<String>,
+    pub backend: crate::backend::BackendOptions,
     /// The measurement log-likelihood is this times the cosine score -ln(1e-8 + 1 - cos): a
     /// temperature on how sharply the weights tell particles apart (1: Wen et al.'s).
     #[serde(default = "one")]
@@ -57,10 +56,19 @@ impl Default for DpfConfig {
             alpha: 0.5,
             pl_block: 10,
             dropout: 0.2,
-            gpu: false,
-            adapter: None,
+            backend: crate::backend::BackendOptions {
+                backend: crate::backend::BackendChoice::Cpu,
+                ..Default::default()
+            },
             loglik_scale: 1.0,
         }
+    }
+}
+
+impl DpfConfig {
+    /// Whether the filter runs on the GPU path.
+    pub fn on_gpu(&self) -> bool {
+        self.backend.backend.is_gpu()
     }
 }
 
@@ -132,7 +140,8 @@ pub struct BlockOut {
     /// Particles per step [t][b][i] and their normalised log-weights, when kept.
     pub particles: Vec<Vec<[f32; 3]>>,
     pub log_weights: Vec<Vec<f32>>,
-    /// Effective sample size 1 / sum w^2 of the normalised weights per (trajectory, step).
+    /// Effective sample size 1 / sum w^2 of the normalised weights per (trajectory, step): of
+    /// a forward pass, or of a gradient pass that keeps its clouds (empty otherwise).
     pub ess: Vec<f64>,
 }
 
@@ -142,8 +151,8 @@ pub struct BlockOut {
 #[derive(Default)]
 pub struct Workspace {
     pub gpu: Option<SharedBackend>,
-    /// The adapter asked for when `gpu` was made (`DpfConfig::adapter`).
-    pub adapter: Option<String>,
+    /// The options `gpu` was made with (`DpfConfig::backend`).
+    pub opts: crate::backend::BackendOptions,
 }
 
 /// Workspaces kept between calls (one per concurrent block), so a GPU backend is made once.
@@ -159,23 +168,19 @@ impl WorkspacePool {
         r
     }
 
-    /// Runs `f` with a workspace whose GPU backend is there when `cfg.gpu` asks for it (made
-    /// on the adapter `cfg.adapter` names the first time) and gone otherwise.
+    /// Runs `f` with a workspace whose GPU backend is there when `cfg` runs on the GPU path
+    /// (made with `cfg.backend` the first time) and gone otherwise.
     pub fn with_cfg<R>(
         &self,
         cfg: &DpfConfig,
         f: impl FnOnce(&mut Workspace) -> Result<R, String>,
     ) -> Result<R, String> {
         self.with(|ws| {
-            if !cfg.gpu {
+            if !cfg.on_gpu() {
                 ws.gpu = None;
-            } else if ws.gpu.is_none() || ws.adapter != cfg.adapter {
-                let opts = crate::backend::BackendOptions {
-                    adapter: cfg.adapter.clone(),
-                    ..Default::default()
-                };
-                ws.gpu = Some(crate::backend::gpu_shared(&opts)?);
-                ws.adapter = cfg.adapter.clone();
+            } else if ws.gpu.is_none() || ws.opts != cfg.backend {
+                ws.gpu = Some(crate::backend::gpu_shared(&cfg.backend)?);
+                ws.opts = cfg.backend.clone();
             }
             f(ws)
         })
@@ -307,7 +312,7 @@ pub fn run_blocks<F: Real>(
             })
             .collect(),
     };
-    let res = with_backend::<F, _>(blks[0].traj0, stage.as_ref(), |be| {
+    let res = with_backend::<F, _>(blks[0].traj0, stage.as_ref(), &cfg.backend, |be| {
         crate::filter::loss_and_grad_runs(be, &runs, &specs)
     })?
     .map_err(|e| e.to_string())?;
@@ -323,7 +328,11 @@ pub fn run_blocks<F: Real>(
 }
 
 /// A CPU backend in the scalar F, kept between blocks (`filter_model::{take,give}_pooled`).
-struct PooledBackend<F>(Box<dyn Backend + Send>, std::marker::PhantomData<F>);
+struct PooledBackend<F>(
+    Box<dyn Backend + Send>,
+    crate::backend::BackendOptions,
+    std::marker::PhantomData<F>,
+);
 
 /// Runs `f` with the GPU path's backend `gpu` when given, else a CPU backend, for a block
 /// whose trajectories start at `traj0` in the random streams. CPU backends are kept between
@@ -332,6 +341,7 @@ struct PooledBackend<F>(Box<dyn Backend + Send>, std::marker::PhantomData<F>);
 fn with_backend<F: Real, R>(
     traj0: usize,
     gpu: Option<&SharedBackend>,
+    opts: &crate::backend::BackendOptions,
     f: impl FnOnce(&mut dyn Backend) -> R,
 ) -> Result<R, String> {
     use super::filter_model::{give_pooled, take_pooled};
@@ -342,13 +352,16 @@ fn with_backend<F: Real, R>(
         be.set_traj_base(traj0).map_err(|e| e.to_string())?;
         return Ok(f(be.as_mut()));
     }
-    let mut be = take_pooled::<PooledBackend<F>>().unwrap_or_else(|| {
-        let opts = crate::backend::BackendOptions::default();
-        PooledBackend(
-            crate::backend::cpu_inline_runs::<F>(&opts),
-            std::marker::PhantomData,
-        )
-    });
+    // a pooled backend of other options (checkpointing, memory bound) is made again
+    let mut be = take_pooled::<PooledBackend<F>>()
+        .filter(|b| b.1 == *opts)
+        .unwrap_or_else(|| {
+            PooledBackend(
+                crate::backend::cpu_inline_runs::<F>(opts),
+                opts.clone(),
+                std::marker::PhantomData,
+            )
+        });
     be.0.set_traj_base(traj0).map_err(|e| e.to_string())?;
     let r = f(be.0.as_mut());
     give_pooled(be);
@@ -495,23 +508,25 @@ fn loss_parts(
     }
 }
 
-/// Poses (x, y, omega) from the estimates' features and the effective sample size
-/// 1 / sum W^2 per (trajectory, step), trajectory-major.
+/// Poses (x, y, omega) from the estimates' features and, from the clouds where given, the
+/// effective sample size 1 / sum W^2 per (trajectory, step), trajectory-major.
 fn estimates(
     out: &crate::filter::ForwardOut,
-    c: &crate::filter::Clouds,
+    c: Option<&crate::filter::Clouds>,
     bk: usize,
     t_len: usize,
 ) -> (Vec<[f64; 3]>, Vec<f64>) {
-    let n = c.n;
     let mut xhat = Vec::with_capacity(bk * t_len);
     let mut ess = Vec::with_capacity(bk * t_len);
     for b in 0..bk {
         for t in 0..t_len {
             let h = &out.xhat[(b * t_len + t) * 4..];
             xhat.push([h[0], h[1], h[3].atan2(h[2])]);
-            let lw = &c.log_weights[(t * bk + b) * n..(t * bk + b + 1) * n];
-            ess.push(1.0 / lw.iter().map(|v| (2.0 * v).exp()).sum::<f64>());
+            if let Some(c) = c {
+                let n = c.n;
+                let lw = &c.log_weights[(t * bk + b) * n..(t * bk + b + 1) * n];
+                ess.push(1.0 / lw.iter().map(|v| (2.0 * v).exp()).sum::<f64>());
+            }
         }
     }
     (xhat, ess)
@@ -537,11 +552,11 @@ fn forward_driver_clouds<F: Real>(
     };
     let db = DriverBlock::new(net, p, norm, cfg, &eval, &LossWeights::default());
     let steps: Vec<usize> = (0..t_len).collect();
-    let (out, clouds) = with_backend::<F, _>(blk.traj0, stage.as_ref(), |be| {
+    let (out, clouds) = with_backend::<F, _>(blk.traj0, stage.as_ref(), &cfg.backend, |be| {
         crate::filter::forward_with_clouds(be, &db.problem(bk, t_len), &steps)
     })?
     .map_err(|e| e.to_string())?;
-    let (xhat, ess) = estimates(&out, &clouds, bk, t_len);
+    let (xhat, ess) = estimates(&out, Some(&clouds), bk, t_len);
     Ok((xhat, ess, keep.then_some(clouds)))
 }
 
@@ -569,10 +584,11 @@ fn loss_grad_driver_keep<F: Real>(
     let db = DriverBlock::new(net, p, norm, cfg, blk, w);
     let spec = db.spec(blk, w);
     let n = cfg.particles;
-    let (r, clouds) = with_backend::<F, _>(blk.traj0, stage.as_ref(), |be| {
+    let (r, clouds) = with_backend::<F, _>(blk.traj0, stage.as_ref(), &cfg.backend, |be| {
         let r = crate::filter::loss_and_grad(be, &db.problem(bk, t_len), &spec);
-        // the whole tape is still there (no checkpointing): the pass's own clouds
-        let clouds = r.is_ok().then(|| {
+        // the whole tape is still there (no checkpointing): the pass's own clouds, read where
+        // they are kept (each step a read-back on the GPU path)
+        let clouds = (r.is_ok() && keep).then(|| {
             let mut c = crate::filter::Clouds {
                 steps: (0..t_len).collect(),
                 b: bk,
@@ -581,20 +597,26 @@ fn loss_grad_driver_keep<F: Real>(
                 ..Default::default()
             };
             for t in 1..=t_len {
-                let (x, lw) = be.read_particles(t).expect("the tape holds every step");
+                let (x, lw) = be.read_particles(t).map_err(|e| e.to_string())?;
+                if lw.len() != bk * n {
+                    return Err(format!(
+                        "the particle clouds need the block's {bk} trajectories in one pass, \
+                         and a memory bound ran them in groups: keep the clouds without one"
+                    ));
+                }
                 c.particles.extend(x);
                 c.log_weights.extend(lw);
             }
-            c
+            Ok::<_, String>(c)
         });
         (r, clouds)
     })?;
     let (lv, g, out) = r.map_err(|e| e.to_string())?;
+    let clouds = clouds.transpose()?;
     let loss = loss_parts(&lv, &out, blk, w);
-    let c = clouds.expect("a finished pass");
-    let (xhat, ess) = estimates(&out, &c, bk, t_len);
+    let (xhat, ess) = estimates(&out, clouds.as_ref(), bk, t_len);
     let g = g.iter().map(|&v| F::c(v)).collect();
-    Ok((loss, g, xhat, ess, keep.then_some(c)))
+    Ok((loss, g, xhat, ess, clouds))
 }
 
 #[cfg(test)]
@@ -701,8 +723,7 @@ mod tests {
             alpha: 0.5,
             pl_block: 2,
             dropout: 0.2,
-            gpu: false,
-            adapter: None,
+            backend: DpfConfig::default().backend,
             loglik_scale: 1.0,
         }
     }
@@ -731,8 +752,7 @@ mod tests {
             alpha: 0.5,
             pl_block: 2,
             dropout: 0.0,
-            gpu: false,
-            adapter: None,
+            backend: DpfConfig::default().backend,
             loglik_scale: 1.0,
         };
         let w = LossWeights {
@@ -968,6 +988,46 @@ mod tests {
                     err < 1e-12,
                     "{name} gradient: max err {err:.2e} of |g|, {w:?}"
                 );
+            }
+        }
+        // the same options through `run_block` (`DpfConfig::backend`, which `sdpf experiment
+        // maze --checkpoint-every / --tape-memory-gb` set); the clouds of a checkpointed pass
+        // are the whole pass's, and refused where the block ran in groups
+        let block = |cfg: &DpfConfig, keep: bool| {
+            let mut g = vec![0.0; p.len()];
+            let w = &weights[0];
+            run_block(&net, &p, &norm, cfg, &blk, w, Some(&mut g), keep, None).map(|o| (o, g))
+        };
+        let (o0, g0) = block(&cfg, true).unwrap();
+        let l0 = o0.loss;
+        for (k, opts) in [&checkpointed, &grouped].into_iter().enumerate() {
+            let c = DpfConfig {
+                backend: BackendOptions {
+                    backend: crate::backend::BackendChoice::Cpu,
+                    ..opts.clone()
+                },
+                ..cfg.clone()
+            };
+            let (o, g) = block(&c, false).unwrap();
+            let l = o.loss;
+            assert!(
+                (l.total - l0.total).abs() <= 1e-12 * l0.total.abs(),
+                "{l:?} vs {l0:?}"
+            );
+            let gmax = g0.iter().fold(0f64, |a, v| a.max(v.abs()));
+            let err = g
+                .iter()
+                .zip(&g0)
+                .fold(0f64, |a, (x, y)| a.max((x - y).abs()))
+                / gmax;
+            assert!(err < 1e-12, "{opts:?}: gradient max err {err:.2e}");
+            if k == 0 {
+                let (o, _) = block(&c, true).unwrap();
+                assert_eq!(o.particles, o0.particles);
+                assert_eq!(o.log_weights, o0.log_weights);
+            } else {
+                let e = block(&c, true).unwrap_err();
+                assert!(e.contains("in one pass"), "{e}");
             }
         }
     }

@@ -551,8 +551,7 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
             alpha: 0.5,
             pl_block: 3,
             dropout: 0.2,
-            gpu: false,
-            adapter: None,
+            backend: DpfConfig::default().backend,
             loglik_scale: scale,
         };
         let run = |ws: &mut Workspace| {
@@ -564,7 +563,7 @@ fn maze_whole_loss_gradient_matches_the_cpu_path() {
         let (oc, gc) = run(&mut Workspace::default());
         let mut wsg = Workspace {
             gpu: Some(gpu.clone()),
-            adapter: None,
+            opts: Default::default(),
         };
         let (og, gg) = run(&mut wsg);
         eprintln!("{case}:");
@@ -847,8 +846,10 @@ fn maze_runs_side_by_side_match_blocks_alone() {
         alpha: 0.5,
         pl_block: 3,
         dropout: 0.2,
-        gpu: true,
-        adapter: None,
+        backend: sdpf::backend::BackendOptions {
+            backend: sdpf::backend::BackendChoice::Gpu,
+            ..Default::default()
+        },
         loglik_scale: 1.0,
     };
     let w = every_loss();

@@ -158,6 +158,10 @@ fn bad_input_gets_a_clear_error() {
     assert!(run(&["--ratios", "0.001"]).contains("labels no step"));
     // an adapter is the GPU path's: named when none matches, refused on the CPU path
     assert!(run(&["--adapter", "cpu-path"]).contains("give it with --backend gpu"));
+    // checkpointing is the CPU path's; a memory bound is a positive number of GB
+    let e = run(&["--backend", "gpu", "--checkpoint-every", "2"]);
+    assert!(e.contains("CPU path only"), "{e}");
+    assert!(run(&["--tape-memory-gb", "0"]).contains("positive number of GB"));
     if gpu_common::or_skip(sdpf::gpu::adapter_summary()).is_some() {
         let e = run(&["--backend", "gpu", "--adapter", "no-such-adapter"]);
         assert!(

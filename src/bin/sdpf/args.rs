@@ -242,6 +242,14 @@ pub struct ExpMazeArgs {
     /// With --backend gpu: the adapter whose name contains this text.
     #[arg(long)]
     pub adapter: Option<String>,
+    /// CPU path: gradient checkpointing of each block's filter, keeping every K-th step of the
+    /// tape and recomputing the rest in the backward pass (0: keep all; the same results).
+    #[arg(long, default_value_t = 0, value_name = "K")]
+    pub checkpoint_every: usize,
+    /// Keep a block's filter under this many GB: the CPU path chooses checkpoint intervals, the
+    /// GPU path runs the block's trajectories in groups that fit.
+    #[arg(long, value_name = "GB")]
+    pub tape_memory_gb: Option<f64>,
     /// Train up to K consecutive unfinished runs side by side; each run's result is the same as
     /// alone. On the CPU path one thread each; on the GPU path the K runs train in lock step
     /// through the filter driver's run axis: each maze kernel dispatched once per filter step
@@ -720,6 +728,16 @@ pub fn maze_config(a: &ExpMazeArgs) -> Result<sdpf::experiment::maze::MazeConfig
     };
     cfg.backend = a.backend.into();
     cfg.adapter = a.adapter.clone();
+    if a.checkpoint_every > 1 && a.backend == MazeBackend::Gpu {
+        return Err("--checkpoint-every is implemented on the CPU path only: use --backend cpu, or --tape-memory-gb to bound the GPU path's memory by running trajectories in groups".into());
+    }
+    if let Some(gb) = a.tape_memory_gb.filter(|g| !(g.is_finite() && *g > 0.0)) {
+        return Err(format!(
+            "--tape-memory-gb must be a positive number of GB, got {gb}"
+        ));
+    }
+    cfg.checkpoint_every = a.checkpoint_every;
+    cfg.tape_memory_gb = a.tape_memory_gb;
     set(&mut cfg.maze, a.maze.clone());
     set(&mut cfg.data, a.data.clone().map(Some));
     let split = exactly(&a.split, |n| {
