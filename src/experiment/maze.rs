@@ -43,7 +43,7 @@ pub struct MazeConfig {
     pub kappa: f64,
     pub alpha: f64,
     pub pl_block: usize,
-    /// Where the filter runs: `Cpu`, or `Gpu` (`DpfConfig::gpu`); kept as
+    /// Where the filter runs: `Cpu`, or `Gpu` (`DpfConfig::backend`); kept as
     /// `gpu: true/false` in files.
     #[serde(default = "cpu", rename = "gpu", with = "crate::backend::gpu_flag")]
     pub backend: BackendChoice,

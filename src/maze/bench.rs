@@ -1,6 +1,6 @@
 //! The maze DPF's rows of `sdpf bench`: one training epoch (forward and backward of the
 //! supervised and auto-encoder losses), images and particle-steps per second, peak memory; on
-//! the CPU path, or on the GPU path with the filter's tape on the device (`DpfConfig::gpu`).
+//! the CPU path, or on the GPU path with the filter's tape on the device (`DpfConfig::backend`).
 use super::dpf::DpfConfig;
 use super::model::{MazeNet, MazeNorm};
 use super::prof::{self, PartRow};
