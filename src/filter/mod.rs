@@ -494,6 +494,19 @@ fn shift_traj(e: FilterError, g0: usize) -> FilterError {
     }
 }
 
+/// A numerical failure in a run-axis pass of R runs of `b` trajectories, named by its run and
+/// the trajectory within it (as the run alone would name it).
+fn in_run(e: FilterError, b: usize) -> FilterError {
+    match e {
+        FilterError::Numerical { step, traj, what } if b > 0 => FilterError::Numerical {
+            step,
+            traj: traj % b,
+            what: format!("run {} of the pass: {what}", traj / b),
+        },
+        e => e,
+    }
+}
+
 /// The weighted particle clouds of some steps of a forward pass.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Clouds {
@@ -931,12 +944,16 @@ pub fn loss_and_grad_runs<B: Backend + ?Sized>(
             Err(e) => Err(e.clone()),
         });
     }
-    bk.begin_backward(&dxhat, &dlogz)?;
-    for s in (1..=t).rev() {
-        bk.normalise_bwd(s)?;
-        bk.propose_weigh_bwd(s)?;
-        bk.resample_bwd(s)?;
-    }
+    let backward = |bk: &mut B| -> Result<()> {
+        bk.begin_backward(&dxhat, &dlogz)?;
+        for s in (1..=t).rev() {
+            bk.normalise_bwd(s)?;
+            bk.propose_weigh_bwd(s)?;
+            bk.resample_bwd(s)?;
+        }
+        Ok(())
+    };
+    backward(bk).map_err(|e| in_run(e, b))?;
     // each run's PL as its share of its batch (as in `loss_and_grad`)
     let share: Vec<f64> = (0..nr)
         .map(|r| {
@@ -984,4 +1001,28 @@ pub fn rmse(xhat: &[f64], states: &[f32]) -> f64 {
         .map(|(a, &b)| (a - b as f64).powi(2))
         .sum();
     (s / xhat.len() as f64).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A run-axis pass's numerical failure names the run and the trajectory within it.
+    #[test]
+    fn run_axis_failures_name_their_run() {
+        let e = FilterError::Numerical {
+            step: 4,
+            traj: 7,
+            what: "dL/dparent is NaN".into(),
+        };
+        match in_run(e, 3) {
+            FilterError::Numerical { step, traj, what } => {
+                assert_eq!((step, traj), (4, 1));
+                assert_eq!(what, "run 2 of the pass: dL/dparent is NaN");
+            }
+            e => panic!("{e}"),
+        }
+        let other = in_run(FilterError::Input("bad".into()), 3);
+        assert!(matches!(other, FilterError::Input(m) if m == "bad"));
+    }
 }
