@@ -110,7 +110,9 @@ impl GpuBackend {
             on_device: true,
         };
         stage.setup(&p, &obs, pass).map_err(input)?;
-        let di = stage.device_inputs().map_err(input)?;
+        let di = stage
+            .device_inputs()
+            .map_err(|e| input(format!("{}: {e}", c.0.name())))?;
         let lay = di.layout;
         lay.check().map_err(input)?;
         let (nse, enc) = (lay.nse(), lay.enc);
