@@ -901,7 +901,10 @@ fn forward_runs_pass<B: Backend + ?Sized>(
 /// `loss_and_grad` of every run with its own loss weights (`losses[r]`, labels [B_r][T]). On a
 /// backend with a run axis: one forward and one backward pass over all runs; a run whose forward
 /// fails gets zero adjoints (its tape may hold NaN, which stays inside its own trajectories and
-/// gradient chunks) and its error.
+/// gradient chunks) and its error. Runs with more trajectories side by side than the backend
+/// holds in one pass (`Backend::max_trajectories`) run in trajectory groups, every run's
+/// trajectories g0 .. g0 + gs in one pass, with each run's whole normalisers, so values and
+/// gradients are those of one pass up to summation order.
 pub fn loss_and_grad_runs<B: Backend + ?Sized>(
     bk: &mut B,
     runs: &Runs,
@@ -925,6 +928,92 @@ pub fn loss_and_grad_runs<B: Backend + ?Sized>(
     }
     runs.validate()?;
     bk.set_keep_tape(true);
+    let whole = Problem {
+        b: nr * runs.b,
+        ..runs.problem(0)
+    };
+    let gs = (bk.max_trajectories(&whole) / nr).clamp(1, runs.b);
+    if gs == runs.b {
+        return runs_pass(bk, runs, losses);
+    }
+    let (t, m, sd) = (runs.t, runs.model.m(), runs.model.d());
+    let mut acc: RunResults<(LossValues, Vec<f64>, ForwardOut)> = (0..nr)
+        .map(|_| {
+            let g = vec![0.0; runs.model.n_params()];
+            Ok((LossValues::default(), g, ForwardOut::default()))
+        })
+        .collect();
+    for g0 in (0..runs.b).step_by(gs) {
+        let bg = gs.min(runs.b - g0);
+        let sub = Runs {
+            b: bg,
+            runs: runs
+                .runs
+                .iter()
+                .map(|r| Run {
+                    obs: &r.obs[g0 * t * m..(g0 + bg) * t * m],
+                    ..r.clone()
+                })
+                .collect(),
+            ..runs.clone()
+        };
+        // each run's group with the whole run's normalisers
+        let sub_losses: Vec<LossSpec> = losses
+            .iter()
+            .enumerate()
+            .map(|(r, l)| {
+                let (b_all, n_lab) = normalisers(&runs.problem(r), l);
+                LossSpec {
+                    labels: l.labels.as_ref().map(|lab| Labels {
+                        states: &lab.states[g0 * t * sd..(g0 + bg) * t * sd],
+                        mask: &lab.mask[g0 * t..(g0 + bg) * t],
+                    }),
+                    batch: Some(BatchShare { b_all, n_lab }),
+                    ..l.clone()
+                }
+            })
+            .collect();
+        bk.set_traj_offset(g0);
+        let res = runs_pass(bk, &sub, &sub_losses).map_err(|e| shift_traj(e, g0));
+        bk.set_traj_offset(0);
+        for (a, x) in acc.iter_mut().zip(res?) {
+            match (a.as_mut(), x) {
+                (Ok((lv, g, out)), Ok((plv, pg, pout))) => {
+                    lv.mse += plv.mse;
+                    lv.elbo += plv.elbo;
+                    lv.pl += plv.pl;
+                    lv.model.resize(plv.model.len().max(lv.model.len()), 0.0);
+                    for (v, w) in lv.model.iter_mut().zip(&plv.model) {
+                        *v += w;
+                    }
+                    for (v, w) in g.iter_mut().zip(pg) {
+                        *v += w;
+                    }
+                    out.append(pout);
+                }
+                (Ok(_), Err(e)) => *a = Err(shift_traj(e, g0)),
+                (Err(_), _) => {}
+            }
+        }
+    }
+    for (r, a) in acc.iter_mut().enumerate() {
+        if let Ok((lv, g, _)) = a {
+            set_total(lv, &losses[r]);
+            if let Err(e) = check_grads(g, &runs.problem(r)) {
+                *a = Err(e);
+            }
+        }
+    }
+    Ok(acc)
+}
+
+/// One run-axis pass of `loss_and_grad_runs` over all of the runs' trajectories.
+fn runs_pass<B: Backend + ?Sized>(
+    bk: &mut B,
+    runs: &Runs,
+    losses: &[LossSpec],
+) -> Result<RunResults<(LossValues, Vec<f64>, ForwardOut)>> {
+    let nr = runs.runs.len();
     let fw = forward_runs_pass(bk, runs)?;
     // the estimate's width: the particles' or a custom model's features
     let (b, t, d) = (runs.b, runs.t, runs.model.est_dim());

@@ -1120,6 +1120,43 @@ mod tests {
                 assert!(gr == &g, "f32 run {r}: gradient differs, {:?}", ws[r]);
             }
         }
+        // a memory bound that holds one trajectory of each run per pass: the run-axis pass in
+        // trajectory groups (`loss_and_grad_runs`), with each run's whole normalisers, gives the
+        // one pass's losses and gradients (f64, to 1e-12 for the summation order)
+        let grouped = DpfConfig {
+            backend: crate::backend::BackendOptions {
+                backend: crate::backend::BackendChoice::Cpu,
+                tape_memory_gb: Some(1e-9),
+                ..Default::default()
+            },
+            ..cfg.clone()
+        };
+        for (ps, blks, ws) in &sets {
+            let one = run_blocks(&net, ps, &norm, &cfg, blks, ws, None).unwrap();
+            let got = run_blocks(&net, ps, &norm, &grouped, blks, ws, None).unwrap();
+            for (r, (a, b)) in got.iter().zip(&one).enumerate() {
+                let ((la, ga), (lb, gb)) = (a.as_ref().unwrap(), b.as_ref().unwrap());
+                for (x, y) in [
+                    (la.sup, lb.sup),
+                    (la.elbo, lb.elbo),
+                    (la.pl, lb.pl),
+                    (la.ae, lb.ae),
+                ] {
+                    assert!(
+                        (x - y).abs() <= 1e-12 * y.abs().max(1e-300),
+                        "run {r}: {la:?} vs {lb:?}"
+                    );
+                }
+                let gmax = gb.iter().fold(0f64, |m, v| m.max(v.abs()));
+                let err = ga
+                    .iter()
+                    .zip(gb)
+                    .fold(0f64, |m, (x, y)| m.max((x - y).abs()))
+                    / gmax;
+                assert!(err < 1e-12, "run {r}: grouped gradient max err {err:.2e}");
+                assert!(ga != gb || la.total == lb.total);
+            }
+        }
         // one shape for all: another block length is an error, not a wrong pass
         let short = [2usize];
         let odd = Block {
