@@ -277,7 +277,7 @@ impl GpuBackend {
     /// Step 0 of a custom model: its stage's start particles, log W = -log N.
     pub(super) fn custom_init(&mut self) -> Result<()> {
         let st = self.st()?;
-        let (b, n, br) = (st.shape.b, st.shape.n, st.br);
+        let (b, n) = (st.shape.b, st.shape.n);
         let off = self.traj_base + self.traj0;
         let rngs: Vec<Rng> = st
             .seeds
@@ -293,7 +293,6 @@ impl GpuBackend {
                 cp.stage.init(&rngs, bi, i, &mut x[r..r + 3]);
             }
         }
-        let _ = br;
         self.write_raw(&x0, bytemuck::cast_slice(&x))?;
         let lw = vec![-(n as f32).ln(); b * n];
         self.write_raw(&lw0, bytemuck::cast_slice(&lw))?;
