@@ -677,22 +677,29 @@ pub fn loss_and_grad<B: Backend + ?Sized>(
         let r =
             group_loss_and_grad(bk, &sub, b_all, g0, loss, n_lab).map_err(|e| shift_traj(e, g0));
         bk.set_traj_offset(0);
-        let (part, g, out) = r?;
-        lv.mse += part.mse;
-        lv.elbo += part.elbo;
-        lv.pl += part.pl;
-        lv.model.resize(part.model.len().max(lv.model.len()), 0.0);
-        for (a, v) in lv.model.iter_mut().zip(&part.model) {
-            *a += v;
-        }
-        for (a, v) in grad.iter_mut().zip(g) {
-            *a += v;
-        }
-        all.append(out);
+        add_part((&mut lv, &mut grad, &mut all), r?);
     }
     set_total(&mut lv, loss);
     check_grads(&grad, p)?;
     Ok((lv, grad, all))
+}
+
+/// Adds a trajectory group's loss parts, gradient and forward outputs to the whole problem's.
+fn add_part(
+    (lv, grad, all): (&mut LossValues, &mut [f64], &mut ForwardOut),
+    (part, g, out): (LossValues, Vec<f64>, ForwardOut),
+) {
+    lv.mse += part.mse;
+    lv.elbo += part.elbo;
+    lv.pl += part.pl;
+    lv.model.resize(part.model.len().max(lv.model.len()), 0.0);
+    for (a, v) in lv.model.iter_mut().zip(&part.model) {
+        *a += v;
+    }
+    for (a, v) in grad.iter_mut().zip(g) {
+        *a += v;
+    }
+    all.append(out);
 }
 
 /// The weighted total; PL (walking every lineage again, and re-materialising checkpointed
@@ -761,20 +768,6 @@ fn pl_share(model: &Model, b: usize, b_all: usize) -> f64 {
         Model::Custom(_) => 1.0,
         _ => b as f64 / b_all as f64,
     }
-}
-
-/// The MSE and ELBO values of one run and their adjoint seeds dL/dxhat, dL/dlog Zhat (added into
-/// `dxhat` [B][T][d] and `dlogz` [B][T]).
-fn adjoint_seeds(
-    out: &ForwardOut,
-    p: &Problem,
-    loss: &LossSpec,
-    dxhat: &mut [f64],
-    dlogz: &mut [f64],
-) -> Result<LossValues> {
-    check_labels(p, loss)?;
-    let (b_all, n_lab) = normalisers(p, loss);
-    Ok(seeds(out, p, loss, 0, b_all, n_lab, dxhat, dlogz))
 }
 
 /// The losses' normalisers: the trajectories and labels of the whole batch the problem is part
@@ -927,16 +920,20 @@ pub fn loss_and_grad_runs<B: Backend + ?Sized>(
             .collect();
     }
     runs.validate()?;
+    // bad labels are the caller's error, for the whole batch
+    for (r, l) in losses.iter().enumerate() {
+        check_labels(&runs.problem(r), l)?;
+    }
     bk.set_keep_tape(true);
+    // each run's whole normalisers, for every group of its trajectories
+    let norms: Vec<(usize, usize)> = (0..nr)
+        .map(|r| normalisers(&runs.problem(r), &losses[r]))
+        .collect();
     let whole = Problem {
         b: nr * runs.b,
         ..runs.problem(0)
     };
     let gs = (bk.max_trajectories(&whole) / nr).clamp(1, runs.b);
-    if gs == runs.b {
-        return runs_pass(bk, runs, losses);
-    }
-    let (t, m, sd) = (runs.t, runs.model.m(), runs.model.d());
     let mut acc: RunResults<(LossValues, Vec<f64>, ForwardOut)> = (0..nr)
         .map(|_| {
             let g = vec![0.0; runs.model.n_params()];
@@ -944,53 +941,22 @@ pub fn loss_and_grad_runs<B: Backend + ?Sized>(
         })
         .collect();
     for g0 in (0..runs.b).step_by(gs) {
-        let bg = gs.min(runs.b - g0);
         let sub = Runs {
-            b: bg,
-            runs: runs
-                .runs
-                .iter()
+            b: gs.min(runs.b - g0),
+            runs: (0..nr)
                 .map(|r| Run {
-                    obs: &r.obs[g0 * t * m..(g0 + bg) * t * m],
-                    ..r.clone()
+                    obs: group(&runs.problem(r), g0, gs).obs,
+                    ..runs.runs[r].clone()
                 })
                 .collect(),
             ..runs.clone()
         };
-        // each run's group with the whole run's normalisers
-        let sub_losses: Vec<LossSpec> = losses
-            .iter()
-            .enumerate()
-            .map(|(r, l)| {
-                let (b_all, n_lab) = normalisers(&runs.problem(r), l);
-                LossSpec {
-                    labels: l.labels.as_ref().map(|lab| Labels {
-                        states: &lab.states[g0 * t * sd..(g0 + bg) * t * sd],
-                        mask: &lab.mask[g0 * t..(g0 + bg) * t],
-                    }),
-                    batch: Some(BatchShare { b_all, n_lab }),
-                    ..l.clone()
-                }
-            })
-            .collect();
         bk.set_traj_offset(g0);
-        let res = runs_pass(bk, &sub, &sub_losses).map_err(|e| shift_traj(e, g0));
+        let res = runs_pass(bk, &sub, losses, g0, &norms).map_err(|e| shift_traj(e, g0));
         bk.set_traj_offset(0);
         for (a, x) in acc.iter_mut().zip(res?) {
             match (a.as_mut(), x) {
-                (Ok((lv, g, out)), Ok((plv, pg, pout))) => {
-                    lv.mse += plv.mse;
-                    lv.elbo += plv.elbo;
-                    lv.pl += plv.pl;
-                    lv.model.resize(plv.model.len().max(lv.model.len()), 0.0);
-                    for (v, w) in lv.model.iter_mut().zip(&plv.model) {
-                        *v += w;
-                    }
-                    for (v, w) in g.iter_mut().zip(pg) {
-                        *v += w;
-                    }
-                    out.append(pout);
-                }
+                (Ok((lv, g, out)), Ok(part)) => add_part((lv, g, out), part),
                 (Ok(_), Err(e)) => *a = Err(shift_traj(e, g0)),
                 (Err(_), _) => {}
             }
@@ -1007,11 +973,15 @@ pub fn loss_and_grad_runs<B: Backend + ?Sized>(
     Ok(acc)
 }
 
-/// One run-axis pass of `loss_and_grad_runs` over all of the runs' trajectories.
+/// One run-axis pass of `loss_and_grad_runs` over trajectories g0 .. g0 + runs.b of every run,
+/// with each run's whole normalisers `norms[r]` (trajectories, labels): each run's loss parts
+/// (without the total), gradient and forward outputs, or its own error.
 fn runs_pass<B: Backend + ?Sized>(
     bk: &mut B,
     runs: &Runs,
     losses: &[LossSpec],
+    g0: usize,
+    norms: &[(usize, usize)],
 ) -> Result<RunResults<(LossValues, Vec<f64>, ForwardOut)>> {
     let nr = runs.runs.len();
     let fw = forward_runs_pass(bk, runs)?;
@@ -1022,14 +992,19 @@ fn runs_pass<B: Backend + ?Sized>(
     let mut lvs: Vec<Result<LossValues>> = Vec::with_capacity(nr);
     for (r, f) in fw.iter().enumerate() {
         lvs.push(match f {
-            // bad labels are the caller's error, for the whole batch
-            Ok(o) => Ok(adjoint_seeds(
-                o,
-                &runs.problem(r),
-                &losses[r],
-                &mut dxhat[r * b * t * d..(r + 1) * b * t * d],
-                &mut dlogz[r * b * t..(r + 1) * b * t],
-            )?),
+            Ok(o) => {
+                let (b_all, n_lab) = norms[r];
+                Ok(seeds(
+                    o,
+                    &runs.problem(r),
+                    &losses[r],
+                    g0,
+                    b_all,
+                    n_lab,
+                    &mut dxhat[r * b * t * d..(r + 1) * b * t * d],
+                    &mut dlogz[r * b * t..(r + 1) * b * t],
+                ))
+            }
             Err(e) => Err(e.clone()),
         });
     }
@@ -1045,10 +1020,7 @@ fn runs_pass<B: Backend + ?Sized>(
     backward(bk).map_err(|e| in_run(e, b))?;
     // each run's PL as its share of its batch (as in `loss_and_grad`)
     let share: Vec<f64> = (0..nr)
-        .map(|r| {
-            let p = runs.problem(r);
-            pl_share(p.model, b, normalisers(&p, &losses[r]).0)
-        })
+        .map(|r| pl_share(runs.problem(r).model, b, norms[r].0))
         .collect();
     let coefs: Vec<f64> = (0..nr)
         .map(|r| match lvs[r] {
@@ -1071,13 +1043,9 @@ fn runs_pass<B: Backend + ?Sized>(
         .enumerate()
         .map(|(r, (f, lv))| {
             let (o, mut lv) = (f?, lv?);
-            let loss = &losses[r];
             lv.pl = share[r] * pls[r];
             lv.model = own.get(r).cloned().unwrap_or_default();
-            set_total(&mut lv, loss);
-            let gr = g[r * np..(r + 1) * np].to_vec();
-            check_grads(&gr, &runs.problem(r))?;
-            Ok((lv, gr, o))
+            Ok((lv, g[r * np..(r + 1) * np].to_vec(), o))
         })
         .collect())
 }
