@@ -517,16 +517,7 @@ impl GpuBackend {
             let k = |name: &str, ns: u32| self.ctx.kernel(name, &header, model_impl, ns);
             let kernels = Kernels {
                 init: Some(k("init_particles", 4)?),
-                resample: k("resample", 6)?,
                 propose: Some(k("propose_weigh", 10)?),
-                normalise: k("normalise", 4)?,
-                normalise_bwd: k("normalise_bwd", 5)?,
-                propose_bwd: Default::default(),
-                propose_bwd_dens: Default::default(),
-                propose_bwd_draw: Default::default(),
-                resample_bwd_sum: k("resample_bwd_sum", 2)?,
-                resample_bwd: k("resample_bwd", 11)?,
-                resample_bwd_tail: k("resample_bwd_tail", 6)?,
                 fused_bwd: if np == 0
                     && !self.opts.separate_backward
                     && self.ctx.limits.max_storage_buffers_per_shader_stage >= FUSED_BWD_STORAGE
@@ -535,9 +526,7 @@ impl GpuBackend {
                 } else {
                     None
                 },
-                loss_pl: Default::default(),
-                reduce_blocks: k("reduce_grads_blocks", 2)?,
-                reduce: k("reduce_grads", 2)?,
+                ..self.stage_kernels(&header, model_impl)?
             };
             // a uniform binding is as long as its declared array (NPV vec4s)
             let pbuf_len = if par_uniform { npv * 4 } else { pvals.len() };
@@ -559,31 +548,16 @@ impl GpuBackend {
             });
             self.touch_tape()?;
         }
+        let base = self.pass_params(cfg, b, br, d, m, t_len, nchunks);
         let st = self.st.as_mut().unwrap();
         st.cfg = cfg.clone();
         st.seeds = runs.iter().map(|r| r.seed).collect();
         st.base = Params {
-            b: b as u32,
-            n: cfg.n as u32,
-            d: d as u32,
-            m: m as u32,
-            t: 0,
-            t_len: t_len as u32,
-            key0: cfg.seed as u32,
-            key1: (cfg.seed >> 32) as u32,
-            nchunks: nchunks as u32,
             chunk: chunk as u32,
             np: np as u32,
-            always: (cfg.kappa >= 1.0) as u32,
-            kappa_n: (cfg.kappa * cfg.n as f64) as f32,
-            alpha: cfg.alpha as f32,
-            log_inv_n: -(cfg.n as f32).ln(),
             prior_kind: prior_kind.unwrap_or(0),
-            br: br as u32,
             ncr: ncr as u32,
-            traj0: (self.traj_base + self.traj0) as u32,
-            probe: 2,
-            ..Default::default()
+            ..base
         };
         let (pb, prb) = (st.tape.pbuf.clone(), st.tape.prior.clone());
         let ob = st.tape.obs.clone();
@@ -598,6 +572,65 @@ impl GpuBackend {
         self.write_raw(&lc, &[0u8; 4])?;
         self.write_run_table(&vec![0.0; nr])?;
         Ok(())
+    }
+
+    /// The kernels of the stages that know no model (resampling, normalisation, their
+    /// backward, the gradient reductions) for `header`; the model's own (init, propose, the
+    /// fused backward) are left to the caller, and the lazily compiled ones empty.
+    fn stage_kernels(&self, header: &str, model_impl: &'static str) -> Result<Kernels> {
+        let k = |name: &str, ns: u32| self.ctx.kernel(name, header, model_impl, ns);
+        Ok(Kernels {
+            init: None,
+            resample: k("resample", 6)?,
+            propose: None,
+            normalise: k("normalise", 4)?,
+            normalise_bwd: k("normalise_bwd", 5)?,
+            propose_bwd: Default::default(),
+            propose_bwd_dens: Default::default(),
+            propose_bwd_draw: Default::default(),
+            resample_bwd_sum: k("resample_bwd_sum", 2)?,
+            resample_bwd: k("resample_bwd", 11)?,
+            resample_bwd_tail: k("resample_bwd_tail", 6)?,
+            fused_bwd: None,
+            loss_pl: Default::default(),
+            reduce_blocks: k("reduce_grads_blocks", 2)?,
+            reduce: k("reduce_grads", 2)?,
+        })
+    }
+
+    /// The dispatch parameters every stage of a pass starts from: its shape (B trajectories,
+    /// B_r per run, widths d and m, T steps), the filter settings and the pass's trajectory
+    /// numbering.
+    #[allow(clippy::too_many_arguments)]
+    fn pass_params(
+        &self,
+        cfg: &FilterConfig,
+        b: usize,
+        br: usize,
+        d: usize,
+        m: usize,
+        t_len: usize,
+        nchunks: usize,
+    ) -> Params {
+        Params {
+            b: b as u32,
+            n: cfg.n as u32,
+            d: d as u32,
+            m: m as u32,
+            t: 0,
+            t_len: t_len as u32,
+            key0: cfg.seed as u32,
+            key1: (cfg.seed >> 32) as u32,
+            nchunks: nchunks as u32,
+            always: (cfg.kappa >= 1.0) as u32,
+            kappa_n: (cfg.kappa * cfg.n as f64) as f32,
+            alpha: cfg.alpha as f32,
+            log_inv_n: -(cfg.n as f32).ln(),
+            br: br as u32,
+            traj0: (self.traj_base + self.traj0) as u32,
+            probe: 2,
+            ..Default::default()
+        }
     }
 
     /// The generic stages' part of a custom model's setup (`setup_custom`): the tape with the
@@ -649,24 +682,7 @@ impl GpuBackend {
         let reuse = self.st.as_ref().is_some_and(|s| s.shape == shape);
         if !reuse {
             self.st = None;
-            let k = |name: &str, ns: u32| self.ctx.kernel(name, &header, "", ns);
-            let kernels = Kernels {
-                init: None,
-                resample: k("resample", 6)?,
-                propose: None,
-                normalise: k("normalise", 4)?,
-                normalise_bwd: k("normalise_bwd", 5)?,
-                propose_bwd: Default::default(),
-                propose_bwd_dens: Default::default(),
-                propose_bwd_draw: Default::default(),
-                resample_bwd_sum: k("resample_bwd_sum", 2)?,
-                resample_bwd: k("resample_bwd", 11)?,
-                resample_bwd_tail: k("resample_bwd_tail", 6)?,
-                fused_bwd: None,
-                loss_pl: Default::default(),
-                reduce_blocks: k("reduce_grads_blocks", 2)?,
-                reduce: k("reduce_grads", 2)?,
-            };
+            let kernels = self.stage_kernels(&header, "")?;
             let tape = self.alloc(&shape, fd, 1, 0, nr, 1, 1)?;
             self.st = Some(State {
                 shape: shape.clone(),
@@ -685,32 +701,15 @@ impl GpuBackend {
             });
             self.touch_tape()?;
         }
-        let step_off = c.0.step_offset();
-        let traj0 = self.traj_base + self.traj0;
+        let base = Params {
+            step_off: c.0.step_offset() as u32,
+            ..self.pass_params(cfg, b, br, fd, 1, t_len, nr)
+        };
         let st = self.st.as_mut().unwrap();
         st.cfg = cfg.clone();
         st.br = br;
         st.seeds = runs.iter().map(|r| r.seed).collect();
-        st.base = Params {
-            b: b as u32,
-            n: cfg.n as u32,
-            d: fd as u32,
-            m: 1,
-            t: 0,
-            t_len: t_len as u32,
-            key0: cfg.seed as u32,
-            key1: (cfg.seed >> 32) as u32,
-            nchunks: nr as u32,
-            always: (cfg.kappa >= 1.0) as u32,
-            kappa_n: (cfg.kappa * cfg.n as f64) as f32,
-            alpha: cfg.alpha as f32,
-            log_inv_n: -(cfg.n as f32).ln(),
-            br: br as u32,
-            traj0: traj0 as u32,
-            probe: 2,
-            step_off: step_off as u32,
-            ..Default::default()
-        };
+        st.base = base;
         if self.opts.fill_garbage {
             self.fill_garbage()?;
         }

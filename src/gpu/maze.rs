@@ -165,6 +165,87 @@ fn finite(what: &str, v: &[f32]) -> Result<(), GpuError> {
     }
 }
 
+/// The maze kernels' plan for R runs of B trajectories of N particles of a state encoder laid
+/// out as `lay` on `be`'s adapter: the backward's chunks per trajectory and particles per chunk
+/// (each run partitioned as alone), and the stride in bytes of the runs' parameter blocks (the
+/// uniform offset alignment). An error where a run's block exceeds the uniform binding or the
+/// runs' gradient slices together one storage binding.
+pub(super) fn maze_plan(
+    be: &GpuBackend,
+    lay: &MazeLayout,
+    r: usize,
+    b: usize,
+    n: usize,
+) -> Result<(usize, usize, u64), GpuError> {
+    let (ctx, opts) = (&be.ctx, &be.opts);
+    let nse = lay.nse();
+    // a run's block is bound as a uniform (lib/maze.wgsl)
+    let ulim = ctx.limits.max_uniform_buffer_binding_size;
+    if 4 * lay.nsp() as u64 > ulim {
+        return Err(GpuError::Usage(format!(
+            "maze stage: a run's {} parameters exceed the adapter's {ulim}-byte uniform binding",
+            lay.nsp()
+        )));
+    }
+    let lim = ctx
+        .limits
+        .max_storage_buffer_binding_size
+        .min(ctx.limits.max_buffer_size);
+    let software = be.adapter_is_software() && !opts.hardware_shapes;
+    let cap = chunk_cap(opts.max_chunk_len.or(opts.tuning.max_chunk_len), software);
+    let (ncr, chunk) = traj_chunks(b, n, nse, cap, opts.max_chunks, lim);
+    let nchunks = r * b * ncr;
+    let need = 4 * (nchunks * nse) as u64;
+    if need > lim {
+        return Err(GpuError::Usage(format!(
+            "maze stage: {r} runs' gradient slices ({nchunks} chunks of {nse} floats, {need} \
+             bytes) exceed the adapter's {lim}-byte binding; use fewer runs side by side"
+        )));
+    }
+    let align = u64::from(ctx.limits.min_uniform_buffer_offset_alignment).max(16);
+    Ok((ncr, chunk, (4 * lay.nsp() as u64).div_ceil(align) * align))
+}
+
+/// R runs' parameter blocks as the kernels bind them (`sp`, `stride` floats apart): each run's
+/// state-encoder slice (`nse` floats), then (position mean x, y, position scale,
+/// log-likelihood scale). An error names a run whose slice has another length, whose values
+/// are not finite or whose position scale is not positive.
+pub(super) fn param_blocks(
+    slices: &[&[f32]],
+    norms: &[PosNorm],
+    scales: &[f32],
+    nse: usize,
+    stride: usize,
+) -> Result<Vec<f32>, String> {
+    let mut v: Vec<f32> = Vec::with_capacity(slices.len() * stride);
+    for (r, ((se, norm), &k)) in slices.iter().zip(norms).zip(scales).enumerate() {
+        v.resize(r * stride, 0.0);
+        if se.len() != nse {
+            return Err(format!(
+                "run {r}'s parameter slice holds {} values, expected {nse}",
+                se.len()
+            ));
+        }
+        let v0 = v.len();
+        v.extend(*se);
+        v.extend([norm.mean[0], norm.mean[1], norm.scale, k]);
+        if let Some(i) = v[v0..].iter().position(|x| !x.is_finite()) {
+            return Err(format!(
+                "run {r}'s state encoder parameters and normalisation[{i}] is {}, not a finite \
+                 number",
+                v[v0 + i]
+            ));
+        }
+        if norm.scale <= 0.0 {
+            return Err(format!(
+                "run {r}'s position scale must be positive, got {}",
+                norm.scale
+            ));
+        }
+    }
+    Ok(v)
+}
+
 fn need_len(what: &str, got: usize, want: usize) -> Result<(), GpuError> {
     if got == want {
         Ok(())
@@ -240,44 +321,17 @@ impl MazeGpu {
             (self.fwd, self.bwd) = (None, None);
             self.lay = Some(*lay);
         }
+        let (ncr, chunk, sp_stride) = maze_plan(&self.be, lay, r, b, n)?;
         let ctx = self.be.ctx.clone();
         let (nse, enc) = (lay.nse(), lay.enc);
-        // a run's block is bound as a uniform (lib/maze.wgsl)
-        let ulim = ctx.limits.max_uniform_buffer_binding_size;
-        if 4 * lay.nsp() as u64 > ulim {
-            return Err(GpuError::Usage(format!(
-                "maze stage: a run's {} parameters exceed the adapter's {ulim}-byte uniform \
-                 binding",
-                lay.nsp()
-            )));
-        }
         if self.fwd.is_none() {
             self.fwd = Some(ctx.kernel("maze_tape_propose", &lay.header(), "", 13)?);
         }
-        let lim = ctx
-            .limits
-            .max_storage_buffer_binding_size
-            .min(ctx.limits.max_buffer_size);
-        let software = self.be.adapter_is_software() && !self.opts.hardware_shapes;
-        let cap = chunk_cap(
-            self.opts.max_chunk_len.or(self.opts.tuning.max_chunk_len),
-            software,
-        );
-        let (ncr, chunk) = traj_chunks(b, n, nse, cap, self.opts.max_chunks, lim);
         let nchunks = r * b * ncr;
-        let need = 4 * (nchunks * nse) as u64;
-        if need > lim {
-            return Err(GpuError::Usage(format!(
-                "maze stage: {r} runs' gradient slices ({nchunks} chunks of {nse} floats, {need} \
-                 bytes) exceed the adapter's {lim}-byte binding; use fewer runs side by side"
-            )));
-        }
         let bn = r * b * n;
         let rb = r * b;
         let f = |n: usize| 4 * n as u64;
         let gp = gpart_len(nchunks, r, nse).max(gpart_len(nchunks, rb, enc));
-        let align = u64::from(ctx.limits.min_uniform_buffer_offset_alignment).max(16);
-        let sp_stride = f(lay.nsp()).div_ceil(align) * align;
         let s = Bufs {
             lay: *lay,
             r,
@@ -352,25 +406,14 @@ impl MazeGpu {
         need_len("the parameter slices (one per run)", ses.len(), nr)?;
         need_len("the normalisations (one per run)", norms.len(), nr)?;
         let stride = s.sp_stride as usize / 4;
-        let mut v: Vec<f32> = Vec::with_capacity(nr * stride);
-        for (r, (se, norm)) in ses.iter().zip(norms).enumerate() {
-            v.resize(r * stride, 0.0);
-            need_len(&format!("run {r}'s parameter slice"), se.len(), nse)?;
-            let v0 = v.len();
-            v.extend(se.iter().map(|x| x.to64() as f32));
-            // the log-likelihood unscaled
-            v.extend([norm.mean[0], norm.mean[1], norm.scale, 1.0]);
-            finite(
-                &format!("run {r}'s state encoder parameters and normalisation"),
-                &v[v0..],
-            )?;
-            if norm.scale <= 0.0 {
-                return Err(GpuError::Usage(format!(
-                    "maze stage: run {r}'s position scale must be positive, got {}",
-                    norm.scale
-                )));
-            }
-        }
+        let ses32: Vec<Vec<f32>> = ses
+            .iter()
+            .map(|se| se.iter().map(|x| x.to64() as f32).collect())
+            .collect();
+        let slices: Vec<&[f32]> = ses32.iter().map(|v| &v[..]).collect();
+        // the log-likelihood unscaled
+        let v = param_blocks(&slices, norms, &vec![1.0; nr], nse, stride)
+            .map_err(|e| GpuError::Usage(format!("maze stage: {e}")))?;
         let sp = self.bufs()?.sp.clone();
         self.be.write_raw(&sp, bytemuck::cast_slice(&v))
     }

@@ -18,8 +18,8 @@
 use super::backend::GpuBackend;
 use super::custom::{CustomPass, MazeBufs};
 use super::dispatch::{groups, Params};
-use super::maze::run_bindings;
-use super::plan::{chunk_cap, gpart_len, traj_chunks};
+use super::maze::{maze_plan, param_blocks, run_bindings};
+use super::plan::gpart_len;
 use super::GpuError;
 use crate::filter::{FilterError, Result, Run};
 use crate::model::device::MazeLayout;
@@ -141,38 +141,10 @@ impl GpuBackend {
             Some(m) => m,
             None => Arc::new(self.maze_bufs(&lay, nr, br, n, t_len)?),
         };
-        // each run's block: its slice, then (pos mean x, y, pos scale, log-likelihood scale)
+        let slices: Vec<&[f32]> = di.slices.iter().map(|v| &v[..]).collect();
         let stride = bufs.sp_stride as usize / 4;
-        let mut v: Vec<f32> = Vec::with_capacity(nr * stride);
-        for r in 0..nr {
-            v.resize(r * stride, 0.0);
-            want(
-                &format!("run {r}'s parameter slice"),
-                di.slices[r].len(),
-                nse,
-            )?;
-            let nm = di.norms[r];
-            if nm.scale <= 0.0 {
-                return Err(input(format!(
-                    "run {r}'s position scale must be positive, got {}",
-                    nm.scale
-                )));
-            }
-            v.extend(&di.slices[r]);
-            v.extend([nm.mean[0], nm.mean[1], nm.scale, di.loglik_scale[r]]);
-        }
-        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-            return Err(FilterError::Numerical {
-                step: 0,
-                traj: (i / stride) * br,
-                what: format!(
-                    "run {}'s state encoder parameter or normalisation {} is {}",
-                    i / stride,
-                    i % stride,
-                    v[i]
-                ),
-            });
-        }
+        let v = param_blocks(&slices, &di.norms, &di.loglik_scale, nse, stride)
+            .map_err(|e| input(format!("{}'s device inputs: {e}", c.0.name())))?;
         self.write_raw(&bufs.sp, bytemuck::cast_slice(&v))?;
         self.write_raw(&bufs.act, bytemuck::cast_slice(&di.act))?;
         self.write_raw(&bufs.oenc, bytemuck::cast_slice(&di.oenc))?;
@@ -194,34 +166,10 @@ impl GpuBackend {
         n: usize,
         t: usize,
     ) -> std::result::Result<MazeBufs, GpuError> {
+        let (ncr, chunk, sp_stride) = maze_plan(self, lay, r, br, n)?;
         let ctx = self.ctx.clone();
         let (nse, enc) = (lay.nse(), lay.enc);
-        let ulim = ctx.limits.max_uniform_buffer_binding_size;
-        if 4 * lay.nsp() as u64 > ulim {
-            return Err(GpuError::Usage(format!(
-                "maze stage: a run's {} parameters exceed the adapter's {ulim}-byte uniform \
-                 binding",
-                lay.nsp()
-            )));
-        }
-        let lim = ctx
-            .limits
-            .max_storage_buffer_binding_size
-            .min(ctx.limits.max_buffer_size);
-        let software = self.adapter_is_software() && !self.opts.hardware_shapes;
-        let cap = chunk_cap(
-            self.opts.max_chunk_len.or(self.opts.tuning.max_chunk_len),
-            software,
-        );
-        let (ncr, chunk) = traj_chunks(br, n, nse, cap, self.opts.max_chunks, lim);
         let nchunks = r * br * ncr;
-        let need = 4 * (nchunks * nse) as u64;
-        if need > lim {
-            return Err(GpuError::Usage(format!(
-                "maze stage: {r} runs' gradient slices ({nchunks} chunks of {nse} floats, {need} \
-                 bytes) exceed the adapter's {lim}-byte binding; use fewer runs side by side"
-            )));
-        }
         let b = r * br;
         let taped = self.keep_tape;
         let f = |n: usize| 4 * n.max(1) as u64;
@@ -229,8 +177,6 @@ impl GpuBackend {
         let bw = |n: usize| if taped { f(n) } else { 4 };
         let rows = t * b;
         let gp = gpart_len(nchunks, r, nse).max(gpart_len(t * nchunks, rows, enc));
-        let align = u64::from(ctx.limits.min_uniform_buffer_offset_alignment).max(16);
-        let sp_stride = f(lay.nsp()).div_ceil(align) * align;
         let header = lay.header();
         Ok(MazeBufs {
             lay: *lay,

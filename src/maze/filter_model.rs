@@ -597,6 +597,13 @@ impl<F: Real> RunsStage<F> {
         }
     }
 
+    /// Run r's part of step s in a buffer of every step's rows, `k` values per run and step
+    /// ([T][R][k]: the device's, step-major).
+    fn step_run(&self, s: usize, r: usize, k: usize) -> std::ops::Range<usize> {
+        let o = (s * self.runs.len() + r) * k;
+        o..o + k
+    }
+
     /// Rows of run r in a [R x B_r][N][w] buffer.
     fn rows(&self, r: usize, w: usize) -> std::ops::Range<usize> {
         let k = self.br * self.n * w;
@@ -783,10 +790,10 @@ impl<F: Real> CustomStage<F> for RunsStage<F> {
                 self.t_len
             ));
         }
-        for (r, st) in self.runs.iter_mut().enumerate() {
-            for s in 0..st.t_len {
-                let src = &logr[s * rb + r * bn..s * rb + (r + 1) * bn];
-                st.logr[s * bn..(s + 1) * bn].copy_from_slice(src);
+        for r in 0..self.runs.len() {
+            for s in 0..self.t_len {
+                let src = &logr[self.step_run(s, r, bn)];
+                self.runs[r].logr[s * bn..(s + 1) * bn].copy_from_slice(src);
             }
         }
         Ok(())
@@ -803,15 +810,15 @@ impl<F: Real> CustomStage<F> for RunsStage<F> {
             ));
         }
         let mut gl = vec![F::zero(); du.len()];
-        for (r, st) in self.runs.iter_mut().enumerate() {
-            for s in 0..st.t_len {
-                let src = &du[s * rb + r * bn..s * rb + (r + 1) * bn];
-                st.du[s * bn..(s + 1) * bn].copy_from_slice(src);
+        for r in 0..nr {
+            let rows: Vec<_> = (0..self.t_len).map(|s| self.step_run(s, r, bn)).collect();
+            let st = &mut self.runs[r];
+            for (s, rg) in rows.iter().enumerate() {
+                st.du[s * bn..(s + 1) * bn].copy_from_slice(&du[rg.clone()]);
             }
             let (g, e) = st.finish_begin(&mut gp[r * np..(r + 1) * np]);
-            for s in 0..st.t_len {
-                gl[s * rb + r * bn..s * rb + (r + 1) * bn]
-                    .copy_from_slice(&g[s * bn..(s + 1) * bn]);
+            for (s, rg) in rows.into_iter().enumerate() {
+                gl[rg].copy_from_slice(&g[s * bn..(s + 1) * bn]);
             }
             (st.gl_dev, st.ge_dev) = (g, e);
         }
@@ -837,11 +844,14 @@ impl<F: Real> CustomStage<F> for RunsStage<F> {
                 self.t_len
             ));
         }
-        for (r, st) in self.runs.iter_mut().enumerate() {
+        for r in 0..nr {
+            let rows: Vec<_> = (0..self.t_len)
+                .map(|s| self.step_run(s, r, br * ENC))
+                .collect();
+            let st = &mut self.runs[r];
             let mut ge = std::mem::take(&mut st.ge_dev);
-            for s in 0..st.t_len {
-                let o = (s * nr + r) * br * ENC;
-                st.add_go(s, &go[o..o + br * ENC], &mut ge);
+            for (s, rg) in rows.into_iter().enumerate() {
+                st.add_go(s, &go[rg], &mut ge);
             }
             let gp = &mut gp[r * np..(r + 1) * np];
             for (a, &v) in gp.iter_mut().zip(&se.scatter(&slices[r])) {
