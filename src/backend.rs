@@ -248,12 +248,18 @@ fn gpu_context(
     crate::gpu::context::GpuContext::get(&gpu_options(args)).map_err(|e| e.to_string())
 }
 
-fn make_gpu(args: &BackendOptions, quiet: bool) -> Result<Box<dyn Backend>, String> {
+/// The GPU path has no gradient checkpointing: an error naming the way to bound its memory.
+pub fn gpu_checkpointing(args: &BackendOptions) -> Result<(), String> {
     if args.checkpoint_every > 1 {
         return Err(
             "gradient checkpointing (--checkpoint-every) is implemented on the CPU path only: use --backend cpu, or --tape-memory-gb to bound the GPU path's memory by running trajectories in groups".into(),
         );
     }
+    Ok(())
+}
+
+fn make_gpu(args: &BackendOptions, quiet: bool) -> Result<Box<dyn Backend>, String> {
+    gpu_checkpointing(args)?;
     let bk = crate::gpu::GpuBackend::new(&gpu_options(args)).map_err(|e| e.to_string())?;
     if !quiet {
         eprintln!("GPU path on {}", bk.context().summary());
@@ -282,11 +288,7 @@ pub type SharedBackend = std::sync::Arc<std::sync::Mutex<Box<dyn Backend + Send>
 /// DPF's blocks: its model's stages and tape on the device, R runs side by side on its run
 /// axis).
 pub fn gpu_shared(args: &BackendOptions) -> Result<SharedBackend, String> {
-    if args.checkpoint_every > 1 {
-        return Err(
-            "gradient checkpointing (--checkpoint-every) is implemented on the CPU path only: use --backend cpu, or --tape-memory-gb to bound the GPU path's memory by running trajectories in groups".into(),
-        );
-    }
+    gpu_checkpointing(args)?;
     let g = crate::gpu::GpuBackend::new(&gpu_options(args))
         .map_err(|e| format!("the GPU path: {e}"))?;
     let b: Box<dyn Backend + Send> = Box::new(g);

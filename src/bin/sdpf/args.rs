@@ -728,8 +728,11 @@ pub fn maze_config(a: &ExpMazeArgs) -> Result<sdpf::experiment::maze::MazeConfig
     };
     cfg.backend = a.backend.into();
     cfg.adapter = a.adapter.clone();
-    if a.checkpoint_every > 1 && a.backend == MazeBackend::Gpu {
-        return Err("--checkpoint-every is implemented on the CPU path only: use --backend cpu, or --tape-memory-gb to bound the GPU path's memory by running trajectories in groups".into());
+    if a.backend == MazeBackend::Gpu {
+        sdpf::backend::gpu_checkpointing(&sdpf::backend::BackendOptions {
+            checkpoint_every: a.checkpoint_every,
+            ..Default::default()
+        })?;
     }
     if let Some(gb) = a.tape_memory_gb.filter(|g| !(g.is_finite() && *g > 0.0)) {
         return Err(format!(
